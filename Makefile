@@ -1,0 +1,47 @@
+# Two commands do everything on a fresh clone: `make demo` and `make test`.
+# Both create .venv (if missing) and install the project with the extras they need.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+EXTRAS ?= all
+STAMP := $(VENV)/.installed-$(EXTRAS)
+
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+export TOKENIZERS_PARALLELISM ?= false
+
+.PHONY: install test test-slow lint demo bench clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+
+$(STAMP): pyproject.toml constraints.txt | $(PY)
+	$(PIP) install -q -c constraints.txt torch==2.13.0
+	$(PIP) install -q -c constraints.txt -e ".[$(EXTRAS)]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -m "not slow and not gpu" -q
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -m "slow" -q
+
+lint: $(STAMP)
+	$(PY) -m ruff check src tests benchmarks
+
+demo: $(STAMP)
+	$(PY) -m pointact.cli.main demo
+
+bench: $(STAMP)
+	$(PY) benchmarks/ptv3_encoder.py
+	$(PY) benchmarks/policy.py
+	$(PY) benchmarks/preprocess.py
+	$(PY) benchmarks/vlm_backbone.py
+	$(PY) benchmarks/serve.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,1 @@
+"""The `pointact` command line: the only room that parses arguments."""

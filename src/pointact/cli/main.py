@@ -1,0 +1,63 @@
+"""The ``pointact`` command line.
+
+Each subcommand lives in its own module ``pointact.cli.<name>`` exposing
+``add_arguments(parser)`` and ``run(args) -> int``; modules are imported only when their
+command runs, so ``pointact --help`` stays fast and optional extras load on demand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# command name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("pointact.cli.demo", "collect Meta-World demos, train a small PointACT, evaluate, plot"),
+    "collect": ("pointact.cli.collect", "record scripted expert demonstrations into an episode store"),
+    "train": ("pointact.cli.train", "train a policy from a named experiment config (+ overrides)"),
+    "eval": ("pointact.cli.eval", "evaluate a checkpoint in a simulator (metaworld, libero, rlbench)"),
+    "serve": ("pointact.cli.serve", "serve a checkpoint on the openpi websocket protocol"),
+    "import": ("pointact.cli.import_", "import LIBERO / RLBench / LeRobot datasets into an episode store"),
+    "inspect": ("pointact.cli.inspect", "summarise an episode store and render point clouds to PNG"),
+    "bench": ("pointact.cli.bench", "benchmarks that need the whole stack (e.g. `bench ablation`)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pointact", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        sub_parser = sub.add_parser(name, help=help_text)
+        sub_parser.set_defaults(_module=module_name)
+        # Argument definitions are imported lazily: only for the command being parsed.
+        if name in sys.argv[1:2] or "--help" in sys.argv or "-h" in sys.argv:
+            try:
+                importlib.import_module(module_name).add_arguments(sub_parser)
+            except ModuleNotFoundError as err:
+                if err.name != module_name:
+                    raise
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is not None:
+        sys.argv = [sys.argv[0], *argv]
+    parser = build_parser()
+    args = parser.parse_args()
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(args._module)
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Episode store, datasets, per-sample transforms, normalisation statistics, collate, importers."""

@@ -1,0 +1,1 @@
+"""Simulator adapters (Meta-World, LIBERO, RLBench) and demonstration collection."""

@@ -1,0 +1,1 @@
+"""Rollout harnesses, success statistics, plots and videos."""

@@ -1,0 +1,1 @@
+"""Frames, cameras, back-projection, crops, voxel keys, sampling and rotation conventions."""

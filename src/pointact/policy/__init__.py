@@ -1,0 +1,1 @@
+"""PointACT (point-action expert + heads), the ablation baselines, save/load."""

@@ -1,0 +1,1 @@
+"""Websocket policy server on the openpi wire protocol."""
