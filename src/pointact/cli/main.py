@@ -25,7 +25,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _requested_command(argv: list[str]) -> str | None:
+    """The first positional argument: the command whose arguments must be defined."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    requested = _requested_command(argv)
     parser = argparse.ArgumentParser(prog="pointact", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -33,20 +39,15 @@ def build_parser() -> argparse.ArgumentParser:
         sub_parser = sub.add_parser(name, help=help_text)
         sub_parser.set_defaults(_module=module_name)
         # Argument definitions are imported lazily: only for the command being parsed.
-        if name in sys.argv[1:2] or "--help" in sys.argv or "-h" in sys.argv:
-            try:
-                importlib.import_module(module_name).add_arguments(sub_parser)
-            except ModuleNotFoundError as err:
-                if err.name != module_name:
-                    raise
+        if name == requested:
+            importlib.import_module(module_name).add_arguments(sub_parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    if argv is not None:
-        sys.argv = [sys.argv[0], *argv]
-    parser = build_parser()
-    args = parser.parse_args()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
