@@ -1,0 +1,404 @@
+"""Meta-World 3.1.1 adapter: a gymnasium-style single-task environment with RGB-D cameras.
+
+One :class:`MetaWorldEnv` wraps one Meta-World v3 task (any of the 50, e.g. ``"pick-place"``).
+Every ``reset(seed=s)`` draws the object / goal positions from a generator seeded with ``s``,
+so an episode is reproducible from ``(task, seed)`` alone; training and evaluation use
+disjoint seed ranges (:data:`TRAIN_SEED_BASE`, :data:`EVAL_SEED_BASE`).
+
+Observations follow the raw observation dict of ``docs/architecture.md``:
+
+- ``images[cam]``  uint8 (H, W, 3), row 0 = top of the image (the upside-down ``corner*``
+  cameras are rotated by 180° and their extrinsics rotated with them);
+- ``depths[cam]``  float32 (H, W), metres along the OpenCV camera z axis;
+- ``K_cam[cam]``   float32 (3, 3), ``f = 0.5 H / tan(fovy / 2)``, principal point at the centre;
+- ``T_world_cam[cam]`` float32 (4, 4), camera (OpenCV: x right, y down, z forward) -> world;
+- ``state``        float32 (4,): hand (end-effector) xyz in metres, world frame, and the
+  gripper opening in [0, 1] (Meta-World's normalised finger distance). Object and goal
+  positions are privileged and are *not* part of the state (the scripted experts read them
+  from :attr:`MetaWorldEnv.expert_obs`);
+- ``instruction``  str, one of several paraphrases of the task (:data:`TASK_INSTRUCTIONS`).
+
+Actions are float32 (4,): xyz delta of the hand target in Meta-World units (one unit moves the
+mocap by 1 cm), and the gripper effort (-1 open, +1 close), all clipped to [-1, 1].
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+#: Seeds of training (expert) episodes start here; evaluation seeds never overlap them.
+TRAIN_SEED_BASE = 0
+#: Evaluation seeds start here (far above any training seed range).
+EVAL_SEED_BASE = 1_000_000
+
+#: Meta-World workspace box (world frame, metres) for point-cloud cropping: the table top
+#: in front of the robot, from 1 cm above the table surface (z = 0) so the table itself and the
+#: floor / background are dropped, up to above the tallest objects (door, shelf, faucet).
+WORKSPACE_MIN_M = (-0.65, 0.25, 0.01)
+WORKSPACE_MAX_M = (0.65, 1.05, 0.65)
+
+#: Cameras whose image MuJoCo renders upside-down (their ``up`` vector points down).
+_FLIPPED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
+#: Fixed cameras of the Meta-World scene (the gripper cameras move with the hand).
+FIXED_CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview")
+
+#: Natural-language paraphrases for every Meta-World v3 task (Meta-World itself has none).
+TASK_INSTRUCTIONS: dict[str, tuple[str, ...]] = {
+    "assembly": ("put the ring onto the peg", "pick up the nut and place it over the peg",
+                 "assemble the ring on the peg"),
+    "basketball": ("dunk the ball into the basket", "put the ball in the hoop",
+                   "pick up the basketball and score"),
+    "bin-picking": ("move the cube from one bin to the other", "pick the block out of the bin and drop it in the other bin",
+                    "transfer the cube to the target bin"),
+    "box-close": ("put the lid on the box", "close the box with its lid", "grab the lid and cover the box"),
+    "button-press-topdown": ("press the button from the top", "push the button down",
+                             "press down on the button"),
+    "button-press-topdown-wall": ("press the button from the top behind the wall",
+                                  "push the button down past the wall", "reach over the wall and press the button down"),
+    "button-press": ("press the button", "push the button forward", "press the button on the box"),
+    "button-press-wall": ("press the button behind the wall", "reach around the wall and press the button",
+                          "push the button that is behind the wall"),
+    "coffee-button": ("press the button on the coffee machine", "push the coffee machine button",
+                      "start the coffee machine"),
+    "coffee-pull": ("pull the mug away from the coffee machine", "take the mug out of the coffee machine",
+                    "slide the cup back from the machine"),
+    "coffee-push": ("push the mug under the coffee machine", "slide the cup into the coffee machine",
+                    "move the mug to the coffee machine"),
+    "dial-turn": ("turn the dial", "rotate the dial", "spin the knob"),
+    "disassemble": ("take the ring off the peg", "remove the nut from the peg", "pull the ring up off the peg"),
+    "door-close": ("close the door", "push the door shut", "swing the door closed"),
+    "door-lock": ("lock the door", "turn the door lock down", "rotate the lock to lock the door"),
+    "door-open": ("open the door", "pull the door open", "swing the door open by its handle"),
+    "door-unlock": ("unlock the door", "turn the door lock up", "rotate the lock to unlock the door"),
+    "hand-insert": ("insert the hand into the hole", "put the gripper into the hole in the table",
+                    "move the hand down into the hole"),
+    "drawer-close": ("close the drawer", "push the drawer shut", "slide the drawer closed"),
+    "drawer-open": ("open the drawer", "pull the drawer open", "slide the drawer out by its handle"),
+    "faucet-open": ("open the faucet", "turn the faucet on", "rotate the tap handle to open it"),
+    "faucet-close": ("close the faucet", "turn the faucet off", "rotate the tap handle to close it"),
+    "hammer": ("hammer the nail into the wall", "pick up the hammer and drive in the nail",
+               "use the hammer to hit the nail"),
+    "handle-press-side": ("press the handle down from the side", "push the side handle down",
+                          "press down on the handle from the side"),
+    "handle-press": ("press the handle down", "push the handle down", "press down on the handle"),
+    "handle-pull-side": ("pull the handle up from the side", "lift the side handle up",
+                         "pull up on the handle from the side"),
+    "handle-pull": ("pull the handle up", "lift the handle", "pull up on the handle"),
+    "lever-pull": ("pull the lever up", "lift the lever", "raise the lever"),
+    "pick-place-wall": ("pick up the puck and place it at the goal behind the wall",
+                        "move the puck over the wall to the target", "grasp the puck and put it past the wall"),
+    "pick-out-of-hole": ("pick the peg out of the hole", "lift the peg out of the hole",
+                         "pull the peg up out of the hole"),
+    "pick-place": ("pick up the puck and place it at the goal", "grasp the puck and move it to the target",
+                   "put the puck at the goal position"),
+    "plate-slide": ("slide the plate into the goal", "push the plate into the net",
+                    "slide the plate forward into the goal"),
+    "plate-slide-side": ("slide the plate sideways into the goal", "push the plate into the net from the side",
+                         "slide the plate to the side into the goal"),
+    "plate-slide-back": ("slide the plate back out of the goal", "pull the plate back out of the net",
+                         "slide the plate backwards"),
+    "plate-slide-back-side": ("slide the plate back out of the goal sideways", "pull the plate out of the net to the side",
+                              "slide the plate back to the side"),
+    "peg-insert-side": ("insert the peg into the hole from the side", "push the peg sideways into the hole",
+                        "pick up the peg and insert it into the box"),
+    "peg-unplug-side": ("unplug the peg from the side", "pull the peg out of the hole sideways",
+                        "remove the peg from the socket"),
+    "soccer": ("kick the ball into the goal", "push the soccer ball into the net", "score a goal with the ball"),
+    "stick-push": ("use the stick to push the thermos", "grab the stick and push the bottle to the goal",
+                   "push the thermos with the stick"),
+    "stick-pull": ("use the stick to pull the thermos", "grab the stick and pull the bottle to the goal",
+                   "pull the thermos with the stick"),
+    "push": ("push the puck to the goal", "slide the puck to the target", "push the puck along the table to the goal"),
+    "push-wall": ("push the puck past the wall to the goal", "slide the puck around the wall to the target",
+                  "push the puck to the goal behind the wall"),
+    "push-back": ("push the puck back to the goal", "slide the puck backwards to the target",
+                  "pull the puck back to the goal"),
+    "reach": ("reach the goal position", "move the gripper to the target", "reach for the goal"),
+    "reach-wall": ("reach the goal behind the wall", "move the gripper over the wall to the target",
+                   "reach past the wall to the goal"),
+    "shelf-place": ("place the block on the shelf", "pick up the cube and put it on the shelf",
+                    "put the block onto the shelf"),
+    "sweep-into": ("sweep the puck into the hole", "push the puck into the hole in the table",
+                   "sweep the block into the goal hole"),
+    "sweep": ("sweep the puck off the table", "push the puck off the edge of the table",
+              "sweep the block off the side"),
+    "window-open": ("open the window", "slide the window open", "push the window to open it"),
+    "window-close": ("close the window", "slide the window shut", "push the window to close it"),
+}
+
+
+def canonical_task_name(task: str) -> str:
+    """``"pick-place"``, ``"pick-place-v3"`` or ``"PICK-PLACE-V3"`` -> ``"pick-place"``.
+
+    Raises ValueError naming the closest valid tasks for an unknown name.
+    """
+    name = task.strip().lower()
+    if name.endswith("-v3"):
+        name = name[:-3]
+    if name not in TASK_INSTRUCTIONS:
+        import difflib
+
+        close = difflib.get_close_matches(name, list(TASK_INSTRUCTIONS), n=3)
+        raise ValueError(
+            f"unknown Meta-World task {task!r}; valid names are the 50 v3 tasks "
+            f"(e.g. 'pick-place', 'door-open'); did you mean {close}?"
+        )
+    return name
+
+
+def all_task_names() -> list[str]:
+    """The 50 Meta-World v3 task names, in Meta-World's order (without ``-v3``)."""
+    return list(TASK_INSTRUCTIONS)
+
+
+@dataclass
+class MetaWorldEnvConfig:
+    """How one Meta-World task is simulated and observed.
+
+    Attributes:
+        task: Meta-World v3 task name, with or without the ``-v3`` suffix.
+        cameras: fixed cameras rendered each observation (subset of :data:`FIXED_CAMERAS`).
+        image_size: rendered images are ``(image_size, image_size)`` pixels.
+        max_episode_steps: the episode is truncated after this many steps (Meta-World: 500).
+        render_depth: also render depth (needed for point clouds).
+        terminate_on_success: ``terminated`` becomes True at the first successful step.
+        goal_marker_radius_m: radius of the (visual-only, collision-free) goal site sphere.
+            Meta-World draws the goal of e.g. pick-place / push as a 2 cm sphere that is a few
+            pixels wide at 128 px; a larger marker keeps the goal visible in images and point
+            clouds. ``None`` keeps Meta-World's size. Physics and success are unaffected.
+    """
+
+    task: str = "pick-place"
+    cameras: tuple[str, ...] = ("corner4", "corner2")
+    image_size: int = 128
+    max_episode_steps: int = 500
+    render_depth: bool = True
+    terminate_on_success: bool = True
+    goal_marker_radius_m: float | None = 0.035
+
+    def __post_init__(self) -> None:
+        self.task = canonical_task_name(self.task)
+        self.cameras = tuple(self.cameras)
+        if not self.cameras:
+            raise ValueError("cameras must name at least one camera, e.g. ('corner4', 'corner2')")
+        bad = [c for c in self.cameras if c not in FIXED_CAMERAS]
+        if bad:
+            raise ValueError(f"cameras {bad} are not fixed Meta-World cameras; choose from {FIXED_CAMERAS}")
+        if not 16 <= self.image_size <= 1024:
+            raise ValueError(f"image_size must be in [16, 1024] pixels, got {self.image_size}")
+        if not 1 <= self.max_episode_steps <= 500:
+            raise ValueError(
+                f"max_episode_steps must be in [1, 500] (Meta-World's own limit), got {self.max_episode_steps}"
+            )
+        if self.goal_marker_radius_m is not None and not 0.0 < self.goal_marker_radius_m <= 0.1:
+            raise ValueError(
+                f"goal_marker_radius_m must be in (0, 0.1] metres or None, got {self.goal_marker_radius_m}"
+            )
+
+
+def _require_metaworld():
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    try:
+        import metaworld  # noqa: F401
+        import mujoco
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise ImportError(
+            "Meta-World is not installed; install the simulator extra: pip install -e '.[sim]'"
+        ) from exc
+    return mujoco
+
+
+class MetaWorldEnv:
+    """One Meta-World v3 task with seeded object positions and RGB-D cameras (gymnasium-style).
+
+    >>> env = MetaWorldEnv(MetaWorldEnvConfig(task="door-open"))
+    >>> obs, info = env.reset(seed=3)
+    >>> obs, reward, terminated, truncated, info = env.step(np.zeros(4, np.float32))
+    """
+
+    action_dim = 4
+    state_dim = 4
+
+    def __init__(self, cfg: MetaWorldEnvConfig | None = None, **overrides: Any) -> None:
+        if cfg is None:
+            cfg = MetaWorldEnvConfig(**overrides)
+        elif overrides:
+            raise ValueError("pass either a MetaWorldEnvConfig or keyword overrides, not both")
+        self.cfg = cfg
+        mujoco = _require_metaworld()
+        self._mujoco = mujoco
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+        env_cls = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{cfg.task}-v3-goal-observable"]
+        self._env = env_cls(seed=0)
+        self._env.max_path_length = cfg.max_episode_steps
+        model = self._env.model
+        # Fast offscreen rendering: no multisampling, no shadows or reflections.
+        model.vis.quality.offsamples = 0
+        goal_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        if cfg.goal_marker_radius_m is not None and goal_id >= 0:
+            model.site_size[goal_id, 0] = cfg.goal_marker_radius_m
+        self._renderer = mujoco.Renderer(model, cfg.image_size, cfg.image_size)
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self._cam_ids = {c: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in cfg.cameras}
+        self._K = {c: self._intrinsics(c) for c in cfg.cameras}
+        self._expert_obs = np.zeros(39)
+        self.instruction = TASK_INSTRUCTIONS[cfg.task][0]
+        self.seed: int | None = None
+        self._steps = 0
+
+    # ------------------------------------------------------------------ camera model
+    def _intrinsics(self, cam: str) -> np.ndarray:
+        """OpenCV K (3, 3) of a camera: square pixels, principal point at the image centre."""
+        size = self.cfg.image_size
+        fovy_rad = math.radians(float(self._env.model.cam_fovy[self._cam_ids[cam]]))
+        f = 0.5 * size / math.tan(0.5 * fovy_rad)
+        return np.array([[f, 0.0, 0.5 * size], [0.0, f, 0.5 * size], [0.0, 0.0, 1.0]], np.float32)
+
+    def camera_extrinsics(self, cam: str) -> np.ndarray:
+        """``T_world_cam`` (4, 4) float32 of the *delivered* image of ``cam`` (OpenCV camera).
+
+        MuJoCo cameras look along -z with y up: ``R_world_cv = xmat @ diag(1, -1, -1)``. Images of
+        the upside-down cameras are rotated by 180° about the optical axis, so their x and y axes
+        flip as well: ``R_world_cv = xmat @ diag(-1, 1, -1)``.
+        """
+        data = self._env.data
+        cam_id = self._cam_ids[cam]
+        xmat = data.cam_xmat[cam_id].reshape(3, 3)
+        flip = np.diag([-1.0, 1.0, -1.0]) if cam in _FLIPPED_CAMERAS else np.diag([1.0, -1.0, -1.0])
+        T = np.eye(4)
+        T[:3, :3] = xmat @ flip
+        T[:3, 3] = data.cam_xpos[cam_id]
+        return T.astype(np.float32)
+
+    # ------------------------------------------------------------------ gymnasium API
+    @property
+    def expert_obs(self) -> np.ndarray:
+        """Meta-World's privileged 39-D observation (hand, objects, goal) for the scripted experts."""
+        return self._expert_obs
+
+    @property
+    def task(self) -> str:
+        return self.cfg.task
+
+    def hand_position(self) -> np.ndarray:
+        """End-effector (hand) position, float64 (3,), world frame, metres."""
+        return np.asarray(self._env.tcp_center, dtype=np.float64).copy()
+
+    def reset(self, seed: int | None = None, *, instruction_index: int | None = None,
+              render: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Start an episode whose object / goal positions are drawn from ``seed``.
+
+        ``instruction_index`` picks the paraphrase (default: drawn from the same seed).
+        Returns ``(obs, info)`` with ``info = {"seed", "task", "instruction"}``.
+        """
+        if seed is None:
+            seed = int(np.random.default_rng().integers(0, 2**31 - 1))
+        if seed < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
+        env = self._env
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        env.seed(int(seed))
+        expert_obs, _ = env.reset()
+        # Meta-World moves the goal site in the model at reset; refresh the derived positions so
+        # the first frame draws the marker where this episode's goal is.
+        for site in env._target_site_config:
+            env._set_pos_site(*site)
+        self._mujoco.mj_forward(env.model, env.data)
+        self._expert_obs = expert_obs
+        self.seed = int(seed)
+        self._steps = 0
+        paraphrases = TASK_INSTRUCTIONS[self.cfg.task]
+        if instruction_index is None:
+            instruction_index = int(np.random.default_rng(seed).integers(len(paraphrases)))
+        self.instruction = paraphrases[instruction_index % len(paraphrases)]
+        info = {"seed": self.seed, "task": self.cfg.task, "instruction": self.instruction}
+        return self._observe(render), info
+
+    def step(self, action: np.ndarray, *, render: bool = True
+             ) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        """Apply a 4-D action; ``render=False`` skips the cameras (obs has state + instruction only).
+
+        Returns ``(obs, reward, terminated, truncated, info)``; ``info["success"]`` is a bool.
+        """
+        action = np.asarray(action, dtype=np.float32).reshape(-1)
+        if action.shape != (4,):
+            raise ValueError(f"Meta-World actions are 4-D (dx, dy, dz, gripper), got shape {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be finite, got {action}")
+        if self.seed is None:
+            raise ValueError("call reset() before step()")
+        action = np.clip(action, -1.0, 1.0)
+        expert_obs, reward, _, truncated, info = self._env.step(action)
+        self._expert_obs = expert_obs
+        self._steps += 1
+        success = bool(info.get("success", 0.0) > 0.5)
+        info = {**info, "success": success}
+        terminated = success and self.cfg.terminate_on_success
+        truncated = bool(truncated) or self._steps >= self.cfg.max_episode_steps
+        return self._observe(render), float(reward), terminated, truncated, info
+
+    def render_rgb(self, cam: str | None = None) -> np.ndarray:
+        """One RGB frame (H, W, 3) uint8 of ``cam`` (default: the first configured camera)."""
+        cam = cam or self.cfg.cameras[0]
+        if cam not in self._cam_ids:
+            raise ValueError(f"camera {cam!r} is not configured; configured: {self.cfg.cameras}")
+        return self._render(cam, depth=False)
+
+    def close(self) -> None:
+        self._renderer.close()
+        self._env.close()
+
+    # ------------------------------------------------------------------ internals
+    def _render(self, cam: str, depth: bool) -> np.ndarray:
+        renderer = self._renderer
+        if depth:
+            renderer.enable_depth_rendering()
+        renderer.update_scene(self._env.data, camera=self._cam_ids[cam])
+        img = renderer.render()  # depth: already linearised to metres along -z by mujoco.Renderer
+        if depth:
+            renderer.disable_depth_rendering()
+        if cam in _FLIPPED_CAMERAS:
+            img = img[::-1, ::-1]
+        return np.ascontiguousarray(img)
+
+    def state(self) -> np.ndarray:
+        """Proprioceptive state float32 (4,): hand xyz (m, world) and gripper opening in [0, 1]."""
+        return self._expert_obs[:4].astype(np.float32)
+
+    def _observe(self, render: bool) -> dict[str, Any]:
+        obs: dict[str, Any] = {"state": self.state(), "instruction": self.instruction}
+        if not render:
+            return obs
+        obs["images"] = {c: self._render(c, depth=False) for c in self.cfg.cameras}
+        if self.cfg.render_depth:
+            depths = {}
+            for c in self.cfg.cameras:
+                d = self._render(c, depth=True).astype(np.float32)
+                d[d > 0.95 * self._far_m()] = 0.0  # background (nothing hit): invalid
+                depths[c] = d
+            obs["depths"] = depths
+        obs["K_cam"] = {c: self._K[c].copy() for c in self.cfg.cameras}
+        obs["T_world_cam"] = {c: self.camera_extrinsics(c) for c in self.cfg.cameras}
+        return obs
+
+    def _far_m(self) -> float:
+        model = self._env.model
+        return float(model.vis.map.zfar * model.stat.extent)
+
+
+#: The ``make demo`` suite: six tasks including the four the acceptance bar names.
+DEMO_TASKS: tuple[str, ...] = (
+    "pick-place", "door-open", "drawer-open", "push", "drawer-close", "button-press-topdown",
+)

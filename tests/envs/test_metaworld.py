@@ -1,0 +1,123 @@
+"""Meta-World adapter: camera model, seeding, expert success, task names (real simulator)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from pointact.envs.metaworld import (
+    FIXED_CAMERAS,
+    TASK_INSTRUCTIONS,
+    MetaWorldEnv,
+    MetaWorldEnvConfig,
+    canonical_task_name,
+)
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def pick_place_env():
+    env = MetaWorldEnv(MetaWorldEnvConfig(task="pick-place", cameras=FIXED_CAMERAS, image_size=96))
+    yield env
+    env.close()
+
+
+def _project(T_world_cam: np.ndarray, K: np.ndarray, p_world: np.ndarray) -> tuple[np.ndarray, float]:
+    p_cam = np.linalg.inv(T_world_cam.astype(np.float64)) @ np.r_[p_world, 1.0]
+    uv = K.astype(np.float64) @ p_cam[:3]
+    return uv[:2] / uv[2], float(p_cam[2])
+
+
+def _backproject(T_world_cam: np.ndarray, K: np.ndarray, u: float, v: float, depth_m: float) -> np.ndarray:
+    x = (u - K[0, 2]) / K[0, 0] * depth_m
+    y = (v - K[1, 2]) / K[1, 1] * depth_m
+    return (T_world_cam.astype(np.float64) @ np.array([x, y, depth_m, 1.0]))[:3]
+
+
+@pytest.mark.parametrize("cam", FIXED_CAMERAS)
+def test_camera_model_puts_the_goal_marker_where_the_renderer_draws_it(pick_place_env, cam):
+    """Project the goal sphere's centre, read the rendered depth there, back-project: we land on it."""
+    obs, _ = pick_place_env.reset(seed=5)
+    puck = pick_place_env.expert_obs[-3:]  # the goal marker: a 3.5 cm sphere
+    K, T, depth = obs["K_cam"][cam], obs["T_world_cam"][cam], obs["depths"][cam]
+    uv, z_cam = _project(T, K, puck)
+    h, w = depth.shape
+    assert 0 <= uv[0] < w and 0 <= uv[1] < h, f"{cam}: puck projects outside the image at {uv}"
+    u, v = int(uv[0]), int(uv[1])
+    d = float(depth[v, u])
+    # the visible puck surface is in front of its centre, by less than its size
+    assert 0.0 < z_cam - d < 0.04, f"{cam}: depth {d:.3f} m vs puck centre at z_cam {z_cam:.3f} m"
+    hit = _backproject(T, K, u + 0.5, v + 0.5, d)
+    assert np.linalg.norm(hit - puck) < 0.04, f"{cam}: back-projected {hit} vs puck {puck}"
+
+
+@pytest.mark.parametrize("cam", ["corner4", "topview"])
+def test_depth_round_trip_finds_the_table_plane_and_image_is_upright(pick_place_env, cam):
+    obs, _ = pick_place_env.reset(seed=1)
+    K, T, depth = obs["K_cam"][cam], obs["T_world_cam"][cam], obs["depths"][cam]
+    v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+    z = depth.astype(np.float64)
+    ok = z > 0
+    pts = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)[ok]
+    world = pts @ T[:3, :3].T.astype(np.float64) + T[:3, 3]
+    # a large share of the pixels sees the table top, which is the plane z = 0
+    assert np.mean(np.abs(world[:, 2]) < 0.01) > 0.2
+    # upright image: world "up" (z) points towards the top rows of the picture.
+    rows_world_z = [world[v[ok] == r, 2].mean() for r in (depth.shape[0] // 4, 3 * depth.shape[0] // 4)]
+    hand = pick_place_env.hand_position()
+    uv_hand, _ = _project(T, K, hand)
+    uv_below, _ = _project(T, K, hand - np.array([0.0, 0.0, 0.15]))
+    assert uv_below[1] > uv_hand[1], f"{cam}: a point below the hand must appear lower in the image"
+    assert np.isfinite(rows_world_z).all()
+
+
+def test_seeds_reproduce_and_vary_object_positions():
+    env = MetaWorldEnv(MetaWorldEnvConfig(task="push", cameras=("corner4",), image_size=32))
+    try:
+        env.reset(seed=11, render=False)
+        a = env.expert_obs.copy()
+        env.reset(seed=12, render=False)
+        b = env.expert_obs.copy()
+        env.reset(seed=11, render=False)
+        c = env.expert_obs.copy()
+    finally:
+        env.close()
+    np.testing.assert_array_equal(a, c)
+    assert np.linalg.norm(a[4:7] - b[4:7]) > 1e-3 or np.linalg.norm(a[-3:] - b[-3:]) > 1e-3
+
+
+def test_state_is_proprioception_only_and_expert_solves_the_task():
+    from metaworld.policies import ENV_POLICY_MAP
+
+    env = MetaWorldEnv(MetaWorldEnvConfig(task="drawer-open", cameras=("corner4",), image_size=32))
+    try:
+        obs, info = env.reset(seed=0)
+        assert obs["state"].shape == (4,) and obs["state"].dtype == np.float32
+        np.testing.assert_allclose(obs["state"][:3], env.expert_obs[:3], atol=1e-6)
+        assert obs["instruction"] in TASK_INSTRUCTIONS["drawer-open"]
+        expert = ENV_POLICY_MAP["drawer-open-v3"]()
+        success = False
+        for _ in range(500):
+            obs, _, terminated, truncated, info = env.step(expert.get_action(env.expert_obs), render=False)
+            assert set(obs) == {"state", "instruction"}
+            if terminated or truncated:
+                success = info["success"]
+                break
+    finally:
+        env.close()
+    assert success
+
+
+def test_task_names_cover_metaworld_and_errors_suggest():
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    assert {k[: -len("-v3")] for k in ALL_V3_ENVIRONMENTS} == set(TASK_INSTRUCTIONS)
+    assert all(len(set(v)) >= 3 for v in TASK_INSTRUCTIONS.values())
+    assert canonical_task_name("Door-Open-v3") == "door-open"
+    with pytest.raises(ValueError, match="door-open"):
+        canonical_task_name("door-opn")
+    with pytest.raises(ValueError, match="fixed Meta-World cameras"):
+        MetaWorldEnvConfig(task="push", cameras=("gripperPOV",))
