@@ -1,1 +1,61 @@
-"""Frames, cameras, back-projection, crops, voxel keys, sampling and rotation conventions."""
+"""Frames, cameras, back-projection, crops, voxel keys, sampling and rotation conventions.
+
+Public API (numpy, torch-free at import; ``pointact.geometry.rotations`` handles numpy and torch):
+
+- cameras (OpenCV convention, see :mod:`pointact.geometry.camera`): ``make_intrinsics``,
+  ``intrinsics_from_fov``, ``make_transform``, ``invert_transform``, ``look_at``,
+  ``backproject_depth``, ``project_points``, ``merge_views``, ``organized_points``,
+  ``organized_normals``, ``depth_to_metres``;
+- cloud operations: ``crop_to_box``, ``voxel_downsample``, ``sample_points``,
+  ``farthest_point_sampling``;
+- the recipe: ``PointCloudConfig``, ``make_point_cloud``;
+- ``rotations``: quaternion (xyzw), Euler (extrinsic 'xyz'), rot6d, matrices, axis-angle, yaw.
+"""
+
+from pointact.geometry import rotations
+from pointact.geometry.camera import (
+    backproject_depth,
+    depth_to_metres,
+    intrinsics_from_fov,
+    invert_transform,
+    look_at,
+    make_intrinsics,
+    make_transform,
+    merge_views,
+    organized_normals,
+    organized_points,
+    project_points,
+    rgb_to_unit,
+)
+from pointact.geometry.pointcloud import (
+    FEATURE_LAYOUTS,
+    PointCloudConfig,
+    crop_to_box,
+    farthest_point_sampling,
+    make_point_cloud,
+    sample_points,
+    voxel_downsample,
+)
+
+__all__ = [
+    "FEATURE_LAYOUTS",
+    "PointCloudConfig",
+    "backproject_depth",
+    "crop_to_box",
+    "depth_to_metres",
+    "farthest_point_sampling",
+    "intrinsics_from_fov",
+    "invert_transform",
+    "look_at",
+    "make_intrinsics",
+    "make_point_cloud",
+    "make_transform",
+    "merge_views",
+    "organized_normals",
+    "organized_points",
+    "project_points",
+    "rgb_to_unit",
+    "rotations",
+    "sample_points",
+    "voxel_downsample",
+]

@@ -1,0 +1,322 @@
+"""The point-cloud recipe: back-project -> world -> merge views -> crop -> voxelize -> sample -> features.
+
+:func:`make_point_cloud` is THE function used at training time, in every simulator and in the
+policy server, so that a policy always sees clouds made the same way. Its settings live in
+:class:`PointCloudConfig`, which is saved inside every checkpoint. Everything is vectorised numpy.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from pointact.geometry.camera import merge_views, organized_normals, organized_points, rgb_to_unit
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "FEATURE_LAYOUTS",
+    "PointCloudConfig",
+    "crop_to_box",
+    "farthest_point_sampling",
+    "make_point_cloud",
+    "sample_points",
+    "voxel_downsample",
+]
+
+SamplingMethod = Literal["random", "fps"]
+FeatureLayout = Literal["xyz_rgb", "xyz_rgb_normal", "xyz"]
+
+#: Feature layouts: name -> ordered (group, width) of the per-point ``feat`` columns.
+FEATURE_LAYOUTS: dict[str, tuple[tuple[str, int], ...]] = {
+    "xyz_rgb": (("xyz", 3), ("rgb", 3)),
+    "xyz_rgb_normal": (("xyz", 3), ("rgb", 3), ("normal", 3)),
+    "xyz": (("xyz", 3),),
+}
+
+
+def crop_to_box(xyz: np.ndarray, box_min, box_max) -> np.ndarray:
+    """Boolean mask ``(M,)`` of the points of ``xyz (M, 3)`` inside the closed box ``[min, max]``."""
+    xyz = np.asarray(xyz)
+    lo, hi = np.asarray(box_min, dtype=np.float64), np.asarray(box_max, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"crop_to_box needs xyz of shape (M, 3), got {xyz.shape}")
+    if lo.shape != (3,) or hi.shape != (3,) or np.any(lo > hi):
+        raise ValueError(f"crop box must be two 3-vectors with min <= max, got min={lo}, max={hi}")
+    return np.all((xyz >= lo) & (xyz <= hi), axis=1)
+
+
+def voxel_downsample(
+    xyz: np.ndarray, voxel_size_m: float, rng: np.random.Generator | None = None
+) -> np.ndarray:
+    """Indices (ascending, int64) keeping exactly one point per occupied voxel of ``xyz (M, 3)``.
+
+    Voxels are cells ``floor(xyz / voxel_size_m)`` on a grid anchored at the world origin (so a
+    point keeps its voxel when other points are added). The kept point is the lowest-index point
+    of its voxel (deterministic); with ``rng`` a uniformly random point of each voxel is kept.
+    """
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"voxel_downsample needs xyz of shape (M, 3), got {xyz.shape}")
+    if not voxel_size_m > 0:
+        raise ValueError(f"voxel_size_m must be > 0, got {voxel_size_m}; set point_cloud.voxel_size_m")
+    if len(xyz) == 0:
+        return np.zeros(0, dtype=np.int64)
+    if not np.isfinite(xyz).all():
+        raise ValueError("voxel_downsample got NaN/inf coordinates; drop invalid points first")
+    keys = np.floor(xyz / voxel_size_m).astype(np.int64)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    packed = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    if rng is None:
+        _, first = np.unique(packed, return_index=True)
+        return np.sort(first).astype(np.int64)
+    perm = rng.permutation(len(xyz))
+    _, first = np.unique(packed[perm], return_index=True)
+    return np.sort(perm[first]).astype(np.int64)
+
+
+def farthest_point_sampling(xyz: np.ndarray, n_samples: int, start_index: int = 0) -> np.ndarray:
+    """Indices ``(n_samples,)`` int64 of a greedy farthest-point sample of ``xyz (M, 3)``.
+
+    Iterates ``n_samples`` times over vectorised distance updates (O(M * n_samples)).
+    """
+    xyz = np.asarray(xyz, dtype=np.float32)
+    m = len(xyz)
+    if n_samples >= m:
+        return np.arange(m, dtype=np.int64)
+    chosen = np.empty(n_samples, dtype=np.int64)
+    dist = np.full(m, np.inf, dtype=np.float32)
+    idx = int(start_index)
+    for i in range(n_samples):
+        chosen[i] = idx
+        d = xyz - xyz[idx]
+        np.minimum(dist, np.einsum("ij,ij->i", d, d), out=dist)
+        idx = int(np.argmax(dist))
+    return chosen
+
+
+def sample_points(
+    xyz: np.ndarray,
+    max_points: int,
+    method: SamplingMethod = "random",
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """Indices (ascending, int64) of at most ``max_points`` distinct points of ``xyz (M, 3)``.
+
+    Clouds with ``M <= max_points`` are returned whole (never up-sampled). ``"random"`` draws
+    uniformly without replacement; ``"fps"`` is farthest-point sampling starting at a random point.
+    ``rng=None`` uses a fixed seed (0): the same cloud always gives the same sample (inference).
+    """
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"sample_points needs xyz of shape (M, 3), got {xyz.shape}")
+    if max_points <= 0:
+        raise ValueError(f"max_points must be > 0, got {max_points}; set point_cloud.max_points")
+    m = len(xyz)
+    if m <= max_points:
+        return np.arange(m, dtype=np.int64)
+    rng = np.random.default_rng(0) if rng is None else rng
+    if method == "random":
+        return np.sort(rng.choice(m, size=max_points, replace=False)).astype(np.int64)
+    if method == "fps":
+        return np.sort(farthest_point_sampling(xyz, max_points, start_index=int(rng.integers(m))))
+    raise ValueError(f"sampling method must be 'random' or 'fps', got {method!r}")
+
+
+@dataclass(frozen=True)
+class PointCloudConfig:
+    """How a raw observation becomes a point cloud (saved in checkpoints; torch-free).
+
+    Attributes:
+        workspace_min / workspace_max: crop box corners in the world frame, metres; ``None``
+            (both) disables the crop.
+        voxel_size_m: voxel edge for one-point-per-voxel downsampling; ``None`` disables it.
+        max_points: at most this many points per cloud after sampling.
+        sampling: ``"random"`` or ``"fps"`` (farthest point).
+        features: per-point ``feat`` layout, see :data:`FEATURE_LAYOUTS`; ``"xyz_rgb"`` gives
+            ``C = 6`` columns ``[x, y, z, r, g, b]`` (xyz in metres, world; rgb in [0, 1]).
+        cameras: cameras whose depth is back-projected, ``None`` = every camera in ``obs["depths"]``.
+        min_depth_m / max_depth_m: valid depth range; readings outside are dropped.
+        random_voxel_point: in training (when an ``rng`` is given) keep a random point per voxel
+            instead of the first one.
+    """
+
+    workspace_min: tuple[float, float, float] | None = None
+    workspace_max: tuple[float, float, float] | None = None
+    voxel_size_m: float | None = 0.01
+    max_points: int = 4096
+    sampling: SamplingMethod = "random"
+    features: FeatureLayout = "xyz_rgb"
+    cameras: tuple[str, ...] | None = None
+    min_depth_m: float = 0.0
+    max_depth_m: float = 10.0
+    random_voxel_point: bool = False
+
+    def __post_init__(self) -> None:
+        if (self.workspace_min is None) != (self.workspace_max is None):
+            raise ValueError("set both point_cloud.workspace_min and workspace_max, or neither (no crop)")
+        if self.workspace_min is not None:
+            lo, hi = tuple(float(v) for v in self.workspace_min), tuple(float(v) for v in self.workspace_max)
+            if len(lo) != 3 or len(hi) != 3:
+                raise ValueError(f"workspace_min/max must be 3 floats each (metres), got {lo} and {hi}")
+            if any(a >= b for a, b in zip(lo, hi)):
+                raise ValueError(f"workspace_min must be < workspace_max on every axis, got {lo} and {hi}")
+            object.__setattr__(self, "workspace_min", lo)
+            object.__setattr__(self, "workspace_max", hi)
+        if self.voxel_size_m is not None and not self.voxel_size_m > 0:
+            raise ValueError(
+                f"voxel_size_m must be > 0 metres (or None to disable), got {self.voxel_size_m}; "
+                "set point_cloud.voxel_size_m"
+            )
+        if int(self.max_points) != self.max_points or self.max_points <= 0:
+            raise ValueError(f"max_points must be a positive integer, got {self.max_points}")
+        if self.sampling not in ("random", "fps"):
+            raise ValueError(f"sampling must be 'random' or 'fps', got {self.sampling!r}")
+        if self.features not in FEATURE_LAYOUTS:
+            raise ValueError(f"features must be one of {sorted(FEATURE_LAYOUTS)}, got {self.features!r}")
+        if self.cameras is not None:
+            if isinstance(self.cameras, str):
+                raise ValueError(f"cameras must be a tuple of names, got the string {self.cameras!r}; use ({self.cameras!r},)")
+            object.__setattr__(self, "cameras", tuple(self.cameras))
+            if not self.cameras:
+                raise ValueError("cameras must name at least one camera, or be None for all cameras")
+        if not 0 <= self.min_depth_m < self.max_depth_m:
+            raise ValueError(
+                f"need 0 <= min_depth_m < max_depth_m, got {self.min_depth_m} and {self.max_depth_m}"
+            )
+
+    @property
+    def in_channels(self) -> int:
+        """Number of ``feat`` columns ``C``."""
+        return sum(w for _, w in FEATURE_LAYOUTS[self.features])
+
+    def feature_slices(self) -> dict[str, slice]:
+        """Column slice of each feature group in ``feat``, e.g. ``{"xyz": slice(0, 3), ...}``."""
+        out, start = {}, 0
+        for name, width in FEATURE_LAYOUTS[self.features]:
+            out[name] = slice(start, start + width)
+            start += width
+        return out
+
+    @property
+    def workspace_center(self) -> tuple[float, float, float] | None:
+        """Centre of the crop box (metres), or ``None`` without a crop."""
+        if self.workspace_min is None:
+            return None
+        return tuple((a + b) / 2 for a, b in zip(self.workspace_min, self.workspace_max))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PointCloudConfig:
+        d = dict(d)
+        for k in ("workspace_min", "workspace_max", "cameras"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_normals: bool):
+    depths = obs["depths"]
+    cams = list(cfg.cameras) if cfg.cameras is not None else sorted(depths)
+    parts, normals = [], []
+    for cam in cams:
+        if cam not in depths:
+            raise ValueError(f"camera {cam!r} of point_cloud.cameras has no depth image; obs has {sorted(depths)}")
+        for key in ("K_cam", "T_world_cam"):
+            if cam not in obs.get(key, {}):
+                raise ValueError(
+                    f"camera {cam!r} has a depth image but no obs[{key!r}][{cam!r}]; "
+                    "every camera with depth needs K_cam (3, 3) and T_world_cam (4, 4)"
+                )
+        depth = np.asarray(depths[cam])
+        K, T = np.asarray(obs["K_cam"][cam]), np.asarray(obs["T_world_cam"][cam])
+        xyz_hw, valid = organized_points(depth, K, T, cfg.min_depth_m, cfg.max_depth_m, name=f"camera {cam!r}")
+        rgb = None
+        if need_rgb:
+            image = obs.get("images", {}).get(cam)
+            if image is None:
+                raise ValueError(
+                    f"camera {cam!r}: features {cfg.features!r} need colours but obs['images'] has no {cam!r}; "
+                    "add the RGB image or use features='xyz'"
+                )
+            rgb = rgb_to_unit(image, depth.shape)[valid]
+        parts.append((xyz_hw[valid], rgb))
+        if need_normals:
+            normals.append(organized_normals(xyz_hw, valid, np.asarray(T, np.float64)[:3, 3])[valid])
+    xyz, rgb = merge_views(parts)
+    return xyz, rgb, (np.concatenate(normals, axis=0) if need_normals else None)
+
+
+def _views_from_points(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_normals: bool):
+    pts = np.asarray(obs["points"], dtype=np.float32)
+    need_cols = 9 if need_normals else (6 if need_rgb else 3)
+    if pts.ndim != 2 or pts.shape[1] < need_cols:
+        raise ValueError(
+            f"obs['points'] must be (N, >= {need_cols}) [xyz_world, rgb in [0, 1]"
+            f"{', normal' if need_normals else ''}] for features {cfg.features!r}, got {pts.shape}"
+        )
+    keep = np.isfinite(pts[:, :need_cols]).all(axis=1)
+    pts = pts[keep]
+    return pts[:, :3], (pts[:, 3:6] if need_rgb else None), (pts[:, 6:9] if need_normals else None)
+
+
+def make_point_cloud(
+    obs: dict, cfg: PointCloudConfig, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Raw observation -> ``coord (N, 3)`` float32 (world, metres) and ``feat (N, C)`` float32.
+
+    ``obs`` is the raw observation of ``docs/architecture.md``: either ``depths`` + ``K_cam`` +
+    ``T_world_cam`` (+ ``images`` for colours) per camera, or a ready ``points (N, 6)`` array
+    (used when there are no depths). Steps: back-project each view -> world -> merge -> crop to
+    the workspace box -> voxelize -> sample at most ``max_points`` -> features per ``cfg.features``.
+    Points are returned in ascending source order (views in camera order, pixels row-major).
+
+    ``rng``: randomness for sampling (and the per-voxel choice with ``random_voxel_point``);
+    ``None`` is deterministic (inference).
+    """
+    if not isinstance(obs, dict):
+        raise ValueError(f"make_point_cloud needs the raw observation dict, got {type(obs).__name__}")
+    groups = [g for g, _ in FEATURE_LAYOUTS[cfg.features]]
+    need_rgb, need_normals = "rgb" in groups, "normal" in groups
+    if obs.get("depths"):
+        xyz, rgb, normals = _views_from_depths(obs, cfg, need_rgb, need_normals)
+    elif obs.get("points") is not None:
+        xyz, rgb, normals = _views_from_points(obs, cfg, need_rgb, need_normals)
+    else:
+        raise ValueError(
+            "observation has neither 'depths' (with K_cam, T_world_cam per camera) nor 'points'; "
+            f"it has keys {sorted(obs)}"
+        )
+    n_before = len(xyz)
+    if cfg.workspace_min is not None:
+        mask = crop_to_box(xyz, cfg.workspace_min, cfg.workspace_max)
+        xyz = xyz[mask]
+        rgb = rgb[mask] if rgb is not None else None
+        normals = normals[mask] if normals is not None else None
+        if len(xyz) == 0:
+            raise ValueError(
+                f"point cloud is empty after cropping to the workspace box min={cfg.workspace_min} "
+                f"max={cfg.workspace_max} (metres, world frame): {n_before} points before the crop. "
+                "Check T_world_cam / depth units, or widen point_cloud.workspace_min/max"
+            )
+    elif n_before == 0:
+        raise ValueError("point cloud is empty: no valid depth readings / points in the observation")
+    idx = np.arange(len(xyz))
+    if cfg.voxel_size_m is not None:
+        idx = voxel_downsample(xyz, cfg.voxel_size_m, rng if cfg.random_voxel_point else None)
+    sub = sample_points(xyz[idx], cfg.max_points, cfg.sampling, rng)
+    idx = idx[sub]
+    cols = {"xyz": xyz[idx]}
+    if need_rgb:
+        cols["rgb"] = rgb[idx]
+    if need_normals:
+        cols["normal"] = normals[idx]
+    coord = np.ascontiguousarray(cols["xyz"], dtype=np.float32)
+    feat = np.concatenate([cols[g] for g in groups], axis=1).astype(np.float32)
+    return coord, feat
