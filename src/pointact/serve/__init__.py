@@ -1,1 +1,23 @@
-"""Websocket policy server on the openpi wire protocol."""
+"""Websocket policy server on the openpi wire protocol.
+
+``PolicyServer(runner, ServerConfig(...)).serve_forever()`` serves any :class:`PolicyRunner`;
+``load_runner(checkpoint_dir)`` builds the runner of a saved PointACT checkpoint. The observation
+schema is documented in ``pointact.serve.schema``; the client lives in ``pointact.client``.
+"""
+
+from pointact.serve.runner import CallableRunner, PolicyRunner, RunnerInfo
+from pointact.serve.schema import ObservationError, ObservationSpec, ServeLimits, validate_observation
+from pointact.serve.server import PROTOCOL, PolicyServer, ServerConfig
+
+__all__ = [
+    "PROTOCOL",
+    "CallableRunner",
+    "ObservationError",
+    "ObservationSpec",
+    "PolicyRunner",
+    "PolicyServer",
+    "RunnerInfo",
+    "ServeLimits",
+    "ServerConfig",
+    "validate_observation",
+]

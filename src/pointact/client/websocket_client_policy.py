@@ -1,0 +1,143 @@
+"""Blocking websocket client for a policy server speaking the openpi protocol.
+
+Protocol (same as ``openpi_client.WebsocketClientPolicy``): after the handshake the server sends
+one binary metadata frame; then each binary observation frame the client sends is answered by
+one binary frame with the action chunk (``{"actions": (H, A) float32, "server_timing": {...}}``),
+or by a text frame with an error message, after which the server closes the connection.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import websockets.exceptions
+import websockets.sync.client
+
+from pointact.client import msgpack_numpy
+
+logger = logging.getLogger(__name__)
+
+
+class ServerError(RuntimeError):
+    """The server answered with an error frame, or closed the connection instead of answering."""
+
+
+class AuthenticationError(ServerError):
+    """The server refused the handshake (HTTP 401/403): pass the right ``api_key``."""
+
+
+class WebsocketClientPolicy:
+    """Talks to a policy server: ``infer(obs) -> {"actions": (H, A), ...}``.
+
+    Args:
+        host: host name or address, or a full ``ws://host:port`` URI.
+        port: TCP port (omit when ``host`` is a URI that contains it).
+        api_key: sent as ``Authorization: Api-Key <key>`` when the server requires one.
+        wait_timeout_s: how long to keep retrying while the server is not up yet (``None``: forever,
+            as openpi does). Raises ``TimeoutError`` when it runs out.
+        max_frame_bytes: the largest reply frame accepted (``None``: unbounded, as openpi does).
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int | None = None,
+        api_key: str | None = None,
+        *,
+        wait_timeout_s: float | None = 30.0,
+        max_frame_bytes: int | None = None,
+    ) -> None:
+        if port is not None and not (0 < int(port) < 65536):
+            raise ValueError(f"port must be in 1..65535, got {port}")
+        self._uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}"
+        if port is not None:
+            self._uri += f":{int(port)}"
+        self._api_key = api_key
+        self._max_frame_bytes = max_frame_bytes
+        self._packer = msgpack_numpy.Packer()
+        self._ws, self._server_metadata = self._wait_for_server(wait_timeout_s)
+
+    @property
+    def uri(self) -> str:
+        return self._uri
+
+    def get_server_metadata(self) -> dict:
+        """The metadata frame the server sent on connect (policy type, action dim, schema, ...)."""
+        return self._server_metadata
+
+    def _wait_for_server(self, wait_timeout_s: float | None):
+        headers = {"Authorization": f"Api-Key {self._api_key}"} if self._api_key else None
+        deadline = None if wait_timeout_s is None else time.monotonic() + wait_timeout_s
+        logger.info("connecting to policy server at %s", self._uri)
+        while True:
+            try:
+                conn = websockets.sync.client.connect(
+                    self._uri,
+                    compression=None,
+                    max_size=self._max_frame_bytes,
+                    additional_headers=headers,
+                    proxy=None,
+                )
+            except websockets.exceptions.InvalidStatus as err:
+                status = err.response.status_code
+                if status in (401, 403):
+                    raise AuthenticationError(
+                        f"server at {self._uri} refused the connection (HTTP {status}); "
+                        "pass the server's key as api_key=..."
+                    ) from err
+                raise ServerError(f"server at {self._uri} refused the handshake with HTTP {status}") from err
+            except (ConnectionRefusedError, TimeoutError, OSError) as err:
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(
+                        f"no policy server answered at {self._uri} within {wait_timeout_s} s ({err}); "
+                        "start it with `pointact serve CHECKPOINT --port PORT`"
+                    ) from err
+                logger.info("still waiting for the server at %s ...", self._uri)
+                time.sleep(0.25)
+                continue
+            try:
+                metadata = self._recv(conn, timeout_s=30.0)
+            except BaseException:
+                conn.close()
+                raise
+            return conn, metadata
+
+    def _recv(self, conn, timeout_s: float | None) -> Any:
+        try:
+            frame = conn.recv(timeout=timeout_s)
+        except websockets.exceptions.ConnectionClosed as err:
+            rcvd = err.rcvd
+            detail = f"code {rcvd.code}: {rcvd.reason}" if rcvd is not None else "no close frame"
+            raise ServerError(f"server closed the connection ({detail})") from err
+        if isinstance(frame, str):
+            raise ServerError(f"error in policy server:\n{frame}")
+        return msgpack_numpy.unpackb(frame)
+
+    def infer(self, obs: dict, timeout_s: float | None = None) -> dict:
+        """Send one raw observation (see ``pointact.serve.schema``), return the server's reply.
+
+        Raises :class:`ServerError` with the server's message when the request was refused;
+        the server then closes this connection, so make a new client to continue.
+        """
+        data = self._packer.pack(obs)
+        try:
+            self._ws.send(data)
+        except websockets.exceptions.ConnectionClosed as err:
+            raise ServerError(f"connection to {self._uri} is closed; make a new client") from err
+        return self._recv(self._ws, timeout_s)
+
+    def reset(self) -> None:
+        """Tell the server a new episode starts (policies with an internal queue clear it)."""
+        self._ws.send(self._packer.pack({"__ctrl__": "reset"}))
+        self._recv(self._ws, timeout_s=30.0)
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> WebsocketClientPolicy:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

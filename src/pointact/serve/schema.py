@@ -1,0 +1,232 @@
+"""The observation a client sends, and its validation.
+
+One request frame is one raw observation (one time step, unbatched), the dict of
+``docs/architecture.md``::
+
+    obs = {
+        "images":      {cam: uint8 (H, W, 3)},     # RGB, row 0 = top; one per camera in spec.image_cameras
+        "depths":      {cam: float (H, W)},        # metres along the camera z axis; 0 / inf / nan = invalid
+        "K_cam":       {cam: float (3, 3)},        # OpenCV intrinsics
+        "T_world_cam": {cam: float (4, 4)},        # camera -> world, OpenCV camera (x right, y down, z forward)
+        "points":      float (N, 6),               # instead of depths: xyz_world (m) + rgb in [0, 1]
+        "state":       float (S,),                 # proprioception, robot units
+        "instruction": str,                        # or "prompt" (the openpi name)
+    }
+
+The point cloud comes either from ``depths`` + ``K_cam`` + ``T_world_cam`` for every camera of
+``spec.depth_cameras`` or from a ready ``points`` array (``points`` wins when both are present).
+Float arrays may be float16/32/64 and are returned as float32; images must be uint8. Unknown
+top-level keys are ignored. Every problem raises :class:`ObservationError` naming the key, what
+was expected and what arrived.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+PointSource = Literal["depth", "points", "either"]
+
+
+class ObservationError(ValueError):
+    """The observation does not match the server's schema; the message says which key and why."""
+
+
+@dataclass(frozen=True)
+class ServeLimits:
+    """Bounds that keep a hostile or buggy client from exhausting the server.
+
+    ``max_frame_bytes`` is enforced by the websocket layer (the connection is closed with code
+    1009 "message too big" before the frame is buffered); the others by :func:`validate_observation`.
+    """
+
+    max_frame_bytes: int = 64 * 1024 * 1024
+    max_points: int = 1_000_000
+    max_image_side: int = 4096
+    max_cameras: int = 8
+    max_instruction_chars: int = 4096
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ServeLimits.{name} must be a positive int, got {value!r}")
+        if self.max_frame_bytes < 1024:
+            raise ValueError(f"ServeLimits.max_frame_bytes must be >= 1024, got {self.max_frame_bytes}")
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """What a policy needs in each observation.
+
+    ``image_cameras``: views whose RGB the policy reads (VLM input and point colours);
+    ``depth_cameras``: views back-projected into the point cloud (default: ``image_cameras``);
+    ``state_dim``: length S of ``state``; ``point_source``: ``"depth"``, ``"points"`` or ``"either"``;
+    ``point_channels``: columns of a ready ``points`` array; ``require_instruction``: whether a
+    non-empty ``instruction`` / ``prompt`` is required.
+    """
+
+    image_cameras: tuple[str, ...]
+    state_dim: int
+    depth_cameras: tuple[str, ...] | None = None
+    point_source: PointSource = "either"
+    point_channels: int = 6
+    require_instruction: bool = True
+    notes: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.image_cameras, tuple) or not all(isinstance(c, str) and c for c in self.image_cameras):
+            raise ValueError(f"image_cameras must be a tuple of camera names, got {self.image_cameras!r}")
+        if self.depth_cameras is None:
+            object.__setattr__(self, "depth_cameras", self.image_cameras)
+        elif not isinstance(self.depth_cameras, tuple) or not all(isinstance(c, str) and c for c in self.depth_cameras):
+            raise ValueError(f"depth_cameras must be a tuple of camera names or None, got {self.depth_cameras!r}")
+        if not isinstance(self.state_dim, int) or self.state_dim < 0:
+            raise ValueError(f"state_dim must be an int >= 0, got {self.state_dim!r}")
+        if self.point_source not in ("depth", "points", "either"):
+            raise ValueError(f"point_source must be 'depth', 'points' or 'either', got {self.point_source!r}")
+        if self.point_source != "points" and not self.depth_cameras:
+            raise ValueError("point_source allows depth but depth_cameras is empty; name the depth cameras")
+        if not isinstance(self.point_channels, int) or self.point_channels < 3:
+            raise ValueError(f"point_channels must be an int >= 3 (xyz first), got {self.point_channels!r}")
+
+    def describe(self) -> dict[str, Any]:
+        """The schema as plain msgpack-able data, sent in the server's metadata frame."""
+        depth_cams = list(self.depth_cameras or ())
+        return {
+            "images": {"cameras": list(self.image_cameras), "dtype": "uint8", "shape": "(H, W, 3)"},
+            "depths": {"cameras": depth_cams, "dtype": "float32", "shape": "(H, W)", "units": "m"},
+            "K_cam": {"cameras": depth_cams, "dtype": "float32", "shape": "(3, 3)"},
+            "T_world_cam": {"cameras": depth_cams, "dtype": "float32", "shape": "(4, 4)", "frame": "camera->world, OpenCV"},
+            "points": {"dtype": "float32", "shape": f"(N, {self.point_channels})", "columns": "xyz_world (m), rgb [0, 1]"},
+            "point_source": self.point_source,
+            "state": {"dtype": "float32", "shape": f"({self.state_dim},)", "units": "robot"},
+            "instruction": {"type": "str", "alias": "prompt", "required": self.require_instruction},
+            **({"notes": dict(self.notes)} if self.notes else {}),
+        }
+
+
+def _float_array(value: Any, where: str, shape: tuple[int | None, ...], finite: bool) -> np.ndarray:
+    """Check ``value`` is a float ndarray of ``shape`` (``None`` = any size); return float32 copy."""
+    if not isinstance(value, np.ndarray):
+        raise ObservationError(f"{where} must be a numpy array of shape {_fmt(shape)}, got {type(value).__name__}")
+    if value.dtype.kind != "f":
+        raise ObservationError(
+            f"{where} must be a float array (float32), got dtype {value.dtype}; send np.asarray(x, dtype=np.float32)"
+        )
+    _check_shape(value, where, shape)
+    out = np.array(value, dtype=np.float32, order="C")
+    if finite and not np.isfinite(out).all():
+        raise ObservationError(f"{where} contains NaN or inf")
+    return out
+
+
+def _fmt(shape: tuple[int | None, ...]) -> str:
+    return "(" + ", ".join("N" if d is None else str(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _check_shape(value: np.ndarray, where: str, shape: tuple[int | None, ...]) -> None:
+    ok = value.ndim == len(shape) and all(e is None or e == d for d, e in zip(value.shape, shape))
+    if not ok:
+        raise ObservationError(f"{where} must have shape {_fmt(shape)}, got {value.shape}")
+
+
+def _camera_dict(obs: dict, key: str, cameras: tuple[str, ...], limits: ServeLimits) -> dict:
+    if key not in obs:
+        raise ObservationError(f"observation is missing key {key!r} (needed for cameras {list(cameras)})")
+    value = obs[key]
+    if not isinstance(value, dict):
+        raise ObservationError(f"obs[{key!r}] must be a dict camera name -> array, got {type(value).__name__}")
+    if len(value) > limits.max_cameras:
+        raise ObservationError(f"obs[{key!r}] has {len(value)} cameras, the limit is {limits.max_cameras}")
+    missing = [c for c in cameras if c not in value]
+    if missing:
+        raise ObservationError(f"obs[{key!r}] is missing cameras {missing} (has {sorted(map(str, value))})")
+    return value
+
+
+def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | None = None) -> dict:
+    """Check one decoded request against ``spec`` and ``limits``; return a clean raw observation.
+
+    The result holds writable C-contiguous copies (``images`` uint8, everything else float32),
+    only the cameras of the spec, ``instruction`` as ``str`` and no ``prompt`` alias; a ready
+    ``points`` array replaces the depth keys. Raises :class:`ObservationError`.
+    """
+    limits = limits or ServeLimits()
+    if not isinstance(obs, dict):
+        raise ObservationError(f"the request must be a dict (msgpack map), got {type(obs).__name__}")
+    out: dict[str, Any] = {}
+
+    images_in = _camera_dict(obs, "images", spec.image_cameras, limits) if spec.image_cameras else {}
+    images: dict[str, np.ndarray] = {}
+    for cam in spec.image_cameras:
+        img, where = images_in[cam], f"obs['images'][{cam!r}]"
+        if not isinstance(img, np.ndarray):
+            raise ObservationError(f"{where} must be a numpy array (H, W, 3) uint8, got {type(img).__name__}")
+        if img.dtype != np.uint8:
+            raise ObservationError(f"{where} must be uint8 RGB (H, W, 3), got dtype {img.dtype}; scale to 0..255")
+        _check_shape(img, where, (None, None, 3))
+        if max(img.shape[:2]) > limits.max_image_side or min(img.shape[:2]) < 1:
+            raise ObservationError(f"{where} has size {img.shape[:2]}; each side must be 1..{limits.max_image_side}")
+        images[cam] = np.array(img, order="C")
+    out["images"] = images
+
+    use_points = "points" in obs and spec.point_source != "depth"
+    if spec.point_source == "points" and "points" not in obs:
+        raise ObservationError(f"observation is missing key 'points' (float32 (N, {spec.point_channels}))")
+    if use_points:
+        pts = obs["points"]
+        if isinstance(pts, np.ndarray) and pts.ndim >= 1 and pts.shape[0] > limits.max_points:
+            raise ObservationError(f"obs['points'] has {pts.shape[0]} points, the limit is {limits.max_points}")
+        out["points"] = _float_array(pts, "obs['points']", (None, spec.point_channels), finite=True)
+        if out["points"].shape[0] == 0:
+            raise ObservationError("obs['points'] is empty; send at least one point")
+    else:
+        cams = tuple(spec.depth_cameras or ())
+        depths_in = _camera_dict(obs, "depths", cams, limits)
+        k_in = _camera_dict(obs, "K_cam", cams, limits)
+        t_in = _camera_dict(obs, "T_world_cam", cams, limits)
+        depths, ks, ts = {}, {}, {}
+        for cam in cams:
+            where = f"obs['depths'][{cam!r}]"
+            raw = depths_in[cam]
+            if isinstance(raw, np.ndarray) and raw.ndim == 2 and max(raw.shape) > limits.max_image_side:
+                raise ObservationError(f"{where} has size {raw.shape}; each side must be <= {limits.max_image_side}")
+            depth = _float_array(raw, where, (None, None), finite=False)
+            if cam in images and images[cam].shape[:2] != depth.shape:
+                raise ObservationError(
+                    f"{where} has shape {depth.shape} but obs['images'][{cam!r}] is {images[cam].shape[:2]}; "
+                    "depth and RGB of one camera must be aligned"
+                )
+            depths[cam] = depth
+            ks[cam] = _float_array(k_in[cam], f"obs['K_cam'][{cam!r}]", (3, 3), finite=True)
+            t = _float_array(t_in[cam], f"obs['T_world_cam'][{cam!r}]", (4, 4), finite=True)
+            if not np.allclose(t[3], (0.0, 0.0, 0.0, 1.0), atol=1e-5):
+                raise ObservationError(f"obs['T_world_cam'][{cam!r}] must be a rigid 4x4 transform (last row 0 0 0 1)")
+            ts[cam] = t
+        out.update(depths=depths, K_cam=ks, T_world_cam=ts)
+
+    if "state" not in obs:
+        raise ObservationError(f"observation is missing key 'state' (float32 ({spec.state_dim},), robot units)")
+    out["state"] = _float_array(obs["state"], "obs['state']", (spec.state_dim,), finite=True)
+
+    instruction = obs.get("instruction", obs.get("prompt"))
+    if "instruction" in obs and "prompt" in obs and obs["instruction"] != obs["prompt"]:
+        raise ObservationError("obs has both 'instruction' and 'prompt' and they differ; send one of them")
+    if isinstance(instruction, np.str_ | bytes):
+        instruction = instruction.decode() if isinstance(instruction, bytes) else str(instruction)
+    if instruction is None:
+        if spec.require_instruction:
+            raise ObservationError("observation is missing key 'instruction' (or 'prompt'): the task in words")
+        instruction = ""
+    if not isinstance(instruction, str):
+        raise ObservationError(f"obs['instruction'] must be a string, got {type(instruction).__name__}")
+    if len(instruction) > limits.max_instruction_chars:
+        raise ObservationError(
+            f"obs['instruction'] has {len(instruction)} characters, the limit is {limits.max_instruction_chars}"
+        )
+    if spec.require_instruction and not instruction.strip():
+        raise ObservationError("obs['instruction'] is empty; say the task in words")
+    out["instruction"] = instruction
+    return out

@@ -1,0 +1,264 @@
+"""Websocket policy server on the openpi wire protocol.
+
+Per connection (as ``openpi.serving.websocket_policy_server``):
+
+1. the server sends one binary msgpack frame with the metadata (``PolicyRunner.metadata()`` plus
+   the protocol version and frame limit);
+2. for each binary request frame — one raw observation, ``pointact.serve.schema`` — it replies
+   with one binary frame ``{"actions": float32 (H, A) robot units, "server_timing": {"infer_ms",
+   "prev_total_ms"}, "policy_timing": {...}}``;
+3. a request that cannot be served gets a text frame with the message (for unexpected errors,
+   the traceback), then the server closes that connection (code 1007 for invalid requests, 1011
+   for internal errors). Other connections are not affected.
+
+A request ``{"__ctrl__": "reset"}`` calls ``PolicyRunner.reset`` and is acknowledged with
+``{"__ack__": "reset"}``; other ``__ctrl__`` values are acknowledged with ``"ignored"`` (as openpi).
+
+Inference runs in one worker thread (the model is never entered concurrently); decoding,
+validation and encoding run in the default thread pool, so the event loop keeps serving
+handshakes, pings and ``GET /healthz`` (HTTP 200) while a model step runs. Frames over
+``ServeLimits.max_frame_bytes`` are refused by the websocket layer (close code 1009) before they
+are buffered. With an API key set, handshakes without ``Authorization: Api-Key <key>`` get HTTP
+401. The default bind address is 127.0.0.1 (this machine only). Nothing is ever unpickled.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import hmac
+import http
+import json
+import logging
+import os
+import signal
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pointact.client import msgpack_numpy
+from pointact.serve.runner import PolicyRunner
+from pointact.serve.schema import ObservationError, ServeLimits, validate_observation
+
+logger = logging.getLogger(__name__)
+
+PROTOCOL = "openpi-websocket-msgpack-numpy/1"
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """How the server listens.
+
+    ``host``: bind address (default 127.0.0.1: only this machine; ``0.0.0.0`` exposes it to the
+    network — then set ``api_key``); ``port``: TCP port (0 picks a free one); ``api_key``: when set,
+    handshakes must carry ``Authorization: Api-Key <key>``; ``max_connections``: concurrent clients
+    (more get HTTP 503); ``send_tracebacks``: include the server traceback in error frames for
+    unexpected errors (openpi does; turn off when clients are untrusted).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    api_key: str | None = None
+    limits: ServeLimits = field(default_factory=ServeLimits)
+    max_connections: int = 16
+    send_tracebacks: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.host, str) or not self.host:
+            raise ValueError(f"host must be a non-empty string such as '127.0.0.1', got {self.host!r}")
+        if not isinstance(self.port, int) or not 0 <= self.port < 65536:
+            raise ValueError(f"port must be an int in 0..65535 (0 = any free port), got {self.port!r}")
+        if self.api_key is not None and (not isinstance(self.api_key, str) or len(self.api_key) < 8):
+            raise ValueError("api_key must be a string of at least 8 characters (or None for no key)")
+        if not isinstance(self.max_connections, int) or self.max_connections < 1:
+            raise ValueError(f"max_connections must be an int >= 1, got {self.max_connections!r}")
+
+
+class PolicyServer:
+    """Serves a :class:`PolicyRunner` to any number of websocket clients.
+
+    ``serve_forever()`` blocks until SIGINT/SIGTERM; ``await serve(stop_event)`` is the async form.
+    """
+
+    def __init__(self, runner: PolicyRunner, config: ServerConfig | None = None) -> None:
+        self.runner = runner
+        self.config = config or ServerConfig()
+        self._decode_limits = msgpack_numpy.DecodeLimits(max_array_bytes=self.config.limits.max_frame_bytes)
+        self._metadata = {
+            **runner.metadata(),
+            "protocol": PROTOCOL,
+            "max_frame_bytes": self.config.limits.max_frame_bytes,
+        }
+        self._metadata_frame = msgpack_numpy.packb(self._metadata)
+        self._model_lock = threading.Lock()
+        self._model_executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._connections: set[Any] = set()
+        self.bound_port: int | None = None
+        self.requests_served = 0
+
+    # -- handshake -------------------------------------------------------------------------------
+    def _process_request(self, connection, request):
+        if request.path.split("?", 1)[0] == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        key = self.config.api_key
+        if key is not None:
+            given = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(given.encode(), f"Api-Key {key}".encode()):
+                logger.warning("refused %s: missing or wrong API key", connection.remote_address)
+                return connection.respond(
+                    http.HTTPStatus.UNAUTHORIZED,
+                    "missing or wrong API key; send the header 'Authorization: Api-Key <key>'\n",
+                )
+        if len(self._connections) >= self.config.max_connections:
+            logger.warning("refused %s: %d clients already connected", connection.remote_address, len(self._connections))
+            return connection.respond(
+                http.HTTPStatus.SERVICE_UNAVAILABLE, f"server full ({self.config.max_connections} clients); retry later\n"
+            )
+        return None
+
+    # -- per-request work (worker threads) -------------------------------------------------------
+    def _decode(self, frame: bytes) -> dict:
+        obs = msgpack_numpy.unpackb(frame, self._decode_limits)
+        if isinstance(obs, dict) and "__ctrl__" in obs:
+            return obs
+        return validate_observation(obs, self.runner.spec, self.config.limits)
+
+    def _infer(self, obs: dict) -> tuple[dict, float]:
+        with self._model_lock:
+            start = time.perf_counter()
+            reply = self.runner.infer(obs)
+            infer_ms = (time.perf_counter() - start) * 1e3
+        if not isinstance(reply, dict) or "actions" not in reply:
+            raise RuntimeError("PolicyRunner.infer must return a dict with an 'actions' array")
+        reply["actions"] = self.runner.check_actions(reply["actions"])
+        return reply, infer_ms
+
+    def _reset(self) -> None:
+        with self._model_lock:
+            self.runner.reset()
+
+    # -- connection ------------------------------------------------------------------------------
+    async def _send_error(self, ws, message: str, code: int, reason: str) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            await ws.send(message)
+            await ws.close(code=code, reason=reason)
+        except ConnectionClosed:
+            pass
+
+    async def _handler(self, ws) -> None:
+        from websockets.exceptions import ConnectionClosed
+        from websockets.frames import CloseCode
+
+        loop = asyncio.get_running_loop()
+        peer = ws.remote_address
+        self._connections.add(ws)
+        logger.info("client %s connected (%d open)", peer, len(self._connections))
+        prev_total_ms: float | None = None
+        try:
+            await ws.send(self._metadata_frame)
+            while True:
+                frame = await ws.recv()
+                start = time.monotonic()
+                if isinstance(frame, str):
+                    raise ObservationError("requests must be binary msgpack frames, got a text frame")
+                request = await asyncio.to_thread(self._decode, frame)
+                if "__ctrl__" in request:
+                    ctrl = request["__ctrl__"]
+                    if ctrl == "reset":
+                        await loop.run_in_executor(self._model_executor, self._reset)
+                    await ws.send(msgpack_numpy.packb({"__ack__": ctrl if ctrl == "reset" else "ignored"}))
+                    continue
+                reply, infer_ms = await loop.run_in_executor(self._model_executor, self._infer, request)
+                reply["server_timing"] = {"infer_ms": infer_ms}
+                if prev_total_ms is not None:
+                    reply["server_timing"]["prev_total_ms"] = prev_total_ms
+                data = await asyncio.to_thread(msgpack_numpy.packb, reply)
+                await ws.send(data)
+                self.requests_served += 1
+                prev_total_ms = (time.monotonic() - start) * 1e3
+        except ConnectionClosed as err:
+            rcvd = err.rcvd
+            logger.info("client %s disconnected (%s)", peer, f"code {rcvd.code}" if rcvd else "no close frame")
+        except (ObservationError, msgpack_numpy.DecodeError) as err:
+            logger.warning("client %s sent an invalid request: %s", peer, err)
+            await self._send_error(ws, f"invalid request: {err}", CloseCode.INVALID_DATA, "invalid request")
+        except Exception as err:
+            logger.exception("inference failed for client %s", peer)
+            message = traceback.format_exc() if self.config.send_tracebacks else f"{type(err).__name__}: {err}"
+            await self._send_error(
+                ws, message, CloseCode.INTERNAL_ERROR, "Internal server error. Traceback in previous frame."
+            )
+        finally:
+            self._connections.discard(ws)
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    async def serve(
+        self, stop: asyncio.Event | None = None, on_ready: Callable[[str, int], None] | None = None
+    ) -> None:
+        """Listen until ``stop`` is set (forever when ``None``); ``on_ready(host, port)`` once bound."""
+        try:
+            from websockets.asyncio.server import serve
+        except ImportError as err:
+            raise ImportError("the policy server needs websockets: pip install 'pointact[serve]'") from err
+
+        stop = stop or asyncio.Event()
+        self._model_executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="pointact-infer")
+        try:
+            async with serve(
+                self._handler,
+                self.config.host,
+                self.config.port,
+                compression=None,
+                max_size=self.config.limits.max_frame_bytes,
+                max_queue=4,
+                process_request=self._process_request,
+            ) as server:
+                self.bound_port = next(iter(server.sockets)).getsockname()[1]
+                logger.info(
+                    "serving %s on ws://%s:%d (api key %s, health at /healthz)",
+                    self._metadata["policy_type"], self.config.host, self.bound_port,
+                    "required" if self.config.api_key else "off",
+                )
+                if on_ready is not None:
+                    on_ready(self.config.host, self.bound_port)
+                await stop.wait()
+                logger.info("shutting down: closing %d connections", len(self._connections))
+                server.close(close_connections=True)
+                await server.wait_closed()
+        finally:
+            self._model_executor.shutdown(wait=True, cancel_futures=True)
+            self._model_executor = None
+        logger.info("server stopped after %d requests", self.requests_served)
+
+    def serve_forever(self, ready_file: str | os.PathLike | None = None) -> None:
+        """Block serving until SIGINT or SIGTERM, then close all connections and return.
+
+        ``ready_file``: once listening, write ``{"host", "port", "pid"}`` JSON there (atomically), so
+        a parent process started with ``port=0`` learns the port.
+        """
+
+        def on_ready(host: str, port: int) -> None:
+            if ready_file is not None:
+                path = Path(ready_file)
+                tmp = path.with_name(path.name + ".tmp")
+                tmp.write_text(json.dumps({"host": host, "port": port, "pid": os.getpid()}))
+                tmp.replace(path)
+
+        async def main() -> None:
+            stop = asyncio.Event()
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, stop.set)
+            try:
+                await self.serve(stop, on_ready)
+            finally:
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    loop.remove_signal_handler(sig)
+
+        asyncio.run(main())

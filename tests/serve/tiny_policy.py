@@ -1,0 +1,100 @@
+"""A small real torch policy behind the server, and a script that serves it (used by the tests).
+
+``python -m tests.serve.tiny_policy --port 0 --ready-file F`` serves :func:`make_tiny_runner` —
+a seeded two-layer MLP on [state, point-cloud mean, image mean]. It is transport-test
+scaffolding: the PointACT checkpoint tests use ``pointact serve`` itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+import numpy as np
+import torch
+
+from pointact.serve import (
+    CallableRunner,
+    ObservationSpec,
+    PolicyServer,
+    RunnerInfo,
+    ServeLimits,
+    ServerConfig,
+)
+
+H, A, S = 4, 4, 5
+CAMERA = "front"
+
+
+def _cloud_summary(obs: dict) -> np.ndarray:
+    """(6,) mean xyz+rgb of the ready cloud, or mean depth + camera position + mean RGB."""
+    if "points" in obs:
+        return obs["points"].mean(0)
+    depth = obs["depths"][CAMERA]
+    valid = np.isfinite(depth) & (depth > 0)
+    mean_depth = depth[valid].mean() if valid.any() else 0.0
+    cam_xyz = obs["T_world_cam"][CAMERA][:3, 3]
+    rgb = obs["images"][CAMERA].reshape(-1, 3).mean(0) / 255.0
+    return np.concatenate([[mean_depth], cam_xyz[:2], rgb]).astype(np.float32)
+
+
+def make_tiny_runner(seed: int = 0) -> CallableRunner:
+    gen = torch.Generator().manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(S + 6 + 3, 32), torch.nn.GELU(), torch.nn.Linear(32, H * A))
+    with torch.no_grad():
+        for p in net.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
+    net.eval()
+
+    def fn(obs: dict) -> np.ndarray:
+        if obs["instruction"].startswith("slow"):
+            time.sleep(0.3)
+        img_mean = obs["images"][CAMERA].reshape(-1, 3).mean(0) / 255.0
+        x = np.concatenate([obs["state"], _cloud_summary(obs), img_mean]).astype(np.float32)
+        with torch.no_grad():
+            return net(torch.from_numpy(x)[None]).reshape(H, A).numpy()
+
+    spec = ObservationSpec(image_cameras=(CAMERA,), state_dim=S)
+    return CallableRunner(fn, RunnerInfo("tiny_mlp", action_dim=A, chunk_size=H, n_action_steps=2), spec)
+
+
+def make_observation(rng: np.random.Generator, use_points: bool = False, instruction: str = "push the cube") -> dict:
+    """A valid raw observation for :func:`make_tiny_runner` (32 x 40 images)."""
+    obs = {
+        "images": {CAMERA: rng.integers(0, 256, (32, 40, 3), dtype=np.uint8)},
+        "state": rng.normal(size=S).astype(np.float32),
+        "instruction": instruction,
+    }
+    if use_points:
+        obs["points"] = rng.random((300, 6), dtype=np.float32)
+    else:
+        depth = rng.uniform(0.5, 2.0, (32, 40)).astype(np.float32)
+        depth[0, :5] = 0.0
+        T = np.eye(4, dtype=np.float32)
+        T[:3, 3] = rng.normal(size=3)
+        obs.update(
+            depths={CAMERA: depth},
+            K_cam={CAMERA: np.array([[40, 0, 20], [0, 40, 16], [0, 0, 1]], dtype=np.float32)},
+            T_world_cam={CAMERA: T},
+        )
+    return obs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--ready-file", required=True)
+    parser.add_argument("--api-key", default=None)
+    parser.add_argument("--max-frame-bytes", type=int, default=ServeLimits().max_frame_bytes)
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(1)
+    config = ServerConfig(
+        host="127.0.0.1", port=args.port, api_key=args.api_key, limits=ServeLimits(max_frame_bytes=args.max_frame_bytes)
+    )
+    PolicyServer(make_tiny_runner(), config).serve_forever(ready_file=args.ready_file)
+
+
+if __name__ == "__main__":
+    main()
