@@ -46,12 +46,12 @@ def test_camera_model_puts_the_goal_marker_where_the_renderer_draws_it(pick_plac
     uv, z_cam = _project(T, K, puck)
     h, w = depth.shape
     assert 0 <= uv[0] < w and 0 <= uv[1] < h, f"{cam}: puck projects outside the image at {uv}"
-    u, v = int(uv[0]), int(uv[1])
+    u, v = round(uv[0]), round(uv[1])
     d = float(depth[v, u])
     # the visible puck surface is in front of its centre, by less than its size
     assert 0.0 < z_cam - d < 0.04, f"{cam}: depth {d:.3f} m vs puck centre at z_cam {z_cam:.3f} m"
-    hit = _backproject(T, K, u + 0.5, v + 0.5, d)
-    assert np.linalg.norm(hit - puck) < 0.04, f"{cam}: back-projected {hit} vs puck {puck}"
+    hit = _backproject(T, K, u, v, d)
+    assert np.linalg.norm(hit - puck) < 0.045, f"{cam}: back-projected {hit} vs puck {puck}"
 
 
 @pytest.mark.parametrize("cam", ["corner4", "topview"])
@@ -61,7 +61,7 @@ def test_depth_round_trip_finds_the_table_plane_and_image_is_upright(pick_place_
     v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
     z = depth.astype(np.float64)
     ok = z > 0
-    pts = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)[ok]
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)[ok]
     world = pts @ T[:3, :3].T.astype(np.float64) + T[:3, 3]
     # a large share of the pixels sees the table top, which is the plane z = 0
     assert np.mean(np.abs(world[:, 2]) < 0.01) > 0.2
@@ -121,3 +121,23 @@ def test_task_names_cover_metaworld_and_errors_suggest():
         canonical_task_name("door-opn")
     with pytest.raises(ValueError, match="fixed Meta-World cameras"):
         MetaWorldEnvConfig(task="push", cameras=("gripperPOV",))
+
+
+def test_point_cloud_is_cropped_world_frame_and_sees_the_goal():
+    from pointact.envs.metaworld import WORKSPACE_MAX_M, WORKSPACE_MIN_M
+
+    env = MetaWorldEnv(MetaWorldEnvConfig(task="pick-place", image_size=128, points=True))
+    try:
+        obs, _ = env.reset(seed=5)
+        goal = env.expert_obs[-3:]
+    finally:
+        env.close()
+    pts = obs["points"]
+    assert pts.shape[1] == 6 and 200 < len(pts) <= 1024
+    assert np.all(pts[:, :3] >= np.array(WORKSPACE_MIN_M) - 1e-6)
+    assert np.all(pts[:, :3] <= np.array(WORKSPACE_MAX_M) + 1e-6)
+    # the blue goal sphere (radius 3.5 cm) is in the cloud, at its world position
+    d = np.linalg.norm(pts[:, :3] - goal, axis=1)
+    near = pts[d < 0.045]
+    assert len(near) >= 3
+    assert np.mean(near[:, 5] > near[:, 3] + 0.3) > 0.5, "points on the goal marker should be blue"

@@ -10,7 +10,8 @@ Observations follow the raw observation dict of ``docs/architecture.md``:
 - ``images[cam]``  uint8 (H, W, 3), row 0 = top of the image (the upside-down ``corner*``
   cameras are rotated by 180° and their extrinsics rotated with them);
 - ``depths[cam]``  float32 (H, W), metres along the OpenCV camera z axis;
-- ``K_cam[cam]``   float32 (3, 3), ``f = 0.5 H / tan(fovy / 2)``, principal point at the centre;
+- ``K_cam[cam]``   float32 (3, 3), ``f = 0.5 H / tan(fovy / 2)``, principal point at the centre
+  (``(H - 1) / 2``: integer pixel coordinates are pixel centres);
 - ``T_world_cam[cam]`` float32 (4, 4), camera (OpenCV: x right, y down, z forward) -> world;
 - ``state``        float32 (4,): hand (end-effector) xyz in metres, world frame, and the
   gripper opening in [0, 1] (Meta-World's normalised finger distance). Object and goal
@@ -170,6 +171,10 @@ class MetaWorldEnvConfig:
         max_episode_steps: the episode is truncated after this many steps (Meta-World: 500).
         render_depth: also render depth (needed for point clouds).
         terminate_on_success: ``terminated`` becomes True at the first successful step.
+        points: also put the world-frame point cloud ``points (N, 6)`` ([xyz, rgb in [0, 1]]) into
+            each rendered observation, made by :func:`pointact.geometry.make_point_cloud` with
+            :func:`metaworld_point_cloud_config` (training pipelines usually rebuild it from the
+            depths with their own config instead).
         goal_marker_radius_m: radius of the (visual-only, collision-free) goal site sphere.
             Meta-World draws the goal of e.g. pick-place / push as a 2 cm sphere that is a few
             pixels wide at 128 px; a larger marker keeps the goal visible in images and point
@@ -183,6 +188,7 @@ class MetaWorldEnvConfig:
     render_depth: bool = True
     terminate_on_success: bool = True
     goal_marker_radius_m: float | None = 0.035
+    points: bool = False
 
     def __post_init__(self) -> None:
         self.task = canonical_task_name(self.task)
@@ -198,10 +204,33 @@ class MetaWorldEnvConfig:
             raise ValueError(
                 f"max_episode_steps must be in [1, 500] (Meta-World's own limit), got {self.max_episode_steps}"
             )
+        if self.points and not self.render_depth:
+            raise ValueError("points=True needs render_depth=True (clouds are made from depth)")
         if self.goal_marker_radius_m is not None and not 0.0 < self.goal_marker_radius_m <= 0.1:
             raise ValueError(
                 f"goal_marker_radius_m must be in (0, 0.1] metres or None, got {self.goal_marker_radius_m}"
             )
+
+
+def metaworld_point_cloud_config(**overrides: Any):
+    """The :class:`pointact.geometry.PointCloudConfig` for Meta-World: workspace crop, 1 cm voxels.
+
+    Defaults: crop to :data:`WORKSPACE_MIN_M` / :data:`WORKSPACE_MAX_M` (drops the table top,
+    floor and walls), 1 cm voxels, at most 1024 points, ``feat = [xyz, rgb]``. Keyword
+    arguments override any :class:`PointCloudConfig` field.
+    """
+    from pointact.geometry import PointCloudConfig
+
+    kwargs: dict[str, Any] = {
+        "workspace_min": WORKSPACE_MIN_M,
+        "workspace_max": WORKSPACE_MAX_M,
+        "voxel_size_m": 0.01,
+        "max_points": 1024,
+        "sampling": "random",
+        "features": "xyz_rgb",
+    }
+    kwargs.update(overrides)
+    return PointCloudConfig(**kwargs)
 
 
 def _require_metaworld():
@@ -256,14 +285,20 @@ class MetaWorldEnv:
         self.instruction = TASK_INSTRUCTIONS[cfg.task][0]
         self.seed: int | None = None
         self._steps = 0
+        self._pc_cfg = metaworld_point_cloud_config() if cfg.points else None
 
     # ------------------------------------------------------------------ camera model
     def _intrinsics(self, cam: str) -> np.ndarray:
-        """OpenCV K (3, 3) of a camera: square pixels, principal point at the image centre."""
+        """OpenCV K (3, 3) of a camera: square pixels, principal point at the image centre.
+
+        Pixel ``(u, v)`` (integer column, row) is the centre of that pixel, as in
+        :func:`pointact.geometry.backproject_depth`, so the centre is ``(size - 1) / 2``.
+        """
         size = self.cfg.image_size
         fovy_rad = math.radians(float(self._env.model.cam_fovy[self._cam_ids[cam]]))
         f = 0.5 * size / math.tan(0.5 * fovy_rad)
-        return np.array([[f, 0.0, 0.5 * size], [0.0, f, 0.5 * size], [0.0, 0.0, 1.0]], np.float32)
+        c = 0.5 * (size - 1)
+        return np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]], np.float32)
 
     def camera_extrinsics(self, cam: str) -> np.ndarray:
         """``T_world_cam`` (4, 4) float32 of the *delivered* image of ``cam`` (OpenCV camera).
@@ -391,6 +426,11 @@ class MetaWorldEnv:
             obs["depths"] = depths
         obs["K_cam"] = {c: self._K[c].copy() for c in self.cfg.cameras}
         obs["T_world_cam"] = {c: self.camera_extrinsics(c) for c in self.cfg.cameras}
+        if self._pc_cfg is not None:
+            from pointact.geometry import make_point_cloud
+
+            coord, feat = make_point_cloud(obs, self._pc_cfg)
+            obs["points"] = np.concatenate([coord, feat[:, 3:6]], axis=1)
         return obs
 
     def _far_m(self) -> float:
