@@ -1,0 +1,297 @@
+"""The policy base class: batch validation, VLM context, normalisation, action queue, save/load.
+
+Checkpoint directory (``save_pretrained``): ``config.json`` (the policy config with its
+``policy_type``, the VLM config and the point-cloud recipe) and ``model.safetensors`` (all
+trainable weights and the ``Normalizer`` buffers). A *frozen* VLM is not written: it is rebuilt
+from ``config.vlm`` (its local weights directory, or the deterministic tiny build) on load, so
+checkpoints stay small; an unfrozen VLM is trained, hence saved with the rest.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from pointact.policy.configs import PolicyConfig, policy_config_from_dict
+from pointact.policy.heads import offset_to_batch
+from pointact.policy.normalize import Normalizer, NormStats
+
+__all__ = ["VLM_PREFIX", "Policy", "PolicyContext"]
+
+logger = logging.getLogger(__name__)
+
+#: state-dict prefix of the VLM backbone inside a policy.
+VLM_PREFIX = "vlm_backbone."
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+
+class PolicyContext:
+    """Per-call tensors shared by a policy's forward and predict paths.
+
+    ``vlm (B, L, vlm_proj_dim)``, ``vlm_mask (B, L)`` bool (True = real token); ``state (B, S)``
+    normalised; for point policies ``coord (N, 3)``, ``feat (N, C)``, ``offset (B,)``, ``batch (N,)``.
+    """
+
+    def __init__(self, **kw: Any):
+        self.__dict__.update(kw)
+
+
+class Policy(nn.Module):
+    """Base of every policy (LeRobot-style API).
+
+    Subclasses implement ``compute_loss(ctx, action_n, valid) -> (loss, metrics)`` and
+    ``predict_normalized(ctx) -> (B, H, A)`` (normalised action units, or robot units for heads
+    that set ``predicts_robot_units``).
+    """
+
+    config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
+    predicts_robot_units: bool = False
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        if not isinstance(config, self.config_class):
+            raise ValueError(f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config).__name__}")
+        self.config = config
+        self.state_normalizer = Normalizer(config.state_dim, config.state_norm)
+        self.action_normalizer = Normalizer(config.action_dim, config.action_norm)
+        self.vlm_backbone = None
+        token_dim = config.vlm_token_dim
+        if config.vlm is not None:
+            from pointact.vlm import build_vlm_backbone
+
+            self.vlm_backbone = build_vlm_backbone(config.vlm)
+            token_dim = token_dim or int(self.vlm_backbone.hidden_size)
+        self.vlm_token_dim = token_dim
+        self.vlm_proj = nn.Sequential(nn.LayerNorm(token_dim), nn.Linear(token_dim, config.vlm_proj_dim))
+        self._action_queue: collections.deque[torch.Tensor] = collections.deque(maxlen=config.n_action_steps)
+
+    # ------------------------------------------------------------------------------ properties
+    @property
+    def vlm_frozen(self) -> bool:
+        return self.vlm_backbone is not None and bool(getattr(self.config.vlm, "freeze", True))
+
+    @property
+    def device(self) -> torch.device:
+        return self.vlm_proj[1].weight.device
+
+    def set_norm_stats(self, stats: dict[str, NormStats]) -> None:
+        """Set the ``state`` / ``action`` statistics (from ``compute_norm_stats``)."""
+        unknown = sorted(set(stats) - {"state", "action"})
+        if unknown:
+            raise ValueError(f"set_norm_stats takes keys 'state' and 'action', got unknown {unknown}")
+        if "state" in stats:
+            self.state_normalizer.set_stats(stats["state"])
+        if "action" in stats:
+            self.action_normalizer.set_stats(stats["action"])
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def num_parameters(self, trainable_only: bool = True) -> int:
+        """Parameter count of the policy without a frozen VLM (``trainable_only``) or in total."""
+        return sum(p.numel() for p in (self.trainable_parameters() if trainable_only else self.parameters()))
+
+    # ------------------------------------------------------------------------------ validation
+    def _validate(self, batch: dict[str, Any], training: bool) -> None:
+        cfg = self.config
+        if "state" not in batch:
+            raise ValueError("batch has no 'state' (B, S); the policy batch contract needs it")
+        state = batch["state"]
+        if state.dim() != 2 or state.shape[1] != cfg.state_dim:
+            raise ValueError(f"state must be (B, {cfg.state_dim}), got {tuple(state.shape)}; check config.state_dim")
+        if not torch.isfinite(state).all():
+            raise ValueError("state contains NaN or inf; clean the observation before calling the policy")
+        n_b = state.shape[0]
+        if cfg.uses_points:
+            for k in ("coord", "feat", "offset"):
+                if k not in batch:
+                    raise ValueError(f"batch has no {k!r}; point policies need coord (N,3), feat (N,C), offset (B,)")
+            coord, feat, offset = batch["coord"], batch["feat"], batch["offset"]
+            if coord.dim() != 2 or coord.shape[1] != 3:
+                raise ValueError(f"coord must be (N_total, 3) metres, got {tuple(coord.shape)}")
+            if coord.shape[0] == 0:
+                raise ValueError("the batch has no points (coord is empty); every sample needs a point cloud")
+            if feat.dim() != 2 or feat.shape[0] != coord.shape[0]:
+                raise ValueError(f"feat must be (N_total, C) with N_total = {coord.shape[0]} rows, got {tuple(feat.shape)}")
+            if offset.dim() != 1 or offset.shape[0] != n_b or offset.dtype not in (torch.int64, torch.int32):
+                raise ValueError(f"offset must be int64 (B,) = ({n_b},) cumulative counts, got {offset.dtype} {tuple(offset.shape)}")
+            counts = torch.diff(offset, prepend=offset.new_zeros(1))
+            if (counts <= 0).any():
+                raise ValueError(f"every sample needs at least one point; offset {offset.tolist()} has an empty sample")
+            if int(offset[-1]) != coord.shape[0]:
+                raise ValueError(f"offset[-1] = {int(offset[-1])} must equal the number of coord rows {coord.shape[0]}")
+            if not torch.isfinite(coord).all() or not torch.isfinite(feat).all():
+                raise ValueError("coord/feat contain NaN or inf; drop invalid depth pixels before building the cloud")
+        if "vlm_tokens" in batch:
+            tok = batch["vlm_tokens"]
+            if tok.dim() != 3 or tok.shape[0] != n_b or tok.shape[2] != self.vlm_token_dim:
+                raise ValueError(f"vlm_tokens must be (B={n_b}, L, {self.vlm_token_dim}), got {tuple(tok.shape)}")
+            mask = batch.get("vlm_mask")
+            if mask is not None and tuple(mask.shape) != tuple(tok.shape[:2]):
+                raise ValueError(f"vlm_mask must be (B, L) = {tuple(tok.shape[:2])}, got {tuple(mask.shape)}")
+        elif self.vlm_backbone is None:
+            raise ValueError("the policy has no VLM backbone (config.vlm is None): pass vlm_tokens and vlm_mask")
+        elif "instruction" not in batch:
+            raise ValueError("batch needs 'instruction' (and 'images') for the VLM, or precomputed 'vlm_tokens'")
+        if training:
+            if "action" not in batch:
+                raise ValueError("training batch has no 'action' (B, H, A)")
+            act = batch["action"]
+            if act.dim() != 3 or act.shape[0] != n_b or act.shape[1] != cfg.chunk_size or act.shape[2] != cfg.action_dim:
+                raise ValueError(
+                    f"action must be (B={n_b}, H={cfg.chunk_size}, A={cfg.action_dim}), got {tuple(act.shape)}; "
+                    "check config.chunk_size / action_dim against the dataset"
+                )
+            pad = batch.get("action_is_pad")
+            if pad is not None and tuple(pad.shape) != tuple(act.shape[:2]):
+                raise ValueError(f"action_is_pad must be (B, H) = {tuple(act.shape[:2])}, got {tuple(pad.shape)}")
+            if not torch.isfinite(act).all():
+                raise ValueError("action contains NaN or inf")
+
+    # ------------------------------------------------------------------------------ context
+    def encode_vlm(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Projected VLM context ``(B, L, vlm_proj_dim)`` and its mask ``(B, L)`` bool."""
+        dtype = self.vlm_proj[1].weight.dtype
+        if "vlm_tokens" in batch:
+            tokens = batch["vlm_tokens"].to(self.device)
+            mask = batch.get("vlm_mask")
+            mask = torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device) if mask is None else mask
+        else:
+            images = batch.get("images") or [[] for _ in batch["instruction"]]
+            if self.vlm_frozen:
+                with torch.no_grad():
+                    tokens, mask = self.vlm_backbone.encode(images, list(batch["instruction"]))
+            else:
+                tokens, mask = self.vlm_backbone.encode(images, list(batch["instruction"]))
+        return self.vlm_proj(tokens.to(dtype)), mask.to(device=tokens.device, dtype=torch.bool)
+
+    def build_context(self, batch: dict[str, Any]) -> PolicyContext:
+        vlm, vlm_mask = self.encode_vlm(batch)
+        dev = self.device
+        ctx = PolicyContext(
+            vlm=vlm, vlm_mask=vlm_mask.to(dev),
+            state=self.state_normalizer.normalize(batch["state"].to(dev, torch.float32)),
+        )
+        if self.config.uses_points:
+            ctx.coord = batch["coord"].to(dev, torch.float32)
+            ctx.feat = batch["feat"].to(dev, torch.float32)
+            ctx.offset = batch["offset"].to(dev, torch.int64)
+            ctx.batch = offset_to_batch(ctx.offset, ctx.coord.shape[0])
+        return ctx
+
+    # ------------------------------------------------------------------------------ API
+    def compute_loss(
+        self, ctx: PolicyContext, action: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        raise NotImplementedError
+
+    def predict_normalized(self, ctx: PolicyContext) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss on a collated batch (see docs/architecture.md for the keys).
+
+        ``action (B, H, A)`` robot units, ``action_is_pad (B, H)`` (optional, False = valid).
+        Returns the scalar loss and ``metrics`` (each loss term as a float, plus ``loss``).
+        """
+        if self.config.validate_inputs:
+            self._validate(batch, training=True)
+        ctx = self.build_context(batch)
+        action = batch["action"].to(self.device, torch.float32)
+        pad = batch.get("action_is_pad")
+        valid = torch.ones(action.shape[:2], dtype=torch.bool, device=action.device) if pad is None else ~pad.to(action.device)
+        target = action if self.predicts_robot_units else self.action_normalizer.normalize(action)
+        loss, terms = self.compute_loss(ctx, target, valid)
+        metrics = {k: float(v.detach()) for k, v in terms.items()}
+        metrics["loss"] = float(loss.detach())
+        return loss, metrics
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Any]) -> torch.Tensor:
+        """Action chunk ``(B, H, A)`` float32 in robot units."""
+        if self.config.validate_inputs:
+            self._validate(batch, training=False)
+        ctx = self.build_context(batch)
+        out = self.predict_normalized(ctx).float()
+        return out if self.predicts_robot_units else self.action_normalizer.unnormalize(out)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Any]) -> torch.Tensor:
+        """Next action ``(B, A)``: pops the queue, refilled with ``n_action_steps`` of a new chunk."""
+        if not self._action_queue:
+            chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
+            self._action_queue.extend(chunk.transpose(0, 1))
+        return self._action_queue.popleft()
+
+    def reset(self) -> None:
+        """Forget queued actions (call at the start of every episode)."""
+        self._action_queue.clear()
+
+    # ------------------------------------------------------------------------------ save / load
+    def checkpoint_state_dict(self) -> dict[str, torch.Tensor]:
+        """Tensors written by ``save_pretrained``: everything except a frozen VLM."""
+        sd = self.state_dict()
+        if self.vlm_frozen:
+            sd = {k: v for k, v in sd.items() if not k.startswith(VLM_PREFIX)}
+        return {k: v.detach().contiguous().cpu() for k, v in sd.items()}
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` + ``model.safetensors`` (self-contained for inference)."""
+        from safetensors.torch import save_file
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        self.config.to_json(d / CONFIG_NAME)
+        save_file(self.checkpoint_state_dict(), str(d / WEIGHTS_NAME), metadata={"policy_type": self.config.policy_type})
+        return d
+
+    def load_checkpoint_weights(self, directory: str | Path) -> None:
+        """Load ``model.safetensors`` of a checkpoint into this policy (same config required)."""
+        from safetensors.torch import load_file
+
+        path = Path(directory) / WEIGHTS_NAME
+        if not path.is_file():
+            raise ValueError(f"no {WEIGHTS_NAME} in {directory}; is it a save_pretrained directory?")
+        sd = load_file(str(path))
+        own = self.state_dict()
+        missing = [k for k in own if k not in sd and not (self.vlm_frozen and k.startswith(VLM_PREFIX))]
+        unexpected = [k for k in sd if k not in own]
+        wrong = [f"{k}: checkpoint {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}"
+                 for k in sd if k in own and sd[k].shape != own[k].shape]
+        if missing or unexpected or wrong:
+            raise ValueError(
+                f"checkpoint {directory} does not match this {type(self).__name__} config "
+                f"(missing {len(missing)}: {missing[:5]}, unexpected {len(unexpected)}: {unexpected[:5]}, "
+                f"wrong shapes {len(wrong)}: {wrong[:5]}); build the policy from the checkpoint's own "
+                "config.json (load_policy(dir)) instead"
+            )
+        self.load_state_dict(sd, strict=False)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, config: PolicyConfig | None = None) -> Policy:
+        """Rebuild a policy from ``save_pretrained`` output.
+
+        ``config`` overrides the stored config (it must describe the same architecture; a mismatch
+        raises ``ValueError``). Called on ``Policy`` itself, dispatches on ``policy_type``.
+        """
+        d = Path(directory)
+        if not (d / CONFIG_NAME).is_file():
+            raise ValueError(f"no {CONFIG_NAME} in {d}; is it a save_pretrained directory?")
+        if config is None:
+            config = policy_config_from_dict(json.loads((d / CONFIG_NAME).read_text()))
+        from pointact.policy.factory import make_policy
+
+        policy = make_policy(config)
+        if cls is not Policy and not isinstance(policy, cls):
+            raise ValueError(f"{d} holds a {type(policy).__name__}, not a {cls.__name__}; use load_policy(dir)")
+        policy.load_checkpoint_weights(d)
+        policy.eval()
+        logger.info("loaded %s from %s", type(policy).__name__, d)
+        return policy

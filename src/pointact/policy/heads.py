@@ -1,0 +1,260 @@
+"""Action heads: chunk regression and point-anchored keypoint classification.
+
+Both heads read the final action tokens of an action expert. The classification head also reads
+the final per-point features (packed ``(N_total, C)`` + ``offset (B,)``).
+
+Point-anchored classification (DESIGN.md §2): every point ``p`` of a sample, with feature ``f_p``
+concatenated with the chunk-step token ``t_h``, predicts per axis ``a`` logits over ``pos_bins``
+candidate positions ``p_a + (b - pos_bins/2)·bin_size_m``. Per sample, chunk step and axis one
+softmax runs over all (point, bin) pairs of that sample (a packed segment softmax). The target puts
+mass on every candidate within one bin of the ground truth (triangular weights, nearest candidate
+as fallback when none is that close), so the label's argmax is the nearest candidate: encode →
+decode is exact to ``bin_size_m / 2``. Rotations are Euler 'xyz' angles in ``rot_bins`` bins over
+``[-π, π)`` with wrap-around; the gripper is a BCE logit.
+
+Action layout of the classification head: ``[x, y, z (m, world), rx, ry, rz (rad, Euler 'xyz'),
+gripper_open (0/1)]``, i.e. ``action_dim == 7``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "PointClassificationHead",
+    "RegressionHead",
+    "decode_euler_bins",
+    "decode_position_logits",
+    "encode_euler_bins",
+    "encode_position_labels",
+    "masked_mean",
+    "offset_to_batch",
+    "segment_log_softmax",
+    "segment_reduce",
+]
+
+
+def offset_to_batch(offset: torch.Tensor, n_total: int | None = None) -> torch.Tensor:
+    """Sample index ``(N_total,)`` int64 of every packed row, from cumulative ``offset (B,)``."""
+    counts = torch.diff(offset, prepend=offset.new_zeros(1))
+    return torch.repeat_interleave(torch.arange(offset.numel(), device=offset.device), counts, output_size=n_total)
+
+
+def segment_reduce(src: torch.Tensor, batch: torch.Tensor, n_segments: int, reduce: str) -> torch.Tensor:
+    """Reduce rows of ``src (N, *S)`` by segment ``batch (N,)`` -> ``(n_segments, *S)``.
+
+    ``reduce`` is ``"sum"``, ``"amax"`` or ``"amin"``; empty segments give 0 / -inf / +inf.
+    """
+    if src.dtype.is_floating_point:
+        fill = {"sum": 0.0, "amax": -torch.inf, "amin": torch.inf}[reduce]
+    else:
+        info = torch.iinfo(src.dtype)
+        fill = {"sum": 0, "amax": info.min, "amin": info.max}[reduce]
+    out = src.new_full((n_segments, *src.shape[1:]), fill)
+    index = batch.view(-1, *([1] * (src.dim() - 1))).expand_as(src)
+    if reduce == "sum":
+        return out.scatter_add(0, index, src)
+    return out.scatter_reduce(0, index, src, reduce, include_self=True)
+
+
+def masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x (B, H, ...)`` over the entries where ``valid (B, H)`` is True (0 if none)."""
+    w = valid.to(x.dtype).reshape(*valid.shape, *([1] * (x.dim() - valid.dim())))
+    denom = (w.expand_as(x).sum()).clamp_min(1.0)
+    return (x * w).sum() / denom
+
+
+def _mlp(d_in: int, d_hidden: int, d_out: int, n_layers: int, dropout: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = d_in
+    for _ in range(max(n_layers - 1, 0)):
+        layers += [nn.Linear(d, d_hidden), nn.GELU(), nn.Dropout(dropout)]
+        d = d_hidden
+    layers.append(nn.Linear(d, d_out))
+    return nn.Sequential(*layers)
+
+
+class RegressionHead(nn.Module):
+    """MLP on the H chunk tokens ``(B, H, D)`` -> normalised actions ``(B, H, action_dim)``."""
+
+    def __init__(self, d_model: int, action_dim: int, hidden: int, n_layers: int = 2, dropout: float = 0.0):
+        super().__init__()
+        self.norm = nn.LayerNorm(d_model)
+        self.mlp = _mlp(d_model, hidden, action_dim, n_layers, dropout)
+
+    def forward(self, chunk_tokens: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.norm(chunk_tokens))
+
+    @staticmethod
+    def loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, kind: str = "l2") -> torch.Tensor:
+        """Mean L2 (squared) or L1 error over the valid chunk steps ``valid (B, H)`` and action dims."""
+        err = (pred - target).square() if kind == "l2" else (pred - target).abs()
+        return masked_mean(err, valid)
+
+
+# ----------------------------------------------------------------------------- segment softmax
+
+
+def segment_log_softmax(logits: torch.Tensor, batch: torch.Tensor, n_segments: int) -> torch.Tensor:
+    """Log-softmax of ``logits (N, *S, nb)`` over all (row, bin) pairs sharing a segment.
+
+    ``batch (N,)`` assigns rows to segments ``0..n_segments-1``; the softmax is taken
+    independently for every index of the middle dims ``S``. Returns the same shape.
+    """
+    flat = logits.reshape(logits.shape[0], -1, logits.shape[-1])  # (N, S, nb)
+    row_max = flat.detach().amax(-1)  # (N, S)
+    seg_max = segment_reduce(row_max, batch, n_segments, "amax")  # (n_seg, S)
+    shifted = flat - seg_max[batch].unsqueeze(-1)
+    row_sum = shifted.exp().sum(-1)  # (N, S)
+    seg_sum = segment_reduce(row_sum, batch, n_segments, "sum")
+    lse = seg_sum.log() + seg_max  # (n_seg, S)
+    return (flat - lse[batch].unsqueeze(-1)).reshape(logits.shape)
+
+
+def _candidate_positions(coord: torch.Tensor, pos_bins: int, bin_size_m: float) -> torch.Tensor:
+    """Candidate coordinates ``(N, 3, nb)``: ``coord[:, a] + (b - nb/2)·bin_size``."""
+    offs = (torch.arange(pos_bins, device=coord.device, dtype=coord.dtype) - pos_bins // 2) * bin_size_m
+    return coord.unsqueeze(-1) + offs  # (N, 3, nb)
+
+
+def encode_position_labels(
+    coord: torch.Tensor,
+    batch: torch.Tensor,
+    target_xyz: torch.Tensor,
+    pos_bins: int,
+    bin_size_m: float,
+) -> torch.Tensor:
+    """Soft per-axis labels ``(N, H, 3, nb)`` for targets ``target_xyz (B, H, 3)`` (metres).
+
+    Within every (sample, step, axis) the labels sum to 1 over that sample's (point, bin) pairs.
+    Weights are ``max(0, 1 - |candidate - target| / bin_size)``; a (sample, step, axis) with no
+    candidate that close puts all mass on its nearest candidate.
+    """
+    n_seg = target_xyz.shape[0]
+    cand = _candidate_positions(coord, pos_bins, bin_size_m)  # (N, 3, nb)
+    dist = (cand.unsqueeze(1) - target_xyz[batch].unsqueeze(-1)).abs()  # (N, H, 3, nb)
+    w = (1.0 - dist / bin_size_m).clamp_min(0.0)
+    seg_w = segment_reduce(w.sum(-1), batch, n_seg, "sum")  # (B, H, 3)
+    # Nearest-candidate fallback (also breaks no ties where weights exist).
+    row_min, row_arg = dist.min(-1)  # (N, H, 3)
+    seg_min = segment_reduce(row_min, batch, n_seg, "amin")
+    is_nearest = row_min == seg_min[batch]  # (N, H, 3); ties possible: share the mass
+    near = F.one_hot(row_arg, pos_bins).to(w.dtype) * is_nearest.unsqueeze(-1).to(w.dtype)
+    use_fallback = (seg_w <= 0)[batch].unsqueeze(-1)  # (N, H, 3, 1)
+    w = torch.where(use_fallback, near, w)
+    total = segment_reduce(w.sum(-1), batch, n_seg, "sum")
+    return w / total[batch].unsqueeze(-1).clamp_min(1e-12)
+
+
+def decode_position_logits(
+    logits: torch.Tensor,
+    coord: torch.Tensor,
+    batch: torch.Tensor,
+    n_segments: int,
+    pos_bins: int,
+    bin_size_m: float,
+) -> torch.Tensor:
+    """Per-axis argmax over each sample's (point, bin) pairs -> absolute positions ``(B, H, 3)``.
+
+    ``logits (N, H, 3, nb)`` (or labels of that shape); ``coord (N, 3)`` metres.
+    """
+    cand = _candidate_positions(coord, pos_bins, bin_size_m).unsqueeze(1)  # (N, 1, 3, nb)
+    row_best, row_bin = logits.max(-1)  # (N, H, 3)
+    seg_best = segment_reduce(row_best, batch, n_segments, "amax")
+    is_best = row_best == seg_best[batch]  # (N, H, 3)
+    # First row (in packed order) that attains the segment max: a deterministic tie break.
+    n = logits.shape[0]
+    row_id = torch.arange(n, device=logits.device).view(n, 1, 1).expand_as(is_best)
+    key = torch.where(is_best, row_id, torch.full_like(row_id, n))
+    first = segment_reduce(key, batch, n_segments, "amin").clamp_max(n - 1).long()
+    pos_of_row = cand.expand(n, logits.shape[1], 3, pos_bins).gather(-1, row_bin.unsqueeze(-1)).squeeze(-1)
+    return pos_of_row.gather(0, first)  # (B, H, 3)
+
+
+def encode_euler_bins(angle_rad: torch.Tensor, rot_bins: int) -> torch.Tensor:
+    """Bin index (int64, same shape) of angles; bins cover ``[-π, π)`` with wrap-around."""
+    res = 2 * math.pi / rot_bins
+    return torch.floor((angle_rad + math.pi) / res).long().remainder(rot_bins)
+
+
+def decode_euler_bins(index: torch.Tensor, rot_bins: int) -> torch.Tensor:
+    """Bin centre (radians, in ``[-π, π)``) of bin indices."""
+    res = 2 * math.pi / rot_bins
+    return -math.pi + (index.to(torch.float32) + 0.5) * res
+
+
+class PointClassificationHead(nn.Module):
+    """Point-anchored keypoint head (see module docstring). Action layout ``[xyz, euler xyz, open]``."""
+
+    def __init__(
+        self,
+        d_point: int,
+        d_action: int,
+        hidden: int,
+        pos_bins: int,
+        bin_size_m: float,
+        rot_bins: int,
+        dropout: float = 0.0,
+    ):
+        super().__init__()
+        self.pos_bins, self.bin_size_m, self.rot_bins = pos_bins, bin_size_m, rot_bins
+        self.point_norm = nn.LayerNorm(d_point)
+        self.token_norm = nn.LayerNorm(d_action)
+        # First layer of the MLP on [f_p ; t_h], split so the (N, H, hidden) sum is formed once.
+        self.in_point = nn.Linear(d_point, hidden)
+        self.in_token = nn.Linear(d_action, hidden, bias=False)
+        self.pos_out = nn.Sequential(nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, hidden), nn.GELU(),
+                                     nn.Linear(hidden, 3 * pos_bins))
+        self.rot_out = _mlp(d_action, hidden, 3 * rot_bins + 1, 2, dropout)
+
+    def forward(
+        self, point_feat: torch.Tensor, batch: torch.Tensor, chunk_tokens: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``point_feat (N, Dp)``, ``batch (N,)``, ``chunk_tokens (B, H, Da)`` ->
+        position logits ``(N, H, 3, nb)``, rotation logits ``(B, H, 3, rot_bins)``, open logit ``(B, H)``."""
+        t = self.token_norm(chunk_tokens)
+        h = self.in_point(self.point_norm(point_feat)).unsqueeze(1) + self.in_token(t)[batch]  # (N, H, hidden)
+        pos = self.pos_out(h).unflatten(-1, (3, self.pos_bins))
+        rot_open = self.rot_out(t)
+        rot = rot_open[..., :-1].unflatten(-1, (3, self.rot_bins))
+        return pos, rot, rot_open[..., -1]
+
+    def loss(
+        self,
+        outputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        coord: torch.Tensor,
+        batch: torch.Tensor,
+        action: torch.Tensor,
+        valid: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Cross-entropy on positions and rotations, BCE on the gripper, over valid steps ``(B, H)``."""
+        pos_logits, rot_logits, open_logit = outputs
+        n_seg = action.shape[0]
+        labels = encode_position_labels(coord, batch, action[..., :3], self.pos_bins, self.bin_size_m)
+        logp = segment_log_softmax(pos_logits.float(), batch, n_seg)  # (N, H, 3, nb)
+        ce_rows = -(labels * logp).sum(-1)  # (N, H, 3)
+        ce = segment_reduce(ce_rows, batch, n_seg, "sum")  # (B, H, 3)
+        pos_loss = masked_mean(ce, valid)
+        rot_target = encode_euler_bins(action[..., 3:6], self.rot_bins)  # (B, H, 3)
+        rot_ce = F.cross_entropy(rot_logits.float().flatten(0, -2), rot_target.flatten(), reduction="none")
+        rot_loss = masked_mean(rot_ce.view(rot_target.shape), valid)
+        open_bce = F.binary_cross_entropy_with_logits(open_logit.float(), (action[..., 6] > 0.5).float(),
+                                                      reduction="none")
+        open_loss = masked_mean(open_bce, valid)
+        loss = pos_loss + rot_loss + open_loss
+        return loss, {"pos_ce": pos_loss, "rot_ce": rot_loss, "open_bce": open_loss}
+
+    def decode(
+        self, outputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor], coord: torch.Tensor, batch: torch.Tensor
+    ) -> torch.Tensor:
+        """Actions ``(B, H, 7)`` in robot units from the head outputs."""
+        pos_logits, rot_logits, open_logit = outputs
+        n_seg = rot_logits.shape[0]
+        xyz = decode_position_logits(pos_logits, coord, batch, n_seg, self.pos_bins, self.bin_size_m)
+        rot = decode_euler_bins(rot_logits.argmax(-1), self.rot_bins)
+        grip = (open_logit > 0).to(xyz.dtype).unsqueeze(-1)
+        return torch.cat([xyz, rot.to(xyz.dtype), grip], dim=-1)
