@@ -8,6 +8,7 @@ or by a text frame with an error message, after which the server closes the conn
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 from typing import Any
@@ -18,6 +19,9 @@ import websockets.sync.client
 from pointact.client import msgpack_numpy
 
 logger = logging.getLogger(__name__)
+
+# websockets >= 17 asks plain (non context-manager) connections to opt in with legacy=True.
+_CONNECT_KW = {"legacy": True} if "legacy" in inspect.signature(websockets.sync.client.connect).parameters else {}
 
 
 class ServerError(RuntimeError):
@@ -79,6 +83,7 @@ class WebsocketClientPolicy:
                     max_size=self._max_frame_bytes,
                     additional_headers=headers,
                     proxy=None,
+                    **_CONNECT_KW,
                 )
             except websockets.exceptions.InvalidStatus as err:
                 status = err.response.status_code

@@ -1,0 +1,191 @@
+"""A real server process on 127.0.0.1 and the real client: transport behaviour on a small torch policy."""
+
+from __future__ import annotations
+
+import http.client
+import signal
+import threading
+
+import numpy as np
+import pytest
+import websockets.sync.client
+
+from pointact.client import AuthenticationError, ServerError, WebsocketClientPolicy, packb, unpackb
+from pointact.serve import PROTOCOL, validate_observation
+from pointact.serve.process import ServerProcess, python_module_argv
+from tests.conftest import REPO_ROOT
+from tests.serve.tiny_policy import A, H, make_observation, make_tiny_runner
+
+MAX_FRAME = 256 * 1024
+API_KEY = "test-key-0123456789"
+
+
+def _server(*args: str) -> ServerProcess:
+    return ServerProcess(python_module_argv("tests.serve.tiny_policy", "--port", "0", *args), ready_timeout_s=60, cwd=REPO_ROOT)
+
+
+@pytest.fixture(scope="module")
+def server():
+    with _server("--max-frame-bytes", str(MAX_FRAME)) as srv:
+        yield srv
+        assert srv.alive(), srv.log()
+
+
+@pytest.fixture(scope="module")
+def runner():
+    return make_tiny_runner()
+
+
+def _client(srv: ServerProcess, **kw) -> WebsocketClientPolicy:
+    return WebsocketClientPolicy("127.0.0.1", srv.port, wait_timeout_s=10, **kw)
+
+
+def _expected(runner, obs: dict) -> np.ndarray:
+    return runner.infer(validate_observation(obs, runner.spec))["actions"]
+
+
+def test_metadata_frame_comes_first(server):
+    with _client(server) as client:
+        meta = client.get_server_metadata()
+    assert meta["protocol"] == PROTOCOL
+    assert (meta["policy_type"], meta["action_dim"], meta["chunk_size"], meta["n_action_steps"]) == ("tiny_mlp", A, H, 2)
+    assert meta["observation_schema"]["images"]["cameras"] == ["front"]
+    assert meta["max_frame_bytes"] == MAX_FRAME
+
+
+def test_served_predictions_equal_in_process(server, runner):
+    rng = np.random.default_rng(0)
+    with _client(server) as client:
+        for use_points in (False, True, False):
+            obs = make_observation(rng, use_points=use_points)
+            reply = client.infer(obs)
+            assert reply["actions"].dtype == np.float32 and reply["actions"].shape == (H, A)
+            np.testing.assert_allclose(reply["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+            assert reply["server_timing"]["infer_ms"] > 0
+            assert "predict_ms" in reply["policy_timing"]
+        second = client.infer(obs)
+        assert "prev_total_ms" in second["server_timing"]
+        assert client.infer({**obs, "__ctrl__": "reset"}) == {"__ack__": "reset"}
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda o: o.pop("state"), "missing key 'state'"),
+        (lambda o: o["images"].__setitem__("front", o["images"]["front"].astype(np.float32)), "must be uint8"),
+        (lambda o: o.__setitem__("state", np.zeros(9, np.float32)), r"must have shape \(5,\), got \(9,\)"),
+    ],
+    ids=["missing-key", "wrong-dtype", "wrong-shape"],
+)
+def test_malformed_request_gets_error_frame_and_server_keeps_serving(server, runner, mutate, message):
+    rng = np.random.default_rng(1)
+    bad = make_observation(rng)
+    mutate(bad)
+    with _client(server) as client:
+        with pytest.raises(ServerError, match=message):
+            client.infer(bad)
+        with pytest.raises(ServerError, match="closed"):  # as openpi: the connection is closed after an error
+            client.infer(make_observation(rng))
+    good = make_observation(rng)
+    with _client(server) as client:
+        np.testing.assert_allclose(client.infer(good)["actions"], _expected(runner, good), rtol=1e-5, atol=1e-6)
+
+
+def test_error_frame_is_text_then_close_on_raw_socket(server):
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", proxy=None) as ws:
+        unpackb(ws.recv(timeout=10))
+        ws.send(b"\x92\x01\x02")  # msgpack list [1, 2]: not an observation
+        msg = ws.recv(timeout=10)
+        assert isinstance(msg, str) and "must be a dict" in msg
+        with pytest.raises(websockets.exceptions.ConnectionClosed) as info:
+            ws.recv(timeout=10)
+        assert info.value.rcvd.code == 1007
+
+
+def test_four_concurrent_clients_fifty_requests_each(server, runner):
+    n_clients, n_requests = 4, 50
+    rng = np.random.default_rng(2)
+    observations = [[make_observation(rng, use_points=(i + j) % 2 == 0) for j in range(n_requests)] for i in range(n_clients)]
+    expected = [[_expected(runner, o) for o in obs_list] for obs_list in observations]
+    results: dict[int, list] = {}
+    errors: list[BaseException] = []
+
+    def work(i: int) -> None:
+        try:
+            with _client(server) as client:
+                results[i] = [client.infer(o, timeout_s=30)["actions"] for o in observations[i]]
+        except BaseException as err:
+            errors.append(err)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(n_clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    assert sorted(results) == list(range(n_clients))
+    for i in range(n_clients):
+        assert len(results[i]) == n_requests
+        for got, want in zip(results[i], expected[i]):
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_client_disconnecting_mid_request_does_not_disturb_others(server, runner):
+    rng = np.random.default_rng(3)
+    slow = make_observation(rng, instruction="slow: this request takes 0.3 s")
+    for _ in range(3):
+        with websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", proxy=None) as ws:
+            unpackb(ws.recv(timeout=10))
+            ws.send(packb(slow))
+        # the socket is gone while the server is still computing its answer
+    obs = make_observation(rng)
+    with _client(server) as client:
+        for _ in range(3):
+            np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+    assert server.alive()
+
+
+def test_oversized_frame_is_refused_and_server_survives(server, runner):
+    rng = np.random.default_rng(4)
+    huge = make_observation(rng, use_points=True)
+    huge["points"] = np.zeros((MAX_FRAME // 24 + 1000, 6), np.float32)  # > MAX_FRAME bytes on the wire
+    with _client(server) as client, pytest.raises(ServerError, match="1009"):
+        client.infer(huge)
+    obs = make_observation(rng)
+    with _client(server) as client:
+        np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+
+
+def test_healthz(server):
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
+    conn.request("GET", "/healthz")
+    resp = conn.getresponse()
+    assert resp.status == 200 and resp.read() == b"OK\n"
+    conn.close()
+
+
+def test_api_key_refuses_without_and_serves_with(runner):
+    with _server("--api-key", API_KEY) as srv:
+        with pytest.raises(AuthenticationError, match="401"):
+            _client(srv)
+        with pytest.raises(AuthenticationError, match="401"):
+            _client(srv, api_key="wrong-key-000000")
+        obs = make_observation(np.random.default_rng(5))
+        with _client(srv, api_key=API_KEY) as client:
+            np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+        conn = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=10)
+        conn.request("GET", "/healthz")  # health checks need no key
+        assert conn.getresponse().status == 200
+        conn.close()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_clean_shutdown_on_signal_with_a_client_connected(sig):
+    with _server() as srv:
+        client = _client(srv)
+        client.infer(make_observation(np.random.default_rng(6)))
+        assert srv.stop(sig, timeout_s=15) == 0, srv.log()
+        assert "server stopped after 1 requests" in srv.log()
+        with pytest.raises(ServerError):
+            client.infer(make_observation(np.random.default_rng(7)))
+        client.close()
