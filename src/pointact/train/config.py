@@ -1,0 +1,217 @@
+"""Training configuration: typed, torch-free dataclasses validated in ``__post_init__``.
+
+A :class:`TrainConfig` holds everything a run needs: the policy config (a
+``pointact.policy`` ``PolicyConfig``), the data config (a ``pointact.data`` ``DataConfig``),
+the optimiser, the learning-rate schedule and the loop settings. Named experiments live in
+:mod:`pointact.train.experiments`; command-line overrides in :mod:`pointact.train.overrides`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+MixedPrecision = Literal["bf16", "no"]
+LoggerKind = Literal["tensorboard", "wandb", "none"]
+
+
+@dataclass
+class OptimConfig:
+    """AdamW. ``lr`` is the peak learning rate (reached at the end of warm-up).
+
+    Biases, norm weights and 1-D parameters get no weight decay.
+    """
+
+    lr: float = 5e-5
+    betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
+    weight_decay: float = 1e-4
+    grad_clip_norm: float = 1.0  # max global L2 norm of the gradients; 0 disables clipping
+
+    def __post_init__(self) -> None:
+        if not self.lr > 0:
+            raise ValueError(f"optim.lr must be > 0, got {self.lr}; set --optim.lr=5e-5 (the paper's value)")
+        betas = tuple(float(b) for b in self.betas)
+        if len(betas) != 2 or not all(0.0 <= b < 1.0 for b in betas):
+            raise ValueError(f"optim.betas must be two numbers in [0, 1), got {self.betas}; e.g. --optim.betas=0.9,0.95")
+        self.betas = betas  # type: ignore[assignment]
+        if not self.eps > 0:
+            raise ValueError(f"optim.eps must be > 0, got {self.eps}; e.g. --optim.eps=1e-8")
+        if self.weight_decay < 0:
+            raise ValueError(f"optim.weight_decay must be >= 0, got {self.weight_decay}")
+        if self.grad_clip_norm < 0:
+            raise ValueError(f"optim.grad_clip_norm must be >= 0 (0 disables clipping), got {self.grad_clip_norm}")
+
+
+@dataclass
+class ScheduleConfig:
+    """Linear warm-up from 0 to ``optim.lr`` over ``warmup_steps``, then ``decay`` to ``min_lr_ratio * lr``."""
+
+    warmup_steps: int = 1000
+    decay: Literal["cosine", "constant"] = "cosine"
+    min_lr_ratio: float = 0.0  # final lr = min_lr_ratio * optim.lr (cosine only)
+
+    def __post_init__(self) -> None:
+        if self.warmup_steps < 0:
+            raise ValueError(f"schedule.warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.decay not in ("cosine", "constant"):
+            raise ValueError(f"schedule.decay must be 'cosine' or 'constant', got {self.decay!r}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"schedule.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+
+
+@dataclass
+class TrainConfig:
+    """One training run.
+
+    ``global_batch_size`` is the number of samples per optimiser step over all processes;
+    each process draws ``global_batch_size / (world_size * grad_accum_steps)`` samples per
+    micro-step, so the optimisation does not depend on how many GPUs run it.
+    Intervals are in optimiser steps; 0 disables evaluation (``eval_every``).
+    """
+
+    name: str = "custom"
+    policy: Any = None  # a pointact.policy PolicyConfig (or any dataclass make_policy understands)
+    data: Any = None  # a pointact.data DataConfig
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    steps: int = 30_000
+    global_batch_size: int = 128
+    grad_accum_steps: int = 1
+    num_workers: int = 4
+    seed: int = 0
+    mixed_precision: MixedPrecision = "bf16"
+    gradient_checkpointing: bool = False
+    cpu: bool = False  # force CPU even where a GPU is available
+    find_unused_parameters: bool = False  # DDP: set True if some trainable parameters get no gradient
+    log_every: int = 50
+    ckpt_every: int = 1000
+    eval_every: int = 0
+    keep_last_n: int = 3
+    best_metric: str = "train/loss"  # a logged key, e.g. "eval/success_rate"
+    best_mode: Literal["min", "max"] = "min"
+    output_dir: str = ""  # "" -> outputs/<name>
+    logger: LoggerKind = "tensorboard"
+    wandb_project: str = "pointact"
+
+    def __post_init__(self) -> None:
+        if not self.name or any(c in self.name for c in "/\\ "):
+            raise ValueError(f"name must be a non-empty string without '/', '\\' or spaces, got {self.name!r}")
+        positive = ("steps", "global_batch_size", "grad_accum_steps", "log_every", "ckpt_every", "keep_last_n")
+        for key in positive:
+            value = getattr(self, key)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{key} must be an integer >= 1, got {value!r}; set --{key}=N")
+        if self.global_batch_size % self.grad_accum_steps:
+            raise ValueError(
+                f"global_batch_size ({self.global_batch_size}) must be divisible by grad_accum_steps "
+                f"({self.grad_accum_steps}); change one of --global_batch_size / --grad_accum_steps"
+            )
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0 (0 = never), got {self.eval_every}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.mixed_precision not in ("bf16", "no"):
+            raise ValueError(f"mixed_precision must be 'bf16' or 'no', got {self.mixed_precision!r}")
+        if self.logger not in ("tensorboard", "wandb", "none"):
+            raise ValueError(f"logger must be 'tensorboard', 'wandb' or 'none', got {self.logger!r}")
+        if self.best_mode not in ("min", "max"):
+            raise ValueError(f"best_mode must be 'min' or 'max', got {self.best_mode!r}")
+        if self.schedule.warmup_steps >= self.steps and self.schedule.decay == "cosine":
+            raise ValueError(
+                f"schedule.warmup_steps ({self.schedule.warmup_steps}) must be < steps ({self.steps}) for a "
+                "cosine schedule; lower --schedule.warmup_steps or raise --steps"
+            )
+
+    @property
+    def run_dir(self) -> Path:
+        """Where checkpoints and logs go: ``output_dir`` or ``outputs/<name>``."""
+        return Path(self.output_dir) if self.output_dir else Path("outputs") / self.name
+
+    def per_process_batch_size(self, world_size: int) -> int:
+        """Samples one process puts through the model per micro-step."""
+        denom = world_size * self.grad_accum_steps
+        if self.global_batch_size % denom:
+            raise ValueError(
+                f"global_batch_size {self.global_batch_size} is not divisible by world_size ({world_size}) x "
+                f"grad_accum_steps ({self.grad_accum_steps}); choose a global batch that is a multiple of "
+                f"{denom} (--global_batch_size) or change the number of processes"
+            )
+        return self.global_batch_size // denom
+
+    def to_dict(self) -> dict[str, Any]:
+        return config_to_dict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+# Fields that may change between an interrupted run and its resumption without changing
+# what is being optimised (the run is longer, logs more often, writes elsewhere, ...).
+RESUMABLE_CHANGES = frozenset(
+    {
+        "steps",
+        "num_workers",
+        "log_every",
+        "ckpt_every",
+        "eval_every",
+        "keep_last_n",
+        "output_dir",
+        "logger",
+        "wandb_project",
+        "cpu",
+        "gradient_checkpointing",
+        "find_unused_parameters",
+    }
+)
+
+
+def config_to_dict(obj: Any) -> Any:
+    """JSON-ready view of a (nested) dataclass config.
+
+    Nested dataclasses get a ``"_type"`` entry (``module.QualName``) so that configs of
+    different policy classes never compare equal.
+    """
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        out: dict[str, Any] = {"_type": f"{type(obj).__module__}.{type(obj).__qualname__}"}
+        for f in dataclasses.fields(obj):
+            out[f.name] = config_to_dict(getattr(obj, f.name))
+        return out
+    if isinstance(obj, dict):
+        return {str(k): config_to_dict(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [config_to_dict(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if obj is None or isinstance(obj, bool | int | float | str):
+        return obj
+    if hasattr(obj, "tolist"):  # numpy arrays / scalars in a config
+        return obj.tolist()
+    raise TypeError(f"cannot serialise config value of type {type(obj).__name__}: {obj!r}")
+
+
+def config_fingerprint(cfg_dict: dict[str, Any]) -> dict[str, Any]:
+    """The part of a serialised :class:`TrainConfig` a resumed run must share with its checkpoint."""
+    return {k: v for k, v in cfg_dict.items() if k not in RESUMABLE_CHANGES}
+
+
+def diff_dicts(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Human-readable differences between two JSON-like values, as ``field: a != b`` lines."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        lines: list[str] = []
+        for key in sorted(set(a) | set(b)):
+            name = f"{prefix}.{key}" if prefix else str(key)
+            if key not in a:
+                lines.append(f"{name}: <absent> != {b[key]!r}")
+            elif key not in b:
+                lines.append(f"{name}: {a[key]!r} != <absent>")
+            else:
+                lines.extend(diff_dicts(a[key], b[key], name))
+        return lines
+    return [] if a == b else [f"{prefix or '<root>'}: {a!r} != {b!r}"]

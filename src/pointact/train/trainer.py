@@ -1,0 +1,397 @@
+"""The training loop.
+
+One explicit loop, in the spirit of nanoGPT's ``train.py``:
+
+    for step in range(start, steps):
+        set lr(step)                                  # warm-up + cosine
+        for micro in range(grad_accum_steps):         # DDP syncs gradients on the last one
+            loss, metrics = policy(batch)             # bf16 autocast
+            backward(loss / grad_accum_steps)
+        clip grad norm; optimizer.step()
+        log every log_every, evaluate every eval_every (no grad), checkpoint every ckpt_every
+
+Distribution goes through ``accelerate``: one process per GPU (``accelerate launch`` /
+``torchrun``), DDP over NCCL, or over gloo for several CPU processes. The data order is a
+function of (seed, step) only (see :mod:`pointact.train.sampler`), so a run resumed from
+``<run_dir>/checkpoints/last`` sees the same batches, RNG streams and optimiser state as an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import random
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from pointact.train.checkpoint import (
+    CheckpointError,
+    capture_rng_state,
+    list_checkpoints,
+    load_model_weights,
+    load_training_state,
+    point_link,
+    prune_checkpoints,
+    remove_stale_tmp,
+    restore_rng_state,
+    write_checkpoint,
+)
+from pointact.train.config import TrainConfig, config_fingerprint, diff_dicts
+from pointact.train.loggers import make_logger
+from pointact.train.optim import build_optimizer, lr_at
+from pointact.train.sampler import GlobalBatchSampler, PositionSeededDataset
+
+log = logging.getLogger(__name__)
+
+EvalFn = Callable[[nn.Module, int], dict[str, float]]
+"""Periodic evaluation hook: ``(policy, step) -> {"success_rate": 0.8, ...}``.
+
+Runs on the main process, with the unwrapped policy in ``eval()`` mode under ``torch.no_grad()``;
+its keys are logged with an ``eval/`` prefix. It never perturbs the training RNG streams.
+"""
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    step: int  # optimiser steps completed
+    run_dir: Path
+    last_checkpoint: Path | None
+    best_checkpoint: Path | None
+    metrics: dict[str, float] = field(default_factory=dict)  # the last logged values
+    policy: nn.Module | None = None  # the trained (unwrapped) policy
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (all devices)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _to_device(batch: Any, device: torch.device) -> Any:
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: _to_device(v, device) for k, v in batch.items()}
+    return batch  # lists of images / strings stay on the host
+
+
+def build_training_data(cfg: TrainConfig) -> tuple[Any, Callable | None, dict[str, Any] | None]:
+    """``(dataset, collate_fn, norm_stats)`` for ``cfg.data`` via :mod:`pointact.data`."""
+    from pointact import data as pdata
+
+    if cfg.data is None:
+        raise ValueError(
+            f"experiment {cfg.name!r} has no data config; pick an experiment with data (pointact train --list) "
+            "or pass a dataset to train()"
+        )
+    if hasattr(pdata, "make_dataset"):
+        dataset = pdata.make_dataset(cfg.data, train=True)
+    else:
+        raise ValueError("pointact.data provides no make_dataset(cfg, train); pass a dataset to train()")
+    store = getattr(dataset, "store", None)
+    stats = pdata.compute_dataset_stats(store) if store is not None else None
+    return dataset, pdata.collate_samples, stats
+
+
+def _enable_gradient_checkpointing(policy: nn.Module) -> None:
+    enable = getattr(policy, "gradient_checkpointing_enable", None)
+    if enable is None:
+        raise ValueError(
+            f"{type(policy).__name__} has no gradient_checkpointing_enable(); set --gradient_checkpointing=false"
+        )
+    enable()
+
+
+class _MetricWindow:
+    """Accumulates detached per-step metrics between log steps (no host sync until ``mean``)."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.count = 0
+
+    def add(self, metrics: dict[str, Any]) -> None:
+        for key, value in metrics.items():
+            t = value.detach().float() if isinstance(value, torch.Tensor) else torch.tensor(float(value))
+            if t.numel() != 1:
+                continue
+            self.sums[key] = self.sums.get(key, 0.0) + t.reshape(())
+        self.count += 1
+
+    def means(self, device: torch.device) -> tuple[list[str], torch.Tensor]:
+        keys = sorted(self.sums)
+        return keys, torch.stack([self.sums[k].to(device) for k in keys]) / max(self.count, 1)
+
+    def reset(self) -> None:
+        self.sums, self.count = {}, 0
+
+
+def train(
+    cfg: TrainConfig,
+    *,
+    resume: bool = False,
+    resume_from: str | Path | None = None,
+    policy: nn.Module | None = None,
+    dataset: Any = None,
+    collate_fn: Callable | None = None,
+    eval_fn: EvalFn | None = None,
+) -> TrainResult:
+    """Train ``cfg``; returns when ``cfg.steps`` optimiser steps are done.
+
+    Args:
+        cfg: the run configuration.
+        resume: continue from ``<run_dir>/checkpoints/last`` (or ``resume_from``).
+        policy: a policy instance to train instead of ``make_policy(cfg.policy)``; it must honour
+            the policy contract (``forward(batch) -> (loss, metrics)``, ``save_pretrained``).
+        dataset / collate_fn: a map-style dataset of samples and its collate function, instead of
+            the ones built from ``cfg.data``.
+        eval_fn: periodic evaluation hook (see :data:`EvalFn`), every ``cfg.eval_every`` steps.
+
+    Without ``resume``, a run directory that already holds checkpoints is refused (nothing is
+    overwritten); with it, a checkpoint of another configuration is refused.
+    """
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs, gather_object
+
+    accelerator = Accelerator(
+        cpu=cfg.cpu,
+        mixed_precision="no",  # autocast is explicit below
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.find_unused_parameters)],
+    )
+    rank, world = accelerator.process_index, accelerator.num_processes
+    is_main = accelerator.is_main_process
+    device = accelerator.device
+    micro_bs = cfg.per_process_batch_size(world)
+    run_dir = cfg.run_dir
+    ckpt_root = run_dir / "checkpoints"
+    cfg_dict = cfg.to_dict()
+
+    # ---- resume point (read-only: nothing on disk changes before this succeeds) ----
+    loaded = None
+    if resume or resume_from is not None:
+        loaded = load_training_state(Path(resume_from) if resume_from is not None else ckpt_root / "last")
+        diffs = diff_dicts(config_fingerprint(loaded.train_config), config_fingerprint(cfg_dict))
+        if diffs:
+            raise CheckpointError(
+                f"checkpoint {loaded.path} was written by another configuration:\n  "
+                + "\n  ".join(diffs[:20])
+                + "\nresume with the same experiment and overrides, or start a new run in another --output_dir"
+            )
+    elif list_checkpoints(ckpt_root):
+        raise ValueError(
+            f"{ckpt_root} already holds checkpoints; pass --resume to continue that run, or choose another "
+            "--output_dir (nothing was overwritten)"
+        )
+    start_step = int(loaded.state["step"]) if loaded else 0
+    if start_step > cfg.steps:
+        raise ValueError(f"checkpoint is at step {start_step}, beyond steps={cfg.steps}; raise --steps to continue")
+    accelerator.wait_for_everyone()
+    if is_main:
+        remove_stale_tmp(ckpt_root)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "train_config.json").write_text(cfg.to_json())
+
+    # ---- data, policy, optimiser ----
+    seed_everything(cfg.seed)  # identical initial weights on every process
+    stats = None
+    if dataset is None:
+        dataset, built_collate, stats = build_training_data(cfg)
+        collate_fn = collate_fn or built_collate
+    if policy is None:
+        from pointact.policy import make_policy
+
+        policy = make_policy(cfg.policy)
+    if stats is not None and loaded is None and hasattr(policy, "set_norm_stats"):
+        policy.set_norm_stats(stats)
+    if cfg.gradient_checkpointing:
+        _enable_gradient_checkpointing(policy)
+    if loaded is not None:
+        load_model_weights(policy, loaded.path)
+    policy.to(device)
+    optimizer = build_optimizer(policy, cfg.optim)
+    if loaded is not None:
+        try:
+            optimizer.load_state_dict(loaded.optimizer)
+        except (ValueError, KeyError, RuntimeError) as exc:
+            raise CheckpointError(f"optimizer state of {loaded.path} does not fit this policy: {exc}") from exc
+    model, optimizer = accelerator.prepare(policy, optimizer)
+
+    sampler = GlobalBatchSampler(
+        len(dataset),
+        cfg.global_batch_size,
+        world_size=world,
+        rank=rank,
+        grad_accum_steps=cfg.grad_accum_steps,
+        seed=cfg.seed,
+        start_step=start_step,
+    )
+    loader = DataLoader(
+        PositionSeededDataset(dataset, cfg.seed),
+        batch_sampler=sampler,
+        collate_fn=collate_fn,
+        num_workers=cfg.num_workers,
+        pin_memory=device.type == "cuda",
+        persistent_workers=cfg.num_workers > 0,
+    )
+    batches: Iterator = iter(loader)
+
+    # ---- RNG streams (model-side randomness: dropout, noise, shuffled orders) ----
+    if loaded is not None and len(loaded.rng) == world:
+        restore_rng_state(loaded.rng[rank])
+    else:
+        if loaded is not None:
+            log.warning(
+                "checkpoint was written by %d processes, resuming on %d: data order stays exact, RNG streams are "
+                "re-seeded",
+                len(loaded.rng),
+                world,
+            )
+        seed_everything(cfg.seed * 1000 + rank + 7919 * start_step)
+
+    best = dict(loaded.state.get("best", {})) if loaded else {}
+    latest: dict[str, float] = {}
+    logger = (
+        make_logger(cfg.logger, run_dir, name=cfg.name, config=cfg_dict, project=cfg.wandb_project)
+        if is_main
+        else None
+    )
+    autocast = (
+        torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+        if cfg.mixed_precision == "bf16"
+        else contextlib.nullcontext()
+    )
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=cfg.steps, initial=start_step, disable=not is_main, dynamic_ncols=True, desc=cfg.name)
+    window = _MetricWindow()
+    grad_norm: torch.Tensor | None = None
+    last_ckpt = best_ckpt = None
+    t_window, steps_in_window = time.perf_counter(), 0
+    log.info(
+        "training %s: steps %d -> %d, global batch %d = %d processes x %d micro x %d accumulation, device %s",
+        cfg.name, start_step, cfg.steps, cfg.global_batch_size, world, micro_bs, cfg.grad_accum_steps, device,
+    )  # fmt: skip
+
+    model.train()
+    for step in range(start_step, cfg.steps):
+        lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        for micro in range(cfg.grad_accum_steps):
+            batch = _to_device(next(batches), device)
+            last_micro = micro == cfg.grad_accum_steps - 1
+            with contextlib.nullcontext() if last_micro else accelerator.no_sync(model):
+                with autocast:
+                    loss, metrics = model(batch)
+                accelerator.backward(loss / cfg.grad_accum_steps)
+            window.add({"loss": loss, **{k: v for k, v in metrics.items() if k != "loss"}})
+        if cfg.optim.grad_clip_norm > 0:
+            grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        done = step + 1
+        steps_in_window += 1
+        bar.update(1)
+
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            keys, means = window.means(device)
+            means = accelerator.reduce(means, reduction="mean")
+            dt = time.perf_counter() - t_window
+            latest.update({f"train/{k}": float(v) for k, v in zip(keys, means.cpu().tolist())})
+            latest["train/lr"] = lr
+            if grad_norm is not None:
+                latest["train/grad_norm"] = float(grad_norm)
+            latest["perf/samples_per_s"] = steps_in_window * cfg.global_batch_size / max(dt, 1e-9)
+            latest["perf/s_per_step"] = dt / steps_in_window
+            if logger is not None:
+                logger.log(dict(latest), done)
+            bar.set_postfix(loss=f"{latest['train/loss']:.4g}", lr=f"{lr:.2e}", sps=f"{latest['perf/samples_per_s']:.1f}")
+            window.reset()
+            t_window, steps_in_window = time.perf_counter(), 0
+
+        if eval_fn is not None and cfg.eval_every and done % cfg.eval_every == 0:
+            results = _run_eval(eval_fn, accelerator.unwrap_model(model), done) if is_main else {}
+            latest.update({f"eval/{k}": float(v) for k, v in results.items()})
+            if logger is not None and results:
+                logger.log({f"eval/{k}": float(v) for k, v in results.items()}, done)
+            accelerator.wait_for_everyone()
+
+        if done % cfg.ckpt_every == 0 or done == cfg.steps:
+            rng_states = gather_object([capture_rng_state()])
+            if is_main:
+                value = latest.get(cfg.best_metric)
+                improved = value is not None and (
+                    "value" not in best
+                    or (value < best["value"] if cfg.best_mode == "min" else value > best["value"])
+                )
+                if improved:
+                    best = {"metric": cfg.best_metric, "mode": cfg.best_mode, "value": value, "step": done}
+                state = {
+                    "step": done,
+                    "world_size": world,
+                    "global_batch_size": cfg.global_batch_size,
+                    "data_position": sampler.data_position(done),
+                    "scheduler": {"next_lr": lr_at(done, cfg.optim, cfg.schedule, cfg.steps), "last_lr": lr},
+                    "best": best,
+                    "metrics": latest,
+                }
+                last_ckpt = write_checkpoint(
+                    ckpt_root,
+                    done,
+                    policy=accelerator.unwrap_model(model),
+                    optimizer_state=optimizer.state_dict(),
+                    rng_states=rng_states,
+                    state=state,
+                    train_config=cfg_dict,
+                )
+                point_link(ckpt_root, "last", last_ckpt)
+                if improved:
+                    point_link(ckpt_root, "best", last_ckpt)
+                prune_checkpoints(ckpt_root, cfg.keep_last_n)
+                log.info("saved checkpoint %s", last_ckpt)
+            accelerator.wait_for_everyone()
+
+    bar.close()
+    if logger is not None:
+        logger.close()
+    if (ckpt_root / "best").is_symlink():
+        best_ckpt = (ckpt_root / "best").resolve()
+    if last_ckpt is None and (ckpt_root / "last").is_symlink():
+        last_ckpt = (ckpt_root / "last").resolve()
+    return TrainResult(
+        step=max(start_step, cfg.steps),
+        run_dir=run_dir,
+        last_checkpoint=last_ckpt,
+        best_checkpoint=best_ckpt,
+        metrics=latest,
+        policy=accelerator.unwrap_model(model),
+    )
+
+
+def _run_eval(eval_fn: EvalFn, policy: nn.Module, step: int) -> dict[str, float]:
+    """Run ``eval_fn`` in eval mode, without gradients and without touching the training RNG streams."""
+    py_state, np_state = random.getstate(), np.random.get_state()
+    devices = [torch.cuda.current_device()] if torch.cuda.is_available() and torch.cuda.is_initialized() else []
+    policy.eval()
+    try:
+        with torch.random.fork_rng(devices=devices), torch.no_grad():
+            results = eval_fn(policy, step)
+    finally:
+        policy.train()
+        random.setstate(py_state)
+        np.random.set_state(np_state)
+    if not isinstance(results, dict):
+        raise ValueError(f"eval_fn must return a dict of floats, got {type(results).__name__}")
+    log.info("eval at step %d: %s", step, {k: round(float(v), 4) for k, v in results.items()})
+    return dict(results)

@@ -1,0 +1,143 @@
+"""A tiny real policy and in-memory dataset honouring the policy/batch contracts of docs/architecture.md.
+
+Used by the training tests to exercise the loop independently of the full PointACT stack:
+the policy has dropout (RNG-dependent), the dataset has random augmentation (RNG-dependent),
+so exact resume really depends on restoring RNG states and the data position.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+
+@dataclass
+class TinyPolicyConfig:
+    state_dim: int = 4
+    action_dim: int = 3
+    chunk_size: int = 2
+    hidden: int = 16
+    dropout: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.hidden < 1:
+            raise ValueError(f"hidden must be >= 1, got {self.hidden}")
+
+
+class TinyPolicy(nn.Module):
+    """Mean-pooled point features + state -> MLP -> action chunk (B, H, A); masked L2 loss."""
+
+    def __init__(self, config: TinyPolicyConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        self.point_proj = nn.Linear(6, c.hidden)
+        self.mlp = nn.Sequential(
+            nn.Linear(c.hidden + c.state_dim, c.hidden),
+            nn.GELU(),
+            nn.Dropout(c.dropout),
+            nn.Linear(c.hidden, c.chunk_size * c.action_dim),
+        )
+        self.register_buffer("action_scale", torch.ones(c.action_dim))
+
+    def set_norm_stats(self, stats: dict) -> None:
+        self.action_scale.copy_(torch.as_tensor(stats["action"].std).clamp_min(1e-3))
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        feat = self.point_proj(batch["feat"])  # (N_total, hidden)
+        offset = batch["offset"]  # (B,)
+        counts = torch.diff(offset, prepend=offset.new_zeros(1))
+        seg = torch.repeat_interleave(torch.arange(len(offset), device=feat.device), counts)
+        pooled = torch.zeros(len(offset), feat.shape[1], device=feat.device, dtype=feat.dtype)
+        pooled = pooled.index_add(0, seg, feat) / counts.clamp_min(1)[:, None].to(feat.dtype)
+        out = self.mlp(torch.cat([pooled, batch["state"].to(feat.dtype)], dim=-1))
+        pred = out.view(-1, self.config.chunk_size, self.config.action_dim)  # (B, H, A)
+        target = batch["action"] / self.action_scale
+        valid = (~batch["action_is_pad"]).to(pred.dtype)[..., None]  # (B, H, 1)
+        err = (pred.float() - target) ** 2 * valid
+        l2 = err.sum() / (valid.sum() * self.config.action_dim).clamp_min(1)
+        l1 = ((pred.float() - target).abs() * valid).sum() / (valid.sum() * self.config.action_dim).clamp_min(1)
+        return l2, {"l2": l2.detach(), "l1": l1.detach()}
+
+    def save_pretrained(self, path: str | Path) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        (path / "config.json").write_text(json.dumps({"type": "tiny", **asdict(self.config)}))
+        save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, str(path / "model.safetensors"))
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path) -> TinyPolicy:
+        path = Path(path)
+        cfg = json.loads((path / "config.json").read_text())
+        cfg.pop("type")
+        policy = cls(TinyPolicyConfig(**cfg))
+        policy.load_state_dict(load_file(str(path / "model.safetensors")))
+        return policy
+
+
+class TinyDataset:
+    """``n`` samples of the raw-sample contract (points + state + action chunk), randomly jittered on access."""
+
+    def __init__(self, n: int = 24, cfg: TinyPolicyConfig | None = None, seed: int = 0, pad_every: int = 3):
+        cfg = cfg or TinyPolicyConfig()
+        self.pad_every = pad_every  # every pad_every-th sample has its last chunk step padded; 0 = none
+        rng = np.random.default_rng(seed)
+        self.cfg = cfg
+        self.points = [rng.normal(size=(int(rng.integers(5, 12)), 6)).astype(np.float32) for _ in range(n)]
+        self.state = rng.normal(size=(n, cfg.state_dim)).astype(np.float32)
+        w = rng.normal(size=(cfg.state_dim, cfg.chunk_size * cfg.action_dim)).astype(np.float32)
+        self.action = (self.state @ w).reshape(n, cfg.chunk_size, cfg.action_dim).astype(np.float32)
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def __getitem__(self, i: int) -> dict:
+        jitter = np.random.normal(scale=0.01, size=self.points[i].shape).astype(np.float32)  # global RNG
+        pad = np.zeros(self.cfg.chunk_size, dtype=bool)
+        pad[self.cfg.chunk_size - 1 :] = self.pad_every > 0 and i % self.pad_every == 0
+        return {"points": self.points[i] + jitter, "state": self.state[i], "action": self.action[i], "action_is_pad": pad}
+
+
+def tiny_collate(samples: list[dict]) -> dict:
+    counts = torch.tensor([len(s["points"]) for s in samples])
+    feat = torch.from_numpy(np.concatenate([s["points"] for s in samples]))
+    return {
+        "coord": feat[:, :3].contiguous(),
+        "feat": feat,
+        "offset": torch.cumsum(counts, 0),
+        "state": torch.from_numpy(np.stack([s["state"] for s in samples])),
+        "action": torch.from_numpy(np.stack([s["action"] for s in samples])),
+        "action_is_pad": torch.from_numpy(np.stack([s["action_is_pad"] for s in samples])),
+    }
+
+
+def tiny_train_config(tmp: Path, **kw):
+    from pointact.train.config import ScheduleConfig, TrainConfig
+
+    defaults = dict(
+        name="tiny",
+        policy=TinyPolicyConfig(),
+        steps=6,
+        global_batch_size=4,
+        num_workers=0,
+        log_every=1,
+        ckpt_every=3,
+        keep_last_n=2,
+        logger="none",
+        mixed_precision="no",
+        cpu=True,
+        output_dir=str(tmp),
+        schedule=ScheduleConfig(warmup_steps=2),
+    )
+    defaults.update(kw)
+    return TrainConfig(**defaults)
+
+
+def state_dict_of(policy: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in policy.state_dict().items()}
