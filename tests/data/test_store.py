@@ -1,0 +1,145 @@
+"""Episode store: round trip, append, interruption, corruption errors, worker processes."""
+
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from pointact.data.store import EpisodeStore, EpisodeWriter, StoreError, StoreMetadata
+from tests.data.conftest import make_actions, make_frame, write_store
+
+
+def test_round_trip_exact(tiny_store):
+    s = EpisodeStore(tiny_store)
+    assert (s.num_episodes, s.num_frames) == (3, 15)
+    np.testing.assert_array_equal(s.episode_starts, [0, 5, 8])
+    np.testing.assert_array_equal(s.episode_index, [0] * 5 + [1] * 3 + [2] * 7)
+    np.testing.assert_array_equal(s.frame_index[5:8], [0, 1, 2])
+    assert s.instructions == ["task 0", "task 1", "task 2"] and s.tasks == ["t0", "t1", "t2"]
+    np.testing.assert_array_equal(s.success, [True, False, True])
+    np.testing.assert_array_equal(s.seeds, [10, 11, 12])
+    md = s.metadata
+    assert md.cameras == ["front", "wrist"] and md.has_depth == ["front", "wrist"]
+    assert (md.state_dim, md.action_dim, md.fps, md.env) == (4, 3, 10, "synthetic")
+    assert md.task_names == ["t0", "t1", "t2"]
+    for g, (e, t) in [(0, (0, 0)), (6, (1, 1)), (14, (2, 6))]:
+        f, ref = s.get_frame(g), make_frame(t, e)
+        for cam in ("front", "wrist"):
+            np.testing.assert_array_equal(f["images"][cam], ref["images"][cam])
+            np.testing.assert_array_equal(f["depths"][cam], ref["depths"][cam])
+            np.testing.assert_allclose(f["K_cam"][cam], ref["K_cam"][cam])
+            np.testing.assert_allclose(f["T_world_cam"][cam], ref["T_world_cam"][cam])
+        np.testing.assert_array_equal(f["state"], ref["state"])
+        np.testing.assert_array_equal(f["action"], make_actions(t + 1, e)[t])
+        assert f["instruction"] == f"task {e}" and (f["episode_index"], f["frame_index"]) == (e, t)
+    ep = s.episode(2, images=True)
+    np.testing.assert_array_equal(ep["action"], make_actions(7, 2))
+    assert ep["images"]["front"].shape == (7, 24, 32, 3) and ep["success"] and ep["seed"] == 12
+    summ = s.summary()
+    assert summ["action_min"] == [0, 0, 100] and summ["action_max"] == [6, 2, 106]
+    with pytest.raises(IndexError, match="15 frames"):
+        s.get_frame(15)
+
+
+def test_depth_in_millimetres_reads_back_in_metres(tmp_path):
+    write_store(tmp_path / "mm.zarr", lengths=(2,), depth_unit="mm")
+    s = EpisodeStore(tmp_path / "mm.zarr")
+    raw = s.read("frames/depths/front", 0)
+    assert raw.dtype == np.uint16
+    ref = make_frame(0, 0)["depths"]["front"]
+    np.testing.assert_allclose(s.get_frame(0)["depths"]["front"], ref, atol=5e-4)
+
+
+def test_reopen_appends_and_checks_metadata(tiny_store):
+    with EpisodeWriter(tiny_store) as w:
+        assert w.num_episodes == 3
+        w.add_episode([make_frame(t, 3) for t in range(2)], make_actions(2, 3), "task 3")
+    s = EpisodeStore(tiny_store)
+    assert (s.num_episodes, s.num_frames) == (4, 17)
+    np.testing.assert_array_equal(s.get_frame(16)["state"], make_frame(1, 3)["state"])
+    with pytest.raises(StoreError, match="action_dim"):
+        EpisodeWriter(tiny_store, StoreMetadata(action_dim=7))
+
+
+def test_error_mid_episode_keeps_finished_episodes_and_next_overwrites(tiny_store):
+    bad = [make_frame(t, 3) for t in range(9)]
+    bad[6]["state"] = np.zeros(5, np.float32)  # wrong shape after a flush (flush_every=4)
+    with EpisodeWriter(tiny_store, flush_every=4) as w:
+        with pytest.raises(ValueError, match=r"obs\['state'\] must be \(4,\)"):
+            w.add_episode(bad, make_actions(9, 3), "broken")
+        assert EpisodeStore(tiny_store).num_frames == 15  # uncommitted frames invisible
+        w.add_episode([make_frame(t, 4) for t in range(2)], make_actions(2, 4), "after")
+    s = EpisodeStore(tiny_store)
+    assert s.num_episodes == 4 and s.instructions[-1] == "after"
+    np.testing.assert_array_equal(s.get_frame(15)["state"], make_frame(0, 4)["state"])
+    np.testing.assert_array_equal(s.get_frame(14)["images"]["front"], make_frame(6, 2)["images"]["front"])
+
+
+def test_killed_writer_leaves_finished_episodes_readable(tmp_path):
+    path = tmp_path / "killed.zarr"
+    script = textwrap.dedent(f"""
+        import os, signal, numpy as np
+        from pointact.data.store import EpisodeWriter, StoreMetadata
+        from tests.data.conftest import make_frame, make_actions
+        w = EpisodeWriter({str(path)!r}, StoreMetadata(fps=10), flush_every=2)
+        for e in range(2):
+            w.add_episode([make_frame(t, e) for t in range(4)], make_actions(4, e), f"task {{e}}")
+        w.begin_episode("never finished")
+        for t in range(5):
+            w.add_frame(make_frame(t, 9), make_actions(5, 9)[t])
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    proc = subprocess.run([sys.executable, "-c", script], env=env, timeout=120, capture_output=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()
+    s = EpisodeStore(path)
+    assert (s.num_episodes, s.num_frames) == (2, 8)
+    assert s.read("frames/state").shape[0] > 8  # the unfinished frames are on disk, but not counted
+    np.testing.assert_array_equal(s.get_frame(7)["images"]["wrist"], make_frame(3, 1)["images"]["wrist"])
+    # A new writer removes the stale lock, truncates the tail and appends.
+    with EpisodeWriter(path) as w:
+        w.add_episode([make_frame(0, 5)], make_actions(1, 5), "resumed")
+    s = EpisodeStore(path)
+    assert s.num_frames == 9 and s.read("frames/state").shape[0] == 9
+    assert s.instructions == ["task 0", "task 1", "resumed"]
+
+
+def test_second_live_writer_is_refused(tiny_store):
+    with EpisodeWriter(tiny_store), pytest.raises(StoreError, match="one writer at a time"):
+        EpisodeWriter(tiny_store)
+
+
+def test_missing_and_corrupt_keys_name_key_and_file(tiny_store):
+    s = EpisodeStore(tiny_store)
+    (tiny_store / "frames" / "images" / "wrist" / "zarr.json").unlink()
+    with pytest.raises(StoreError, match=r"'frames/images/wrist' is missing.*tiny.zarr/frames/images/wrist/zarr.json"):
+        EpisodeStore(tiny_store).get_frame(0)
+    chunk = tiny_store / "frames" / "images" / "front" / "c" / "3" / "0" / "0" / "0"
+    chunk.write_bytes(b"not a zstd frame")
+    with pytest.raises(StoreError, match=r"'frames/images/front' is corrupt.*tiny.zarr/frames/images/front"):
+        s.get_frame(3)
+    s.get_frame(2, images=False)  # other frames / keys still fine
+    (tiny_store / "episodes" / "seed" / "zarr.json").unlink()
+    with pytest.raises(StoreError, match=r"'episodes/seed' is missing"):
+        EpisodeStore(tiny_store)
+    with pytest.raises(StoreError, match="no episode store"):
+        EpisodeStore(tiny_store / "nope")
+
+
+def _worker_read(args):
+    store, i = args
+    return int(store.get_frame(i)["episode_index"]), float(store.get_frame(i)["images"]["front"].mean())
+
+
+def test_store_is_usable_from_worker_processes(tiny_store):
+    s = EpisodeStore(tiny_store)
+    s.get_frame(0)  # open handles in the parent first
+    with mp.get_context("spawn").Pool(2) as pool:
+        out = pool.map(_worker_read, [(s, i) for i in (0, 6, 14)])
+    assert [e for e, _ in out] == [0, 1, 2]
+    assert out[1][1] == pytest.approx(float(make_frame(1, 1)["images"]["front"].mean()))
