@@ -182,7 +182,7 @@ class PolicyConfig:
     vlm: Any = field(default_factory=_default("vlm"))
     vlm_token_dim: int = 0
     vlm_proj_dim: int = 512
-    point_cloud: Any = None
+    point_cloud: Any = field(default_factory=_default("point_cloud"))
     grid_size_m: float = 0.01
     dropout: float = 0.0
     validate_inputs: bool = True

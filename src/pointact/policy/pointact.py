@@ -1,0 +1,353 @@
+"""PointACT: the point-action expert (PTv3 U-Net with action tokens in every window) + heads.
+
+Action tokens ``Z_a (B, 1+H, D_l)`` = [state token (MLP on the normalised state); H learned
+chunk-position embeddings] travel through every block of every encoder and decoder stage:
+
+``PointActionBlock`` (a ``pointact.ptv3.Block`` with an action branch):
+  1. ``x_p += xCPE(x_p)`` (points only);
+  2. bottleneck window self-attention: for every serialized window ``k`` of a sample,
+     ``[Z_p^{W_k}; Z_a]`` goes through one shared attention (batched SDPA over
+     ``(P, heads, W+1+H, hd)``, padded slots masked); points take their window's output, the
+     action outputs are averaged over the sample's windows (``Ẑ_a = 1/K Σ_k``, a segment mean);
+  3. separate LayerNorm/FFN for points and actions;
+  4. cross-attention: action tokens (and, with ``cross_attn_points``, points, padded per sample)
+     attend to the projected VLM tokens (key-masked by ``vlm_mask``), then an FFN for actions.
+
+Between stages ``ActionPooling`` projects the action tokens like ``GridPooling`` projects the points
+(``Linear D_{l-1}->D_l, LN, GELU``); the decoder's ``ActionUnpooling`` merges skip and up projections
+like ``GridUnpooling``. Parameter names of the point path equal the PTv3 reference layout
+(``embedding.*``, ``enc.enc{s}.down.*``, ``enc.enc{s}.block{i}.*``, ``dec.dec{s}.up.*``, ...), so a
+PTv3 checkpoint initialises it (``pretrained_ptv3_path``); action parts start from scratch.
+
+Cost: one attention per window with W+H+1 tokens, i.e. linear in the number of windows.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from pointact.policy.base import Policy, PolicyContext
+from pointact.policy.configs import PointACTConfig
+from pointact.policy.heads import PointClassificationHead, RegressionHead
+from pointact.policy.layers import CrossAttention, FeedForward, packed_to_padded
+from pointact.ptv3.modules import MLP, Block, Embedding, GridPooling, GridUnpooling
+from pointact.ptv3.structure import Point, grid_sample
+
+__all__ = [
+    "ActionPooling",
+    "ActionUnpooling",
+    "PointACTExpert",
+    "PointACTPolicy",
+    "PointActionBlock",
+    "VLMCrossBlock",
+    "load_ptv3_into",
+]
+
+logger = logging.getLogger(__name__)
+
+
+def _padded(point: Point) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cached per-sample padding index ``(B, N_max)`` + mask of a stage (one host sync per stage)."""
+    pad = point.cache.get("policy_padded")
+    if pad is None:
+        pad = packed_to_padded(point.offset)
+        point.cache["policy_padded"] = pad
+    return pad
+
+
+class VLMCrossBlock(nn.Module):
+    """Action tokens (and optionally points) attend to the VLM context, then an action FFN."""
+
+    def __init__(self, dim: int, ctx_dim: int, heads: int, mlp_ratio: float, points: bool, dropout: float):
+        super().__init__()
+        self.norm_a = nn.LayerNorm(dim)
+        self.attn = CrossAttention(dim, ctx_dim, heads, dropout)
+        self.norm_ff = nn.LayerNorm(dim)
+        self.ff = FeedForward(dim, mlp_ratio, dropout)
+        self.norm_p = nn.LayerNorm(dim) if points else None
+
+    def forward(
+        self, z_a: torch.Tensor, point: Point, x_p: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``z_a (B, T, D)``, ``x_p (N, D)`` packed, ``ctx (B, L, Dc)``, ``ctx_mask (B, L)``."""
+        z_a = z_a + self.attn(self.norm_a(z_a), ctx, ctx_mask)
+        z_a = z_a + self.ff(self.norm_ff(z_a))
+        if self.norm_p is not None:
+            idx, valid = _padded(point)
+            h = self.attn(self.norm_p(x_p)[idx], ctx, ctx_mask)  # (B, N_max, D)
+            x_p = x_p + h[valid]  # rows of `valid` are in packed order
+        return z_a, x_p
+
+
+class PointActionBlock(Block):
+    """A PTv3 ``Block`` whose window attention also carries the sample's action tokens."""
+
+    def __init__(
+        self,
+        channels: int,
+        num_heads: int,
+        patch_size: int,
+        *,
+        ctx_dim: int,
+        action_mlp_ratio: float,
+        cross_mlp_ratio: float,
+        cross_attn: bool,
+        cross_attn_points: bool,
+        dropout: float,
+        **block_kw,
+    ):
+        super().__init__(channels, num_heads, patch_size, **block_kw)
+        self.norm1_a = nn.LayerNorm(channels)
+        self.norm2_a = nn.LayerNorm(channels)
+        self.mlp_a = MLP(channels, int(channels * action_mlp_ratio), drop=dropout)
+        self.cross = (
+            VLMCrossBlock(channels, ctx_dim, num_heads, cross_mlp_ratio, cross_attn_points, dropout)
+            if cross_attn
+            else None
+        )
+
+    def forward_pa(
+        self, point: Point, z_a: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor
+    ) -> tuple[Point, torch.Tensor]:
+        """``point`` (feat ``(N, C)``), ``z_a (B, T, C)`` -> updated point and action tokens."""
+        attn = self.attn
+        x = point.feat
+        x = x + self.cpe_forward(x, point)
+        layout = attn.layout(point)
+        c, heads = self.channels, attn.num_heads
+        hd = c // heads
+        qkv_p = layout.gather(attn.qkv(self.norm1(x)))  # (P, W, 3C)
+        qkv_a = attn.qkv(self.norm1_a(z_a))[layout.patch_batch]  # (P, T, 3C): the sample's tokens
+        p, w, t = qkv_p.shape[0], qkv_p.shape[1], qkv_a.shape[1]
+        qkv = torch.cat([qkv_p, qkv_a.to(qkv_p.dtype)], 1).view(p, w + t, 3, heads, hd).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)  # (P, heads, W+T, hd)
+        mask = None
+        if layout.has_padding:
+            mask = torch.cat([layout.valid, layout.valid.new_ones(p, t)], 1)[:, None, None, :]  # (P,1,1,W+T)
+        if attn.upcast_attention:
+            q, k, v = q.float(), k.float(), v.float()
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=attn.attn_drop if self.training else 0.0, scale=attn.scale
+        )  # (P, heads, W+T, hd)
+        out = out.transpose(1, 2).reshape(p, w + t, c).to(x.dtype)  # (P, W+T, C)
+        out_p = layout.scatter(out[:, :w])  # (N, C): each point from its writing window
+        out_a = layout.mean_over_patches(out[:, w:])  # (B, T, C): mean over the sample's windows
+        x = x + self.drop_path(self.ls1(attn.proj_drop(attn.proj(out_p))))
+        z_a = z_a + attn.proj_drop(attn.proj(out_a))
+        x = x + self.drop_path(self.ls2(self.mlp(self.norm2(x))))
+        z_a = z_a + self.mlp_a(self.norm2_a(z_a))
+        if self.cross is not None:
+            z_a, x = self.cross(z_a, point, x, ctx, ctx_mask)
+        return point.with_feat(x), z_a
+
+
+class ActionPooling(nn.Module):
+    """Action tokens across a GridPooling: ``Linear(D_in, D_out) -> LayerNorm -> GELU``."""
+
+    def __init__(self, d_in: int, d_out: int):
+        super().__init__()
+        self.proj = nn.Sequential(nn.Linear(d_in, d_out), nn.LayerNorm(d_out), nn.GELU())
+
+    def forward(self, z_a: torch.Tensor) -> torch.Tensor:
+        return self.proj(z_a)
+
+
+class ActionUnpooling(nn.Module):
+    """Action tokens across a GridUnpooling: ``proj_skip(z_skip) + proj(z)``, each Linear-LN-GELU."""
+
+    def __init__(self, d_in: int, d_skip: int, d_out: int):
+        super().__init__()
+        self.proj = nn.Sequential(nn.Linear(d_in, d_out), nn.LayerNorm(d_out), nn.GELU())
+        self.proj_skip = nn.Sequential(nn.Linear(d_skip, d_out), nn.LayerNorm(d_out), nn.GELU())
+
+    def forward(self, z_a: torch.Tensor, z_skip: torch.Tensor) -> torch.Tensor:
+        return self.proj_skip(z_skip) + self.proj(z_a)
+
+
+class _Stage(nn.Module):
+    """One encoder (``down`` + blocks) or decoder (``up`` + blocks) stage; reference key layout."""
+
+
+class PointACTExpert(nn.Module):
+    """The PTv3 U-Net point-action expert.
+
+    ``forward(coord (N,3), feat (N,C), offset (B,), state_tok (B, D_0), ctx (B,L,Dc), ctx_mask (B,L))``
+    -> final ``Point`` (decoder output on the (grid-sampled) input points, feat ``(N', D_out)``)
+    and action tokens ``(B, 1+H, D_out)``.
+    """
+
+    def __init__(self, cfg: PointACTConfig):
+        super().__init__()
+        p = cfg.ptv3
+        if not p.pre_norm:
+            raise ValueError("PointACT needs ptv3.pre_norm=True (the action branch is pre-norm)")
+        if p.enc_mode:
+            raise ValueError(
+                "PointACT needs the PTv3 U-Net decoder (final features on the input points): set ptv3.enc_mode=False "
+                "and give dec_channels/dec_depths/dec_num_head/dec_patch_size"
+            )
+        self.cfg = cfg
+        self.grad_ckpt = cfg.gradient_checkpointing
+        n_st = p.num_stages
+        common = dict(
+            ctx_dim=cfg.vlm_proj_dim, action_mlp_ratio=cfg.action_mlp_ratio, cross_mlp_ratio=cfg.cross_mlp_ratio,
+            cross_attn=cfg.cross_attn, cross_attn_points=cfg.cross_attn_points, dropout=cfg.dropout,
+        )
+        total_blocks = sum(p.enc_depths)
+        dpr = torch.linspace(0, p.drop_path, max(total_blocks, 1)).tolist()
+
+        def blk(c, h, k, i, dp):
+            return PointActionBlock(
+                c, h, k, mlp_ratio=p.mlp_ratio, qkv_bias=p.qkv_bias, qk_scale=p.qk_scale, attn_drop=p.attn_drop,
+                proj_drop=p.proj_drop, drop_path=dp, layer_scale=p.layer_scale, pre_norm=True,
+                order_index=i % len(p.order), upcast_attention=p.upcast_attention, **common,
+            )
+
+        self.embedding = Embedding(p.in_channels, p.enc_channels[0], mask_token=False)
+        self.enc = nn.Module()
+        j = 0
+        for s in range(n_st):
+            st = _Stage()
+            if s > 0:
+                st.down = GridPooling(p.enc_channels[s - 1], p.enc_channels[s], p.stride[s - 1], p.order,
+                                      p.depth_mode, p.shuffle_orders)
+                st.down_a = ActionPooling(p.enc_channels[s - 1], p.enc_channels[s])
+            for i in range(p.enc_depths[s]):
+                st.add_module(f"block{i}", blk(p.enc_channels[s], p.enc_num_head[s], p.enc_patch_size[s], i, dpr[j]))
+                j += 1
+            self.enc.add_module(f"enc{s}", st)
+        self.dec = nn.Module()
+        dec_in = p.enc_channels[-1]
+        for s in reversed(range(n_st - 1)):
+            st = _Stage()
+            skip = p.enc_channels[s]
+            st.up = GridUnpooling(dec_in, skip, p.dec_channels[s])
+            st.up_a = ActionUnpooling(dec_in, skip, p.dec_channels[s])
+            for i in range(p.dec_depths[s]):
+                st.add_module(f"block{i}", blk(p.dec_channels[s], p.dec_num_head[s], p.dec_patch_size[s], i, 0.0))
+            self.dec.add_module(f"dec{s}", st)
+            dec_in = p.dec_channels[s]
+        self.out_channels = dec_in
+        d0 = p.enc_channels[0]
+        self.state_mlp = nn.Sequential(nn.Linear(cfg.state_dim, d0), nn.GELU(), nn.Linear(d0, d0))
+        self.chunk_embed = nn.Parameter(torch.randn(cfg.chunk_size, d0) * 0.02)
+
+    def _blocks(self, stage: nn.Module) -> list[PointActionBlock]:
+        return [m for n, m in stage.named_children() if n.startswith("block")]
+
+    def _run(self, blk: PointActionBlock, point: Point, z_a, ctx, ctx_mask):
+        if self.grad_ckpt and self.training:
+            return checkpoint(blk.forward_pa, point, z_a, ctx, ctx_mask, use_reentrant=False)
+        return blk.forward_pa(point, z_a, ctx, ctx_mask)
+
+    def forward(
+        self,
+        coord: torch.Tensor,
+        feat: torch.Tensor,
+        offset: torch.Tensor,
+        state: torch.Tensor,
+        ctx: torch.Tensor,
+        ctx_mask: torch.Tensor,
+    ) -> tuple[Point, torch.Tensor]:
+        p = self.cfg.ptv3
+        keep, offset = grid_sample(coord, offset, self.cfg.grid_size_m)
+        point = Point.from_batch(coord[keep], feat[keep], offset, self.cfg.grid_size_m, validate=False)
+        point = point.serialize(p.order, p.depth_mode, shuffle=p.shuffle_orders and self.training)
+        point = point.with_feat(self.embedding(point.feat))
+        b = state.shape[0]
+        z_a = torch.cat([self.state_mlp(state).unsqueeze(1), self.chunk_embed.expand(b, -1, -1)], 1)  # (B, 1+H, D0)
+        z_a = z_a.to(point.feat.dtype)
+        skips: list[torch.Tensor] = []
+        for s, stage in enumerate(self.enc.children()):
+            if s > 0:
+                skips.append(z_a)
+                point = stage.down(point)
+                z_a = stage.down_a(z_a)
+            for blk in self._blocks(stage):
+                point, z_a = self._run(blk, point, z_a, ctx, ctx_mask)
+        for stage in self.dec.children():
+            point = stage.up(point)
+            z_a = stage.up_a(z_a, skips.pop())
+            for blk in self._blocks(stage):
+                point, z_a = self._run(blk, point, z_a, ctx, ctx_mask)
+        return point, z_a
+
+
+def load_ptv3_into(module: nn.Module, path: str | Path) -> dict[str, list[str]]:
+    """Initialise the point path of ``module`` from a PTv3 checkpoint (``pointact.ptv3.load_pretrained``).
+
+    Keys that exist in both with equal shapes are copied; returns (and logs) which were
+    ``loaded``, which of the module's were ``missing`` (the action parts, a decoder absent from
+    an encoder-only release), ``unexpected`` checkpoint keys and ``wrong_shape`` ones.
+    """
+    from pointact.ptv3 import load_pretrained
+
+    loaded_model = load_pretrained(path)
+    if isinstance(loaded_model, tuple):
+        loaded_model = loaded_model[0]
+    src = loaded_model.state_dict() if isinstance(loaded_model, nn.Module) else dict(loaded_model)
+    own = module.state_dict()
+    take = {k: v for k, v in src.items() if k in own and own[k].shape == v.shape}
+    report = {
+        "loaded": sorted(take),
+        "missing": sorted(k for k in own if k not in take),
+        "unexpected": sorted(k for k in src if k not in own),
+        "wrong_shape": sorted(k for k in src if k in own and own[k].shape != src[k].shape),
+    }
+    if not take:
+        raise ValueError(
+            f"no tensor of the PTv3 checkpoint {path} matches the point path (unexpected keys e.g. "
+            f"{report['unexpected'][:3]}); check that its config matches config.ptv3"
+        )
+    module.load_state_dict(take, strict=False)
+    logger.info(
+        "PTv3 checkpoint %s: loaded %d tensors, %d left at init (action parts / absent), %d unexpected, %d wrong shape",
+        path, len(report["loaded"]), len(report["missing"]), len(report["unexpected"]), len(report["wrong_shape"]),
+    )
+    return report
+
+
+class PointACTPolicy(Policy):
+    """PointACT with a regression or point-anchored classification head (``config.head``)."""
+
+    config_class = PointACTConfig
+
+    def __init__(self, config: PointACTConfig):
+        super().__init__(config)
+        cfg = self.config
+        self.expert = PointACTExpert(cfg)
+        if cfg.pretrained_ptv3_path:
+            self.ptv3_load_report = load_ptv3_into(self.expert, cfg.pretrained_ptv3_path)
+        d = self.expert.out_channels
+        if cfg.head == "regression":
+            self.head = RegressionHead(d, cfg.action_dim, cfg.head_hidden, cfg.head_layers, cfg.dropout)
+        else:
+            c = cfg.classification
+            self.head = PointClassificationHead(d, d, c.hidden, c.pos_bins, c.bin_size_m, c.rot_bins, cfg.dropout)
+        self.predicts_robot_units = cfg.head == "classification"
+
+    def _expert(self, ctx: PolicyContext) -> tuple[Point, torch.Tensor]:
+        return self.expert(ctx.coord, ctx.feat, ctx.offset, ctx.state, ctx.vlm, ctx.vlm_mask)
+
+    def compute_loss(self, ctx: PolicyContext, action: torch.Tensor, valid: torch.Tensor):
+        point, z_a = self._expert(ctx)
+        chunk = z_a[:, 1:]  # (B, H, D): drop the state token
+        if self.config.head == "regression":
+            pred = self.head(chunk)
+            loss = RegressionHead.loss(pred.float(), action, valid, self.config.loss)
+            return loss, {f"{self.config.loss}_loss": loss}
+        out = self.head(point.feat, point.batch, chunk)
+        return self.head.loss(out, point.coord.float(), point.batch, action, valid)
+
+    def predict_normalized(self, ctx: PolicyContext) -> torch.Tensor:
+        point, z_a = self._expert(ctx)
+        chunk = z_a[:, 1:]
+        if self.config.head == "regression":
+            return self.head(chunk)
+        return self.head.decode(self.head(point.feat, point.batch, chunk), point.coord.float(), point.batch)

@@ -1,0 +1,107 @@
+"""Point-anchored classification labels, segment softmax, Euler bins, regression loss masking."""
+
+import math
+
+import pytest
+import torch
+
+from pointact.policy.heads import (
+    PointClassificationHead,
+    RegressionHead,
+    decode_euler_bins,
+    decode_position_logits,
+    encode_euler_bins,
+    encode_position_labels,
+    offset_to_batch,
+    segment_log_softmax,
+)
+
+
+def _cloud(counts, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    offset = torch.cumsum(torch.tensor(counts), 0)
+    coord = torch.rand(int(offset[-1]), 3, generator=g) * 0.5
+    return coord, offset, offset_to_batch(offset)
+
+
+@pytest.mark.parametrize("bin_size", [0.01, 0.02])
+def test_label_round_trip_exact_to_half_bin(bin_size):
+    coord, offset, batch = _cloud([40, 7, 90])
+    g = torch.Generator().manual_seed(1)
+    # targets inside the cloud's range, plus one far outside every point's bins (fallback)
+    target = torch.rand(3, 2, 3, generator=g) * 0.5
+    target[2, 1] = torch.tensor([5.0, -5.0, 0.25])
+    labels = encode_position_labels(coord, batch, target, 100, bin_size)
+    assert torch.all(labels >= 0)
+    sums = torch.zeros(3, 2, 3).index_add(0, batch, labels.sum(-1))
+    torch.testing.assert_close(sums, torch.ones(3, 2, 3))
+    decoded = decode_position_logits(labels, coord, batch, 3, 100, bin_size)
+    err = (decoded - target).abs()
+    assert err[:2].max() <= bin_size / 2 + 1e-6
+    assert err[2, 0].max() <= bin_size / 2 + 1e-6
+    # outside the range: the nearest candidate is the extreme offset of the extreme point
+    assert decoded[2, 1, 0] == pytest.approx(float(coord[offset[1]:, 0].max()) + 49 * bin_size, abs=1e-5)
+    assert decoded[2, 1, 1] == pytest.approx(float(coord[offset[1]:, 1].min()) - 50 * bin_size, abs=1e-5)
+
+
+def test_labels_only_use_own_sample_points():
+    coord, offset, batch = _cloud([30, 30])
+    coord[30:] += 10.0  # sample 1 lives far away
+    target = torch.tensor([[[0.2, 0.2, 0.2]], [[10.2, 10.2, 10.2]]])
+    labels = encode_position_labels(coord, batch, target, 20, 0.01)
+    decoded = decode_position_logits(labels, coord, batch, 2, 20, 0.01)
+    assert (decoded - target).abs().max() <= 0.005 + 1e-6
+
+
+def test_segment_log_softmax_matches_per_sample_softmax():
+    coord, offset, batch = _cloud([5, 9, 3])
+    logits = torch.randn(17, 2, 3, 8) * 5
+    out = segment_log_softmax(logits, batch, 3)
+    starts = [0, 5, 14]
+    for b, (s, e) in enumerate(zip(starts, offset.tolist())):
+        ref = logits[s:e].permute(1, 2, 0, 3).reshape(2, 3, -1).log_softmax(-1)
+        torch.testing.assert_close(out[s:e].permute(1, 2, 0, 3).reshape(2, 3, -1), ref)
+    assert b == 2
+
+
+def test_euler_bins_wrap_around():
+    res = 2 * math.pi / 72
+    a = torch.tensor([-math.pi, math.pi, math.pi - 1e-4, 3 * math.pi + 0.01, -0.5 * res, 0.0])
+    idx = encode_euler_bins(a, 72)
+    assert idx.tolist()[:2] == [0, 0]  # -π and π are the same angle
+    assert idx[2] == 71
+    assert idx[3] == encode_euler_bins(torch.tensor([-math.pi + 0.01]), 72)[0]
+    assert idx[4] == 35 and idx[5] == 36
+    # round trip: the bin centre is within half a bin of the angle, measured on the circle
+    x = torch.linspace(-4 * math.pi, 4 * math.pi, 1001)
+    d = decode_euler_bins(encode_euler_bins(x, 72), 72) - x
+    wrapped = torch.remainder(d + math.pi, 2 * math.pi) - math.pi
+    assert wrapped.abs().max() <= res / 2 + 1e-5
+
+
+def test_classification_head_loss_and_decode_vectorised_over_batch():
+    coord, offset, batch = _cloud([20, 35])
+    head = PointClassificationHead(6, 8, 16, pos_bins=20, bin_size_m=0.01, rot_bins=72)
+    feat = torch.randn(55, 6)
+    tokens = torch.randn(2, 1, 8)
+    action = torch.cat([coord[[3, 40]].view(2, 1, 3), torch.zeros(2, 1, 3), torch.ones(2, 1, 1)], -1)
+    out = head(feat, batch, tokens)
+    loss, terms = head.loss(out, coord, batch, action, torch.ones(2, 1, dtype=torch.bool))
+    assert set(terms) == {"pos_ce", "rot_ce", "open_bce"}
+    loss.backward()
+    # random init: cross entropy near log(#candidates) per axis
+    assert float(terms["rot_ce"].detach()) == pytest.approx(math.log(72), rel=0.2)
+    # batch-of-one results equal the batched ones
+    single = head(feat[:20], batch[:20], tokens[:1])
+    pred_b = head.decode(out, coord, batch)
+    pred_1 = head.decode(single, coord[:20], batch[:20])
+    torch.testing.assert_close(pred_b[:1], pred_1)
+
+
+def test_regression_loss_ignores_padded_steps():
+    pred = torch.zeros(2, 3, 2)
+    target = torch.ones(2, 3, 2)
+    target[1, 2] = 100.0
+    pad = torch.tensor([[False, False, False], [False, False, True]])
+    assert float(RegressionHead.loss(pred, target, ~pad, "l2")) == pytest.approx(1.0)
+    assert float(RegressionHead.loss(pred, 2 * target, ~pad, "l1")) == pytest.approx(2.0)
