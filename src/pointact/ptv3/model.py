@@ -1,0 +1,164 @@
+"""Point Transformer V3 (Sonata/Concerto v3m2) encoder and U-Net decoder in pure PyTorch."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .config import PTv3Config
+from .modules import Block, Embedding, GridPooling, GridUnpooling
+from .structure import Point
+
+__all__ = ["PointTransformerV3", "StageOutput"]
+
+
+@dataclass(eq=False)
+class StageOutput:
+    """Output of one encoder stage (rows: stage 0 = input order; s >= 1 sorted by (batch, x, y, z)).
+
+    Attributes:
+        feat: (N_s, D_s) features after the stage's last block.
+        coord: (N_s, 3) metres (mean of pooled points for s >= 1).
+        grid_coord: (N_s, 3) int64 voxel coordinates at ``grid_size * prod(stride[:s])``.
+        offset: (B,) int64 cumulative per-sample counts.
+        batch: (N_s,) int64 sample of each row.
+        point: the full :class:`Point` (serialization, pooling inverse, caches).
+    """
+
+    feat: Tensor
+    coord: Tensor
+    grid_coord: Tensor
+    offset: Tensor
+    batch: Tensor
+    point: Point
+
+
+class PointTransformerV3(nn.Module):
+    """PTv3 (v3m2) built from a :class:`PTv3Config`; ``state_dict`` keys follow the release layout
+    (``embedding.stem.linear.weight``, ``enc.enc{s}.block{i}.cpe.0.weight``, ``dec.dec{s}.up...``).
+
+    ``forward(point) -> Point``: features on the last encoder stage (``enc_mode=True``) or back on
+    the input points after the decoder. Orders are shuffled only in training and only if
+    ``config.shuffle_orders``.
+    """
+
+    def __init__(self, config: PTv3Config) -> None:
+        super().__init__()
+        self.config = config
+        cfg = config
+        shuffle = cfg.shuffle_orders
+        self.embedding = Embedding(cfg.in_channels, cfg.enc_channels[0], mask_token=cfg.mask_token)
+        enc_rates = torch.linspace(0, cfg.drop_path, sum(cfg.enc_depths)).tolist()
+        self.enc = nn.ModuleDict()
+        for s in range(cfg.num_stages):
+            stage = nn.ModuleDict()
+            if s > 0:
+                stage["down"] = GridPooling(cfg.enc_channels[s - 1], cfg.enc_channels[s], cfg.stride[s - 1],
+                                            cfg.order, cfg.depth_mode, shuffle)
+            first = sum(cfg.enc_depths[:s])
+            for i in range(cfg.enc_depths[s]):
+                stage[f"block{i}"] = self._block(
+                    cfg.enc_channels[s], cfg.enc_num_head[s], cfg.enc_patch_size[s], enc_rates[first + i], i
+                )
+            if len(stage) > 0:
+                self.enc[f"enc{s}"] = stage
+        self.dec: nn.ModuleDict | None = None
+        if not cfg.enc_mode:
+            dec_rates = torch.linspace(0, cfg.drop_path, max(sum(cfg.dec_depths), 1)).tolist()
+            dec_channels = [*cfg.dec_channels, cfg.enc_channels[-1]]
+            self.dec = nn.ModuleDict()
+            for s in reversed(range(cfg.num_stages - 1)):
+                rates = dec_rates[sum(cfg.dec_depths[:s]): sum(cfg.dec_depths[: s + 1])][::-1]
+                stage = nn.ModuleDict()
+                stage["up"] = GridUnpooling(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s])
+                for i in range(cfg.dec_depths[s]):
+                    stage[f"block{i}"] = self._block(
+                        dec_channels[s], cfg.dec_num_head[s], cfg.dec_patch_size[s], rates[i], i
+                    )
+                self.dec[f"dec{s}"] = stage
+        if cfg.freeze_encoder:
+            for module in (self.embedding, self.enc):
+                for p in module.parameters():
+                    p.requires_grad_(False)
+
+    def _block(self, channels: int, heads: int, patch: int, drop_path: float, i: int) -> Block:
+        cfg = self.config
+        return Block(
+            channels, heads, patch, mlp_ratio=cfg.mlp_ratio, qkv_bias=cfg.qkv_bias, qk_scale=cfg.qk_scale,
+            attn_drop=cfg.attn_drop, proj_drop=cfg.proj_drop, drop_path=drop_path,
+            layer_scale=cfg.layer_scale, pre_norm=cfg.pre_norm, order_index=i % len(cfg.order),
+            upcast_attention=cfg.upcast_attention or cfg.upcast_softmax,
+        )
+
+    @property
+    def out_channels(self) -> int:
+        """Width of ``forward``'s output features."""
+        cfg = self.config
+        return cfg.enc_channels[-1] if cfg.enc_mode else cfg.dec_channels[0]
+
+    def make_point(
+        self, coord: Tensor, feat: Tensor, offset: Tensor, grid_size: float, grid_coord: Tensor | None = None
+    ) -> Point:
+        """Validated :class:`Point` from packed arrays (coord (N, 3) m, feat (N, C), offset (B,))."""
+        return Point.from_batch(coord, feat, offset, grid_size, grid_coord=grid_coord)
+
+    def embed(self, point: Point) -> Point:
+        """Embedding stem + first serialization (orders shuffled in training if configured)."""
+        if point.feat.shape[1] != self.config.in_channels:
+            raise ValueError(
+                f"feat has {point.feat.shape[1]} channels but the model expects in_channels="
+                f"{self.config.in_channels}; fix the feature layout or PTv3Config.in_channels"
+            )
+        feat = self.embedding(point.feat, point.mask)
+        shuffle = self.config.shuffle_orders and self.training
+        return point.with_feat(feat).serialize(self.config.order, self.config.depth_mode, shuffle=shuffle)
+
+    def iter_encoder(self, point: Point) -> Iterator[Point]:
+        """Yield the point after each encoder stage (input: an embedded, serialized point)."""
+        for stage in self.enc.values():
+            for module in stage.values():
+                point = module(point)
+            yield point
+
+    def decode(self, point: Point) -> Point:
+        """U-Net decoder from the last encoder stage back to the input points."""
+        if self.dec is None:
+            raise ValueError("this model has no decoder (enc_mode=True)")
+        for stage in self.dec.values():
+            for module in stage.values():
+                point = module(point)
+        return point
+
+    def forward(self, point: Point) -> Point:
+        """``point`` (validated, e.g. from :meth:`make_point`) -> output :class:`Point`."""
+        point = self.embed(point)
+        stages = list(self.iter_encoder(point))
+        point = stages[-1] if stages else point
+        if self.dec is not None:
+            point = self.decode(point)
+        return point
+
+    def forward_stages(
+        self,
+        coord: Tensor,
+        feat: Tensor,
+        offset: Tensor,
+        grid_size: float,
+        grid_coord: Tensor | None = None,
+    ) -> list[StageOutput]:
+        """Run the encoder and return one :class:`StageOutput` per encoder stage.
+
+        Args:
+            coord: (N, 3) float32 metres; feat: (N, in_channels); offset: (B,) int64 cumulative counts;
+            grid_size: voxel edge in metres; grid_coord: optional (N, 3) int64 (default
+            ``floor(coord / grid_size) - per-sample min``).
+        """
+        point = self.embed(self.make_point(coord, feat, offset, grid_size, grid_coord))
+        return [
+            StageOutput(feat=p.feat, coord=p.coord, grid_coord=p.grid_coord, offset=p.offset, batch=p.batch,
+                        point=p)
+            for p in self.iter_encoder(point)
+        ]

@@ -1,0 +1,168 @@
+"""Space-filling-curve serialization of voxel grids (z-order and Hilbert), vectorised bit ops.
+
+All functions take integer grid coordinates ``grid_coord (N, 3) int64 >= 0`` and work on any
+device. Bit conventions follow the PTv3 reference:
+
+- z-order: bit ``i`` of x, y, z lands at bit ``3i + 2``, ``3i + 1``, ``3i`` of the key.
+- Hilbert: Skilling's transform of the ``depth``-bit coordinates (x is the first axis), read out as
+  the interleaved bit string (x most significant) and Gray-decoded.
+- ``-trans`` orders swap x and y before encoding.
+- The batched code is ``batch << 3·shift_depth | key``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from .config import VALID_ORDERS
+
+MAX_DEPTH = 16
+"""Largest serialization depth: grid coordinates must be < 2**16 per axis."""
+
+_SPREAD_MASKS = (
+    (32, 0x1F00000000FFFF),
+    (16, 0x1F0000FF0000FF),
+    (8, 0x100F00F00F00F00F),
+    (4, 0x10C30C30C30C30C3),
+    (2, 0x1249249249249249),
+)
+
+
+def _spread_bits(v: Tensor) -> Tensor:
+    """Insert two zero bits between the low 21 bits of ``v`` (int64): bit i -> bit 3i."""
+    v = v & 0x1FFFFF
+    for shift, mask in _SPREAD_MASKS:
+        v = (v | (v << shift)) & mask
+    return v
+
+
+def interleave3(x: Tensor, y: Tensor, z: Tensor) -> Tensor:
+    """Morton interleave of three int64 tensors of up to 21 bits each (x most significant)."""
+    return (_spread_bits(x) << 2) | (_spread_bits(y) << 1) | _spread_bits(z)
+
+
+def z_order_encode(grid_coord: Tensor) -> Tensor:
+    """Z-order key of ``grid_coord (N, 3) int64`` -> ``(N,) int64``; independent of the depth."""
+    g = grid_coord.long()
+    return interleave3(g[:, 0], g[:, 1], g[:, 2])
+
+
+def bit_length(v: Tensor) -> Tensor:
+    """Elementwise ``int.bit_length`` of non-negative int64 values (exact, no float log)."""
+    powers = torch.ones(63, dtype=torch.long, device=v.device) << torch.arange(63, device=v.device)
+    return (v.long().unsqueeze(-1) >= powers).sum(-1)
+
+
+def hilbert_encode(grid_coord: Tensor, depth: Tensor | int) -> Tensor:
+    """Hilbert key of ``grid_coord (N, 3) int64`` with ``depth`` bits per axis -> ``(N,) int64``.
+
+    ``depth`` is an int or a per-point ``(N,) int64`` tensor (points with different depths are
+    encoded as if each were alone on a curve of its own depth). Loops run over bit levels and axes
+    (at most 16 x 3), never over points.
+    """
+    g = grid_coord.long()
+    n = g.shape[0]
+    if isinstance(depth, int):
+        depth_t = torch.full((n,), depth, dtype=torch.long, device=g.device)
+        max_depth = depth
+    else:
+        depth_t = depth.long().expand(n)
+        max_depth = MAX_DEPTH
+    x = [g[:, 0].clone(), g[:, 1].clone(), g[:, 2].clone()]
+    for level in range(max_depth - 1, -1, -1):
+        active = depth_t > level  # this bit level exists on the point's curve
+        low = (1 << level) - 1  # mask of the bits below this level
+        for d in range(3):
+            bit_on = ((x[d] >> level) & 1).bool() & active
+            # bit on: invert the lower bits of axis 0
+            x[0] = torch.where(bit_on, x[0] ^ low, x[0])
+            if d == 0:
+                continue
+            # bit off: exchange the lower bits of axis 0 and axis d
+            t = torch.where(active & ~bit_on, (x[0] ^ x[d]) & low, torch.zeros_like(x[0]))
+            x[d] = x[d] ^ t
+            x[0] = x[0] ^ t
+    key = interleave3(x[0], x[1], x[2])
+    # Gray -> binary: prefix XOR from the most significant bit.
+    shift = 1
+    while shift < 64:
+        key = key ^ (key >> shift)
+        shift *= 2
+    return key
+
+
+def encode(grid_coord: Tensor, order: str, depth: Tensor | int) -> Tensor:
+    """Key of one curve ``order`` (see :data:`VALID_ORDERS`) without the batch bits."""
+    if order not in VALID_ORDERS:
+        raise ValueError(f"unknown serialization order {order!r}; use one of {VALID_ORDERS}")
+    g = grid_coord.long()
+    if order.endswith("-trans"):
+        g = g[:, [1, 0, 2]]
+    if order.startswith("z"):
+        return z_order_encode(g)
+    return hilbert_encode(g, depth)
+
+
+def serialization_depth(
+    grid_coord: Tensor, batch: Tensor, num_samples: int, depth_mode: Literal["per_sample", "batch_global"]
+) -> Tensor:
+    """Curve depth ``bit_length(max grid_coord + 1)`` per sample, ``(B,) int64``.
+
+    ``per_sample`` takes the max over each sample's own points (batch-invariant); ``batch_global``
+    takes it over the whole batch (reference behaviour) and repeats it for every sample.
+    Raises ValueError when a depth exceeds :data:`MAX_DEPTH`.
+    """
+    per_point_max = grid_coord.long().amax(dim=1)
+    if depth_mode == "batch_global":
+        depth = bit_length(per_point_max.max() + 1).expand(num_samples).clone()
+    elif depth_mode == "per_sample":
+        sample_max = torch.zeros(num_samples, dtype=torch.long, device=grid_coord.device)
+        sample_max = sample_max.scatter_reduce(0, batch, per_point_max, "amax", include_self=True)
+        depth = bit_length(sample_max + 1)
+    else:
+        raise ValueError(f"depth_mode must be 'per_sample' or 'batch_global', got {depth_mode!r}")
+    if bool((depth > MAX_DEPTH).any()):
+        raise ValueError(
+            f"grid coordinates up to {int(per_point_max.max())} need a serialization depth of "
+            f"{int(depth.max())} bits but at most {MAX_DEPTH} are supported (grid coords < 2**16); "
+            "increase grid_size or crop the cloud to the workspace"
+        )
+    return depth
+
+
+def serialize(
+    grid_coord: Tensor,
+    batch: Tensor,
+    num_samples: int,
+    orders: tuple[str, ...],
+    depth_mode: Literal["per_sample", "batch_global"] = "per_sample",
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Serialize a packed batch along each curve in ``orders``.
+
+    Args:
+        grid_coord: (N, 3) int64 voxel coordinates, >= 0, one point per voxel per sample.
+        batch: (N,) int64 sample index of each point (non-decreasing).
+        num_samples: B.
+        orders: curve names, e.g. ``("z", "z-trans", "hilbert", "hilbert-trans")``.
+        depth_mode: ``per_sample`` (batch-invariant) or ``batch_global`` (reference-exact).
+
+    Returns:
+        code (n_orders, N) int64 ``batch << 3·D | key`` with D the largest sample depth (equal to the
+        reference's batch-global depth), order (n_orders, N) = argsort(code), inverse (n_orders, N)
+        with ``order[o, inverse[o, i]] == i``, depth (B,) int64 per-sample curve depth.
+    """
+    if 3 * MAX_DEPTH + int(num_samples).bit_length() > 63:
+        raise ValueError(f"batch of {num_samples} samples is too large for 64-bit codes; split the batch")
+    depth = serialization_depth(grid_coord, batch, num_samples, depth_mode)
+    shift = 3 * depth.max()
+    point_depth = depth[batch]
+    batch_bits = batch.long() << shift
+    codes = torch.stack([batch_bits | encode(grid_coord, o, point_depth) for o in orders])
+    order = torch.argsort(codes, dim=1)
+    inverse = torch.empty_like(order)
+    ar = torch.arange(order.shape[1], device=order.device).expand_as(order)
+    inverse.scatter_(1, order, ar)
+    return codes, order, inverse, depth
