@@ -27,7 +27,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-PointSource = Literal["depth", "points", "either"]
+PointSource = Literal["depth", "points", "either", "none"]
 
 
 class ObservationError(ValueError):
@@ -62,7 +62,8 @@ class ObservationSpec:
 
     ``image_cameras``: views whose RGB the policy reads (VLM input and point colours);
     ``depth_cameras``: views back-projected into the point cloud (default: ``image_cameras``);
-    ``state_dim``: length S of ``state``; ``point_source``: ``"depth"``, ``"points"`` or ``"either"``;
+    ``state_dim``: length S of ``state``; ``point_source``: ``"depth"``, ``"points"``, ``"either"`` or
+    ``"none"`` (the policy reads no point cloud: depth / points keys are ignored);
     ``point_channels``: columns of a ready ``points`` array; ``require_instruction``: whether a
     non-empty ``instruction`` / ``prompt`` is required.
     """
@@ -84,9 +85,9 @@ class ObservationSpec:
             raise ValueError(f"depth_cameras must be a tuple of camera names or None, got {self.depth_cameras!r}")
         if not isinstance(self.state_dim, int) or self.state_dim < 0:
             raise ValueError(f"state_dim must be an int >= 0, got {self.state_dim!r}")
-        if self.point_source not in ("depth", "points", "either"):
-            raise ValueError(f"point_source must be 'depth', 'points' or 'either', got {self.point_source!r}")
-        if self.point_source != "points" and not self.depth_cameras:
+        if self.point_source not in ("depth", "points", "either", "none"):
+            raise ValueError(f"point_source must be 'depth', 'points', 'either' or 'none', got {self.point_source!r}")
+        if self.point_source in ("depth", "either") and not self.depth_cameras:
             raise ValueError("point_source allows depth but depth_cameras is empty; name the depth cameras")
         if not isinstance(self.point_channels, int) or self.point_channels < 3:
             raise ValueError(f"point_channels must be an int >= 3 (xyz first), got {self.point_channels!r}")
@@ -175,7 +176,9 @@ def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | 
     use_points = "points" in obs and spec.point_source != "depth"
     if spec.point_source == "points" and "points" not in obs:
         raise ObservationError(f"observation is missing key 'points' (float32 (N, {spec.point_channels}))")
-    if use_points:
+    if spec.point_source == "none":
+        pass
+    elif use_points:
         pts = obs["points"]
         if isinstance(pts, np.ndarray) and pts.ndim >= 1 and pts.shape[0] > limits.max_points:
             raise ObservationError(f"obs['points'] has {pts.shape[0]} points, the limit is {limits.max_points}")

@@ -1,0 +1,89 @@
+"""`pointact serve CHECKPOINT` on a real tiny checkpoint: served chunks equal in-process predictions."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from pointact.client import ActionChunkBroker, ServerError, WebsocketClientPolicy
+from pointact.serve import validate_observation
+from pointact.serve.process import ServerProcess, python_module_argv
+from tests.conftest import REPO_ROOT
+from tests.serve.tiny_policy import A, S, make_observation
+
+
+def _tiny_config(kind: str):
+    from pointact.geometry import PointCloudConfig
+    from pointact.policy import Gr00tConfig, PointACTConfig
+
+    cloud = PointCloudConfig(cameras=("front",), voxel_size_m=0.02, max_points=256)
+    if kind == "pointact":
+        if importlib.util.find_spec("pointact.policy.pointact") is None:
+            pytest.skip("pointact.policy.pointact (PointACTPolicy, issue 4) has not landed yet")
+        return PointACTConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud)
+    return Gr00tConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud)
+
+
+@pytest.fixture(scope="module", params=["pointact", "gr00t"])
+def checkpoint(request, tmp_path_factory):
+    import torch
+
+    from pointact.policy import make_policy
+    from pointact.policy.normalize import compute_norm_stats
+
+    torch.manual_seed(0)
+    policy = make_policy(_tiny_config(request.param))
+    rng = np.random.default_rng(0)
+    policy.set_norm_stats({
+        "state": compute_norm_stats(rng.normal(1.0, 2.0, (64, S))),
+        "action": compute_norm_stats(rng.normal(-0.5, 3.0, (64, A))),
+    })
+    directory = tmp_path_factory.mktemp(f"ckpt-{request.param}")
+    policy.save_pretrained(directory)
+    return directory
+
+
+@pytest.fixture(scope="module")
+def served(checkpoint):
+    argv = python_module_argv("pointact.cli.main", "serve", str(checkpoint), "--port", "0", "--threads", "1")
+    with ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT) as srv:
+        yield srv
+        assert srv.alive(), srv.log()
+
+
+def test_served_chunks_equal_in_process_predict_action_chunk(checkpoint, served):
+    from pointact.policy import load_policy
+    from pointact.serve.policy_runner import PolicyCheckpointRunner, observation_to_batch
+
+    policy = load_policy(checkpoint)
+    runner = PolicyCheckpointRunner(policy, ("front",))
+    rng = np.random.default_rng(1)
+    with WebsocketClientPolicy("127.0.0.1", served.port, wait_timeout_s=10) as client:
+        meta = client.get_server_metadata()
+        assert (meta["action_dim"], meta["chunk_size"]) == (A, policy.config.chunk_size)
+        assert meta["policy_type"] == policy.config.policy_type
+        for use_points in (False, True):
+            obs = make_observation(rng, use_points=use_points)
+            reply = client.infer(obs, timeout_s=60)
+            batch = observation_to_batch(validate_observation(obs, runner.spec), policy.config, ("front",))
+            want = policy.predict_action_chunk(batch)[0].numpy()
+            assert reply["actions"].shape == (policy.config.chunk_size, A)
+            np.testing.assert_allclose(reply["actions"], want, rtol=1e-4, atol=1e-5)
+            # robot units: the normaliser's action scale (std ~3, mean ~-0.5) is undone
+            assert np.abs(reply["actions"]).max() > 0.05
+            assert {"preprocess_ms", "predict_ms"} <= set(reply["policy_timing"])
+
+        broker = ActionChunkBroker(client, replan_every=meta["n_action_steps"])
+        steps = [broker.infer(make_observation(rng))["actions"] for _ in range(2 * meta["n_action_steps"])]
+        assert all(s.shape == (A,) for s in steps)
+
+
+def test_wrong_state_size_is_named(served):
+    obs = make_observation(np.random.default_rng(2))
+    obs["state"] = np.zeros(S + 2, np.float32)
+    with WebsocketClientPolicy("127.0.0.1", served.port, wait_timeout_s=10) as client, pytest.raises(
+        ServerError, match=rf"obs\['state'\] must have shape \({S},\)"
+    ):
+        client.infer(obs)
