@@ -35,6 +35,10 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
+# MuJoCo picks its OpenGL backend when it is first imported: headless EGL unless the user chose.
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
 #: Seeds of training (expert) episodes start here; evaluation seeds never overlap them.
 TRAIN_SEED_BASE = 0
 #: Evaluation seeds start here (far above any training seed range).
@@ -234,8 +238,6 @@ def metaworld_point_cloud_config(**overrides: Any):
 
 
 def _require_metaworld():
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     try:
         import metaworld  # noqa: F401
         import mujoco

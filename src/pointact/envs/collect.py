@@ -1,0 +1,334 @@
+"""Scripted-expert demonstrations for Meta-World, recorded in parallel processes.
+
+:func:`record_expert_episode` runs Meta-World's scripted policy (``metaworld.policies``) for one
+``(task, seed)`` and returns the raw observations and actions (:class:`ExpertEpisode`), or
+``None`` when the expert fails. :func:`collect_metaworld` fans ``(task, seed)`` jobs out to
+worker processes, keeps the first ``episodes_per_task`` successful episodes of every task (in
+seed order, so a collection is reproducible), and writes them into an episode store through
+:func:`write_episodes` (``pointact.data.store.EpisodeWriter``).
+
+Seeds: task ``i`` of the list draws episode seeds ``seed + i * SEED_STRIDE_PER_TASK + k``,
+``k = 0, 1, ...``; all stay below :data:`pointact.envs.metaworld.EVAL_SEED_BASE`, so
+evaluation episodes never reuse a training layout.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig, canonical_task_name
+
+logger = logging.getLogger(__name__)
+
+#: Seed offset between consecutive tasks of one collection.
+SEED_STRIDE_PER_TASK = 10_000
+#: Meta-World control rate: frame_skip 5 x 2.5 ms MuJoCo steps = 12.5 ms per action.
+METAWORLD_FPS = 80.0
+
+
+@dataclass
+class ExpertEpisode:
+    """One successful (or failed) expert rollout, stacked over its ``T`` steps.
+
+    ``obs_t`` is the observation *before* ``action_t``; the final observation after the last
+    action is not kept. Static camera parameters are stored once per camera.
+
+    Attributes:
+        images: ``{cam: uint8 (T, H, W, 3)}`` RGB, row 0 = top.
+        depths: ``{cam: float32 (T, H, W)}`` metres along the camera z axis, 0 = invalid.
+        K_cam: ``{cam: float32 (3, 3)}``; T_world_cam: ``{cam: float32 (4, 4)}`` (static cameras).
+        state: float32 (T, 4) hand xyz (m, world) + gripper opening.
+        action: float32 (T, 4) the expert's actions, clipped to [-1, 1].
+        instruction / task / seed / success: episode metadata.
+    """
+
+    task: str
+    seed: int
+    instruction: str
+    success: bool
+    state: np.ndarray
+    action: np.ndarray
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    depths: dict[str, np.ndarray] = field(default_factory=dict)
+    K_cam: dict[str, np.ndarray] = field(default_factory=dict)
+    T_world_cam: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return int(self.action.shape[0])
+
+    def observation(self, t: int) -> dict[str, Any]:
+        """The raw observation dict (``docs/architecture.md``) of step ``t``."""
+        return {
+            "images": {c: v[t] for c, v in self.images.items()},
+            "depths": {c: v[t] for c, v in self.depths.items()},
+            "K_cam": dict(self.K_cam),
+            "T_world_cam": dict(self.T_world_cam),
+            "state": self.state[t],
+            "instruction": self.instruction,
+        }
+
+
+@dataclass
+class CollectConfig:
+    """What :func:`collect_metaworld` records.
+
+    Attributes:
+        tasks: Meta-World task names (any of the 50).
+        episodes_per_task: successful episodes kept per task.
+        seed: first episode seed; must keep all seeds below the evaluation range.
+        workers: worker processes (each owns its simulators and renderer).
+        env: camera / image settings of the recorded observations.
+        max_attempts_factor: give up on a task after ``factor * episodes_per_task + 5`` seeds.
+    """
+
+    tasks: tuple[str, ...]
+    episodes_per_task: int
+    seed: int = 0
+    workers: int = 2
+    env: MetaWorldEnvConfig = field(default_factory=MetaWorldEnvConfig)
+    max_attempts_factor: float = 3.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.tasks, str):
+            self.tasks = (self.tasks,)
+        self.tasks = tuple(canonical_task_name(t) for t in self.tasks)
+        if not self.tasks:
+            raise ValueError("tasks must name at least one Meta-World task, e.g. ('pick-place',)")
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks contains duplicates: {self.tasks}")
+        if self.episodes_per_task < 1:
+            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.max_attempts_factor < 1.0:
+            raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
+        last = self.seed + len(self.tasks) * SEED_STRIDE_PER_TASK
+        if self.seed < 0 or last >= EVAL_SEED_BASE:
+            raise ValueError(
+                f"training seeds [{self.seed}, {last}) must lie in [0, {EVAL_SEED_BASE}) so they never "
+                "overlap evaluation seeds; choose a smaller seed"
+            )
+        if self.max_attempts(self.episodes_per_task) > SEED_STRIDE_PER_TASK:
+            raise ValueError(f"episodes_per_task {self.episodes_per_task} is too large (max ~3000)")
+
+    def max_attempts(self, n: int) -> int:
+        return int(self.max_attempts_factor * n) + 5
+
+    def task_seeds(self, task_index: int) -> Iterator[int]:
+        base = self.seed + task_index * SEED_STRIDE_PER_TASK
+        return iter(range(base, base + self.max_attempts(self.episodes_per_task)))
+
+
+def record_expert_episode(env: MetaWorldEnv, seed: int) -> ExpertEpisode:
+    """Run the scripted expert of ``env.task`` from ``reset(seed)`` until success or time-out."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    expert = ENV_POLICY_MAP[f"{env.task}-v3"]()
+    obs, info = env.reset(seed=seed)
+    frames: list[dict[str, Any]] = []
+    actions: list[np.ndarray] = []
+    success = False
+    while True:
+        action = np.clip(expert.get_action(env.expert_obs), -1.0, 1.0).astype(np.float32)
+        frames.append(obs)
+        actions.append(action)
+        obs, _, terminated, truncated, step_info = env.step(action)
+        if step_info["success"]:
+            success = True
+        if terminated or truncated:
+            break
+    cams = env.cfg.cameras
+    return ExpertEpisode(
+        task=env.task,
+        seed=int(seed),
+        instruction=info["instruction"],
+        success=success,
+        state=np.stack([f["state"] for f in frames]).astype(np.float32),
+        action=np.stack(actions),
+        images={c: np.stack([f["images"][c] for f in frames]) for c in cams},
+        depths={c: np.stack([f["depths"][c] for f in frames]) for c in cams} if env.cfg.render_depth else {},
+        K_cam={c: frames[0]["K_cam"][c] for c in cams},
+        T_world_cam={c: frames[0]["T_world_cam"][c] for c in cams},
+    )
+
+
+# --------------------------------------------------------------------------- worker processes
+_WORKER_ENVS: dict[str, MetaWorldEnv] = {}
+_WORKER_ENV_CFG: dict[str, Any] = {}
+
+
+def _init_worker(env_cfg: dict[str, Any]) -> None:
+    _WORKER_ENV_CFG.clear()
+    _WORKER_ENV_CFG.update(env_cfg)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a core dependency
+        pass
+
+
+def _worker_episode(job: tuple[str, int]) -> ExpertEpisode:
+    task, seed = job
+    env = _WORKER_ENVS.get(task)
+    if env is None:
+        env = MetaWorldEnv(MetaWorldEnvConfig(**{**_WORKER_ENV_CFG, "task": task}))
+        _WORKER_ENVS[task] = env
+    return record_expert_episode(env, seed)
+
+
+def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[ExpertEpisode]:
+    """Yield the first ``cfg.episodes_per_task`` successful episodes of every task.
+
+    Episodes of one task come in seed order; failed expert rollouts are dropped (and logged).
+    Jobs run in ``cfg.workers`` spawned processes (``workers == 1``: in this process).
+    """
+    from tqdm.auto import tqdm
+
+    env_cfg = {k: v for k, v in asdict(cfg.env).items() if k != "task"}
+    n = cfg.episodes_per_task
+    total = n * len(cfg.tasks)
+    bar = tqdm(total=total, desc="collect metaworld", unit="ep", disable=not progress)
+    try:
+        if cfg.workers == 1:
+            _init_worker(env_cfg)
+            try:
+                for ti, task in enumerate(cfg.tasks):
+                    yield from _task_episodes(task, cfg.task_seeds(ti), n, map, _worker_episode, bar)
+            finally:
+                _close_worker_envs()
+            return
+        ctx = mp.get_context("spawn")  # fresh processes: no inherited OpenGL / torch thread state
+        with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(env_cfg,)) as pool:
+            for ti, task in enumerate(cfg.tasks):
+                yield from _task_episodes(task, cfg.task_seeds(ti), n, _pool_map(pool, cfg.workers),
+                                          _worker_episode, bar)
+    finally:
+        bar.close()
+
+
+def _close_worker_envs() -> None:
+    for env in _WORKER_ENVS.values():
+        env.close()
+    _WORKER_ENVS.clear()
+
+
+def _pool_map(pool: ProcessPoolExecutor, workers: int) -> Callable:
+    """A lazy ``map`` over the pool keeping ``2 * workers`` jobs in flight, results in order."""
+
+    def _map(fn: Callable, jobs: Iterable) -> Iterator:
+        jobs = iter(jobs)
+        pending = []
+        for job in jobs:
+            pending.append(pool.submit(fn, job))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            fut = pending.pop(0)
+            nxt = next(jobs, None)
+            if nxt is not None:
+                pending.append(pool.submit(fn, nxt))
+            yield fut.result()
+        for fut in pending:
+            fut.cancel()
+
+    return _map
+
+
+def _task_episodes(task, seeds, n, mapper, fn, bar) -> Iterator[ExpertEpisode]:
+    kept, tried = 0, 0
+    results = mapper(fn, ((task, s) for s in seeds))
+    for ep in results:
+        tried += 1
+        if not ep.success:
+            logger.info("expert failed on %s seed %d (%d steps); dropped", task, ep.seed, ep.length)
+            continue
+        kept += 1
+        bar.update(1)
+        yield ep
+        if kept == n:
+            if hasattr(results, "close"):
+                results.close()
+            return
+    raise RuntimeError(
+        f"the scripted expert succeeded on only {kept} of {tried} seeds of {task!r}; "
+        f"lower episodes_per_task (asked {n}) or raise max_attempts_factor"
+    )
+
+
+# --------------------------------------------------------------------------- the store
+def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cfg: MetaWorldEnvConfig,
+                   extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Append episodes to the episode store at ``out`` (created if missing); returns a summary.
+
+    Every episode records its ``task``, ``seed``, ``instruction`` and ``success``; frames hold the
+    raw observation (images, depths in millimetres on disk, K_cam, T_world_cam, state) and the
+    expert's ``action``.
+    """
+    from pointact.data.store import EpisodeWriter, StoreMetadata
+
+    size = env_cfg.image_size
+    metadata = StoreMetadata(
+        fps=METAWORLD_FPS,
+        env="metaworld",
+        cameras=list(env_cfg.cameras),
+        image_hw={c: [size, size] for c in env_cfg.cameras},
+        has_depth=list(env_cfg.cameras) if env_cfg.render_depth else [],
+        depth_unit="mm",
+        state_dim=MetaWorldEnv.state_dim,
+        action_dim=MetaWorldEnv.action_dim,
+        state_space="hand xyz (m, world) + gripper opening [0, 1]",
+        action_space="hand xyz delta (1 = 1 cm, clipped to [-1, 1]) + gripper effort [-1 open, 1 close]",
+        extra=extra or {},
+    )
+    per_task: dict[str, int] = {}
+    seeds: dict[str, list[int]] = {}
+    steps = 0
+    with EpisodeWriter(out, metadata) as writer:
+        for ep in episodes:
+            frames = [ep.observation(t) for t in range(ep.length)]
+            writer.add_episode(frames, ep.action, ep.instruction, success=ep.success, task=ep.task,
+                               seed=ep.seed, info={"env": "metaworld"})
+            per_task[ep.task] = per_task.get(ep.task, 0) + 1
+            seeds.setdefault(ep.task, []).append(ep.seed)
+            steps += ep.length
+    return {"out": str(out), "episodes": sum(per_task.values()), "steps": steps,
+            "episodes_per_task": per_task, "seeds": seeds}
+
+
+def collect_metaworld(
+    tasks: Sequence[str],
+    episodes_per_task: int,
+    out: str | Path,
+    workers: int = 2,
+    seed: int = 0,
+    *,
+    env: MetaWorldEnvConfig | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Record ``episodes_per_task`` successful expert episodes of every task into the store ``out``.
+
+    Returns the summary of :func:`write_episodes` plus ``wall_s``.
+    """
+    cfg = CollectConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, seed=seed, workers=workers,
+                        env=env or MetaWorldEnvConfig())
+    t0 = time.perf_counter()
+    extra = {"source": "metaworld-scripted-experts", "collect": {
+        "tasks": list(cfg.tasks), "episodes_per_task": cfg.episodes_per_task, "seed": cfg.seed,
+        "env": {k: v for k, v in asdict(cfg.env).items() if k != "task"}}}
+    summary = write_episodes(iter_expert_episodes(cfg, progress=progress), out, env_cfg=cfg.env, extra=extra)
+    summary["wall_s"] = time.perf_counter() - t0
+    logger.info("collected %d episodes (%d steps) of %d tasks into %s in %.0f s", summary["episodes"],
+                summary["steps"], len(cfg.tasks), out, summary["wall_s"])
+    return summary
