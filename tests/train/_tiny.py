@@ -141,3 +141,18 @@ def tiny_train_config(tmp: Path, **kw):
 
 def state_dict_of(policy: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in policy.state_dict().items()}
+
+
+def ddp_train_config(tmp: Path, grad_accum_steps: int = 1):
+    """The run compared across process counts: no dropout, no padding, a large lr so weights move."""
+    from pointact.train.config import OptimConfig
+
+    return tiny_train_config(
+        tmp,
+        policy=TinyPolicyConfig(dropout=0.0),
+        optim=OptimConfig(lr=1e-2),
+        steps=4,
+        global_batch_size=8,
+        grad_accum_steps=grad_accum_steps,
+        ckpt_every=2,
+    )

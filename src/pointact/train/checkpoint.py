@@ -212,7 +212,7 @@ def remove_stale_tmp(ckpt_root: Path) -> None:
 
 def verify_checkpoint(path: Path) -> dict[str, Any]:
     """Check the manifest (every file present, same size and sha256); returns the manifest."""
-    path = Path(path)
+    path = Path(path).resolve()
     if not path.exists():
         raise CheckpointError(
             f"checkpoint {path} does not exist; train without --resume to start a new run, or point to an "

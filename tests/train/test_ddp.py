@@ -1,0 +1,54 @@
+"""2-process gloo DDP on CPU gives the same weights as 1 process with the same global batch."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from pointact.train.trainer import train
+from tests.train._tiny import TinyDataset, TinyPolicy, ddp_train_config, state_dict_of, tiny_collate
+
+SCRIPT = Path(__file__).with_name("_ddp_script.py")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launch(out_dir: Path, num_processes: int, grad_accum: int) -> dict:
+    cmd = [
+        sys.executable, "-m", "accelerate.commands.launch",
+        "--multi_gpu", "--num_processes", str(num_processes), "--num_machines", "1",
+        "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(_free_port()),
+        str(SCRIPT), str(out_dir), str(grad_accum),
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env, cwd=out_dir.parent)
+    assert proc.returncode == 0, f"accelerate launch failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    info = torch.load(out_dir / "info.pt")
+    assert info["world"] == num_processes, "the launcher did not start a process group"
+    return {"weights": torch.load(out_dir / "weights.pt"), **info}
+
+
+@pytest.mark.parametrize("grad_accum", [pytest.param(1, marks=pytest.mark.slow), 2])
+def test_two_process_gloo_ddp_matches_single_process(tmp_path, grad_accum):
+    cfg = ddp_train_config(tmp_path / "single", 1)
+    torch.manual_seed(0)
+    single = train(cfg, policy=TinyPolicy(cfg.policy), dataset=TinyDataset(pad_every=0), collate_fn=tiny_collate)
+    ref = state_dict_of(single.policy)
+
+    ddp = _launch(tmp_path / "ddp", 2, grad_accum)
+    torch.manual_seed(0)
+    init = state_dict_of(TinyPolicy(cfg.policy))
+    for key, value in ref.items():
+        torch.testing.assert_close(ddp["weights"][key], value, rtol=0, atol=1e-5, msg=f"{key} differs under DDP")
+    assert max((ref[k] - init[k]).abs().max() for k in ref) > 1e-2  # training moved the weights
+    assert ddp["metrics"]["train/loss"] == pytest.approx(single.metrics["train/loss"], rel=1e-5)
