@@ -1,1 +1,46 @@
-"""Episode store, datasets, per-sample transforms, normalisation statistics, collate, importers."""
+"""Episode store, datasets, per-sample transforms, normalisation statistics, collate, importers.
+
+Public API: ``EpisodeWriter``, ``EpisodeStore``, ``StoreMetadata``, ``StoreError`` (zarr store);
+``DataConfig``, ``AugmentConfig`` (torch-free configs); transforms (``Compose``, ``PointCloud``,
+``RandomYawRotation``, ``RandomTranslation``, ``PointJitter``, ``ColorJitter``, ``SelectImages``,
+``DropKeys``, ``StateActionLayout``, ``Segment``); ``ChunkDataset``, ``KeyframeDataset``,
+``make_transforms``, ``make_dataset``, ``collate_samples``, ``compute_dataset_stats``,
+``keyframes_from_signals``; ``import_lerobot``.
+
+Names load lazily, so ``from pointact.data.config import DataConfig`` imports neither torch nor zarr.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_NAMES = {
+    "store": ("EpisodeWriter", "EpisodeStore", "StoreMetadata", "StoreError", "SCHEMA_VERSION"),
+    "config": ("DataConfig", "AugmentConfig"),
+    "transforms": (
+        "Compose", "PointCloud", "RandomYawRotation", "RandomTranslation", "PointJitter", "ColorJitter",
+        "SelectImages", "DropKeys", "StateActionLayout", "Segment", "Transform", "apply_rigid_to_sample",
+    ),
+    "datasets": (
+        "ChunkDataset", "KeyframeDataset", "make_transforms", "make_dataset", "collate_samples",
+        "compute_dataset_stats", "keyframes_from_signals",
+    ),
+    "lerobot": ("import_lerobot",),
+}
+_WHERE = {name: mod for mod, names in _NAMES.items() for name in names}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'pointact.data' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"pointact.data.{mod}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

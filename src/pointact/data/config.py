@@ -1,0 +1,129 @@
+"""Data configuration (torch-free dataclasses, JSON round trip, validated in ``__post_init__``)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pointact.data.transforms import StateActionLayout
+from pointact.geometry.pointcloud import PointCloudConfig
+
+__all__ = ["AugmentConfig", "DataConfig"]
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training-only augmentation of points, state and actions (none of it runs at inference).
+
+    Attributes:
+        enabled: master switch.
+        max_yaw_rad: random rotation about world z in ``[-max, max]`` (0 disables).
+        yaw_centre: rotation centre (metres, world); ``None`` = the workspace-box centre of the
+            point-cloud config (origin without a box).
+        translation_m: per-axis max of a uniform random scene shift (metres).
+        point_jitter_m: std of per-point xyz noise (metres; clipped at 2.5 sigma).
+        color_brightness / color_contrast / color_shift: point-colour jitter amplitudes.
+    """
+
+    enabled: bool = True
+    max_yaw_rad: float = float(np.deg2rad(15.0))
+    yaw_centre: tuple[float, float, float] | None = None
+    translation_m: tuple[float, float, float] = (0.02, 0.02, 0.0)
+    point_jitter_m: float = 0.002
+    color_brightness: float = 0.2
+    color_contrast: float = 0.2
+    color_shift: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.max_yaw_rad <= np.pi:
+            raise ValueError(f"augment.max_yaw_rad must be in [0, pi] radians, got {self.max_yaw_rad}")
+        if self.yaw_centre is not None:
+            if len(self.yaw_centre) != 3:
+                raise ValueError(f"augment.yaw_centre must be 3 floats (metres) or None, got {self.yaw_centre}")
+            object.__setattr__(self, "yaw_centre", tuple(float(v) for v in self.yaw_centre))
+        if len(self.translation_m) != 3 or any(v < 0 for v in self.translation_m):
+            raise ValueError(f"augment.translation_m must be 3 non-negative floats, got {self.translation_m}")
+        object.__setattr__(self, "translation_m", tuple(float(v) for v in self.translation_m))
+        for name in ("point_jitter_m", "color_brightness", "color_contrast", "color_shift"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"augment.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the data is and how samples are made.
+
+    Attributes:
+        root: path of the episode store (``pointact.data.store``).
+        chunk_size: H, actions per sample (``a_t .. a_{t+H-1}``); keyframe datasets use 1.
+        point_cloud: the cloud recipe (also saved in the policy config for inference).
+        use_points: build ``coord`` / ``feat`` (False for image-only baselines).
+        vlm_cameras: cameras whose RGB goes to the VLM, in order; ``()`` = all store cameras.
+        image_size: VLM input side (pixels); ``None`` keeps the recorded size.
+        layout: geometric meaning of state / action columns, for rotation augmentation.
+        augment: training augmentation.
+        keyframes_from: name of a per-frame bool extra (``frames/extra/<name>``) marking
+            keyframes; set it to get a :class:`~pointact.data.datasets.KeyframeDataset`.
+        episodes: restrict to these episode indices (``None`` = all).
+        seed: base seed of the per-sample augmentation randomness (``None`` = OS entropy).
+    """
+
+    root: str = ""
+    chunk_size: int = 16
+    point_cloud: PointCloudConfig = field(default_factory=PointCloudConfig)
+    use_points: bool = True
+    vlm_cameras: tuple[str, ...] = ()
+    image_size: int | None = 256
+    layout: StateActionLayout = field(default_factory=StateActionLayout)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    keyframes_from: str | None = None
+    episodes: tuple[int, ...] | None = None
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        if int(self.chunk_size) != self.chunk_size or self.chunk_size < 1:
+            raise ValueError(f"data.chunk_size must be a positive integer, got {self.chunk_size}")
+        if self.keyframes_from is not None and self.chunk_size != 1:
+            raise ValueError(
+                f"keyframe datasets predict one target (H = 1); set data.chunk_size=1, got {self.chunk_size}"
+            )
+        if self.image_size is not None and self.image_size <= 0:
+            raise ValueError(f"data.image_size must be > 0 pixels or None, got {self.image_size}")
+        if isinstance(self.vlm_cameras, str):
+            raise ValueError(f"data.vlm_cameras must be a tuple of names, got the string {self.vlm_cameras!r}")
+        object.__setattr__(self, "vlm_cameras", tuple(self.vlm_cameras))
+        if self.episodes is not None:
+            object.__setattr__(self, "episodes", tuple(int(e) for e in self.episodes))
+        for name, typ in (("point_cloud", PointCloudConfig), ("layout", StateActionLayout),
+                          ("augment", AugmentConfig)):
+            val = getattr(self, name)
+            if isinstance(val, dict):
+                val = typ.from_dict(val) if hasattr(typ, "from_dict") else typ(**val)
+                object.__setattr__(self, name, val)
+            if not isinstance(val, typ):
+                raise ValueError(f"data.{name} must be a {typ.__name__}, got {type(val).__name__}")
+
+    def yaw_centre(self) -> tuple[float, float, float]:
+        """The augmentation rotation centre: explicit, else the workspace centre, else the origin."""
+        if self.augment.yaw_centre is not None:
+            return self.augment.yaw_centre
+        return self.point_cloud.workspace_center or (0.0, 0.0, 0.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DataConfig:
+        d = dict(d)
+        if isinstance(d.get("augment"), dict):
+            aug = dict(d["augment"])
+            for k in ("yaw_centre", "translation_m"):
+                if aug.get(k) is not None:
+                    aug[k] = tuple(aug[k])
+            d["augment"] = AugmentConfig(**aug)
+        for k in ("vlm_cameras", "episodes"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)

@@ -1,0 +1,317 @@
+"""Datasets over an episode store, the transform chain, collate and normalisation statistics.
+
+- :class:`ChunkDataset`: one sample per frame ``t`` with the action chunk ``a_t .. a_{t+H-1}``;
+  past the episode end the last action is repeated and ``action_is_pad`` is True.
+- :class:`KeyframeDataset`: ``H = 1``; the target of frame ``t`` is the action at the next
+  keyframe strictly after ``t``.
+- :func:`make_transforms` builds the per-sample chain (cloud -> augment -> VLM images), the same
+  at training and at inference minus augmentation; :func:`collate_samples` makes the policy batch
+  of ``docs/architecture.md``; :func:`compute_dataset_stats` the normalisation statistics.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from pointact.data.config import DataConfig
+from pointact.data.store import EpisodeStore
+from pointact.data.transforms import (
+    ColorJitter,
+    Compose,
+    DropKeys,
+    PointCloud,
+    PointJitter,
+    RandomTranslation,
+    RandomYawRotation,
+    SelectImages,
+    Transform,
+)
+from pointact.policy.normalize import NormStats, compute_norm_stats
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "ChunkDataset",
+    "KeyframeDataset",
+    "collate_samples",
+    "compute_dataset_stats",
+    "keyframes_from_signals",
+    "make_dataset",
+    "make_transforms",
+]
+
+
+def _open(store: EpisodeStore | str | os.PathLike) -> EpisodeStore:
+    return store if isinstance(store, EpisodeStore) else EpisodeStore(store)
+
+
+class _StoreDataset(Dataset):
+    """Shared plumbing: store, episode subset, per-sample rng, transforms."""
+
+    def __init__(self, store, transforms: Transform | None, episodes: Sequence[int] | None, seed: int | None):
+        self.store = _open(store)
+        self.transforms = transforms
+        self.seed = seed
+        self.epoch = 0
+        n = self.store.num_episodes
+        eps = np.arange(n) if episodes is None else np.asarray(list(episodes), dtype=np.int64)
+        if len(eps) and (eps.min() < 0 or eps.max() >= n):
+            raise ValueError(f"episodes {eps.tolist()} out of range: the store {self.store.path} has {n} episodes")
+        self.episodes = eps
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation randomness of a seeded dataset (call once per epoch)."""
+        self.epoch = int(epoch)
+
+    def _rng(self, i: int) -> np.random.Generator:
+        if self.seed is None:
+            return np.random.default_rng()
+        return np.random.default_rng([self.seed, self.epoch, int(i)])
+
+    def _finish(self, sample: dict, i: int) -> dict:
+        return self.transforms(sample, self._rng(i)) if self.transforms is not None else sample
+
+
+class ChunkDataset(_StoreDataset):
+    """Per-frame samples with ``action (H, A)`` and ``action_is_pad (H,)`` (raw obs + chunk).
+
+    Args:
+        store: an :class:`EpisodeStore` or its path.
+        chunk_size: H.
+        transforms: per-sample chain (e.g. :func:`make_transforms`), ``None`` = raw samples.
+        episodes: episode indices to use (``None`` = all).
+        seed: augmentation seed (``None`` = fresh OS entropy per sample).
+    """
+
+    def __init__(self, store, chunk_size: int, transforms: Transform | None = None,
+                 episodes: Sequence[int] | None = None, seed: int | None = None):
+        super().__init__(store, transforms, episodes, seed)
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        self.chunk_size = int(chunk_size)
+        s = self.store
+        starts, lengths = s.episode_starts[self.episodes], s.episode_lengths[self.episodes]
+        self.frames = np.concatenate(
+            [np.arange(a, a + n, dtype=np.int64) for a, n in zip(starts, lengths)]
+        ) if len(starts) else np.zeros(0, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def action_chunk(self, g: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(action (H, A) float32, action_is_pad (H,) bool)`` for global frame ``g``."""
+        s = self.store
+        e = s.episode_index[g]
+        end = s.episode_starts[e] + s.episode_lengths[e]
+        idx = g + np.arange(self.chunk_size)
+        pad = idx >= end
+        actions = s.lowdim("action")
+        return actions[np.minimum(idx, end - 1)].astype(np.float32), pad
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < len(self.frames):
+            raise IndexError(f"sample {i} out of range for a dataset of {len(self.frames)} frames")
+        g = int(self.frames[i])
+        sample = self.store.get_frame(g)
+        sample["action"], sample["action_is_pad"] = self.action_chunk(g)
+        return self._finish(sample, i)
+
+
+def keyframes_from_signals(gripper_open: np.ndarray, joint_velocities: np.ndarray | None = None,
+                           velocity_eps: float = 0.1, debounce: int = 4) -> np.ndarray:
+    """Keyframe indices ``(K,)`` of one episode (RLBench / PerAct heuristic).
+
+    A frame is a keyframe when the gripper state changes (``gripper_open (T,)`` thresholded at
+    0.5), or when all joint velocities ``(T, J)`` are below ``velocity_eps`` with the gripper
+    steady, more than ``debounce`` frames after the previous stop keyframe (and not the
+    second-to-last frame); the last frame is always a keyframe.
+    """
+    g = np.asarray(gripper_open, dtype=np.float64) > 0.5
+    n = len(g)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    change = np.zeros(n, bool)
+    change[1:] = g[1:] != g[:-1]
+    stopped = np.zeros(n, bool)
+    if joint_velocities is not None:
+        v = np.asarray(joint_velocities, dtype=np.float64).reshape(n, -1)
+        stopped = np.all(np.abs(v) < velocity_eps, axis=1)
+    keys, last_stop = [], -(10**9)
+    for t in range(1, n):  # O(T) once per episode at dataset build time, not in the sample path
+        steady = t + 1 < n and g[t - 1] == g[t] == g[t + 1]
+        is_stop = stopped[t] and t - last_stop > debounce and t != n - 2 and steady
+        if change[t] or is_stop:
+            keys.append(t)
+        if is_stop:
+            last_stop = t
+    if not keys or keys[-1] != n - 1:
+        keys.append(n - 1)
+    return np.asarray(keys, dtype=np.int64)
+
+
+class KeyframeDataset(_StoreDataset):
+    """``H = 1`` samples whose target is the ``target`` row at the next keyframe after ``t``.
+
+    Keyframes (within-episode indices) come from ``keyframes`` (``{episode: indices}``), from
+    ``find_keyframes(episode_dict) -> indices`` (called with :meth:`EpisodeStore.episode`), or
+    from a per-frame bool extra named ``keyframe_key``. ``sample_frames="keyframes"`` uses frame 0
+    and every keyframe but the last as observations (PerAct); ``"all"`` every frame before the
+    last keyframe. ``target``: ``"action"``, ``"state"`` or ``"extra/<key>"``.
+    """
+
+    def __init__(self, store, keyframes: dict[int, Sequence[int]] | None = None,
+                 find_keyframes: Callable[[dict], np.ndarray] | None = None, keyframe_key: str | None = None,
+                 transforms: Transform | None = None, target: str = "action", sample_frames: str = "keyframes",
+                 episodes: Sequence[int] | None = None, seed: int | None = None):
+        super().__init__(store, transforms, episodes, seed)
+        if sum(x is not None for x in (keyframes, find_keyframes, keyframe_key)) != 1:
+            raise ValueError("give exactly one of keyframes, find_keyframes or keyframe_key")
+        if sample_frames not in ("keyframes", "all"):
+            raise ValueError(f"sample_frames must be 'keyframes' or 'all', got {sample_frames!r}")
+        self.target = target
+        s = self.store
+        flags = s.lowdim(f"extra/{keyframe_key}").astype(bool).reshape(-1) if keyframe_key else None
+        obs_frames, tgt_frames = [], []
+        for e in self.episodes.tolist():  # dataset construction only
+            a, n = int(s.episode_starts[e]), int(s.episode_lengths[e])
+            if keyframes is not None:
+                kf = np.asarray(keyframes.get(e, ()), dtype=np.int64)
+            elif find_keyframes is not None:
+                kf = np.asarray(find_keyframes(s.episode(e)), dtype=np.int64)
+            else:
+                kf = np.flatnonzero(flags[a : a + n])
+            kf = np.unique(kf)
+            if len(kf) and (kf[0] < 0 or kf[-1] >= n):
+                raise ValueError(f"episode {e}: keyframes {kf.tolist()} outside [0, {n})")
+            kf = kf[kf > 0]
+            if len(kf) == 0:
+                logger.warning("episode %d has no keyframe after frame 0; skipped", e)
+                continue
+            t = np.concatenate([[0], kf[:-1]]) if sample_frames == "keyframes" else np.arange(kf[-1])
+            nxt = kf[np.searchsorted(kf, t, side="right")]
+            obs_frames.append(a + t)
+            tgt_frames.append(a + nxt)
+        self.frames = np.concatenate(obs_frames).astype(np.int64) if obs_frames else np.zeros(0, np.int64)
+        self.target_frames = np.concatenate(tgt_frames).astype(np.int64) if tgt_frames else np.zeros(0, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < len(self.frames):
+            raise IndexError(f"sample {i} out of range for a dataset of {len(self.frames)} samples")
+        g, k = int(self.frames[i]), int(self.target_frames[i])
+        sample = self.store.get_frame(g)
+        sample["action"] = self.store.lowdim(self.target)[k][None].astype(np.float32)
+        sample["action_is_pad"] = np.zeros(1, bool)
+        sample["keyframe_index"] = int(self.store.frame_index[k])
+        return self._finish(sample, i)
+
+
+def make_transforms(cfg: DataConfig, train: bool, cameras: Sequence[str] | None = None) -> Compose:
+    """The per-sample chain: point cloud -> (train only) augmentation -> VLM image views -> drop params.
+
+    ``cameras``: store cameras, used when ``cfg.vlm_cameras`` is empty.
+    """
+    pc = cfg.point_cloud
+    slices = pc.feature_slices()
+    chain: list[Transform] = []
+    if cfg.use_points:
+        chain.append(PointCloud(pc))
+    aug = cfg.augment
+    if train and aug.enabled:
+        if cfg.use_points or cfg.layout.state or cfg.layout.action:
+            chain.append(RandomYawRotation(cfg.layout, cfg.yaw_centre(), aug.max_yaw_rad, slices))
+            chain.append(RandomTranslation(cfg.layout, aug.translation_m, slices))
+        if cfg.use_points:
+            chain.append(PointJitter(aug.point_jitter_m, 2.5 * aug.point_jitter_m, slices))
+            if "rgb" in slices:
+                chain.append(ColorJitter(aug.color_brightness, aug.color_contrast, aug.color_shift, slices))
+    vlm = tuple(cfg.vlm_cameras) or tuple(cameras or ())
+    chain.append(SelectImages(vlm, cfg.image_size))
+    chain.append(DropKeys(("K_cam", "T_world_cam", "depths", "points")))
+    return Compose(tuple(chain))
+
+
+def make_dataset(cfg: DataConfig, train: bool = True) -> ChunkDataset | KeyframeDataset:
+    """The dataset named by ``cfg`` with :func:`make_transforms` (``train`` enables augmentation)."""
+    if not cfg.root:
+        raise ValueError("data.root is empty; set it to the episode store path (pointact collect / import)")
+    store = EpisodeStore(cfg.root)
+    transforms = make_transforms(cfg, train, store.cameras)
+    if cfg.keyframes_from is not None:
+        return KeyframeDataset(store, keyframe_key=cfg.keyframes_from, transforms=transforms,
+                               episodes=cfg.episodes, seed=cfg.seed)
+    return ChunkDataset(store, cfg.chunk_size, transforms, episodes=cfg.episodes, seed=cfg.seed)
+
+
+def compute_dataset_stats(store: EpisodeStore | str | os.PathLike, keys: Sequence[str] = ("state", "action"),
+                          episodes: Sequence[int] | None = None) -> dict[str, NormStats]:
+    """Normalisation statistics of per-frame arrays (``"state"``, ``"action"``, ``"extra/<k>"``)."""
+    s = _open(store)
+    if s.num_frames == 0:
+        raise ValueError(f"the store {s.path} has no frames; record episodes before computing statistics")
+    sel = None
+    if episodes is not None:
+        sel = np.isin(s.episode_index, np.asarray(list(episodes), dtype=np.int64))
+    out = {}
+    for k in keys:
+        x = s.lowdim(k)
+        out[k] = compute_norm_stats(x[sel] if sel is not None else x)
+    return out
+
+
+_STACK_KEYS = {"state": torch.float32, "action": torch.float32, "action_is_pad": torch.bool}
+_SCALAR_KEYS = ("episode_index", "frame_index", "keyframe_index", "aug_yaw_rad")
+
+
+def collate_samples(samples: list[dict]) -> dict[str, Any]:
+    """Samples (after :func:`make_transforms`) -> the policy batch of ``docs/architecture.md``.
+
+    ``coord (N_total, 3)`` / ``feat (N_total, C)`` concatenated with cumulative ``offset (B,)``
+    int64 (no padding); ``state (B, S)``, ``action (B, H, A)`` float32, ``action_is_pad (B, H)``
+    bool; ``images`` list (per sample) of lists of uint8 views; ``instruction`` list of str;
+    optional ``vlm_tokens (B, L, D)`` padded to the longest with ``vlm_mask (B, L)``.
+    """
+    if not samples:
+        raise ValueError("collate_samples got an empty list")
+    b = len(samples)
+    batch: dict[str, Any] = {}
+    if "coord" in samples[0]:
+        counts = [len(s["coord"]) for s in samples]
+        batch["coord"] = torch.from_numpy(np.concatenate([np.asarray(s["coord"], np.float32) for s in samples]))
+        batch["feat"] = torch.from_numpy(np.concatenate([np.asarray(s["feat"], np.float32) for s in samples]))
+        batch["offset"] = torch.from_numpy(np.cumsum(counts).astype(np.int64))
+    for key, dtype in _STACK_KEYS.items():
+        if key in samples[0]:
+            shapes = {np.shape(s[key]) for s in samples}
+            if len(shapes) != 1:
+                raise ValueError(f"samples have different {key} shapes {sorted(shapes)}; they cannot be batched")
+            batch[key] = torch.as_tensor(np.stack([np.asarray(s[key]) for s in samples]), dtype=dtype)
+    images = []
+    for s in samples:
+        im = s.get("images", [])
+        images.append([im[c] for c in sorted(im)] if isinstance(im, dict) else list(im))
+    batch["images"] = images
+    batch["instruction"] = [str(s.get("instruction", "")) for s in samples]
+    if "vlm_tokens" in samples[0]:
+        toks = [torch.as_tensor(np.asarray(s["vlm_tokens"]), dtype=torch.float32) for s in samples]
+        lmax = max(t.shape[0] for t in toks)
+        out = torch.zeros(b, lmax, toks[0].shape[-1])
+        mask = torch.zeros(b, lmax, dtype=torch.bool)
+        for j, t in enumerate(toks):  # B small tensors copied once per batch, not per point
+            out[j, : t.shape[0]] = t
+            given = samples[j].get("vlm_mask")
+            mask[j, : t.shape[0]] = torch.as_tensor(np.asarray(given), dtype=torch.bool) if given is not None else True
+        batch["vlm_tokens"], batch["vlm_mask"] = out, mask
+    for key in _SCALAR_KEYS:
+        if key in samples[0]:
+            batch[key] = torch.as_tensor(np.asarray([s[key] for s in samples]))
+    return batch

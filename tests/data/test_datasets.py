@@ -1,0 +1,217 @@
+"""Chunk / keyframe datasets, the transform chain, collate and statistics."""
+
+import numpy as np
+import pytest
+import torch
+
+from pointact.data import (
+    AugmentConfig,
+    ChunkDataset,
+    DataConfig,
+    EpisodeStore,
+    KeyframeDataset,
+    collate_samples,
+    compute_dataset_stats,
+    keyframes_from_signals,
+    make_dataset,
+    make_transforms,
+)
+from pointact.data.transforms import Segment, StateActionLayout
+from pointact.geometry import PointCloudConfig
+from pointact.policy.normalize import compute_norm_stats
+
+
+def test_chunks_pad_by_repeating_the_last_action_at_episode_ends(tiny_store):
+    ds = ChunkDataset(tiny_store, chunk_size=4)  # episodes of length 5, 3, 7
+    assert len(ds) == 15
+    s = ds[3]  # episode 0, t = 3: a_3, a_4, then padding
+    np.testing.assert_array_equal(s["action"][:, 0], [3, 4, 4, 4])
+    np.testing.assert_array_equal(s["action_is_pad"], [False, False, True, True])
+    s = ds[4]  # last frame of episode 0: never reaches into episode 1
+    np.testing.assert_array_equal(s["action"][:, 1], [0, 0, 0, 0])
+    np.testing.assert_array_equal(s["action_is_pad"], [False, True, True, True])
+    s = ds[8]  # first frame of episode 2 (length 7): full chunk, no padding
+    np.testing.assert_array_equal(s["action"][:, 0], [0, 1, 2, 3])
+    np.testing.assert_array_equal(s["action"][:, 1], [2, 2, 2, 2])
+    assert not s["action_is_pad"].any() and s["action"].dtype == np.float32
+    np.testing.assert_array_equal(s["state"], [0, 2, 0.5, -1])
+    sub = ChunkDataset(tiny_store, chunk_size=2, episodes=[1])
+    assert len(sub) == 3 and sub[0]["episode_index"] == 1
+    with pytest.raises(ValueError, match="has 3 episodes"):
+        ChunkDataset(tiny_store, 2, episodes=[3])
+
+
+def test_keyframe_targets(tiny_store):
+    ds = KeyframeDataset(tiny_store, keyframes={0: [2, 4], 2: [1, 6]}, episodes=[0, 2])
+    np.testing.assert_array_equal(ds.frames, [0, 2, 8, 9])
+    np.testing.assert_array_equal(ds.target_frames, [2, 4, 9, 14])
+    s = ds[1]
+    assert s["action"].shape == (1, 3) and s["action"][0, 0] == 4 and not s["action_is_pad"].any()
+    dense = KeyframeDataset(tiny_store, find_keyframes=lambda ep: [2, ep["length"] - 1], sample_frames="all",
+                            episodes=[0])
+    np.testing.assert_array_equal(dense.frames, [0, 1, 2, 3])
+    np.testing.assert_array_equal(dense.target_frames, [2, 2, 4, 4])
+
+
+def test_keyframes_from_signals():
+    grip = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1])
+    vel = np.ones((12, 2))
+    vel[6] = 0.0  # a stop with the gripper steady
+    np.testing.assert_array_equal(keyframes_from_signals(grip, vel, debounce=2), [3, 6, 10, 11])
+    np.testing.assert_array_equal(keyframes_from_signals(grip), [3, 10, 11])
+
+
+# ----------------------------------------------------------------------------- rotation augmentation
+LAYOUT = StateActionLayout(
+    state=(Segment("position", 0, 3), Segment("rotation", 3, 7, "quat"), Segment("gripper", 7, 8)),
+    action=(Segment("delta", 0, 3), Segment("position", 3, 6), Segment("rotation", 6, 9, "euler"),
+            Segment("delta_rotation", 9, 12, "axis_angle"), Segment("gripper", 12, 13)),
+)
+CENTRE = np.array([0.3, -0.2, 0.0])
+
+
+def _scene_sample(obj_pos, obj_yaw, ee_pos, ee_yaw, table_yaw, H=3):
+    """Ground truth of a toy scene: points (table + elongated object) and the expert's actions."""
+    from pointact.geometry import rotations as rot
+
+    g = np.random.default_rng(0)
+    obj_local = g.uniform([-0.1, -0.02, 0.0], [0.1, 0.02, 0.05], size=(200, 3))
+    table_local = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 11), np.linspace(-0.3, 0.3, 7), [0.0]), -1).reshape(-1, 3)
+    pts = np.concatenate([obj_local @ rot.yaw_matrix(obj_yaw).T + obj_pos,
+                          table_local @ rot.yaw_matrix(table_yaw).T + CENTRE])
+    R_ee = rot.yaw_matrix(ee_yaw) @ rot.euler_to_matrix(np.array([np.pi, 0, 0]))
+    grasp = rot.yaw_matrix(obj_yaw) @ rot.euler_to_matrix(np.array([np.pi, 0, 0]))
+    d_rot = grasp @ R_ee.T  # world-frame increment taking the hand to the grasp orientation
+    target = obj_pos + np.array([0, 0, 0.1])
+    act = np.concatenate([target - ee_pos, target, rot.matrix_to_euler(grasp), rot.matrix_to_axis_angle(d_rot), [1.0]])
+    state = np.concatenate([ee_pos, rot.matrix_to_quat(R_ee), [0.0]])
+    return {"coord": pts.astype(np.float32), "feat": np.concatenate([pts, np.full_like(pts, 0.5)], 1).astype(np.float32),
+            "state": state.astype(np.float32), "action": np.tile(act, (H, 1)).astype(np.float32)}
+
+
+def test_yaw_augmentation_commutes_with_the_scene():
+    from pointact.data.transforms import RandomYawRotation
+    from pointact.geometry import rotations as rot
+
+    p, th, e, ee_yaw, tab = np.array([0.5, 0.1, 0.02]), 0.3, np.array([0.2, -0.3, 0.4]), -0.4, 0.1
+    sample = _scene_sample(p, th, e, ee_yaw, tab)
+    aug = RandomYawRotation(LAYOUT, tuple(CENTRE), max_yaw_rad=np.pi, feature_slices={"xyz": slice(0, 3)})
+    out = aug(sample, np.random.default_rng(7))
+    phi = float(out["aug_yaw_rad"])
+    assert abs(phi) > 0.05
+    Rz = rot.yaw_matrix(phi)
+    truth = _scene_sample(Rz @ (p - CENTRE) + CENTRE, th + phi, Rz @ (e - CENTRE) + CENTRE, ee_yaw + phi, tab + phi)
+    np.testing.assert_allclose(out["coord"], truth["coord"], atol=1e-5)
+    np.testing.assert_allclose(out["feat"], truth["feat"], atol=1e-5)
+    np.testing.assert_allclose(out["action"][:, :6], truth["action"][:, :6], atol=1e-5)
+    np.testing.assert_allclose(out["action"][:, 12], truth["action"][:, 12])
+    for sl, to_m in ((slice(6, 9), rot.euler_to_matrix), (slice(9, 12), rot.axis_angle_to_matrix)):
+        np.testing.assert_allclose(to_m(out["action"][:, sl].astype(np.float64)),
+                                   to_m(truth["action"][:, sl].astype(np.float64)), atol=1e-5)
+    np.testing.assert_allclose(out["state"][:3], truth["state"][:3], atol=1e-5)
+    np.testing.assert_allclose(rot.quat_to_matrix(out["state"][3:7].astype(np.float64)),
+                               rot.quat_to_matrix(truth["state"][3:7].astype(np.float64)), atol=1e-5)
+    # The target stays put relative to the object seen in the cloud.
+    rel0 = sample["action"][0, 3:6] - sample["coord"][:200].mean(0)
+    rel1 = out["action"][0, 3:6] - out["coord"][:200].mean(0)
+    np.testing.assert_allclose(rel1, Rz @ rel0, atol=1e-5)
+    # Inputs are not mutated; no rng -> identity.
+    np.testing.assert_array_equal(sample["coord"], _scene_sample(p, th, e, ee_yaw, tab)["coord"])
+    assert aug(sample, None) is sample
+
+
+def test_translation_moves_positions_not_deltas():
+    from pointact.data.transforms import RandomTranslation
+
+    sample = _scene_sample(np.array([0.5, 0.1, 0.02]), 0.3, np.array([0.2, -0.3, 0.4]), 0.0, 0.0)
+    out = RandomTranslation(LAYOUT, (0.05, 0.05, 0.01))(sample, np.random.default_rng(3))
+    t = out["coord"][0] - sample["coord"][0]
+    assert np.linalg.norm(t) > 1e-3 and np.all(np.abs(t) <= [0.05, 0.05, 0.01])
+    np.testing.assert_allclose(out["coord"] - sample["coord"], np.broadcast_to(t, sample["coord"].shape), atol=1e-6)
+    np.testing.assert_allclose(out["state"][:3] - sample["state"][:3], t, atol=1e-6)
+    np.testing.assert_allclose(out["action"][:, 3:6] - sample["action"][:, 3:6], np.broadcast_to(t, (3, 3)), atol=1e-6)
+    np.testing.assert_array_equal(out["action"][:, :3], sample["action"][:, :3])
+    np.testing.assert_array_equal(out["action"][:, 6:], sample["action"][:, 6:])
+
+
+def test_layout_validation():
+    with pytest.raises(ValueError, match="overlap"):
+        StateActionLayout(state=(Segment("position", 0, 3), Segment("delta", 2, 5)))
+    with pytest.raises(ValueError, match="quat rotation spans 4"):
+        Segment("rotation", 0, 3, "quat")
+    lay = StateActionLayout.from_dict(LAYOUT.to_dict())
+    assert lay == LAYOUT
+
+
+# ----------------------------------------------------------------------------- pipeline end to end
+def _cfg(tiny_store, **kw):
+    pc = PointCloudConfig((-0.5, -0.5, -0.01), (0.5, 0.5, 0.3), voxel_size_m=0.02, max_points=256)
+    layout = StateActionLayout(state=(), action=(Segment("delta", 0, 3),))
+    return DataConfig(root=str(tiny_store), chunk_size=4, point_cloud=pc, vlm_cameras=("front",), image_size=16,
+                      layout=layout, seed=0, **kw)
+
+
+def test_make_dataset_collate_and_dataloader(tiny_store):
+    cfg = _cfg(tiny_store)
+    ds = make_dataset(cfg, train=True)
+    s = ds[0]
+    assert set(s) >= {"coord", "feat", "state", "action", "action_is_pad", "images", "instruction"}
+    assert "depths" not in s and "K_cam" not in s
+    assert s["images"][0].shape == (16, 16, 3) and len(s["images"]) == 1
+    assert (s["coord"] >= np.array([-0.6, -0.6, -0.1])).all()
+    np.testing.assert_array_equal(ds[0]["coord"], s["coord"])  # seeded: same sample for the same (epoch, i)
+    ds.set_epoch(1)
+    assert not np.array_equal(ds[0]["coord"], s["coord"])
+    loader = torch.utils.data.DataLoader(ds, batch_size=3, collate_fn=collate_samples, num_workers=0)
+    batch = next(iter(loader))
+    n = [len(ds[i]["coord"]) for i in range(3)]
+    assert batch["offset"].tolist() == np.cumsum(n).tolist() and batch["offset"].dtype == torch.int64
+    assert batch["coord"].shape == (sum(n), 3) and batch["feat"].shape == (sum(n), 6)
+    assert batch["state"].shape == (3, 4) and batch["action"].shape == (3, 4, 3)
+    assert batch["action_is_pad"].dtype == torch.bool and batch["instruction"] == ["task 0"] * 3
+    assert len(batch["images"]) == 3 and batch["images"][0][0].dtype == np.uint8
+    # Inference chain: no augmentation, deterministic, and the cloud is exactly make_point_cloud's.
+    from pointact.geometry import make_point_cloud
+
+    infer = make_transforms(cfg, train=False)
+    raw = EpisodeStore(tiny_store).get_frame(2)
+    a = infer(raw, None)
+    coord, feat = make_point_cloud(raw, cfg.point_cloud)
+    np.testing.assert_array_equal(a["coord"], coord)
+    np.testing.assert_array_equal(a["feat"], feat)
+
+
+def test_collate_mixed_sizes_and_vlm_tokens():
+    samples = []
+    for n, L in ((5, 2), (9, 4)):
+        samples.append({"coord": np.random.rand(n, 3), "feat": np.random.rand(n, 6), "state": np.zeros(2),
+                        "instruction": "x", "images": [], "vlm_tokens": np.ones((L, 8))})
+    b = collate_samples(samples)
+    assert b["offset"].tolist() == [5, 14] and b["vlm_tokens"].shape == (2, 4, 8)
+    assert b["vlm_mask"].tolist() == [[True, True, False, False], [True] * 4]
+    samples[1]["state"] = np.zeros(3)
+    with pytest.raises(ValueError, match="different state shapes"):
+        collate_samples(samples)
+
+
+def test_dataset_stats_match_frames(tiny_store):
+    stats = compute_dataset_stats(tiny_store)
+    s = EpisodeStore(tiny_store)
+    ref = compute_norm_stats(s.lowdim("action"))
+    np.testing.assert_allclose(stats["action"].mean, ref.mean)
+    np.testing.assert_allclose(stats["action"].q99, ref.q99)
+    assert stats["state"].mean.shape == (4,)
+    sub = compute_dataset_stats(tiny_store, keys=("action",), episodes=[1])
+    np.testing.assert_allclose(sub["action"].mean, [1, 1, 101])
+
+
+def test_config_validation_and_round_trip(tiny_store):
+    cfg = _cfg(tiny_store)
+    assert DataConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="chunk_size=1"):
+        DataConfig(chunk_size=4, keyframes_from="kf")
+    with pytest.raises(ValueError, match="max_yaw_rad"):
+        AugmentConfig(max_yaw_rad=4.0)
+    assert cfg.yaw_centre() == (0.0, 0.0, 0.145)
+    with pytest.raises(ValueError, match=r"data\.root"):
+        make_dataset(DataConfig())
