@@ -45,7 +45,7 @@ def test_label_round_trip_exact_to_half_bin(bin_size):
 
 
 def test_labels_only_use_own_sample_points():
-    coord, offset, batch = _cloud([30, 30])
+    coord, _offset, batch = _cloud([30, 30])
     coord[30:] += 10.0  # sample 1 lives far away
     target = torch.tensor([[[0.2, 0.2, 0.2]], [[10.2, 10.2, 10.2]]])
     labels = encode_position_labels(coord, batch, target, 20, 0.01)
@@ -54,11 +54,11 @@ def test_labels_only_use_own_sample_points():
 
 
 def test_segment_log_softmax_matches_per_sample_softmax():
-    coord, offset, batch = _cloud([5, 9, 3])
+    _coord, offset, batch = _cloud([5, 9, 3])
     logits = torch.randn(17, 2, 3, 8) * 5
     out = segment_log_softmax(logits, batch, 3)
     starts = [0, 5, 14]
-    for b, (s, e) in enumerate(zip(starts, offset.tolist())):
+    for b, (s, e) in enumerate(zip(starts, offset.tolist())):  # noqa: B007
         ref = logits[s:e].permute(1, 2, 0, 3).reshape(2, 3, -1).log_softmax(-1)
         torch.testing.assert_close(out[s:e].permute(1, 2, 0, 3).reshape(2, 3, -1), ref)
     assert b == 2
@@ -80,7 +80,7 @@ def test_euler_bins_wrap_around():
 
 
 def test_classification_head_loss_and_decode_vectorised_over_batch():
-    coord, offset, batch = _cloud([20, 35])
+    coord, _offset, batch = _cloud([20, 35])
     head = PointClassificationHead(6, 8, 16, pos_bins=20, bin_size_m=0.01, rot_bins=72)
     feat = torch.randn(55, 6)
     tokens = torch.randn(2, 1, 8)

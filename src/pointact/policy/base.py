@@ -122,6 +122,12 @@ class Policy(nn.Module):
                 raise ValueError(f"feat must be (N_total, C) with N_total = {coord.shape[0]} rows, got {tuple(feat.shape)}")
             if offset.dim() != 1 or offset.shape[0] != n_b or offset.dtype not in (torch.int64, torch.int32):
                 raise ValueError(f"offset must be int64 (B,) = ({n_b},) cumulative counts, got {offset.dtype} {tuple(offset.shape)}")
+            ptv3 = getattr(cfg, "ptv3", None)
+            if ptv3 is not None and feat.shape[1] != ptv3.in_channels:
+                raise ValueError(
+                    f"feat has {feat.shape[1]} columns but ptv3.in_channels={ptv3.in_channels}; "
+                    "build the clouds with the checkpoint's point_cloud config"
+                )
             counts = torch.diff(offset, prepend=offset.new_zeros(1))
             if (counts <= 0).any():
                 raise ValueError(f"every sample needs at least one point; offset {offset.tolist()} has an empty sample")

@@ -205,6 +205,12 @@ class PolicyConfig:
             v = getattr(self, name, None)
             if isinstance(v, dict):
                 setattr(self, name, _dataclass_from_dict(_nested_class(name), v))
+        ptv3, pc = getattr(self, "ptv3", None), self.point_cloud
+        if ptv3 is not None and pc is not None and pc.in_channels != ptv3.in_channels:
+            raise ValueError(
+                f"point_cloud.features={pc.features!r} gives {pc.in_channels} feature columns but "
+                f"ptv3.in_channels={ptv3.in_channels}; make them agree (e.g. features='xyz_rgb_normal' for 9)"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not self.grid_size_m > 0:
@@ -256,8 +262,8 @@ class PointACTConfig(PolicyConfig):
     loss: Literal["l2", "l1"] = "l2"
     cross_attn: bool = True
     cross_attn_points: bool = True
-    action_mlp_ratio: float = 4.0
-    cross_mlp_ratio: float = 2.0
+    action_mlp_ratio: float = 2.0
+    cross_mlp_ratio: float = 1.0
     head_hidden: int = 256
     head_layers: int = 2
     classification: ClassificationConfig = field(default_factory=ClassificationConfig)
@@ -289,18 +295,27 @@ class PointACTConfig(PolicyConfig):
     # -- presets -------------------------------------------------------------------------------
     @classmethod
     def small(cls, **kw: Any) -> PointACTConfig:
-        """PTv3-S point path; ≈59M parameters for the whole PointACT module (paper §IV)."""
-        return cls(**{"ptv3": _ptv3_preset("small"), "vlm_proj_dim": 512, **kw})
+        """PTv3-S (PTv3 paper layout) point path: ≈59M parameters for the whole PointACT module
+        (with a 2048-wide VLM, e.g. Qwen2.5-VL-3B; printed by ``benchmarks/policy.py``)."""
+        return cls(**{"ptv3": _ptv3_preset("small"), "vlm_proj_dim": 512, "action_mlp_ratio": 1.0,
+                      "cross_mlp_ratio": 1.0, **kw})
 
     @classmethod
     def base(cls, **kw: Any) -> PointACTConfig:
-        """PTv3-B point path; ≈167M parameters for the whole PointACT module."""
-        return cls(**{"ptv3": _ptv3_preset("base"), "vlm_proj_dim": 768, **kw})
+        """PTv3-B (Sonata layout) point path: ≈167M parameters for the whole PointACT module."""
+        return cls(**{"ptv3": _ptv3_preset("base"), "vlm_proj_dim": 512, "action_mlp_ratio": 1.0,
+                      "cross_mlp_ratio": 1.0, **kw})
 
     @classmethod
     def large(cls, **kw: Any) -> PointACTConfig:
-        """PTv3-L (Concerto-large encoder) point path; ≈314M parameters for the PointACT module."""
-        return cls(**{"ptv3": _ptv3_preset("large"), "vlm_proj_dim": 1024, **kw})
+        """PTv3-L point path (Concerto-large encoder, 207.67M, + a light U-Net decoder
+        (64, 128, 256, 384) x 2 blocks): ≈314M parameters for the whole PointACT module."""
+        ptv3 = _nested_class("ptv3").large(
+            enc_mode=False, dec_channels=(64, 128, 256, 384), dec_depths=(2, 2, 2, 2),
+            dec_num_head=(4, 8, 16, 24), dec_patch_size=(1024, 1024, 1024, 1024),
+        )
+        pc = _nested_class("point_cloud")(features="xyz_rgb_normal")
+        return cls(**{"ptv3": ptv3, "point_cloud": pc, "vlm_proj_dim": 1024, "action_mlp_ratio": 2.0, "cross_mlp_ratio": 2.0, **kw})
 
     @classmethod
     def tiny(cls, **kw: Any) -> PointACTConfig:
@@ -352,7 +367,11 @@ class Gr00tConfig(PolicyConfig):
         if self.use_points not in ("none", "last_stage", "multiscale"):
             raise ValueError(f"use_points must be 'none', 'last_stage' or 'multiscale', got {self.use_points!r}")
         if self.use_points != "none" and self.ptv3 is None:
-            self.ptv3 = _ptv3_preset("large")
+            in_ch = self.point_cloud.in_channels if self.point_cloud is not None else 6
+            self.ptv3 = _nested_class("ptv3").large(in_channels=in_ch)
+        if self.ptv3 is not None and not self.ptv3.enc_mode:
+            # the baselines read encoder stages only: build no decoder
+            self.ptv3 = dataclasses.replace(self.ptv3, enc_mode=True)
         if len(self.timestep_beta) != 2 or min(self.timestep_beta) <= 0:
             raise ValueError(f"timestep_beta must be two positive numbers (a, b), got {self.timestep_beta!r}")
         self.timestep_beta = tuple(float(v) for v in self.timestep_beta)

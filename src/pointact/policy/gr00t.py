@@ -31,6 +31,7 @@ from pointact.policy.layers import (
     packed_to_padded,
     timestep_embedding,
 )
+from pointact.ptv3.structure import grid_sample
 
 __all__ = ["DiTBlock", "Gr00tPolicy"]
 
@@ -98,7 +99,8 @@ class Gr00tPolicy(Policy):
     def _point_context(self, ctx: PolicyContext) -> tuple[torch.Tensor, torch.Tensor]:
         """Point tokens ``(B, Lp, vlm_proj_dim)`` and mask ``(B, Lp)``."""
         cfg = self.config
-        stages = self.point_encoder.forward_stages(ctx.coord, ctx.feat, ctx.offset, cfg.grid_size_m)
+        keep, offset = grid_sample(ctx.coord, ctx.offset, cfg.grid_size_m)  # one point per voxel
+        stages = self.point_encoder.forward_stages(ctx.coord[keep], ctx.feat[keep], offset, cfg.grid_size_m)
         if cfg.use_points == "last_stage":
             st = stages[-1]
             idx, valid = packed_to_padded(st.offset)

@@ -200,7 +200,7 @@ class PointACTExpert(nn.Module):
             cross_attn=cfg.cross_attn, cross_attn_points=cfg.cross_attn_points, dropout=cfg.dropout,
         )
         total_blocks = sum(p.enc_depths)
-        dpr = torch.linspace(0, p.drop_path, max(total_blocks, 1)).tolist()
+        dpr = [p.drop_path * i / max(total_blocks - 1, 1) for i in range(max(total_blocks, 1))]
 
         def blk(c, h, k, i, dp):
             return PointActionBlock(
