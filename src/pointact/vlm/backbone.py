@@ -29,7 +29,14 @@ __all__ = ["VLMBackbone", "build_vlm_backbone", "check_model_dir", "hash_model_d
 logger = logging.getLogger(__name__)
 
 _IDENTITY_FORMAT = 1
-_SPECIAL = ("<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>", "<|image_pad|>", "<|endoftext|>")
+_SPECIAL = (
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|image_pad|>",
+    "<|endoftext|>",
+)
 _QWEN25_IDS = {
     "<|endoftext|>": 151643,
     "<|im_start|>": 151644,
@@ -41,6 +48,7 @@ _QWEN25_IDS = {
 _HASH_FULL_LIMIT = 256 * 2**20  # files up to 256 MiB are hashed whole
 _HASH_CHUNK = 4 * 2**20
 _HASH_CACHE: dict[tuple[str, int, int], str] = {}
+_TOKENIZER_CACHE: dict[tuple[str, tuple[int, ...]], object] = {}
 
 
 def check_model_dir(path: str | os.PathLike) -> Path:
@@ -54,7 +62,9 @@ def check_model_dir(path: str | os.PathLike) -> Path:
     )
     if not model_dir.is_dir():
         raise ValueError(f"VLM weights directory {model_dir} does not exist: {layout}")
-    missing = [name for name in ("config.json", "preprocessor_config.json") if not (model_dir / name).is_file()]
+    missing = [
+        name for name in ("config.json", "preprocessor_config.json") if not (model_dir / name).is_file()
+    ]
     if not list(model_dir.glob("*.safetensors")):
         missing.append("model*.safetensors")
     if not (model_dir / "tokenizer.json").is_file() and not (
@@ -98,7 +108,14 @@ def hash_model_dir(model_dir: Path) -> str:
         and (
             p.suffix == ".safetensors"
             or p.name
-            in ("config.json", "preprocessor_config.json", "tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json")
+            in (
+                "config.json",
+                "preprocessor_config.json",
+                "tokenizer.json",
+                "vocab.json",
+                "merges.txt",
+                "tokenizer_config.json",
+            )
         )
     )
     digest = hashlib.sha256()
@@ -106,6 +123,22 @@ def hash_model_dir(model_dir: Path) -> str:
         digest.update(name.encode())
         digest.update(_hash_file(model_dir / name).encode())
     return digest.hexdigest()
+
+
+def _load_tokenizer(model_dir: Path):
+    """``AutoTokenizer.from_pretrained`` memoised per directory and file versions (parsing takes seconds).
+
+    Backbones only call the tokenizer, never modify it, so sharing one instance is safe.
+    """
+    from transformers import AutoTokenizer
+
+    files = sorted(
+        p for p in model_dir.iterdir() if p.name.startswith(("tokenizer", "vocab", "merges", "special"))
+    )
+    key = (str(model_dir.resolve()), tuple(p.stat().st_mtime_ns for p in files))
+    if key not in _TOKENIZER_CACHE:
+        _TOKENIZER_CACHE[key] = AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
+    return _TOKENIZER_CACHE[key]
 
 
 def _torch_dtype(name: str) -> torch.dtype:
@@ -119,7 +152,9 @@ class VLMBackbone(nn.Module):
     requires_grad False, the module stays in eval mode and `encode` runs under ``no_grad``.
     """
 
-    def __init__(self, cfg: VLMConfig, model: nn.Module, tokenizer, image_params: ImageParams, weights_hash: str):
+    def __init__(
+        self, cfg: VLMConfig, model: nn.Module, tokenizer, image_params: ImageParams, weights_hash: str
+    ):
         super().__init__()
         self.cfg = cfg
         self.model = model
@@ -132,7 +167,9 @@ class VLMBackbone(nn.Module):
         self.special_ids = {name: tokenizer.convert_tokens_to_ids(name) for name in _SPECIAL}
         mismatch = {k: v for k, v in self.special_ids.items() if v != _QWEN25_IDS[k]}
         if mismatch:
-            raise ValueError(f"tokenizer special ids {mismatch} differ from Qwen2.5's {_QWEN25_IDS}; wrong tokenizer files")
+            raise ValueError(
+                f"tokenizer special ids {mismatch} differ from Qwen2.5's {_QWEN25_IDS}; wrong tokenizer files"
+            )
         if model.config.image_token_id != self.special_ids["<|image_pad|>"]:
             raise ValueError(
                 f"config.json image_token_id {model.config.image_token_id} != tokenizer <|image_pad|> "
@@ -212,7 +249,9 @@ class VLMBackbone(nn.Module):
             "attention_mask": attention_mask.long().to(device),
         }
         if self.cfg.use_images:
-            pixel_values, grid_thw = preprocess_views([v for views in images for v in views], self.side, self.image_params)
+            pixel_values, grid_thw = preprocess_views(
+                [v for views in images for v in views], self.side, self.image_params
+            )
             inputs["pixel_values"] = torch.from_numpy(pixel_values).to(device=device, dtype=self.model.dtype)
             inputs["image_grid_thw"] = torch.from_numpy(grid_thw).to(device)
             inputs["mm_token_type_ids"] = (input_ids == self.special_ids["<|image_pad|>"]).int().to(device)
@@ -253,15 +292,21 @@ def build_vlm_backbone(cfg: VLMConfig) -> VLMBackbone:
     Layers above ``cfg.select_layer`` are never materialised: the config is truncated before
     loading (their checkpoint tensors are skipped). Nothing is downloaded (``local_files_only``).
     """
-    from transformers import AutoTokenizer, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+    from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
     from transformers.utils import logging as hf_logging
 
-    model_dir = ensure_tiny_qwen25vl(cfg.tiny_dir, cfg.tiny) if cfg.is_tiny else check_model_dir(cfg.model_path)
+    model_dir = (
+        ensure_tiny_qwen25vl(cfg.tiny_dir, cfg.tiny) if cfg.is_tiny else check_model_dir(cfg.model_path)
+    )
     if (model_dir / TINY_MARKER_FILE).is_file():
-        logger.warning("VLM backbone %s is the TINY Qwen2.5-VL with RANDOM weights (tests/demo only)", model_dir)
+        logger.warning(
+            "VLM backbone %s is the TINY Qwen2.5-VL with RANDOM weights (tests/demo only)", model_dir
+        )
     hf_config = Qwen2_5_VLConfig.from_pretrained(model_dir, local_files_only=True)
     if hf_config.model_type != "qwen2_5_vl":
-        raise ValueError(f"{model_dir}/config.json has model_type {hf_config.model_type!r}, expected 'qwen2_5_vl'")
+        raise ValueError(
+            f"{model_dir}/config.json has model_type {hf_config.model_type!r}, expected 'qwen2_5_vl'"
+        )
     text_config = hf_config.text_config
     n_layers = text_config.num_hidden_layers
     keep = n_layers if cfg.select_layer is None else cfg.select_layer
@@ -301,7 +346,7 @@ def build_vlm_backbone(cfg: VLMConfig) -> VLMBackbone:
     del full
     if keep < n_layers:
         model.language_model.norm = nn.Identity()  # hidden_states[k] of the full model is pre-norm
-    tokenizer = AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
+    tokenizer = _load_tokenizer(model_dir)
     backbone = VLMBackbone(cfg, model, tokenizer, image_params, hash_model_dir(model_dir))
     logger.info(
         "VLM backbone from %s: %d/%d LLM layers, hidden %d, %s, %d tokens per %dpx view, frozen=%s",

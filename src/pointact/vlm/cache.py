@@ -132,7 +132,9 @@ class VLMFeatureCache:
         """
         use_images = self.backbone.cfg.use_images
         validate_inputs(images, instructions, use_images)
-        keys = [self.key(images[b] if images is not None else None, text) for b, text in enumerate(instructions)]
+        keys = [
+            self.key(images[b] if images is not None else None, text) for b, text in enumerate(instructions)
+        ]
         found = [self._load(k) for k in keys]
         missing = [b for b, t in enumerate(found) if t is None]
         if missing:

@@ -64,7 +64,10 @@ class TinyQwenConfig:
                 f"TinyQwenConfig.num_attention_heads ({self.num_attention_heads}) must be a multiple of "
                 f"num_key_value_heads ({self.num_key_value_heads})"
             )
-        if self.vision_hidden_size % self.vision_num_heads or (self.vision_hidden_size // self.vision_num_heads) % 2:
+        if (
+            self.vision_hidden_size % self.vision_num_heads
+            or (self.vision_hidden_size // self.vision_num_heads) % 2
+        ):
             raise ValueError(
                 f"TinyQwenConfig.vision_hidden_size ({self.vision_hidden_size}) / vision_num_heads "
                 f"({self.vision_num_heads}) must be an even integer"
@@ -117,7 +120,9 @@ class VLMConfig:
                 f"vlm.model_path must be 'tiny' or a local Qwen2.5-VL directory, got {self.model_path!r}"
             )
         if self.select_layer is not None and (
-            isinstance(self.select_layer, bool) or not isinstance(self.select_layer, int) or self.select_layer < 0
+            isinstance(self.select_layer, bool)
+            or not isinstance(self.select_layer, int)
+            or self.select_layer < 0
         ):
             raise ValueError(
                 f"vlm.select_layer must be None or an int >= 0 (number of LLM layers kept), got {self.select_layer!r}"

@@ -51,7 +51,9 @@ def snap_image_size(image_size: int, factor: int) -> int:
     return max(factor, round(image_size / factor) * factor)
 
 
-def validate_inputs(images: Sequence[Sequence[np.ndarray]] | None, instructions: Sequence[str], use_images: bool) -> None:
+def validate_inputs(
+    images: Sequence[Sequence[np.ndarray]] | None, instructions: Sequence[str], use_images: bool
+) -> None:
     """Raise ValueError naming the bad sample/view if `images`/`instructions` break the encode contract."""
     if isinstance(instructions, str) or not isinstance(instructions, Sequence):
         raise ValueError(
@@ -71,7 +73,9 @@ def validate_inputs(images: Sequence[Sequence[np.ndarray]] | None, instructions:
             )
         return
     if images is None:
-        raise ValueError("images is None but vlm.use_images=True; pass per-sample view lists or set use_images=False")
+        raise ValueError(
+            "images is None but vlm.use_images=True; pass per-sample view lists or set use_images=False"
+        )
     if len(images) != len(instructions):
         raise ValueError(
             f"images has {len(images)} samples but instructions has {len(instructions)}; "
@@ -110,7 +114,9 @@ def _resize_square(view: np.ndarray, side: int) -> np.ndarray:
     return np.asarray(Image.fromarray(view).resize((side, side), resample=Image.Resampling.BICUBIC))
 
 
-def preprocess_views(views: Sequence[np.ndarray], side: int, params: ImageParams) -> tuple[np.ndarray, np.ndarray]:
+def preprocess_views(
+    views: Sequence[np.ndarray], side: int, params: ImageParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Turn V views into Qwen2.5-VL vision-tower input.
 
     Args:
@@ -164,9 +170,16 @@ def build_prompt_ids(
     if system_ids:
         prefix = [im_start, *system_ids, im_end, *newline_ids]
     prefix += [im_start, *user_ids]
-    vision = [special["<|vision_start|>"], *([special["<|image_pad|>"]] * tokens_per_view), special["<|vision_end|>"]]
+    vision = [
+        special["<|vision_start|>"],
+        *([special["<|image_pad|>"]] * tokens_per_view),
+        special["<|vision_end|>"],
+    ]
     suffix = [im_end, *newline_ids, im_start, *assistant_ids]
-    return [prefix + vision * n_views + list(ids) + suffix for ids, n_views in zip(instruction_ids, views_per_sample)]
+    return [
+        prefix + vision * n_views + list(ids) + suffix
+        for ids, n_views in zip(instruction_ids, views_per_sample)
+    ]
 
 
 def tokens_per_view(side: int, params: ImageParams) -> int:

@@ -104,13 +104,19 @@ def make_qwen_tokenizer():
         pad_token="<|endoftext|>",
     )
     tokenizer.add_special_tokens(
-        {"additional_special_tokens": [AddedToken(t, special=True, normalized=False) for t in QWEN25_SPECIAL_TOKENS]}
+        {
+            "additional_special_tokens": [
+                AddedToken(t, special=True, normalized=False) for t in QWEN25_SPECIAL_TOKENS
+            ]
+        }
     )
     tokenizer.eos_token = "<|im_end|>"  # as in the Instruct checkpoints; set after the ids are fixed
     ids = tokenizer.convert_tokens_to_ids(list(QWEN25_SPECIAL_TOKENS))
     expected = list(range(_FIRST_SPECIAL_ID, _FIRST_SPECIAL_ID + len(QWEN25_SPECIAL_TOKENS)))
     if ids != expected:
-        raise ValueError(f"special token ids {ids} differ from Qwen2.5's {expected}; the tokenizer build is broken")
+        raise ValueError(
+            f"special token ids {ids} differ from Qwen2.5's {expected}; the tokenizer build is broken"
+        )
     return tokenizer
 
 
