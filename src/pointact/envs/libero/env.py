@@ -14,7 +14,11 @@ HDF5 demonstrations) are OpenGL read-outs, bottom row first, i.e. vertically fli
 Observations follow the raw observation dict of ``docs/architecture.md``:
 
 - ``images[cam]`` uint8 (H, W, 3), row 0 = top;
-- ``depths[cam]`` float32 (H, W), metres along the OpenCV camera z axis, 0 = nothing hit;
+- ``depths[cam]`` float32 (H, W), metres along the OpenCV camera z axis, 0 = invalid: nothing
+  hit, or (with ``mask_depth_outside_workspace``, the default) the pixel's 3-D point lies outside
+  the scene's workspace box. LIBERO's arenas put their tables at different heights, so the crop
+  is per scene and is baked into the depth here (and by the importer), the same at training and
+  at evaluation; :func:`libero_point_cloud_config` then needs no box of its own;
 - ``K_cam[cam]`` float32 (3, 3): ``f = 0.5 H / tan(fovy / 2)``, principal point at
   ``((W - 1) / 2, (H - 1) / 2)`` (pixel centres at integer coordinates);
 - ``T_world_cam[cam]`` float32 (4, 4): ``[cam_xmat @ diag(1, -1, -1) | cam_xpos]`` (MuJoCo
@@ -24,8 +28,8 @@ Observations follow the raw observation dict of ``docs/architecture.md``:
   and the two gripper finger joint positions (2, metres) — the layout of the openpi LIBERO
   policies;
 - ``instruction`` str, the task's language;
-- ``points`` float32 (N, 6) (only with ``LiberoEnvConfig.with_points``): xyz world + rgb in [0, 1]
-  of all configured cameras, cropped to the workspace box (:meth:`LiberoEnv.workspace_box`).
+- ``points`` float32 (N, 6) (only with ``LiberoEnvConfig.with_points``): xyz world + rgb in [0, 1],
+  the cloud of :func:`pointact.geometry.make_point_cloud` with :func:`libero_point_cloud_config`.
 
 Actions are float32 (7,): OSC_POSE deltas ``[dx, dy, dz, drx, dry, drz]`` in [-1, 1] (scaled by
 the controller to 5 cm / 0.5 rad per step) and the gripper command (-1 open, +1 close).
@@ -74,6 +78,18 @@ CAMERAS = ("agentview", "robot0_eye_in_hand")
 WORKSPACE_X_REL_BASE_M = (0.0, 1.3)
 WORKSPACE_Y_M = (-0.7, 0.7)
 WORKSPACE_Z_REL_SURFACE_M = (0.01, 0.8)
+
+
+def libero_point_cloud_config(**overrides: Any):
+    """The :class:`pointact.geometry.PointCloudConfig` for LIBERO: 1 cm voxels, at most 4096 points,
+    ``feat = [xyz, rgb]``. No crop box: the per-scene workspace crop is already applied to the
+    depth images (``mask_depth_outside_workspace``). Keyword arguments override any field.
+    """
+    from pointact.geometry import PointCloudConfig
+
+    kwargs: dict[str, Any] = {"voxel_size_m": 0.01, "max_points": 4096, "features": "xyz_rgb", "max_depth_m": 5.0}
+    kwargs.update(overrides)
+    return PointCloudConfig(**kwargs)
 
 
 def canonical_suite(suite: str) -> str:
@@ -151,7 +167,9 @@ class LiberoEnvConfig:
         cameras: rendered cameras, a subset of :data:`CAMERAS`.
         image_size: images are ``(image_size, image_size)`` pixels (the protocol uses 256).
         render_depth: also render depth (needed for point clouds).
-        with_points: add ``points`` (N, 6), the workspace-cropped world-frame cloud, to each obs.
+        with_points: add ``points`` (N, 6), the world-frame cloud of :func:`libero_point_cloud_config`.
+        mask_depth_outside_workspace: zero the depth of pixels whose point is outside
+            :meth:`LiberoEnv.workspace_box` (the per-scene crop).
         max_episode_steps: policy steps before truncation; ``None`` = the suite's protocol value.
         num_wait_steps: no-op steps performed inside :meth:`LiberoEnv.reset`.
         terminate_on_success: ``terminated`` becomes True at the first successful step.
@@ -165,6 +183,7 @@ class LiberoEnvConfig:
     image_size: int = 256
     render_depth: bool = True
     with_points: bool = False
+    mask_depth_outside_workspace: bool = True
     max_episode_steps: int | None = None
     num_wait_steps: int = NUM_WAIT_STEPS
     terminate_on_success: bool = True
@@ -240,6 +259,7 @@ class LiberoEnv:
         self._renderer = None
         self._model = None
         self._surface_z: float | None = None
+        self._pc_cfg = None
         self._steps = 0
         self._started = False
         self.init_state_id: int | None = None
@@ -416,23 +436,30 @@ class LiberoEnv:
         obs["K_cam"] = {c: self.intrinsics(c) for c in cams}
         obs["T_world_cam"] = {c: self.camera_extrinsics(c) for c in cams}
         if self.cfg.render_depth:
-            obs["depths"] = {c: self.render(c, depth=True) for c in cams}
+            obs["depths"] = {}
+            for c in cams:
+                depth = self.render(c, depth=True)
+                if self.cfg.mask_depth_outside_workspace:
+                    depth = self.mask_depth(depth, obs["K_cam"][c], obs["T_world_cam"][c])
+                obs["depths"][c] = depth
         if self.cfg.with_points:
-            obs["points"] = self.point_cloud(obs)
+            from pointact.geometry import make_point_cloud
+
+            if self._pc_cfg is None:
+                self._pc_cfg = libero_point_cloud_config()
+            coord, feat = make_point_cloud(obs, self._pc_cfg)
+            obs["points"] = np.concatenate([coord, feat[:, 3:6]], axis=1)
         return obs
 
-    def point_cloud(self, obs: dict[str, Any]) -> np.ndarray:
-        """World-frame cloud float32 (N, 6) ``[xyz, rgb in [0, 1]]`` of ``obs``'s cameras, cropped
-        to :meth:`workspace_box` (no voxelisation or sampling: the policy's transforms do that)."""
-        from pointact.geometry.camera import backproject_depth
+    def mask_depth(self, depth_m: np.ndarray, K_cam: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+        """``depth_m`` (H, W) with 0 wherever the back-projected point is outside :meth:`workspace_box`."""
+        from pointact.geometry.camera import organized_points
 
+        xyz, valid = organized_points(depth_m, K_cam, T_world_cam)
         lo, hi = self.workspace_box()
-        parts = []
-        for c in obs["depths"]:
-            xyz, rgb = backproject_depth(obs["depths"][c], obs["K_cam"][c], obs["T_world_cam"][c], obs["images"][c])
-            keep = np.all((xyz >= lo) & (xyz <= hi), axis=1)
-            parts.append(np.concatenate([xyz[keep], rgb[keep]], axis=1))
-        return np.concatenate(parts, axis=0).astype(np.float32)
+        with np.errstate(invalid="ignore"):
+            inside = valid & np.all((xyz >= lo) & (xyz <= hi), axis=-1)
+        return np.where(inside, depth_m, np.float32(0.0)).astype(np.float32)
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -1,0 +1,206 @@
+"""``pointact import libero``: original LIBERO HDF5 demonstrations -> the episode store, with depth.
+
+The LIBERO HDF5 files (``<suite>/<task>_demo.hdf5``) hold, per demonstration,
+``data/demo_<i>/{actions (T, 7), states (T, D), rewards, dones, obs/{agentview_rgb, eye_in_hand_rgb,
+ee_pos, ee_ori, gripper_states, joint_states, ...}}`` and, on ``data``, the attributes
+``problem_info`` (JSON with ``language_instruction``), ``env_args`` and ``bddl_file_name``. They
+carry no depth, so every demonstration is *replayed state by state*: each recorded MuJoCo state
+is set in the LIBERO simulator of its task and the cameras are rendered there (RGB, depth with
+the per-scene workspace crop, OpenCV camera parameters; see :mod:`pointact.envs.libero.env`).
+The stored state is the adapter's 8-D proprioception of the replayed state, the action the
+recorded one.
+
+Demonstrations whose final state does not satisfy the task's goal are filtered out (listed in
+``<store>/libero_import_filtered.json``). Imported demonstrations are recognised by their source
+(``<file stem>/<demo key>`` in the episode info), so an interrupted import resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pointact.envs.libero.env import SUITES, LiberoEnv, LiberoEnvConfig, canonical_suite
+
+logger = logging.getLogger(__name__)
+
+FILTERED_FILE = "libero_import_filtered.json"
+STATE_SPACE = "eef xyz (m, world) + eef axis-angle (rad, world) + 2 gripper finger qpos (m)"
+ACTION_SPACE = "OSC_POSE delta [dx, dy, dz, drx, dry, drz] in [-1, 1] + gripper (-1 open, +1 close)"
+_DEMO_RE = re.compile(r"^demo_(\d+)$")
+
+
+def _require_h5py():
+    try:
+        import h5py
+    except ImportError as err:  # pragma: no cover - depends on the install
+        raise ImportError("reading LIBERO HDF5 files needs h5py: pip install 'pointact[data]'") from err
+    return h5py
+
+
+def _attr_str(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def demo_keys(data_group) -> list[str]:
+    """``demo_<i>`` keys of an HDF5 ``data`` group in numeric order."""
+    keys = [k for k in data_group if _DEMO_RE.match(k)]
+    return sorted(keys, key=lambda k: int(_DEMO_RE.match(k).group(1)))
+
+
+def task_of_file(path: Path, data_attrs: dict[str, Any], suite: str | None = None) -> tuple[str, int, str]:
+    """``(suite, task_id, instruction)`` of a LIBERO HDF5 file, from its ``bddl_file_name`` attribute
+    (else the file name ``<task>_demo.hdf5``); the suite from ``suite``, the parent folder, or a search."""
+    from pointact.envs.libero.env import require_libero
+
+    benchmark, _, _ = require_libero()
+    if "bddl_file_name" in data_attrs:
+        task = Path(_attr_str(data_attrs["bddl_file_name"])).stem
+    else:
+        task = path.stem.removesuffix("_demo")
+    if suite is not None:
+        candidates = [canonical_suite(suite)]
+    elif path.parent.name.lower().replace("-", "_").removeprefix("libero_") in SUITES:
+        candidates = [canonical_suite(path.parent.name)]
+    else:
+        candidates = list(SUITES.values())
+    for name in candidates:
+        names = benchmark.get_benchmark_dict()[name]().get_task_names()
+        if task in names:
+            instruction = ""
+            if "problem_info" in data_attrs:
+                instruction = json.loads(_attr_str(data_attrs["problem_info"])).get("language_instruction", "")
+            return name, names.index(task), instruction
+    raise ValueError(
+        f"{path}: task {task!r} is in none of the LIBERO suites {candidates}; pass --suite or rename the file "
+        "to <task>_demo.hdf5"
+    )
+
+
+def import_libero(
+    hdf5_paths: Sequence[str | Path],
+    dst: str | Path,
+    suite: str | None = None,
+    cameras: tuple[str, ...] = ("agentview",),
+    image_size: int = 256,
+    max_demos_per_file: int | None = None,
+    progress: bool = True,
+) -> dict[str, int]:
+    """Replay the demonstrations of ``hdf5_paths`` into the episode store ``dst``.
+
+    Returns ``{"imported", "skipped", "filtered", "frames"}`` (``skipped``: already in the store or
+    already filtered by an earlier run; ``filtered``: failed the goal check in this run).
+    """
+    h5py = _require_h5py()
+    from tqdm import tqdm
+
+    from pointact.data.store import EpisodeStore, EpisodeWriter, StoreMetadata
+
+    paths = [Path(p) for p in hdf5_paths]
+    if not paths:
+        raise ValueError("no HDF5 files given; pass LIBERO demonstration files, e.g. libero_spatial/*.hdf5")
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"LIBERO HDF5 file not found: {p}")
+    if max_demos_per_file is not None and max_demos_per_file <= 0:
+        raise ValueError(f"max_demos_per_file must be > 0 (or None), got {max_demos_per_file}")
+    dst = Path(dst)
+    done: set[str] = set()
+    if (dst / "zarr.json").exists():
+        done = {json.loads(i or "{}").get("source", "") for i in EpisodeStore(dst).infos}
+    filtered_path = dst / FILTERED_FILE
+    filtered: list[str] = json.loads(filtered_path.read_text()) if filtered_path.is_file() else []
+    done.update(filtered)
+
+    jobs: list[tuple[Path, str]] = []
+    for p in paths:
+        with h5py.File(p, "r") as f:
+            if "data" not in f:
+                raise ValueError(f"{p} has no 'data' group; is it a LIBERO demonstration file?")
+            keys = demo_keys(f["data"])[:max_demos_per_file]
+        jobs.extend((p, k) for k in keys)
+
+    counts = {"imported": 0, "skipped": 0, "filtered": 0, "frames": 0}
+    writer: EpisodeWriter | None = None
+    env: LiberoEnv | None = None
+    env_key: tuple[str, int] | None = None
+    bar = tqdm(jobs, desc="import libero", unit="demo", disable=not progress)
+    try:
+        for p, key in bar:
+            source = f"{p.stem}/{key}"
+            if source in done:
+                counts["skipped"] += 1
+                continue
+            with h5py.File(p, "r") as f:
+                suite_name, task_id, instruction = task_of_file(p, dict(f["data"].attrs), suite)
+                grp = f["data"][key]
+                for k in ("actions", "states"):
+                    if k not in grp:
+                        raise ValueError(f"{p}: data/{key} has no {k!r} dataset (LIBERO schema: actions, states, obs)")
+                actions = np.asarray(grp["actions"], np.float32)
+                states = np.asarray(grp["states"], np.float64)
+            if len(actions) != len(states) or len(states) == 0:
+                raise ValueError(f"{p}: data/{key} has {len(actions)} actions and {len(states)} states; they must match")
+            if env_key != (suite_name, task_id):
+                if env is not None:
+                    env.close()
+                env = LiberoEnv(LiberoEnvConfig(suite=suite_name, task_id=task_id, cameras=cameras,
+                                                image_size=image_size, num_wait_steps=0))
+                env_key = (suite_name, task_id)
+            sim_dim = env.get_state().shape[0]
+            if states.shape[1] != sim_dim:
+                raise ValueError(
+                    f"{p}: data/{key}/states rows have {states.shape[1]} values, the {env.task_name} simulator "
+                    f"state has {sim_dim}; the file does not belong to this task / LIBERO version"
+                )
+            env.set_state(states[-1], render=False)
+            if not env.check_success():
+                counts["filtered"] += 1
+                filtered.append(source)
+                dst.mkdir(parents=True, exist_ok=True)
+                filtered_path.write_text(json.dumps(filtered))
+                logger.info("%s: final state fails the goal of %s; filtered out", source, env.task_name)
+                continue
+            if writer is None:
+                writer = EpisodeWriter(dst, StoreMetadata(
+                    fps=20.0, env="libero", cameras=list(cameras),
+                    image_hw={c: [image_size, image_size] for c in cameras}, has_depth=list(cameras),
+                    depth_unit="mm", state_dim=LiberoEnv.state_dim, action_dim=LiberoEnv.action_dim,
+                    state_space=STATE_SPACE, action_space=ACTION_SPACE,
+                    extra={"cropped_depth": True, "replayed_from": "hdf5 states"},
+                ))
+            writer.begin_episode(instruction or env.instruction, task=env.task_name, info={
+                "source": source, "suite": suite_name, "task_id": task_id, "file": str(p), "demo": key})
+            try:
+                for t in range(len(states)):
+                    writer.add_frame(env.set_state(states[t]), actions[t])
+            except BaseException:
+                writer.discard_episode()
+                raise
+            writer.end_episode(success=True)
+            counts["imported"] += 1
+            counts["frames"] += len(states)
+            bar.set_postfix(imported=counts["imported"], filtered=counts["filtered"])
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+        if env is not None:
+            env.close()
+    logger.info("libero import into %s: %s", dst, counts)
+    return counts
+
+
+def expand_hdf5_paths(items: Iterable[str | Path]) -> list[Path]:
+    """Files and directories (searched for ``*.hdf5``) -> sorted list of HDF5 files."""
+    out: list[Path] = []
+    for item in items:
+        p = Path(item)
+        out.extend(sorted(p.rglob("*.hdf5")) if p.is_dir() else [p])
+    return out
