@@ -86,6 +86,7 @@ class TrainConfig:
     seed: int = 0
     mixed_precision: MixedPrecision = "bf16"
     gradient_checkpointing: bool = False
+    vlm_cache_dir: str = ""  # frozen VLM: cache its features per frame here ("" = encode every step)
     cpu: bool = False  # force CPU even where a GPU is available
     find_unused_parameters: bool = False  # DDP: set True if some trainable parameters get no gradient
     log_every: int = 50
@@ -127,6 +128,24 @@ class TrainConfig:
                 "cosine schedule; lower --schedule.warmup_steps or raise --steps"
             )
 
+        self._check_policy_matches_data()
+
+    def _check_policy_matches_data(self) -> None:
+        """The data pipeline must produce what the policy was configured for (same H, same cloud recipe)."""
+        if self.policy is None or self.data is None:
+            return
+        for key in ("chunk_size", "point_cloud"):
+            if not (hasattr(self.policy, key) and hasattr(self.data, key)):
+                continue
+            if key == "point_cloud" and not getattr(self.data, "use_points", True):
+                continue
+            p, d = getattr(self.policy, key), getattr(self.data, key)
+            if p != d:
+                raise ValueError(
+                    f"policy.{key} ({p!r}) differs from data.{key} ({d!r}); the policy must be trained on the "
+                    f"data it will see at inference: set both, e.g. --policy.{key}... and --data.{key}..."
+                )
+
     @property
     def run_dir(self) -> Path:
         """Where checkpoints and logs go: ``output_dir`` or ``outputs/<name>``."""
@@ -164,6 +183,7 @@ RESUMABLE_CHANGES = frozenset(
         "logger",
         "wandb_project",
         "cpu",
+        "vlm_cache_dir",
         "gradient_checkpointing",
         "find_unused_parameters",
     }

@@ -9,7 +9,8 @@ So the samples of a step do not depend on the number of processes, and a resumed
 restarts at position ``s·G`` and sees exactly the batches the uninterrupted run would have.
 
 :class:`PositionSeededDataset` seeds python / numpy / torch random generators from
-``(seed, pos)`` around each ``__getitem__``, so random augmentations are reproducible too,
+``(seed, pos)`` around each ``__getitem__`` (and calls ``set_epoch(pos // N)`` on datasets that
+seed their own per-sample generators by epoch), so random augmentations are reproducible too,
 whatever the number of data-loader workers (the caller's generator states are restored).
 """
 
@@ -133,6 +134,8 @@ class PositionSeededDataset(Dataset):
             random.seed(sample_seed)
             np.random.seed(sample_seed)
             torch.manual_seed(sample_seed)
+            if hasattr(self.dataset, "set_epoch"):  # datasets with their own (seed, epoch, index) RNG
+                self.dataset.set_epoch(pos // len(self.dataset))
             try:
                 return self.dataset[index]
             finally:

@@ -20,6 +20,7 @@ uninterrupted one.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import random
 import time
@@ -88,7 +89,10 @@ def _to_device(batch: Any, device: torch.device) -> Any:
 
 
 def build_training_data(cfg: TrainConfig) -> tuple[Any, Callable | None, dict[str, Any] | None]:
-    """``(dataset, collate_fn, norm_stats)`` for ``cfg.data`` via :mod:`pointact.data`."""
+    """``(dataset, collate_fn, norm_stats)`` for ``cfg.data`` via :mod:`pointact.data`.
+
+    An unseeded data config gets ``cfg.seed`` so augmentations are reproducible (exact resume).
+    """
     from pointact import data as pdata
 
     if cfg.data is None:
@@ -96,22 +100,49 @@ def build_training_data(cfg: TrainConfig) -> tuple[Any, Callable | None, dict[st
             f"experiment {cfg.name!r} has no data config; pick an experiment with data (pointact train --list) "
             "or pass a dataset to train()"
         )
-    if hasattr(pdata, "make_dataset"):
-        dataset = pdata.make_dataset(cfg.data, train=True)
-    else:
-        raise ValueError("pointact.data provides no make_dataset(cfg, train); pass a dataset to train()")
-    store = getattr(dataset, "store", None)
-    stats = pdata.compute_dataset_stats(store) if store is not None else None
+    data_cfg = cfg.data
+    if getattr(data_cfg, "seed", 0) is None:
+        data_cfg = dataclasses.replace(data_cfg, seed=cfg.seed)
+    dataset = pdata.make_dataset(data_cfg, train=True)
+    stats = pdata.compute_dataset_stats(dataset.store, episodes=getattr(data_cfg, "episodes", None))
     return dataset, pdata.collate_samples, stats
 
 
+def _policy_config_for_training(cfg: TrainConfig) -> Any:
+    """``cfg.policy`` with the training switches that live in the policy config (gradient checkpointing)."""
+    policy_cfg = cfg.policy
+    if cfg.gradient_checkpointing:
+        if not hasattr(policy_cfg, "gradient_checkpointing"):
+            raise ValueError(
+                f"{type(policy_cfg).__name__} has no gradient_checkpointing switch; set --gradient_checkpointing=false"
+            )
+        policy_cfg = dataclasses.replace(policy_cfg, gradient_checkpointing=True)
+    return policy_cfg
+
+
 def _enable_gradient_checkpointing(policy: nn.Module) -> None:
+    """For a policy passed in as an instance: its ``gradient_checkpointing_enable()`` or config switch."""
     enable = getattr(policy, "gradient_checkpointing_enable", None)
-    if enable is None:
+    if enable is not None:
+        enable()
+    elif hasattr(policy, "grad_ckpt"):
+        policy.grad_ckpt = True
+    else:
         raise ValueError(
             f"{type(policy).__name__} has no gradient_checkpointing_enable(); set --gradient_checkpointing=false"
         )
-    enable()
+
+
+def _make_vlm_cache(cfg: TrainConfig, policy: nn.Module) -> Any:
+    """The frozen-VLM feature cache of ``cfg.vlm_cache_dir`` (``None`` when off)."""
+    if not cfg.vlm_cache_dir:
+        return None
+    backbone = getattr(policy, "vlm_backbone", None)
+    if backbone is None or not getattr(policy, "vlm_frozen", False):
+        raise ValueError("vlm_cache_dir needs a policy with a frozen VLM backbone; unset --vlm_cache_dir")
+    from pointact.vlm import VLMFeatureCache
+
+    return VLMFeatureCache(cfg.vlm_cache_dir, backbone)
 
 
 class _MetricWindow:
@@ -211,11 +242,12 @@ def train(
     if policy is None:
         from pointact.policy import make_policy
 
-        policy = make_policy(cfg.policy)
+        policy = make_policy(_policy_config_for_training(cfg))
+    elif cfg.gradient_checkpointing:
+        _enable_gradient_checkpointing(policy)
     if stats is not None and loaded is None and hasattr(policy, "set_norm_stats"):
         policy.set_norm_stats(stats)
-    if cfg.gradient_checkpointing:
-        _enable_gradient_checkpointing(policy)
+    vlm_cache = _make_vlm_cache(cfg, policy)
     if loaded is not None:
         load_model_weights(policy, loaded.path)
     policy.to(device)
@@ -289,7 +321,10 @@ def train(
         for group in optimizer.param_groups:
             group["lr"] = lr
         for micro in range(cfg.grad_accum_steps):
-            batch = _to_device(next(batches), device)
+            batch = next(batches)
+            if vlm_cache is not None:  # frozen VLM: features read from / written to the cache
+                batch["vlm_tokens"], batch["vlm_mask"] = vlm_cache.encode(batch["images"], batch["instruction"])
+            batch = _to_device(batch, device)
             last_micro = micro == cfg.grad_accum_steps - 1
             with contextlib.nullcontext() if last_micro else accelerator.no_sync(model):
                 with autocast:

@@ -1,0 +1,317 @@
+"""The one registry of named experiments: name -> :class:`TrainConfig` factory.
+
+The paper's runs (PointACT, §IV-A): frozen Qwen2.5-VL-3B, PTv3-Large point-action expert
+initialised from Concerto, point clouds cropped to the workspace, 1 cm voxels, at most 4096
+points, one front RGB view at 256 x 256, global batch 128 (2 x H100), AdamW lr 5e-5 with
+cosine decay, 20k-50k steps, yaw-rotation augmentation.
+
+- LIBERO (``libero_{spatial,object,goal,long}_pointact``): regression head, H = 16, execute 8.
+- RLBench-10 (``rlbench10_pointact``): point-anchored classification head, H = 1, keyframes.
+- Ablations on LIBERO-Spatial (``libero_spatial_<baseline>``): GR00T(arch), GR00T(arch)+Point,
+  multi-scale concat with K = 64 / 128, PointACT without image tokens, PointACT with an
+  unfrozen VLM.
+- ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`).
+
+Local paths the configs expect (override them on the command line):
+``--policy.vlm.model_path`` (Qwen2.5-VL-3B-Instruct directory, default
+``models/Qwen2.5-VL-3B-Instruct``), ``--policy.pretrained_ptv3_path`` (Concerto-large
+checkpoint, default ``models/concerto_large.pth``; ``none`` trains from scratch) and
+``--data.root`` (episode store from ``pointact import`` / ``pointact collect``).
+
+Choices the paper leaves open are marked "ours": the step count within 20k-50k per suite,
+1000 warm-up steps, weight decay 1e-4, gradient clipping at 1.0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pointact.train.config import OptimConfig, ScheduleConfig, TrainConfig
+from pointact.train.overrides import apply_overrides
+
+QWEN_3B_DIR = "models/Qwen2.5-VL-3B-Instruct"
+CONCERTO_LARGE_PATH = "models/concerto_large.pth"
+
+# LIBERO suite -> (store directory under data/, optimiser steps (ours, within the paper's 20k-50k))
+LIBERO_SUITES: dict[str, tuple[str, int]] = {
+    "spatial": ("libero_spatial", 30_000),
+    "object": ("libero_object", 30_000),
+    "goal": ("libero_goal", 30_000),
+    "long": ("libero_10", 50_000),
+}
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    description: str
+    factory: Callable[[], TrainConfig]
+
+
+EXPERIMENTS: dict[str, Experiment] = {}
+
+
+def register(name: str, description: str) -> Callable[[Callable[[], TrainConfig]], Callable[[], TrainConfig]]:
+    """Decorator: register ``factory`` (no arguments -> a fresh :class:`TrainConfig`) under ``name``."""
+
+    def wrap(factory: Callable[[], TrainConfig]) -> Callable[[], TrainConfig]:
+        if name in EXPERIMENTS:
+            raise ValueError(f"experiment {name!r} is registered twice")
+        EXPERIMENTS[name] = Experiment(name, description, factory)
+        return factory
+
+    return wrap
+
+
+def list_experiments() -> list[Experiment]:
+    return [EXPERIMENTS[k] for k in sorted(EXPERIMENTS)]
+
+
+def get_config(name: str, overrides: dict[str, str] | list[str] | None = None) -> TrainConfig:
+    """The named experiment's config, with ``overrides`` (``{"optim.lr": "1e-4"}`` or CLI tokens) applied.
+
+    An unknown name raises ``ValueError`` listing the nearest names.
+    """
+    if name not in EXPERIMENTS:
+        close = difflib.get_close_matches(name, list(EXPERIMENTS), n=3, cutoff=0.4)
+        hint = f"did you mean {', '.join(repr(c) for c in close)}? " if close else ""
+        raise ValueError(f"unknown experiment {name!r}; {hint}see `pointact train --list` for all names")
+    cfg = EXPERIMENTS[name].factory()
+    if overrides:
+        cfg = apply_overrides(cfg, overrides)
+    return cfg
+
+
+# ---- the paper recipe ----
+
+
+def _paper_loop(name: str, policy, data, steps: int) -> TrainConfig:
+    """Optimiser, schedule and loop settings shared by the paper's runs."""
+    return TrainConfig(
+        name=name,
+        policy=policy,
+        data=data,
+        optim=OptimConfig(lr=5e-5, betas=(0.9, 0.95), weight_decay=1e-4, grad_clip_norm=1.0),
+        schedule=ScheduleConfig(warmup_steps=1000, decay="cosine", min_lr_ratio=0.0),
+        steps=steps,
+        global_batch_size=128,
+        num_workers=8,
+        mixed_precision="bf16",
+        log_every=50,
+        ckpt_every=2500,
+        keep_last_n=3,
+    )
+
+
+def _qwen_3b(**kw):
+    from pointact.vlm.config import VLMConfig
+
+    return VLMConfig(**{"model_path": QWEN_3B_DIR, "image_size": 256, **kw})
+
+
+def _libero_layout():
+    from pointact.data.transforms import Segment, StateActionLayout
+
+    # state: eef xyz (m), eef axis-angle (rad), 2 finger joints; action: OSC deltas (scaled xyz,
+    # axis-angle increment) + gripper command
+    return StateActionLayout(
+        state=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="axis_angle")),
+        action=(Segment("delta", 0, 3), Segment("delta_rotation", 3, 6, rot_format="axis_angle")),
+    )
+
+
+def _libero_data(suite: str, point_cloud):
+    from pointact.data.config import DataConfig
+
+    store, _ = LIBERO_SUITES[suite]
+    return DataConfig(
+        root=f"data/{store}",
+        chunk_size=16,
+        point_cloud=point_cloud,
+        vlm_cameras=("agentview",),
+        image_size=256,
+        layout=_libero_layout(),
+        seed=0,
+    )
+
+
+def _libero_point_cloud():
+    from pointact.envs.libero.env import libero_point_cloud_config
+
+    return libero_point_cloud_config(features="xyz_rgb_normal", cameras=("agentview",))
+
+
+def _libero_pointact_policy(**kw):
+    from pointact.policy.configs import PointACTConfig
+
+    args = dict(
+        point_cloud=_libero_point_cloud(),
+        chunk_size=16,
+        n_action_steps=8,
+        state_dim=8,
+        action_dim=7,
+        head="regression",
+        loss="l2",
+        vlm=_qwen_3b(),
+        pretrained_ptv3_path=CONCERTO_LARGE_PATH,
+    )
+    args.update(kw)
+    return PointACTConfig.large(**args)
+
+
+def _libero_pointact(suite: str, **policy_kw) -> TrainConfig:
+    policy = _libero_pointact_policy(**policy_kw)
+    return _paper_loop(f"libero_{suite}_pointact", policy, _libero_data(suite, policy.point_cloud),
+                       LIBERO_SUITES[suite][1])
+
+
+for _suite in LIBERO_SUITES:
+    register(
+        f"libero_{_suite}_pointact",
+        f"PointACT on LIBERO-{_suite.capitalize()}: regression, H=16, execute 8, batch 128, lr 5e-5, "
+        f"{LIBERO_SUITES[_suite][1] // 1000}k steps",
+    )(lambda s=_suite: _libero_pointact(s))
+
+
+@register(
+    "rlbench10_pointact",
+    "PointACT on the 10 HybridVLA RLBench tasks: point-anchored classification, H=1 keyframes, batch 128, 50k steps",
+)
+def rlbench10_pointact() -> TrainConfig:
+    from pointact.data.config import DataConfig
+    from pointact.data.transforms import Segment, StateActionLayout
+    from pointact.envs.rlbench.importer import rlbench_point_cloud_config
+    from pointact.policy.configs import PointACTConfig
+
+    pc = rlbench_point_cloud_config(features="xyz_rgb_normal", cameras=("front",))
+    policy = PointACTConfig.large(
+        point_cloud=pc,
+        head="classification",
+        chunk_size=1,
+        n_action_steps=1,
+        state_dim=8,  # gripper pose [xyz, quat xyzw] + open
+        action_dim=7,  # next keyframe [xyz, euler xyz, open]
+        action_norm="identity",
+        vlm=_qwen_3b(),
+        pretrained_ptv3_path=CONCERTO_LARGE_PATH,
+    )
+    layout = StateActionLayout(
+        state=(Segment("position", 0, 3), Segment("rotation", 3, 7, rot_format="quat")),
+        action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler")),
+    )
+    # the importer writes one store frame per decision point with the next keyframe as action,
+    # so a chunk of 1 is the keyframe target
+    data = DataConfig(root="data/rlbench10", chunk_size=1, point_cloud=pc, vlm_cameras=("front",), image_size=256,
+                      layout=layout, seed=0)
+    return _paper_loop("rlbench10_pointact", policy, data, 50_000)
+
+
+# ---- the ablations, all on LIBERO-Spatial ----
+
+
+def _gr00t(name: str, use_points: str, multiscale_k: int = 64) -> TrainConfig:
+    from pointact.policy.configs import Gr00tConfig
+    from pointact.ptv3 import PTv3Config
+
+    pc = _libero_point_cloud()
+    points = use_points != "none"
+    policy = Gr00tConfig(
+        d_model=1536,  # the paper's GR00T(arch) hidden size
+        n_layers=16,
+        n_heads=32,
+        use_points=use_points,
+        multiscale_k=multiscale_k,
+        ptv3=PTv3Config.large() if points else None,
+        pretrained_ptv3_path=CONCERTO_LARGE_PATH if points else None,
+        point_cloud=pc,
+        chunk_size=16,
+        n_action_steps=8,
+        state_dim=8,
+        action_dim=7,
+        vlm=_qwen_3b(),
+    )
+    data = dataclasses.replace(_libero_data("spatial", pc), use_points=points)
+    return _paper_loop(name, policy, data, LIBERO_SUITES["spatial"][1])
+
+
+register("libero_spatial_gr00t", "Ablation: GR00T(arch) DiT flow-matching expert on the frozen VLM, no points")(
+    lambda: _gr00t("libero_spatial_gr00t", "none")
+)
+register("libero_spatial_gr00t_point", "Ablation: GR00T(arch)+Point, last PTv3 stage tokens in the DiT context")(
+    lambda: _gr00t("libero_spatial_gr00t_point", "last_stage")
+)
+register("libero_spatial_gr00t_multiscale_64", "Ablation: GR00T(arch)+multi-scale point tokens, K=64 per stage")(
+    lambda: _gr00t("libero_spatial_gr00t_multiscale_64", "multiscale", 64)
+)
+register("libero_spatial_gr00t_multiscale_128", "Ablation: GR00T(arch)+multi-scale point tokens, K=128 per stage")(
+    lambda: _gr00t("libero_spatial_gr00t_multiscale_128", "multiscale", 128)
+)
+
+
+@register("libero_spatial_pointact_no_image", "Ablation: PointACT with language-only VLM tokens (no image)")
+def libero_spatial_pointact_no_image() -> TrainConfig:
+    cfg = _libero_pointact("spatial", vlm=_qwen_3b(use_images=False))
+    return dataclasses.replace(cfg, name="libero_spatial_pointact_no_image")
+
+
+@register("libero_spatial_pointact_unfrozen_vlm", "Ablation: PointACT with the VLM trained too (not frozen)")
+def libero_spatial_pointact_unfrozen_vlm() -> TrainConfig:
+    cfg = _libero_pointact("spatial", vlm=_qwen_3b(freeze=False))
+    return dataclasses.replace(cfg, name="libero_spatial_pointact_unfrozen_vlm", gradient_checkpointing=True)
+
+
+# ---- the Meta-World CPU demo ----
+# ======== metaworld_demo: owned by the Meta-World / demo engineer (issue 7), tune freely ========
+
+
+@register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")
+def metaworld_demo() -> TrainConfig:
+    """The ``pointact demo`` / ``make demo`` training run (CPU budget: minutes)."""
+    from pointact.data.config import AugmentConfig, DataConfig
+    from pointact.data.transforms import Segment, StateActionLayout
+    from pointact.envs.metaworld import metaworld_point_cloud_config
+    from pointact.policy.configs import PointACTConfig
+    from pointact.vlm.config import VLMConfig
+
+    pc = metaworld_point_cloud_config(max_points=512)
+    chunk = 4
+    policy = PointACTConfig.tiny(
+        point_cloud=pc,
+        chunk_size=chunk,
+        n_action_steps=2,
+        state_dim=4,  # hand xyz + gripper
+        action_dim=4,  # hand xyz delta + gripper
+        vlm=VLMConfig(model_path="tiny", image_size=56, dtype="float32"),
+    )
+    data = DataConfig(
+        root="outputs/metaworld_demo/episodes",
+        chunk_size=chunk,
+        point_cloud=pc,
+        vlm_cameras=("corner4",),
+        image_size=56,
+        layout=StateActionLayout(state=(Segment("position", 0, 3),), action=(Segment("delta", 0, 3),)),
+        augment=AugmentConfig(max_yaw_rad=0.0),
+        seed=0,
+    )
+    return TrainConfig(
+        name="metaworld_demo",
+        policy=policy,
+        data=data,
+        optim=OptimConfig(lr=3e-4, weight_decay=1e-4, grad_clip_norm=1.0),
+        schedule=ScheduleConfig(warmup_steps=100, decay="cosine"),
+        steps=2000,
+        global_batch_size=32,
+        num_workers=1,
+        mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
+        log_every=20,
+        ckpt_every=500,
+        eval_every=0,
+        keep_last_n=2,
+        logger="tensorboard",
+    )
+
+
+# ======== end of metaworld_demo ========
