@@ -207,3 +207,10 @@ def test_config_validation_and_round_trip():
     assert PointCloudConfig.from_dict(cfg.to_dict()) == cfg
     assert cfg.workspace_center == (0.5, 0.5, 0.5)
     assert cfg.feature_slices() == {"xyz": slice(0, 3), "rgb": slice(3, 6)}
+
+
+def test_unknown_camera_parameters_are_refused():
+    obs = _obs(two_views=False)
+    obs["K_cam"]["front"] = np.full((3, 3), np.nan, np.float32)
+    with pytest.raises(ValueError, match=r"'front' has non-finite K_cam"):
+        make_point_cloud(obs, PointCloudConfig())

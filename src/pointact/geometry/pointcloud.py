@@ -236,6 +236,12 @@ def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
                 )
         depth = np.asarray(depths[cam])
         K, T = np.asarray(obs["K_cam"][cam]), np.asarray(obs["T_world_cam"][cam])
+        if not (np.isfinite(K).all() and np.isfinite(T).all()):
+            raise ValueError(
+                f"camera {cam!r} has non-finite K_cam / T_world_cam (unknown camera parameters, e.g. a dataset "
+                "imported without intrinsics/extrinsics); provide them, or leave the camera out of "
+                "point_cloud.cameras"
+            )
         xyz_hw, valid = organized_points(depth, K, T, cfg.min_depth_m, cfg.max_depth_m, name=f"camera {cam!r}")
         rgb = None
         if need_rgb:
