@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor, nn
 
 from .config import PTv3Config
@@ -13,6 +12,11 @@ from .modules import Block, Embedding, GridPooling, GridUnpooling
 from .structure import Point
 
 __all__ = ["PointTransformerV3", "StageOutput"]
+
+
+def _linspace(stop: float, n: int) -> list[float]:
+    """Drop-path rates ``0 .. stop`` over ``n`` blocks (like ``torch.linspace(0, stop, n)``)."""
+    return [stop * i / (n - 1) if n > 1 else 0.0 for i in range(n)]
 
 
 @dataclass(eq=False)
@@ -51,7 +55,7 @@ class PointTransformerV3(nn.Module):
         cfg = config
         shuffle = cfg.shuffle_orders
         self.embedding = Embedding(cfg.in_channels, cfg.enc_channels[0], mask_token=cfg.mask_token)
-        enc_rates = torch.linspace(0, cfg.drop_path, sum(cfg.enc_depths)).tolist()
+        enc_rates = _linspace(cfg.drop_path, sum(cfg.enc_depths))
         self.enc = nn.ModuleDict()
         for s in range(cfg.num_stages):
             stage = nn.ModuleDict()
@@ -67,7 +71,7 @@ class PointTransformerV3(nn.Module):
                 self.enc[f"enc{s}"] = stage
         self.dec: nn.ModuleDict | None = None
         if not cfg.enc_mode:
-            dec_rates = torch.linspace(0, cfg.drop_path, max(sum(cfg.dec_depths), 1)).tolist()
+            dec_rates = _linspace(cfg.drop_path, sum(cfg.dec_depths))
             dec_channels = [*cfg.dec_channels, cfg.enc_channels[-1]]
             self.dec = nn.ModuleDict()
             for s in reversed(range(cfg.num_stages - 1)):

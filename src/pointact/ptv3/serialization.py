@@ -56,12 +56,13 @@ def bit_length(v: Tensor) -> Tensor:
     return (v.long().unsqueeze(-1) >= powers).sum(-1)
 
 
-def hilbert_encode(grid_coord: Tensor, depth: Tensor | int) -> Tensor:
+def hilbert_encode(grid_coord: Tensor, depth: Tensor | int, max_depth: int | None = None) -> Tensor:
     """Hilbert key of ``grid_coord (N, 3) int64`` with ``depth`` bits per axis -> ``(N,) int64``.
 
     ``depth`` is an int or a per-point ``(N,) int64`` tensor (points with different depths are
-    encoded as if each were alone on a curve of its own depth). Loops run over bit levels and axes
-    (at most 16 x 3), never over points.
+    encoded as if each were alone on a curve of its own depth); ``max_depth`` bounds the tensor's
+    values (default :data:`MAX_DEPTH`). Loops run over bit levels and axes (at most 16 x 3), never
+    over points.
     """
     g = grid_coord.long()
     n = g.shape[0]
@@ -70,7 +71,7 @@ def hilbert_encode(grid_coord: Tensor, depth: Tensor | int) -> Tensor:
         max_depth = depth
     else:
         depth_t = depth.long().expand(n)
-        max_depth = MAX_DEPTH
+        max_depth = MAX_DEPTH if max_depth is None else max_depth
     x = [g[:, 0].clone(), g[:, 1].clone(), g[:, 2].clone()]
     for level in range(max_depth - 1, -1, -1):
         active = depth_t > level  # this bit level exists on the point's curve
@@ -94,8 +95,9 @@ def hilbert_encode(grid_coord: Tensor, depth: Tensor | int) -> Tensor:
     return key
 
 
-def encode(grid_coord: Tensor, order: str, depth: Tensor | int) -> Tensor:
-    """Key of one curve ``order`` (see :data:`VALID_ORDERS`) without the batch bits."""
+def encode(grid_coord: Tensor, order: str, depth: Tensor | int, max_depth: int | None = None) -> Tensor:
+    """Key of one curve ``order`` (see :data:`VALID_ORDERS`) without the batch bits; ``depth`` and
+    ``max_depth`` as in :func:`hilbert_encode`."""
     if order not in VALID_ORDERS:
         raise ValueError(f"unknown serialization order {order!r}; use one of {VALID_ORDERS}")
     g = grid_coord.long()
@@ -103,7 +105,7 @@ def encode(grid_coord: Tensor, order: str, depth: Tensor | int) -> Tensor:
         g = g[:, [1, 0, 2]]
     if order.startswith("z"):
         return z_order_encode(g)
-    return hilbert_encode(g, depth)
+    return hilbert_encode(g, depth, max_depth)
 
 
 def serialization_depth(
@@ -124,7 +126,7 @@ def serialization_depth(
         depth = bit_length(sample_max + 1)
     else:
         raise ValueError(f"depth_mode must be 'per_sample' or 'batch_global', got {depth_mode!r}")
-    if bool((depth > MAX_DEPTH).any()):
+    if int(depth.max()) > MAX_DEPTH:
         raise ValueError(
             f"grid coordinates up to {int(per_point_max.max())} need a serialization depth of "
             f"{int(depth.max())} bits but at most {MAX_DEPTH} are supported (grid coords < 2**16); "
@@ -157,10 +159,10 @@ def serialize(
     if 3 * MAX_DEPTH + int(num_samples).bit_length() > 63:
         raise ValueError(f"batch of {num_samples} samples is too large for 64-bit codes; split the batch")
     depth = serialization_depth(grid_coord, batch, num_samples, depth_mode)
-    shift = 3 * depth.max()
+    max_depth = int(depth.max())
     point_depth = depth[batch]
-    batch_bits = batch.long() << shift
-    codes = torch.stack([batch_bits | encode(grid_coord, o, point_depth) for o in orders])
+    batch_bits = batch.long() << (3 * max_depth)
+    codes = torch.stack([batch_bits | encode(grid_coord, o, point_depth, max_depth) for o in orders])
     order = torch.argsort(codes, dim=1)
     inverse = torch.empty_like(order)
     ar = torch.arange(order.shape[1], device=order.device).expand_as(order)

@@ -1,0 +1,76 @@
+"""Submanifold 3x3x3 convolution: dense conv3d reference, batch separation, gradcheck, autocast."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from pointact.ptv3 import SubMConv3d, neighbor_table, submconv3d
+
+
+def _sparse_grid(n: int, size: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    flat = torch.randperm(size**3, generator=g)[:n]
+    return torch.stack([flat // (size * size), (flat // size) % size, flat % size], 1)
+
+
+def _dense_reference(grid, feat, weight, bias, size):
+    c_in = feat.shape[1]
+    dense = torch.zeros(1, c_in, size, size, size, dtype=feat.dtype)
+    dense[0, :, grid[:, 0], grid[:, 1], grid[:, 2]] = feat.t()
+    out = F.conv3d(dense, weight.permute(0, 4, 1, 2, 3), bias, padding=1)
+    return out[0, :, grid[:, 0], grid[:, 1], grid[:, 2]].t()
+
+
+def test_matches_dense_conv3d_at_active_sites() -> None:
+    grid = _sparse_grid(150, 8, 0)
+    feat = torch.randn(150, 5, dtype=torch.float64)
+    conv = SubMConv3d(5, 7).double()
+    nbr = neighbor_table(grid, torch.zeros(150, dtype=torch.long))
+    out = conv(feat, nbr)
+    ref = _dense_reference(grid, feat, conv.weight, conv.bias, 8)
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+
+
+def test_samples_do_not_mix() -> None:
+    grid = _sparse_grid(80, 6, 1)
+    both = torch.cat([grid, grid])
+    batch = torch.cat([torch.zeros(80, dtype=torch.long), torch.ones(80, dtype=torch.long)])
+    feat = torch.randn(160, 4)
+    conv = SubMConv3d(4, 4)
+    out = conv(feat, neighbor_table(both, batch))
+    alone = conv(feat[80:], neighbor_table(grid, torch.zeros(80, dtype=torch.long)))
+    torch.testing.assert_close(out[80:], alone)
+
+
+def test_neighbor_table_is_symmetric_and_centred() -> None:
+    grid = _sparse_grid(200, 7, 2)
+    nbr = neighbor_table(grid, torch.zeros(200, dtype=torch.long))
+    n = grid.shape[0]
+    assert torch.equal(nbr[:, 13], torch.arange(n)), "offset (0,0,0) is the point itself"
+    rows, ks = torch.nonzero(nbr < n, as_tuple=True)
+    assert torch.equal(nbr[nbr[rows, ks], 26 - ks], rows)
+    delta = grid[nbr[rows, ks]] - grid[rows]
+    expected = torch.stack([ks // 9 - 1, (ks // 3) % 3 - 1, ks % 3 - 1], 1)
+    assert torch.equal(delta, expected)
+
+
+def test_gradcheck_float64() -> None:
+    grid = _sparse_grid(30, 4, 3)
+    nbr = neighbor_table(grid, torch.zeros(30, dtype=torch.long))
+    feat = torch.randn(30, 3, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(2, 3, 3, 3, 3, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f, w, b: submconv3d(f, w, nbr, b), (feat, weight, bias))
+
+
+def test_autocast_bf16_close_to_fp32() -> None:
+    grid = _sparse_grid(100, 6, 4)
+    nbr = neighbor_table(grid, torch.zeros(100, dtype=torch.long))
+    feat = torch.randn(100, 16)
+    conv = SubMConv3d(16, 16)
+    ref = conv(feat, nbr)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = conv(feat, nbr)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), ref, rtol=0.05, atol=0.05)
