@@ -25,9 +25,11 @@ mocap by 1 cm), and the gripper effort (-1 open, +1 close), all clipped to [-1, 
 
 from __future__ import annotations
 
+import atexit
 import logging
 import math
 import os
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -170,7 +172,8 @@ class MetaWorldEnvConfig:
 
     Attributes:
         task: Meta-World v3 task name, with or without the ``-v3`` suffix.
-        cameras: fixed cameras rendered each observation (subset of :data:`FIXED_CAMERAS`).
+        cameras: fixed cameras rendered each observation (subset of :data:`FIXED_CAMERAS`); the
+            default pair sees the workspace from the front-right and from above.
         image_size: rendered images are ``(image_size, image_size)`` pixels.
         max_episode_steps: the episode is truncated after this many steps (Meta-World: 500).
         render_depth: also render depth (needed for point clouds).
@@ -186,7 +189,7 @@ class MetaWorldEnvConfig:
     """
 
     task: str = "pick-place"
-    cameras: tuple[str, ...] = ("corner4", "corner2")
+    cameras: tuple[str, ...] = ("corner4", "topview")
     image_size: int = 128
     max_episode_steps: int = 500
     render_depth: bool = True
@@ -235,6 +238,25 @@ def metaworld_point_cloud_config(**overrides: Any):
     }
     kwargs.update(overrides)
     return PointCloudConfig(**kwargs)
+
+
+#: Open environments, closed at interpreter exit while EGL is still alive (else MuJoCo's
+#: renderer finalizers raise noisy EGL errors during shutdown).
+_OPEN_ENVS: weakref.WeakSet = weakref.WeakSet()
+_ATEXIT_REGISTERED: list[bool] = []
+
+
+def _close_open_envs() -> None:
+    for env in list(_OPEN_ENVS):
+        env.close()
+
+
+def _track(env: MetaWorldEnv) -> None:
+    # registered after MuJoCo's own EGL atexit hook, so (LIFO) it runs before the display goes away
+    if not _ATEXIT_REGISTERED:
+        atexit.register(_close_open_envs)
+        _ATEXIT_REGISTERED.append(True)
+    _OPEN_ENVS.add(env)
 
 
 def _require_metaworld():
@@ -288,6 +310,8 @@ class MetaWorldEnv:
         self.seed: int | None = None
         self._steps = 0
         self._pc_cfg = metaworld_point_cloud_config() if cfg.points else None
+        self._closed = False
+        _track(self)
 
     # ------------------------------------------------------------------ camera model
     def _intrinsics(self, cam: str) -> np.ndarray:
@@ -394,6 +418,11 @@ class MetaWorldEnv:
         return self._render(cam, depth=False)
 
     def close(self) -> None:
+        """Free the renderer's GL context and the simulator (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        _OPEN_ENVS.discard(self)
         self._renderer.close()
         self._env.close()
 

@@ -35,8 +35,10 @@ __all__ = [
     "evaluate_metaworld",
     "expert_chunk_fn",
     "format_results_table",
+    "load_batch_fn",
     "observations_to_batch",
     "policy_chunk_fn",
+    "training_batch_fn",
 ]
 
 #: ``fn(observations, envs) -> float32 (B, H, A)`` action chunks in robot units, one per env.
@@ -124,14 +126,43 @@ def observations_to_batch(observations: list[dict[str, Any]], policy_config: Any
     return batch
 
 
-def policy_chunk_fn(policy: Any, image_cameras: Sequence[str]) -> ChunkFn:
-    """Wrap a ``pointact.policy`` policy: observations -> batch -> ``predict_action_chunk``."""
+def training_batch_fn(data_config: Any, cameras: Sequence[str]) -> Callable[[list[dict[str, Any]]], dict]:
+    """Observations -> batch with the training data chain (``pointact.data.make_transforms``,
+    ``train=False``: the same point cloud and VLM views as in training, no augmentation)."""
+    from pointact.data import collate_samples, make_transforms
+
+    transforms = make_transforms(data_config, train=False, cameras=tuple(cameras))
+
+    def to_batch(observations: list[dict[str, Any]]) -> dict:
+        return collate_samples([transforms(dict(o), None) for o in observations])
+
+    return to_batch
+
+
+def load_batch_fn(checkpoint: str | Path, policy_config: Any, env_cfg: MetaWorldEnvConfig
+                  ) -> Callable[[list[dict[str, Any]]], dict]:
+    """The observation -> batch transform of a checkpoint: its training data chain when the
+    checkpoint carries ``train_config.json`` (written by ``pointact.train``), else the policy's
+    point-cloud recipe with all env cameras as VLM views (:func:`observations_to_batch`)."""
+    path = Path(checkpoint) / "train_config.json"
+    if path.is_file():
+        data = json.loads(path.read_text()).get("data")
+        if data:
+            from pointact.data.config import DataConfig
+
+            return training_batch_fn(DataConfig.from_dict(data), env_cfg.cameras)
+    cams = _image_cameras(policy_config, env_cfg)
+    return lambda observations: observations_to_batch(observations, policy_config, cams)
+
+
+def policy_chunk_fn(policy: Any, to_batch: Callable[[list[dict[str, Any]]], dict]) -> ChunkFn:
+    """Wrap a ``pointact.policy`` policy: observations -> ``to_batch`` -> ``predict_action_chunk``."""
     import torch
 
     policy.eval()
 
     def fn(observations: list[dict[str, Any]], envs: list[MetaWorldEnv]) -> np.ndarray:
-        batch = observations_to_batch(observations, policy.config, image_cameras)
+        batch = to_batch(observations)
         with torch.no_grad():
             chunk = policy.predict_action_chunk(batch)
         return chunk.float().cpu().numpy()
@@ -265,13 +296,33 @@ def evaluate_chunk_fn(fn: ChunkFn, cfg: EvalConfig, n_action_steps: int, progres
 
 
 def load_env_config(checkpoint: str | Path, default: MetaWorldEnvConfig | None = None) -> MetaWorldEnvConfig:
-    """The camera / image settings a checkpoint was trained with (``metaworld_env.json``), or ``default``."""
-    path = Path(checkpoint) / ENV_CONFIG_NAME
-    if path.is_file():
-        d = json.loads(path.read_text())
-        d["cameras"] = tuple(d["cameras"])
-        return MetaWorldEnvConfig(**d)
+    """The camera / image settings a checkpoint was trained with, else ``default``.
+
+    Looked up in order: ``metaworld_env.json`` in the checkpoint directory or its run directory
+    (two levels up), then the collection settings recorded in the training episode store
+    (``train_config.json`` -> ``data.root``).
+    """
+    path = Path(checkpoint)
+    for cand in (path / ENV_CONFIG_NAME, path.resolve().parent.parent / ENV_CONFIG_NAME):
+        if cand.is_file():
+            return _env_from_dict(json.loads(cand.read_text()))
+    train_cfg = path / "train_config.json"
+    if train_cfg.is_file():
+        root = (json.loads(train_cfg.read_text()).get("data") or {}).get("root")
+        if root and Path(root).is_dir():
+            from pointact.data.store import EpisodeStore
+
+            env = EpisodeStore(root).summary()["metadata"].get("extra", {}).get("collect", {}).get("env")
+            if env:
+                return _env_from_dict(env)
     return default or MetaWorldEnvConfig()
+
+
+def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
+    d = {k: v for k, v in d.items() if k in MetaWorldEnvConfig.__dataclass_fields__ and k != "task"}
+    if "cameras" in d:
+        d["cameras"] = tuple(d["cameras"])
+    return MetaWorldEnvConfig(**d)
 
 
 def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], episodes_per_task: int = 20, *,
@@ -293,8 +344,7 @@ def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], episodes_pe
     cfg = EvalConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, env=env_cfg,
                      out_dir=str(out_dir) if out_dir is not None else None, **overrides)
     policy = load_policy(path).to(device)
-    cams = _image_cameras(policy.config, env_cfg)
-    fn = policy_chunk_fn(policy, cams)
+    fn = policy_chunk_fn(policy, load_batch_fn(path, policy.config, env_cfg))
     results = evaluate_chunk_fn(fn, cfg, policy.config.n_action_steps, progress=progress,
                                 label=policy.config.policy_type)
     results["checkpoint"] = str(path)
