@@ -192,11 +192,33 @@ def backproject_depth(
     Returns:
         ``xyz_world (M, 3)`` float32 and ``rgb (M, 3)`` float32 in [0, 1] (``None`` without rgb).
     """
-    xyz, valid = organized_points(depth_m, K_cam, T_world_cam, min_depth_m, max_depth_m)
+    depth_m = np.asarray(depth_m)
+    _check_camera(depth_m, K_cam, T_world_cam, "camera")
+    xyz, valid = _valid_points(depth_m, K_cam, T_world_cam, min_depth_m, max_depth_m)
     colors = None
     if rgb is not None:
         colors = rgb_to_unit(rgb, depth_m.shape)[valid]
-    return xyz[valid], colors
+    return xyz, colors
+
+
+def _valid_points(depth_m, K_cam, T_world_cam, min_depth_m, max_depth_m) -> tuple[np.ndarray, np.ndarray]:
+    """World points ``(M, 3)`` float32 of the valid pixels only (row-major) and the mask ``(H, W)``."""
+    K = np.asarray(K_cam, dtype=np.float64)
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    z_all = depth_m.astype(np.float32, copy=False)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(z_all) & (z_all > max(min_depth_m, 0.0)) & (z_all <= max_depth_m)
+    v, u = np.nonzero(valid)
+    z = z_all[v, u]
+    y_n = (v.astype(np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1])
+    x_n = (u.astype(np.float32) - np.float32(K[0, 2]) - np.float32(K[0, 1]) * y_n) / np.float32(K[0, 0])
+    # p_world = R @ (z * [x_n, y_n, 1]) + t, written per output axis to avoid an (M, 3) temporary.
+    R = T[:3, :3].astype(np.float32)
+    t = T[:3, 3].astype(np.float32)
+    xyz = np.empty((len(z), 3), dtype=np.float32)
+    for k in range(3):  # 3 output axes, each vectorised over all points
+        xyz[:, k] = (R[k, 0] * x_n + R[k, 1] * y_n + R[k, 2]) * z + t[k]
+    return xyz, valid
 
 
 def rgb_to_unit(rgb: np.ndarray, hw: tuple[int, int] | None = None) -> np.ndarray:

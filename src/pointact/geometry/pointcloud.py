@@ -13,7 +13,14 @@ from typing import Any, Literal
 
 import numpy as np
 
-from pointact.geometry.camera import merge_views, organized_normals, organized_points, rgb_to_unit
+from pointact.geometry.camera import (
+    _check_camera,
+    _valid_points,
+    merge_views,
+    organized_normals,
+    organized_points,
+    rgb_to_unit,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -46,7 +53,8 @@ def crop_to_box(xyz: np.ndarray, box_min, box_max) -> np.ndarray:
         raise ValueError(f"crop_to_box needs xyz of shape (M, 3), got {xyz.shape}")
     if lo.shape != (3,) or hi.shape != (3,) or np.any(lo > hi):
         raise ValueError(f"crop box must be two 3-vectors with min <= max, got min={lo}, max={hi}")
-    return np.all((xyz >= lo) & (xyz <= hi), axis=1)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    return (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]) & (z >= lo[2]) & (z <= hi[2])
 
 
 def voxel_downsample(
@@ -242,7 +250,12 @@ def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
                 "imported without intrinsics/extrinsics); provide them, or leave the camera out of "
                 "point_cloud.cameras"
             )
-        xyz_hw, valid = organized_points(depth, K, T, cfg.min_depth_m, cfg.max_depth_m, name=f"camera {cam!r}")
+        if need_normals:
+            xyz_hw, valid = organized_points(depth, K, T, cfg.min_depth_m, cfg.max_depth_m, name=f"camera {cam!r}")
+            xyz_cam = xyz_hw[valid]
+        else:
+            _check_camera(depth, K, T, f"camera {cam!r}")
+            xyz_cam, valid = _valid_points(depth, K, T, cfg.min_depth_m, cfg.max_depth_m)
         rgb = None
         if need_rgb:
             image = obs.get("images", {}).get(cam)
@@ -251,8 +264,14 @@ def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
                     f"camera {cam!r}: features {cfg.features!r} need colours but obs['images'] has no {cam!r}; "
                     "add the RGB image or use features='xyz'"
                 )
-            rgb = rgb_to_unit(image, depth.shape)[valid]
-        parts.append((xyz_hw[valid], rgb))
+            image = np.asarray(image)
+            if image.shape != (*depth.shape, 3):
+                raise ValueError(
+                    f"camera {cam!r}: rgb must be ({depth.shape[0]}, {depth.shape[1]}, 3) to match the depth "
+                    f"image, got {image.shape}"
+                )
+            rgb = rgb_to_unit(image[valid])  # mask first: converts only the kept pixels
+        parts.append((xyz_cam, rgb))
         if need_normals:
             normals.append(organized_normals(xyz_hw, valid, np.asarray(T, np.float64)[:3, 3])[valid])
     xyz, rgb = merge_views(parts)
