@@ -143,3 +143,23 @@ def test_store_is_usable_from_worker_processes(tiny_store):
         out = pool.map(_worker_read, [(s, i) for i in (0, 6, 14)])
     assert [e for e, _ in out] == [0, 1, 2]
     assert out[1][1] == pytest.approx(float(make_frame(1, 1)["images"]["front"].mean()))
+
+
+def test_extras_round_trip_and_keyframe_key(tmp_path):
+    from pointact.data import KeyframeDataset
+
+    path = tmp_path / "extras.zarr"
+    with EpisodeWriter(path, StoreMetadata(fps=5)) as w:
+        for e, n in enumerate((4, 5)):
+            extras = [{"pose": np.full(7, 10 * e + t, np.float32), "kf": np.bool_(t in (2, n - 1))} for t in range(n)]
+            w.add_episode([make_frame(t, e, ("front",)) for t in range(n)], make_actions(n, e), "x", extras=extras)
+        with pytest.raises(ValueError, match=r"extras must have keys \['kf', 'pose'\]"):
+            w.add_episode([make_frame(0, 2, ("front",))], make_actions(1, 2), "x")
+    s = EpisodeStore(path)
+    assert s.extra_keys() == ["kf", "pose"]
+    np.testing.assert_array_equal(s.get_frame(5)["pose"], np.full(7, 11))
+    np.testing.assert_array_equal(s.episode(1)["kf"], [False, False, True, False, True])
+    ds = KeyframeDataset(s, keyframe_key="kf", target="extra/pose")
+    np.testing.assert_array_equal(ds.frames, [0, 2, 4, 6])
+    np.testing.assert_array_equal(ds.target_frames, [2, 3, 6, 8])
+    np.testing.assert_array_equal(ds[2]["action"], np.full((1, 7), 12))

@@ -155,6 +155,7 @@ class EpisodeWriter:
         if flush_every <= 0:
             raise ValueError(f"flush_every must be > 0 frames, got {flush_every}")
         self.flush_every, self.lowdim_chunk = flush_every, lowdim_chunk
+        self._extra_cache: list[str] | None = None
         self._zarr = _zarr()
         self._lock_path = self.path / _LOCK_NAME
         existing = (self.path / "zarr.json").exists()
@@ -280,6 +281,7 @@ class EpisodeWriter:
         for k in ("instruction", "task", "info"):
             g.create_array(f"episodes/{k}", shape=(0,), chunks=(4096,), dtype=str)
         self._initialised = True
+        self._extra_cache = None
         g.attrs.update(self._root_attrs())
 
     # --------------------------------------------------------------- writing
@@ -334,8 +336,10 @@ class EpisodeWriter:
             raise ValueError(f"extras must have keys {sorted(self._extra_keys())}, got {sorted(extras)}")
 
     def _extra_keys(self) -> list[str]:
-        frames = self._group["frames"]
-        return list(frames["extra"].array_keys()) if "extra" in frames else []
+        if self._extra_cache is None:
+            frames = self._group["frames"]
+            self._extra_cache = sorted(frames["extra"].array_keys()) if "extra" in frames else []
+        return self._extra_cache
 
     def _flush(self) -> None:
         if not self._buffer:
