@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
-from transformers import AutoTokenizer, Qwen2_5_VLConfig, Qwen2Tokenizer
+from transformers import Qwen2_5_VLConfig, Qwen2Tokenizer
 
 from pointact.vlm import TinyQwenConfig, ensure_tiny_qwen25vl
+from pointact.vlm.backbone import _load_tokenizer
 from pointact.vlm.tiny import QWEN25_SPECIAL_TOKENS, TINY_MARKER_FILE
 
 QWEN25_IDS = {
@@ -31,7 +32,8 @@ TEXTS = [
 
 @pytest.fixture(scope="module")
 def tokenizer(tiny_dir):
-    return AutoTokenizer.from_pretrained(tiny_dir, local_files_only=True)
+    """The saved tokenizer read back by ``AutoTokenizer.from_pretrained`` (memoised per directory)."""
+    return _load_tokenizer(tiny_dir)
 
 
 def test_special_token_ids_equal_qwen25(tokenizer):
