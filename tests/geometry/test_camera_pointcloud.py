@@ -121,6 +121,9 @@ def test_crop_voxel_sample_invariants():
         assert len(idx) == 500 and len(np.unique(idx)) == 500 and idx.max() < 3000
     np.testing.assert_array_equal(sample_points(xyz[:100], 500), np.arange(100))
     np.testing.assert_array_equal(sample_points(xyz, 64), sample_points(xyz, 64))
+    np.testing.assert_array_equal(sample_points(len(xyz), 64), sample_points(xyz, 64))  # count form
+    with pytest.raises(ValueError, match="fps sampling needs the coordinates"):
+        sample_points(100, 10, "fps")
 
 
 def test_fps_spreads_points_better_than_random():

@@ -108,23 +108,32 @@ def farthest_point_sampling(xyz: np.ndarray, n_samples: int, start_index: int = 
 
 
 def sample_points(
-    xyz: np.ndarray,
+    xyz: np.ndarray | int,
     max_points: int,
     method: SamplingMethod = "random",
     rng: np.random.Generator | None = None,
 ) -> np.ndarray:
-    """Indices (ascending, int64) of at most ``max_points`` distinct points of ``xyz (M, 3)``.
+    """Indices (ascending, int64) of at most ``max_points`` distinct points.
 
+    ``xyz`` is the cloud ``(M, 3)``, or just its size ``M`` (an int) for ``"random"``.
     Clouds with ``M <= max_points`` are returned whole (never up-sampled). ``"random"`` draws
-    uniformly without replacement; ``"fps"`` is farthest-point sampling starting at a random point.
-    ``rng=None`` uses a fixed seed (0): the same cloud always gives the same sample (inference).
+    uniformly without replacement; ``"fps"`` is farthest-point sampling starting at a random point
+    (needs the coordinates). ``rng=None`` uses a fixed seed (0): the same cloud always gives the
+    same sample (inference).
     """
-    xyz = np.asarray(xyz)
-    if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise ValueError(f"sample_points needs xyz of shape (M, 3), got {xyz.shape}")
+    if isinstance(xyz, int | np.integer):
+        m = int(xyz)
+        if m < 0:
+            raise ValueError(f"sample_points: the number of points must be >= 0, got {m}")
+        if method == "fps":
+            raise ValueError("fps sampling needs the coordinates: pass xyz (M, 3) instead of a point count")
+    else:
+        xyz = np.asarray(xyz)
+        if xyz.ndim != 2 or xyz.shape[1] != 3:
+            raise ValueError(f"sample_points needs xyz of shape (M, 3) or a point count, got shape {xyz.shape}")
+        m = len(xyz)
     if max_points <= 0:
         raise ValueError(f"max_points must be > 0, got {max_points}; set point_cloud.max_points")
-    m = len(xyz)
     if m <= max_points:
         return np.arange(m, dtype=np.int64)
     rng = np.random.default_rng(0) if rng is None else rng
