@@ -26,7 +26,7 @@ def _tiny_config(kind: str):
     return Gr00tConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud)
 
 
-@pytest.fixture(scope="module", params=["pointact", "gr00t"])
+@pytest.fixture(scope="module", params=["pointact", pytest.param("gr00t", marks=pytest.mark.slow)])
 def checkpoint(request, tmp_path_factory):
     import torch
 

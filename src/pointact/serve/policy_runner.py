@@ -47,6 +47,14 @@ def observation_to_batch(obs: dict, policy_config: Any, image_cameras: tuple[str
     return batch
 
 
+def _point_columns(policy_config: Any) -> int:
+    """Columns a ready ``obs["points"]`` needs for the checkpoint's feature layout (3, 6 or 9)."""
+    from pointact.geometry import FEATURE_LAYOUTS, PointCloudConfig
+
+    layout = (policy_config.point_cloud or PointCloudConfig()).features
+    return sum(width for _, width in FEATURE_LAYOUTS[layout])
+
+
 class PolicyCheckpointRunner(PolicyRunner):
     """A loaded ``pointact.policy`` policy behind the server (``infer`` = one ``predict_action_chunk``)."""
 
@@ -67,7 +75,7 @@ class PolicyCheckpointRunner(PolicyRunner):
             state_dim=cfg.state_dim,
             depth_cameras=tuple(cloud_cams) if cloud_cams else self.image_cameras,
             point_source="either" if cfg.uses_points else "none",
-            point_channels=6,
+            point_channels=_point_columns(cfg),
             notes={"point_cloud": repr(cfg.point_cloud)} if cfg.uses_points else {},
         )
 

@@ -8,7 +8,7 @@ One request frame is one raw observation (one time step, unbatched), the dict of
         "depths":      {cam: float (H, W)},        # metres along the camera z axis; 0 / inf / nan = invalid
         "K_cam":       {cam: float (3, 3)},        # OpenCV intrinsics
         "T_world_cam": {cam: float (4, 4)},        # camera -> world, OpenCV camera (x right, y down, z forward)
-        "points":      float (N, 6),               # instead of depths: xyz_world (m) + rgb in [0, 1]
+        "points":      float (N, C),               # instead of depths: xyz_world (m), rgb in [0, 1] (, normal)
         "state":       float (S,),                 # proprioception, robot units
         "instruction": str,                        # or "prompt" (the openpi name)
     }
@@ -27,6 +27,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+_POINT_COLUMNS = {3: "xyz_world", 6: "xyz_world, rgb in [0, 1]", 9: "xyz_world, rgb in [0, 1], normal"}
 PointSource = Literal["depth", "points", "either", "none"]
 
 
@@ -64,7 +65,7 @@ class ObservationSpec:
     ``depth_cameras``: views back-projected into the point cloud (default: ``image_cameras``);
     ``state_dim``: length S of ``state``; ``point_source``: ``"depth"``, ``"points"``, ``"either"`` or
     ``"none"`` (the policy reads no point cloud: depth / points keys are ignored);
-    ``point_channels``: columns of a ready ``points`` array; ``require_instruction``: whether a
+    ``point_channels``: columns a ready ``points`` array needs at least (3 xyz, 6 + rgb, 9 + normals); ``require_instruction``: whether a
     non-empty ``instruction`` / ``prompt`` is required.
     """
 
@@ -100,7 +101,8 @@ class ObservationSpec:
             "depths": {"cameras": depth_cams, "dtype": "float32", "shape": "(H, W)", "units": "m"},
             "K_cam": {"cameras": depth_cams, "dtype": "float32", "shape": "(3, 3)"},
             "T_world_cam": {"cameras": depth_cams, "dtype": "float32", "shape": "(4, 4)", "frame": "camera->world, OpenCV"},
-            "points": {"dtype": "float32", "shape": f"(N, {self.point_channels})", "columns": "xyz_world (m), rgb [0, 1]"},
+            "points": {"dtype": "float32", "shape": f"(N, {self.point_channels})",
+                       "columns": _POINT_COLUMNS.get(self.point_channels, "xyz_world, ...")},
             "point_source": self.point_source,
             "state": {"dtype": "float32", "shape": f"({self.state_dim},)", "units": "robot"},
             "instruction": {"type": "str", "alias": "prompt", "required": self.require_instruction},
@@ -182,7 +184,12 @@ def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | 
         pts = obs["points"]
         if isinstance(pts, np.ndarray) and pts.ndim >= 1 and pts.shape[0] > limits.max_points:
             raise ObservationError(f"obs['points'] has {pts.shape[0]} points, the limit is {limits.max_points}")
-        out["points"] = _float_array(pts, "obs['points']", (None, spec.point_channels), finite=True)
+        out["points"] = _float_array(pts, "obs['points']", (None, None), finite=True)
+        if not spec.point_channels <= out["points"].shape[1] <= 16:
+            raise ObservationError(
+                f"obs['points'] must have shape (N, {spec.point_channels}) [{_POINT_COLUMNS.get(spec.point_channels, 'xyz, ...')}], "
+                f"got {out['points'].shape}"
+            )
         if out["points"].shape[0] == 0:
             raise ObservationError("obs['points'] is empty; send at least one point")
     else:
