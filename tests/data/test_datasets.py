@@ -215,3 +215,27 @@ def test_config_validation_and_round_trip(tiny_store):
     assert cfg.yaw_centre() == (0.0, 0.0, 0.145)
     with pytest.raises(ValueError, match=r"data\.root"):
         make_dataset(DataConfig())
+
+
+def test_jitters_stay_bounded_and_normals_rotate():
+    from pointact.data.transforms import ColorJitter, ImageJitter, PointJitter, RandomYawRotation
+
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-1, 1, (500, 3)).astype(np.float32)
+    normals = np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (500, 1))
+    feat = np.concatenate([xyz, rng.uniform(0, 1, (500, 3)), normals], 1).astype(np.float32)
+    sl = {"xyz": slice(0, 3), "rgb": slice(3, 6), "normal": slice(6, 9)}
+    sample = {"coord": xyz, "feat": feat, "images": [np.full((4, 4, 3), 250, np.uint8)]}
+    j = PointJitter(0.01, 0.02, sl)(sample, rng)
+    d = j["coord"] - xyz
+    assert 0 < np.abs(d).max() <= 0.02 + 1e-7
+    np.testing.assert_allclose(j["feat"][:, :3], j["coord"])
+    c = ColorJitter(0.5, 0.5, 0.2, sl)(sample, rng)
+    assert c["feat"][:, 3:6].min() >= 0 and c["feat"][:, 3:6].max() <= 1
+    assert not np.allclose(c["feat"][:, 3:6], feat[:, 3:6])
+    np.testing.assert_array_equal(c["feat"][:, 6:], normals)
+    im = ImageJitter(0.3, 0.3)(sample, rng)
+    assert im["images"][0].dtype == np.uint8 and im["images"][0].max() <= 255
+    r = RandomYawRotation(StateActionLayout(), max_yaw_rad=np.pi, feature_slices=sl)(sample, rng)
+    yaw = float(r["aug_yaw_rad"])
+    np.testing.assert_allclose(r["feat"][:, 6:], np.tile([[np.cos(yaw), np.sin(yaw), 0]], (500, 1)), atol=1e-6)

@@ -25,6 +25,8 @@ class AugmentConfig:
         translation_m: per-axis max of a uniform random scene shift (metres).
         point_jitter_m: std of per-point xyz noise (metres; clipped at 2.5 sigma).
         color_brightness / color_contrast / color_shift: point-colour jitter amplitudes.
+        image_brightness / image_contrast: jitter of the VLM input images (0 = off; keep off
+            with cached VLM features).
     """
 
     enabled: bool = True
@@ -35,6 +37,8 @@ class AugmentConfig:
     color_brightness: float = 0.2
     color_contrast: float = 0.2
     color_shift: float = 0.05
+    image_brightness: float = 0.0
+    image_contrast: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_yaw_rad <= np.pi:
@@ -46,7 +50,8 @@ class AugmentConfig:
         if len(self.translation_m) != 3 or any(v < 0 for v in self.translation_m):
             raise ValueError(f"augment.translation_m must be 3 non-negative floats, got {self.translation_m}")
         object.__setattr__(self, "translation_m", tuple(float(v) for v in self.translation_m))
-        for name in ("point_jitter_m", "color_brightness", "color_contrast", "color_shift"):
+        for name in ("point_jitter_m", "color_brightness", "color_contrast", "color_shift", "image_brightness",
+                     "image_contrast"):
             if getattr(self, name) < 0:
                 raise ValueError(f"augment.{name} must be >= 0, got {getattr(self, name)}")
 

@@ -26,6 +26,7 @@ from pointact.data.transforms import (
     ColorJitter,
     Compose,
     DropKeys,
+    ImageJitter,
     PointCloud,
     PointJitter,
     RandomTranslation,
@@ -236,6 +237,8 @@ def make_transforms(cfg: DataConfig, train: bool, cameras: Sequence[str] | None 
                 chain.append(ColorJitter(aug.color_brightness, aug.color_contrast, aug.color_shift, slices))
     vlm = tuple(cfg.vlm_cameras) or tuple(cameras or ())
     chain.append(SelectImages(vlm, cfg.image_size))
+    if train and aug.enabled and (aug.image_brightness or aug.image_contrast):
+        chain.append(ImageJitter(aug.image_brightness, aug.image_contrast))
     chain.append(DropKeys(("K_cam", "T_world_cam", "depths", "points")))
     return Compose(tuple(chain))
 

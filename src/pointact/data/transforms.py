@@ -33,6 +33,7 @@ __all__ = [
     "ColorJitter",
     "Compose",
     "DropKeys",
+    "ImageJitter",
     "PointCloud",
     "PointJitter",
     "RandomTranslation",
@@ -324,6 +325,31 @@ class ColorJitter(Transform):
         rgb = ((rgb - mean) * c + mean) * b + s
         feat[:, self.feature_slices["rgb"]] = np.clip(rgb, 0.0, 1.0)
         return dict(sample, feat=feat)
+
+
+@dataclass(frozen=True)
+class ImageJitter(Transform):
+    """VLM views only (after :class:`SelectImages`): random brightness / contrast per sample.
+
+    Point colours are jittered separately (:class:`ColorJitter`); cached VLM features
+    (``VLMFeatureCache``) assume un-augmented images, so keep this off when using a cache.
+    """
+
+    brightness: float = 0.1
+    contrast: float = 0.1
+
+    def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:
+        images = sample.get("images")
+        if rng is None or not isinstance(images, list) or not (self.brightness or self.contrast):
+            return sample
+        b = rng.uniform(1 - self.brightness, 1 + self.brightness)
+        c = rng.uniform(1 - self.contrast, 1 + self.contrast)
+        out = []
+        for v in images:
+            f = v.astype(np.float32)
+            m = f.mean()
+            out.append(np.clip(((f - m) * c + m) * b, 0, 255).round().astype(np.uint8))
+        return dict(sample, images=out)
 
 
 @dataclass(frozen=True)
