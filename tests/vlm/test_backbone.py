@@ -117,6 +117,22 @@ def test_use_images_false_gives_instruction_only_tokens(make_backbone, backbone,
     assert (mask_img.sum(1) - mask.sum(1)).tolist() == [83, 166, 83]
 
 
+def test_sample_without_views_is_instruction_only(make_backbone, backbone, batch):
+    images, texts = batch
+    text_only = make_backbone(use_images=False)
+    mixed, mixed_mask = backbone.encode([images[0], [], []], texts)
+    none, none_mask = backbone.encode([[], []], texts[1:])
+    expected, expected_mask = text_only.encode(None, texts)
+    for b in (1, 2):
+        n = int(expected_mask[b].sum())
+        assert int(mixed_mask[b].sum()) == n == int(none_mask[b - 1].sum())
+        torch.testing.assert_close(mixed[b, :n], expected[b, :n], atol=2e-5, rtol=1e-4)
+        torch.testing.assert_close(none[b - 1, :n], expected[b, :n], atol=2e-5, rtol=1e-4)
+    alone, alone_mask = backbone.encode(images[:1], texts[:1])
+    n = int(alone_mask.sum())
+    torch.testing.assert_close(mixed[0, :n], alone[0, :n], atol=2e-5, rtol=1e-4)
+
+
 def test_frozen_has_no_grad_and_stays_eval(backbone, batch):
     images, texts = batch
     assert not any(p.requires_grad for p in backbone.parameters())
@@ -180,7 +196,6 @@ def test_weights_hash_sees_content(tmp_path):
         ([[np.zeros((8, 8, 3), np.uint8)]], ["x", "y"], "1 samples but instructions has 2"),
         ([], [], "instructions is empty"),
         ([[np.zeros((8, 8, 3), np.uint8)]], "x", "list of strings"),
-        ([[]], ["x"], "no views"),
         ([np.zeros((8, 8, 3), np.uint8)], ["x"], "list of views"),
         (None, ["x"], "use_images"),
         ([[np.zeros((8, 8, 3), np.uint8)]], [3], "must be a str"),

@@ -84,7 +84,10 @@ def test_ensure_rebuilds_for_other_knobs(tmp_path, tiny_dir):
     ensure_tiny_qwen25vl(other, knobs)
     config = Qwen2_5_VLConfig.from_pretrained(other, local_files_only=True)
     assert config.text_config.hidden_size == 32 and config.text_config.num_hidden_layers == 1
-    assert not any(p.name.startswith(".") for p in tmp_path.iterdir()), "temporary build dir left behind"
+    leftovers = [
+        p.name for p in tmp_path.iterdir() if p.name.startswith(".") and not p.name.endswith(".lock")
+    ]
+    assert not leftovers, f"temporary build dirs left behind: {leftovers}"
 
 
 @pytest.mark.parametrize(

@@ -248,7 +248,7 @@ class VLMBackbone(nn.Module):
             "input_ids": input_ids.to(device),
             "attention_mask": attention_mask.long().to(device),
         }
-        if self.cfg.use_images:
+        if self.cfg.use_images and sum(views_per_sample) > 0:
             pixel_values, grid_thw = preprocess_views(
                 [v for views in images for v in views], self.side, self.image_params
             )
@@ -269,7 +269,8 @@ class VLMBackbone(nn.Module):
         Args:
             images: B lists of camera views, each uint8 (H, W, 3) RGB, row 0 = top; views are
                 resized to ``side x side`` (252 for image_size 256) and give `tokens_per_view`
-                tokens each. Ignored (may be None) when ``cfg.use_images`` is False.
+                tokens each. A sample with an empty list is encoded from its instruction alone.
+                Ignored (may be None) when ``cfg.use_images`` is False.
             instructions: B strings, truncated to ``cfg.max_text_tokens`` tokens.
 
         Returns:

@@ -87,10 +87,6 @@ def validate_inputs(
                 f"images[{b}] must be a list of views (uint8 arrays (H, W, 3)), got {type(views).__name__}; "
                 "wrap a single view in a list"
             )
-        if len(views) == 0:
-            raise ValueError(
-                f"images[{b}] has no views but vlm.use_images=True; give at least one view or set use_images=False"
-            )
         for v, view in enumerate(views):
             if not isinstance(view, np.ndarray):
                 raise ValueError(f"images[{b}][{v}] must be a numpy array, got {type(view).__name__}")

@@ -10,6 +10,7 @@ carry no semantics beyond token identity.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
@@ -204,9 +205,13 @@ def make_tiny_qwen25vl(out_dir: str | os.PathLike, cfg: TinyQwenConfig | None = 
         Qwen2VLImageProcessorPil(min_pixels=56 * 56, max_pixels=28 * 28 * 1280).save_pretrained(tmp)
         marker = {"format": _TINY_FORMAT, "tiny": cfg.__dict__, "random_weights": True}
         (tmp / TINY_MARKER_FILE).write_text(json.dumps(marker, indent=2, sort_keys=True))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        if out.exists():  # move the old build aside first: a directory cannot replace a non-empty one
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}-old-", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -231,8 +236,27 @@ def ensure_tiny_qwen25vl(out_dir: str | os.PathLike | None = None, cfg: TinyQwen
     """
     cfg = cfg or TinyQwenConfig()
     path = Path(out_dir) if out_dir is not None else default_tiny_dir()
-    if not _marker_matches(path, cfg):
-        make_tiny_qwen25vl(path, cfg)
-    else:
+    if _marker_matches(path, cfg):
         logger.info("using the tiny Qwen2.5-VL (RANDOM weights) in %s", path)
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _build_lock(path.parent / f".{path.name}.lock"):
+        if not _marker_matches(path, cfg):  # another process may have built it while we waited
+            make_tiny_qwen25vl(path, cfg)
     return path
+
+
+@contextlib.contextmanager
+def _build_lock(lock_path: Path):
+    """Exclusive inter-process lock (fcntl; a no-op where fcntl is unavailable)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with lock_path.open("a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
