@@ -1,5 +1,7 @@
 """Tiny synthetic RGB-D episodes shared by the data tests."""
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -45,8 +47,16 @@ def write_store(path, lengths=(5, 3, 7), depth_unit="m", cams=("front", "wrist")
                           success=e % 2 == 0, task=f"t{e}", seed=10 + e)
 
 
-@pytest.fixture
-def tiny_store(tmp_path):
-    path = tmp_path / "tiny.zarr"
+@pytest.fixture(scope="session")
+def _tiny_store_master(tmp_path_factory):
+    path = tmp_path_factory.mktemp("master") / "tiny.zarr"
     write_store(path)
+    return path
+
+
+@pytest.fixture
+def tiny_store(tmp_path, _tiny_store_master):
+    """A fresh copy (tests may append to or corrupt it) of 3 episodes of length 5, 3, 7."""
+    path = tmp_path / "tiny.zarr"
+    shutil.copytree(_tiny_store_master, path)
     return path

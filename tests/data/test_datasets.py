@@ -239,3 +239,12 @@ def test_jitters_stay_bounded_and_normals_rotate():
     r = RandomYawRotation(StateActionLayout(), max_yaw_rad=np.pi, feature_slices=sl)(sample, rng)
     yaw = float(r["aug_yaw_rad"])
     np.testing.assert_allclose(r["feat"][:, 6:], np.tile([[np.cos(yaw), np.sin(yaw), 0]], (500, 1)), atol=1e-6)
+
+
+def test_dataloader_worker_processes_match_serial_reads(tiny_store):
+    ds = ChunkDataset(tiny_store, chunk_size=3)
+    ds[0]  # the parent has opened the store before the workers fork
+    loader = torch.utils.data.DataLoader(ds, batch_size=5, num_workers=2, collate_fn=collate_samples)
+    actions = torch.cat([b["action"] for b in loader])
+    serial = np.stack([ds[i]["action"] for i in range(len(ds))])
+    np.testing.assert_array_equal(actions.numpy(), serial)
