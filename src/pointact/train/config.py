@@ -122,12 +122,6 @@ class TrainConfig:
             raise ValueError(f"logger must be 'tensorboard', 'wandb' or 'none', got {self.logger!r}")
         if self.best_mode not in ("min", "max"):
             raise ValueError(f"best_mode must be 'min' or 'max', got {self.best_mode!r}")
-        if self.schedule.warmup_steps >= self.steps and self.schedule.decay == "cosine":
-            raise ValueError(
-                f"schedule.warmup_steps ({self.schedule.warmup_steps}) must be < steps ({self.steps}) for a "
-                "cosine schedule; lower --schedule.warmup_steps or raise --steps"
-            )
-
         self._check_policy_matches_data()
 
     def _check_policy_matches_data(self) -> None:
@@ -143,7 +137,7 @@ class TrainConfig:
             if p != d:
                 raise ValueError(
                     f"policy.{key} ({p!r}) differs from data.{key} ({d!r}); the policy must be trained on the "
-                    f"data it will see at inference: set both, e.g. --policy.{key}... and --data.{key}..."
+                    f"data it will see at inference: set both --policy.{key}=... and --data.{key}=..."
                 )
 
     @property

@@ -55,37 +55,65 @@ def parse_override_args(args: list[str]) -> dict[str, str]:
 
 
 def apply_overrides(cfg: Any, overrides: dict[str, Any] | list[str]) -> Any:
-    """A copy of ``cfg`` with ``overrides`` (``{"optim.lr": "1e-4"}`` or CLI tokens) applied."""
+    """A copy of ``cfg`` with ``overrides`` (``{"optim.lr": "1e-4"}`` or CLI tokens) applied.
+
+    All overrides of one dataclass are applied in a single ``dataclasses.replace``, so fields
+    that are validated together (``policy.chunk_size`` with ``data.chunk_size``) can change together.
+    """
     if isinstance(overrides, list):
         overrides = parse_override_args(overrides)
+    tree: dict[str, Any] = {}
     for path, raw in overrides.items():
-        cfg = _set_path(cfg, path.split("."), raw, root=cfg, full_path=path)
-    return cfg
+        node = tree
+        parts = path.split(".")
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ValueError(f"override --{path} conflicts with another override of {part!r}")
+            node = child
+        node[parts[-1]] = _Leaf(raw, path)
+    return _apply_tree(cfg, tree, root=cfg, prefix="")
 
 
-def _set_path(obj: Any, parts: list[str], raw: Any, *, root: Any, full_path: str) -> Any:
+class _Leaf:
+    def __init__(self, raw: Any, path: str):
+        self.raw, self.path = raw, path
+
+
+def _unknown_field(root: Any, full_path: str) -> ValueError:
+    candidates = field_paths(root)
+    leaf = full_path.rsplit(".", 1)[-1]
+    exact_leaf = [c for c in candidates if c.rsplit(".", 1)[-1] == leaf]  # "lr" -> "optim.lr"
+    fuzzy = difflib.get_close_matches(full_path, candidates, n=3, cutoff=0.5)
+    by_leaf = {c.rsplit(".", 1)[-1]: c for c in candidates}
+    fuzzy_leaf = [by_leaf[m] for m in difflib.get_close_matches(leaf, list(by_leaf), n=3, cutoff=0.6)]
+    close = list(dict.fromkeys(exact_leaf + fuzzy + fuzzy_leaf))[:3]
+    hint = f"; did you mean {', '.join('--' + c for c in close)}?" if close else ""
+    return ValueError(f"unknown config field {'--' + full_path!r}{hint}")
+
+
+def _apply_tree(obj: Any, tree: dict[str, Any], *, root: Any, prefix: str) -> Any:
     if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
-        parent = full_path.rsplit(".", len(parts))[0]
-        raise ValueError(f"cannot set {full_path!r}: {parent!r} is a {type(obj).__name__}, not a config section")
+        raise ValueError(
+            f"cannot set fields under {prefix.rstrip('.')!r}: it is a {type(obj).__name__}, not a config section"
+        )
     names = {f.name for f in dataclasses.fields(obj)}
-    head = parts[0]
-    if head not in names:
-        candidates = field_paths(root)
-        close = difflib.get_close_matches(full_path, candidates, n=3, cutoff=0.5)
-        if not close:  # match the last component alone, e.g. "lr" -> "optim.lr"
-            leaf = {p.rsplit(".", 1)[-1]: p for p in candidates}
-            close = [leaf[m] for m in difflib.get_close_matches(parts[-1], list(leaf), n=3, cutoff=0.6)]
-        hint = f"; did you mean {', '.join('--' + c for c in close)}?" if close else ""
-        raise ValueError(f"unknown config field {'--' + full_path!r}{hint}")
-    current = getattr(obj, head)
-    if len(parts) > 1:
-        new_value = _set_path(current, parts[1:], raw, root=root, full_path=full_path)
-    else:
-        new_value = coerce(raw, _field_type(type(obj), head, current), current, name=full_path)
+    changes: dict[str, Any] = {}
+    for key, sub in tree.items():
+        path = f"{prefix}{key}"
+        if key not in names:
+            while isinstance(sub, dict):  # report the first full path given under the unknown key
+                sub = next(iter(sub.values()))
+            raise _unknown_field(root, sub.path)
+        current = getattr(obj, key)
+        if isinstance(sub, dict):
+            changes[key] = _apply_tree(current, sub, root=root, prefix=path + ".")
+        else:
+            changes[key] = coerce(sub.raw, _field_type(type(obj), key, current), current, name=path)
     try:
-        return dataclasses.replace(obj, **{head: new_value})
+        return dataclasses.replace(obj, **changes)
     except TypeError as exc:  # a field with init=False
-        raise ValueError(f"config field {full_path!r} cannot be overridden: {exc}") from exc
+        raise ValueError(f"config fields {sorted(changes)} under {prefix or '<root>'!r} cannot be overridden: {exc}") from exc
 
 
 def _field_type(cls: type, name: str, current: Any) -> Any:

@@ -1,0 +1,86 @@
+"""``pointact train CONFIG [--field.sub=value ...]``: train a named experiment.
+
+Examples::
+
+    pointact train --list
+    pointact train metaworld_demo --steps=200 --output_dir=outputs/demo
+    pointact train libero_spatial_pointact --data.root=data/libero_spatial \\
+        --policy.vlm.model_path=/models/Qwen2.5-VL-3B-Instruct
+    pointact train libero_spatial_pointact --resume          # continue from <run_dir>/checkpoints/last
+    accelerate launch --multi_gpu --num_processes 2 -m pointact.cli.main train libero_spatial_pointact
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+log = logging.getLogger(__name__)
+
+_FLAGS = ("--list", "--resume", "--print-config")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = "Train a named experiment; any config field can be overridden with --field.sub=value."
+    parser.add_argument("config", nargs="?", help="experiment name (see --list)")
+    parser.add_argument("--list", action="store_true", help="list the named experiments and exit")
+    parser.add_argument("--resume", action="store_true", help="continue from <run_dir>/checkpoints/last")
+    parser.add_argument("--resume-from", default=None, metavar="DIR", help="continue from this checkpoint directory")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    parser.add_argument(
+        "overrides", nargs=argparse.REMAINDER, help="config overrides: --optim.lr=1e-4 --data.root DIR ..."
+    )
+
+
+def _split_flags(args: argparse.Namespace) -> list[str]:
+    """Flags given after CONFIG land in the overrides (argparse REMAINDER): take them back."""
+    rest: list[str] = []
+    tokens = list(args.overrides or [])
+    i = 0
+    while i < len(tokens):
+        tok = tokens[i]
+        if tok in _FLAGS:
+            setattr(args, tok[2:].replace("-", "_"), True)
+        elif tok == "--resume-from" and i + 1 < len(tokens):
+            args.resume_from = tokens[i + 1]
+            i += 1
+        elif tok.startswith("--resume-from="):
+            args.resume_from = tok.split("=", 1)[1]
+        else:
+            rest.append(tok)
+        i += 1
+    return rest
+
+
+def run(args: argparse.Namespace) -> int:
+    from pointact.train.experiments import get_config, list_experiments
+
+    overrides = _split_flags(args)
+    if args.list:
+        width = max(len(e.name) for e in list_experiments())
+        for exp in list_experiments():
+            print(f"{exp.name:<{width}}  {exp.description}")  # noqa: T201 - CLI output
+        return 0
+    if not args.config:
+        print("pointact train: give an experiment name (pointact train --list shows them)", file=sys.stderr)  # noqa: T201
+        return 2
+    try:
+        cfg = get_config(args.config, overrides)
+    except ValueError as exc:
+        print(f"pointact train: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+    if args.print_config:
+        print(cfg.to_json())  # noqa: T201
+        return 0
+
+    from accelerate import PartialState
+
+    from pointact.train.trainer import train
+
+    result = train(cfg, resume=args.resume, resume_from=args.resume_from)
+    state = PartialState()
+    if state.is_main_process:
+        log.info("done: %d steps, last checkpoint %s", result.step, result.last_checkpoint)
+    state.destroy_process_group()
+    return 0
