@@ -104,7 +104,10 @@ def _decode_image_cell(cell: Any, root: Path, key: str) -> np.ndarray:
 
 def _decode_video(path: Path, from_s: float, n_frames: int, fps: float) -> np.ndarray:
     """``n_frames`` RGB frames ``(n, H, W, 3)`` uint8 starting at time ``from_s`` of ``path``."""
-    import av
+    try:
+        import av
+    except ImportError as err:  # pragma: no cover - depends on the install
+        raise ImportError("decoding LeRobot videos needs PyAV: pip install 'pointact[data]'") from err
 
     if not path.exists():
         raise ValueError(f"video file {path} is missing")

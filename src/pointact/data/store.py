@@ -608,7 +608,7 @@ class EpisodeStore:
 
     def _row(self, key: str, i: int) -> np.ndarray:
         if self.cache_lowdim:
-            return self._lowdim_array(f"frames/{key}")[i]
+            return self._lowdim_array(f"frames/{key}")[i].copy()  # callers may modify their sample
         return self.read(f"frames/{key}", i)
 
     def get_frame(self, i: int, images: bool = True, depths: bool = True) -> dict[str, Any]:
