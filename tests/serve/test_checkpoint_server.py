@@ -27,14 +27,15 @@ def _tiny_config(kind: str):
 
 
 @pytest.fixture(scope="module", params=["pointact", pytest.param("gr00t", marks=pytest.mark.slow)])
-def checkpoint(request, tmp_path_factory):
+def served(request, tmp_path_factory):
+    """(server process on a saved tiny checkpoint, the saved policy in this process)."""
     import torch
 
     from pointact.policy import make_policy
     from pointact.policy.normalize import compute_norm_stats
 
     torch.manual_seed(0)
-    policy = make_policy(_tiny_config(request.param))
+    policy = make_policy(_tiny_config(request.param)).eval()
     rng = np.random.default_rng(0)
     policy.set_norm_stats({
         "state": compute_norm_stats(rng.normal(1.0, 2.0, (64, S))),
@@ -42,33 +43,33 @@ def checkpoint(request, tmp_path_factory):
     })
     directory = tmp_path_factory.mktemp(f"ckpt-{request.param}")
     policy.save_pretrained(directory)
-    return directory
-
-
-@pytest.fixture(scope="module")
-def served(checkpoint):
-    argv = python_module_argv("pointact.cli.main", "serve", str(checkpoint), "--port", "0", "--threads", "1")
-    with ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT) as srv:
-        yield srv
+    argv = python_module_argv("pointact.cli.main", "serve", str(directory), "--port", "0", "--threads", "1")
+    srv = ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT).start(wait=False)
+    try:
+        yield srv, policy
         assert srv.alive(), srv.log()
+    finally:
+        srv.__exit__(None, None, None)
 
 
-def test_served_chunks_equal_in_process_predict_action_chunk(checkpoint, served):
-    from pointact.policy import load_policy
+def test_served_chunks_equal_in_process_predict_action_chunk(served):
     from pointact.serve.policy_runner import PolicyCheckpointRunner, observation_to_batch
 
-    policy = load_policy(checkpoint)
+    srv, policy = served
     runner = PolicyCheckpointRunner(policy, ("front",))
     rng = np.random.default_rng(1)
-    with WebsocketClientPolicy("127.0.0.1", served.port, wait_timeout_s=10) as client:
+    observations = [make_observation(rng, use_points=use_points) for use_points in (False, True)]
+    # expectations first: the server loads the checkpoint meanwhile
+    expected = [
+        policy.predict_action_chunk(observation_to_batch(validate_observation(o, runner.spec), policy.config, ("front",)))[0].numpy()
+        for o in observations
+    ]
+    with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
         meta = client.get_server_metadata()
         assert (meta["action_dim"], meta["chunk_size"]) == (A, policy.config.chunk_size)
         assert meta["policy_type"] == policy.config.policy_type
-        for use_points in (False, True):
-            obs = make_observation(rng, use_points=use_points)
+        for obs, want in zip(observations, expected):
             reply = client.infer(obs, timeout_s=60)
-            batch = observation_to_batch(validate_observation(obs, runner.spec), policy.config, ("front",))
-            want = policy.predict_action_chunk(batch)[0].numpy()
             assert reply["actions"].shape == (policy.config.chunk_size, A)
             np.testing.assert_allclose(reply["actions"], want, rtol=1e-4, atol=1e-5)
             # robot units: the normaliser's action scale (std ~3, mean ~-0.5) is undone
@@ -81,9 +82,10 @@ def test_served_chunks_equal_in_process_predict_action_chunk(checkpoint, served)
 
 
 def test_wrong_state_size_is_named(served):
+    srv, _ = served
     obs = make_observation(np.random.default_rng(2))
     obs["state"] = np.zeros(S + 2, np.float32)
-    with WebsocketClientPolicy("127.0.0.1", served.port, wait_timeout_s=10) as client, pytest.raises(
+    with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client, pytest.raises(
         ServerError, match=rf"obs\['state'\] must have shape \({S},\)"
     ):
         client.infer(obs)

@@ -28,7 +28,6 @@ def _server(*args: str) -> ServerProcess:
 def server():
     with _server("--max-frame-bytes", str(MAX_FRAME)) as srv:
         yield srv
-        assert srv.alive(), srv.log()
 
 
 @pytest.fixture(scope="module")
@@ -177,15 +176,16 @@ def test_api_key_refuses_without_and_serves_with(runner):
         conn.request("GET", "/healthz")  # health checks need no key
         assert conn.getresponse().status == 200
         conn.close()
-
-
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
-def test_clean_shutdown_on_signal_with_a_client_connected(sig):
-    with _server() as srv:
-        client = _client(srv)
-        client.infer(make_observation(np.random.default_rng(6)))
-        assert srv.stop(sig, timeout_s=15) == 0, srv.log()
+        assert srv.stop(signal.SIGINT, timeout_s=15) == 0, srv.log()  # Ctrl-C is a clean stop too
         assert "server stopped after 1 requests" in srv.log()
-        with pytest.raises(ServerError):
-            client.infer(make_observation(np.random.default_rng(7)))
-        client.close()
+
+
+def test_zz_clean_shutdown_on_sigterm_with_a_client_connected(server):
+    """Runs last in this module: stops the shared server."""
+    client = _client(server)
+    client.infer(make_observation(np.random.default_rng(6)))
+    assert server.stop(signal.SIGTERM, timeout_s=15) == 0, server.log()
+    assert "server stopped after" in server.log()
+    with pytest.raises(ServerError):
+        client.infer(make_observation(np.random.default_rng(7)))
+    client.close()

@@ -45,12 +45,22 @@ class ServerProcess:
         self.host: str | None = None
         self.returncode: int | None = None
 
-    def start(self) -> ServerProcess:
+    def start(self, wait: bool = True) -> ServerProcess:
+        """Launch the child; with ``wait`` (default) block until it listens (see :meth:`wait_ready`)."""
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=self._env, cwd=self._cwd
         )
-        deadline = time.monotonic() + self.ready_timeout_s
+        self._started_at = time.monotonic()
+        return self.wait_ready() if wait else self
+
+    def wait_ready(self) -> ServerProcess:
+        """Block until the ready file appears (``ready_timeout_s`` from the launch); sets ``port``."""
+        if self.proc is None:
+            raise RuntimeError("call start() first")
+        if self.port is not None:
+            return self
+        deadline = self._started_at + self.ready_timeout_s
         while not self.ready_file.exists():
             if self.proc.poll() is not None:
                 self.stop()
