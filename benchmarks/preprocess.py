@@ -102,15 +102,15 @@ def main() -> None:
             for i in range(n):
                 ds[i % len(ds)]
 
-        def loader(n, workers=2):
-            dl = torch.utils.data.DataLoader(ds, batch_size=8, num_workers=workers, collate_fn=collate_samples,
-                                             persistent_workers=False, shuffle=True)
+        loader_2w = torch.utils.data.DataLoader(ds, batch_size=8, num_workers=2, collate_fn=collate_samples,
+                                                persistent_workers=True, shuffle=True)
+
+        def loader(n):
+            """Whole epochs through the persistent 2-worker loader (worker start-up is in the warm-up)."""
             seen = 0
             while seen < n:
-                for b in dl:
+                for b in loader_2w:
                     seen += len(b["offset"])
-                    if seen >= n:
-                        break
 
         t0 = time.perf_counter()
         results = {
@@ -121,7 +121,7 @@ def main() -> None:
             "augment": cfg.augment.__dict__,
             "make_point_cloud_fps": round(timed(cloud_only, args.frames, args.repeats), 1),
             "sample_single_process_fps": round(timed(single, args.frames, args.repeats), 1),
-            "dataloader_2_workers_fps": round(timed(loader, 4 * args.frames, 1), 1),
+            "dataloader_2_workers_fps": round(timed(loader, 3 * args.frames, args.repeats), 1),
             "frames": args.frames,
             "repeats": args.repeats,
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
