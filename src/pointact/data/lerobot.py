@@ -271,6 +271,12 @@ def import_lerobot(
     if bad:
         raise ValueError(f"depth_keys {bad}: cameras must be among {sorted(cameras.values())} and keys among "
                          f"the dataset's image/video features {sorted(visual)}")
+    lossy = [k for k in depth_keys.values() if visual[k].get("dtype") == "video"]
+    if lossy and depth_scale is None:
+        raise ValueError(
+            f"depth features {lossy} are stored as video (8-bit, lossy): their units are dataset-specific; "
+            "pass depth_scale (metres per decoded grey level) explicitly"
+        )
     cam_names = list(cameras.values())
     nan_k, nan_t = np.full((3, 3), np.nan, np.float32), np.full((4, 4), np.nan, np.float32)
     K = {c: np.asarray((intrinsics or {}).get(c, nan_k), np.float32) for c in cam_names}
