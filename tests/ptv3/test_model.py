@@ -27,7 +27,9 @@ def _model(**overrides) -> PointTransformerV3:
 
 
 def _clouds():
-    return [tabletop_cloud(300, 1), tabletop_cloud(90, 2), tabletop_cloud(200, 3)]
+    """Mixed sizes: several windows, a padded single window, and a one-point cloud."""
+    one_point = (torch.tensor([[0.1, 0.2, 0.3]]), torch.rand(1, 6, generator=torch.Generator().manual_seed(9)))
+    return [tabletop_cloud(300, 1), tabletop_cloud(90, 2), one_point, tabletop_cloud(200, 3)]
 
 
 def _run(model, clouds, dtype=None):

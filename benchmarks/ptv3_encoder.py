@@ -1,0 +1,198 @@
+"""Benchmark the pure-PyTorch PTv3 encoder on a synthetic 4096-point tabletop cloud.
+
+Measures forward (inference: eval + no_grad) and forward+backward (train mode, mean-square loss)
+time of a preset (Large by default) in float32, bf16 autocast (fp32 weights) and bf16 weights,
+for batch sizes and thread counts, with the peak resident memory of each run. Every configuration
+runs in its own subprocess so the thread count and the peak memory are clean.
+
+    .venv/bin/python benchmarks/ptv3_encoder.py                      # full table, JSON to benchmarks/results/
+    .venv/bin/python benchmarks/ptv3_encoder.py --batch 1 --threads 2 --modes fwd --repeats 3
+
+Prints a table and writes JSON. Timings on a shared machine are noisy: the JSON records the load
+average before and after each run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+DTYPES = ("fp32", "bf16", "bf16w")  # bf16 = autocast with fp32 weights; bf16w = weights cast to bf16
+
+
+def tabletop_cloud(n_points: int, seed: int, voxel_m: float = 0.01):
+    """Table plane (1.0 x 0.8 m) with boxes and a cylinder, voxelized at ``voxel_m``, ``n_points``
+    sampled. Returns coord (n, 3) float32 metres and feat (n, 9) = [xyz, rgb, normal]."""
+    import torch
+
+    from pointact.ptv3 import grid_sample
+
+    g = torch.Generator().manual_seed(seed)
+    m = 40_000
+    parts, normals, colors = [], [], []
+    table = torch.rand(m, 3, generator=g) * torch.tensor([1.0, 0.8, 0.0])
+    parts.append(table)
+    normals.append(torch.tensor([0.0, 0.0, 1.0]).expand(m, 3))
+    colors.append(torch.tensor([0.6, 0.5, 0.4]).expand(m, 3))
+    for _ in range(4):
+        centre = torch.rand(3, generator=g) * torch.tensor([0.8, 0.6, 0.0]) + torch.tensor([0.1, 0.1, 0.0])
+        size = torch.rand(3, generator=g) * 0.12 + 0.04
+        u = torch.rand(m // 4, 3, generator=g)
+        face = torch.randint(0, 3, (m // 4,), generator=g)
+        side = (torch.rand(m // 4, generator=g) > 0.5).float()
+        u[torch.arange(m // 4), face] = side
+        normal = torch.zeros(m // 4, 3)
+        normal[torch.arange(m // 4), face] = side * 2 - 1
+        parts.append(centre + (u - torch.tensor([0.5, 0.5, 0.0])) * size)
+        normals.append(normal)
+        colors.append(torch.rand(3, generator=g).expand(m // 4, 3))
+    angle = torch.rand(m // 2, generator=g) * 6.2832
+    height = torch.rand(m // 2, generator=g) * 0.2
+    cyl = torch.stack([0.5 + 0.04 * angle.cos(), 0.4 + 0.04 * angle.sin(), height], 1)
+    parts.append(cyl)
+    normals.append(torch.stack([angle.cos(), angle.sin(), torch.zeros_like(angle)], 1))
+    colors.append(torch.tensor([0.1, 0.3, 0.8]).expand(m // 2, 3))
+    coord, normal, color = torch.cat(parts), torch.cat(normals), torch.cat(colors)
+    keep, _ = grid_sample(coord, torch.tensor([coord.shape[0]]), voxel_m)
+    keep = keep[torch.randperm(keep.shape[0], generator=g)[:n_points]]
+    coord = coord[keep]
+    return coord.float(), torch.cat([coord, color[keep], normal[keep]], 1).float()
+
+
+def _worker(spec: dict) -> dict:
+    import torch
+
+    from pointact.ptv3 import Point, PointTransformerV3, PTv3Config
+
+    torch.set_num_threads(spec["threads"])
+    torch.manual_seed(0)
+    cfg = getattr(PTv3Config, spec["config"])()
+    model = PointTransformerV3(cfg)
+    clouds = [tabletop_cloud(spec["points"], seed) for seed in range(spec["batch"])]
+    coord = torch.cat([c for c, _ in clouds])
+    feat = torch.cat([f for _, f in clouds])[:, : cfg.in_channels]
+    offset = torch.cumsum(torch.tensor([c.shape[0] for c, _ in clouds]), 0)
+    dtype = spec["dtype"]
+    if dtype == "bf16w":
+        model = model.to(torch.bfloat16)
+        feat = feat.to(torch.bfloat16)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16")
+    backward = spec["mode"] == "fwd+bwd"
+    model.train(backward)
+
+    def step():
+        point = Point.from_batch(coord, feat, offset, spec["grid_size"])
+        if backward:
+            with autocast:
+                out = model(point)
+            out.feat.float().square().mean().backward()
+            model.zero_grad(set_to_none=True)
+            return out
+        with torch.no_grad(), autocast:
+            return model(point)
+
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    load_before = os.getloadavg()[0]
+    out = step()  # warm-up
+    stages = []
+    p = out
+    while p is not None:
+        stages.append(p.num_points)
+        p = p.pooling_parent
+    times = []
+    for _ in range(spec["repeats"]):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {
+        **spec,
+        "median_ms": 1000 * statistics.median(times),
+        "min_ms": 1000 * min(times),
+        "times_ms": [1000 * t for t in times],
+        "peak_rss_mb": peak_rss / 1024,
+        "peak_extra_mb": (peak_rss - base_rss) / 1024,
+        "points_per_stage": stages[::-1],
+        "params_m": sum(q.numel() for q in model.parameters()) / 1e6,
+        "loadavg_before": load_before,
+        "loadavg_after": os.getloadavg()[0],
+    }
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="large", choices=["small", "base", "large"])
+    parser.add_argument("--points", type=int, default=4096, help="points per cloud")
+    parser.add_argument("--grid-size", type=float, default=0.01, help="encoder grid size (metres)")
+    parser.add_argument("--batch", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--dtypes", nargs="+", default=list(DTYPES), choices=DTYPES)
+    parser.add_argument("--modes", nargs="+", default=["fwd", "fwd+bwd"], choices=["fwd", "fwd+bwd"])
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "ptv3_encoder.json")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(_worker(json.loads(args.worker))))
+        return 0
+
+    import torch
+
+    rows = []
+    header = f"{'mode':8} {'dtype':6} {'batch':>5} {'thr':>3} {'median ms':>10} {'min ms':>9} {'peak MB':>8} {'load':>5}"
+    print(f"PTv3 {args.config}, {args.points} points/cloud, grid {args.grid_size} m, torch {torch.__version__}, "
+          f"{_cpu_model()}, {os.cpu_count()} CPUs")
+    print(header)
+    print("-" * len(header))
+    for mode in args.modes:
+        for dtype in args.dtypes:
+            if mode == "fwd+bwd" and dtype == "bf16w":
+                continue  # training keeps fp32 master weights
+            for batch in args.batch:
+                for threads in args.threads:
+                    spec = dict(config=args.config, points=args.points, grid_size=args.grid_size, batch=batch,
+                                threads=threads, dtype=dtype, mode=mode, repeats=args.repeats)
+                    proc = subprocess.run(
+                        [sys.executable, __file__, "--worker", json.dumps(spec)],
+                        capture_output=True, text=True, check=False,
+                        env={**os.environ, "OMP_NUM_THREADS": str(threads)},
+                    )
+                    if proc.returncode != 0:
+                        print(f"{mode:8} {dtype:6} {batch:>5} {threads:>3} FAILED: {proc.stderr.strip()[-300:]}")
+                        continue
+                    row = json.loads(proc.stdout.strip().splitlines()[-1])
+                    rows.append(row)
+                    print(f"{mode:8} {dtype:6} {batch:>5} {threads:>3} {row['median_ms']:>10.1f} "
+                          f"{row['min_ms']:>9.1f} {row['peak_rss_mb']:>8.0f} {row['loadavg_after']:>5.1f}",
+                          flush=True)
+    if rows:
+        print(f"points per stage (batch {rows[0]['batch']}): {rows[0]['points_per_stage']}; "
+              f"{rows[0]['params_m']:.2f}M parameters")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"cpu": _cpu_model(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
+            "python": platform.python_version(), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    args.json.write_text(json.dumps({"machine": meta, "results": rows}, indent=1))
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
