@@ -6,6 +6,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -287,6 +288,29 @@ class VLMBackbone(nn.Module):
         return tokens, mask
 
 
+_DROPPED_LAYER = re.compile(r"(?:^|\.)layers\.(\d+)\.")
+
+
+def _check_loading_info(info: dict, model_dir: Path, keep: int) -> None:
+    """Refuse checkpoints with missing weights (they would stay random); log unexpected extras."""
+    missing = [k for k in info.get("missing_keys", ()) if not k.startswith("lm_head.")]
+    if missing:
+        raise ValueError(
+            f"{model_dir} lacks {len(missing)} weights of the Qwen2.5-VL model (e.g. {missing[:3]}); "
+            "the safetensors files are incomplete or from another architecture: copy the full checkpoint"
+        )
+
+    def dropped(key: str) -> bool:
+        match = _DROPPED_LAYER.search(key)
+        return match is not None and "visual" not in key and int(match.group(1)) >= keep
+
+    extra = [k for k in info.get("unexpected_keys", ()) if not dropped(k)]
+    if extra:
+        logger.warning(
+            "%s: %d checkpoint tensors not used by the model, e.g. %s", model_dir, len(extra), extra[:3]
+        )
+
+
 def build_vlm_backbone(cfg: VLMConfig) -> VLMBackbone:
     """Load the Qwen2.5-VL backbone described by `cfg` (the tiny build is made on demand).
 
@@ -334,15 +358,17 @@ def build_vlm_backbone(cfg: VLMConfig) -> VLMBackbone:
     verbosity = hf_logging.get_verbosity()
     hf_logging.set_verbosity_error()  # the skipped upper layers are reported as unused weights
     try:
-        full = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        full, info = Qwen2_5_VLForConditionalGeneration.from_pretrained(
             model_dir,
             config=hf_config,
             dtype=_torch_dtype(cfg.dtype),
             local_files_only=True,
             attn_implementation=cfg.attn_implementation,
+            output_loading_info=True,
         )
     finally:
         hf_logging.set_verbosity(verbosity)
+    _check_loading_info(info, model_dir, keep)
     model = full.model
     del full
     if keep < n_layers:
