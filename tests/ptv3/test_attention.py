@@ -93,3 +93,28 @@ def test_mean_over_patches() -> None:
     layout = patch_partition(point, 0, 32)
     y = torch.arange(layout.num_patches, dtype=torch.float32)[:, None]
     assert layout.mean_over_patches(y)[:, 0].tolist() == [1.0, 3.0]
+
+
+def test_block_gradcheck_float64() -> None:
+    """Gradients through xCPE, patch gather/scatter (with overlap and padding), attention and MLP."""
+    from pointact.ptv3 import Block
+
+    point = _point([40, 9], seed=2)
+    block = Block(8, 2, patch_size=16, order_index=1).double()
+    feat = torch.randn(point.num_points, 8, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f: block(point.with_feat(f)).feat, (feat,))
+
+
+def test_grid_unpooling_formula() -> None:
+    from pointact.ptv3 import GridPooling, GridUnpooling
+
+    point = _point([50, 30], seed=3)
+    point = point.with_feat(torch.randn(point.num_points, 4))
+    pooled = GridPooling(4, 6, orders=("z",)).eval()(point)
+    assert pooled.pooling_parent is point
+    up = GridUnpooling(6, 4, 5)
+    out = up(pooled)
+    expected = up.proj_skip(point.feat) + up.proj(pooled.feat)[pooled.pooling_inverse]
+    torch.testing.assert_close(out.feat, expected)
+    assert torch.equal(out.grid_coord, point.grid_coord)
+    assert torch.equal(pooled.grid_coord[pooled.pooling_inverse], point.grid_coord // 2)
