@@ -1,4 +1,6 @@
-"""`pointact serve CHECKPOINT` on a real tiny checkpoint: served chunks equal in-process predictions."""
+"""`pointact serve CHECKPOINT` on a real tiny checkpoint: served chunks equal in-process predictions,
+and a closed-loop Meta-World rollout through the client (the checkpoint has Meta-World's
+cameras, 4-D state and 4-D actions)."""
 
 from __future__ import annotations
 
@@ -11,14 +13,21 @@ from pointact.client import ActionChunkBroker, ServerError, WebsocketClientPolic
 from pointact.serve import validate_observation
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT
-from tests.serve.tiny_policy import A, S, make_observation
+from tests.serve.tiny_policy import make_observation
+
+CAMERAS = ("corner4", "topview")  # MetaWorldEnv's default cameras
+S = A = 4  # Meta-World: hand xyz + gripper; dx, dy, dz, gripper
+
+
+def _obs(rng: np.random.Generator, **kw) -> dict:
+    return make_observation(rng, cameras=CAMERAS, state_dim=S, **kw)
 
 
 def _tiny_config(kind: str):
     from pointact.geometry import PointCloudConfig
     from pointact.policy import Gr00tConfig, PointACTConfig
 
-    cloud = PointCloudConfig(cameras=("front",), voxel_size_m=0.02, max_points=256)
+    cloud = PointCloudConfig(cameras=CAMERAS, voxel_size_m=0.02, max_points=256)
     if kind == "pointact":
         if importlib.util.find_spec("pointact.policy.pointact") is None:
             pytest.skip("pointact.policy.pointact (PointACTPolicy, issue 4) has not landed yet")
@@ -56,12 +65,12 @@ def test_served_chunks_equal_in_process_predict_action_chunk(served):
     from pointact.serve.policy_runner import PolicyCheckpointRunner, observation_to_batch
 
     srv, policy = served
-    runner = PolicyCheckpointRunner(policy, ("front",))
+    runner = PolicyCheckpointRunner(policy, CAMERAS)
     rng = np.random.default_rng(1)
-    observations = [make_observation(rng, use_points=use_points) for use_points in (False, True)]
+    observations = [_obs(rng, use_points=use_points) for use_points in (False, True)]
     # expectations first: the server loads the checkpoint meanwhile
     expected = [
-        policy.predict_action_chunk(observation_to_batch(validate_observation(o, runner.spec), policy.config, ("front",)))[0].numpy()
+        policy.predict_action_chunk(observation_to_batch(validate_observation(o, runner.spec), policy.config, CAMERAS))[0].numpy()
         for o in observations
     ]
     with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
@@ -77,15 +86,39 @@ def test_served_chunks_equal_in_process_predict_action_chunk(served):
             assert {"preprocess_ms", "predict_ms"} <= set(reply["policy_timing"])
 
         broker = ActionChunkBroker(client, replan_every=meta["n_action_steps"])
-        steps = [broker.infer(make_observation(rng))["actions"] for _ in range(2 * meta["n_action_steps"])]
+        steps = [broker.infer(_obs(rng))["actions"] for _ in range(2 * meta["n_action_steps"])]
         assert all(s.shape == (A,) for s in steps)
 
 
 def test_wrong_state_size_is_named(served):
     srv, _ = served
-    obs = make_observation(np.random.default_rng(2))
+    obs = _obs(np.random.default_rng(2))
     obs["state"] = np.zeros(S + 2, np.float32)
     with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client, pytest.raises(
         ServerError, match=rf"obs\['state'\] must have shape \({S},\)"
     ):
         client.infer(obs)
+
+
+@pytest.mark.sim
+def test_metaworld_closed_loop_through_the_server(served):
+    pytest.importorskip("metaworld", reason="needs the sim extra: pip install 'pointact[sim]'")
+    from pointact.client.runtime import run_episode
+    from pointact.envs.metaworld import MetaWorldEnv
+    from pointact.serve.policy_runner import PolicyCheckpointRunner, observation_to_batch
+
+    srv, policy = served
+    env = MetaWorldEnv(task="reach", max_episode_steps=6)
+    try:
+        with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
+            result = run_episode(client, env, seed=3, max_steps=6, replan_every=policy.config.n_action_steps)
+        assert result["steps"] == 6 and result["requests"] == 6 // policy.config.n_action_steps
+        assert result["actions"].shape == (6, A) and np.isfinite(result["actions"]).all()
+        # the first chunk is what the policy predicts in-process for the first frame
+        obs, _ = env.reset(seed=3)
+        runner = PolicyCheckpointRunner(policy, CAMERAS)
+        batch = observation_to_batch(validate_observation(obs, runner.spec), policy.config, CAMERAS)
+        first = policy.predict_action_chunk(batch)[0].numpy()
+        np.testing.assert_allclose(result["actions"][:2], first[:2], rtol=1e-4, atol=1e-5)
+    finally:
+        env.close()

@@ -59,25 +59,31 @@ def make_tiny_runner(seed: int = 0) -> CallableRunner:
     return CallableRunner(fn, RunnerInfo("tiny_mlp", action_dim=A, chunk_size=H, n_action_steps=2), spec)
 
 
-def make_observation(rng: np.random.Generator, use_points: bool = False, instruction: str = "push the cube") -> dict:
-    """A valid raw observation for :func:`make_tiny_runner` (32 x 40 images)."""
+def make_observation(
+    rng: np.random.Generator,
+    use_points: bool = False,
+    instruction: str = "push the cube",
+    cameras: tuple[str, ...] = (CAMERA,),
+    state_dim: int = S,
+) -> dict:
+    """A valid raw observation (32 x 40 views of ``cameras``), depth-based or with ready ``points``."""
     obs = {
-        "images": {CAMERA: rng.integers(0, 256, (32, 40, 3), dtype=np.uint8)},
-        "state": rng.normal(size=S).astype(np.float32),
+        "images": {cam: rng.integers(0, 256, (32, 40, 3), dtype=np.uint8) for cam in cameras},
+        "state": rng.normal(size=state_dim).astype(np.float32),
         "instruction": instruction,
     }
     if use_points:
         obs["points"] = rng.random((300, 6), dtype=np.float32)
-    else:
+        return obs
+    obs.update(depths={}, K_cam={}, T_world_cam={})
+    for cam in cameras:
         depth = rng.uniform(0.5, 2.0, (32, 40)).astype(np.float32)
         depth[0, :5] = 0.0
         T = np.eye(4, dtype=np.float32)
         T[:3, 3] = rng.normal(size=3)
-        obs.update(
-            depths={CAMERA: depth},
-            K_cam={CAMERA: np.array([[40, 0, 20], [0, 40, 16], [0, 0, 1]], dtype=np.float32)},
-            T_world_cam={CAMERA: T},
-        )
+        obs["depths"][cam] = depth
+        obs["K_cam"][cam] = np.array([[40, 0, 20], [0, 40, 16], [0, 0, 1]], dtype=np.float32)
+        obs["T_world_cam"][cam] = T
     return obs
 
 
