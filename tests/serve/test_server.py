@@ -101,6 +101,14 @@ def test_error_frame_is_text_then_close_on_raw_socket(server):
         assert info.value.rcvd.code == 1007
 
 
+def test_control_frames(server):
+    with _client(server) as client:
+        assert client.infer({"__ctrl__": "episode_start", "__task__": "x"}) == {"__ack__": "ignored"}
+        client.reset()
+        with pytest.raises(ServerError, match="'__ctrl__' must be a string"):
+            client.infer({"__ctrl__": np.zeros(3)})
+
+
 def test_four_concurrent_clients_fifty_requests_each(server, runner):
     n_clients, n_requests = 4, 50
     rng = np.random.default_rng(2)
@@ -142,6 +150,7 @@ def test_client_disconnecting_mid_request_does_not_disturb_others(server, runner
         for _ in range(3):
             np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
     assert server.alive()
+    assert "inference failed" not in server.log()
 
 
 def test_oversized_frame_is_refused_and_server_survives(server, runner):
@@ -164,7 +173,7 @@ def test_healthz(server):
 
 
 def test_api_key_refuses_without_and_serves_with(runner):
-    with _server("--api-key", API_KEY) as srv:
+    with _server("--api-key", API_KEY, "--max-connections", "2") as srv:
         with pytest.raises(AuthenticationError, match="401"):
             _client(srv)
         with pytest.raises(AuthenticationError, match="401"):
@@ -172,6 +181,8 @@ def test_api_key_refuses_without_and_serves_with(runner):
         obs = make_observation(np.random.default_rng(5))
         with _client(srv, api_key=API_KEY) as client:
             np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+            with _client(srv, api_key=API_KEY), pytest.raises(ServerError, match="HTTP 503"):
+                _client(srv, api_key=API_KEY)  # a third client is over --max-connections 2
         conn = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=10)
         conn.request("GET", "/healthz")  # health checks need no key
         assert conn.getresponse().status == 200

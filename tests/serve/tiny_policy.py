@@ -93,11 +93,13 @@ def main() -> None:
     parser.add_argument("--ready-file", required=True)
     parser.add_argument("--api-key", default=None)
     parser.add_argument("--max-frame-bytes", type=int, default=ServeLimits().max_frame_bytes)
+    parser.add_argument("--max-connections", type=int, default=16)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(1)
     config = ServerConfig(
-        host="127.0.0.1", port=args.port, api_key=args.api_key, limits=ServeLimits(max_frame_bytes=args.max_frame_bytes)
+        host="127.0.0.1", port=args.port, api_key=args.api_key, limits=ServeLimits(max_frame_bytes=args.max_frame_bytes),
+        max_connections=args.max_connections,
     )
     PolicyServer(make_tiny_runner(), config).serve_forever(ready_file=args.ready_file)
 

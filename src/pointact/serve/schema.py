@@ -96,18 +96,24 @@ class ObservationSpec:
     def describe(self) -> dict[str, Any]:
         """The schema as plain msgpack-able data, sent in the server's metadata frame."""
         depth_cams = list(self.depth_cameras or ())
-        return {
+        schema: dict[str, Any] = {
             "images": {"cameras": list(self.image_cameras), "dtype": "uint8", "shape": "(H, W, 3)"},
-            "depths": {"cameras": depth_cams, "dtype": "float32", "shape": "(H, W)", "units": "m"},
-            "K_cam": {"cameras": depth_cams, "dtype": "float32", "shape": "(3, 3)"},
-            "T_world_cam": {"cameras": depth_cams, "dtype": "float32", "shape": "(4, 4)", "frame": "camera->world, OpenCV"},
-            "points": {"dtype": "float32", "shape": f"(N, {self.point_channels})",
-                       "columns": _POINT_COLUMNS.get(self.point_channels, "xyz_world, ...")},
-            "point_source": self.point_source,
             "state": {"dtype": "float32", "shape": f"({self.state_dim},)", "units": "robot"},
             "instruction": {"type": "str", "alias": "prompt", "required": self.require_instruction},
-            **({"notes": dict(self.notes)} if self.notes else {}),
+            "point_source": self.point_source,
         }
+        if self.point_source in ("depth", "either"):
+            schema.update(
+                depths={"cameras": depth_cams, "dtype": "float32", "shape": "(H, W)", "units": "m"},
+                K_cam={"cameras": depth_cams, "dtype": "float32", "shape": "(3, 3)"},
+                T_world_cam={"cameras": depth_cams, "dtype": "float32", "shape": "(4, 4)", "frame": "camera->world, OpenCV"},
+            )
+        if self.point_source in ("points", "either"):
+            schema["points"] = {"dtype": "float32", "shape": f"(N, {self.point_channels})",
+                                "columns": _POINT_COLUMNS.get(self.point_channels, "xyz_world, ...")}
+        if self.notes:
+            schema["notes"] = dict(self.notes)
+        return schema
 
 
 def _float_array(value: Any, where: str, shape: tuple[int | None, ...], finite: bool) -> np.ndarray:

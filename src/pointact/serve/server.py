@@ -78,6 +78,12 @@ class ServerConfig:
             raise ValueError(f"max_connections must be an int >= 1, got {self.max_connections!r}")
 
 
+def _version() -> str:
+    from pointact import __version__
+
+    return __version__
+
+
 class PolicyServer:
     """Serves a :class:`PolicyRunner` to any number of websocket clients.
 
@@ -91,6 +97,7 @@ class PolicyServer:
         self._metadata = {
             **runner.metadata(),
             "protocol": PROTOCOL,
+            "server": f"pointact {_version()}",
             "max_frame_bytes": self.config.limits.max_frame_bytes,
         }
         self._metadata_frame = msgpack_numpy.packb(self._metadata)
@@ -170,6 +177,8 @@ class PolicyServer:
                 request = await asyncio.to_thread(self._decode, frame)
                 if "__ctrl__" in request:
                     ctrl = request["__ctrl__"]
+                    if not isinstance(ctrl, str):
+                        raise ObservationError(f"'__ctrl__' must be a string such as 'reset', got {type(ctrl).__name__}")
                     if ctrl == "reset":
                         await loop.run_in_executor(self._model_executor, self._reset)
                     await ws.send(msgpack_numpy.packb({"__ack__": ctrl if ctrl == "reset" else "ignored"}))
