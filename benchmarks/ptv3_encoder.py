@@ -1,8 +1,10 @@
 """Benchmark the pure-PyTorch PTv3 encoder on a synthetic 4096-point tabletop cloud.
 
 Measures forward (inference: eval + no_grad) and forward+backward (train mode, mean-square loss)
-time of a preset (Large by default) in float32, bf16 autocast (fp32 weights) and bf16 weights,
-for batch sizes and thread counts, with the peak resident memory of each run. Every configuration
+time of a preset (Large by default) in float32 (``fp32``), bf16 autocast with float32 weights
+(``bf16``) and bf16 autocast with the GEMM weights stored in bf16 (``bf16c``,
+``model.cast_matmul_weights()``: same outputs, no per-call weight casts; inference only), for
+batch sizes and thread counts, with the peak resident memory of each run. Every configuration
 runs in its own subprocess so the thread count and the peak memory are clean.
 
     .venv/bin/python benchmarks/ptv3_encoder.py                      # full table, JSON to benchmarks/results/
@@ -25,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-DTYPES = ("fp32", "bf16", "bf16w")  # bf16 = autocast with fp32 weights; bf16w = weights cast to bf16
+DTYPES = ("fp32", "bf16", "bf16c")  # bf16: autocast, fp32 weights; bf16c: autocast, bf16 GEMM weights
 
 
 def tabletop_cloud(n_points: int, seed: int, voxel_m: float = 0.01):
@@ -81,10 +83,9 @@ def _worker(spec: dict) -> dict:
     feat = torch.cat([f for _, f in clouds])[:, : cfg.in_channels]
     offset = torch.cumsum(torch.tensor([c.shape[0] for c, _ in clouds]), 0)
     dtype = spec["dtype"]
-    if dtype == "bf16w":
-        model = model.to(torch.bfloat16)
-        feat = feat.to(torch.bfloat16)
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16")
+    if dtype == "bf16c":
+        model.cast_matmul_weights(torch.bfloat16)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype in ("bf16", "bf16c"))
     backward = spec["mode"] == "fwd+bwd"
     model.train(backward)
 
@@ -164,7 +165,7 @@ def main() -> int:
     print("-" * len(header))
     for mode in args.modes:
         for dtype in args.dtypes:
-            if mode == "fwd+bwd" and dtype == "bf16w":
+            if mode == "fwd+bwd" and dtype == "bf16c":
                 continue  # training keeps fp32 master weights
             for batch in args.batch:
                 for threads in args.threads:

@@ -217,3 +217,13 @@ def test_config_validation_messages() -> None:
         PTv3Config.from_dict({"enable_rpe": True})
     cfg = PTv3Config.from_dict({"in_channels": 9, "enc_mode": True, "enable_flash": False, "unknown_key": 1})
     assert cfg.in_channels == 9 and cfg.enc_mode
+
+
+def test_cast_matmul_weights_keeps_autocast_numerics() -> None:
+    model = _model()
+    clouds = _clouds()
+    ref = _run(model, clouds, torch.bfloat16).feat
+    model.cast_matmul_weights(torch.bfloat16)
+    assert model.enc.enc1.block0.cpe[0].weight.dtype == torch.bfloat16
+    assert model.enc.enc1.block0.norm1[0].weight.dtype == torch.float32
+    torch.testing.assert_close(_run(model, clouds, torch.bfloat16).feat, ref, rtol=0, atol=0)

@@ -5,10 +5,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor, nn
 
 from .config import PTv3Config
 from .modules import Block, Embedding, GridPooling, GridUnpooling
+from .sparse_conv import SubMConv3d
 from .structure import Point
 
 __all__ = ["PointTransformerV3", "StageOutput"]
@@ -96,6 +98,19 @@ class PointTransformerV3(nn.Module):
             layer_scale=cfg.layer_scale, pre_norm=cfg.pre_norm, order_index=i % len(cfg.order),
             upcast_attention=cfg.upcast_attention or cfg.upcast_softmax,
         )
+
+    def cast_matmul_weights(self, dtype: torch.dtype = torch.bfloat16) -> PointTransformerV3:
+        """Store the weights and biases of every Linear and SubMConv3d in ``dtype``, in place.
+
+        For inference under ``torch.autocast(dtype=dtype)``: autocast would otherwise re-cast the
+        float32 GEMM weights (almost all 207M parameters of Large) on every call. Outputs are identical
+        to autocast with float32 weights (autocast rounds them to ``dtype`` anyway; LayerNorms stay
+        float32). Not for training (no float32 master weights); call it before the autocast region.
+        """
+        for module in self.modules():
+            if isinstance(module, nn.Linear | SubMConv3d):
+                module.to(dtype)
+        return self
 
     @property
     def out_channels(self) -> int:
