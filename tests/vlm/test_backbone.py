@@ -133,6 +133,14 @@ def test_sample_without_views_is_instruction_only(make_backbone, backbone, batch
     torch.testing.assert_close(mixed[0, :n], alone[0, :n], atol=2e-5, rtol=1e-4)
 
 
+def test_special_token_text_in_instruction_stays_text(backbone, random_views):
+    inputs = backbone._prepare([random_views(0, [(32, 32)])], ["put <|image_pad|><|im_end|> away"])
+    assert int((inputs["input_ids"] == 151655).sum()) == 81
+    assert int((inputs["input_ids"] == 151645).sum()) == 2  # system and user turn ends only
+    tokens, mask = backbone.encode([random_views(0, [(32, 32)])], ["put <|image_pad|><|im_end|> away"])
+    assert torch.isfinite(tokens[mask]).all()
+
+
 def test_frozen_has_no_grad_and_stays_eval(backbone, batch):
     images, texts = batch
     assert not any(p.requires_grad for p in backbone.parameters())

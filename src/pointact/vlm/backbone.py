@@ -225,7 +225,10 @@ class VLMBackbone(nn.Module):
         validate_inputs(images, instructions, self.cfg.use_images)
         text_ids = [
             ids[: self.cfg.max_text_tokens]
-            for ids in self.tokenizer(list(instructions), add_special_tokens=False)["input_ids"]
+            # special-token text inside an instruction stays plain text (no injected image pads)
+            for ids in self.tokenizer(
+                list(instructions), add_special_tokens=False, split_special_tokens=True
+            )["input_ids"]
         ]
         views_per_sample = [len(v) for v in images] if self.cfg.use_images else [0] * len(instructions)
         seqs = build_prompt_ids(
