@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = ["SubMConv3d", "submconv3d"]
@@ -28,7 +29,7 @@ class _SubMConv3dFunction(torch.autograd.Function):
         # shapes: feat is (N, C_in), weight is (C_out, 27, C_in), neighbors is (N, 27)
         ctx.save_for_backward(feat, weight, neighbors)
         c_out = weight.shape[0]
-        return _gather_rows(feat, neighbors) @ weight.reshape(c_out, -1).t()  # (N, C_out)
+        return F.linear(_gather_rows(feat, neighbors), weight.reshape(c_out, -1))  # (N, C_out)
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):

@@ -167,7 +167,7 @@ class PatchLayout:
 def patch_partition(point: Point, order_index: int, patch_size: int) -> PatchLayout:
     """Build the :class:`PatchLayout` of ``point`` for curve ``order_index`` and window ``patch_size``.
 
-    Vectorised (no loop over samples or patches); two host syncs for the layout's size. Use
+    Vectorised (no loop over samples or patches); one host sync for the layout size. Use
     :meth:`Point.patch_layout` to get a cached one.
     """
     if point.serialized_order is None:
