@@ -350,7 +350,7 @@ class LiberoEnv:
             renderer.disable_depth_rendering()
             img = img.astype(np.float32)
             img[img >= 0.99 * self._far_m()] = 0.0
-        return np.ascontiguousarray(img)
+        return np.array(img, copy=True)  # the renderer reuses its buffer
 
     def _far_m(self) -> float:
         model = self._model
@@ -371,7 +371,9 @@ class LiberoEnv:
         self._env.reset()
         self._raw_obs = self._env.set_init_state(np.asarray(init_state, dtype=np.float64))
         for _ in range(self.cfg.num_wait_steps):
-            self._raw_obs, _, _, _ = self._env.step(NOOP_ACTION.astype(np.float64))
+            self._env.step(NOOP_ACTION.astype(np.float64))
+        if self.cfg.num_wait_steps:
+            self._refresh()
         self.init_state_id = init_state_id
         self._steps = 0
         self._started = True
@@ -392,18 +394,40 @@ class LiberoEnv:
             raise ValueError(f"action must be finite, got {action}")
         if not self._started:
             raise ValueError("call reset() before step()")
-        self._raw_obs, reward, _, info = self._env.step(np.clip(action, -1.0, 1.0))
+        _, reward, _, info = self._env.step(np.clip(action, -1.0, 1.0))
+        self._refresh()
         self._steps += 1
         success = bool(self._env.check_success())
         terminated = success and self.cfg.terminate_on_success
         truncated = self._steps >= self.cfg.episode_steps
         return self.observe(render), float(reward), terminated, truncated, {**info, "success": success}
 
+    def _refresh(self) -> None:
+        """Recompute kinematics and robosuite's observables at the current state.
+
+        robosuite reads its observables right after the last physics sub-step, before MuJoCo
+        recomputes positions, so they lag by one sub-step (2 ms); replayed states (``set_state``)
+        do not. Refreshing makes the state, cameras and replays agree exactly.
+        """
+        self.sim.forward()
+        self._env._update_observables(force=True)
+        self._raw_obs = self._env.env._get_observations()
+
     def set_state(self, mujoco_state: np.ndarray, render: bool = True) -> dict[str, Any]:
         """Overwrite the whole simulator state (a row of a demo's ``states``) and observe it."""
         self._raw_obs = self._env.regenerate_obs_from_state(np.asarray(mujoco_state, dtype=np.float64))
         self._started = True
         return self.observe(render)
+
+    def load_model_xml(self, xml: str) -> None:
+        """Rebuild the simulator from a MuJoCo XML (a demo's ``model_file``; asset paths must exist).
+
+        LIBERO places its fixtures (cabinets, stoves, ...) by randomising their *model* body
+        poses at every reset; they are not part of the flattened state, so replaying a recorded
+        state faithfully needs the recorded model. The next :meth:`reset` re-randomises them.
+        """
+        self._env.reset_from_xml_string(xml)
+        self._refresh()
 
     def get_state(self) -> np.ndarray:
         """The flattened MuJoCo state float64 (1 + nq + nv,): ``[time, qpos, qvel]``."""
