@@ -239,22 +239,18 @@ def test_import_into_store_and_resume(dataset, tmp_path):
     root, _, _ = dataset
     dst = tmp_path / "store"
     counts = import_rlbench(root, dst, tasks=("close_box",), progress=False)
-    assert counts == {"imported": 2, "skipped": 0, "frames": 8}  # frames 0, 10, 18, 29 per demo
+    assert counts == {"imported": 2, "skipped": 0, "frames": 6}  # decision points 0, 10, 18 per demo
     store = EpisodeStore(dst)
     assert store.num_episodes == 2 and store.metadata.action_dim == 7
     ep = store.episode(0)
-    assert ep["info"]["keyframes"] == [10, 18, 29] and ep["source_frame"][:, 0].tolist() == [0, 10, 18, 29]
-    assert ep["is_keyframe"][:, 0].tolist() == [False, True, True, True]
+    assert ep["info"]["keyframes"] == [10, 18, 29]
+    assert ep["source_frame"][:, 0].tolist() == [0, 10, 18] and ep["target_frame"][:, 0].tolist() == [10, 18, 29]
     demo = load_episode(find_episodes(root, "close_box")[0]).demo
-    np.testing.assert_allclose(ep["action"], np.stack([pose_to_action(demo[k]) for k in (0, 10, 18, 29)]), atol=1e-6)
-    assert np.isclose(ep["action"][3, 5], 0.05 * 29, atol=1e-5)  # yaw of the last keyframe
-    # the data room's keyframe dataset pairs each observation with the next keyframe's pose
-    from pointact.data.datasets import KeyframeDataset
-
-    ds = KeyframeDataset(store, keyframe_key="is_keyframe", episodes=[0])
-    assert len(ds) == 3
-    targets = np.stack([np.asarray(ds[i]["action"]).reshape(-1) for i in range(3)])
-    np.testing.assert_allclose(targets, ep["action"][1:], atol=1e-6)
+    # each decision point's action is the pose of the next keyframe
+    np.testing.assert_allclose(ep["action"], np.stack([pose_to_action(demo[k]) for k in (10, 18, 29)]), atol=1e-6)
+    assert np.isclose(ep["action"][2, 5], 0.05 * 29, atol=1e-5)  # yaw of the last keyframe
+    assert ep["action"][0, 6] == 0.0 and ep["ignore_collisions"][:, 0].tolist() == [0.0, 1.0, 1.0]
+    np.testing.assert_allclose(ep["state"][1, :3], demo[10].gripper_pose[:3], atol=1e-6)  # state of the frame
     frame = store.get_frame(1)
     xyz, _ = backproject_depth(frame["depths"]["front"], frame["K_cam"]["front"], frame["T_world_cam"]["front"])
     assert len(xyz) > 0 and (xyz >= np.array(WORKSPACE_MIN_M) - 1e-3).all() and (xyz <= np.array(WORKSPACE_MAX_M) + 1e-3).all()

@@ -1,14 +1,14 @@
 """``pointact import rlbench``: raw RLBench demonstrations -> the episode store (keyframe samples).
 
 For every demonstration of every task, the keyframes are discovered
-(:func:`pointact.envs.rlbench.keyframes.discover_keyframes`) and the first frame plus every
-keyframe are written (``all_frames=True``: every frame). A frame's ``action`` is the gripper pose
-*of that frame*, ``[x, y, z, euler_x, euler_y, euler_z, open]`` (world frame, metres, extrinsic
-'xyz' radians; the point-classification head's layout), and the per-frame extra ``is_keyframe``
-(1,) bool marks the keyframes, so ``pointact.data.KeyframeDataset(store, keyframe_key="is_keyframe")``
-pairs each observation (frame 0 and every keyframe but the last) with the pose of the next
-keyframe. Further extras: ``ignore_collisions`` (1,) float32 and ``source_frame`` (1,) int64, the
-index of the frame in the raw demonstration.
+(:func:`pointact.envs.rlbench.keyframes.discover_keyframes`) and one store frame is written per
+*decision point* (PerAct's samples): the first frame and every keyframe but the last. Its
+``action`` is the gripper pose at the *next* keyframe, ``[x, y, z, euler_x, euler_y, euler_z,
+open]`` (world frame, metres, extrinsic 'xyz' radians; the point-classification head's layout),
+so a chunk dataset with ``H = 1`` reads next-keyframe targets directly (the
+``rlbench10_pointact`` experiment). ``all_frames=True`` writes every frame but the last instead,
+each with its next keyframe's pose. Extras per frame: ``ignore_collisions`` (1,) float32 of the
+target keyframe, ``source_frame`` / ``target_frame`` (1,) int64 (indices in the raw demo).
 
 Depth pixels whose world point lies outside the workspace box are set to 0 (the crop), so the
 stored clouds are the task-space ones; :func:`rlbench_point_cloud_config` carries the same box.
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from pointact.envs.rlbench.keyframes import discover_keyframes
+from pointact.envs.rlbench.keyframes import discover_keyframes, next_keyframe_index
 from pointact.envs.rlbench.reader import find_episodes, load_episode, pose_to_action
 
 logger = logging.getLogger(__name__)
@@ -46,7 +46,7 @@ HYBRIDVLA_TASKS: tuple[str, ...] = (
 WORKSPACE_MIN_M = (-0.3, -0.5, 0.76)
 WORKSPACE_MAX_M = (0.7, 0.5, 1.6)
 STATE_SPACE = "gripper pose [x, y, z (m, world), qx, qy, qz, qw] + gripper_open (1 open, 0 closed)"
-ACTION_SPACE = "gripper pose of the frame [x, y, z (m, world), euler xyz (rad, extrinsic)] + open (1/0)"
+ACTION_SPACE = "next keyframe gripper pose [x, y, z (m, world), euler xyz (rad, extrinsic)] + open (1/0)"
 
 
 def rlbench_point_cloud_config(**overrides: Any):
@@ -121,8 +121,8 @@ def import_rlbench(
                 grip = np.array([float(o.gripper_open) for o in demo])
                 vel = np.stack([np.asarray(o.joint_velocities, np.float64).reshape(-1) for o in demo])
                 keyframes = discover_keyframes(grip, vel, stop_atol=stop_atol)
-                frames = list(range(len(demo))) if all_frames else [0, *keyframes]
-                kf_set = set(keyframes)
+                nxt = next_keyframe_index(len(demo), keyframes)
+                frames = list(range(keyframes[-1])) if all_frames else [0, *keyframes[:-1]]
                 if writer is None:
                     first = ep.frame(0, cameras)
                     md = StoreMetadata(
@@ -143,12 +143,12 @@ def import_rlbench(
                         for c in cameras:
                             obs["depths"][c] = mask_depth_to_box(obs["depths"][c], obs["K_cam"][c],
                                                                  obs["T_world_cam"][c], WORKSPACE_MIN_M, WORKSPACE_MAX_M)
-                    o = demo[t]
-                    ignore = float(o.ignore_collisions) if o.ignore_collisions is not None else 0.0
-                    writer.add_frame(obs, pose_to_action(o), extras={
+                    target = demo[int(nxt[t])]
+                    ignore = float(target.ignore_collisions) if target.ignore_collisions is not None else 0.0
+                    writer.add_frame(obs, pose_to_action(target), extras={
                         "ignore_collisions": np.array([ignore], np.float32),
                         "source_frame": np.array([t], np.int64),
-                        "is_keyframe": np.array([t in kf_set]),
+                        "target_frame": np.array([int(nxt[t])], np.int64),
                     })
                 writer.end_episode(success=True)
                 counts["imported"] += 1
