@@ -143,9 +143,7 @@ def _time_in_process(runner, clean: dict, warmup: int, n_req: int) -> tuple[list
 
 
 def _n_points(clean: dict, runner) -> int:
-    from pointact.serve.policy_runner import observation_to_batch
-
-    return int(observation_to_batch(clean, runner.policy.config, runner.image_cameras)["coord"].shape[0])
+    return int(runner.make_batch(clean)["coord"].shape[0])
 
 
 def main() -> int:

@@ -55,22 +55,22 @@ def served(request, tmp_path_factory):
     argv = python_module_argv("pointact.cli.main", "serve", str(directory), "--port", "0", "--threads", "1")
     srv = ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT).start(wait=False)
     try:
-        yield srv, policy
+        yield srv, policy, directory
         assert srv.alive(), srv.log()
     finally:
         srv.__exit__(None, None, None)
 
 
 def test_served_chunks_equal_in_process_predict_action_chunk(served):
-    from pointact.serve.policy_runner import PolicyCheckpointRunner, observation_to_batch
+    from pointact.serve.policy_runner import PolicyCheckpointRunner
 
-    srv, policy = served
+    srv, policy, _ = served
     runner = PolicyCheckpointRunner(policy, CAMERAS)
     rng = np.random.default_rng(1)
     observations = [_obs(rng, use_points=use_points) for use_points in (False, True)]
     # expectations first: the server loads the checkpoint meanwhile
     expected = [
-        policy.predict_action_chunk(observation_to_batch(validate_observation(o, runner.spec), policy.config, CAMERAS))[0].numpy()
+        policy.predict_action_chunk(runner.make_batch(validate_observation(o, runner.spec)))[0].numpy()
         for o in observations
     ]
     with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
@@ -91,7 +91,7 @@ def test_served_chunks_equal_in_process_predict_action_chunk(served):
 
 
 def test_wrong_state_size_is_named(served):
-    srv, _ = served
+    srv, _, _ = served
     obs = _obs(np.random.default_rng(2))
     obs["state"] = np.zeros(S + 2, np.float32)
     with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client, pytest.raises(
@@ -105,9 +105,9 @@ def test_metaworld_closed_loop_through_the_server(served):
     pytest.importorskip("metaworld", reason="needs the sim extra: pip install 'pointact[sim]'")
     from pointact.client.runtime import run_episode
     from pointact.envs.metaworld import MetaWorldEnv
-    from pointact.serve.policy_runner import PolicyCheckpointRunner, observation_to_batch
+    from pointact.serve.policy_runner import PolicyCheckpointRunner
 
-    srv, policy = served
+    srv, policy, _ = served
     env = MetaWorldEnv(task="reach", max_episode_steps=6)
     try:
         with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
@@ -117,8 +117,31 @@ def test_metaworld_closed_loop_through_the_server(served):
         # the first chunk is what the policy predicts in-process for the first frame
         obs, _ = env.reset(seed=3)
         runner = PolicyCheckpointRunner(policy, CAMERAS)
-        batch = observation_to_batch(validate_observation(obs, runner.spec), policy.config, CAMERAS)
+        batch = runner.make_batch(validate_observation(obs, runner.spec))
         first = policy.predict_action_chunk(batch)[0].numpy()
         np.testing.assert_allclose(result["actions"][:2], first[:2], rtol=1e-4, atol=1e-5)
     finally:
         env.close()
+
+
+def test_load_runner_takes_cameras_and_image_size_from_train_config(served, tmp_path):
+    import json
+    import shutil
+
+    from pointact.data.config import DataConfig
+    from pointact.serve.policy_runner import load_runner
+
+    _, policy, directory = served
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(directory, ckpt)
+    data = DataConfig(root="/somewhere/else", vlm_cameras=("topview", "corner4"), image_size=64)
+    (ckpt / "train_config.json").write_text(json.dumps({"name": "run", "data": data.to_dict()}))
+    runner = load_runner(ckpt)
+    assert runner.image_cameras == ("topview", "corner4")
+    assert runner.data_config.image_size == 64
+    assert runner.data_config.point_cloud == policy.config.point_cloud  # the checkpoint's recipe wins
+    batch = runner.make_batch(validate_observation(_obs(np.random.default_rng(3)), runner.spec))
+    assert [v.shape for v in batch["images"][0]] == [(64, 64, 3), (64, 64, 3)]
+    assert batch["coord"].shape[0] <= policy.config.point_cloud.max_points
+    (ckpt / "train_config.json").unlink()
+    assert load_runner(ckpt).image_cameras == CAMERAS  # falls back to point_cloud.cameras
