@@ -52,6 +52,15 @@ def test_eval_plan_and_smoke_mode():
         LiberoEvalConfig(tasks=(12,)).episode_plan(10)
     with pytest.raises(ValueError, match="50 init states"):
         LiberoEvalConfig(episodes_per_task=51)
+    # task tokens of `pointact eval --env libero --tasks ...`
+    from pointact.eval.libero import resolve_tasks
+
+    assert resolve_tasks(None, ["goal"]) == ("libero_goal", None)
+    assert resolve_tasks(None, ["10:3", "libero_10/5"]) == ("libero_10", (3, 5))
+    assert resolve_tasks("object", ["2"]) == ("libero_object", (2,))
+    assert resolve_tasks(None, None) == ("libero_spatial", None)
+    with pytest.raises(ValueError, match="one suite per run"):
+        resolve_tasks(None, ["goal:1", "spatial:1"])
 
 
 # ----------------------------------------------------------------------------- simulator

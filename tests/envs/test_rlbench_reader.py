@@ -258,3 +258,34 @@ def test_import_into_store_and_resume(dataset, tmp_path):
     again = import_rlbench(root, dst, tasks=("close_box",), progress=False)
     assert again == {"imported": 0, "skipped": 2, "frames": 0}
     assert EpisodeStore(dst).num_episodes == 2
+
+
+def test_eval_client_needs_rlbench_and_converts_live_observations(dataset):
+    root, E, K = dataset
+    from pointact.eval.rlbench import RLBenchEvalConfig, evaluate_rlbench, rlbench_observation_to_raw
+
+    for name in [m for m in sys.modules if m == "rlbench" or m.startswith("rlbench.")]:
+        del sys.modules[name]
+    sys.path[:] = [p for p in sys.path if "fake_rlbench" not in p]
+    with pytest.raises(ImportError, match="CoppeliaSim"):
+        evaluate_rlbench("no-checkpoint", tasks=["close_box"], episodes=1)
+    assert RLBenchEvalConfig().tasks[0] == "close_box" and len(RLBenchEvalConfig().tasks) == 10
+    # a live observation: images and depth (metres) as attributes, cameras in misc
+    demo = load_episode(find_episodes(root, "close_box")[0]).demo
+
+    class Live:
+        pass
+
+    live = Live()
+    live.__dict__.update(demo[0].__dict__)
+    live.front_rgb = np.zeros((RES, RES, 3), np.uint8)
+    live.front_depth = plane_depth(E, K, TABLE_Z).astype(np.float32)
+    raw = rlbench_observation_to_raw(live, ["front"], "close the box")
+    xyz, _ = backproject_depth(raw["depths"]["front"], raw["K_cam"]["front"], raw["T_world_cam"]["front"])
+    assert np.abs(xyz[:, 2] - TABLE_Z).max() < 1e-4 and raw["state"].shape == (8,)
+    # keyframe actions become planner poses [xyz, quat xyzw, open]
+    from pointact.envs.rlbench import action_to_pose
+
+    pose = action_to_pose(pose_to_action(demo[20]))
+    np.testing.assert_allclose(pose[:7], demo[20].gripper_pose, atol=1e-6)
+    assert pose[7] == 0.0

@@ -250,21 +250,67 @@ def summarize(records: Sequence[dict[str, Any]], suite: str) -> dict[str, Any]:
             if records else 0.0}
 
 
-def evaluate_libero(checkpoint: str | Path | None, suite: str = "spatial", tasks: Sequence[int] | None = None,
+def resolve_tasks(suite: str | None, tasks: Sequence[int | str] | None) -> tuple[str, tuple[int, ...] | None]:
+    """``(suite, task indices or None = all)`` from a suite and task tokens.
+
+    A token is a task index (of ``suite``), a suite name (``spatial``: all its tasks),
+    ``suite:index`` / ``suite/index``, or a task name (``pick_up_the_black_bowl_...``). All tokens
+    must belong to one suite (run suites separately).
+    """
+    from pointact.envs.libero.env import SUITES, list_tasks
+
+    suites: set[str] = {canonical_suite(suite)} if suite is not None else set()
+    ids: list[int] = []
+    all_tasks = False
+    for tok in [str(t) for t in (tasks or [])]:
+        head, sep, tail = tok.replace("/", ":").partition(":")
+        key = head.lower().replace("-", "_").removeprefix("libero_")
+        if tok.isdigit():
+            ids.append(int(tok))
+        elif key in SUITES and not sep:
+            suites.add(canonical_suite(head))
+            all_tasks = True
+        elif key in SUITES and tail.isdigit():
+            suites.add(canonical_suite(head))
+            ids.append(int(tail))
+        else:
+            hits = [(s, t.task_id) for s in SUITES.values() if s in (suites or set(SUITES.values()))
+                    for t in list_tasks(s) if t.name == tok]
+            if not hits:
+                raise ValueError(f"LIBERO task {tok!r} is neither an index, a suite, 'suite:index' nor a task name")
+            suites.add(hits[0][0])
+            ids.append(hits[0][1])
+    if len(suites) > 1:
+        raise ValueError(f"tasks span several suites {sorted(suites)}; evaluate one suite per run")
+    name = suites.pop() if suites else "libero_spatial"
+    return name, (None if all_tasks or not ids else tuple(ids))
+
+
+def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tasks: Sequence[int | str] | None = None,
                     episodes_per_task: int = 50, workers: int = 1, out_dir: str | Path = "runs/eval_libero",
                     smoke: bool = False, device: str = "cpu", policy_fn: ObsChunkFn | None = None,
-                    progress: bool = True, **overrides: Any) -> dict[str, Any]:
+                    progress: bool = True, episodes: int | None = None, n_action_steps: int | None = None,
+                    seed: int | None = None, **overrides: Any) -> dict[str, Any]:
     """Evaluate a checkpoint (or an in-process ``policy_fn``) on a LIBERO suite; see the module doc.
 
+    ``tasks``: see :func:`resolve_tasks` (e.g. ``["spatial"]``, ``["goal:3"]``, ``[0, 1]``).
+    ``episodes`` / ``n_action_steps`` are aliases of ``episodes_per_task`` / ``replan_steps``
+    (the names of ``pointact eval``); ``seed`` is ignored: LIBERO's init states are fixed.
     ``overrides``: other :class:`LiberoEvalConfig` fields (``replan_steps``, ``max_steps``,
     ``smoke_tasks``, ``smoke_episodes``, ``videos_per_task``, ``cameras``, ``image_size``).
     Returns the summary also written to ``<out_dir>/results.json``.
     """
     from pointact.envs.libero.env import list_tasks
 
-    cfg = LiberoEvalConfig(suite=suite, tasks=tuple(tasks) if tasks is not None else None,
-                           episodes_per_task=episodes_per_task, workers=workers, smoke=smoke,
-                           out_dir=str(out_dir), **overrides)
+    if episodes is not None:
+        episodes_per_task = episodes
+    if n_action_steps is not None:
+        overrides["replan_steps"] = n_action_steps
+    if seed is not None:
+        logger.info("libero: seed %s ignored (episodes start from the fixed init states)", seed)
+    suite_name, task_ids = resolve_tasks(suite, tasks)
+    cfg = LiberoEvalConfig(suite=suite_name, tasks=task_ids, episodes_per_task=episodes_per_task, workers=workers,
+                           smoke=smoke, out_dir=str(out_dir), **overrides)
     if (checkpoint is None) == (policy_fn is None):
         raise ValueError("pass exactly one of checkpoint (a save_pretrained directory) or policy_fn")
     if policy_fn is not None and cfg.workers > 1:
