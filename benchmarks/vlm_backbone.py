@@ -37,8 +37,9 @@ def _case(args: dict, queue) -> None:
     import torch
 
     t_import = time.perf_counter()
+    from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration  # noqa: F401  (import cost)
+
     from pointact.vlm import VLMConfig, VLMFeatureCache, build_vlm_backbone
-    from pointact.vlm.backbone import VLMBackbone  # noqa: F401  (imports transformers' Qwen2.5-VL)
 
     import_s = time.perf_counter() - t_import
     if args["threads"]:
