@@ -7,6 +7,7 @@ directory, pickles with them, then removes them again, so the reader must cope w
 
 from __future__ import annotations
 
+import json
 import pickle
 import sys
 import textwrap
@@ -289,3 +290,17 @@ def test_eval_client_needs_rlbench_and_converts_live_observations(dataset):
     pose = action_to_pose(pose_to_action(demo[20]))
     np.testing.assert_allclose(pose[:7], demo[20].gripper_pose, atol=1e-6)
     assert pose[7] == 0.0
+
+
+def test_cli_import_rlbench(dataset, tmp_path, capsys):
+    from pointact.cli.main import main
+
+    root, _, _ = dataset
+    dst = tmp_path / "cli_store"
+    assert main(["import", "rlbench", str(root), "--out", str(dst), "--tasks", "close_box", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["imported"] == 2 and out["frames"] == 6
+    assert main(["import", "rlbench", str(root), "--out", str(dst), "--tasks", "close_box", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["skipped"] == 2
+    with pytest.raises(FileNotFoundError, match="no RLBench episodes for task 'water_plants'"):
+        main(["import", "rlbench", str(root), "--out", str(dst), "--tasks", "water_plants", "--no-progress"])
