@@ -91,7 +91,7 @@ def test_loading_into_another_config_is_a_clear_error(tmp_path):
 
     with pytest.raises(ValueError, match="not a Gr00tPolicy"):
         Gr00tPolicy.from_pretrained(tmp_path / "a")
-    with pytest.raises(ValueError, match="config.json"):
+    with pytest.raises(ValueError, match=r"config\.json"):
         load_policy(tmp_path / "missing")
 
 

@@ -87,7 +87,7 @@ def test_classification_head_loss_and_decode_vectorised_over_batch():
     action = torch.cat([coord[[3, 40]].view(2, 1, 3), torch.zeros(2, 1, 3), torch.ones(2, 1, 1)], -1)
     out = head(feat, batch, tokens)
     loss, terms = head.loss(out, coord, batch, action, torch.ones(2, 1, dtype=torch.bool))
-    assert set(terms) == {"pos_ce", "rot_ce", "open_bce"}
+    assert set(terms) == {"pos_kl", "rot_ce", "open_bce"}
     loss.backward()
     # random init: cross entropy near log(#candidates) per axis
     assert float(terms["rot_ce"].detach()) == pytest.approx(math.log(72), rel=0.2)

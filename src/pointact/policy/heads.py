@@ -231,14 +231,17 @@ class PointClassificationHead(nn.Module):
         action: torch.Tensor,
         valid: torch.Tensor,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Cross-entropy on positions and rotations, BCE on the gripper, over valid steps ``(B, H)``."""
+        """Position KL (soft-label cross-entropy minus label entropy), rotation cross-entropy and
+        gripper BCE, each averaged over the valid steps ``(B, H)``; returns (sum, terms)."""
         pos_logits, rot_logits, open_logit = outputs
         n_seg = action.shape[0]
         labels = encode_position_labels(coord, batch, action[..., :3], self.pos_bins, self.bin_size_m)
         logp = segment_log_softmax(pos_logits.float(), batch, n_seg)  # (N, H, 3, nb)
-        ce_rows = -(labels * logp).sum(-1)  # (N, H, 3)
-        ce = segment_reduce(ce_rows, batch, n_seg, "sum")  # (B, H, 3)
-        pos_loss = masked_mean(ce, valid)
+        # KL(labels || softmax) = cross-entropy - label entropy: the same gradients as the
+        # cross-entropy, but 0 at the optimum (the soft labels have entropy > 0).
+        kl_rows = (torch.xlogy(labels, labels) - labels * logp).sum(-1)  # (N, H, 3)
+        kl = segment_reduce(kl_rows, batch, n_seg, "sum")  # (B, H, 3)
+        pos_loss = masked_mean(kl, valid)
         rot_target = encode_euler_bins(action[..., 3:6], self.rot_bins)  # (B, H, 3)
         rot_ce = F.cross_entropy(rot_logits.float().flatten(0, -2), rot_target.flatten(), reduction="none")
         rot_loss = masked_mean(rot_ce.view(rot_target.shape), valid)
@@ -246,7 +249,7 @@ class PointClassificationHead(nn.Module):
                                                       reduction="none")
         open_loss = masked_mean(open_bce, valid)
         loss = pos_loss + rot_loss + open_loss
-        return loss, {"pos_ce": pos_loss, "rot_ce": rot_loss, "open_bce": open_loss}
+        return loss, {"pos_kl": pos_loss, "rot_ce": rot_loss, "open_bce": open_loss}
 
     def decode(
         self, outputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor], coord: torch.Tensor, batch: torch.Tensor
