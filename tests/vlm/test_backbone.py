@@ -177,6 +177,15 @@ def test_bfloat16_close_to_float32(make_backbone, backbone, batch):
     assert bf16.identity != backbone.identity
 
 
+def test_caller_autocast_does_not_change_features(backbone, batch):
+    images, texts = batch
+    plain, _ = backbone.encode(images[:1], texts[:1])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        under, _ = backbone.encode(images[:1], texts[:1])
+    assert under.dtype == torch.float32
+    torch.testing.assert_close(under, plain, atol=0, rtol=0)
+
+
 def test_identity_is_stable_and_tracks_config(make_backbone, backbone, tiny_dir):
     again = build_vlm_backbone(VLMConfig(tiny_dir=str(tiny_dir), dtype="float32"))
     assert again.identity == backbone.identity and len(backbone.identity) == 64
@@ -241,6 +250,9 @@ def test_select_layer_above_depth_rejected(tiny_dir):
         ({"max_text_tokens": 0}, "max_text_tokens"),
         ({"model_path": ""}, "model_path"),
         ({"model_path": "/x", "tiny_dir": "/y"}, "tiny_dir"),
+        ({"use_images": "no"}, "use_images"),
+        ({"freeze": 0}, "freeze"),
+        ({"system_prompt": 3}, "system_prompt"),
     ],
 )
 def test_config_validation(kwargs, match):

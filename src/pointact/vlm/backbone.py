@@ -282,9 +282,13 @@ class VLMBackbone(nn.Module):
                 prompt (system turn, vision tokens, instruction, generation prompt), right-padded
                 with zeros; on the backbone's device.
             mask: bool (B, L), True on valid tokens.
+
+        Runs in ``cfg.dtype`` whatever autocast context the caller is in.
         """
         inputs = self._prepare(images, instructions)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze):
+        grad = torch.is_grad_enabled() and not self.cfg.freeze
+        # cfg.dtype alone sets the numerics (a caller's autocast would make cached and fresh features differ)
+        with torch.set_grad_enabled(grad), torch.autocast(self.device.type, enabled=False):
             out = self.model(**inputs, use_cache=False)
         mask = inputs["attention_mask"].bool()
         tokens = out.last_hidden_state.float() * mask[..., None]

@@ -127,6 +127,11 @@ class VLMConfig:
             raise ValueError(
                 f"vlm.select_layer must be None or an int >= 0 (number of LLM layers kept), got {self.select_layer!r}"
             )
+        for name in ("use_images", "freeze"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"vlm.{name} must be True or False, got {getattr(self, name)!r}")
+        if self.system_prompt is not None and not isinstance(self.system_prompt, str):
+            raise ValueError(f"vlm.system_prompt must be a string or None, got {self.system_prompt!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"vlm.dtype must be one of {_DTYPES}, got {self.dtype!r}")
         if not isinstance(self.image_size, int) or self.image_size < 28:
