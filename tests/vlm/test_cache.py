@@ -87,6 +87,18 @@ def test_corrupt_entry_is_recomputed(tmp_path, backbone, frames):
     torch.testing.assert_close(again, good)
 
 
+def test_wrong_shape_entry_is_recomputed(tmp_path, backbone, frames):
+    from safetensors.torch import save_file
+
+    images, texts = frames
+    cache = VLMFeatureCache(tmp_path, backbone)
+    good, _ = cache.encode(images[:1], texts[:1])
+    save_file({"tokens": torch.zeros(5, 7)}, cache.path_for(cache.key(images[0], texts[0])))
+    again, _ = cache.encode(images[:1], texts[:1])
+    assert cache.misses == 2
+    torch.testing.assert_close(again, good)
+
+
 def test_frame_key_depends_on_content(random_views):
     a = random_views(0, [(16, 16)])
     b = [a[0].copy()]

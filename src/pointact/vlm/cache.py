@@ -83,6 +83,15 @@ class VLMFeatureCache:
         else:
             self.dir.mkdir(parents=True, exist_ok=True)
             self._atomic_write(ident_file, json.dumps(record, indent=2, sort_keys=True).encode())
+        others = [p.parent.name for p in self.root.glob(f"*/{_IDENTITY_FILE}") if p.parent != self.dir]
+        if others:
+            logger.info(
+                "VLM feature cache %s: %s also holds features of %d other backbone(s) %s, not used here",
+                self.dir.name,
+                self.root,
+                len(others),
+                sorted(others),
+            )
 
     def _atomic_write(self, path: Path, data: bytes) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -111,10 +120,16 @@ class VLMFeatureCache:
         if not path.is_file():
             return None
         try:
-            return load_file(path)["tokens"]
+            tokens = load_file(path)["tokens"]
         except (SafetensorError, OSError, KeyError) as err:
             logger.warning("unreadable VLM cache entry %s (%s); recomputing", path, err)
             return None
+        if tokens.dim() != 2 or tokens.shape[1] != self.backbone.hidden_size or tokens.dtype != torch.float32:
+            logger.warning(
+                "VLM cache entry %s has shape %s %s; recomputing", path, tuple(tokens.shape), tokens.dtype
+            )
+            return None
+        return tokens
 
     def _store(self, key: str, tokens: torch.Tensor) -> None:
         from safetensors.torch import save

@@ -8,14 +8,20 @@ resize to a multiple of patch * merge, rescale 1/255, CLIP mean/std, the patch l
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ImageParams", "build_prompt_ids", "preprocess_views", "snap_image_size", "validate_inputs"]
+__all__ = [
+    "ImageParams",
+    "build_prompt_ids",
+    "preprocess_views",
+    "snap_image_size",
+    "tokens_per_view",
+    "validate_inputs",
+]
 
 _CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 _CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -180,4 +186,4 @@ def build_prompt_ids(
 
 def tokens_per_view(side: int, params: ImageParams) -> int:
     """LLM tokens per view after the 2x2 merge: (side / (patch * merge))^2 (81 for 252 px)."""
-    return int(math.pow(side // (params.patch_size * params.merge_size), 2))
+    return (side // (params.patch_size * params.merge_size)) ** 2
