@@ -4,12 +4,12 @@ For each config: build the policy (random weights, the offline tiny Qwen2.5-VL u
 ``--vlm-path`` names a local Qwen2.5-VL directory), save a checkpoint, then time
 
 - ``in_process``: ``PolicyCheckpointRunner.infer`` on a validated observation (point cloud from
-  depth + ``predict_action_chunk``), in this process;
+  depth + ``predict_action_chunk``), in this process, in one worker thread as the server runs it;
 - ``served``: the same observation through ``pointact serve`` in a child process on 127.0.0.1 and
   ``pointact.client.WebsocketClientPolicy`` (encode, send, validate, infer, encode, receive, decode).
 
-``overhead_ms = served - server-side infer_ms`` per request is the protocol cost. Warm-up
-requests are excluded; timings are wall-clock (``time.perf_counter``, CUDA synchronised by the
+``overhead_ms = served - server-side infer_ms`` per request is the protocol cost. In-process
+and served requests alternate (same machine load for both); warm-up requests are excluded; timings are wall-clock (``time.perf_counter``, CUDA synchronised by the
 runner on GPU). Prints a markdown table and writes JSON (``--out``).
 
     .venv/bin/python benchmarks/serve.py                       # short default run
@@ -102,21 +102,33 @@ def bench_config(name: str, args, workdir: Path) -> dict:
     clean = validate_observation(obs, runner.spec)
     n_points = _n_points(clean, runner)
 
-    in_proc, predict = _time_in_process(runner, clean, args.warmup, n_req)
-    del runner
-    gc.collect()
+    def in_process(r=runner) -> tuple[float, float]:
+        start = time.perf_counter()
+        out = r.infer(clean)
+        return (time.perf_counter() - start) * 1e3, out["policy_timing"]["predict_ms"]
 
     argv = python_module_argv("pointact.cli.main", "serve", str(ckpt), "--port", "0", "--device", args.device,
                               "--threads", str(args.threads))
-    e2e, server_infer = [], []
-    with ServerProcess(argv, ready_timeout_s=600) as srv, WebsocketClientPolicy("127.0.0.1", srv.port, wait_timeout_s=30) as client:
-        for _ in range(args.warmup):
-            client.infer(obs, timeout_s=600)
-        for _ in range(n_req):
+    in_proc, predict, e2e, server_infer = [], [], [], []
+    # In-process and served requests alternate, so both see the same machine load; the in-process
+    # runner works in one worker thread, as the server does.
+    with (
+        concurrent.futures.ThreadPoolExecutor(max_workers=1) as worker,
+        ServerProcess(argv, ready_timeout_s=600) as srv,
+        WebsocketClientPolicy("127.0.0.1", srv.port, wait_timeout_s=30) as client,
+    ):
+        for i in range(args.warmup + n_req):
+            wall_ms, predict_ms = worker.submit(in_process).result()
             start = time.perf_counter()
             reply = client.infer(obs, timeout_s=600)
-            e2e.append((time.perf_counter() - start) * 1e3)
-            server_infer.append(reply["server_timing"]["infer_ms"])
+            served_ms = (time.perf_counter() - start) * 1e3
+            if i >= args.warmup:
+                in_proc.append(wall_ms)
+                predict.append(predict_ms)
+                e2e.append(served_ms)
+                server_infer.append(reply["server_timing"]["infer_ms"])
+    del runner, in_process
+    gc.collect()
     overhead = [a - b for a, b in zip(e2e, server_infer)]
     return {
         "config": name, "trainable_params_M": n_params / 1e6, "points": n_points,
@@ -124,22 +136,6 @@ def bench_config(name: str, args, workdir: Path) -> dict:
         "in_process": stats_ms(in_proc), "in_process_predict_only": stats_ms(predict),
         "served": stats_ms(e2e), "server_infer": stats_ms(server_infer), "protocol_overhead": stats_ms(overhead),
     }
-
-
-def _time_in_process(runner, clean: dict, warmup: int, n_req: int) -> tuple[list[float], list[float]]:
-    """Wall time of ``runner.infer`` and its ``predict_ms``, in one worker thread as the server runs it
-    (torch in the main thread of the busy 2-core dev machine ran several times slower than in a worker)."""
-
-    def timed() -> tuple[float, float]:
-        start = time.perf_counter()
-        out = runner.infer(clean)
-        return (time.perf_counter() - start) * 1e3, out["policy_timing"]["predict_ms"]
-
-    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as worker:
-        for _ in range(warmup):
-            worker.submit(timed).result()
-        rows = [worker.submit(timed).result() for _ in range(n_req)]
-    return [r[0] for r in rows], [r[1] for r in rows]
 
 
 def _n_points(clean: dict, runner) -> int:

@@ -24,6 +24,11 @@ logger = logging.getLogger(__name__)
 _CONNECT_KW = {"legacy": True} if "legacy" in inspect.signature(websockets.sync.client.connect).parameters else {}
 
 
+def _close_detail(err: websockets.exceptions.ConnectionClosed) -> str:
+    rcvd = err.rcvd
+    return f"code {rcvd.code}: {rcvd.reason}" if rcvd is not None else "no close frame"
+
+
 class ServerError(RuntimeError):
     """The server answered with an error frame, or closed the connection instead of answering."""
 
@@ -113,9 +118,7 @@ class WebsocketClientPolicy:
         try:
             frame = conn.recv(timeout=timeout_s)
         except websockets.exceptions.ConnectionClosed as err:
-            rcvd = err.rcvd
-            detail = f"code {rcvd.code}: {rcvd.reason}" if rcvd is not None else "no close frame"
-            raise ServerError(f"server closed the connection ({detail})") from err
+            raise ServerError(f"server closed the connection ({_close_detail(err)})") from err
         if isinstance(frame, str):
             raise ServerError(f"error in policy server:\n{frame}")
         return msgpack_numpy.unpackb(frame)
@@ -130,7 +133,9 @@ class WebsocketClientPolicy:
         try:
             self._ws.send(data)
         except websockets.exceptions.ConnectionClosed as err:
-            raise ServerError(f"connection to {self._uri} is closed; make a new client") from err
+            raise ServerError(
+                f"server closed the connection ({_close_detail(err)}); make a new client to continue"
+            ) from err
         return self._recv(self._ws, timeout_s)
 
     def reset(self) -> None:
