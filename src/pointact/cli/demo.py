@@ -88,14 +88,14 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
 def _train_config(args: argparse.Namespace, out: Path, store: Path):
     from pointact.train.experiments import get_config
 
-    overrides = {"data.root": str(store), "output_dir": str(out / "train")}
-    if args.steps is not None:
-        overrides["steps"] = str(args.steps)
+    overrides = {"data.root": str(store), "output_dir": str(out / "train"), "vlm_cache_dir": str(out / "vlm_cache")}
     for item in args.overrides:
         if "=" not in item:
             raise ValueError(f"--set needs KEY=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         overrides[k.strip()] = v.strip()
+    if args.steps is not None:  # last, so a smaller --set schedule.warmup_steps is already in place
+        overrides["steps"] = str(args.steps)
     return get_config(args.experiment, overrides)
 
 

@@ -269,44 +269,57 @@ def libero_spatial_pointact_unfrozen_vlm() -> TrainConfig:
 
 @register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")
 def metaworld_demo() -> TrainConfig:
-    """The ``pointact demo`` / ``make demo`` training run (CPU budget: minutes)."""
+    """The ``pointact demo`` / ``make demo`` training run (CPU budget: ~10-15 minutes on 2 cores).
+
+    What keeps the problem small enough for minutes of CPU training (measured on the demo suite):
+    256-point clouds (1 cm voxels, table and background cropped), windows of 128 points (two
+    per cloud: few appended action-token copies), the VLM context for action tokens only
+    (``cross_attn_points=False``), H = 8 executed 4 at a time, mean/std-normalised state and
+    actions, a small scene-translation augmentation, and a high learning rate for a tiny model.
+    The VLM is the tiny offline Qwen2.5-VL with random weights (no download); its features are
+    cached per frame (frozen), so it costs one encode per frame.
+    """
     from pointact.data.config import AugmentConfig, DataConfig
     from pointact.data.transforms import Segment, StateActionLayout
     from pointact.envs.metaworld import metaworld_point_cloud_config
+    from pointact.policy._tiny import tiny_ptv3_config
     from pointact.policy.configs import PointACTConfig
     from pointact.vlm.config import VLMConfig
 
-    pc = metaworld_point_cloud_config(max_points=512)
-    chunk = 4
+    pc = metaworld_point_cloud_config(max_points=256)
+    chunk = 8
     policy = PointACTConfig.tiny(
+        ptv3=tiny_ptv3_config(patch_size=128),
         point_cloud=pc,
         chunk_size=chunk,
-        n_action_steps=2,
+        n_action_steps=4,
         state_dim=4,  # hand xyz + gripper
         action_dim=4,  # hand xyz delta + gripper
+        cross_attn_points=False,
         vlm=VLMConfig(model_path="tiny", image_size=56, dtype="float32"),
     )
     data = DataConfig(
-        root="outputs/metaworld_demo/episodes",
+        root="outputs/demo/episodes",
         chunk_size=chunk,
         point_cloud=pc,
         vlm_cameras=("corner4",),
         image_size=56,
         layout=StateActionLayout(state=(Segment("position", 0, 3),), action=(Segment("delta", 0, 3),)),
-        augment=AugmentConfig(max_yaw_rad=0.0),
+        augment=AugmentConfig(max_yaw_rad=0.0, translation_m=(0.01, 0.01, 0.0)),
         seed=0,
     )
     return TrainConfig(
         name="metaworld_demo",
         policy=policy,
         data=data,
-        optim=OptimConfig(lr=3e-4, weight_decay=1e-4, grad_clip_norm=1.0),
-        schedule=ScheduleConfig(warmup_steps=100, decay="cosine"),
-        steps=2000,
+        optim=OptimConfig(lr=1e-3, weight_decay=1e-4, grad_clip_norm=1.0),
+        schedule=ScheduleConfig(warmup_steps=50, decay="cosine", min_lr_ratio=0.05),
+        steps=1500,
         global_batch_size=32,
         num_workers=1,
         mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
-        log_every=20,
+        vlm_cache_dir="outputs/demo/vlm_cache",
+        log_every=25,
         ckpt_every=500,
         eval_every=0,
         keep_last_n=2,
