@@ -173,3 +173,22 @@ def test_config_validation_messages():
         PointACTConfig.large(point_cloud=PointACTConfig.tiny(vlm=None, vlm_token_dim=8).point_cloud)
     with pytest.raises(ValueError, match="unknown policy_type"):
         policy_config_from_dict({"policy_type": "act"})
+
+
+@pytest.mark.parametrize("name", ["pointact_regression", "gr00t"])
+def test_gradient_checkpointing_gives_the_same_gradients(name):
+    cfg = VARIANTS[name]()
+    batch = _batch_for(cfg)
+    grads = []
+    for ckpt in (False, True):
+        torch.manual_seed(0)
+        policy = make_policy(cfg)
+        if ckpt:
+            policy.gradient_checkpointing_enable()
+        torch.manual_seed(1)  # same flow-matching noise / time for GR00T
+        loss, _ = policy(batch)
+        loss.backward()
+        grads.append({n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    for n in grads[0]:
+        torch.testing.assert_close(grads[0][n], grads[1][n], atol=1e-6, rtol=1e-4)

@@ -91,6 +91,10 @@ class Policy(nn.Module):
         if "action" in stats:
             self.action_normalizer.set_stats(stats["action"])
 
+    def gradient_checkpointing_enable(self) -> None:
+        """Recompute the expert's blocks in backward (less activation memory, more compute)."""
+        raise ValueError(f"{type(self).__name__} does not support gradient checkpointing")
+
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
 

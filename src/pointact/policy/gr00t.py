@@ -20,6 +20,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from pointact.policy.base import Policy, PolicyContext
 from pointact.policy.configs import Gr00tConfig
@@ -79,6 +80,7 @@ class Gr00tPolicy(Policy):
         self.final_norm = nn.LayerNorm(d, elementwise_affine=False)
         self.final_ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         self.action_out = nn.Linear(d, a)
+        self.grad_ckpt = False
         self.point_encoder = None
         if cfg.use_points != "none":
             from pointact.ptv3 import PointTransformerV3
@@ -94,6 +96,10 @@ class Gr00tPolicy(Policy):
                 nn.Sequential(nn.LayerNorm(w), nn.Linear(w, ctx_dim), nn.GELU(), nn.Linear(ctx_dim, ctx_dim))
                 for w in used
             )
+
+    def gradient_checkpointing_enable(self) -> None:
+        """Recompute each DiT block in backward."""
+        self.grad_ckpt = True
 
     # ------------------------------------------------------------------------------ context
     def _point_context(self, ctx: PolicyContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -134,7 +140,10 @@ class Gr00tPolicy(Policy):
         tokens = torch.cat([self.state_encoder(state).unsqueeze(1), a], 1) + self.pos_emb  # (B, 1+H, D)
         temb = self.time_mlp(temb_raw)
         for blk in self.blocks:
-            tokens = blk(tokens, temb, context, mask)
+            if self.grad_ckpt and self.training:
+                tokens = checkpoint(blk, tokens, temb, context, mask, use_reentrant=False)
+            else:
+                tokens = blk(tokens, temb, context, mask)
         shift, scale = self.final_ada(temb).unsqueeze(1).chunk(2, -1)
         return self.action_out(self.final_norm(tokens[:, 1:]) * (1 + scale) + shift)
 

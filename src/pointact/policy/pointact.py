@@ -332,6 +332,9 @@ class PointACTPolicy(Policy):
             self.head = PointClassificationHead(d, d, c.hidden, c.pos_bins, c.bin_size_m, c.rot_bins, cfg.dropout)
         self.predicts_robot_units = cfg.head == "classification"
 
+    def gradient_checkpointing_enable(self) -> None:
+        self.expert.grad_ckpt = True
+
     def _expert(self, ctx: PolicyContext) -> tuple[Point, torch.Tensor]:
         return self.expert(ctx.coord, ctx.feat, ctx.offset, ctx.state, ctx.vlm, ctx.vlm_mask)
 
