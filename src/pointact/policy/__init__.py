@@ -1,5 +1,22 @@
 """PointACT (point-action expert + heads), the ablation baselines, save/load.
 
+    from pointact.policy import PointACTConfig, make_policy, load_policy
+    policy = make_policy(PointACTConfig.tiny())          # .small() / .base() / .large(): ≈59M / 167M / 314M
+    policy.set_norm_stats({"state": stats_s, "action": stats_a})
+    loss, metrics = policy(batch)                        # batch: docs/architecture.md "policy batch"
+    chunk = policy.predict_action_chunk(batch)           # (B, H, A) robot units
+    action = policy.select_action(batch)                 # (B, A), replans every n_action_steps
+    policy.save_pretrained("ckpt"); policy = load_policy("ckpt")
+
+Policy types (``policy_type`` in config.json): ``pointact`` (``PointACTConfig``: head
+``regression`` | ``classification``; ablations ``vlm.use_images=False`` and ``vlm.freeze=False``)
+and ``gr00t`` (``Gr00tConfig``: ``use_points`` ``none`` | ``last_stage`` | ``multiscale``).
+
+Checkpoints: ``config.json`` (policy config incl. ``PTv3Config``, ``VLMConfig``,
+``PointCloudConfig``) + ``model.safetensors`` (weights + normalisation buffers). A frozen VLM is
+not written: loading rebuilds it from ``config.vlm`` (the local weights directory, or the
+deterministic tiny build). An unfrozen VLM is saved with the rest.
+
 Configs (torch-free) import eagerly; the modeling classes load on first use.
 """
 
