@@ -142,6 +142,9 @@ def test_load_runner_takes_cameras_and_image_size_from_train_config(served, tmp_
     assert runner.data_config.point_cloud == policy.config.point_cloud  # the checkpoint's recipe wins
     batch = runner.make_batch(validate_observation(_obs(np.random.default_rng(3)), runner.spec))
     assert [v.shape for v in batch["images"][0]] == [(64, 64, 3), (64, 64, 3)]
-    assert batch["coord"].shape[0] <= policy.config.point_cloud.max_points
+    if policy.config.uses_points:
+        assert 0 < batch["coord"].shape[0] <= policy.config.point_cloud.max_points
+    else:  # GR00T(arch) without points: no cloud is built
+        assert "coord" not in batch
     (ckpt / "train_config.json").unlink()
     assert load_runner(ckpt).image_cameras == CAMERAS  # falls back to point_cloud.cameras
