@@ -151,14 +151,17 @@ def run_episode(env: LiberoEnv, fn: ObsChunkFn, init_state_id: int, replan_steps
 
 def run_libero_episodes(fn: ObsChunkFn, cfg: LiberoEvalConfig, plan: Sequence[tuple[int, int]],
                         on_result: Callable[[dict[str, Any]], None] | None = None,
-                        progress: bool = True) -> list[dict[str, Any]]:
-    """Run ``plan`` ``(task_id, init_state_id)`` in this process with ``fn``; one env per task."""
+                        progress: bool = True, env_cache: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Run ``plan`` ``(task_id, init_state_id)`` in this process with ``fn``; one env per task.
+
+    ``env_cache``: a dict that keeps the last env open between calls (worker processes).
+    """
     from tqdm import tqdm
 
     from pointact.eval.plots import save_video
 
     out: list[dict[str, Any]] = []
-    env: LiberoEnv | None = None
+    env: LiberoEnv | None = env_cache.get("env") if env_cache is not None else None
     try:
         for task_id, ep in tqdm(plan, desc=f"libero {cfg.suite}", unit="ep", disable=not progress):
             if env is None or env.cfg.task_id != task_id:
@@ -174,7 +177,9 @@ def run_libero_episodes(fn: ObsChunkFn, cfg: LiberoEvalConfig, plan: Sequence[tu
             if on_result is not None:
                 on_result(record)
     finally:
-        if env is not None:
+        if env_cache is not None:
+            env_cache["env"] = env
+        elif env is not None:
             env.close()
     return out
 
@@ -216,7 +221,7 @@ def _worker_init(checkpoint: str, device: str, cfg_dict: dict[str, Any]) -> None
 
 
 def _worker_run(job: tuple[int, int]) -> dict[str, Any]:
-    return run_libero_episodes(_WORKER["fn"], _WORKER["cfg"], [job], progress=False)[0]
+    return run_libero_episodes(_WORKER["fn"], _WORKER["cfg"], [job], progress=False, env_cache=_WORKER)[0]
 
 
 # ------------------------------------------------------------------------------ results
@@ -354,6 +359,10 @@ def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tas
         "episodes_per_task": cfg.episodes_per_task if not cfg.smoke else min(cfg.smoke_episodes, cfg.episodes_per_task),
         "replan_steps": cfg.replan_steps, "max_steps": cfg.max_steps or SUITE_MAX_STEPS[cfg.suite],
         "num_wait_steps": cfg.num_wait_steps, "smoke": cfg.smoke})
+    if results["tasks"]:
+        from pointact.eval.metaworld import format_results_table
+
+        results["table"] = format_results_table(results)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     if results["tasks"]:
         from pointact.eval.plots import save_success_chart
