@@ -145,6 +145,8 @@ def test_gradients_reach_every_trainable_parameter(name):
         (lambda b: b.update(feat=b["feat"][:, :4]), "in_channels"),
         (lambda b: b.pop("vlm_tokens"), "vlm_tokens"),
         (lambda b: b["coord"].__setitem__((5, 1), float("inf")), "NaN or inf"),
+        (lambda b: b["vlm_mask"].__setitem__(1, False), "without any valid token"),
+        (lambda b: b.update(vlm_tokens=b["vlm_tokens"][..., :8]), "vlm_tokens must be"),
     ],
 )
 def test_bad_inputs_raise_clear_errors(mutate, match):

@@ -146,6 +146,8 @@ class Policy(nn.Module):
             mask = batch.get("vlm_mask")
             if mask is not None and tuple(mask.shape) != tuple(tok.shape[:2]):
                 raise ValueError(f"vlm_mask must be (B, L) = {tuple(tok.shape[:2])}, got {tuple(mask.shape)}")
+            if mask is not None and not mask.any(1).all():
+                raise ValueError("vlm_mask has a sample without any valid token; every sample needs its VLM context")
         elif self.vlm_backbone is None:
             raise ValueError("the policy has no VLM backbone (config.vlm is None): pass vlm_tokens and vlm_mask")
         elif "instruction" not in batch:

@@ -62,7 +62,12 @@ def _padded(point: Point) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class VLMCrossBlock(nn.Module):
-    """Action tokens (and optionally points) attend to the VLM context, then an action FFN."""
+    """Action tokens (and optionally points) attend to the VLM context, then an action FFN.
+
+    Points share the cross-attention weights with the action tokens (own LayerNorm, no extra
+    FFN: the next block's point FFN follows); they are padded per sample so each point sees
+    only its own sample's VLM tokens.
+    """
 
     def __init__(self, dim: int, ctx_dim: int, heads: int, mlp_ratio: float, points: bool, dropout: float):
         super().__init__()
