@@ -208,3 +208,34 @@ def test_client_imports_no_torch_and_no_other_pointact_module():
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_server_config_and_runner_info_validate():
+    from pointact.serve import RunnerInfo, ServerConfig
+
+    assert ServerConfig().host == "127.0.0.1"  # safe by default: this machine only
+    with pytest.raises(ValueError, match="at least 8 characters"):
+        ServerConfig(api_key="short")
+    with pytest.raises(ValueError, match="port"):
+        ServerConfig(port=70000)
+    with pytest.raises(ValueError, match="n_action_steps"):
+        RunnerInfo("x", action_dim=2, chunk_size=4, n_action_steps=5)
+
+
+def test_load_runner_refuses_a_directory_that_is_no_checkpoint(tmp_path):
+    from pointact.serve.policy_runner import load_runner
+
+    with pytest.raises(ValueError, match="not a checkpoint directory"):
+        load_runner(tmp_path)
+
+
+def test_client_gives_up_when_no_server_listens():
+    import socket
+
+    from pointact.client import WebsocketClientPolicy
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(TimeoutError, match="pointact serve"):
+        WebsocketClientPolicy("127.0.0.1", port, wait_timeout_s=0.3)
