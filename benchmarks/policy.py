@@ -109,7 +109,7 @@ def batch_for(cfg, n_points: int) -> dict:
     }
 
 
-def timed(fn, repeats: int, warmup: int = 1) -> float:
+def timed(fn, repeats: int, warmup: int = 1, reduce=statistics.median) -> float:
     for _ in range(warmup):
         fn()
     times = []
@@ -117,7 +117,7 @@ def timed(fn, repeats: int, warmup: int = 1) -> float:
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+    return 1e3 * reduce(times)
 
 
 def bench(name: str, points: list[int], dtypes: list[str], modes: list[str], repeats: int) -> list[dict]:
@@ -161,6 +161,37 @@ def bench(name: str, points: list[int], dtypes: list[str], modes: list[str], rep
     return rows
 
 
+def window_sweep(windows: list[int], channels: int, heads: int, patch: int, repeats: int) -> list[dict]:
+    """One ``PointActionBlock`` (inference) on clouds of ``w·patch`` points: time vs windows."""
+    from pointact.policy import PointACTConfig
+    from pointact.policy.pointact import PointActionBlock
+    from pointact.ptv3 import Point
+
+    cfg = PointACTConfig.tiny(vlm=None, vlm_token_dim=2048)
+    blk = PointActionBlock(channels, heads, patch, ctx_dim=512, action_mlp_ratio=2.0, cross_mlp_ratio=1.0,
+                           cross_attn=False, cross_attn_points=False, dropout=0.0).eval()
+    z_a = torch.randn(1, 17, channels)
+    ctx, ctx_mask = torch.randn(1, 113, 512), torch.ones(1, 113, dtype=torch.bool)
+    rows = []
+    for w in windows:
+        coord, _ = tabletop_cloud(w * patch)
+        point = Point.from_batch(coord, torch.randn(len(coord), channels), torch.tensor([len(coord)]), cfg.grid_size_m)
+        point = point.serialize(("z", "z-trans", "hilbert", "hilbert-trans"))
+        with torch.no_grad():
+            n_win = blk.attn.layout(point).num_patches
+
+            def run(point=point):
+                with torch.no_grad():
+                    blk.forward_pa(point, z_a, ctx, ctx_mask)
+
+            ms = timed(run, repeats, warmup=1, reduce=min)
+        row = {"model": f"block_C{channels}_K{patch}", "points": len(coord), "dtype": "fp32", "windows": n_win,
+               "infer_ms": round(ms, 2), "params_M": 0.0, "load_avg": os.getloadavg()[0]}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
+
+
 def linear_fit(rows: list[dict], key: str) -> dict:
     """Least-squares ``ms = a + b·windows`` per (model, dtype) with its R²."""
     out = {}
@@ -191,10 +222,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="infer,train")
     ap.add_argument("--repeats", type=int, default=1, help="timed runs after one warm-up (median)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a loaded 2-core box)")
+    ap.add_argument("--sweep-windows", default="1,2,4,8,16",
+                    help="window counts of the single-block sweep ('' to skip)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "policy.json"))
     args = ap.parse_args(argv)
     if args.quick:
         args.models, args.points, args.dtypes, args.repeats = "pointact_small", "1024,4096", "fp32", 1
+        args.sweep_windows = "1,2,4"
     torch.set_num_threads(args.threads)
     logging_off = os.environ.get("POINTACT_BENCH_VERBOSE") is None
     if logging_off:
@@ -205,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     for m in args.models.split(","):
         rows += bench(m, [int(p) for p in args.points.split(",")], args.dtypes.split(","),
                       args.modes.split(","), args.repeats)
+    if args.sweep_windows:
+        rows += window_sweep([int(w) for w in args.sweep_windows.split(",")], 256, 8, 1024, max(args.repeats, 3))
     fits = {**linear_fit(rows, "infer_ms"), **linear_fit(rows, "train_ms")}
     result = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": args.threads,
