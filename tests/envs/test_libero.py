@@ -245,7 +245,7 @@ def write_libero_hdf5(path, env, n_steps=8):
 
 @pytest.mark.sim
 @needs_libero
-def test_hdf5_import_replays_recorded_states(tmp_path, spatial_env):
+def test_hdf5_import_replays_recorded_states(tmp_path, spatial_env, capsys):
     from pointact.data.store import EpisodeStore
     from pointact.envs.libero.importer import FILTERED_FILE, import_libero
 
@@ -270,7 +270,12 @@ def test_hdf5_import_replays_recorded_states(tmp_path, spatial_env):
     assert diff.mean() < 1.0
     assert not np.array_equal(ep["images"]["agentview"][0], ep["images"]["agentview"][-1])
     assert (ep["depths"]["agentview"] > 0).mean() > 0.1  # depth kept inside the workspace
-    # resume: nothing is replayed twice (neither the imported nor the filtered demo)
-    again = import_libero([h5], dst, progress=False)
-    assert again == {"imported": 0, "skipped": 2, "filtered": 0, "frames": 0}
+    # resume through the CLI (a folder argument): nothing is replayed twice, imported or filtered
+    from pointact.cli.main import main
+
+    capsys.readouterr()
+    assert main(["import", "libero", str(folder), "--out", str(dst), "--no-progress"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {k: again[k] for k in ("imported", "skipped", "filtered", "frames")} == {
+        "imported": 0, "skipped": 2, "filtered": 0, "frames": 0}
     assert EpisodeStore(dst).num_episodes == 1
