@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -48,19 +49,21 @@ def write_tiny_store(path: Path, lengths: tuple[int, ...] = (6, 5, 7), seed: int
     return path
 
 
-def tiny_pointact_config(store: Path, output_dir: Path, **kw):
+def tiny_pointact_config(store: Path, output_dir: Path, *, chunk: int = 4, dropout: float = 0.1,
+                         shuffle_orders: bool = True, **kw):
     """The tiny real experiment: PointACT.tiny + tiny Qwen2.5-VL on :func:`write_tiny_store` data."""
     from pointact.data.config import AugmentConfig, DataConfig
     from pointact.data.transforms import Segment, StateActionLayout
     from pointact.geometry import PointCloudConfig
+    from pointact.policy._tiny import tiny_ptv3_config
     from pointact.policy.configs import PointACTConfig
     from pointact.train.config import OptimConfig, ScheduleConfig, TrainConfig
     from pointact.vlm.config import VLMConfig
 
     pc = PointCloudConfig((-0.5, -0.5, -0.05), (0.5, 0.5, 0.3), voxel_size_m=0.05, max_points=64)
-    chunk = 4
-    policy = PointACTConfig.tiny(point_cloud=pc, chunk_size=chunk, n_action_steps=2, state_dim=4, action_dim=3,
-                                 vlm=VLMConfig(model_path="tiny", image_size=28, dtype="float32"), dropout=0.1)
+    policy = PointACTConfig.tiny(point_cloud=pc, ptv3=replace(tiny_ptv3_config(), shuffle_orders=shuffle_orders), chunk_size=chunk, n_action_steps=min(2, chunk), state_dim=4,
+                                 action_dim=3, vlm=VLMConfig(model_path="tiny", image_size=28, dtype="float32"),
+                                 dropout=dropout)
     layout = StateActionLayout(state=(Segment("position", 0, 3),), action=(Segment("delta", 0, 3),))
     data = DataConfig(root=str(store), chunk_size=chunk, point_cloud=pc, vlm_cameras=("front",), image_size=28,
                       layout=layout, augment=AugmentConfig(max_yaw_rad=0.3), seed=0)

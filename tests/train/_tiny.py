@@ -156,3 +156,11 @@ def ddp_train_config(tmp: Path, grad_accum_steps: int = 1):
         grad_accum_steps=grad_accum_steps,
         ckpt_every=2,
     )
+
+
+def pointact_ddp_overrides(grad_accum_steps: int = 1) -> dict:
+    """Settings of the real-PointACT DDP comparison: no model-side randomness (dropout, shuffled
+    serialisation orders: drawn per process) and H = 1 (no padded chunk steps, whose per-process valid
+    counts would weight the loss differently)."""
+    return dict(chunk=1, dropout=0.0, shuffle_orders=False, steps=2, global_batch_size=4, grad_accum_steps=grad_accum_steps, ckpt_every=2,
+                mixed_precision="no", find_unused_parameters=True)

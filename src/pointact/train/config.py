@@ -88,7 +88,9 @@ class TrainConfig:
     gradient_checkpointing: bool = False
     vlm_cache_dir: str = ""  # frozen VLM: cache its features per frame here ("" = encode every step)
     cpu: bool = False  # force CPU even where a GPU is available
-    find_unused_parameters: bool = False  # DDP: set True if some trainable parameters get no gradient
+    # DDP: tolerate trainable parameters that get no gradient (PointACT's regression head leaves the
+    # last decoder block's point MLP unused); False saves a graph traversal per step when none are unused
+    find_unused_parameters: bool = True
     log_every: int = 50
     ckpt_every: int = 1000
     eval_every: int = 0
