@@ -117,6 +117,11 @@ class PointActionBlock(Block):
             else None
         )
 
+    def forward(  # type: ignore[override]
+        self, point: Point, z_a: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor
+    ) -> tuple[Point, torch.Tensor]:
+        return self.forward_pa(point, z_a, ctx, ctx_mask)
+
     def forward_pa(
         self, point: Point, z_a: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor
     ) -> tuple[Point, torch.Tensor]:
