@@ -26,6 +26,8 @@ logger = logging.getLogger(__name__)
 DEFAULT_EPISODES = 30
 #: Evaluation episodes per task.
 DEFAULT_EVAL_EPISODES = 20
+#: Evaluation step limit per episode.
+DEFAULT_EVAL_MAX_STEPS = 300
 
 
 def _csv(text: str) -> list[str]:
@@ -43,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--experiment", default="metaworld_demo", help="training experiment name")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="training config override, repeatable (e.g. --set optim.lr=1e-3)")
+    parser.add_argument("--eval-max-steps", type=int, default=DEFAULT_EVAL_MAX_STEPS,
+                        help="evaluation episode step limit (Meta-World's own is 500; the experts need <= ~110 "
+                             "steps on the demo tasks)")
     parser.add_argument("--videos", type=int, default=1, help="rollout GIFs per task")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -121,6 +126,7 @@ def stage_train(cfg, force: bool) -> Path:
     if vlm is not None and getattr(vlm, "model_path", "") == "tiny":
         logger.warning("the demo's VLM is the tiny offline Qwen2.5-VL with RANDOM weights (no download): "
                        "it gives the policy no pretrained vision-language knowledge; points + state carry the task")
+    _limit_threads(cfg)
     t0 = time.perf_counter()
     result = train(cfg, resume=resume)
     logger.info("trained %d steps in %.0f s -> %s", result.step, time.perf_counter() - t0, result.last_checkpoint)
@@ -130,19 +136,36 @@ def stage_train(cfg, force: bool) -> Path:
     return Path(result.last_checkpoint or last)
 
 
+def _limit_threads(cfg) -> None:
+    """One torch thread per core left after the data-loader workers: on a small CPU, compute
+    threads competing with the workers (or with other jobs) for the same cores spin-wait and run
+    several times slower than one thread per core."""
+    import os
+
+    import torch
+
+    threads = max(1, (os.cpu_count() or 1) - int(getattr(cfg, "num_workers", 0)))
+    if threads < torch.get_num_threads():
+        logger.info("using %d torch thread(s) next to %d data worker(s)", threads, cfg.num_workers)
+        torch.set_num_threads(threads)
+
+
 def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,
-               progress: bool) -> dict[str, Any]:
+               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS) -> dict[str, Any]:
     from pointact.eval.metaworld import evaluate_metaworld
 
     eval_dir = out / "eval"
     weights = checkpoint / "model.safetensors"
     stamp = {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0,
-             "tasks": tasks, "episodes": episodes}
+             "tasks": tasks, "episodes": episodes, "max_steps": max_steps}
     prev = _read_json(eval_dir / "results.json")
     if not force and prev and prev.get("demo_stamp") == stamp:
         logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
         return prev
-    results = evaluate_metaworld(checkpoint, tasks, episodes, out_dir=eval_dir, env=demo_env_config(),
+    from dataclasses import replace
+
+    env = replace(demo_env_config(), max_episode_steps=max_steps)
+    results = evaluate_metaworld(checkpoint, tasks, episodes, out_dir=eval_dir, env=env,
                                  videos_per_task=videos, progress=progress)
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
@@ -172,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
     logger.info("[2/3] policy: %s", checkpoint)
 
     t = time.perf_counter()
-    results = stage_eval(checkpoint, out, tasks, args.eval_episodes, args.videos, args.force, progress)
+    results = stage_eval(checkpoint, out, tasks, args.eval_episodes, args.videos, args.force, progress,
+                         args.eval_max_steps)
     timings["eval_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     (out / "demo_timings.json").write_text(json.dumps(timings, indent=2))

@@ -1,0 +1,104 @@
+"""``pointact bench ablation``: PointACT vs GR00T(arch) vs GR00T(arch)+Point, same data and budget.
+
+A small, honest version of the paper's Table III on the embedded Meta-World suite: one set of
+expert demonstrations, then each method trains with the ``metaworld_demo`` recipe (same steps,
+batch, optimiser, point clouds, tiny random-weight VLM) and is evaluated on the same unseen
+seeds. Prints a table (success per task and mean, 95% Wilson CIs) and writes a grouped chart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+#: method name -> how its policy config differs from the demo's PointACT
+METHODS = ("pointact", "gr00t", "gr00t_point")
+DEFAULT_TASKS = ("pick-place", "door-open", "drawer-open", "push")
+
+
+def _csv(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("benchmark", choices=["ablation"], help="which benchmark to run")
+    parser.add_argument("--out", default="outputs/bench_ablation", help="output directory")
+    parser.add_argument("--tasks", type=_csv, default=list(DEFAULT_TASKS), help="comma-separated Meta-World tasks")
+    parser.add_argument("--methods", type=_csv, default=list(METHODS), help=f"subset of {','.join(METHODS)}")
+    parser.add_argument("--episodes", type=int, default=20, help="expert episodes per task")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task")
+    parser.add_argument("--eval-max-steps", type=int, default=300, help="evaluation episode step limit")
+    parser.add_argument("--steps", type=int, default=None, help="training steps per method (default: the demo's)")
+    parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
+    parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def method_config(base: Any, method: str) -> Any:
+    """The demo's TrainConfig with ``method``'s policy (everything else — the budget — unchanged)."""
+    from pointact.policy._tiny import tiny_ptv3_config
+    from pointact.policy.configs import Gr00tConfig
+
+    if method == "pointact":
+        return base
+    p = base.policy
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+    use_points = "last_stage" if method == "gr00t_point" else "none"
+    policy = Gr00tConfig.tiny(
+        use_points=use_points,
+        ptv3=tiny_ptv3_config(patch_size=128) if use_points != "none" else None,
+        point_cloud=p.point_cloud,
+        chunk_size=p.chunk_size,
+        n_action_steps=p.n_action_steps,
+        state_dim=p.state_dim,
+        action_dim=p.action_dim,
+        vlm=p.vlm,
+    )
+    data = dataclasses.replace(base.data, use_points=use_points != "none")
+    return dataclasses.replace(base, policy=policy, data=data, name=f"metaworld_demo_{method}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pointact.cli.demo import _train_config, stage_collect, stage_eval, stage_train
+    from pointact.envs.metaworld import canonical_task_name
+    from pointact.eval.plots import save_success_chart
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = [canonical_task_name(t) for t in args.tasks]
+    progress = not args.no_progress
+    stage_collect(out, tasks, args.episodes, args.workers, args.force, progress)
+    demo_args = argparse.Namespace(steps=args.steps, overrides=[], experiment="metaworld_demo")
+    rows: dict[str, dict[str, Any]] = {}
+    timing: dict[str, float] = {}
+    for method in args.methods:
+        t = time.perf_counter()
+        base = _train_config(demo_args, out / method, out / "episodes")
+        cfg = dataclasses.replace(method_config(base, method), vlm_cache_dir=str(out / "vlm_cache"))
+        ckpt = stage_train(cfg, args.force)
+        res = stage_eval(ckpt, out / method, tasks, args.eval_episodes, 0, args.force, progress,
+                         args.eval_max_steps)
+        timing[method] = time.perf_counter() - t
+        rows[method] = {**res["tasks"], "mean": {"rate": res["mean_success"], "ci_low": res["overall"]["ci_low"],
+                                                 "ci_high": res["overall"]["ci_high"],
+                                                 "trials": res["overall"]["trials"]}}
+    chart = save_success_chart(rows, out / "ablation.png", title="Meta-World ablation: success (95% Wilson CI)")
+    (out / "ablation.json").write_text(json.dumps({"tasks": tasks, "results": rows, "wall_s": timing}, indent=2))
+    width = max(10, *(len(t) for t in tasks))
+    lines = [f"{'method':<12} " + " ".join(f"{t[:width]:>{width}}" for t in [*tasks, "mean"]) + "   train+eval s"]
+    for method, r in rows.items():
+        cells = [f"{100 * r[t]['rate']:.0f}% [{100 * r[t]['ci_low']:.0f},{100 * r[t]['ci_high']:.0f}]"
+                 for t in [*tasks, "mean"]]
+        lines.append(f"{method:<12} " + " ".join(f"{c:>{width}}" for c in cells) + f"   {timing[method]:.0f}")
+    lines.append(f"chart: {chart}   total {(time.perf_counter() - t0) / 60:.1f} min")
+    print("\n".join(lines))  # noqa: T201 - CLI output
+    return 0

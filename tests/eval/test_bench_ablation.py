@@ -1,0 +1,28 @@
+"""``pointact bench ablation`` gives every method the demo's budget, changing only the policy."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+
+def test_methods_share_the_budget_and_differ_only_in_the_policy():
+    from pointact.cli.bench import METHODS, method_config
+    from pointact.cli.demo import _train_config
+
+    base = _train_config(argparse.Namespace(steps=None, overrides=[], experiment="metaworld_demo"),
+                         Path("outputs/x"), Path("outputs/x/episodes"))
+    cfgs = {m: method_config(base, m) for m in METHODS}
+    for m, cfg in cfgs.items():
+        assert (cfg.steps, cfg.global_batch_size, cfg.optim, cfg.schedule) == (
+            base.steps, base.global_batch_size, base.optim, base.schedule), m
+        assert cfg.policy.chunk_size == base.policy.chunk_size and cfg.policy.point_cloud == base.policy.point_cloud
+        assert cfg.policy.vlm == base.policy.vlm
+        assert cfg.data.use_points == cfg.policy.uses_points
+    assert cfgs["pointact"].policy.policy_type == "pointact"
+    assert cfgs["gr00t"].policy.policy_type == "gr00t" and not cfgs["gr00t"].policy.uses_points
+    assert cfgs["gr00t_point"].policy.use_points == "last_stage"
+    with pytest.raises(ValueError, match="unknown method"):
+        method_config(base, "eo1")
