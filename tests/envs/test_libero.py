@@ -279,3 +279,27 @@ def test_hdf5_import_replays_recorded_states(tmp_path, spatial_env, capsys):
     assert {k: again[k] for k in ("imported", "skipped", "filtered", "frames")} == {
         "imported": 0, "skipped": 2, "filtered": 0, "frames": 0}
     assert EpisodeStore(dst).num_episodes == 1
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@needs_libero
+def test_checkpoint_eval_with_worker_processes(tmp_path):
+    """A saved checkpoint evaluated by 2 spawned workers (each loads it once, keeps its env)."""
+    from pointact.envs.libero import libero_point_cloud_config
+    from pointact.eval.libero import evaluate_libero
+    from pointact.policy import make_policy
+    from pointact.policy.configs import PointACTConfig
+
+    cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=16, n_action_steps=8,
+                              point_cloud=libero_point_cloud_config(max_points=512, cameras=("agentview",)))
+    ckpt = tmp_path / "ckpt"
+    make_policy(cfg).save_pretrained(ckpt)
+    kwargs = dict(tasks=["spatial:1"], episodes=3, workers=2, max_steps=8, videos_per_task=0,
+                  out_dir=tmp_path / "eval", progress=False)
+    res = evaluate_libero(ckpt, **kwargs)
+    lines = [json.loads(x) for x in (tmp_path / "eval" / EPISODES_FILE).read_text().splitlines()]
+    assert sorted(r["init_state_id"] for r in lines) == [0, 1, 2] and all(r["steps"] == 8 for r in lines)
+    assert res["episodes"] == 3 and "table" in res
+    assert evaluate_libero(ckpt, **kwargs)["episodes"] == 3  # resumed: nothing reruns
+    assert len((tmp_path / "eval" / EPISODES_FILE).read_text().splitlines()) == 3
