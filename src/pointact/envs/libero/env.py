@@ -280,7 +280,7 @@ class LiberoEnv:
             self._renderer = mujoco.Renderer(model, self.cfg.image_size, self.cfg.image_size)
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-            self._cam_ids = {c: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cfg.cameras}
+            self._cam_ids = {c: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in CAMERAS}
             missing = [c for c, i in self._cam_ids.items() if i < 0]
             if missing:
                 raise ValueError(f"cameras {missing} are not in this LIBERO scene; use {CAMERAS}")
@@ -311,12 +311,13 @@ class LiberoEnv:
         The LIBERO arenas put their tables at different heights (0 m floor, 0.43 m living-room
         table, 0.87-0.9 m kitchen / study tables), so it is measured once per scene: the most
         populated 5 mm height bin of the first camera's back-projected depth in front of the
-        robot (the surface fills most of the agentview image). Cached: the table never moves.
+        robot (the surface fills most of the agentview image; the agentview camera is used
+        whatever cameras are configured). Cached: the table never moves.
         """
         if self._surface_z is None:
             from pointact.geometry.camera import backproject_depth
 
-            cam = self.cfg.cameras[0]
+            cam = "agentview"
             xyz, _ = backproject_depth(self.render(cam, depth=True), self.intrinsics(cam), self.camera_extrinsics(cam))
             base_x = float(self.sim.data.body_xpos[self.sim.model.body_name2id("robot0_base")][0])
             front = (xyz[:, 0] > base_x + WORKSPACE_X_REL_BASE_M[0]) & (xyz[:, 0] < base_x + WORKSPACE_X_REL_BASE_M[1])
@@ -341,7 +342,7 @@ class LiberoEnv:
         """One frame of ``cam``: uint8 (H, W, 3) RGB, or float32 (H, W) depth in metres (0 = nothing hit)."""
         renderer = self._ensure_renderer()
         if cam not in self._cam_ids:
-            raise ValueError(f"camera {cam!r} is not configured; configured: {self.cfg.cameras}")
+            raise ValueError(f"camera {cam!r} is not a LIBERO camera; choose from {CAMERAS}")
         if depth:
             renderer.enable_depth_rendering()
         renderer.update_scene(self.sim.data._data, camera=self._cam_ids[cam])
