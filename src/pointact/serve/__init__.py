@@ -2,9 +2,11 @@
 
 ``PolicyServer(runner, ServerConfig(...)).serve_forever()`` serves any :class:`PolicyRunner`;
 ``load_runner(checkpoint_dir)`` builds the runner of a saved PointACT checkpoint. The observation
-schema is documented in ``pointact.serve.schema``; the client lives in ``pointact.client``.
+schema is documented in ``pointact.serve.schema`` (and README.md beside it); the client lives in
+``pointact.client``; ``pointact.serve.process.ServerProcess`` runs a server in a child process.
 """
 
+from pointact.serve.policy_runner import PolicyCheckpointRunner, load_runner
 from pointact.serve.runner import CallableRunner, PolicyRunner, RunnerInfo
 from pointact.serve.schema import ObservationError, ObservationSpec, ServeLimits, validate_observation
 from pointact.serve.server import PROTOCOL, PolicyServer, ServerConfig
@@ -14,10 +16,12 @@ __all__ = [
     "CallableRunner",
     "ObservationError",
     "ObservationSpec",
+    "PolicyCheckpointRunner",
     "PolicyRunner",
     "PolicyServer",
     "RunnerInfo",
     "ServeLimits",
     "ServerConfig",
+    "load_runner",
     "validate_observation",
 ]
