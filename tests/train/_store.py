@@ -19,8 +19,10 @@ def _plane_depth(K: np.ndarray, T: np.ndarray, z_plane: float) -> np.ndarray:
     return np.where(s > 0, s, 0.0).astype(np.float32)
 
 
-def write_tiny_store(path: Path, lengths: tuple[int, ...] = (6, 5, 7), seed: int = 0) -> Path:
-    """Episodes of a hand moving over a tilted plane; state = hand xyz + gripper, action = xyz delta."""
+def write_tiny_store(path: Path, lengths: tuple[int, ...] = (6, 5, 7), seed: int = 0, cams: tuple[str, ...] = CAMS,
+                     gripper_action: bool = False) -> Path:
+    """Episodes of a hand moving towards a goal above a plane; state = hand xyz + gripper, action = xyz
+    delta (+ gripper command with ``gripper_action``, the Meta-World layout)."""
     from pointact.data.store import EpisodeWriter, StoreMetadata
     from pointact.geometry import look_at, make_intrinsics
 
@@ -33,7 +35,7 @@ def write_tiny_store(path: Path, lengths: tuple[int, ...] = (6, 5, 7), seed: int
             frames, actions = [], []
             for _ in range(n):
                 obs = {"images": {}, "depths": {}, "K_cam": {}, "T_world_cam": {}}
-                for j, cam in enumerate(CAMS):
+                for j, cam in enumerate(cams):
                     K = make_intrinsics(30.0, 30.0, (W - 1) / 2, (H - 1) / 2)
                     T = look_at(np.array([0.6 - 1.2 * j, -0.5, 0.7]), np.zeros(3))
                     obs["images"][cam] = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
@@ -43,7 +45,7 @@ def write_tiny_store(path: Path, lengths: tuple[int, ...] = (6, 5, 7), seed: int
                 obs["instruction"] = f"reach goal {e}"
                 step = (goal - hand) * 0.5
                 frames.append(obs)
-                actions.append(step.astype(np.float32))
+                actions.append(np.concatenate([step, [1.0]] if gripper_action else [step]).astype(np.float32))
                 hand = hand + step
             writer.add_episode(frames, np.stack(actions), f"reach goal {e}", success=True, task="reach", seed=e)
     return path

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 
+import pytest
+import torch
+
 from pointact.cli.main import main
 
 
@@ -25,3 +28,26 @@ def test_print_config_applies_overrides_in_any_order(capsys):
     assert main(["train", "metaworld_demo", "--steps", "7", "--print-config", "--optim.lr=1e-3"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["steps"] == 7 and cfg["optim"]["lr"] == 1e-3 and cfg["name"] == "metaworld_demo"
+
+
+@pytest.mark.slow
+def test_cli_trains_the_demo_experiment_and_resumes_exactly(tmp_path):
+    """`pointact train metaworld_demo` on a Meta-World-shaped store: 1 step + `--resume` to 2 steps equals 2 steps
+    (constant lr, so the schedule does not depend on the run length)."""
+    from pointact.policy import load_policy
+    from tests.train._store import write_tiny_store
+
+    store = write_tiny_store(tmp_path / "mw.zarr", cams=("corner4", "corner2"), gripper_action=True)
+    common = [
+        f"--data.root={store}", "--schedule.decay=constant", "--schedule.warmup_steps=0", "--global_batch_size=2",
+        "--policy.point_cloud.max_points=64", "--data.point_cloud.max_points=64", "--logger=none", "--num_workers=0",
+        "--log_every=1", "--ckpt_every=1", "--cpu",
+        *[f"--{s}.point_cloud.workspace_{m}={v}" for s in ("policy", "data") for m, v in (("min", "-1,-1,-1"), ("max", "1,1,1"))],
+    ]  # fmt: skip
+    assert main(["train", "metaworld_demo", *common, "--steps=2", f"--output_dir={tmp_path / 'full'}"]) == 0
+    assert main(["train", "metaworld_demo", *common, "--steps=1", f"--output_dir={tmp_path / 'split'}"]) == 0
+    assert main(["train", "metaworld_demo", "--resume", *common, "--steps=2", f"--output_dir={tmp_path / 'split'}"]) == 0
+    a = load_policy(tmp_path / "full/checkpoints/last").state_dict()
+    b = load_policy(tmp_path / "split/checkpoints/last").state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)

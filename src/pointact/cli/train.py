@@ -78,7 +78,13 @@ def run(args: argparse.Namespace) -> int:
 
     from pointact.train.trainer import train
 
-    result = train(cfg, resume=args.resume, resume_from=args.resume_from)
+    try:
+        result = train(cfg, resume=args.resume, resume_from=args.resume_from)
+    except ValueError as exc:  # bad config / data / checkpoint: the message says how to fix it
+        if getattr(args, "verbose", False):
+            raise
+        print(f"pointact train: {exc}\n(run `pointact -v train ...` for the traceback)", file=sys.stderr)  # noqa: T201
+        return 2
     state = PartialState()
     if state.is_main_process:
         log.info("done: %d steps, last checkpoint %s", result.step, result.last_checkpoint)
