@@ -23,11 +23,11 @@ from typing import Any
 logger = logging.getLogger(__name__)
 
 #: Successful expert episodes collected per task.
-DEFAULT_EPISODES = 30
+DEFAULT_EPISODES = 25
 #: Evaluation episodes per task.
 DEFAULT_EVAL_EPISODES = 20
 #: Evaluation step limit per episode.
-DEFAULT_EVAL_MAX_STEPS = 300
+DEFAULT_EVAL_MAX_STEPS = 250
 
 
 def _csv(text: str) -> list[str]:
@@ -166,7 +166,7 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
 
     env = replace(demo_env_config(), max_episode_steps=max_steps)
     results = evaluate_metaworld(checkpoint, tasks, episodes, out_dir=eval_dir, env=env,
-                                 videos_per_task=videos, progress=progress)
+                                 videos_per_task=videos, progress=progress, batch_envs=min(episodes, 20))
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
     return results

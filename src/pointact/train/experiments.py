@@ -320,7 +320,7 @@ def metaworld_demo() -> TrainConfig:
         mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
         vlm_cache_dir="outputs/demo/vlm_cache",
         log_every=25,
-        ckpt_every=500,
+        ckpt_every=250,
         eval_every=0,
         keep_last_n=2,
         logger="tensorboard",
