@@ -101,6 +101,21 @@ def test_error_frame_is_text_then_close_on_raw_socket(server):
         assert info.value.rcvd.code == 1007
 
 
+def test_internal_error_sends_traceback_closes_1011_and_server_keeps_serving(server, runner):
+    rng = np.random.default_rng(9)
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", proxy=None) as ws:
+        unpackb(ws.recv(timeout=10))
+        ws.send(packb(make_observation(rng, instruction="fail please")))
+        msg = ws.recv(timeout=10)
+        assert isinstance(msg, str) and "Traceback" in msg and "tiny policy failed on purpose" in msg
+        with pytest.raises(websockets.exceptions.ConnectionClosed) as info:
+            ws.recv(timeout=10)
+        assert info.value.rcvd.code == 1011
+    obs = make_observation(rng)
+    with _client(server) as client:
+        np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+
+
 def test_control_frames(server):
     with _client(server) as client:
         assert client.infer({"__ctrl__": "episode_start", "__task__": "x"}) == {"__ack__": "ignored"}
@@ -140,6 +155,7 @@ def test_four_concurrent_clients_fifty_requests_each(server, runner):
 def test_client_disconnecting_mid_request_does_not_disturb_others(server, runner):
     rng = np.random.default_rng(3)
     slow = make_observation(rng, instruction="slow: this request takes 0.3 s")
+    log_start = len(server.log())
     for _ in range(3):
         with websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", proxy=None) as ws:
             unpackb(ws.recv(timeout=10))
@@ -150,7 +166,8 @@ def test_client_disconnecting_mid_request_does_not_disturb_others(server, runner
         for _ in range(3):
             np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
     assert server.alive()
-    assert "inference failed" not in server.log()
+    new_log = server.log()[log_start:]
+    assert "inference failed" not in new_log and new_log.count("disconnected") >= 3, new_log
 
 
 def test_oversized_frame_is_refused_and_server_survives(server, runner):

@@ -50,6 +50,8 @@ def make_tiny_runner(seed: int = 0) -> CallableRunner:
     def fn(obs: dict) -> np.ndarray:
         if obs["instruction"].startswith("slow"):
             time.sleep(0.3)
+        if obs["instruction"].startswith("fail"):
+            raise RuntimeError("tiny policy failed on purpose")
         img_mean = obs["images"][CAMERA].reshape(-1, 3).mean(0) / 255.0
         x = np.concatenate([obs["state"], _cloud_summary(obs), img_mean]).astype(np.float32)
         with torch.no_grad():

@@ -27,7 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frame-mb", type=float, default=64.0, help="largest request frame in MiB (default 64)")
     parser.add_argument("--max-points", type=int, default=1_000_000, help="largest ready point cloud accepted")
     parser.add_argument("--max-connections", type=int, default=16, help="concurrent clients (more get HTTP 503)")
-    parser.add_argument("--no-tracebacks", action="store_true", help="send only the error message, not the traceback")
+    parser.add_argument(
+        "--tracebacks", choices=("auto", "on", "off"), default="auto",
+        help="send the server traceback in error frames (auto: only when bound to loopback)",
+    )
     parser.add_argument("--ready-file", default=None, help="write {host, port, pid} JSON here once listening")
 
 
@@ -44,11 +47,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.max_frame_mb > 0:
         raise ValueError(f"--max-frame-mb must be > 0, got {args.max_frame_mb}")
     limits = ServeLimits(max_frame_bytes=int(args.max_frame_mb * 1024 * 1024), max_points=args.max_points)
+    loopback = args.host in ("127.0.0.1", "localhost", "::1")
+    tracebacks = {"on": True, "off": False, "auto": loopback}[args.tracebacks]
     config = ServerConfig(
         host=args.host, port=args.port, api_key=args.api_key or None, limits=limits,
-        max_connections=args.max_connections, send_tracebacks=not args.no_tracebacks,
+        max_connections=args.max_connections, send_tracebacks=tracebacks,
     )
-    if args.host not in ("127.0.0.1", "localhost", "::1") and config.api_key is None:
+    if not loopback and config.api_key is None:
         logger.warning("serving on %s without an API key: anyone who can reach this port can use the policy", args.host)
     cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
     runner = load_runner(args.checkpoint, cameras=cameras, device=args.device)
