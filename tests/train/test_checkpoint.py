@@ -117,3 +117,21 @@ def test_best_checkpoint_survives_pruning(tmp_path):
     assert (tmp_path / "checkpoints/best").resolve().name == "step_00000002"
     best = load_training_state(tmp_path / "checkpoints/best").state["best"]
     assert best == {"metric": "eval/success_rate", "mode": "max", "value": 0.9, "step": 2}
+
+
+def test_resume_without_last_link_uses_newest_complete_checkpoint(tmp_path):
+    """A crash between the checkpoint rename and the `last` switch loses nothing."""
+    _run(tiny_train_config(tmp_path, steps=6))
+    (tmp_path / "checkpoints/last").unlink()
+    out = _run(tiny_train_config(tmp_path, steps=7), resume=True)
+    assert out.step == 7
+    assert load_training_state(tmp_path / "checkpoints/last").state["step"] == 7
+
+
+def test_gradient_checkpointing_switch_reaches_the_policy_config():
+    from pointact.train.experiments import get_config
+    from pointact.train.trainer import _policy_config_for_training
+
+    cfg = get_config("metaworld_demo", ["--gradient_checkpointing"])
+    assert cfg.policy.gradient_checkpointing is False  # the experiment's policy config is left as is
+    assert _policy_config_for_training(cfg).gradient_checkpointing is True

@@ -63,3 +63,14 @@ def test_pointact_bf16_loss_decreases(store, tmp_path):
     losses = [json.loads(r)["train/loss"] for r in rows]
     assert losses[-1] < losses[0]
     assert out.step == 30
+
+
+@pytest.mark.slow
+def test_gradient_checkpointing_gives_the_same_training(store, tmp_path):
+    kw = dict(steps=2, ckpt_every=2, global_batch_size=2, mixed_precision="no", shuffle_orders=False)
+    plain = train(tiny_pointact_config(store, tmp_path / "plain", **kw))
+    ckpt = train(tiny_pointact_config(store, tmp_path / "ckpt", gradient_checkpointing=True, **kw))
+    assert ckpt.policy.expert.grad_ckpt and not plain.policy.expert.grad_ckpt
+    a, b = plain.policy.state_dict(), ckpt.policy.state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-5, msg=key)

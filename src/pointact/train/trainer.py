@@ -211,7 +211,7 @@ def train(
     # ---- resume point (read-only: nothing on disk changes before this succeeds) ----
     loaded = None
     if resume or resume_from is not None:
-        loaded = load_training_state(Path(resume_from) if resume_from is not None else ckpt_root / "last")
+        loaded = load_training_state(Path(resume_from) if resume_from is not None else _resume_path(ckpt_root))
         diffs = diff_dicts(config_fingerprint(loaded.train_config), config_fingerprint(cfg_dict))
         if diffs:
             raise CheckpointError(
@@ -412,6 +412,18 @@ def train(
         metrics=latest,
         policy=accelerator.unwrap_model(model),
     )
+
+
+def _resume_path(ckpt_root: Path) -> Path:
+    """``last``, or the newest complete checkpoint if a crash came between its rename and the link switch."""
+    last = ckpt_root / "last"
+    if last.exists():
+        return last
+    complete = list_checkpoints(ckpt_root)
+    if complete:
+        log.warning("%s is missing; resuming from the newest checkpoint %s", last, complete[-1])
+        return complete[-1]
+    return last  # load_training_state explains that there is nothing to resume
 
 
 def _run_eval(eval_fn: EvalFn, policy: nn.Module, step: int) -> dict[str, float]:
