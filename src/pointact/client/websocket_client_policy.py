@@ -20,8 +20,11 @@ from pointact.client import msgpack_numpy
 
 logger = logging.getLogger(__name__)
 
-# websockets >= 17 asks plain (non context-manager) connections to opt in with legacy=True.
-_CONNECT_KW = {"legacy": True} if "legacy" in inspect.signature(websockets.sync.client.connect).parameters else {}
+# Keyword arguments only some websockets versions take: no proxy (>= 15 honours $HTTP_PROXY by
+# default; a policy server is reached directly) and, for >= 17, opting into a plain connection
+# object instead of a context manager.
+_CONNECT_PARAMS = inspect.signature(websockets.sync.client.connect).parameters
+_CONNECT_KW = {k: v for k, v in (("proxy", None), ("legacy", True)) if k in _CONNECT_PARAMS}
 
 
 def _close_detail(err: websockets.exceptions.ConnectionClosed) -> str:
@@ -87,7 +90,6 @@ class WebsocketClientPolicy:
                     compression=None,
                     max_size=self._max_frame_bytes,
                     additional_headers=headers,
-                    proxy=None,
                     **_CONNECT_KW,
                 )
             except websockets.exceptions.InvalidStatus as err:
@@ -104,7 +106,7 @@ class WebsocketClientPolicy:
                         f"no policy server answered at {self._uri} within {wait_timeout_s} s ({err}); "
                         "start it with `pointact serve CHECKPOINT --port PORT`"
                     ) from err
-                logger.info("still waiting for the server at %s ...", self._uri)
+                logger.debug("still waiting for the server at %s ...", self._uri)
                 time.sleep(0.25)
                 continue
             try:
