@@ -97,3 +97,28 @@ def test_checkpoint_is_a_from_pretrained_directory(tmp_path):
     names = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
     assert names == ["best", "last", "step_00000003", "step_00000006"]
     assert (tmp_path / "checkpoints/best").resolve().exists()
+
+
+def test_sigterm_checkpoints_the_current_step_and_resume_is_exact(tmp_path):
+    """Cluster preemption: SIGTERM mid-run -> checkpoint at that step, return, resume gives the same weights."""
+    import os
+    import signal
+
+    full = _run(tiny_train_config(tmp_path / "full", eval_every=1), eval_fn=_eval_ok)
+
+    def preempt_at_4(policy, step):
+        if step == 4:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return _eval_ok(policy, step)
+
+    cfg = tiny_train_config(tmp_path / "split", eval_every=1)
+    before = signal.getsignal(signal.SIGTERM)
+    first = _run(cfg, eval_fn=preempt_at_4)
+    assert first.stopped_early and first.step == 4
+    assert signal.getsignal(signal.SIGTERM) is before  # handler restored
+    assert (tmp_path / "split/checkpoints/last").resolve().name == "step_00000004"  # ckpt_every=3, yet saved
+    resumed = _run(cfg, resume=True, eval_fn=_eval_ok)
+    assert not resumed.stopped_early and resumed.step == 6
+    a, b = state_dict_of(full.policy), state_dict_of(resumed.policy)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)

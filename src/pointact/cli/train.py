@@ -8,6 +8,9 @@ Examples::
         --policy.vlm.model_path=/models/Qwen2.5-VL-3B-Instruct
     pointact train libero_spatial_pointact --resume          # continue from <run_dir>/checkpoints/last
     accelerate launch --multi_gpu --num_processes 2 -m pointact.cli.main train libero_spatial_pointact
+
+SIGTERM / SIGUSR1 (preemption) end the run after the current step with a checkpoint and exit
+code 143; ``--resume`` continues it exactly.
 """
 
 from __future__ import annotations
@@ -87,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     state = PartialState()
     if state.is_main_process:
-        log.info("done: %d steps, last checkpoint %s", result.step, result.last_checkpoint)
+        log.info("%s: %d steps, last checkpoint %s", "stopped by a signal" if result.stopped_early else "done",
+                 result.step, result.last_checkpoint)
     state.destroy_process_group()
-    return 0
+    return 143 if result.stopped_early else 0  # 128 + SIGTERM: a preempted run, continue it with --resume

@@ -23,6 +23,8 @@ import contextlib
 import dataclasses
 import logging
 import random
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -69,8 +71,36 @@ class TrainResult:
     run_dir: Path
     last_checkpoint: Path | None
     best_checkpoint: Path | None
+    stopped_early: bool = False  # a SIGTERM / SIGUSR1 ended the run (after writing a checkpoint)
     metrics: dict[str, float] = field(default_factory=dict)  # the last logged values
     policy: nn.Module | None = None  # the trained (unwrapped) policy
+
+
+class _StopOnSignal:
+    """SIGTERM / SIGUSR1 (cluster preemption, ``scancel``) -> finish the step, checkpoint, return.
+
+    Handlers are installed only from the main thread and restored on exit.
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+        log.warning("received signal %d: stopping after the current step", signum)
+
+    def __enter__(self) -> _StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
 
 
 def seed_everything(seed: int) -> None:
@@ -315,87 +345,99 @@ def train(
         cfg.name, start_step, cfg.steps, cfg.global_batch_size, world, micro_bs, cfg.grad_accum_steps, device,
     )  # fmt: skip
 
-    model.train()
-    for step in range(start_step, cfg.steps):
-        lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        for micro in range(cfg.grad_accum_steps):
-            batch = next(batches)
-            if vlm_cache is not None:  # frozen VLM: features read from / written to the cache
-                batch["vlm_tokens"], batch["vlm_mask"] = vlm_cache.encode(batch["images"], batch["instruction"])
-            batch = _to_device(batch, device)
-            last_micro = micro == cfg.grad_accum_steps - 1
-            with contextlib.nullcontext() if last_micro else accelerator.no_sync(model):
-                with autocast:
-                    loss, metrics = model(batch)
-                accelerator.backward(loss / cfg.grad_accum_steps)
-            window.add({"loss": loss, **{k: v for k, v in metrics.items() if k != "loss"}})
-        if cfg.optim.grad_clip_norm > 0:
-            grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm)
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        done = step + 1
-        steps_in_window += 1
-        bar.update(1)
+    done, stopped = start_step, False
+    with _StopOnSignal() as stopper:
+        model.train()
+        for step in range(start_step, cfg.steps):
+            lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            for micro in range(cfg.grad_accum_steps):
+                batch = next(batches)
+                if vlm_cache is not None:  # frozen VLM: features read from / written to the cache
+                    batch["vlm_tokens"], batch["vlm_mask"] = vlm_cache.encode(batch["images"], batch["instruction"])
+                batch = _to_device(batch, device)
+                last_micro = micro == cfg.grad_accum_steps - 1
+                with contextlib.nullcontext() if last_micro else accelerator.no_sync(model):
+                    with autocast:
+                        loss, metrics = model(batch)
+                    accelerator.backward(loss / cfg.grad_accum_steps)
+                window.add({"loss": loss, **{k: v for k, v in metrics.items() if k != "loss"}})
+            if cfg.optim.grad_clip_norm > 0:
+                grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm)
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            done = step + 1
+            steps_in_window += 1
+            bar.update(1)
 
-        if done % cfg.log_every == 0 or done == cfg.steps:
-            keys, means = window.means(device)
-            means = accelerator.reduce(means, reduction="mean")
-            dt = time.perf_counter() - t_window
-            latest.update({f"train/{k}": float(v) for k, v in zip(keys, means.cpu().tolist())})
-            latest["train/lr"] = lr
-            if grad_norm is not None:
-                latest["train/grad_norm"] = float(grad_norm)
-            latest["perf/samples_per_s"] = steps_in_window * cfg.global_batch_size / max(dt, 1e-9)
-            latest["perf/s_per_step"] = dt / steps_in_window
-            if logger is not None:
-                logger.log(dict(latest), done)
-            bar.set_postfix(loss=f"{latest['train/loss']:.4g}", lr=f"{lr:.2e}", sps=f"{latest['perf/samples_per_s']:.1f}")
-            window.reset()
-            t_window, steps_in_window = time.perf_counter(), 0
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                keys, means = window.means(device)
+                means = accelerator.reduce(means, reduction="mean")
+                dt = time.perf_counter() - t_window
+                latest.update({f"train/{k}": float(v) for k, v in zip(keys, means.cpu().tolist())})
+                latest["train/lr"] = lr
+                if grad_norm is not None:
+                    latest["train/grad_norm"] = float(grad_norm)
+                latest["perf/samples_per_s"] = steps_in_window * cfg.global_batch_size / max(dt, 1e-9)
+                latest["perf/s_per_step"] = dt / steps_in_window
+                if logger is not None:
+                    logger.log(dict(latest), done)
+                bar.set_postfix(loss=f"{latest['train/loss']:.4g}", lr=f"{lr:.2e}", sps=f"{latest['perf/samples_per_s']:.1f}")
+                window.reset()
+                t_window, steps_in_window = time.perf_counter(), 0
 
-        if eval_fn is not None and cfg.eval_every and done % cfg.eval_every == 0:
-            results = _run_eval(eval_fn, accelerator.unwrap_model(model), done) if is_main else {}
-            latest.update({f"eval/{k}": float(v) for k, v in results.items()})
-            if logger is not None and results:
-                logger.log({f"eval/{k}": float(v) for k, v in results.items()}, done)
-            accelerator.wait_for_everyone()
+            if eval_fn is not None and cfg.eval_every and done % cfg.eval_every == 0:
+                results = _run_eval(eval_fn, accelerator.unwrap_model(model), done) if is_main else {}
+                latest.update({f"eval/{k}": float(v) for k, v in results.items()})
+                if logger is not None and results:
+                    logger.log({f"eval/{k}": float(v) for k, v in results.items()}, done)
+                accelerator.wait_for_everyone()
 
-        if done % cfg.ckpt_every == 0 or done == cfg.steps:
-            rng_states = gather_object([capture_rng_state()])
-            if is_main:
-                value = latest.get(cfg.best_metric)
-                improved = value is not None and (
-                    "value" not in best
-                    or (value < best["value"] if cfg.best_mode == "min" else value > best["value"])
-                )
-                if improved:
-                    best = {"metric": cfg.best_metric, "mode": cfg.best_mode, "value": value, "step": done}
-                state = {
-                    "step": done,
-                    "world_size": world,
-                    "global_batch_size": cfg.global_batch_size,
-                    "data_position": sampler.data_position(done),
-                    "scheduler": {"next_lr": lr_at(done, cfg.optim, cfg.schedule, cfg.steps), "last_lr": lr},
-                    "best": best,
-                    "metrics": latest,
-                }
-                last_ckpt = write_checkpoint(
-                    ckpt_root,
-                    done,
-                    policy=accelerator.unwrap_model(model),
-                    optimizer_state=optimizer.state_dict(),
-                    rng_states=rng_states,
-                    state=state,
-                    train_config=cfg_dict,
-                )
-                point_link(ckpt_root, "last", last_ckpt)
-                if improved:
-                    point_link(ckpt_root, "best", last_ckpt)
-                prune_checkpoints(ckpt_root, cfg.keep_last_n)
-                log.info("saved checkpoint %s", last_ckpt)
-            accelerator.wait_for_everyone()
+            stop = stopper.requested
+            if world > 1:  # every process must agree to stop at the same step
+                if stop:
+                    accelerator.set_trigger()
+                stop = accelerator.check_trigger()
+
+            if done % cfg.ckpt_every == 0 or done == cfg.steps or stop:
+                rng_states = gather_object([capture_rng_state()])
+                if is_main:
+                    value = latest.get(cfg.best_metric)
+                    improved = value is not None and (
+                        "value" not in best
+                        or (value < best["value"] if cfg.best_mode == "min" else value > best["value"])
+                    )
+                    if improved:
+                        best = {"metric": cfg.best_metric, "mode": cfg.best_mode, "value": value, "step": done}
+                    state = {
+                        "step": done,
+                        "world_size": world,
+                        "global_batch_size": cfg.global_batch_size,
+                        "data_position": sampler.data_position(done),
+                        "scheduler": {"next_lr": lr_at(done, cfg.optim, cfg.schedule, cfg.steps), "last_lr": lr},
+                        "best": best,
+                        "metrics": latest,
+                    }
+                    last_ckpt = write_checkpoint(
+                        ckpt_root,
+                        done,
+                        policy=accelerator.unwrap_model(model),
+                        optimizer_state=optimizer.state_dict(),
+                        rng_states=rng_states,
+                        state=state,
+                        train_config=cfg_dict,
+                    )
+                    point_link(ckpt_root, "last", last_ckpt)
+                    if improved:
+                        point_link(ckpt_root, "best", last_ckpt)
+                    prune_checkpoints(ckpt_root, cfg.keep_last_n)
+                    log.info("saved checkpoint %s", last_ckpt)
+                accelerator.wait_for_everyone()
+            if stop:
+                log.warning("stopped by a signal after step %d (checkpoint written); continue with --resume", done)
+                stopped = True
+                break
 
     bar.close()
     if logger is not None:
@@ -405,7 +447,8 @@ def train(
     if last_ckpt is None and (ckpt_root / "last").is_symlink():
         last_ckpt = (ckpt_root / "last").resolve()
     return TrainResult(
-        step=max(start_step, cfg.steps),
+        step=done,
+        stopped_early=stopped,
         run_dir=run_dir,
         last_checkpoint=last_ckpt,
         best_checkpoint=best_ckpt,
