@@ -11,7 +11,9 @@ runs in its own subprocess so the thread count and the peak memory are clean.
     .venv/bin/python benchmarks/ptv3_encoder.py --batch 1 --threads 2 --modes fwd --repeats 3
 
 Prints a table and writes JSON. Timings on a shared machine are noisy: the JSON records the load
-average before and after each run.
+average before and after each run. On an oversubscribed machine OpenMP's spin-waiting makes 2
+threads far slower than 1; ``--omp-wait passive`` (``OMP_WAIT_POLICY=PASSIVE``, ``GOMP_SPINCOUNT=0``)
+avoids that.
 """
 
 from __future__ import annotations
@@ -148,6 +150,8 @@ def main() -> int:
     parser.add_argument("--dtypes", nargs="+", default=list(DTYPES), choices=DTYPES)
     parser.add_argument("--modes", nargs="+", default=["fwd", "fwd+bwd"], choices=["fwd", "fwd+bwd"])
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--omp-wait", default="default", choices=["default", "passive"],
+                        help="passive: OMP_WAIT_POLICY=PASSIVE, GOMP_SPINCOUNT=0 (shared machines)")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "ptv3_encoder.json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -160,7 +164,8 @@ def main() -> int:
     rows = []
     header = f"{'mode':8} {'dtype':6} {'batch':>5} {'thr':>3} {'median ms':>10} {'min ms':>9} {'peak MB':>8} {'load':>5}"
     print(f"PTv3 {args.config}, {args.points} points/cloud, grid {args.grid_size} m, torch {torch.__version__}, "
-          f"{_cpu_model()}, {os.cpu_count()} CPUs")
+          f"{_cpu_model()}, {os.cpu_count()} CPUs, OpenMP wait {args.omp_wait}")
+    omp_env = {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "0"} if args.omp_wait == "passive" else {}
     print(header)
     print("-" * len(header))
     for mode in args.modes:
@@ -170,11 +175,12 @@ def main() -> int:
             for batch in args.batch:
                 for threads in args.threads:
                     spec = dict(config=args.config, points=args.points, grid_size=args.grid_size, batch=batch,
-                                threads=threads, dtype=dtype, mode=mode, repeats=args.repeats)
+                                threads=threads, dtype=dtype, mode=mode, repeats=args.repeats,
+                                omp_wait=args.omp_wait)
                     proc = subprocess.run(
                         [sys.executable, __file__, "--worker", json.dumps(spec)],
                         capture_output=True, text=True, check=False,
-                        env={**os.environ, "OMP_NUM_THREADS": str(threads)},
+                        env={**os.environ, "OMP_NUM_THREADS": str(threads), **omp_env},
                     )
                     if proc.returncode != 0:
                         print(f"{mode:8} {dtype:6} {batch:>5} {threads:>3} FAILED: {proc.stderr.strip()[-300:]}")
