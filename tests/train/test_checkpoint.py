@@ -135,3 +135,18 @@ def test_gradient_checkpointing_switch_reaches_the_policy_config():
     cfg = get_config("metaworld_demo", ["--gradient_checkpointing"])
     assert cfg.policy.gradient_checkpointing is False  # the experiment's policy config is left as is
     assert _policy_config_for_training(cfg).gradient_checkpointing is True
+
+
+def test_nan_loss_stops_before_checkpointing_it(tmp_path):
+    class GoesNaN(TinyPolicy):
+        calls = 0
+
+        def forward(self, batch):
+            loss, metrics = super().forward(batch)
+            GoesNaN.calls += 1
+            return (loss * float("nan") if GoesNaN.calls >= 5 else loss), metrics
+
+    cfg = tiny_train_config(tmp_path)
+    with pytest.raises(FloatingPointError, match="loss is nan at step 5"):
+        train(cfg, policy=GoesNaN(cfg.policy), dataset=TinyDataset(), collate_fn=tiny_collate)
+    assert (tmp_path / "checkpoints/last").resolve().name == "step_00000003"

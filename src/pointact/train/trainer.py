@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import math
 import random
 import signal
 import threading
@@ -339,7 +340,7 @@ def train(
     window = _MetricWindow()
     grad_norm: torch.Tensor | None = None
     last_ckpt = best_ckpt = None
-    t_window, steps_in_window = time.perf_counter(), 0
+    t_window, steps_in_window, paused_s = time.perf_counter(), 0, 0.0
     log.info(
         "training %s: steps %d -> %d, global batch %d = %d processes x %d micro x %d accumulation, device %s",
         cfg.name, start_step, cfg.steps, cfg.global_batch_size, world, micro_bs, cfg.grad_accum_steps, device,
@@ -374,8 +375,14 @@ def train(
             if done % cfg.log_every == 0 or done == cfg.steps:
                 keys, means = window.means(device)
                 means = accelerator.reduce(means, reduction="mean")
-                dt = time.perf_counter() - t_window
+                dt = time.perf_counter() - t_window - paused_s  # evaluation / checkpoint time excluded
                 latest.update({f"train/{k}": float(v) for k, v in zip(keys, means.cpu().tolist())})
+                if not math.isfinite(latest["train/loss"]):
+                    raise FloatingPointError(
+                        f"the training loss is {latest['train/loss']} at step {done}; no checkpoint was written for "
+                        "it. Lower --optim.lr, keep --optim.grad_clip_norm > 0 or try --mixed_precision=no, then "
+                        "--resume from the last good checkpoint"
+                    )
                 latest["train/lr"] = lr
                 if grad_norm is not None:
                     latest["train/grad_norm"] = float(grad_norm)
@@ -385,8 +392,9 @@ def train(
                     logger.log(dict(latest), done)
                 bar.set_postfix(loss=f"{latest['train/loss']:.4g}", lr=f"{lr:.2e}", sps=f"{latest['perf/samples_per_s']:.1f}")
                 window.reset()
-                t_window, steps_in_window = time.perf_counter(), 0
+                t_window, steps_in_window, paused_s = time.perf_counter(), 0, 0.0
 
+            t_pause = time.perf_counter()
             if eval_fn is not None and cfg.eval_every and done % cfg.eval_every == 0:
                 results = _run_eval(eval_fn, accelerator.unwrap_model(model), done) if is_main else {}
                 latest.update({f"eval/{k}": float(v) for k, v in results.items()})
@@ -434,6 +442,7 @@ def train(
                     prune_checkpoints(ckpt_root, cfg.keep_last_n)
                     log.info("saved checkpoint %s", last_ckpt)
                 accelerator.wait_for_everyone()
+            paused_s += time.perf_counter() - t_pause
             if stop:
                 log.warning("stopped by a signal after step %d (checkpoint written); continue with --resume", done)
                 stopped = True
