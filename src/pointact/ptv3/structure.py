@@ -361,6 +361,8 @@ def _check_coord_feat(coord: Tensor, feat: Tensor, offset: Tensor) -> None:
         raise ValueError("empty point cloud: coord has 0 rows; every sample needs at least one point")
     if not isinstance(feat, Tensor) or feat.dim() != 2:
         raise ValueError(f"feat must be an (N, C) tensor, got {tuple(getattr(feat, 'shape', ()))}")
+    if not feat.is_floating_point():
+        raise ValueError(f"feat must be floating point, got {feat.dtype}; convert with feat.float()")
     if feat.shape[0] != n:
         raise ValueError(
             f"coord has {n} rows but feat has {feat.shape[0]}; pass one feature row per point"
