@@ -91,11 +91,12 @@ class MultiLogger:
 
 def make_logger(kind: str, run_dir: Path, *, name: str, config: dict[str, Any], project: str) -> MetricLogger:
     """The configured sink plus ``metrics.jsonl`` in ``run_dir``."""
-    loggers: list[MetricLogger] = [JsonlLogger(run_dir / "metrics.jsonl")]
+    loggers: list[MetricLogger] = []
     if kind == "tensorboard":
         loggers.append(TensorBoardLogger(run_dir / "tensorboard"))
     elif kind == "wandb":
         loggers.append(WandbLogger(project, name, config, run_dir))
     elif kind != "none":
         raise ValueError(f"logger must be 'tensorboard', 'wandb' or 'none', got {kind!r}")
+    loggers.append(JsonlLogger(run_dir / "metrics.jsonl"))
     return MultiLogger(loggers)
