@@ -77,7 +77,8 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
     store = out / "episodes"
     marker = out / "collect_summary.json"
     env_cfg = demo_env_config()
-    want = {"tasks": tasks, "episodes_per_task": episodes, "env": asdict(env_cfg)}
+    # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
+    want = json.loads(json.dumps({"tasks": tasks, "episodes_per_task": episodes, "env": asdict(env_cfg)}))
     done = _read_json(marker)
     if not force and done and done.get("request") == want and store.is_dir():
         logger.info("reusing %d collected episodes in %s (--force to re-collect)", done["episodes"], store)
