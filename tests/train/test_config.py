@@ -42,21 +42,22 @@ def test_unknown_field_suggests_nearest_fields():
 def test_overrides_are_typed_and_revalidated():
     cfg = get_config(
         "metaworld_demo",
-        ["--optim.lr=1e-4", "--steps", "2e3", "--optim.betas=0.8,0.9", "--mixed_precision", "bf16",
+        ["--optim.lr=1.234e-4", "--steps", "2e3", "--optim.betas=0.8,0.9", "--mixed_precision", "bf16",
          "--policy.vlm.model_path=/models/qwen", "--data.episodes=[0,2]", "--gradient_checkpointing"],
     )  # fmt: skip
-    assert cfg.optim.lr == 1e-4 and cfg.steps == 2000 and cfg.optim.betas == (0.8, 0.9)
+    assert cfg.optim.lr == 1.234e-4 and cfg.steps == 2000 and cfg.optim.betas == (0.8, 0.9)
     assert cfg.mixed_precision == "bf16" and cfg.gradient_checkpointing is True
     assert cfg.policy.vlm.model_path == "/models/qwen" and cfg.data.episodes == (0, 2)
-    assert get_config("metaworld_demo").optim.lr != 1e-4  # the registry hands out fresh configs
+    assert get_config("metaworld_demo").optim.lr != 1.234e-4  # the registry hands out fresh configs
     with pytest.raises(ValueError, match=r"mixed_precision must be one of \['bf16', 'no'\]"):
         apply_overrides(cfg, ["--mixed_precision=fp16"])
     with pytest.raises(ValueError, match=r"optim\.lr must be > 0"):
         apply_overrides(cfg, ["--optim.lr=-1"])
-    with pytest.raises(ValueError, match=r"policy.chunk_size \(8\) differs from data.chunk_size"):
-        apply_overrides(cfg, ["--policy.chunk_size=8"])
-    both = apply_overrides(cfg, ["--policy.chunk_size=8", "--data.chunk_size=8"])
-    assert both.policy.chunk_size == both.data.chunk_size == 8
+    h = cfg.data.chunk_size + 1  # metaworld_demo's own H is the demo engineer's to tune
+    with pytest.raises(ValueError, match=rf"policy.chunk_size \({h}\) differs from data.chunk_size"):
+        apply_overrides(cfg, [f"--policy.chunk_size={h}"])
+    both = apply_overrides(cfg, [f"--policy.chunk_size={h}", f"--data.chunk_size={h}"])
+    assert both.policy.chunk_size == both.data.chunk_size == h
     with pytest.raises(ValueError, match="must be an integer"):
         apply_overrides(cfg, ["--steps=1.5"])
 
@@ -115,5 +116,5 @@ def test_fingerprint_ignores_run_length_and_logging_only():
     a = get_config("metaworld_demo").to_dict()
     b = apply_overrides(get_config("metaworld_demo"), ["--steps=5000", "--log_every=7", "--output_dir=/x"]).to_dict()
     assert diff_dicts(config_fingerprint(a), config_fingerprint(b)) == []
-    c = apply_overrides(get_config("metaworld_demo"), ["--optim.lr=1e-2"]).to_dict()
-    assert diff_dicts(config_fingerprint(a), config_fingerprint(c)) == ["optim.lr: 0.0003 != 0.01"]
+    c = apply_overrides(get_config("metaworld_demo"), ["--optim.lr=0.0123"]).to_dict()
+    assert diff_dicts(config_fingerprint(a), config_fingerprint(c)) == [f"optim.lr: {a['optim']['lr']!r} != 0.0123"]
