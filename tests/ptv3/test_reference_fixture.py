@@ -61,13 +61,22 @@ def test_reference_stages(fixture_sets: list[Path], depth_mode: str) -> None:
         orders = [o.replace("-", "_") for o in config["order"]]
         ids = _stage_ids(expected)
         assert ids, f"{fixture}: expected.npz has no feat_0"
+        # Per-sample depth changes a sample's Hilbert curves only where its depth differs from the
+        # batch-global one; features can then differ only if a Hilbert order shapes them.
+        reference = json.loads((fixture / "reference.json").read_text()) if (
+            fixture / "reference.json").is_file() else {}
+        affects = reference.get("order_affects_features", {})
+        hilbert_shapes = any(v for k, v in affects.items() if "hilbert" in k) if affects else True
+        depths_agree = True
         assert len(stages) == len(ids), f"{fixture}: model has {len(stages)} stages, fixture {len(ids)}"
         np.testing.assert_array_equal(stages[0].grid_coord.numpy(), inputs["grid_coord"])
         for s in ids:
             out = stages[s]
             where = f"{fixture.name} stage {s} ({depth_mode})"
-            diff = np.abs(out.feat.numpy() - expected[f"feat_{s}"]).max()
-            assert diff <= FLOAT_TOL, f"{where}: feat max|diff| {diff:.3g} > {FLOAT_TOL}"
+            depths_agree = depths_agree and bool((out.point.serialized_depth == int(expected[f"depth_{s}"])).all())
+            if depth_mode == "batch_global" or not hilbert_shapes or depths_agree:
+                diff = np.abs(out.feat.numpy() - expected[f"feat_{s}"]).max()
+                assert diff <= FLOAT_TOL, f"{where}: feat max|diff| {diff:.3g} > {FLOAT_TOL}"
             np.testing.assert_allclose(out.coord.numpy(), expected[f"coord_{s}"], rtol=0, atol=FLOAT_TOL,
                                        err_msg=where)
             for name, value in (("grid_coord", out.grid_coord), ("offset", out.offset), ("batch", out.batch)):
