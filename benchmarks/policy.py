@@ -3,7 +3,8 @@
 For each model, cloud size (1k / 4k / 16k points, a voxelized synthetic tabletop) and dtype
 (``fp32``; ``bf16`` = bf16 autocast, float32 weights), measures
 
-- ``infer_ms``: ``predict_action_chunk`` in eval mode (no grad), batch 1;
+- ``infer_ms``: ``predict_action_chunk`` in eval mode (no grad), batch 1, best of ``--repeats``
+  after one warm-up (the minimum is the least contention-sensitive figure on a shared machine);
 - ``train_ms``: ``forward`` + ``backward`` in train mode, batch 1 (no optimiser step);
 
 with precomputed VLM tokens (81 image + 32 text tokens of width 2048, Qwen2.5-VL-3B's), so the
@@ -23,7 +24,6 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -109,7 +109,7 @@ def batch_for(cfg, n_points: int) -> dict:
     }
 
 
-def timed(fn, repeats: int, warmup: int = 1, reduce=statistics.median) -> float:
+def timed(fn, repeats: int, warmup: int = 1, reduce=min) -> float:
     for _ in range(warmup):
         fn()
     times = []
