@@ -194,3 +194,23 @@ def test_gradient_checkpointing_gives_the_same_gradients(name):
     assert grads[0].keys() == grads[1].keys()
     for n in grads[0]:
         torch.testing.assert_close(grads[0][n], grads[1][n], atol=1e-6, rtol=1e-4)
+
+
+def test_multiscale_context_samples_k_distinct_points_per_stage():
+    cfg = VARIANTS["gr00t_multiscale"](multiscale_k=8)
+    policy = make_policy(cfg).eval()
+    batch = _batch_for(cfg, counts=(60, 5, 150))
+    ctx = policy.build_context(batch)
+    tokens, mask = policy._point_context(ctx)
+    n_stages = len(cfg.ptv3.enc_depths)
+    assert tokens.shape == (3, 8 * n_stages, cfg.vlm_proj_dim) and mask.shape == (3, 8 * n_stages)
+    stages = policy.point_encoder.forward_stages(ctx.coord, ctx.feat, ctx.offset, cfg.grid_size_m)
+    for s, st in enumerate(stages):
+        counts = torch.diff(st.offset, prepend=st.offset.new_zeros(1))
+        torch.testing.assert_close(mask[:, 8 * s: 8 * (s + 1)].sum(1), counts.clamp_max(8))
+    # the last-stage variant sees every last-stage point of its sample, and only those
+    cfg_last = VARIANTS["gr00t_point"]()
+    last = make_policy(cfg_last).eval()
+    _, mask_last = last._point_context(last.build_context(batch))
+    st = last.point_encoder.forward_stages(ctx.coord, ctx.feat, ctx.offset, cfg.grid_size_m)[-1]
+    torch.testing.assert_close(mask_last.sum(1), torch.diff(st.offset, prepend=st.offset.new_zeros(1)))
