@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 import torch
@@ -56,13 +54,43 @@ def test_pointact_interrupted_and_resumed_matches_uninterrupted(store, tmp_path)
 
 
 @pytest.mark.slow
-def test_pointact_bf16_loss_decreases(store, tmp_path):
-    cfg = tiny_pointact_config(store, tmp_path, steps=30, ckpt_every=30, log_every=10)
+def test_trainer_matches_a_hand_written_loop(store, tmp_path):
+    """Full-dataset batches, constant lr, no clipping / decay / model randomness: the trainer's weights equal
+    those of a plain ``loss.backward(); AdamW.step()`` loop (the batch order differs: PointACT is batch-invariant)."""
+    from pointact.data import collate_samples, compute_dataset_stats, make_dataset
+    from pointact.policy import make_policy
+    from pointact.train.overrides import apply_overrides
+
+    cfg = tiny_pointact_config(store, tmp_path, steps=3, ckpt_every=3, global_batch_size=18, dropout=0.0,
+                               shuffle_orders=False, mixed_precision="no")
+    cfg = apply_overrides(cfg, ["--data.augment.enabled=false", "--schedule.decay=constant",
+                                "--schedule.warmup_steps=0", "--optim.weight_decay=0", "--optim.grad_clip_norm=0"])
     out = train(cfg)
-    rows = (tmp_path / "metrics.jsonl").read_text().splitlines()
-    losses = [json.loads(r)["train/loss"] for r in rows]
-    assert losses[-1] < losses[0]
-    assert out.step == 30
+
+    ds = make_dataset(cfg.data, train=True)  # point sub-sampling still draws from the per-(epoch, index) RNG
+    assert len(ds) == 18
+    torch.manual_seed(cfg.seed)
+    ref = make_policy(cfg.policy)
+    ref.set_norm_stats(compute_dataset_stats(store))
+    ref.train()
+    init = {k: v.clone() for k, v in ref.state_dict().items()}
+    opt = torch.optim.AdamW([p for p in ref.parameters() if p.requires_grad], lr=cfg.optim.lr,
+                            betas=cfg.optim.betas, eps=cfg.optim.eps, weight_decay=0.0)
+    for step in range(3):
+        ds.set_epoch(step)  # a global batch of 18 = one epoch per step
+        loss, _ = ref(collate_samples([ds[i] for i in range(len(ds))]))
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+    trained = out.policy.state_dict()
+    # Adam turns float noise on (near-)zero gradients (e.g. attention key biases) into steps of up to lr:
+    # a few elements differ by <= 0.1 lr; typical weights agree to ~1e-8.
+    diffs = []
+    for key, value in ref.state_dict().items():
+        torch.testing.assert_close(trained[key], value, rtol=0, atol=0.1 * cfg.optim.lr, msg=key)
+        diffs.append(float((trained[key].float() - value.float()).abs().max()))
+    assert float(np.median(diffs)) < 1e-6
+    assert max(float((ref.state_dict()[k].float() - init[k].float()).abs().max()) for k in init) > 1e-3
 
 
 @pytest.mark.slow
