@@ -91,6 +91,7 @@ class TrainConfig:
     # DDP: tolerate trainable parameters that get no gradient (PointACT's regression head leaves the
     # last decoder block's point MLP unused); False saves a graph traversal per step when none are unused
     find_unused_parameters: bool = True
+    dist_timeout_s: int = 7200  # DDP collective timeout: other processes wait this long for the main one's eval
     log_every: int = 50
     ckpt_every: int = 1000
     eval_every: int = 0
@@ -104,7 +105,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not self.name or any(c in self.name for c in "/\\ "):
             raise ValueError(f"name must be a non-empty string without '/', '\\' or spaces, got {self.name!r}")
-        positive = ("steps", "global_batch_size", "grad_accum_steps", "log_every", "ckpt_every", "keep_last_n")
+        positive = ("steps", "global_batch_size", "grad_accum_steps", "log_every", "ckpt_every", "keep_last_n",
+                    "dist_timeout_s")
         for key in positive:
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -182,6 +184,7 @@ RESUMABLE_CHANGES = frozenset(
         "vlm_cache_dir",
         "gradient_checkpointing",
         "find_unused_parameters",
+        "dist_timeout_s",
     }
 )
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
 import logging
 import math
 import random
@@ -224,12 +225,15 @@ def train(
     overwritten); with it, a checkpoint of another configuration is refused.
     """
     from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs, gather_object
+    from accelerate.utils import DistributedDataParallelKwargs, InitProcessGroupKwargs, gather_object
 
     accelerator = Accelerator(
         cpu=cfg.cpu,
         mixed_precision="no",  # autocast is explicit below
-        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.find_unused_parameters)],
+        kwargs_handlers=[
+            DistributedDataParallelKwargs(find_unused_parameters=cfg.find_unused_parameters),
+            InitProcessGroupKwargs(timeout=datetime.timedelta(seconds=cfg.dist_timeout_s)),
+        ],
     )
     rank, world = accelerator.process_index, accelerator.num_processes
     is_main = accelerator.is_main_process
