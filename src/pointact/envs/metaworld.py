@@ -46,11 +46,13 @@ TRAIN_SEED_BASE = 0
 #: Evaluation seeds start here (far above any training seed range).
 EVAL_SEED_BASE = 1_000_000
 
-#: Meta-World workspace box (world frame, metres) for point-cloud cropping: the table top
-#: in front of the robot, from 1 cm above the table surface (z = 0) so the table itself and the
-#: floor / background are dropped, up to above the tallest objects (door, shelf, faucet).
-WORKSPACE_MIN_M = (-0.65, 0.25, 0.01)
-WORKSPACE_MAX_M = (0.65, 1.05, 0.65)
+#: Meta-World workspace box (world frame, metres) for point-cloud cropping: the table top in
+#: front of the robot, from 1 cm above the table surface (z = 0), so the table itself, its rim,
+#: the floor and the background are dropped, up to 45 cm, which keeps every object and goal
+#: but drops the upper links of the arm (with the full height the arm is half of the cloud and
+#: a 256-point sample holds ~2 points of the pick-place puck; with this box, ~3x more).
+WORKSPACE_MIN_M = (-0.55, 0.3, 0.01)
+WORKSPACE_MAX_M = (0.55, 1.0, 0.45)
 
 #: Cameras whose image MuJoCo renders upside-down (their ``up`` vector points down).
 _FLIPPED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})

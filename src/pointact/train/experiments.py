@@ -272,8 +272,8 @@ def metaworld_demo() -> TrainConfig:
     """The ``pointact demo`` / ``make demo`` training run (CPU budget: ~10-15 minutes on 2 cores).
 
     What keeps the problem small enough for minutes of CPU training (measured on the demo suite):
-    256-point clouds (1 cm voxels, table and background cropped), windows of 128 points (two
-    per cloud: few appended action-token copies), the VLM context for action tokens only
+    384-point clouds (1 cm voxels; table, background and upper arm cropped), windows of 128
+    points (three per cloud: few appended action-token copies), the VLM context for action tokens only
     (``cross_attn_points=False``), H = 8 executed 4 at a time, mean/std-normalised state and
     actions, a small scene-translation augmentation, and a high learning rate for a tiny model.
     The VLM is the tiny offline Qwen2.5-VL with random weights (no download); its features are
@@ -286,7 +286,7 @@ def metaworld_demo() -> TrainConfig:
     from pointact.policy.configs import PointACTConfig
     from pointact.vlm.config import VLMConfig
 
-    pc = metaworld_point_cloud_config(max_points=256)
+    pc = metaworld_point_cloud_config(max_points=384)
     chunk = 8
     policy = PointACTConfig.tiny(
         ptv3=tiny_ptv3_config(patch_size=128),
@@ -314,7 +314,7 @@ def metaworld_demo() -> TrainConfig:
         data=data,
         optim=OptimConfig(lr=1e-3, weight_decay=1e-4, grad_clip_norm=1.0),
         schedule=ScheduleConfig(warmup_steps=50, decay="cosine", min_lr_ratio=0.05),
-        steps=1500,
+        steps=1400,
         global_batch_size=16,
         num_workers=1,
         mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
