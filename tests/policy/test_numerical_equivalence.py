@@ -45,26 +45,30 @@ def test_reference_is_sensitive_to_the_weights(reference):
 
 
 @pytest.mark.parametrize("name", ["pointact_regression", "pointact_classification", "gr00t_point"])
-def test_bf16_inference_matches_plain_autocast(name):
-    """The cached bf16 inference weights give what autocast over float32 weights gives."""
+def test_bf16_inference_weight_cache_matches_plain_autocast(name):
+    """The cached bf16 inference weights give exactly what autocast over the float32 weights gives,
+    are rebuilt when the weights change, and never replace the float32 parameters."""
     policy, batch = build(name)
     policy.eval()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        fast = policy.predict_action_chunk(batch)
-        again = policy.predict_action_chunk(batch)  # the cache is reused
-    slow = policy.predict_action_chunk(batch, bf16_weight_cache=False) if _has_switch(policy) else None
-    torch.testing.assert_close(fast, again, atol=0, rtol=0)
-    ref32 = policy.predict_action_chunk(batch)
-    assert (fast - ref32).abs().max() < 0.1 * max(1.0, float(ref32.abs().max()))
-    if slow is not None:
+
+    def predict(cache: bool) -> torch.Tensor:
+        policy.low_precision_weight_cache = cache
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            slow = policy.predict_action_chunk(batch, bf16_weight_cache=False)
-        torch.testing.assert_close(fast, slow, atol=2e-2, rtol=2e-2)
-    for p in policy.parameters():
-        assert p.dtype == torch.float32  # the float32 master weights are untouched
+            return policy.predict_action_chunk(batch)
 
-
-def _has_switch(policy) -> bool:
-    import inspect
-
-    return "bf16_weight_cache" in inspect.signature(policy.predict_action_chunk).parameters
+    slow = predict(False)
+    assert policy._low_precision_weights() is None  # outside autocast: no cache
+    fast = predict(True)
+    torch.testing.assert_close(fast, slow, atol=0, rtol=0)
+    torch.testing.assert_close(predict(True), fast, atol=0, rtol=0)  # reused
+    ref32 = policy.predict_action_chunk(batch)
+    assert 0 < (fast - ref32).abs().max() < 0.1 * max(1.0, float(ref32.abs().max()))  # really ran in bf16
+    assert all(p.dtype == torch.float32 for p in policy.parameters())
+    with torch.no_grad():  # an optimiser-like in-place update invalidates the copy
+        for p in policy.parameters():
+            if p.dim() == 2:
+                p.mul_(1.5)
+    torch.testing.assert_close(predict(True), predict(False), atol=0, rtol=0)
+    assert not torch.equal(predict(True), fast)
+    policy.train()
+    assert "_low_precision_cache" not in policy.__dict__

@@ -43,6 +43,17 @@ class PolicyContext:
         self.__dict__.update(kw)
 
 
+class _Predictor(nn.Module):
+    """``forward(batch)`` = the normalised prediction of ``policy`` (a root for ``functional_call``)."""
+
+    def __init__(self, policy: Policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict[str, Any]) -> torch.Tensor:
+        return self.policy.predict_normalized(self.policy.build_context(batch))
+
+
 class Policy(nn.Module):
     """Base of every policy (LeRobot-style API).
 
@@ -53,6 +64,12 @@ class Policy(nn.Module):
 
     config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
     predicts_robot_units: bool = False
+    #: Under a low-precision autocast (e.g. ``torch.autocast("cpu", dtype=torch.bfloat16)``),
+    #: ``predict_action_chunk`` runs with a cached low-precision copy of every Linear / SubMConv3d
+    #: weight instead of letting autocast re-cast the float32 weights on every call (identical
+    #: outputs; the float32 parameters are untouched, training never uses the copy). Costs one
+    #: extra half-size copy of those weights while cached; set False to save that memory.
+    low_precision_weight_cache: bool = True
 
     def __init__(self, config: PolicyConfig):
         super().__init__()
@@ -170,7 +187,7 @@ class Policy(nn.Module):
     # ------------------------------------------------------------------------------ context
     def encode_vlm(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected VLM context ``(B, L, vlm_proj_dim)`` and its mask ``(B, L)`` bool."""
-        dtype = self.vlm_proj[1].weight.dtype
+        dtype = self.vlm_proj[0].weight.dtype  # the LayerNorm's: Linear weights may be a bf16 inference copy
         if "vlm_tokens" in batch:
             tokens = batch["vlm_tokens"].to(self.device)
             mask = batch.get("vlm_mask")
@@ -227,12 +244,64 @@ class Policy(nn.Module):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any]) -> torch.Tensor:
-        """Action chunk ``(B, H, A)`` float32 in robot units."""
+        """Action chunk ``(B, H, A)`` float32 in robot units.
+
+        Under a bf16/fp16 autocast in eval mode the matmul weights come from a cached
+        low-precision copy (see ``low_precision_weight_cache``): same outputs, no per-call re-cast.
+        """
         if self.config.validate_inputs:
             self._validate(batch, training=False)
-        ctx = self.build_context(batch)
-        out = self.predict_normalized(ctx).float()
+        weights = self._low_precision_weights()
+        if weights is None:
+            ctx = self.build_context(batch)
+            out = self.predict_normalized(ctx)
+        else:
+            from torch.func import functional_call
+
+            out = functional_call(_Predictor(self), weights, (batch,), strict=False)
+        out = out.float()
         return out if self.predicts_robot_units else self.action_normalizer.unnormalize(out)
+
+    def _low_precision_weights(self) -> dict[str, torch.Tensor] | None:
+        """``{"policy.<name>": low-precision copy}`` of the Linear / SubMConv3d parameters, or None.
+
+        None unless ``low_precision_weight_cache``, eval mode and a bf16/fp16 autocast on the
+        policy's device. The copy is rebuilt whenever a source parameter changed (its storage or
+        its in-place version counter: optimiser steps, ``load_state_dict``); the VLM backbone is
+        left alone (it runs in its own dtype).
+        """
+        dev = self.device.type
+        if self.training or not self.low_precision_weight_cache or not torch.is_autocast_enabled(dev):
+            return None
+        dtype = torch.get_autocast_dtype(dev)
+        if dtype not in (torch.bfloat16, torch.float16):
+            return None
+        from pointact.ptv3.sparse_conv import SubMConv3d
+
+        sources = [
+            (f"{name}.{pname}" if name else pname, p)
+            for name, module in self.named_modules()
+            if isinstance(module, nn.Linear | SubMConv3d) and not name.startswith(VLM_PREFIX.rstrip("."))
+            for pname, p in module.named_parameters(recurse=False)
+            if p.dtype == torch.float32
+        ]
+        signature = (dtype, tuple((p.data_ptr(), p._version) for _, p in sources))
+        cached = self.__dict__.get("_low_precision_cache")
+        if cached is None or cached[0] != signature:
+            with torch.no_grad():
+                copies = {f"policy.{n}": p.detach().to(dtype) for n, p in sources}
+            cached = (signature, copies)
+            self.__dict__["_low_precision_cache"] = cached
+        return cached[1]
+
+    def clear_low_precision_cache(self) -> None:
+        """Drop the cached low-precision inference weights (rebuilt on the next bf16 prediction)."""
+        self.__dict__.pop("_low_precision_cache", None)
+
+    def train(self, mode: bool = True) -> Policy:
+        if mode:
+            self.clear_low_precision_cache()  # training never uses it: free the memory
+        return super().train(mode)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any]) -> torch.Tensor:

@@ -33,11 +33,23 @@ class CrossAttention(nn.Module):
         b, lq, d = x.shape
         h = self.num_heads
         q = self.q(x).view(b, lq, h, d // h).transpose(1, 2)  # (B, h, Lq, hd)
-        k, v = self.kv(ctx).view(b, ctx.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4)  # (B, h, Lk, hd) each
-        out = F.scaled_dot_product_attention(
+        k, v = self.project_kv(ctx)
+        return self.proj(self.attend(q, k, v, ctx_mask).transpose(1, 2).reshape(b, lq, d))
+
+    def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values of the context ``(B, Lk, D_ctx)`` -> two ``(B, h, Lk, hd)`` views."""
+        b, lk = ctx.shape[:2]
+        d, h = self.q.out_features, self.num_heads
+        k, v = self.kv(ctx).view(b, lk, 2, h, d // h).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def attend(
+        self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, ctx_mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        """``q (B, h, Lq, hd)`` on ``k, v (B, h, Lk, hd)`` -> ``(B, h, Lq, hd)`` (before ``proj``)."""
+        return F.scaled_dot_product_attention(
             q, k, v, attn_mask=_key_mask(ctx_mask), dropout_p=self.dropout if self.training else 0.0
-        )  # (B, h, Lq, hd)
-        return self.proj(out.transpose(1, 2).reshape(b, lq, d))
+        )
 
 
 class SelfAttention(nn.Module):

@@ -25,6 +25,7 @@ Cost: one attention per window with W+H+1 tokens, i.e. linear in the number of w
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -36,8 +37,8 @@ from pointact.policy.base import Policy, PolicyContext
 from pointact.policy.configs import PointACTConfig
 from pointact.policy.heads import PointClassificationHead, RegressionHead
 from pointact.policy.layers import CrossAttention, FeedForward, packed_to_padded
-from pointact.ptv3.modules import MLP, Block, Embedding, GridPooling, GridUnpooling
-from pointact.ptv3.structure import Point, grid_sample
+from pointact.ptv3.modules import MLP, Block, Embedding, GridPooling, GridUnpooling, SerializedAttention
+from pointact.ptv3.structure import PatchLayout, Point, grid_sample
 
 __all__ = [
     "ActionPooling",
@@ -52,13 +53,83 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
-def _padded(point: Point) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cached per-sample padding index ``(B, N_max)`` + mask of a stage (one host sync per stage)."""
-    pad = point.cache.get("policy_padded")
-    if pad is None:
-        pad = packed_to_padded(point.offset)
-        point.cache["policy_padded"] = pad
-    return pad
+@dataclass(eq=False)
+class _WindowLayout:
+    """A stage's :class:`~pointact.ptv3.structure.PatchLayout` with ``T`` action slots per window.
+
+    Attributes:
+        index: (P, W+T) int64 rows of the table ``[point rows (N); action rows (B·T)]``: the
+            window's points, then its sample's action tokens.
+        mask: (P, 1, 1, W+T) bool SDPA key mask, or None when no window is padded.
+        slot_patch / slot_pos: (N,) int64 window and position that write each point's output.
+    """
+
+    index: torch.Tensor
+    mask: torch.Tensor | None
+    slot_patch: torch.Tensor
+    slot_pos: torch.Tensor
+
+
+def _window_layout(point: Point, attn: SerializedAttention, t: int) -> tuple[PatchLayout, _WindowLayout]:
+    """The block's patch layout and its action-extended form, cached per stage, curve order, window
+    size and ``T`` (no host sync beyond the patch layout's own)."""
+    layout = attn.layout(point)
+    key = ("policy_window", attn.order_index % point.serialized_order.shape[0], attn.patch_size, t)
+    lay = point.cache.get(key)
+    if lay is None:
+        n, w = point.num_points, layout.width
+        act = n + layout.patch_batch[:, None] * t + torch.arange(t, device=layout.index.device)  # (P, T)
+        mask = None
+        if layout.has_padding:
+            mask = torch.cat([layout.valid, layout.valid.new_ones(layout.num_patches, t)], 1)[:, None, None, :]
+        lay = _WindowLayout(index=torch.cat([layout.index, act], 1), mask=mask,
+                            slot_patch=layout.point_slot // w, slot_pos=layout.point_slot % w)
+        point.cache[key] = lay
+    return layout, lay
+
+
+@dataclass(eq=False)
+class _CrossLayout:
+    """Query rows ``[action tokens (B·T); points (N)]`` (either part may be absent) of a stage,
+    packed as ``(B, L)`` per sample for an attention on the sample's context.
+
+    Attributes:
+        length: L query slots per sample (``T`` + ``N_max`` if points are included).
+        q_index: (B, L) int64 rows of the row table (padding repeats a valid row), or None when the
+            table already is that layout (one sample, or action tokens only).
+        out_index: (R,) int64 flat slots of ``(B·L)`` holding each table row's output, or None.
+    """
+
+    length: int
+    q_index: torch.Tensor | None
+    out_index: torch.Tensor | None
+
+
+def _cross_layout(point: Point, t: int, points: bool) -> _CrossLayout:
+    """Cached per stage, ``T`` and ``points``; one host synchronisation (``N_max``) per stage."""
+    b, n = point.num_samples, point.num_points
+    if not points:
+        return _CrossLayout(length=t, q_index=None, out_index=None)
+    key = ("policy_cross", t)
+    lay = point.cache.get(key)
+    if lay is not None:
+        return lay
+    if b == 1:
+        lay = _CrossLayout(length=t + n, q_index=None, out_index=None)
+    else:
+        idx, valid = packed_to_padded(point.offset)  # (B, N_max)
+        length = t + idx.shape[1]
+        dev = idx.device
+        act = torch.arange(b * t, device=dev).view(b, t)
+        q_index = torch.cat([act, torch.where(valid, b * t + idx, b * t)], 1)  # (B, L)
+        sample = torch.arange(b, device=dev)
+        act_out = (sample[:, None] * length + torch.arange(t, device=dev)).reshape(-1)  # (B·T,)
+        start = point.offset - torch.diff(point.offset, prepend=point.offset.new_zeros(1))
+        pos = torch.arange(n, device=dev) - start[point.batch]
+        lay = _CrossLayout(length=length, q_index=q_index,
+                           out_index=torch.cat([act_out, point.batch * length + t + pos]))
+    point.cache[key] = lay
+    return lay
 
 
 class VLMCrossBlock(nn.Module):
@@ -80,14 +151,41 @@ class VLMCrossBlock(nn.Module):
     def forward(
         self, z_a: torch.Tensor, point: Point, x_p: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``z_a (B, T, D)``, ``x_p (N, D)`` packed, ``ctx (B, L, Dc)``, ``ctx_mask (B, L)``."""
-        z_a = z_a + self.attn(self.norm_a(z_a), ctx, ctx_mask)
+        """``z_a (B, T, D)``, ``x_p (N, D)`` packed, ``ctx (B, L, Dc)``, ``ctx_mask (B, L)``.
+
+        Keys/values of the context are projected once. Without autograd, action tokens and points
+        go through one query projection, one attention (queries ``(B, T + N_max)`` per sample: rows
+        never see each other, only their sample's context) and one output projection; with autograd
+        they stay two attentions, so parameters that cannot reach the loss keep ``grad=None``.
+        """
+        attn = self.attn
+        b, t, d = z_a.shape
+        k, v = attn.project_kv(ctx)  # (B, heads, Lk, hd) each
+        if self.norm_p is None or torch.is_grad_enabled():
+            q_a = attn.q(self.norm_a(z_a)).reshape(b * t, d)
+            z_a = z_a + self._attend(q_a, _cross_layout(point, t, False), k, v, ctx_mask).view(b, t, d)
+            z_a = z_a + self.ff(self.norm_ff(z_a))
+            if self.norm_p is not None:
+                x_p = x_p + self._attend(attn.q(self.norm_p(x_p)), _cross_layout(point, 0, True), k, v, ctx_mask)
+            return z_a, x_p
+        lay = _cross_layout(point, t, True)
+        rows = torch.cat([self.norm_a(z_a).reshape(b * t, d), self.norm_p(x_p)], 0)  # (B·T + N, D)
+        out = self._attend(attn.q(rows), lay, k, v, ctx_mask)  # (B·T + N, D)
+        z_a = z_a + out[: b * t].view(b, t, d)
         z_a = z_a + self.ff(self.norm_ff(z_a))
-        if self.norm_p is not None:
-            idx, valid = _padded(point)
-            h = self.attn(self.norm_p(x_p)[idx], ctx, ctx_mask)  # (B, N_max, D)
-            x_p = x_p + h[valid]  # rows of `valid` are in packed order
-        return z_a, x_p
+        return z_a, x_p + out[b * t:]
+
+    def _attend(
+        self, q: torch.Tensor, lay: _CrossLayout, k: torch.Tensor, v: torch.Tensor, ctx_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """Projected query rows ``(R, D)`` -> attention output rows after ``proj``, ``(R, D)``."""
+        attn = self.attn
+        b, heads, _, hd = k.shape
+        d = heads * hd
+        q = q.view(b, lay.length, d) if lay.q_index is None else q[lay.q_index]  # (B, L, D)
+        out = attn.attend(q.view(b, lay.length, heads, hd).transpose(1, 2), k, v, ctx_mask)  # (B, heads, L, hd)
+        out = out.transpose(1, 2).reshape(b * lay.length, d)
+        return attn.proj(out if lay.out_index is None else out[lay.out_index])
 
 
 class PointActionBlock(Block):
@@ -125,29 +223,34 @@ class PointActionBlock(Block):
     def forward_pa(
         self, point: Point, z_a: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor
     ) -> tuple[Point, torch.Tensor]:
-        """``point`` (feat ``(N, C)``), ``z_a (B, T, C)`` -> updated point and action tokens."""
+        """``point`` (feat ``(N, C)``), ``z_a (B, T, C)`` -> updated point and action tokens.
+
+        One qkv projection over ``[points; action tokens]``, one gather into ``(P, W+T, 3C)``
+        windows, one SDPA; each point reads its writing window's output, the action outputs are
+        averaged over the sample's windows.
+        """
         attn = self.attn
         x = point.feat
         x = x + self.cpe_forward(x, point)
-        layout = attn.layout(point)
+        b, t = z_a.shape[:2]
         c, heads = self.channels, attn.num_heads
         hd = c // heads
-        qkv_p = layout.gather(attn.qkv(self.norm1(x)))  # (P, W, 3C)
-        qkv_a = attn.qkv(self.norm1_a(z_a))[layout.patch_batch]  # (P, T, 3C): the sample's tokens
-        p, w, t = qkv_p.shape[0], qkv_p.shape[1], qkv_a.shape[1]
-        qkv = torch.cat([qkv_p, qkv_a.to(qkv_p.dtype)], 1).view(p, w + t, 3, heads, hd).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)  # (P, heads, W+T, hd)
-        mask = None
-        if layout.has_padding:
-            mask = torch.cat([layout.valid, layout.valid.new_ones(p, t)], 1)[:, None, None, :]  # (P,1,1,W+T)
+        layout, lay = _window_layout(point, attn, t)
+        rows = torch.cat([self.norm1(x), self.norm1_a(z_a).reshape(b * t, c)], 0)  # (N + B·T, C)
+        qkv = attn.qkv(rows)[lay.index]  # (P, W+T, 3C)
+        p, length = lay.index.shape
+        q, k, v = qkv.view(p, length, 3, heads, hd).permute(2, 0, 3, 1, 4).unbind(0)  # (P, heads, W+T, hd)
         if attn.upcast_attention:
             q, k, v = q.float(), k.float(), v.float()
         out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, dropout_p=attn.attn_drop if self.training else 0.0, scale=attn.scale
+            q, k, v, attn_mask=lay.mask, dropout_p=attn.attn_drop if self.training else 0.0, scale=attn.scale
         )  # (P, heads, W+T, hd)
-        out = out.transpose(1, 2).reshape(p, w + t, c).to(x.dtype)  # (P, W+T, C)
-        out_p = layout.scatter(out[:, :w])  # (N, C): each point from its writing window
-        out_a = layout.mean_over_patches(out[:, w:])  # (B, T, C): mean over the sample's windows
+        out_p = out[lay.slot_patch, :, lay.slot_pos].reshape(x.shape[0], c)  # (N, C): the writing window
+        if not torch.is_autocast_enabled(x.device.type):  # under autocast `proj` recasts anyway
+            out_p = out_p.to(x.dtype)
+        w = layout.width
+        out_a = layout.mean_over_patches(out[:, :, w:].to(x.dtype))  # (B, heads, T, hd): mean over windows
+        out_a = out_a.transpose(1, 2).reshape(b, t, c)
         x = x + self.drop_path(self.ls1(attn.proj_drop(attn.proj(out_p))))
         z_a = z_a + attn.proj_drop(attn.proj(out_a))
         x = x + self.drop_path(self.ls2(self.mlp(self.norm2(x))))
