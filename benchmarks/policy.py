@@ -3,9 +3,15 @@
 For each model, cloud size (1k / 4k / 16k points, a voxelized synthetic tabletop) and dtype
 (``fp32``; ``bf16`` = bf16 autocast, float32 weights), measures
 
-- ``infer_ms``: ``predict_action_chunk`` in eval mode (no grad), batch 1, best of ``--repeats``
-  after one warm-up (the minimum is the least contention-sensitive figure on a shared machine);
-- ``train_ms``: ``forward`` + ``backward`` in train mode, batch 1 (no optimiser step);
+- ``infer_ms``: ``predict_action_chunk`` in eval mode (no grad), best of ``--repeats`` after one
+  warm-up (the minimum is the least contention-sensitive figure on a shared machine); ``bf16`` runs
+  under ``torch.autocast("cpu", dtype=torch.bfloat16)`` with the policy's cached bf16 inference
+  weights (``Policy.low_precision_weight_cache``; ``--no-bf16-cache`` measures plain autocast);
+- ``train_ms``: ``forward`` + ``backward`` in train mode (no optimiser step);
+- ``*_cpu_ms``: the same runs in process CPU time (with one thread: the compute itself, less
+  sensitive to other processes than wall time on an oversubscribed machine);
+
+for batches of ``--batch`` clouds (sample ``b`` has ``points - 37·b`` points, so sizes differ)
 
 with precomputed VLM tokens (81 image + 32 text tokens of width 2048, Qwen2.5-VL-3B's), so the
 numbers are the action expert's (the frozen VLM is cached per frame). It also counts the
@@ -14,6 +20,7 @@ per model: the expert's cost is linear in the number of windows.
 
     .venv/bin/python benchmarks/policy.py --quick          # PointACT-S, 1k/4k, fp32 (~1 min)
     .venv/bin/python benchmarks/policy.py                  # full table, JSON to benchmarks/results/
+    .venv/bin/python benchmarks/policy.py --omp-wait passive --models pointact_small --batch 8
 
 Timings on a shared machine are noisy: the JSON records the load average.
 """
@@ -97,44 +104,57 @@ def count_windows(cfg, coord: torch.Tensor) -> int:
     return total
 
 
-def batch_for(cfg, n_points: int) -> dict:
-    coord, feat = tabletop_cloud(n_points)
+def batch_for(cfg, n_points: int, batch_size: int = 1) -> dict:
+    """A collated batch of ``batch_size`` tabletop clouds (sample b: ``n_points - 37·b`` points, seed b)."""
+    clouds = [tabletop_cloud(n_points - 37 * b, seed=b) for b in range(batch_size)]
+    coord, feat = torch.cat([c for c, _ in clouds]), torch.cat([f for _, f in clouds])
     g = torch.Generator().manual_seed(1)
+    b = batch_size
     return {
-        "coord": coord, "feat": feat, "offset": torch.tensor([len(coord)]),
-        "state": torch.randn(1, cfg.state_dim, generator=g),
-        "vlm_tokens": torch.randn(1, 113, 2048, generator=g), "vlm_mask": torch.ones(1, 113, dtype=torch.bool),
-        "action": torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=g),
-        "action_is_pad": torch.zeros(1, cfg.chunk_size, dtype=torch.bool),
+        "coord": coord, "feat": feat, "offset": torch.cumsum(torch.tensor([len(c) for c, _ in clouds]), 0),
+        "state": torch.randn(b, cfg.state_dim, generator=g),
+        "vlm_tokens": torch.randn(b, 113, 2048, generator=g), "vlm_mask": torch.ones(b, 113, dtype=torch.bool),
+        "action": torch.randn(b, cfg.chunk_size, cfg.action_dim, generator=g),
+        "action_is_pad": torch.zeros(b, cfg.chunk_size, dtype=torch.bool),
     }
 
 
-def timed(fn, repeats: int, warmup: int = 1, reduce=min) -> float:
+def timed(fn, repeats: int, warmup: int = 1, reduce=min, cpu: bool = False) -> float | tuple[float, float]:
+    """Milliseconds of ``fn()`` (``reduce`` over ``repeats`` after ``warmup``); with ``cpu`` also the
+    process CPU time: ``(wall_ms, cpu_ms)``."""
     for _ in range(warmup):
         fn()
-    times = []
+    times, cpu_times = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
+    if cpu:
+        return 1e3 * reduce(times), 1e3 * reduce(cpu_times)
     return 1e3 * reduce(times)
 
 
-def bench(name: str, points: list[int], dtypes: list[str], modes: list[str], repeats: int) -> list[dict]:
+def bench(name: str, points: list[int], dtypes: list[str], modes: list[str], repeats: int,
+          batch_size: int = 1, bf16_cache: bool = True) -> list[dict]:
     from pointact.policy import make_policy
 
     torch.manual_seed(0)
     cfg = make_config(name)
     policy = make_policy(cfg)
+    policy.low_precision_weight_cache = bf16_cache
     n_params = policy.num_parameters()
     rows = []
     for n in points:
-        batch = batch_for(cfg, n)
-        windows = count_windows(cfg, batch["coord"]) if name != "gr00t_point" else None
+        batch = batch_for(cfg, n, batch_size)
+        windows = None
+        if name != "gr00t_point":  # summed over the samples of the batch
+            ends = batch["offset"].tolist()
+            windows = sum(count_windows(cfg, batch["coord"][s:e]) for s, e in zip([0, *ends[:-1]], ends))
         for dt in dtypes:
             ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if dt == "bf16" else torch.no_grad
-            row = {"model": name, "params_M": round(n_params / 1e6, 2), "points": n, "dtype": dt,
-                   "windows": windows, "load_avg": os.getloadavg()[0]}
+            row = {"model": name, "params_M": round(n_params / 1e6, 2), "points": n, "batch": batch_size,
+                   "dtype": dt, "windows": windows, "load_avg": os.getloadavg()[0]}
             if "infer" in modes:
                 policy.eval()
 
@@ -142,7 +162,8 @@ def bench(name: str, points: list[int], dtypes: list[str], modes: list[str], rep
                     with ctx():
                         policy.predict_action_chunk(batch)
 
-                row["infer_ms"] = round(timed(infer, repeats), 1)
+                wall, cpu = timed(infer, repeats, cpu=True)
+                row["infer_ms"], row["infer_cpu_ms"] = round(wall, 1), round(cpu, 1)
             if "train" in modes:
                 policy.train()
 
@@ -155,7 +176,8 @@ def bench(name: str, points: list[int], dtypes: list[str], modes: list[str], rep
                         loss, _ = policy(batch)
                     loss.backward()
 
-                row["train_ms"] = round(timed(step, repeats), 1)
+                wall, cpu = timed(step, repeats, cpu=True)
+                row["train_ms"], row["train_cpu_ms"] = round(wall, 1), round(cpu, 1)
             print(json.dumps(row), flush=True)
             rows.append(row)
     return rows
@@ -224,8 +246,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a loaded 2-core box)")
     ap.add_argument("--sweep-windows", default="1,2,4,8,16",
                     help="window counts of the single-block sweep ('' to skip)")
+    ap.add_argument("--batch", type=int, default=1, help="clouds per batch (sizes differ by 37 points)")
+    ap.add_argument("--no-bf16-cache", action="store_true",
+                    help="bf16 without the policy's cached bf16 weights (plain autocast over float32 weights)")
+    ap.add_argument("--omp-wait", default="default", choices=["default", "passive"],
+                    help="passive: OMP_WAIT_POLICY=PASSIVE GOMP_SPINCOUNT=0 (no OpenMP busy-waiting under load)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "policy.json"))
     args = ap.parse_args(argv)
+    if args.omp_wait == "passive" and os.environ.get("OMP_WAIT_POLICY") != "PASSIVE":
+        # OpenMP reads these at start-up: re-run this script with them set
+        env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "0"}
+        os.execve(sys.executable, [sys.executable, __file__, *(sys.argv[1:] if argv is None else argv)], env)
     if args.quick:
         args.models, args.points, args.dtypes, args.repeats = "pointact_small", "1024,4096", "fp32", 1
         args.sweep_windows = "1,2,4"
@@ -238,19 +269,23 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for m in args.models.split(","):
         rows += bench(m, [int(p) for p in args.points.split(",")], args.dtypes.split(","),
-                      args.modes.split(","), args.repeats)
+                      args.modes.split(","), args.repeats, args.batch, not args.no_bf16_cache)
     if args.sweep_windows:
         rows += window_sweep([int(w) for w in args.sweep_windows.split(",")], 256, 8, 1024, max(args.repeats, 3))
     fits = {**linear_fit(rows, "infer_ms"), **linear_fit(rows, "train_ms")}
     result = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": args.threads,
-                    "torch": torch.__version__, "python": sys.version.split()[0]},
-        "batch_size": 1, "vlm_tokens": "precomputed (1, 113, 2048)", "rows": rows, "linear_fit": fits,
+                    "torch": torch.__version__, "python": sys.version.split()[0],
+                    "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")},
+        "batch_size": args.batch, "bf16_weight_cache": not args.no_bf16_cache,
+        "vlm_tokens": f"precomputed ({args.batch}, 113, 2048)", "rows": rows, "linear_fit": fits,
     }
-    print(f"\n{'model':16s} {'params':>8s} {'points':>7s} {'dtype':>5s} {'windows':>8s} {'infer ms':>9s} {'train ms':>9s}")
+    print(f"\n{'model':16s} {'params':>8s} {'points':>7s} {'dtype':>5s} {'windows':>8s} {'infer ms':>9s} "
+          f"{'(cpu)':>8s} {'train ms':>9s} {'(cpu)':>8s}")
     for r in rows:
         print(f"{r['model']:16s} {r['params_M']:7.1f}M {r['points']:7d} {r['dtype']:>5s} {r['windows'] or '-':>8} "
-              f"{r.get('infer_ms', '-'):>9} {r.get('train_ms', '-'):>9}")
+              f"{r.get('infer_ms', '-'):>9} {r.get('infer_cpu_ms', '-'):>8} {r.get('train_ms', '-'):>9} "
+              f"{r.get('train_cpu_ms', '-'):>8}")
     for k, v in fits.items():
         print(f"linear fit {k}: {v['ms_per_window']} ms/window + {v['intercept_ms']} ms (R²={v['r2']})")
     out = Path(args.out)
