@@ -2,8 +2,9 @@
 
 Weights are set from a per-parameter seeded generator in sorted-name order (independent of the
 order modules are built in), so the reference survives refactorings that keep parameter names.
-Each case records eval predictions, the expert's final tokens, the training loss and a random
-projection of every parameter's gradient (one scalar per parameter, sensitive to all of it).
+Each case records eval predictions, the expert's final tokens, the training loss, a random
+projection of every parameter's gradient (one scalar per parameter, sensitive to all of it) and
+which parameters get no gradient at all.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ CASES = {
     "pointact_big_windows": lambda: _pointact(ptv3=tiny_ptv3_config(patch_size=64)),
     "pointact_classification": lambda: PointACTConfig.tiny(head="classification", vlm=None, vlm_token_dim=TOKEN_DIM,
                                                            state_dim=3),
+    "pointact_one_sample": lambda: _pointact(),  # a batch of one (no padding anywhere)
+    "pointact_no_cross": lambda: _pointact(cross_attn=False, cross_attn_points=False),
     "gr00t_point": lambda: Gr00tConfig.tiny(use_points="last_stage", vlm=None, vlm_token_dim=TOKEN_DIM, state_dim=3,
                                             action_dim=2, noise_seed=0),
 }
@@ -56,7 +59,8 @@ def build(name: str):
     policy = make_policy(cfg)
     set_weights(policy)
     keypoint = getattr(cfg, "head", "") == "classification"
-    batch = make_batch(list(COUNTS), state_dim=cfg.state_dim, action_dim=cfg.action_dim, chunk=cfg.chunk_size,
+    counts = [150] if name == "pointact_one_sample" else list(COUNTS)
+    batch = make_batch(counts, state_dim=cfg.state_dim, action_dim=cfg.action_dim, chunk=cfg.chunk_size,
                        seed=3, keypoint=keypoint)
     return policy, batch
 
@@ -83,4 +87,6 @@ def run_case(name: str) -> dict[str, torch.Tensor]:
         r = torch.randn(p.shape, generator=g)
         proj.append((p.grad * r).sum() if p.grad is not None else torch.tensor(0.0))
     out["grad_proj"] = torch.stack(proj)
+    # which parameters the loss cannot reach (grad None, skipped by optimisers: weight decay included)
+    out["grad_is_none"] = torch.tensor([p.grad is None for _, p in sorted(policy.named_parameters())], dtype=torch.uint8)
     return out

@@ -2,8 +2,9 @@
 
 ``fixtures/reference_outputs.safetensors`` was written by ``fixtures/make_reference.py`` at commit
 fcfd180 (before the optimisations); every case is rerun here in float32 and must agree within 1e-5:
-eval predictions, the expert's final action tokens and point features, the training loss and
-per-parameter gradient projections (train mode: order shuffling, gradients through every path).
+eval predictions, the expert's final action tokens and point features, the training loss,
+per-parameter gradient projections (train mode: order shuffling, gradients through every path)
+and the set of parameters without a gradient.
 """
 
 from pathlib import Path
@@ -30,6 +31,9 @@ def test_matches_the_pre_optimisation_reference(name, reference):
     assert keys and sorted(got) == keys
     for key in keys:
         ref = reference[f"{name}/{key}"]
+        if key == "grad_is_none":
+            assert torch.equal(got[key], ref), f"{name}: another set of parameters gets no gradient"
+            continue
         assert torch.isfinite(ref).all() and ref.abs().max() > 0
         scale = max(1.0, float(ref.abs().max()))
         torch.testing.assert_close(got[key], ref, atol=1e-5 * scale, rtol=1e-5, msg=lambda m, k=key: f"{name}/{k}: {m}")
