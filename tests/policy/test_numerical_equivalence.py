@@ -76,3 +76,23 @@ def test_bf16_inference_weight_cache_matches_plain_autocast(name):
     assert not torch.equal(predict(True), fast)
     policy.train()
     assert "_low_precision_cache" not in policy.__dict__
+
+
+def test_sparse_conv_pair_path_matches_the_gather_gemm():
+    """The per-offset pair path of ``pointact.ptv3.submconv3d`` (float32/64 on sparse clouds, added by
+    the CPU performance work) equals the single gather-GEMM, and its autograd gradients are right."""
+    from pointact.ptv3 import neighbor_table, submconv3d
+    from pointact.ptv3.sparse_conv import _neighbor_pairs, _SubMConv3dFunction
+
+    gen = torch.Generator().manual_seed(0)
+    cells = torch.randperm(12**3, generator=gen)[:150]
+    grid = torch.stack([cells // 144, (cells // 12) % 12, cells % 12], -1)
+    batch = (torch.arange(150) >= 90).long()
+    nbr = neighbor_table(grid, batch)
+    assert _neighbor_pairs(nbr)[2]  # sparse enough: the pair path runs
+    feat = torch.randn(150, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(4, 3, 3, 3, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(4, generator=gen, dtype=torch.float64, requires_grad=True)
+    dense = _SubMConv3dFunction.apply(feat, weight.reshape(4, 27, 5), nbr) + bias
+    torch.testing.assert_close(submconv3d(feat, weight, nbr, bias), dense, atol=1e-12, rtol=1e-12)
+    assert torch.autograd.gradcheck(lambda f, w, b: submconv3d(f, w, nbr, b), (feat, weight, bias))

@@ -4,6 +4,13 @@ Forward: ``out[i] = sum_k W_k · x[nbr[i, k]] + b`` — the 27 neighbour rows of
 gathered into ``(N, 27·C_in)`` and multiplied by the weight viewed as ``(C_out, 27·C_in)``.
 Backward is a gather too: the neighbour relation is symmetric (``nbr[i, k] = j`` iff
 ``nbr[j, 26 - k] = i``), so ``grad_x[j] = sum_k W_k^T · g[nbr[j, 26 - k]]`` is one more gather-GEMM.
+
+In float32/float64 on sparse clouds (fewer than half of the 27 neighbours occupied on average,
+typical of sampled tabletop clouds: ~3 at full resolution) the convolution instead runs per kernel
+offset over the existing (point, neighbour) pairs only: ``out = x W_centre^T + sum_k
+index_add(i_k, x[j_k] W_k^T)`` (autograd through gathers and GEMMs), several times fewer FLOPs. The
+sum order differs from the single GEMM (float32 differences ~1e-6). Low-precision GEMMs (autocast
+bf16/fp16) keep the single gather-GEMM: it accumulates in float32 and is fast with AMX.
 """
 
 from __future__ import annotations
@@ -13,6 +20,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.weak import WeakTensorKeyDictionary
 
 __all__ = ["SubMConv3d", "submconv3d"]
 
@@ -21,6 +29,34 @@ def _gather_rows(x: Tensor, neighbors: Tensor) -> Tensor:
     """``x (N, C)``, ``neighbors (N, 27)`` with N = missing -> ``(N, 27·C)`` (missing rows are 0)."""
     padded = torch.cat([x, x.new_zeros(1, x.shape[1])], dim=0)
     return padded.index_select(0, neighbors.reshape(-1)).view(neighbors.shape[0], -1)
+
+
+_CENTRE = 13  # kernel offset (0, 0, 0): every point is its own neighbour
+_PAIRS: WeakTensorKeyDictionary = WeakTensorKeyDictionary()  # neighbour table -> its pairs (lives with it)
+
+
+def _neighbor_pairs(neighbors: Tensor) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], bool] | None:
+    """Per kernel offset ``k``: rows ``i_k`` and neighbours ``j_k`` (``nbr[i_k, k] = j_k``), and whether
+    the pair path pays off (mean occupancy < 13.5 of 27). Cached per neighbour table: one host sync."""
+    cached = _PAIRS.get(neighbors)
+    if cached is None:
+        n = neighbors.shape[0]
+        k_idx, i_idx = (neighbors < n).t().nonzero(as_tuple=True)  # grouped by k
+        j_idx = neighbors[i_idx, k_idx]
+        counts = torch.bincount(k_idx, minlength=27).tolist()
+        cached = (i_idx.split(counts), j_idx.split(counts), 2 * sum(counts) < 27 * n)
+        _PAIRS[neighbors] = cached
+    return cached
+
+
+def _submconv3d_pairs(feat: Tensor, weight: Tensor, rows: tuple[Tensor, ...], cols: tuple[Tensor, ...]) -> Tensor:
+    """``feat (N, C_in)``, ``weight (C_out, 27, C_in)`` -> ``(N, C_out)`` over existing pairs only."""
+    w = weight.unbind(1)  # 27 x (C_out, C_in); one UnbindBackward gathers their gradients
+    out = feat @ w[_CENTRE].t()
+    for k in range(27):  # fixed kernel offsets, not points or samples
+        if k != _CENTRE and rows[k].numel() > 0:
+            out.index_add_(0, rows[k], feat[cols[k]] @ w[k].t())
+    return out
 
 
 class _SubMConv3dFunction(torch.autograd.Function):
@@ -69,7 +105,11 @@ def submconv3d(feat: Tensor, weight: Tensor, neighbors: Tensor, bias: Tensor | N
     dtype = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else feat.dtype
     w = weight.reshape(weight.shape[0], 27, weight.shape[4]).to(dtype)
     with torch.autocast(device_type, enabled=False):
-        out = _SubMConv3dFunction.apply(feat.to(dtype), w, neighbors)
+        pairs = _neighbor_pairs(neighbors) if dtype in (torch.float32, torch.float64) else None
+        if pairs is not None and pairs[2]:
+            out = _submconv3d_pairs(feat.to(dtype), w, pairs[0], pairs[1])
+        else:
+            out = _SubMConv3dFunction.apply(feat.to(dtype), w, neighbors)
         if bias is not None:
             out = out + bias.to(dtype)
     return out
