@@ -5,7 +5,7 @@ gathered into ``(N, 27·C_in)`` and multiplied by the weight viewed as ``(C_out,
 Backward is a gather too: the neighbour relation is symmetric (``nbr[i, k] = j`` iff
 ``nbr[j, 26 - k] = i``), so ``grad_x[j] = sum_k W_k^T · g[nbr[j, 26 - k]]`` is one more gather-GEMM.
 
-In float32/float64 on sparse clouds (fewer than half of the 27 neighbours occupied on average,
+On CPU in float32/float64 on sparse clouds (fewer than half of the 27 neighbours occupied on average,
 typical of sampled tabletop clouds: ~3 at full resolution) the convolution instead runs per kernel
 offset over the existing (point, neighbour) pairs only: ``out = x W_centre^T + sum_k
 index_add(i_k, x[j_k] W_k^T)`` (autograd through gathers and GEMMs), several times fewer FLOPs. The
@@ -105,7 +105,9 @@ def submconv3d(feat: Tensor, weight: Tensor, neighbors: Tensor, bias: Tensor | N
     dtype = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else feat.dtype
     w = weight.reshape(weight.shape[0], 27, weight.shape[4]).to(dtype)
     with torch.autocast(device_type, enabled=False):
-        pairs = _neighbor_pairs(neighbors) if dtype in (torch.float32, torch.float64) else None
+        # CPU only: on CUDA index_add_ accumulates with atomics (run-to-run nondeterministic sums)
+        use_pairs = device_type == "cpu" and dtype in (torch.float32, torch.float64)
+        pairs = _neighbor_pairs(neighbors) if use_pairs else None
         if pairs is not None and pairs[2]:
             out = _submconv3d_pairs(feat.to(dtype), w, pairs[0], pairs[1])
         else:
