@@ -245,12 +245,17 @@ class PointActionBlock(Block):
         out = F.scaled_dot_product_attention(
             q, k, v, attn_mask=lay.mask, dropout_p=attn.attn_drop if self.training else 0.0, scale=attn.scale
         )  # (P, heads, W+T, hd)
-        out_p = out[lay.slot_patch, :, lay.slot_pos].reshape(x.shape[0], c)  # (N, C): the writing window
+        w = layout.width
+        if torch.is_grad_enabled():  # (P·(W+T), C) rows: a cheap row-scatter backward
+            flat = out.transpose(1, 2).reshape(p * length, c)
+            out_p = flat[lay.slot_patch * length + lay.slot_pos]  # (N, C): the writing window
+            out_a = layout.mean_over_patches(flat.view(p, length, c)[:, w:].to(x.dtype))  # (B, T, C)
+        else:  # gather straight from the SDPA layout, no (P, W+T, C) copy
+            out_p = out[lay.slot_patch, :, lay.slot_pos].reshape(x.shape[0], c)  # (N, C)
+            out_a = layout.mean_over_patches(out[:, :, w:].to(x.dtype))  # (B, heads, T, hd): mean over windows
+            out_a = out_a.transpose(1, 2).reshape(b, t, c)
         if not torch.is_autocast_enabled(x.device.type):  # under autocast `proj` recasts anyway
             out_p = out_p.to(x.dtype)
-        w = layout.width
-        out_a = layout.mean_over_patches(out[:, :, w:].to(x.dtype))  # (B, heads, T, hd): mean over windows
-        out_a = out_a.transpose(1, 2).reshape(b, t, c)
         x = x + self.drop_path(self.ls1(attn.proj_drop(attn.proj(out_p))))
         z_a = z_a + attn.proj_drop(attn.proj(out_a))
         x = x + self.drop_path(self.ls2(self.mlp(self.norm2(x))))
