@@ -52,11 +52,19 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x: torch.Tensor, temb: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
-        """``x (B, T, D)``, ``temb (B, D)``, ``ctx (B, L, Dc)``, ``ctx_mask (B, L)``."""
+    def forward(
+        self,
+        x: torch.Tensor,
+        temb: torch.Tensor,
+        ctx: torch.Tensor,
+        ctx_mask: torch.Tensor,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """``x (B, T, D)``, ``temb (B, D)``, ``ctx (B, L, Dc)``, ``ctx_mask (B, L)``; ``kv`` =
+        ``self.cross.project_kv(ctx)`` if already computed (the context is fixed over flow steps)."""
         s1, c1, g1, s2, c2, g2 = self.ada(temb).unsqueeze(1).chunk(6, dim=-1)  # (B, 1, D) each
         x = x + g1 * self.attn(self.norm1(x) * (1 + c1) + s1)
-        x = x + self.cross(self.norm_ca(x), ctx, ctx_mask)
+        x = x + self.cross(self.norm_ca(x), ctx, ctx_mask, kv=kv)
         return x + g2 * self.mlp(self.norm2(x) * (1 + c2) + s2)
 
 
@@ -130,20 +138,29 @@ class Gr00tPolicy(Policy):
 
     # ------------------------------------------------------------------------------ DiT
     def velocity(
-        self, x: torch.Tensor, tau: torch.Tensor, state: torch.Tensor, context: torch.Tensor, mask: torch.Tensor
+        self,
+        x: torch.Tensor,
+        tau: torch.Tensor,
+        state: torch.Tensor,
+        context: torch.Tensor,
+        mask: torch.Tensor,
+        kvs: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> torch.Tensor:
-        """Velocity ``(B, H, A)`` of noisy actions ``x (B, H, A)`` at flow times ``tau (B,)``."""
+        """Velocity ``(B, H, A)`` of noisy actions ``x (B, H, A)`` at flow times ``tau (B,)``.
+
+        ``kvs``: each block's ``cross.project_kv(context)``, computed once per prediction.
+        """
         d = self.config.d_model
         temb_raw = timestep_embedding(tau * 1000.0, d)  # (B, D)
         a = self.action_in(x)  # (B, H, D)
         a = self.action_time(torch.cat([a, temb_raw.unsqueeze(1).expand_as(a)], -1))
         tokens = torch.cat([self.state_encoder(state).unsqueeze(1), a], 1) + self.pos_emb  # (B, 1+H, D)
         temb = self.time_mlp(temb_raw)
-        for blk in self.blocks:
+        for i, blk in enumerate(self.blocks):
             if self.grad_ckpt and self.training:
                 tokens = checkpoint(blk, tokens, temb, context, mask, use_reentrant=False)
             else:
-                tokens = blk(tokens, temb, context, mask)
+                tokens = blk(tokens, temb, context, mask, kv=None if kvs is None else kvs[i])
         shift, scale = self.final_ada(temb).unsqueeze(1).chunk(2, -1)
         return self.action_out(self.final_norm(tokens[:, 1:]) * (1 + scale) + shift)
 
@@ -174,9 +191,10 @@ class Gr00tPolicy(Policy):
             noise = noise.expand(b, -1, -1)
         x = noise
         n = cfg.num_inference_steps
+        kvs = [blk.cross.project_kv(context) for blk in self.blocks]  # the context is fixed over the steps
         for i in range(n):
             tau = torch.full((b,), i / n, device=x.device)
-            x = x + self.velocity(x, tau, ctx.state, context, mask) / n
+            x = x + self.velocity(x, tau, ctx.state, context, mask, kvs) / n
         return x
 
     def sample_actions(self, batch: dict[str, Any], noise: torch.Tensor) -> torch.Tensor:

@@ -29,11 +29,18 @@ class CrossAttention(nn.Module):
         self.kv = nn.Linear(ctx_dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        ctx: torch.Tensor,
+        ctx_mask: torch.Tensor | None = None,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """``kv``: ``project_kv(ctx)`` computed beforehand (reused when the context does not change)."""
         b, lq, d = x.shape
         h = self.num_heads
         q = self.q(x).view(b, lq, h, d // h).transpose(1, 2)  # (B, h, Lq, hd)
-        k, v = self.project_kv(ctx)
+        k, v = self.project_kv(ctx) if kv is None else kv
         return self.proj(self.attend(q, k, v, ctx_mask).transpose(1, 2).reshape(b, lq, d))
 
     def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
