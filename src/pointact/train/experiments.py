@@ -314,7 +314,7 @@ def metaworld_demo() -> TrainConfig:
         data=data,
         optim=OptimConfig(lr=1e-3, weight_decay=1e-4, grad_clip_norm=1.0),
         schedule=ScheduleConfig(warmup_steps=50, decay="cosine", min_lr_ratio=0.05),
-        steps=1400,
+        steps=2000,
         global_batch_size=16,
         num_workers=1,
         mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
