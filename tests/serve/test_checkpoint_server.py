@@ -146,5 +146,12 @@ def test_load_runner_takes_cameras_and_image_size_from_train_config(served, tmp_
         assert 0 < batch["coord"].shape[0] <= policy.config.point_cloud.max_points
     else:  # GR00T(arch) without points: no cloud is built
         assert "coord" not in batch
+    # What `pointact train` writes: nested configs tagged with "_type" (config_to_dict).
+    from pointact.train.config import config_to_dict
+
+    (ckpt / "train_config.json").write_text(json.dumps({"name": "run", "data": config_to_dict(data)}))
+    tagged = load_runner(ckpt)
+    assert tagged.image_cameras == ("topview", "corner4")
+    assert tagged.data_config.image_size == 64
     (ckpt / "train_config.json").unlink()
     assert load_runner(ckpt).image_cameras == CAMERAS  # falls back to point_cloud.cameras

@@ -149,19 +149,11 @@ def load_batch_fn(checkpoint: str | Path, policy_config: Any, env_cfg: MetaWorld
         data = json.loads(path.read_text()).get("data")
         if data:
             from pointact.data.config import DataConfig
+            from pointact.train.config import strip_type_tags
 
-            return training_batch_fn(DataConfig.from_dict(_strip_type_tags(data)), env_cfg.cameras)
+            return training_batch_fn(DataConfig.from_dict(strip_type_tags(data)), env_cfg.cameras)
     cams = _image_cameras(policy_config, env_cfg)
     return lambda observations: observations_to_batch(observations, policy_config, cams)
-
-
-def _strip_type_tags(obj: Any) -> Any:
-    """``pointact.train`` JSON tags nested configs with ``"_type"``; config ``from_dict``s do not."""
-    if isinstance(obj, dict):
-        return {k: _strip_type_tags(v) for k, v in obj.items() if k != "_type"}
-    if isinstance(obj, list):
-        return [_strip_type_tags(v) for v in obj]
-    return obj
 
 
 def policy_chunk_fn(policy: Any, to_batch: Callable[[list[dict[str, Any]]], dict]) -> ChunkFn:

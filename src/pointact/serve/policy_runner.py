@@ -31,12 +31,13 @@ def inference_data_config(policy_config: Any, cameras: tuple[str, ...], train_co
     ``vlm_cameras = cameras``."""
     from pointact.data.config import DataConfig
     from pointact.geometry import PointCloudConfig
+    from pointact.train.config import strip_type_tags
 
     data_cfg = None
     section = (train_config or {}).get("data")
     if isinstance(section, dict):
         try:
-            data_cfg = DataConfig.from_dict(section)
+            data_cfg = DataConfig.from_dict(strip_type_tags(section))
         except (TypeError, ValueError) as err:
             logger.warning("ignoring the data section of train_config.json (%s); using the policy config", err)
     base = data_cfg or DataConfig()
