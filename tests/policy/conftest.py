@@ -22,14 +22,3 @@ VARIANTS = {
 @pytest.fixture(params=sorted(VARIANTS))
 def variant(request):
     return request.param
-
-
-@pytest.fixture(scope="package", autouse=True)
-def _one_torch_thread():
-    """Tiny models are latency-bound: one thread is much faster than two on a shared, loaded CPU."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)

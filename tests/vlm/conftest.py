@@ -6,18 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from pointact.vlm import VLMConfig, build_vlm_backbone, make_tiny_qwen25vl
-
-
-@pytest.fixture(scope="package", autouse=True)
-def _one_torch_thread():
-    """The tiny model is latency-bound: one thread is ~20x faster than two on a shared, loaded CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")
