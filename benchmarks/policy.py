@@ -186,7 +186,7 @@ def bench(name: str, points: list[int], dtypes: list[str], modes: list[str], rep
 def window_sweep(windows: list[int], channels: int, heads: int, patch: int, repeats: int) -> list[dict]:
     """One ``PointActionBlock`` (inference) on clouds of ``w·patch`` points: time vs windows."""
     from pointact.policy import PointACTConfig
-    from pointact.policy.pointact import PointActionBlock
+    from pointact.policy.pointact.modeling_pointact import PointActionBlock
     from pointact.ptv3 import Point
 
     cfg = PointACTConfig.tiny(vlm=None, vlm_token_dim=2048)

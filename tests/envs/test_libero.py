@@ -79,8 +79,7 @@ def tiny_policy_fn():
 
     from pointact.envs.libero import libero_point_cloud_config
     from pointact.eval.metaworld import observations_to_batch
-    from pointact.policy import make_policy
-    from pointact.policy.configs import PointACTConfig
+    from pointact.policy import PointACTConfig, make_policy
 
     cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=16, n_action_steps=8,
                               point_cloud=libero_point_cloud_config(max_points=512, cameras=("agentview",)))
@@ -288,8 +287,7 @@ def test_checkpoint_eval_with_worker_processes(tmp_path):
     """A saved checkpoint evaluated by 2 spawned workers (each loads it once, keeps its env)."""
     from pointact.envs.libero import libero_point_cloud_config
     from pointact.eval.libero import evaluate_libero
-    from pointact.policy import make_policy
-    from pointact.policy.configs import PointACTConfig
+    from pointact.policy import PointACTConfig, make_policy
 
     cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=16, n_action_steps=8,
                               point_cloud=libero_point_cloud_config(max_points=512, cameras=("agentview",)))

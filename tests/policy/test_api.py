@@ -87,7 +87,7 @@ def test_loading_into_another_config_is_a_clear_error(tmp_path):
     other = VARIANTS["pointact_regression"](head_hidden=32)
     with pytest.raises(ValueError, match="does not match"):
         Policy.from_pretrained(tmp_path / "a", config=other)
-    from pointact.policy.gr00t import Gr00tPolicy
+    from pointact.policy import Gr00tPolicy
 
     with pytest.raises(ValueError, match="not a Gr00tPolicy"):
         Gr00tPolicy.from_pretrained(tmp_path / "a")

@@ -5,14 +5,14 @@ import math
 import pytest
 import torch
 
-from pointact.policy.heads import (
+from pointact.policy.layers import offset_to_batch
+from pointact.policy.pointact.heads import (
     PointClassificationHead,
     RegressionHead,
     decode_euler_bins,
     decode_position_logits,
     encode_euler_bins,
     encode_position_labels,
-    offset_to_batch,
     segment_log_softmax,
 )
 

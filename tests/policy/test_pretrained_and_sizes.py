@@ -7,7 +7,7 @@ import torch
 from safetensors.torch import load_file
 
 from pointact.policy import PointACTConfig, make_policy
-from pointact.policy.pointact import PointACTPolicy
+from pointact.policy.pointact.modeling_pointact import PointACTPolicy
 from pointact.ptv3 import PTv3Config
 
 from ._synth import TOKEN_DIM, make_batch
@@ -27,7 +27,7 @@ def test_point_path_initialises_from_the_reference_ptv3_checkpoint(fixtures_dir,
 
     cfg = PointACTConfig.tiny(vlm=None, vlm_token_dim=TOKEN_DIM, ptv3=ptv3, state_dim=3, action_dim=2,
                               point_cloud=replace(pc, features="xyz_rgb_normal"), pretrained_ptv3_path=str(ckpt))
-    with caplog.at_level(logging.INFO, logger="pointact.policy.pointact"):
+    with caplog.at_level(logging.INFO, logger="pointact.policy.base"):
         policy = make_policy(cfg)
     ref = load_file(str(ckpt / "model.safetensors"))
     report = policy.ptv3_load_report

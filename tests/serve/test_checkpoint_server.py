@@ -4,8 +4,6 @@ cameras, 4-D state and 4-D actions)."""
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 import pytest
 
@@ -29,8 +27,6 @@ def _tiny_config(kind: str):
 
     cloud = PointCloudConfig(cameras=CAMERAS, voxel_size_m=0.02, max_points=256)
     if kind == "pointact":
-        if importlib.util.find_spec("pointact.policy.pointact") is None:
-            pytest.skip("pointact.policy.pointact (PointACTPolicy, issue 4) has not landed yet")
         return PointACTConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud)
     return Gr00tConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud)
 

@@ -57,8 +57,8 @@ def tiny_pointact_config(store: Path, output_dir: Path, *, chunk: int = 4, dropo
     from pointact.data.config import AugmentConfig, DataConfig
     from pointact.data.transforms import Segment, StateActionLayout
     from pointact.geometry import PointCloudConfig
+    from pointact.policy import PointACTConfig
     from pointact.policy._tiny import tiny_ptv3_config
-    from pointact.policy.configs import PointACTConfig
     from pointact.train.config import OptimConfig, ScheduleConfig, TrainConfig
     from pointact.vlm.config import VLMConfig
 

@@ -43,8 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def method_config(base: Any, method: str) -> Any:
     """The demo's TrainConfig with ``method``'s policy (everything else — the budget — unchanged)."""
+    from pointact.policy import Gr00tConfig
     from pointact.policy._tiny import tiny_ptv3_config
-    from pointact.policy.configs import Gr00tConfig
 
     if method == "pointact":
         return base

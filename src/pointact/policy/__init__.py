@@ -17,7 +17,10 @@ Checkpoints: ``config.json`` (policy config incl. ``PTv3Config``, ``VLMConfig``,
 not written: loading rebuilds it from ``config.vlm`` (the local weights directory, or the
 deterministic tiny build). An unfrozen VLM is saved with the rest.
 
-Configs (torch-free) import eagerly; the modeling classes load on first use.
+Layout (one folder per policy, as in LeRobot): ``config.py`` (``PolicyConfig``, the registry, JSON),
+``base.py`` (``Policy``), ``factory.py``, ``layers.py``, ``normalize.py``; ``pointact/`` and ``gr00t/``
+each hold ``configuration_<name>.py`` (torch-free) and ``modeling_<name>.py`` (PointACT also
+``heads.py``). Configs import eagerly (which registers them); the modeling classes load on first use.
 """
 
 from __future__ import annotations
@@ -25,14 +28,9 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from pointact.policy.configs import (
-    POLICY_CONFIGS,
-    ClassificationConfig,
-    Gr00tConfig,
-    PointACTConfig,
-    PolicyConfig,
-    policy_config_from_dict,
-)
+from pointact.policy.config import POLICY_CONFIGS, PolicyConfig, policy_config_from_dict
+from pointact.policy.gr00t.configuration_gr00t import Gr00tConfig
+from pointact.policy.pointact.configuration_pointact import ClassificationConfig, PointACTConfig
 
 __all__ = [
     "POLICY_CONFIGS",
@@ -50,8 +48,8 @@ __all__ = [
 
 _LAZY = {
     "Policy": "pointact.policy.base",
-    "PointACTPolicy": "pointact.policy.pointact",
-    "Gr00tPolicy": "pointact.policy.gr00t",
+    "PointACTPolicy": "pointact.policy.pointact.modeling_pointact",
+    "Gr00tPolicy": "pointact.policy.gr00t.modeling_gr00t",
     "make_policy": "pointact.policy.factory",
     "load_policy": "pointact.policy.factory",
 }

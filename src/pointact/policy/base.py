@@ -1,4 +1,5 @@
-"""The policy base class: batch validation, VLM context, normalisation, action queue, save/load.
+"""The policy base class: batch validation, VLM context, normalisation, action queue, save/load;
+and ``load_ptv3_into``, which initialises any policy's point path from a PTv3 checkpoint.
 
 Checkpoint directory (``save_pretrained``): ``config.json`` (the policy config with its
 ``policy_type``, the VLM config and the point-cloud recipe) and ``model.safetensors`` (all
@@ -18,11 +19,11 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from pointact.policy.configs import PolicyConfig, policy_config_from_dict
-from pointact.policy.heads import offset_to_batch
+from pointact.policy.config import PolicyConfig, policy_config_from_dict
+from pointact.policy.layers import offset_to_batch
 from pointact.policy.normalize import Normalizer, NormStats
 
-__all__ = ["VLM_PREFIX", "Policy", "PolicyContext"]
+__all__ = ["VLM_PREFIX", "Policy", "PolicyContext", "load_ptv3_into"]
 
 logger = logging.getLogger(__name__)
 
@@ -376,3 +377,37 @@ class Policy(nn.Module):
         policy.eval()
         logger.info("loaded %s from %s", type(policy).__name__, d)
         return policy
+
+
+def load_ptv3_into(module: nn.Module, path: str | Path) -> dict[str, list[str]]:
+    """Initialise the point path of ``module`` from a PTv3 checkpoint (``pointact.ptv3.load_pretrained``).
+
+    Keys that exist in both with equal shapes are copied; returns (and logs) which were
+    ``loaded``, which of the module's were ``missing`` (the action parts, a decoder absent from
+    an encoder-only release), ``unexpected`` checkpoint keys and ``wrong_shape`` ones.
+    """
+    from pointact.ptv3 import load_pretrained
+
+    loaded_model = load_pretrained(path)
+    if isinstance(loaded_model, tuple):
+        loaded_model = loaded_model[0]
+    src = loaded_model.state_dict() if isinstance(loaded_model, nn.Module) else dict(loaded_model)
+    own = module.state_dict()
+    take = {k: v for k, v in src.items() if k in own and own[k].shape == v.shape}
+    report = {
+        "loaded": sorted(take),
+        "missing": sorted(k for k in own if k not in take),
+        "unexpected": sorted(k for k in src if k not in own),
+        "wrong_shape": sorted(k for k in src if k in own and own[k].shape != src[k].shape),
+    }
+    if not take:
+        raise ValueError(
+            f"no tensor of the PTv3 checkpoint {path} matches the point path (unexpected keys e.g. "
+            f"{report['unexpected'][:3]}); check that its config matches config.ptv3"
+        )
+    module.load_state_dict(take, strict=False)
+    logger.info(
+        "PTv3 checkpoint %s: loaded %d tensors, %d left at init (action parts / absent), %d unexpected, %d wrong shape",
+        path, len(report["loaded"]), len(report["missing"]), len(report["unexpected"]), len(report["wrong_shape"]),
+    )
+    return report

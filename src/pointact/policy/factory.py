@@ -6,7 +6,7 @@ import importlib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pointact.policy.configs import POLICY_CONFIGS, PolicyConfig
+from pointact.policy.config import POLICY_CONFIGS, PolicyConfig
 
 if TYPE_CHECKING:
     from pointact.policy.base import Policy
@@ -15,15 +15,15 @@ __all__ = ["POLICY_CLASSES", "load_policy", "make_policy", "register_policy"]
 
 #: policy_type -> "module:Class" of the modeling code.
 POLICY_CLASSES: dict[str, str] = {
-    "pointact": "pointact.policy.pointact:PointACTPolicy",
-    "gr00t": "pointact.policy.gr00t:Gr00tPolicy",
+    "pointact": "pointact.policy.pointact.modeling_pointact:PointACTPolicy",
+    "gr00t": "pointact.policy.gr00t.modeling_gr00t:Gr00tPolicy",
 }
 
 
 def register_policy(policy_type: str, target: str) -> None:
     """Register ``"module:Class"`` for a ``policy_type`` whose config is in ``POLICY_CONFIGS``."""
     if policy_type not in POLICY_CONFIGS:
-        raise ValueError(f"register the config of {policy_type!r} first (configs.register_policy_config)")
+        raise ValueError(f"register the config of {policy_type!r} first (config.register_policy_config)")
     POLICY_CLASSES[policy_type] = target
 
 

@@ -1,5 +1,5 @@
 """Small building blocks shared by the action experts: attention with key masks, FFN, embeddings,
-and packed <-> padded conversion of per-sample point sets."""
+packed <-> padded conversion of per-sample point sets, and masked / per-sample reductions."""
 
 from __future__ import annotations
 
@@ -9,7 +9,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["CrossAttention", "FeedForward", "SelfAttention", "packed_to_padded", "timestep_embedding"]
+__all__ = [
+    "CrossAttention",
+    "FeedForward",
+    "SelfAttention",
+    "masked_mean",
+    "offset_to_batch",
+    "packed_to_padded",
+    "timestep_embedding",
+]
 
 
 def _key_mask(mask: torch.Tensor | None) -> torch.Tensor | None:
@@ -115,3 +123,16 @@ def packed_to_padded(offset: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     valid = ar.unsqueeze(0) < counts.unsqueeze(1)  # (B, N_max)
     idx = torch.where(valid, start.unsqueeze(1) + ar, torch.zeros_like(ar))
     return idx, valid
+
+
+def offset_to_batch(offset: torch.Tensor, n_total: int | None = None) -> torch.Tensor:
+    """Sample index ``(N_total,)`` int64 of every packed row, from cumulative ``offset (B,)``."""
+    counts = torch.diff(offset, prepend=offset.new_zeros(1))
+    return torch.repeat_interleave(torch.arange(offset.numel(), device=offset.device), counts, output_size=n_total)
+
+
+def masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x (B, H, ...)`` over the entries where ``valid (B, H)`` is True (0 if none)."""
+    w = valid.to(x.dtype).reshape(*valid.shape, *([1] * (x.dim() - valid.dim())))
+    denom = (w.expand_as(x).sum()).clamp_min(1.0)
+    return (x * w).sum() / denom

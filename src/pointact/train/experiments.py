@@ -145,7 +145,7 @@ def _libero_point_cloud():
 
 
 def _libero_pointact_policy(**kw):
-    from pointact.policy.configs import PointACTConfig
+    from pointact.policy import PointACTConfig
 
     args = dict(
         point_cloud=_libero_point_cloud(),
@@ -184,7 +184,7 @@ def rlbench10_pointact() -> TrainConfig:
     from pointact.data.config import DataConfig
     from pointact.data.transforms import Segment, StateActionLayout
     from pointact.envs.rlbench.importer import rlbench_point_cloud_config
-    from pointact.policy.configs import PointACTConfig
+    from pointact.policy import PointACTConfig
 
     pc = rlbench_point_cloud_config(features="xyz_rgb_normal", cameras=("front",))
     policy = PointACTConfig.large(
@@ -213,7 +213,7 @@ def rlbench10_pointact() -> TrainConfig:
 
 
 def _gr00t(name: str, use_points: str, multiscale_k: int = 64) -> TrainConfig:
-    from pointact.policy.configs import Gr00tConfig
+    from pointact.policy import Gr00tConfig
     from pointact.ptv3 import PTv3Config
 
     pc = _libero_point_cloud()
@@ -282,8 +282,8 @@ def metaworld_demo() -> TrainConfig:
     from pointact.data.config import AugmentConfig, DataConfig
     from pointact.data.transforms import Segment, StateActionLayout
     from pointact.envs.metaworld import metaworld_point_cloud_config
+    from pointact.policy import PointACTConfig
     from pointact.policy._tiny import tiny_ptv3_config
-    from pointact.policy.configs import PointACTConfig
     from pointact.vlm.config import VLMConfig
 
     pc = metaworld_point_cloud_config(max_points=384)

@@ -22,13 +22,13 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from pointact.policy.base import Policy, PolicyContext
-from pointact.policy.configs import Gr00tConfig
-from pointact.policy.heads import masked_mean
+from pointact.policy.base import Policy, PolicyContext, load_ptv3_into
+from pointact.policy.gr00t.configuration_gr00t import Gr00tConfig
 from pointact.policy.layers import (
     CrossAttention,
     FeedForward,
     SelfAttention,
+    masked_mean,
     packed_to_padded,
     timestep_embedding,
 )
@@ -95,8 +95,6 @@ class Gr00tPolicy(Policy):
 
             self.point_encoder = PointTransformerV3(cfg.ptv3)
             if cfg.pretrained_ptv3_path:
-                from pointact.policy.pointact import load_ptv3_into
-
                 load_ptv3_into(self.point_encoder, cfg.pretrained_ptv3_path)
             widths = list(cfg.ptv3.enc_channels)
             used = widths[-1:] if cfg.use_points == "last_stage" else widths

@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pointact.policy.layers import masked_mean
+
 __all__ = [
     "PointClassificationHead",
     "RegressionHead",
@@ -31,17 +33,9 @@ __all__ = [
     "decode_position_logits",
     "encode_euler_bins",
     "encode_position_labels",
-    "masked_mean",
-    "offset_to_batch",
     "segment_log_softmax",
     "segment_reduce",
 ]
-
-
-def offset_to_batch(offset: torch.Tensor, n_total: int | None = None) -> torch.Tensor:
-    """Sample index ``(N_total,)`` int64 of every packed row, from cumulative ``offset (B,)``."""
-    counts = torch.diff(offset, prepend=offset.new_zeros(1))
-    return torch.repeat_interleave(torch.arange(offset.numel(), device=offset.device), counts, output_size=n_total)
 
 
 def segment_reduce(src: torch.Tensor, batch: torch.Tensor, n_segments: int, reduce: str) -> torch.Tensor:
@@ -59,13 +53,6 @@ def segment_reduce(src: torch.Tensor, batch: torch.Tensor, n_segments: int, redu
     if reduce == "sum":
         return out.scatter_add(0, index, src)
     return out.scatter_reduce(0, index, src, reduce, include_self=True)
-
-
-def masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Mean of ``x (B, H, ...)`` over the entries where ``valid (B, H)`` is True (0 if none)."""
-    w = valid.to(x.dtype).reshape(*valid.shape, *([1] * (x.dim() - valid.dim())))
-    denom = (w.expand_as(x).sum()).clamp_min(1.0)
-    return (x * w).sum() / denom
 
 
 def _mlp(d_in: int, d_hidden: int, d_out: int, n_layers: int, dropout: float) -> nn.Sequential:

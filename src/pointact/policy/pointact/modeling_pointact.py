@@ -26,17 +26,16 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from pointact.policy.base import Policy, PolicyContext
-from pointact.policy.configs import PointACTConfig
-from pointact.policy.heads import PointClassificationHead, RegressionHead
+from pointact.policy.base import Policy, PolicyContext, load_ptv3_into
 from pointact.policy.layers import CrossAttention, FeedForward, packed_to_padded
+from pointact.policy.pointact.configuration_pointact import PointACTConfig
+from pointact.policy.pointact.heads import PointClassificationHead, RegressionHead
 from pointact.ptv3.modules import MLP, Block, Embedding, GridPooling, GridUnpooling, SerializedAttention
 from pointact.ptv3.structure import PatchLayout, Point, grid_sample
 
@@ -47,7 +46,6 @@ __all__ = [
     "PointACTPolicy",
     "PointActionBlock",
     "VLMCrossBlock",
-    "load_ptv3_into",
 ]
 
 logger = logging.getLogger(__name__)
@@ -395,40 +393,6 @@ class PointACTExpert(nn.Module):
             for blk in self._blocks(stage):
                 point, z_a = self._run(blk, point, z_a, ctx, ctx_mask)
         return point, z_a
-
-
-def load_ptv3_into(module: nn.Module, path: str | Path) -> dict[str, list[str]]:
-    """Initialise the point path of ``module`` from a PTv3 checkpoint (``pointact.ptv3.load_pretrained``).
-
-    Keys that exist in both with equal shapes are copied; returns (and logs) which were
-    ``loaded``, which of the module's were ``missing`` (the action parts, a decoder absent from
-    an encoder-only release), ``unexpected`` checkpoint keys and ``wrong_shape`` ones.
-    """
-    from pointact.ptv3 import load_pretrained
-
-    loaded_model = load_pretrained(path)
-    if isinstance(loaded_model, tuple):
-        loaded_model = loaded_model[0]
-    src = loaded_model.state_dict() if isinstance(loaded_model, nn.Module) else dict(loaded_model)
-    own = module.state_dict()
-    take = {k: v for k, v in src.items() if k in own and own[k].shape == v.shape}
-    report = {
-        "loaded": sorted(take),
-        "missing": sorted(k for k in own if k not in take),
-        "unexpected": sorted(k for k in src if k not in own),
-        "wrong_shape": sorted(k for k in src if k in own and own[k].shape != src[k].shape),
-    }
-    if not take:
-        raise ValueError(
-            f"no tensor of the PTv3 checkpoint {path} matches the point path (unexpected keys e.g. "
-            f"{report['unexpected'][:3]}); check that its config matches config.ptv3"
-        )
-    module.load_state_dict(take, strict=False)
-    logger.info(
-        "PTv3 checkpoint %s: loaded %d tensors, %d left at init (action parts / absent), %d unexpected, %d wrong shape",
-        path, len(report["loaded"]), len(report["missing"]), len(report["unexpected"]), len(report["wrong_shape"]),
-    )
-    return report
 
 
 class PointACTPolicy(Policy):

@@ -1,0 +1,234 @@
+"""The policy configuration base, shared by every policy: ``PolicyConfig``, the registry, JSON.
+
+``PolicyConfig`` holds what every policy needs (chunking, state/action sizes, normalisation, the
+VLM and the point-cloud recipe, so a checkpoint is self-contained). Each policy's own config lives
+in its folder (``pointact/configuration_pointact.py``, ``gr00t/configuration_gr00t.py``) and
+registers itself with ``@register_policy_config``; ``pointact.policy`` imports them all, so the
+registry is complete whenever this module is importable.
+
+The nested configs of other rooms (``PTv3Config``, ``VLMConfig``, ``PointCloudConfig``) are imported
+lazily (``nested_class`` / ``nested_default``), so no config module imports torch or those rooms
+until a config is built.
+
+JSON: ``cfg.to_dict()`` adds ``policy_type``; ``policy_config_from_dict(d)`` dispatches on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+__all__ = [
+    "POLICY_CONFIGS",
+    "PolicyConfig",
+    "check_pos_int",
+    "nested_class",
+    "nested_default",
+    "policy_config_from_dict",
+    "register_policy_config",
+]
+
+NormMode = Literal["mean_std", "quantile", "identity"]
+_NORM_MODES = ("mean_std", "quantile", "identity")
+
+# Field name -> (module, class) of nested configs owned by other rooms (imported lazily).
+_NESTED: dict[str, tuple[str, str]] = {
+    "ptv3": ("pointact.ptv3", "PTv3Config"),
+    "vlm": ("pointact.vlm.config", "VLMConfig"),
+    "point_cloud": ("pointact.geometry", "PointCloudConfig"),
+}
+
+
+def nested_class(name: str) -> type:
+    """The config class of the nested field ``name`` (``ptv3``, ``vlm``, ``point_cloud``), imported lazily."""
+    module, cls = _NESTED[name]
+    try:
+        return getattr(importlib.import_module(module), cls)
+    except (ImportError, AttributeError) as e:
+        raise ImportError(f"{module}.{cls} is needed for the policy config field {name!r}: {e}") from e
+
+
+def nested_default(name: str):
+    """``default_factory`` building the nested config ``name`` (a key of ``_NESTED``) lazily."""
+
+    def make():
+        return nested_class(name)()
+
+    return make
+
+
+# ----------------------------------------------------------------------------- JSON helpers
+
+
+def _to_jsonable(x: Any) -> Any:
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: _to_jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, tuple | list):
+        return [_to_jsonable(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _to_jsonable(v) for k, v in x.items()}
+    return x
+
+
+def _from_jsonable(tp: Any, value: Any) -> Any:
+    """Rebuild ``value`` (parsed JSON) as type ``tp``: nested dataclasses and tuples."""
+    if value is None:
+        return None
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            if arg is type(None):
+                continue
+            if dataclasses.is_dataclass(arg) and isinstance(value, dict):
+                return _dataclass_from_dict(arg, value)
+        for arg in typing.get_args(tp):
+            if typing.get_origin(arg) is tuple and isinstance(value, list):
+                return _from_jsonable(arg, value)
+        return value
+    if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+        return _dataclass_from_dict(tp, value)
+    if origin is tuple and isinstance(value, list):
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_from_jsonable(args[0], v) for v in value)
+        if args and len(args) == len(value):
+            return tuple(_from_jsonable(a, v) for a, v in zip(args, value))
+        return tuple(value)
+    return value
+
+
+def _dataclass_from_dict(cls: type, d: dict) -> Any:
+    if hasattr(cls, "from_dict") and cls not in POLICY_CONFIGS.values():
+        return cls.from_dict(d)
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no fields {unknown}; the config was written by another version")
+    kwargs = {}
+    for k, v in d.items():
+        if k in _NESTED and isinstance(v, dict):
+            kwargs[k] = _dataclass_from_dict(nested_class(k), v)
+        else:
+            kwargs[k] = _from_jsonable(hints.get(k, Any), v)
+    return cls(**kwargs)
+
+
+def check_pos_int(obj: Any, *names: str) -> None:
+    """Raise ``ValueError`` naming the field unless every ``obj.<name>`` is an int >= 1 (not a bool)."""
+    for n in names:
+        v = getattr(obj, n)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{type(obj).__name__}.{n} must be a positive int, got {v!r}")
+
+
+# ----------------------------------------------------------------------------- configs
+
+
+@dataclass
+class PolicyConfig:
+    """Fields shared by all policies.
+
+    Attributes:
+        chunk_size: H, actions predicted per call.
+        n_action_steps: actions executed from a chunk before replanning (``select_action``).
+        state_dim / action_dim: S and A in robot units.
+        state_norm / action_norm: ``mean_std`` | ``quantile`` | ``identity`` (see ``Normalizer``).
+        vlm: the frozen VLM backbone; ``None`` = the batch always carries ``vlm_tokens``.
+        vlm_token_dim: width of precomputed ``vlm_tokens``; 0 = the backbone's hidden size.
+        vlm_proj_dim: the VLM tokens are projected to this width (the context of cross-attention).
+        point_cloud: the point-cloud recipe of the data pipeline, stored for self-contained checkpoints.
+        grid_size_m: voxel size of the PTv3 grid coordinates (metres).
+        dropout: dropout of the expert's attention/FFN outputs (training only).
+        validate_inputs: check batches and raise clear errors (one host sync per call).
+    """
+
+    policy_type: ClassVar[str] = ""
+
+    chunk_size: int = 16
+    n_action_steps: int = 8
+    state_dim: int = 8
+    action_dim: int = 7
+    state_norm: NormMode = "mean_std"
+    action_norm: NormMode = "mean_std"
+    vlm: Any = field(default_factory=nested_default("vlm"))
+    vlm_token_dim: int = 0
+    vlm_proj_dim: int = 512
+    point_cloud: Any = field(default_factory=nested_default("point_cloud"))
+    grid_size_m: float = 0.01
+    dropout: float = 0.0
+    validate_inputs: bool = True
+
+    def __post_init__(self) -> None:
+        check_pos_int(self, "chunk_size", "n_action_steps", "state_dim", "action_dim", "vlm_proj_dim")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) must be <= chunk_size ({self.chunk_size}); "
+                "lower n_action_steps or raise chunk_size"
+            )
+        for n in ("state_norm", "action_norm"):
+            if getattr(self, n) not in _NORM_MODES:
+                raise ValueError(f"{n} must be one of {_NORM_MODES}, got {getattr(self, n)!r}")
+        if isinstance(self.vlm_token_dim, bool) or not isinstance(self.vlm_token_dim, int) or self.vlm_token_dim < 0:
+            raise ValueError(f"vlm_token_dim must be an int >= 0 (0 = backbone hidden size), got {self.vlm_token_dim!r}")
+        if self.vlm is None and self.vlm_token_dim == 0:
+            raise ValueError("vlm is None (precomputed vlm_tokens only): set vlm_token_dim to their width")
+        for name in _NESTED:
+            v = getattr(self, name, None)
+            if isinstance(v, dict):
+                setattr(self, name, _dataclass_from_dict(nested_class(name), v))
+        ptv3, pc = getattr(self, "ptv3", None), self.point_cloud
+        if ptv3 is not None and pc is not None and pc.in_channels != ptv3.in_channels:
+            raise ValueError(
+                f"point_cloud.features={pc.features!r} gives {pc.in_channels} feature columns but "
+                f"ptv3.in_channels={ptv3.in_channels}; make them agree (e.g. features='xyz_rgb_normal' for 9)"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if not self.grid_size_m > 0:
+            raise ValueError(f"grid_size_m must be > 0 metres, got {self.grid_size_m}")
+
+    # -- serialisation -------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict including ``policy_type``."""
+        return {"policy_type": self.policy_type, **_to_jsonable(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
+        d = dict(d)
+        ptype = d.pop("policy_type", cls.policy_type)
+        if ptype != cls.policy_type:
+            raise ValueError(f"config has policy_type {ptype!r}, not {cls.policy_type!r}; use policy_config_from_dict")
+        return _dataclass_from_dict(cls, d)
+
+    def to_json(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
+
+    @property
+    def uses_points(self) -> bool:
+        return True
+
+
+POLICY_CONFIGS: dict[str, type[PolicyConfig]] = {}
+
+
+def register_policy_config(cls: type[PolicyConfig]) -> type[PolicyConfig]:
+    """Register a config class under its ``policy_type`` (used by JSON loading and ``make_policy``)."""
+    if not cls.policy_type:
+        raise ValueError(f"{cls.__name__}.policy_type is empty; set a ClassVar name")
+    POLICY_CONFIGS[cls.policy_type] = cls
+    return cls
+
+
+def policy_config_from_dict(d: dict[str, Any]) -> PolicyConfig:
+    """Build the config named by ``d["policy_type"]``."""
+    ptype = d.get("policy_type")
+    if ptype not in POLICY_CONFIGS:
+        raise ValueError(f"unknown policy_type {ptype!r}; registered: {sorted(POLICY_CONFIGS)}")
+    return POLICY_CONFIGS[ptype].from_dict(d)
