@@ -5,7 +5,6 @@ import math
 import pytest
 import torch
 
-from pointact.policy.layers import offset_to_batch
 from pointact.policy.pointact.heads import (
     PointClassificationHead,
     RegressionHead,
@@ -15,6 +14,7 @@ from pointact.policy.pointact.heads import (
     encode_position_labels,
     segment_log_softmax,
 )
+from pointact.ptv3 import offset_to_batch
 
 
 def _cloud(counts, seed=0):

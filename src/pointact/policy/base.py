@@ -20,8 +20,8 @@ import torch
 from torch import nn
 
 from pointact.policy.config import PolicyConfig, policy_config_from_dict
-from pointact.policy.layers import offset_to_batch
 from pointact.policy.normalize import Normalizer, NormStats
+from pointact.ptv3 import offset_to_batch
 
 __all__ = ["VLM_PREFIX", "Policy", "PolicyContext", "load_ptv3_into"]
 

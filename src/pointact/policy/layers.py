@@ -14,7 +14,6 @@ __all__ = [
     "FeedForward",
     "SelfAttention",
     "masked_mean",
-    "offset_to_batch",
     "packed_to_padded",
     "timestep_embedding",
 ]
@@ -123,12 +122,6 @@ def packed_to_padded(offset: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     valid = ar.unsqueeze(0) < counts.unsqueeze(1)  # (B, N_max)
     idx = torch.where(valid, start.unsqueeze(1) + ar, torch.zeros_like(ar))
     return idx, valid
-
-
-def offset_to_batch(offset: torch.Tensor, n_total: int | None = None) -> torch.Tensor:
-    """Sample index ``(N_total,)`` int64 of every packed row, from cumulative ``offset (B,)``."""
-    counts = torch.diff(offset, prepend=offset.new_zeros(1))
-    return torch.repeat_interleave(torch.arange(offset.numel(), device=offset.device), counts, output_size=n_total)
 
 
 def masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
