@@ -192,11 +192,12 @@ RESUMABLE_CHANGES = frozenset(
 def config_to_dict(obj: Any) -> Any:
     """JSON-ready view of a (nested) dataclass config.
 
-    Nested dataclasses get a ``"_type"`` entry (``module.QualName``) so that configs of
-    different policy classes never compare equal.
+    Nested dataclasses get a ``"_type"`` entry (the class name, e.g. ``PointACTConfig``) so that
+    configs of different policy classes never compare equal; the module is left out, so moving a
+    class to another module does not make old runs unresumable.
     """
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        out: dict[str, Any] = {"_type": f"{type(obj).__module__}.{type(obj).__qualname__}"}
+        out: dict[str, Any] = {"_type": type(obj).__qualname__}
         for f in dataclasses.fields(obj):
             out[f.name] = config_to_dict(getattr(obj, f.name))
         return out
