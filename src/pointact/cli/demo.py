@@ -105,7 +105,7 @@ def _train_config(args: argparse.Namespace, out: Path, store: Path):
     return get_config(args.experiment, overrides)
 
 
-def stage_train(cfg, force: bool) -> Path:
+def stage_train(cfg, force: bool, progress: bool = True) -> Path:
     """Train unless the run directory holds a finished run of the same config; returns its checkpoint."""
     from pointact.train.trainer import train
 
@@ -129,7 +129,7 @@ def stage_train(cfg, force: bool) -> Path:
                        "it gives the policy no pretrained vision-language knowledge; points + state carry the task")
     _limit_threads(cfg)
     t0 = time.perf_counter()
-    result = train(cfg, resume=resume)
+    result = train(cfg, resume=resume, progress=progress)
     logger.info("trained %d steps in %.0f s -> %s", result.step, time.perf_counter() - t0, result.last_checkpoint)
     from accelerate import PartialState
 
@@ -191,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
 
     t = time.perf_counter()
     cfg = _train_config(args, out, out / "episodes")
-    checkpoint = stage_train(cfg, args.force)
+    checkpoint = stage_train(cfg, args.force, progress)
     timings["train_s"] = time.perf_counter() - t
     logger.info("[2/3] policy: %s", checkpoint)
 

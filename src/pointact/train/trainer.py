@@ -209,6 +209,7 @@ def train(
     dataset: Any = None,
     collate_fn: Callable | None = None,
     eval_fn: EvalFn | None = None,
+    progress: bool = True,
 ) -> TrainResult:
     """Train ``cfg``; returns when ``cfg.steps`` optimiser steps are done.
 
@@ -220,6 +221,7 @@ def train(
         dataset / collate_fn: a map-style dataset of samples and its collate function, instead of
             the ones built from ``cfg.data``.
         eval_fn: periodic evaluation hook (see :data:`EvalFn`), every ``cfg.eval_every`` steps.
+        progress: show the progress bar (main process only); without it, a log line every ``cfg.log_every`` steps.
 
     Without ``resume``, a run directory that already holds checkpoints is refused (nothing is
     overwritten); with it, a checkpoint of another configuration is refused.
@@ -340,7 +342,7 @@ def train(
     )
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=cfg.steps, initial=start_step, disable=not is_main, dynamic_ncols=True, desc=cfg.name)
+    bar = tqdm(total=cfg.steps, initial=start_step, disable=not (is_main and progress), dynamic_ncols=True, desc=cfg.name)
     window = _MetricWindow()
     grad_norm: torch.Tensor | None = None
     last_ckpt = best_ckpt = None
@@ -395,6 +397,9 @@ def train(
                 if logger is not None:
                     logger.log(dict(latest), done)
                 bar.set_postfix(loss=f"{latest['train/loss']:.4g}", lr=f"{lr:.2e}", sps=f"{latest['perf/samples_per_s']:.1f}")
+                if is_main and not progress:  # no bar: the same figures as a log line
+                    log.info("step %d/%d  loss %.4g  lr %.2e  %.1f samples/s", done, cfg.steps, latest["train/loss"], lr,
+                             latest["perf/samples_per_s"])
                 window.reset()
                 t_window, steps_in_window, paused_s = time.perf_counter(), 0, 0.0
 
