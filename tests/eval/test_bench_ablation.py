@@ -26,3 +26,23 @@ def test_methods_share_the_budget_and_differ_only_in_the_policy():
     assert cfgs["gr00t_point"].policy.use_points == "last_stage"
     with pytest.raises(ValueError, match="unknown method"):
         method_config(base, "eo1")
+
+
+def test_reusing_a_demo_run_reads_its_protocol_and_names_what_is_missing(tmp_path):
+    import json
+
+    from pointact.cli.bench import _finished_demo
+
+    with pytest.raises(FileNotFoundError, match="collect_summary.json is missing"):
+        _finished_demo(tmp_path)
+    (tmp_path / "collect_summary.json").write_text(json.dumps({"request": {"tasks": ["push", "reach"]}}))
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "results.json").write_text(json.dumps({"tasks": {}}))
+    with pytest.raises(ValueError, match="no demo_stamp"):
+        _finished_demo(tmp_path)
+    results = {"tasks": {}, "demo_stamp": {"episodes": 7, "max_steps": 123}}
+    (tmp_path / "eval" / "results.json").write_text(json.dumps(results))
+    (tmp_path / "demo_timings.json").write_text(json.dumps({"train_s": 10.0, "eval_s": 5.0}))
+    demo = _finished_demo(tmp_path)
+    assert (demo["tasks"], demo["eval_episodes"], demo["eval_max_steps"], demo["train_eval_s"]) == (
+        ["push", "reach"], 7, 123, 15.0)

@@ -4,6 +4,11 @@ A small, honest version of the paper's Table III on the embedded Meta-World suit
 expert demonstrations, then each method trains with the ``metaworld_demo`` recipe (same steps,
 batch, optimiser, point clouds, tiny random-weight VLM) and is evaluated on the same unseen
 seeds. Prints a table (success per task and mean, 95% Wilson CIs) and writes a grouped chart.
+
+``--demo DIR`` reuses a finished ``pointact demo --out DIR`` run: its demonstrations (tasks and
+episode count), its VLM feature cache, its PointACT checkpoint and evaluation (the ``pointact``
+row), and its evaluation protocol (episodes, step limit) for every other method, so only the
+baselines train.
 """
 
 from __future__ import annotations
@@ -37,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-max-steps", type=int, default=300, help="evaluation episode step limit")
     parser.add_argument("--steps", type=int, default=None, help="training steps per method (default: the demo's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
+    parser.add_argument("--demo", default=None, metavar="DIR",
+                        help="reuse a finished `pointact demo --out DIR` run: its episodes, VLM cache, PointACT "
+                             "result and evaluation protocol (only the baselines train)")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -66,6 +74,29 @@ def method_config(base: Any, method: str) -> Any:
     return dataclasses.replace(base, policy=policy, data=data, name=f"metaworld_demo_{method}")
 
 
+def _finished_demo(path: Path) -> dict[str, Any]:
+    """What ``--demo`` reuses from a finished ``pointact demo --out path`` run (errors say what is missing)."""
+    def read(name: str) -> dict[str, Any]:
+        f = path / name
+        if not f.is_file():
+            raise FileNotFoundError(f"--demo {path}: {name} is missing; run `pointact demo --out {path}` to the end first")
+        return json.loads(f.read_text())
+
+    collected, results = read("collect_summary.json"), read("eval/results.json")
+    stamp = results.get("demo_stamp")
+    if not stamp:
+        raise ValueError(f"--demo {path}: eval/results.json was not written by `pointact demo` (no demo_stamp)")
+    timings = read("demo_timings.json") if (path / "demo_timings.json").is_file() else {}
+    return {
+        "dir": path,
+        "tasks": list(collected["request"]["tasks"]),
+        "results": results,
+        "eval_episodes": int(stamp["episodes"]),
+        "eval_max_steps": int(stamp["max_steps"]),
+        "train_eval_s": float(timings.get("train_s", 0.0)) + float(timings.get("eval_s", 0.0)),
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     from pointact.cli.demo import _train_config, stage_collect, stage_eval, stage_train
     from pointact.envs.metaworld import canonical_task_name
@@ -74,20 +105,30 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = [canonical_task_name(t) for t in args.tasks]
     progress = not args.no_progress
-    stage_collect(out, tasks, args.episodes, args.workers, args.force, progress)
+    demo = _finished_demo(Path(args.demo)) if args.demo else None
+    if demo is not None:
+        tasks, episodes_dir, vlm_cache = demo["tasks"], demo["dir"] / "episodes", demo["dir"] / "vlm_cache"
+        eval_episodes, eval_max_steps = demo["eval_episodes"], demo["eval_max_steps"]
+        logger.info("reusing the demo run %s: %d tasks, PointACT row from its evaluation", demo["dir"], len(tasks))
+    else:
+        tasks = [canonical_task_name(t) for t in args.tasks]
+        stage_collect(out, tasks, args.episodes, args.workers, args.force, progress)
+        episodes_dir, vlm_cache = out / "episodes", out / "vlm_cache"
+        eval_episodes, eval_max_steps = args.eval_episodes, args.eval_max_steps
     demo_args = argparse.Namespace(steps=args.steps, overrides=[], experiment="metaworld_demo")
     rows: dict[str, dict[str, Any]] = {}
     timing: dict[str, float] = {}
     for method in args.methods:
         t = time.perf_counter()
-        base = _train_config(demo_args, out / method, out / "episodes")
-        cfg = dataclasses.replace(method_config(base, method), vlm_cache_dir=str(out / "vlm_cache"))
-        ckpt = stage_train(cfg, args.force)
-        res = stage_eval(ckpt, out / method, tasks, args.eval_episodes, 0, args.force, progress,
-                         args.eval_max_steps)
-        timing[method] = time.perf_counter() - t
+        if method == "pointact" and demo is not None:
+            res, timing[method] = demo["results"], demo["train_eval_s"]
+        else:
+            base = _train_config(demo_args, out / method, episodes_dir)
+            cfg = dataclasses.replace(method_config(base, method), vlm_cache_dir=str(vlm_cache))
+            ckpt = stage_train(cfg, args.force, progress)
+            res = stage_eval(ckpt, out / method, tasks, eval_episodes, 0, args.force, progress, eval_max_steps)
+            timing[method] = time.perf_counter() - t
         rows[method] = {**res["tasks"], "mean": {"rate": res["mean_success"], "ci_low": res["overall"]["ci_low"],
                                                  "ci_high": res["overall"]["ci_high"],
                                                  "trials": res["overall"]["trials"]}}
