@@ -120,6 +120,21 @@ def test_yaw_augmentation_commutes_with_the_scene():
     assert aug(sample, None) is sample
 
 
+def test_end_effector_offsets_stay_consistent_under_yaw_and_translation():
+    """feat's ``ee`` columns (point - hand) must equal xyz - state position after any augmentation."""
+    from pointact.data.transforms import Compose, RandomTranslation, RandomYawRotation
+
+    sample = _scene_sample(np.array([0.5, 0.1, 0.02]), 0.3, np.array([0.2, -0.3, 0.4]), -0.4, 0.1)
+    sample["feat"] = np.concatenate([sample["feat"], sample["coord"] - sample["state"][:3]], 1)
+    slices = {"xyz": slice(0, 3), "rgb": slice(3, 6), "ee": slice(6, 9)}
+    aug = Compose((RandomYawRotation(LAYOUT, tuple(CENTRE), max_yaw_rad=np.pi, feature_slices=slices),
+                   RandomTranslation(LAYOUT, (0.05, 0.05, 0.02), feature_slices=slices)))
+    out = aug(sample, np.random.default_rng(11))
+    assert abs(float(out["aug_yaw_rad"])) > 0.05
+    assert not np.allclose(out["feat"][:, 6:9], sample["feat"][:, 6:9], atol=1e-3)  # they did rotate
+    np.testing.assert_allclose(out["feat"][:, 6:9], out["feat"][:, :3] - out["state"][:3], atol=1e-5)
+
+
 def test_translation_moves_positions_not_deltas():
     from pointact.data.transforms import RandomTranslation
 

@@ -1,5 +1,7 @@
 """Cameras, back-projection, crop / voxel / sample invariants and the make_point_cloud recipe."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -217,3 +219,21 @@ def test_unknown_camera_parameters_are_refused():
     obs["K_cam"]["front"] = np.full((3, 3), np.nan, np.float32)
     with pytest.raises(ValueError, match=r"'front' has non-finite K_cam"):
         make_point_cloud(obs, PointCloudConfig())
+
+
+def test_end_effector_offsets_are_points_minus_the_state_position():
+    obs = _obs()
+    obs["state"] = np.array([9.0, 0.1, -0.2, 0.15, 0.5], np.float32)  # ee xyz in columns 1:4
+    cfg = PointCloudConfig((-0.3, -0.3, -0.01), (0.3, 0.3, 0.2), features="xyz_rgb_ee", max_points=200,
+                           ee_state_slice=(1, 4))
+    coord, feat = make_point_cloud(obs, cfg)
+    assert cfg.in_channels == 9 and feat.shape == (200, 9)
+    assert cfg.feature_slices()["ee"] == slice(6, 9)
+    np.testing.assert_allclose(feat[:, 6:9], coord - obs["state"][1:4], atol=1e-6)
+    np.testing.assert_array_equal(feat[:, :6], make_point_cloud(obs, dataclasses.replace(cfg, features="xyz_rgb"))[1])
+    with pytest.raises(ValueError, match=r"has no 'state'.*features='xyz_rgb'"):
+        make_point_cloud({k: v for k, v in obs.items() if k != "state"}, cfg)
+    with pytest.raises(ValueError, match=r"state has 2 values; set point_cloud.ee_state_slice"):
+        make_point_cloud({**obs, "state": np.zeros(2)}, cfg)
+    with pytest.raises(ValueError, match="ee_state_slice must be"):
+        PointCloudConfig(features="xyz_rgb_ee", ee_state_slice=(0, 2))

@@ -176,7 +176,8 @@ def apply_rigid_to_sample(
     """Apply ``p -> R (p - centre) + centre + t_m`` consistently to points, state and actions.
 
     ``R (3, 3)`` must be a rotation; ``coord`` and the ``xyz`` feature columns move like points,
-    ``normal`` feature columns rotate, ``state``/``action`` follow ``layout``.
+    ``normal`` and ``ee`` (offset from the end-effector) feature columns rotate, ``state``/``action``
+    follow ``layout``.
     """
     out = dict(sample)
     centre = np.asarray(centre, dtype=np.float64)
@@ -190,9 +191,10 @@ def apply_rigid_to_sample(
         if "xyz" in feature_slices:
             sl = feature_slices["xyz"]
             feat[:, sl] = (feat[:, sl].astype(np.float64) - centre) @ R.T + centre + t_m
-        if "normal" in feature_slices:
-            sl = feature_slices["normal"]
-            feat[:, sl] = feat[:, sl].astype(np.float64) @ R.T
+        for group in ("normal", "ee"):  # directions / offsets: rotate, never translate
+            if group in feature_slices:
+                sl = feature_slices[group]
+                feat[:, sl] = feat[:, sl].astype(np.float64) @ R.T
         out["feat"] = feat
     if "state" in out and layout.state:
         out["state"] = _apply_segments(out["state"], layout.state, R, centre, t_m).astype(np.float32)

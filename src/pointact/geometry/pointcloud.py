@@ -35,13 +35,15 @@ __all__ = [
 ]
 
 SamplingMethod = Literal["random", "fps"]
-FeatureLayout = Literal["xyz_rgb", "xyz_rgb_normal", "xyz"]
+FeatureLayout = Literal["xyz_rgb", "xyz_rgb_normal", "xyz", "xyz_rgb_ee"]
 
 #: Feature layouts: name -> ordered (group, width) of the per-point ``feat`` columns.
 FEATURE_LAYOUTS: dict[str, tuple[tuple[str, int], ...]] = {
     "xyz_rgb": (("xyz", 3), ("rgb", 3)),
     "xyz_rgb_normal": (("xyz", 3), ("rgb", 3), ("normal", 3)),
     "xyz": (("xyz", 3),),
+    # "ee": the point's offset from the end-effector, xyz - state[ee_state_slice] (metres, world axes)
+    "xyz_rgb_ee": (("xyz", 3), ("rgb", 3), ("ee", 3)),
 }
 
 
@@ -155,7 +157,12 @@ class PointCloudConfig:
         max_points: at most this many points per cloud after sampling.
         sampling: ``"random"`` or ``"fps"`` (farthest point).
         features: per-point ``feat`` layout, see :data:`FEATURE_LAYOUTS`; ``"xyz_rgb"`` gives
-            ``C = 6`` columns ``[x, y, z, r, g, b]`` (xyz in metres, world; rgb in [0, 1]).
+            ``C = 6`` columns ``[x, y, z, r, g, b]`` (xyz in metres, world; rgb in [0, 1]);
+            ``"xyz_rgb_ee"`` appends each point's offset from the end-effector, ``xyz - ee``
+            (``C = 9``): a gripper-centric view of the scene, so "where is the object relative to
+            the hand" is an input, not something the network must compute.
+        ee_state_slice: ``(start, stop)`` columns of ``obs["state"]`` holding the end-effector
+            position (metres, world frame), used by the ``"ee"`` feature group.
         cameras: cameras whose depth is back-projected, ``None`` = every camera in ``obs["depths"]``.
         min_depth_m / max_depth_m: valid depth range; readings outside are dropped.
         random_voxel_point: in training (when an ``rng`` is given) keep a random point per voxel
@@ -172,6 +179,7 @@ class PointCloudConfig:
     min_depth_m: float = 0.0
     max_depth_m: float = 10.0
     random_voxel_point: bool = False
+    ee_state_slice: tuple[int, int] = (0, 3)
 
     def __post_init__(self) -> None:
         if (self.workspace_min is None) != (self.workspace_max is None):
@@ -195,6 +203,10 @@ class PointCloudConfig:
             raise ValueError(f"sampling must be 'random' or 'fps', got {self.sampling!r}")
         if self.features not in FEATURE_LAYOUTS:
             raise ValueError(f"features must be one of {sorted(FEATURE_LAYOUTS)}, got {self.features!r}")
+        a, b = (int(v) for v in self.ee_state_slice)
+        if not 0 <= a or b - a != 3:
+            raise ValueError(f"ee_state_slice must be (start, start + 3) state columns, got {self.ee_state_slice}")
+        object.__setattr__(self, "ee_state_slice", (a, b))
         if self.cameras is not None:
             if isinstance(self.cameras, str):
                 raise ValueError(f"cameras must be a tuple of names, got the string {self.cameras!r}; use ({self.cameras!r},)")
@@ -300,6 +312,26 @@ def _views_from_points(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
     return pts[:, :3], (pts[:, 3:6] if need_rgb else None), (pts[:, 6:9] if need_normals else None)
 
 
+def _ee_position(obs: dict, cfg: PointCloudConfig) -> np.ndarray:
+    """End-effector position ``(3,)`` from ``obs["state"]`` for the ``"ee"`` feature group."""
+    state = obs.get("state")
+    a, b = cfg.ee_state_slice
+    if state is None:
+        raise ValueError(
+            f"features={cfg.features!r} need the end-effector position in obs['state'][{a}:{b}], but the observation "
+            "has no 'state'; send the robot state with every observation, or use features='xyz_rgb'"
+        )
+    state = np.asarray(state, dtype=np.float64).reshape(-1)
+    if len(state) < b:
+        raise ValueError(
+            f"features={cfg.features!r} read the end-effector position from state[{a}:{b}], but the state has "
+            f"{len(state)} values; set point_cloud.ee_state_slice to the columns of the end-effector xyz"
+        )
+    if not np.all(np.isfinite(state[a:b])):
+        raise ValueError(f"end-effector position state[{a}:{b}] = {state[a:b]} is not finite")
+    return state[a:b]
+
+
 def make_point_cloud(
     obs: dict, cfg: PointCloudConfig, rng: np.random.Generator | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -351,6 +383,8 @@ def make_point_cloud(
         cols["rgb"] = rgb[idx]
     if need_normals:
         cols["normal"] = normals[idx]
+    if "ee" in groups:
+        cols["ee"] = cols["xyz"] - _ee_position(obs, cfg)
     coord = np.ascontiguousarray(cols["xyz"], dtype=np.float32)
     feat = np.concatenate([cols[g] for g in groups], axis=1).astype(np.float32)
     return coord, feat
