@@ -79,6 +79,10 @@ class Policy(nn.Module):
         self.config = config
         self.state_normalizer = Normalizer(config.state_dim, config.state_norm)
         self.action_normalizer = Normalizer(config.action_dim, config.action_norm)
+        # only registered when used, so checkpoints without it keep their exact key set
+        self.feat_normalizer = None
+        if config.feat_norm != "identity" and config.uses_points:
+            self.feat_normalizer = Normalizer(self._feat_channels(config), config.feat_norm)
         self.vlm_backbone = None
         token_dim = config.vlm_token_dim
         if config.vlm is not None:
@@ -99,15 +103,33 @@ class Policy(nn.Module):
     def device(self) -> torch.device:
         return self.vlm_proj[1].weight.device
 
+    @staticmethod
+    def _feat_channels(config: PolicyConfig) -> int:
+        ptv3, pc = getattr(config, "ptv3", None), config.point_cloud
+        if ptv3 is not None:
+            return int(ptv3.in_channels)
+        if pc is not None:
+            return int(pc.in_channels)
+        raise ValueError("feat_norm needs the feature width: set point_cloud (or ptv3) in the policy config")
+
+    @property
+    def uses_feat_stats(self) -> bool:
+        """Whether :meth:`set_norm_stats` expects ``feat`` statistics (``config.feat_norm != identity``)."""
+        return self.feat_normalizer is not None
+
     def set_norm_stats(self, stats: dict[str, NormStats]) -> None:
-        """Set the ``state`` / ``action`` statistics (from ``compute_norm_stats``)."""
-        unknown = sorted(set(stats) - {"state", "action"})
+        """Set the ``state`` / ``action`` (and, with ``feat_norm``, ``feat``) statistics (``compute_norm_stats``)."""
+        unknown = sorted(set(stats) - {"state", "action", "feat"})
         if unknown:
-            raise ValueError(f"set_norm_stats takes keys 'state' and 'action', got unknown {unknown}")
+            raise ValueError(f"set_norm_stats takes keys 'state', 'action' and 'feat', got unknown {unknown}")
         if "state" in stats:
             self.state_normalizer.set_stats(stats["state"])
         if "action" in stats:
             self.action_normalizer.set_stats(stats["action"])
+        if "feat" in stats:
+            if self.feat_normalizer is None:
+                raise ValueError("got 'feat' statistics but config.feat_norm is 'identity'; drop them or set feat_norm")
+            self.feat_normalizer.set_stats(stats["feat"])
 
     def gradient_checkpointing_enable(self) -> None:
         """Recompute the expert's blocks in backward (less activation memory, more compute)."""
@@ -212,6 +234,8 @@ class Policy(nn.Module):
         if self.config.uses_points:
             ctx.coord = batch["coord"].to(dev, torch.float32)
             ctx.feat = batch["feat"].to(dev, torch.float32)
+            if self.feat_normalizer is not None:
+                ctx.feat = self.feat_normalizer.normalize(ctx.feat)
             ctx.offset = batch["offset"].to(dev, torch.int64)
             ctx.batch = offset_to_batch(ctx.offset, ctx.coord.shape[0])
         return ctx

@@ -140,6 +140,10 @@ class PolicyConfig:
         n_action_steps: actions executed from a chunk before replanning (``select_action``).
         state_dim / action_dim: S and A in robot units.
         state_norm / action_norm: ``mean_std`` | ``quantile`` | ``identity`` (see ``Normalizer``).
+        feat_norm: the same for the per-point input features ``feat`` (point policies; statistics
+            from sampled training clouds). ``identity`` keeps the raw features, as pretrained PTv3
+            weights expect; ``mean_std`` puts metre-scale offsets and [0, 1] colours on one scale,
+            which a briefly trained model from scratch needs.
         vlm: the frozen VLM backbone; ``None`` = the batch always carries ``vlm_tokens``.
         vlm_token_dim: width of precomputed ``vlm_tokens``; 0 = the backbone's hidden size.
         vlm_proj_dim: the VLM tokens are projected to this width (the context of cross-attention).
@@ -157,6 +161,7 @@ class PolicyConfig:
     action_dim: int = 7
     state_norm: NormMode = "mean_std"
     action_norm: NormMode = "mean_std"
+    feat_norm: NormMode = "identity"
     vlm: Any = field(default_factory=nested_default("vlm"))
     vlm_token_dim: int = 0
     vlm_proj_dim: int = 512
@@ -172,7 +177,7 @@ class PolicyConfig:
                 f"n_action_steps ({self.n_action_steps}) must be <= chunk_size ({self.chunk_size}); "
                 "lower n_action_steps or raise chunk_size"
             )
-        for n in ("state_norm", "action_norm"):
+        for n in ("state_norm", "action_norm", "feat_norm"):
             if getattr(self, n) not in _NORM_MODES:
                 raise ValueError(f"{n} must be one of {_NORM_MODES}, got {getattr(self, n)!r}")
         if isinstance(self.vlm_token_dim, bool) or not isinstance(self.vlm_token_dim, int) or self.vlm_token_dim < 0:
