@@ -62,7 +62,8 @@ def method_config(base: Any, method: str) -> Any:
     use_points = "last_stage" if method == "gr00t_point" else "none"
     policy = Gr00tConfig.tiny(
         use_points=use_points,
-        ptv3=tiny_ptv3_config(patch_size=128) if use_points != "none" else None,
+        ptv3=tiny_ptv3_config(in_channels=p.point_cloud.in_channels, patch_size=128) if use_points != "none" else None,
+        feat_norm=p.feat_norm,
         point_cloud=p.point_cloud,
         chunk_size=p.chunk_size,
         n_action_steps=p.n_action_steps,

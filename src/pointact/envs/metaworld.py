@@ -47,12 +47,16 @@ TRAIN_SEED_BASE = 0
 EVAL_SEED_BASE = 1_000_000
 
 #: Meta-World workspace box (world frame, metres) for point-cloud cropping: the table top in
-#: front of the robot, from 1 cm above the table surface (z = 0), so the table itself, its rim,
-#: the floor and the background are dropped, up to 45 cm, which keeps every object and goal
-#: but drops the upper links of the arm (with the full height the arm is half of the cloud and
-#: a 256-point sample holds ~2 points of the pick-place puck; with this box, ~3x more).
+#: front of the robot, from 1 cm above the table surface (z = 0) to 35 cm, and up to y = 0.95,
+#: just in front of the table's back wall (y ~ 0.98-1.0). That drops the table, its rim and back
+#: wall, the floor, the background and the arm's upper links, and keeps the objects and goals of
+#: the demo tasks (pick-place goals reach z = 0.30, plus the 3.5 cm goal marker). Measured on
+#: pick-place with the demo cameras (1 cm voxels): ~1400 points with y <= 1.0, z <= 0.45, of
+#: which ~1200 wall and upper arm; in this box ~220, 16 of them on the puck. Tall fixtures of
+#: other tasks (window frames, the basketball hoop's top) are cut at 35 cm: raise
+#: ``workspace_max`` for those.
 WORKSPACE_MIN_M = (-0.55, 0.3, 0.01)
-WORKSPACE_MAX_M = (0.55, 1.0, 0.45)
+WORKSPACE_MAX_M = (0.55, 0.95, 0.35)
 
 #: Cameras whose image MuJoCo renders upside-down (their ``up`` vector points down).
 _FLIPPED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})

@@ -272,8 +272,9 @@ def metaworld_demo() -> TrainConfig:
     """The ``pointact demo`` / ``make demo`` training run (CPU budget: ~10-15 minutes on 2 cores).
 
     What keeps the problem small enough for minutes of CPU training (measured on the demo suite):
-    384-point clouds (1 cm voxels; table, background and upper arm cropped), windows of 128
-    points (three per cloud: few appended action-token copies), the VLM context for action tokens only
+    clouds of at most 384 points (1 cm voxels in the :data:`~pointact.envs.metaworld.WORKSPACE_MIN_M`
+    box: table, back wall and upper arm cropped, so pick-place / push keep all ~220 points, 16 on the
+    puck), windows of 128 points (at most three per cloud: few appended action-token copies), the VLM context for action tokens only
     (``cross_attn_points=False``), H = 8 executed 4 at a time, mean/std-normalised state and
     actions, a small scene-translation augmentation, and a high learning rate for a tiny model.
     The VLM is the tiny offline Qwen2.5-VL with random weights (no download); its features are
@@ -286,16 +287,19 @@ def metaworld_demo() -> TrainConfig:
     from pointact.policy._tiny import tiny_ptv3_config
     from pointact.vlm.config import VLMConfig
 
-    pc = metaworld_point_cloud_config(max_points=384)
+    # xyz, rgb and each point's offset from the hand (state[0:3]): the tiny, briefly trained model
+    # reaches the puck of pick-place / push only with the gripper-centric offsets as inputs
+    pc = metaworld_point_cloud_config(max_points=384, features="xyz_rgb_ee")
     chunk = 8
     policy = PointACTConfig.tiny(
-        ptv3=tiny_ptv3_config(patch_size=128),
+        ptv3=tiny_ptv3_config(in_channels=pc.in_channels, patch_size=128),
         point_cloud=pc,
         chunk_size=chunk,
         n_action_steps=4,
         state_dim=4,  # hand xyz + gripper
         action_dim=4,  # hand xyz delta + gripper
         cross_attn_points=False,
+        feat_norm="mean_std",
         vlm=VLMConfig(model_path="tiny", image_size=56, dtype="float32"),
     )
     data = DataConfig(
@@ -314,7 +318,7 @@ def metaworld_demo() -> TrainConfig:
         data=data,
         optim=OptimConfig(lr=1e-3, weight_decay=1e-4, grad_clip_norm=1.0),
         schedule=ScheduleConfig(warmup_steps=50, decay="cosine", min_lr_ratio=0.05),
-        steps=2000,
+        steps=2400,
         global_batch_size=16,
         num_workers=1,
         mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
