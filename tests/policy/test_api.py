@@ -214,3 +214,27 @@ def test_multiscale_context_samples_k_distinct_points_per_stage():
     _, mask_last = last._point_context(last.build_context(batch))
     st = last.point_encoder.forward_stages(ctx.coord, ctx.feat, ctx.offset, cfg.grid_size_m)[-1]
     torch.testing.assert_close(mask_last.sum(1), torch.diff(st.offset, prepend=st.offset.new_zeros(1)))
+
+
+@pytest.mark.parametrize("name", ["pointact_regression", "gr00t_point"])
+def test_feat_norm_standardises_point_features_and_travels_with_the_checkpoint(name, tmp_path):
+    """With ``feat_norm="mean_std"`` the expert sees ``(feat - mean) / std``: scaling the raw features
+    and the statistics together leaves the prediction unchanged; the statistics are saved and loaded."""
+    cfg = VARIANTS[name](feat_norm="mean_std")
+    batch = _batch_for(cfg)
+    policy = _with_stats(make_policy(cfg), batch).eval()
+    assert policy.uses_feat_stats and not make_policy(VARIANTS[name]()).uses_feat_stats
+    feat = batch["feat"].numpy()
+    policy.set_norm_stats({"feat": compute_norm_stats(feat)})
+    ref = policy.predict_action_chunk(batch)
+    ctx = policy.build_context(batch)
+    torch.testing.assert_close(ctx.feat.mean(0), torch.zeros(feat.shape[1]), atol=1e-5, rtol=0)
+    scaled = {**batch, "feat": batch["feat"] * 7.0 + 3.0}
+    policy.set_norm_stats({"feat": compute_norm_stats(scaled["feat"].numpy())})
+    torch.testing.assert_close(policy.predict_action_chunk(scaled), ref, atol=2e-5, rtol=1e-4)
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = load_policy(tmp_path / "ckpt")
+    torch.testing.assert_close(loaded.feat_normalizer.scale, policy.feat_normalizer.scale, atol=0, rtol=0)
+    torch.testing.assert_close(loaded.predict_action_chunk(scaled), ref, atol=2e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="feat_norm is 'identity'"):
+        make_policy(VARIANTS[name]()).set_norm_stats({"feat": compute_norm_stats(feat)})
