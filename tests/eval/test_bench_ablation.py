@@ -33,7 +33,7 @@ def test_reusing_a_demo_run_reads_its_protocol_and_names_what_is_missing(tmp_pat
 
     from pointact.cli.bench import _finished_demo
 
-    with pytest.raises(FileNotFoundError, match="collect_summary.json is missing"):
+    with pytest.raises(FileNotFoundError, match=r"collect_summary\.json is missing"):
         _finished_demo(tmp_path)
     (tmp_path / "collect_summary.json").write_text(json.dumps({"request": {"tasks": ["push", "reach"]}}))
     (tmp_path / "eval").mkdir()

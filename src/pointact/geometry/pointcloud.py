@@ -204,7 +204,7 @@ class PointCloudConfig:
         if self.features not in FEATURE_LAYOUTS:
             raise ValueError(f"features must be one of {sorted(FEATURE_LAYOUTS)}, got {self.features!r}")
         a, b = (int(v) for v in self.ee_state_slice)
-        if not 0 <= a or b - a != 3:
+        if a < 0 or b - a != 3:
             raise ValueError(f"ee_state_slice must be (start, start + 3) state columns, got {self.ee_state_slice}")
         object.__setattr__(self, "ee_state_slice", (a, b))
         if self.cameras is not None:
