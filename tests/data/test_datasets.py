@@ -263,3 +263,17 @@ def test_dataloader_worker_processes_match_serial_reads(tiny_store):
     actions = torch.cat([b["action"] for b in loader])
     serial = np.stack([ds[i]["action"] for i in range(len(ds))])
     np.testing.assert_array_equal(actions.numpy(), serial)
+
+
+def test_feature_stats_cover_evenly_spaced_samples():
+    from pointact.data import compute_feature_stats
+
+    samples = [{"feat": np.full((3 + i, 2), [i, -2.0 * i], np.float32)} for i in range(10)]
+    every = compute_feature_stats(samples, max_samples=100)
+    all_rows = np.concatenate([s["feat"] for s in samples])
+    np.testing.assert_allclose(every.mean, all_rows.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(every.std, all_rows.std(0), rtol=1e-6)
+    two = compute_feature_stats(samples, max_samples=2)  # the first and the last sample
+    np.testing.assert_allclose(two.mean, np.concatenate([samples[0]["feat"], samples[9]["feat"]]).mean(0), rtol=1e-6)
+    with pytest.raises(ValueError, match="dataset is empty"):
+        compute_feature_stats([])

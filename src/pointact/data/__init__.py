@@ -5,7 +5,7 @@ Public API: ``EpisodeWriter``, ``EpisodeStore``, ``StoreMetadata``, ``StoreError
 ``RandomYawRotation``, ``RandomTranslation``, ``PointJitter``, ``ColorJitter``, ``SelectImages``,
 ``DropKeys``, ``StateActionLayout``, ``Segment``); ``ChunkDataset``, ``KeyframeDataset``,
 ``make_transforms``, ``make_dataset``, ``collate_samples``, ``compute_dataset_stats``,
-``keyframes_from_signals``; ``import_lerobot``.
+``compute_feature_stats``, ``keyframes_from_signals``; ``import_lerobot``.
 
 Names load lazily, so ``from pointact.data.config import DataConfig`` imports neither torch nor zarr.
 """
@@ -24,7 +24,7 @@ _NAMES = {
     ),
     "datasets": (
         "ChunkDataset", "KeyframeDataset", "make_transforms", "make_dataset", "collate_samples",
-        "compute_dataset_stats", "keyframes_from_signals",
+        "compute_dataset_stats", "compute_feature_stats", "keyframes_from_signals",
     ),
     "lerobot": ("import_lerobot",),
 }

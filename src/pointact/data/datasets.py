@@ -271,6 +271,19 @@ def compute_dataset_stats(store: EpisodeStore | str | os.PathLike, keys: Sequenc
     return out
 
 
+def compute_feature_stats(dataset: Dataset, max_samples: int = 256) -> NormStats:
+    """Statistics of the per-point ``feat`` columns of up to ``max_samples`` evenly spaced samples.
+
+    Clouds are built by the dataset's own transforms, so the statistics describe exactly what the
+    policy sees (``PolicyConfig.feat_norm``).
+    """
+    n = len(dataset)
+    if n == 0:
+        raise ValueError("the dataset is empty: no point features to compute statistics from")
+    idx = np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(np.int64))
+    return compute_norm_stats(np.concatenate([np.asarray(dataset[int(i)]["feat"], np.float32) for i in idx]))
+
+
 _STACK_KEYS = {"state": torch.float32, "action": torch.float32, "action_is_pad": torch.bool}
 _SCALAR_KEYS = ("episode_index", "frame_index", "keyframe_index", "aug_yaw_rad")
 

@@ -140,18 +140,6 @@ def build_training_data(cfg: TrainConfig) -> tuple[Any, Callable | None, dict[st
     return dataset, pdata.collate_samples, stats
 
 
-def compute_feat_stats(dataset: Any, max_samples: int = 256) -> Any:
-    """Statistics of the per-point ``feat`` columns over up to ``max_samples`` evenly spaced samples."""
-    from pointact.policy.normalize import compute_norm_stats
-
-    n = len(dataset)
-    if n == 0:
-        raise ValueError("the dataset is empty: no point features to compute statistics from")
-    idx = np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(np.int64))
-    feats = [np.asarray(dataset[int(i)]["feat"], dtype=np.float32) for i in idx]
-    return compute_norm_stats(np.concatenate(feats))
-
-
 def _policy_config_for_training(cfg: TrainConfig) -> Any:
     """``cfg.policy`` with the training switches that live in the policy config (gradient checkpointing)."""
     policy_cfg = cfg.policy
@@ -296,7 +284,9 @@ def train(
         _enable_gradient_checkpointing(policy)
     if stats is not None and loaded is None and hasattr(policy, "set_norm_stats"):
         if getattr(policy, "uses_feat_stats", False):
-            stats = {**stats, "feat": compute_feat_stats(dataset)}
+            from pointact.data import compute_feature_stats
+
+            stats = {**stats, "feat": compute_feature_stats(dataset)}
         policy.set_norm_stats(stats)
     vlm_cache = _make_vlm_cache(cfg, policy)
     if loaded is not None:
