@@ -196,6 +196,25 @@ def test_make_dataset_collate_and_dataloader(tiny_store):
     np.testing.assert_array_equal(a["feat"], feat)
 
 
+def test_task_repeat_oversamples_whole_episodes_for_training_only(tiny_store):
+    # episodes 0, 1, 2 of tasks t0, t1, t2 have 5, 3, 7 frames
+    cfg = _cfg(tiny_store, task_repeat={"t1": 3})
+    ds = make_dataset(cfg, train=True)
+    assert ds.episodes.tolist() == [0, 1, 1, 1, 2] and len(ds) == 5 + 3 * 3 + 7
+    frames = ds.frames.tolist()
+    assert frames.count(5) == 3 and frames.count(0) == 1  # frame 5 opens episode 1
+    assert ds.frames[5] == ds.frames[8] == 5  # the same frame twice, each with its own augmentation draws
+    assert not np.array_equal(ds[5]["coord"], ds[8]["coord"])
+    assert len(make_dataset(cfg, train=False)) == 15  # evaluation reads each frame once
+    sub = make_dataset(_cfg(tiny_store, task_repeat={"t2": 2}, episodes=(1, 2)), train=True)
+    assert sub.episodes.tolist() == [1, 2, 2]
+    with pytest.raises(ValueError, match=r"does not hold; its tasks are \['t0', 't1', 't2'\]"):
+        make_dataset(_cfg(tiny_store, task_repeat={"pick-place": 2}))
+    with pytest.raises(ValueError, match="integers >= 1"):
+        _cfg(tiny_store, task_repeat={"t1": 0})
+    assert DataConfig.from_dict(cfg.to_dict()) == cfg
+
+
 def test_collate_mixed_sizes_and_vlm_tokens():
     samples = []
     for n, L in ((5, 2), (9, 4)):

@@ -72,6 +72,9 @@ class DataConfig:
         keyframes_from: name of a per-frame bool extra (``frames/extra/<name>``) marking
             keyframes; set it to get a :class:`~pointact.data.datasets.KeyframeDataset`.
         episodes: restrict to these episode indices (``None`` = all).
+        task_repeat: oversampling, ``{task: k}``: every episode of ``task`` appears ``k`` times per
+            epoch (``k >= 1``; unnamed tasks once). Tasks that need finer behaviour than the rest of
+            a multi-task mix (e.g. locating a small object) get more of the same training budget.
         seed: base seed of the per-sample augmentation randomness (``None`` = OS entropy).
     """
 
@@ -85,6 +88,7 @@ class DataConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     keyframes_from: str | None = None
     episodes: tuple[int, ...] | None = None
+    task_repeat: dict[str, int] | None = None
     seed: int | None = None
 
     def __post_init__(self) -> None:
@@ -101,6 +105,13 @@ class DataConfig:
         object.__setattr__(self, "vlm_cameras", tuple(self.vlm_cameras))
         if self.episodes is not None:
             object.__setattr__(self, "episodes", tuple(int(e) for e in self.episodes))
+        if self.task_repeat is not None:
+            if not isinstance(self.task_repeat, dict):
+                raise ValueError(f"data.task_repeat must be a {{task: times}} mapping, got {self.task_repeat!r}")
+            bad = {t: k for t, k in self.task_repeat.items() if int(k) != k or k < 1}
+            if bad:
+                raise ValueError(f"data.task_repeat counts must be integers >= 1, got {bad}")
+            object.__setattr__(self, "task_repeat", {str(t): int(k) for t, k in self.task_repeat.items()})
         for name, typ in (("point_cloud", PointCloudConfig), ("layout", StateActionLayout),
                           ("augment", AugmentConfig)):
             val = getattr(self, name)

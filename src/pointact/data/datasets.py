@@ -46,6 +46,7 @@ __all__ = [
     "keyframes_from_signals",
     "make_dataset",
     "make_transforms",
+    "repeat_episodes_by_task",
 ]
 
 
@@ -249,10 +250,33 @@ def make_dataset(cfg: DataConfig, train: bool = True) -> ChunkDataset | Keyframe
         raise ValueError("data.root is empty; set it to the episode store path (pointact collect / import)")
     store = EpisodeStore(cfg.root)
     transforms = make_transforms(cfg, train, store.cameras)
+    episodes = cfg.episodes
+    if cfg.task_repeat and train:
+        episodes = repeat_episodes_by_task(store, episodes, cfg.task_repeat)
     if cfg.keyframes_from is not None:
         return KeyframeDataset(store, keyframe_key=cfg.keyframes_from, transforms=transforms,
-                               episodes=cfg.episodes, seed=cfg.seed)
-    return ChunkDataset(store, cfg.chunk_size, transforms, episodes=cfg.episodes, seed=cfg.seed)
+                               episodes=episodes, seed=cfg.seed)
+    return ChunkDataset(store, cfg.chunk_size, transforms, episodes=episodes, seed=cfg.seed)
+
+
+def repeat_episodes_by_task(store: EpisodeStore | str | os.PathLike, episodes: Sequence[int] | None,
+                            task_repeat: dict[str, int]) -> tuple[int, ...]:
+    """``episodes`` (``None`` = all) with every episode of task ``t`` listed ``task_repeat[t]`` times.
+
+    The datasets index samples by position in this list, so a repeated episode's copies are
+    distinct samples (their own augmentation draws) and the sampler's epochs stay exact.
+    """
+    s = _open(store)
+    tasks = np.asarray(s.tasks, dtype=object)
+    unknown = sorted(set(task_repeat) - set(tasks.tolist()))
+    if unknown:
+        raise ValueError(
+            f"data.task_repeat names tasks {unknown} that the store {s.path} does not hold; "
+            f"its tasks are {sorted(set(tasks.tolist()))}"
+        )
+    eps = np.arange(s.num_episodes) if episodes is None else np.asarray(list(episodes), dtype=np.int64)
+    counts = np.array([task_repeat.get(t, 1) for t in tasks[eps]], dtype=np.int64) if len(eps) else eps
+    return tuple(int(e) for e in np.repeat(eps, counts))
 
 
 def compute_dataset_stats(store: EpisodeStore | str | os.PathLike, keys: Sequence[str] = ("state", "action"),
