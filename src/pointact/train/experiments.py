@@ -289,7 +289,7 @@ def metaworld_demo() -> TrainConfig:
 
     # xyz, rgb and each point's offset from the hand (state[0:3]), standardised by feat_norm below:
     # measured on the demo suite (2400 steps, same seeds) 54% -> 65% -> 68% mean success
-    pc = metaworld_point_cloud_config(max_points=384, features="xyz_rgb_ee")
+    pc = metaworld_point_cloud_config(max_points=256, features="xyz_rgb_ee")
     chunk = 8
     policy = PointACTConfig.tiny(
         ptv3=tiny_ptv3_config(in_channels=pc.in_channels, patch_size=128),
@@ -318,7 +318,7 @@ def metaworld_demo() -> TrainConfig:
         data=data,
         optim=OptimConfig(lr=1e-3, weight_decay=1e-4, grad_clip_norm=1.0),
         schedule=ScheduleConfig(warmup_steps=50, decay="cosine", min_lr_ratio=0.05),
-        steps=2400,
+        steps=3600,
         global_batch_size=16,
         num_workers=1,
         mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
