@@ -269,12 +269,13 @@ def libero_spatial_pointact_unfrozen_vlm() -> TrainConfig:
 
 @register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")
 def metaworld_demo() -> TrainConfig:
-    """The ``pointact demo`` / ``make demo`` training run (CPU budget: ~10-15 minutes on 2 cores).
+    """The ``pointact demo`` / ``make demo`` training run (CPU budget: ~18 minutes on 2 cores).
 
     What keeps the problem small enough for minutes of CPU training (measured on the demo suite):
-    clouds of at most 384 points (1 cm voxels in the :data:`~pointact.envs.metaworld.WORKSPACE_MIN_M`
+    clouds of at most 256 points (1 cm voxels in the :data:`~pointact.envs.metaworld.WORKSPACE_MIN_M`
     box: table, back wall and upper arm cropped, so pick-place / push keep all ~220 points, 16 on the
-    puck), windows of 128 points (at most three per cloud: few appended action-token copies), the VLM context for action tokens only
+    puck; the door / drawer clouds are subsampled), windows of 128 points (at most two per cloud:
+    few appended action-token copies), the VLM context for action tokens only
     (``cross_attn_points=False``), H = 8 executed 4 at a time, mean/std-normalised state and
     actions, a small scene-translation augmentation, and a high learning rate for a tiny model.
     The VLM is the tiny offline Qwen2.5-VL with random weights (no download); its features are
@@ -288,7 +289,9 @@ def metaworld_demo() -> TrainConfig:
     from pointact.vlm.config import VLMConfig
 
     # xyz, rgb and each point's offset from the hand (state[0:3]), standardised by feat_norm below:
-    # measured on the demo suite (2400 steps, same seeds) 54% -> 65% -> 68% mean success
+    # measured on the demo suite (2400 steps, same seeds) 54% -> 65% -> 68% mean success. Reading the
+    # small puck from the cloud is learned late in a six-task mix: 256 instead of 384 points makes a
+    # step ~25% cheaper, and 3600 steps in about the same time took pick-place / push from 5% to 40% / 55%.
     pc = metaworld_point_cloud_config(max_points=256, features="xyz_rgb_ee")
     chunk = 8
     policy = PointACTConfig.tiny(
