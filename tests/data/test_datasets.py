@@ -210,6 +210,9 @@ def test_task_repeat_oversamples_whole_episodes_for_training_only(tiny_store):
     assert sub.episodes.tolist() == [1, 2, 2]
     with pytest.raises(ValueError, match=r"does not hold; its tasks are \['t0', 't1', 't2'\]"):
         make_dataset(_cfg(tiny_store, task_repeat={"pick-place": 2}))
+    with pytest.raises(ValueError, match="out of range: the store"):
+        make_dataset(_cfg(tiny_store, task_repeat={"t2": 2}, episodes=(1, 5)))
+    assert make_dataset(_cfg(tiny_store, task_repeat={"t2": 2}, episodes=()), train=True).episodes.tolist() == []
     with pytest.raises(ValueError, match="integers >= 1"):
         _cfg(tiny_store, task_repeat={"t1": 0})
     assert DataConfig.from_dict(cfg.to_dict()) == cfg

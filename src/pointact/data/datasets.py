@@ -54,6 +54,15 @@ def _open(store: EpisodeStore | str | os.PathLike) -> EpisodeStore:
     return store if isinstance(store, EpisodeStore) else EpisodeStore(store)
 
 
+def _episode_indices(store: EpisodeStore, episodes: Sequence[int] | None) -> np.ndarray:
+    """``episodes`` as int64 ``(E,)`` (``None`` = all of the store's), checked against the store."""
+    n = store.num_episodes
+    eps = np.arange(n) if episodes is None else np.asarray(list(episodes), dtype=np.int64)
+    if len(eps) and (eps.min() < 0 or eps.max() >= n):
+        raise ValueError(f"episodes {eps.tolist()} out of range: the store {store.path} has {n} episodes")
+    return eps
+
+
 class _StoreDataset(Dataset):
     """Shared plumbing: store, episode subset, per-sample rng, transforms."""
 
@@ -62,11 +71,7 @@ class _StoreDataset(Dataset):
         self.transforms = transforms
         self.seed = seed
         self.epoch = 0
-        n = self.store.num_episodes
-        eps = np.arange(n) if episodes is None else np.asarray(list(episodes), dtype=np.int64)
-        if len(eps) and (eps.min() < 0 or eps.max() >= n):
-            raise ValueError(f"episodes {eps.tolist()} out of range: the store {self.store.path} has {n} episodes")
-        self.episodes = eps
+        self.episodes = _episode_indices(self.store, episodes)
 
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation randomness of a seeded dataset (call once per epoch)."""
@@ -274,8 +279,8 @@ def repeat_episodes_by_task(store: EpisodeStore | str | os.PathLike, episodes: S
             f"data.task_repeat names tasks {unknown} that the store {s.path} does not hold; "
             f"its tasks are {sorted(set(tasks.tolist()))}"
         )
-    eps = np.arange(s.num_episodes) if episodes is None else np.asarray(list(episodes), dtype=np.int64)
-    counts = np.array([task_repeat.get(t, 1) for t in tasks[eps]], dtype=np.int64) if len(eps) else eps
+    eps = _episode_indices(s, episodes)
+    counts = np.array([task_repeat.get(t, 1) for t in tasks[eps]], dtype=np.int64)
     return tuple(int(e) for e in np.repeat(eps, counts))
 
 
