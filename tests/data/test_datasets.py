@@ -14,7 +14,6 @@ from pointact.data import (
     compute_dataset_stats,
     keyframes_from_signals,
     make_dataset,
-    make_transforms,
 )
 from pointact.data.transforms import Segment, StateActionLayout
 from pointact.geometry import PointCloudConfig
@@ -186,11 +185,11 @@ def test_make_dataset_collate_and_dataloader(tiny_store):
     assert batch["action_is_pad"].dtype == torch.bool and batch["instruction"] == ["task 0"] * 3
     assert len(batch["images"]) == 3 and batch["images"][0][0].dtype == np.uint8
     # Inference chain: no augmentation, deterministic, and the cloud is exactly make_point_cloud's.
+    from pointact.data.processor import Preprocessor
     from pointact.geometry import make_point_cloud
 
-    infer = make_transforms(cfg, train=False)
     raw = EpisodeStore(tiny_store).get_frame(2)
-    a = infer(raw, None)
+    a = Preprocessor(ds.processor).sample(raw)
     coord, feat = make_point_cloud(raw, cfg.point_cloud)
     np.testing.assert_array_equal(a["coord"], coord)
     np.testing.assert_array_equal(a["feat"], feat)

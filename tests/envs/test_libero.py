@@ -77,19 +77,20 @@ def tiny_policy_fn():
     """A real (untrained) tiny PointACT behind the harness' raw-obs -> chunk interface."""
     import torch
 
+    from pointact.data.config import DataConfig
+    from pointact.data.processor import CheckpointPolicy, build_processor
     from pointact.envs.libero import libero_point_cloud_config
-    from pointact.eval.metaworld import observations_to_batch
     from pointact.policy import PointACTConfig, make_policy
 
     cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=16, n_action_steps=8,
                               point_cloud=libero_point_cloud_config(max_points=512, cameras=("agentview",)))
-    policy = make_policy(cfg).eval()
+    model = CheckpointPolicy(make_policy(cfg), build_processor(cfg, DataConfig(vlm_cameras=("agentview",))))
     calls = []
 
     def fn(obs):
         calls.append(obs)
         with torch.no_grad():
-            return policy.predict_action_chunk(observations_to_batch([obs], cfg, ("agentview",)))[0].numpy()
+            return model.predict([obs])[0]
 
     return fn, calls
 

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from pointact.client import ActionChunkBroker, ServerError, WebsocketClientPolicy
+from pointact.data.config import DataConfig
+from pointact.data.processor import CheckpointPolicy, build_processor, load_processor, write_processor
 from pointact.serve import validate_observation
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT
@@ -48,6 +50,7 @@ def served(request, tmp_path_factory):
     })
     directory = tmp_path_factory.mktemp(f"ckpt-{request.param}")
     policy.save_pretrained(directory)
+    write_processor(directory, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS)))  # as training does
     argv = python_module_argv("pointact.cli.main", "serve", str(directory), "--port", "0", "--threads", "1")
     srv = ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT).start(wait=False)
     try:
@@ -57,11 +60,15 @@ def served(request, tmp_path_factory):
         srv.__exit__(None, None, None)
 
 
-def test_served_chunks_equal_in_process_predict_action_chunk(served):
+def _runner(policy, directory):
     from pointact.serve.policy_runner import PolicyCheckpointRunner
 
-    srv, policy, _ = served
-    runner = PolicyCheckpointRunner(policy, CAMERAS)
+    return PolicyCheckpointRunner(CheckpointPolicy(policy, load_processor(directory, policy.config)))
+
+
+def test_served_chunks_equal_in_process_predict_action_chunk(served):
+    srv, policy, directory = served
+    runner = _runner(policy, directory)
     rng = np.random.default_rng(1)
     observations = [_obs(rng, use_points=use_points) for use_points in (False, True)]
     # expectations first: the server loads the checkpoint meanwhile
@@ -72,6 +79,8 @@ def test_served_chunks_equal_in_process_predict_action_chunk(served):
     with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
         meta = client.get_server_metadata()
         assert (meta["action_dim"], meta["chunk_size"]) == (A, policy.config.chunk_size)
+        assert meta["processor"] == runner.processor.to_dict()
+        assert meta["observation_schema"]["images"]["cameras"] == list(CAMERAS)
         assert meta["policy_type"] == policy.config.policy_type
         for obs, want in zip(observations, expected):
             reply = client.infer(obs, timeout_s=60)
@@ -101,9 +110,8 @@ def test_metaworld_closed_loop_through_the_server(served):
     pytest.importorskip("metaworld", reason="needs the sim extra: pip install 'pointact[sim]'")
     from pointact.client.runtime import run_episode
     from pointact.envs.metaworld import MetaWorldEnv
-    from pointact.serve.policy_runner import PolicyCheckpointRunner
 
-    srv, policy, _ = served
+    srv, policy, directory = served
     env = MetaWorldEnv(task="reach", max_episode_steps=6)
     try:
         with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
@@ -112,7 +120,7 @@ def test_metaworld_closed_loop_through_the_server(served):
         assert result["actions"].shape == (6, A) and np.isfinite(result["actions"]).all()
         # the first chunk is what the policy predicts in-process for the first frame
         obs, _ = env.reset(seed=3)
-        runner = PolicyCheckpointRunner(policy, CAMERAS)
+        runner = _runner(policy, directory)
         batch = runner.make_batch(validate_observation(obs, runner.spec))
         first = policy.predict_action_chunk(batch)[0].numpy()
         np.testing.assert_allclose(result["actions"][:2], first[:2], rtol=1e-4, atol=1e-5)
@@ -120,34 +128,68 @@ def test_metaworld_closed_loop_through_the_server(served):
         env.close()
 
 
-def test_load_runner_takes_cameras_and_image_size_from_train_config(served, tmp_path):
+def test_missing_camera_is_named_with_the_checkpoints_cameras(served):
+    srv, _, _ = served
+    obs = _obs(np.random.default_rng(4))
+    del obs["images"]["topview"]
+    with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client, pytest.raises(
+        ServerError, match=r"missing cameras \['topview'\].*this policy needs \['corner4', 'topview'\]"
+    ):
+        client.infer(obs)
+
+
+def test_legacy_checkpoint_gets_its_processor_from_train_config(served, tmp_path, caplog):
+    """A checkpoint written before processor.json: rebuilt from train_config.json (tagged, as `pointact train`
+    writes it) with a warning; without any camera information it is refused with how to fix it."""
     import json
     import shutil
 
-    from pointact.data.config import DataConfig
     from pointact.serve.policy_runner import load_runner
+    from pointact.train.config import config_to_dict
 
     _, policy, directory = served
     ckpt = tmp_path / "ckpt"
     shutil.copytree(directory, ckpt)
+    (ckpt / "processor.json").unlink()
     data = DataConfig(root="/somewhere/else", vlm_cameras=("topview", "corner4"), image_size=64)
-    (ckpt / "train_config.json").write_text(json.dumps({"name": "run", "data": data.to_dict()}))
-    runner = load_runner(ckpt)
-    assert runner.image_cameras == ("topview", "corner4")
-    assert runner.data_config.image_size == 64
-    assert runner.data_config.point_cloud == policy.config.point_cloud  # the checkpoint's recipe wins
+    (ckpt / "train_config.json").write_text(json.dumps({"name": "run", "data": config_to_dict(data)}))
+    with caplog.at_level("WARNING"):
+        runner = load_runner(ckpt)
+    assert "no processor.json" in caplog.text and "write_processor" in caplog.text
+    p = runner.processor
+    assert p.image_cameras == ("topview", "corner4") and p.image_size == 64 and p.source.startswith("rebuilt")
+    assert p.point_cloud == policy.config.point_cloud  # the checkpoint's recipe
     batch = runner.make_batch(validate_observation(_obs(np.random.default_rng(3)), runner.spec))
     assert [v.shape for v in batch["images"][0]] == [(64, 64, 3), (64, 64, 3)]
     if policy.config.uses_points:
         assert 0 < batch["coord"].shape[0] <= policy.config.point_cloud.max_points
     else:  # GR00T(arch) without points: no cloud is built
         assert "coord" not in batch
-    # What `pointact train` writes: nested configs tagged with "_type" (config_to_dict).
-    from pointact.train.config import config_to_dict
-
-    (ckpt / "train_config.json").write_text(json.dumps({"name": "run", "data": config_to_dict(data)}))
-    tagged = load_runner(ckpt)
-    assert tagged.image_cameras == ("topview", "corner4")
-    assert tagged.data_config.image_size == 64
     (ckpt / "train_config.json").unlink()
-    assert load_runner(ckpt).image_cameras == CAMERAS  # falls back to point_cloud.cameras
+    assert load_runner(ckpt).processor.image_cameras == CAMERAS  # falls back to point_cloud.cameras
+    cfg = json.loads((ckpt / "config.json").read_text())
+    cfg["point_cloud"]["cameras"] = None
+    (ckpt / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="does not say which cameras it was trained on"):
+        load_runner(ckpt)
+
+
+def test_processor_that_disagrees_with_the_policy_is_refused(served, tmp_path):
+    import json
+    import shutil
+
+    from pointact.policy.processor import ProcessorMismatchError
+    from pointact.serve.policy_runner import load_runner
+
+    _, policy, directory = served
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(directory, ckpt)
+    d = json.loads((ckpt / "processor.json").read_text())
+    d["chunk_size"] = policy.config.chunk_size + 4
+    d["n_action_steps"] = 1
+    (ckpt / "processor.json").write_text(json.dumps(d))
+    want = rf"chunk_size: processor.json has {policy.config.chunk_size + 4}, config.json has {policy.config.chunk_size}"
+    with pytest.raises(ProcessorMismatchError, match=want):
+        load_runner(ckpt)
+    with pytest.raises(ValueError, match=r"differ from the VLM views \('corner4', 'topview'\)"):
+        load_runner(directory, cameras=("topview",))

@@ -4,8 +4,10 @@ Public API: ``EpisodeWriter``, ``EpisodeStore``, ``StoreMetadata``, ``StoreError
 ``DataConfig``, ``AugmentConfig`` (torch-free configs); transforms (``Compose``, ``PointCloud``,
 ``RandomYawRotation``, ``RandomTranslation``, ``PointJitter``, ``ColorJitter``, ``SelectImages``,
 ``DropKeys``, ``StateActionLayout``, ``Segment``); ``ChunkDataset``, ``KeyframeDataset``,
-``make_transforms``, ``make_dataset``, ``collate_samples``, ``compute_dataset_stats``,
-``compute_feature_stats``, ``keyframes_from_signals``; ``import_lerobot``.
+``make_dataset``, ``collate_samples``, ``compute_dataset_stats``, ``compute_feature_stats``,
+``keyframes_from_signals``; the checkpoint's inference chain (``build_processor``,
+``processor_transforms``, ``Preprocessor``, ``load_processor``, ``write_processor``,
+``CheckpointPolicy``, ``load_checkpoint_policy``); ``import_lerobot``.
 
 Names load lazily, so ``from pointact.data.config import DataConfig`` imports neither torch nor zarr.
 """
@@ -23,8 +25,12 @@ _NAMES = {
         "SelectImages", "DropKeys", "ImageJitter", "StateActionLayout", "Segment", "Transform", "apply_rigid_to_sample",
     ),
     "datasets": (
-        "ChunkDataset", "KeyframeDataset", "make_transforms", "make_dataset", "collate_samples",
+        "ChunkDataset", "KeyframeDataset", "make_dataset", "collate_samples",
         "compute_dataset_stats", "compute_feature_stats", "keyframes_from_signals",
+    ),
+    "processor": (
+        "CheckpointPolicy", "Preprocessor", "build_processor", "load_checkpoint_policy", "load_processor",
+        "processor_transforms", "write_processor",
     ),
     "lerobot": ("import_lerobot",),
 }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -11,6 +12,15 @@ from pointact.data.transforms import StateActionLayout
 from pointact.geometry.pointcloud import PointCloudConfig
 
 __all__ = ["AugmentConfig", "DataConfig"]
+
+
+def _untag(obj: Any) -> Any:
+    """Drop the ``"_type"`` entries ``pointact.train.config.config_to_dict`` adds to nested configs."""
+    if isinstance(obj, dict):
+        return {k: _untag(v) for k, v in obj.items() if k != "_type"}
+    if isinstance(obj, list):
+        return [_untag(v) for v in obj]
+    return obj
 
 
 @dataclass(frozen=True)
@@ -63,10 +73,17 @@ class DataConfig:
     Attributes:
         root: path of the episode store (``pointact.data.store``).
         chunk_size: H, actions per sample (``a_t .. a_{t+H-1}``); keyframe datasets use 1.
-        point_cloud: the cloud recipe (also saved in the policy config for inference).
-        use_points: build ``coord`` / ``feat`` (False for image-only baselines).
+            ``None`` (default) = the policy's ``chunk_size``.
+        point_cloud: the cloud recipe; ``None`` (default) = the policy's ``point_cloud``.
+        use_points: build ``coord`` / ``feat``; ``None`` (default) = whether the policy reads points.
         vlm_cameras: cameras whose RGB goes to the VLM, in order; ``()`` = all store cameras.
-        image_size: VLM input side (pixels); ``None`` keeps the recorded size.
+        image_size: data-side resize of the VLM views (pixels, bilinear); ``None`` (default) = the
+            policy VLM's ``image_size`` (the recorded size without a VLM).
+
+        The three policy facts (``chunk_size``, ``point_cloud``, ``use_points``) have one source,
+        the policy configuration: :meth:`resolve` fills them in and refuses an explicit value that
+        disagrees with the policy (the error names both). ``image_size`` and ``vlm_cameras`` are
+        written into the checkpoint's processor (``pointact.policy.processor``).
         layout: geometric meaning of state / action columns, for rotation augmentation.
         augment: training augmentation.
         keyframes_from: name of a per-frame bool extra (``frames/extra/<name>``) marking
@@ -79,11 +96,11 @@ class DataConfig:
     """
 
     root: str = ""
-    chunk_size: int = 16
-    point_cloud: PointCloudConfig = field(default_factory=PointCloudConfig)
-    use_points: bool = True
+    chunk_size: int | None = None
+    point_cloud: PointCloudConfig | None = None
+    use_points: bool | None = None
     vlm_cameras: tuple[str, ...] = ()
-    image_size: int | None = 256
+    image_size: int | None = None
     layout: StateActionLayout = field(default_factory=StateActionLayout)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     keyframes_from: str | None = None
@@ -92,9 +109,9 @@ class DataConfig:
     seed: int | None = None
 
     def __post_init__(self) -> None:
-        if int(self.chunk_size) != self.chunk_size or self.chunk_size < 1:
-            raise ValueError(f"data.chunk_size must be a positive integer, got {self.chunk_size}")
-        if self.keyframes_from is not None and self.chunk_size != 1:
+        if self.chunk_size is not None and (int(self.chunk_size) != self.chunk_size or self.chunk_size < 1):
+            raise ValueError(f"data.chunk_size must be a positive integer or None (the policy's), got {self.chunk_size}")
+        if self.keyframes_from is not None and self.chunk_size not in (None, 1):
             raise ValueError(
                 f"keyframe datasets predict one target (H = 1); set data.chunk_size=1, got {self.chunk_size}"
             )
@@ -115,24 +132,59 @@ class DataConfig:
         for name, typ in (("point_cloud", PointCloudConfig), ("layout", StateActionLayout),
                           ("augment", AugmentConfig)):
             val = getattr(self, name)
+            if val is None and name == "point_cloud":
+                continue
             if isinstance(val, dict):
                 val = typ.from_dict(val) if hasattr(typ, "from_dict") else typ(**val)
                 object.__setattr__(self, name, val)
             if not isinstance(val, typ):
                 raise ValueError(f"data.{name} must be a {typ.__name__}, got {type(val).__name__}")
 
+    def resolve(self, policy_config: Any) -> DataConfig:
+        """This config with ``chunk_size``, ``point_cloud``, ``use_points`` and ``image_size`` taken
+        from ``policy_config`` (a ``pointact.policy`` ``PolicyConfig``).
+
+        An explicit value that disagrees with the policy raises ``ValueError`` naming both values.
+        """
+        vlm = getattr(policy_config, "vlm", None)
+        want = {
+            "chunk_size": policy_config.chunk_size,
+            "point_cloud": policy_config.point_cloud,
+            "use_points": bool(policy_config.uses_points),
+        }
+        updates: dict[str, Any] = {}
+        for key, value in want.items():
+            have = getattr(self, key)
+            if have is None:
+                updates[key] = value
+            elif key == "point_cloud" and not want["use_points"]:
+                continue
+            elif have != value:
+                raise ValueError(
+                    f"data.{key} ({have!r}) differs from policy.{key} ({value!r}); the policy configuration is the "
+                    f"one source of it: drop data.{key} (or set --data.{key}=null) and set --policy.{key}=..."
+                )
+        if self.image_size is None and vlm is not None:
+            updates["image_size"] = int(vlm.image_size)
+        chunk = updates.get("chunk_size", self.chunk_size)
+        if self.keyframes_from is not None and chunk != 1:
+            raise ValueError(f"keyframe datasets predict one target (H = 1); set policy.chunk_size=1, got {chunk}")
+        return dataclasses.replace(self, **updates) if updates else self
+
     def yaw_centre(self) -> tuple[float, float, float]:
         """The augmentation rotation centre: explicit, else the workspace centre, else the origin."""
         if self.augment.yaw_centre is not None:
             return self.augment.yaw_centre
-        return self.point_cloud.workspace_center or (0.0, 0.0, 0.0)
+        pc = self.point_cloud
+        return (pc.workspace_center if pc is not None else None) or (0.0, 0.0, 0.0)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DataConfig:
-        d = dict(d)
+        """Inverse of :meth:`to_dict`; also reads the ``"_type"``-tagged form of ``train_config.json``."""
+        d = _untag(dict(d))
         if isinstance(d.get("augment"), dict):
             aug = dict(d["augment"])
             for k in ("yaw_centre", "translation_m"):

@@ -4,9 +4,10 @@
   past the episode end the last action is repeated and ``action_is_pad`` is True.
 - :class:`KeyframeDataset`: ``H = 1``; the target of frame ``t`` is the action at the next
   keyframe strictly after ``t``.
-- :func:`make_transforms` builds the per-sample chain (cloud -> augment -> VLM images), the same
-  at training and at inference minus augmentation; :func:`collate_samples` makes the policy batch
-  of ``docs/architecture.md``; :func:`compute_dataset_stats` the normalisation statistics.
+- :func:`make_dataset` runs the run's processor (``pointact.data.processor``: cloud -> augment ->
+  VLM images), the same chain as at inference minus augmentation; :func:`collate_samples` makes
+  the policy batch of ``docs/architecture.md``; :func:`compute_dataset_stats` the normalisation
+  statistics.
 """
 
 from __future__ import annotations
@@ -22,18 +23,7 @@ from torch.utils.data import Dataset
 
 from pointact.data.config import DataConfig
 from pointact.data.store import EpisodeStore
-from pointact.data.transforms import (
-    ColorJitter,
-    Compose,
-    DropKeys,
-    ImageJitter,
-    PointCloud,
-    PointJitter,
-    RandomTranslation,
-    RandomYawRotation,
-    SelectImages,
-    Transform,
-)
+from pointact.data.transforms import Transform
 from pointact.policy.normalize import NormStats, compute_norm_stats
 
 logger = logging.getLogger(__name__)
@@ -45,7 +35,6 @@ __all__ = [
     "compute_dataset_stats",
     "keyframes_from_signals",
     "make_dataset",
-    "make_transforms",
     "repeat_episodes_by_task",
 ]
 
@@ -92,7 +81,7 @@ class ChunkDataset(_StoreDataset):
     Args:
         store: an :class:`EpisodeStore` or its path.
         chunk_size: H.
-        transforms: per-sample chain (e.g. :func:`make_transforms`), ``None`` = raw samples.
+        transforms: per-sample chain (e.g. ``processor_transforms``), ``None`` = raw samples.
         episodes: episode indices to use (``None`` = all).
         seed: augmentation seed (``None`` = fresh OS entropy per sample).
     """
@@ -222,46 +211,32 @@ class KeyframeDataset(_StoreDataset):
         return self._finish(sample, i)
 
 
-def make_transforms(cfg: DataConfig, train: bool, cameras: Sequence[str] | None = None) -> Compose:
-    """The per-sample chain: point cloud -> (train only) augmentation -> VLM image views -> drop params.
+def make_dataset(cfg: DataConfig, train: bool = True, policy_config: Any = None) -> ChunkDataset | KeyframeDataset:
+    """The dataset named by ``cfg``, its samples made by the run's processor (``train`` enables augmentation).
 
-    ``cameras``: store cameras, used when ``cfg.vlm_cameras`` is empty.
+    The processor (:func:`pointact.data.processor.build_processor` of ``policy_config``, ``cfg``
+    and the store's metadata) is the dataset's ``processor`` attribute: what training writes into
+    every checkpoint and what evaluation and serving run (augmentation off).
     """
-    pc = cfg.point_cloud
-    slices = pc.feature_slices()
-    chain: list[Transform] = []
-    if cfg.use_points:
-        chain.append(PointCloud(pc))
-    aug = cfg.augment
-    if train and aug.enabled:
-        if cfg.use_points or cfg.layout.state or cfg.layout.action:
-            chain.append(RandomYawRotation(cfg.layout, cfg.yaw_centre(), aug.max_yaw_rad, slices))
-            chain.append(RandomTranslation(cfg.layout, aug.translation_m, slices))
-        if cfg.use_points:
-            chain.append(PointJitter(aug.point_jitter_m, 2.5 * aug.point_jitter_m, slices))
-            if "rgb" in slices:
-                chain.append(ColorJitter(aug.color_brightness, aug.color_contrast, aug.color_shift, slices))
-    vlm = tuple(cfg.vlm_cameras) or tuple(cameras or ())
-    chain.append(SelectImages(vlm, cfg.image_size))
-    if train and aug.enabled and (aug.image_brightness or aug.image_contrast):
-        chain.append(ImageJitter(aug.image_brightness, aug.image_contrast))
-    chain.append(DropKeys(("K_cam", "T_world_cam", "depths", "points")))
-    return Compose(tuple(chain))
+    from pointact.data.processor import build_processor, processor_transforms
 
-
-def make_dataset(cfg: DataConfig, train: bool = True) -> ChunkDataset | KeyframeDataset:
-    """The dataset named by ``cfg`` with :func:`make_transforms` (``train`` enables augmentation)."""
     if not cfg.root:
         raise ValueError("data.root is empty; set it to the episode store path (pointact collect / import)")
     store = EpisodeStore(cfg.root)
-    transforms = make_transforms(cfg, train, store.cameras)
+    processor = build_processor(policy_config, cfg, store)
+    resolved = cfg.resolve(policy_config) if policy_config is not None else cfg
+    transforms = processor_transforms(processor, resolved.augment if train else None, resolved.layout,
+                                      resolved.yaw_centre())
     episodes = cfg.episodes
     if cfg.task_repeat and train:
         episodes = repeat_episodes_by_task(store, episodes, cfg.task_repeat)
     if cfg.keyframes_from is not None:
-        return KeyframeDataset(store, keyframe_key=cfg.keyframes_from, transforms=transforms,
-                               episodes=episodes, seed=cfg.seed)
-    return ChunkDataset(store, cfg.chunk_size, transforms, episodes=episodes, seed=cfg.seed)
+        ds = KeyframeDataset(store, keyframe_key=cfg.keyframes_from, transforms=transforms,
+                             episodes=episodes, seed=cfg.seed)
+    else:
+        ds = ChunkDataset(store, processor.chunk_size, transforms, episodes=episodes, seed=cfg.seed)
+    ds.processor = processor
+    return ds
 
 
 def repeat_episodes_by_task(store: EpisodeStore | str | os.PathLike, episodes: Sequence[int] | None,
@@ -318,7 +293,7 @@ _SCALAR_KEYS = ("episode_index", "frame_index", "keyframe_index", "aug_yaw_rad")
 
 
 def collate_samples(samples: list[dict]) -> dict[str, Any]:
-    """Samples (after :func:`make_transforms`) -> the policy batch of ``docs/architecture.md``.
+    """Samples (after the processor's transforms) -> the policy batch of ``docs/architecture.md``.
 
     ``coord (N_total, 3)`` / ``feat (N_total, C)`` concatenated with cumulative ``offset (B,)``
     int64 (no padding); ``state (B, S)``, ``action (B, H, A)`` float32, ``action_is_pad (B, H)``

@@ -2,7 +2,7 @@
 
 A transform is called as ``t(sample, rng)`` and returns a new dict (inputs are not mutated);
 ``rng`` is a ``numpy.random.Generator`` (``None`` = deterministic, e.g. at inference, where
-augmentations are skipped by :func:`make_transforms` anyway). :class:`Compose` chains them.
+augmentations are skipped by ``pointact.data.processor.processor_transforms`` anyway). :class:`Compose` chains them.
 
 Sample keys (see ``docs/architecture.md``): the raw observation (``images``, ``depths``,
 ``K_cam``, ``T_world_cam``, ``state (S,)``, ``instruction``), and for training ``action (H, A)``

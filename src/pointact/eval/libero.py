@@ -185,25 +185,21 @@ def run_libero_episodes(fn: ObsChunkFn, cfg: LiberoEvalConfig, plan: Sequence[tu
 
 
 # ------------------------------------------------------------------------------ policies
-def checkpoint_chunk_fn(checkpoint: str | Path, device: str = "cpu",
-                        cameras: Sequence[str] = ("agentview",)) -> ObsChunkFn:
-    """Load a ``save_pretrained`` checkpoint: raw obs -> batch of one -> ``predict_action_chunk``."""
-    import torch
+def checkpoint_chunk_fn(checkpoint: str | Path, device: str = "cpu", cameras: Sequence[str] = ("agentview",),
+                        image_size: int | None = None) -> ObsChunkFn:
+    """Load a checkpoint (policy + processor): raw obs -> the processor's batch of one -> ``predict_action_chunk``.
 
-    from pointact.eval.metaworld import observations_to_batch
-    from pointact.policy import load_policy
+    ``cameras`` / ``image_size``: what the simulator renders; they must cover the processor's
+    cameras at the recorded size (checked here). ``cameras`` also names the VLM views of a
+    checkpoint written before processors existed, when its run does not.
+    """
+    from pointact.data.processor import load_checkpoint_policy
 
-    path = Path(checkpoint)
-    if not (path / "config.json").is_file():
-        raise ValueError(f"{path} is not a checkpoint directory (no config.json); pass a save_pretrained directory")
-    policy = load_policy(path).to(device).eval()
-    cloud = getattr(policy.config, "point_cloud", None)
-    image_cams = tuple(getattr(cloud, "cameras", None) or cameras)
+    model = load_checkpoint_policy(checkpoint, device=device, legacy_cameras=tuple(cameras))
+    model.processor.check_render(tuple(cameras), image_size, "the evaluation env")
 
     def fn(obs: dict[str, Any]) -> np.ndarray:
-        batch = observations_to_batch([obs], policy.config, image_cams)
-        with torch.no_grad():
-            return policy.predict_action_chunk(batch)[0].float().cpu().numpy()
+        return model.predict([obs])[0]
 
     return fn
 
@@ -217,7 +213,7 @@ def _worker_init(checkpoint: str, device: str, cfg_dict: dict[str, Any]) -> None
 
     torch.set_num_threads(1)
     cfg = LiberoEvalConfig(**cfg_dict)
-    _WORKER.update(cfg=cfg, fn=checkpoint_chunk_fn(checkpoint, device, cfg.cameras))
+    _WORKER.update(cfg=cfg, fn=checkpoint_chunk_fn(checkpoint, device, cfg.cameras, cfg.image_size))
 
 
 def _worker_run(job: tuple[int, int]) -> dict[str, Any]:
@@ -338,7 +334,7 @@ def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tas
         records.append(record)
 
     if plan and cfg.workers == 1:
-        fn = policy_fn or checkpoint_chunk_fn(checkpoint, device, cfg.cameras)
+        fn = policy_fn or checkpoint_chunk_fn(checkpoint, device, cfg.cameras, cfg.image_size)
         run_libero_episodes(fn, cfg, plan, on_result=append, progress=progress)
     elif plan:
         import multiprocessing as mp

@@ -35,10 +35,7 @@ __all__ = [
     "evaluate_metaworld",
     "expert_chunk_fn",
     "format_results_table",
-    "load_batch_fn",
-    "observations_to_batch",
     "policy_chunk_fn",
-    "training_batch_fn",
 ]
 
 #: ``fn(observations, envs) -> float32 (B, H, A)`` action chunks in robot units, one per env.
@@ -98,75 +95,13 @@ class EvalConfig:
 
 
 # --------------------------------------------------------------------------- chunk functions
-def observations_to_batch(observations: list[dict[str, Any]], policy_config: Any,
-                          image_cameras: Sequence[str]) -> dict[str, Any]:
-    """Raw observations (one per env) -> the collated policy batch of ``docs/architecture.md``.
-
-    The point cloud uses the checkpoint's own recipe (``policy_config.point_cloud``) without an
-    rng, i.e. the deterministic, augmentation-free path of the training pipeline.
-    ``coord (N_total, 3)``, ``feat (N_total, C)``, ``offset (B,)`` cumulative, ``state (B, S)``,
-    ``images`` (per sample, views in ``image_cameras`` order), ``instruction``.
-    """
-    import torch
-
-    batch: dict[str, Any] = {
-        "state": torch.from_numpy(np.stack([np.asarray(o["state"], np.float32) for o in observations])),
-        "images": [[o["images"][c] for c in image_cameras] for o in observations],
-        "instruction": [o["instruction"] for o in observations],
-    }
-    if getattr(policy_config, "uses_points", False):
-        from pointact.geometry import PointCloudConfig, make_point_cloud
-
-        cloud_cfg = policy_config.point_cloud or PointCloudConfig()
-        clouds = [make_point_cloud(o, cloud_cfg, rng=None) for o in observations]
-        counts = np.array([len(c) for c, _ in clouds], dtype=np.int64)
-        batch["coord"] = torch.from_numpy(np.concatenate([c for c, _ in clouds]).astype(np.float32))
-        batch["feat"] = torch.from_numpy(np.concatenate([f for _, f in clouds]).astype(np.float32))
-        batch["offset"] = torch.from_numpy(np.cumsum(counts))
-    return batch
-
-
-def training_batch_fn(data_config: Any, cameras: Sequence[str]) -> Callable[[list[dict[str, Any]]], dict]:
-    """Observations -> batch with the training data chain (``pointact.data.make_transforms``,
-    ``train=False``: the same point cloud and VLM views as in training, no augmentation)."""
-    from pointact.data import collate_samples, make_transforms
-
-    transforms = make_transforms(data_config, train=False, cameras=tuple(cameras))
-
-    def to_batch(observations: list[dict[str, Any]]) -> dict:
-        return collate_samples([transforms(dict(o), None) for o in observations])
-
-    return to_batch
-
-
-def load_batch_fn(checkpoint: str | Path, policy_config: Any, env_cfg: MetaWorldEnvConfig
-                  ) -> Callable[[list[dict[str, Any]]], dict]:
-    """The observation -> batch transform of a checkpoint: its training data chain when the
-    checkpoint carries ``train_config.json`` (written by ``pointact.train``), else the policy's
-    point-cloud recipe with all env cameras as VLM views (:func:`observations_to_batch`)."""
-    path = Path(checkpoint) / "train_config.json"
-    if path.is_file():
-        data = json.loads(path.read_text()).get("data")
-        if data:
-            from pointact.data.config import DataConfig
-            from pointact.train.config import strip_type_tags
-
-            return training_batch_fn(DataConfig.from_dict(strip_type_tags(data)), env_cfg.cameras)
-    cams = _image_cameras(policy_config, env_cfg)
-    return lambda observations: observations_to_batch(observations, policy_config, cams)
-
-
-def policy_chunk_fn(policy: Any, to_batch: Callable[[list[dict[str, Any]]], dict]) -> ChunkFn:
-    """Wrap a ``pointact.policy`` policy: observations -> ``to_batch`` -> ``predict_action_chunk``."""
-    import torch
-
-    policy.eval()
+def policy_chunk_fn(model: Any) -> ChunkFn:
+    """A loaded checkpoint (``pointact.data.CheckpointPolicy``) as a chunk function: the raw
+    observations of a wave -> its processor (the training chain, augmentation off) -> one batched
+    ``predict_action_chunk``."""
 
     def fn(observations: list[dict[str, Any]], envs: list[MetaWorldEnv]) -> np.ndarray:
-        batch = to_batch(observations)
-        with torch.no_grad():
-            chunk = policy.predict_action_chunk(batch)
-        return chunk.float().cpu().numpy()
+        return model.predict(observations)
 
     return fn
 
@@ -329,35 +264,28 @@ def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
 def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], episodes_per_task: int = 20, *,
                        out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
                        **overrides: Any) -> dict[str, Any]:
-    """Load a ``save_pretrained`` checkpoint with ``load_policy`` and evaluate it on Meta-World.
+    """Load a checkpoint (policy + processor, ``pointact.data.load_checkpoint_policy``) and evaluate it on Meta-World.
 
     ``overrides`` are :class:`EvalConfig` fields (``seed``, ``n_action_steps``, ``batch_envs``,
-    ``videos_per_task``, ``env``). The env defaults to the checkpoint's ``metaworld_env.json``.
+    ``videos_per_task``, ``env``). The env defaults to the checkpoint's ``metaworld_env.json`` and
+    must render the processor's cameras at the recorded size.
     """
-    from pointact.policy import load_policy
+    from pointact.data.processor import load_checkpoint_policy
 
     path = Path(checkpoint)
-    if not (path / "config.json").is_file():
-        raise ValueError(f"{path} is not a checkpoint directory (no config.json); pass a save_pretrained directory")
+    model = load_checkpoint_policy(path, device=device)
     env_cfg = overrides.pop("env", None) or load_env_config(path)
     if "max_episode_steps" in overrides:
         env_cfg = MetaWorldEnvConfig(**{**asdict(env_cfg), "max_episode_steps": overrides.pop("max_episode_steps")})
+    model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env (metaworld_env.json)")
     cfg = EvalConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, env=env_cfg,
                      out_dir=str(out_dir) if out_dir is not None else None, **overrides)
-    policy = load_policy(path).to(device)
-    fn = policy_chunk_fn(policy, load_batch_fn(path, policy.config, env_cfg))
-    results = evaluate_chunk_fn(fn, cfg, policy.config.n_action_steps, progress=progress,
-                                label=policy.config.policy_type)
+    results = evaluate_chunk_fn(policy_chunk_fn(model), cfg, model.processor.n_action_steps, progress=progress,
+                                label=model.processor.policy_type)
     results["checkpoint"] = str(path)
     if cfg.out_dir:
         (Path(cfg.out_dir) / "results.json").write_text(json.dumps(results, indent=2))
     return results
-
-
-def _image_cameras(policy_config: Any, env_cfg: MetaWorldEnvConfig) -> tuple[str, ...]:
-    cloud = getattr(policy_config, "point_cloud", None)
-    cams = getattr(cloud, "cameras", None) if cloud is not None else None
-    return tuple(cams) if cams else tuple(env_cfg.cameras)
 
 
 def format_results_table(results: dict[str, Any]) -> str:

@@ -159,7 +159,7 @@ def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None,
     cfg = RLBenchEvalConfig(tasks=tuple(tasks) if tasks else HYBRIDVLA_TASKS,
                             episodes_per_task=episodes if episodes is not None else episodes_per_task,
                             seed=seed, out_dir=str(out_dir), **overrides)
-    fn = checkpoint_chunk_fn(checkpoint, device, cfg.cameras)
+    fn = checkpoint_chunk_fn(checkpoint, device, cfg.cameras, cfg.image_size)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     jsonl = out / EPISODES_FILE

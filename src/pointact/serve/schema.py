@@ -116,6 +116,28 @@ class ObservationSpec:
         return schema
 
 
+def spec_from_processor(processor: Any) -> ObservationSpec:
+    """The schema of a checkpoint, derived from its processor (``pointact.policy.processor.ProcessorConfig``).
+
+    ``image_cameras``: the VLM views in training order, then the cloud's coloured views;
+    ``depth_cameras``: exactly the cameras the training cloud was back-projected from; the
+    recorded image sizes go into ``notes``.
+    """
+    notes = {}
+    if processor.use_points:
+        notes["point_cloud"] = repr(processor.point_cloud)
+    if processor.camera_hw:
+        notes["camera_hw"] = ", ".join(f"{c}: {h}x{w}" for c, (h, w) in processor.camera_hw.items())
+    return ObservationSpec(
+        image_cameras=processor.rgb_cameras,
+        state_dim=processor.state_dim,
+        depth_cameras=processor.depth_cameras if processor.use_points else None,
+        point_source="either" if processor.use_points else "none",
+        point_channels=processor.point_columns,
+        notes=notes,
+    )
+
+
 def _float_array(value: Any, where: str, shape: tuple[int | None, ...], finite: bool) -> np.ndarray:
     """Check ``value`` is a float ndarray of ``shape`` (``None`` = any size); return float32 copy."""
     if not isinstance(value, np.ndarray):
@@ -151,7 +173,10 @@ def _camera_dict(obs: dict, key: str, cameras: tuple[str, ...], limits: ServeLim
         raise ObservationError(f"obs[{key!r}] has {len(value)} cameras, the limit is {limits.max_cameras}")
     missing = [c for c in cameras if c not in value]
     if missing:
-        raise ObservationError(f"obs[{key!r}] is missing cameras {missing} (has {sorted(map(str, value))})")
+        raise ObservationError(
+            f"obs[{key!r}] is missing cameras {missing} (has {sorted(map(str, value))}); "
+            f"this policy needs {list(cameras)}"
+        )
     return value
 
 

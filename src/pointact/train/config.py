@@ -135,10 +135,10 @@ class TrainConfig:
         for key in ("chunk_size", "point_cloud"):
             if not (hasattr(self.policy, key) and hasattr(self.data, key)):
                 continue
-            if key == "point_cloud" and not getattr(self.data, "use_points", True):
+            if key == "point_cloud" and getattr(self.data, "use_points", True) is False:
                 continue
             p, d = getattr(self.policy, key), getattr(self.data, key)
-            if p != d:
+            if d is not None and p != d:  # None: taken from the policy (DataConfig.resolve)
                 raise ValueError(
                     f"policy.{key} ({p!r}) differs from data.{key} ({d!r}); the policy must be trained on the "
                     f"data it will see at inference: set both --policy.{key}=... and --data.{key}=..."

@@ -124,6 +124,7 @@ def build_training_data(cfg: TrainConfig) -> tuple[Any, Callable | None, dict[st
     """``(dataset, collate_fn, norm_stats)`` for ``cfg.data`` via :mod:`pointact.data`.
 
     An unseeded data config gets ``cfg.seed`` so augmentations are reproducible (exact resume).
+    The dataset's ``processor`` (checked against the store's metadata) goes into every checkpoint.
     """
     from pointact import data as pdata
 
@@ -135,7 +136,7 @@ def build_training_data(cfg: TrainConfig) -> tuple[Any, Callable | None, dict[st
     data_cfg = cfg.data
     if getattr(data_cfg, "seed", 0) is None:
         data_cfg = dataclasses.replace(data_cfg, seed=cfg.seed)
-    dataset = pdata.make_dataset(data_cfg, train=True)
+    dataset = pdata.make_dataset(data_cfg, train=True, policy_config=cfg.policy)
     stats = pdata.compute_dataset_stats(dataset.store, episodes=getattr(data_cfg, "episodes", None))
     return dataset, pdata.collate_samples, stats
 
@@ -175,6 +176,19 @@ def _make_vlm_cache(cfg: TrainConfig, policy: nn.Module) -> Any:
     from pointact.vlm import VLMFeatureCache
 
     return VLMFeatureCache(cfg.vlm_cache_dir, backbone)
+
+
+class _WithProcessor:
+    """``save_pretrained`` of the policy plus the run's ``processor.json`` (its inference chain)."""
+
+    def __init__(self, policy: nn.Module, processor: Any) -> None:
+        self.policy, self.processor = policy, processor
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        out = self.policy.save_pretrained(directory)
+        if self.processor is not None:
+            self.processor.save(directory)
+        return out
 
 
 class _MetricWindow:
@@ -276,6 +290,7 @@ def train(
     if dataset is None:
         dataset, built_collate, stats = build_training_data(cfg)
         collate_fn = collate_fn or built_collate
+    processor = getattr(dataset, "processor", None)
     if policy is None:
         from pointact.policy import make_policy
 
@@ -443,7 +458,7 @@ def train(
                     last_ckpt = write_checkpoint(
                         ckpt_root,
                         done,
-                        policy=accelerator.unwrap_model(model),
+                        policy=_WithProcessor(accelerator.unwrap_model(model), processor),
                         optimizer_state=optimizer.state_dict(),
                         rng_states=rng_states,
                         state=state,
