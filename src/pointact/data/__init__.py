@@ -22,7 +22,7 @@ _NAMES = {
     "config": ("DataConfig", "AugmentConfig"),
     "transforms": (
         "Compose", "PointCloud", "RandomYawRotation", "RandomTranslation", "PointJitter", "ColorJitter",
-        "SelectImages", "DropKeys", "ImageJitter", "StateActionLayout", "Segment", "Transform", "apply_rigid_to_sample",
+        "SelectImages", "StoredDepth", "DropKeys", "ImageJitter", "StateActionLayout", "Segment", "Transform", "apply_rigid_to_sample",
     ),
     "datasets": (
         "ChunkDataset", "KeyframeDataset", "make_dataset", "collate_samples",

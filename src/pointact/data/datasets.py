@@ -55,10 +55,12 @@ def _episode_indices(store: EpisodeStore, episodes: Sequence[int] | None) -> np.
 class _StoreDataset(Dataset):
     """Shared plumbing: store, episode subset, per-sample rng, transforms."""
 
-    def __init__(self, store, transforms: Transform | None, episodes: Sequence[int] | None, seed: int | None):
+    def __init__(self, store, transforms: Transform | None, episodes: Sequence[int] | None, seed: int | None,
+                 deterministic: bool = False):
         self.store = _open(store)
         self.transforms = transforms
         self.seed = seed
+        self.deterministic = bool(deterministic)
         self.epoch = 0
         self.episodes = _episode_indices(self.store, episodes)
 
@@ -72,7 +74,9 @@ class _StoreDataset(Dataset):
         return np.random.default_rng([self.seed, self.epoch, int(i)])
 
     def _finish(self, sample: dict, i: int) -> dict:
-        return self.transforms(sample, self._rng(i)) if self.transforms is not None else sample
+        if self.transforms is None:
+            return sample
+        return self.transforms(sample, None if self.deterministic else self._rng(i))
 
 
 class ChunkDataset(_StoreDataset):
@@ -84,11 +88,13 @@ class ChunkDataset(_StoreDataset):
         transforms: per-sample chain (e.g. ``processor_transforms``), ``None`` = raw samples.
         episodes: episode indices to use (``None`` = all).
         seed: augmentation seed (``None`` = fresh OS entropy per sample).
+        deterministic: run ``transforms`` without an rng (the inference chain: no random point
+            sub-sampling, no augmentation), as evaluation and serving do.
     """
 
     def __init__(self, store, chunk_size: int, transforms: Transform | None = None,
-                 episodes: Sequence[int] | None = None, seed: int | None = None):
-        super().__init__(store, transforms, episodes, seed)
+                 episodes: Sequence[int] | None = None, seed: int | None = None, deterministic: bool = False):
+        super().__init__(store, transforms, episodes, seed, deterministic)
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         self.chunk_size = int(chunk_size)
@@ -165,8 +171,8 @@ class KeyframeDataset(_StoreDataset):
     def __init__(self, store, keyframes: dict[int, Sequence[int]] | None = None,
                  find_keyframes: Callable[[dict], np.ndarray] | None = None, keyframe_key: str | None = None,
                  transforms: Transform | None = None, target: str = "action", sample_frames: str = "keyframes",
-                 episodes: Sequence[int] | None = None, seed: int | None = None):
-        super().__init__(store, transforms, episodes, seed)
+                 episodes: Sequence[int] | None = None, seed: int | None = None, deterministic: bool = False):
+        super().__init__(store, transforms, episodes, seed, deterministic)
         if sum(x is not None for x in (keyframes, find_keyframes, keyframe_key)) != 1:
             raise ValueError("give exactly one of keyframes, find_keyframes or keyframe_key")
         if sample_frames not in ("keyframes", "all"):
@@ -212,7 +218,10 @@ class KeyframeDataset(_StoreDataset):
 
 
 def make_dataset(cfg: DataConfig, train: bool = True, policy_config: Any = None) -> ChunkDataset | KeyframeDataset:
-    """The dataset named by ``cfg``, its samples made by the run's processor (``train`` enables augmentation).
+    """The dataset named by ``cfg``, its samples made by the run's processor.
+
+    ``train`` enables augmentation and the per-sample rng (random point sub-sampling); without it
+    every sample is exactly what evaluation and serving build from that frame.
 
     The processor (:func:`pointact.data.processor.build_processor` of ``policy_config``, ``cfg``
     and the store's metadata) is the dataset's ``processor`` attribute: what training writes into
@@ -232,9 +241,10 @@ def make_dataset(cfg: DataConfig, train: bool = True, policy_config: Any = None)
         episodes = repeat_episodes_by_task(store, episodes, cfg.task_repeat)
     if cfg.keyframes_from is not None:
         ds = KeyframeDataset(store, keyframe_key=cfg.keyframes_from, transforms=transforms,
-                             episodes=episodes, seed=cfg.seed)
+                             episodes=episodes, seed=cfg.seed, deterministic=not train)
     else:
-        ds = ChunkDataset(store, processor.chunk_size, transforms, episodes=episodes, seed=cfg.seed)
+        ds = ChunkDataset(store, processor.chunk_size, transforms, episodes=episodes, seed=cfg.seed,
+                          deterministic=not train)
     ds.processor = processor
     return ds
 

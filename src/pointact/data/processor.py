@@ -41,6 +41,7 @@ from pointact.data.transforms import (
     RandomYawRotation,
     SelectImages,
     StateActionLayout,
+    StoredDepth,
     Transform,
 )
 from pointact.policy.processor import PROCESSOR_NAME, ProcessorConfig
@@ -142,6 +143,7 @@ def build_processor(policy_config: Any, data_config: DataConfig,
         image_cameras=image_cams,
         image_size=data.image_size,
         depth_cameras=depth_cams,
+        depth_unit=meta.depth_unit if (meta is not None and use_points) else None,
         camera_hw=hw,
         layout=layout,
         source=source,
@@ -162,6 +164,8 @@ def processor_transforms(processor: ProcessorConfig, augment: AugmentConfig | No
     pc = processor.cloud_config() if processor.use_points else None
     slices = pc.feature_slices() if pc is not None else {}
     if pc is not None:
+        if processor.depth_unit is not None:
+            chain.append(StoredDepth(processor.depth_unit))
         chain.append(PointCloud(pc))
     if augment is not None and augment.enabled:
         if layout is None:

@@ -126,6 +126,17 @@ def _decode_depth(raw: np.ndarray) -> np.ndarray:
     return raw.astype(np.float32, copy=False)
 
 
+def as_stored_depth(depth_m: np.ndarray, unit: str) -> np.ndarray:
+    """Depth ``(H, W)`` metres as a store with ``depth_unit=unit`` gives it back: float32 metres,
+    rounded to millimetres for ``"mm"``, invalid (non-finite, <= 0, beyond 65.535 m in mm) = 0.
+
+    Idempotent, so the inference chain applies it to live depth and gets what training read.
+    """
+    if unit not in DEPTH_UNITS:
+        raise ValueError(f"depth unit must be one of {DEPTH_UNITS}, got {unit!r}")
+    return _decode_depth(_encode_depth(depth_m, unit))
+
+
 class EpisodeWriter:
     """Appends episodes to a store, committing each one atomically.
 

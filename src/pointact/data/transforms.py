@@ -41,6 +41,7 @@ __all__ = [
     "Segment",
     "SelectImages",
     "StateActionLayout",
+    "StoredDepth",
     "Transform",
     "apply_rigid_to_sample",
 ]
@@ -239,6 +240,22 @@ class PointCloud(Transform):
             for k in ("depths", "points"):
                 out.pop(k, None)
         return out
+
+
+@dataclass(frozen=True)
+class StoredDepth(Transform):
+    """``depths`` as the training store returned them (``pointact.data.store.as_stored_depth``):
+    rounded to millimetres for ``unit="mm"``, invalid readings 0. Idempotent on store frames."""
+
+    unit: str = "mm"
+
+    def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:
+        from pointact.data.store import as_stored_depth
+
+        depths = sample.get("depths")
+        if not depths:
+            return sample
+        return dict(sample, depths={c: as_stored_depth(d, self.unit) for c, d in depths.items()})
 
 
 @dataclass(frozen=True)

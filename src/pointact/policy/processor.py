@@ -4,8 +4,10 @@ Every checkpoint written by ``pointact train`` carries ``processor.json`` beside
 (the role of LeRobot's policy processors and openpi's input/output transforms). It names, in the
 order they run on one raw observation (``docs/architecture.md``):
 
-1. ``depth_cameras``: the cameras whose depth is back-projected into the cloud, in merge order,
-   then ``point_cloud`` (crop -> voxelize -> sample -> ``feat`` columns of ``point_cloud.features``);
+1. ``depth_unit``: depth as the training store kept it (``"mm"``: rounded to millimetres, so a
+   live depth image gives the very values training read; ``None``: untouched); then
+   ``depth_cameras``: the cameras whose depth is back-projected into the cloud, in merge order,
+   and ``point_cloud`` (crop -> voxelize -> sample -> ``feat`` columns of ``point_cloud.features``);
    nothing when ``use_points`` is False;
 2. ``image_cameras``: the VLM views, in order, resized to ``image_size`` x ``image_size``
    (bilinear, PIL; ``None`` keeps the recorded size); the frozen VLM then resizes each view
@@ -67,6 +69,8 @@ class ProcessorConfig:
         use_points: whether a point cloud is built at all.
         depth_cameras: cameras back-projected into the cloud, in merge order (empty iff not ``use_points``).
         point_cloud: the cloud recipe, equal to the policy config's ``point_cloud``.
+        depth_unit: ``"mm"`` / ``"m"``: the training store's depth storage, reproduced on live depth
+            before the cloud is made; ``None``: depth is used as received.
         camera_hw: ``{camera: (H, W)}`` recorded image / depth size (pixels); empty when unknown.
         state_dim / action_dim: S and A, robot units.
         chunk_size / n_action_steps: H predicted, executed before replanning.
@@ -87,6 +91,7 @@ class ProcessorConfig:
     chunk_size: int
     n_action_steps: int
     vlm_image_size: int | None = None
+    depth_unit: str | None = None
     camera_hw: dict[str, tuple[int, int]] = field(default_factory=dict)
     normalization: dict[str, str] = field(default_factory=dict)
     layout: dict[str, Any] | None = None
@@ -127,6 +132,8 @@ class ProcessorConfig:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"processor.{name} must be a positive int (pixels) or None, got {v!r}")
+        if self.depth_unit not in (None, "m", "mm"):
+            raise ValueError(f"processor.depth_unit must be 'm', 'mm' or None, got {self.depth_unit!r}")
         hw = {}
         for cam, size in dict(self.camera_hw).items():
             if len(size) != 2 or min(int(s) for s in size) < 1:
