@@ -5,6 +5,9 @@ the policy may run on another machine::
 
     pointact serve outputs/demo/train/checkpoints/last --port 8000      # terminal 1
     python examples/metaworld_client.py --task door-open --port 8000     # terminal 2
+
+``examples/served_vs_eval.py`` runs both sides itself and compares the served rollouts with
+``pointact eval`` seed by seed.
 """
 
 from __future__ import annotations
@@ -28,15 +31,21 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1_000_000, help="first seed (demo training seeds are below 1e6)")
     parser.add_argument("--max-steps", type=int, default=200)
+    parser.add_argument("--image-size", type=int, default=None,
+                        help="rendered image side (default: the checkpoint's recorded size from its processor)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
 
     policy = WebsocketClientPolicy(args.host, args.port, api_key=args.api_key)
     meta = policy.get_server_metadata()
     schema = meta["observation_schema"]
-    # Render every camera the server asks for: VLM image views and depth views for the cloud.
+    # Render every camera the server asks for (VLM image views and depth views for the cloud) at the
+    # size the checkpoint was recorded at (its processor says both).
     cameras = tuple(dict.fromkeys([*schema["images"]["cameras"], *schema.get("depths", {}).get("cameras", [])]))
-    env = MetaWorldEnv(MetaWorldEnvConfig(task=args.task, cameras=cameras))
+    sizes = {h for h, _ in (meta.get("processor", {}).get("camera_hw") or {}).values()}
+    image_size = args.image_size or (sizes.pop() if len(sizes) == 1 else 128)
+    env = MetaWorldEnv(MetaWorldEnvConfig(task=args.task, cameras=cameras, image_size=image_size,
+                                          max_episode_steps=args.max_steps))
     successes, latencies = [], []
     for episode in range(args.episodes):
         result = run_episode(policy, env, seed=args.seed + episode, max_steps=args.max_steps,

@@ -20,7 +20,7 @@ def test_methods_share_the_budget_and_differ_only_in_the_policy():
             base.steps, base.global_batch_size, base.optim, base.schedule), m
         assert cfg.policy.chunk_size == base.policy.chunk_size and cfg.policy.point_cloud == base.policy.point_cloud
         assert cfg.policy.vlm == base.policy.vlm and cfg.policy.feat_norm == base.policy.feat_norm
-        assert cfg.data.use_points == cfg.policy.uses_points
+        assert cfg.data.resolve(cfg.policy).use_points == cfg.policy.uses_points
     assert cfgs["pointact"].policy.policy_type == "pointact"
     assert cfgs["gr00t"].policy.policy_type == "gr00t" and not cfgs["gr00t"].policy.uses_points
     assert cfgs["gr00t_point"].policy.use_points == "last_stage"

@@ -53,11 +53,14 @@ def test_overrides_are_typed_and_revalidated():
         apply_overrides(cfg, ["--mixed_precision=fp16"])
     with pytest.raises(ValueError, match=r"optim\.lr must be > 0"):
         apply_overrides(cfg, ["--optim.lr=-1"])
-    h = cfg.data.chunk_size + 1  # metaworld_demo's own H is the demo engineer's to tune
-    with pytest.raises(ValueError, match=rf"policy.chunk_size \({h}\) differs from data.chunk_size"):
-        apply_overrides(cfg, [f"--policy.chunk_size={h}"])
-    both = apply_overrides(cfg, [f"--policy.chunk_size={h}", f"--data.chunk_size={h}"])
-    assert both.policy.chunk_size == both.data.chunk_size == h
+    h = cfg.policy.chunk_size + 1  # metaworld_demo's own H is the demo engineer's to tune
+    assert cfg.data.chunk_size is None  # one source: the data side takes H from the policy
+    one = apply_overrides(cfg, [f"--policy.chunk_size={h}"])
+    assert one.policy.chunk_size == one.data.resolve(one.policy).chunk_size == h
+    with pytest.raises(ValueError, match=rf"policy.chunk_size \({h}\) differs from data.chunk_size \({h + 1}\)"):
+        apply_overrides(cfg, [f"--policy.chunk_size={h}", f"--data.chunk_size={h + 1}"])
+    with pytest.raises(ValueError, match=rf"data.chunk_size \({h + 1}\) differs from policy.chunk_size \({h}\)"):
+        one.data.__class__(chunk_size=h + 1).resolve(one.policy)
     with pytest.raises(ValueError, match="must be an integer"):
         apply_overrides(cfg, ["--steps=1.5"])
 
@@ -87,13 +90,15 @@ def test_paper_recipes():
         assert cfg.global_batch_size == 128 and cfg.optim.lr == 5e-5 and cfg.schedule.decay == "cosine"
         assert 20_000 <= cfg.steps <= 50_000 and cfg.mixed_precision == "bf16"
         assert cfg.policy.point_cloud.max_points == 4096 and cfg.policy.point_cloud.voxel_size_m == 0.01
-        assert cfg.data.image_size == 256 and len(cfg.data.vlm_cameras) == 1
+        data = cfg.data.resolve(cfg.policy)  # H, cloud, use_points and image size come from the policy
+        assert data.image_size == 256 and len(data.vlm_cameras) == 1
+        assert data.point_cloud == cfg.policy.point_cloud and data.use_points == cfg.policy.uses_points
         json.loads(cfg.to_json())  # serialisable
     lib = get_config("libero_spatial_pointact").policy
     assert (lib.head, lib.chunk_size, lib.n_action_steps) == ("regression", 16, 8)
     assert lib.ptv3.enc_channels == (64, 128, 256, 512, 768) and lib.ptv3.enc_depths == (3, 3, 3, 12, 3)
     rl = get_config("rlbench10_pointact")
-    assert (rl.policy.head, rl.policy.chunk_size, rl.data.chunk_size) == ("classification", 1, 1)
+    assert (rl.policy.head, rl.policy.chunk_size, rl.data.resolve(rl.policy).chunk_size) == ("classification", 1, 1)
     assert get_config("libero_spatial_gr00t_multiscale_128").policy.multiscale_k == 128
     assert get_config("libero_spatial_gr00t_point").policy.use_points == "last_stage"
     assert get_config("libero_spatial_pointact_no_image").policy.vlm.use_images is False

@@ -275,8 +275,10 @@ def _legacy_processor(path: Path, policy_config: Any, cameras: Sequence[str] | N
     if cameras:
         data = DataConfig.from_dict({**data.to_dict(), "vlm_cameras": tuple(cameras)})
     meta = None
-    if root is not None and Path(root).is_dir():
-        meta = _store_meta(root)
+    if root is not None:  # a relative data.root is relative to where the run started: try the run's ancestors
+        found = [c for c in (Path(root), *(p / root for p in path.resolve().parents)) if c.is_dir()]
+        if found:
+            meta = _store_meta(found[0])
     pc = policy_config.point_cloud
     if meta is None and not data.vlm_cameras and pc is not None and pc.cameras:
         data = DataConfig.from_dict({**data.to_dict(), "vlm_cameras": tuple(pc.cameras)})

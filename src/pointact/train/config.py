@@ -216,16 +216,6 @@ def config_to_dict(obj: Any) -> Any:
     raise TypeError(f"cannot serialise config value of type {type(obj).__name__}: {obj!r}")
 
 
-def strip_type_tags(obj: Any) -> Any:
-    """Inverse of the ``"_type"`` tagging of :func:`config_to_dict`: the plain field dicts that
-    the configs' own ``from_dict`` constructors take (e.g. ``DataConfig.from_dict``)."""
-    if isinstance(obj, dict):
-        return {k: strip_type_tags(v) for k, v in obj.items() if k != "_type"}
-    if isinstance(obj, list):
-        return [strip_type_tags(v) for v in obj]
-    return obj
-
-
 def config_fingerprint(cfg_dict: dict[str, Any]) -> dict[str, Any]:
     """The part of a serialised :class:`TrainConfig` a resumed run must share with its checkpoint."""
     return {k: v for k, v in cfg_dict.items() if k not in RESUMABLE_CHANGES}

@@ -123,16 +123,15 @@ def _libero_layout():
     )
 
 
-def _libero_data(suite: str, point_cloud):
+def _libero_data(suite: str):
+    """The data side of a LIBERO run; H, the cloud recipe, ``use_points`` and the image size come from
+    the policy config (``DataConfig.resolve``)."""
     from pointact.data.config import DataConfig
 
     store, _ = LIBERO_SUITES[suite]
     return DataConfig(
         root=f"data/{store}",
-        chunk_size=16,
-        point_cloud=point_cloud,
         vlm_cameras=("agentview",),
-        image_size=256,
         layout=_libero_layout(),
         seed=0,
     )
@@ -164,8 +163,7 @@ def _libero_pointact_policy(**kw):
 
 def _libero_pointact(suite: str, **policy_kw) -> TrainConfig:
     policy = _libero_pointact_policy(**policy_kw)
-    return _paper_loop(f"libero_{suite}_pointact", policy, _libero_data(suite, policy.point_cloud),
-                       LIBERO_SUITES[suite][1])
+    return _paper_loop(f"libero_{suite}_pointact", policy, _libero_data(suite), LIBERO_SUITES[suite][1])
 
 
 for _suite in LIBERO_SUITES:
@@ -204,8 +202,7 @@ def rlbench10_pointact() -> TrainConfig:
     )
     # the importer writes one store frame per decision point with the next keyframe as action,
     # so a chunk of 1 is the keyframe target
-    data = DataConfig(root="data/rlbench10", chunk_size=1, point_cloud=pc, vlm_cameras=("front",), image_size=256,
-                      layout=layout, seed=0)
+    data = DataConfig(root="data/rlbench10", vlm_cameras=("front",), layout=layout, seed=0)
     return _paper_loop("rlbench10_pointact", policy, data, 50_000)
 
 
@@ -233,8 +230,7 @@ def _gr00t(name: str, use_points: str, multiscale_k: int = 64) -> TrainConfig:
         action_dim=7,
         vlm=_qwen_3b(),
     )
-    data = dataclasses.replace(_libero_data("spatial", pc), use_points=points)
-    return _paper_loop(name, policy, data, LIBERO_SUITES["spatial"][1])
+    return _paper_loop(name, policy, _libero_data("spatial"), LIBERO_SUITES["spatial"][1])
 
 
 register("libero_spatial_gr00t", "Ablation: GR00T(arch) DiT flow-matching expert on the frozen VLM, no points")(
@@ -305,12 +301,9 @@ def metaworld_demo() -> TrainConfig:
         feat_norm="mean_std",
         vlm=VLMConfig(model_path="tiny", image_size=56, dtype="float32"),
     )
-    data = DataConfig(
+    data = DataConfig(  # H, the cloud recipe and the 56 px views come from the policy config
         root="outputs/demo/episodes",
-        chunk_size=chunk,
-        point_cloud=pc,
         vlm_cameras=("corner4",),
-        image_size=56,
         layout=StateActionLayout(state=(Segment("position", 0, 3),), action=(Segment("delta", 0, 3),)),
         augment=AugmentConfig(max_yaw_rad=0.0, translation_m=(0.01, 0.01, 0.0)),
         seed=0,
