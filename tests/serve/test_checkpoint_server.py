@@ -158,7 +158,8 @@ def test_legacy_checkpoint_gets_its_processor_from_train_config(served, tmp_path
     assert "no processor.json" in caplog.text and "write_processor" in caplog.text
     p = runner.processor
     assert p.image_cameras == ("topview", "corner4") and p.image_size == 64 and p.source.startswith("rebuilt")
-    assert p.point_cloud == policy.config.point_cloud  # the checkpoint's recipe
+    # the checkpoint's recipe (none for a policy that reads no points)
+    assert p.point_cloud == (policy.config.point_cloud if policy.config.uses_points else None)
     batch = runner.make_batch(validate_observation(_obs(np.random.default_rng(3)), runner.spec))
     assert [v.shape for v in batch["images"][0]] == [(64, 64, 3), (64, 64, 3)]
     if policy.config.uses_points:
