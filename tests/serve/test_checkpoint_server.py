@@ -151,3 +151,35 @@ def test_load_runner_takes_cameras_and_image_size_from_train_config(served, tmp_
     assert tagged.data_config.image_size == 64
     (ckpt / "train_config.json").unlink()
     assert load_runner(ckpt).image_cameras == CAMERAS  # falls back to point_cloud.cameras
+
+
+def _far_depth(o: dict) -> None:
+    for cam in CAMERAS:  # valid readings, but all beyond the recipe's max_depth_m (10 m): no point survives
+        o["depths"][cam] = np.full_like(o["depths"][cam], 50.0)
+
+
+def _km_points(o: dict) -> None:
+    o["points"][:, :3] *= 1000.0  # a cloud spread over a kilometre (|xyz| within the schema's bound)
+
+
+@pytest.mark.parametrize(
+    ("use_points", "mutate", "message"),
+    [(True, _km_points, "more than 65535 grid cells"), (False, _far_depth, "point cloud is empty")],
+    ids=["points-over-a-km", "no-point-survives-the-recipe"],
+)
+def test_observations_the_model_cannot_take_are_invalid_requests(served, use_points, mutate, message):
+    """What only the checkpoint's recipe rejects still gets the "invalid request" answer (1007), not a
+    traceback and close 1011; the server keeps serving."""
+    srv, policy, _ = served
+    if not policy.config.uses_points:
+        pytest.skip("this checkpoint reads no point cloud (GR00T(arch) without points)")
+    rng = np.random.default_rng(4)
+    bad = _obs(rng, use_points=use_points)
+    mutate(bad)
+    with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
+        with pytest.raises(ServerError, match=message) as info:
+            client.infer(bad, timeout_s=60)
+        assert "invalid request" in str(info.value) and "Traceback" not in str(info.value)
+    with WebsocketClientPolicy("127.0.0.1", srv.port, wait_timeout_s=10) as client:
+        chunk = client.get_server_metadata()["chunk_size"]
+        assert client.infer(_obs(rng), timeout_s=60)["actions"].shape == (chunk, A)

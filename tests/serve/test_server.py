@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import http.client
+import re
 import signal
 import threading
 
@@ -24,9 +25,12 @@ def _server(*args: str) -> ServerProcess:
     return ServerProcess(python_module_argv("tests.serve.tiny_policy", "--port", "0", *args), ready_timeout_s=60, cwd=REPO_ROOT)
 
 
+MAX_PIXELS = 4000  # one 32 x 40 camera is 1280 pixels
+
+
 @pytest.fixture(scope="module")
 def server():
-    with _server("--max-frame-bytes", str(MAX_FRAME)) as srv:
+    with _server("--max-frame-bytes", str(MAX_FRAME), "--max-pixels", str(MAX_PIXELS)) as srv:
         yield srv
 
 
@@ -85,6 +89,74 @@ def test_malformed_request_gets_error_frame_and_server_keeps_serving(server, run
             client.infer(bad)
         with pytest.raises(ServerError, match="closed"):  # as openpi: the connection is closed after an error
             client.infer(make_observation(rng))
+    good = make_observation(rng)
+    with _client(server) as client:
+        np.testing.assert_allclose(client.infer(good)["actions"], _expected(runner, good), rtol=1e-5, atol=1e-6)
+
+
+def _set(fn, use_points: bool = False):
+    return use_points, fn
+
+
+def _depths(value: float):
+    return _set(lambda o: o["depths"].__setitem__("front", np.full((32, 40), value, np.float32)))
+
+
+def _send_raw(srv: ServerProcess, obs: dict) -> tuple[str | bytes, int | None]:
+    """Send one observation on a raw socket; (first answer frame, close code or None if still open)."""
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{srv.port}", proxy=None) as ws:
+        unpackb(ws.recv(timeout=10))
+        ws.send(packb(obs))
+        answer = ws.recv(timeout=20)
+        try:
+            ws.recv(timeout=10)
+        except websockets.exceptions.ConnectionClosed as closed:
+            return answer, closed.rcvd.code if closed.rcvd else None
+        return answer, None
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        # finite but extreme values: before the fix the model overflowed and NaN actions were sent
+        (_set(lambda o: o["points"].__setitem__((slice(None), slice(0, 3)), 1e30), True), r"xyz_world\) holds values up to 1e\+30 m"),
+        (_set(lambda o: o["points"].__setitem__((slice(None), slice(3, 6)), 3e38), True), r"rgb\) must be in \[0, 1\]"),
+        (_set(lambda o: o.__setitem__("state", np.full(5, 1e30, np.float32))), r"obs\['state'\] holds values up to 1e\+30"),
+        (_set(lambda o: o["T_world_cam"]["front"].__setitem__((0, 3), 1e9)), "camera position"),
+        # client mistakes that used to surface as internal errors (1011 + traceback)
+        (_set(lambda o: o.__setitem__("instruction", b"\xff\xfe push")), "not valid UTF-8"),
+        (_set(lambda o: o.update(instruction=np.array(["a", "b"]), prompt=np.array(["a", "b"]))), "must be a string, got ndarray"),
+        (_depths(0.0), "no valid pixel"),
+        (_depths(np.nan), "no valid pixel"),
+        (_set(lambda o: o["K_cam"].__setitem__("front", np.zeros((3, 3), np.float32))), "must be OpenCV intrinsics"),
+        (_set(lambda o: o["T_world_cam"]["front"].__setitem__((0, 0), 5.0)), "orthonormal rotation"),
+        # one request's work is bounded: 60 x 80 = 4800 pixels > --max-pixels 4000
+        (_set(lambda o: o["images"].__setitem__("front", np.zeros((60, 80, 3), np.uint8)) or o["depths"].__setitem__(
+            "front", np.ones((60, 80), np.float32))), "at most 4000 pixels"),
+    ],
+    ids=["points-1e30", "rgb-3e38", "state-1e30", "camera-1e9", "bytes-not-utf8", "instruction-prompt-arrays",
+         "zero-depth", "nan-depth", "zero-K", "non-rigid-T", "too-many-pixels"],
+)
+def test_client_mistakes_get_invalid_request_1007_not_internal_error(server, runner, case, message):
+    use_points, mutate = case
+    rng = np.random.default_rng(11)
+    bad = make_observation(rng, use_points=use_points)
+    mutate(bad)
+    answer, code = _send_raw(server, bad)
+    assert isinstance(answer, str), "the server sent a reply (actions) to a bad request"
+    assert answer.startswith("invalid request:") and "Traceback" not in answer, answer
+    assert re.search(message, answer), answer
+    assert code == 1007
+    good = make_observation(rng)
+    with _client(server) as client:
+        np.testing.assert_allclose(client.infer(good)["actions"], _expected(runner, good), rtol=1e-5, atol=1e-6)
+
+
+def test_non_finite_actions_are_never_sent(server, runner):
+    rng = np.random.default_rng(12)
+    answer, code = _send_raw(server, make_observation(rng, instruction="nan: the model diverges here"))
+    assert isinstance(answer, str) and "non-finite actions" in answer and "Traceback" not in answer, answer
+    assert code == 1011
     good = make_observation(rng)
     with _client(server) as client:
         np.testing.assert_allclose(client.infer(good)["actions"], _expected(runner, good), rtol=1e-5, atol=1e-6)

@@ -52,6 +52,8 @@ def make_tiny_runner(seed: int = 0) -> CallableRunner:
             time.sleep(0.3)
         if obs["instruction"].startswith("fail"):
             raise RuntimeError("tiny policy failed on purpose")
+        if obs["instruction"].startswith("nan"):  # a model that diverges on some input
+            return np.full((H, A), np.nan, np.float32)
         img_mean = obs["images"][CAMERA].reshape(-1, 3).mean(0) / 255.0
         x = np.concatenate([obs["state"], _cloud_summary(obs), img_mean]).astype(np.float32)
         with torch.no_grad():
@@ -96,11 +98,13 @@ def main() -> None:
     parser.add_argument("--api-key", default=None)
     parser.add_argument("--max-frame-bytes", type=int, default=ServeLimits().max_frame_bytes)
     parser.add_argument("--max-connections", type=int, default=16)
+    parser.add_argument("--max-pixels", type=int, default=ServeLimits().max_pixels)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(1)
     config = ServerConfig(
-        host="127.0.0.1", port=args.port, api_key=args.api_key, limits=ServeLimits(max_frame_bytes=args.max_frame_bytes),
+        host="127.0.0.1", port=args.port, api_key=args.api_key,
+        limits=ServeLimits(max_frame_bytes=args.max_frame_bytes, max_pixels=args.max_pixels),
         max_connections=args.max_connections,
     )
     PolicyServer(make_tiny_runner(), config).serve_forever(ready_file=args.ready_file)

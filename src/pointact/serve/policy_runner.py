@@ -19,8 +19,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pointact.serve.runner import PolicyRunner, RunnerInfo
-from pointact.serve.schema import ObservationSpec
+from pointact.serve.runner import PolicyRunner, RunnerInfo, check_grid_extent
+from pointact.serve.schema import ObservationError, ObservationSpec
 
 logger = logging.getLogger(__name__)
 
@@ -97,7 +97,12 @@ class PolicyCheckpointRunner(PolicyRunner):
 
     def infer(self, obs: dict) -> dict:
         start = time.perf_counter()
-        batch = self.make_batch(obs)
+        try:
+            batch = self.make_batch(obs)
+        except ValueError as err:  # the data chain names what is wrong with this observation
+            raise ObservationError(f"the observation cannot be turned into a policy input: {err}") from err
+        if "coord" in batch:
+            check_grid_extent(batch["coord"], self.policy.config.grid_size_m)
         prep_ms = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
         chunk = self.policy.predict_action_chunk(batch)

@@ -16,7 +16,29 @@ from typing import Any
 
 import numpy as np
 
-from pointact.serve.schema import ObservationSpec
+from pointact.serve.schema import ObservationError, ObservationSpec
+
+#: Largest grid coordinate PTv3 serialises (``pointact.ptv3.serialization.MAX_DEPTH`` bits).
+_MAX_GRID_COORD = 2**16 - 1
+
+
+class NonFiniteActionsError(RuntimeError):
+    """The policy produced NaN or inf actions; the server answers with an error instead of sending them."""
+
+
+def check_grid_extent(coord: Any, grid_size_m: float) -> None:
+    """Raise :class:`ObservationError` when a cloud ``coord (N, 3)`` metres spans more PTv3 grid cells
+    (``extent / grid_size_m``) than the serialisation supports (``2**16 - 1`` per axis)."""
+    xyz = np.asarray(coord, dtype=np.float64).reshape(-1, 3)
+    if not len(xyz):
+        return
+    extent = xyz.max(0) - xyz.min(0)
+    if float(extent.max()) / grid_size_m >= _MAX_GRID_COORD:
+        raise ObservationError(
+            f"the point cloud spans {extent.round(2).tolist()} m, more than {_MAX_GRID_COORD} grid cells of "
+            f"{grid_size_m} m on an axis; crop it to the robot's workspace (at most "
+            f"{_MAX_GRID_COORD * grid_size_m:.0f} m per axis)"
+        )
 
 
 @dataclass(frozen=True)
@@ -67,11 +89,20 @@ class PolicyRunner(ABC):
         }
 
     def check_actions(self, actions: Any) -> np.ndarray:
-        """``actions`` as float32 ``(H, A)``; raises if the policy returned something else."""
-        arr = np.asarray(actions, dtype=np.float32)
+        """``actions`` as finite float32 ``(H, A)``; raises ``RuntimeError`` if the policy returned
+        another shape, :class:`NonFiniteActionsError` if any value is NaN or inf (or overflows float32)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            arr = np.asarray(actions, dtype=np.float32)
         expected = (self.info.chunk_size, self.info.action_dim)
         if arr.shape != expected:
             raise RuntimeError(f"policy returned actions of shape {arr.shape}, its metadata promises {expected}")
+        if not np.isfinite(arr).all():
+            bad = int((~np.isfinite(arr)).sum())
+            raise NonFiniteActionsError(
+                f"the policy produced non-finite actions ({bad} of {arr.size} values NaN or inf) for this "
+                "observation; nothing was sent to the robot. Check the observation's values (units, frames, "
+                "depth scale) and the checkpoint's normalisation statistics"
+            )
         return np.ascontiguousarray(arr)
 
 

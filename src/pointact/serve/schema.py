@@ -37,24 +37,42 @@ class ObservationError(ValueError):
 
 @dataclass(frozen=True)
 class ServeLimits:
-    """Bounds that keep a hostile or buggy client from exhausting the server.
+    """Bounds that keep a hostile or buggy client from exhausting the server or the model.
 
     ``max_frame_bytes`` is enforced by the websocket layer (the connection is closed with code
-    1009 "message too big" before the frame is buffered); the others by :func:`validate_observation`.
+    1009 "message too big" before the frame is buffered); the others by :func:`validate_observation`:
+
+    - ``max_points``: rows of a ready ``points`` array;
+    - ``max_image_side`` / ``max_pixels``: the longest image / depth side, and the pixels of all
+      cameras of one request together (H x W summed; the back-projection and the image resize run
+      on the single model worker, so this bounds the work of one request);
+    - ``max_cameras``, ``max_instruction_chars``;
+    - ``max_abs_coord_m``: bound on ``|xyz|`` (metres) of ready points and of camera positions;
+    - ``max_abs_value``: bound on ``|x|`` of every other float input (state, intrinsics, extra
+      point columns), so finite but extreme values cannot overflow the model into NaN.
     """
 
     max_frame_bytes: int = 64 * 1024 * 1024
     max_points: int = 1_000_000
     max_image_side: int = 4096
+    max_pixels: int = 4 * 1024 * 1024
     max_cameras: int = 8
     max_instruction_chars: int = 4096
+    max_abs_coord_m: float = 1000.0
+    max_abs_value: float = 1e6
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            if name in _FLOAT_LIMITS:
+                if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < float("inf"):
+                    raise ValueError(f"ServeLimits.{name} must be a positive finite number, got {value!r}")
+            elif not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"ServeLimits.{name} must be a positive int, got {value!r}")
         if self.max_frame_bytes < 1024:
             raise ValueError(f"ServeLimits.max_frame_bytes must be >= 1024, got {self.max_frame_bytes}")
+
+
+_FLOAT_LIMITS = ("max_abs_coord_m", "max_abs_value")
 
 
 @dataclass(frozen=True)
@@ -131,6 +149,15 @@ def _float_array(value: Any, where: str, shape: tuple[int | None, ...], finite: 
     return out
 
 
+def _check_bound(arr: np.ndarray, where: str, bound: float, units: str = "") -> None:
+    """Raise when a finite ``arr`` holds a value with ``|x| > bound``."""
+    if arr.size and float(np.abs(arr).max()) > bound:
+        raise ObservationError(
+            f"{where} holds values up to {float(np.abs(arr).max()):.3g}{units}; the server accepts |x| <= {bound:g}{units} "
+            "(check the units and the frame)"
+        )
+
+
 def _fmt(shape: tuple[int | None, ...]) -> str:
     return "(" + ", ".join("N" if d is None else str(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
 
@@ -155,17 +182,76 @@ def _camera_dict(obs: dict, key: str, cameras: tuple[str, ...], limits: ServeLim
     return value
 
 
+def _instruction(value: Any, key: str) -> str:
+    """``obs[key]`` (str, numpy str or UTF-8 bytes) as ``str``."""
+    if isinstance(value, bytes):
+        try:
+            return value.decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise ObservationError(
+                f"obs[{key!r}] is bytes that are not valid UTF-8 ({err.reason} at byte {err.start}); send a str"
+            ) from None
+    if isinstance(value, str):
+        return str(value)
+    raise ObservationError(f"obs[{key!r}] must be a string, got {type(value).__name__}")
+
+
+def _check_intrinsics(K: np.ndarray, where: str, limits: ServeLimits) -> None:
+    _check_bound(K, where, limits.max_abs_value)
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.allclose(K[2], (0.0, 0.0, 1.0), atol=1e-6):
+        raise ObservationError(
+            f"{where} must be OpenCV intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 pixels, "
+            f"got {K.tolist()}"
+        )
+
+
+def _check_pose(T: np.ndarray, where: str, limits: ServeLimits) -> None:
+    R = T[:3, :3].astype(np.float64)
+    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), atol=1e-5) or not np.allclose(R.T @ R, np.eye(3), atol=1e-2):
+        raise ObservationError(
+            f"{where} must be a rigid 4x4 transform (orthonormal rotation, last row 0 0 0 1), got {T.tolist()}"
+        )
+    _check_bound(T[:3, 3], f"{where} (camera position)", limits.max_abs_coord_m, " m")
+
+
+def _check_points(pts: np.ndarray, limits: ServeLimits) -> None:
+    """Magnitudes of a finite ready cloud: xyz metres, rgb in [0, 1], other columns bounded."""
+    _check_bound(pts[:, :3], "obs['points'][:, :3] (xyz_world)", limits.max_abs_coord_m, " m")
+    if pts.shape[1] >= 6:
+        rgb = pts[:, 3:6]
+        if rgb.size and (float(rgb.min()) < -1e-3 or float(rgb.max()) > 1.0 + 1e-3):
+            raise ObservationError(
+                f"obs['points'][:, 3:6] (rgb) must be in [0, 1], got values in [{float(rgb.min()):.3g}, "
+                f"{float(rgb.max()):.3g}]; divide 0..255 colours by 255"
+            )
+    if pts.shape[1] > 6:
+        _check_bound(pts[:, 6:], "obs['points'][:, 6:]", limits.max_abs_value)
+
+
 def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | None = None) -> dict:
     """Check one decoded request against ``spec`` and ``limits``; return a clean raw observation.
 
     The result holds writable C-contiguous copies (``images`` uint8, everything else float32),
     only the cameras of the spec, ``instruction`` as ``str`` and no ``prompt`` alias; a ready
-    ``points`` array replaces the depth keys. Raises :class:`ObservationError`.
+    ``points`` array replaces the depth keys. Every float is finite and within ``limits`` (depth
+    excepted: 0 / inf / NaN mark invalid pixels, but at least one pixel must be valid). Raises
+    :class:`ObservationError`.
     """
     limits = limits or ServeLimits()
     if not isinstance(obs, dict):
         raise ObservationError(f"the request must be a dict (msgpack map), got {type(obs).__name__}")
     out: dict[str, Any] = {}
+    pixels = 0
+
+    def count_pixels(where: str, hw: tuple[int, ...]) -> None:
+        nonlocal pixels
+        pixels += int(hw[0]) * int(hw[1])
+        if pixels > limits.max_pixels:
+            raise ObservationError(
+                f"{where} brings the request to {pixels} pixels; the server accepts at most {limits.max_pixels} "
+                "pixels over all cameras of one request (resize the images, or start the server with a larger "
+                "--max-pixels)"
+            )
 
     images_in = _camera_dict(obs, "images", spec.image_cameras, limits) if spec.image_cameras else {}
     images: dict[str, np.ndarray] = {}
@@ -178,6 +264,7 @@ def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | 
         _check_shape(img, where, (None, None, 3))
         if max(img.shape[:2]) > limits.max_image_side or min(img.shape[:2]) < 1:
             raise ObservationError(f"{where} has size {img.shape[:2]}; each side must be 1..{limits.max_image_side}")
+        count_pixels(where, img.shape[:2])
         images[cam] = np.array(img, order="C")
     out["images"] = images
 
@@ -198,46 +285,54 @@ def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | 
             )
         if out["points"].shape[0] == 0:
             raise ObservationError("obs['points'] is empty; send at least one point")
+        _check_points(out["points"], limits)
     else:
         cams = tuple(spec.depth_cameras or ())
         depths_in = _camera_dict(obs, "depths", cams, limits)
         k_in = _camera_dict(obs, "K_cam", cams, limits)
         t_in = _camera_dict(obs, "T_world_cam", cams, limits)
         depths, ks, ts = {}, {}, {}
+        any_valid = False
         for cam in cams:
             where = f"obs['depths'][{cam!r}]"
             raw = depths_in[cam]
             if isinstance(raw, np.ndarray) and raw.ndim == 2 and max(raw.shape) > limits.max_image_side:
                 raise ObservationError(f"{where} has size {raw.shape}; each side must be <= {limits.max_image_side}")
+            if isinstance(raw, np.ndarray) and raw.ndim == 2 and cam not in images:
+                count_pixels(where, raw.shape)
             depth = _float_array(raw, where, (None, None), finite=False)
             if cam in images and images[cam].shape[:2] != depth.shape:
                 raise ObservationError(
                     f"{where} has shape {depth.shape} but obs['images'][{cam!r}] is {images[cam].shape[:2]}; "
                     "depth and RGB of one camera must be aligned"
                 )
+            any_valid = any_valid or bool(((depth > 0) & np.isfinite(depth)).any())
             depths[cam] = depth
             ks[cam] = _float_array(k_in[cam], f"obs['K_cam'][{cam!r}]", (3, 3), finite=True)
+            _check_intrinsics(ks[cam], f"obs['K_cam'][{cam!r}]", limits)
             t = _float_array(t_in[cam], f"obs['T_world_cam'][{cam!r}]", (4, 4), finite=True)
-            if not np.allclose(t[3], (0.0, 0.0, 0.0, 1.0), atol=1e-5):
-                raise ObservationError(f"obs['T_world_cam'][{cam!r}] must be a rigid 4x4 transform (last row 0 0 0 1)")
+            _check_pose(t, f"obs['T_world_cam'][{cam!r}]", limits)
             ts[cam] = t
+        if cams and not any_valid:
+            raise ObservationError(
+                f"obs['depths'] has no valid pixel in cameras {list(cams)} (all 0 / inf / NaN): no point cloud "
+                "can be built; check the depth stream (metres along the camera z axis)"
+            )
         out.update(depths=depths, K_cam=ks, T_world_cam=ts)
 
     if "state" not in obs:
         raise ObservationError(f"observation is missing key 'state' (float32 ({spec.state_dim},), robot units)")
     out["state"] = _float_array(obs["state"], "obs['state']", (spec.state_dim,), finite=True)
+    _check_bound(out["state"], "obs['state']", limits.max_abs_value)
 
-    instruction = obs.get("instruction", obs.get("prompt"))
-    if "instruction" in obs and "prompt" in obs and obs["instruction"] != obs["prompt"]:
+    given = {k: _instruction(obs[k], k) for k in ("instruction", "prompt") if obs.get(k) is not None}
+    if len(set(given.values())) > 1:
         raise ObservationError("obs has both 'instruction' and 'prompt' and they differ; send one of them")
-    if isinstance(instruction, np.str_ | bytes):
-        instruction = instruction.decode() if isinstance(instruction, bytes) else str(instruction)
+    instruction = next(iter(given.values()), None)
     if instruction is None:
         if spec.require_instruction:
             raise ObservationError("observation is missing key 'instruction' (or 'prompt'): the task in words")
         instruction = ""
-    if not isinstance(instruction, str):
-        raise ObservationError(f"obs['instruction'] must be a string, got {type(instruction).__name__}")
     if len(instruction) > limits.max_instruction_chars:
         raise ObservationError(
             f"obs['instruction'] has {len(instruction)} characters, the limit is {limits.max_instruction_chars}"

@@ -18,7 +18,8 @@ Inference runs in one worker thread (the model is never entered concurrently); d
 validation and encoding run in the default thread pool, so the event loop keeps serving
 handshakes, pings and ``GET /healthz`` (HTTP 200) while a model step runs. Frames over
 ``ServeLimits.max_frame_bytes`` are refused by the websocket layer (close code 1009) before they
-are buffered. With an API key set, handshakes without ``Authorization: Api-Key <key>`` get HTTP
+are buffered. A policy that produces NaN or inf actions never has them sent: the client gets an
+error frame (close 1011). With an API key set, handshakes without ``Authorization: Api-Key <key>`` get HTTP
 401. The default bind address is 127.0.0.1 (this machine only). Nothing is ever unpickled.
 """
 
@@ -41,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from pointact.client import msgpack_numpy
-from pointact.serve.runner import PolicyRunner
+from pointact.serve.runner import NonFiniteActionsError, PolicyRunner
 from pointact.serve.schema import ObservationError, ServeLimits, validate_observation
 
 logger = logging.getLogger(__name__)
@@ -197,6 +198,9 @@ class PolicyServer:
         except (ObservationError, msgpack_numpy.DecodeError) as err:
             logger.warning("client %s sent an invalid request: %s", peer, err)
             await self._send_error(ws, f"invalid request: {err}", CloseCode.INVALID_DATA, "invalid request")
+        except NonFiniteActionsError as err:
+            logger.warning("refused to send non-finite actions to client %s: %s", peer, err)
+            await self._send_error(ws, f"policy error: {err}", CloseCode.INTERNAL_ERROR, "non-finite actions")
         except Exception as err:
             logger.exception("inference failed for client %s", peer)
             message = traceback.format_exc() if self.config.send_tracebacks else f"{type(err).__name__}: {err}"
