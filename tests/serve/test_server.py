@@ -6,6 +6,7 @@ import http.client
 import re
 import signal
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -251,6 +252,66 @@ def test_oversized_frame_is_refused_and_server_survives(server, runner):
     obs = make_observation(rng)
     with _client(server) as client:
         np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+
+
+BIG_FRAME = 24 * 1024 * 1024
+IDLE_S = 1.5
+
+
+@pytest.fixture(scope="module")
+def bounded_server():
+    """A server with frames up to 24 MiB, the default per-connection queue and a 1.5 s idle timeout."""
+    with _server("--max-frame-bytes", str(BIG_FRAME), "--idle-timeout", str(IDLE_S)) as srv:
+        yield srv
+
+
+def test_pipelined_frames_are_not_buffered_without_bound(bounded_server, tmp_path):
+    """While the model is busy, a connection buffers one further frame (``max_queued_frames=1``); then
+    TCP backpressure holds the client, so six pipelined 16 MB frames cannot all sit in server memory."""
+    rng = np.random.default_rng(13)
+    gate = tmp_path / "open"
+    frames = []
+    for _ in range(6):
+        obs = make_observation(rng, use_points=True, instruction=f"gate:{gate}")
+        obs["points"] = rng.random((700_000, 6), dtype=np.float32)  # 16.8 MB, more than the socket buffers
+        frames.append(packb(obs))
+    sent: list[int] = []
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{bounded_server.port}", proxy=None, max_size=None) as ws:
+        unpackb(ws.recv(timeout=10))
+
+        def pipeline() -> None:
+            for i, frame in enumerate(frames):
+                ws.send(frame)
+                sent.append(i)
+
+        sender = threading.Thread(target=pipeline, daemon=True)
+        sender.start()
+        time.sleep(3.0)  # the model holds frame 0; the server reads at most one more
+        accepted = len(sent)
+        gate.touch()
+        replies = [unpackb(ws.recv(timeout=60)) for _ in frames]
+        sender.join(30)
+    assert accepted <= 3, f"the server took {accepted} pipelined frames off the socket while its model was busy"
+    assert all(r["actions"].shape == (H, A) for r in replies) and len(sent) == 6
+
+
+def test_idle_connection_is_closed_active_one_is_not(bounded_server, runner):
+    rng = np.random.default_rng(14)
+    obs = make_observation(rng)
+    with _client(bounded_server) as client:  # a request every 0.5 s keeps the connection open
+        for _ in range(6):
+            np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+            time.sleep(0.5)
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{bounded_server.port}", proxy=None) as ws:
+        unpackb(ws.recv(timeout=10))
+        start = time.monotonic()
+        with pytest.raises(websockets.exceptions.ConnectionClosed) as info:
+            ws.recv(timeout=20)
+        waited = time.monotonic() - start
+    assert info.value.rcvd is not None and info.value.rcvd.code == 1001, info.value
+    assert "idle" in info.value.rcvd.reason
+    assert IDLE_S - 0.2 < waited < 15, waited
+    assert bounded_server.alive()
 
 
 def test_healthz(server):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -52,6 +53,10 @@ def make_tiny_runner(seed: int = 0) -> CallableRunner:
             time.sleep(0.3)
         if obs["instruction"].startswith("fail"):
             raise RuntimeError("tiny policy failed on purpose")
+        if obs["instruction"].startswith("gate:"):  # hold the model until the named file exists (<= 30 s)
+            gate, deadline = Path(obs["instruction"][5:]), time.monotonic() + 30
+            while not gate.exists() and time.monotonic() < deadline:
+                time.sleep(0.02)
         if obs["instruction"].startswith("nan"):  # a model that diverges on some input
             return np.full((H, A), np.nan, np.float32)
         img_mean = obs["images"][CAMERA].reshape(-1, 3).mean(0) / 255.0
@@ -99,13 +104,16 @@ def main() -> None:
     parser.add_argument("--max-frame-bytes", type=int, default=ServeLimits().max_frame_bytes)
     parser.add_argument("--max-connections", type=int, default=16)
     parser.add_argument("--max-pixels", type=int, default=ServeLimits().max_pixels)
+    parser.add_argument("--idle-timeout", type=float, default=None)
+    parser.add_argument("--max-queued-frames", type=int, default=ServerConfig().max_queued_frames)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(1)
     config = ServerConfig(
         host="127.0.0.1", port=args.port, api_key=args.api_key,
         limits=ServeLimits(max_frame_bytes=args.max_frame_bytes, max_pixels=args.max_pixels),
-        max_connections=args.max_connections,
+        max_connections=args.max_connections, idle_timeout_s=args.idle_timeout,
+        max_queued_frames=args.max_queued_frames,
     )
     PolicyServer(make_tiny_runner(), config).serve_forever(ready_file=args.ready_file)
 

@@ -15,11 +15,13 @@ A request ``{"__ctrl__": "reset"}`` calls ``PolicyRunner.reset`` and is acknowle
 ``{"__ack__": "reset"}``; other ``__ctrl__`` values are acknowledged with ``"ignored"`` (as openpi).
 
 Inference runs in one worker thread (the model is never entered concurrently); decoding,
-validation and encoding run in the default thread pool, so the event loop keeps serving
+validation and encoding run in a small pool of their own (``ServerConfig.codec_threads``), so the event loop keeps serving
 handshakes, pings and ``GET /healthz`` (HTTP 200) while a model step runs. Frames over
 ``ServeLimits.max_frame_bytes`` are refused by the websocket layer (close code 1009) before they
-are buffered. A policy that produces NaN or inf actions never has them sent: the client gets an
-error frame (close 1011). With an API key set, handshakes without ``Authorization: Api-Key <key>`` get HTTP
+are buffered; each connection buffers at most ``ServerConfig.max_queued_frames`` frames beyond
+the one being served (then TCP backpressure holds the client), and a connection that sends no
+frame for ``ServerConfig.idle_timeout_s`` is closed (code 1001). A policy that produces NaN or
+inf actions never has them sent: the client gets an error frame (close 1011). With an API key set, handshakes without ``Authorization: Api-Key <key>`` get HTTP
 401. The default bind address is 127.0.0.1 (this machine only). Nothing is ever unpickled.
 """
 
@@ -58,7 +60,13 @@ class ServerConfig:
     network — then set ``api_key``); ``port``: TCP port (0 picks a free one); ``api_key``: when set,
     handshakes must carry ``Authorization: Api-Key <key>``; ``max_connections``: concurrent clients
     (more get HTTP 503); ``send_tracebacks``: include the server traceback in error frames for
-    unexpected errors (openpi does; turn off when clients are untrusted).
+    unexpected errors (openpi does; turn off when clients are untrusted); ``idle_timeout_s``:
+    close a connection that sends no request for this many seconds (``None`` = never);
+    ``max_queued_frames``: request frames a connection may have buffered while one is being
+    served (memory per connection <= (1 + max_queued_frames) x ``limits.max_frame_bytes``, plus
+    the decoded copy of the frame being served); ``codec_threads``: threads that decode,
+    validate and encode frames for all connections together (at most this many frames are
+    being decoded at once, whatever the number of clients).
     """
 
     host: str = "127.0.0.1"
@@ -67,6 +75,9 @@ class ServerConfig:
     limits: ServeLimits = field(default_factory=ServeLimits)
     max_connections: int = 16
     send_tracebacks: bool = True
+    idle_timeout_s: float | None = 600.0
+    max_queued_frames: int = 1
+    codec_threads: int = 2
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host:
@@ -77,6 +88,13 @@ class ServerConfig:
             raise ValueError("api_key must be a string of at least 8 characters (or None for no key)")
         if not isinstance(self.max_connections, int) or self.max_connections < 1:
             raise ValueError(f"max_connections must be an int >= 1, got {self.max_connections!r}")
+        idle = self.idle_timeout_s
+        if idle is not None and (isinstance(idle, bool) or not isinstance(idle, int | float) or not 0 < idle < float("inf")):
+            raise ValueError(f"idle_timeout_s must be a positive number of seconds or None (never), got {idle!r}")
+        if isinstance(self.codec_threads, bool) or not isinstance(self.codec_threads, int) or self.codec_threads < 1:
+            raise ValueError(f"codec_threads must be an int >= 1, got {self.codec_threads!r}")
+        if isinstance(self.max_queued_frames, bool) or not isinstance(self.max_queued_frames, int) or self.max_queued_frames < 1:
+            raise ValueError(f"max_queued_frames must be an int >= 1, got {self.max_queued_frames!r}")
 
 
 def _version() -> str:
@@ -104,6 +122,7 @@ class PolicyServer:
         self._metadata_frame = msgpack_numpy.packb(self._metadata)
         self._model_lock = threading.Lock()
         self._model_executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._codec_executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._connections: set[Any] = set()
         self.bound_port: int | None = None
         self.requests_served = 0
@@ -171,11 +190,17 @@ class PolicyServer:
         try:
             await ws.send(self._metadata_frame)
             while True:
-                frame = await ws.recv()
+                try:
+                    frame = await asyncio.wait_for(ws.recv(), self.config.idle_timeout_s)
+                except TimeoutError:
+                    logger.info("closing idle client %s (no request for %g s)", peer, self.config.idle_timeout_s)
+                    await ws.close(code=CloseCode.GOING_AWAY, reason=f"idle for {self.config.idle_timeout_s:g} s; reconnect")
+                    break
                 start = time.monotonic()
                 if isinstance(frame, str):
                     raise ObservationError("requests must be binary msgpack frames, got a text frame")
-                request = await asyncio.to_thread(self._decode, frame)
+                request = await loop.run_in_executor(self._codec_executor, self._decode, frame)
+                del frame  # the raw bytes are not needed once decoded (memory per connection)
                 if "__ctrl__" in request:
                     ctrl = request["__ctrl__"]
                     if not isinstance(ctrl, str):
@@ -188,7 +213,7 @@ class PolicyServer:
                 reply["server_timing"] = {"infer_ms": infer_ms}
                 if prev_total_ms is not None:
                     reply["server_timing"]["prev_total_ms"] = prev_total_ms
-                data = await asyncio.to_thread(msgpack_numpy.packb, reply)
+                data = await loop.run_in_executor(self._codec_executor, msgpack_numpy.packb, reply)
                 await ws.send(data)
                 self.requests_served += 1
                 prev_total_ms = (time.monotonic() - start) * 1e3
@@ -222,6 +247,9 @@ class PolicyServer:
 
         stop = stop or asyncio.Event()
         self._model_executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="pointact-infer")
+        self._codec_executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=self.config.codec_threads, thread_name_prefix="pointact-codec"
+        )
         try:
             async with serve(
                 self._handler,
@@ -229,7 +257,8 @@ class PolicyServer:
                 self.config.port,
                 compression=None,
                 max_size=self.config.limits.max_frame_bytes,
-                max_queue=4,
+                # websockets pauses reading once more than `high` frames wait, resumes when none do
+                max_queue=(self.config.max_queued_frames - 1, 0),
                 process_request=self._process_request,
             ) as server:
                 self.bound_port = next(iter(server.sockets)).getsockname()[1]
@@ -246,7 +275,8 @@ class PolicyServer:
                 await server.wait_closed()
         finally:
             self._model_executor.shutdown(wait=True, cancel_futures=True)
-            self._model_executor = None
+            self._codec_executor.shutdown(wait=True, cancel_futures=True)
+            self._model_executor = self._codec_executor = None
         logger.info("server stopped after %d requests", self.requests_served)
 
     def serve_forever(self, ready_file: str | os.PathLike | None = None) -> None:
