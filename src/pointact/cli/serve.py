@@ -1,7 +1,10 @@
 """`pointact serve CHECKPOINT`: serve a saved policy on the openpi websocket protocol.
 
 Binds 127.0.0.1 unless ``--host`` says otherwise; ``--api-key`` (or ``POINTACT_API_KEY``) makes
-every client send ``Authorization: Api-Key <key>``. Stops cleanly on SIGINT / SIGTERM.
+every client send ``Authorization: Api-Key <key>`` (an empty key is refused: it would silently
+turn authentication off). Stops cleanly on SIGINT / SIGTERM (exit 0). Exit codes: 2 for invalid
+options, 1 when the checkpoint cannot be loaded (one line on stderr; ``pointact -v serve`` shows
+the traceback).
 """
 
 from __future__ import annotations
@@ -9,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 
 logger = logging.getLogger(__name__)
 
@@ -18,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; 0.0.0.0 = all interfaces)")
     parser.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port; see --ready-file)")
     parser.add_argument(
-        "--api-key", default=os.environ.get("POINTACT_API_KEY"),
+        "--api-key", default=None,
         help="require 'Authorization: Api-Key <key>' (default: $POINTACT_API_KEY, else no key)",
     )
     parser.add_argument("--cameras", default=None, help="comma-separated camera names in training order (default: from the checkpoint)")
@@ -26,7 +30,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--max-frame-mb", type=float, default=64.0, help="largest request frame in MiB (default 64)")
     parser.add_argument("--max-points", type=int, default=1_000_000, help="largest ready point cloud accepted")
+    parser.add_argument(
+        "--max-pixels", type=int, default=4 * 1024 * 1024,
+        help="pixels of all cameras of one request together (default 4194304 = 2048 x 2048)",
+    )
     parser.add_argument("--max-connections", type=int, default=16, help="concurrent clients (more get HTTP 503)")
+    parser.add_argument(
+        "--idle-timeout", type=float, default=600.0,
+        help="close a connection that sends no request for this many seconds (default 600; 0 = never)",
+    )
     parser.add_argument(
         "--tracebacks", choices=("auto", "on", "off"), default="auto",
         help="send the server traceback in error frames (auto: only when bound to loopback)",
@@ -34,28 +46,55 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ready-file", default=None, help="write {host, port, pid} JSON here once listening")
 
 
+def _fail(message: str, code: int) -> int:
+    print(f"pointact serve: {message}", file=sys.stderr)  # noqa: T201 - CLI error line
+    return code
+
+
 def run(args: argparse.Namespace) -> int:
     from pointact.serve import PolicyServer, ServeLimits, ServerConfig
     from pointact.serve.policy_runner import load_runner
 
+    api_key, source = args.api_key, "--api-key"
+    if api_key is None:
+        api_key, source = os.environ.get("POINTACT_API_KEY"), "POINTACT_API_KEY"
+    if api_key is not None and not api_key.strip():
+        return _fail(
+            f"{source} is empty, which would serve without authentication; give a key of at least 8 characters, "
+            "or leave both --api-key and POINTACT_API_KEY unset for no key",
+            2,
+        )
+    if args.idle_timeout < 0:
+        return _fail(f"--idle-timeout must be >= 0 seconds (0 = never), got {args.idle_timeout}", 2)
+    if args.threads is not None and args.threads < 1:
+        return _fail(f"--threads must be >= 1, got {args.threads}", 2)
+    if not args.max_frame_mb > 0:
+        return _fail(f"--max-frame-mb must be > 0, got {args.max_frame_mb}", 2)
+    loopback = args.host in ("127.0.0.1", "localhost", "::1")
+    tracebacks = {"on": True, "off": False, "auto": loopback}[args.tracebacks]
+    try:
+        limits = ServeLimits(
+            max_frame_bytes=int(args.max_frame_mb * 1024 * 1024), max_points=args.max_points, max_pixels=args.max_pixels
+        )
+        config = ServerConfig(
+            host=args.host, port=args.port, api_key=api_key, limits=limits,
+            max_connections=args.max_connections, send_tracebacks=tracebacks,
+            idle_timeout_s=args.idle_timeout or None,
+        )
+    except ValueError as err:
+        return _fail(str(err), 2)
+    if not loopback and config.api_key is None:
+        logger.warning("serving on %s without an API key: anyone who can reach this port can use the policy", args.host)
     if args.threads is not None:
-        if args.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {args.threads}")
         import torch
 
         torch.set_num_threads(args.threads)
-    if not args.max_frame_mb > 0:
-        raise ValueError(f"--max-frame-mb must be > 0, got {args.max_frame_mb}")
-    limits = ServeLimits(max_frame_bytes=int(args.max_frame_mb * 1024 * 1024), max_points=args.max_points)
-    loopback = args.host in ("127.0.0.1", "localhost", "::1")
-    tracebacks = {"on": True, "off": False, "auto": loopback}[args.tracebacks]
-    config = ServerConfig(
-        host=args.host, port=args.port, api_key=args.api_key or None, limits=limits,
-        max_connections=args.max_connections, send_tracebacks=tracebacks,
-    )
-    if not loopback and config.api_key is None:
-        logger.warning("serving on %s without an API key: anyone who can reach this port can use the policy", args.host)
     cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
-    runner = load_runner(args.checkpoint, cameras=cameras, device=args.device)
+    try:
+        runner = load_runner(args.checkpoint, cameras=cameras, device=args.device)
+    except (ValueError, OSError) as err:
+        if getattr(args, "verbose", False):
+            raise
+        return _fail(f"cannot serve {args.checkpoint}: {err}", 1)
     PolicyServer(runner, config).serve_forever(ready_file=args.ready_file)
     return 0

@@ -365,7 +365,13 @@ class Policy(nn.Module):
         path = Path(directory) / WEIGHTS_NAME
         if not path.is_file():
             raise ValueError(f"no {WEIGHTS_NAME} in {directory}; is it a save_pretrained directory?")
-        sd = load_file(str(path))
+        try:
+            sd = load_file(str(path))
+        except Exception as err:  # safetensors raises SafetensorError / OSError for truncated or foreign files
+            raise ValueError(
+                f"checkpoint weights {path} cannot be read ({type(err).__name__}: {err}); the file is truncated "
+                "or corrupt: copy the checkpoint again, or load another one (e.g. an earlier step_* directory)"
+            ) from err
         own = self.state_dict()
         missing = [k for k in own if k not in sd and not (self.vlm_frozen and k.startswith(VLM_PREFIX))]
         unexpected = [k for k in sd if k not in own]
@@ -391,7 +397,7 @@ class Policy(nn.Module):
         if not (d / CONFIG_NAME).is_file():
             raise ValueError(f"no {CONFIG_NAME} in {d}; is it a save_pretrained directory?")
         if config is None:
-            config = policy_config_from_dict(json.loads((d / CONFIG_NAME).read_text()))
+            config = _read_config(d / CONFIG_NAME)
         from pointact.policy.factory import make_policy
 
         policy = make_policy(config)
@@ -401,6 +407,26 @@ class Policy(nn.Module):
         policy.eval()
         logger.info("loaded %s from %s", type(policy).__name__, d)
         return policy
+
+
+def _read_config(path: Path) -> PolicyConfig:
+    """The policy config stored in ``path`` (a checkpoint's ``config.json``); errors name the file."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(
+            f"checkpoint config {path} cannot be read ({type(err).__name__}: {err}); the file is truncated or "
+            "corrupt: copy the checkpoint again, or load another one (e.g. an earlier step_* directory)"
+        ) from err
+    if not isinstance(data, dict):
+        raise ValueError(f"checkpoint config {path} must hold a JSON object, got {type(data).__name__}")
+    try:
+        return policy_config_from_dict(data)
+    except (TypeError, KeyError, ValueError) as err:
+        raise ValueError(
+            f"checkpoint config {path} does not describe a valid policy ({type(err).__name__}: {err}); it was "
+            "written by another pointact version or edited by hand"
+        ) from err
 
 
 def load_ptv3_into(module: nn.Module, path: str | Path) -> dict[str, list[str]]:

@@ -132,7 +132,13 @@ def load_runner(checkpoint: str | Path, cameras: tuple[str, ...] | None = None, 
         raise ValueError(f"{path} is not a checkpoint directory (no config.json); pass a save_pretrained directory")
     train_config = None
     if (path / "train_config.json").is_file():
-        train_config = json.loads((path / "train_config.json").read_text())
+        try:
+            train_config = json.loads((path / "train_config.json").read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(
+                f"{path / 'train_config.json'} cannot be read ({type(err).__name__}: {err}); repair or delete it "
+                "(the checkpoint serves without it, cameras then come from --cameras or point_cloud.cameras)"
+            ) from err
     policy = load_policy(path)
     cfg = policy.config
     if not cameras:
