@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -107,6 +108,58 @@ def test_killed_writer_leaves_finished_episodes_readable(tmp_path):
     s = EpisodeStore(path)
     assert s.num_frames == 9 and s.read("frames/state").shape[0] == 9
     assert s.instructions == ["task 0", "task 1", "resumed"]
+
+
+KILL_DELAYS_MS = (0, 5, 10, 15, 20, 25, 30, 35, 40, 50, 60)
+
+
+def test_new_store_killed_during_its_first_frame_can_be_reopened(tmp_path):
+    """A writer SIGKILLed while it creates the arrays of a new store (its first frame) leaves a store
+    that a new writer re-initialises and appends to; nothing committed is ever lost."""
+    from tests.conftest import REPO_ROOT
+
+    env = dict(os.environ, PYTHONPATH=f"{REPO_ROOT / 'src'}{os.pathsep}{REPO_ROOT}")
+    for delay_ms in KILL_DELAYS_MS:
+        path = tmp_path / f"killed-{delay_ms}.zarr"
+        script = textwrap.dedent(f"""
+            import sys
+            from pointact.data.store import EpisodeWriter, StoreMetadata
+            from tests.data.conftest import make_frame, make_actions
+            w = EpisodeWriter({str(path)!r}, StoreMetadata(fps=10, env="synthetic"), flush_every=1)
+            print("opened", flush=True)
+            for e in range(1000):
+                w.add_episode([make_frame(t, e) for t in range(2)], make_actions(2, e), f"task {{e}}")
+        """)
+        proc = subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            assert proc.stdout.readline() == b"opened\n", proc.stderr.read().decode()
+            time.sleep(delay_ms / 1000)
+            proc.send_signal(signal.SIGKILL)
+            assert proc.wait(30) == -signal.SIGKILL
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            proc.stdout.close()
+            proc.stderr.close()
+        committed = EpisodeStore(path).num_episodes  # readable whatever the moment of the kill
+        with EpisodeWriter(path) as w:  # before the fix: KeyError 'episodes' for a half-made store
+            w.add_episode([make_frame(t, 7) for t in range(3)], make_actions(3, 7), "after the kill")
+        s = EpisodeStore(path)
+        assert s.num_episodes == committed + 1, delay_ms
+        assert s.instructions == [f"task {e}" for e in range(committed)] + ["after the kill"]
+        assert s.metadata.cameras == ["front", "wrist"] and s.metadata.env == "synthetic"
+        np.testing.assert_array_equal(s.get_frame(s.num_frames - 1)["images"]["wrist"], make_frame(2, 7)["images"]["wrist"])
+
+
+def test_writer_needs_a_zarr_with_atomic_writes():
+    from pointact.data.store import _check_atomic_writes
+
+    for ok in ("3.1.3", "3.1.6", "3.2.0rc1", "4.0"):
+        _check_atomic_writes(ok)
+    for old in ("3.0.10", "3.1.2", "2.18.7"):
+        with pytest.raises(ImportError, match=r"zarr>=3\.1\.3"):
+            _check_atomic_writes(old)
 
 
 def test_second_live_writer_is_refused(tiny_store):

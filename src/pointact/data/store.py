@@ -18,9 +18,12 @@ Layout (``S`` state dim, ``A`` action dim, ``T`` total frames, ``E`` episodes)::
 
 Durability: an episode is written into the arrays first (beyond the committed range) and is
 *committed* only when the root attributes ``num_episodes`` / ``num_frames`` are updated, last.
-zarr's local store writes each file atomically (temporary file + rename), so an interrupted
-writer leaves every finished episode readable; readers never look past the committed counts,
-and a writer reopening the store truncates the unfinished tail before appending.
+zarr's local store writes each file atomically (temporary file + rename; zarr >= 3.1.3), so an
+interrupted writer leaves every finished episode readable; readers never look past the committed
+counts, and a writer reopening the store truncates the unfinished tail before appending. The
+arrays of a new store are created at its first frame, one by one; the root attribute
+``arrays_initialised`` is set only once all exist, so a writer killed in between leaves an empty
+store that the next writer re-initialises (nothing was committed in it).
 
 Readers (:class:`EpisodeStore`) open the zarr group lazily, once per process, so a store object
 can be handed to ``DataLoader`` worker processes.
@@ -51,12 +54,30 @@ class StoreError(ValueError):
     """A store is missing a key, is corrupt, or does not match what the caller wrote."""
 
 
+#: zarr 3.1.3 made LocalStore writes atomic (temporary file + rename, zarr-python PR #3412); the
+#: commit protocol above relies on it.
+MIN_ZARR_WRITE_VERSION = (3, 1, 3)
+
+
 def _zarr():
     try:
         import zarr
     except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("the episode store needs zarr>=3: pip install 'pointact[data]'") from err
+        raise ImportError("the episode store needs zarr>=3.1.3: pip install 'pointact[data]'") from err
     return zarr
+
+
+def _check_atomic_writes(version: str) -> None:
+    """Raise ``ImportError`` when zarr ``version`` predates atomic LocalStore writes."""
+    parts = []
+    for piece in version.split(".")[:3]:
+        digits = "".join(c for c in piece if c.isdigit()) if piece[:1].isdigit() else ""
+        parts.append(int(digits) if digits else 0)
+    if tuple(parts) < MIN_ZARR_WRITE_VERSION:
+        raise ImportError(
+            f"writing an episode store needs zarr>=3.1.3 (atomic file writes, so a killed writer cannot leave a "
+            f"half-written file), found zarr {version}: pip install 'zarr>=3.1.3'"
+        )
 
 
 @dataclass
@@ -157,6 +178,7 @@ class EpisodeWriter:
         self.flush_every, self.lowdim_chunk = flush_every, lowdim_chunk
         self._extra_cache: list[str] | None = None
         self._zarr = _zarr()
+        _check_atomic_writes(self._zarr.__version__)
         self._lock_path = self.path / _LOCK_NAME
         existing = (self.path / "zarr.json").exists()
         self.path.mkdir(parents=True, exist_ok=True)
@@ -206,6 +228,7 @@ class EpisodeWriter:
             "metadata": self.metadata.to_dict(),
             "num_episodes": self._num_episodes,
             "num_frames": self._num_frames,
+            "arrays_initialised": self._initialised,
             "format": "pointact.episode_store",
         }
 
@@ -218,7 +241,12 @@ class EpisodeWriter:
             )
         stored = StoreMetadata.from_dict(attrs["metadata"])
         self._num_episodes, self._num_frames = int(attrs["num_episodes"]), int(attrs["num_frames"])
-        self._initialised = "frames" in self._group and "state" in self._group["frames"]
+        # Stores written before the marker existed are complete once an episode was committed.
+        self._initialised = bool(attrs.get("arrays_initialised")) or self._num_episodes > 0
+        if not self._initialised:
+            self._discard_partial_arrays()
+            if metadata is not None:
+                stored = metadata
         if metadata is not None and self._initialised:
             for name in ("cameras", "has_depth", "state_dim", "action_dim", "depth_unit", "image_hw"):
                 if getattr(metadata, name) != getattr(stored, name) and getattr(metadata, name):
@@ -231,6 +259,16 @@ class EpisodeWriter:
         self.metadata = stored
         if self._initialised:
             self._truncate_uncommitted()
+
+    def _discard_partial_arrays(self) -> None:
+        """Remove the arrays of an initialisation that did not finish (no episode was committed)."""
+        for name in ("frames", "episodes"):
+            if name in self._group:
+                logger.warning(
+                    "episode store %s: removing the half-created %r arrays of a writer that stopped during its "
+                    "first frame (the store holds no committed episode)", self.path, name,
+                )
+                del self._group[name]
 
     def _truncate_uncommitted(self) -> None:
         """Drop frames / episodes written after the last commit (an interrupted writer)."""
