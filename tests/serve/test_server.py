@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import http.client
+import re
 import signal
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -24,9 +26,12 @@ def _server(*args: str) -> ServerProcess:
     return ServerProcess(python_module_argv("tests.serve.tiny_policy", "--port", "0", *args), ready_timeout_s=60, cwd=REPO_ROOT)
 
 
+MAX_PIXELS = 4000  # one 32 x 40 camera is 1280 pixels
+
+
 @pytest.fixture(scope="module")
 def server():
-    with _server("--max-frame-bytes", str(MAX_FRAME)) as srv:
+    with _server("--max-frame-bytes", str(MAX_FRAME), "--max-pixels", str(MAX_PIXELS)) as srv:
         yield srv
 
 
@@ -85,6 +90,74 @@ def test_malformed_request_gets_error_frame_and_server_keeps_serving(server, run
             client.infer(bad)
         with pytest.raises(ServerError, match="closed"):  # as openpi: the connection is closed after an error
             client.infer(make_observation(rng))
+    good = make_observation(rng)
+    with _client(server) as client:
+        np.testing.assert_allclose(client.infer(good)["actions"], _expected(runner, good), rtol=1e-5, atol=1e-6)
+
+
+def _set(fn, use_points: bool = False):
+    return use_points, fn
+
+
+def _depths(value: float):
+    return _set(lambda o: o["depths"].__setitem__("front", np.full((32, 40), value, np.float32)))
+
+
+def _send_raw(srv: ServerProcess, obs: dict) -> tuple[str | bytes, int | None]:
+    """Send one observation on a raw socket; (first answer frame, close code or None if still open)."""
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{srv.port}", proxy=None) as ws:
+        unpackb(ws.recv(timeout=10))
+        ws.send(packb(obs))
+        answer = ws.recv(timeout=20)
+        try:
+            ws.recv(timeout=10)
+        except websockets.exceptions.ConnectionClosed as closed:
+            return answer, closed.rcvd.code if closed.rcvd else None
+        return answer, None
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        # finite but extreme values: before the fix the model overflowed and NaN actions were sent
+        (_set(lambda o: o["points"].__setitem__((slice(None), slice(0, 3)), 1e30), True), r"xyz_world\) holds values up to 1e\+30 m"),
+        (_set(lambda o: o["points"].__setitem__((slice(None), slice(3, 6)), 3e38), True), r"rgb\) must be in \[0, 1\]"),
+        (_set(lambda o: o.__setitem__("state", np.full(5, 1e30, np.float32))), r"obs\['state'\] holds values up to 1e\+30"),
+        (_set(lambda o: o["T_world_cam"]["front"].__setitem__((0, 3), 1e9)), "camera position"),
+        # client mistakes that used to surface as internal errors (1011 + traceback)
+        (_set(lambda o: o.__setitem__("instruction", b"\xff\xfe push")), "not valid UTF-8"),
+        (_set(lambda o: o.update(instruction=np.array(["a", "b"]), prompt=np.array(["a", "b"]))), "must be a string, got ndarray"),
+        (_depths(0.0), "no valid pixel"),
+        (_depths(np.nan), "no valid pixel"),
+        (_set(lambda o: o["K_cam"].__setitem__("front", np.zeros((3, 3), np.float32))), "must be OpenCV intrinsics"),
+        (_set(lambda o: o["T_world_cam"]["front"].__setitem__((0, 0), 5.0)), "orthonormal rotation"),
+        # one request's work is bounded: 60 x 80 = 4800 pixels > --max-pixels 4000
+        (_set(lambda o: o["images"].__setitem__("front", np.zeros((60, 80, 3), np.uint8)) or o["depths"].__setitem__(
+            "front", np.ones((60, 80), np.float32))), "at most 4000 pixels"),
+    ],
+    ids=["points-1e30", "rgb-3e38", "state-1e30", "camera-1e9", "bytes-not-utf8", "instruction-prompt-arrays",
+         "zero-depth", "nan-depth", "zero-K", "non-rigid-T", "too-many-pixels"],
+)
+def test_client_mistakes_get_invalid_request_1007_not_internal_error(server, runner, case, message):
+    use_points, mutate = case
+    rng = np.random.default_rng(11)
+    bad = make_observation(rng, use_points=use_points)
+    mutate(bad)
+    answer, code = _send_raw(server, bad)
+    assert isinstance(answer, str), "the server sent a reply (actions) to a bad request"
+    assert answer.startswith("invalid request:") and "Traceback" not in answer, answer
+    assert re.search(message, answer), answer
+    assert code == 1007
+    good = make_observation(rng)
+    with _client(server) as client:
+        np.testing.assert_allclose(client.infer(good)["actions"], _expected(runner, good), rtol=1e-5, atol=1e-6)
+
+
+def test_non_finite_actions_are_never_sent(server, runner):
+    rng = np.random.default_rng(12)
+    answer, code = _send_raw(server, make_observation(rng, instruction="nan: the model diverges here"))
+    assert isinstance(answer, str) and "non-finite actions" in answer and "Traceback" not in answer, answer
+    assert code == 1011
     good = make_observation(rng)
     with _client(server) as client:
         np.testing.assert_allclose(client.infer(good)["actions"], _expected(runner, good), rtol=1e-5, atol=1e-6)
@@ -179,6 +252,66 @@ def test_oversized_frame_is_refused_and_server_survives(server, runner):
     obs = make_observation(rng)
     with _client(server) as client:
         np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+
+
+BIG_FRAME = 24 * 1024 * 1024
+IDLE_S = 1.5
+
+
+@pytest.fixture(scope="module")
+def bounded_server():
+    """A server with frames up to 24 MiB, the default per-connection queue and a 1.5 s idle timeout."""
+    with _server("--max-frame-bytes", str(BIG_FRAME), "--idle-timeout", str(IDLE_S)) as srv:
+        yield srv
+
+
+def test_pipelined_frames_are_not_buffered_without_bound(bounded_server, tmp_path):
+    """While the model is busy, a connection buffers one further frame (``max_queued_frames=1``); then
+    TCP backpressure holds the client, so six pipelined 16 MB frames cannot all sit in server memory."""
+    rng = np.random.default_rng(13)
+    gate = tmp_path / "open"
+    frames = []
+    for _ in range(6):
+        obs = make_observation(rng, use_points=True, instruction=f"gate:{gate}")
+        obs["points"] = rng.random((700_000, 6), dtype=np.float32)  # 16.8 MB, more than the socket buffers
+        frames.append(packb(obs))
+    sent: list[int] = []
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{bounded_server.port}", proxy=None, max_size=None) as ws:
+        unpackb(ws.recv(timeout=10))
+
+        def pipeline() -> None:
+            for i, frame in enumerate(frames):
+                ws.send(frame)
+                sent.append(i)
+
+        sender = threading.Thread(target=pipeline, daemon=True)
+        sender.start()
+        time.sleep(3.0)  # the model holds frame 0; the server reads at most one more
+        accepted = len(sent)
+        gate.touch()
+        replies = [unpackb(ws.recv(timeout=60)) for _ in frames]
+        sender.join(30)
+    assert accepted <= 3, f"the server took {accepted} pipelined frames off the socket while its model was busy"
+    assert all(r["actions"].shape == (H, A) for r in replies) and len(sent) == 6
+
+
+def test_idle_connection_is_closed_active_one_is_not(bounded_server, runner):
+    rng = np.random.default_rng(14)
+    obs = make_observation(rng)
+    with _client(bounded_server) as client:  # a request every 0.5 s keeps the connection open
+        for _ in range(6):
+            np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+            time.sleep(0.5)
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{bounded_server.port}", proxy=None) as ws:
+        unpackb(ws.recv(timeout=10))
+        start = time.monotonic()
+        with pytest.raises(websockets.exceptions.ConnectionClosed) as info:
+            ws.recv(timeout=20)
+        waited = time.monotonic() - start
+    assert info.value.rcvd is not None and info.value.rcvd.code == 1001, info.value
+    assert "idle" in info.value.rcvd.reason
+    assert IDLE_S - 0.2 < waited < 15, waited
+    assert bounded_server.alive()
 
 
 def test_healthz(server):

@@ -266,7 +266,13 @@ def _legacy_processor(path: Path, policy_config: Any, cameras: Sequence[str] | N
     data, root = None, store
     train_cfg = path / "train_config.json"
     if train_cfg.is_file():
-        section = json.loads(train_cfg.read_text()).get("data")
+        try:
+            section = json.loads(train_cfg.read_text()).get("data")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as err:
+            raise ValueError(
+                f"{train_cfg} cannot be read ({type(err).__name__}: {err}); repair or delete it (the checkpoint "
+                "then loads from config.json, its cameras from --cameras or point_cloud.cameras)"
+            ) from err
         if isinstance(section, dict):
             data = DataConfig.from_dict(section)
             root = root or data.root or None
