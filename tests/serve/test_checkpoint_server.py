@@ -15,6 +15,7 @@ from tests.serve.tiny_policy import make_observation
 
 CAMERAS = ("corner4", "topview")  # MetaWorldEnv's default cameras
 S = A = 4  # Meta-World: hand xyz + gripper; dx, dy, dz, gripper
+ACTION_MEAN = -20.0  # far from 0: a chunk left in normalised units (~N(0, 1)) is told apart
 
 
 def _obs(rng: np.random.Generator, **kw) -> dict:
@@ -44,7 +45,7 @@ def served(request, tmp_path_factory):
     rng = np.random.default_rng(0)
     policy.set_norm_stats({
         "state": compute_norm_stats(rng.normal(1.0, 2.0, (64, S))),
-        "action": compute_norm_stats(rng.normal(-0.5, 3.0, (64, A))),
+        "action": compute_norm_stats(rng.normal(ACTION_MEAN, 3.0, (64, A))),
     })
     directory = tmp_path_factory.mktemp(f"ckpt-{request.param}")
     policy.save_pretrained(directory)
@@ -65,20 +66,25 @@ def test_served_chunks_equal_in_process_predict_action_chunk(served):
     rng = np.random.default_rng(1)
     observations = [_obs(rng, use_points=use_points) for use_points in (False, True)]
     # expectations first: the server loads the checkpoint meanwhile
-    expected = [
-        policy.predict_action_chunk(runner.make_batch(validate_observation(o, runner.spec)))[0].numpy()
-        for o in observations
-    ]
+    batches = [runner.make_batch(validate_observation(o, runner.spec)) for o in observations]
+    expected = [policy.predict_action_chunk(b)[0].numpy() for b in batches]
+    import torch
+
+    with torch.no_grad():  # the network's own output, in normalised units
+        normalised = [policy.predict_normalized(policy.build_context(b))[0].numpy() for b in batches]
+    scale, shift = policy.action_normalizer.scale.numpy(), policy.action_normalizer.shift.numpy()
+    assert np.abs(shift - ACTION_MEAN).max() < 1.5 and np.abs(scale - 3.0).max() < 1.0
     with WebsocketClientPolicy("127.0.0.1", srv.wait_ready().port, wait_timeout_s=10) as client:
         meta = client.get_server_metadata()
         assert (meta["action_dim"], meta["chunk_size"]) == (A, policy.config.chunk_size)
         assert meta["policy_type"] == policy.config.policy_type
-        for obs, want in zip(observations, expected):
+        for obs, want, raw in zip(observations, expected, normalised):
             reply = client.infer(obs, timeout_s=60)
             assert reply["actions"].shape == (policy.config.chunk_size, A)
             np.testing.assert_allclose(reply["actions"], want, rtol=1e-4, atol=1e-5)
-            # robot units: the normaliser's action scale (std ~3, mean ~-0.5) is undone
-            assert np.abs(reply["actions"]).max() > 0.05
+            # robot units: the served chunk is the network output times the action std plus the action mean
+            np.testing.assert_allclose(reply["actions"], raw * scale + shift, rtol=1e-4, atol=1e-4)
+            assert np.abs(reply["actions"] - raw).min() > 5.0, "the served chunk is in normalised units"
             assert {"preprocess_ms", "predict_ms"} <= set(reply["policy_timing"])
 
         broker = ActionChunkBroker(client, replan_every=meta["n_action_steps"])

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from pointact.train.checkpoint import CheckpointError
+from pointact.train.config import OptimConfig
 from pointact.train.trainer import train
 from tests.train._tiny import TinyDataset, TinyPolicy, state_dict_of, tiny_collate, tiny_train_config
 
@@ -14,12 +15,20 @@ class SimulatedCrash(RuntimeError):
     pass
 
 
+INIT_SEED = 123
+
+
+def _fresh_policy(cfg):
+    """The policy every run starts from: built from a re-seeded generator, whatever ran before."""
+    torch.manual_seed(INIT_SEED)
+    return TinyPolicy(cfg.policy)
+
+
 def _run(cfg, *, resume=False, eval_fn=None):
-    torch.manual_seed(123)  # the trainer must not depend on the caller's RNG state
     return train(
         cfg,
         resume=resume,
-        policy=TinyPolicy(cfg.policy),
+        policy=_fresh_policy(cfg),  # the trainer must not depend on the caller's RNG state
         dataset=TinyDataset(),
         collate_fn=tiny_collate,
         eval_fn=eval_fn,
@@ -42,7 +51,8 @@ def _eval_ok(policy, step):
 
 @pytest.mark.parametrize(("mixed_precision", "grad_accum_steps"), [("bf16", 1), ("no", 2)])
 def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path, mixed_precision, grad_accum_steps):
-    kw = dict(mixed_precision=mixed_precision, grad_accum_steps=grad_accum_steps, eval_every=2)
+    # lr 1e-2 (not the default 5e-5): the weights move by far more than the tolerance of the comparison
+    kw = dict(mixed_precision=mixed_precision, grad_accum_steps=grad_accum_steps, eval_every=2, optim=OptimConfig(lr=1e-2))
     full = _run(tiny_train_config(tmp_path / "full", **kw), eval_fn=_eval_ok)
 
     cfg = tiny_train_config(tmp_path / "split", **kw)
@@ -55,9 +65,10 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path, mixed_preci
     a, b = state_dict_of(full.policy), state_dict_of(resumed.policy)
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=f"weight {key} differs after resume")
-    # the weights moved at all (otherwise the comparison proves nothing)
-    fresh = state_dict_of(TinyPolicy(cfg.policy))
-    assert any(not torch.allclose(fresh[k], a[k]) for k in a if k in fresh)
+    # the weights moved from the very initialisation both runs started from (else the comparison proves nothing)
+    fresh = state_dict_of(_fresh_policy(cfg))
+    moved = max(float((fresh[k] - a[k]).abs().max()) for k in a if fresh[k].is_floating_point())
+    assert moved > 1e-2, f"training moved no weight from the initialisation (max |delta| {moved:.2e})"
     assert resumed.metrics["train/loss"] == pytest.approx(full.metrics["train/loss"], abs=1e-6)
 
 
