@@ -160,7 +160,86 @@ def ddp_train_config(tmp: Path, grad_accum_steps: int = 1):
 
 def pointact_ddp_overrides(grad_accum_steps: int = 1) -> dict:
     """Settings of the real-PointACT DDP comparison: no model-side randomness (dropout, shuffled
-    serialisation orders: drawn per process) and H = 1 (no padded chunk steps, whose per-process valid
-    counts would weight the loss differently)."""
-    return dict(chunk=1, dropout=0.0, shuffle_orders=False, steps=2, global_batch_size=4, grad_accum_steps=grad_accum_steps, ckpt_every=2,
+    serialisation orders: drawn per process); H = 4, so episode ends give padded chunk steps (the trainer
+    weights each micro-batch by its valid steps: the same loss as one process, see test_ddp_gradients.py)."""
+    return dict(chunk=4, dropout=0.0, shuffle_orders=False, steps=2, global_batch_size=4, grad_accum_steps=grad_accum_steps, ckpt_every=2,
                 mixed_precision="no", find_unused_parameters=True)
+
+
+class RecordingDataset(TinyDataset):
+    """A :class:`TinyDataset` that records the indices it serves (in this process: ``num_workers=0``)."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.seen: list[int] = []
+
+    def __getitem__(self, i: int) -> dict:
+        self.seen.append(int(i))
+        return super().__getitem__(i)
+
+
+def grad_train_config(tmp: Path, *, grad_accum_steps: int = 1, dropout: float = 0.0, steps: int = 1, **kw):
+    """The gradient-level comparison: padded chunks (``TinyDataset(pad_every=3)``), no clipping (the optimiser
+    sees the raw gradient), a constant lr (a run may be split and extended), global batch 12."""
+    from pointact.train.config import OptimConfig, ScheduleConfig
+
+    return tiny_train_config(
+        tmp,
+        policy=TinyPolicyConfig(dropout=dropout),
+        optim=OptimConfig(lr=1e-2, grad_clip_norm=0.0),
+        schedule=ScheduleConfig(warmup_steps=0, decay="constant"),
+        steps=steps,
+        global_batch_size=12,
+        grad_accum_steps=grad_accum_steps,
+        ckpt_every=2,
+        **kw,
+    )
+
+
+GRAD_CASES = [(accum, dropout) for accum in (1, 2) for dropout in (0.0, 0.3)]
+"""(grad_accum_steps, dropout) of the gradient-level DDP comparison."""
+
+
+class GradientRecorder:
+    """Records, by parameter name, the gradients every optimiser step sees (a global optimiser step pre-hook)."""
+
+    def __init__(self, policy: nn.Module):
+        self.names = {id(p): n for n, p in policy.named_parameters()}
+        self.steps: list[dict[str, torch.Tensor]] = []
+
+    def _hook(self, optimizer, args, kwargs):
+        grads = {}
+        for group in optimizer.param_groups:
+            for p in group["params"]:
+                if id(p) in self.names and p.grad is not None:
+                    grads[self.names[id(p)]] = p.grad.detach().clone()
+        self.steps.append(grads)
+
+    def __enter__(self) -> GradientRecorder:
+        from torch.optim.optimizer import register_optimizer_step_pre_hook
+
+        self._handle = register_optimizer_step_pre_hook(self._hook)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._handle.remove()
+
+
+def train_recording_gradients(cfg, dataset=None, init_seed: int = 0):
+    """``train(cfg)`` on the tiny policy (initialised from ``init_seed``); returns (result, gradients per step)."""
+    from pointact.train.trainer import train
+
+    torch.manual_seed(init_seed)
+    policy = TinyPolicy(cfg.policy)
+    with GradientRecorder(policy) as rec:
+        result = train(cfg, policy=policy, dataset=dataset or TinyDataset(pad_every=3), collate_fn=tiny_collate,
+                       progress=False)
+    return result, rec.steps
+
+
+def absolute_pythonpath() -> str:
+    """``PYTHONPATH`` with relative entries made absolute, for subprocesses started in another directory
+    (``PYTHONPATH=src`` would otherwise silently fall back to the installed package)."""
+    import os
+
+    return os.pathsep.join(os.path.abspath(p) for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)

@@ -12,7 +12,14 @@ import pytest
 import torch
 
 from pointact.train.trainer import train
-from tests.train._tiny import TinyDataset, TinyPolicy, ddp_train_config, state_dict_of, tiny_collate
+from tests.train._tiny import (
+    TinyDataset,
+    TinyPolicy,
+    absolute_pythonpath,
+    ddp_train_config,
+    state_dict_of,
+    tiny_collate,
+)
 
 SCRIPT = Path(__file__).with_name("_ddp_script.py")
 
@@ -30,7 +37,7 @@ def _launch(out_dir: Path, num_processes: int, grad_accum: int, store: Path | No
         "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(_free_port()),
         str(SCRIPT), str(out_dir), str(grad_accum), *([str(store)] if store else []),
     ]  # fmt: skip
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": "", "PYTHONPATH": absolute_pythonpath()}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=480, env=env, cwd=out_dir.parent)
     assert proc.returncode == 0, f"accelerate launch failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     info = torch.load(out_dir / "info.pt")

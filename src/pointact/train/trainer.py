@@ -6,7 +6,7 @@ One explicit loop, in the spirit of nanoGPT's ``train.py``:
         set lr(step)                                  # warm-up + cosine
         for micro in range(grad_accum_steps):         # DDP syncs gradients on the last one
             loss, metrics = policy(batch)             # bf16 autocast
-            backward(loss / grad_accum_steps)
+            backward(loss * weight[micro])            # valid steps of this micro-batch / global
         clip grad norm; optimizer.step()
         log every log_every, evaluate every eval_every (no grad), checkpoint every ckpt_every
 
@@ -363,8 +363,9 @@ def train(
             lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            for micro in range(cfg.grad_accum_steps):
-                batch = next(batches)
+            micro_batches = [next(batches) for _ in range(cfg.grad_accum_steps)]
+            loss_weights = _loss_weights(micro_batches, accelerator)
+            for micro, batch in enumerate(micro_batches):
                 if vlm_cache is not None:  # frozen VLM: features read from / written to the cache
                     batch["vlm_tokens"], batch["vlm_mask"] = vlm_cache.encode(batch["images"], batch["instruction"])
                 batch = _to_device(batch, device)
@@ -372,7 +373,7 @@ def train(
                 with contextlib.nullcontext() if last_micro else accelerator.no_sync(model):
                     with autocast:
                         loss, metrics = model(batch)
-                    accelerator.backward(loss / cfg.grad_accum_steps)
+                    accelerator.backward(loss * loss_weights[micro])
                 window.add({"loss": loss, **{k: v for k, v in metrics.items() if k != "loss"}})
             if cfg.optim.grad_clip_norm > 0:
                 grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm)
@@ -477,6 +478,28 @@ def train(
         metrics=latest,
         policy=accelerator.unwrap_model(model),
     )
+
+
+def _valid_steps(batch: Any) -> float:
+    """Valid (unpadded) chunk steps of a collated batch: the count its policy's loss is averaged over."""
+    pad = batch.get("action_is_pad") if isinstance(batch, dict) else None
+    return float((~pad).sum()) if isinstance(pad, torch.Tensor) else 1.0
+
+
+def _loss_weights(micro_batches: list[Any], accelerator: Any) -> torch.Tensor:
+    """Loss factor of each micro-batch of one optimiser step, ``(grad_accum_steps,)``.
+
+    Policies average their loss over the valid chunk steps of their own micro-batch; gradient
+    accumulation sums micro-batches and DDP averages processes. Weighting micro-batch ``m`` by
+    ``world · n_m / N`` (``n_m`` its valid steps, ``N`` those of the whole global batch, all-reduced)
+    makes the step's gradient that of one mean over every valid step of the global batch, as one
+    process computes it, whatever the split. Without padding this is ``1 / grad_accum_steps``.
+    """
+    counts = torch.tensor([_valid_steps(b) for b in micro_batches], device=accelerator.device)
+    total = counts.sum()
+    if accelerator.num_processes > 1:
+        total = accelerator.reduce(total, reduction="sum")
+    return counts * accelerator.num_processes / total.clamp_min(1.0)
 
 
 def _resume_path(ckpt_root: Path) -> Path:
