@@ -243,3 +243,10 @@ def absolute_pythonpath() -> str:
     import os
 
     return os.pathsep.join(os.path.abspath(p) for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)
+
+
+def kill_config(tmp: Path, **kw):
+    """The run killed mid-checkpoint by test_resume_kill.py: 6 steps, checkpoints at 3 and 6, lr 1e-2."""
+    from pointact.train.config import OptimConfig
+
+    return tiny_train_config(tmp, optim=OptimConfig(lr=1e-2), **kw)
