@@ -1,0 +1,120 @@
+"""The real ``openpi-client`` (its PyPI release) against ``pointact serve``.
+
+openpi-client pins ``numpy < 2`` (we use numpy 2), so it runs in a second virtual environment,
+``.venv-openpi/`` in the repository root (gitignored), built on first use and reused while its stamp
+(python version + requirement specs) matches: seconds after the first run. The test skips only when
+PyPI cannot be reached.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+from pointact.serve import validate_observation
+from pointact.serve.process import ServerProcess, python_module_argv
+from tests.conftest import REPO_ROOT, TESTS_DIR
+from tests.serve.tiny_policy import make_observation
+
+#: typing-extensions: imported by openpi-client 0.1.2 but missing from its declared dependencies
+OPENPI_REQUIREMENTS = ("openpi-client==0.1.2", "numpy<2", "typing-extensions")
+VENV = REPO_ROOT / ".venv-openpi"
+STAMP = VENV / "pointact-stamp.json"
+CLIENT_SCRIPT = TESTS_DIR / "serve" / "_openpi_client_script.py"
+CAMERAS = ("corner4", "topview")
+S = A = 4
+
+
+def _pypi_reachable() -> str | None:
+    """None if PyPI answers, else why not."""
+    try:
+        with urllib.request.urlopen("https://pypi.org/simple/openpi-client/", timeout=15):
+            return None
+    except (urllib.error.URLError, OSError) as exc:
+        return str(exc)
+
+
+def openpi_python():
+    """The python of the cached ``.venv-openpi`` (built when missing or stale)."""
+    stamp = {"python": list(sys.version_info[:2]), "requirements": list(OPENPI_REQUIREMENTS)}
+    python = VENV / "bin" / "python"
+    try:
+        if python.exists() and json.loads(STAMP.read_text()) == stamp:
+            return python
+    except (OSError, ValueError):
+        pass
+    shutil.rmtree(VENV, ignore_errors=True)
+    subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True, capture_output=True, timeout=300)
+    pip = subprocess.run([str(python), "-m", "pip", "install", "--disable-pip-version-check", "-q",
+                          *OPENPI_REQUIREMENTS], capture_output=True, text=True, timeout=600)
+    if pip.returncode != 0:
+        shutil.rmtree(VENV, ignore_errors=True)
+        why = _pypi_reachable()
+        if why is not None:
+            pytest.skip(f"PyPI is unreachable ({why}): cannot build .venv-openpi with {' '.join(OPENPI_REQUIREMENTS)}")
+        pytest.fail(f"pip could not install {OPENPI_REQUIREMENTS} into {VENV}:\n{pip.stdout[-2000:]}\n{pip.stderr[-2000:]}")
+    STAMP.write_text(json.dumps(stamp))
+    return python
+
+
+@pytest.fixture(scope="module")
+def openpi_env():
+    return openpi_python()
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    import torch
+
+    from pointact.geometry import PointCloudConfig
+    from pointact.policy import PointACTConfig, make_policy
+    from pointact.policy.normalize import compute_norm_stats
+
+    torch.manual_seed(0)
+    cloud = PointCloudConfig(cameras=CAMERAS, voxel_size_m=0.02, max_points=256)
+    policy = make_policy(PointACTConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud)).eval()
+    rng = np.random.default_rng(0)
+    policy.set_norm_stats({"state": compute_norm_stats(rng.normal(1.0, 2.0, (64, S))),
+                           "action": compute_norm_stats(rng.normal(-20.0, 3.0, (64, A)))})
+    directory = tmp_path_factory.mktemp("openpi-ckpt")
+    policy.save_pretrained(directory)
+    argv = python_module_argv("pointact.cli.main", "serve", str(directory), "--port", "0", "--threads", "1")
+    srv = ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT).start(wait=False)
+    try:
+        yield srv, policy
+        assert srv.alive(), srv.log()
+    finally:
+        srv.__exit__(None, None, None)
+
+
+def test_openpi_client_gets_metadata_actions_and_a_clear_error(openpi_env, served, tmp_path):
+    from pointact.serve.policy_runner import PolicyCheckpointRunner
+
+    srv, policy = served
+    obs = make_observation(np.random.default_rng(1), cameras=CAMERAS, state_dim=S)
+    runner = PolicyCheckpointRunner(policy, CAMERAS)
+    want = policy.predict_action_chunk(runner.make_batch(validate_observation(obs, runner.spec)))[0].numpy()
+    flat = {"state": obs["state"]}
+    for group in ("images", "depths", "K_cam", "T_world_cam"):
+        flat.update({f"{group}/{cam}": v for cam, v in obs[group].items()})
+    np.savez(tmp_path / "obs.npz", **flat)
+
+    proc = subprocess.run([str(openpi_env), str(CLIENT_SCRIPT), str(srv.wait_ready().port), str(tmp_path / "obs.npz"),
+                           obs["instruction"]], capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["numpy"].startswith("1."), "the client ran with numpy 2: not the openpi-client environment"
+    meta = out["metadata"]
+    assert (meta["action_dim"], meta["chunk_size"]) == (A, policy.config.chunk_size)
+    assert meta["policy_type"] == policy.config.policy_type
+    actions = np.asarray(out["actions"])
+    assert actions.shape == (policy.config.chunk_size, A) and out["actions_dtype"] == "float32"
+    np.testing.assert_allclose(actions, want, rtol=1e-4, atol=1e-4)
+    assert out["error"] is not None and "obs['state'] must have shape (4,)" in out["error"], out["error"]
