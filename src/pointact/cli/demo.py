@@ -127,28 +127,13 @@ def stage_train(cfg, force: bool, progress: bool = True) -> Path:
     if vlm is not None and getattr(vlm, "model_path", "") == "tiny":
         logger.warning("the demo's VLM is the tiny offline Qwen2.5-VL with RANDOM weights (no download): "
                        "it gives the policy no pretrained vision-language knowledge; points + state carry the task")
-    _limit_threads(cfg)
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # train() sets the thread policy (cores - data workers, TrainConfig.num_threads)
     result = train(cfg, resume=resume, progress=progress)
     logger.info("trained %d steps in %.0f s -> %s", result.step, time.perf_counter() - t0, result.last_checkpoint)
     from accelerate import PartialState
 
     PartialState().destroy_process_group()
     return Path(result.last_checkpoint or last)
-
-
-def _limit_threads(cfg) -> None:
-    """One torch thread per core left after the data-loader workers: on a small CPU, compute
-    threads competing with the workers (or with other jobs) for the same cores spin-wait and run
-    several times slower than one thread per core."""
-    import os
-
-    import torch
-
-    threads = max(1, (os.cpu_count() or 1) - int(getattr(cfg, "num_workers", 0)))
-    if threads < torch.get_num_threads():
-        logger.info("using %d torch thread(s) next to %d data worker(s)", threads, cfg.num_workers)
-        torch.set_num_threads(threads)
 
 
 def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,

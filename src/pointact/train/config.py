@@ -83,6 +83,9 @@ class TrainConfig:
     global_batch_size: int = 128
     grad_accum_steps: int = 1
     num_workers: int = 4
+    # torch compute threads per process; None = the cores left after the data workers
+    # (cores // processes on the node - num_workers, at least 1), see pointact.train.threads
+    num_threads: int | None = None
     seed: int = 0
     mixed_precision: MixedPrecision = "bf16"
     gradient_checkpointing: bool = False
@@ -120,6 +123,11 @@ class TrainConfig:
             raise ValueError(f"eval_every must be >= 0 (0 = never), got {self.eval_every}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.num_threads is not None and (
+            not isinstance(self.num_threads, int) or isinstance(self.num_threads, bool) or self.num_threads < 1
+        ):
+            raise ValueError(f"num_threads must be None (automatic) or an integer >= 1, got {self.num_threads!r}; "
+                             "set --num_threads=N or --num_threads=none")
         if self.mixed_precision not in ("bf16", "no"):
             raise ValueError(f"mixed_precision must be 'bf16' or 'no', got {self.mixed_precision!r}")
         if self.logger not in ("tensorboard", "wandb", "none"):
@@ -173,6 +181,7 @@ RESUMABLE_CHANGES = frozenset(
     {
         "steps",
         "num_workers",
+        "num_threads",
         "log_every",
         "ckpt_every",
         "eval_every",

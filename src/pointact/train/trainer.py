@@ -54,6 +54,7 @@ from pointact.train.config import TrainConfig, config_fingerprint, diff_dicts
 from pointact.train.loggers import make_logger
 from pointact.train.optim import build_optimizer, lr_at
 from pointact.train.sampler import GlobalBatchSampler, PositionSeededDataset
+from pointact.train.threads import apply_thread_policy
 
 log = logging.getLogger(__name__)
 
@@ -241,6 +242,7 @@ def train(
     is_main = accelerator.is_main_process
     device = accelerator.device
     micro_bs = cfg.per_process_batch_size(world)
+    apply_thread_policy(cfg.num_workers, cfg.num_threads)  # cores left after the data workers
     run_dir = cfg.run_dir
     ckpt_root = run_dir / "checkpoints"
     cfg_dict = cfg.to_dict()
