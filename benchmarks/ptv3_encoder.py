@@ -9,6 +9,11 @@ runs in its own subprocess so the thread count and the peak memory are clean.
 
     .venv/bin/python benchmarks/ptv3_encoder.py                      # full table, JSON to benchmarks/results/
     .venv/bin/python benchmarks/ptv3_encoder.py --batch 1 --threads 2 --modes fwd --repeats 3
+    .venv/bin/python benchmarks/ptv3_encoder.py --compare --repeats 7    # before/after issue 15, one process
+
+``--compare`` times the pre-issue-15 implementation (``benchmarks/_baseline.py``) and the current
+one interleaved in one process on the same model and cloud (fp32, batch 1, one thread by default)
+and prints min / median of each and their ratio: on a shared machine only such ratios are meaningful.
 
 Prints a table and writes JSON. Timings on a shared machine are noisy: the JSON records the load
 average before and after each run. On an oversubscribed machine OpenMP's spin-waiting makes 2
@@ -130,6 +135,83 @@ def _worker(spec: dict) -> dict:
     }
 
 
+def _compare_worker(spec: dict) -> dict:
+    """Interleaved before/after timings (``_baseline.baseline()`` vs the current code), one process."""
+    import contextlib
+
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _baseline import baseline
+    from pointact.ptv3 import Point, PointTransformerV3, PTv3Config
+
+    torch.set_num_threads(spec["threads"])
+    torch.manual_seed(0)
+    cfg = getattr(PTv3Config, spec["config"])()
+    model = PointTransformerV3(cfg)
+    coord, feat = tabletop_cloud(spec["points"], 0)
+    feat = feat[:, : cfg.in_channels]
+    offset = torch.tensor([coord.shape[0]])
+    impls = {"before": baseline, "after": contextlib.nullcontext}
+    results: dict = {}
+    for mode in spec["modes"]:
+        backward = mode == "fwd+bwd"
+        model.train(backward)
+
+        def step(backward=backward):
+            point = Point.from_batch(coord, feat, offset, spec["grid_size"])
+            if backward:
+                out = model(point)
+                out.feat.square().mean().backward()
+                model.zero_grad(set_to_none=True)
+            else:
+                with torch.no_grad():
+                    model(point)
+
+        times: dict[str, list[float]] = {name: [] for name in impls}
+        cpu: dict[str, list[float]] = {name: [] for name in impls}
+        for r in range(spec["repeats"] + 1):  # round 0 is the warm-up
+            for name, impl in impls.items():
+                with impl():
+                    c0, t0 = time.thread_time(), time.perf_counter()
+                    step()
+                    dt, dc = time.perf_counter() - t0, time.thread_time() - c0
+                if r:
+                    times[name].append(1000 * dt)
+                    cpu[name].append(1000 * dc)
+        results[mode] = {
+            name: {"min_ms": min(t), "median_ms": statistics.median(t), "times_ms": t,
+                   "cpu_min_ms": min(cpu[name]), "cpu_times_ms": cpu[name]}
+            for name, t in times.items()
+        }
+    return {**spec, "results": results, "loadavg_after": os.getloadavg()[0]}
+
+
+def _run_compare(args: argparse.Namespace, omp_env: dict) -> dict:
+    spec = dict(config=args.config, points=args.points, grid_size=args.grid_size, threads=args.threads[0],
+                modes=args.modes, repeats=args.repeats)
+    proc = subprocess.run(
+        [sys.executable, __file__, "--compare-worker", json.dumps(spec)], capture_output=True, text=True,
+        check=False, env={**os.environ, "OMP_NUM_THREADS": str(spec["threads"]), **omp_env},
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"compare worker failed: {proc.stderr.strip()[-2000:]}")
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    print(f"PTv3 {args.config}, {args.points} points, grid {args.grid_size} m, {spec['threads']} thread(s), fp32, "
+          f"batch 1, before = pre-issue-15 (benchmarks/_baseline.py), interleaved, {args.repeats} repeats")
+    print(f"{'mode':8} {'before min / median ms':>24} {'after min / median ms':>24} {'min ratio':>10} "
+          f"{'median ratio':>13} {'thread-CPU min ratio':>21}")
+    for mode, res in row["results"].items():
+        b, a = res["before"], res["after"]
+        res["ratio_min"] = b["min_ms"] / a["min_ms"]
+        res["ratio_median"] = b["median_ms"] / a["median_ms"]
+        res["ratio_cpu_min"] = b["cpu_min_ms"] / a["cpu_min_ms"]
+        print(f"{mode:8} {b['min_ms']:>11.0f} / {b['median_ms']:<10.0f} {a['min_ms']:>11.0f} / {a['median_ms']:<10.0f} "
+              f"{res['ratio_min']:>9.2f}x {res['ratio_median']:>12.2f}x {res['ratio_cpu_min']:>20.2f}x")
+    print(f"load average after: {row['loadavg_after']:.1f} (shared machine: compare ratios, not absolute times)")
+    return row
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -153,19 +235,33 @@ def main() -> int:
     parser.add_argument("--omp-wait", default="default", choices=["default", "passive"],
                         help="passive: OMP_WAIT_POLICY=PASSIVE, GOMP_SPINCOUNT=0 (shared machines)")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "ptv3_encoder.json")
+    parser.add_argument("--compare", action="store_true",
+                        help="before/after issue 15 in one process (fp32, batch 1, first --threads value)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--compare-worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(_worker(json.loads(args.worker))))
         return 0
+    if args.compare_worker:
+        print(json.dumps(_compare_worker(json.loads(args.compare_worker))))
+        return 0
 
     import torch
 
+    omp_env = {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "0"} if args.omp_wait == "passive" else {}
+    if args.compare:
+        row = _run_compare(args, omp_env)
+        out = args.json.with_name("ptv3_encoder_compare.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"machine": {"cpu": _cpu_model(), "cpu_count": os.cpu_count(),
+                                               "torch": torch.__version__}, **row}, indent=1))
+        print(f"wrote {out}")
+        return 0
     rows = []
     header = f"{'mode':8} {'dtype':6} {'batch':>5} {'thr':>3} {'median ms':>10} {'min ms':>9} {'peak MB':>8} {'load':>5}"
     print(f"PTv3 {args.config}, {args.points} points/cloud, grid {args.grid_size} m, torch {torch.__version__}, "
           f"{_cpu_model()}, {os.cpu_count()} CPUs, OpenMP wait {args.omp_wait}")
-    omp_env = {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "0"} if args.omp_wait == "passive" else {}
     print(header)
     print("-" * len(header))
     for mode in args.modes:

@@ -89,7 +89,7 @@ def test_sparse_conv_pair_path_matches_the_gather_gemm():
     grid = torch.stack([cells // 144, (cells // 12) % 12, cells % 12], -1)
     batch = (torch.arange(150) >= 90).long()
     nbr = neighbor_table(grid, batch)
-    assert _neighbor_pairs(nbr)[2]  # sparse enough: the pair path runs
+    assert _neighbor_pairs(nbr).sparse  # sparse enough: the pair path runs
     feat = torch.randn(150, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     weight = torch.randn(4, 3, 3, 3, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     bias = torch.randn(4, generator=gen, dtype=torch.float64, requires_grad=True)

@@ -74,3 +74,71 @@ def test_autocast_bf16_close_to_fp32() -> None:
         out = conv(feat, nbr)
     assert out.dtype == torch.bfloat16
     torch.testing.assert_close(out.float(), ref, rtol=0.05, atol=0.05)
+
+
+def _pair_case(n: int, size: int, seed: int, c_in: int, c_out: int, dtype=torch.float32):
+    from pointact.ptv3.sparse_conv import _neighbor_pairs
+
+    grid = _sparse_grid(n, size, seed)
+    batch = (torch.arange(n) >= n // 3).long()
+    nbr = neighbor_table(grid, batch)
+    assert _neighbor_pairs(nbr).sparse, "the case must take the pair path"
+    gen = torch.Generator().manual_seed(seed)
+    feat = torch.randn(n, c_in, generator=gen, dtype=dtype)
+    weight = torch.randn(c_out, 3, 3, 3, c_in, generator=gen, dtype=dtype)
+    bias = torch.randn(c_out, generator=gen, dtype=dtype)
+    return nbr, feat, weight, bias
+
+
+def _values_and_grads(fn, feat, weight, bias, grad_out, feat_grad: bool = True):
+    feat = feat.clone().requires_grad_(feat_grad)
+    weight = weight.clone().requires_grad_(True)
+    bias = bias.clone().requires_grad_(True)
+    out = fn(feat, weight, bias)
+    out.backward(grad_out)
+    return out.detach(), (feat.grad if feat_grad else None), weight.grad, bias.grad
+
+
+def test_pair_path_matches_gather_gemm_values_and_gradients() -> None:
+    """The pair-path autograd Function (CPU float32) vs the single gather-GEMM: outputs, input,
+    weight and bias gradients, with some kernel offsets empty (a sparse 8^3 grid)."""
+    from pointact.ptv3.sparse_conv import _neighbor_pairs, _SubMConv3dFunction
+
+    nbr, feat, weight, bias = _pair_case(120, 8, 5, 6, 7)
+    assert _neighbor_pairs(nbr).spans, "some neighbour pairs exist"
+    grad_out = torch.randn(120, 7, generator=torch.Generator().manual_seed(1))
+
+    def dense(f, w, b):
+        return _SubMConv3dFunction.apply(f, w.reshape(7, 27, 6), nbr) + b
+
+    def pairs(f, w, b):
+        return submconv3d(f, w, nbr, b)
+
+    for feat_grad in (True, False):
+        ref = _values_and_grads(dense, feat, weight, bias, grad_out, feat_grad)
+        got = _values_and_grads(pairs, feat, weight, bias, grad_out, feat_grad)
+        for a, b in zip(got, ref):
+            if b is None:
+                assert a is None
+            else:
+                torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        assert got[2].is_contiguous() and got[2].shape == weight.shape
+
+
+def test_pair_path_empty_offsets_get_zero_weight_gradient() -> None:
+    from pointact.ptv3.sparse_conv import _neighbor_pairs
+
+    nbr, feat, weight, bias = _pair_case(20, 9, 6, 3, 2)  # very sparse: most offsets have no pair
+    pairs = _neighbor_pairs(nbr)
+    assert pairs.empty
+    weight.requires_grad_(True)
+    submconv3d(feat, weight, nbr, bias).sum().backward()
+    grad = weight.grad.reshape(2, 27, 3)
+    for k in pairs.empty:
+        assert torch.count_nonzero(grad[:, k]) == 0
+
+
+def test_pair_path_gradcheck_float64() -> None:
+    nbr, feat, weight, bias = _pair_case(40, 5, 7, 3, 2, dtype=torch.float64)
+    args = tuple(t.clone().requires_grad_(True) for t in (feat, weight, bias))
+    assert torch.autograd.gradcheck(lambda f, w, b: submconv3d(f, w, nbr, b), args)

@@ -16,10 +16,12 @@ bf16/fp16) keep the single gather-GEMM: it accumulates in float32 and is fast wi
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 from torch.utils.weak import WeakTensorKeyDictionary
 
 __all__ = ["SubMConv3d", "submconv3d"]
@@ -32,31 +34,102 @@ def _gather_rows(x: Tensor, neighbors: Tensor) -> Tensor:
 
 
 _CENTRE = 13  # kernel offset (0, 0, 0): every point is its own neighbour
-_PAIRS: WeakTensorKeyDictionary = WeakTensorKeyDictionary()  # neighbour table -> its pairs (lives with it)
+_PAIRS: WeakTensorKeyDictionary = WeakTensorKeyDictionary()  # neighbour table -> its _Pairs (lives with it)
 
 
-def _neighbor_pairs(neighbors: Tensor) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], bool] | None:
-    """Per kernel offset ``k``: rows ``i_k`` and neighbours ``j_k`` (``nbr[i_k, k] = j_k``), and whether
-    the pair path pays off (mean occupancy < 13.5 of 27). Cached per neighbour table: one host sync."""
+@dataclass(frozen=True, eq=False)
+class _Pairs:
+    """The existing (point, neighbour) pairs of a neighbour table, off-centre offsets only.
+
+    Attributes:
+        rows / cols: (P,) int64, ``nbr[rows[p], k] = cols[p]``, grouped by kernel offset ``k``.
+        spans: ``(k, start, end)`` of every non-empty off-centre offset in ``rows`` / ``cols``.
+        empty: the off-centre offsets without any pair (their weight gradient is 0).
+        sparse: whether the pair path pays off (mean occupancy < 13.5 of 27).
+    """
+
+    rows: Tensor
+    cols: Tensor
+    spans: tuple[tuple[int, int, int], ...]
+    empty: tuple[int, ...]
+    sparse: bool
+
+
+def _neighbor_pairs(neighbors: Tensor) -> _Pairs:
+    """The :class:`_Pairs` of a neighbour table, cached with it: one host sync per table (stage)."""
     cached = _PAIRS.get(neighbors)
     if cached is None:
         n = neighbors.shape[0]
-        k_idx, i_idx = (neighbors < n).t().nonzero(as_tuple=True)  # grouped by k
-        j_idx = neighbors[i_idx, k_idx]
+        occupied = neighbors < n
+        occupied[:, _CENTRE] = False
+        k_idx, i_idx = occupied.t().nonzero(as_tuple=True)  # grouped by k, rows ascending within k
         counts = torch.bincount(k_idx, minlength=27).tolist()
-        cached = (i_idx.split(counts), j_idx.split(counts), 2 * sum(counts) < 27 * n)
+        spans, empty, start = [], [], 0
+        for k, c in enumerate(counts):  # 27 kernel offsets, not points
+            if c:
+                spans.append((k, start, start + c))
+            elif k != _CENTRE:
+                empty.append(k)
+            start += c
+        cached = _Pairs(rows=i_idx, cols=neighbors[i_idx, k_idx], spans=tuple(spans), empty=tuple(empty),
+                        sparse=2 * (sum(counts) + n) < 27 * n)
         _PAIRS[neighbors] = cached
     return cached
 
 
-def _submconv3d_pairs(feat: Tensor, weight: Tensor, rows: tuple[Tensor, ...], cols: tuple[Tensor, ...]) -> Tensor:
-    """``feat (N, C_in)``, ``weight (C_out, 27, C_in)`` -> ``(N, C_out)`` over existing pairs only."""
-    w = weight.unbind(1)  # 27 x (C_out, C_in); one UnbindBackward gathers their gradients
-    out = feat @ w[_CENTRE].t()
-    for k in range(27):  # fixed kernel offsets, not points or samples
-        if k != _CENTRE and rows[k].numel() > 0:
-            out.index_add_(0, rows[k], feat[cols[k]] @ w[k].t())
+def _offset_gemms(src: Tensor, weight: Tensor, spans: tuple[tuple[int, int, int], ...], transpose: bool) -> Tensor:
+    """Per-offset GEMMs of pair rows: ``out[s:e] = src[s:e] @ W_k^T`` (``@ W_k`` if ``transpose``),
+    ``src (P, C)``, ``weight (C_out, 27, C_in)`` -> ``(P, C_in if transpose else C_out)``."""
+    out = src.new_empty(src.shape[0], weight.shape[2] if transpose else weight.shape[0])
+    for k, s, e in spans:  # fixed kernel offsets, not points or samples
+        w = weight[:, k]  # (C_out, C_in) view
+        torch.mm(src[s:e], w if transpose else w.t(), out=out[s:e])
     return out
+
+
+class _SubMConv3dPairsFunction(torch.autograd.Function):
+    """Submanifold convolution over the existing neighbour pairs, forward and backward.
+
+    Forward: ``out = x W_c^T``, then one ``index_add`` of the per-offset products ``x[cols] W_k^T``
+    at ``rows``. Backward without per-offset autograd copies: ``grad_x = g W_c`` plus one
+    ``index_add`` of ``g[rows] W_k`` at ``cols`` (the transposed pairs: the kernel flipped over the
+    same table), and ``grad_W[:, k] = g[rows_k]^T x[cols_k]`` written straight into a
+    ``(C_out, 27, C_in)`` buffer (one GEMM per non-empty offset, zeros for the empty ones).
+    First-order gradients only (no double backward).
+    """
+
+    @staticmethod
+    def forward(ctx, feat: Tensor, weight: Tensor, pairs: _Pairs) -> Tensor:
+        # shapes: feat is (N, C_in), weight is (C_out, 27, C_in) -> (N, C_out)
+        out = torch.mm(feat, weight[:, _CENTRE].t())
+        gathered = None
+        if pairs.spans:
+            gathered = feat.index_select(0, pairs.cols)  # (P, C_in)
+            out.index_add_(0, pairs.rows, _offset_gemms(gathered, weight, pairs.spans, transpose=False))
+        ctx.pairs = pairs
+        ctx.save_for_backward(feat, weight, gathered)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        feat, weight, gathered = ctx.saved_tensors
+        pairs: _Pairs = ctx.pairs
+        g = grad_out.contiguous()
+        g_rows = g.index_select(0, pairs.rows) if pairs.spans else None  # (P, C_out)
+        grad_feat = grad_weight = None
+        if ctx.needs_input_grad[0]:
+            grad_feat = torch.mm(g, weight[:, _CENTRE])
+            if g_rows is not None:
+                grad_feat.index_add_(0, pairs.cols, _offset_gemms(g_rows, weight, pairs.spans, transpose=True))
+        if ctx.needs_input_grad[1]:
+            grad_weight = weight.new_empty(weight.shape)  # (C_out, 27, C_in)
+            torch.mm(g.t(), feat, out=grad_weight[:, _CENTRE])
+            for k, s, e in pairs.spans:
+                torch.mm(g_rows[s:e].t(), gathered[s:e], out=grad_weight[:, k])
+            for k in pairs.empty:
+                grad_weight[:, k].zero_()
+        return grad_feat, grad_weight, None
 
 
 class _SubMConv3dFunction(torch.autograd.Function):
@@ -108,8 +181,8 @@ def submconv3d(feat: Tensor, weight: Tensor, neighbors: Tensor, bias: Tensor | N
         # CPU only: on CUDA index_add_ accumulates with atomics (run-to-run nondeterministic sums)
         use_pairs = device_type == "cpu" and dtype in (torch.float32, torch.float64)
         pairs = _neighbor_pairs(neighbors) if use_pairs else None
-        if pairs is not None and pairs[2]:
-            out = _submconv3d_pairs(feat.to(dtype), w, pairs[0], pairs[1])
+        if pairs is not None and pairs.sparse:
+            out = _SubMConv3dPairsFunction.apply(feat.to(dtype), w, pairs)
         else:
             out = _SubMConv3dFunction.apply(feat.to(dtype), w, neighbors)
         if bias is not None:

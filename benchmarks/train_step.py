@@ -1,0 +1,189 @@
+"""Training-step throughput before / after issue 15, measured interleaved in one process.
+
+Cases (``--cases``):
+
+- ``demo``: the ``metaworld_demo`` experiment's training step (its policy config, optimiser
+  settings, fp32, batch 16, clouds of <= 256 points at 1 cm shaped like the demo's cropped
+  Meta-World clouds, the tiny VLM's cached tokens (35 x 64)), with the compute threads the
+  trainer's thread policy picks for the experiment (cores - its one data worker);
+- ``small4k``: PointACT-S on one 4096-point tabletop cloud with precomputed VLM tokens of the 3B
+  width (113 x 2048), fp32, ``--threads`` threads (default 2).
+
+A step is what the trainer does per optimiser step: forward, backward, gradient clipping and the
+AdamW step. "before" runs the pre-issue-15 implementations (``benchmarks/_baseline.py``), "after"
+the current code, alternating on the same policy and batch, ``--repeats`` rounds after a warm-up;
+the table gives the min (and median) step time, steps/s and the ratio. On a shared machine only
+ratios from one run mean something. ``--profile DIR`` also writes ``torch.profiler`` tables
+(``<case>_<before|after>.txt``).
+
+    .venv/bin/python benchmarks/train_step.py                          # both cases, JSON to benchmarks/results/
+    .venv/bin/python benchmarks/train_step.py --cases demo --repeats 15 --profile benchmarks/profiles
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+log = logging.getLogger("train_step")
+
+
+def demo_like_cloud(max_points: int, seed: int) -> torch.Tensor:
+    """Surface voxels (1 cm) of a few objects in a 0.5 x 0.4 x 0.3 m box, at most ``max_points``:
+    the size and local density of the demo's cropped Meta-World clouds. ``(n, 3)`` metres."""
+    g = torch.Generator().manual_seed(seed)
+    cells = []
+    for _ in range(4):
+        lo = torch.randint(0, 40, (3,), generator=g) * torch.tensor([1, 1, 0]) + torch.tensor([0, 0, 0])
+        size = torch.randint(3, 9, (3,), generator=g)
+        r = [torch.arange(int(s)) for s in size]
+        box = torch.stack(torch.meshgrid(*r, indexing="ij"), -1).reshape(-1, 3)
+        surface = ((box == 0) | (box == size - 1)).any(1)
+        cells.append(lo + box[surface])
+    cells = torch.unique(torch.cat(cells), dim=0)
+    cells = cells[torch.randperm(len(cells), generator=g)[:max_points]]
+    return (cells.float() + 0.5) * 0.01
+
+
+def demo_case(batch_size: int = 16, max_points: int = 256):
+    from pointact.policy import make_policy
+    from pointact.train.experiments import get_config
+    from pointact.train.threads import compute_threads
+
+    cfg = get_config("metaworld_demo")
+    torch.manual_seed(0)
+    policy = make_policy(cfg.policy)
+    g = torch.Generator().manual_seed(0)
+    clouds = [demo_like_cloud(max_points - 3 * b, seed=b) for b in range(batch_size)]
+    counts = torch.tensor([len(c) for c in clouds])
+    coord = torch.cat(clouds)
+    hand = torch.rand(batch_size, 3, generator=g) * 0.3
+    sample = torch.repeat_interleave(torch.arange(batch_size), counts)
+    feat = torch.cat([coord, torch.rand(len(coord), 3, generator=g), coord - hand[sample]], 1)  # xyz_rgb_ee
+    if feat.shape[1] != cfg.policy.ptv3.in_channels:
+        raise ValueError(f"demo features have {feat.shape[1]} channels, the experiment {cfg.policy.ptv3.in_channels}")
+    chunk, state_dim, action_dim = cfg.policy.chunk_size, cfg.policy.state_dim, cfg.policy.action_dim
+    batch = {
+        "coord": coord, "feat": feat, "offset": torch.cumsum(counts, 0),
+        "state": torch.randn(batch_size, state_dim, generator=g),
+        "vlm_tokens": torch.randn(batch_size, 35, policy.vlm_token_dim, generator=g),
+        "vlm_mask": torch.ones(batch_size, 35, dtype=torch.bool),
+        "action": torch.randn(batch_size, chunk, action_dim, generator=g),
+        "action_is_pad": torch.zeros(batch_size, chunk, dtype=torch.bool),
+    }
+    threads = compute_threads(cfg.num_workers, cfg.num_threads)
+    info = {"points": int(counts.sum()), "batch": batch_size, "threads": threads, "dtype": "fp32"}
+    return policy, batch, cfg.optim, threads, info
+
+
+def small4k_case(threads: int):
+    from pointact.policy import make_policy
+    from pointact.train.config import OptimConfig
+    from policy import batch_for, make_config
+
+    torch.manual_seed(0)
+    cfg = make_config("pointact_small")
+    policy = make_policy(cfg)
+    batch = batch_for(cfg, 4096, 1)
+    info = {"points": int(batch["offset"][-1]), "batch": 1, "threads": threads, "dtype": "fp32"}
+    return policy, batch, OptimConfig(), threads, info
+
+
+def make_step(policy, batch, optim_cfg):
+    from pointact.train.optim import build_optimizer
+
+    optimizer = build_optimizer(policy, optim_cfg)
+    policy.train()
+
+    def step():
+        loss, _ = policy(batch)
+        loss.backward()
+        if optim_cfg.grad_clip_norm > 0:
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), optim_cfg.grad_clip_norm)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    return step
+
+
+def run_case(name: str, args: argparse.Namespace) -> dict:
+    from _baseline import baseline
+
+    policy, batch, optim_cfg, threads, info = demo_case() if name == "demo" else small4k_case(args.threads)
+    torch.set_num_threads(threads)
+    step = make_step(policy, batch, optim_cfg)
+    impls = {"before": baseline, "after": contextlib.nullcontext}
+    times: dict[str, list[float]] = {k: [] for k in impls}
+    cpu: dict[str, list[float]] = {k: [] for k in impls}
+    for r in range(args.repeats + args.warmup):
+        for impl_name, impl in impls.items():
+            with impl():
+                c0, t0 = time.process_time(), time.perf_counter()
+                step()
+                dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            if r >= args.warmup:
+                times[impl_name].append(1000 * dt)
+                cpu[impl_name].append(1000 * dc)
+    row = {"case": name, **info, "repeats": args.repeats, "loadavg_after": os.getloadavg()[0]}
+    for k in impls:
+        row[k] = {"min_ms": min(times[k]), "median_ms": statistics.median(times[k]), "steps_per_s": 1000 / min(times[k]),
+                  "cpu_min_ms": min(cpu[k]), "times_ms": times[k]}
+    row["ratio_min"] = row["before"]["min_ms"] / row["after"]["min_ms"]
+    row["ratio_median"] = row["before"]["median_ms"] / row["after"]["median_ms"]
+    row["ratio_cpu_min"] = row["before"]["cpu_min_ms"] / row["after"]["cpu_min_ms"]
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        args.profile.mkdir(parents=True, exist_ok=True)
+        for impl_name, impl in impls.items():
+            with impl(), profile(activities=[ProfilerActivity.CPU]) as prof:
+                for _ in range(3):
+                    step()
+            table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=30)
+            header = (f"# {name} training step ({info}), {impl_name} issue 15, 3 steps, torch.profiler "
+                      f"(self CPU), shared machine (load {os.getloadavg()[0]:.1f})\n")
+            (args.profile / f"train_step_{name}_{impl_name}.txt").write_text(header + table + "\n")
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", nargs="+", default=["demo", "small4k"], choices=["demo", "small4k"])
+    parser.add_argument("--repeats", type=int, default=9)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2, help="threads of the small4k case")
+    parser.add_argument("--profile", type=Path, default=None, help="write torch.profiler tables here")
+    parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "train_step.json")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    rows = []
+    print(f"{'case':8} {'points':>6} {'batch':>5} {'thr':>3} {'before ms (min/med)':>20} {'after ms (min/med)':>19} "
+          f"{'steps/s before':>14} {'after':>6} {'ratio min':>9} {'median':>7} {'CPU':>5}")
+    for name in args.cases:
+        row = run_case(name, args)
+        rows.append(row)
+        b, a = row["before"], row["after"]
+        print(f"{name:8} {row['points']:>6} {row['batch']:>5} {row['threads']:>3} "
+              f"{b['min_ms']:>10.1f} / {b['median_ms']:<7.1f} {a['min_ms']:>9.1f} / {a['median_ms']:<7.1f} "
+              f"{b['steps_per_s']:>14.2f} {a['steps_per_s']:>6.2f} {row['ratio_min']:>8.2f}x {row['ratio_median']:>6.2f}x "
+              f"{row['ratio_cpu_min']:>4.2f}x", flush=True)
+    print(f"load average: {os.getloadavg()[0]:.1f} (shared machine: compare the ratios of one run, not absolute times)")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({"torch": torch.__version__, "cpu_count": os.cpu_count(), "rows": rows}, indent=1))
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
