@@ -26,7 +26,7 @@ def _with_stats(policy, batch):
 
 
 def test_every_registered_type_has_a_config_and_a_class():
-    assert set(POLICY_CONFIGS) == set(POLICY_CLASSES) == {"pointact", "gr00t"}
+    assert set(POLICY_CONFIGS) == set(POLICY_CLASSES) == {"pointact", "gr00t", "eo1"}
 
 
 def test_forward_and_predict(variant):

@@ -10,7 +10,8 @@
 
 Policy types (``policy_type`` in config.json): ``pointact`` (``PointACTConfig``: head
 ``regression`` | ``classification``; ablations ``vlm.use_images=False`` and ``vlm.freeze=False``)
-and ``gr00t`` (``Gr00tConfig``: ``use_points`` ``none`` | ``last_stage`` | ``multiscale``).
+``gr00t`` (``Gr00tConfig``: ``use_points`` ``none`` | ``last_stage`` | ``multiscale``) and ``eo1``
+(``EO1Config``: the monolithic EO1, ``use_points=True`` for EO1+Point; the LLM is fine-tuned).
 
 Checkpoints: ``config.json`` (policy config incl. ``PTv3Config``, ``VLMConfig``,
 ``PointCloudConfig``) + ``model.safetensors`` (weights + normalisation buffers). A frozen VLM is
@@ -18,8 +19,8 @@ not written: loading rebuilds it from ``config.vlm`` (the local weights director
 deterministic tiny build). An unfrozen VLM is saved with the rest.
 
 Layout (one folder per policy, as in LeRobot): ``config.py`` (``PolicyConfig``, the registry, JSON),
-``base.py`` (``Policy``), ``factory.py``, ``layers.py``, ``normalize.py``; ``pointact/`` and ``gr00t/``
-each hold ``configuration_<name>.py`` (torch-free) and ``modeling_<name>.py`` (PointACT also
+``base.py`` (``Policy``), ``factory.py``, ``layers.py``, ``normalize.py``; ``pointact/``, ``gr00t/`` and
+``eo1/`` each hold ``configuration_<name>.py`` (torch-free) and ``modeling_<name>.py`` (PointACT also
 ``heads.py``). Configs import eagerly (which registers them); the modeling classes load on first use.
 """
 
@@ -29,12 +30,15 @@ import importlib
 from typing import Any
 
 from pointact.policy.config import POLICY_CONFIGS, PolicyConfig, policy_config_from_dict
+from pointact.policy.eo1.configuration_eo1 import EO1Config
 from pointact.policy.gr00t.configuration_gr00t import Gr00tConfig
 from pointact.policy.pointact.configuration_pointact import ClassificationConfig, PointACTConfig
 
 __all__ = [
     "POLICY_CONFIGS",
     "ClassificationConfig",
+    "EO1Config",
+    "EO1Policy",
     "Gr00tConfig",
     "Gr00tPolicy",
     "PointACTConfig",
@@ -50,6 +54,7 @@ _LAZY = {
     "Policy": "pointact.policy.base",
     "PointACTPolicy": "pointact.policy.pointact.modeling_pointact",
     "Gr00tPolicy": "pointact.policy.gr00t.modeling_gr00t",
+    "EO1Policy": "pointact.policy.eo1.modeling_eo1",
     "make_policy": "pointact.policy.factory",
     "load_policy": "pointact.policy.factory",
 }

@@ -232,13 +232,18 @@ class Policy(nn.Module):
             state=self.state_normalizer.normalize(batch["state"].to(dev, torch.float32)),
         )
         if self.config.uses_points:
-            ctx.coord = batch["coord"].to(dev, torch.float32)
-            ctx.feat = batch["feat"].to(dev, torch.float32)
-            if self.feat_normalizer is not None:
-                ctx.feat = self.feat_normalizer.normalize(ctx.feat)
-            ctx.offset = batch["offset"].to(dev, torch.int64)
-            ctx.batch = offset_to_batch(ctx.offset, ctx.coord.shape[0])
+            self.add_point_inputs(ctx, batch)
         return ctx
+
+    def add_point_inputs(self, ctx: PolicyContext, batch: dict[str, Any]) -> None:
+        """Set ``ctx.coord (N, 3)``, ``ctx.feat (N, C)`` (normalised if configured), ``ctx.offset (B,)``, ``ctx.batch (N,)``."""
+        dev = self.device
+        ctx.coord = batch["coord"].to(dev, torch.float32)
+        ctx.feat = batch["feat"].to(dev, torch.float32)
+        if self.feat_normalizer is not None:
+            ctx.feat = self.feat_normalizer.normalize(ctx.feat)
+        ctx.offset = batch["offset"].to(dev, torch.int64)
+        ctx.batch = offset_to_batch(ctx.offset, ctx.coord.shape[0])
 
     # ------------------------------------------------------------------------------ API
     def compute_loss(

@@ -17,6 +17,7 @@ __all__ = ["POLICY_CLASSES", "load_policy", "make_policy", "register_policy"]
 POLICY_CLASSES: dict[str, str] = {
     "pointact": "pointact.policy.pointact.modeling_pointact:PointACTPolicy",
     "gr00t": "pointact.policy.gr00t.modeling_gr00t:Gr00tPolicy",
+    "eo1": "pointact.policy.eo1.modeling_eo1:EO1Policy",
 }
 
 

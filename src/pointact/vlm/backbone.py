@@ -261,6 +261,14 @@ class VLMBackbone(nn.Module):
             inputs["mm_token_type_ids"] = (input_ids == self.special_ids["<|image_pad|>"]).int().to(device)
         return inputs
 
+    def prepare_inputs(self, images, instructions: Sequence[str]) -> dict[str, torch.Tensor]:
+        """The model inputs `encode` feeds Qwen2.5-VL, for callers that run the model themselves.
+
+        ``input_ids`` / ``attention_mask`` (B, L) right-padded chat prompts; with images also
+        ``pixel_values``, ``image_grid_thw`` (V, 3) and ``mm_token_type_ids`` (B, L), on the backbone's device.
+        """
+        return self._prepare(images, instructions)
+
     def forward(self, images, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Same as `encode` (gradients follow ``cfg.freeze``)."""
         return self.encode(images, instructions)

@@ -23,6 +23,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from pointact.policy.base import Policy, PolicyContext, load_ptv3_into
+from pointact.policy.flow_matching import euler_integrate, flow_interpolate, inference_noise, sample_flow_time
 from pointact.policy.gr00t.configuration_gr00t import Gr00tConfig
 from pointact.policy.layers import (
     CrossAttention,
@@ -166,13 +167,10 @@ class Gr00tPolicy(Policy):
         self, ctx: PolicyContext, action: torch.Tensor, valid: torch.Tensor
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         context, mask = self._context(ctx)
-        b = action.shape[0]
-        a_, b_ = self.config.timestep_beta
-        tau = torch.distributions.Beta(a_, b_).sample((b,)).to(action.device)  # (B,)
-        noise = torch.randn_like(action)
-        x = tau.view(b, 1, 1) * action + (1 - tau.view(b, 1, 1)) * noise
+        tau = sample_flow_time(action.shape[0], self.config.timestep_beta, action.device)  # (B,)
+        x, target = flow_interpolate(action, torch.randn_like(action), tau)
         v = self.velocity(x, tau, ctx.state, context, mask)
-        loss = masked_mean(F.mse_loss(v, action - noise, reduction="none"), valid)
+        loss = masked_mean(F.mse_loss(v, target, reduction="none"), valid)
         return loss, {"flow_mse": loss}
 
     def predict_normalized(self, ctx: PolicyContext, noise: torch.Tensor | None = None) -> torch.Tensor:
@@ -180,20 +178,11 @@ class Gr00tPolicy(Policy):
         context, mask = self._context(ctx)
         b = ctx.state.shape[0]
         if noise is None:
-            gen = None
-            if cfg.noise_seed is not None:
-                gen = torch.Generator(device=ctx.state.device).manual_seed(cfg.noise_seed)
-            # Per-sample noise drawn row by row from one seeded stream would couple batch-mates;
-            # drawing one (H, A) block and repeating it keeps every sample's result independent.
-            noise = torch.randn((1, cfg.chunk_size, cfg.action_dim), generator=gen, device=ctx.state.device)
-            noise = noise.expand(b, -1, -1)
-        x = noise
-        n = cfg.num_inference_steps
+            noise = inference_noise(b, cfg.chunk_size, cfg.action_dim, cfg.noise_seed, ctx.state.device)
         kvs = [blk.cross.project_kv(context) for blk in self.blocks]  # the context is fixed over the steps
-        for i in range(n):
-            tau = torch.full((b,), i / n, device=x.device)
-            x = x + self.velocity(x, tau, ctx.state, context, mask, kvs) / n
-        return x
+        return euler_integrate(
+            lambda x, tau: self.velocity(x, tau, ctx.state, context, mask, kvs), noise, cfg.num_inference_steps
+        )
 
     def sample_actions(self, batch: dict[str, Any], noise: torch.Tensor) -> torch.Tensor:
         """Like ``predict_action_chunk`` with explicit initial noise ``(B, H, A)``."""
