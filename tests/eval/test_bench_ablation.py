@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -19,13 +20,18 @@ def test_methods_share_the_budget_and_differ_only_in_the_policy():
         assert (cfg.steps, cfg.global_batch_size, cfg.optim, cfg.schedule) == (
             base.steps, base.global_batch_size, base.optim, base.schedule), m
         assert cfg.policy.chunk_size == base.policy.chunk_size and cfg.policy.point_cloud == base.policy.point_cloud
-        assert cfg.policy.vlm == base.policy.vlm and cfg.policy.feat_norm == base.policy.feat_norm
+        # the same VLM for all; the monolithic EO1 rows fine-tune its LLM (no frozen-feature cache)
+        frozen = m not in ("eo1", "eo1_point")
+        assert cfg.policy.vlm == dataclasses.replace(base.policy.vlm, freeze=frozen), m
+        assert bool(cfg.vlm_cache_dir) == frozen and cfg.policy.feat_norm == base.policy.feat_norm
         assert cfg.data.use_points == cfg.policy.uses_points
     assert cfgs["pointact"].policy.policy_type == "pointact"
     assert cfgs["gr00t"].policy.policy_type == "gr00t" and not cfgs["gr00t"].policy.uses_points
     assert cfgs["gr00t_point"].policy.use_points == "last_stage"
+    assert cfgs["eo1"].policy.policy_type == "eo1" and not cfgs["eo1"].policy.uses_points
+    assert cfgs["eo1_point"].policy.use_points and cfgs["eo1_point"].policy.ptv3.in_channels == 9
     with pytest.raises(ValueError, match="unknown method"):
-        method_config(base, "eo1")
+        method_config(base, "eo2")
 
 
 def test_reusing_a_demo_run_reads_its_protocol_and_names_what_is_missing(tmp_path):

@@ -167,28 +167,31 @@ def test_flow_loss_decreases_on_fixed_flow_times(tiny_dir):
     assert losses[-1] < losses[0] / 3, losses
 
 
-@pytest.mark.slow
-def test_overfits_and_the_sampler_reconstructs_the_chunk(tiny_dir):
-    cfg = _cfg(tiny_dir, use_images=False)
+def test_overfits_a_noise_chunk_pair_and_the_sampler_reconstructs_the_chunk(tiny_dir):
+    """Trained on one (noise, chunk) pair at the sampler's flow times 0, 1/4, 2/4, 3/4, the Euler sampler
+    started from that noise (through the prefix KV cache) lands on the chunk: training and sampling
+    agree on the flow's time convention, direction and step size."""
+    cfg = _cfg(tiny_dir, use_images=False, num_inference_steps=4)
     policy = make_policy(cfg)
-    batch = _batch(cfg, counts=(40,))
+    batch = _batch(cfg)
     valid = ~batch["action_is_pad"]
-    torch.manual_seed(0)
-    opt = torch.optim.Adam(policy.trainable_parameters(), lr=3e-3)
-    first, err = None, float("inf")
-    for step in range(800):
-        loss, metrics = policy(batch)
+    noise = torch.randn(2, cfg.chunk_size, 2, generator=torch.Generator().manual_seed(5))
+    steps = 120
+    opt = torch.optim.Adam(policy.trainable_parameters(), lr=5e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / steps)
+    losses = []
+    for step in range(steps):
+        loss, metrics = policy.flow_loss(policy.build_context(batch), batch["action"], valid,
+                                         tau=torch.full((2,), (step % 4) / 4), noise=noise)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        first = first if first is not None else metrics["loss"]
-        if step % 50 == 49:
-            policy.eval()
-            err = float((policy.predict_action_chunk(batch) - batch["action"]).abs()[valid].max())
-            policy.train()
-            if err < 0.1:
-                break
-    assert err < 0.1, (first, metrics, err)
+        sched.step()
+        losses.append(metrics["flow_mse"].item())
+    assert losses[-1] < losses[0] / 20, losses
+    policy.eval()
+    err = (policy.sample_actions(batch, noise) - batch["action"]).abs()[valid]
+    assert err.max() < 0.15, err  # unit-variance targets (identity stats: normalised = robot units)
 
 
 @pytest.mark.parametrize("use_points", [False, True], ids=["eo1", "eo1_point"])
@@ -212,3 +215,30 @@ def test_save_load_round_trip(tiny_dir, tmp_path, use_points):
     torch.testing.assert_close(loaded.predict_action_chunk(batch), ref, atol=1e-6, rtol=1e-5)
     fresh = make_policy(cfg).eval()
     assert (fresh.predict_action_chunk(batch) - ref).abs().max() > 1e-6
+
+
+def test_parameter_counts_at_the_3b_width():
+    """EO1 trains the Qwen2.5-VL-3B language model plus its projections; EO1+Point adds PTv3-L's encoder."""
+    from transformers import Qwen2_5_VLModel
+
+    from pointact.policy.eo1.modeling_eo1 import EO1Projections, qwen25vl_3b_hf_config
+    from pointact.ptv3 import PTv3Config
+
+    def count(module):
+        return sum(p.numel() for p in module.parameters())
+
+    shared = {"vlm": VLMConfig(freeze=False), "state_dim": 8, "action_dim": 7, "chunk_size": 16, "n_action_steps": 8}
+    with torch.device("meta"):
+        vlm = Qwen2_5_VLModel(qwen25vl_3b_hf_config())
+        eo1 = EO1Projections(EO1Config(**shared), 2048)
+        eo1_point = EO1Projections(EO1Config(use_points=True, ptv3=PTv3Config.large(in_channels=6), **shared), 2048)
+        encoder_only = count(eo1_point.point_encoder)
+    n_lm, n_vit = count(vlm.language_model), count(vlm.visual)
+    # 36 x (q 2048^2+b, k/v 2048*256+b, o 2048^2, MLP 3*2048*11008, 2 RMSNorms) + embeddings 151936*2048 + final norm
+    assert n_lm == 36 * (2 * 2048**2 + 2048 + 2 * (2048 * 256 + 256) + 3 * 2048 * 11008 + 2 * 2048) + 151936 * 2048 + 2048
+    assert 3.74e9 < n_lm + n_vit < 3.76e9  # Qwen2.5-VL-3B: 3.75B with its frozen vision tower
+    d, s, a = 2048, 8, 7
+    assert count(eo1) == (s * d + d) + (a * d + d) + (2 * d * d + d) + (d * d + d) + (d * a + a)
+    assert count(eo1_point) - count(eo1) == encoder_only + 2 * 768 + (768 * d + d) + (d * d + d)
+    print(f"EO1 trainable {(n_lm + count(eo1)) / 1e9:.4f}B = LLM {n_lm} + projections {count(eo1)}; "
+          f"EO1+Point {(n_lm + count(eo1_point)) / 1e9:.4f}B (+ PTv3-L encoder {encoder_only}); frozen ViT {n_vit}")

@@ -1,9 +1,15 @@
-"""``pointact bench ablation``: PointACT vs GR00T(arch) vs GR00T(arch)+Point, same data and budget.
+"""``pointact bench ablation``: the paper's Table III rows — EO1, EO1+Point, GR00T(arch),
+GR00T(arch)+Point, PointACT — on the same data and budget.
 
 A small, honest version of the paper's Table III on the embedded Meta-World suite: one set of
 expert demonstrations, then each method trains with the ``metaworld_demo`` recipe (same steps,
 batch, optimiser, point clouds, tiny random-weight VLM) and is evaluated on the same unseen
 seeds. Prints a table (success per task and mean, 95% Wilson CIs) and writes a grouped chart.
+
+The dual-system rows (PointACT, GR00T) keep the VLM frozen and read its features from the
+demo's feature cache. EO1 / EO1+Point fine-tune the tiny VLM's language model (its vision tower
+stays frozen), so cached LLM outputs would be stale after the first step: their rows run the VLM
+on every training step and prediction, without the cache.
 
 ``--demo DIR`` reuses a finished ``pointact demo --out DIR`` run: its demonstrations (tasks and
 episode count), its VLM feature cache, its PointACT checkpoint and evaluation (the ``pointact``
@@ -24,7 +30,8 @@ from typing import Any
 logger = logging.getLogger(__name__)
 
 #: method name -> how its policy config differs from the demo's PointACT
-METHODS = ("pointact", "gr00t", "gr00t_point")
+METHODS = ("eo1", "eo1_point", "gr00t", "gr00t_point", "pointact")
+EO1_METHODS = ("eo1", "eo1_point")
 DEFAULT_TASKS = ("pick-place", "door-open", "drawer-open", "push")
 
 
@@ -51,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def method_config(base: Any, method: str) -> Any:
     """The demo's TrainConfig with ``method``'s policy (everything else — the budget — unchanged)."""
-    from pointact.policy import Gr00tConfig
+    from pointact.policy import EO1Config, Gr00tConfig
     from pointact.policy._tiny import tiny_ptv3_config
 
     if method == "pointact":
@@ -59,6 +66,21 @@ def method_config(base: Any, method: str) -> Any:
     p = base.policy
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+    if method in EO1_METHODS:  # the monolithic rows: the same tiny Qwen2.5-VL, its LLM fine-tuned
+        points = method == "eo1_point"
+        policy = EO1Config.tiny(
+            use_points=points,
+            ptv3=tiny_ptv3_config(in_channels=p.point_cloud.in_channels, patch_size=128) if points else None,
+            feat_norm=p.feat_norm,
+            point_cloud=p.point_cloud,
+            chunk_size=p.chunk_size,
+            n_action_steps=p.n_action_steps,
+            state_dim=p.state_dim,
+            action_dim=p.action_dim,
+            vlm=dataclasses.replace(p.vlm, freeze=False),
+        )
+        data = dataclasses.replace(base.data, use_points=points)
+        return dataclasses.replace(base, policy=policy, data=data, name=f"metaworld_demo_{method}", vlm_cache_dir="")
     use_points = "last_stage" if method == "gr00t_point" else "none"
     policy = Gr00tConfig.tiny(
         use_points=use_points,
@@ -126,7 +148,9 @@ def run(args: argparse.Namespace) -> int:
             res, timing[method] = demo["results"], demo["train_eval_s"]
         else:
             base = _train_config(demo_args, out / method, episodes_dir)
-            cfg = dataclasses.replace(method_config(base, method), vlm_cache_dir=str(vlm_cache))
+            cfg = method_config(base, method)
+            # a frozen VLM's features come from the shared cache; a fine-tuned one (EO1) runs every step
+            cfg = dataclasses.replace(cfg, vlm_cache_dir=str(vlm_cache) if cfg.policy.vlm.freeze else None)
             ckpt = stage_train(cfg, args.force, progress)
             res = stage_eval(ckpt, out / method, tasks, eval_episodes, 0, args.force, progress, eval_max_steps)
             timing[method] = time.perf_counter() - t

@@ -10,6 +10,8 @@ cosine decay, 20k-50k steps, yaw-rotation augmentation.
 - Ablations on LIBERO-Spatial (``libero_spatial_<baseline>``): GR00T(arch), GR00T(arch)+Point,
   multi-scale concat with K = 64 / 128, PointACT without image tokens, PointACT with an
   unfrozen VLM.
+- The monolithic baselines of Table III on LIBERO-Spatial and RLBench-10
+  (``libero_spatial_eo1``, ``libero_spatial_eo1_point``, ``rlbench10_eo1``, ``rlbench10_eo1_point``).
 - ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`).
 
 Local paths the configs expect (override them on the command line):
@@ -181,14 +183,11 @@ for _suite in LIBERO_SUITES:
     "PointACT on the 10 HybridVLA RLBench tasks: point-anchored classification, H=1 keyframes, batch 128, 50k steps",
 )
 def rlbench10_pointact() -> TrainConfig:
-    from pointact.data.config import DataConfig
-    from pointact.data.transforms import Segment, StateActionLayout
-    from pointact.envs.rlbench.importer import rlbench_point_cloud_config
     from pointact.policy import PointACTConfig
 
-    pc = rlbench_point_cloud_config(features="xyz_rgb_normal", cameras=("front",))
+    data = _rlbench10_data()
     policy = PointACTConfig.large(
-        point_cloud=pc,
+        point_cloud=data.point_cloud,
         head="classification",
         chunk_size=1,
         n_action_steps=1,
@@ -198,15 +197,23 @@ def rlbench10_pointact() -> TrainConfig:
         vlm=_qwen_3b(),
         pretrained_ptv3_path=CONCERTO_LARGE_PATH,
     )
+    return _paper_loop("rlbench10_pointact", policy, data, 50_000)
+
+
+def _rlbench10_data():
+    from pointact.data.config import DataConfig
+    from pointact.data.transforms import Segment, StateActionLayout
+    from pointact.envs.rlbench.importer import rlbench_point_cloud_config
+
+    pc = rlbench_point_cloud_config(features="xyz_rgb_normal", cameras=("front",))
     layout = StateActionLayout(
         state=(Segment("position", 0, 3), Segment("rotation", 3, 7, rot_format="quat")),
         action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler")),
     )
     # the importer writes one store frame per decision point with the next keyframe as action,
     # so a chunk of 1 is the keyframe target
-    data = DataConfig(root="data/rlbench10", chunk_size=1, point_cloud=pc, vlm_cameras=("front",), image_size=256,
+    return DataConfig(root="data/rlbench10", chunk_size=1, point_cloud=pc, vlm_cameras=("front",), image_size=256,
                       layout=layout, seed=0)
-    return _paper_loop("rlbench10_pointact", policy, data, 50_000)
 
 
 # ---- the ablations, all on LIBERO-Spatial ----
@@ -261,6 +268,46 @@ def libero_spatial_pointact_no_image() -> TrainConfig:
 def libero_spatial_pointact_unfrozen_vlm() -> TrainConfig:
     cfg = _libero_pointact("spatial", vlm=_qwen_3b(freeze=False))
     return dataclasses.replace(cfg, name="libero_spatial_pointact_unfrozen_vlm", gradient_checkpointing=True)
+
+
+# ---- the monolithic baselines EO1 / EO1+Point (Table III), LIBERO-Spatial and RLBench-10 ----
+
+
+def _eo1(name: str, benchmark: str, use_points: bool) -> TrainConfig:
+    """EO1 (ours: the paper reproduces it "with our training pipeline"): the Qwen2.5-VL-3B LLM is
+    fine-tuned with float32 master weights under bf16 autocast (frozen ViT in bf16), flow matching
+    with 10 Euler steps, gradient checkpointing; same data, optimiser and steps as PointACT's run."""
+    from pointact.policy import EO1Config
+    from pointact.ptv3 import PTv3Config
+
+    if benchmark == "libero_spatial":
+        data = _libero_data("spatial", _libero_point_cloud())
+        shape = {"chunk_size": 16, "n_action_steps": 8, "state_dim": 8, "action_dim": 7}
+        steps = LIBERO_SUITES["spatial"][1]
+    else:  # rlbench10: the next keyframe [xyz, euler xyz, open] regressed by the flow (H = 1)
+        data = _rlbench10_data()
+        shape = {"chunk_size": 1, "n_action_steps": 1, "state_dim": 8, "action_dim": 7}
+        steps = 50_000
+    pc = data.point_cloud
+    policy = EO1Config(
+        use_points=use_points,
+        ptv3=PTv3Config.large(in_channels=pc.in_channels) if use_points else None,
+        pretrained_ptv3_path=CONCERTO_LARGE_PATH if use_points else None,
+        point_cloud=pc,
+        vlm=_qwen_3b(freeze=False, dtype="float32"),
+        vision_dtype="bfloat16",
+        num_inference_steps=10,
+        **shape,
+    )
+    data = dataclasses.replace(data, use_points=use_points)
+    return dataclasses.replace(_paper_loop(name, policy, data, steps), gradient_checkpointing=True)
+
+
+for _bench, _label in (("libero_spatial", "LIBERO-Spatial"), ("rlbench10", "RLBench-10 keyframes")):
+    register(f"{_bench}_eo1", f"Monolithic baseline EO1 on {_label}: flow matching inside the fine-tuned "
+             "Qwen2.5-VL-3B LLM (frozen ViT), 10 Euler steps")(lambda b=_bench: _eo1(f"{b}_eo1", b, False))
+    register(f"{_bench}_eo1_point", f"Monolithic baseline EO1+Point on {_label}: last PTv3-L stage tokens "
+             "injected into the fine-tuned LLM")(lambda b=_bench: _eo1(f"{b}_eo1_point", b, True))
 
 
 # ---- the Meta-World CPU demo ----

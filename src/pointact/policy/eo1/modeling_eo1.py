@@ -38,9 +38,31 @@ from pointact.policy.flow_matching import euler_integrate, flow_interpolate, inf
 from pointact.policy.layers import masked_mean, packed_to_padded, timestep_embedding
 from pointact.ptv3.structure import grid_sample
 
-__all__ = ["EO1Policy", "EO1Prefix", "EO1Projections", "PrefixKVCache"]
+__all__ = ["EO1Policy", "EO1Prefix", "EO1Projections", "PrefixKVCache", "qwen25vl_3b_hf_config"]
 
 _DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32}
+
+
+def qwen25vl_3b_hf_config():
+    """The architecture of ``Qwen/Qwen2.5-VL-3B-Instruct`` (its config.json) as a ``Qwen2_5_VLConfig``.
+
+    For parameter counts and benchmarks at the 3B width without the weights (build on the meta
+    device, or with random weights): LLM 36 layers x 2048 (GQA 16 / 2 heads, MLP 11008, vocabulary
+    151936, tied embeddings), vision tower 32 blocks x 1280 merged to 2048.
+    """
+    from transformers import Qwen2_5_VLConfig
+
+    text = {"vocab_size": 151936, "hidden_size": 2048, "intermediate_size": 11008, "num_hidden_layers": 36,
+            "num_attention_heads": 16, "num_key_value_heads": 2, "max_position_embeddings": 128000,
+            "rms_norm_eps": 1e-6, "max_window_layers": 70, "use_sliding_window": False,
+            "rope_parameters": {"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": [16, 24, 24]},
+            "bos_token_id": 151643, "eos_token_id": 151645}
+    vision = {"depth": 32, "hidden_size": 1280, "intermediate_size": 3420, "num_heads": 16, "out_hidden_size": 2048,
+              "patch_size": 14, "spatial_merge_size": 2, "temporal_patch_size": 2, "window_size": 112,
+              "fullatt_block_indexes": [7, 15, 23, 31], "tokens_per_second": 2}
+    return Qwen2_5_VLConfig(text_config=text, vision_config=vision, tie_word_embeddings=True,
+                            image_token_id=151655, video_token_id=151656, vision_start_token_id=151652,
+                            vision_end_token_id=151653)
 
 
 class PrefixKVCache:
@@ -285,9 +307,18 @@ class EO1Policy(Policy):
     def compute_loss(
         self, ctx: PolicyContext, action: torch.Tensor, valid: torch.Tensor
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return self.flow_loss(ctx, action, valid)
+
+    def flow_loss(
+        self, ctx: PolicyContext, action: torch.Tensor, valid: torch.Tensor,
+        tau: torch.Tensor | None = None, noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Flow-matching MSE of normalised ``action (B, H, A)`` over ``valid (B, H)`` steps, at flow times
+        ``tau (B,)`` (default ~ Beta(timestep_beta)) from ``noise (B, H, A)`` (default standard normal)."""
         prefix = self.build_prefix(ctx)
-        tau = sample_flow_time(action.shape[0], self.config.timestep_beta, action.device)  # (B,)
-        x, target = flow_interpolate(action, torch.randn_like(action), tau)
+        if tau is None:
+            tau = sample_flow_time(action.shape[0], self.config.timestep_beta, action.device)  # (B,)
+        x, target = flow_interpolate(action, torch.randn_like(action) if noise is None else noise, tau)
         v = self.velocity_full(prefix, x, tau)
         loss = masked_mean(F.mse_loss(v, target, reduction="none"), valid)
         return loss, {"flow_mse": loss}
