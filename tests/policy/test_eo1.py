@@ -242,3 +242,29 @@ def test_parameter_counts_at_the_3b_width():
     assert count(eo1_point) - count(eo1) == encoder_only + 2 * 768 + (768 * d + d) + (d * d + d)
     print(f"EO1 trainable {(n_lm + count(eo1)) / 1e9:.4f}B = LLM {n_lm} + projections {count(eo1)}; "
           f"EO1+Point {(n_lm + count(eo1_point)) / 1e9:.4f}B (+ PTv3-L encoder {encoder_only}); frozen ViT {n_vit}")
+
+
+def test_gradient_checkpointing_gives_the_same_gradients(tiny_dir):
+    plain = make_policy(_cfg(tiny_dir))
+    ckpt = make_policy(_cfg(tiny_dir, gradient_checkpointing=True))
+    ckpt.load_state_dict(plain.state_dict())
+    assert ckpt.lm.gradient_checkpointing and not plain.lm.gradient_checkpointing
+    batch = _batch(plain.config)
+    for policy in (plain, ckpt):
+        torch.manual_seed(0)
+        loss, _ = policy(batch)
+        loss.backward()
+    grads = {n: p.grad for n, p in plain.named_parameters() if p.grad is not None}
+    for n, p in ckpt.named_parameters():
+        if n in grads:
+            torch.testing.assert_close(p.grad, grads[n], atol=1e-6, rtol=1e-4)
+
+
+def test_bf16_autocast_inference_is_close_to_float32(tiny_dir):
+    policy = make_policy(_cfg(tiny_dir, use_points=True)).eval()
+    batch = _batch(policy.config)
+    ref = policy.predict_action_chunk(batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = policy.predict_action_chunk(batch)
+    assert low.dtype == torch.float32 and torch.isfinite(low).all()
+    assert (low - ref).abs().max() < 0.1 * ref.abs().max() + 0.05

@@ -175,7 +175,11 @@ class EO1Policy(Policy):
 
     def gradient_checkpointing_enable(self) -> None:
         """Recompute each LLM decoder layer in backward (transformers' own checkpointing)."""
-        self.lm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        kwargs = {"use_reentrant": False}
+        if hasattr(self.lm, "activation_checkpointing_enable"):  # transformers >= 5 (the old name is deprecated)
+            self.lm.activation_checkpointing_enable(activation_checkpointing_kwargs=kwargs)
+        else:
+            self.lm.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
 
     def _validate(self, batch: dict[str, Any], training: bool) -> None:
         if "vlm_tokens" in batch:
