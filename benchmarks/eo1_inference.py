@@ -48,6 +48,49 @@ def best_ms(fn, repeats: int) -> float:
     return min(times)
 
 
+def measure_eo1(cfg, batch: dict, args: argparse.Namespace) -> dict[str, float]:
+    """EO1's prefix pass, one cached / uncached Euler step and the whole prediction (ms)."""
+    from pointact.policy import make_policy
+    from pointact.policy.eo1.modeling_eo1 import PrefixKVCache
+
+    eo1 = make_policy(cfg).eval()
+
+    def prefix():
+        p = eo1.build_prefix(eo1.build_context(batch))
+        cache = PrefixKVCache()
+        eo1._run_lm(p.embeds, eo1._prefix_rows(p.valid), p.position_ids, cache)
+        cache.recording = False
+        return p, cache
+
+    p, cache = prefix()
+    h = cfg.chunk_size
+    x, tau = torch.randn(1, h, cfg.action_dim), torch.zeros(1)
+    rows, pos = eo1._action_rows(p.valid, h), eo1._action_positions(p, h)
+    return {
+        "prefix_tokens": int(p.valid.sum()),
+        "eo1_trainable_M": eo1.num_parameters() / 1e6,
+        "prefix_ms": best_ms(prefix, args.repeats),
+        "step_ms": best_ms(lambda: eo1.io.action_out(eo1._run_lm(eo1.action_tokens(x, tau), rows, pos, cache)),
+                           args.repeats),
+        "step_nocache_ms": best_ms(lambda: eo1.velocity_full(p, x, tau), args.repeats),
+        "eo1_total_ms": best_ms(lambda: eo1.predict_action_chunk(batch), args.repeats),
+    }
+
+
+def measure_pointact(cfg, batch: dict, args: argparse.Namespace) -> dict[str, float]:
+    """PointACT's frozen-VLM encode, its expert pass and the whole prediction (ms)."""
+    from pointact.policy import make_policy
+
+    pointact = make_policy(cfg).eval()
+    ctx = pointact.build_context(batch)
+    return {
+        "pointact_trainable_M": pointact.num_parameters() / 1e6,
+        "vlm_ms": best_ms(lambda: pointact.encode_vlm(batch), args.repeats),
+        "expert_ms": best_ms(lambda: pointact.predict_normalized(ctx), args.repeats),
+        "pointact_total_ms": best_ms(lambda: pointact.predict_action_chunk(batch), args.repeats),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=1024, help="LLM hidden size (Qwen2.5-VL-3B: 2048)")
@@ -67,8 +110,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
-    from pointact.policy import EO1Config, PointACTConfig, make_policy
-    from pointact.policy.eo1.modeling_eo1 import PrefixKVCache
+    from pointact.policy import EO1Config, PointACTConfig
     from pointact.vlm import VLMConfig, ensure_tiny_qwen25vl
     from pointact.vlm.config import TinyQwenConfig
     from pointact.vlm.tiny import default_tiny_dir
@@ -95,26 +137,7 @@ def main() -> None:
     }
     res: dict[str, float] = {}
     with torch.no_grad():
-        eo1 = make_policy(EO1Config(vlm=vlm(False), num_inference_steps=args.steps, **common)).eval()
-
-        def prefix():
-            p = eo1.build_prefix(eo1.build_context(batch))
-            cache = PrefixKVCache()
-            eo1._run_lm(p.embeds, eo1._prefix_rows(p.valid), p.position_ids, cache)
-            cache.recording = False
-            return p, cache
-
-        p, cache = prefix()
-        x = torch.randn(1, args.chunk, 7)
-        tau = torch.zeros(1)
-        rows, pos = eo1._action_rows(p.valid, args.chunk), eo1._action_positions(p, args.chunk)
-        res["prefix_tokens"] = int(p.valid.sum())
-        res["prefix_ms"] = best_ms(prefix, args.repeats)
-        res["step_ms"] = best_ms(lambda: eo1.io.action_out(eo1._run_lm(eo1.action_tokens(x, tau), rows, pos, cache)),
-                                 args.repeats)
-        res["step_nocache_ms"] = best_ms(lambda: eo1.velocity_full(p, x, tau), args.repeats)
-        res["eo1_total_ms"] = best_ms(lambda: eo1.predict_action_chunk(batch), args.repeats)
-
+        res.update(measure_eo1(EO1Config(vlm=vlm(False), num_inference_steps=args.steps, **common), batch, args))
         pa_cfg = getattr(PointACTConfig, args.pointact_size)(vlm=vlm(True), **common)
         if pa_cfg.ptv3.in_channels != 6:  # the benchmark cloud has xyz + rgb
             from dataclasses import replace
@@ -122,12 +145,7 @@ def main() -> None:
             from pointact.geometry import PointCloudConfig
 
             pa_cfg = replace(pa_cfg, ptv3=replace(pa_cfg.ptv3, in_channels=6), point_cloud=PointCloudConfig())
-        pointact = make_policy(pa_cfg).eval()
-        res["pointact_trainable_M"] = pointact.num_parameters() / 1e6
-        res["vlm_ms"] = best_ms(lambda: pointact.encode_vlm(batch), args.repeats)
-        pctx = pointact.build_context(batch)
-        res["expert_ms"] = best_ms(lambda: pointact.predict_normalized(pctx), args.repeats)
-        res["pointact_total_ms"] = best_ms(lambda: pointact.predict_action_chunk(batch), args.repeats)
+        res.update(measure_pointact(pa_cfg, batch, args))
     res["eo1_over_pointact"] = res["eo1_total_ms"] / res["pointact_total_ms"]
     res["eo1_action_part_ms"] = res["eo1_total_ms"] - res["prefix_ms"]
     record = {"args": vars(args), "results": res, "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),

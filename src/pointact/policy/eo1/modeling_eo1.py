@@ -189,6 +189,9 @@ class EO1Policy(Policy):
             )
         super()._validate(batch, training)
 
+    def encode_vlm(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        raise ValueError("EO1 has no separate VLM context: its LLM carries the action tokens (see build_prefix)")
+
     def build_context(self, batch: dict[str, Any]) -> PolicyContext:
         """``state (B, S)`` normalised, the raw ``images`` / ``instruction`` and (EO1+Point) the cloud."""
         ctx = PolicyContext(
