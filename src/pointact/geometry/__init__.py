@@ -5,7 +5,8 @@ Public API (numpy, torch-free at import; ``pointact.geometry.rotations`` handles
 - cameras (OpenCV convention, see :mod:`pointact.geometry.camera`): ``make_intrinsics``,
   ``intrinsics_from_fov``, ``make_transform``, ``invert_transform``, ``look_at``,
   ``backproject_depth``, ``project_points``, ``merge_views``, ``organized_points``,
-  ``organized_normals``, ``depth_to_metres``;
+  ``organized_normals``, ``depth_to_metres``, ``scale_intrinsics``; input checks
+  ``check_depth_units``, ``check_intrinsics``, ``check_rigid_transform`` (``CameraInputError``);
 - cloud operations: ``crop_to_box``, ``voxel_downsample``, ``sample_points``,
   ``farthest_point_sampling``;
 - the recipe: ``PointCloudConfig``, ``make_point_cloud``;
@@ -14,7 +15,11 @@ Public API (numpy, torch-free at import; ``pointact.geometry.rotations`` handles
 
 from pointact.geometry import rotations
 from pointact.geometry.camera import (
+    CameraInputError,
     backproject_depth,
+    check_depth_units,
+    check_intrinsics,
+    check_rigid_transform,
     depth_to_metres,
     intrinsics_from_fov,
     invert_transform,
@@ -26,6 +31,7 @@ from pointact.geometry.camera import (
     organized_points,
     project_points,
     rgb_to_unit,
+    scale_intrinsics,
 )
 from pointact.geometry.pointcloud import (
     FEATURE_LAYOUTS,
@@ -39,8 +45,12 @@ from pointact.geometry.pointcloud import (
 
 __all__ = [
     "FEATURE_LAYOUTS",
+    "CameraInputError",
     "PointCloudConfig",
     "backproject_depth",
+    "check_depth_units",
+    "check_intrinsics",
+    "check_rigid_transform",
     "crop_to_box",
     "depth_to_metres",
     "farthest_point_sampling",
@@ -57,5 +67,6 @@ __all__ = [
     "rgb_to_unit",
     "rotations",
     "sample_points",
+    "scale_intrinsics",
     "voxel_downsample",
 ]

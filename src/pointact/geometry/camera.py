@@ -10,6 +10,13 @@ Conventions (project-wide):
 - Depth ``depth_m`` ``(H, W)`` float: metres along the camera z axis (not along the ray);
   ``0``, negative, NaN or inf mean "no measurement". Depth stored as uint16 millimetres must be
   converted with :func:`depth_to_metres` first (integer depth is refused, to avoid silent unit bugs).
+
+Input checks (run at every back-projection, so at the entry of ``make_point_cloud``): depth whose
+values look like millimetres given as metres (or metres divided by 1000) is refused by
+:func:`check_depth_units`, an intrinsic matrix whose principal point does not fit the image by
+:func:`check_intrinsics`, and a camera pose that is not a rigid transform (a reflection, a scale,
+a transposed matrix, millimetre translation) by :func:`check_rigid_transform`. Every error says
+how to fix the input.
 """
 
 from __future__ import annotations
@@ -17,7 +24,11 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "CameraInputError",
     "backproject_depth",
+    "check_depth_units",
+    "check_intrinsics",
+    "check_rigid_transform",
     "depth_to_metres",
     "intrinsics_from_fov",
     "invert_transform",
@@ -29,7 +40,21 @@ __all__ = [
     "organized_points",
     "project_points",
     "rgb_to_unit",
+    "scale_intrinsics",
 ]
+
+#: Median valid depth above this (metres) means the values are millimetres given as metres.
+MAX_PLAUSIBLE_MEDIAN_DEPTH_M = 20.0
+#: Median valid depth below this (metres) means metres were divided by 1000 once too often.
+MIN_PLAUSIBLE_MEDIAN_DEPTH_M = 0.01
+#: Tolerance of ``R^T R = I`` and ``det R = 1`` for a camera rotation (float32 poses pass easily).
+RIGID_TOLERANCE = 1e-3
+#: Translation norm above this (metres) means the pose's translation is in millimetres.
+MAX_PLAUSIBLE_TRANSLATION_M = 50.0
+
+
+class CameraInputError(ValueError):
+    """A depth image, intrinsic matrix or camera pose is wrong in a detectable way (the message says how to fix it)."""
 
 
 def make_intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -51,6 +76,120 @@ def intrinsics_from_fov(fovy_rad: float, height: int, width: int) -> np.ndarray:
         raise ValueError(f"image size must be positive, got height={height}, width={width}")
     f = 0.5 * height / np.tan(fovy_rad / 2)
     return make_intrinsics(f, f, (width - 1) / 2, (height - 1) / 2)
+
+
+def scale_intrinsics(K_cam: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
+    """``K_cam (3, 3)`` of an image of size ``from_hw = (H, W)`` rescaled to an image of ``to_hw``.
+
+    Pixel centres sit at integer coordinates, so ``u' = (u + 0.5) * s - 0.5`` per axis.
+    """
+    K = np.asarray(K_cam, dtype=np.float64)
+    sy, sx = to_hw[0] / from_hw[0], to_hw[1] / from_hw[1]
+    out = K.copy()
+    out[0, 0], out[0, 1], out[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+    return out.astype(np.float32)
+
+
+def check_depth_units(depth_m: np.ndarray, name: str = "camera") -> None:
+    """Refuse float depth whose values are not metres, judged from their median (valid pixels only).
+
+    A table-top scene is seen at 0.1-10 m: a median above ``MAX_PLAUSIBLE_MEDIAN_DEPTH_M`` is
+    millimetres given as metres, one below ``MIN_PLAUSIBLE_MEDIAN_DEPTH_M`` is metres converted
+    as if they were millimetres. ``depth_m (H, W)``; every 4th pixel per axis is looked at.
+    """
+    d = np.asarray(depth_m)
+    sub = d[::4, ::4] if d.ndim == 2 and min(d.shape) >= 16 else d
+    with np.errstate(invalid="ignore"):
+        vals = sub[np.isfinite(sub) & (sub > 0)]
+    if vals.size == 0:
+        return
+    med = float(np.median(vals))
+    if med > MAX_PLAUSIBLE_MEDIAN_DEPTH_M:
+        raise CameraInputError(
+            f"{name}: depth median is {med:.4g} but depth must be metres; these values look like millimetres. "
+            "Convert with depth_to_metres(depth, 'mm') (or divide by 1000); for a RealSense multiply the raw "
+            "uint16 by the device's depth scale"
+        )
+    if med < MIN_PLAUSIBLE_MEDIAN_DEPTH_M:
+        raise CameraInputError(
+            f"{name}: depth median is {med:.4g} m, closer than any camera can see; the depth was probably "
+            "already in metres and was divided by 1000 again (depth_to_metres(depth, 'mm') on metres). "
+            "Pass the metres unchanged"
+        )
+
+
+def check_intrinsics(K_cam: np.ndarray, hw: tuple[int, int], name: str = "camera") -> None:
+    """Refuse a ``K_cam (3, 3)`` that cannot belong to an image of ``hw = (H, W)`` pixels.
+
+    Checks: finite, bottom row ``[0, 0, 1]`` (a transposed K fails here), positive focal lengths,
+    and the principal point inside the image (a K of another resolution usually puts it outside).
+    """
+    K = np.asarray(K_cam, dtype=np.float64)
+    h, w = int(hw[0]), int(hw[1])
+    if K.shape != (3, 3):
+        raise CameraInputError(f"{name}: K_cam must be (3, 3), got {K.shape}")
+    if not np.isfinite(K).all():
+        raise CameraInputError(f"{name}: K_cam has non-finite entries {K.tolist()}; pass the camera's intrinsics")
+    if not np.allclose(K[2], (0.0, 0.0, 1.0), atol=1e-6) or abs(K[1, 0]) > 1e-6:
+        hint = " (it looks transposed: pass K_cam.T)" if np.allclose(K[:, 2], (0.0, 0.0, 1.0), atol=1e-6) else ""
+        raise CameraInputError(
+            f"{name}: K_cam must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (OpenCV), got {np.round(K, 3).tolist()}{hint}"
+        )
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise CameraInputError(
+            f"{name}: K_cam focal lengths must be > 0 pixels, got fx={K[0, 0]:.4g}, fy={K[1, 1]:.4g}; a negative fy "
+            "means a flipped image: flip the image rows instead (row 0 = top)"
+        )
+    cx, cy = K[0, 2], K[1, 2]
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        guess_w, guess_h = round(2 * cx + 1), round(2 * cy + 1)
+        raise CameraInputError(
+            f"{name}: K_cam principal point (cx, cy) = ({cx:.1f}, {cy:.1f}) px lies outside the {h}x{w} (HxW) image; "
+            f"K_cam was probably made for another resolution (about {guess_h}x{guess_w}) or for the colour stream "
+            "of another size. Use the intrinsics of the image you pass, or rescale with "
+            f"scale_intrinsics(K_cam, from_hw=({guess_h}, {guess_w}), to_hw=({h}, {w}))"
+        )
+
+
+def check_rigid_transform(T: np.ndarray, name: str = "T_world_cam") -> None:
+    """Refuse a ``(4, 4)`` that is not a rigid (rotation + translation, metres) transform.
+
+    Checks: finite, bottom row ``[0, 0, 0, 1]`` (a transposed pose fails here), ``R^T R = I``
+    (no scale / shear), ``det R = +1`` (no reflection, e.g. an OpenGL camera axis left
+    unconverted) and a translation under ``MAX_PLAUSIBLE_TRANSLATION_M`` (millimetres).
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise CameraInputError(f"{name} must be (4, 4), got {T.shape}")
+    if not np.isfinite(T).all():
+        raise CameraInputError(f"{name} has non-finite entries; pass the calibrated camera pose")
+    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), atol=1e-6):
+        hint = (" It looks transposed (translation in the bottom row): pass T.T"
+                if np.allclose(T[:3, 3], 0.0, atol=1e-9) and abs(T[3, 3] - 1) < 1e-6 else "")
+        raise CameraInputError(f"{name}: the bottom row must be [0, 0, 0, 1], got {np.round(T[3], 4).tolist()}.{hint}")
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > RIGID_TOLERANCE:
+        scales = np.linalg.norm(R, axis=0)
+        raise CameraInputError(
+            f"{name}: the rotation block is not orthonormal (max |R^T R - I| = {err:.3g}, column norms "
+            f"{np.round(scales, 4).tolist()}); a camera pose must be a rigid transform. Re-orthonormalise it "
+            "(e.g. scipy Rotation.from_matrix) or fix the calibration export (no scale, no projection matrix)"
+        )
+    det = float(np.linalg.det(R))
+    if det < 0:
+        raise CameraInputError(
+            f"{name}: det(R) = {det:.3f} < 0: a reflection, not a rotation. Camera axes must be OpenCV "
+            "(x right, y down, z forward); an OpenGL / MuJoCo camera (y up, looking along -z) needs "
+            "R_world_cv = R_world_gl @ diag(1, -1, -1)"
+        )
+    t_norm = float(np.linalg.norm(T[:3, 3]))
+    if t_norm > MAX_PLAUSIBLE_TRANSLATION_M:
+        raise CameraInputError(
+            f"{name}: translation norm {t_norm:.4g} m is implausible for a camera; translations must be metres "
+            "(this looks like millimetres: divide the translation by 1000)"
+        )
 
 
 def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -96,26 +235,42 @@ def look_at(eye_world: np.ndarray, target_world: np.ndarray, up_world=(0.0, 0.0,
 
 
 def depth_to_metres(depth: np.ndarray, unit: str = "m") -> np.ndarray:
-    """Depth image in ``unit`` (``"m"`` or ``"mm"``) -> float32 metres; ``0`` stays invalid."""
+    """Depth image in ``unit`` (``"m"`` or ``"mm"``) -> float32 metres; ``0`` stays invalid.
+
+    ``unit="mm"`` on float values that already look like metres (median < 20) is refused.
+    """
     if unit == "mm":
-        return np.asarray(depth, dtype=np.float32) / 1000.0
+        d = np.asarray(depth)
+        if np.issubdtype(d.dtype, np.floating):
+            with np.errstate(invalid="ignore"):
+                vals = d[np.isfinite(d) & (d > 0)]
+            if vals.size and float(np.median(vals)) < MAX_PLAUSIBLE_MEDIAN_DEPTH_M:
+                raise CameraInputError(
+                    f"depth_to_metres(unit='mm') got float values with median {float(np.median(vals)):.4g}: these "
+                    "are already metres; use unit='m'"
+                )
+        return d.astype(np.float32) / 1000.0
     if unit == "m":
         return np.asarray(depth, dtype=np.float32)
     raise ValueError(f"depth unit must be 'm' or 'mm', got {unit!r}")
 
 
 def _check_camera(depth_m: np.ndarray, K_cam: np.ndarray, T_world_cam: np.ndarray, name: str) -> None:
+    """Shapes, dtype, depth units, intrinsics against the image size and a rigid pose (see the module doc)."""
     if depth_m.ndim != 2:
-        raise ValueError(f"{name}: depth must be (H, W), got shape {depth_m.shape}")
+        raise CameraInputError(f"{name}: depth must be (H, W), got shape {depth_m.shape}")
     if not np.issubdtype(depth_m.dtype, np.floating):
-        raise ValueError(
+        raise CameraInputError(
             f"{name}: depth has integer dtype {depth_m.dtype}; convert to float metres first, "
             "e.g. depth_to_metres(depth, 'mm') for uint16 millimetres"
         )
     if np.shape(K_cam) != (3, 3):
-        raise ValueError(f"{name}: K_cam must be (3, 3), got {np.shape(K_cam)}")
+        raise CameraInputError(f"{name}: K_cam must be (3, 3), got {np.shape(K_cam)}")
     if np.shape(T_world_cam) != (4, 4):
-        raise ValueError(f"{name}: T_world_cam must be (4, 4), got {np.shape(T_world_cam)}")
+        raise CameraInputError(f"{name}: T_world_cam must be (4, 4), got {np.shape(T_world_cam)}")
+    check_intrinsics(K_cam, depth_m.shape, name)
+    check_rigid_transform(T_world_cam, f"{name}: T_world_cam")
+    check_depth_units(depth_m, name)
 
 
 def organized_points(
