@@ -20,7 +20,7 @@ _NAMES = {
     "config": ("DataConfig", "AugmentConfig"),
     "transforms": (
         "Compose", "PointCloud", "RandomYawRotation", "RandomTranslation", "PointJitter", "ColorJitter",
-        "SelectImages", "DropKeys", "ImageJitter", "StateActionLayout", "Segment", "Transform", "apply_rigid_to_sample",
+        "SelectImages", "SensorNoise", "DropKeys", "ImageJitter", "StateActionLayout", "Segment", "Transform", "apply_rigid_to_sample",
     ),
     "datasets": (
         "ChunkDataset", "KeyframeDataset", "make_transforms", "make_dataset", "collate_samples",

@@ -32,6 +32,7 @@ from pointact.data.transforms import (
     RandomTranslation,
     RandomYawRotation,
     SelectImages,
+    SensorNoise,
     Transform,
 )
 from pointact.policy.normalize import NormStats, compute_norm_stats
@@ -223,13 +224,15 @@ class KeyframeDataset(_StoreDataset):
 
 
 def make_transforms(cfg: DataConfig, train: bool, cameras: Sequence[str] | None = None) -> Compose:
-    """The per-sample chain: point cloud -> (train only) augmentation -> VLM image views -> drop params.
+    """The per-sample chain: (train only) sensor noise -> point cloud -> (train only) augmentation -> VLM image views -> drop params.
 
     ``cameras``: store cameras, used when ``cfg.vlm_cameras`` is empty.
     """
     pc = cfg.point_cloud
     slices = pc.feature_slices()
     chain: list[Transform] = []
+    if cfg.use_points and train and pc.sensor_noise is not None and not pc.sensor_noise.is_off:
+        chain.append(SensorNoise(pc.sensor_noise))
     if cfg.use_points:
         chain.append(PointCloud(pc))
     aug = cfg.augment

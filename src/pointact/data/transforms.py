@@ -28,6 +28,7 @@ import numpy as np
 
 from pointact.geometry import rotations as rot
 from pointact.geometry.pointcloud import PointCloudConfig, make_point_cloud
+from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
 
 __all__ = [
     "ColorJitter",
@@ -40,6 +41,7 @@ __all__ = [
     "RandomYawRotation",
     "Segment",
     "SelectImages",
+    "SensorNoise",
     "StateActionLayout",
     "Transform",
     "apply_rigid_to_sample",
@@ -239,6 +241,21 @@ class PointCloud(Transform):
             for k in ("depths", "points"):
                 out.pop(k, None)
         return out
+
+
+@dataclass(frozen=True)
+class SensorNoise(Transform):
+    """Depth-sensor augmentation on the raw observation, before :class:`PointCloud` (training only).
+
+    Noisy ``depths`` and ``T_world_cam`` per :func:`pointact.geometry.sensor.apply_sensor_noise`
+    (a new pose error per sample). Without ``rng`` or with the config off it is a no-op that
+    draws nothing from ``rng``.
+    """
+
+    config: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+
+    def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:
+        return apply_sensor_noise(sample, self.config, rng)
 
 
 @dataclass(frozen=True)

@@ -192,6 +192,10 @@ class MetaWorldEnvConfig:
             Meta-World draws the goal of e.g. pick-place / push as a 2 cm sphere that is a few
             pixels wide at 128 px; a larger marker keeps the goal visible in images and point
             clouds. ``None`` keeps Meta-World's size. Physics and success are unaffected.
+        sensor_noise: a depth-sensor model (:class:`pointact.geometry.sensor.SensorNoiseConfig`)
+            applied to every rendered observation, an evaluation perturbation: new depth noise per
+            frame, one camera-pose error per camera and episode, all drawn from the reset seed.
+            ``None`` = perfect simulator depth.
     """
 
     task: str = "pick-place"
@@ -202,8 +206,12 @@ class MetaWorldEnvConfig:
     terminate_on_success: bool = True
     goal_marker_radius_m: float | None = 0.035
     points: bool = False
+    sensor_noise: Any = None
 
     def __post_init__(self) -> None:
+        from pointact.geometry.sensor import SensorNoiseConfig
+
+        self.sensor_noise = SensorNoiseConfig.from_dict(self.sensor_noise)
         self.task = canonical_task_name(self.task)
         self.cameras = tuple(self.cameras)
         if not self.cameras:
@@ -316,6 +324,8 @@ class MetaWorldEnv:
         self.seed: int | None = None
         self._steps = 0
         self._pc_cfg = metaworld_point_cloud_config() if cfg.points else None
+        self._noise_rng: np.random.Generator | None = None
+        self._pose_errors: dict[str, np.ndarray] = {}
         self._closed = False
         _track(self)
 
@@ -386,6 +396,11 @@ class MetaWorldEnv:
         self._expert_obs = expert_obs
         self.seed = int(seed)
         self._steps = 0
+        if self.cfg.sensor_noise is not None and not self.cfg.sensor_noise.is_off:
+            from pointact.geometry.sensor import random_pose_error
+
+            self._noise_rng = np.random.default_rng([int(seed), 0x5E4502])
+            self._pose_errors = {c: random_pose_error(self.cfg.sensor_noise, self._noise_rng) for c in self.cfg.cameras}
         paraphrases = TASK_INSTRUCTIONS[self.cfg.task]
         if instruction_index is None:
             instruction_index = int(np.random.default_rng(seed).integers(len(paraphrases)))
@@ -463,6 +478,10 @@ class MetaWorldEnv:
             obs["depths"] = depths
         obs["K_cam"] = {c: self._K[c].copy() for c in self.cfg.cameras}
         obs["T_world_cam"] = {c: self.camera_extrinsics(c) for c in self.cfg.cameras}
+        if self._noise_rng is not None:
+            from pointact.geometry.sensor import apply_sensor_noise
+
+            obs = apply_sensor_noise(obs, self.cfg.sensor_noise, self._noise_rng, self._pose_errors)
         if self._pc_cfg is not None:
             from pointact.geometry import make_point_cloud
 

@@ -21,6 +21,8 @@ from pointact.geometry.camera import (
     organized_points,
     rgb_to_unit,
 )
+from pointact.geometry.robot_mask import RobotMaskConfig, robot_point_mask
+from pointact.geometry.sensor import SensorNoiseConfig
 
 logger = logging.getLogger(__name__)
 
@@ -167,6 +169,13 @@ class PointCloudConfig:
         min_depth_m / max_depth_m: valid depth range; readings outside are dropped.
         random_voxel_point: in training (when an ``rng`` is given) keep a random point per voxel
             instead of the first one.
+        sensor_noise: depth-sensor model applied to the depth images and camera poses *before*
+            back-projection, as a training augmentation only (``pointact.data.transforms.SensorNoise``
+            in the training chain; :func:`make_point_cloud` itself never adds noise, so inference is
+            unchanged); ``None`` = off. See :mod:`pointact.geometry.sensor`.
+        robot_mask: drop the points inside a gripper proxy placed from the state (training and
+            inference alike, before the crop); ``None`` = keep them. See
+            :mod:`pointact.geometry.robot_mask`.
     """
 
     workspace_min: tuple[float, float, float] | None = None
@@ -180,8 +189,12 @@ class PointCloudConfig:
     max_depth_m: float = 10.0
     random_voxel_point: bool = False
     ee_state_slice: tuple[int, int] = (0, 3)
+    sensor_noise: SensorNoiseConfig | None = None
+    robot_mask: RobotMaskConfig | None = None
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "sensor_noise", SensorNoiseConfig.from_dict(self.sensor_noise))
+        object.__setattr__(self, "robot_mask", RobotMaskConfig.from_dict(self.robot_mask))
         if (self.workspace_min is None) != (self.workspace_max is None):
             raise ValueError("set both point_cloud.workspace_min and workspace_max, or neither (no crop)")
         if self.workspace_min is not None:
@@ -239,7 +252,11 @@ class PointCloudConfig:
         return tuple((a + b) / 2 for a, b in zip(self.workspace_min, self.workspace_max))
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        for k in ("sensor_noise", "robot_mask"):  # absent when off: configs of older checkpoints stay identical
+            if d[k] is None:
+                d.pop(k)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PointCloudConfig:
@@ -318,8 +335,9 @@ def _ee_position(obs: dict, cfg: PointCloudConfig) -> np.ndarray:
     a, b = cfg.ee_state_slice
     if state is None:
         raise ValueError(
-            f"features={cfg.features!r} need the end-effector position in obs['state'][{a}:{b}], but the observation "
-            "has no 'state'; send the robot state with every observation, or use features='xyz_rgb'"
+            f"features={cfg.features!r} / robot_mask need the end-effector position in obs['state'][{a}:{b}], but the "
+            "observation has no 'state'; send the robot state with every observation, or use features='xyz_rgb' "
+            "and robot_mask=None"
         )
     state = np.asarray(state, dtype=np.float64).reshape(-1)
     if len(state) < b:
@@ -359,6 +377,13 @@ def make_point_cloud(
             "observation has neither 'depths' (with K_cam, T_world_cam per camera) nor 'points'; "
             f"it has keys {sorted(obs)}"
         )
+    if cfg.robot_mask is not None:
+        state = obs.get("state")
+        robot = robot_point_mask(xyz, _ee_position(obs, cfg), cfg.robot_mask.rotation(state), cfg.robot_mask)
+        keep = ~robot
+        xyz = xyz[keep]
+        rgb = rgb[keep] if rgb is not None else None
+        normals = normals[keep] if normals is not None else None
     n_before = len(xyz)
     if cfg.workspace_min is not None:
         mask = crop_to_box(xyz, cfg.workspace_min, cfg.workspace_max)
