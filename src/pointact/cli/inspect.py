@@ -3,6 +3,9 @@
 Prints episodes, frames, success rate, cameras, per-frame keys and per-dimension state / action
 ranges; with ``--out`` it renders ``--frames`` evenly spaced frames (camera images, depth, and a
 3-D scatter of the point cloud made by ``pointact.geometry.make_point_cloud``) to PNG files.
+``--calib`` checks every camera's pose against the recorded end-effector and the other cameras
+(:mod:`pointact.geometry.calibration`), prints per-camera residuals, refines flagged cameras and
+writes an overlay image per camera (``calib_<cam>.png`` under ``--out``, default the store).
 """
 
 from __future__ import annotations
@@ -27,6 +30,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="crop box max corner (metres, world)")
     parser.add_argument("--max-points", type=int, default=4096, help="points per rendered cloud")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--calib", action="store_true",
+                        help="check camera calibration: end-effector and cross-view residuals per camera, refine "
+                             "flagged cameras, write overlay images")
+    parser.add_argument("--reference", default=None, help="--calib: a camera known to be right (needed when two "
+                                                          "cameras disagree)")
+    parser.add_argument("--calib-frames", type=int, default=10, help="--calib: frames used, spread over the episodes")
+    parser.add_argument("--ee-slice", type=int, nargs=2, default=(0, 3), metavar=("START", "STOP"),
+                        help="--calib: state columns of the end-effector xyz (metres, world)")
+    parser.add_argument("--write-calibration", default=None, metavar="FILE",
+                        help="--calib: write the (refined) camera poses as a calibration JSON "
+                             "(pointact.geometry.calibration.load_calibration, RealSenseSource)")
 
 
 def _fmt_range(lo: list[float], hi: list[float]) -> str:
@@ -115,6 +129,84 @@ def render_frame(store, i: int, out_png: Path, cloud_cfg) -> Path:
     return out_png
 
 
+def _calib_overlay(store, frames, report: dict, cam: str, out_png: Path) -> Path:
+    """Camera ``cam``'s middle calibration frame with the recorded end-effector positions projected
+    by the recorded pose (red) and by the refined pose (green), and the other cameras' points
+    projected by the recorded pose, coloured by their depth disagreement with this camera."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pointact.geometry import organized_points, project_points
+
+    mid = len(frames.frame_ids) // 2
+    image = store.get_frame(int(frames.frame_ids[mid]), depths=False)["images"][cam]
+    depth = frames.depths[cam][mid]
+    K, T = frames.K_cam[cam], frames.T_world_cam[cam]
+    h, w = depth.shape
+    fig, ax = plt.subplots(figsize=(5.2, 5.2 * h / w + 0.6), dpi=120)
+    ax.imshow(image)
+    others = [c for c in frames.cameras if c != cam]
+    if others:
+        pts = []
+        for o in others:
+            xyz, valid = organized_points(frames.depths[o][mid], frames.K_cam[o], frames.T_world_cam[o])
+            pts.append(xyz[valid][::3])
+        uv, z = project_points(np.concatenate(pts), K, T)
+        u, v = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        meas = depth[v[ok], u[ok]]
+        seen = meas > 0
+        err = np.abs(meas[seen] - z[ok][seen])
+        sc = ax.scatter(uv[ok][seen, 0], uv[ok][seen, 1], c=np.minimum(err, 0.05) * 100, s=1.5, cmap="magma",
+                        vmin=0, vmax=5, alpha=0.6)
+        fig.colorbar(sc, ax=ax, fraction=0.046, pad=0.04, label="other cameras vs this depth (cm)")
+    uv_ee, z_ee = project_points(frames.ee_world, K, T)
+    front = z_ee > 0
+    ax.plot(uv_ee[front, 0], uv_ee[front, 1], "o-", color="red", ms=3, lw=1, label="end-effector, recorded pose")
+    refined = report[cam].get("refined_T_world_cam")
+    if refined is not None:
+        uv_r, z_r = project_points(frames.ee_world, K, np.asarray(refined))
+        ax.plot(uv_r[z_r > 0, 0], uv_r[z_r > 0, 1], "o-", color="lime", ms=3, lw=1, label="end-effector, refined pose")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.legend(fontsize=6, loc="lower left")
+    r = report[cam]
+    ax.set_title(f"{cam}: {'FLAGGED' if r['flagged'] else 'ok'}  ee nearest {100 * r['ee_nearest_m']:.1f} cm", fontsize=8)
+    ax.axis("off")
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png)
+    plt.close(fig)
+    return out_png
+
+
+def _run_calib(store, args: argparse.Namespace) -> int:
+    from pointact.geometry.calibration import CalibrationFrames, calibration_report, save_calibration
+
+    frames = CalibrationFrames.from_store(store, frames=args.calib_frames, ee_state_slice=tuple(args.ee_slice))
+    report = calibration_report(frames, reference=args.reference)
+    lines = [f"calibration check of {store.path} ({len(frames.frame_ids)} frames; residuals in mm)",
+             f"  {'camera':<12} {'ee in view':>10} {'ee depth res':>12} {'ee nearest':>10} {'cross-view':>10}  verdict (cross-view: median over the other cameras)"]
+    for cam, r in report.items():
+        cross = float(np.median(list(r["cross_view_m"].values()))) if r["cross_view_m"] else float("nan")
+        lines.append(f"  {cam:<12} {100 * r['ee_in_view']:>9.0f}% {1000 * r['ee_depth_residual_m']:>12.1f} "
+                     f"{1000 * r['ee_nearest_m']:>10.1f} {1000 * cross:>10.2f}  "
+                     f"{'FLAGGED: ' if r['flagged'] else ''}{r['verdict']}")
+    out_dir = Path(args.out) if args.out else Path(store.path)
+    for cam in frames.cameras:
+        lines.append(f"  overlay: {_calib_overlay(store, frames, report, cam, out_dir / f'calib_{cam}.png')}")
+    if args.write_calibration:
+        poses = {c: np.asarray(r.get("refined_T_world_cam", frames.T_world_cam[c])) for c, r in report.items()}
+        save_calibration(args.write_calibration, poses, frames.K_cam,
+                         info={"source": str(store.path), "refined": [c for c, r in report.items() if r["flagged"]]})
+        lines.append(f"  calibration written to {args.write_calibration}")
+    print("\n".join(lines))  # noqa: T201 - CLI output
+    (out_dir / "calib_report.json").write_text(json.dumps(report, indent=2))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from pointact.data.store import EpisodeStore, StoreError
     from pointact.geometry import PointCloudConfig
@@ -127,6 +219,12 @@ def run(args: argparse.Namespace) -> int:
     summary = _print_summary(store) if not args.json else store.summary()
     if args.json:
         print(json.dumps(summary, indent=2))  # noqa: T201 - CLI output
+    if args.calib:
+        try:
+            return _run_calib(store, args)
+        except ValueError as err:
+            logger.error("%s", err)
+            return 1
     if args.out is None or store.num_frames == 0 or args.frames <= 0:
         return 0
     cloud_cfg = PointCloudConfig(

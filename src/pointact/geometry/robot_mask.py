@@ -73,10 +73,11 @@ class RobotMaskConfig:
 
     @classmethod
     def metaworld(cls) -> RobotMaskConfig:
-        """Meta-World's Sawyer gripper (fixed orientation, fingers pointing down), measured on its
-        rendered clouds: the fingers around the tool centre and the hand above them."""
-        return cls(boxes=(RobotBox((0.0, 0.0, 0.02), (0.05, 0.035, 0.045)),
-                          RobotBox((0.0, 0.0, 0.11), (0.06, 0.06, 0.07))))
+        """Meta-World's Sawyer gripper (fixed orientation, fingers pointing down), fitted to its
+        rendered clouds seen from ``corner4`` and ``topview`` relative to the tool centre
+        (``state[:3]``): the fingers around the tool centre and the hand above them."""
+        return cls(boxes=(RobotBox((0.01, 0.0, 0.0), (0.035, 0.065, 0.065)),
+                          RobotBox((-0.01, 0.0, 0.14), (0.075, 0.07, 0.05))))
 
     @classmethod
     def libero(cls) -> RobotMaskConfig:
