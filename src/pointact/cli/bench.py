@@ -1,4 +1,6 @@
-"""``pointact bench ablation``: PointACT vs GR00T(arch) vs GR00T(arch)+Point, same data and budget.
+"""``pointact bench ablation`` / ``pointact bench robustness CKPT [CKPT ...]`` (see :mod:`pointact.cli.robustness`).
+
+``bench ablation``: PointACT vs GR00T(arch) vs GR00T(arch)+Point, same data and budget.
 
 A small, honest version of the paper's Table III on the embedded Meta-World suite: one set of
 expert demonstrations, then each method trains with the ``metaworld_demo`` recipe (same steps,
@@ -33,8 +35,10 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("benchmark", choices=["ablation"], help="which benchmark to run")
-    parser.add_argument("--out", default="outputs/bench_ablation", help="output directory")
+    parser.add_argument("benchmark", choices=["ablation", "robustness"], help="which benchmark to run")
+    parser.add_argument("checkpoints", nargs="*", default=[],
+                        help="robustness: checkpoint directories (one curve each)")
+    parser.add_argument("--out", default=None, help="output directory (default outputs/bench_<benchmark>)")
     parser.add_argument("--tasks", type=_csv, default=list(DEFAULT_TASKS), help="comma-separated Meta-World tasks")
     parser.add_argument("--methods", type=_csv, default=list(METHODS), help=f"subset of {','.join(METHODS)}")
     parser.add_argument("--episodes", type=int, default=20, help="expert episodes per task")
@@ -47,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "result and evaluation protocol (only the baselines train)")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    from pointact.cli.robustness import add_robustness_arguments
+
+    add_robustness_arguments(parser)
 
 
 def method_config(base: Any, method: str) -> Any:
@@ -99,12 +106,20 @@ def _finished_demo(path: Path) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.benchmark == "robustness":
+        from pointact.cli.robustness import run_robustness
+
+        return run_robustness(args)
+    return _run_ablation(args)
+
+
+def _run_ablation(args: argparse.Namespace) -> int:
     from pointact.cli.demo import _train_config, stage_collect, stage_eval, stage_train
     from pointact.envs.metaworld import canonical_task_name
     from pointact.eval.plots import save_success_chart
 
     t0 = time.perf_counter()
-    out = Path(args.out)
+    out = Path(args.out or "outputs/bench_ablation")
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
     demo = _finished_demo(Path(args.demo)) if args.demo else None

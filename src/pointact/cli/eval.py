@@ -32,6 +32,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--videos", type=int, default=1, help="rollout GIFs saved per task")
     parser.add_argument("--max-steps", type=int, default=None, help="episode step limit (metaworld: <= 500)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--sensor-noise", type=float, default=None, metavar="LEVEL",
+                        help="metaworld: depth-sensor noise level on every observation (SensorNoiseConfig.level; "
+                             "1 = RealSense-class, 0 = off)")
+    parser.add_argument("--extrinsic-error", type=float, nargs=2, default=None, metavar=("CM", "DEG"),
+                        help="metaworld: every camera's pose off by CM centimetres and DEG degrees (random "
+                             "direction per episode)")
+
+
+def _noisy_env(args: argparse.Namespace):
+    """The checkpoint's Meta-World env settings with the sensor model of ``--sensor-noise`` / ``--extrinsic-error``."""
+    from dataclasses import replace
+
+    from pointact.eval.metaworld import load_env_config
+    from pointact.geometry.sensor import SensorNoiseConfig
+
+    cm, deg = args.extrinsic_error or (0.0, 0.0)
+    noise = SensorNoiseConfig.level(args.sensor_noise or 0.0, extrinsic_cm=cm, extrinsic_deg=deg)
+    return replace(load_env_config(args.checkpoint), sensor_noise=None if noise.is_off else noise)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
                          ("max_episode_steps", args.max_steps)):
             if val is not None:
                 opts[key] = val
+        if args.sensor_noise is not None or args.extrinsic_error is not None:
+            opts["env"] = _noisy_env(args)
         results = evaluate(args.checkpoint, env="metaworld", **opts)
         print(format_results_table(results))  # noqa: T201 - CLI output
         print(f"results: {Path(out) / 'results.json'}\nchart:   {results.get('chart')}")  # noqa: T201 - CLI output

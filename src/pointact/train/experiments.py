@@ -335,3 +335,22 @@ def metaworld_demo() -> TrainConfig:
 
 
 # ======== end of metaworld_demo ========
+
+
+@register("metaworld_demo_sensor_noise",
+          "metaworld_demo trained with the depth-sensor augmentation (SensorNoiseConfig.level(1), train only)")
+def metaworld_demo_sensor_noise() -> TrainConfig:
+    """The demo run with :class:`pointact.geometry.sensor.SensorNoiseConfig` level 1 as a training
+    augmentation (depth noise, flying pixels, holes, and 1 cm / 1 degree Gaussian camera-pose
+    jitter per sample) — the "with augmentation" curve of ``pointact bench robustness``."""
+    import math
+
+    from pointact.geometry.sensor import SensorNoiseConfig
+
+    base = metaworld_demo()
+    noise = dataclasses.replace(SensorNoiseConfig.level(1.0), extrinsic_trans_m=0.01,
+                                extrinsic_rot_rad=math.radians(1.0), extrinsic_mode="gaussian")
+    pc = dataclasses.replace(base.data.point_cloud, sensor_noise=noise)
+    return dataclasses.replace(base, name="metaworld_demo_sensor_noise",
+                               policy=dataclasses.replace(base.policy, point_cloud=pc),
+                               data=dataclasses.replace(base.data, point_cloud=pc))
