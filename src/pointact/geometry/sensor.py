@@ -196,6 +196,7 @@ def perturb_depth(depth_m: np.ndarray, cfg: SensorNoiseConfig, rng: np.random.Ge
         edge = _edge_mask(z, valid, cfg.edge_threshold_m)
         fly = edge & (rng.random((h, w)) < cfg.flying_pixel_prob)
         lo, hi = _neighbourhood_minmax(z, valid)
+        lo, hi = np.where(fly, lo, 0.0), np.where(fly, hi, 0.0)  # finite on edge pixels (valid neighbours)
         mix = rng.random((h, w)).astype(np.float32)
         z = np.where(fly, lo + mix * (hi - lo), z).astype(np.float32)
     if cfg.axial_sigma_m > 0 or cfg.axial_sigma_quad_per_m > 0:
