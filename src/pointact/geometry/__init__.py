@@ -10,6 +10,9 @@ Public API (numpy, torch-free at import; ``pointact.geometry.rotations`` handles
 - cloud operations: ``crop_to_box``, ``voxel_downsample``, ``sample_points``,
   ``farthest_point_sampling``;
 - the recipe: ``PointCloudConfig``, ``make_point_cloud``;
+- real depth: ``SensorNoiseConfig`` / ``apply_sensor_noise`` (:mod:`pointact.geometry.sensor`),
+  ``RobotMaskConfig`` / ``RobotBox`` / ``robot_point_mask`` (:mod:`pointact.geometry.robot_mask`),
+  calibration check and refinement in :mod:`pointact.geometry.calibration` (needs scipy);
 - ``rotations``: quaternion (xyzw), Euler (extrinsic 'xyz'), rot6d, matrices, axis-angle, yaw.
 """
 
@@ -42,11 +45,17 @@ from pointact.geometry.pointcloud import (
     sample_points,
     voxel_downsample,
 )
+from pointact.geometry.robot_mask import RobotBox, RobotMaskConfig, robot_point_mask
+from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
 
 __all__ = [
     "FEATURE_LAYOUTS",
     "CameraInputError",
     "PointCloudConfig",
+    "RobotBox",
+    "RobotMaskConfig",
+    "SensorNoiseConfig",
+    "apply_sensor_noise",
     "backproject_depth",
     "check_depth_units",
     "check_intrinsics",
@@ -65,6 +74,7 @@ __all__ = [
     "organized_points",
     "project_points",
     "rgb_to_unit",
+    "robot_point_mask",
     "rotations",
     "sample_points",
     "scale_intrinsics",
