@@ -78,6 +78,10 @@ def run(args: argparse.Namespace) -> int:
         print(format_results_table(results))  # noqa: T201 - CLI output
         print(f"results: {Path(out) / 'results.json'}\nchart:   {results.get('chart')}")  # noqa: T201 - CLI output
         return 0
+    if args.sensor_noise is not None or args.extrinsic_error is not None:
+        logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only; for %s apply "
+                     "pointact.geometry.sensor.apply_sensor_noise to the observations yourself", args.env)
+        return 2
     # LIBERO / RLBench harnesses (another room) take the generic options
     for key, val in (("tasks", args.tasks), ("episodes", args.episodes), ("seed", args.seed),
                       ("n_action_steps", args.n_action_steps), ("max_steps", args.max_steps)):
