@@ -40,6 +40,7 @@ from pointact.data.transforms import (
     RandomTranslation,
     RandomYawRotation,
     SelectImages,
+    SensorNoise,
     StateActionLayout,
     StoredDepth,
     Transform,
@@ -154,7 +155,7 @@ def build_processor(policy_config: Any, data_config: DataConfig,
 def processor_transforms(processor: ProcessorConfig, augment: AugmentConfig | None = None,
                          layout: StateActionLayout | None = None,
                          yaw_centre: tuple[float, float, float] | None = None) -> Compose:
-    """The per-sample chain of ``processor``: cloud -> (``augment``) -> VLM views -> drop camera keys.
+    """The per-sample chain of ``processor``: (training) sensor noise -> cloud -> (``augment``) -> VLM views -> drop camera keys.
 
     ``augment`` (training only; ``None`` or disabled = inference) acts after the cloud is made, on
     points, state and actions through ``layout`` (default: the processor's), about ``yaw_centre``
@@ -166,6 +167,8 @@ def processor_transforms(processor: ProcessorConfig, augment: AugmentConfig | No
     if pc is not None:
         if processor.depth_unit is not None:
             chain.append(StoredDepth(processor.depth_unit))
+        if augment is not None and pc.sensor_noise is not None and not pc.sensor_noise.is_off:
+            chain.append(SensorNoise(pc.sensor_noise))  # training only, whether or not augment.enabled
         chain.append(PointCloud(pc))
     if augment is not None and augment.enabled:
         if layout is None:

@@ -28,6 +28,7 @@ import numpy as np
 
 from pointact.geometry import rotations as rot
 from pointact.geometry.pointcloud import PointCloudConfig, make_point_cloud
+from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
 
 __all__ = [
     "ColorJitter",
@@ -40,6 +41,7 @@ __all__ = [
     "RandomYawRotation",
     "Segment",
     "SelectImages",
+    "SensorNoise",
     "StateActionLayout",
     "StoredDepth",
     "Transform",
@@ -256,6 +258,21 @@ class StoredDepth(Transform):
         if not depths:
             return sample
         return dict(sample, depths={c: as_stored_depth(d, self.unit) for c, d in depths.items()})
+
+
+@dataclass(frozen=True)
+class SensorNoise(Transform):
+    """Depth-sensor augmentation on the raw observation, before :class:`PointCloud` (training only).
+
+    Noisy ``depths`` and ``T_world_cam`` per :func:`pointact.geometry.sensor.apply_sensor_noise`
+    (a new pose error per sample). Without ``rng`` or with the config off it is a no-op that
+    draws nothing from ``rng``.
+    """
+
+    config: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+
+    def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:
+        return apply_sensor_noise(sample, self.config, rng)
 
 
 @dataclass(frozen=True)

@@ -5,16 +5,24 @@ Public API (numpy, torch-free at import; ``pointact.geometry.rotations`` handles
 - cameras (OpenCV convention, see :mod:`pointact.geometry.camera`): ``make_intrinsics``,
   ``intrinsics_from_fov``, ``make_transform``, ``invert_transform``, ``look_at``,
   ``backproject_depth``, ``project_points``, ``merge_views``, ``organized_points``,
-  ``organized_normals``, ``depth_to_metres``;
+  ``organized_normals``, ``depth_to_metres``, ``scale_intrinsics``; input checks
+  ``check_depth_units``, ``check_intrinsics``, ``check_rigid_transform`` (``CameraInputError``);
 - cloud operations: ``crop_to_box``, ``voxel_downsample``, ``sample_points``,
   ``farthest_point_sampling``;
 - the recipe: ``PointCloudConfig``, ``make_point_cloud``;
+- real depth: ``SensorNoiseConfig`` / ``apply_sensor_noise`` (:mod:`pointact.geometry.sensor`),
+  ``RobotMaskConfig`` / ``RobotBox`` / ``robot_point_mask`` (:mod:`pointact.geometry.robot_mask`),
+  calibration check and refinement in :mod:`pointact.geometry.calibration` (needs scipy);
 - ``rotations``: quaternion (xyzw), Euler (extrinsic 'xyz'), rot6d, matrices, axis-angle, yaw.
 """
 
 from pointact.geometry import rotations
 from pointact.geometry.camera import (
+    CameraInputError,
     backproject_depth,
+    check_depth_units,
+    check_intrinsics,
+    check_rigid_transform,
     depth_to_metres,
     intrinsics_from_fov,
     invert_transform,
@@ -26,6 +34,7 @@ from pointact.geometry.camera import (
     organized_points,
     project_points,
     rgb_to_unit,
+    scale_intrinsics,
 )
 from pointact.geometry.pointcloud import (
     FEATURE_LAYOUTS,
@@ -36,11 +45,21 @@ from pointact.geometry.pointcloud import (
     sample_points,
     voxel_downsample,
 )
+from pointact.geometry.robot_mask import RobotBox, RobotMaskConfig, robot_point_mask
+from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
 
 __all__ = [
     "FEATURE_LAYOUTS",
+    "CameraInputError",
     "PointCloudConfig",
+    "RobotBox",
+    "RobotMaskConfig",
+    "SensorNoiseConfig",
+    "apply_sensor_noise",
     "backproject_depth",
+    "check_depth_units",
+    "check_intrinsics",
+    "check_rigid_transform",
     "crop_to_box",
     "depth_to_metres",
     "farthest_point_sampling",
@@ -55,7 +74,9 @@ __all__ = [
     "organized_points",
     "project_points",
     "rgb_to_unit",
+    "robot_point_mask",
     "rotations",
     "sample_points",
+    "scale_intrinsics",
     "voxel_downsample",
 ]
