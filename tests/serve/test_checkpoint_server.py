@@ -203,8 +203,8 @@ def test_processor_that_disagrees_with_the_policy_is_refused(served, tmp_path):
 
 
 def _far_depth(o: dict) -> None:
-    for cam in CAMERAS:  # valid readings, but all beyond the recipe's max_depth_m (10 m): no point survives
-        o["depths"][cam] = np.full_like(o["depths"][cam], 50.0)
+    for cam in CAMERAS:  # metres (below the millimetre heuristic), all beyond the recipe's max_depth_m (10 m): no point survives
+        o["depths"][cam] = np.full_like(o["depths"][cam], 15.0)
 
 
 def _km_points(o: dict) -> None:

@@ -392,7 +392,6 @@ def metaworld_demo_sensor_noise() -> TrainConfig:
     base = metaworld_demo()
     noise = dataclasses.replace(SensorNoiseConfig.level(1.0), extrinsic_trans_m=0.01,
                                 extrinsic_rot_rad=math.radians(1.0), extrinsic_mode="gaussian")
-    pc = dataclasses.replace(base.data.point_cloud, sensor_noise=noise)
+    pc = dataclasses.replace(base.policy.point_cloud, sensor_noise=noise)  # the data side reads the policy's recipe
     return dataclasses.replace(base, name="metaworld_demo_sensor_noise",
-                               policy=dataclasses.replace(base.policy, point_cloud=pc),
-                               data=dataclasses.replace(base.data, point_cloud=pc))
+                               policy=dataclasses.replace(base.policy, point_cloud=pc))
