@@ -159,7 +159,9 @@ def test_import_lerobot(tmp_path, writer):
     coord, _ = make_point_cloud(s.get_frame(0), PointCloudConfig(cameras=("wrist",), voxel_size_m=None))
     assert len(coord) == H * W and np.all(coord[:, 2] < 0.6)
     s2 = tmp_path / "noparams.zarr"
-    import_lerobot(src, s2, episodes=[1])
+    with pytest.raises(ValueError, match=r"depth cameras \['wrist'\].*--camera-file"):
+        import_lerobot(src, s2, episodes=[1])
+    import_lerobot(src, s2, episodes=[1], require_camera_params=False)
     f = EpisodeStore(s2).get_frame(0)
     np.testing.assert_array_equal(f["state"], [4, 1, 1])
     with pytest.raises(ValueError, match="non-finite K_cam"):
@@ -170,10 +172,11 @@ def test_import_errors_name_the_file(tmp_path):
     src = tmp_path / "lerobot"
     write_v21(src)
     with pytest.raises(ValueError, match=r"column 'observation.joints' is missing"):
-        import_lerobot(src, tmp_path / "a.zarr", state_key="observation.state", action_key="observation.joints")
+        import_lerobot(src, tmp_path / "a.zarr", state_key="observation.state", action_key="observation.joints",
+                       require_camera_params=False)
     (src / "data/chunk-000/episode_000001.parquet").unlink()
     with pytest.raises(ValueError, match=r"episode_000001.parquet of episode 1 is missing"):
-        import_lerobot(src, tmp_path / "b.zarr")
+        import_lerobot(src, tmp_path / "b.zarr", require_camera_params=False)
     assert EpisodeStore(tmp_path / "b.zarr").num_episodes == 1  # episode 0 was committed
     with pytest.raises(ValueError, match=r"meta/info.json is missing"):
         import_lerobot(tmp_path / "nothing", tmp_path / "c.zarr")

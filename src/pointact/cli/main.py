@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import": ("pointact.cli.import_", "import LIBERO / RLBench / LeRobot datasets into an episode store"),
     "inspect": ("pointact.cli.inspect", "summarise an episode store and render point clouds to PNG"),
     "bench": ("pointact.cli.bench", "benchmarks that need the whole stack (e.g. `bench ablation`)"),
+    "export": ("pointact.cli.export", "write an episode store as a LeRobot v3.0 dataset (RGB-D, cameras, stats)"),
+    "viz": ("pointact.cli.viz", "3-D viewer (rerun): RGB-D views, the policy's cloud, state/action chunks, predictions"),
 }
 
 

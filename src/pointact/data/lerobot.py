@@ -11,11 +11,14 @@ conflicts with ours. Supported layouts:
   ``data/file_index``, ``videos/<key>/{chunk_index,file_index,from_timestamp}``); data and
   video files hold many episodes each.
 
-Features of dtype ``video`` (mp4) or ``image`` (PNG/JPEG bytes in parquet, or a path) become
-cameras; those whose key contains ``depth`` are depth images (scaled by ``depth_scale`` to
-metres) attached to the camera given in ``depth_keys`` (or auto-matched by name). LeRobot has no
-standard camera parameters: pass ``intrinsics`` / ``extrinsics`` per camera, otherwise the store
-records NaN ``K_cam`` / ``T_world_cam`` and ``make_point_cloud`` refuses those cameras.
+Features of dtype ``video`` (mp4) or ``image`` (PNG/TIFF/JPEG bytes in parquet, or a path) become
+cameras. Depth features (LeRobot's ``is_depth_map`` flag, or ``depth`` in the key) are attached
+to the camera given in ``depth_keys`` (or auto-matched: ``observation.images.top_depth`` -> ``top``)
+and read as LeRobot writes them (:mod:`pointact.data.lerobot_depth`): 12-bit ``gray12le`` video
+dequantised with the parameters in the feature's metadata, or uint16 (mm) / float32 (m) images.
+LeRobot has no standard camera parameters: they come from ``camera.K_cam`` / ``camera.T_world_cam``
+in a feature's ``info`` or per-frame ``observation.cameras.<cam>.*`` columns (what ``pointact export
+lerobot`` writes), else from ``intrinsics`` / ``extrinsics`` (a camera file on the command line).
 """
 
 from __future__ import annotations
@@ -30,6 +33,13 @@ from typing import Any
 
 import numpy as np
 
+from pointact.data.lerobot_depth import (
+    EIGHT_BIT_FORMATS,
+    TWELVE_BIT_FORMATS,
+    DepthQuantization,
+    is_depth_feature,
+    read_video_frames,
+)
 from pointact.data.store import EpisodeWriter, StoreMetadata
 
 logger = logging.getLogger(__name__)
@@ -102,34 +112,6 @@ def _decode_image_cell(cell: Any, root: Path, key: str) -> np.ndarray:
         return np.asarray(im)
 
 
-def _decode_video(path: Path, from_s: float, n_frames: int, fps: float) -> np.ndarray:
-    """``n_frames`` RGB frames ``(n, H, W, 3)`` uint8 starting at time ``from_s`` of ``path``."""
-    try:
-        import av
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("decoding LeRobot videos needs PyAV: pip install 'pointact[data]'") from err
-
-    if not path.exists():
-        raise ValueError(f"video file {path} is missing")
-    frames: list[np.ndarray] = []
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        tb = float(stream.time_base) if stream.time_base else 1.0 / fps
-        if from_s > 0:
-            container.seek(int(from_s / tb), stream=stream, backward=True, any_frame=False)
-        half = 0.5 / fps
-        for frame in container.decode(stream):
-            t = float(frame.pts * tb) if frame.pts is not None else len(frames) / fps
-            if t < from_s - half:
-                continue
-            frames.append(frame.to_ndarray(format="rgb24"))
-            if len(frames) == n_frames:
-                break
-    if len(frames) < n_frames:
-        raise ValueError(f"video {path} has only {len(frames)} frames from t={from_s:.3f}s, need {n_frames}")
-    return np.stack(frames)
-
-
 class _Source:
     """Episode-level access to a LeRobot dataset of either version."""
 
@@ -199,7 +181,8 @@ class _Source:
             table = table.take(order)
         return table, path
 
-    def video(self, ep: dict, key: str, n: int) -> np.ndarray:
+    def video_location(self, ep: dict, key: str) -> tuple[Path, float]:
+        """The mp4 holding feature ``key`` of episode ``ep`` and the episode's start time in it (seconds)."""
         e = int(ep["episode_index"])
         if self.v3:
             rel = self.info["video_path"].format(video_key=key, chunk_index=int(ep[f"videos/{key}/chunk_index"]),
@@ -209,7 +192,18 @@ class _Source:
             rel = self.info["video_path"].format(episode_chunk=e // self.chunks_size, video_key=key,
                                                  episode_index=e)
             from_s = 0.0
-        return _decode_video(self.root / rel, from_s, n, self.fps)
+        return self.root / rel, from_s
+
+    def video(self, ep: dict, key: str, n: int, kind: str = "rgb") -> np.ndarray:
+        """``n`` frames of video feature ``key`` for episode ``ep`` (see :func:`read_video_frames`)."""
+        path, from_s = self.video_location(ep, key)
+        return read_video_frames(path, from_s, n, self.fps, kind)[0]
+
+
+#: Per-camera parameters in a feature's ``info`` block (written by ``pointact export lerobot``).
+K_INFO_KEY, T_INFO_KEY = "camera.K_cam", "camera.T_world_cam"
+#: Per-frame camera parameter columns (moving cameras): ``observation.cameras.<cam>.K_cam`` / ``.T_world_cam``.
+CAMERA_COLUMN = "observation.cameras.{cam}.{param}"
 
 
 def import_lerobot(
@@ -221,13 +215,26 @@ def import_lerobot(
     cameras: Mapping[str, str] | None = None,
     depth_keys: Mapping[str, str] | None = None,
     depth_scale: float | None = None,
+    depth_quantization: DepthQuantization | Mapping[str, DepthQuantization] | None = None,
+    code0_invalid: bool = True,
     intrinsics: Mapping[str, np.ndarray] | None = None,
     extrinsics: Mapping[str, np.ndarray] | None = None,
+    require_camera_params: bool = True,
     episodes: Sequence[int] | None = None,
     depth_unit: str = "mm",
     env: str | None = None,
 ) -> dict[str, Any]:
     """Append a LeRobot dataset (v2.1 / v3.0 on disk) to the episode store ``dst_store``.
+
+    Depth (features flagged ``is_depth_map`` or with ``depth`` in their key) is read as LeRobot
+    writes it: 12-bit video (``gray12le``) decoded with the quantisation parameters of its
+    ``features[key]["info"]`` (:class:`~pointact.data.lerobot_depth.DepthQuantization`); image
+    features (TIFF / PNG in parquet or on disk) as uint16 millimetres or float32 metres (the
+    feature's ``info.depth_unit``, else the dtype: integer = mm, float = m).
+
+    Camera parameters, first found wins: ``intrinsics`` / ``extrinsics`` given here (a camera file);
+    per-frame columns ``observation.cameras.<cam>.K_cam`` / ``.T_world_cam``; ``camera.K_cam`` /
+    ``camera.T_world_cam`` in the camera's (RGB or depth) feature ``info``.
 
     Args:
         src_dir: dataset root (contains ``meta/info.json``).
@@ -238,21 +245,29 @@ def import_lerobot(
             (``observation.images.top`` -> ``top``).
         depth_keys: ``{store camera name: lerobot depth feature key}``; default: depth features
             whose name minus ``depth`` matches a camera (``observation.images.top_depth`` -> ``top``).
-        depth_scale: metres per stored depth unit; default 0.001 for integer depth, 1 for float.
+        depth_scale: metres per stored unit for depth *images* (overrides ``info.depth_unit``) and
+            for legacy 8-bit depth *videos* (grey level x scale; required for those).
+        depth_quantization: quantisation of 12-bit depth videos whose metadata lacks it (or to
+            override it): one for all, or ``{feature key or camera: DepthQuantization}``.
+        code0_invalid: decode depth code 0 (what LeRobot makes of depth 0, "no reading") as invalid
+            (0) instead of LeRobot's ``depth_min``.
         intrinsics / extrinsics: per store camera ``K_cam (3, 3)`` / ``T_world_cam (4, 4)``.
+        require_camera_params: a depth camera without parameters is an error (else it is imported
+            with NaN ``K_cam`` / ``T_world_cam`` and ``make_point_cloud`` refuses it).
         episodes: LeRobot episode indices to import (default all).
         depth_unit: how the store keeps depth (``"mm"`` uint16 or ``"m"`` float32).
         env: store ``metadata.env`` (default the dataset's ``robot_type``).
 
     Returns:
-        ``{"episodes": n, "frames": n, "cameras": [...], "depth_cameras": [...], "version": ...}``.
+        ``{"episodes": n, "frames": n, "cameras": [...], "depth_cameras": [...], "version": ...,
+        "camera_params": {cam: "argument" | "columns" | "metadata" | "none"}}``.
     """
     root = Path(src_dir)
     info = read_lerobot_info(root)
     src = _Source(root, info)
     feats: dict[str, dict] = info["features"]
     visual = {k: f for k, f in feats.items() if f.get("dtype") in ("video", "image")}
-    depth_feats = {k for k in visual if "depth" in k.lower()}
+    depth_feats = {k for k in visual if is_depth_feature(k, visual[k])}
     if cameras is None:
         cameras = {k: _camera_name(k) for k in visual if k not in depth_feats}
     unknown = [k for k in cameras if k not in visual]
@@ -271,34 +286,63 @@ def import_lerobot(
     if bad:
         raise ValueError(f"depth_keys {bad}: cameras must be among {sorted(cameras.values())} and keys among "
                          f"the dataset's image/video features {sorted(visual)}")
-    lossy = [k for k in depth_keys.values() if visual[k].get("dtype") == "video"]
-    if lossy and depth_scale is None:
-        raise ValueError(
-            f"depth features {lossy} are stored as video (8-bit, lossy): their units are dataset-specific; "
-            "pass depth_scale (metres per decoded grey level) explicitly"
-        )
     cam_names = list(cameras.values())
+    rgb_key = {c: k for k, c in cameras.items()}
+    decoders = {c: _depth_decoder(c, k, visual[k], depth_scale, depth_quantization, code0_invalid)
+                for c, k in depth_keys.items()}
+
+    # Camera parameters: argument > per-frame columns > feature metadata.
     nan_k, nan_t = np.full((3, 3), np.nan, np.float32), np.full((4, 4), np.nan, np.float32)
-    K = {c: np.asarray((intrinsics or {}).get(c, nan_k), np.float32) for c in cam_names}
-    T = {c: np.asarray((extrinsics or {}).get(c, nan_t), np.float32) for c in cam_names}
+    K: dict[str, np.ndarray] = {}
+    T: dict[str, np.ndarray] = {}
+    origin: dict[str, str] = {}
     for c in cam_names:
+        meta_feats = [feats[rgb_key[c]], *([feats[depth_keys[c]]] if c in depth_keys else [])]
+        k_meta = next(((f.get("info") or {}).get(K_INFO_KEY) for f in meta_feats
+                       if (f.get("info") or {}).get(K_INFO_KEY) is not None), None)
+        t_meta = next(((f.get("info") or {}).get(T_INFO_KEY) for f in meta_feats
+                       if (f.get("info") or {}).get(T_INFO_KEY) is not None), None)
+        col_k, col_t = (CAMERA_COLUMN.format(cam=c, param=p) for p in ("K_cam", "T_world_cam"))
+        has_cols = col_k in feats and col_t in feats
+        if c in (intrinsics or {}) or c in (extrinsics or {}):
+            origin[c] = "argument"
+        elif has_cols:
+            origin[c] = "columns"
+        elif k_meta is not None and t_meta is not None:
+            origin[c] = "metadata"
+        else:
+            origin[c] = "none"
+        K[c] = np.asarray((intrinsics or {}).get(c, k_meta if k_meta is not None else nan_k), np.float32)
+        T[c] = np.asarray((extrinsics or {}).get(c, t_meta if t_meta is not None else nan_t), np.float32)
         if K[c].shape != (3, 3) or T[c].shape != (4, 4):
             raise ValueError(f"camera {c!r}: intrinsics must be (3, 3) and extrinsics (4, 4), got "
                              f"{K[c].shape} and {T[c].shape}")
-    missing_params = [c for c in depth_keys if not (np.isfinite(K[c]).all() and np.isfinite(T[c]).all())]
+    missing_params = [c for c in depth_keys if origin[c] == "none"
+                      or (origin[c] != "columns" and not (np.isfinite(K[c]).all() and np.isfinite(T[c]).all()))]
+    if missing_params and require_camera_params:
+        raise ValueError(
+            f"depth cameras {missing_params} of {root} have no intrinsics/extrinsics: the dataset's metadata has no "
+            f"{K_INFO_KEY!r} / {T_INFO_KEY!r} in their features' info (nor per-frame "
+            f"{CAMERA_COLUMN.format(cam='<cam>', param='K_cam')} columns), so no point cloud can be made. Pass a "
+            "camera file: `pointact import lerobot SRC --out STORE --camera-file cams.json` with "
+            '{"<cam>": {"K_cam": [[fx,0,cx],[0,fy,cy],[0,0,1]], "T_world_cam": 4x4 camera->world (OpenCV)}}, '
+            "or intrinsics= / extrinsics= in Python; `--no-camera-params` imports them without"
+        )
     if missing_params:
         logger.warning("depth cameras %s have no intrinsics/extrinsics: their point clouds cannot be made", missing_params)
 
+    state_feat, action_feat = feats.get(state_key) or {}, feats.get(action_key) or {}
     metadata = StoreMetadata(
         fps=src.fps,
         env=env if env is not None else str(info.get("robot_type") or "lerobot"),
         cameras=cam_names,
         has_depth=list(depth_keys),
         depth_unit=depth_unit,
-        state_space=", ".join(map(str, _names(feats.get(state_key)))),
-        action_space=", ".join(map(str, _names(feats.get(action_key)))),
+        state_space=_space(state_feat),
+        action_space=_space(action_feat),
         extra={"source": "lerobot", "lerobot_version": str(info["codebase_version"]), "src_dir": str(root),
-               "lerobot_features": {c: k for k, c in cameras.items()}, "depth_features": dict(depth_keys)},
+               "lerobot_features": {c: k for k, c in cameras.items()}, "depth_features": dict(depth_keys),
+               "camera_params": origin},
     )
     wanted = None if episodes is None else {int(e) for e in episodes}
     n_eps = n_frames = 0
@@ -316,33 +360,93 @@ def import_lerobot(
             state = (_column(table, state_key, path).astype(np.float32).reshape(n, -1)
                      if state_key in table.column_names else np.zeros((n, 0), np.float32))
             images = {name: _visual(src, ep, table, key, visual[key], n, path) for key, name in cameras.items()}
-            depths = {}
-            for cam, key in depth_keys.items():
-                raw = _visual(src, ep, table, key, visual[key], n, path)
-                raw = raw[..., 0] if raw.ndim == 4 else raw
-                scale = depth_scale if depth_scale is not None else (
-                    1.0 if np.issubdtype(raw.dtype, np.floating) else 1e-3)
-                depths[cam] = raw.astype(np.float32) * np.float32(scale)
+            depths = {cam: decoders[cam](src, ep, table, n, path) for cam in depth_keys}
             for name, im in images.items():
                 if im.ndim == 3:  # grey images -> RGB
                     images[name] = np.repeat(im[..., None], 3, axis=-1)
                 images[name] = images[name].astype(np.uint8)
+            Ks = {c: np.broadcast_to(K[c], (n, 3, 3)) for c in cam_names}
+            Ts = {c: np.broadcast_to(T[c], (n, 4, 4)) for c in cam_names}
+            for c in cam_names:
+                if origin[c] == "columns":
+                    Ks[c] = _column(table, CAMERA_COLUMN.format(cam=c, param="K_cam"), path).reshape(n, 3, 3)
+                    Ts[c] = _column(table, CAMERA_COLUMN.format(cam=c, param="T_world_cam"), path).reshape(n, 4, 4)
             instruction = _instruction(src, ep, table, path)
-            success = True
+            success = bool(ep.get("pointact/success", True))
             if "next.success" in table.column_names:
-                success = bool(_column(table, "next.success", path)[-1])
+                success = bool(_column(table, "next.success", path).reshape(n, -1)[-1, 0])
             frames = [
                 {"images": {c: images[c][t] for c in cam_names}, "depths": {c: depths[c][t] for c in depths},
-                 "K_cam": K, "T_world_cam": T, "state": state[t]}
+                 "K_cam": {c: Ks[c][t] for c in cam_names}, "T_world_cam": {c: Ts[c][t] for c in cam_names},
+                 "state": state[t]}
                 for t in range(n)
             ]
-            writer.add_episode(frames, action, instruction, success=success, task=instruction,
+            seed = ep.get("pointact/seed")
+            writer.add_episode(frames, action, instruction, success=success,
+                               task=str(ep.get("pointact/task") or instruction),
+                               seed=None if seed is None or int(seed) < 0 else int(seed),
                                info={"lerobot_episode_index": e})
             n_eps += 1
             n_frames += n
     logger.info("imported %d episodes / %d frames from %s into %s", n_eps, n_frames, root, dst_store)
     return {"episodes": n_eps, "frames": n_frames, "cameras": cam_names, "depth_cameras": list(depth_keys),
-            "version": str(info["codebase_version"])}
+            "version": str(info["codebase_version"]), "camera_params": origin}
+
+
+def _depth_decoder(cam: str, key: str, feat: dict, depth_scale: float | None,
+                   quant: DepthQuantization | Mapping[str, DepthQuantization] | None, code0_invalid: bool):
+    """A function ``(src, ep, table, n, path) -> float32 (n, H, W) metres`` for depth feature ``key``.
+
+    Checks the metadata up front, so a dataset missing its quantisation fails before anything is written.
+    """
+    info = feat.get("info") or {}
+    if feat.get("dtype") == "video":
+        pix_fmt = str(info.get("video.pix_fmt") or "")
+        if pix_fmt in EIGHT_BIT_FORMATS or (depth_scale is not None and pix_fmt not in TWELVE_BIT_FORMATS):
+            if depth_scale is None:
+                raise ValueError(
+                    f"depth feature {key!r} is an 8-bit video ({pix_fmt}): not LeRobot's 12-bit depth encoding, its "
+                    "grey levels are dataset-specific; pass depth_scale (metres per grey level, `--depth-scale`)")
+            scale = float(depth_scale)
+            return lambda src, ep, table, n, path: src.video(ep, key, n, "gray8").astype(np.float32) * np.float32(scale)
+        if pix_fmt and pix_fmt not in TWELVE_BIT_FORMATS:
+            raise ValueError(f"depth feature {key!r} has pixel format {pix_fmt!r} in meta/info.json; LeRobot depth is "
+                             f"12-bit ({', '.join(TWELVE_BIT_FORMATS)}); 8-bit grey-level depth needs --depth-scale")
+        if isinstance(quant, DepthQuantization):
+            q = quant
+        elif isinstance(quant, Mapping) and (key in quant or cam in quant):
+            q = quant.get(key, quant.get(cam))
+        else:
+            q = DepthQuantization.from_feature_info(key, feat)
+        logger.info("depth %r: 12-bit video, %s quantisation %.3g..%.3g m (shift %.3g m)", key,
+                    "log" if q.use_log else "linear", q.depth_min_m, q.depth_max_m, q.shift_m)
+        return lambda src, ep, table, n, path: q.dequantize(src.video(ep, key, n, "depth12"), code0_invalid)
+
+    unit = info.get("depth_unit")
+    if unit not in (None, "m", "mm"):
+        raise ValueError(f"depth feature {key!r}: info.depth_unit {unit!r} is neither 'm' nor 'mm'; pass depth_scale")
+
+    def decode_images(src, ep, table, n, path):
+        raw = _visual(src, ep, table, key, feat, n, path)
+        raw = raw[..., 0] if raw.ndim == 4 else raw
+        if depth_scale is not None:
+            scale = depth_scale
+        elif unit is not None:
+            scale = 1.0 if unit == "m" else 1e-3
+        else:
+            scale = 1.0 if np.issubdtype(raw.dtype, np.floating) else 1e-3
+        return raw.astype(np.float32) * np.float32(scale)
+
+    return decode_images
+
+
+def _space(feature: dict) -> str:
+    """A store ``state_space`` / ``action_space``: the feature's ``info.description`` (pointact's export), else
+    its names."""
+    info = feature.get("info") or {}
+    if isinstance(info.get("description"), str):
+        return info["description"]
+    return ", ".join(map(str, _names(feature)))
 
 
 def _names(feature: dict | None) -> list:
