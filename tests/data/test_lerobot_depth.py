@@ -225,7 +225,7 @@ def test_quantisation_matches_lerobot_codes_and_round_trips():
     """pointact's encoder gives LeRobot's codes (up to float32 ties) and decodes within half a step."""
     d = np.concatenate([np.geomspace(0.01, 10.0, 5000), [0.0, 12.0]]).astype(np.float32)
     for q in (DepthQuantization(), DepthQuantization(0.2, 2.5, 3.5, use_log=False)):
-        ours = q.quantize(d).astype(int)
+        ours = q.quantize(d, reserve_code0=False).astype(int)
         theirs = lerobot_codes(d, q.depth_min_m, q.depth_max_m, q.shift_m, q.use_log).astype(int)
         theirs[d == 0] = 0
         assert np.abs(ours - theirs).max() <= 1 and (ours != theirs).mean() < 1e-3

@@ -17,7 +17,9 @@ Defaults: ``d_min = 0.01``, ``d_max = 10``, ``shift = 3.5``, log. The parameters
 One deliberate difference on decoding: a sensor's "no reading" (depth 0) quantises to code 0,
 which LeRobot decodes as ``d_min``; :meth:`DepthQuantization.dequantize` returns 0 (invalid) for
 code 0 by default (``code0_invalid=False`` gives LeRobot's value), so invalid pixels stay invalid
-in the episode store and never become points 1 cm in front of the camera.
+in the episode store and never become points 1 cm in front of the camera. Symmetrically, pointact's
+encoder gives valid depths at least code 1 (``reserve_code0``), so an exported dataset keeps its
+invalid pixels apart from depths near ``depth_min``.
 """
 
 from __future__ import annotations
@@ -98,14 +100,17 @@ class DepthQuantization:
             return (hi - lo) / self.qmax, lo
         return (self.depth_max_m - self.depth_min_m) / self.qmax, self.depth_min_m
 
-    def quantize(self, depth_m: np.ndarray) -> np.ndarray:
-        """``depth_m`` float (..., H, W) metres (0 / non-finite = invalid) -> uint16 codes, invalid -> 0."""
+    def quantize(self, depth_m: np.ndarray, reserve_code0: bool = True) -> np.ndarray:
+        """``depth_m`` float (..., H, W) metres (0 / non-finite = invalid) -> uint16 codes, invalid -> 0.
+
+        ``reserve_code0``: valid depths within half a step of ``depth_min_m`` get code 1, not 0, so
+        they are not read back as invalid (LeRobot's quantiser gives them 0: ``False``)."""
         d = np.asarray(depth_m, dtype=np.float64)
         scale, offset = self._scale_offset()
         valid = np.isfinite(d) & (d > 0)
         safe = np.where(valid, d, self.depth_min_m)
         x = np.log(safe + self.shift_m) if self.use_log else safe
-        q = np.clip(np.rint((x - offset) / scale), 0, self.qmax)
+        q = np.clip(np.rint((x - offset) / scale), 1 if reserve_code0 else 0, self.qmax)
         return np.where(valid, q, 0).astype(np.uint16)
 
     def dequantize(self, codes: np.ndarray, code0_invalid: bool = True) -> np.ndarray:
