@@ -1,0 +1,247 @@
+"""A 3-D viewer on rerun: per frame, the RGB-D views, the cloud the policy sees, state / action chunks, predictions.
+
+Entity tree of a recording (timelines ``frame``: global store frame, ``t``: frame in its episode)::
+
+    world                                   z-up world frame (metres)
+    world/cams/<cam>                        Transform3D = T_world_cam, Pinhole = K_cam (OpenCV, RDF)
+    world/cams/<cam>/rgb | depth            the camera's RGB image and depth (metres; rerun back-projects it)
+    world/cloud                             the policy's input cloud: after crop, voxels and sampling
+                                            (``pointact.data.make_transforms(cfg, train=False)``), coloured
+                                            by its rgb features; every feature column as AnyValues
+    world/workspace                         the crop box
+    world/chunk/demo | pred                 the demonstrated / predicted action chunk as a 3-D path from the
+                                            hand (xyz-delta actions x ``delta_scale_m``), when it applies
+    state/<name>, action/<name>             time series of the state and the executed action
+    chunk/<name>/demo | pred                the (H,) chunk of every action dimension at this frame
+    instruction                             the episode's instruction (text)
+
+The cloud comes from :func:`policy_inputs` (a store: the recipe given; a checkpoint: its own recipe
+and data chain), the one place that builds the inference data chain.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["PolicyInputs", "ViewerConfig", "log_episode", "policy_inputs", "record"]
+
+
+def _rerun():
+    try:
+        import rerun as rr
+    except ImportError as err:
+        raise ImportError("the 3-D viewer needs rerun-sdk: pip install 'pointact[viewer]'") from err
+    return rr
+
+
+@dataclass
+class ViewerConfig:
+    """What :func:`log_episode` shows.
+
+    Attributes:
+        episodes: store episodes to log, in order.
+        frames: ``(start, stop)`` frames of each episode (``None`` = all).
+        every: log every ``every``-th frame.
+        chunk_size: H of the demonstrated chunk (a checkpoint's own H when one is given).
+        delta_scale_m: metres per action unit of the first three action dimensions (xyz deltas) for
+            drawing chunks as 3-D paths from the hand (``state[:3]``); ``None`` draws no path.
+            Meta-World: 0.01 (its ``action_scale``).
+        point_radius_m: radius of the drawn cloud points.
+        images: log the camera images and depth (large recordings); the cloud is always logged.
+    """
+
+    episodes: tuple[int, ...] = (0,)
+    frames: tuple[int, int] | None = None
+    every: int = 1
+    chunk_size: int = 8
+    delta_scale_m: float | None = None
+    point_radius_m: float = 0.004
+    images: bool = True
+
+    def __post_init__(self) -> None:
+        if self.every < 1 or self.chunk_size < 1:
+            raise ValueError(f"every and chunk_size must be >= 1, got {self.every} and {self.chunk_size}")
+        if self.delta_scale_m is not None and self.delta_scale_m <= 0:
+            raise ValueError(f"delta_scale_m must be > 0 metres per action unit or None, got {self.delta_scale_m}")
+
+
+@dataclass
+class PolicyInputs:
+    """The inference data chain (raw observation -> policy sample) and, for a checkpoint, the policy.
+
+    ``transforms(obs, rng)`` returns the sample (``coord (N, 3)``, ``feat (N, C)``, ``state``, VLM
+    ``images``) of ``docs/architecture.md``; ``make_batch(obs)`` the collated batch of one.
+    """
+
+    transforms: Callable[[dict, Any], dict]
+    data_config: Any
+    feature_names: list[str] = field(default_factory=list)
+    policy: Any = None
+    make_batch: Callable[[dict], dict] | None = None
+
+
+def _feature_names(point_cloud: Any) -> list[str]:
+    from pointact.geometry import FEATURE_LAYOUTS
+
+    names = {"xyz": ["x", "y", "z"], "rgb": ["r", "g", "b"], "ee": ["dx_ee", "dy_ee", "dz_ee"],
+             "normal": ["nx", "ny", "nz"]}
+    out: list[str] = []
+    for group, width in FEATURE_LAYOUTS[point_cloud.features]:
+        out += names.get(group, [f"{group}_{i}" for i in range(width)])[:width]
+    return out
+
+
+def policy_inputs(checkpoint: str | Path | None = None, point_cloud: Any = None,
+                  cameras: tuple[str, ...] = ()) -> PolicyInputs:
+    """The inference chain the viewer draws the cloud with: the checkpoint's (its recipe, its data
+    section, its policy), or, for a store alone, ``make_transforms`` on ``point_cloud``.
+
+    This is the one function to re-point when checkpoints carry their own processor.
+    """
+    from pointact.data import make_transforms
+    from pointact.data.config import DataConfig
+
+    if checkpoint is not None:
+        from pointact.serve.policy_runner import load_runner
+
+        runner = load_runner(checkpoint, cameras=cameras or None)
+        return PolicyInputs(runner.transforms, runner.data_config, _feature_names(runner.data_config.point_cloud),
+                            runner.policy, runner.make_batch)
+    cfg = DataConfig(point_cloud=point_cloud, vlm_cameras=tuple(cameras), image_size=None)
+    return PolicyInputs(make_transforms(cfg, train=False, cameras=tuple(cameras)), cfg, _feature_names(point_cloud))
+
+
+def default_point_cloud(store: Any) -> Any:
+    """The store's usual recipe: Meta-World's crop + 1 cm voxels for Meta-World stores, else the default."""
+    from pointact.geometry import PointCloudConfig
+
+    if store.metadata.env.lower().startswith("metaworld"):
+        from pointact.envs.metaworld import metaworld_point_cloud_config
+
+        return metaworld_point_cloud_config()
+    return PointCloudConfig()
+
+
+def _chunk_path(state: np.ndarray, actions: np.ndarray, scale: float) -> np.ndarray:
+    """``(H + 1, 3)`` hand positions: ``state[:3]`` then the cumulative xyz deltas x ``scale`` (metres)."""
+    return np.vstack([state[None, :3], state[None, :3] + np.cumsum(actions[:, :3], axis=0) * scale])
+
+
+def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -> dict[str, Any]:
+    """Log ``cfg.episodes`` of ``store`` into the rerun recording ``rec``; returns counts and, with a policy,
+    the per-frame mean absolute error of the predicted chunk vs the demonstrated one (robot units)."""
+    rr = _rerun()
+    from pointact.data import ChunkDataset, collate_samples
+
+    md = store.metadata
+    H = int(inputs.policy.config.chunk_size) if inputs.policy is not None else cfg.chunk_size
+    chunks = ChunkDataset(store, H)
+    names_s = [n.strip() for n in md.state_space.split(",")] if md.state_space.count(",") + 1 == md.state_dim else [
+        f"s{i}" for i in range(md.state_dim)]
+    names_a = [n.strip() for n in md.action_space.split(",")] if md.action_space.count(",") + 1 == md.action_dim \
+        else [f"a{i}" for i in range(md.action_dim)]
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    pc = inputs.data_config.point_cloud
+    if pc.workspace_min is not None:
+        lo, hi = np.asarray(pc.workspace_min), np.asarray(pc.workspace_max)
+        rec.log("world/workspace", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(200, 200, 200)]), static=True)
+    n_logged, points, errors = 0, [], []
+    for e in cfg.episodes:
+        if not 0 <= e < store.num_episodes:
+            raise ValueError(f"episode {e} is not in the store {store.path} ({store.num_episodes} episodes)")
+        a, n = int(store.episode_starts[e]), int(store.episode_lengths[e])
+        lo_t, hi_t = cfg.frames if cfg.frames is not None else (0, n)
+        for t in range(max(0, lo_t), min(n, hi_t), cfg.every):
+            g = a + t
+            obs = store.get_frame(g, images=True, depths=True)
+            rec.set_time("frame", sequence=g)
+            rec.set_time("t", sequence=t)
+            if t == lo_t:
+                rec.log("instruction", rr.TextDocument(f"episode {e}: {obs['instruction']}"))
+            for cam in md.cameras:
+                K, T = obs["K_cam"][cam], obs["T_world_cam"][cam]
+                if not (np.isfinite(K).all() and np.isfinite(T).all()):
+                    continue
+                h, w = md.image_hw[cam]
+                rec.log(f"world/cams/{cam}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+                rec.log(f"world/cams/{cam}", rr.Pinhole(image_from_camera=K, width=w, height=h,
+                                                        camera_xyz=rr.ViewCoordinates.RDF))
+                if cfg.images:
+                    rec.log(f"world/cams/{cam}/rgb", rr.Image(obs["images"][cam]))
+                    if cam in obs["depths"]:
+                        rec.log(f"world/cams/{cam}/depth", rr.DepthImage(obs["depths"][cam], meter=1.0))
+            raw = {k: v for k, v in obs.items() if k not in ("action", "episode_index", "frame_index")}
+            sample = inputs.transforms(raw, None)
+            coord, feat = np.asarray(sample["coord"]), np.asarray(sample["feat"])
+            names = inputs.feature_names if len(inputs.feature_names) == feat.shape[1] else [
+                f"f{i}" for i in range(feat.shape[1])]
+            colors = np.clip(feat[:, 3:6], 0, 1) if names[3:6] == ["r", "g", "b"] else None
+            rec.log("world/cloud", rr.Points3D(coord, colors=colors, radii=cfg.point_radius_m))
+            rec.log("world/cloud", rr.AnyValues(**{nm: feat[:, i] for i, nm in enumerate(names)}))
+            points.append(len(coord))
+            state = obs["state"]
+            for i, nm in enumerate(names_s):
+                rec.log(f"state/{nm}", rr.Scalars(float(state[i])))
+            for i, nm in enumerate(names_a):
+                rec.log(f"action/{nm}", rr.Scalars(float(obs["action"][i])))
+            demo, pad = chunks.action_chunk(g)
+            demo = demo[~pad]
+            pred = None
+            if inputs.policy is not None:
+                import torch
+
+                with torch.no_grad():
+                    pred = inputs.policy.predict_action_chunk(collate_samples([sample]))[0].float().cpu().numpy()
+                errors.append(float(np.abs(pred[: len(demo)] - demo).mean()))
+            for i, nm in enumerate(names_a):
+                rec.log(f"chunk/{nm}/demo", rr.BarChart(demo[:, i]))
+                if pred is not None:
+                    rec.log(f"chunk/{nm}/pred", rr.BarChart(pred[:, i]))
+            if cfg.delta_scale_m is not None and md.action_dim >= 3 and md.state_dim >= 3:
+                rec.log("world/chunk/demo", rr.LineStrips3D([_chunk_path(state, demo, cfg.delta_scale_m)],
+                                                            colors=[(40, 200, 80)], radii=0.003))
+                if pred is not None:
+                    rec.log("world/chunk/pred", rr.LineStrips3D([_chunk_path(state, pred, cfg.delta_scale_m)],
+                                                                colors=[(230, 60, 60)], radii=0.003))
+            n_logged += 1
+    out: dict[str, Any] = {"frames": n_logged, "points_mean": float(np.mean(points)) if points else 0.0}
+    if errors:
+        out["pred_vs_demo_mae"] = float(np.mean(errors))
+    return out
+
+
+def record(store_path: str | Path, cfg: ViewerConfig, *, checkpoint: str | Path | None = None,
+           point_cloud: Any = None, save: str | Path | None = None, spawn: bool = False,
+           cameras: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Open the store (and checkpoint), log ``cfg`` into a recording, save it to ``save`` (``.rrd``) or
+    stream it to a spawned viewer (``spawn``, needs a display). Returns :func:`log_episode`'s counts plus ``"saved"``."""
+    rr = _rerun()
+    from pointact.data.store import EpisodeStore
+
+    store = EpisodeStore(store_path)
+    inputs = policy_inputs(checkpoint, point_cloud or default_point_cloud(store), cameras or tuple(store.cameras))
+    if cfg.delta_scale_m is None and store.metadata.env.lower().startswith("metaworld"):
+        cfg = ViewerConfig(**{**cfg.__dict__, "delta_scale_m": 0.01})
+    if save is None and not spawn:
+        raise ValueError("nothing to do: pass save='out.rrd' (--save) or spawn=True (--spawn, needs a display)")
+    rec = rr.RecordingStream("pointact_viz")
+    if save is not None:
+        Path(save).parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(save))
+    else:
+        rec.spawn()
+    out = log_episode(rec, store, inputs, cfg)
+    rec.flush()
+    rec.disconnect()
+    if save is not None:
+        logger.info("saved %s; open it with `rerun %s`", save, save)
+    out["saved"] = str(save) if save is not None else None
+    return out
