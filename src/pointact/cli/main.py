@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("pointact.cli.bench", "benchmarks that need the whole stack (e.g. `bench ablation`)"),
     "export": ("pointact.cli.export", "write an episode store as a LeRobot v3.0 dataset (RGB-D, cameras, stats)"),
     "viz": ("pointact.cli.viz", "3-D viewer (rerun): RGB-D views, the policy's cloud, state/action chunks, predictions"),
+    "probe": ("pointact.cli.probe", "does a policy use the cloud? R² per action dim, saliency per object, displacement"),
 }
 
 

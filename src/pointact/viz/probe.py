@@ -1,0 +1,213 @@
+"""Does a policy use the cloud? Teacher-forced R², input-gradient saliency per object, displacement sensitivity.
+
+On held-out episodes of an episode store, with the checkpoint's own inference chain
+(:func:`pointact.viz.rerun_viewer.policy_inputs`):
+
+- **R²** per action dimension (and per phase: equal thirds of each episode by default) of the
+  predicted chunk against the demonstrated one, teacher-forced (every frame's own observation),
+  over all valid (frame, chunk step) pairs: ``1 - SS_res / SS_tot`` in robot units.
+- **Saliency**: per point ``s_p = sum_a |d(sum_h a_hat[h, a]) / d feat_p|_1`` (normalised actions, the
+  point's feature row). An object's *saliency share* is the sum of ``s_p`` over its points divided by
+  the total, next to its *point share* (its fraction of the points); ``ratio = saliency share / point
+  share`` above 1 means the policy's gradient concentrates there.
+- **Displacement**: the object's points (``coord`` and the xyz-valued feature columns) moved by
+  ``displace_m`` along +x and along +y; the mean absolute change of the predicted chunk per action
+  dimension (robot units), averaged over both directions.
+
+Objects are point sets per frame: ``hand`` (points within ``hand_radius_m`` of the end effector,
+``state[ee_state_slice]``), boxes given by name (world metres), and ``rest`` (every other point).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ProbeConfig", "point_saliency", "probe"]
+
+_XYZ_COLUMNS = (("x", "y", "z"), ("dx_ee", "dy_ee", "dz_ee"))
+
+
+@dataclass
+class ProbeConfig:
+    """What :func:`probe` measures.
+
+    Attributes:
+        episodes: store episodes to probe (``None``: those outside the run's ``data.episodes`` when the
+            checkpoint records them, else the last fifth of the store, with a warning).
+        max_frames: at most this many frames (evenly spaced over the chosen episodes).
+        phases: equal time bins per episode for the per-phase R².
+        boxes: ``{name: (xmin, ymin, zmin, xmax, ymax, zmax)}`` object boxes, world metres.
+        hand_radius_m: points this close to the end effector form the ``hand`` object (``None``: no hand).
+        displace_m: displacement of an object's points for the sensitivity test.
+        batch_size: frames per forward pass.
+    """
+
+    episodes: tuple[int, ...] | None = None
+    max_frames: int = 64
+    phases: int = 3
+    boxes: dict[str, tuple[float, float, float, float, float, float]] = field(default_factory=dict)
+    hand_radius_m: float | None = 0.06
+    displace_m: float = 0.05
+    batch_size: int = 8
+
+    def __post_init__(self) -> None:
+        if self.max_frames < 2 or self.phases < 1 or self.batch_size < 1:
+            raise ValueError(f"max_frames must be >= 2, phases and batch_size >= 1; got {self.max_frames}, "
+                             f"{self.phases}, {self.batch_size}")
+        if self.displace_m <= 0:
+            raise ValueError(f"displace_m must be > 0 metres, got {self.displace_m}")
+        for name, box in self.boxes.items():
+            if len(box) != 6 or any(box[i] >= box[i + 3] for i in range(3)):
+                raise ValueError(f"object box {name!r} must be xmin,ymin,zmin,xmax,ymax,zmax with min < max, got {box}")
+        if name_clash := {"hand", "rest"} & set(self.boxes):
+            raise ValueError(f"object names {sorted(name_clash)} are reserved; rename the boxes")
+
+
+def _r2(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """R² per column of ``(N, A)`` arrays (NaN where the target is constant)."""
+    ss_res = ((pred - true) ** 2).sum(0)
+    ss_tot = ((true - true.mean(0)) ** 2).sum(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(ss_tot > 1e-12, 1.0 - ss_res / ss_tot, np.nan)
+
+
+def point_saliency(policy: Any, batch: dict) -> np.ndarray:
+    """``(N_total,)`` saliency of every point of a collated batch (see the module docstring)."""
+    import torch
+
+    feat = batch["feat"].detach().clone().requires_grad_(True)
+    total = torch.zeros(feat.shape[0])
+    with torch.enable_grad():
+        out = policy.predict_normalized(policy.build_context({**batch, "feat": feat}))  # (B, H, A)
+        for a in range(out.shape[-1]):
+            (grad,) = torch.autograd.grad(out[..., a].sum(), feat, retain_graph=a < out.shape[-1] - 1)
+            total += grad.abs().sum(-1).float().cpu()
+    return total.numpy()
+
+
+def _object_masks(coord: np.ndarray, state: np.ndarray, cfg: ProbeConfig, ee: tuple[int, int]) -> dict[str, np.ndarray]:
+    masks: dict[str, np.ndarray] = {}
+    if cfg.hand_radius_m is not None and state.shape[0] >= ee[1]:
+        masks["hand"] = np.linalg.norm(coord - state[ee[0] : ee[1]], axis=1) <= cfg.hand_radius_m
+    for name, box in cfg.boxes.items():
+        lo, hi = np.asarray(box[:3]), np.asarray(box[3:])
+        masks[name] = np.all((coord >= lo) & (coord <= hi), axis=1)
+    taken = np.zeros(len(coord), bool)
+    for m in masks.values():
+        taken |= m
+    masks["rest"] = ~taken
+    return masks
+
+
+def _held_out(checkpoint: Path, store: Any, cfg: ProbeConfig) -> tuple[list[int], str]:
+    if cfg.episodes is not None:
+        return [int(e) for e in cfg.episodes], "given"
+    tc = checkpoint / "train_config.json"
+    trained = None
+    if tc.is_file():
+        trained = (json.loads(tc.read_text()).get("data") or {}).get("episodes")
+    if trained:
+        rest = sorted(set(range(store.num_episodes)) - {int(e) for e in trained})
+        if rest:
+            return rest, "not in the run's data.episodes"
+    n = max(1, store.num_episodes // 5)
+    logger.warning("the checkpoint does not record its training episodes: probing the last %d of %d episodes, which "
+                   "may have been trained on; pass --episodes with held-out ones", n, store.num_episodes)
+    return list(range(store.num_episodes - n, store.num_episodes)), "last fifth (may have been trained on)"
+
+
+def probe(checkpoint: str | Path, store_path: str | Path, cfg: ProbeConfig | None = None) -> dict[str, Any]:
+    """Run the three probes; returns a JSON-friendly report (see the module docstring)."""
+    import torch
+
+    from pointact.data import ChunkDataset, collate_samples
+    from pointact.data.store import EpisodeStore
+    from pointact.viz.rerun_viewer import policy_inputs
+
+    cfg = cfg or ProbeConfig()
+    checkpoint = Path(checkpoint)
+    store = EpisodeStore(store_path)
+    inputs = policy_inputs(checkpoint, cameras=())
+    policy = inputs.policy
+    if not policy.config.uses_points:
+        raise ValueError(f"checkpoint {checkpoint} ({policy.config.policy_type}) takes no point cloud: nothing to probe")
+    episodes, how = _held_out(checkpoint, store, cfg)
+    bad = [e for e in episodes if not 0 <= e < store.num_episodes]
+    if bad:
+        raise ValueError(f"episodes {bad} are not in the store {store.path} ({store.num_episodes} episodes)")
+    H, A = int(policy.config.chunk_size), int(policy.config.action_dim)
+    chunks = ChunkDataset(store, H)
+    frames = np.concatenate([np.arange(store.episode_starts[e], store.episode_starts[e] + store.episode_lengths[e])
+                             for e in episodes])
+    frames = frames[np.unique(np.linspace(0, len(frames) - 1, min(cfg.max_frames, len(frames))).round().astype(int))]
+    ee = tuple(inputs.data_config.point_cloud.ee_state_slice)
+    names = inputs.feature_names
+    xyz_cols = [[names.index(c) for c in group] for group in _XYZ_COLUMNS if all(c in names for c in group)]
+
+    preds, demos, valids, phase_of = [], [], [], []
+    sal_share: dict[str, list[float]] = {}
+    pt_share: dict[str, list[float]] = {}
+    sens: dict[str, list[np.ndarray]] = {}
+    for b0 in range(0, len(frames), cfg.batch_size):
+        gs = frames[b0 : b0 + cfg.batch_size]
+        samples = []
+        for g in gs:
+            obs = {k: v for k, v in store.get_frame(int(g)).items() if k not in ("action", "episode_index", "frame_index")}
+            samples.append(inputs.transforms(obs, None))
+            demo, pad = chunks.action_chunk(int(g))
+            demos.append(demo)
+            valids.append(~pad)
+            e = int(store.episode_index[g])
+            phase_of.append(min(cfg.phases - 1, int(cfg.phases * store.frame_index[g] / store.episode_lengths[e])))
+        batch = collate_samples(samples)
+        with torch.no_grad():
+            base = policy.predict_action_chunk(batch).float().cpu().numpy()  # (B, H, A)
+        preds.append(base)
+        sal = point_saliency(policy, batch)
+        offsets = np.concatenate([[0], batch["offset"].numpy()])
+        masks = [_object_masks(np.asarray(s["coord"]), np.asarray(s["state"]), cfg, ee) for s in samples]
+        for i, m in enumerate(masks):
+            s_i = sal[offsets[i] : offsets[i + 1]]
+            for name, mask in m.items():
+                sal_share.setdefault(name, []).append(float(s_i[mask].sum() / max(s_i.sum(), 1e-12)))
+                pt_share.setdefault(name, []).append(float(mask.mean()))
+        for name in masks[0]:
+            if name == "rest":
+                continue
+            change = np.zeros((len(samples), A))
+            for axis in (0, 1):
+                moved = []
+                for s, m in zip(samples, masks):
+                    mask = m[name]
+                    coord, feat = np.array(s["coord"]), np.array(s["feat"])
+                    coord[mask, axis] += cfg.displace_m
+                    for cols in xyz_cols:
+                        feat[mask, cols[axis]] += cfg.displace_m
+                    moved.append({**s, "coord": coord, "feat": feat})
+                with torch.no_grad():
+                    out = policy.predict_action_chunk(collate_samples(moved)).float().cpu().numpy()
+                change += np.abs(out - base).mean(1) / 2
+            sens.setdefault(name, []).append(change)
+    pred, demo, valid = np.concatenate(preds), np.stack(demos), np.stack(valids)
+    phase = np.repeat(np.asarray(phase_of)[:, None], H, axis=1)
+    r2 = _r2(pred[valid], demo[valid])
+    r2_phase = {f"phase_{p}": _r2(pred[valid & (phase == p)], demo[valid & (phase == p)]).tolist()
+                for p in range(cfg.phases) if (valid & (phase == p)).sum() > 1}
+    objects = {}
+    for name in sal_share:
+        s_share, p_share = float(np.mean(sal_share[name])), float(np.mean(pt_share[name]))
+        objects[name] = {"saliency_share": s_share, "point_share": p_share,
+                         "ratio": s_share / p_share if p_share > 0 else None}
+        if name in sens:
+            objects[name]["displacement_change"] = np.concatenate(sens[name]).mean(0).tolist()
+    return {"checkpoint": str(checkpoint), "store": str(store.path), "episodes": episodes, "episodes_from": how,
+            "frames": len(frames), "chunk_size": H, "action_space": store.metadata.action_space,
+            "r2": r2.tolist(), "r2_by_phase": r2_phase, "objects": objects, "displace_m": cfg.displace_m}
