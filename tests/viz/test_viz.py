@@ -80,7 +80,7 @@ def test_checkpoint_recording_draws_the_predicted_chunk(tmp_path):
     ckpt = tmp_path / "ckpt"
     policy.save_pretrained(ckpt)
     rrd = tmp_path / "pred.rrd"
-    assert main(["viz", str(ckpt), "--store", str(store), "--save", str(rrd), "--delta-scale", "1"]) == 0
+    assert main(["viz", str(ckpt), "--store", str(store), "--save", str(rrd), "--delta-scale", "1", "--saliency"]) == 0
     pred = _columns(rrd, "/chunk/a1/pred", "BarChart:values")
     assert sorted(pred) == [0, 1, 2]
     runner = PolicyCheckpointRunner(policy, ("front", "side"))  # the same chain as load_runner, no reload
@@ -89,6 +89,8 @@ def test_checkpoint_recording_draws_the_predicted_chunk(tmp_path):
         want = policy.predict_action_chunk(runner.make_batch(obs))[0].numpy()
     np.testing.assert_allclose(_bars(pred[1]), want[:, 1], rtol=1e-4, atol=1e-5)
     assert _columns(rrd, "/world/chunk/pred", "LineStrips3D:strips")
+    sal = _columns(rrd, "/world/cloud_saliency", "saliency")
+    assert sorted(sal) == [0, 1, 2] and min(np.min(v) for v in sal.values()) >= 0
     # a checkpoint needs the store to play; a recording needs somewhere to go
     assert main(["viz", str(ckpt), "--save", str(rrd)]) == 1
     assert main(["viz", str(store)]) == 1

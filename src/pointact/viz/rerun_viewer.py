@@ -8,6 +8,7 @@ Entity tree of a recording (timelines ``frame``: global store frame, ``t``: fram
     world/cloud                             the policy's input cloud: after crop, voxels and sampling
                                             (``pointact.data.make_transforms(cfg, train=False)``), coloured
                                             by its rgb features; every feature column as AnyValues
+    world/cloud_saliency                    (checkpoint, ``saliency``) the cloud coloured by input-gradient saliency
     world/workspace                         the crop box
     world/chunk/demo | pred                 the demonstrated / predicted action chunk as a 3-D path from the
                                             hand (xyz-delta actions x ``delta_scale_m``), when it applies
@@ -56,6 +57,8 @@ class ViewerConfig:
             Meta-World: 0.01 (its ``action_scale``).
         point_radius_m: radius of the drawn cloud points.
         images: log the camera images and depth (large recordings); the cloud is always logged.
+        saliency: with a checkpoint, also log ``world/cloud_saliency``: the cloud coloured by each point's
+            input-gradient saliency (:func:`pointact.viz.probe.point_saliency`; blue low, red high).
     """
 
     episodes: tuple[int, ...] = (0,)
@@ -65,6 +68,7 @@ class ViewerConfig:
     delta_scale_m: float | None = None
     point_radius_m: float = 0.004
     images: bool = True
+    saliency: bool = False
 
     def __post_init__(self) -> None:
         if self.every < 1 or self.chunk_size < 1:
@@ -201,6 +205,14 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
                 with torch.no_grad():
                     pred = inputs.policy.predict_action_chunk(collate_samples([sample]))[0].float().cpu().numpy()
                 errors.append(float(np.abs(pred[: len(demo)] - demo).mean()))
+                if cfg.saliency:
+                    from pointact.viz.probe import point_saliency
+
+                    sal = point_saliency(inputs.policy, collate_samples([sample]))
+                    u = (sal / max(float(sal.max()), 1e-12))[:, None]
+                    rgb = (u * np.array([230, 40, 40]) + (1 - u) * np.array([40, 60, 230])).astype(np.uint8)
+                    rec.log("world/cloud_saliency", rr.Points3D(coord, colors=rgb, radii=cfg.point_radius_m))
+                    rec.log("world/cloud_saliency", rr.AnyValues(saliency=sal))
             for i, nm in enumerate(names_a):
                 rec.log(f"chunk/{nm}/demo", rr.BarChart(demo[:, i]))
                 if pred is not None:
