@@ -233,3 +233,26 @@ def test_quantisation_matches_lerobot_codes_and_round_trips():
         inside = (d >= q.depth_min_m) & (d <= q.depth_max_m) & (ours > 0)
         assert np.all(np.abs(back - d)[inside] <= 0.5 * q.step_m(d)[inside] + 2e-6 * d[inside])
         assert back[-1] == np.float32(q.depth_max_m) and back[-2] == 0  # saturated / invalid
+
+
+def test_v21_layout_with_12bit_depth(tmp_path):
+    """The same depth stream in the v2.1 layout (per-episode parquet and mp4, jsonl metadata)."""
+    q = {"min": 0.1, "max": 4.0, "shift": 0.5, "log": True}
+    v3 = tmp_path / "v3"
+    depths, codes, _ = write_v30_depth(v3, q)
+    root = tmp_path / "v21"
+    info = json.loads((v3 / "meta/info.json").read_text())
+    info.update(codebase_version="v2.1", data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+                video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
+    (root / "meta").mkdir(parents=True)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    (root / "meta/tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "stack the cups"}))
+    (root / "meta/episodes.jsonl").write_text(json.dumps({"episode_index": 0, "tasks": ["stack the cups"], "length": N}))
+    (root / "data/chunk-000").mkdir(parents=True)
+    pq.write_table(pq.read_table(v3 / "data/chunk-000/file-000.parquet"), root / "data/chunk-000/episode_000000.parquet")
+    _write_depth_mp4(root / "videos/chunk-000/observation.images.front_depth/episode_000000.mp4", codes)
+    import_lerobot(root, tmp_path / "s.zarr", depth_unit="m")
+    got = EpisodeStore(tmp_path / "s.zarr").episode(0, images=True)["depths"]["front"]
+    valid = codes > 0
+    step = DepthQuantization(0.1, 4.0, 0.5).step_m(depths)
+    assert np.all(np.abs(got - depths)[valid] <= 0.5 * step[valid] + 2e-6 * depths[valid] + 1e-7)
