@@ -5,7 +5,8 @@ Public API: ``EpisodeWriter``, ``EpisodeStore``, ``StoreMetadata``, ``StoreError
 ``RandomYawRotation``, ``RandomTranslation``, ``PointJitter``, ``ColorJitter``, ``SelectImages``,
 ``DropKeys``, ``StateActionLayout``, ``Segment``); ``ChunkDataset``, ``KeyframeDataset``,
 ``make_transforms``, ``make_dataset``, ``collate_samples``, ``compute_dataset_stats``,
-``compute_feature_stats``, ``keyframes_from_signals``; ``import_lerobot``.
+``compute_feature_stats``, ``keyframes_from_signals``; ``import_lerobot``, ``export_lerobot``,
+``LeRobotExportConfig``, ``DepthQuantization`` (LeRobot datasets, depth included).
 
 Names load lazily, so ``from pointact.data.config import DataConfig`` imports neither torch nor zarr.
 """
@@ -27,6 +28,8 @@ _NAMES = {
         "compute_dataset_stats", "compute_feature_stats", "keyframes_from_signals",
     ),
     "lerobot": ("import_lerobot",),
+    "lerobot_depth": ("DepthQuantization",),
+    "lerobot_export": ("export_lerobot", "LeRobotExportConfig"),
 }
 _WHERE = {name: mod for mod, names in _NAMES.items() for name in names}
 
