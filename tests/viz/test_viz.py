@@ -59,6 +59,12 @@ def test_store_recording_holds_the_policy_cloud_and_chunks(tmp_path):
     first = np.asarray(path[0][0], np.float32).reshape(-1, 3)
     np.testing.assert_allclose(first[1], s.lowdim("state")[0, :3] + s.lowdim("action")[0, :3], atol=1e-6)
     assert _columns(rrd, "/world/cams/front/rgb", "Image:buffer")
+    # absolute targets (keyframe policies): the chunk's xyz drawn as they are
+    record(store, ViewerConfig(episodes=(0,), chunk_size=2, absolute_xyz=True, images=False), point_cloud=PC,
+           save=tmp_path / "abs.rrd")
+    targets = _columns(tmp_path / "abs.rrd", "/world/chunk/demo_targets", "Points3D:positions")
+    np.testing.assert_allclose(np.asarray(targets[1], np.float32).reshape(-1, 3), s.lowdim("action")[1:3, :3],
+                               atol=1e-6)
 
 
 @pytest.mark.slow  # builds a tiny PointACT (tiny Qwen2.5-VL): ~10 s alone, ~45 s on a loaded 2-core machine

@@ -36,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk-size", type=int, default=8, help="demonstrated chunk length H for a store alone")
     parser.add_argument("--delta-scale", type=float, default=None,
                         help="metres per unit of the xyz-delta actions, to draw chunks as 3-D paths (Meta-World: 0.01)")
+    parser.add_argument("--absolute-xyz", action="store_true",
+                        help="actions[:3] are absolute target positions (keyframe policies): draw the targets")
     parser.add_argument("--no-images", action="store_true", help="log only clouds and chunks (smaller recordings)")
     parser.add_argument("--saliency", action="store_true",
                         help="with a checkpoint: also the cloud coloured by input-gradient saliency")
@@ -55,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         return 1
     try:
         cfg = ViewerConfig(episodes=args.episodes, frames=args.frames, every=args.every, chunk_size=args.chunk_size,
-                           delta_scale_m=args.delta_scale, images=not args.no_images,
+                           delta_scale_m=args.delta_scale, absolute_xyz=args.absolute_xyz,
+                           images=not args.no_images,
                            saliency=args.saliency)
         out = record(store, cfg, checkpoint=checkpoint, save=args.save, spawn=args.spawn)
     except (ValueError, StoreError, ImportError) as err:

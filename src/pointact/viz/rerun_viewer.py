@@ -11,7 +11,8 @@ Entity tree of a recording (timelines ``frame``: global store frame, ``t``: fram
     world/cloud_saliency                    (checkpoint, ``saliency``) the cloud coloured by input-gradient saliency
     world/workspace                         the crop box
     world/chunk/demo | pred                 the demonstrated / predicted action chunk as a 3-D path from the
-                                            hand (xyz-delta actions x ``delta_scale_m``), when it applies
+                                            hand (xyz-delta actions x ``delta_scale_m``), or through the
+                                            targets (``absolute_xyz``: keyframe / anchor-point policies)
     state/<name>, action/<name>             time series of the state and the executed action
     chunk/<name>/demo | pred                the (H,) chunk of every action dimension at this frame
     instruction                             the episode's instruction (text)
@@ -55,6 +56,9 @@ class ViewerConfig:
         delta_scale_m: metres per action unit of the first three action dimensions (xyz deltas) for
             drawing chunks as 3-D paths from the hand (``state[:3]``); ``None`` draws no path.
             Meta-World: 0.01 (its ``action_scale``).
+        absolute_xyz: the first three action dimensions are absolute target positions (world metres:
+            keyframe / point-anchored policies); chunks are drawn as those targets (points joined by a
+            path) instead of deltas from the hand.
         point_radius_m: radius of the drawn cloud points.
         images: log the camera images and depth (large recordings); the cloud is always logged.
         saliency: with a checkpoint, also log ``world/cloud_saliency``: the cloud coloured by each point's
@@ -66,6 +70,7 @@ class ViewerConfig:
     every: int = 1
     chunk_size: int = 8
     delta_scale_m: float | None = None
+    absolute_xyz: bool = False
     point_radius_m: float = 0.004
     images: bool = True
     saliency: bool = False
@@ -217,12 +222,14 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
                 rec.log(f"chunk/{nm}/demo", rr.BarChart(demo[:, i]))
                 if pred is not None:
                     rec.log(f"chunk/{nm}/pred", rr.BarChart(pred[:, i]))
-            if cfg.delta_scale_m is not None and md.action_dim >= 3 and md.state_dim >= 3:
-                rec.log("world/chunk/demo", rr.LineStrips3D([_chunk_path(state, demo, cfg.delta_scale_m)],
-                                                            colors=[(40, 200, 80)], radii=0.003))
-                if pred is not None:
-                    rec.log("world/chunk/pred", rr.LineStrips3D([_chunk_path(state, pred, cfg.delta_scale_m)],
-                                                                colors=[(230, 60, 60)], radii=0.003))
+            draw = md.action_dim >= 3 and (cfg.absolute_xyz or (cfg.delta_scale_m is not None and md.state_dim >= 3))
+            for name, chunk, colour in (("demo", demo, (40, 200, 80)), ("pred", pred, (230, 60, 60))):
+                if not draw or chunk is None:
+                    continue
+                xyz = chunk[:, :3] if cfg.absolute_xyz else _chunk_path(state, chunk, cfg.delta_scale_m)
+                rec.log(f"world/chunk/{name}", rr.LineStrips3D([xyz], colors=[colour], radii=0.003))
+                if cfg.absolute_xyz:
+                    rec.log(f"world/chunk/{name}_targets", rr.Points3D(xyz, colors=[colour], radii=0.012))
             n_logged += 1
     out: dict[str, Any] = {"frames": n_logged, "points_mean": float(np.mean(points)) if points else 0.0}
     if errors:
