@@ -7,7 +7,8 @@ Public API: ``EpisodeWriter``, ``EpisodeStore``, ``StoreMetadata``, ``StoreError
 ``make_dataset``, ``collate_samples``, ``compute_dataset_stats``, ``compute_feature_stats``,
 ``keyframes_from_signals``; the checkpoint's inference chain (``build_processor``,
 ``processor_transforms``, ``Preprocessor``, ``load_processor``, ``write_processor``,
-``CheckpointPolicy``, ``load_checkpoint_policy``); ``import_lerobot``.
+``CheckpointPolicy``, ``load_checkpoint_policy``); ``import_lerobot``, ``export_lerobot``,
+``LeRobotExportConfig``, ``DepthQuantization`` (LeRobot datasets, depth included).
 
 Names load lazily, so ``from pointact.data.config import DataConfig`` imports neither torch nor zarr.
 """
@@ -33,6 +34,8 @@ _NAMES = {
         "processor_transforms", "write_processor",
     ),
     "lerobot": ("import_lerobot",),
+    "lerobot_depth": ("DepthQuantization",),
+    "lerobot_export": ("export_lerobot", "LeRobotExportConfig"),
 }
 _WHERE = {name: mod for mod, names in _NAMES.items() for name in names}
 
