@@ -75,4 +75,5 @@ def test_two_process_ddp_real_pointact_matches_single_process(tmp_path):
     # lr-sized steps: ~3e-5 apart after 2 steps at lr 1e-3; every other weight agrees to ~1e-7.
     for key, value in ref.items():
         torch.testing.assert_close(ddp["weights"][key], value, rtol=0, atol=1e-4, msg=f"{key} differs under DDP")
-    assert ddp["metrics"]["train/loss"] == pytest.approx(single.metrics["train/loss"], rel=1e-5)
+    # (no train/loss comparison: with padded chunks the logged loss is the mean of per-process means, which
+    # differs from one process's mean; the gradient does not, see test_ddp_gradients.py and train/README.md)
