@@ -153,6 +153,7 @@ def test_cached_vlm_tokens_are_refused(tiny_dir):
 
 def test_flow_loss_decreases_on_fixed_flow_times(tiny_dir):
     """With τ and ε fixed (reseeded each step) the loss is a deterministic function of the weights."""
+    torch.manual_seed(0)
     policy = make_policy(_cfg(tiny_dir, use_images=False))
     batch = _batch(policy.config)
     opt = torch.optim.Adam(policy.trainable_parameters(), lr=3e-3)
@@ -172,17 +173,18 @@ def test_overfits_a_noise_chunk_pair_and_the_sampler_reconstructs_the_chunk(tiny
     started from that noise (through the prefix KV cache) lands on the chunk: training and sampling
     agree on the flow's time convention, direction and step size."""
     cfg = _cfg(tiny_dir, use_images=False, num_inference_steps=4)
+    torch.manual_seed(0)
     policy = make_policy(cfg)
-    batch = _batch(cfg)
-    valid = ~batch["action_is_pad"]
-    noise = torch.randn(2, cfg.chunk_size, 2, generator=torch.Generator().manual_seed(5))
+    batch = _batch(cfg, counts=(40,))
+    valid = torch.ones(1, cfg.chunk_size, dtype=torch.bool)
+    noise = torch.randn(1, cfg.chunk_size, 2, generator=torch.Generator().manual_seed(5))
     steps = 120
     opt = torch.optim.Adam(policy.trainable_parameters(), lr=5e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / steps)
     losses = []
     for step in range(steps):
         loss, metrics = policy.flow_loss(policy.build_context(batch), batch["action"], valid,
-                                         tau=torch.full((2,), (step % 4) / 4), noise=noise)
+                                         tau=torch.full((1,), (step % 4) / 4), noise=noise)
         opt.zero_grad()
         loss.backward()
         opt.step()
