@@ -51,16 +51,12 @@ def best_ms(fn, repeats: int) -> float:
 def measure_eo1(cfg, batch: dict, args: argparse.Namespace) -> dict[str, float]:
     """EO1's prefix pass, one cached / uncached Euler step and the whole prediction (ms)."""
     from pointact.policy import make_policy
-    from pointact.policy.eo1.modeling_eo1 import PrefixKVCache
 
     eo1 = make_policy(cfg).eval()
 
     def prefix():
         p = eo1.build_prefix(eo1.build_context(batch))
-        cache = PrefixKVCache()
-        eo1._run_lm(p.embeds, eo1._prefix_rows(p.valid), p.position_ids, cache)
-        cache.recording = False
-        return p, cache
+        return p, eo1.prefix_cache(p)
 
     p, cache = prefix()
     h = cfg.chunk_size
@@ -70,8 +66,7 @@ def measure_eo1(cfg, batch: dict, args: argparse.Namespace) -> dict[str, float]:
         "prefix_tokens": int(p.valid.sum()),
         "eo1_trainable_M": eo1.num_parameters() / 1e6,
         "prefix_ms": best_ms(prefix, args.repeats),
-        "step_ms": best_ms(lambda: eo1.io.action_out(eo1._run_lm(eo1.action_tokens(x, tau), rows, pos, cache)),
-                           args.repeats),
+        "step_ms": best_ms(lambda: eo1.velocity_cached(cache, rows, pos, x, tau), args.repeats),
         "step_nocache_ms": best_ms(lambda: eo1.velocity_full(p, x, tau), args.repeats),
         "eo1_total_ms": best_ms(lambda: eo1.predict_action_chunk(batch), args.repeats),
     }

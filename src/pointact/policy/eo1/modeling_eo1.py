@@ -346,16 +346,26 @@ class EO1Policy(Policy):
             noise = inference_noise(b, h, cfg.action_dim, cfg.noise_seed, ctx.state.device)
         if not reuse_prefix_cache:
             return euler_integrate(lambda x, tau: self.velocity_full(prefix, x, tau), noise, cfg.num_inference_steps)
+        cache = self.prefix_cache(prefix)
+        rows, positions = self._action_rows(prefix.valid, h), self._action_positions(prefix, h)
+        return euler_integrate(lambda x, tau: self.velocity_cached(cache, rows, positions, x, tau), noise,
+                               cfg.num_inference_steps)
+
+    def prefix_cache(self, prefix: EO1Prefix) -> PrefixKVCache:
+        """Run the LLM over the prefix once and keep every layer's keys/values (read-only afterwards)."""
         cache = PrefixKVCache()
         self._run_lm(prefix.embeds, self._prefix_rows(prefix.valid), prefix.position_ids, cache)
         cache.recording = False
-        rows, positions = self._action_rows(prefix.valid, h), self._action_positions(prefix, h)
+        return cache
 
-        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            hidden = self._run_lm(self.action_tokens(x, tau), rows, positions, cache)  # (B, H, D)
-            return self.io.action_out(hidden.float())
+    def velocity_cached(self, cache: PrefixKVCache, rows: torch.Tensor, positions: torch.Tensor,
+                        x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """One Euler step's velocity ``(B, H, A)``: only the H action tokens run, against ``cache``.
 
-        return euler_integrate(velocity, noise, cfg.num_inference_steps)
+        ``rows (B, H, T+H)``: ``_action_rows``; ``positions (3, B, H)``: ``_action_positions``.
+        """
+        hidden = self._run_lm(self.action_tokens(x, tau), rows, positions, cache)  # (B, H, D)
+        return self.io.action_out(hidden.float())
 
     def sample_actions(self, batch: dict[str, Any], noise: torch.Tensor, reuse_prefix_cache: bool = True) -> torch.Tensor:
         """Like ``predict_action_chunk`` (robot units) with explicit initial noise ``(B, H, A)``."""
