@@ -1,5 +1,7 @@
 """EO1 / EO1+Point: flow matching inside the (tiny, offline, trainable) Qwen2.5-VL language model."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -270,3 +272,16 @@ def test_bf16_autocast_inference_is_close_to_float32(tiny_dir):
         low = policy.predict_action_chunk(batch)
     assert low.dtype == torch.float32 and torch.isfinite(low).all()
     assert (low - ref).abs().max() < 0.1 * ref.abs().max() + 0.05
+
+
+def test_eager_attention_gives_the_sdpa_actions(tiny_dir):
+    """The hand-built mask in both formats: boolean for SDPA, additive float for eager attention."""
+    sdpa = make_policy(_cfg(tiny_dir, use_points=True)).eval()
+    cfg = _cfg(tiny_dir, use_points=True)
+    eager_cfg = EO1Config.tiny(vlm=dataclasses.replace(cfg.vlm, attn_implementation="eager"), use_points=True,
+                               state_dim=3, action_dim=2)
+    eager = make_policy(eager_cfg).eval()
+    eager.load_state_dict(sdpa.state_dict())
+    batch = _batch(cfg, counts=(40, 12, 25))
+    torch.testing.assert_close(eager.predict_action_chunk(batch), sdpa.predict_action_chunk(batch),
+                               atol=1e-5, rtol=1e-5)
