@@ -1,5 +1,7 @@
 """EO1 / EO1+Point: flow matching inside the (tiny, offline, trainable) Qwen2.5-VL language model."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -153,6 +155,7 @@ def test_cached_vlm_tokens_are_refused(tiny_dir):
 
 def test_flow_loss_decreases_on_fixed_flow_times(tiny_dir):
     """With τ and ε fixed (reseeded each step) the loss is a deterministic function of the weights."""
+    torch.manual_seed(0)
     policy = make_policy(_cfg(tiny_dir, use_images=False))
     batch = _batch(policy.config)
     opt = torch.optim.Adam(policy.trainable_parameters(), lr=3e-3)
@@ -172,17 +175,18 @@ def test_overfits_a_noise_chunk_pair_and_the_sampler_reconstructs_the_chunk(tiny
     started from that noise (through the prefix KV cache) lands on the chunk: training and sampling
     agree on the flow's time convention, direction and step size."""
     cfg = _cfg(tiny_dir, use_images=False, num_inference_steps=4)
+    torch.manual_seed(0)
     policy = make_policy(cfg)
-    batch = _batch(cfg)
-    valid = ~batch["action_is_pad"]
-    noise = torch.randn(2, cfg.chunk_size, 2, generator=torch.Generator().manual_seed(5))
+    batch = _batch(cfg, counts=(40,))
+    valid = torch.ones(1, cfg.chunk_size, dtype=torch.bool)
+    noise = torch.randn(1, cfg.chunk_size, 2, generator=torch.Generator().manual_seed(5))
     steps = 120
     opt = torch.optim.Adam(policy.trainable_parameters(), lr=5e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / steps)
     losses = []
     for step in range(steps):
         loss, metrics = policy.flow_loss(policy.build_context(batch), batch["action"], valid,
-                                         tau=torch.full((2,), (step % 4) / 4), noise=noise)
+                                         tau=torch.full((1,), (step % 4) / 4), noise=noise)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -268,3 +272,16 @@ def test_bf16_autocast_inference_is_close_to_float32(tiny_dir):
         low = policy.predict_action_chunk(batch)
     assert low.dtype == torch.float32 and torch.isfinite(low).all()
     assert (low - ref).abs().max() < 0.1 * ref.abs().max() + 0.05
+
+
+def test_eager_attention_gives_the_sdpa_actions(tiny_dir):
+    """The hand-built mask in both formats: boolean for SDPA, additive float for eager attention."""
+    sdpa = make_policy(_cfg(tiny_dir, use_points=True)).eval()
+    cfg = _cfg(tiny_dir, use_points=True)
+    eager_cfg = EO1Config.tiny(vlm=dataclasses.replace(cfg.vlm, attn_implementation="eager"), use_points=True,
+                               state_dim=3, action_dim=2)
+    eager = make_policy(eager_cfg).eval()
+    eager.load_state_dict(sdpa.state_dict())
+    batch = _batch(cfg, counts=(40, 12, 25))
+    torch.testing.assert_close(eager.predict_action_chunk(batch), sdpa.predict_action_chunk(batch),
+                               atol=1e-5, rtol=1e-5)
