@@ -82,7 +82,8 @@ class RobotMaskConfig:
     @classmethod
     def libero(cls) -> RobotMaskConfig:
         """LIBERO's Panda hand: the end-effector frame's z axis points along the fingers
-        (orientation from ``state[3:6]``, axis-angle)."""
+        (orientation from ``state[3:6]``, axis-angle). Sized from the Panda hand's nominal
+        dimensions, not fitted to rendered LIBERO clouds: check it with ``pointact inspect``."""
         return cls(boxes=(RobotBox((0.0, 0.0, -0.01), (0.03, 0.05, 0.035)),
                           RobotBox((0.0, 0.0, -0.08), (0.04, 0.11, 0.045))),
                    rotation_state_slice=(3, 6), rot_format="axis_angle")
