@@ -184,6 +184,74 @@ def test_restricted_unpickler_refuses_other_classes(tmp_path):
         load_episode(tmp_path, task="close_box")
 
 
+def _global_pickle(module: str, name: str) -> bytes:
+    """A protocol-2 pickle that only looks up ``module.name`` (GLOBAL opcode) and returns it."""
+    return b"\x80\x02c" + module.encode() + b"\n" + name.encode() + b"\n."
+
+
+@pytest.mark.parametrize(
+    ("payload", "message"),
+    [
+        (_global_pickle("numpy.f2py.__main__", "ndarray"), r"refusing to unpickle numpy\.f2py\.__main__\.ndarray"),
+        (_global_pickle("numpy.testing", "_reconstruct"), r"refusing to unpickle numpy\.testing\._reconstruct"),
+        (_global_pickle("numpy", "load"), r"refusing to unpickle numpy\.load"),
+        (pickle.dumps(np.zeros(3))[:20], r"cannot be read \((EOFError|UnpicklingError)"),
+        # allowed callables with wrong arguments: TypeError etc. are wrapped too
+        (b"\x80\x02cnumpy\ndtype\n)R.", r"cannot be read \(TypeError"),
+    ],
+    ids=["f2py-main", "other-numpy-module", "numpy-function", "truncated", "bad-arguments"],
+)
+def test_unpickler_allows_exact_pairs_only_and_names_the_file(tmp_path, payload, message):
+    bad = tmp_path / "low_dim_obs.pkl"
+    bad.write_bytes(payload)
+    before = set(sys.modules)
+    with pytest.raises(ValueError, match=message) as info:
+        load_episode(tmp_path, task="close_box")
+    assert str(bad) in str(info.value)
+    assert not {m for m in set(sys.modules) - before if m.startswith("numpy.")}, "a numpy module was imported"
+
+
+def test_numpy_arrays_and_scalars_of_numpy_1_and_2_pickles_load(tmp_path):
+    from pointact.envs.rlbench.reader import load_pickle
+
+    value = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "s": np.float64(2.5), "i": np.int64(-3)}
+    variants = {f"protocol-{p}": pickle.dumps(value, protocol=p) for p in (3, 4, 5)}
+    # numpy 1.x writes numpy.core.* (protocol 3 names globals as text lines, so they can be renamed)
+    variants["numpy-1"] = variants["protocol-3"].replace(b"numpy._core.", b"numpy.core.")
+    assert b"cnumpy.core.multiarray\n_reconstruct" in variants["numpy-1"]
+    for name, raw in variants.items():
+        path = tmp_path / f"{name}.pkl"
+        path.write_bytes(raw)
+        got = load_pickle(path)
+        np.testing.assert_array_equal(got["a"], value["a"])
+        assert got["s"] == 2.5 and got["i"] == -3 and got["a"].dtype == np.float32, name
+
+
+def test_cli_import_refuses_a_hostile_pickle_instead_of_running_it(dataset, tmp_path):
+    """Before the fix, a pickle naming numpy.f2py.__main__ ran f2py's main and `pointact import
+    rlbench` exited 0 without writing a store."""
+    import os
+    import shutil
+    import subprocess
+
+    from tests.conftest import REPO_ROOT
+
+    root, _, _ = dataset
+    hostile = tmp_path / "hostile"
+    shutil.copytree(root, hostile)
+    pkl = hostile / "close_box" / "variation0" / "episodes" / "episode0" / "low_dim_obs.pkl"
+    pkl.write_bytes(_global_pickle("numpy.f2py.__main__", "_reconstruct"))
+    env = dict(os.environ, PYTHONPATH=f"{REPO_ROOT / 'src'}{os.pathsep}{REPO_ROOT}")
+    proc = subprocess.run(
+        [sys.executable, "-m", "pointact.cli.main", "import", "rlbench", str(hostile), "--out", str(tmp_path / "out"),
+         "--tasks", "close_box", "--no-progress"],
+        capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path,
+    )
+    assert proc.returncode != 0, proc.stdout + proc.stderr
+    assert f"{pkl}: refusing to unpickle numpy.f2py.__main__._reconstruct" in proc.stderr, proc.stderr
+    assert "usage" not in (proc.stdout + proc.stderr).lower().replace("pointact", ""), proc.stdout  # f2py did not run
+
+
 def test_depth_decodes_within_one_quantisation_step(dataset):
     root, E, K = dataset
     ep = load_episode(find_episodes(root, "close_box")[0])

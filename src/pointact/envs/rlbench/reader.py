@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import copyreg
+import importlib
 import io
 import logging
 import pickle
@@ -103,18 +104,39 @@ _CLASS_MAP: dict[tuple[str, str], Any] = {
     ("builtins", "set"): set,
     ("builtins", "frozenset"): frozenset,
 }
-_NUMPY_OK = {"_reconstruct", "scalar", "ndarray", "dtype", "_frombuffer"}
+#: The numpy globals that array / scalar pickles name, as exact (module, name) pairs: numpy 2
+#: writes ``numpy._core.*``, numpy 1 ``numpy.core.*``. Each resolves to the object of the numpy
+#: installed here; no module is imported by the name the pickle gives.
+_NUMPY_GLOBALS: dict[tuple[str, str], tuple[str, str]] = {
+    ("numpy", "ndarray"): ("numpy", "ndarray"),
+    ("numpy", "dtype"): ("numpy", "dtype"),
+    **{(f"numpy.{core}.multiarray", name): ("multiarray", name) for core in ("core", "_core")
+       for name in ("_reconstruct", "scalar")},
+    **{(f"numpy.{core}.numeric", "_frombuffer"): ("numeric", "_frombuffer") for core in ("core", "_core")},
+}
+
+
+def _numpy_global(where: str, name: str) -> Any:
+    """``np.<name>`` (``where == "numpy"``) or ``numpy._core.<where>.<name>`` (``numpy.core`` on numpy 1)."""
+    if where == "numpy":
+        return getattr(np, name)
+    try:
+        module = importlib.import_module(f"numpy._core.{where}")
+    except ImportError:  # numpy 1.x
+        module = importlib.import_module(f"numpy.core.{where}")
+    return getattr(module, name)
 
 
 class RLBenchUnpickler(pickle.Unpickler):
     """Admits only RLBench's ``Demo`` / ``Observation`` (as local stand-ins), numpy arrays and
-    scalars, and the standard containers; anything else raises ``pickle.UnpicklingError``."""
+    scalars, and the standard containers, each by its exact (module, name); anything else raises
+    ``pickle.UnpicklingError`` without importing anything."""
 
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) in _CLASS_MAP:
             return _CLASS_MAP[(module, name)]
-        if module.split(".")[0] == "numpy" and name in _NUMPY_OK:
-            return super().find_class(module, name)
+        if (module, name) in _NUMPY_GLOBALS:
+            return _numpy_global(*_NUMPY_GLOBALS[(module, name)])
         raise pickle.UnpicklingError(
             f"refusing to unpickle {module}.{name}: an RLBench low_dim_obs.pkl holds only Demo, "
             "Observation and numpy arrays"
@@ -122,7 +144,10 @@ class RLBenchUnpickler(pickle.Unpickler):
 
 
 def load_pickle(path: str | Path) -> Any:
-    """Unpickle an RLBench file (``low_dim_obs.pkl``, ``variation_descriptions.pkl``, ...) safely."""
+    """Unpickle an RLBench file (``low_dim_obs.pkl``, ``variation_descriptions.pkl``, ...) safely.
+
+    Raises ``ValueError`` naming the file for every way the load can fail (a refused class, a
+    truncated or corrupt file, arguments an allowed class rejects)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"RLBench file missing: {path}")
@@ -131,7 +156,14 @@ def load_pickle(path: str | Path) -> Any:
     try:
         return RLBenchUnpickler(io.BytesIO(data), encoding="latin1").load()
     except pickle.UnpicklingError as err:
-        raise ValueError(f"{path}: {err}") from err
+        if str(err).startswith("refusing to unpickle"):
+            raise ValueError(f"{path}: {err}") from err
+        raise ValueError(f"{path} cannot be read (UnpicklingError: {err}); {_REGENERATE}") from err
+    except Exception as err:  # EOFError, TypeError, ValueError, ... from corrupt or crafted data
+        raise ValueError(f"{path} cannot be read ({type(err).__name__}: {err}); {_REGENERATE}") from err
+
+
+_REGENERATE = "the file is truncated or not an RLBench pickle: copy the dataset again or regenerate this episode"
 
 
 def load_demo(path: str | Path) -> Demo:
