@@ -184,12 +184,26 @@ def _compare_worker(spec: dict) -> dict:
                    "cpu_min_ms": min(cpu[name]), "cpu_times_ms": cpu[name]}
             for name, t in times.items()
         }
+        if spec.get("profile"):
+            from torch.profiler import ProfilerActivity, profile
+
+            out_dir = Path(spec["profile"])
+            out_dir.mkdir(parents=True, exist_ok=True)
+            for name, impl in impls.items():
+                with impl(), profile(activities=[ProfilerActivity.CPU]) as prof:
+                    step()
+                header = (f"# PTv3 {spec['config']} {mode}, {spec['points']} points, grid {spec['grid_size']}, "
+                          f"{spec['threads']} thread(s) fp32, {name} issue 15, torch.profiler (self CPU), "
+                          f"shared machine (load {os.getloadavg()[0]:.1f})\n")
+                table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25)
+                tag = mode.replace("+", "_")
+                (out_dir / f"ptv3_{spec['config']}_{tag}_{name}.txt").write_text(header + table + "\n")
     return {**spec, "results": results, "loadavg_after": os.getloadavg()[0]}
 
 
 def _run_compare(args: argparse.Namespace, omp_env: dict) -> dict:
     spec = dict(config=args.config, points=args.points, grid_size=args.grid_size, threads=args.threads[0],
-                modes=args.modes, repeats=args.repeats)
+                modes=args.modes, repeats=args.repeats, profile=str(args.profile) if args.profile else None)
     proc = subprocess.run(
         [sys.executable, __file__, "--compare-worker", json.dumps(spec)], capture_output=True, text=True,
         check=False, env={**os.environ, "OMP_NUM_THREADS": str(spec["threads"]), **omp_env},
@@ -237,6 +251,8 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "ptv3_encoder.json")
     parser.add_argument("--compare", action="store_true",
                         help="before/after issue 15 in one process (fp32, batch 1, first --threads value)")
+    parser.add_argument("--profile", type=Path, default=None,
+                        help="with --compare: write torch.profiler tables of one step of each to this directory")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--compare-worker", help=argparse.SUPPRESS)
     args = parser.parse_args()

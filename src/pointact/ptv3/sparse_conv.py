@@ -8,7 +8,8 @@ Backward is a gather too: the neighbour relation is symmetric (``nbr[i, k] = j``
 On CPU in float32/float64 on sparse clouds (fewer than half of the 27 neighbours occupied on average,
 typical of sampled tabletop clouds: ~3 at full resolution) the convolution instead runs per kernel
 offset over the existing (point, neighbour) pairs only: ``out = x W_centre^T + sum_k
-index_add(i_k, x[j_k] W_k^T)`` (autograd through gathers and GEMMs), several times fewer FLOPs. The
+index_add(i_k, x[j_k] W_k^T)`` in one autograd Function (``_SubMConv3dPairsFunction``: no per-offset
+autograd copies in the backward), several times fewer FLOPs. The
 sum order differs from the single GEMM (float32 differences ~1e-6). Low-precision GEMMs (autocast
 bf16/fp16) keep the single gather-GEMM: it accumulates in float32 and is fast with AMX.
 """
