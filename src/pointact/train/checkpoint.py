@@ -222,6 +222,11 @@ def verify_checkpoint(path: Path) -> dict[str, Any]:
     try:
         manifest = json.loads(manifest_path.read_text())
         files = manifest["files"]
+        if not isinstance(files, dict) or not all(
+            isinstance(m, dict) and isinstance(m.get("size"), int) and isinstance(m.get("sha256"), str)
+            for m in files.values()
+        ):
+            raise ValueError("'files' must map each path to its size and sha256")
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(
             f"checkpoint {path} is incomplete or corrupt: cannot read {MANIFEST} ({exc}); resume from an older "
@@ -249,10 +254,14 @@ def load_training_state(path: Path) -> LoadedCheckpoint:
         optimizer = torch.load(path / STATE_DIR / "optimizer.pt", map_location="cpu", weights_only=True)
         rng = torch.load(path / STATE_DIR / "rng.pt", map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"checkpoint {path} cannot be read ({type(exc).__name__}: {exc})") from exc
-    if state.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
-            f"checkpoint {path} has format version {state.get('format_version')}, this pointact writes "
+            f"checkpoint {path} cannot be read ({type(exc).__name__}: {exc}); resume from an older checkpoint "
+            "(pass its directory)"
+        ) from exc
+    if not isinstance(state, dict) or state.get("format_version") != FORMAT_VERSION:
+        version = state.get("format_version") if isinstance(state, dict) else None
+        raise CheckpointError(
+            f"checkpoint {path} has format version {version}, this pointact writes "
             f"{FORMAT_VERSION}; resume it with the pointact version that wrote it"
         )
     return LoadedCheckpoint(path=path.resolve(), state=state, optimizer=optimizer, rng=rng, train_config=train_config)
@@ -272,7 +281,10 @@ def load_model_weights(policy: torch.nn.Module, path: Path) -> None:
     try:
         state = load_file(str(weights))
     except Exception as exc:
-        raise CheckpointError(f"checkpoint {path}: model.safetensors cannot be read ({exc})") from exc
+        raise CheckpointError(
+            f"checkpoint weights {weights} cannot be read ({type(exc).__name__}: {exc}); the file is truncated or "
+            "corrupt: resume from an older checkpoint (pass its directory)"
+        ) from exc
     result = policy.load_state_dict(state, strict=False)
     trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
     missing_trainable = sorted(set(result.missing_keys) & trainable)
