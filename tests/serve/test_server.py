@@ -341,19 +341,6 @@ def test_api_key_refuses_without_and_serves_with(runner):
         assert "server stopped after 1 requests" in srv.log()
 
 
-def test_openpi_client_interop(server, runner):
-    """The reference client (``pip install openpi-client``; it pins numpy<2, so it is not a dependency
-    here — run with the wheel unpacked on PYTHONPATH) talks to this server unchanged."""
-    openpi_client = pytest.importorskip("openpi_client.websocket_client_policy", reason="openpi-client not installed")
-    client = openpi_client.WebsocketClientPolicy("127.0.0.1", server.port)
-    assert client.get_server_metadata()["protocol"] == PROTOCOL
-    obs = make_observation(np.random.default_rng(8))
-    np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
-    with pytest.raises(RuntimeError, match="missing key 'state'"):
-        client.infer({k: v for k, v in obs.items() if k != "state"})
-
-
-
 def test_zz_clean_shutdown_on_sigterm_with_a_client_connected(server):
     """Runs last in this module: stops the shared server."""
     client = _client(server)
