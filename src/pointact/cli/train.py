@@ -7,6 +7,7 @@ Examples::
     pointact train libero_spatial_pointact --data.root=data/libero_spatial \\
         --policy.vlm.model_path=/models/Qwen2.5-VL-3B-Instruct
     pointact train libero_spatial_pointact --resume          # continue from <run_dir>/checkpoints/last
+    pointact train so100_run --init_from outputs/libero/checkpoints/last   # fine-tune: expert kept, see init_from.json
     accelerate launch --multi_gpu --num_processes 2 -m pointact.cli.main train libero_spatial_pointact
 
 SIGTERM / SIGUSR1 (preemption) end the run after the current step with a checkpoint and exit

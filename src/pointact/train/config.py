@@ -99,6 +99,10 @@ class TrainConfig:
     best_metric: str = "train/loss"  # a logged key, e.g. "eval/success_rate"
     best_mode: Literal["min", "max"] = "min"
     output_dir: str = ""  # "" -> outputs/<name>
+    # fine-tuning: start from this trained policy checkpoint (expert kept, embodiment parts re-initialised
+    # where they differ; see pointact.train.init_from); "" = from scratch / pretrained_ptv3_path
+    init_from: str = ""
+    init_reinit: tuple[str, ...] = ()  # groups re-initialised even when they fit: "state", "action"
     logger: LoggerKind = "tensorboard"
     wandb_project: str = "pointact"
 
@@ -126,6 +130,12 @@ class TrainConfig:
             raise ValueError(f"logger must be 'tensorboard', 'wandb' or 'none', got {self.logger!r}")
         if self.best_mode not in ("min", "max"):
             raise ValueError(f"best_mode must be 'min' or 'max', got {self.best_mode!r}")
+        self.init_reinit = tuple(self.init_reinit)
+        bad = [g for g in self.init_reinit if g not in ("state", "action")]
+        if bad:
+            raise ValueError(f"init_reinit takes 'state' and/or 'action', got {bad}; e.g. --init_reinit=action")
+        if self.init_reinit and not self.init_from:
+            raise ValueError("init_reinit needs init_from; set --init_from=CHECKPOINT_DIR or drop --init_reinit")
         self._check_policy_matches_data()
 
     def _check_policy_matches_data(self) -> None:

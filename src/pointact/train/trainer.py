@@ -143,6 +143,8 @@ def build_training_data(cfg: TrainConfig) -> tuple[Any, Callable | None, dict[st
 def _policy_config_for_training(cfg: TrainConfig) -> Any:
     """``cfg.policy`` with the training switches that live in the policy config (gradient checkpointing)."""
     policy_cfg = cfg.policy
+    if cfg.init_from and getattr(policy_cfg, "pretrained_ptv3_path", None):  # the checkpoint's expert replaces it
+        policy_cfg = dataclasses.replace(policy_cfg, pretrained_ptv3_path=None)
     if cfg.gradient_checkpointing:
         if not hasattr(policy_cfg, "gradient_checkpointing"):
             raise ValueError(
@@ -288,6 +290,12 @@ def train(
 
             stats = {**stats, "feat": compute_feature_stats(dataset)}
         policy.set_norm_stats(stats)
+    if cfg.init_from and loaded is None:  # fine-tuning: after the new data's statistics are set
+        from pointact.train.init_from import init_from_checkpoint
+
+        report = init_from_checkpoint(policy, cfg.init_from, train_config=cfg_dict, reinit=cfg.init_reinit)
+        if is_main:
+            report.write(run_dir)
     vlm_cache = _make_vlm_cache(cfg, policy)
     if loaded is not None:
         load_model_weights(policy, loaded.path)
