@@ -17,8 +17,12 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 
-$(STAMP): pyproject.toml constraints.txt | $(PY)
+CLIENT := packages/pointact-client
+
+# the client distribution first: pointact depends on pointact-client, which is this repository's, not PyPI's
+$(STAMP): pyproject.toml constraints.txt $(CLIENT)/pyproject.toml | $(PY)
 	$(PIP) install -q -c constraints.txt torch==2.13.0
+	$(PIP) install -q -c constraints.txt -e $(CLIENT)
 	$(PIP) install -q -c constraints.txt -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
@@ -31,7 +35,7 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -m "slow" -q
 
 lint: $(STAMP)
-	$(PY) -m ruff check src tests benchmarks
+	$(PY) -m ruff check src tests benchmarks packages
 
 demo: $(STAMP)
 	$(PY) -m pointact.cli.main demo

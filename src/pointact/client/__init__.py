@@ -1,29 +1,24 @@
-"""Thin policy client on the openpi wire protocol: numpy, msgpack and websockets only (no torch).
+"""``pointact.client`` is the ``pointact-client`` distribution (``packages/pointact-client``), re-exported.
 
-This package imports nothing else from ``pointact`` so it can be vendored into a robot's or
-simulator's environment alone::
-
-    from pointact.client import ActionChunkBroker, WebsocketClientPolicy
-
-    policy = WebsocketClientPolicy("127.0.0.1", 8000, api_key=None)
-    broker = ActionChunkBroker(policy, replan_every=8)
-    action = broker.infer(obs)["actions"]   # (A,) robot units
-
-The observation ``obs`` is the raw one-step dict documented in ``pointact.serve.schema``.
+The client lives in its own installable project (numpy, msgpack and websockets; no torch) so a
+robot's or simulator's environment can ``pip install ./packages/pointact-client`` without pulling
+pointact's pinned torch; ``pointact`` depends on it. ``pointact.client`` and its submodules
+(``pointact.client.runtime``, ``.msgpack_numpy``, ``.websocket_client_policy``,
+``.action_chunk_broker``, ``.async_runtime``) are the very ``pointact_client`` module objects.
 """
 
-from pointact.client.action_chunk_broker import ActionChunkBroker
-from pointact.client.msgpack_numpy import DecodeError, DecodeLimits, Packer, packb, unpackb
-from pointact.client.websocket_client_policy import AuthenticationError, ServerError, WebsocketClientPolicy
+import sys
 
-__all__ = [
-    "ActionChunkBroker",
-    "AuthenticationError",
-    "DecodeError",
-    "DecodeLimits",
-    "Packer",
-    "ServerError",
-    "WebsocketClientPolicy",
-    "packb",
-    "unpackb",
-]
+try:
+    import pointact_client
+except ImportError as err:  # pragma: no cover - only without the dependency
+    raise ImportError(
+        "pointact.client needs the pointact-client distribution: pip install -e packages/pointact-client "
+        "(make install does it)"
+    ) from err
+from pointact_client import *  # noqa: F403 - the public API, re-exported
+from pointact_client import __all__  # noqa: F401
+
+for _name in pointact_client.SUBMODULES:
+    sys.modules[f"{__name__}.{_name}"] = getattr(pointact_client, _name)
+del _name

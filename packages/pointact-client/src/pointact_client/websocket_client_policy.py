@@ -16,7 +16,7 @@ from typing import Any
 import websockets.exceptions
 import websockets.sync.client
 
-from pointact.client import msgpack_numpy
+from pointact_client import msgpack_numpy
 
 logger = logging.getLogger(__name__)
 

@@ -9,8 +9,8 @@ processes (or machines)::
     pointact serve runs/metaworld-reach/checkpoint --port 8000
 
     # terminal 2 (the simulator's environment)
-    from pointact.client import WebsocketClientPolicy
-    from pointact.client.runtime import run_episode
+    from pointact_client import WebsocketClientPolicy
+    from pointact_client.runtime import run_episode
     from pointact.envs.metaworld import MetaWorldEnv
 
     policy = WebsocketClientPolicy("127.0.0.1", 8000)
@@ -28,7 +28,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from pointact.client.action_chunk_broker import ActionChunkBroker
+from pointact_client.action_chunk_broker import ActionChunkBroker
 
 logger = logging.getLogger(__name__)
 
