@@ -82,7 +82,8 @@ CLIENT_SCRIPT = textwrap.dedent("""
            "state": rng.normal(size=meta["action_dim"]).astype(np.float32),  # state_dim = action_dim = 4 here
            "instruction": "close the drawer"}
     policy.reset()
-    reply = policy.infer(obs)
+    reply = policy.infer({**obs, "request_id": "r-1"})
+    assert reply["request_id"] == "r-1", reply.keys()  # echoed: what async execution relies on
     np.save(out, reply["actions"])
     print(meta["policy_type"], reply["actions"].shape, sorted(reply["server_timing"]))
     policy.close()
@@ -92,7 +93,7 @@ CLIENT_SCRIPT = textwrap.dedent("""
 def test_the_installed_client_talks_to_a_real_server(client_python, tmp_path):
     import torch
 
-    from pointact.client import WebsocketClientPolicy
+    from pointact.client import AsyncChunkBroker, AsyncConfig, WebsocketClientPolicy
     from pointact.geometry import PointCloudConfig
     from pointact.policy import PointACTConfig, make_policy
 
@@ -119,3 +120,14 @@ def test_the_installed_client_talks_to_a_real_server(client_python, tmp_path):
                    "points": rng.random((300, 6), dtype=np.float32),
                    "state": rng.normal(size=4).astype(np.float32), "instruction": "close the drawer"}
             np.testing.assert_array_equal(policy.infer(obs)["actions"], standalone)
+
+            # asynchronous execution: the reply to a request abandoned on reset is told apart by its
+            # request_id and never executed; the action executed is the new observation's
+            other = {**obs, "state": obs["state"] + 1.0}
+            broker = AsyncChunkBroker(policy, AsyncConfig(request_at=0))
+            assert broker.infer(obs)["request_id"] == 1  # request 2 (same obs) goes out at once
+            broker.reset()
+            out = broker.infer(other)
+            broker.close()
+            assert out["request_id"] == 3 and broker.stats["discarded_mismatched"] == 1
+            np.testing.assert_array_equal(out["actions"], policy.infer(other)["actions"][0])

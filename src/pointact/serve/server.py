@@ -132,7 +132,14 @@ class PolicyServer:
         obs = msgpack_numpy.unpackb(frame, self._decode_limits)
         if isinstance(obs, dict) and "__ctrl__" in obs:
             return obs
-        return validate_observation(obs, self.runner.spec, self.config.limits)
+        request_id = obs.get("request_id") if isinstance(obs, dict) else None
+        if request_id is not None and (isinstance(request_id, bool) or not isinstance(request_id, int | str)
+                                       or len(str(request_id)) > 64):
+            raise ObservationError(f"'request_id' must be an int or a string of <= 64 characters, got {request_id!r}")
+        clean = validate_observation(obs, self.runner.spec, self.config.limits)
+        if request_id is not None:  # echoed in the reply so async clients can detect stale / reordered replies
+            clean["request_id"] = request_id
+        return clean
 
     def _infer(self, obs: dict) -> tuple[dict, float]:
         with self._model_lock:
@@ -183,7 +190,10 @@ class PolicyServer:
                         await loop.run_in_executor(self._model_executor, self._reset)
                     await ws.send(msgpack_numpy.packb({"__ack__": ctrl if ctrl == "reset" else "ignored"}))
                     continue
+                request_id = request.pop("request_id", None)
                 reply, infer_ms = await loop.run_in_executor(self._model_executor, self._infer, request)
+                if request_id is not None:
+                    reply["request_id"] = request_id
                 reply["server_timing"] = {"infer_ms": infer_ms}
                 if prev_total_ms is not None:
                     reply["server_timing"]["prev_total_ms"] = prev_total_ms

@@ -14,25 +14,36 @@ depths, K_cam, T_world_cam, state, instruction). Inside pointact the same module
 ``pointact.client``.
 """
 
-from pointact_client import action_chunk_broker, msgpack_numpy, runtime, websocket_client_policy
+from pointact_client import (
+    action_chunk_broker,
+    async_runtime,
+    msgpack_numpy,
+    runtime,
+    websocket_client_policy,
+)
 from pointact_client.action_chunk_broker import ActionChunkBroker
+from pointact_client.async_runtime import AsyncChunkBroker, AsyncConfig, StaleReplyError
 from pointact_client.msgpack_numpy import DecodeError, DecodeLimits, Packer, packb, unpackb
 from pointact_client.websocket_client_policy import AuthenticationError, ServerError, WebsocketClientPolicy
 
 __version__ = "0.1.0"
 
 #: submodules that ``pointact.client.<name>`` aliases.
-SUBMODULES = ("action_chunk_broker", "msgpack_numpy", "runtime", "websocket_client_policy")
+SUBMODULES = ("action_chunk_broker", "async_runtime", "msgpack_numpy", "runtime", "websocket_client_policy")
 
 __all__ = [
     "ActionChunkBroker",
+    "AsyncChunkBroker",
+    "AsyncConfig",
     "AuthenticationError",
     "DecodeError",
     "DecodeLimits",
     "Packer",
     "ServerError",
+    "StaleReplyError",
     "WebsocketClientPolicy",
     "action_chunk_broker",
+    "async_runtime",
     "msgpack_numpy",
     "packb",
     "runtime",
