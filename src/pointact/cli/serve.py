@@ -32,6 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="send the server traceback in error frames (auto: only when bound to loopback)",
     )
     parser.add_argument("--ready-file", default=None, help="write {host, port, pid} JSON here once listening")
+    parser.add_argument(
+        "--vlm-reuse-s", type=float, default=0.0,
+        help="reuse the frozen VLM's tokens for up to this many seconds while the instruction is unchanged "
+             "(0 = encode every request; the expert runs every request either way)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,5 +62,11 @@ def run(args: argparse.Namespace) -> int:
         logger.warning("serving on %s without an API key: anyone who can reach this port can use the policy", args.host)
     cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
     runner = load_runner(args.checkpoint, cameras=cameras, device=args.device)
+    if args.vlm_reuse_s < 0:
+        raise ValueError(f"--vlm-reuse-s must be >= 0 seconds, got {args.vlm_reuse_s}")
+    if args.vlm_reuse_s > 0:
+        from pointact.serve.vlm_reuse import VLMTokenReuse
+
+        runner.vlm_reuse = VLMTokenReuse(args.vlm_reuse_s)
     PolicyServer(runner, config).serve_forever(ready_file=args.ready_file)
     return 0

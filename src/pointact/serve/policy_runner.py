@@ -64,6 +64,8 @@ class PolicyCheckpointRunner(PolicyRunner):
     ``DataConfig`` (default: :func:`inference_data_config` of the policy config).
     """
 
+    vlm_reuse: Any = None  # a pointact.serve.vlm_reuse.VLMTokenReuse (`pointact serve --vlm-reuse-s S`), or None
+
     def __init__(self, policy: Any, image_cameras: tuple[str, ...], device: str = "cpu", data_config: Any = None) -> None:
         from pointact.data import make_transforms
 
@@ -100,6 +102,8 @@ class PolicyCheckpointRunner(PolicyRunner):
         batch = self.make_batch(obs)
         prep_ms = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
+        if self.vlm_reuse is not None:  # pointact.serve.vlm_reuse: frozen-VLM tokens kept between calls
+            batch = self.vlm_reuse.fill(self.policy, batch)
         chunk = self.policy.predict_action_chunk(batch)
         if chunk.is_cuda:
             import torch
@@ -111,6 +115,8 @@ class PolicyCheckpointRunner(PolicyRunner):
 
     def reset(self) -> None:
         self.policy.reset()
+        if self.vlm_reuse is not None:
+            self.vlm_reuse.reset()
 
 
 def load_runner(checkpoint: str | Path, cameras: tuple[str, ...] | None = None, device: str = "cpu") -> PolicyCheckpointRunner:
