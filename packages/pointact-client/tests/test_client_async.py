@@ -45,7 +45,7 @@ class ToyServer:
                 ws.send(packb({"__ack__": "reset"}))
                 continue
             time.sleep(self.delay_s)
-            rid = obs["request_id"]
+            rid = obs.get("request_id", 0)  # the synchronous broker sends none
             rows = (float(obs["t"]) + np.arange(H) + 0.001 * rid).astype(np.float32)[:, None]
             reply = {"actions": rows}
             if self.echo:
@@ -155,3 +155,33 @@ def test_config_is_validated():
         AsyncConfig(blend_weights=(1.5,))
     with pytest.raises(ValueError, match="request_at"):
         AsyncConfig(request_at=-1)
+
+
+class _CountingEnv:
+    """obs = {"t": step, "state": [t]}; succeeds once step 12 is reached."""
+
+    def reset(self, seed=None):
+        self.t = 0
+        return {"t": np.int64(0), "state": np.zeros(1, np.float32)}, {}
+
+    def step(self, action):
+        self.t += 1
+        obs = {"t": np.int64(self.t), "state": np.full(1, self.t, np.float32)}
+        return obs, 0.0, self.t >= 12, False, {"success": self.t >= 12}
+
+
+@pytest.mark.parametrize("server", [{"delay_s": 0.04}], indirect=True)
+def test_run_episode_sync_waits_and_async_overlaps(server):
+    from pointact_client.runtime import mean_squared_jerk, run_episode
+
+    policy = WebsocketClientPolicy("127.0.0.1", server.port)
+    sync = run_episode(policy, _CountingEnv(), replan_every=4, max_steps=20, control_period_s=0.02)
+    asyn = run_episode(policy, _CountingEnv(), replan_every=4, max_steps=20, control_period_s=0.02,
+                       async_config=AsyncConfig(request_at=2))
+    for res in (sync, asyn):
+        assert res["success"] and res["steps"] == 12 and res["states"].shape == (13, 1)
+        np.testing.assert_allclose(np.floor(res["actions"][:, 0]), np.arange(12))  # the action meant for each step
+    assert sync["requests"] == 3 and sync["wait_s"] > 3 * 0.03
+    assert asyn["wait_s"] < sync["wait_s"] / 2 and asyn["stats"]["discarded_mismatched"] == 0
+    assert mean_squared_jerk(np.arange(10.0)[:, None] ** 2) == 0.0  # a constant-acceleration path has no jerk
+    assert mean_squared_jerk(np.arange(10.0)[:, None] ** 3) == pytest.approx(36.0)
