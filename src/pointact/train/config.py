@@ -195,6 +195,8 @@ RESUMABLE_CHANGES = frozenset(
         "gradient_checkpointing",
         "find_unused_parameters",
         "dist_timeout_s",
+        "init_from",  # only the first start reads it; a resumed run continues from its own checkpoint
+        "init_reinit",
     }
 )
 
