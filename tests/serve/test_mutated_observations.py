@@ -20,6 +20,8 @@ VALUES = (0.0, -1.0, 1e-30, 1e3, -1e5, 1e8, 3e38, -3e38, np.nan, np.inf, -np.inf
 def runner():
     import torch
 
+    from pointact.data.config import DataConfig
+    from pointact.data.processor import CheckpointPolicy, build_processor
     from pointact.geometry import PointCloudConfig
     from pointact.policy import PointACTConfig, make_policy
     from pointact.serve.policy_runner import PolicyCheckpointRunner
@@ -27,7 +29,7 @@ def runner():
     torch.manual_seed(0)
     cloud = PointCloudConfig(cameras=CAMERAS, voxel_size_m=0.02, max_points=256)
     policy = make_policy(PointACTConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud)).eval()
-    return PolicyCheckpointRunner(policy, CAMERAS)
+    return PolicyCheckpointRunner(CheckpointPolicy(policy, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS))))
 
 
 def _float_leaves(obs: dict, path: tuple = ()):

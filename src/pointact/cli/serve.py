@@ -44,6 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="send the server traceback in error frames (auto: only when bound to loopback)",
     )
     parser.add_argument("--ready-file", default=None, help="write {host, port, pid} JSON here once listening")
+    parser.add_argument(
+        "--vlm-reuse-s", type=float, default=0.0,
+        help="reuse the frozen VLM's tokens for up to this many seconds while the instruction is unchanged "
+             "(0 = encode every request; the expert runs every request either way)",
+    )
 
 
 def _fail(message: str, code: int) -> int:
@@ -66,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.idle_timeout < 0:
         return _fail(f"--idle-timeout must be >= 0 seconds (0 = never), got {args.idle_timeout}", 2)
+    if args.vlm_reuse_s < 0:
+        return _fail(f"--vlm-reuse-s must be >= 0 seconds, got {args.vlm_reuse_s}", 2)
     if args.threads is not None and args.threads < 1:
         return _fail(f"--threads must be >= 1, got {args.threads}", 2)
     if not args.max_frame_mb > 0:
@@ -96,5 +103,9 @@ def run(args: argparse.Namespace) -> int:
         if getattr(args, "verbose", False):
             raise
         return _fail(f"cannot serve {args.checkpoint}: {err}", 1)
+    if args.vlm_reuse_s > 0:
+        from pointact.serve.vlm_reuse import VLMTokenReuse
+
+        runner.vlm_reuse = VLMTokenReuse(args.vlm_reuse_s)
     PolicyServer(runner, config).serve_forever(ready_file=args.ready_file)
     return 0

@@ -28,6 +28,8 @@ class PolicyCheckpointRunner(PolicyRunner):
     ``model``: a ``pointact.data.CheckpointPolicy`` (policy and processor, checked against each other).
     """
 
+    vlm_reuse: Any = None  # a pointact.serve.vlm_reuse.VLMTokenReuse (`pointact serve --vlm-reuse-s S`), or None
+
     def __init__(self, model: Any, device: str = "cpu") -> None:
         self.model = model
         self.model.policy.to(device).eval()
@@ -52,6 +54,8 @@ class PolicyCheckpointRunner(PolicyRunner):
             check_grid_extent(batch["coord"], self.model.policy.config.grid_size_m)
         prep_ms = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
+        if self.vlm_reuse is not None:  # pointact.serve.vlm_reuse: frozen-VLM tokens kept between calls
+            batch = self.vlm_reuse.fill(self.model.policy, batch)
         chunk = self.model.policy.predict_action_chunk(batch)
         if chunk.is_cuda:
             import torch
@@ -63,6 +67,8 @@ class PolicyCheckpointRunner(PolicyRunner):
 
     def reset(self) -> None:
         self.model.policy.reset()
+        if self.vlm_reuse is not None:
+            self.vlm_reuse.reset()
 
     def metadata(self) -> dict[str, Any]:
         """The base metadata plus ``processor``: the checkpoint's full inference-chain description."""
