@@ -291,6 +291,9 @@ def train(
         dataset, built_collate, stats = build_training_data(cfg)
         collate_fn = collate_fn or built_collate
     processor = getattr(dataset, "processor", None)
+    if processor is None and is_main:
+        log.warning("the dataset has no processor: checkpoints get no processor.json, and evaluation / serving "
+                    "will rebuild it from train_config.json; build the dataset with pointact.data.make_dataset")
     if policy is None:
         from pointact.policy import make_policy
 
