@@ -11,15 +11,15 @@ import numpy as np
 from pointact.data.transforms import StateActionLayout
 from pointact.geometry.pointcloud import PointCloudConfig
 
-__all__ = ["AugmentConfig", "DataConfig"]
+__all__ = ["AugmentConfig", "DataConfig", "strip_type_tags"]
 
 
-def _untag(obj: Any) -> Any:
+def strip_type_tags(obj: Any) -> Any:
     """Drop the ``"_type"`` entries ``pointact.train.config.config_to_dict`` adds to nested configs."""
     if isinstance(obj, dict):
-        return {k: _untag(v) for k, v in obj.items() if k != "_type"}
+        return {k: strip_type_tags(v) for k, v in obj.items() if k != "_type"}
     if isinstance(obj, list):
-        return [_untag(v) for v in obj]
+        return [strip_type_tags(v) for v in obj]
     return obj
 
 
@@ -184,7 +184,7 @@ class DataConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DataConfig:
         """Inverse of :meth:`to_dict`; also reads the ``"_type"``-tagged form of ``train_config.json``."""
-        d = _untag(dict(d))
+        d = strip_type_tags(dict(d))
         if isinstance(d.get("augment"), dict):
             aug = dict(d["augment"])
             for k in ("yaw_centre", "translation_m"):

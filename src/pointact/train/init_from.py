@@ -30,7 +30,8 @@ from typing import Any
 
 from torch import nn
 
-from pointact.train.config import diff_dicts, strip_type_tags
+from pointact.data.config import strip_type_tags
+from pointact.train.config import diff_dicts
 
 log = logging.getLogger(__name__)
 
