@@ -42,7 +42,12 @@ def test_import_lerobot_writes_a_store(tmp_path):
 
     src = tmp_path / "lerobot"
     write_v21(src)
-    proc = run_cli("import", "lerobot", src, "--out", tmp_path / "store.zarr")
+    proc = run_cli("import", "lerobot", src, "--out", tmp_path / "store.zarr")  # its depth camera has no parameters
+    assert proc.returncode == 1 and "--camera-file" in proc.stderr, explain(proc)
+    cams = tmp_path / "cams.json"
+    K = [[40.0, 0.0, 16.0], [0.0, 40.0, 16.0], [0.0, 0.0, 1.0]]
+    cams.write_text(json.dumps({"wrist": {"K_cam": K, "T_world_cam": np.eye(4).tolist()}}))
+    proc = run_cli("import", "lerobot", src, "--out", tmp_path / "store.zarr", "--camera-file", cams)
     assert proc.returncode == 0, explain(proc)
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["episodes"] == len(LENGTHS) and out["frames"] == sum(LENGTHS)

@@ -23,12 +23,12 @@ def test_named_experiments_sit_beside_pointacts_runs(bench):
     for name, points in ((f"{bench}_eo1", False), (f"{bench}_eo1_point", True)):
         cfg = get_config(name)
         p = cfg.policy
-        assert isinstance(p, EO1Config) and p.use_points is points and cfg.data.use_points is points
+        assert isinstance(p, EO1Config) and p.use_points is points and cfg.data.resolve(p).use_points is points
         assert p.vlm.freeze is False and p.vlm.model_path == ref.policy.vlm.model_path  # the same Qwen2.5-VL-3B
         assert p.vision_dtype == "bfloat16" and cfg.mixed_precision == "bf16" and cfg.gradient_checkpointing
         assert (cfg.steps, cfg.global_batch_size, cfg.optim, cfg.data.root) == (
             ref.steps, ref.global_batch_size, ref.optim, ref.data.root)
-        assert p.chunk_size == ref.policy.chunk_size == cfg.data.chunk_size
+        assert p.chunk_size == ref.policy.chunk_size == cfg.data.resolve(p).chunk_size
         assert p.point_cloud == ref.policy.point_cloud and not cfg.vlm_cache_dir
         if points:
             assert p.ptv3.enc_channels[-1] == 768 and p.pretrained_ptv3_path == ref.policy.pretrained_ptv3_path
