@@ -5,15 +5,17 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["save_success_chart", "save_video"]
+__all__ = ["pyplot", "save_figure", "save_success_chart", "save_video"]
 
 
-def _pyplot():
+def pyplot():
+    """``matplotlib.pyplot`` on the headless Agg backend (clear error without the ``viz`` extra)."""
     try:
         import matplotlib
 
@@ -35,7 +37,7 @@ def save_success_chart(
     evaluation, several for an ablation). Tasks appear in the order of the first method, plus
     ``"mean"`` if present.
     """
-    plt = _pyplot()
+    plt = pyplot()
     methods = list(results)
     if not methods:
         raise ValueError("save_success_chart needs at least one method's results")
@@ -63,10 +65,16 @@ def save_success_chart(
     ax.grid(axis="y", alpha=0.3)
     if len(methods) > 1:
         ax.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, path)
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> Path:
+    """Lay out, write (parent folders made) and close a matplotlib figure; returns ``path``."""
+    plt = pyplot()
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 

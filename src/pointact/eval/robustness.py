@@ -117,12 +117,11 @@ def robustness_sweep(checkpoints: Mapping[str, str | Path], cfg: RobustnessConfi
 def save_robustness_chart(curves: Mapping[str, Mapping[str, Sequence[Mapping[str, Any]]]], path: str | Path,
                           title: str = "") -> Path:
     """Two panels: success (%) vs sensor-noise level and vs camera-pose error (cm / deg), 95% CIs."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
+    from pointact.eval.plots import pyplot, save_figure
+
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for label, c in curves.items():
         for ax, key in zip(axes, ("noise", "extrinsic")):
@@ -144,9 +143,4 @@ def save_robustness_chart(curves: Mapping[str, Mapping[str, Sequence[Mapping[str
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(title or "success against sensor noise and calibration error (95% Wilson CI)", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
