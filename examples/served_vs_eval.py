@@ -14,8 +14,11 @@ On the demo checkpoint (about 10 minutes on 2 CPU cores for 5 seeds x 6 tasks)::
     python examples/served_vs_eval.py outputs/demo/train/checkpoints/last --episodes 5 --max-steps 250 \\
         --out outputs/served_vs_eval
 
-``--batch-envs`` is passed to ``pointact eval`` (simulators per batched inference; the server
-always runs batches of one).
+``--batch-envs`` is passed to ``pointact eval`` (simulators per batched inference). The server
+always runs batches of one, so the default is 1: the two sides then run the same arithmetic. With
+larger evaluation batches the float rounding of the batched GEMMs differs in the last bits, which can
+move an episode's end by a step (measured on the demo checkpoint: 29/30 seeds identical at
+``--batch-envs 10``, the other one step apart; identical at 1).
 """
 
 from __future__ import annotations
@@ -102,7 +105,8 @@ def main() -> int:
     parser.add_argument("--tasks", type=lambda s: [t for t in s.split(",") if t], default=list(DEMO_TASKS))
     parser.add_argument("--episodes", type=int, default=5, help="evaluation seeds per task")
     parser.add_argument("--max-steps", type=int, default=250, help="episode step limit (the demo evaluates 250)")
-    parser.add_argument("--batch-envs", type=int, default=10, help="pointact eval: simulators per batched inference")
+    parser.add_argument("--batch-envs", type=int, default=1,
+                        help="pointact eval: simulators per batched inference (1 = the server's batch of one)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads of the server")
     parser.add_argument("--out", default=None, help="output directory (default: <checkpoint>/served_vs_eval)")
     args = parser.parse_args()
