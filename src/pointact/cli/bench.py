@@ -73,35 +73,24 @@ def method_config(base: Any, method: str) -> Any:
     p = base.policy
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
-    if method in EO1_METHODS:  # the monolithic rows: the same tiny Qwen2.5-VL, its LLM fine-tuned
-        points = method == "eo1_point"
-        policy = EO1Config.tiny(
-            use_points=points,
-            ptv3=tiny_ptv3_config(in_channels=p.point_cloud.in_channels, patch_size=128) if points else None,
-            feat_norm=p.feat_norm,
-            point_cloud=p.point_cloud,
-            chunk_size=p.chunk_size,
-            n_action_steps=p.n_action_steps,
-            state_dim=p.state_dim,
-            action_dim=p.action_dim,
-            vlm=dataclasses.replace(p.vlm, freeze=False),
-        )
-        data = dataclasses.replace(base.data, use_points=points)
-        return dataclasses.replace(base, policy=policy, data=data, name=f"metaworld_demo_{method}", vlm_cache_dir="")
-    use_points = "last_stage" if method == "gr00t_point" else "none"
-    policy = Gr00tConfig.tiny(
-        use_points=use_points,
-        ptv3=tiny_ptv3_config(in_channels=p.point_cloud.in_channels, patch_size=128) if use_points != "none" else None,
+    points = method in ("eo1_point", "gr00t_point")
+    # everything but the expert is the demo's: recipe, chunking, layout, normalisation; the data side
+    # reads use_points from the policy (DataConfig.resolve)
+    shared = dict(
+        ptv3=tiny_ptv3_config(in_channels=p.point_cloud.in_channels, patch_size=128) if points else None,
         feat_norm=p.feat_norm,
         point_cloud=p.point_cloud,
         chunk_size=p.chunk_size,
         n_action_steps=p.n_action_steps,
         state_dim=p.state_dim,
         action_dim=p.action_dim,
-        vlm=p.vlm,
     )
-    data = dataclasses.replace(base.data, use_points=use_points != "none")
-    return dataclasses.replace(base, policy=policy, data=data, name=f"metaworld_demo_{method}")
+    name = f"metaworld_demo_{method}"
+    if method in EO1_METHODS:  # the monolithic rows: the same tiny Qwen2.5-VL, its LLM fine-tuned
+        policy = EO1Config.tiny(use_points=points, vlm=dataclasses.replace(p.vlm, freeze=False), **shared)
+        return dataclasses.replace(base, policy=policy, name=name, vlm_cache_dir="")
+    policy = Gr00tConfig.tiny(use_points="last_stage" if points else "none", vlm=p.vlm, **shared)
+    return dataclasses.replace(base, policy=policy, name=name)
 
 
 def _finished_demo(path: Path) -> dict[str, Any]:

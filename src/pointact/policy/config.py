@@ -28,6 +28,8 @@ __all__ = [
     "POLICY_CONFIGS",
     "PolicyConfig",
     "check_pos_int",
+    "check_timestep_beta",
+    "encoder_only_ptv3",
     "nested_class",
     "nested_default",
     "policy_config_from_dict",
@@ -126,6 +128,26 @@ def check_pos_int(obj: Any, *names: str) -> None:
         v = getattr(obj, n)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{type(obj).__name__}.{n} must be a positive int, got {v!r}")
+
+
+def encoder_only_ptv3(ptv3: Any, point_cloud: Any, uses_points: bool) -> Any:
+    """The point encoder of a baseline that reads encoder stages only (``enc_mode``: no decoder built).
+
+    ``ptv3=None`` with ``uses_points`` gives PTv3-L with ``in_channels`` of the cloud recipe (6 without one).
+    """
+    if uses_points and ptv3 is None:
+        in_ch = point_cloud.in_channels if point_cloud is not None else 6
+        ptv3 = nested_class("ptv3").large(in_channels=in_ch)
+    if ptv3 is not None and not ptv3.enc_mode:
+        ptv3 = dataclasses.replace(ptv3, enc_mode=True)
+    return ptv3
+
+
+def check_timestep_beta(beta: Any) -> tuple[float, float]:
+    """The flow-matching time distribution's Beta(a, b) parameters as floats; ``ValueError`` unless two positive numbers."""
+    if len(beta) != 2 or min(beta) <= 0:
+        raise ValueError(f"timestep_beta must be two positive numbers (a, b), got {beta!r}")
+    return tuple(float(v) for v in beta)
 
 
 # ----------------------------------------------------------------------------- configs

@@ -6,11 +6,16 @@ The Qwen2.5-VL language model itself carries the noised action tokens (paper Tab
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
-from pointact.policy.config import PolicyConfig, check_pos_int, nested_class, register_policy_config
+from pointact.policy.config import (
+    PolicyConfig,
+    check_pos_int,
+    check_timestep_beta,
+    encoder_only_ptv3,
+    register_policy_config,
+)
 
 __all__ = ["EO1Config"]
 
@@ -79,15 +84,8 @@ class EO1Config(PolicyConfig):
             raise ValueError(f"action_attention must be one of {_ATTENTION}, got {self.action_attention!r}")
         if self.vision_dtype not in (None, "bfloat16", "float32"):
             raise ValueError(f"vision_dtype must be None, 'bfloat16' or 'float32', got {self.vision_dtype!r}")
-        if self.use_points and self.ptv3 is None:
-            in_ch = self.point_cloud.in_channels if self.point_cloud is not None else 6
-            self.ptv3 = nested_class("ptv3").large(in_channels=in_ch)
-        if self.ptv3 is not None and not self.ptv3.enc_mode:
-            # only the last encoder stage is read: build no decoder
-            self.ptv3 = dataclasses.replace(self.ptv3, enc_mode=True)
-        if len(self.timestep_beta) != 2 or min(self.timestep_beta) <= 0:
-            raise ValueError(f"timestep_beta must be two positive numbers (a, b), got {self.timestep_beta!r}")
-        self.timestep_beta = tuple(float(v) for v in self.timestep_beta)
+        self.ptv3 = encoder_only_ptv3(self.ptv3, self.point_cloud, self.use_points)
+        self.timestep_beta = check_timestep_beta(self.timestep_beta)
 
     @property
     def uses_points(self) -> bool:

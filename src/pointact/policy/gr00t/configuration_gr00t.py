@@ -6,11 +6,16 @@ A DiT flow-matching action expert, with the point encoder of the ablations optio
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
-from pointact.policy.config import PolicyConfig, check_pos_int, nested_class, register_policy_config
+from pointact.policy.config import (
+    PolicyConfig,
+    check_pos_int,
+    check_timestep_beta,
+    encoder_only_ptv3,
+    register_policy_config,
+)
 
 __all__ = ["Gr00tConfig"]
 
@@ -53,15 +58,8 @@ class Gr00tConfig(PolicyConfig):
             raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if self.use_points not in ("none", "last_stage", "multiscale"):
             raise ValueError(f"use_points must be 'none', 'last_stage' or 'multiscale', got {self.use_points!r}")
-        if self.use_points != "none" and self.ptv3 is None:
-            in_ch = self.point_cloud.in_channels if self.point_cloud is not None else 6
-            self.ptv3 = nested_class("ptv3").large(in_channels=in_ch)
-        if self.ptv3 is not None and not self.ptv3.enc_mode:
-            # the baselines read encoder stages only: build no decoder
-            self.ptv3 = dataclasses.replace(self.ptv3, enc_mode=True)
-        if len(self.timestep_beta) != 2 or min(self.timestep_beta) <= 0:
-            raise ValueError(f"timestep_beta must be two positive numbers (a, b), got {self.timestep_beta!r}")
-        self.timestep_beta = tuple(float(v) for v in self.timestep_beta)
+        self.ptv3 = encoder_only_ptv3(self.ptv3, self.point_cloud, self.use_points != "none")
+        self.timestep_beta = check_timestep_beta(self.timestep_beta)
 
     @property
     def uses_points(self) -> bool:
