@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -13,7 +14,7 @@ from .modules import Block, Embedding, GridPooling, GridUnpooling
 from .sparse_conv import SubMConv3d
 from .structure import Point
 
-__all__ = ["PointTransformerV3", "StageOutput"]
+__all__ = ["BlockFactory", "PointTransformerV3", "StageOutput"]
 
 
 def _linspace(stop: float, n: int) -> list[float]:
@@ -42,19 +43,56 @@ class StageOutput:
     point: Point
 
 
+class BlockFactory:
+    """Extension point: what :class:`PointTransformerV3` builds at each place of the network.
+
+    The network calls ``block(**kwargs)`` for every encoder and decoder block with the keyword
+    arguments of :class:`~pointact.ptv3.modules.Block`, all derived from the one
+    :class:`PTv3Config` (so an option means the same in every network built on this class), and
+    adds the modules of ``pooling_extras`` / ``unpooling_extras`` to a stage right after its
+    ``down`` / ``up`` module (their keys become ``enc.enc{s}.<name>`` / ``dec.dec{s}.<name>``,
+    built in that order, so seeded initialisation follows the layout). The default builds the plain
+    PTv3; a wrapper (the PointACT expert) returns a ``Block`` subclass and its own pooling companions
+    and runs them through the hooks of :meth:`PointTransformerV3.forward_embedded`.
+    """
+
+    def block(self, **kwargs: Any) -> Block:
+        """One block; ``kwargs`` are :class:`Block`'s (channels, num_heads, patch_size, drop_path, ...)."""
+        return Block(**kwargs)
+
+    def pooling_extras(self, in_channels: int, out_channels: int) -> dict[str, nn.Module]:
+        """Modules that travel with a ``GridPooling`` from width ``in_channels`` to ``out_channels``."""
+        return {}
+
+    def unpooling_extras(self, in_channels: int, skip_channels: int, out_channels: int) -> dict[str, nn.Module]:
+        """Modules that travel with a ``GridUnpooling`` (``in_channels`` + ``skip_channels`` -> ``out_channels``)."""
+        return {}
+
+
+def _blocks(stage: nn.ModuleDict) -> list[Block]:
+    """The blocks of a stage in order (``block0``, ``block1``, ...)."""
+    return [m for name, m in stage.items() if name.startswith("block")]
+
+
 class PointTransformerV3(nn.Module):
     """PTv3 (v3m2) built from a :class:`PTv3Config`; ``state_dict`` keys follow the release layout
     (``embedding.stem.linear.weight``, ``enc.enc{s}.block{i}.cpe.0.weight``, ``dec.dec{s}.up...``).
 
     ``forward(point) -> Point``: features on the last encoder stage (``enc_mode=True``) or back on
     the input points after the decoder. Orders are shuffled only in training and only if
-    ``config.shuffle_orders``.
+    ``config.shuffle_orders``. ``freeze_encoder`` sets ``requires_grad=False`` on
+    :meth:`encoder_parameters`.
+
+    Extension: ``factory`` (a :class:`BlockFactory`) picks the blocks and pooling companions; a
+    subclass threads its own per-sample state (``carry``) through :meth:`forward_embedded` by
+    overriding :meth:`run_block`, :meth:`pool_carry` and :meth:`unpool_carry`.
     """
 
-    def __init__(self, config: PTv3Config) -> None:
+    def __init__(self, config: PTv3Config, factory: BlockFactory | None = None) -> None:
         super().__init__()
         self.config = config
         cfg = config
+        factory = factory if factory is not None else BlockFactory()
         shuffle = cfg.shuffle_orders
         self.embedding = Embedding(cfg.in_channels, cfg.enc_channels[0], mask_token=cfg.mask_token)
         enc_rates = _linspace(cfg.drop_path, sum(cfg.enc_depths))
@@ -64,11 +102,12 @@ class PointTransformerV3(nn.Module):
             if s > 0:
                 stage["down"] = GridPooling(cfg.enc_channels[s - 1], cfg.enc_channels[s], cfg.stride[s - 1],
                                             cfg.order, cfg.depth_mode, shuffle)
+                stage.update(factory.pooling_extras(cfg.enc_channels[s - 1], cfg.enc_channels[s]))
             first = sum(cfg.enc_depths[:s])
             for i in range(cfg.enc_depths[s]):
-                stage[f"block{i}"] = self._block(
+                stage[f"block{i}"] = factory.block(**self._block_kwargs(
                     cfg.enc_channels[s], cfg.enc_num_head[s], cfg.enc_patch_size[s], enc_rates[first + i], i
-                )
+                ))
             if len(stage) > 0:
                 self.enc[f"enc{s}"] = stage
         self.dec: nn.ModuleDict | None = None
@@ -80,24 +119,36 @@ class PointTransformerV3(nn.Module):
                 rates = dec_rates[sum(cfg.dec_depths[:s]): sum(cfg.dec_depths[: s + 1])][::-1]
                 stage = nn.ModuleDict()
                 stage["up"] = GridUnpooling(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s])
+                stage.update(factory.unpooling_extras(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s]))
                 for i in range(cfg.dec_depths[s]):
-                    stage[f"block{i}"] = self._block(
+                    stage[f"block{i}"] = factory.block(**self._block_kwargs(
                         dec_channels[s], cfg.dec_num_head[s], cfg.dec_patch_size[s], rates[i], i
-                    )
+                    ))
                 self.dec[f"dec{s}"] = stage
         if cfg.freeze_encoder:
-            for module in (self.embedding, self.enc):
-                for p in module.parameters():
-                    p.requires_grad_(False)
+            for p in self.encoder_parameters():
+                p.requires_grad_(False)
 
-    def _block(self, channels: int, heads: int, patch: int, drop_path: float, i: int) -> Block:
+    def _block_kwargs(self, channels: int, heads: int, patch: int, drop_path: float, i: int) -> dict[str, Any]:
+        """:class:`Block` arguments of one block: every per-block PTv3 option is read here only."""
         cfg = self.config
-        return Block(
-            channels, heads, patch, mlp_ratio=cfg.mlp_ratio, qkv_bias=cfg.qkv_bias, qk_scale=cfg.qk_scale,
-            attn_drop=cfg.attn_drop, proj_drop=cfg.proj_drop, drop_path=drop_path,
+        return dict(
+            channels=channels, num_heads=heads, patch_size=patch, mlp_ratio=cfg.mlp_ratio, qkv_bias=cfg.qkv_bias,
+            qk_scale=cfg.qk_scale, attn_drop=cfg.attn_drop, proj_drop=cfg.proj_drop, drop_path=drop_path,
             layer_scale=cfg.layer_scale, pre_norm=cfg.pre_norm, order_index=i % len(cfg.order),
             upcast_attention=cfg.upcast_attention or cfg.upcast_softmax,
         )
+
+    def encoder_parameters(self) -> Iterator[nn.Parameter]:
+        """The encoder's own PTv3 parameters (embedding, poolings, the blocks' PTv3 parts): what
+        ``freeze_encoder`` freezes. Modules a :class:`BlockFactory` adds (pooling companions, a
+        block subclass's extra branches) are not among them."""
+        yield from self.embedding.parameters()
+        for stage in self.enc.values():
+            if "down" in stage:
+                yield from stage["down"].parameters()
+            for block in _blocks(stage):
+                yield from block.ptv3_parameters()
 
     def cast_matmul_weights(self, dtype: torch.dtype = torch.bfloat16) -> PointTransformerV3:
         """Store the weights and biases of every Linear and SubMConv3d in ``dtype``, in place.
@@ -135,30 +186,51 @@ class PointTransformerV3(nn.Module):
         shuffle = self.config.shuffle_orders and self.training
         return point.with_feat(feat).serialize(self.config.order, self.config.depth_mode, shuffle=shuffle)
 
+    # Hooks of forward_embedded: the plain network carries nothing (``carry`` stays None).
+    def run_block(self, block: Block, point: Point, carry: Any) -> tuple[Point, Any]:
+        """Run one block on ``point`` (and the subclass's ``carry``)."""
+        return block(point), carry
+
+    def pool_carry(self, stage: nn.ModuleDict, carry: Any) -> Any:
+        """``carry`` across the stage's ``down`` (GridPooling)."""
+        return carry
+
+    def unpool_carry(self, stage: nn.ModuleDict, carry: Any, skip: Any) -> Any:
+        """``carry`` across the stage's ``up`` (GridUnpooling); ``skip`` is the carry that entered
+        the matching encoder stage's pooling."""
+        return carry
+
+    def _encoder_stage(self, stage: nn.ModuleDict, point: Point, carry: Any, skips: list[Any]) -> tuple[Point, Any]:
+        if "down" in stage:
+            skips.append(carry)
+            point = stage["down"](point)
+            carry = self.pool_carry(stage, carry)
+        for block in _blocks(stage):
+            point, carry = self.run_block(block, point, carry)
+        return point, carry
+
+    def forward_embedded(self, point: Point, carry: Any = None) -> tuple[Point, Any]:
+        """Encoder (+ U-Net decoder) on an embedded, serialized point (from :meth:`embed`), threading
+        ``carry`` through the hooks; returns the output point and the final carry."""
+        skips: list[Any] = []
+        for stage in self.enc.values():
+            point, carry = self._encoder_stage(stage, point, carry, skips)
+        for stage in (self.dec or {}).values():
+            point = stage["up"](point)
+            carry = self.unpool_carry(stage, carry, skips.pop())
+            for block in _blocks(stage):
+                point, carry = self.run_block(block, point, carry)
+        return point, carry
+
     def iter_encoder(self, point: Point) -> Iterator[Point]:
         """Yield the point after each encoder stage (input: an embedded, serialized point)."""
         for stage in self.enc.values():
-            for module in stage.values():
-                point = module(point)
+            point, _ = self._encoder_stage(stage, point, None, [])
             yield point
-
-    def decode(self, point: Point) -> Point:
-        """U-Net decoder from the last encoder stage back to the input points."""
-        if self.dec is None:
-            raise ValueError("this model has no decoder (enc_mode=True)")
-        for stage in self.dec.values():
-            for module in stage.values():
-                point = module(point)
-        return point
 
     def forward(self, point: Point) -> Point:
         """``point`` (validated, e.g. from :meth:`make_point`) -> output :class:`Point`."""
-        point = self.embed(point)
-        stages = list(self.iter_encoder(point))
-        point = stages[-1] if stages else point
-        if self.dec is not None:
-            point = self.decode(point)
-        return point
+        return self.forward_embedded(self.embed(point))[0]
 
     def forward_stages(
         self,

@@ -10,6 +10,7 @@ No module mutates itself in ``forward``.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -222,6 +223,12 @@ class Block(nn.Module):
         self.ls2 = nn.Sequential(LayerScale(channels, layer_scale)) if layer_scale is not None else nn.Identity()
         self.mlp = nn.Sequential(MLP(channels, int(channels * mlp_ratio), drop=proj_drop))
         self.drop_path = DropPath(drop_path)
+        self._ptv3_children = tuple(self._modules)  # what a subclass adds after this is not PTv3's
+
+    def ptv3_parameters(self) -> Iterator[nn.Parameter]:
+        """Parameters of the PTv3 block itself, without the branches a subclass adds."""
+        for name in self._ptv3_children:
+            yield from self._modules[name].parameters()
 
     def cpe_forward(self, feat: Tensor, point: Point) -> Tensor:
         """xCPE branch: (N, C) -> (N, C), to be added to ``feat``."""

@@ -15,9 +15,14 @@ chunk-position embeddings] travel through every block of every encoder and decod
 
 Between stages ``ActionPooling`` projects the action tokens like ``GridPooling`` projects the points
 (``Linear D_{l-1}->D_l, LN, GELU``); the decoder's ``ActionUnpooling`` merges skip and up projections
-like ``GridUnpooling``. Parameter names of the point path equal the PTv3 reference layout
-(``embedding.*``, ``enc.enc{s}.down.*``, ``enc.enc{s}.block{i}.*``, ``dec.dec{s}.up.*``, ...), so a
-PTv3 checkpoint initialises it (``pretrained_ptv3_path``); action parts start from scratch.
+like ``GridUnpooling``.
+
+``PointACTExpert`` *is* a ``pointact.ptv3.PointTransformerV3``: the network builds its blocks and
+pooling companions through ``PointActionFactory`` (a ``BlockFactory``) and threads the action
+tokens through its ``forward_embedded`` hooks, so the point path has the PTv3 modules, options and
+parameter names (``embedding.*``, ``enc.enc{s}.down.*``, ``enc.enc{s}.block{i}.*``,
+``dec.dec{s}.up.*``, ...): a PTv3 checkpoint initialises it (``pretrained_ptv3_path``); action
+parts (``*_a``, ``cross``, ``state_mlp``, ``chunk_embed``) start from scratch.
 
 Cost: one attention per window with W+H+1 tokens, i.e. linear in the number of windows.
 """
@@ -25,7 +30,7 @@ Cost: one attention per window with W+H+1 tokens, i.e. linear in the number of w
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -36,7 +41,8 @@ from pointact.policy.base import Policy, PolicyContext, load_ptv3_into
 from pointact.policy.layers import CrossAttention, FeedForward, packed_to_padded
 from pointact.policy.pointact.configuration_pointact import PointACTConfig
 from pointact.policy.pointact.heads import PointClassificationHead, RegressionHead
-from pointact.ptv3.modules import MLP, Block, Embedding, GridPooling, GridUnpooling, SerializedAttention
+from pointact.ptv3.model import BlockFactory, PointTransformerV3
+from pointact.ptv3.modules import MLP, Block, SerializedAttention
 from pointact.ptv3.structure import PatchLayout, Point, grid_sample
 
 __all__ = [
@@ -45,6 +51,7 @@ __all__ = [
     "PointACTExpert",
     "PointACTPolicy",
     "PointActionBlock",
+    "PointActionFactory",
     "VLMCrossBlock",
 ]
 
@@ -213,19 +220,15 @@ class PointActionBlock(Block):
             else None
         )
 
-    def forward(  # type: ignore[override]
-        self, point: Point, z_a: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor
-    ) -> tuple[Point, torch.Tensor]:
-        return self.forward_pa(point, z_a, ctx, ctx_mask)
-
     def forward_pa(
-        self, point: Point, z_a: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor
+        self, point: Point, z_a: torch.Tensor, ctx: torch.Tensor | None, ctx_mask: torch.Tensor | None
     ) -> tuple[Point, torch.Tensor]:
         """``point`` (feat ``(N, C)``), ``z_a (B, T, C)`` -> updated point and action tokens.
 
         One qkv projection over ``[points; action tokens]``, one gather into ``(P, W+T, 3C)``
         windows, one SDPA; each point reads its writing window's output, the action outputs are
-        averaged over the sample's windows.
+        averaged over the sample's windows. ``ctx=None`` skips the cross-attention; with ``T = 0``
+        and no context this is the plain PTv3 ``Block`` (``forward(point)``) through this code.
         """
         attn = self.attn
         x = point.feat
@@ -258,7 +261,7 @@ class PointActionBlock(Block):
         z_a = z_a + attn.proj_drop(attn.proj(out_a))
         x = x + self.drop_path(self.ls2(self.mlp(self.norm2(x))))
         z_a = z_a + self.mlp_a(self.norm2_a(z_a))
-        if self.cross is not None:
+        if self.cross is not None and ctx is not None:
             z_a, x = self.cross(z_a, point, x, ctx, ctx_mask)
         return point.with_feat(x), z_a
 
@@ -286,20 +289,52 @@ class ActionUnpooling(nn.Module):
         return self.proj_skip(z_skip) + self.proj(z_a)
 
 
-class _Stage(nn.Module):
-    """One encoder (``down`` + blocks) or decoder (``up`` + blocks) stage; reference key layout."""
+class PointActionFactory(BlockFactory):
+    """What the expert builds in the PTv3 network: ``PointActionBlock`` blocks (PTv3 options from
+    ``ptv3``, action-branch options from the policy config) and the action tokens' ``down_a`` /
+    ``up_a`` companions of every pooling / unpooling."""
+
+    def __init__(self, cfg: PointACTConfig):
+        self.cfg = cfg
+
+    def block(self, **kwargs) -> PointActionBlock:
+        cfg = self.cfg
+        return PointActionBlock(
+            **kwargs, ctx_dim=cfg.vlm_proj_dim, action_mlp_ratio=cfg.action_mlp_ratio,
+            cross_mlp_ratio=cfg.cross_mlp_ratio, cross_attn=cfg.cross_attn, cross_attn_points=cfg.cross_attn_points,
+            dropout=cfg.dropout,
+        )
+
+    def pooling_extras(self, in_channels: int, out_channels: int) -> dict[str, nn.Module]:
+        return {"down_a": ActionPooling(in_channels, out_channels)}
+
+    def unpooling_extras(self, in_channels: int, skip_channels: int, out_channels: int) -> dict[str, nn.Module]:
+        return {"up_a": ActionUnpooling(in_channels, skip_channels, out_channels)}
 
 
-class PointACTExpert(nn.Module):
-    """The PTv3 U-Net point-action expert.
+@dataclass(frozen=True, eq=False)
+class _ActionStream:
+    """What travels with the points through the expert: action tokens ``z_a (B, T, D_s)`` and the
+    VLM context ``ctx (B, L, Dc)`` / ``ctx_mask (B, L)`` (None: no cross-attention)."""
 
-    ``forward(coord (N,3), feat (N,C), offset (B,), state_tok (B, D_0), ctx (B,L,Dc), ctx_mask (B,L))``
+    z_a: torch.Tensor
+    ctx: torch.Tensor | None
+    ctx_mask: torch.Tensor | None
+
+
+class PointACTExpert(PointTransformerV3):
+    """The PTv3 U-Net point-action expert: a :class:`PointTransformerV3` of ``cfg.ptv3`` built with
+    :class:`PointActionFactory`, whose action tokens ride the network's hooks.
+
+    ``forward(coord (N,3), feat (N,C), offset (B,), state (B, state_dim), ctx (B,L,Dc), ctx_mask (B,L))``
     -> final ``Point`` (decoder output on the (grid-sampled) input points, feat ``(N', D_out)``)
-    and action tokens ``(B, 1+H, D_out)``.
+    and action tokens ``(B, 1+H, D_out)``. Every PTv3 option means what it means in
+    ``PointTransformerV3`` (the point path has the same modules, keys and drop-path rates;
+    ``freeze_encoder`` freezes the PTv3 encoder parameters, not the action branch);
+    ``pre_norm=False`` and ``enc_mode=True`` are refused.
     """
 
     def __init__(self, cfg: PointACTConfig):
-        super().__init__()
         p = cfg.ptv3
         if not p.pre_norm:
             raise ValueError("PointACT needs ptv3.pre_norm=True (the action branch is pre-norm)")
@@ -308,61 +343,31 @@ class PointACTExpert(nn.Module):
                 "PointACT needs the PTv3 U-Net decoder (final features on the input points): set ptv3.enc_mode=False "
                 "and give dec_channels/dec_depths/dec_num_head/dec_patch_size"
             )
-        self.cfg = cfg
+        super().__init__(p, PointActionFactory(cfg))
+        self.policy_config = cfg
         self.grad_ckpt = cfg.gradient_checkpointing
-        n_st = p.num_stages
-        common = dict(
-            ctx_dim=cfg.vlm_proj_dim, action_mlp_ratio=cfg.action_mlp_ratio, cross_mlp_ratio=cfg.cross_mlp_ratio,
-            cross_attn=cfg.cross_attn, cross_attn_points=cfg.cross_attn_points, dropout=cfg.dropout,
-        )
-        total_blocks = sum(p.enc_depths)
-        dpr = [p.drop_path * i / max(total_blocks - 1, 1) for i in range(max(total_blocks, 1))]
-
-        def blk(c, h, k, i, dp):
-            return PointActionBlock(
-                c, h, k, mlp_ratio=p.mlp_ratio, qkv_bias=p.qkv_bias, qk_scale=p.qk_scale, attn_drop=p.attn_drop,
-                proj_drop=p.proj_drop, drop_path=dp, layer_scale=p.layer_scale, pre_norm=True,
-                order_index=i % len(p.order), upcast_attention=p.upcast_attention, **common,
-            )
-
-        self.embedding = Embedding(p.in_channels, p.enc_channels[0], mask_token=False)
-        self.enc = nn.Module()
-        j = 0
-        for s in range(n_st):
-            st = _Stage()
-            if s > 0:
-                st.down = GridPooling(p.enc_channels[s - 1], p.enc_channels[s], p.stride[s - 1], p.order,
-                                      p.depth_mode, p.shuffle_orders)
-                st.down_a = ActionPooling(p.enc_channels[s - 1], p.enc_channels[s])
-            for i in range(p.enc_depths[s]):
-                st.add_module(f"block{i}", blk(p.enc_channels[s], p.enc_num_head[s], p.enc_patch_size[s], i, dpr[j]))
-                j += 1
-            self.enc.add_module(f"enc{s}", st)
-        self.dec = nn.Module()
-        dec_in = p.enc_channels[-1]
-        for s in reversed(range(n_st - 1)):
-            st = _Stage()
-            skip = p.enc_channels[s]
-            st.up = GridUnpooling(dec_in, skip, p.dec_channels[s])
-            st.up_a = ActionUnpooling(dec_in, skip, p.dec_channels[s])
-            for i in range(p.dec_depths[s]):
-                st.add_module(f"block{i}", blk(p.dec_channels[s], p.dec_num_head[s], p.dec_patch_size[s], i, 0.0))
-            self.dec.add_module(f"dec{s}", st)
-            dec_in = p.dec_channels[s]
-        self.out_channels = dec_in
         d0 = p.enc_channels[0]
         self.state_mlp = nn.Sequential(nn.Linear(cfg.state_dim, d0), nn.GELU(), nn.Linear(d0, d0))
         self.chunk_embed = nn.Parameter(torch.randn(cfg.chunk_size, d0) * 0.02)
 
-    def _blocks(self, stage: nn.Module) -> list[PointActionBlock]:
-        return [m for n, m in stage.named_children() if n.startswith("block")]
-
-    def _run(self, blk: PointActionBlock, point: Point, z_a, ctx, ctx_mask):
+    # -- hooks of PointTransformerV3.forward_embedded (carry None: the plain PTv3 path)
+    def run_block(self, block: PointActionBlock, point: Point, carry: _ActionStream | None):  # type: ignore[override]
+        if carry is None:
+            return super().run_block(block, point, carry)
+        args = (point, carry.z_a, carry.ctx, carry.ctx_mask)
         if self.grad_ckpt and self.training:
-            return checkpoint(blk.forward_pa, point, z_a, ctx, ctx_mask, use_reentrant=False)
-        return blk.forward_pa(point, z_a, ctx, ctx_mask)
+            point, z_a = checkpoint(block.forward_pa, *args, use_reentrant=False)
+        else:
+            point, z_a = block.forward_pa(*args)
+        return point, replace(carry, z_a=z_a)
 
-    def forward(
+    def pool_carry(self, stage: nn.ModuleDict, carry: _ActionStream | None):
+        return None if carry is None else replace(carry, z_a=stage["down_a"](carry.z_a))
+
+    def unpool_carry(self, stage: nn.ModuleDict, carry: _ActionStream | None, skip: _ActionStream | None):
+        return None if carry is None else replace(carry, z_a=stage["up_a"](carry.z_a, skip.z_a))
+
+    def forward(  # type: ignore[override]
         self,
         coord: torch.Tensor,
         feat: torch.Tensor,
@@ -371,28 +376,20 @@ class PointACTExpert(nn.Module):
         ctx: torch.Tensor,
         ctx_mask: torch.Tensor,
     ) -> tuple[Point, torch.Tensor]:
-        p = self.cfg.ptv3
-        keep, offset = grid_sample(coord, offset, self.cfg.grid_size_m)
-        point = Point.from_batch(coord[keep], feat[keep], offset, self.cfg.grid_size_m, validate=False)
-        point = point.serialize(p.order, p.depth_mode, shuffle=p.shuffle_orders and self.training)
-        point = point.with_feat(self.embedding(point.feat))
+        grid = self.policy_config.grid_size_m
+        keep, offset = grid_sample(coord, offset, grid)
+        point = self.embed(Point.from_batch(coord[keep], feat[keep], offset, grid, validate=False))
         b = state.shape[0]
         z_a = torch.cat([self.state_mlp(state).unsqueeze(1), self.chunk_embed.expand(b, -1, -1)], 1)  # (B, 1+H, D0)
-        z_a = z_a.to(point.feat.dtype)
-        skips: list[torch.Tensor] = []
-        for s, stage in enumerate(self.enc.children()):
-            if s > 0:
-                skips.append(z_a)
-                point = stage.down(point)
-                z_a = stage.down_a(z_a)
-            for blk in self._blocks(stage):
-                point, z_a = self._run(blk, point, z_a, ctx, ctx_mask)
-        for stage in self.dec.children():
-            point = stage.up(point)
-            z_a = stage.up_a(z_a, skips.pop())
-            for blk in self._blocks(stage):
-                point, z_a = self._run(blk, point, z_a, ctx, ctx_mask)
-        return point, z_a
+        point, stream = self.forward_embedded(point, _ActionStream(z_a.to(point.feat.dtype), ctx, ctx_mask))
+        return point, stream.z_a
+
+    def forward_points(self, point: Point) -> Point:
+        """The point path alone (action branch off: no action tokens, no cross-attention) through the
+        expert's own window attention: equals ``PointTransformerV3(cfg.ptv3)(point)`` on the same weights."""
+        point = self.embed(point)
+        no_tokens = point.feat.new_zeros(point.num_samples, 0, point.feat.shape[1])
+        return self.forward_embedded(point, _ActionStream(no_tokens, None, None))[0]
 
 
 class PointACTPolicy(Policy):
