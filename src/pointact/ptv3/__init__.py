@@ -10,7 +10,7 @@ Quick start::
 
 from .checkpoint import CheckpointMismatchError, load_pretrained, load_state_dict, save_pretrained
 from .config import VALID_ORDERS, PTv3Config
-from .model import PointTransformerV3, StageOutput
+from .model import BlockFactory, PointTransformerV3, StageOutput
 from .modules import (
     MLP,
     Block,
@@ -38,6 +38,7 @@ __all__ = [
     "MLP",
     "VALID_ORDERS",
     "Block",
+    "BlockFactory",
     "CheckpointMismatchError",
     "DropPath",
     "Embedding",

@@ -330,7 +330,8 @@ class PointACTExpert(PointTransformerV3):
     -> final ``Point`` (decoder output on the (grid-sampled) input points, feat ``(N', D_out)``)
     and action tokens ``(B, 1+H, D_out)``. Every PTv3 option means what it means in
     ``PointTransformerV3`` (the point path has the same modules, keys and drop-path rates;
-    ``freeze_encoder`` freezes the PTv3 encoder parameters, not the action branch);
+    ``freeze_encoder`` freezes the PTv3 encoder parameters, not the action branch; ``layer_scale``
+    and ``drop_path`` act on the point residuals, the action residuals have neither);
     ``pre_norm=False`` and ``enc_mode=True`` are refused.
     """
 
