@@ -36,6 +36,16 @@ def _bars(value) -> np.ndarray:
     return np.asarray(value[0]["buffer"], np.float32)
 
 
+def test_dim_names_split_only_top_level_commas():
+    from pointact.viz.rerun_viewer import dim_names
+
+    assert dim_names("x, y, z, gripper [0, 1]", 4, "a") == ["x", "y", "z", "gripper [0, 1]"]
+    # Meta-World's prose: 3 commas, 4 dimensions, but no list of names -> a0..a3 (not 4 fragments)
+    mw = "hand xyz delta (1 = 1 cm, clipped to [-1, 1]) + gripper effort [-1 open, 1 close]"
+    assert dim_names(mw, 4, "a") == ["a0", "a1", "a2", "a3"]
+    assert dim_names("x,,z", 3, "s") == ["s0", "s1", "s2"]
+
+
 def test_store_recording_holds_the_policy_cloud_and_chunks(tmp_path):
     store = write_tiny_store(tmp_path / "s.zarr", lengths=(4, 3))
     rrd = tmp_path / "out.rrd"
@@ -60,6 +70,7 @@ def test_store_recording_holds_the_policy_cloud_and_chunks(tmp_path):
     first = np.asarray(path[0][0], np.float32).reshape(-1, 3)
     np.testing.assert_allclose(first[1], s.lowdim("state")[0, :3] + s.lowdim("action")[0, :3], atol=1e-6)
     assert _columns(rrd, "/world/cams/front/rgb", "Image:buffer")
+    assert len(list(RrdReader(rrd).blueprints())) == 1  # the recording opens with its own layout
     # absolute targets (keyframe policies): the chunk's xyz drawn as they are
     record(store, ViewerConfig(episodes=(0,), chunk_size=2, absolute_xyz=True, images=False), point_cloud=PC,
            save=tmp_path / "abs.rrd")

@@ -47,9 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _table(report: dict) -> str:
-    dims = [d.strip() for d in report["action_space"].split(",")]
-    if len(dims) != len(report["r2"]):
-        dims = [f"a{i}" for i in range(len(report["r2"]))]
+    from pointact.viz.rerun_viewer import dim_names
+
+    dims = dim_names(report["action_space"], len(report["r2"]), "a")
     fmt = lambda v: "  nan" if v is None or v != v else f"{v:+.2f}"  # noqa: E731
     lines = [f"probe of {report['checkpoint']} on {report['frames']} frames of episodes {report['episodes']} "
              f"({report['episodes_from']})", "", "teacher-forced R² " + " ".join(f"{d:>8}" for d in dims),

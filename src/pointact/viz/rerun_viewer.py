@@ -33,7 +33,8 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PolicyInputs", "ViewerConfig", "log_episode", "policy_inputs", "record"]
+__all__ = ["PolicyInputs", "ViewerConfig", "default_blueprint", "dim_names", "log_episode", "policy_inputs", "record",
+           "scene_eye"]
 
 
 def _rerun():
@@ -62,7 +63,8 @@ class ViewerConfig:
         point_radius_m: radius of the drawn cloud points.
         images: log the camera images and depth (large recordings); the cloud is always logged.
         saliency: with a checkpoint, also log ``world/cloud_saliency``: the cloud coloured by each point's
-            input-gradient saliency (:func:`pointact.viz.probe.point_saliency`; blue low, red high).
+            input-gradient saliency (:func:`pointact.viz.probe.point_saliency`; blue low, red at or above the
+            frame's 95th percentile).
     """
 
     episodes: tuple[int, ...] = (0,)
@@ -71,7 +73,7 @@ class ViewerConfig:
     chunk_size: int = 8
     delta_scale_m: float | None = None
     absolute_xyz: bool = False
-    point_radius_m: float = 0.004
+    point_radius_m: float = 0.006
     images: bool = True
     saliency: bool = False
 
@@ -149,9 +151,71 @@ def default_point_cloud(store: Any) -> Any:
     return PointCloudConfig()
 
 
+def dim_names(space: str, dim: int, prefix: str) -> list[str]:
+    """Names of the ``dim`` dimensions a store's ``state_space`` / ``action_space`` text describes: its
+    top-level comma-separated items (commas inside brackets or parentheses belong to an item) when there
+    are exactly ``dim`` of them, else ``prefix0 .. prefix{dim-1}`` (the text is free prose, e.g. Meta-World's
+    ``"hand xyz delta (1 = 1 cm, clipped to [-1, 1]) + gripper effort [-1 open, 1 close]"``)."""
+    items, depth, cur = [], 0, ""
+    for ch in space:
+        depth += (ch in "([{") - (ch in ")]}")
+        if ch == "," and depth == 0:
+            items.append(cur.strip())
+            cur = ""
+        else:
+            cur += ch
+    items.append(cur.strip())
+    if len(items) == dim and all(items):
+        return items
+    return [f"{prefix}{i}" for i in range(dim)]
+
+
 def _chunk_path(state: np.ndarray, actions: np.ndarray, scale: float) -> np.ndarray:
     """``(H + 1, 3)`` hand positions: ``state[:3]`` then the cumulative xyz deltas x ``scale`` (metres)."""
     return np.vstack([state[None, :3], state[None, :3] + np.cumsum(actions[:, :3], axis=0) * scale])
+
+
+# a light background: simulated scenes' clouds are mostly dark grey (robot, furniture), lost on black
+_SCENE_BACKGROUND = (225, 225, 230)
+
+
+def scene_eye(coord: np.ndarray) -> dict[str, np.ndarray]:
+    """A starting eye for the 3-D views (``default_blueprint``'s ``eye_position`` / ``eye_target``): the
+    centre of the ``(N, 3)`` cloud's bounding box, seen from the robot's right rear, above (z-up world
+    with the scene in front of the robot along +y, as Meta-World and LIBERO), about two cloud sizes back."""
+    lo, hi = coord.min(0), coord.max(0)
+    size = max(float((hi - lo).max()), 0.1)
+    return {"eye_target": (lo + hi) / 2, "eye_position": (lo + hi) / 2 + np.array([0.75, -1.0, 0.8]) * 1.4 * size}
+
+
+def default_blueprint(cameras: list[str] | tuple[str, ...], action_names: list[str], saliency: bool = False,
+                      eye_position: Any = None, eye_target: Any = None) -> Any:
+    """The layout a recording opens with: the 3-D scene (cloud, crop box, cameras, demonstrated chunk in
+    green, predicted in red) large on the left, with ``saliency`` the saliency-coloured cloud beside it,
+    and on the right each camera's RGB, the chunk of every action dimension (demo and prediction) and
+    the state / action time series. Side panels start collapsed. ``action_names``: entity-path parts;
+    ``eye_position`` / ``eye_target``: the 3-D views' starting eye (world metres; ``None``: rerun's own)."""
+    import rerun.blueprint as rrb
+
+    eye = None if eye_target is None else rrb.EyeControls3D(position=eye_position, look_target=eye_target,
+                                                            eye_up=(0.0, 0.0, 1.0))
+    # the camera images and depth stay in their 2-D views: back-projected depth would hide the policy's cloud
+    images = [f"- world/cams/{cam}/{kind}" for cam in cameras for kind in ("rgb", "depth")]
+    scene = [rrb.Spatial3DView(origin="world", name="cloud · chunk (green demo, red predicted)",
+                               contents=["+ world/**", "- world/cloud_saliency", *images], eye_controls=eye,
+                               background=_SCENE_BACKGROUND)]
+    if saliency:
+        scene.append(rrb.Spatial3DView(origin="world", name="saliency (blue low, red high)", eye_controls=eye,
+                                       background=_SCENE_BACKGROUND,
+                                       contents=["+ world/cloud_saliency", "+ world/chunk/**", "+ world/workspace"]))
+    side = rrb.Vertical(
+        rrb.Horizontal(*[rrb.Spatial2DView(origin=f"world/cams/{cam}", name=cam,
+                                           contents=[f"+ world/cams/{cam}/rgb"]) for cam in cameras]),
+        rrb.Horizontal(*[rrb.BarChartView(origin=f"chunk/{nm}", name=f"{nm} chunk") for nm in action_names]),
+        rrb.Horizontal(rrb.TimeSeriesView(origin="state", name="state"),
+                       rrb.TimeSeriesView(origin="action", name="action")),
+    )
+    return rrb.Blueprint(rrb.Horizontal(*scene, side, column_shares=[2] * len(scene) + [2]), collapse_panels=True)
 
 
 def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -> dict[str, Any]:
@@ -163,15 +227,16 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
     md = store.metadata
     H = int(inputs.policy.config.chunk_size) if inputs.policy is not None else cfg.chunk_size
     chunks = ChunkDataset(store, H)
-    names_s = [n.strip() for n in md.state_space.split(",")] if md.state_space.count(",") + 1 == md.state_dim else [
-        f"s{i}" for i in range(md.state_dim)]
-    names_a = [n.strip() for n in md.action_space.split(",")] if md.action_space.count(",") + 1 == md.action_dim \
-        else [f"a{i}" for i in range(md.action_dim)]
+    names_s, names_a = ([rr.escape_entity_path_part(n) for n in dim_names(space, dim, prefix)]
+                        for space, dim, prefix in ((md.state_space, md.state_dim, "s"),
+                                                   (md.action_space, md.action_dim, "a")))
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     pc = inputs.point_cloud
     if pc is not None and pc.workspace_min is not None:
         lo, hi = np.asarray(pc.workspace_min), np.asarray(pc.workspace_max)
-        rec.log("world/workspace", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(200, 200, 200)]), static=True)
+        rec.log("world/workspace", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(110, 110, 120)],
+                                              fill_mode="MajorWireframe"), static=True)
+    blueprint_sent = False
     n_logged, points, errors = 0, [], []
     for e in cfg.episodes:
         if not 0 <= e < store.num_episodes:
@@ -206,6 +271,10 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
             rec.log("world/cloud", rr.Points3D(coord, colors=colors, radii=cfg.point_radius_m))
             rec.log("world/cloud", rr.AnyValues(**{nm: feat[:, i] for i, nm in enumerate(names)}))
             points.append(len(coord))
+            if not blueprint_sent:  # the 3-D views start looking at the first cloud
+                rec.send_blueprint(default_blueprint(md.cameras, names_a, saliency=cfg.saliency and inputs.policy
+                                                     is not None, **scene_eye(coord)))
+                blueprint_sent = True
             state = obs["state"]
             for i, nm in enumerate(names_s):
                 rec.log(f"state/{nm}", rr.Scalars(float(state[i])))
@@ -224,7 +293,8 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
                     from pointact.viz.probe import point_saliency
 
                     sal = point_saliency(inputs.policy, collate_samples([sample]))
-                    u = (sal / max(float(sal.max()), 1e-12))[:, None]
+                    # saliency is heavy-tailed: scale to its 95th percentile so more than a few points show
+                    u = np.clip(sal / max(float(np.quantile(sal, 0.95)), 1e-12), 0.0, 1.0)[:, None]
                     rgb = (u * np.array([230, 40, 40]) + (1 - u) * np.array([40, 60, 230])).astype(np.uint8)
                     rec.log("world/cloud_saliency", rr.Points3D(coord, colors=rgb, radii=cfg.point_radius_m))
                     rec.log("world/cloud_saliency", rr.AnyValues(saliency=sal))
@@ -237,7 +307,7 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
                 if not draw or chunk is None:
                     continue
                 xyz = chunk[:, :3] if cfg.absolute_xyz else _chunk_path(state, chunk, cfg.delta_scale_m)
-                rec.log(f"world/chunk/{name}", rr.LineStrips3D([xyz], colors=[colour], radii=0.003))
+                rec.log(f"world/chunk/{name}", rr.LineStrips3D([xyz], colors=[colour], radii=0.004))
                 if cfg.absolute_xyz:
                     rec.log(f"world/chunk/{name}_targets", rr.Points3D(xyz, colors=[colour], radii=0.012))
             n_logged += 1
