@@ -18,6 +18,8 @@ def test_r2_and_object_masks():
     noisy = true + rng.normal(scale=0.5, size=true.shape)
     np.testing.assert_allclose(_r2(noisy, true), 1 - ((noisy - true) ** 2).sum(0) / ((true - true.mean(0)) ** 2).sum(0))
     assert np.isnan(_r2(true[:, :1], np.ones((200, 1))))[0]
+    held = np.float32(1.0) + np.float32(1e-7) * rng.normal(size=(200, 1)).astype(np.float32)  # rounding only
+    assert np.isnan(_r2(held + 0.1, held))[0]
     coord = np.array([[0.0, 0, 0], [0.05, 0, 0], [0.5, 0.5, 0.1], [1.0, 1.0, 1.0]])
     m = _object_masks(coord, np.zeros(4), ProbeConfig(boxes={"cube": (0.4, 0.4, 0, 0.6, 0.6, 0.2)}), (0, 3))
     assert m["hand"].tolist() == [True, True, False, False] and m["cube"].tolist() == [False, False, True, False]
@@ -26,6 +28,21 @@ def test_r2_and_object_masks():
         ProbeConfig(boxes={"bad": (1, 0, 0, 0, 1, 1)})
     with pytest.raises(ValueError, match="reserved"):
         ProbeConfig(boxes={"hand": (0, 0, 0, 1, 1, 1)})
+
+
+def test_probe_figure_from_a_report(tmp_path):
+    from PIL import Image
+
+    from pointact.viz.probe import save_probe_figure
+
+    report = {"frames": 10, "action_space": "x, y, gripper", "r2": [0.5, -0.2, None], "displace_m": 0.05,
+              "r2_by_phase": {"phase_0": [0.1, 0.2, 0.3]},
+              "objects": {"hand": {"saliency_share": 0.3, "point_share": 0.1, "ratio": 3.0,
+                                   "displacement_change": [0.1, 0.2, 0.0]},
+                          "rest": {"saliency_share": 0.7, "point_share": 0.9, "ratio": 0.78}}}
+    path = save_probe_figure(report, tmp_path / "fig" / "probe.png")
+    with Image.open(path) as im:  # three panels side by side
+        assert im.format == "PNG" and im.size[0] > 2.5 * im.size[1]
 
 
 @pytest.mark.slow  # builds a tiny PointACT (tiny Qwen2.5-VL): ~10 s alone, ~45 s on a loaded 2-core machine
@@ -53,7 +70,8 @@ def test_probe_on_a_tiny_checkpoint(tmp_path):
     policy.save_pretrained(ckpt)
     out = tmp_path / "probe.json"
     assert main(["probe", str(ckpt), str(store), "--episodes", "1,2", "--object", "left=-1,-1,-1,0,1,1",
-                 "--hand-radius", "0.1", "--json", str(out)]) == 0
+                 "--hand-radius", "0.1", "--json", str(out), "--plot", str(tmp_path / "probe.png")]) == 0
+    assert (tmp_path / "probe.png").stat().st_size > 0
     rep = json.loads(out.read_text())
     assert rep["episodes"] == [1, 2] and rep["frames"] == 10 and len(rep["r2"]) == 3
     assert set(rep["r2_by_phase"]) <= {"phase_0", "phase_1", "phase_2"}

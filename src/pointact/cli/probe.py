@@ -1,7 +1,7 @@
 """``pointact probe CKPT STORE``: does the policy use the cloud? (teacher-forced R², saliency, displacement)
 
     pointact probe outputs/demo/train/checkpoints/last outputs/demo/episodes --episodes 140,141,142 \\
-        --object puck=-0.1,0.55,0.0,0.1,0.75,0.06 --json probe.json
+        --object puck=-0.1,0.55,0.0,0.1,0.75,0.06 --json probe.json --plot probe.png
 
 Prints R² per action dimension (and per phase of the episodes), each object's share of the input-gradient
 saliency next to its share of the points, and how much the predicted chunk moves when the object's
@@ -44,6 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hand-radius", type=float, default=0.06, help="the hand object's radius, metres")
     parser.add_argument("--displace", type=float, default=0.05, help="displacement of an object's points, metres")
     parser.add_argument("--json", default=None, help="also write the report to this JSON file")
+    parser.add_argument("--plot", default=None, help="also draw the report into this PNG (needs the viz extra)")
 
 
 def _table(report: dict) -> str:
@@ -77,4 +78,8 @@ def run(args: argparse.Namespace) -> int:
     print(_table(report))  # noqa: T201 - CLI output
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
+    if args.plot:
+        from pointact.viz.probe import save_probe_figure
+
+        save_probe_figure(report, args.plot)
     return 0

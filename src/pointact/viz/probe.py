@@ -30,7 +30,7 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ProbeConfig", "point_saliency", "probe"]
+__all__ = ["ProbeConfig", "point_saliency", "probe", "save_probe_figure"]
 
 _XYZ_COLUMNS = (("x", "y", "z"), ("dx_ee", "dy_ee", "dz_ee"))
 
@@ -72,11 +72,12 @@ class ProbeConfig:
 
 
 def _r2(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """R² per column of ``(N, A)`` arrays (NaN where the target is constant)."""
+    """R² per column of ``(N, A)`` arrays (NaN where the target is constant: variance below 1e-8, i.e.
+    float32 rounding of a held value such as a closed gripper, which would give R² of -1e9)."""
     ss_res = ((pred - true) ** 2).sum(0)
     ss_tot = ((true - true.mean(0)) ** 2).sum(0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(ss_tot > 1e-12, 1.0 - ss_res / ss_tot, np.nan)
+        return np.where(ss_tot > 1e-8 * len(true), 1.0 - ss_res / ss_tot, np.nan)
 
 
 def point_saliency(policy: Any, batch: dict) -> np.ndarray:
@@ -211,3 +212,50 @@ def probe(checkpoint: str | Path, store_path: str | Path, cfg: ProbeConfig | Non
     return {"checkpoint": str(checkpoint), "store": str(store.path), "episodes": episodes, "episodes_from": how,
             "frames": len(frames), "chunk_size": H, "action_space": store.metadata.action_space,
             "r2": r2.tolist(), "r2_by_phase": r2_phase, "objects": objects, "displace_m": cfg.displace_m}
+
+
+def save_probe_figure(report: dict[str, Any], path: str | Path) -> Path:
+    """A PNG of a :func:`probe` report: teacher-forced R² per action dimension (all frames and each phase),
+    each object's saliency share next to its point share, and the chunk's change per action dimension when
+    the object's points move by ``displace_m``. Returns ``path``."""
+    from pointact.eval.plots import pyplot, save_figure
+    from pointact.viz.rerun_viewer import dim_names
+
+    plt = pyplot()
+    dims = dim_names(report["action_space"], len(report["r2"]), "a")
+    rows = {"all": report["r2"], **report["r2_by_phase"]}
+    objects = report["objects"]
+    fig, (ax_r2, ax_sal, ax_disp) = plt.subplots(1, 3, figsize=(13.0, 3.6))
+    x = np.arange(len(dims), dtype=np.float64)
+    width = 0.8 / len(rows)
+    for i, (name, r2) in enumerate(rows.items()):
+        ax_r2.bar(x - 0.4 + width * (i + 0.5), [np.nan if v is None else v for v in r2], width,
+                  label=name.replace("_", " "))
+    ax_r2.set_xticks(x, dims)
+    ax_r2.set_ylim(min(0.0, *[v for r in rows.values() for v in r if v is not None and v == v]) - 0.05, 1.25)
+    ax_r2.set_yticks([t for t in ax_r2.get_yticks() if t <= 1.0])
+    ax_r2.axhline(0.0, color="black", lw=0.6)
+    ax_r2.set_title(f"teacher-forced R² ({report['frames']} frames)", fontsize=10)
+    ax_r2.legend(fontsize=7, ncol=len(rows), loc="upper center")
+    names = list(objects)
+    xo = np.arange(len(names), dtype=np.float64)
+    ax_sal.bar(xo - 0.2, [objects[n]["saliency_share"] for n in names], 0.4, label="saliency share")
+    ax_sal.bar(xo + 0.2, [objects[n]["point_share"] for n in names], 0.4, label="point share")
+    for j, n in enumerate(names):
+        if objects[n]["ratio"] is not None:
+            top = max(objects[n]["saliency_share"], objects[n]["point_share"])
+            ax_sal.text(j, top + 0.02, f"×{objects[n]['ratio']:.2f}", ha="center", fontsize=8)
+    ax_sal.set_xticks(xo, names)
+    ax_sal.set_ylim(0, 1.05)
+    ax_sal.set_title("input-gradient saliency vs points (×: ratio)", fontsize=10)
+    ax_sal.legend(fontsize=7)
+    moved = [n for n in names if "displacement_change" in objects[n]]
+    width = 0.8 / max(1, len(moved))
+    for i, n in enumerate(moved):
+        ax_disp.bar(x - 0.4 + width * (i + 0.5), objects[n]["displacement_change"], width, label=n)
+    ax_disp.set_xticks(x, dims)
+    ax_disp.set_title(f"|Δ predicted chunk| when an object moves {100 * report['displace_m']:g} cm", fontsize=10)
+    ax_disp.set_ylabel("robot action units")
+    if moved:
+        ax_disp.legend(fontsize=7)
+    return save_figure(fig, path)
