@@ -35,8 +35,10 @@ def test_forward_and_predict(variant):
     batch = _batch_for(cfg)
     loss, metrics = policy(batch)
     assert loss.ndim == 0 and torch.isfinite(loss)
-    assert metrics["loss"] == pytest.approx(float(loss.detach()))
-    assert len(metrics) >= 2 and all(isinstance(v, float) for v in metrics.values())
+    assert float(metrics["loss"]) == pytest.approx(float(loss.detach()))
+    # detached device tensors (the trainer reads them at logging steps only: no host sync per step)
+    assert len(metrics) >= 2 and all(isinstance(v, torch.Tensor) and v.ndim == 0 and not v.requires_grad
+                                     for v in metrics.values())
     policy.eval()
     chunk = policy.predict_action_chunk(batch)
     assert chunk.shape == (3, cfg.chunk_size, cfg.action_dim) and chunk.dtype == torch.float32

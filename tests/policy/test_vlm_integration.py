@@ -76,3 +76,28 @@ def test_no_image_ablation_ignores_images(tiny_dir):
     out1 = with_images.predict_action_chunk(b1)
     out2 = with_images.predict_action_chunk(b2)
     assert not torch.allclose(out1, out2)  # images do reach the policy when enabled
+
+
+def test_the_policy_reads_its_training_features_through_an_attached_cache(tiny_dir, tmp_path):
+    """``attach_vlm_feature_cache``: the training loss is the same with and without the cache (first call fills
+    it, the second reads it: no new entries), prediction leaves it alone, a trained VLM refuses it."""
+    cfg = _cfg(tiny_dir)
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    batch = _batch(cfg)
+    torch.manual_seed(1)
+    plain, plain_metrics = policy(batch)
+    policy.attach_vlm_feature_cache(tmp_path / "cache")
+    entries = lambda: sorted(p.name for p in (tmp_path / "cache").rglob("*.safetensors"))  # noqa: E731
+    for _ in range(2):  # miss (encoded, stored), then hit (read back)
+        torch.manual_seed(1)
+        cached, cached_metrics = policy(batch)
+        torch.testing.assert_close(cached, plain, rtol=1e-6, atol=1e-6)
+        assert cached_metrics.keys() == plain_metrics.keys()
+        assert len(entries()) == 2 and "vlm_tokens" not in batch  # one per frame; the caller's batch is untouched
+    cache = policy._vlm_feature_cache
+    assert (cache.misses, cache.hits) == (2, 2)
+    policy.eval().predict_action_chunk(batch)
+    assert (cache.misses, cache.hits) == (2, 2)
+    with pytest.raises(ValueError, match=r"frozen VLM backbone .*unset --vlm_cache_dir"):
+        make_policy(_cfg(tiny_dir, freeze=False)).attach_vlm_feature_cache(tmp_path / "other")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 
@@ -31,7 +31,12 @@ class TinyPolicyConfig:
 
 
 class TinyPolicy(nn.Module):
-    """Mean-pooled point features + state -> MLP -> action chunk (B, H, A); masked L2 loss."""
+    """Mean-pooled point features + state -> MLP -> action chunk (B, H, A); masked L2 loss.
+
+    Written outside ``pointact.policy.Policy``: it has the members of ``pointact.train.protocol.TrainablePolicy``.
+    """
+
+    uses_feat_stats = False
 
     def __init__(self, config: TinyPolicyConfig):
         super().__init__()
@@ -48,6 +53,12 @@ class TinyPolicy(nn.Module):
 
     def set_norm_stats(self, stats: dict) -> None:
         self.action_scale.copy_(torch.as_tensor(stats["action"].std).clamp_min(1e-3))
+
+    def gradient_checkpointing_enable(self) -> None:
+        raise ValueError("TinyPolicy does not support gradient checkpointing; set --gradient_checkpointing=false")
+
+    def attach_vlm_feature_cache(self, root) -> None:
+        raise ValueError("TinyPolicy has no VLM; unset --vlm_cache_dir")
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         feat = self.point_proj(batch["feat"])  # (N_total, hidden)
@@ -71,13 +82,21 @@ class TinyPolicy(nn.Module):
         (path / "config.json").write_text(json.dumps({"type": "tiny", **asdict(self.config)}))
         save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, str(path / "model.safetensors"))
 
+    def load_checkpoint_weights(self, path: str | Path) -> None:
+        from pointact.policy.base import read_checkpoint_weights
+
+        try:
+            self.load_state_dict(read_checkpoint_weights(path))
+        except RuntimeError as exc:  # strict load: missing / unexpected / other shapes
+            raise ValueError(f"checkpoint {path} does not fit this TinyPolicy: {exc}") from exc
+
     @classmethod
     def from_pretrained(cls, path: str | Path) -> TinyPolicy:
         path = Path(path)
         cfg = json.loads((path / "config.json").read_text())
         cfg.pop("type")
         policy = cls(TinyPolicyConfig(**cfg))
-        policy.load_state_dict(load_file(str(path / "model.safetensors")))
+        policy.load_checkpoint_weights(path)
         return policy
 
 

@@ -30,8 +30,14 @@ def test_print_config_applies_overrides_in_any_order(capsys):
     assert cfg["steps"] == 7 and cfg["optim"]["lr"] == 1e-3 and cfg["name"] == "metaworld_demo"
 
 
+def test_no_progress_is_a_flag_before_or_after_the_name(capsys):
+    for argv in (["train", "--no-progress", "metaworld_demo"], ["train", "metaworld_demo", "--no-progress"]):
+        assert main([*argv, "--print-config"]) == 0, capsys.readouterr().err  # not taken for a config field
+        assert json.loads(capsys.readouterr().out)["name"] == "metaworld_demo"
+
+
 @pytest.mark.slow
-def test_cli_trains_the_demo_experiment_and_resumes_exactly(tmp_path):
+def test_cli_trains_the_demo_experiment_and_resumes_exactly(tmp_path, capsys, caplog):
     """`pointact train metaworld_demo` on a Meta-World-shaped store: 1 step + `--resume` to 2 steps equals 2 steps
     (constant lr, so the schedule does not depend on the run length)."""
     from pointact.policy import load_policy
@@ -44,7 +50,12 @@ def test_cli_trains_the_demo_experiment_and_resumes_exactly(tmp_path):
         "--log_every=1", "--ckpt_every=1", "--cpu",
         *[f"--{s}.point_cloud.workspace_{m}={v}" for s in ("policy", "data") for m, v in (("min", "-1,-1,-1"), ("max", "1,1,1"))],
     ]  # fmt: skip
-    assert main(["train", "metaworld_demo", *common, "--steps=2", f"--output_dir={tmp_path / 'full'}"]) == 0
+    capsys.readouterr()
+    with caplog.at_level("INFO", logger="pointact.train.trainer"):
+        assert main(["train", "metaworld_demo", *common, "--steps=2", f"--output_dir={tmp_path / 'full'}",
+                     "--no-progress"]) == 0
+    assert "metaworld_demo:" not in capsys.readouterr().err  # no bar (its description is the run name)
+    assert [r.getMessage().split()[1] for r in caplog.records if r.getMessage().startswith("step ")] == ["1/2", "2/2"]
     assert main(["train", "metaworld_demo", *common, "--steps=1", f"--output_dir={tmp_path / 'split'}"]) == 0
     assert main(["train", "metaworld_demo", "--resume", *common, "--steps=2", f"--output_dir={tmp_path / 'split'}"]) == 0
     a = load_policy(tmp_path / "full/checkpoints/last").state_dict()

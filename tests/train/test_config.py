@@ -123,3 +123,15 @@ def test_fingerprint_ignores_run_length_and_logging_only():
     assert diff_dicts(config_fingerprint(a), config_fingerprint(b)) == []
     c = apply_overrides(get_config("metaworld_demo"), ["--optim.lr=0.0123"]).to_dict()
     assert diff_dicts(config_fingerprint(a), config_fingerprint(c)) == [f"optim.lr: {a['optim']['lr']!r} != 0.0123"]
+
+
+def test_the_demo_experiment_keeps_its_vlm_cache_with_the_run(tmp_path):
+    """A run on other data does not write into the demo's folder: the default cache is ``<run_dir>/vlm_cache``."""
+    from pathlib import Path
+
+    cfg = get_config("metaworld_demo", [f"--output_dir={tmp_path / 'run'}"])
+    assert cfg.vlm_cache_dir == "{run_dir}/vlm_cache" and cfg.vlm_cache_path == tmp_path / "run" / "vlm_cache"
+    assert get_config("metaworld_demo").vlm_cache_path == Path("outputs/metaworld_demo/vlm_cache")
+    shared = get_config("metaworld_demo", [f"--vlm_cache_dir={tmp_path / 'shared'}"])
+    assert shared.vlm_cache_path == tmp_path / "shared"  # a shared cache is fine: it is keyed by backbone + frame
+    assert get_config("metaworld_demo", ["--vlm_cache_dir="]).vlm_cache_path is None

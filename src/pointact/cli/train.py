@@ -7,6 +7,7 @@ Examples::
     pointact train libero_spatial_pointact --data.root=data/libero_spatial \\
         --policy.vlm.model_path=/models/Qwen2.5-VL-3B-Instruct
     pointact train libero_spatial_pointact --resume          # continue from <run_dir>/checkpoints/last
+    pointact train metaworld_demo --no-progress > train.log  # log lines instead of bar redraws
     pointact train so100_run --init_from outputs/libero/checkpoints/last   # fine-tune: expert kept, see init_from.json
     accelerate launch --multi_gpu --num_processes 2 -m pointact.cli.main train libero_spatial_pointact
 
@@ -22,7 +23,7 @@ import sys
 
 log = logging.getLogger(__name__)
 
-_FLAGS = ("--list", "--resume", "--print-config")
+_FLAGS = ("--list", "--resume", "--print-config", "--no-progress")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from <run_dir>/checkpoints/last")
     parser.add_argument("--resume-from", default=None, metavar="DIR", help="continue from this checkpoint directory")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar: a log line every log_every steps instead (for redirected logs)")
     parser.add_argument(
         "overrides", nargs=argparse.REMAINDER, help="config overrides: --optim.lr=1e-4 --data.root DIR ..."
     )
@@ -83,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     from pointact.train.trainer import train
 
     try:
-        result = train(cfg, resume=args.resume, resume_from=args.resume_from)
+        result = train(cfg, resume=args.resume, resume_from=args.resume_from, progress=not args.no_progress)
     except ValueError as exc:  # bad config / data / checkpoint: the message says how to fix it
         if getattr(args, "verbose", False):
             raise

@@ -23,7 +23,7 @@ from pointact.policy.config import PolicyConfig, policy_config_from_dict
 from pointact.policy.normalize import Normalizer, NormStats
 from pointact.ptv3 import offset_to_batch
 
-__all__ = ["VLM_PREFIX", "Policy", "PolicyContext", "load_ptv3_into"]
+__all__ = ["VLM_PREFIX", "Policy", "PolicyContext", "load_ptv3_into", "read_checkpoint_weights"]
 
 logger = logging.getLogger(__name__)
 
@@ -71,6 +71,8 @@ class Policy(nn.Module):
     #: outputs; the float32 parameters are untouched, training never uses the copy). Costs one
     #: extra half-size copy of those weights while cached; set False to save that memory.
     low_precision_weight_cache: bool = True
+    #: the frozen-VLM feature cache of training batches (``attach_vlm_feature_cache``); None = encode every call
+    _vlm_feature_cache: Any = None
 
     def __init__(self, config: PolicyConfig):
         super().__init__()
@@ -254,12 +256,18 @@ class Policy(nn.Module):
     def predict_normalized(self, ctx: PolicyContext) -> torch.Tensor:
         raise NotImplementedError
 
-    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Training loss on a collated batch (see docs/architecture.md for the keys).
 
         ``action (B, H, A)`` robot units, ``action_is_pad (B, H)`` (optional, False = valid).
-        Returns the scalar loss and ``metrics`` (each loss term as a float, plus ``loss``).
+        Returns the scalar loss and ``metrics``: each loss term plus ``loss``, as detached 0-dim
+        tensors on the policy's device. They are not turned into Python floats here (a host sync
+        per step): the trainer averages them on the device and reads them at logging steps only.
+        With a feature cache attached (:meth:`attach_vlm_feature_cache`), the frozen VLM's
+        features of the batch are read from / written to it.
         """
+        if self._vlm_feature_cache is not None and "vlm_tokens" not in batch and "instruction" in batch:
+            batch = {**batch, **self._cached_vlm_tokens(batch)}
         if self.config.validate_inputs:
             self._validate(batch, training=True)
         ctx = self.build_context(batch)
@@ -268,9 +276,35 @@ class Policy(nn.Module):
         valid = torch.ones(action.shape[:2], dtype=torch.bool, device=action.device) if pad is None else ~pad.to(action.device)
         target = action if self.predicts_robot_units else self.action_normalizer.normalize(action)
         loss, terms = self.compute_loss(ctx, target, valid)
-        metrics = {k: float(v.detach()) for k, v in terms.items()}
-        metrics["loss"] = float(loss.detach())
+        metrics = {k: v.detach() for k, v in terms.items()}
+        metrics["loss"] = loss.detach()
         return loss, metrics
+
+    def attach_vlm_feature_cache(self, root: str | Path) -> None:
+        """Read the frozen VLM's features of training batches through a ``VLMFeatureCache`` at ``root``.
+
+        Only :meth:`forward` (the training loss) uses it: each frame is encoded once, later epochs
+        read its tokens from disk. Prediction encodes as before. Raises ``ValueError`` unless the
+        VLM backbone is frozen (the features of a trained VLM change).
+        """
+        if self.vlm_backbone is None or not self.vlm_frozen:
+            raise ValueError(
+                f"vlm_cache_dir needs a policy with a frozen VLM backbone ({type(self).__name__} has "
+                f"{'none' if self.vlm_backbone is None else 'a trained one'}); unset --vlm_cache_dir"
+            )
+        from pointact.vlm import VLMFeatureCache
+
+        self._vlm_feature_cache = VLMFeatureCache(root, self.vlm_backbone)
+
+    def _cached_vlm_tokens(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """``vlm_tokens (B, L, D)`` float32 and ``vlm_mask (B, L)`` of the batch's frames, from the cache (host).
+
+        Encoded without autocast and gradients, whatever the caller's context: the cached features
+        of a frame do not depend on the run's mixed precision.
+        """
+        with torch.autocast(self.device.type, enabled=False), torch.no_grad():
+            tokens, mask = self._vlm_feature_cache.encode(batch.get("images"), list(batch["instruction"]))
+        return {"vlm_tokens": tokens, "vlm_mask": mask}
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any]) -> torch.Tensor:
@@ -364,19 +398,12 @@ class Policy(nn.Module):
         return d
 
     def load_checkpoint_weights(self, directory: str | Path) -> None:
-        """Load ``model.safetensors`` of a checkpoint into this policy (same config required)."""
-        from safetensors.torch import load_file
+        """Load ``model.safetensors`` of a checkpoint into this policy (same config required).
 
-        path = Path(directory) / WEIGHTS_NAME
-        if not path.is_file():
-            raise ValueError(f"no {WEIGHTS_NAME} in {directory}; is it a save_pretrained directory?")
-        try:
-            sd = load_file(str(path))
-        except Exception as err:  # safetensors raises SafetensorError / OSError for truncated or foreign files
-            raise ValueError(
-                f"checkpoint weights {path} cannot be read ({type(err).__name__}: {err}); the file is truncated "
-                "or corrupt: copy the checkpoint again, or load another one (e.g. an earlier step_* directory)"
-            ) from err
+        Every tensor of the policy must be in the file (a frozen VLM, which is not saved, excepted),
+        with its shape, and the file must hold nothing else; ``ValueError`` says what differs.
+        """
+        sd = read_checkpoint_weights(directory)
         own = self.state_dict()
         missing = [k for k in own if k not in sd and not (self.vlm_frozen and k.startswith(VLM_PREFIX))]
         unexpected = [k for k in sd if k not in own]
@@ -412,6 +439,25 @@ class Policy(nn.Module):
         policy.eval()
         logger.info("loaded %s from %s", type(policy).__name__, d)
         return policy
+
+
+def read_checkpoint_weights(directory: str | Path) -> dict[str, torch.Tensor]:
+    """The tensors of a checkpoint's ``model.safetensors`` (on CPU): the one reader of policy weights.
+
+    Raises ``ValueError`` naming the file when it is absent, truncated or not a safetensors file.
+    """
+    from safetensors.torch import load_file
+
+    path = Path(directory) / WEIGHTS_NAME
+    if not path.is_file():
+        raise ValueError(f"no {WEIGHTS_NAME} in {directory}; is it a save_pretrained directory?")
+    try:
+        return load_file(str(path))
+    except Exception as err:  # safetensors raises SafetensorError / OSError for truncated or foreign files
+        raise ValueError(
+            f"checkpoint weights {path} cannot be read ({type(err).__name__}: {err}); the file is truncated "
+            "or corrupt: copy the checkpoint again, or load another one (e.g. an earlier step_* directory)"
+        ) from err
 
 
 def _read_config(path: Path) -> PolicyConfig:

@@ -108,7 +108,8 @@ def restore_rng_state(state: dict[str, Any]) -> None:
 
 @dataclass
 class LoadedCheckpoint:
-    """What :func:`load_training_state` reads back (the model weights are loaded separately)."""
+    """What :func:`load_training_state` reads back; the policy loads its own weights from ``path``
+    (``load_checkpoint_weights``, the one reader of ``model.safetensors``)."""
 
     path: Path
     state: dict[str, Any]
@@ -265,32 +266,3 @@ def load_training_state(path: Path) -> LoadedCheckpoint:
             f"{FORMAT_VERSION}; resume it with the pointact version that wrote it"
         )
     return LoadedCheckpoint(path=path.resolve(), state=state, optimizer=optimizer, rng=rng, train_config=train_config)
-
-
-def load_model_weights(policy: torch.nn.Module, path: Path) -> None:
-    """Load ``path/model.safetensors`` into ``policy`` for resuming.
-
-    Keys absent from the file must be frozen parameters (e.g. a frozen VLM the policy does not
-    save); anything else is a mismatch.
-    """
-    from safetensors.torch import load_file
-
-    weights = Path(path) / "model.safetensors"
-    if not weights.is_file():
-        raise CheckpointError(f"checkpoint {path} has no model.safetensors; it was not written by policy.save_pretrained")
-    try:
-        state = load_file(str(weights))
-    except Exception as exc:
-        raise CheckpointError(
-            f"checkpoint weights {weights} cannot be read ({type(exc).__name__}: {exc}); the file is truncated or "
-            "corrupt: resume from an older checkpoint (pass its directory)"
-        ) from exc
-    result = policy.load_state_dict(state, strict=False)
-    trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
-    missing_trainable = sorted(set(result.missing_keys) & trainable)
-    if result.unexpected_keys or missing_trainable:
-        raise CheckpointError(
-            f"checkpoint {path} does not match the policy built from this config: missing trainable "
-            f"{missing_trainable[:5]}, unexpected {sorted(result.unexpected_keys)[:5]}; resume with the "
-            "config that wrote it"
-        )

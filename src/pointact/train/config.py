@@ -89,7 +89,9 @@ class TrainConfig:
     seed: int = 0
     mixed_precision: MixedPrecision = "bf16"
     gradient_checkpointing: bool = False
-    vlm_cache_dir: str = ""  # frozen VLM: cache its features per frame here ("" = encode every step)
+    # frozen VLM: cache its features per frame here ("" = encode every step); "{run_dir}" stands for the run
+    # directory, so "{run_dir}/vlm_cache" keeps a run's cache with the run (see vlm_cache_path)
+    vlm_cache_dir: str = ""
     cpu: bool = False  # force CPU even where a GPU is available
     # DDP: tolerate trainable parameters that get no gradient (PointACT's regression head leaves the
     # last decoder block's point MLP unused); False saves a graph traversal per step when none are unused
@@ -166,6 +168,17 @@ class TrainConfig:
     def run_dir(self) -> Path:
         """Where checkpoints and logs go: ``output_dir`` or ``outputs/<name>``."""
         return Path(self.output_dir) if self.output_dir else Path("outputs") / self.name
+
+    @property
+    def vlm_cache_path(self) -> Path | None:
+        """The VLM feature cache directory: ``vlm_cache_dir`` with ``{run_dir}`` replaced; None when off.
+
+        The cache is keyed by the backbone's identity and each frame's content, so one directory may
+        be shared by runs on other data or tasks; a relative path is relative to the working directory.
+        """
+        if not self.vlm_cache_dir:
+            return None
+        return Path(self.vlm_cache_dir.replace("{run_dir}", str(self.run_dir)))
 
     def per_process_batch_size(self, world_size: int) -> int:
         """Samples one process puts through the model per micro-step."""

@@ -367,7 +367,7 @@ def metaworld_demo() -> TrainConfig:
         global_batch_size=16,
         num_workers=1,
         mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
-        vlm_cache_dir="outputs/demo/vlm_cache",
+        vlm_cache_dir="{run_dir}/vlm_cache",  # the run's own (pointact demo passes <out>/vlm_cache)
         log_every=25,
         ckpt_every=250,
         eval_every=0,

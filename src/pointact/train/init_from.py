@@ -140,9 +140,7 @@ def init_from_checkpoint(
     Raises:
         InitFromError: not a checkpoint, another policy type, or an expert that does not fit.
     """
-    from safetensors.torch import load_file
-
-    from pointact.policy.base import CONFIG_NAME, VLM_PREFIX, WEIGHTS_NAME
+    from pointact.policy.base import CONFIG_NAME, VLM_PREFIX, WEIGHTS_NAME, read_checkpoint_weights
 
     d = Path(directory)
     src_cfg = _read_json(d / CONFIG_NAME)
@@ -177,7 +175,10 @@ def init_from_checkpoint(
     else:
         diffs += diff_dicts(vlm_src, vlm_dst, "policy.vlm")
 
-    sd = load_file(str(d / WEIGHTS_NAME))
+    try:
+        sd = read_checkpoint_weights(d)
+    except ValueError as exc:
+        raise InitFromError(f"--init_from {d}: {exc}") from exc
     own = policy.state_dict()
     skip_vlm = bool(getattr(policy, "vlm_frozen", False))
     missing = [k for k in own if k not in sd and _group_of(k, groups) == "expert"

@@ -1,14 +1,18 @@
-"""The training loop.
+"""The training loop, in parts: :class:`Trainer` (setup, step, logging, evaluation, checkpointing).
 
 One explicit loop, in the spirit of nanoGPT's ``train.py``:
 
-    for step in range(start, steps):
-        set lr(step)                                  # warm-up + cosine
+    for step in range(start, steps):                  # Trainer.run
+        set lr(step)                                  # Trainer.step: warm-up + cosine
         for micro in range(grad_accum_steps):         # DDP syncs gradients on the last one
-            loss, metrics = policy(batch)             # bf16 autocast
+            loss, metrics = policy(batch)             # bf16 autocast; metrics stay device tensors
             backward(loss * weight[micro])            # valid steps of this micro-batch / global
         clip grad norm; optimizer.step()
-        log every log_every, evaluate every eval_every (no grad), checkpoint every ckpt_every
+        every log_every: Trainer.log (the only host read of the metrics), every eval_every:
+        Trainer.evaluate (no grad), every ckpt_every: Trainer.checkpoint
+
+The policy is anything with the :class:`~pointact.train.protocol.TrainablePolicy` members; it
+encodes its own context (the frozen-VLM feature cache is attached to it, not driven from here).
 
 Distribution goes through ``accelerate``: one process per GPU (``accelerate launch`` /
 ``torchrun``), DDP over NCCL, or over gloo for several CPU processes. The data order is a
@@ -40,9 +44,9 @@ from torch.utils.data import DataLoader
 
 from pointact.train.checkpoint import (
     CheckpointError,
+    LoadedCheckpoint,
     capture_rng_state,
     list_checkpoints,
-    load_model_weights,
     load_training_state,
     point_link,
     prune_checkpoints,
@@ -53,6 +57,7 @@ from pointact.train.checkpoint import (
 from pointact.train.config import TrainConfig, config_fingerprint, diff_dicts
 from pointact.train.loggers import make_logger
 from pointact.train.optim import build_optimizer, lr_at
+from pointact.train.protocol import TrainablePolicy, check_trainable_policy
 from pointact.train.sampler import GlobalBatchSampler, PositionSeededDataset
 from pointact.train.threads import apply_thread_policy
 
@@ -76,7 +81,7 @@ class TrainResult:
     best_checkpoint: Path | None
     stopped_early: bool = False  # a SIGTERM / SIGUSR1 ended the run (after writing a checkpoint)
     metrics: dict[str, float] = field(default_factory=dict)  # the last logged values
-    policy: nn.Module | None = None  # the trained (unwrapped) policy
+    policy: TrainablePolicy | None = None  # the trained (unwrapped) policy
 
 
 class _StopOnSignal:
@@ -156,35 +161,10 @@ def _policy_config_for_training(cfg: TrainConfig) -> Any:
     return policy_cfg
 
 
-def _enable_gradient_checkpointing(policy: nn.Module) -> None:
-    """For a policy passed in as an instance: its ``gradient_checkpointing_enable()`` or config switch."""
-    enable = getattr(policy, "gradient_checkpointing_enable", None)
-    if enable is not None:
-        enable()
-    elif hasattr(policy, "grad_ckpt"):
-        policy.grad_ckpt = True
-    else:
-        raise ValueError(
-            f"{type(policy).__name__} has no gradient_checkpointing_enable(); set --gradient_checkpointing=false"
-        )
-
-
-def _make_vlm_cache(cfg: TrainConfig, policy: nn.Module) -> Any:
-    """The frozen-VLM feature cache of ``cfg.vlm_cache_dir`` (``None`` when off)."""
-    if not cfg.vlm_cache_dir:
-        return None
-    backbone = getattr(policy, "vlm_backbone", None)
-    if backbone is None or not getattr(policy, "vlm_frozen", False):
-        raise ValueError("vlm_cache_dir needs a policy with a frozen VLM backbone; unset --vlm_cache_dir")
-    from pointact.vlm import VLMFeatureCache
-
-    return VLMFeatureCache(cfg.vlm_cache_dir, backbone)
-
-
 class _WithProcessor:
     """``save_pretrained`` of the policy plus the run's ``processor.json`` (its inference chain)."""
 
-    def __init__(self, policy: nn.Module, processor: Any) -> None:
+    def __init__(self, policy: TrainablePolicy, processor: Any) -> None:
         self.policy, self.processor = policy, processor
 
     def save_pretrained(self, directory: str | Path) -> Path:
@@ -195,7 +175,7 @@ class _WithProcessor:
 
 
 class _MetricWindow:
-    """Accumulates detached per-step metrics between log steps (no host sync until ``mean``)."""
+    """Accumulates detached per-step metrics between log steps on the device (no host sync until read)."""
 
     def __init__(self) -> None:
         self.sums: dict[str, torch.Tensor] = {}
@@ -222,7 +202,7 @@ def train(
     *,
     resume: bool = False,
     resume_from: str | Path | None = None,
-    policy: nn.Module | None = None,
+    policy: TrainablePolicy | None = None,
     dataset: Any = None,
     collate_fn: Callable | None = None,
     eval_fn: EvalFn | None = None,
@@ -233,8 +213,9 @@ def train(
     Args:
         cfg: the run configuration.
         resume: continue from ``<run_dir>/checkpoints/last`` (or ``resume_from``).
-        policy: a policy instance to train instead of ``make_policy(cfg.policy)``; it must honour
-            the policy contract (``forward(batch) -> (loss, metrics)``, ``save_pretrained``).
+        policy: a policy instance to train instead of ``make_policy(cfg.policy)``; an ``nn.Module``
+            with the :class:`~pointact.train.protocol.TrainablePolicy` members (every
+            ``pointact.policy.Policy`` has them).
         dataset / collate_fn: a map-style dataset of samples and its collate function, instead of
             the ones built from ``cfg.data``.
         eval_fn: periodic evaluation hook (see :data:`EvalFn`), every ``cfg.eval_every`` steps.
@@ -243,275 +224,382 @@ def train(
     Without ``resume``, a run directory that already holds checkpoints is refused (nothing is
     overwritten); with it, a checkpoint of another configuration is refused.
     """
-    from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs, InitProcessGroupKwargs, gather_object
+    trainer = Trainer(cfg, resume=resume, resume_from=resume_from, policy=policy, dataset=dataset,
+                      collate_fn=collate_fn, eval_fn=eval_fn, progress=progress)
+    return trainer.run()
 
-    accelerator = Accelerator(
-        cpu=cfg.cpu,
-        mixed_precision="no",  # autocast is explicit below
-        kwargs_handlers=[
-            DistributedDataParallelKwargs(find_unused_parameters=cfg.find_unused_parameters),
-            InitProcessGroupKwargs(timeout=datetime.timedelta(seconds=cfg.dist_timeout_s)),
-        ],
-    )
-    rank, world = accelerator.process_index, accelerator.num_processes
-    is_main = accelerator.is_main_process
-    device = accelerator.device
-    micro_bs = cfg.per_process_batch_size(world)
-    apply_thread_policy(cfg.num_workers, cfg.num_threads)  # cores left after the data workers
-    run_dir = cfg.run_dir
-    ckpt_root = run_dir / "checkpoints"
-    cfg_dict = cfg.to_dict()
 
-    # ---- resume point (read-only: nothing on disk changes before this succeeds) ----
-    loaded = None
-    if resume or resume_from is not None:
-        loaded = load_training_state(Path(resume_from) if resume_from is not None else _resume_path(ckpt_root))
-        diffs = diff_dicts(config_fingerprint(loaded.train_config), config_fingerprint(cfg_dict))
-        if diffs:
-            raise CheckpointError(
-                f"checkpoint {loaded.path} was written by another configuration:\n  "
-                + "\n  ".join(diffs[:20])
-                + "\nresume with the same experiment and overrides, or start a new run in another --output_dir"
+class Trainer:
+    """One training run of ``cfg`` in parts; :func:`train` is ``Trainer(...).run()``.
+
+    The constructor is the setup (resume point, data, policy, optimiser, RNG streams, logger), in
+    an order that exact resume depends on; :meth:`step` is one optimiser step without any host
+    synchronisation; :meth:`log`, :meth:`evaluate` and :meth:`checkpoint` run after the steps
+    their intervals name. Arguments as for :func:`train`.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        *,
+        resume: bool = False,
+        resume_from: str | Path | None = None,
+        policy: TrainablePolicy | None = None,
+        dataset: Any = None,
+        collate_fn: Callable | None = None,
+        eval_fn: EvalFn | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.cfg, self.eval_fn, self.progress = cfg, eval_fn, progress
+        self.accelerator = acc = _make_accelerator(cfg)
+        self.rank, self.world = acc.process_index, acc.num_processes
+        self.is_main, self.device = acc.is_main_process, acc.device
+        apply_thread_policy(cfg.num_workers, cfg.num_threads)  # cores left after the data workers
+        self.run_dir = cfg.run_dir
+        self.ckpt_root = self.run_dir / "checkpoints"
+        self.cfg_dict = cfg.to_dict()
+        self.loaded = self._resume_point(resume, resume_from)
+        self.start_step = int(self.loaded.state["step"]) if self.loaded else 0
+        self._open_run_dir()
+
+        seed_everything(cfg.seed)  # identical initial weights on every process
+        stats = None
+        if dataset is None:
+            dataset, built_collate, stats = build_training_data(cfg)
+            collate_fn = collate_fn or built_collate
+        self.processor = getattr(dataset, "processor", None)
+        if self.processor is None and self.is_main:
+            log.warning("the dataset has no processor: checkpoints get no processor.json, and evaluation / serving "
+                        "will rebuild it from train_config.json; build the dataset with pointact.data.make_dataset")
+        self.policy = self._build_policy(policy, dataset, stats)
+        self.model, self.optimizer = acc.prepare(self.policy, self._build_optimizer())
+        self._build_batches(dataset, collate_fn)
+        self._seed_model_rng()
+        self._build_reporting()
+
+    # ------------------------------------------------------------------------------ setup parts
+    def _resume_point(self, resume: bool, resume_from: str | Path | None) -> LoadedCheckpoint | None:
+        """The checkpoint to continue (read-only: nothing on disk changes before this succeeds), or None."""
+        if resume or resume_from is not None:
+            loaded = load_training_state(Path(resume_from) if resume_from is not None else _resume_path(self.ckpt_root))
+            diffs = diff_dicts(config_fingerprint(loaded.train_config), config_fingerprint(self.cfg_dict))
+            if diffs:
+                raise CheckpointError(
+                    f"checkpoint {loaded.path} was written by another configuration:\n  "
+                    + "\n  ".join(diffs[:20])
+                    + "\nresume with the same experiment and overrides, or start a new run in another --output_dir"
+                )
+            return loaded
+        if list_checkpoints(self.ckpt_root):
+            raise ValueError(
+                f"{self.ckpt_root} already holds checkpoints; pass --resume to continue that run, or choose another "
+                "--output_dir (nothing was overwritten)"
             )
-    elif list_checkpoints(ckpt_root):
-        raise ValueError(
-            f"{ckpt_root} already holds checkpoints; pass --resume to continue that run, or choose another "
-            "--output_dir (nothing was overwritten)"
+        return None
+
+    def _open_run_dir(self) -> None:
+        """Check the resume step, then (main process) clear interrupted writes and write ``train_config.json``."""
+        if self.start_step > self.cfg.steps:
+            raise ValueError(
+                f"checkpoint is at step {self.start_step}, beyond steps={self.cfg.steps}; raise --steps to continue"
+            )
+        self.accelerator.wait_for_everyone()
+        if self.is_main:
+            remove_stale_tmp(self.ckpt_root)
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / "train_config.json").write_text(self.cfg.to_json())
+
+    def _build_policy(self, policy: TrainablePolicy | None, dataset: Any, stats: dict[str, Any] | None) -> Any:
+        """The policy on the device: built (or given), with the data's statistics, ``init_from``, the
+        VLM feature cache and, when resuming, the checkpoint's weights."""
+        cfg = self.cfg
+        if policy is None:
+            from pointact.policy import make_policy
+
+            policy = make_policy(_policy_config_for_training(cfg))
+        else:
+            check_trainable_policy(policy)
+            if cfg.gradient_checkpointing:
+                policy.gradient_checkpointing_enable()
+        if stats is not None and self.loaded is None:
+            if policy.uses_feat_stats:
+                from pointact.data import compute_feature_stats
+
+                stats = {**stats, "feat": compute_feature_stats(dataset)}
+            policy.set_norm_stats(stats)
+        if cfg.init_from and self.loaded is None:  # fine-tuning: after the new data's statistics are set
+            from pointact.train.init_from import init_from_checkpoint
+
+            report = init_from_checkpoint(policy, cfg.init_from, train_config=self.cfg_dict, reinit=cfg.init_reinit)
+            if self.is_main:
+                report.write(self.run_dir)
+        cache_dir = cfg.vlm_cache_path
+        if cache_dir is not None:  # frozen VLM: the policy reads its training features through the cache
+            policy.attach_vlm_feature_cache(cache_dir)
+        if self.loaded is not None:
+            try:
+                policy.load_checkpoint_weights(self.loaded.path)
+            except ValueError as exc:
+                raise CheckpointError(
+                    f"cannot resume from {self.loaded.path}: {exc}; resume from an older checkpoint (pass its "
+                    "directory) or with the config that wrote it"
+                ) from exc
+        return policy.to(self.device)
+
+    def _build_optimizer(self) -> torch.optim.Optimizer:
+        """AdamW over the policy's trainable parameters, with the checkpoint's state when resuming."""
+        optimizer = build_optimizer(self.policy, self.cfg.optim)
+        if self.loaded is not None:
+            try:
+                optimizer.load_state_dict(self.loaded.optimizer)
+            except (ValueError, KeyError, RuntimeError) as exc:
+                raise CheckpointError(f"optimizer state of {self.loaded.path} does not fit this policy: {exc}") from exc
+        return optimizer
+
+    def _build_batches(self, dataset: Any, collate_fn: Callable | None) -> None:
+        """``self.sampler`` (the data position of every step) and ``self.batches`` (this process's micro-batches)."""
+        cfg = self.cfg
+        self.sampler = GlobalBatchSampler(
+            len(dataset),
+            cfg.global_batch_size,
+            world_size=self.world,
+            rank=self.rank,
+            grad_accum_steps=cfg.grad_accum_steps,
+            seed=cfg.seed,
+            start_step=self.start_step,
         )
-    start_step = int(loaded.state["step"]) if loaded else 0
-    if start_step > cfg.steps:
-        raise ValueError(f"checkpoint is at step {start_step}, beyond steps={cfg.steps}; raise --steps to continue")
-    accelerator.wait_for_everyone()
-    if is_main:
-        remove_stale_tmp(ckpt_root)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "train_config.json").write_text(cfg.to_json())
+        loader = DataLoader(
+            PositionSeededDataset(dataset, cfg.seed),
+            batch_sampler=self.sampler,
+            collate_fn=collate_fn,
+            num_workers=cfg.num_workers,
+            pin_memory=self.device.type == "cuda",
+            persistent_workers=cfg.num_workers > 0,
+        )
+        self.batches: Iterator = iter(loader)
 
-    # ---- data, policy, optimiser ----
-    seed_everything(cfg.seed)  # identical initial weights on every process
-    stats = None
-    if dataset is None:
-        dataset, built_collate, stats = build_training_data(cfg)
-        collate_fn = collate_fn or built_collate
-    processor = getattr(dataset, "processor", None)
-    if processor is None and is_main:
-        log.warning("the dataset has no processor: checkpoints get no processor.json, and evaluation / serving "
-                    "will rebuild it from train_config.json; build the dataset with pointact.data.make_dataset")
-    if policy is None:
-        from pointact.policy import make_policy
-
-        policy = make_policy(_policy_config_for_training(cfg))
-    elif cfg.gradient_checkpointing:
-        _enable_gradient_checkpointing(policy)
-    if stats is not None and loaded is None and hasattr(policy, "set_norm_stats"):
-        if getattr(policy, "uses_feat_stats", False):
-            from pointact.data import compute_feature_stats
-
-            stats = {**stats, "feat": compute_feature_stats(dataset)}
-        policy.set_norm_stats(stats)
-    if cfg.init_from and loaded is None:  # fine-tuning: after the new data's statistics are set
-        from pointact.train.init_from import init_from_checkpoint
-
-        report = init_from_checkpoint(policy, cfg.init_from, train_config=cfg_dict, reinit=cfg.init_reinit)
-        if is_main:
-            report.write(run_dir)
-    vlm_cache = _make_vlm_cache(cfg, policy)
-    if loaded is not None:
-        load_model_weights(policy, loaded.path)
-    policy.to(device)
-    optimizer = build_optimizer(policy, cfg.optim)
-    if loaded is not None:
-        try:
-            optimizer.load_state_dict(loaded.optimizer)
-        except (ValueError, KeyError, RuntimeError) as exc:
-            raise CheckpointError(f"optimizer state of {loaded.path} does not fit this policy: {exc}") from exc
-    model, optimizer = accelerator.prepare(policy, optimizer)
-
-    sampler = GlobalBatchSampler(
-        len(dataset),
-        cfg.global_batch_size,
-        world_size=world,
-        rank=rank,
-        grad_accum_steps=cfg.grad_accum_steps,
-        seed=cfg.seed,
-        start_step=start_step,
-    )
-    loader = DataLoader(
-        PositionSeededDataset(dataset, cfg.seed),
-        batch_sampler=sampler,
-        collate_fn=collate_fn,
-        num_workers=cfg.num_workers,
-        pin_memory=device.type == "cuda",
-        persistent_workers=cfg.num_workers > 0,
-    )
-    batches: Iterator = iter(loader)
-
-    # ---- RNG streams (model-side randomness: dropout, noise, shuffled orders) ----
-    if loaded is not None and len(loaded.rng) == world:
-        restore_rng_state(loaded.rng[rank])
-    else:
+    def _seed_model_rng(self) -> None:
+        """RNG streams of model-side randomness (dropout, noise, shuffled orders): the checkpoint's, or fresh."""
+        loaded = self.loaded
+        if loaded is not None and len(loaded.rng) == self.world:
+            restore_rng_state(loaded.rng[self.rank])
+            return
         if loaded is not None:
             log.warning(
                 "checkpoint was written by %d processes, resuming on %d: data order stays exact, RNG streams are "
                 "re-seeded",
                 len(loaded.rng),
-                world,
+                self.world,
             )
-        seed_everything(cfg.seed * 1000 + rank + 7919 * start_step)
+        seed_everything(self.cfg.seed * 1000 + self.rank + 7919 * self.start_step)
 
-    best = dict(loaded.state.get("best", {})) if loaded else {}
-    latest: dict[str, float] = {}
-    logger = (
-        make_logger(cfg.logger, run_dir, name=cfg.name, config=cfg_dict, project=cfg.wandb_project)
-        if is_main
-        else None
-    )
-    autocast = (
-        torch.autocast(device_type=device.type, dtype=torch.bfloat16)
-        if cfg.mixed_precision == "bf16"
-        else contextlib.nullcontext()
-    )
-    from tqdm.auto import tqdm
+    def _build_reporting(self) -> None:
+        """Best / latest metrics, the logger (main process), autocast, progress bar, metric window."""
+        cfg = self.cfg
+        self.best: dict[str, Any] = dict(self.loaded.state.get("best", {})) if self.loaded else {}
+        self.latest: dict[str, float] = {}
+        self.logger = (
+            make_logger(cfg.logger, self.run_dir, name=cfg.name, config=self.cfg_dict, project=cfg.wandb_project)
+            if self.is_main
+            else None
+        )
+        self.autocast = (
+            torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+            if cfg.mixed_precision == "bf16"
+            else contextlib.nullcontext()
+        )
+        from tqdm.auto import tqdm
 
-    bar = tqdm(total=cfg.steps, initial=start_step, disable=not (is_main and progress), dynamic_ncols=True, desc=cfg.name)
-    window = _MetricWindow()
-    grad_norm: torch.Tensor | None = None
-    last_ckpt = best_ckpt = None
-    t_window, steps_in_window, paused_s = time.perf_counter(), 0, 0.0
-    log.info(
-        "training %s: steps %d -> %d, global batch %d = %d processes x %d micro x %d accumulation, device %s",
-        cfg.name, start_step, cfg.steps, cfg.global_batch_size, world, micro_bs, cfg.grad_accum_steps, device,
-    )  # fmt: skip
+        self.bar = tqdm(total=cfg.steps, initial=self.start_step, disable=not (self.is_main and self.progress),
+                        dynamic_ncols=True, desc=cfg.name)
+        self.window = _MetricWindow()
+        self.grad_norm: torch.Tensor | None = None  # of the last step, a device tensor until logged
+        self.last_ckpt: Path | None = None
+        self._restart_window()
 
-    done, stopped = start_step, False
-    with _StopOnSignal() as stopper:
-        model.train()
-        for step in range(start_step, cfg.steps):
-            lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            micro_batches = [next(batches) for _ in range(cfg.grad_accum_steps)]
-            loss_weights = _loss_weights(micro_batches, accelerator)
-            for micro, batch in enumerate(micro_batches):
-                if vlm_cache is not None:  # frozen VLM: features read from / written to the cache
-                    batch["vlm_tokens"], batch["vlm_mask"] = vlm_cache.encode(batch["images"], batch["instruction"])
-                batch = _to_device(batch, device)
-                last_micro = micro == cfg.grad_accum_steps - 1
-                with contextlib.nullcontext() if last_micro else accelerator.no_sync(model):
-                    with autocast:
-                        loss, metrics = model(batch)
-                    accelerator.backward(loss * loss_weights[micro])
-                window.add({"loss": loss, **{k: v for k, v in metrics.items() if k != "loss"}})
-            if cfg.optim.grad_clip_norm > 0:
-                grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip_norm)
-            optimizer.step()
-            optimizer.zero_grad(set_to_none=True)
-            done = step + 1
-            steps_in_window += 1
-            bar.update(1)
+    def _restart_window(self) -> None:
+        """Start a new timing window (evaluation / checkpoint time inside it is subtracted)."""
+        self.t_window, self.steps_in_window, self.paused_s = time.perf_counter(), 0, 0.0
 
-            if done % cfg.log_every == 0 or done == cfg.steps:
-                keys, means = window.means(device)
-                means = accelerator.reduce(means, reduction="mean")
-                dt = time.perf_counter() - t_window - paused_s  # evaluation / checkpoint time excluded
-                latest.update({f"train/{k}": float(v) for k, v in zip(keys, means.cpu().tolist())})
-                if not math.isfinite(latest["train/loss"]):
-                    raise FloatingPointError(
-                        f"the training loss is {latest['train/loss']} at step {done}; no checkpoint was written for "
-                        "it. Lower --optim.lr, keep --optim.grad_clip_norm > 0 or try --mixed_precision=no, then "
-                        "--resume from the last good checkpoint"
-                    )
-                latest["train/lr"] = lr
-                if grad_norm is not None:
-                    latest["train/grad_norm"] = float(grad_norm)
-                latest["perf/samples_per_s"] = steps_in_window * cfg.global_batch_size / max(dt, 1e-9)
-                latest["perf/s_per_step"] = dt / steps_in_window
-                if logger is not None:
-                    logger.log(dict(latest), done)
-                bar.set_postfix(loss=f"{latest['train/loss']:.4g}", lr=f"{lr:.2e}", sps=f"{latest['perf/samples_per_s']:.1f}")
-                if is_main and not progress:  # no bar: the same figures as a log line
-                    log.info("step %d/%d  loss %.4g  lr %.2e  %.1f samples/s", done, cfg.steps, latest["train/loss"], lr,
-                             latest["perf/samples_per_s"])
-                window.reset()
-                t_window, steps_in_window, paused_s = time.perf_counter(), 0, 0.0
-
-            t_pause = time.perf_counter()
-            if eval_fn is not None and cfg.eval_every and done % cfg.eval_every == 0:
-                results = _run_eval(eval_fn, accelerator.unwrap_model(model), done) if is_main else {}
-                latest.update({f"eval/{k}": float(v) for k, v in results.items()})
-                if logger is not None and results:
-                    logger.log({f"eval/{k}": float(v) for k, v in results.items()}, done)
-                accelerator.wait_for_everyone()
-
-            stop = stopper.requested
-            if world > 1:  # every process must agree to stop at the same step
+    # ------------------------------------------------------------------------------ the loop
+    def run(self) -> TrainResult:
+        """Optimiser steps from the resume point to ``cfg.steps``; stops early (with a checkpoint) on a signal."""
+        cfg = self.cfg
+        log.info(
+            "training %s: steps %d -> %d, global batch %d = %d processes x %d micro x %d accumulation, device %s",
+            cfg.name, self.start_step, cfg.steps, cfg.global_batch_size, self.world,
+            cfg.per_process_batch_size(self.world), cfg.grad_accum_steps, self.device,
+        )  # fmt: skip
+        done, stopped = self.start_step, False
+        with _StopOnSignal() as stopper:
+            self.model.train()
+            for step in range(self.start_step, cfg.steps):
+                lr = self.step(step)
+                done = step + 1
+                if done % cfg.log_every == 0 or done == cfg.steps:
+                    self.log(done, lr)
+                t_pause = time.perf_counter()
+                if self.eval_fn is not None and cfg.eval_every and done % cfg.eval_every == 0:
+                    self.evaluate(done)
+                stop = self._agree_to_stop(stopper.requested)
+                if done % cfg.ckpt_every == 0 or done == cfg.steps or stop:
+                    self.checkpoint(done, lr)
+                self.paused_s += time.perf_counter() - t_pause
                 if stop:
-                    accelerator.set_trigger()
-                stop = accelerator.check_trigger()
+                    log.warning("stopped by a signal after step %d (checkpoint written); continue with --resume", done)
+                    stopped = True
+                    break
+        return self._finish(done, stopped)
 
-            if done % cfg.ckpt_every == 0 or done == cfg.steps or stop:
-                rng_states = gather_object([capture_rng_state()])
-                if is_main:
-                    value = latest.get(cfg.best_metric)
-                    improved = value is not None and (
-                        "value" not in best
-                        or (value < best["value"] if cfg.best_mode == "min" else value > best["value"])
-                    )
-                    if improved:
-                        best = {"metric": cfg.best_metric, "mode": cfg.best_mode, "value": value, "step": done}
-                    state = {
-                        "step": done,
-                        "world_size": world,
-                        "global_batch_size": cfg.global_batch_size,
-                        "data_position": sampler.data_position(done),
-                        "scheduler": {"next_lr": lr_at(done, cfg.optim, cfg.schedule, cfg.steps), "last_lr": lr},
-                        "best": best,
-                        "metrics": latest,
-                    }
-                    last_ckpt = write_checkpoint(
-                        ckpt_root,
-                        done,
-                        policy=_WithProcessor(accelerator.unwrap_model(model), processor),
-                        optimizer_state=optimizer.state_dict(),
-                        rng_states=rng_states,
-                        state=state,
-                        train_config=cfg_dict,
-                    )
-                    point_link(ckpt_root, "last", last_ckpt)
-                    if improved:
-                        point_link(ckpt_root, "best", last_ckpt)
-                    prune_checkpoints(ckpt_root, cfg.keep_last_n)
-                    log.info("saved checkpoint %s", last_ckpt)
-                accelerator.wait_for_everyone()
-            paused_s += time.perf_counter() - t_pause
-            if stop:
-                log.warning("stopped by a signal after step %d (checkpoint written); continue with --resume", done)
-                stopped = True
-                break
+    def step(self, step: int) -> float:
+        """Optimiser step ``step`` (0-based) over ``grad_accum_steps`` micro-batches; returns its learning rate.
 
-    bar.close()
-    if logger is not None:
-        logger.close()
-    if (ckpt_root / "best").is_symlink():
-        best_ckpt = (ckpt_root / "best").resolve()
-    if last_ckpt is None and (ckpt_root / "last").is_symlink():
-        last_ckpt = (ckpt_root / "last").resolve()
-    return TrainResult(
-        step=done,
-        stopped_early=stopped,
-        run_dir=run_dir,
-        last_checkpoint=last_ckpt,
-        best_checkpoint=best_ckpt,
-        metrics=latest,
-        policy=accelerator.unwrap_model(model),
+        Reads nothing back from the device: the metrics go into the window as tensors.
+        """
+        cfg, acc = self.cfg, self.accelerator
+        lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        micro_batches = [next(self.batches) for _ in range(cfg.grad_accum_steps)]
+        loss_weights = _loss_weights(micro_batches, acc)
+        for micro, batch in enumerate(micro_batches):
+            batch = _to_device(batch, self.device)
+            last_micro = micro == cfg.grad_accum_steps - 1
+            with contextlib.nullcontext() if last_micro else acc.no_sync(self.model):
+                with self.autocast:
+                    loss, metrics = self.model(batch)
+                acc.backward(loss * loss_weights[micro])
+            self.window.add({"loss": loss, **{k: v for k, v in metrics.items() if k != "loss"}})
+        if cfg.optim.grad_clip_norm > 0:
+            self.grad_norm = acc.clip_grad_norm_(self.model.parameters(), cfg.optim.grad_clip_norm)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.steps_in_window += 1
+        self.bar.update(1)
+        return lr
+
+    def log(self, done: int, lr: float) -> None:
+        """Average the window over steps and processes, read it on the host (the one sync), log it."""
+        cfg = self.cfg
+        keys, means = self.window.means(self.device)
+        means = self.accelerator.reduce(means, reduction="mean")
+        dt = time.perf_counter() - self.t_window - self.paused_s  # evaluation / checkpoint time excluded
+        latest = self.latest
+        latest.update({f"train/{k}": float(v) for k, v in zip(keys, means.cpu().tolist())})
+        if not math.isfinite(latest["train/loss"]):
+            raise FloatingPointError(
+                f"the training loss is {latest['train/loss']} at step {done}; no checkpoint was written for "
+                "it. Lower --optim.lr, keep --optim.grad_clip_norm > 0 or try --mixed_precision=no, then "
+                "--resume from the last good checkpoint"
+            )
+        latest["train/lr"] = lr
+        if self.grad_norm is not None:
+            latest["train/grad_norm"] = float(self.grad_norm)
+        latest["perf/samples_per_s"] = self.steps_in_window * cfg.global_batch_size / max(dt, 1e-9)
+        latest["perf/s_per_step"] = dt / self.steps_in_window
+        if self.logger is not None:
+            self.logger.log(dict(latest), done)
+        self.bar.set_postfix(loss=f"{latest['train/loss']:.4g}", lr=f"{lr:.2e}", sps=f"{latest['perf/samples_per_s']:.1f}")
+        if self.is_main and not self.progress:  # no bar: the same figures as a log line
+            log.info("step %d/%d  loss %.4g  lr %.2e  %.1f samples/s", done, cfg.steps, latest["train/loss"], lr,
+                     latest["perf/samples_per_s"])
+        self.window.reset()
+        self._restart_window()
+
+    def evaluate(self, done: int) -> None:
+        """``eval_fn`` on the main process (the others wait); its results are logged with an ``eval/`` prefix."""
+        acc = self.accelerator
+        results = _run_eval(self.eval_fn, acc.unwrap_model(self.model), done) if self.is_main else {}
+        self.latest.update({f"eval/{k}": float(v) for k, v in results.items()})
+        if self.logger is not None and results:
+            self.logger.log({f"eval/{k}": float(v) for k, v in results.items()}, done)
+        acc.wait_for_everyone()
+
+    def _agree_to_stop(self, requested: bool) -> bool:
+        """Whether to stop after this step: every process must agree to stop at the same one."""
+        if self.world == 1:
+            return requested
+        if requested:
+            self.accelerator.set_trigger()
+        return self.accelerator.check_trigger()
+
+    def checkpoint(self, done: int, lr: float) -> None:
+        """Write checkpoint ``done`` (main process; every process's RNG states), move ``last`` / ``best``, prune."""
+        from accelerate.utils import gather_object
+
+        cfg, acc = self.cfg, self.accelerator
+        rng_states = gather_object([capture_rng_state()])
+        if self.is_main:
+            value = self.latest.get(cfg.best_metric)
+            best = self.best
+            improved = value is not None and (
+                "value" not in best or (value < best["value"] if cfg.best_mode == "min" else value > best["value"])
+            )
+            if improved:
+                self.best = {"metric": cfg.best_metric, "mode": cfg.best_mode, "value": value, "step": done}
+            state = {
+                "step": done,
+                "world_size": self.world,
+                "global_batch_size": cfg.global_batch_size,
+                "data_position": self.sampler.data_position(done),
+                "scheduler": {"next_lr": lr_at(done, cfg.optim, cfg.schedule, cfg.steps), "last_lr": lr},
+                "best": self.best,
+                "metrics": self.latest,
+            }
+            self.last_ckpt = write_checkpoint(
+                self.ckpt_root,
+                done,
+                policy=_WithProcessor(acc.unwrap_model(self.model), self.processor),
+                optimizer_state=self.optimizer.state_dict(),
+                rng_states=rng_states,
+                state=state,
+                train_config=self.cfg_dict,
+            )
+            point_link(self.ckpt_root, "last", self.last_ckpt)
+            if improved:
+                point_link(self.ckpt_root, "best", self.last_ckpt)
+            prune_checkpoints(self.ckpt_root, cfg.keep_last_n)
+            log.info("saved checkpoint %s", self.last_ckpt)
+        acc.wait_for_everyone()
+
+    def _finish(self, done: int, stopped: bool) -> TrainResult:
+        self.bar.close()
+        if self.logger is not None:
+            self.logger.close()
+        best_ckpt = (self.ckpt_root / "best").resolve() if (self.ckpt_root / "best").is_symlink() else None
+        last_ckpt = self.last_ckpt
+        if last_ckpt is None and (self.ckpt_root / "last").is_symlink():
+            last_ckpt = (self.ckpt_root / "last").resolve()
+        return TrainResult(
+            step=done,
+            stopped_early=stopped,
+            run_dir=self.run_dir,
+            last_checkpoint=last_ckpt,
+            best_checkpoint=best_ckpt,
+            metrics=self.latest,
+            policy=self.accelerator.unwrap_model(self.model),
+        )
+
+
+def _make_accelerator(cfg: TrainConfig) -> Any:
+    """The run's ``accelerate.Accelerator`` (DDP options and collective timeout from ``cfg``)."""
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs, InitProcessGroupKwargs
+
+    return Accelerator(
+        cpu=cfg.cpu,
+        mixed_precision="no",  # autocast is explicit (Trainer.autocast)
+        kwargs_handlers=[
+            DistributedDataParallelKwargs(find_unused_parameters=cfg.find_unused_parameters),
+            InitProcessGroupKwargs(timeout=datetime.timedelta(seconds=cfg.dist_timeout_s)),
+        ],
     )
 
 
-def _valid_steps(batch: Any) -> float:
-    """Valid (unpadded) chunk steps of a collated batch: the count its policy's loss is averaged over."""
+def _valid_steps(batch: Any) -> torch.Tensor:
+    """Valid (unpadded) chunk steps of a collated batch, int64 ``()``: the count its policy's loss is averaged over."""
     pad = batch.get("action_is_pad") if isinstance(batch, dict) else None
-    return float((~pad).sum()) if isinstance(pad, torch.Tensor) else 1.0
+    return (~pad).sum() if isinstance(pad, torch.Tensor) else torch.tensor(1)
 
 
 def _loss_weights(micro_batches: list[Any], accelerator: Any) -> torch.Tensor:
@@ -523,7 +611,7 @@ def _loss_weights(micro_batches: list[Any], accelerator: Any) -> torch.Tensor:
     makes the step's gradient that of one mean over every valid step of the global batch, as one
     process computes it, whatever the split. Without padding this is ``1 / grad_accum_steps``.
     """
-    counts = torch.tensor([_valid_steps(b) for b in micro_batches], device=accelerator.device)
+    counts = torch.stack([_valid_steps(b) for b in micro_batches]).to(accelerator.device, torch.float32)
     total = counts.sum()
     if accelerator.num_processes > 1:
         total = accelerator.reduce(total, reduction="sum")
@@ -542,7 +630,7 @@ def _resume_path(ckpt_root: Path) -> Path:
     return last  # load_training_state explains that there is nothing to resume
 
 
-def _run_eval(eval_fn: EvalFn, policy: nn.Module, step: int) -> dict[str, float]:
+def _run_eval(eval_fn: EvalFn, policy: Any, step: int) -> dict[str, float]:
     """Run ``eval_fn`` in eval mode, without gradients and without touching the training RNG streams."""
     py_state, np_state = random.getstate(), np.random.get_state()
     devices = [torch.cuda.current_device()] if torch.cuda.is_available() and torch.cuda.is_initialized() else []
