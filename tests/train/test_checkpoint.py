@@ -150,3 +150,14 @@ def test_nan_loss_stops_before_checkpointing_it(tmp_path):
     with pytest.raises(FloatingPointError, match="loss is nan at step 5"):
         train(cfg, policy=GoesNaN(cfg.policy), dataset=TinyDataset(), collate_fn=tiny_collate)
     assert (tmp_path / "checkpoints/last").resolve().name == "step_00000003"
+
+
+def test_a_policy_without_the_protocol_members_is_refused_by_name(tmp_path):
+    """``train(policy=...)`` checks the TrainablePolicy members up front (no duck-typing mid-run)."""
+    from pointact.train import TrainablePolicy
+
+    cfg = tiny_train_config(tmp_path)
+    assert isinstance(TinyPolicy(cfg.policy), TrainablePolicy)
+    with pytest.raises(TypeError, match=r"Linear cannot be trained: it has no .*load_checkpoint_weights, save_pretrained"):
+        train(cfg, policy=torch.nn.Linear(2, 2), dataset=TinyDataset(), collate_fn=tiny_collate)
+    assert not (tmp_path / "checkpoints").exists()

@@ -2,7 +2,8 @@
 
 Public API: ``TrainConfig``, ``OptimConfig``, ``ScheduleConfig`` (torch-free configs);
 ``get_config(name, overrides)``, ``list_experiments()``, ``EXPERIMENTS`` (the registry);
-``apply_overrides``; ``train(cfg, ...) -> TrainResult``; ``CheckpointError``.
+``apply_overrides``; ``train(cfg, ...) -> TrainResult`` (``Trainer(cfg, ...).run()``, the loop in parts);
+``TrainablePolicy`` (what the trainer needs from a policy); ``CheckpointError``.
 Names load lazily: ``from pointact.train import TrainConfig`` imports no torch.
 """
 
@@ -20,6 +21,8 @@ _WHERE = {
     "EXPERIMENTS": "experiments",
     "apply_overrides": "overrides",
     "train": "trainer",
+    "Trainer": "trainer",
+    "TrainablePolicy": "protocol",
     "TrainResult": "trainer",
     "EvalFn": "trainer",
     "CheckpointError": "checkpoint",

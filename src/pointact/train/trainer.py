@@ -197,18 +197,22 @@ class _MetricWindow:
         self.sums, self.count = {}, 0
 
 
-def train(
-    cfg: TrainConfig,
-    *,
-    resume: bool = False,
-    resume_from: str | Path | None = None,
-    policy: TrainablePolicy | None = None,
-    dataset: Any = None,
-    collate_fn: Callable | None = None,
-    eval_fn: EvalFn | None = None,
-    progress: bool = True,
-) -> TrainResult:
-    """Train ``cfg``; returns when ``cfg.steps`` optimiser steps are done.
+def train(cfg: TrainConfig, **options: Any) -> TrainResult:
+    """Train ``cfg``; returns when ``cfg.steps`` optimiser steps are done: ``Trainer(cfg, **options).run()``.
+
+    ``options``: ``resume``, ``resume_from``, ``policy``, ``dataset``, ``collate_fn``, ``eval_fn``,
+    ``progress``, see :class:`Trainer`.
+    """
+    return Trainer(cfg, **options).run()
+
+
+class Trainer:
+    """One training run of ``cfg`` in parts; :func:`train` is ``Trainer(...).run()``.
+
+    The constructor is the setup (resume point, data, policy, optimiser, RNG streams, logger), in
+    an order that exact resume depends on; :meth:`step` is one optimiser step without any host
+    synchronisation; :meth:`log`, :meth:`evaluate` and :meth:`checkpoint` run after the steps
+    their intervals name.
 
     Args:
         cfg: the run configuration.
@@ -223,19 +227,6 @@ def train(
 
     Without ``resume``, a run directory that already holds checkpoints is refused (nothing is
     overwritten); with it, a checkpoint of another configuration is refused.
-    """
-    trainer = Trainer(cfg, resume=resume, resume_from=resume_from, policy=policy, dataset=dataset,
-                      collate_fn=collate_fn, eval_fn=eval_fn, progress=progress)
-    return trainer.run()
-
-
-class Trainer:
-    """One training run of ``cfg`` in parts; :func:`train` is ``Trainer(...).run()``.
-
-    The constructor is the setup (resume point, data, policy, optimiser, RNG streams, logger), in
-    an order that exact resume depends on; :meth:`step` is one optimiser step without any host
-    synchronisation; :meth:`log`, :meth:`evaluate` and :meth:`checkpoint` run after the steps
-    their intervals name. Arguments as for :func:`train`.
     """
 
     def __init__(
