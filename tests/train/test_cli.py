@@ -46,9 +46,9 @@ def test_cli_trains_the_demo_experiment_and_resumes_exactly(tmp_path, capsys, ca
     store = write_tiny_store(tmp_path / "mw.zarr", cams=("corner4", "corner2"), gripper_action=True)
     common = [
         f"--data.root={store}", "--schedule.decay=constant", "--schedule.warmup_steps=0", "--global_batch_size=2",
-        "--policy.point_cloud.max_points=64", "--data.point_cloud.max_points=64", "--logger=none", "--num_workers=0",
+        "--policy.point_cloud.max_points=64", "--logger=none", "--num_workers=0",  # the data side reads the policy's
         "--log_every=1", "--ckpt_every=1", "--cpu",
-        *[f"--{s}.point_cloud.workspace_{m}={v}" for s in ("policy", "data") for m, v in (("min", "-1,-1,-1"), ("max", "1,1,1"))],
+        *[f"--policy.point_cloud.workspace_{m}={v}" for m, v in (("min", "-1,-1,-1"), ("max", "1,1,1"))],
     ]  # fmt: skip
     capsys.readouterr()
     with caplog.at_level("INFO", logger="pointact.train.trainer"):

@@ -245,6 +245,7 @@ class Trainer:
         self.accelerator = acc = _make_accelerator(cfg)
         self.rank, self.world = acc.process_index, acc.num_processes
         self.is_main, self.device = acc.is_main_process, acc.device
+        self.micro_batch_size = cfg.per_process_batch_size(self.world)  # refuses an indivisible global batch first
         apply_thread_policy(cfg.num_workers, cfg.num_threads)  # cores left after the data workers
         self.run_dir = cfg.run_dir
         self.ckpt_root = self.run_dir / "checkpoints"
@@ -419,7 +420,7 @@ class Trainer:
         log.info(
             "training %s: steps %d -> %d, global batch %d = %d processes x %d micro x %d accumulation, device %s",
             cfg.name, self.start_step, cfg.steps, cfg.global_batch_size, self.world,
-            cfg.per_process_batch_size(self.world), cfg.grad_accum_steps, self.device,
+            self.micro_batch_size, cfg.grad_accum_steps, self.device,
         )  # fmt: skip
         done, stopped = self.start_step, False
         with _StopOnSignal() as stopper:
