@@ -101,7 +101,7 @@ def test_observation_geometry_and_orientation(spatial_env):
     from pointact.geometry.camera import project_points
 
     env = spatial_env
-    obs, info = env.reset(init_state_id=0)
+    obs, info = env.reset(seed=0)
     assert info["instruction"] == obs["instruction"] and "black bowl" in obs["instruction"]
     img, depth = obs["images"]["agentview"], obs["depths"]["agentview"]
     assert img.shape == (256, 256, 3) and img.dtype == np.uint8 and depth.dtype == np.float32
@@ -138,7 +138,7 @@ def test_observation_geometry_and_orientation(spatial_env):
 @needs_libero
 def test_actions_move_the_end_effector(spatial_env):
     env = spatial_env
-    env.reset(init_state_id=1)
+    env.reset(seed=1)
     start, _ = env.eef_pose()
     for _ in range(8):
         env.step(np.array([1.0, 0, 0, 0, 0, 0, -1]), render=False)
@@ -159,16 +159,18 @@ def test_policy_in_the_loop_resumable_jsonl(tmp_path):
                   max_steps=16, replan_steps=8, videos_per_task=1, progress=False)
     res = evaluate_libero(None, **kwargs)
     assert len(calls) == 2  # 16 steps, a new chunk every 8
-    assert res["episodes"] == 1 and res["protocol"]["replan_steps"] == 8
+    assert len(res["episodes"]) == 1 and res["protocol"]["n_action_steps"] == 8
+    assert res["protocol"]["max_steps"] == 16 and res["env"]["suite"] == "libero_spatial"
     lines = (out / EPISODES_FILE).read_text().splitlines()
     rec = json.loads(lines[0])
-    assert rec["task_id"] == 0 and rec["init_state_id"] == 0 and rec["steps"] == 16 and rec["num_inferences"] == 2
+    assert rec["task_id"] == 0 and rec["init_state_id"] == 0 and rec["seed"] == 0
+    assert rec["steps"] == 16 and rec["chunks"] == 2
     assert (out / "results.json").is_file() and (out / "success.png").is_file() and rec["video"].endswith(".mp4")
     obs = calls[0]
     assert obs["state"].shape == (8,) and obs["images"]["agentview"].shape == (256, 256, 3)
     # resume: the finished episode is not run again
     again = evaluate_libero(None, **kwargs)
-    assert len(calls) == 2 and again["episodes"] == 1
+    assert len(calls) == 2 and len(again["episodes"]) == 1
     assert len((out / EPISODES_FILE).read_text().splitlines()) == 1
 
 
@@ -206,7 +208,7 @@ def write_libero_hdf5(path, env, n_steps=8):
         data.attrs["bddl_file_name"] = f"chiliocosm/bddl_files/libero_spatial/{env.task_name}.bddl"
         total = 0
         for k, teleport in enumerate([True, False]):
-            env.reset(init_state_id=k)
+            env.reset(seed=k)
             states, actions, obs_log = [], [], {"agentview_rgb": [], "ee_pos": [], "gripper_states": []}
             for t in range(n_steps):
                 states.append(env.get_state())
@@ -299,6 +301,6 @@ def test_checkpoint_eval_with_worker_processes(tmp_path):
     res = evaluate_libero(ckpt, **kwargs)
     lines = [json.loads(x) for x in (tmp_path / "eval" / EPISODES_FILE).read_text().splitlines()]
     assert sorted(r["init_state_id"] for r in lines) == [0, 1, 2] and all(r["steps"] == 8 for r in lines)
-    assert res["episodes"] == 3 and "table" in res
-    assert evaluate_libero(ckpt, **kwargs)["episodes"] == 3  # resumed: nothing reruns
+    assert len(res["episodes"]) == 3 and "table" in res
+    assert len(evaluate_libero(ckpt, **kwargs)["episodes"]) == 3  # resumed: nothing reruns
     assert len((tmp_path / "eval" / EPISODES_FILE).read_text().splitlines()) == 3

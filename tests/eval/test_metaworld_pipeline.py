@@ -5,6 +5,7 @@ Uses a task outside the demo suite, so it also shows the pipeline takes any Meta
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -28,7 +29,7 @@ TASK = "coffee-button"  # not in the demo suite
 def test_collect_train_evaluate_end_to_end(tmp_path):
     from pointact.data.store import EpisodeStore
     from pointact.envs.collect import collect_metaworld
-    from pointact.eval.metaworld import evaluate_metaworld, format_results_table
+    from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_metaworld, format_results_table
     from pointact.train.experiments import get_config
     from pointact.train.trainer import train
 
@@ -49,8 +50,8 @@ def test_collect_train_evaluate_end_to_end(tmp_path):
     assert (ckpt / "config.json").is_file()
 
     out = tmp_path / "eval"
-    res = evaluate_metaworld(ckpt, [TASK], 1, out_dir=out, max_episode_steps=24, videos_per_task=1,
-                             progress=False)
+    protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=1, max_steps=24, videos_per_task=1)
+    res = evaluate_metaworld(ckpt, [TASK], protocol, out_dir=out, progress=False)
     r = res["tasks"][TASK]
     assert r["trials"] == 1 and r["seeds"] == [EVAL_SEED_BASE]
     assert 1 <= r["steps_per_episode"][0] <= 24
@@ -60,23 +61,37 @@ def test_collect_train_evaluate_end_to_end(tmp_path):
     assert saved["env"]["image_size"] == 64, "eval must use the cameras / image size the data was recorded with"
     assert (out / "success.png").is_file() and len(r["videos"]) == 1
     assert TASK in format_results_table(res)
+    assert saved["env"]["tasks"] == [TASK] and saved["protocol"]["max_steps"] == 24
+    (episode,) = saved["episodes"]
+    assert episode["seed"] == EVAL_SEED_BASE and episode["steps"] == r["steps_per_episode"][0]
+    assert episode["chunks"] == -(-episode["steps"] // saved["protocol"]["n_action_steps"])
 
 
 def test_expert_through_the_harness_solves_an_arbitrary_task(tmp_path):
-    """The harness's rollout / statistics logic with a known-good controller (the scripted expert)."""
-    from pointact.eval.metaworld import EvalConfig, evaluate_chunk_fn, expert_chunk_fn
+    """The rollout loop / statistics with a known-good actor (the scripted expert), then a chunk
+    function that does nothing: it never succeeds, runs to the step limit, replans every 4 steps."""
+    from pointact.eval.metaworld import METAWORLD_PROTOCOL, ExpertActor, evaluate_actor
+    from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy
 
-    cfg = EvalConfig(tasks=("plate-slide",), episodes_per_task=2, batch_envs=2, videos_per_task=0,
-                     env=MetaWorldEnvConfig(image_size=32, cameras=("corner4",)))
-    res = evaluate_chunk_fn(expert_chunk_fn(1), cfg, n_action_steps=1, progress=False, label="expert")
+    env = MetaWorldEnvConfig(image_size=32, cameras=("corner4",))
+    protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=2, parallel_envs=2, videos_per_task=0)
+    res = evaluate_actor(ExpertActor(), ["plate-slide"], protocol, env=env, progress=False, label="expert")
     assert res["tasks"]["plate-slide"]["successes"] == 2
-    # a do-nothing controller never succeeds and runs to the step limit
-    cfg_short = EvalConfig(tasks=("plate-slide",), episodes_per_task=2, batch_envs=2, videos_per_task=0,
-                           env=MetaWorldEnvConfig(image_size=32, cameras=("corner4",), max_episode_steps=16))
-    res0 = evaluate_chunk_fn(lambda obs, envs: np.zeros((len(envs), 8, 4), np.float32), cfg_short,
-                             n_action_steps=4, progress=False, label="zeros")
+    assert res["env"]["tasks"] == ["plate-slide"] and res["protocol"]["parallel_envs"] == 2
+    seen: list[int] = []
+
+    def zeros(observations):
+        seen.append(len(observations))
+        assert all("depths" in o for o in observations)  # replanning steps render the cameras
+        return np.zeros((len(observations), 8, 4), np.float32)
+
+    short = dataclasses.replace(protocol, max_steps=16)
+    res0 = evaluate_actor(ChunkActor(ChunkFunctionPolicy(zeros, 4)), ["plate-slide"], short, env=env,
+                          progress=False, label="zeros", n_action_steps=4)
     assert res0["tasks"]["plate-slide"]["successes"] == 0
     assert res0["tasks"]["plate-slide"]["steps_per_episode"] == [16, 16]
+    assert seen == [2, 2, 2, 2]  # both envs batched, a new chunk every 4 of the 16 steps
+    assert [e["chunks"] for e in res0["episodes"]] == [4, 4] and res0["protocol"]["n_action_steps"] == 4
 
 
 @pytest.mark.slow

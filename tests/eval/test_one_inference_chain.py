@@ -100,7 +100,6 @@ def _tiny_policy(state_dim: int, action_dim: int, point_cloud):
 def _three_ways(policy, data: DataConfig, frames: list[int], live_obs: dict | None, ckpt):
     """Build every frame's batch (a) by the dataset, (b) by the eval path, (c) through the server; compare."""
     from pointact.data import make_dataset
-    from pointact.eval.metaworld import policy_chunk_fn
 
     ds = make_dataset(data, train=False, policy_config=policy.config)  # the training dataset, augmentation off
     policy.save_pretrained(ckpt)
@@ -112,8 +111,11 @@ def _three_ways(policy, data: DataConfig, frames: list[int], live_obs: dict | No
     seen: list[dict] = []
     batch_fn = model.batch
     model.batch = lambda observations: seen.append(batch_fn(observations)) or seen[-1]
-    chunks = policy_chunk_fn(model)(raw, [])  # the eval harness' chunk function, one batched call per wave
+    model.reset(len(raw))  # the eval harness' ChunkActor: one batched call for every env that replans
+    first_actions = model.select_action(raw)
     whole = seen[0]
+    chunks = model.predict_batch(whole)
+    np.testing.assert_array_equal(first_actions, chunks[:, 0])
     offsets = [0, *whole["offset"].tolist()]
     for j, (frame, w) in enumerate(zip(frames, want)):
         one = {k: whole[k][j : j + 1] for k in ("state", "images", "instruction")}
@@ -185,7 +187,7 @@ def test_libero_frame_batches_the_same_in_training_eval_and_serving(tmp_path):
 
     env = LiberoEnv(LiberoEnvConfig(suite="spatial", task_id=0, image_size=128))
     try:
-        obs, _ = env.reset(init_state_id=0)
+        obs, _ = env.reset(seed=0)
     finally:
         env.close()
     store = tmp_path / "libero"

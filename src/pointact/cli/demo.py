@@ -24,10 +24,13 @@ logger = logging.getLogger(__name__)
 
 #: Successful expert episodes collected per task.
 DEFAULT_EPISODES = 25
-#: Evaluation episodes per task.
-DEFAULT_EVAL_EPISODES = 20
-#: Evaluation step limit per episode.
-DEFAULT_EVAL_MAX_STEPS = 250
+
+
+def _metaworld_protocol():
+    """The Meta-World protocol ``pointact eval`` uses too (:data:`pointact.eval.metaworld.METAWORLD_PROTOCOL`)."""
+    from pointact.eval.metaworld import METAWORLD_PROTOCOL
+
+    return METAWORLD_PROTOCOL
 
 
 def _csv(text: str) -> list[str]:
@@ -35,19 +38,21 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    protocol = _metaworld_protocol()
     parser.add_argument("--out", default="outputs/demo", help="output directory (default outputs/demo)")
     parser.add_argument("--tasks", type=_csv, default=None, help="comma-separated Meta-World tasks "
                         "(default: pick-place, door-open, drawer-open, push, drawer-close, button-press-topdown)")
     parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="expert episodes per task")
-    parser.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES, help="eval episodes per task")
+    parser.add_argument("--eval-episodes", type=int, default=protocol.episodes_per_task,
+                        help=f"eval episodes per task (default {protocol.episodes_per_task}, as pointact eval)")
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the experiment's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
     parser.add_argument("--experiment", default="metaworld_demo", help="training experiment name")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="training config override, repeatable (e.g. --set optim.lr=1e-3)")
-    parser.add_argument("--eval-max-steps", type=int, default=DEFAULT_EVAL_MAX_STEPS,
-                        help="evaluation episode step limit (Meta-World's own is 500; the experts need <= ~110 "
-                             "steps on the demo tasks)")
+    parser.add_argument("--eval-max-steps", type=int, default=protocol.max_steps,
+                        help=f"evaluation episode step limit (default {protocol.max_steps}, as pointact eval; "
+                             "Meta-World's own is 500; the experts need <= ~110 steps on the demo tasks)")
     parser.add_argument("--videos", type=int, default=1, help="rollout GIFs per task")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -137,8 +142,16 @@ def stage_train(cfg, force: bool, progress: bool = True) -> Path:
 
 
 def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,
-               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS) -> dict[str, Any]:
+               progress: bool, max_steps: int | None = None) -> dict[str, Any]:
+    """Evaluate under the Meta-World protocol (``episodes`` / ``max_steps`` / ``videos`` replaced)
+    unless ``out/eval`` holds the results of the same request."""
+    from dataclasses import replace
+
     from pointact.eval.metaworld import evaluate_metaworld
+
+    protocol = replace(_metaworld_protocol(), episodes_per_task=episodes, videos_per_task=videos,
+                       **({"max_steps": max_steps} if max_steps is not None else {}))
+    max_steps = protocol.max_steps
 
     eval_dir = out / "eval"
     weights = checkpoint / "model.safetensors"
@@ -148,11 +161,8 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
     if not force and prev and prev.get("demo_stamp") == stamp:
         logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
         return prev
-    from dataclasses import replace
-
-    env = replace(demo_env_config(), max_episode_steps=max_steps)
-    results = evaluate_metaworld(checkpoint, tasks, episodes, out_dir=eval_dir, env=env,
-                                 videos_per_task=videos, progress=progress, batch_envs=min(episodes, 20))
+    results = evaluate_metaworld(checkpoint, tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
+                                 progress=progress)
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
     return results
@@ -160,7 +170,7 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
 
 def run(args: argparse.Namespace) -> int:
     from pointact.envs.metaworld import DEMO_TASKS, canonical_task_name
-    from pointact.eval.metaworld import format_results_table
+    from pointact.eval.results import format_results_table
 
     t0 = time.perf_counter()
     out = Path(args.out)

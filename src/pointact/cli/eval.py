@@ -1,36 +1,54 @@
 """``pointact eval CHECKPOINT --env metaworld --tasks push,door-open --episodes 20 --out DIR``.
 
 Closed-loop evaluation of a ``save_pretrained`` checkpoint: success per task with 95% Wilson
-intervals, ``results.json``, a bar chart and a few rollout GIFs. ``--env libero|rlbench``
-dispatch to ``pointact.eval.libero.evaluate_libero`` / ``pointact.eval.rlbench.evaluate_rlbench``.
+intervals, ``results.json`` (per-episode records, the protocol, the evaluated tasks), a bar chart
+and a few rollout GIFs. ``--env libero|rlbench`` dispatch to ``pointact.eval.libero`` /
+``pointact.eval.rlbench``; any other name is an environment registered with
+``pointact.envs.base.register_env`` (``--env package.module:name`` imports the module first).
+Output goes to ``outputs/eval/<run>_<env>`` unless ``--out`` says otherwise.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 logger = logging.getLogger(__name__)
+
+BUILTIN_ENVS = ("metaworld", "libero", "rlbench")
 
 
 def _csv(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
+def default_out_dir(checkpoint: str | Path, env: str) -> Path:
+    """``outputs/eval/<run>_<checkpoint>_<env>`` (e.g. ``outputs/eval/train_step_00003600_metaworld``)."""
+    path = Path(checkpoint).resolve()
+    run = f"{path.parent.parent.name}_{path.name}" if path.parent.name == "checkpoints" else path.name
+    return Path("outputs") / "eval" / f"{run}_{env.rpartition(':')[2]}"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", help="checkpoint directory (config.json + model.safetensors)")
-    parser.add_argument("--env", choices=["metaworld", "libero", "rlbench"], default="metaworld")
+    parser.add_argument("--env", default="metaworld",
+                        help="metaworld (default), libero, rlbench, or a registered environment (NAME or MODULE:NAME)")
     parser.add_argument("--tasks", type=_csv, default=None,
                         help="comma-separated task names (metaworld: default the demo suite; 'all' = 50 tasks)")
-    parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task")
-    parser.add_argument("--out", default=None, help="output directory (default: <checkpoint>/eval_<env>)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="evaluation episodes per task (default: the benchmark protocol's, metaworld 20)")
+    parser.add_argument("--out", default=None,
+                        help="output directory (default: outputs/eval/<run>_<checkpoint>_<env> in the working directory)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=None, help="first evaluation seed (metaworld: >= 1000000)")
     parser.add_argument("--n-action-steps", type=int, default=None,
                         help="actions executed per chunk before replanning (default: the policy's)")
-    parser.add_argument("--batch-envs", type=int, default=10, help="metaworld: simulators run in lockstep")
-    parser.add_argument("--videos", type=int, default=1, help="rollout GIFs saved per task")
-    parser.add_argument("--max-steps", type=int, default=None, help="episode step limit (metaworld: <= 500)")
+    parser.add_argument("--batch-envs", type=int, default=None,
+                        help="simulators run in lockstep (default: the protocol's, metaworld 20)")
+    parser.add_argument("--videos", type=int, default=None, help="rollout videos saved per task (default 1)")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="episode step limit (default: the protocol's, metaworld 250; Meta-World allows <= 500)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--sensor-noise", type=float, default=None, metavar="LEVEL",
                         help="metaworld: depth-sensor noise level on every observation (SensorNoiseConfig.level; "
@@ -52,41 +70,60 @@ def _noisy_env(args: argparse.Namespace):
     return replace(load_env_config(args.checkpoint), sensor_noise=None if noise.is_off else noise)
 
 
+def _protocol(args: argparse.Namespace, base):
+    """``base`` (an ``EvalProtocol``) with the command line's explicit values."""
+    from dataclasses import replace
+
+    given = {"episodes_per_task": args.episodes, "parallel_envs": args.batch_envs, "max_steps": args.max_steps,
+             "first_seed": args.seed, "n_action_steps": args.n_action_steps, "videos_per_task": args.videos}
+    return replace(base, **{k: v for k, v in given.items() if v is not None})
+
+
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
+    from pointact.eval.results import format_results_table
 
-    from pointact.eval import evaluate
+    out = Path(args.out) if args.out else default_out_dir(args.checkpoint, args.env)
+    progress = not args.no_progress
+    if args.env not in BUILTIN_ENVS:
+        from pointact.envs.base import get_env_spec
+        from pointact.eval import evaluate_registered
+        from pointact.eval.rollout import EvalProtocol
 
-    out = args.out or str(Path(args.checkpoint) / f"eval_{args.env}")
-    opts: dict = {"out_dir": out, "device": args.device, "progress": not args.no_progress}
-    if args.env == "metaworld":
+        try:
+            spec = get_env_spec(args.env)
+        except ValueError as err:
+            logger.error("%s", err)
+            return 2
+        if args.sensor_noise is not None or args.extrinsic_error is not None:
+            logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only")
+            return 2
+        results = evaluate_registered(args.checkpoint, spec, args.tasks, _protocol(args, EvalProtocol()),
+                                      out_dir=out, device=args.device, progress=progress)
+    elif args.env == "metaworld":
         from pointact.envs.metaworld import DEMO_TASKS, all_task_names
-        from pointact.eval.metaworld import format_results_table
+        from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_metaworld
 
         tasks = args.tasks or list(DEMO_TASKS)
         if tasks == ["all"]:
             tasks = all_task_names()
-        opts.update(tasks=tasks, episodes_per_task=args.episodes, batch_envs=args.batch_envs,
-                    videos_per_task=args.videos)
-        for key, val in (("seed", args.seed), ("n_action_steps", args.n_action_steps),
-                         ("max_episode_steps", args.max_steps)):
+        env = _noisy_env(args) if args.sensor_noise is not None or args.extrinsic_error is not None else None
+        results = evaluate_metaworld(args.checkpoint, tasks, _protocol(args, METAWORLD_PROTOCOL), env=env,
+                                     out_dir=out, device=args.device, progress=progress)
+    else:
+        if args.sensor_noise is not None or args.extrinsic_error is not None:
+            logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only; for %s apply "
+                         "pointact.geometry.sensor.apply_sensor_noise to the observations yourself", args.env)
+            return 2
+        from pointact.eval import evaluate
+
+        opts: dict = {"out_dir": out, "device": args.device, "progress": progress}
+        for key, val in (("tasks", args.tasks), ("episodes", args.episodes), ("seed", args.seed),
+                         ("n_action_steps", args.n_action_steps), ("max_steps", args.max_steps),
+                         ("videos_per_task", args.videos)):
             if val is not None:
                 opts[key] = val
-        if args.sensor_noise is not None or args.extrinsic_error is not None:
-            opts["env"] = _noisy_env(args)
-        results = evaluate(args.checkpoint, env="metaworld", **opts)
+        results = evaluate(args.checkpoint, env=args.env, **opts)
+    if results.get("tasks"):
         print(format_results_table(results))  # noqa: T201 - CLI output
-        print(f"results: {Path(out) / 'results.json'}\nchart:   {results.get('chart')}")  # noqa: T201 - CLI output
-        return 0
-    if args.sensor_noise is not None or args.extrinsic_error is not None:
-        logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only; for %s apply "
-                     "pointact.geometry.sensor.apply_sensor_noise to the observations yourself", args.env)
-        return 2
-    # LIBERO / RLBench harnesses (another room) take the generic options
-    for key, val in (("tasks", args.tasks), ("episodes", args.episodes), ("seed", args.seed),
-                      ("n_action_steps", args.n_action_steps), ("max_steps", args.max_steps)):
-        if val is not None:
-            opts[key] = val
-    results = evaluate(args.checkpoint, env=args.env, **opts)
-    print(results.get("table", results) if isinstance(results, dict) else results)  # noqa: T201 - CLI output
+    print(f"results: {out / 'results.json'}\nchart:   {results.get('chart')}")  # noqa: T201 - CLI output
     return 0

@@ -229,7 +229,9 @@ class Preprocessor:
 class CheckpointPolicy:
     """A loaded checkpoint: its policy and its :class:`Preprocessor` (one inference chain).
 
-    ``predict(observations) -> float32 (B, H, A)`` robot units (``no_grad``, eval mode).
+    ``predict(observations) -> float32 (B, H, A)`` robot units (``no_grad``, eval mode);
+    ``reset(num_envs)`` / ``select_action(observations)``: closed-loop control of ``num_envs``
+    environments, a new chunk per env when its queue of ``n_action_steps`` actions runs out.
     """
 
     def __init__(self, policy: Any, processor: ProcessorConfig) -> None:
@@ -250,6 +252,41 @@ class CheckpointPolicy:
 
     def predict(self, observations: Sequence[dict]) -> np.ndarray:
         return self.predict_batch(self.batch(observations))
+
+    @property
+    def action_queue(self):
+        """The policy's per-env queue (:class:`pointact.policy.action_queue.ActionQueue`)."""
+        return self.policy.action_queue
+
+    def reset(self, num_envs: int = 1, n_action_steps: int | None = None) -> None:
+        """New episodes in ``num_envs`` environments: empty action queues (``Policy.reset``);
+        ``n_action_steps`` actions are executed from each chunk (None: the policy's)."""
+        self.policy.reset(num_envs, n_action_steps)
+
+    def select_action(self, observations: Sequence[dict | None], env_indices: Sequence[int] | None = None
+                      ) -> np.ndarray:
+        """Next action float32 ``(len(observations), A)`` of every env of ``env_indices``, from its own queue.
+
+        ``observations[i]``: env ``i``'s raw observation; only those of envs whose queue is empty
+        are read (and batched together into one ``predict_action_chunk``), so a lazily rendered
+        sequence renders only where a new chunk is needed. ``env_indices``: the envs to act for
+        (default: every ``i`` with ``observations[i] is not None``); other rows are 0.
+        """
+        if env_indices is None:
+            env_indices = [i for i, o in enumerate(observations) if o is not None]
+        indices = list(env_indices)
+        out = np.zeros((len(observations), self.processor.action_dim), np.float32)
+        if not indices:
+            return out
+        queue = self.policy.action_queue
+        pending = queue.pending(indices)
+        if pending:  # one batched inference for the envs that need a new chunk
+            out[pending] = self.policy.select_action(self.batch([observations[i] for i in pending]), pending
+                                                     ).float().cpu().numpy()
+        rest = [i for i in indices if i not in set(pending)]
+        if rest:
+            out[rest] = self.policy.select_action(None, rest).float().cpu().numpy()
+        return out
 
 
 def write_processor(checkpoint: str | os.PathLike, processor: ProcessorConfig) -> Path:

@@ -27,13 +27,20 @@ from __future__ import annotations
 
 import atexit
 import logging
-import math
 import os
 import weakref
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from pointact.envs.base import (
+    make_fast_renderer,
+    mujoco_extrinsics,
+    mujoco_far_m,
+    mujoco_intrinsics,
+    render_mujoco_camera,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -309,16 +316,14 @@ class MetaWorldEnv:
         self._env = env_cls(seed=0)
         self._env.max_path_length = cfg.max_episode_steps
         model = self._env.model
-        # Fast offscreen rendering: no multisampling, no shadows or reflections.
-        model.vis.quality.offsamples = 0
         goal_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
         if cfg.goal_marker_radius_m is not None and goal_id >= 0:
             model.site_size[goal_id, 0] = cfg.goal_marker_radius_m
-        self._renderer = mujoco.Renderer(model, cfg.image_size, cfg.image_size)
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self._renderer = make_fast_renderer(mujoco, model, cfg.image_size, cfg.image_size)
+        self._far_m = mujoco_far_m(model)
         self._cam_ids = {c: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in cfg.cameras}
-        self._K = {c: self._intrinsics(c) for c in cfg.cameras}
+        self._K = {c: mujoco_intrinsics(float(model.cam_fovy[self._cam_ids[c]]), cfg.image_size, cfg.image_size)
+                   for c in cfg.cameras}
         self._expert_obs = np.zeros(39)
         self.instruction = TASK_INSTRUCTIONS[cfg.task][0]
         self.seed: int | None = None
@@ -330,18 +335,6 @@ class MetaWorldEnv:
         _track(self)
 
     # ------------------------------------------------------------------ camera model
-    def _intrinsics(self, cam: str) -> np.ndarray:
-        """OpenCV K (3, 3) of a camera: square pixels, principal point at the image centre.
-
-        Pixel ``(u, v)`` (integer column, row) is the centre of that pixel, as in
-        :func:`pointact.geometry.backproject_depth`, so the centre is ``(size - 1) / 2``.
-        """
-        size = self.cfg.image_size
-        fovy_rad = math.radians(float(self._env.model.cam_fovy[self._cam_ids[cam]]))
-        f = 0.5 * size / math.tan(0.5 * fovy_rad)
-        c = 0.5 * (size - 1)
-        return np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]], np.float32)
-
     def camera_extrinsics(self, cam: str) -> np.ndarray:
         """``T_world_cam`` (4, 4) float32 of the *delivered* image of ``cam`` (OpenCV camera).
 
@@ -349,14 +342,7 @@ class MetaWorldEnv:
         the upside-down cameras are rotated by 180° about the optical axis, so their x and y axes
         flip as well: ``R_world_cv = xmat @ diag(-1, 1, -1)``.
         """
-        data = self._env.data
-        cam_id = self._cam_ids[cam]
-        xmat = data.cam_xmat[cam_id].reshape(3, 3)
-        flip = np.diag([-1.0, 1.0, -1.0]) if cam in _FLIPPED_CAMERAS else np.diag([1.0, -1.0, -1.0])
-        T = np.eye(4)
-        T[:3, :3] = xmat @ flip
-        T[:3, 3] = data.cam_xpos[cam_id]
-        return T.astype(np.float32)
+        return mujoco_extrinsics(self._env.data, self._cam_ids[cam], rotated_180=cam in _FLIPPED_CAMERAS)
 
     # ------------------------------------------------------------------ gymnasium API
     @property
@@ -406,7 +392,7 @@ class MetaWorldEnv:
             instruction_index = int(np.random.default_rng(seed).integers(len(paraphrases)))
         self.instruction = paraphrases[instruction_index % len(paraphrases)]
         info = {"seed": self.seed, "task": self.cfg.task, "instruction": self.instruction}
-        return self._observe(render), info
+        return self.observe(render), info
 
     def step(self, action: np.ndarray, *, render: bool = True
              ) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
@@ -429,7 +415,7 @@ class MetaWorldEnv:
         info = {**info, "success": success}
         terminated = success and self.cfg.terminate_on_success
         truncated = bool(truncated) or self._steps >= self.cfg.max_episode_steps
-        return self._observe(render), float(reward), terminated, truncated, info
+        return self.observe(render), float(reward), terminated, truncated, info
 
     def render_rgb(self, cam: str | None = None) -> np.ndarray:
         """One RGB frame (H, W, 3) uint8 of ``cam`` (default: the first configured camera)."""
@@ -449,33 +435,21 @@ class MetaWorldEnv:
 
     # ------------------------------------------------------------------ internals
     def _render(self, cam: str, depth: bool) -> np.ndarray:
-        renderer = self._renderer
-        if depth:
-            renderer.enable_depth_rendering()
-        renderer.update_scene(self._env.data, camera=self._cam_ids[cam])
-        img = renderer.render()  # depth: already linearised to metres along -z by mujoco.Renderer
-        if depth:
-            renderer.disable_depth_rendering()
-        if cam in _FLIPPED_CAMERAS:
-            img = img[::-1, ::-1]
-        return np.ascontiguousarray(img)
+        return render_mujoco_camera(self._renderer, self._env.data, self._cam_ids[cam], self._far_m, depth=depth,
+                                    rotated_180=cam in _FLIPPED_CAMERAS)
 
     def state(self) -> np.ndarray:
         """Proprioceptive state float32 (4,): hand xyz (m, world) and gripper opening in [0, 1]."""
         return self._expert_obs[:4].astype(np.float32)
 
-    def _observe(self, render: bool) -> dict[str, Any]:
+    def observe(self, render: bool = True) -> dict[str, Any]:
+        """The raw observation of the current state (``render=False``: state + instruction only)."""
         obs: dict[str, Any] = {"state": self.state(), "instruction": self.instruction}
         if not render:
             return obs
         obs["images"] = {c: self._render(c, depth=False) for c in self.cfg.cameras}
         if self.cfg.render_depth:
-            depths = {}
-            for c in self.cfg.cameras:
-                d = self._render(c, depth=True).astype(np.float32)
-                d[d > 0.95 * self._far_m()] = 0.0  # background (nothing hit): invalid
-                depths[c] = d
-            obs["depths"] = depths
+            obs["depths"] = {c: self._render(c, depth=True) for c in self.cfg.cameras}  # background: 0 = invalid
         obs["K_cam"] = {c: self._K[c].copy() for c in self.cfg.cameras}
         obs["T_world_cam"] = {c: self.camera_extrinsics(c) for c in self.cfg.cameras}
         if self._noise_rng is not None:
@@ -488,10 +462,6 @@ class MetaWorldEnv:
             coord, feat = make_point_cloud(obs, self._pc_cfg)
             obs["points"] = np.concatenate([coord, feat[:, 3:6]], axis=1)
         return obs
-
-    def _far_m(self) -> float:
-        model = self._env.model
-        return float(model.vis.map.zfar * model.stat.extent)
 
 
 #: The ``make demo`` suite: six tasks including the four the acceptance bar names.

@@ -18,7 +18,6 @@ Smoke mode (``smoke=True``) runs ``smoke_tasks`` tasks x ``smoke_episodes`` init
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -36,10 +35,12 @@ from pointact.envs.libero.env import (
     LiberoEnvConfig,
     canonical_suite,
 )
+from pointact.eval.results import EpisodeLog, build_results, format_results_table, write_results
+from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy, EvalProtocol, rollout
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EPISODES_FILE", "LiberoEvalConfig", "evaluate_libero", "run_libero_episodes"]
+__all__ = ["EPISODES_FILE", "LiberoEvalConfig", "evaluate_libero", "load_libero_policy", "run_libero_episodes"]
 
 EPISODES_FILE = "episodes.jsonl"
 #: ``fn(obs) -> float32 (H, A)`` action chunk in robot units for one raw observation.
@@ -110,56 +111,36 @@ class LiberoEvalConfig:
         return LiberoEnvConfig(suite=self.suite, task_id=task_id, cameras=self.cameras, image_size=self.image_size,
                                max_episode_steps=self.max_steps, num_wait_steps=self.num_wait_steps)
 
+    def protocol(self) -> EvalProtocol:
+        """This run as an :class:`~pointact.eval.rollout.EvalProtocol` (init state ids are the seeds)."""
+        episodes = min(self.smoke_episodes, self.episodes_per_task) if self.smoke else self.episodes_per_task
+        return EvalProtocol(episodes_per_task=episodes, max_steps=self.max_steps or SUITE_MAX_STEPS[self.suite],
+                            parallel_envs=1, first_seed=0, n_action_steps=self.replan_steps,
+                            videos_per_task=self.videos_per_task)
+
 
 # ------------------------------------------------------------------------------ rollouts
-def run_episode(env: LiberoEnv, fn: ObsChunkFn, init_state_id: int, replan_steps: int,
-                record_video: bool = False) -> tuple[dict[str, Any], list[np.ndarray]]:
-    """One closed-loop episode; returns the result record and the video frames (if recorded).
-
-    Cameras are rendered only when the policy is queried (and for video frames).
-    """
-    start = time.perf_counter()
-    obs, _ = env.reset(init_state_id=init_state_id)
-    frames = [obs["images"][env.cfg.cameras[0]]] if record_video else []
-    queue: list[np.ndarray] = []
-    success, steps, infer_s, n_infer = False, 0, 0.0, 0
-    for t in range(env.cfg.episode_steps):
-        if not queue:
-            if t > 0:
-                obs = env.observe(render=True)
-            tic = time.perf_counter()
-            chunk = np.asarray(fn(obs), dtype=np.float32)
-            infer_s += time.perf_counter() - tic
-            n_infer += 1
-            if chunk.ndim != 2 or chunk.shape[1] != env.action_dim:
-                raise ValueError(f"the policy returned actions of shape {chunk.shape}; LIBERO needs (H, 7)")
-            queue = list(chunk[:replan_steps])
-        _, _, terminated, truncated, info = env.step(queue.pop(0), render=False)
-        steps = t + 1
-        if record_video:
-            frames.append(env.render(env.cfg.cameras[0]))
-        if info["success"]:
-            success = True
-        if terminated or truncated:
-            break
-    wall = time.perf_counter() - start
-    record = {"suite": env.cfg.suite, "task_id": env.cfg.task_id, "task": env.task_name,
-              "init_state_id": int(init_state_id), "success": bool(success), "steps": steps,
-              "wall_s": round(wall, 3), "infer_s": round(infer_s, 3), "num_inferences": n_infer}
-    return record, frames
+def libero_actor(policy: Any, replan_steps: int) -> ChunkActor:
+    """A loaded checkpoint (``CheckpointPolicy``) or an ``fn(obs) -> (H, 7)`` chunk function as an actor."""
+    if callable(policy) and not hasattr(policy, "select_action"):
+        fn = policy
+        policy = ChunkFunctionPolicy(lambda observations: np.stack([fn(o) for o in observations]), replan_steps)
+    return ChunkActor(policy, replan_steps)
 
 
-def run_libero_episodes(fn: ObsChunkFn, cfg: LiberoEvalConfig, plan: Sequence[tuple[int, int]],
+def run_libero_episodes(policy: Any, cfg: LiberoEvalConfig, plan: Sequence[tuple[int, int]],
                         on_result: Callable[[dict[str, Any]], None] | None = None,
                         progress: bool = True, env_cache: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Run ``plan`` ``(task_id, init_state_id)`` in this process with ``fn``; one env per task.
+    """Run ``plan`` ``(task_id, init_state_id)`` in this process through the rollout loop; one env per task.
 
-    ``env_cache``: a dict that keeps the last env open between calls (worker processes).
+    ``policy``: see :func:`libero_actor`. ``env_cache``: a dict that keeps the last env open
+    between calls (worker processes). Cameras render only when the policy replans.
     """
     from tqdm import tqdm
 
-    from pointact.eval.plots import save_video
+    from pointact.eval.results import save_episode_videos
 
+    actor = libero_actor(policy, cfg.replan_steps)
     out: list[dict[str, Any]] = []
     env: LiberoEnv | None = env_cache.get("env") if env_cache is not None else None
     try:
@@ -168,11 +149,14 @@ def run_libero_episodes(fn: ObsChunkFn, cfg: LiberoEvalConfig, plan: Sequence[tu
                 if env is not None:
                     env.close()
                 env = LiberoEnv(cfg.env_config(task_id))
-            video = ep < cfg.videos_per_task
-            record, frames = run_episode(env, fn, ep, cfg.replan_steps, record_video=video)
-            if video:
-                name = f"task{task_id:02d}_init{ep:02d}_{'success' if record['success'] else 'fail'}.mp4"
-                record["video"] = str(save_video(frames, Path(cfg.out_dir) / "videos" / name, fps=20.0))
+            start = time.perf_counter()
+            (rec,) = rollout([env], [ep], actor, task=f"{task_id:02d} {env.task_name}", max_steps=env.cfg.episode_steps,
+                             record_video=int(ep < cfg.videos_per_task))
+            record = {**rec.to_dict(), "suite": env.cfg.suite, "task_id": task_id, "init_state_id": int(ep),
+                      "wall_s": round(time.perf_counter() - start, 3)}
+            videos = save_episode_videos([rec], cfg.out_dir, every=1, suffix=".mp4")
+            if videos:
+                record["video"] = videos[rec.task][0]
             out.append(record)
             if on_result is not None:
                 on_result(record)
@@ -185,23 +169,19 @@ def run_libero_episodes(fn: ObsChunkFn, cfg: LiberoEvalConfig, plan: Sequence[tu
 
 
 # ------------------------------------------------------------------------------ policies
-def checkpoint_chunk_fn(checkpoint: str | Path, device: str = "cpu", cameras: Sequence[str] = ("agentview",),
-                        image_size: int | None = None) -> ObsChunkFn:
-    """Load a checkpoint (policy + processor): raw obs -> the processor's batch of one -> ``predict_action_chunk``.
+def load_libero_policy(checkpoint: str | Path, device: str = "cpu", cameras: Sequence[str] = ("agentview",),
+                       image_size: int | None = None):
+    """Load a checkpoint (policy + processor) and check it reads what the simulator renders.
 
     ``cameras`` / ``image_size``: what the simulator renders; they must cover the processor's
-    cameras at the recorded size (checked here). ``cameras`` also names the VLM views of a
-    checkpoint written before processors existed, when its run does not.
+    cameras at the recorded size. ``cameras`` also names the VLM views of a checkpoint written
+    before processors existed, when its run does not.
     """
     from pointact.data.processor import load_checkpoint_policy
 
     model = load_checkpoint_policy(checkpoint, device=device, legacy_cameras=tuple(cameras))
     model.processor.check_render(tuple(cameras), image_size, "the evaluation env")
-
-    def fn(obs: dict[str, Any]) -> np.ndarray:
-        return model.predict([obs])[0]
-
-    return fn
+    return model
 
 
 _WORKER: dict[str, Any] = {}
@@ -213,42 +193,11 @@ def _worker_init(checkpoint: str, device: str, cfg_dict: dict[str, Any]) -> None
 
     torch.set_num_threads(1)
     cfg = LiberoEvalConfig(**cfg_dict)
-    _WORKER.update(cfg=cfg, fn=checkpoint_chunk_fn(checkpoint, device, cfg.cameras, cfg.image_size))
+    _WORKER.update(cfg=cfg, policy=load_libero_policy(checkpoint, device, cfg.cameras, cfg.image_size))
 
 
 def _worker_run(job: tuple[int, int]) -> dict[str, Any]:
-    return run_libero_episodes(_WORKER["fn"], _WORKER["cfg"], [job], progress=False, env_cache=_WORKER)[0]
-
-
-# ------------------------------------------------------------------------------ results
-def _load_done(path: Path) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    done = []
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            done.append(json.loads(line))
-        except json.JSONDecodeError:  # a line cut by an interruption: that episode reruns
-            logger.warning("ignoring a truncated line in %s", path)
-    return done
-
-
-def summarize(records: Sequence[dict[str, Any]], suite: str) -> dict[str, Any]:
-    """Per-task and overall success (rates with 95% Wilson intervals), the Meta-World results layout."""
-    from pointact.eval.stats import SuccessStats
-
-    by_task: dict[str, list[bool]] = {}
-    for r in sorted(records, key=lambda r: (r["task_id"], r["init_state_id"])):
-        by_task.setdefault(f"{r['task_id']:02d} {r['task']}", []).append(bool(r["success"]))
-    tasks = {k: SuccessStats.from_outcomes(v).to_dict() for k, v in by_task.items()}
-    overall = SuccessStats.from_outcomes([bool(r["success"]) for r in records]).to_dict()
-    mean = float(np.mean([t["rate"] for t in tasks.values()])) if tasks else 0.0
-    return {"suite": suite, "tasks": tasks, "overall": overall, "mean_success": mean,
-            "episodes": len(records), "mean_wall_s_per_episode": float(np.mean([r["wall_s"] for r in records]))
-            if records else 0.0}
+    return run_libero_episodes(_WORKER["policy"], _WORKER["cfg"], [job], progress=False, env_cache=_WORKER)[0]
 
 
 def resolve_tasks(suite: str | None, tasks: Sequence[int | str] | None) -> tuple[str, tuple[int, ...] | None]:
@@ -309,6 +258,8 @@ def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tas
         overrides["replan_steps"] = n_action_steps
     if seed is not None:
         logger.info("libero: seed %s ignored (episodes start from the fixed init states)", seed)
+    if "videos_per_task" in overrides and overrides["videos_per_task"] is None:
+        overrides.pop("videos_per_task")
     suite_name, task_ids = resolve_tasks(suite, tasks)
     cfg = LiberoEvalConfig(suite=suite_name, tasks=task_ids, episodes_per_task=episodes_per_task, workers=workers,
                            smoke=smoke, out_dir=str(out_dir), **overrides)
@@ -318,24 +269,23 @@ def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tas
         raise ValueError("an in-process policy_fn runs with workers=1; pass a checkpoint path to use workers")
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jsonl = out / EPISODES_FILE
-    records = [r for r in _load_done(jsonl) if r.get("suite") == cfg.suite]
+    log = EpisodeLog(out / EPISODES_FILE)
+    records = [r for r in log.load() if r.get("suite") == cfg.suite and "seed" in r]
     done = {(r["task_id"], r["init_state_id"]) for r in records}
     full_plan = cfg.episode_plan(len(list_tasks(cfg.suite)))
     plan = [job for job in full_plan if job not in done]
-    logger.info("libero %s: %d episodes to run, %d already in %s", cfg.suite, len(plan), len(done), jsonl)
+    logger.info("libero %s: %d episodes to run, %d already in %s", cfg.suite, len(plan), len(done), log.path)
 
     def append(record: dict[str, Any]) -> None:
         if checkpoint is not None:
             record["checkpoint"] = str(checkpoint)
-        with jsonl.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-            f.flush()
+        log.append(record)
         records.append(record)
 
+    t0 = time.perf_counter()
     if plan and cfg.workers == 1:
-        fn = policy_fn or checkpoint_chunk_fn(checkpoint, device, cfg.cameras, cfg.image_size)
-        run_libero_episodes(fn, cfg, plan, on_result=append, progress=progress)
+        policy = policy_fn or load_libero_policy(checkpoint, device, cfg.cameras, cfg.image_size)
+        run_libero_episodes(policy, cfg, plan, on_result=append, progress=progress)
     elif plan:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -350,19 +300,20 @@ def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tas
                             unit="ep", disable=not progress):
                 append(fut.result())
     wanted = set(full_plan)
-    results = summarize([r for r in records if (r["task_id"], r["init_state_id"]) in wanted], cfg.suite)
-    results.update(checkpoint=str(checkpoint) if checkpoint is not None else None, protocol={
-        "episodes_per_task": cfg.episodes_per_task if not cfg.smoke else min(cfg.smoke_episodes, cfg.episodes_per_task),
-        "replan_steps": cfg.replan_steps, "max_steps": cfg.max_steps or SUITE_MAX_STEPS[cfg.suite],
-        "num_wait_steps": cfg.num_wait_steps, "smoke": cfg.smoke})
+    kept = sorted((r for r in records if (r["task_id"], r["init_state_id"]) in wanted),
+                  key=lambda r: (full_plan.index((r["task_id"], r["init_state_id"]))))
+    videos: dict[str, list[str]] = {}
+    for r in kept:
+        if r.get("video"):
+            videos.setdefault(r["task"], []).append(r["video"])
+    results = build_results(
+        kept, label="policy", videos=videos,
+        protocol={**cfg.protocol().to_dict(), "num_wait_steps": cfg.num_wait_steps, "smoke": cfg.smoke},
+        env={"benchmark": "libero", "suite": cfg.suite, "cameras": list(cfg.cameras), "image_size": cfg.image_size},
+        suite=cfg.suite, checkpoint=str(checkpoint) if checkpoint is not None else None,
+        mean_wall_s_per_episode=float(np.mean([r["wall_s"] for r in kept])) if kept else 0.0,
+        wall_s=time.perf_counter() - t0)
     if results["tasks"]:
-        from pointact.eval.metaworld import format_results_table
-
         results["table"] = format_results_table(results)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
-    if results["tasks"]:
-        from pointact.eval.plots import save_success_chart
-
-        save_success_chart({"policy": results["tasks"]}, out / "success.png",
-                           title=f"LIBERO {cfg.suite} success rate (95% Wilson CI)")
-    return results
+    return write_results(results, out, chart=bool(results["tasks"]),
+                         chart_title=f"LIBERO {cfg.suite} success rate (95% Wilson CI)")

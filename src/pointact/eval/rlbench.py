@@ -10,18 +10,19 @@ Protocol (HybridVLA / PerAct style): for each task, ``episodes_per_task`` (100) 
 object layout are reproducible; at each step the policy predicts the next keyframe
 ``[x, y, z, euler xyz, open]`` (world frame) from the front camera, executed as an end-effector
 pose through the planner (``EndEffectorPoseViaPlanning``) and a discrete gripper, for at most
-``max_keyframes`` (25) steps; a planning failure ends the episode as a failure. Results per
-episode go to ``<out_dir>/episodes.jsonl`` (resumable, like LIBERO), the summary to
-``results.json``.
+``max_keyframes`` (25) steps; a planning failure ends the episode as a failure. Each task runs
+behind the :class:`pointact.envs.base.Env` protocol (:class:`RLBenchTaskEnv`) in the shared
+rollout loop (:mod:`pointact.eval.rollout`). Results per episode go to
+``<out_dir>/episodes.jsonl`` (resumable, like LIBERO), the summary to ``results.json``
+(:mod:`pointact.eval.results`).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import random
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,10 +31,12 @@ import numpy as np
 
 from pointact.envs.rlbench.importer import HYBRIDVLA_TASKS
 from pointact.envs.rlbench.reader import Observation, action_to_pose, observation_to_raw
+from pointact.eval.results import EpisodeLog, build_results, write_results
+from pointact.eval.rollout import ChunkActor, EvalProtocol, rollout
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RLBenchEvalConfig", "evaluate_rlbench", "require_rlbench", "rlbench_observation_to_raw"]
+__all__ = ["RLBenchEvalConfig", "RLBenchTaskEnv", "evaluate_rlbench", "require_rlbench", "rlbench_observation_to_raw"]
 
 EPISODES_FILE = "episodes.jsonl"
 
@@ -113,31 +116,62 @@ def _observation_config(api: dict[str, Any], cfg: RLBenchEvalConfig):
     return oc
 
 
-def _run_episode(task: Any, fn: Callable[[dict[str, Any]], np.ndarray], cfg: RLBenchEvalConfig,
-                 seed: int) -> dict[str, Any]:
-    np.random.seed(seed)
-    random.seed(seed)
-    start = time.perf_counter()
-    descriptions, obs = task.reset()
-    instruction = descriptions[0] if descriptions else ""
-    success, steps, error = False, 0, ""
-    for k in range(cfg.max_keyframes):
-        chunk = np.asarray(fn(rlbench_observation_to_raw(obs, cfg.cameras, instruction)), np.float32)
-        if chunk.ndim != 2 or chunk.shape[1] != 7:
-            raise ValueError(f"the policy returned actions of shape {chunk.shape}; RLBench keyframes need (1, 7)")
+class RLBenchTaskEnv:
+    """One RLBench task behind the :class:`pointact.envs.base.Env` protocol (keyframe actions).
+
+    ``reset(seed)`` seeds numpy and ``random`` then resets the task (variation and layout follow
+    from the seed); ``step(action)`` executes the keyframe ``[x, y, z, euler xyz, open]`` through
+    the planner. A planning / IK failure ends the episode as a failure (``info["error"]``);
+    ``success`` = reward >= 1. RLBench renders every observation, so ``render`` is ignored.
+    """
+
+    action_dim = 7
+
+    def __init__(self, task: Any, cfg: RLBenchEvalConfig) -> None:
+        self._task = task
+        self.cfg = cfg
+        self.instruction = ""
+        self._obs: Any = None
+        self.error = ""
+
+    def reset(self, seed: int | None = None, *, render: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+        seed = int(seed or 0)
+        np.random.seed(seed)
+        random.seed(seed)
+        descriptions, self._obs = self._task.reset()
+        self.instruction = descriptions[0] if descriptions else ""
+        self.error = ""
+        return self.observe(), {"seed": seed, "instruction": self.instruction}
+
+    def step(self, action: np.ndarray, *, render: bool = True
+             ) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         try:
-            obs, reward, terminate = task.step(action_to_pose(chunk[0]))
+            self._obs, reward, terminate = self._task.step(action_to_pose(np.asarray(action, np.float32)))
         except Exception as err:  # planner / IK failures (several RLBench types) end the episode
-            error = f"{type(err).__name__}: {err}"
-            break
-        steps = k + 1
-        if reward >= 1.0:
-            success = True
-            break
-        if terminate:
-            break
-    return {"success": success, "steps": steps, "seed": seed, "instruction": instruction, "error": error,
-            "wall_s": round(time.perf_counter() - start, 3)}
+            self.error = f"{type(err).__name__}: {err}"
+            return self.observe(), 0.0, True, False, {"success": False, "error": self.error}
+        success = reward >= 1.0
+        return self.observe(), float(reward), bool(success or terminate), False, {"success": bool(success)}
+
+    def observe(self, render: bool = True) -> dict[str, Any]:
+        return rlbench_observation_to_raw(self._obs, self.cfg.cameras, self.instruction)
+
+    def render_rgb(self, cam: str | None = None) -> np.ndarray:
+        return self.observe()["images"][cam or self.cfg.cameras[0]]
+
+    def close(self) -> None:
+        """The task belongs to the launched RLBench environment (shut down by the harness)."""
+
+
+class _ErrorInfo(ChunkActor):
+    """A keyframe policy (one action per chunk) whose episode records carry the env's planner error."""
+
+    def __init__(self, policy: Any, envs: list[RLBenchTaskEnv]) -> None:
+        super().__init__(policy, 1)
+        self.envs = envs
+
+    def episode_info(self, env_index: int) -> dict[str, Any]:
+        return {**super().episode_info(env_index), "error": self.envs[env_index].error}
 
 
 def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None, episodes_per_task: int = 100, *,
@@ -146,24 +180,26 @@ def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None,
     """Evaluate a keyframe checkpoint on RLBench (see the module docstring); returns the summary.
 
     ``episodes`` is an alias of ``episodes_per_task`` (the name ``pointact eval`` uses);
-    ``overrides``: other :class:`RLBenchEvalConfig` fields.
+    ``max_steps`` of ``max_keyframes``; ``overrides``: other :class:`RLBenchEvalConfig` fields.
     """
     api = require_rlbench()
     from tqdm import tqdm
 
-    from pointact.eval.libero import _load_done, checkpoint_chunk_fn
-    from pointact.eval.stats import SuccessStats
+    from pointact.data.processor import load_checkpoint_policy
 
     overrides.pop("n_action_steps", None)
+    overrides.pop("videos_per_task", None)
+    if overrides.get("max_steps") is not None:
+        overrides["max_keyframes"] = overrides.pop("max_steps")
     overrides.pop("max_steps", None)
     cfg = RLBenchEvalConfig(tasks=tuple(tasks) if tasks else HYBRIDVLA_TASKS,
                             episodes_per_task=episodes if episodes is not None else episodes_per_task,
                             seed=seed, out_dir=str(out_dir), **overrides)
-    fn = checkpoint_chunk_fn(checkpoint, device, cfg.cameras, cfg.image_size)
+    model = load_checkpoint_policy(checkpoint, device=device, legacy_cameras=cfg.cameras)
+    model.processor.check_render(cfg.cameras, cfg.image_size, "the evaluation env")
     out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    jsonl = out / EPISODES_FILE
-    records = _load_done(jsonl)
+    log = EpisodeLog(out / EPISODES_FILE)
+    records = [r for r in log.load() if "seed" in r]
     done = {(r["task"], r["episode"]) for r in records}
     action_mode = api["MoveArmThenGripper"](arm_action_mode=api["EndEffectorPoseViaPlanning"](),
                                             gripper_action_mode=api["Discrete"]())
@@ -174,23 +210,23 @@ def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None,
             todo = [k for k in range(cfg.episodes_per_task) if (name, k) not in done]
             if not todo:
                 continue
-            task = env.get_task(api["task_file_to_task_class"](name))
+            task_env = RLBenchTaskEnv(env.get_task(api["task_file_to_task_class"](name)), cfg)
+            actor = _ErrorInfo(model, [task_env])
             for k in tqdm(todo, desc=f"rlbench {name}", unit="ep", disable=not progress):
-                rec = {"task": name, "episode": k, "checkpoint": str(checkpoint),
-                       **_run_episode(task, fn, cfg, cfg.seed + k)}
-                with jsonl.open("a") as f:
-                    f.write(json.dumps(rec) + "\n")
-                records.append(rec)
+                start = time.perf_counter()
+                (rec,) = rollout([task_env], [cfg.seed + k], actor, task=name, max_steps=cfg.max_keyframes)
+                record = {**rec.to_dict(), "episode": k, "checkpoint": str(checkpoint),
+                          "wall_s": round(time.perf_counter() - start, 3)}
+                log.append(record)
+                records.append(record)
     finally:
         env.shutdown()
     wanted = {(t, k) for t in cfg.tasks for k in range(cfg.episodes_per_task)}
-    kept = [r for r in records if (r["task"], r["episode"]) in wanted]
-    per_task = {t: SuccessStats.from_outcomes([r["success"] for r in kept if r["task"] == t]).to_dict()
-                for t in cfg.tasks}
-    results = {"tasks": per_task, "overall": SuccessStats.from_outcomes([r["success"] for r in kept]).to_dict(),
-               "mean_success": float(np.mean([v["rate"] for v in per_task.values()])),
-               "checkpoint": str(checkpoint),
-               "protocol": {"episodes_per_task": cfg.episodes_per_task, "seed": cfg.seed,
-                            "max_keyframes": cfg.max_keyframes, "cameras": list(cfg.cameras)}}
-    (out / "results.json").write_text(json.dumps(results, indent=2))
-    return results
+    kept = sorted((r for r in records if (r["task"], r["episode"]) in wanted),
+                  key=lambda r: (cfg.tasks.index(r["task"]), r["episode"]))
+    protocol = EvalProtocol(episodes_per_task=cfg.episodes_per_task, max_steps=cfg.max_keyframes, parallel_envs=1,
+                            first_seed=cfg.seed, n_action_steps=1, videos_per_task=0)
+    results = build_results(kept, label="policy", protocol={**protocol.to_dict(), "max_keyframes": cfg.max_keyframes},
+                            env={"benchmark": "rlbench", "cameras": list(cfg.cameras), "image_size": cfg.image_size},
+                            checkpoint=str(checkpoint))
+    return write_results(results, out, chart=False)

@@ -75,7 +75,7 @@ def _point(results: dict[str, Any], **key: float) -> dict[str, Any]:
 def robustness_sweep(checkpoints: Mapping[str, str | Path], cfg: RobustnessConfig, out_dir: str | Path,
                      progress: bool = True, device: str = "cpu") -> dict[str, Any]:
     """Evaluate every ``checkpoints[label]`` at every setting of ``cfg``; writes JSON and chart in ``out_dir``."""
-    from pointact.eval.metaworld import evaluate_metaworld, load_env_config
+    from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_metaworld, load_env_config
     from pointact.geometry.sensor import SensorNoiseConfig
 
     out = Path(out_dir)
@@ -95,9 +95,12 @@ def robustness_sweep(checkpoints: Mapping[str, str | Path], cfg: RobustnessConfi
                 env = dataclasses.replace(base_env, sensor_noise=None if noise.is_off else noise)
                 tag = f"noise{level:g}_ext{cm:g}cm{deg:g}deg"
                 logger.info("robustness %s: %s", label, tag)
-                cache[key] = evaluate_metaworld(ckpt, cfg.tasks, cfg.episodes_per_task, out_dir=out / label / tag,
-                                                env=env, videos_per_task=0, progress=progress, device=device,
-                                                seed=cfg.seed, batch_envs=min(cfg.batch_envs, cfg.episodes_per_task))
+                protocol = dataclasses.replace(
+                    METAWORLD_PROTOCOL, episodes_per_task=cfg.episodes_per_task, first_seed=cfg.seed,
+                    parallel_envs=min(cfg.batch_envs, cfg.episodes_per_task), videos_per_task=0,
+                    max_steps=base_env.max_episode_steps)
+                cache[key] = evaluate_metaworld(ckpt, cfg.tasks, protocol, env=env, out_dir=out / label / tag,
+                                                progress=progress, device=device)
             return cache[key]
 
         curves[label] = {

@@ -22,7 +22,8 @@ Observations follow the raw observation dict of ``docs/architecture.md``:
 - ``K_cam[cam]`` float32 (3, 3): ``f = 0.5 H / tan(fovy / 2)``, principal point at
   ``((W - 1) / 2, (H - 1) / 2)`` (pixel centres at integer coordinates);
 - ``T_world_cam[cam]`` float32 (4, 4): ``[cam_xmat @ diag(1, -1, -1) | cam_xpos]`` (MuJoCo
-  cameras look along -z with y up; OpenCV looks along +z with y down);
+  cameras look along -z with y up; OpenCV looks along +z with y down). Intrinsics, extrinsics
+  and depth read-out are the shared MuJoCo camera helpers of :mod:`pointact.envs.base`;
 - ``state`` float32 (8,): end-effector position (3, metres, world frame), end-effector
   orientation as an axis-angle vector (3, radians, world frame, from robosuite's xyzw quaternion)
   and the two gripper finger joint positions (2, metres) — the layout of the openpi LIBERO
@@ -218,7 +219,7 @@ class LiberoEnv:
     """One LIBERO task started from its fixed init states (gymnasium-style API).
 
     >>> env = LiberoEnv(LiberoEnvConfig(suite="spatial", task_id=0))
-    >>> obs, info = env.reset(init_state_id=0)        # includes the 10 no-op wait steps
+    >>> obs, info = env.reset(seed=0)        # init state 0, then the 10 no-op wait steps
     >>> obs, reward, terminated, truncated, info = env.step(np.zeros(7, np.float32))
     """
 
@@ -275,11 +276,11 @@ class LiberoEnv:
         if self._renderer is None or self._model is not model:
             if self._renderer is not None:
                 self._renderer.close()
+            from pointact.envs.base import make_fast_renderer, mujoco_far_m
+
             mujoco = self._mujoco
-            model.vis.quality.offsamples = 0  # before the context exists: no multisample buffer
-            self._renderer = mujoco.Renderer(model, self.cfg.image_size, self.cfg.image_size)
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            self._renderer = make_fast_renderer(mujoco, model, self.cfg.image_size, self.cfg.image_size)
+            self._far_m = mujoco_far_m(model)
             self._cam_ids = {c: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in CAMERAS}
             missing = [c for c, i in self._cam_ids.items() if i < 0]
             if missing:
@@ -289,21 +290,18 @@ class LiberoEnv:
 
     def intrinsics(self, cam: str) -> np.ndarray:
         """``K_cam`` (3, 3) float32 of ``cam`` at ``image_size`` (square pixels, centred)."""
-        from pointact.geometry.camera import intrinsics_from_fov
+        from pointact.envs.base import mujoco_intrinsics
 
         self._ensure_renderer()
-        fovy_deg = float(self._model.cam_fovy[self._cam_ids[cam]])
-        return intrinsics_from_fov(np.deg2rad(fovy_deg), self.cfg.image_size, self.cfg.image_size)
+        return mujoco_intrinsics(float(self._model.cam_fovy[self._cam_ids[cam]]), self.cfg.image_size,
+                                 self.cfg.image_size)
 
     def camera_extrinsics(self, cam: str) -> np.ndarray:
         """``T_world_cam`` (4, 4) float32 of ``cam`` (OpenCV camera) at the current state."""
+        from pointact.envs.base import mujoco_extrinsics
+
         self._ensure_renderer()
-        data = self.sim.data._data
-        cam_id = self._cam_ids[cam]
-        T = np.eye(4)
-        T[:3, :3] = data.cam_xmat[cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
-        T[:3, 3] = data.cam_xpos[cam_id]
-        return T.astype(np.float32)
+        return mujoco_extrinsics(self.sim.data._data, self._cam_ids[cam])
 
     def surface_height(self) -> float:
         """World z (metres) of the support surface (table top, or the floor in floor scenes).
@@ -343,26 +341,22 @@ class LiberoEnv:
         renderer = self._ensure_renderer()
         if cam not in self._cam_ids:
             raise ValueError(f"camera {cam!r} is not a LIBERO camera; choose from {CAMERAS}")
-        if depth:
-            renderer.enable_depth_rendering()
-        renderer.update_scene(self.sim.data._data, camera=self._cam_ids[cam])
-        img = renderer.render()  # row 0 = top; depth linearised to metres along the optical axis
-        if depth:
-            renderer.disable_depth_rendering()
-            img = img.astype(np.float32)
-            img[img >= 0.99 * self._far_m()] = 0.0
-        return np.array(img, copy=True)  # the renderer reuses its buffer
+        from pointact.envs.base import render_mujoco_camera
 
-    def _far_m(self) -> float:
-        model = self._model
-        return float(model.vis.map.zfar * model.stat.extent)
+        return render_mujoco_camera(renderer, self.sim.data._data, self._cam_ids[cam], self._far_m, depth=depth)
+
+    def render_rgb(self, cam: str | None = None) -> np.ndarray:
+        """One RGB frame (H, W, 3) uint8 of ``cam`` (default: the first configured camera)."""
+        return self.render(cam or self.cfg.cameras[0])
 
     # ------------------------------------------------------------------ gymnasium API
-    def reset(self, init_state_id: int = 0, *, init_state: np.ndarray | None = None,
+    def reset(self, seed: int | None = None, *, init_state: np.ndarray | None = None,
               render: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Start from fixed init state ``init_state_id`` (or an explicit MuJoCo ``init_state``),
-        then run ``num_wait_steps`` no-op steps. Returns ``(obs, info)``.
+        """Start from the task's fixed init state number ``seed`` (default 0; LIBERO's layouts are
+        these 50 fixed states, so the seed of :class:`pointact.envs.base.Env` indexes them) or an
+        explicit MuJoCo ``init_state``, then run ``num_wait_steps`` no-op steps. Returns ``(obs, info)``.
         """
+        init_state_id = 0 if seed is None else int(seed)
         if init_state is None:
             if not 0 <= init_state_id < len(self.init_states):
                 raise ValueError(
@@ -378,7 +372,7 @@ class LiberoEnv:
         self.init_state_id = init_state_id
         self._steps = 0
         self._started = True
-        info = {"task": self.task_name, "task_id": self.cfg.task_id, "suite": self.cfg.suite,
+        info = {"seed": init_state_id, "task": self.task_name, "task_id": self.cfg.task_id, "suite": self.cfg.suite,
                 "init_state_id": init_state_id, "instruction": self.instruction}
         return self.observe(render), info
 

@@ -1,0 +1,195 @@
+"""The environment protocol every simulator adapter follows, the environment registry, and the
+MuJoCo camera helpers shared by the Meta-World and LIBERO adapters.
+
+An environment (:class:`Env`) is one task of one benchmark, gymnasium-style:
+
+- ``reset(seed, render=...) -> (obs, info)``: a new episode whose initial layout is a function of
+  ``seed`` alone (Meta-World: object / goal positions drawn from it; LIBERO: the index of the
+  task's fixed init state); ``info`` holds at least ``seed``, ``task`` and ``instruction``;
+- ``step(action, render=...) -> (obs, reward, terminated, truncated, info)`` with
+  ``info["success"]`` a bool (the task's goal holds after this step), ``terminated`` True at
+  success when the environment ends episodes there, ``truncated`` at its own step limit;
+- ``observe(render=True) -> obs``: the observation of the current state. With ``render=False``
+  ``reset``/``step``/``observe`` return only ``state`` and ``instruction`` (no camera work), so
+  a rollout renders only when an actor reads the cameras;
+- ``render_rgb(cam=None) -> uint8 (H, W, 3)``: a video frame; ``close()`` frees the simulator;
+- attributes ``action_dim`` and ``instruction`` (the current episode's language).
+
+Observations are the raw observation dict of ``docs/architecture.md`` that
+:class:`pointact.data.processor.Preprocessor` consumes: ``images[cam]`` uint8 (H, W, 3) row 0 =
+top, ``depths[cam]`` float32 (H, W) metres along the OpenCV z axis (0 = invalid), ``K_cam[cam]``
+float32 (3, 3), ``T_world_cam[cam]`` float32 (4, 4) camera (OpenCV) -> world, ``state`` float32
+(S,), ``instruction`` str.
+
+:func:`register_env` makes an environment from outside the package evaluable through
+``pointact eval --env NAME`` (see ``docs/extending_env.md``).
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "Env",
+    "EnvFactory",
+    "EnvSpec",
+    "get_env_spec",
+    "make_fast_renderer",
+    "mujoco_extrinsics",
+    "mujoco_far_m",
+    "mujoco_intrinsics",
+    "register_env",
+    "registered_envs",
+    "render_mujoco_camera",
+]
+
+#: Depth beyond this fraction of MuJoCo's far plane is "nothing hit" (set to 0 = invalid).
+FAR_PLANE_FRACTION = 0.95
+
+
+@runtime_checkable
+class Env(Protocol):
+    """One task of one benchmark (see the module docstring for the contract)."""
+
+    action_dim: int
+    instruction: str
+
+    def reset(self, seed: int | None = None, *, render: bool = True) -> tuple[dict[str, Any], dict[str, Any]]: ...
+
+    def step(self, action: np.ndarray, *, render: bool = True
+             ) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]: ...
+
+    def observe(self, render: bool = True) -> dict[str, Any]: ...
+
+    def render_rgb(self, cam: str | None = None) -> np.ndarray: ...
+
+    def close(self) -> None: ...
+
+
+# ------------------------------------------------------------------------------ registry
+#: ``factory(task) -> Env``: a new environment of ``task`` (one of the spec's task names).
+EnvFactory = Callable[[str], Env]
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A registered environment: its name, factory and the tasks evaluated when none are given."""
+
+    name: str
+    factory: EnvFactory
+    tasks: tuple[str, ...] = ()
+
+
+_ENVS: dict[str, EnvSpec] = {}
+
+
+def register_env(name: str, factory: EnvFactory, *, tasks: Sequence[str] = (), overwrite: bool = False) -> EnvSpec:
+    """Register ``factory(task) -> Env`` under ``name`` for ``pointact eval --env name``.
+
+    ``tasks``: the default task names (``--tasks`` overrides them). Registering a taken name
+    raises unless ``overwrite``.
+    """
+    if not name or ":" in name:
+        raise ValueError(f"environment name must be non-empty and contain no ':', got {name!r}")
+    if not callable(factory):
+        raise ValueError(f"register_env({name!r}, ...): factory must be callable(task) -> Env, got {factory!r}")
+    if name in _ENVS and not overwrite and _ENVS[name].factory is not factory:
+        raise ValueError(f"environment {name!r} is already registered; pick another name or pass overwrite=True")
+    spec = EnvSpec(name, factory, tuple(tasks))
+    _ENVS[name] = spec
+    return spec
+
+
+def registered_envs() -> list[str]:
+    return sorted(_ENVS)
+
+
+def get_env_spec(name: str) -> EnvSpec:
+    """The spec of ``name``; ``"package.module:name"`` imports the module (which registers) first."""
+    module, sep, short = name.rpartition(":")
+    if sep:
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise ValueError(f"--env {name!r}: cannot import {module!r} ({err}); is it on PYTHONPATH?") from err
+        name = short
+    if name not in _ENVS:
+        close = difflib.get_close_matches(name, _ENVS, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"no environment {name!r} is registered (registered: {registered_envs()}){hint}; "
+                         "call pointact.envs.base.register_env in a module and pass --env module:name")
+    return _ENVS[name]
+
+
+# ------------------------------------------------------------------------------ MuJoCo cameras
+def mujoco_intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
+    """OpenCV ``K_cam`` (3, 3) float32 of a MuJoCo camera rendered at ``height x width`` pixels.
+
+    ``f = 0.5 H / tan(fovy / 2)`` (square pixels), principal point ``((W - 1) / 2, (H - 1) / 2)``:
+    integer pixel coordinates are pixel centres, as in :func:`pointact.geometry.backproject_depth`.
+    """
+    from pointact.geometry.camera import make_intrinsics
+
+    if not 0.0 < fovy_deg < 180.0:
+        raise ValueError(f"fovy must be in (0, 180) degrees, got {fovy_deg}")
+    f = 0.5 * height / math.tan(0.5 * math.radians(float(fovy_deg)))
+    return make_intrinsics(f, f, 0.5 * (width - 1), 0.5 * (height - 1))
+
+
+def mujoco_extrinsics(data: Any, cam_id: int, rotated_180: bool = False) -> np.ndarray:
+    """``T_world_cam`` (4, 4) float32 of MuJoCo camera ``cam_id`` as an OpenCV camera.
+
+    MuJoCo cameras look along -z with y up: ``R_world_cv = cam_xmat @ diag(1, -1, -1)``. For an
+    image delivered rotated by 180° about the optical axis (``rotated_180``: Meta-World's
+    upside-down ``corner*`` cameras) x and y flip as well: ``cam_xmat @ diag(-1, 1, -1)``.
+    """
+    flip = np.diag([-1.0, 1.0, -1.0]) if rotated_180 else np.diag([1.0, -1.0, -1.0])
+    T = np.eye(4)
+    T[:3, :3] = data.cam_xmat[cam_id].reshape(3, 3) @ flip
+    T[:3, 3] = data.cam_xpos[cam_id]
+    return T.astype(np.float32)
+
+
+def mujoco_far_m(model: Any) -> float:
+    """MuJoCo's far clipping plane in metres (``vis.map.zfar`` is relative to the model extent)."""
+    return float(model.vis.map.zfar * model.stat.extent)
+
+
+def make_fast_renderer(mujoco: Any, model: Any, height: int, width: int) -> Any:
+    """A ``mujoco.Renderer`` without multisampling, shadows or reflections (several times faster)."""
+    model.vis.quality.offsamples = 0  # before the GL context exists: no multisample buffer
+    renderer = mujoco.Renderer(model, height, width)
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    return renderer
+
+
+def render_mujoco_camera(renderer: Any, data: Any, cam_id: int, far_m: float, depth: bool = False,
+                         rotated_180: bool = False) -> np.ndarray:
+    """One frame of ``cam_id``: uint8 (H, W, 3) RGB or float32 (H, W) depth in metres, row 0 = top.
+
+    ``mujoco.Renderer`` already linearises depth to metres along the optical axis; pixels beyond
+    :data:`FAR_PLANE_FRACTION` of the far plane ``far_m`` (:func:`mujoco_far_m`: nothing hit) become
+    0. ``rotated_180`` rotates the image by 180° (cameras whose up vector points down). Returns a
+    fresh contiguous array (the renderer may reuse its buffer).
+    """
+    if depth:
+        renderer.enable_depth_rendering()
+    renderer.update_scene(data, camera=cam_id)
+    img = renderer.render()
+    if depth:
+        renderer.disable_depth_rendering()
+    if rotated_180:
+        img = img[::-1, ::-1]
+    if not depth:
+        return np.array(img, copy=True, order="C")
+    img = np.array(img, dtype=np.float32, copy=True, order="C")
+    img[img > FAR_PLANE_FRACTION * far_m] = 0.0
+    return img

@@ -1,0 +1,355 @@
+"""The one rollout loop: N environments in lockstep driven by an actor, and the benchmark protocol.
+
+An **actor** decides every low-level action of every environment:
+
+.. code-block:: python
+
+    class Actor(Protocol):
+        def reset(self, num_envs: int) -> None: ...
+        def act(self, observations: Sequence[dict], envs: Sequence[Env]) -> np.ndarray: ...
+        def episode_info(self, env_index: int) -> dict[str, Any]: ...
+
+- ``reset(num_envs)`` is called once per wave, before the first ``act``; every env starts an
+  episode then.
+- ``act(observations, envs)`` is called once per control step and returns float32
+  ``(num_envs, action_dim)``: this step's action of every env. ``observations`` is a
+  :class:`StepObservations`: ``observations.active`` are the envs still running (the rows of the
+  others are ignored), ``observations[i]`` is env ``i``'s raw observation (the dict of
+  :mod:`pointact.envs.base`), **rendered on first access** — an actor reads only the
+  observations it needs this step (a chunk actor: the envs that replan), so cameras render only
+  there; ``observations.state(i)`` is the proprioceptive state without rendering. ``envs[i]`` is
+  the environment itself (experts read privileged state from it; a keypoint executor may read
+  the hand pose).
+- ``episode_info(env_index)`` after the episode: extra fields of that episode's record (may be
+  ``{}``), e.g. the number of chunks or keyframes predicted.
+
+:class:`ChunkActor` executes action chunks through a policy's own per-env chunk queue
+(``CheckpointPolicy.select_action`` -> ``Policy.select_action``); :class:`ChunkFunctionPolicy`
+gives a plain ``fn(observations) -> (B, H, A)`` chunk function the same queue.
+
+:func:`rollout` runs one wave (one episode per env, in lockstep) and returns an
+:class:`EpisodeRecord` per env: success (the goal held at some step), length (steps executed)
+and the actor's ``episode_info``. :func:`run_episodes` runs the waves of an
+:class:`EvalProtocol` over tasks; :mod:`pointact.eval.results` writes them.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from pointact.envs.base import Env
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "Actor",
+    "ChunkActor",
+    "ChunkFunctionPolicy",
+    "EpisodeRecord",
+    "EvalProtocol",
+    "StepObservations",
+    "rollout",
+    "run_episodes",
+]
+
+
+# ------------------------------------------------------------------------------ protocol
+@dataclass(frozen=True)
+class EvalProtocol:
+    """How a benchmark is evaluated (written to ``results.json`` as ``protocol``).
+
+    Attributes:
+        episodes_per_task: episodes per task.
+        max_steps: control steps per episode at most (``None``: the environment's own limit).
+        parallel_envs: environments run in lockstep (one batched inference per replanning step).
+        first_seed: episode ``k`` of task ``t`` (in the order given) has seed
+            ``first_seed + t * SEED_STRIDE + k``.
+        n_action_steps: actions executed from each chunk before replanning (``None``: the policy's).
+        videos_per_task: the first episodes of each task saved as videos.
+    """
+
+    episodes_per_task: int = 20
+    max_steps: int | None = 250
+    parallel_envs: int = 20
+    first_seed: int = 0
+    n_action_steps: int | None = None
+    videos_per_task: int = 1
+
+    #: seeds of consecutive tasks start this far apart
+    SEED_STRIDE = 10_000
+
+    def __post_init__(self) -> None:
+        for name in ("episodes_per_task", "parallel_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1 or None (the env's limit), got {self.max_steps}")
+        if self.n_action_steps is not None and self.n_action_steps < 1:
+            raise ValueError(f"n_action_steps must be >= 1 or None (the policy's), got {self.n_action_steps}")
+        if self.first_seed < 0 or self.videos_per_task < 0:
+            raise ValueError(f"first_seed and videos_per_task must be >= 0, got {self.first_seed}, "
+                             f"{self.videos_per_task}")
+        if self.episodes_per_task > self.SEED_STRIDE:
+            raise ValueError(f"episodes_per_task must be <= {self.SEED_STRIDE} (seeds of tasks would overlap)")
+
+    def task_seeds(self, task_index: int) -> list[int]:
+        base = self.first_seed + task_index * self.SEED_STRIDE
+        return list(range(base, base + self.episodes_per_task))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ------------------------------------------------------------------------------ actors
+@runtime_checkable
+class Actor(Protocol):
+    """Decides the low-level actions of ``num_envs`` environments (see the module docstring)."""
+
+    def reset(self, num_envs: int) -> None: ...
+
+    def act(self, observations: Sequence[dict], envs: Sequence[Env]) -> np.ndarray: ...
+
+    def episode_info(self, env_index: int) -> dict[str, Any]: ...
+
+
+class StepObservations(Sequence):
+    """This step's observations of a wave: ``[i]`` renders env ``i``'s cameras on first access.
+
+    ``active``: indices of the envs whose episode is running; ``[i]`` of a finished env is None.
+    """
+
+    def __init__(self, envs: Sequence[Env]) -> None:
+        self._envs = envs
+        self._cheap: list[dict[str, Any] | None] = [None] * len(envs)
+        self._full: list[dict[str, Any] | None] = [None] * len(envs)
+        self.active: list[int] = []
+
+    def _set(self, i: int, cheap_obs: dict[str, Any]) -> None:
+        self._cheap[i], self._full[i] = cheap_obs, None
+
+    def _finish(self, i: int) -> None:
+        self._cheap[i] = self._full[i] = None
+        self.active.remove(i)
+
+    def __len__(self) -> int:
+        return len(self._envs)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[k] for k in range(len(self))[i]]
+        if self._cheap[i] is None:
+            return None
+        if self._full[i] is None:
+            self._full[i] = self._envs[i].observe(render=True)
+        return self._full[i]
+
+    def __iter__(self) -> Iterator[dict[str, Any] | None]:
+        return (self[i] for i in range(len(self)))
+
+    def state(self, i: int) -> np.ndarray:
+        """Env ``i``'s proprioceptive state (no rendering)."""
+        obs = self._cheap[i]
+        if obs is None:
+            raise ValueError(f"env {i}'s episode has ended")
+        return obs["state"]
+
+
+class ChunkActor:
+    """Action chunks through a policy's own per-env chunk queue.
+
+    ``policy``: anything with ``reset(num_envs, n_action_steps)``,
+    ``select_action(observations, env_indices) -> (num_envs, A)`` and an ``action_queue``
+    (:class:`pointact.policy.action_queue.ActionQueue`): a loaded checkpoint
+    (:class:`pointact.data.processor.CheckpointPolicy`) or a :class:`ChunkFunctionPolicy`.
+    ``n_action_steps`` overrides the policy's replanning horizon. ``episode_info``:
+    ``{"chunks": n}``, the chunks predicted in that episode.
+    """
+
+    def __init__(self, policy: Any, n_action_steps: int | None = None) -> None:
+        self.policy = policy
+        self.n_action_steps = n_action_steps
+
+    def reset(self, num_envs: int) -> None:
+        self.policy.reset(num_envs, self.n_action_steps)
+
+    def act(self, observations: Sequence[dict], envs: Sequence[Env]) -> np.ndarray:
+        return np.asarray(self.policy.select_action(observations, _active(observations)), np.float32)
+
+    def episode_info(self, env_index: int) -> dict[str, Any]:
+        return {"chunks": int(self.policy.action_queue.chunks[env_index])}
+
+
+def _active(observations: Sequence[dict | None]) -> list[int]:
+    active = getattr(observations, "active", None)
+    return list(active) if active is not None else [i for i, o in enumerate(observations) if o is not None]
+
+
+class ChunkFunctionPolicy:
+    """A plain chunk function ``fn(observations: list[dict]) -> float32 (B, H, A)`` with the same
+    per-env queue as ``Policy.select_action``: env ``i``'s observation goes to ``fn`` (batched with
+    the other envs that replan) when its ``n_action_steps`` queued actions are spent."""
+
+    def __init__(self, fn: Callable[[list[dict[str, Any]]], np.ndarray], n_action_steps: int) -> None:
+        from pointact.policy.action_queue import ActionQueue
+
+        self.fn = fn
+        self.n_action_steps = n_action_steps
+        self.action_queue = ActionQueue(1, n_action_steps)
+
+    def reset(self, num_envs: int = 1, n_action_steps: int | None = None) -> None:
+        self.action_queue.reset(num_envs, n_action_steps or self.n_action_steps)
+
+    def select_action(self, observations: Sequence[dict | None], env_indices: Sequence[int] | None = None
+                      ) -> np.ndarray:
+        indices = _active(observations) if env_indices is None else list(env_indices)
+        pending = self.action_queue.pending(indices)
+        if pending:
+            chunk = np.asarray(self.fn([observations[i] for i in pending]), np.float32)
+            if chunk.ndim != 3 or chunk.shape[0] != len(pending):
+                raise ValueError(f"the chunk function must return (B={len(pending)}, H, A) actions, got {chunk.shape}")
+            self.action_queue.refill(pending, chunk)
+        actions = self.action_queue.pop(indices)
+        out = np.zeros((len(observations), actions[0].shape[-1] if actions else 0), np.float32)
+        if indices:
+            out[indices] = np.stack(actions)
+        return out
+
+
+# ------------------------------------------------------------------------------ the loop
+@dataclass
+class EpisodeRecord:
+    """One finished episode: ``success`` (the goal held at some step), ``steps`` executed, the
+    reset info's ``instruction``, the actor's ``info`` and the video ``frames`` if recorded."""
+
+    task: str
+    seed: int
+    success: bool = False
+    steps: int = 0
+    instruction: str = ""
+    info: dict[str, Any] = field(default_factory=dict)
+    frames: list[np.ndarray] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"task": self.task, "seed": int(self.seed), "success": bool(self.success), "steps": int(self.steps),
+                "instruction": self.instruction, **self.info}
+
+
+def rollout(envs: Sequence[Env], seeds: Sequence[int], actor: Actor, *, task: str = "",
+            max_steps: int | None = None, record_video: int = 0) -> list[EpisodeRecord]:
+    """One episode per env (env ``i`` reset with ``seeds[i]``), all in lockstep, until every one ended.
+
+    An episode ends when the env terminates (success, if it ends episodes there) or truncates
+    (its own limit), or after ``max_steps`` steps. The first ``record_video`` envs keep an RGB
+    frame per step (:meth:`Env.render_rgb`).
+    """
+    if len(envs) != len(seeds) or not envs:
+        raise ValueError(f"need one seed per env and at least one env, got {len(envs)} envs, {len(seeds)} seeds")
+    n = len(envs)
+    records = [EpisodeRecord(task=task, seed=int(s), frames=[] if i < record_video else None)
+               for i, s in enumerate(seeds)]
+    actor.reset(n)
+    obs = StepObservations(envs)
+    for i, (env, seed) in enumerate(zip(envs, seeds)):
+        first, info = env.reset(seed=int(seed), render=False)
+        records[i].instruction = str(info.get("instruction", first.get("instruction", "")))
+        obs._set(i, first)
+        obs.active.append(i)
+    while obs.active:
+        actions = np.asarray(actor.act(obs, envs), dtype=np.float32)
+        dims = {int(envs[i].action_dim) for i in obs.active}
+        if actions.ndim != 2 or actions.shape[0] != n or actions.shape[1] not in dims:
+            raise ValueError(f"the actor must return ({n}, action_dim={sorted(dims)}) actions, got {actions.shape}")
+        for i in list(obs.active):
+            env, rec = envs[i], records[i]
+            o, _, terminated, truncated, info = env.step(actions[i], render=False)
+            rec.steps += 1
+            if rec.frames is not None:
+                rec.frames.append(env.render_rgb())
+            if info["success"]:
+                rec.success = True
+            if terminated or truncated or (max_steps is not None and rec.steps >= max_steps):
+                obs._finish(i)
+            else:
+                obs._set(i, o)
+    for i, rec in enumerate(records):
+        rec.info = dict(actor.episode_info(i) or {})
+    return records
+
+
+def run_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], actor: Actor, protocol: EvalProtocol, *,
+                 record_videos: bool = True, progress: bool = True, label: str = "policy",
+                 on_task: Callable[[str, list[EpisodeRecord]], None] | None = None
+                 ) -> dict[str, list[EpisodeRecord]]:
+    """Every task's ``protocol.task_seeds``, in waves of ``parallel_envs`` fresh envs; records per task.
+
+    ``make_env(task)`` builds one environment; a wave's envs are closed after it. ``on_task`` is
+    called with each finished task's records (logging).
+    """
+    from tqdm.auto import tqdm
+
+    out: dict[str, list[EpisodeRecord]] = {}
+    bar = tqdm(total=protocol.episodes_per_task * len(tasks), desc=f"eval {label}", unit="ep", disable=not progress)
+    try:
+        for ti, task in enumerate(tasks):
+            seeds = protocol.task_seeds(ti)
+            records: list[EpisodeRecord] = []
+            for start in range(0, len(seeds), protocol.parallel_envs):
+                wave = seeds[start : start + protocol.parallel_envs]
+                record = max(0, protocol.videos_per_task - start) if record_videos else 0
+                envs: list[Env] = []
+                try:
+                    envs = [make_env(task) for _ in wave]
+                    records += rollout(envs, wave, actor, task=task, max_steps=protocol.max_steps,
+                                       record_video=record)
+                finally:
+                    for env in envs:
+                        env.close()
+                bar.update(len(wave))
+                bar.set_postfix(task=task, success=f"{np.mean([r.success for r in records]):.2f}")
+            out[task] = records
+            if on_task is not None:
+                on_task(task, records)
+    finally:
+        bar.close()
+    return out
+
+
+def evaluate_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], actor: Actor, protocol: EvalProtocol, *,
+                      env: dict[str, Any], out_dir: Any = None, label: str = "policy", progress: bool = True,
+                      n_action_steps: int | None = None, chart_title: str = "success rate (95% Wilson CI)",
+                      **extra: Any) -> dict[str, Any]:
+    """:func:`run_episodes`, then the results (:func:`pointact.eval.results.build_results`),
+    written with videos and chart into ``out_dir`` when given.
+
+    ``env``: the ``env`` block (benchmark name and settings; the tasks are filled in).
+    ``n_action_steps``: the executed steps per chunk, recorded in the protocol block.
+    """
+    import time
+
+    from pointact.eval.results import build_results, save_episode_videos, write_results
+
+    t0 = time.perf_counter()
+
+    def log_task(task: str, records: list[EpisodeRecord]) -> None:
+        k = sum(r.success for r in records)
+        logger.info("%s: %d/%d success (%.0f%%)", task, k, len(records), 100 * k / len(records))
+
+    by_task = run_episodes(make_env, tasks, actor, protocol, record_videos=out_dir is not None, progress=progress,
+                           label=label, on_task=log_task)
+    records = [r for rs in by_task.values() for r in rs]
+    videos = save_episode_videos(records, out_dir) if out_dir is not None else {}
+    n_exec = n_action_steps or protocol.n_action_steps
+    results = build_results(
+        [r.to_dict() for r in records], label=label, videos=videos,
+        protocol={**protocol.to_dict(), "n_action_steps": n_exec}, env=env,
+        # flat copies of the protocol, read by older consumers (examples/served_vs_eval.py)
+        episodes_per_task=protocol.episodes_per_task, n_action_steps=n_exec, max_episode_steps=protocol.max_steps,
+        first_seed=protocol.first_seed, wall_s=time.perf_counter() - t0, **extra)
+    if out_dir is not None:
+        write_results(results, out_dir, chart_title=chart_title)
+    return results

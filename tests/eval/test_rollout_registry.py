@@ -1,0 +1,72 @@
+"""The one rollout loop (per-env chunk queues, lazy rendering, records) and the environment
+registry, with a toy environment from outside the package run through the real ``pointact eval``."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pointact.envs.base import Env, get_env_spec, register_env
+from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy, EvalProtocol, rollout
+from pointact.eval.stats import wilson_interval
+from tests.eval.toy_env import INSTRUCTIONS, ToyReachEnv, tiny_toy_checkpoint
+
+
+def test_envs_ending_at_different_steps_keep_their_own_chunk_queues():
+    envs = [ToyReachEnv("far", limit=3), ToyReachEnv("far", limit=5)]
+    assert all(isinstance(e, Env) for e in envs)
+    batches: list[list[float]] = []
+
+    def fn(observations):  # the k-th call moves along y by 0.1 k units per step: the hands tell which chunks ran
+        batches.append([o["state"][0] for o in observations])
+        return np.tile(np.array([0.0, 0.1 * len(batches), 0.0], np.float32), (len(observations), 4, 1))
+
+    starts = [env.reset(seed=s)[0]["state"] for env, s in zip(envs, (7, 8))]
+    records = rollout(envs, [7, 8], ChunkActor(ChunkFunctionPolicy(fn, 2)), task="far")
+    assert [len(b) for b in batches] == [2, 2, 1]  # env 0 ended after 3 steps; env 1 replans alone at step 4
+    assert [r.steps for r in records] == [3, 5] and not any(r.success for r in records)
+    assert [r.info["chunks"] for r in records] == [2, 3]
+    assert [e.renders for e in envs] == [1 + 2, 1 + 3]  # (the reset above) + only where a chunk was predicted
+    assert records[1].instruction == INSTRUCTIONS["far"] and records[0].seed == 7
+    moved_y = [env.hand[1] - s[1] for env, s in zip(envs, starts)]
+    np.testing.assert_allclose(moved_y, [0.02 * (0.1 * 2 + 0.2), 0.02 * (0.1 * 2 + 0.2 * 2 + 0.3)], atol=1e-6)
+
+
+def test_registry_errors_say_what_to_do():
+    with pytest.raises(ValueError, match="did you mean 'toy-reach'"):
+        get_env_spec("toy-rech")
+    with pytest.raises(ValueError, match="already registered"):
+        register_env("toy-reach", lambda task: ToyReachEnv(task))
+    with pytest.raises(ValueError, match="cannot import"):
+        get_env_spec("no_such_module_xyz:toy")
+    with pytest.raises(ValueError, match="max_steps must be >= 1"):
+        EvalProtocol(max_steps=0)
+
+
+@pytest.mark.sim
+def test_an_outside_environment_runs_through_pointact_eval(tmp_path):
+    from tests.cli.conftest import explain, run_cli
+
+    ckpt = tiny_toy_checkpoint(tmp_path / "ckpt")
+    out = tmp_path / "eval"
+    proc = run_cli("eval", ckpt, "--env", "tests.eval.toy_env:toy-reach", "--episodes", "3", "--batch-envs", "2",
+                   "--max-steps", "6", "--videos", "1", "--no-progress", "--out", out)
+    assert proc.returncode == 0, explain(proc)
+    res = json.loads((out / "results.json").read_text())
+    assert res["env"] == {"benchmark": "toy-reach", "tasks": ["near", "far"]}
+    assert res["protocol"]["parallel_envs"] == 2 and res["protocol"]["max_steps"] == 6
+    assert res["protocol"]["n_action_steps"] == 2  # the checkpoint's replanning horizon
+    episodes = res["episodes"]
+    assert [(e["task"], e["seed"]) for e in episodes] == [
+        ("near", 0), ("near", 1), ("near", 2), ("far", 10000), ("far", 10001), ("far", 10002)]
+    for e in episodes:
+        assert e["instruction"] == INSTRUCTIONS[e["task"]]
+        assert 1 <= e["steps"] <= 6 and (e["success"] or e["steps"] == 6)  # the env ends episodes at success
+        assert e["chunks"] == math.ceil(e["steps"] / 2)
+    for task, block in res["tasks"].items():
+        assert block["trials"] == 3 and len(block["videos"]) == 1
+        assert (block["ci_low"], block["ci_high"]) == pytest.approx(wilson_interval(block["successes"], 3))
+    assert (out / "success.png").is_file() and "near" in proc.stdout
