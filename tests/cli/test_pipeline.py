@@ -98,8 +98,9 @@ def test_eval_writes_results_and_refuses_bad_usage(demo_dir, tmp_path):
     results = json.loads((tmp_path / "eval/results.json").read_text())
     assert results["tasks"]["reach"]["trials"] == 1 and results["tasks"]["reach"]["steps_per_episode"] == [3]
     assert "results:" in proc.stdout
+    assert results["env"]["tasks"] == ["reach"] and results["protocol"]["parallel_envs"] == 1
     proc = run_cli("eval", ckpt, "--env", "gazebo")
-    assert proc.returncode == 2 and "invalid choice: 'gazebo'" in proc.stderr, explain(proc)
+    assert proc.returncode == 2 and "no environment 'gazebo' is registered" in proc.stderr, explain(proc)
     proc = run_cli("eval")
     assert proc.returncode == 2 and "checkpoint" in proc.stderr, explain(proc)
 

@@ -70,3 +70,12 @@ def test_an_outside_environment_runs_through_pointact_eval(tmp_path):
         assert block["trials"] == 3 and len(block["videos"]) == 1
         assert (block["ci_low"], block["ci_high"]) == pytest.approx(wilson_interval(block["successes"], 3))
     assert (out / "success.png").is_file() and "near" in proc.stdout
+
+
+def test_evaluation_output_defaults_outside_the_checkpoint(tmp_path):
+    from pointact.cli.eval import default_out_dir
+
+    ckpt = tmp_path / "demo" / "train" / "checkpoints" / "step_00000002"
+    ckpt.mkdir(parents=True)
+    assert default_out_dir(ckpt, "metaworld").as_posix() == "outputs/eval/train_step_00000002_metaworld"
+    assert default_out_dir(ckpt, "tests.eval.toy_env:toy-reach").name == "train_step_00000002_toy-reach"
