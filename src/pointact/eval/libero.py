@@ -13,6 +13,10 @@ spreads episodes over processes (each loads the checkpoint once); the parent app
 they arrive. ``<out_dir>/results.json`` (per-task and overall success with 95% Wilson
 intervals), ``success.png`` and MP4 videos in ``videos/`` are written at the end.
 
+Episodes run through the shared rollout loop (:func:`pointact.eval.rollout.rollout`, the
+checkpoint's own chunk queue via :class:`~pointact.eval.rollout.ChunkActor`; the init state id
+is the episode's seed) and are written by :mod:`pointact.eval.results`.
+
 Smoke mode (``smoke=True``) runs ``smoke_tasks`` tasks x ``smoke_episodes`` init states, for CPU.
 """
 

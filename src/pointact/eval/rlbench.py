@@ -163,7 +163,7 @@ class RLBenchTaskEnv:
         """The task belongs to the launched RLBench environment (shut down by the harness)."""
 
 
-class _ErrorInfo(ChunkActor):
+class _KeyframeActor(ChunkActor):
     """A keyframe policy (one action per chunk) whose episode records carry the env's planner error."""
 
     def __init__(self, policy: Any, envs: list[RLBenchTaskEnv]) -> None:
@@ -211,7 +211,7 @@ def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None,
             if not todo:
                 continue
             task_env = RLBenchTaskEnv(env.get_task(api["task_file_to_task_class"](name)), cfg)
-            actor = _ErrorInfo(model, [task_env])
+            actor = _KeyframeActor(model, [task_env])
             for k in tqdm(todo, desc=f"rlbench {name}", unit="ep", disable=not progress):
                 start = time.perf_counter()
                 (rec,) = rollout([task_env], [cfg.seed + k], actor, task=name, max_steps=cfg.max_keyframes)
