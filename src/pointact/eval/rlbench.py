@@ -20,17 +20,14 @@ rollout loop (:mod:`pointact.eval.rollout`). Results per episode go to
 from __future__ import annotations
 
 import logging
-import random
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from pointact.envs.rlbench.env import RLBenchTaskEnv, rlbench_observation_to_raw
 from pointact.envs.rlbench.importer import HYBRIDVLA_TASKS
-from pointact.envs.rlbench.reader import Observation, action_to_pose, observation_to_raw
 from pointact.eval.results import EpisodeLog, build_results, write_results
 from pointact.eval.rollout import ChunkActor, EvalProtocol, rollout
 
@@ -98,12 +95,6 @@ class RLBenchEvalConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
 
 
-def rlbench_observation_to_raw(obs: Any, cameras: Sequence[str], instruction: str) -> dict[str, Any]:
-    """A live ``rlbench`` observation (depth in metres) -> the raw observation dict (OpenCV cameras)."""
-    fields = {k: getattr(obs, k) for k in dir(obs) if not k.startswith("_")}
-    return observation_to_raw(Observation(**fields), tuple(cameras), instruction)
-
-
 def _observation_config(api: dict[str, Any], cfg: RLBenchEvalConfig):
     oc = api["ObservationConfig"]()
     oc.set_all(False)
@@ -114,53 +105,6 @@ def _observation_config(api: dict[str, Any], cfg: RLBenchEvalConfig):
         cam_cfg.depth_in_meters = True
         cam_cfg.image_size = (cfg.image_size, cfg.image_size)
     return oc
-
-
-class RLBenchTaskEnv:
-    """One RLBench task behind the :class:`pointact.envs.base.Env` protocol (keyframe actions).
-
-    ``reset(seed)`` seeds numpy and ``random`` then resets the task (variation and layout follow
-    from the seed); ``step(action)`` executes the keyframe ``[x, y, z, euler xyz, open]`` through
-    the planner. A planning / IK failure ends the episode as a failure (``info["error"]``);
-    ``success`` = reward >= 1. RLBench renders every observation, so ``render`` is ignored.
-    """
-
-    action_dim = 7
-
-    def __init__(self, task: Any, cfg: RLBenchEvalConfig) -> None:
-        self._task = task
-        self.cfg = cfg
-        self.instruction = ""
-        self._obs: Any = None
-        self.error = ""
-
-    def reset(self, seed: int | None = None, *, render: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
-        seed = int(seed or 0)
-        np.random.seed(seed)
-        random.seed(seed)
-        descriptions, self._obs = self._task.reset()
-        self.instruction = descriptions[0] if descriptions else ""
-        self.error = ""
-        return self.observe(), {"seed": seed, "instruction": self.instruction}
-
-    def step(self, action: np.ndarray, *, render: bool = True
-             ) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
-        try:
-            self._obs, reward, terminate = self._task.step(action_to_pose(np.asarray(action, np.float32)))
-        except Exception as err:  # planner / IK failures (several RLBench types) end the episode
-            self.error = f"{type(err).__name__}: {err}"
-            return self.observe(), 0.0, True, False, {"success": False, "error": self.error}
-        success = reward >= 1.0
-        return self.observe(), float(reward), bool(success or terminate), False, {"success": bool(success)}
-
-    def observe(self, render: bool = True) -> dict[str, Any]:
-        return rlbench_observation_to_raw(self._obs, self.cfg.cameras, self.instruction)
-
-    def render_rgb(self, cam: str | None = None) -> np.ndarray:
-        return self.observe()["images"][cam or self.cfg.cameras[0]]
-
-    def close(self) -> None:
-        """The task belongs to the launched RLBench environment (shut down by the harness)."""
 
 
 class _KeyframeActor(ChunkActor):
@@ -210,7 +154,7 @@ def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None,
             todo = [k for k in range(cfg.episodes_per_task) if (name, k) not in done]
             if not todo:
                 continue
-            task_env = RLBenchTaskEnv(env.get_task(api["task_file_to_task_class"](name)), cfg)
+            task_env = RLBenchTaskEnv(env.get_task(api["task_file_to_task_class"](name)), cfg.cameras)
             actor = _KeyframeActor(model, [task_env])
             for k in tqdm(todo, desc=f"rlbench {name}", unit="ep", disable=not progress):
                 start = time.perf_counter()
