@@ -66,7 +66,7 @@ def test_an_outside_environment_runs_through_pointact_eval(tmp_path):
         assert e["instruction"] == INSTRUCTIONS[e["task"]]
         assert 1 <= e["steps"] <= 6 and (e["success"] or e["steps"] == 6)  # the env ends episodes at success
         assert e["chunks"] == math.ceil(e["steps"] / 2)
-    for task, block in res["tasks"].items():
+    for block in res["tasks"].values():
         assert block["trials"] == 3 and len(block["videos"]) == 1
         assert (block["ci_low"], block["ci_high"]) == pytest.approx(wilson_interval(block["successes"], 3))
     assert (out / "success.png").is_file() and "near" in proc.stdout
