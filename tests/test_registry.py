@@ -42,7 +42,7 @@ def test_import_string():
     assert import_string("collections:OrderedDict.fromkeys") == __import__("collections").OrderedDict.fromkeys
     with pytest.raises(ValueError, match="package.module:Name"):
         import_string("os.path.join")
-    with pytest.raises(ImportError, match="no 'nope'"):
+    with pytest.raises(ImportError, match=r"no 'nope'"):
         import_string("os:nope")
     with pytest.raises(ModuleNotFoundError):
         import_string("pointact_no_such_module:X")

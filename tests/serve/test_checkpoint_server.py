@@ -151,7 +151,7 @@ def test_legacy_checkpoint_gets_its_processor_from_train_config(served, tmp_path
     import shutil
 
     from pointact.serve.policy_runner import load_runner
-    from pointact.train.config import config_to_dict
+    from pointact.config_io import to_dict as config_to_dict
 
     _, policy, directory = served
     ckpt = tmp_path / "ckpt"

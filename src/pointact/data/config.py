@@ -3,28 +3,20 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from pointact.config_io import JsonConfig, as_config
 from pointact.data.transforms import StateActionLayout
 from pointact.geometry.pointcloud import PointCloudConfig
 
-__all__ = ["AugmentConfig", "DataConfig", "strip_type_tags"]
-
-
-def strip_type_tags(obj: Any) -> Any:
-    """Drop the ``"_type"`` entries ``pointact.train.config.config_to_dict`` adds to nested configs."""
-    if isinstance(obj, dict):
-        return {k: strip_type_tags(v) for k, v in obj.items() if k != "_type"}
-    if isinstance(obj, list):
-        return [strip_type_tags(v) for v in obj]
-    return obj
+__all__ = ["AugmentConfig", "DataConfig"]
 
 
 @dataclass(frozen=True)
-class AugmentConfig:
+class AugmentConfig(JsonConfig):
     """Training-only augmentation of points, state and actions (none of it runs at inference).
 
     Attributes:
@@ -67,7 +59,7 @@ class AugmentConfig:
 
 
 @dataclass(frozen=True)
-class DataConfig:
+class DataConfig(JsonConfig):
     """Where the data is and how samples are made.
 
     Attributes:
@@ -135,7 +127,7 @@ class DataConfig:
             if val is None and name == "point_cloud":
                 continue
             if isinstance(val, dict):
-                val = typ.from_dict(val) if hasattr(typ, "from_dict") else typ(**val)
+                val = as_config(typ, val, f"data.{name}")
                 object.__setattr__(self, name, val)
             if not isinstance(val, typ):
                 raise ValueError(f"data.{name} must be a {typ.__name__}, got {type(val).__name__}")
@@ -177,21 +169,3 @@ class DataConfig:
             return self.augment.yaw_centre
         pc = self.point_cloud
         return (pc.workspace_center if pc is not None else None) or (0.0, 0.0, 0.0)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> DataConfig:
-        """Inverse of :meth:`to_dict`; also reads the ``"_type"``-tagged form of ``train_config.json``."""
-        d = strip_type_tags(dict(d))
-        if isinstance(d.get("augment"), dict):
-            aug = dict(d["augment"])
-            for k in ("yaw_centre", "translation_m"):
-                if aug.get(k) is not None:
-                    aug[k] = tuple(aug[k])
-            d["augment"] = AugmentConfig(**aug)
-        for k in ("vlm_cameras", "episodes"):
-            if d.get(k) is not None:
-                d[k] = tuple(d[k])
-        return cls(**d)

@@ -34,11 +34,13 @@ from __future__ import annotations
 import json
 import logging
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from pointact.config_io import JsonConfig
 
 logger = logging.getLogger(__name__)
 
@@ -81,7 +83,7 @@ def _check_atomic_writes(version: str) -> None:
 
 
 @dataclass
-class StoreMetadata:
+class StoreMetadata(JsonConfig):
     """Recording metadata of a store (JSON in the root attributes).
 
     Attributes:
@@ -122,14 +124,6 @@ class StoreMetadata:
         self.cameras = list(self.cameras)
         self.has_depth = list(self.has_depth)
         self.image_hw = {k: [int(v[0]), int(v[1])] for k, v in self.image_hw.items()}
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> StoreMetadata:
-        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
-        return cls(**known)
 
 
 def _encode_depth(depth_m: np.ndarray, unit: str) -> np.ndarray:

@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
+from pointact.config_io import JsonConfig
 from pointact.geometry import rotations as rot
 from pointact.geometry.pointcloud import PointCloudConfig, make_point_cloud
 from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
@@ -54,7 +55,7 @@ _ROT_WIDTH = {"euler": 3, "quat": 4, "rot6d": 6, "axis_angle": 3}
 
 
 @dataclass(frozen=True)
-class Segment:
+class Segment(JsonConfig):
     """One slice ``[start, stop)`` of a state or action vector and what it means geometrically.
 
     ``kind``: ``"position"`` absolute xyz in the world/base frame (metres); ``"delta"`` a world-
@@ -108,7 +109,7 @@ def _segments(segs: Sequence[Segment | dict | tuple]) -> tuple[Segment, ...]:
 
 
 @dataclass(frozen=True)
-class StateActionLayout:
+class StateActionLayout(JsonConfig):
     """Geometric meaning of the ``state (S,)`` and ``action (H, A)`` columns (see :class:`Segment`).
 
     Columns not covered by any segment are left unchanged by augmentations.
@@ -123,13 +124,6 @@ class StateActionLayout:
     def __post_init__(self) -> None:
         object.__setattr__(self, "state", _segments(self.state))
         object.__setattr__(self, "action", _segments(self.action))
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> StateActionLayout:
-        return cls(state=tuple(d.get("state", ())), action=tuple(d.get("action", ())))
 
 
 def _to_matrix(x: np.ndarray, fmt: str) -> np.ndarray:

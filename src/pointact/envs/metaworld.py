@@ -209,9 +209,10 @@ class MetaWorldEnvConfig:
     sensor_noise: Any = None
 
     def __post_init__(self) -> None:
+        from pointact.config_io import as_config
         from pointact.geometry.sensor import SensorNoiseConfig
 
-        self.sensor_noise = SensorNoiseConfig.from_dict(self.sensor_noise)
+        self.sensor_noise = as_config(SensorNoiseConfig, self.sensor_noise, "env.sensor_noise")
         self.task = canonical_task_name(self.task)
         self.cameras = tuple(self.cameras)
         if not self.cameras:

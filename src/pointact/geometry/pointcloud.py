@@ -8,11 +8,12 @@ policy server, so that a policy always sees clouds made the same way. Its settin
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import ClassVar, Literal
 
 import numpy as np
 
+from pointact.config_io import JsonConfig, as_config
 from pointact.geometry.camera import (
     _check_camera,
     _valid_points,
@@ -149,7 +150,7 @@ def sample_points(
 
 
 @dataclass(frozen=True)
-class PointCloudConfig:
+class PointCloudConfig(JsonConfig):
     """How a raw observation becomes a point cloud (saved in checkpoints; torch-free).
 
     Attributes:
@@ -178,6 +179,9 @@ class PointCloudConfig:
             :mod:`pointact.geometry.robot_mask`.
     """
 
+    # absent from the JSON while off, so the configs of older checkpoints are unchanged
+    __config_omit_none__: ClassVar[tuple[str, ...]] = ("sensor_noise", "robot_mask")
+
     workspace_min: tuple[float, float, float] | None = None
     workspace_max: tuple[float, float, float] | None = None
     voxel_size_m: float | None = 0.01
@@ -193,8 +197,8 @@ class PointCloudConfig:
     robot_mask: RobotMaskConfig | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "sensor_noise", SensorNoiseConfig.from_dict(self.sensor_noise))
-        object.__setattr__(self, "robot_mask", RobotMaskConfig.from_dict(self.robot_mask))
+        object.__setattr__(self, "sensor_noise", as_config(SensorNoiseConfig, self.sensor_noise, "point_cloud.sensor_noise"))
+        object.__setattr__(self, "robot_mask", as_config(RobotMaskConfig, self.robot_mask, "point_cloud.robot_mask"))
         if (self.workspace_min is None) != (self.workspace_max is None):
             raise ValueError("set both point_cloud.workspace_min and workspace_max, or neither (no crop)")
         if self.workspace_min is not None:
@@ -251,20 +255,6 @@ class PointCloudConfig:
             return None
         return tuple((a + b) / 2 for a, b in zip(self.workspace_min, self.workspace_max))
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        for k in ("sensor_noise", "robot_mask"):  # absent when off: configs of older checkpoints stay identical
-            if d[k] is None:
-                d.pop(k)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> PointCloudConfig:
-        d = dict(d)
-        for k in ("workspace_min", "workspace_max", "cameras"):
-            if d.get(k) is not None:
-                d[k] = tuple(d[k])
-        return cls(**d)
 
 
 def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_normals: bool):

@@ -11,11 +11,12 @@ are the same at training and at inference, so the mask is too.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
+from pointact.config_io import JsonConfig
 from pointact.geometry import rotations as rot
 
 __all__ = ["RobotBox", "RobotMaskConfig", "robot_point_mask"]
@@ -25,7 +26,7 @@ _ROT_WIDTH = {"axis_angle": 3, "quat": 4, "euler": 3}
 
 
 @dataclass(frozen=True)
-class RobotBox:
+class RobotBox(JsonConfig):
     """An oriented box of the proxy: ``centre_m`` offset and ``half_extent_m``, end-effector frame, metres."""
 
     centre_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -40,7 +41,7 @@ class RobotBox:
 
 
 @dataclass(frozen=True)
-class RobotMaskConfig:
+class RobotMaskConfig(JsonConfig):
     """The gripper proxy (see the module docstring).
 
     Attributes:
@@ -87,19 +88,6 @@ class RobotMaskConfig:
         return cls(boxes=(RobotBox((0.0, 0.0, -0.01), (0.03, 0.05, 0.035)),
                           RobotBox((0.0, 0.0, -0.08), (0.04, 0.11, 0.045))),
                    rotation_state_slice=(3, 6), rot_format="axis_angle")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | RobotMaskConfig | None) -> RobotMaskConfig | None:
-        if d is None or isinstance(d, RobotMaskConfig):
-            return d
-        d = dict(d)
-        d["boxes"] = tuple(RobotBox(**b) if isinstance(b, dict) else b for b in d.get("boxes", ()))
-        if d.get("rotation_state_slice") is not None:
-            d["rotation_state_slice"] = tuple(d["rotation_state_slice"])
-        return cls(**d)
 
     def rotation(self, state: np.ndarray) -> np.ndarray:
         """``R_world_ee (3, 3)`` from the state (identity without ``rotation_state_slice``)."""

@@ -28,11 +28,12 @@ from the ``numpy.random.Generator`` passed in.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Literal
+from dataclasses import dataclass, fields
+from typing import Literal
 
 import numpy as np
 
+from pointact.config_io import JsonConfig
 from pointact.geometry import rotations as rot
 
 __all__ = [
@@ -46,7 +47,7 @@ ExtrinsicMode = Literal["gaussian", "fixed"]
 
 
 @dataclass(frozen=True)
-class SensorNoiseConfig:
+class SensorNoiseConfig(JsonConfig):
     """Depth-camera imperfections (see the module docstring); every amplitude 0 = off.
 
     Attributes:
@@ -135,15 +136,6 @@ class SensorNoiseConfig:
     def axial_sigma(self, z_m: np.ndarray) -> np.ndarray:
         """``sigma_z`` (metres) at depth ``z_m`` (metres)."""
         return self.axial_sigma_m + self.axial_sigma_quad_per_m * np.square(z_m)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | SensorNoiseConfig | None) -> SensorNoiseConfig | None:
-        if d is None or isinstance(d, SensorNoiseConfig):
-            return d
-        return cls(**d)
 
 
 def _edge_mask(z: np.ndarray, valid: np.ndarray, threshold_m: float) -> np.ndarray:

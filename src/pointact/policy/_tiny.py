@@ -5,7 +5,7 @@ from __future__ import annotations
 
 def tiny_ptv3_config(in_channels: int = 6, patch_size: int = 16):
     """3-stage U-Net, widths (16, 32, 64), decoder (16, 32), windows of ``patch_size`` points."""
-    from pointact.ptv3 import PTv3Config
+    from pointact.ptv3.config import PTv3Config
 
     return PTv3Config(
         in_channels=in_channels,

@@ -7,22 +7,23 @@ registers itself with ``@register_policy_config``; ``pointact.policy`` imports t
 registry is complete whenever this module is importable.
 
 The nested configs of other rooms (``PTv3Config``, ``VLMConfig``, ``PointCloudConfig``) are imported
-lazily (``nested_class`` / ``nested_default``), so no config module imports torch or those rooms
-until a config is built.
+directly: their modules are torch-free, like this one.
 
-JSON: ``cfg.to_dict()`` adds ``policy_type``; ``policy_config_from_dict(d)`` dispatches on it.
+JSON (:mod:`pointact.config_io`): ``PolicyConfig`` is a config family tagged by ``policy_type``;
+``cfg.to_dict()`` writes the tag, ``policy_config_from_dict(d)`` dispatches on it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import json
-import types
-import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, ClassVar, Literal
+
+from pointact.config_io import JsonConfig, as_config, from_dict, register_family
+from pointact.geometry.pointcloud import PointCloudConfig
+from pointact.ptv3.config import PTv3Config
+from pointact.registry import Registry
+from pointact.vlm.config import VLMConfig
 
 __all__ = [
     "POLICY_CONFIGS",
@@ -30,8 +31,6 @@ __all__ = [
     "check_pos_int",
     "check_timestep_beta",
     "encoder_only_ptv3",
-    "nested_class",
-    "nested_default",
     "policy_config_from_dict",
     "register_policy_config",
 ]
@@ -39,87 +38,8 @@ __all__ = [
 NormMode = Literal["mean_std", "quantile", "identity"]
 _NORM_MODES = ("mean_std", "quantile", "identity")
 
-# Field name -> (module, class) of nested configs owned by other rooms (imported lazily).
-_NESTED: dict[str, tuple[str, str]] = {
-    "ptv3": ("pointact.ptv3", "PTv3Config"),
-    "vlm": ("pointact.vlm.config", "VLMConfig"),
-    "point_cloud": ("pointact.geometry", "PointCloudConfig"),
-}
-
-
-def nested_class(name: str) -> type:
-    """The config class of the nested field ``name`` (``ptv3``, ``vlm``, ``point_cloud``), imported lazily."""
-    module, cls = _NESTED[name]
-    try:
-        return getattr(importlib.import_module(module), cls)
-    except (ImportError, AttributeError) as e:
-        raise ImportError(f"{module}.{cls} is needed for the policy config field {name!r}: {e}") from e
-
-
-def nested_default(name: str):
-    """``default_factory`` building the nested config ``name`` (a key of ``_NESTED``) lazily."""
-
-    def make():
-        return nested_class(name)()
-
-    return make
-
-
-# ----------------------------------------------------------------------------- JSON helpers
-
-
-def _to_jsonable(x: Any) -> Any:
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return {f.name: _to_jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
-    if isinstance(x, tuple | list):
-        return [_to_jsonable(v) for v in x]
-    if isinstance(x, dict):
-        return {k: _to_jsonable(v) for k, v in x.items()}
-    return x
-
-
-def _from_jsonable(tp: Any, value: Any) -> Any:
-    """Rebuild ``value`` (parsed JSON) as type ``tp``: nested dataclasses and tuples."""
-    if value is None:
-        return None
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        for arg in typing.get_args(tp):
-            if arg is type(None):
-                continue
-            if dataclasses.is_dataclass(arg) and isinstance(value, dict):
-                return _dataclass_from_dict(arg, value)
-        for arg in typing.get_args(tp):
-            if typing.get_origin(arg) is tuple and isinstance(value, list):
-                return _from_jsonable(arg, value)
-        return value
-    if dataclasses.is_dataclass(tp) and isinstance(value, dict):
-        return _dataclass_from_dict(tp, value)
-    if origin is tuple and isinstance(value, list):
-        args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_from_jsonable(args[0], v) for v in value)
-        if args and len(args) == len(value):
-            return tuple(_from_jsonable(a, v) for a, v in zip(args, value))
-        return tuple(value)
-    return value
-
-
-def _dataclass_from_dict(cls: type, d: dict) -> Any:
-    if hasattr(cls, "from_dict") and cls not in POLICY_CONFIGS.values():
-        return cls.from_dict(d)
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"{cls.__name__} has no fields {unknown}; the config was written by another version")
-    kwargs = {}
-    for k, v in d.items():
-        if k in _NESTED and isinstance(v, dict):
-            kwargs[k] = _dataclass_from_dict(nested_class(k), v)
-        else:
-            kwargs[k] = _from_jsonable(hints.get(k, Any), v)
-    return cls(**kwargs)
+# Nested sections a caller may pass as plain dicts (rebuilt in __post_init__).
+_NESTED: dict[str, type] = {"ptv3": PTv3Config, "vlm": VLMConfig, "point_cloud": PointCloudConfig}
 
 
 def check_pos_int(obj: Any, *names: str) -> None:
@@ -137,7 +57,7 @@ def encoder_only_ptv3(ptv3: Any, point_cloud: Any, uses_points: bool) -> Any:
     """
     if uses_points and ptv3 is None:
         in_ch = point_cloud.in_channels if point_cloud is not None else 6
-        ptv3 = nested_class("ptv3").large(in_channels=in_ch)
+        ptv3 = PTv3Config.large(in_channels=in_ch)
     if ptv3 is not None and not ptv3.enc_mode:
         ptv3 = dataclasses.replace(ptv3, enc_mode=True)
     return ptv3
@@ -154,7 +74,7 @@ def check_timestep_beta(beta: Any) -> tuple[float, float]:
 
 
 @dataclass
-class PolicyConfig:
+class PolicyConfig(JsonConfig):
     """Fields shared by all policies.
 
     Attributes:
@@ -184,10 +104,10 @@ class PolicyConfig:
     state_norm: NormMode = "mean_std"
     action_norm: NormMode = "mean_std"
     feat_norm: NormMode = "identity"
-    vlm: Any = field(default_factory=nested_default("vlm"))
+    vlm: VLMConfig | None = field(default_factory=VLMConfig)
     vlm_token_dim: int = 0
     vlm_proj_dim: int = 512
-    point_cloud: Any = field(default_factory=nested_default("point_cloud"))
+    point_cloud: PointCloudConfig | None = field(default_factory=PointCloudConfig)
     grid_size_m: float = 0.01
     dropout: float = 0.0
     validate_inputs: bool = True
@@ -206,10 +126,9 @@ class PolicyConfig:
             raise ValueError(f"vlm_token_dim must be an int >= 0 (0 = backbone hidden size), got {self.vlm_token_dim!r}")
         if self.vlm is None and self.vlm_token_dim == 0:
             raise ValueError("vlm is None (precomputed vlm_tokens only): set vlm_token_dim to their width")
-        for name in _NESTED:
-            v = getattr(self, name, None)
-            if isinstance(v, dict):
-                setattr(self, name, _dataclass_from_dict(nested_class(name), v))
+        for name, cls in _NESTED.items():
+            if isinstance(getattr(self, name, None), dict):
+                setattr(self, name, as_config(cls, getattr(self, name), name))
         ptv3, pc = getattr(self, "ptv3", None), self.point_cloud
         if ptv3 is not None and pc is not None and pc.in_channels != ptv3.in_channels:
             raise ValueError(
@@ -221,41 +140,23 @@ class PolicyConfig:
         if not self.grid_size_m > 0:
             raise ValueError(f"grid_size_m must be > 0 metres, got {self.grid_size_m}")
 
-    # -- serialisation -------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict including ``policy_type``."""
-        return {"policy_type": self.policy_type, **_to_jsonable(self)}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
-        d = dict(d)
-        ptype = d.pop("policy_type", cls.policy_type)
-        if ptype != cls.policy_type:
-            raise ValueError(f"config has policy_type {ptype!r}, not {cls.policy_type!r}; use policy_config_from_dict")
-        return _dataclass_from_dict(cls, d)
-
-    def to_json(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
-
     @property
     def uses_points(self) -> bool:
         return True
 
 
-POLICY_CONFIGS: dict[str, type[PolicyConfig]] = {}
+#: policy_type -> config class; the tag of the ``PolicyConfig`` config family (:mod:`pointact.config_io`).
+POLICY_CONFIGS: Registry[type[PolicyConfig]] = Registry("policy_type")
+register_family(PolicyConfig, "policy_type", POLICY_CONFIGS)
 
 
 def register_policy_config(cls: type[PolicyConfig]) -> type[PolicyConfig]:
     """Register a config class under its ``policy_type`` (used by JSON loading and ``make_policy``)."""
     if not cls.policy_type:
         raise ValueError(f"{cls.__name__}.policy_type is empty; set a ClassVar name")
-    POLICY_CONFIGS[cls.policy_type] = cls
-    return cls
+    return POLICY_CONFIGS.register(cls.policy_type, cls)
 
 
 def policy_config_from_dict(d: dict[str, Any]) -> PolicyConfig:
-    """Build the config named by ``d["policy_type"]``."""
-    ptype = d.get("policy_type")
-    if ptype not in POLICY_CONFIGS:
-        raise ValueError(f"unknown policy_type {ptype!r}; registered: {sorted(POLICY_CONFIGS)}")
-    return POLICY_CONFIGS[ptype].from_dict(d)
+    """Build the config named by ``d["policy_type"]`` (an unknown type lists the nearest registered ones)."""
+    return from_dict(PolicyConfig, d)

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pointact.config_io import JsonConfig, as_config
 from pointact.geometry.pointcloud import FEATURE_LAYOUTS, PointCloudConfig
 
 __all__ = ["PROCESSOR_NAME", "PROCESSOR_VERSION", "ProcessorConfig", "ProcessorMismatchError"]
@@ -56,7 +57,7 @@ def _names(value: Any, what: str) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
-class ProcessorConfig:
+class ProcessorConfig(JsonConfig):
     """Raw observation -> policy batch -> robot action, for one checkpoint (see the module doc).
 
     Attributes:
@@ -108,8 +109,7 @@ class ProcessorConfig:
             )
         object.__setattr__(self, "image_cameras", _names(self.image_cameras, "image_cameras"))
         object.__setattr__(self, "depth_cameras", _names(self.depth_cameras, "depth_cameras"))
-        if isinstance(self.point_cloud, dict):
-            object.__setattr__(self, "point_cloud", PointCloudConfig.from_dict(self.point_cloud))
+        object.__setattr__(self, "point_cloud", as_config(PointCloudConfig, self.point_cloud, "processor.point_cloud"))
         if self.use_points:
             if not isinstance(self.point_cloud, PointCloudConfig):
                 raise ValueError("processor.use_points is True but point_cloud is missing; give the cloud recipe")
@@ -217,26 +217,7 @@ class ProcessorConfig:
                 + "\nthe two files come from different runs; copy both from the same checkpoint (or retrain)"
             )
 
-    # -- JSON ----------------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON / msgpack data (tuples become lists)."""
-        d = dataclasses.asdict(self)
-        d["point_cloud"] = self.point_cloud.to_dict() if self.point_cloud is not None else None
-        return json.loads(json.dumps(d))
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ProcessorConfig:
-        if not isinstance(d, dict):
-            raise ValueError(f"a processor is a JSON object, got {type(d).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"processor.json has unknown fields {unknown}; it was written by another pointact version")
-        d = dict(d)
-        if d.get("point_cloud") is not None:
-            d["point_cloud"] = PointCloudConfig.from_dict(d["point_cloud"])
-        return cls(**d)
-
+    # -- JSON (pointact.config_io: to_dict / from_dict from JsonConfig) ------------------------------
     def save(self, directory: str | Path) -> Path:
         """Write ``<directory>/processor.json``; returns its path."""
         path = Path(directory) / PROCESSOR_NAME

@@ -6,33 +6,42 @@ Quick start::
     model = PointTransformerV3(PTv3Config.small(in_channels=6)).eval()
     point = Point.from_batch(coord, feat, offset, grid_size=0.02)   # (N,3) m, (N,6), (B,) int64
     out = model(point)                                               # out.feat (N, 64)
+
+``PTv3Config`` (``pointact.ptv3.config``) is torch-free; the model parts import torch on first use
+(attribute access on this package), so configuration code can import the config without torch.
 """
 
-from .checkpoint import CheckpointMismatchError, load_pretrained, load_state_dict, save_pretrained
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 from .config import VALID_ORDERS, PTv3Config
-from .model import PointTransformerV3, StageOutput
-from .modules import (
-    MLP,
-    Block,
-    DropPath,
-    Embedding,
-    GridPooling,
-    GridUnpooling,
-    SerializedAttention,
-    patch_attention,
-)
-from .serialization import encode, hilbert_encode, serialize, z_order_encode
-from .sparse_conv import SubMConv3d, submconv3d
-from .structure import (
-    PatchLayout,
-    Point,
-    batch_to_offset,
-    compute_grid_coord,
-    grid_sample,
-    neighbor_table,
-    offset_to_batch,
-    patch_partition,
-)
+
+# name -> submodule holding it (imported on first access: they need torch)
+_LAZY = {
+    **dict.fromkeys(("CheckpointMismatchError", "load_pretrained", "load_state_dict", "save_pretrained"), "checkpoint"),
+    **dict.fromkeys(("PointTransformerV3", "StageOutput"), "model"),
+    **dict.fromkeys(("MLP", "Block", "DropPath", "Embedding", "GridPooling", "GridUnpooling", "SerializedAttention",
+                     "patch_attention"), "modules"),
+    **dict.fromkeys(("encode", "hilbert_encode", "serialize", "z_order_encode"), "serialization"),
+    **dict.fromkeys(("SubMConv3d", "submconv3d"), "sparse_conv"),
+    **dict.fromkeys(("PatchLayout", "Point", "batch_to_offset", "compute_grid_coord", "grid_sample", "neighbor_table",
+                     "offset_to_batch", "patch_partition"), "structure"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
 
 __all__ = [
     "MLP",

@@ -7,11 +7,12 @@ so a release ``config`` dict or a fixture's ``config.json`` maps onto :class:`PT
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
+
+from pointact.config_io import JsonConfig, from_dict
 
 logger = logging.getLogger(__name__)
 
@@ -34,7 +35,7 @@ def _as_int_tuple(name: str, value: Any) -> tuple[int, ...]:
 
 
 @dataclass
-class PTv3Config:
+class PTv3Config(JsonConfig):
     """Architecture of :class:`pointact.ptv3.PointTransformerV3`.
 
     Stage ``s`` of the encoder has ``enc_depths[s]`` blocks of width ``enc_channels[s]`` with
@@ -47,6 +48,8 @@ class PTv3Config:
     batch-invariant) or ``"batch_global"`` (reference-exact: one depth for the whole batch).
     Defaults are the reference (Sonata) defaults except ``order`` (all four curves) and ``drop_path``.
     """
+
+    __config_ignored_keys__: ClassVar[tuple[str, ...]] = tuple(sorted(_IGNORED_REFERENCE_KEYS))
 
     in_channels: int = 6
     order: tuple[str, ...] = VALID_ORDERS
@@ -144,30 +147,14 @@ class PTv3Config:
     def num_stages(self) -> int:
         return len(self.enc_depths)
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict (tuples become lists)."""
-        out = dataclasses.asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
-
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], **overrides: Any) -> PTv3Config:
         """Build from reference constructor arguments (a release ``config`` or a ``config.json``).
 
         Arguments without effect here (``enable_flash``, ``traceable``) are dropped; unknown keys are
-        logged and ignored; ``overrides`` win over ``data``.
+        logged and ignored (:mod:`pointact.config_io`); ``overrides`` win over ``data``.
         """
-        known = {f.name for f in dataclasses.fields(cls)}
-        merged = {**dict(data), **overrides}
-        kwargs: dict[str, Any] = {}
-        unknown = []
-        for key, value in merged.items():
-            if key in known:
-                kwargs[key] = value
-            elif key not in _IGNORED_REFERENCE_KEYS:
-                unknown.append(key)
-        if unknown:
-            logger.warning("PTv3Config.from_dict ignores unknown keys: %s", sorted(unknown))
-        return cls(**kwargs)
+        return from_dict(cls, {**dict(data), **overrides})
 
     @classmethod
     def small(cls, **overrides: Any) -> PTv3Config:

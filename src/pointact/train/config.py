@@ -1,26 +1,28 @@
 """Training configuration: typed, torch-free dataclasses validated in ``__post_init__``.
 
 A :class:`TrainConfig` holds everything a run needs: the policy config (a
-``pointact.policy`` ``PolicyConfig``), the data config (a ``pointact.data`` ``DataConfig``),
-the optimiser, the learning-rate schedule and the loop settings. Named experiments live in
-:mod:`pointact.train.experiments`; command-line overrides in :mod:`pointact.train.overrides`.
+``pointact.policy`` ``PolicyConfig``, any registered subclass), the data config (a
+``pointact.data`` ``DataConfig``), the optimiser, the learning-rate schedule and the loop
+settings. Named experiments live in :mod:`pointact.train.experiments`; command-line overrides in
+:mod:`pointact.train.overrides`; JSON (``train_config.json``) in :mod:`pointact.config_io`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import enum
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
+
+from pointact.config_io import JsonConfig, from_dict, to_dict
+from pointact.data.config import DataConfig
+from pointact.policy.config import PolicyConfig
 
 MixedPrecision = Literal["bf16", "no"]
 LoggerKind = Literal["tensorboard", "wandb", "none"]
 
 
 @dataclass
-class OptimConfig:
+class OptimConfig(JsonConfig):
     """AdamW. ``lr`` is the peak learning rate (reached at the end of warm-up).
 
     Biases, norm weights and 1-D parameters get no weight decay.
@@ -48,7 +50,7 @@ class OptimConfig:
 
 
 @dataclass
-class ScheduleConfig:
+class ScheduleConfig(JsonConfig):
     """Linear warm-up from 0 to ``optim.lr`` over ``warmup_steps``, then ``decay`` to ``min_lr_ratio * lr``."""
 
     warmup_steps: int = 1000
@@ -65,7 +67,7 @@ class ScheduleConfig:
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(JsonConfig):
     """One training run.
 
     ``global_batch_size`` is the number of samples per optimiser step over all processes;
@@ -75,8 +77,8 @@ class TrainConfig:
     """
 
     name: str = "custom"
-    policy: Any = None  # a pointact.policy PolicyConfig (or any dataclass make_policy understands)
-    data: Any = None  # a pointact.data DataConfig
+    policy: PolicyConfig | None = None  # any registered policy config (tagged by policy_type in JSON)
+    data: DataConfig | None = None
     optim: OptimConfig = field(default_factory=OptimConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     steps: int = 30_000
@@ -178,12 +180,6 @@ class TrainConfig:
             )
         return self.global_batch_size // denom
 
-    def to_dict(self) -> dict[str, Any]:
-        return config_to_dict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
 
 # Fields that may change between an interrupted run and its resumption without changing
 # what is being optimised (the run is longer, logs more often, writes elsewhere, ...).
@@ -210,36 +206,14 @@ RESUMABLE_CHANGES = frozenset(
 )
 
 
-def config_to_dict(obj: Any) -> Any:
-    """JSON-ready view of a (nested) dataclass config.
-
-    Nested dataclasses get a ``"_type"`` entry (the class name, e.g. ``PointACTConfig``) so that
-    configs of different policy classes never compare equal; the module is left out, so moving a
-    class to another module does not make old runs unresumable.
-    """
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        out: dict[str, Any] = {"_type": type(obj).__qualname__}
-        for f in dataclasses.fields(obj):
-            out[f.name] = config_to_dict(getattr(obj, f.name))
-        return out
-    if isinstance(obj, dict):
-        return {str(k): config_to_dict(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [config_to_dict(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, enum.Enum):
-        return obj.value
-    if obj is None or isinstance(obj, bool | int | float | str):
-        return obj
-    if hasattr(obj, "tolist"):  # numpy arrays / scalars in a config
-        return obj.tolist()
-    raise TypeError(f"cannot serialise config value of type {type(obj).__name__}: {obj!r}")
-
-
 def config_fingerprint(cfg_dict: dict[str, Any]) -> dict[str, Any]:
-    """The part of a serialised :class:`TrainConfig` a resumed run must share with its checkpoint."""
-    return {k: v for k, v in cfg_dict.items() if k not in RESUMABLE_CHANGES}
+    """The part of a serialised :class:`TrainConfig` a resumed run must share with its checkpoint.
+
+    ``cfg_dict`` is read in whichever form a pointact version wrote it (``_type`` tags, fields
+    added or removed since: :mod:`pointact.config_io`) and compared in today's form.
+    """
+    canonical = to_dict(from_dict(TrainConfig, cfg_dict, where="train_config"))
+    return {k: v for k, v in canonical.items() if k not in RESUMABLE_CHANGES}
 
 
 def diff_dicts(a: Any, b: Any, prefix: str = "") -> list[str]:

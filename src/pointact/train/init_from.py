@@ -30,7 +30,8 @@ from typing import Any
 
 from torch import nn
 
-from pointact.data.config import strip_type_tags
+from pointact.config_io import from_dict, to_dict
+from pointact.data.transforms import StateActionLayout
 from pointact.train.config import diff_dicts
 
 log = logging.getLogger(__name__)
@@ -101,13 +102,14 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def _layout(train_config: dict[str, Any] | None, part: str) -> Any:
-    """``data.layout.<part>`` of a serialised TrainConfig (type tags stripped), or None when unknown."""
+    """``data.layout.<part>`` of a serialised TrainConfig (in today's JSON form, whichever version wrote it),
+    or None when unknown."""
     if not train_config:
         return None
     layout = (train_config.get("data") or {}).get("layout")
     if not isinstance(layout, dict):
         return None
-    return strip_type_tags(layout.get(part, []))
+    return to_dict(from_dict(StateActionLayout, layout))[part]
 
 
 def _group_of(key: str, groups: dict[str, tuple[str, ...]]) -> str:

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
+
+from pointact.config_io import JsonConfig, as_config
 
 __all__ = ["DEFAULT_SYSTEM_PROMPT", "TinyQwenConfig", "VLMConfig"]
 
@@ -15,7 +16,7 @@ _DTYPES = ("bfloat16", "float32")
 
 
 @dataclass(frozen=True)
-class TinyQwenConfig:
+class TinyQwenConfig(JsonConfig):
     """Size knobs of the offline tiny Qwen2.5-VL (random weights, real Qwen tokenizer).
 
     The vocabulary is the real one (151 936 rows), so `hidden_size` dominates the file size:
@@ -75,7 +76,7 @@ class TinyQwenConfig:
 
 
 @dataclass
-class VLMConfig:
+class VLMConfig(JsonConfig):
     """Configuration of the frozen Qwen2.5-VL backbone (`pointact.vlm.build_vlm_backbone`).
 
     Attributes:
@@ -113,8 +114,7 @@ class VLMConfig:
     attn_implementation: Literal["sdpa", "eager"] = "sdpa"
 
     def __post_init__(self) -> None:
-        if isinstance(self.tiny, dict):
-            self.tiny = TinyQwenConfig(**self.tiny)
+        self.tiny = as_config(TinyQwenConfig, self.tiny, "vlm.tiny")
         if not isinstance(self.model_path, str) or not self.model_path:
             raise ValueError(
                 f"vlm.model_path must be 'tiny' or a local Qwen2.5-VL directory, got {self.model_path!r}"
@@ -154,6 +154,3 @@ class VLMConfig:
     def is_tiny(self) -> bool:
         return self.model_path == "tiny"
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict (round-trips through ``VLMConfig(**d)``)."""
-        return dataclasses.asdict(self)

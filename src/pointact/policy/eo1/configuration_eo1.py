@@ -16,6 +16,7 @@ from pointact.policy.config import (
     encoder_only_ptv3,
     register_policy_config,
 )
+from pointact.ptv3.config import PTv3Config
 
 __all__ = ["EO1Config"]
 
@@ -56,7 +57,7 @@ class EO1Config(PolicyConfig):
     policy_type: ClassVar[str] = "eo1"
 
     use_points: bool = False
-    ptv3: Any = None
+    ptv3: PTv3Config | None = None
     pretrained_ptv3_path: str | None = None
     action_attention: Literal["causal", "bidirectional"] = "causal"
     vision_dtype: Literal["bfloat16", "float32"] | None = None

@@ -16,6 +16,7 @@ from pointact.policy.config import (
     encoder_only_ptv3,
     register_policy_config,
 )
+from pointact.ptv3.config import PTv3Config
 
 __all__ = ["Gr00tConfig"]
 
@@ -45,7 +46,7 @@ class Gr00tConfig(PolicyConfig):
     mlp_ratio: float = 4.0
     use_points: Literal["none", "last_stage", "multiscale"] = "none"
     multiscale_k: int = 64
-    ptv3: Any = None
+    ptv3: PTv3Config | None = None
     pretrained_ptv3_path: str | None = None
     num_inference_steps: int = 10
     timestep_beta: tuple[float, float] = (1.5, 1.0)

@@ -9,23 +9,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
-from pointact.policy.config import (
-    PolicyConfig,
-    check_pos_int,
-    nested_class,
-    nested_default,
-    register_policy_config,
-)
+from pointact.config_io import JsonConfig, as_config
+from pointact.geometry.pointcloud import PointCloudConfig
+from pointact.policy.config import PolicyConfig, check_pos_int, register_policy_config
+from pointact.ptv3.config import PTv3Config
 
 __all__ = ["ClassificationConfig", "PointACTConfig"]
 
 
-def _ptv3_preset(size: str):
-    return getattr(nested_class("ptv3"), size)()
-
-
 @dataclass
-class ClassificationConfig:
+class ClassificationConfig(JsonConfig):
     """Point-anchored keypoint classification (DESIGN.md §2).
 
     Attributes:
@@ -69,7 +62,7 @@ class PointACTConfig(PolicyConfig):
 
     policy_type: ClassVar[str] = "pointact"
 
-    ptv3: Any = field(default_factory=nested_default("ptv3"))
+    ptv3: PTv3Config | None = field(default_factory=PTv3Config)
     head: Literal["regression", "classification"] = "regression"
     loss: Literal["l2", "l1"] = "l2"
     cross_attn: bool = True
@@ -84,8 +77,7 @@ class PointACTConfig(PolicyConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if isinstance(self.classification, dict):
-            self.classification = ClassificationConfig(**self.classification)
+        self.classification = as_config(ClassificationConfig, self.classification, "classification")
         if self.head not in ("regression", "classification"):
             raise ValueError(f"head must be 'regression' or 'classification', got {self.head!r}")
         if self.loss not in ("l2", "l1"):
@@ -109,24 +101,24 @@ class PointACTConfig(PolicyConfig):
     def small(cls, **kw: Any) -> PointACTConfig:
         """PTv3-S (PTv3 paper layout) point path: ≈59M parameters for the whole PointACT module
         (with a 2048-wide VLM, e.g. Qwen2.5-VL-3B; printed by ``benchmarks/policy.py``)."""
-        return cls(**{"ptv3": _ptv3_preset("small"), "vlm_proj_dim": 512, "action_mlp_ratio": 1.0,
+        return cls(**{"ptv3": PTv3Config.small(), "vlm_proj_dim": 512, "action_mlp_ratio": 1.0,
                       "cross_mlp_ratio": 1.0, **kw})
 
     @classmethod
     def base(cls, **kw: Any) -> PointACTConfig:
         """PTv3-B (Sonata layout) point path: ≈167M parameters for the whole PointACT module."""
-        return cls(**{"ptv3": _ptv3_preset("base"), "vlm_proj_dim": 512, "action_mlp_ratio": 1.0,
+        return cls(**{"ptv3": PTv3Config.base(), "vlm_proj_dim": 512, "action_mlp_ratio": 1.0,
                       "cross_mlp_ratio": 1.0, **kw})
 
     @classmethod
     def large(cls, **kw: Any) -> PointACTConfig:
         """PTv3-L point path (Concerto-large encoder, 207.67M, + a light U-Net decoder
         (64, 128, 256, 384) x 2 blocks): ≈314M parameters for the whole PointACT module."""
-        ptv3 = nested_class("ptv3").large(
+        ptv3 = PTv3Config.large(
             enc_mode=False, dec_channels=(64, 128, 256, 384), dec_depths=(2, 2, 2, 2),
             dec_num_head=(4, 8, 16, 24), dec_patch_size=(1024, 1024, 1024, 1024),
         )
-        pc = nested_class("point_cloud")(features="xyz_rgb_normal")
+        pc = PointCloudConfig(features="xyz_rgb_normal")
         return cls(**{"ptv3": ptv3, "point_cloud": pc, "vlm_proj_dim": 1024, "action_mlp_ratio": 2.0, "cross_mlp_ratio": 2.0, **kw})
 
     @classmethod
