@@ -67,6 +67,7 @@ class Registry(Generic[T]):
         kind: what the entries are, for messages (``"policy_type"``, ``"experiment"``, ``"env"``).
         lazy: entries may be ``"package.module:Name"`` strings, imported (and cached) on ``get``.
         hint: appended to the unknown-name message (e.g. ``"see `pointact train --list`"``).
+        list_names: the unknown-name message lists every registered name (off for long registries).
 
     >>> envs = Registry[type]("env")
     >>> @envs.register("toy")
@@ -75,10 +76,11 @@ class Registry(Generic[T]):
     True
     """
 
-    def __init__(self, kind: str, *, lazy: bool = False, hint: str = "") -> None:
+    def __init__(self, kind: str, *, lazy: bool = False, hint: str = "", list_names: bool = True) -> None:
         self.kind = kind
         self.lazy = lazy
         self.hint = hint
+        self.list_names = list_names
         self._entries: dict[str, Any] = {}
 
     @overload
@@ -107,11 +109,9 @@ class Registry(Generic[T]):
     def get(self, name: str) -> T:
         """The entry ``name`` (a lazy string is imported once); ``UnknownNameError`` lists near names."""
         if name not in self._entries:
-            hint = f"; {self.hint}" if self.hint else ""
-            raise UnknownNameError(
-                f"unknown {self.kind} {name!r}; {did_you_mean(str(name), self._entries)}"
-                f"registered: {sorted(self._entries)}{hint}"
-            )
+            listed = f"registered: {sorted(self._entries)}" if self.list_names else ""
+            tail = "; ".join(p for p in (listed, self.hint) if p)
+            raise UnknownNameError(f"unknown {self.kind} {name!r}; {did_you_mean(str(name), self._entries)}{tail}")
         obj = self._entries[name]
         if self.lazy and isinstance(obj, str):
             obj = import_string(obj)

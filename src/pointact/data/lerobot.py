@@ -41,6 +41,7 @@ from pointact.data.lerobot_depth import (
     read_video_frames,
 )
 from pointact.data.store import EpisodeWriter, StoreMetadata
+from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
 
@@ -50,11 +51,7 @@ _IMAGE_PREFIXES = ("observation.images.", "observation.image.", "observation.")
 
 
 def _deps():
-    try:
-        import pyarrow.parquet as pq
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("LeRobot import needs pyarrow: pip install 'pointact[data]'") from err
-    return pq
+    return require_extra("pyarrow.parquet", "data", "LeRobot import (pyarrow)")
 
 
 def read_lerobot_info(src_dir: str | os.PathLike) -> dict[str, Any]:

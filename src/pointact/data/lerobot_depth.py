@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from pointact.registry import require_extra
+
 logger = logging.getLogger(__name__)
 
 __all__ = [
@@ -180,11 +182,7 @@ def _as_bool(v: Any) -> bool:
 
 
 def _av():
-    try:
-        import av
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("LeRobot videos need PyAV: pip install 'pointact[data]'") from err
-    return av
+    return require_extra("av", "data", "LeRobot videos (PyAV)")
 
 
 def read_video_frames(path: Path, from_s: float, n_frames: int, fps: float, kind: str = "rgb") -> tuple[np.ndarray, str]:

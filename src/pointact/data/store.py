@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from pointact.config_io import JsonConfig
+from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
 
@@ -62,11 +63,7 @@ MIN_ZARR_WRITE_VERSION = (3, 1, 3)
 
 
 def _zarr():
-    try:
-        import zarr
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("the episode store needs zarr>=3.1.3: pip install 'pointact[data]'") from err
-    return zarr
+    return require_extra("zarr", "data", "the episode store (zarr>=3.1.3)")
 
 
 def _check_atomic_writes(version: str) -> None:

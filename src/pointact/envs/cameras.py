@@ -173,12 +173,10 @@ class RealSenseConfig:
 
 
 def _pyrealsense2():
-    try:
-        import pyrealsense2 as rs
-    except ImportError as err:
-        raise ImportError("RealSenseSource needs the RealSense SDK: pip install 'pointact[realsense]' "
-                          "(pyrealsense2; on a Jetson use your platform's librealsense build)") from err
-    return rs
+    from pointact.registry import require_extra
+
+    return require_extra("pyrealsense2", "realsense", "RealSenseSource (the RealSense SDK)",
+                         note="pyrealsense2; on a Jetson use your platform's librealsense build")
 
 
 class RealSenseSource(RGBDSource):

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from pointact.registry import require_extra
+
 logger = logging.getLogger(__name__)
 
 # MuJoCo picks its OpenGL backend when it is first imported: headless EGL unless the user chose.
@@ -275,14 +277,8 @@ def _track(env: MetaWorldEnv) -> None:
 
 
 def _require_metaworld():
-    try:
-        import metaworld  # noqa: F401
-        import mujoco
-    except ImportError as exc:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "Meta-World is not installed; install the simulator extra: pip install -e '.[sim]'"
-        ) from exc
-    return mujoco
+    require_extra("metaworld", "sim", "Meta-World")
+    return require_extra("mujoco", "sim", "Meta-World (MuJoCo)")
 
 
 class MetaWorldEnv:

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from pointact.registry import require_extra
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["pyplot", "save_figure", "save_success_chart", "save_video"]
@@ -16,14 +18,8 @@ __all__ = ["pyplot", "save_figure", "save_success_chart", "save_video"]
 
 def pyplot():
     """``matplotlib.pyplot`` on the headless Agg backend (clear error without the ``viz`` extra)."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("plots need matplotlib: pip install 'pointact[viz]'") from err
-    return plt
+    require_extra("matplotlib", "viz", "plots (matplotlib)").use("Agg")
+    return require_extra("matplotlib.pyplot", "viz", "plots (matplotlib)")
 
 
 def save_success_chart(
@@ -81,10 +77,7 @@ def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> Path:
 
 def save_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 20.0) -> Path:
     """Write RGB frames ``(H, W, 3) uint8`` as a GIF (``.gif``) or MP4 (``.mp4``, needs ffmpeg)."""
-    try:
-        import imageio.v2 as imageio
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("videos need imageio: pip install 'pointact[viz]'") from err
+    imageio = require_extra("imageio.v2", "viz", "videos (imageio)")
     if len(frames) == 0:
         raise ValueError("save_video needs at least one frame")
     path = Path(path)

@@ -46,6 +46,7 @@ from pointact.geometry.camera import (
     project_points,
 )
 from pointact.geometry.pointcloud import voxel_downsample
+from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
 
@@ -64,11 +65,7 @@ __all__ = [
 
 
 def _kdtree():
-    try:
-        from scipy.spatial import cKDTree
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("calibration needs scipy: pip install 'pointact[calib]'") from err
-    return cKDTree
+    return require_extra("scipy.spatial", "calib", "calibration (scipy)").cKDTree
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from pointact.policy.config import POLICY_CONFIGS, PolicyConfig, policy_config_from_dict
+from pointact.policy.config import POLICY_CONFIGS, PolicyConfig, policy_config_from_dict, register_policy_config
 from pointact.policy.eo1.configuration_eo1 import EO1Config
 from pointact.policy.gr00t.configuration_gr00t import Gr00tConfig
 from pointact.policy.pointact.configuration_pointact import ClassificationConfig, PointACTConfig
@@ -48,6 +48,8 @@ __all__ = [
     "load_policy",
     "make_policy",
     "policy_config_from_dict",
+    "register_policy",
+    "register_policy_config",
 ]
 
 _LAZY = {
@@ -57,6 +59,7 @@ _LAZY = {
     "EO1Policy": "pointact.policy.eo1.modeling_eo1",
     "make_policy": "pointact.policy.factory",
     "load_policy": "pointact.policy.factory",
+    "register_policy": "pointact.policy.factory",
 }
 
 

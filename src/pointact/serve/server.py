@@ -250,10 +250,9 @@ class PolicyServer:
         self, stop: asyncio.Event | None = None, on_ready: Callable[[str, int], None] | None = None
     ) -> None:
         """Listen until ``stop`` is set (forever when ``None``); ``on_ready(host, port)`` once bound."""
-        try:
-            from websockets.asyncio.server import serve
-        except ImportError as err:
-            raise ImportError("the policy server needs websockets: pip install 'pointact[serve]'") from err
+        from pointact.registry import require_extra
+
+        serve = require_extra("websockets.asyncio.server", "serve", "the policy server (websockets)").serve
 
         stop = stop or asyncio.Event()
         self._model_executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="pointact-infer")

@@ -27,9 +27,10 @@ Choices the paper leaves open are marked "ours": the step count within 20k-50k p
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from collections.abc import Callable
 from dataclasses import dataclass
+
+from pointact.registry import Registry
 
 from pointact.train.config import OptimConfig, ScheduleConfig, TrainConfig
 from pointact.train.overrides import apply_overrides
@@ -53,23 +54,22 @@ class Experiment:
     factory: Callable[[], TrainConfig]
 
 
-EXPERIMENTS: dict[str, Experiment] = {}
+EXPERIMENTS: Registry[Experiment] = Registry("experiment", hint="see `pointact train --list` for all names",
+                                              list_names=False)
 
 
 def register(name: str, description: str) -> Callable[[Callable[[], TrainConfig]], Callable[[], TrainConfig]]:
     """Decorator: register ``factory`` (no arguments -> a fresh :class:`TrainConfig`) under ``name``."""
 
     def wrap(factory: Callable[[], TrainConfig]) -> Callable[[], TrainConfig]:
-        if name in EXPERIMENTS:
-            raise ValueError(f"experiment {name!r} is registered twice")
-        EXPERIMENTS[name] = Experiment(name, description, factory)
+        EXPERIMENTS.register(name, Experiment(name, description, factory))
         return factory
 
     return wrap
 
 
 def list_experiments() -> list[Experiment]:
-    return [EXPERIMENTS[k] for k in sorted(EXPERIMENTS)]
+    return EXPERIMENTS.values()
 
 
 def get_config(name: str, overrides: dict[str, str] | list[str] | None = None) -> TrainConfig:
@@ -77,11 +77,7 @@ def get_config(name: str, overrides: dict[str, str] | list[str] | None = None) -
 
     An unknown name raises ``ValueError`` listing the nearest names.
     """
-    if name not in EXPERIMENTS:
-        close = difflib.get_close_matches(name, list(EXPERIMENTS), n=3, cutoff=0.4)
-        hint = f"did you mean {', '.join(repr(c) for c in close)}? " if close else ""
-        raise ValueError(f"unknown experiment {name!r}; {hint}see `pointact train --list` for all names")
-    cfg = EXPERIMENTS[name].factory()
+    cfg = EXPERIMENTS.get(name).factory()
     if overrides:
         cfg = apply_overrides(cfg, overrides)
     return cfg

@@ -7,6 +7,8 @@ import logging
 from pathlib import Path
 from typing import Any, Protocol
 
+from pointact.registry import require_extra
+
 log = logging.getLogger(__name__)
 
 
@@ -41,13 +43,9 @@ class JsonlLogger:
 
 class TensorBoardLogger:
     def __init__(self, log_dir: Path):
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError as exc:
-            raise ImportError(
-                "logger='tensorboard' needs tensorboard: pip install 'pointact[train]' (or pass --logger=none)"
-            ) from exc
-        self._writer = SummaryWriter(log_dir=str(log_dir))
+        tensorboard = require_extra("torch.utils.tensorboard", "train", "logger='tensorboard' (tensorboard)",
+                                    note="or pass --logger=none")
+        self._writer = tensorboard.SummaryWriter(log_dir=str(log_dir))
 
     def log(self, metrics: dict[str, float], step: int) -> None:
         for key, value in metrics.items():
@@ -60,12 +58,7 @@ class TensorBoardLogger:
 
 class WandbLogger:
     def __init__(self, project: str, name: str, config: dict[str, Any], run_dir: Path):
-        try:
-            import wandb
-        except ImportError as exc:
-            raise ImportError(
-                "logger='wandb' needs Weights & Biases: pip install 'pointact[wandb]' (or use --logger=tensorboard)"
-            ) from exc
+        wandb = require_extra("wandb", "wandb", "logger='wandb' (Weights & Biases)", note="or use --logger=tensorboard")
         self._wandb = wandb
         self._run = wandb.init(project=project, name=name, config=config, dir=str(run_dir), resume="allow")
 

@@ -31,17 +31,15 @@ from typing import Any
 
 import numpy as np
 
+from pointact.registry import require_extra
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["PolicyInputs", "ViewerConfig", "log_episode", "policy_inputs", "record"]
 
 
 def _rerun():
-    try:
-        import rerun as rr
-    except ImportError as err:
-        raise ImportError("the 3-D viewer needs rerun-sdk: pip install 'pointact[viewer]'") from err
-    return rr
+    return require_extra("rerun", "viewer", "the 3-D viewer (rerun-sdk)")
 
 
 @dataclass

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from pointact.envs.libero.env import SUITES, LiberoEnv, LiberoEnvConfig, canonical_suite
+from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
 
@@ -39,11 +40,7 @@ _DEMO_RE = re.compile(r"^demo_(\d+)$")
 
 
 def _require_h5py():
-    try:
-        import h5py
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("reading LIBERO HDF5 files needs h5py: pip install 'pointact[data]'") from err
-    return h5py
+    return require_extra("h5py", "data", "reading LIBERO HDF5 files (h5py)")
 
 
 def _attr_str(value: Any) -> str:
