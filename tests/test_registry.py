@@ -40,7 +40,7 @@ def test_lazy_entries_import_on_first_get():
 def test_import_string():
     assert import_string("os.path:join") is __import__("os").path.join
     assert import_string("collections:OrderedDict.fromkeys") == __import__("collections").OrderedDict.fromkeys
-    with pytest.raises(ValueError, match="package.module:Name"):
+    with pytest.raises(ValueError, match=r"package\.module:Name"):
         import_string("os.path.join")
     with pytest.raises(ImportError, match=r"no 'nope'"):
         import_string("os:nope")

@@ -48,6 +48,7 @@ __all__ = [
     "load_json",
     "register_family",
     "save_json",
+    "strip_legacy_tags",
     "to_dict",
 ]
 
@@ -167,6 +168,15 @@ def as_config(cls: type[C], value: Any, where: str = "") -> C | None:
     if value is None or isinstance(value, cls):
         return value
     return from_dict(cls, value, where=where)
+
+
+def strip_legacy_tags(data: Any) -> Any:
+    """``data`` (parsed JSON) without the ``"_type"`` tags of pre-``config_io`` files, at any depth."""
+    if isinstance(data, dict):
+        return {k: strip_legacy_tags(v) for k, v in data.items() if k != LEGACY_TYPE_KEY}
+    if isinstance(data, list):
+        return [strip_legacy_tags(v) for v in data]
+    return data
 
 
 def load_json(cls: type[C], path: str | Path) -> C:

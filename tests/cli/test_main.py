@@ -12,6 +12,7 @@ def test_help_lists_every_command_and_exits_0():
     assert proc.returncode == 0, explain(proc)
     for name in COMMANDS:
         assert name in proc.stdout
+    assert "``" not in proc.stdout and "PointACT: collect demonstrations" in proc.stdout  # plain text, not reST
 
 
 def test_no_command_and_unknown_command_exit_2():

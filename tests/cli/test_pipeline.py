@@ -105,9 +105,9 @@ def test_eval_writes_results_and_refuses_bad_usage(demo_dir, tmp_path):
 
 
 def test_serve_answers_health_metadata_and_inference_then_stops_on_sigterm(demo_dir, tmp_path):
-    from pointact.cli.demo import demo_env_config
     from pointact.client import WebsocketClientPolicy
     from pointact.envs.metaworld import MetaWorldEnv
+    from pointact.eval.demo import demo_env_config
     from pointact.policy import load_policy
 
     ckpt = demo_dir / "train/checkpoints/last"

@@ -45,6 +45,12 @@ def test_collect_two_workers_writes_successful_seeded_episodes(tmp_path):
     seeds = [int(store.episode(e)["seed"]) for e in range(4)]
     assert tasks == ["reach", "reach", "drawer-close", "drawer-close"]
     assert seeds[:2] == [7, 8] and all(s < EVAL_SEED_BASE for s in seeds)
+    # every seed up to the last kept one was rolled out once; the ones not kept are the expert's failures
+    cfg = CollectConfig(tasks=("reach", "drawer-close"), episodes_per_task=2, seed=7, env=env_cfg)
+    for ti, task in enumerate(cfg.tasks):
+        first = next(iter(cfg.task_seeds(ti)))
+        kept = [s for t, s in zip(tasks, seeds) if t == task]
+        assert summary["expert_attempts"][task] == {"tried": kept[-1] - first + 1, "failed": kept[-1] - first + 1 - 2}
     frame = store.get_frame(3)
     assert frame["images"]["topview"].shape == (48, 48, 3) and frame["depths"]["corner4"].max() > 0.5
     # the stored first state of an episode is the env's reset state for that seed

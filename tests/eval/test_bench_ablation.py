@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from pathlib import Path
 
@@ -11,10 +10,9 @@ import pytest
 
 def test_methods_share_the_budget_and_differ_only_in_the_policy():
     from pointact.cli.bench import METHODS, method_config
-    from pointact.cli.demo import _train_config
+    from pointact.eval.demo import demo_train_config
 
-    base = _train_config(argparse.Namespace(steps=None, overrides=[], experiment="metaworld_demo"),
-                         Path("outputs/x"), Path("outputs/x/episodes"))
+    base = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"))
     cfgs = {m: method_config(base, m) for m in METHODS}
     for m, cfg in cfgs.items():
         assert (cfg.steps, cfg.global_batch_size, cfg.optim, cfg.schedule) == (

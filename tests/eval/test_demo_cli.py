@@ -10,8 +10,8 @@ pytestmark = pytest.mark.sim
 
 
 def test_collect_stage_reuses_a_matching_store_and_redoes_on_change(tmp_path):
-    from pointact.cli.demo import stage_collect
     from pointact.data.store import EpisodeStore
+    from pointact.eval.demo import stage_collect
 
     first = stage_collect(tmp_path, ["reach"], 1, workers=1, force=False, progress=False)
     zarr_json = tmp_path / "episodes" / "zarr.json"

@@ -150,8 +150,8 @@ def test_legacy_checkpoint_gets_its_processor_from_train_config(served, tmp_path
     import json
     import shutil
 
-    from pointact.serve.policy_runner import load_runner
     from pointact.config_io import to_dict as config_to_dict
+    from pointact.serve.policy_runner import load_runner
 
     _, policy, directory = served
     ckpt = tmp_path / "ckpt"

@@ -125,8 +125,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_ablation(args: argparse.Namespace) -> int:
-    from pointact.cli.demo import _train_config, stage_collect, stage_eval, stage_train
     from pointact.envs.metaworld import canonical_task_name
+    from pointact.eval.demo import demo_train_config, stage_collect, stage_eval, stage_train
     from pointact.eval.plots import save_success_chart
 
     t0 = time.perf_counter()
@@ -143,7 +143,6 @@ def _run_ablation(args: argparse.Namespace) -> int:
         stage_collect(out, tasks, args.episodes, args.workers, args.force, progress)
         episodes_dir, vlm_cache = out / "episodes", out / "vlm_cache"
         eval_episodes, eval_max_steps = args.eval_episodes, args.eval_max_steps
-    demo_args = argparse.Namespace(steps=args.steps, overrides=[], experiment="metaworld_demo")
     rows: dict[str, dict[str, Any]] = {}
     timing: dict[str, float] = {}
     for method in args.methods:
@@ -151,7 +150,7 @@ def _run_ablation(args: argparse.Namespace) -> int:
         if method == "pointact" and demo is not None:
             res, timing[method] = demo["results"], demo["train_eval_s"]
         else:
-            base = _train_config(demo_args, out / method, episodes_dir)
+            base = demo_train_config(out / method, episodes_dir, steps=args.steps)
             cfg = method_config(base, method)
             # a frozen VLM's features come from the shared cache; a fine-tuned one (EO1) runs every step
             cfg = dataclasses.replace(cfg, vlm_cache_dir=str(vlm_cache) if cfg.policy.vlm.freeze else None)

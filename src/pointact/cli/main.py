@@ -12,6 +12,10 @@ import importlib
 import logging
 import sys
 
+#: what ``pointact --help`` prints above the commands (plain text: argparse shows it as written)
+DESCRIPTION = ("PointACT: collect demonstrations, train, evaluate and serve 3D-aware VLA policies. "
+               "Run `pointact COMMAND --help` for the options of a command.")
+
 # command name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("pointact.cli.demo", "collect Meta-World demos, train a small PointACT, evaluate, plot"),
@@ -35,7 +39,7 @@ def _requested_command(argv: list[str]) -> str | None:
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     requested = _requested_command(argv)
-    parser = argparse.ArgumentParser(prog="pointact", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pointact", description=DESCRIPTION)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():

@@ -187,11 +187,13 @@ def _worker_episode(job: tuple[str, int]) -> ExpertEpisode:
     return record_expert_episode(env, seed)
 
 
-def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[ExpertEpisode]:
+def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
+                         attempts: dict[str, dict[str, int]] | None = None) -> Iterator[ExpertEpisode]:
     """Yield the first ``cfg.episodes_per_task`` successful episodes of every task.
 
     Episodes of one task come in seed order; failed expert rollouts are dropped (and logged).
     Jobs run in ``cfg.workers`` spawned processes (``workers == 1``: in this process).
+    ``attempts``, when given, is filled with ``{task: {"tried": seeds rolled out, "failed": dropped}}``.
     """
     from tqdm.auto import tqdm
 
@@ -204,7 +206,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[
             _init_worker(env_cfg)
             try:
                 for ti, task in enumerate(cfg.tasks):
-                    yield from _task_episodes(task, cfg.task_seeds(ti), n, map, _worker_episode, bar)
+                    yield from _task_episodes(task, cfg.task_seeds(ti), n, map, _worker_episode, bar, attempts)
             finally:
                 _close_worker_envs()
             return
@@ -213,7 +215,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[
                                  initargs=(env_cfg,)) as pool:
             for ti, task in enumerate(cfg.tasks):
                 yield from _task_episodes(task, cfg.task_seeds(ti), n, _pool_map(pool, cfg.workers),
-                                          _worker_episode, bar)
+                                          _worker_episode, bar, attempts)
     finally:
         bar.close()
 
@@ -246,13 +248,16 @@ def _pool_map(pool: ProcessPoolExecutor, workers: int) -> Callable:
     return _map
 
 
-def _task_episodes(task, seeds, n, mapper, fn, bar) -> Iterator[ExpertEpisode]:
+def _task_episodes(task, seeds, n, mapper, fn, bar, attempts=None) -> Iterator[ExpertEpisode]:
     kept, tried = 0, 0
+    attempts = {} if attempts is None else attempts
     results = mapper(fn, ((task, s) for s in seeds))
     for ep in results:
         tried += 1
+        attempts[task] = {"tried": tried, "failed": tried - kept - int(ep.success)}
         if not ep.success:
             logger.info("expert failed on %s seed %d (%d steps); dropped", task, ep.seed, ep.length)
+            bar.set_postfix(expert_failed=sum(a["failed"] for a in attempts.values()))
             continue
         kept += 1
         bar.update(1)
@@ -319,7 +324,8 @@ def collect_metaworld(
 ) -> dict[str, Any]:
     """Record ``episodes_per_task`` successful expert episodes of every task into the store ``out``.
 
-    Returns the summary of :func:`write_episodes` plus ``wall_s``.
+    Returns the summary of :func:`write_episodes` plus ``wall_s`` and ``expert_attempts``
+    (``{task: {"tried": n, "failed": n}}``: the scripted expert's rollouts, failed ones dropped).
     """
     cfg = CollectConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, seed=seed, workers=workers,
                         env=env or MetaWorldEnvConfig())
@@ -327,8 +333,13 @@ def collect_metaworld(
     extra = {"source": "metaworld-scripted-experts", "collect": {
         "tasks": list(cfg.tasks), "episodes_per_task": cfg.episodes_per_task, "seed": cfg.seed,
         "env": {k: v for k, v in asdict(cfg.env).items() if k != "task"}}}
-    summary = write_episodes(iter_expert_episodes(cfg, progress=progress), out, env_cfg=cfg.env, extra=extra)
+    attempts: dict[str, dict[str, int]] = {}
+    summary = write_episodes(iter_expert_episodes(cfg, progress=progress, attempts=attempts), out, env_cfg=cfg.env,
+                             extra=extra)
     summary["wall_s"] = time.perf_counter() - t0
-    logger.info("collected %d episodes (%d steps) of %d tasks into %s in %.0f s", summary["episodes"],
-                summary["steps"], len(cfg.tasks), out, summary["wall_s"])
+    summary["expert_attempts"] = attempts
+    tried, failed = sum(a["tried"] for a in attempts.values()), sum(a["failed"] for a in attempts.values())
+    logger.info("collected %d episodes (%d steps) of %d tasks into %s in %.0f s; the scripted expert failed %d of "
+                "%d attempts (dropped)", summary["episodes"], summary["steps"], len(cfg.tasks), out, summary["wall_s"],
+                failed, tried)
     return summary

@@ -41,7 +41,9 @@ __all__ = [
 #: ``fn(observations, envs) -> float32 (B, H, A)`` action chunks in robot units, one per env.
 ChunkFn = Callable[[list[dict[str, Any]], list[MetaWorldEnv]], np.ndarray]
 
-#: The env settings a checkpoint was trained with (written next to it by ``pointact demo``).
+#: An optional file beside a checkpoint (or in its run directory) with the env settings it was trained
+#: with, for checkpoints whose training store is gone: a JSON object of ``MetaWorldEnvConfig`` fields.
+#: pointact never writes it; the settings normally come from the store's collection record.
 ENV_CONFIG_NAME = "metaworld_env.json"
 
 
@@ -255,10 +257,10 @@ def load_env_config(checkpoint: str | Path, default: MetaWorldEnvConfig | None =
 
 
 def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
-    d = {k: v for k, v in d.items() if k in MetaWorldEnvConfig.__dataclass_fields__ and k != "task"}
-    if "cameras" in d:
-        d["cameras"] = tuple(d["cameras"])
-    return MetaWorldEnvConfig(**d)
+    """The recorded env settings (any task: the evaluation sets its own) as a config."""
+    from pointact.config_io import from_dict
+
+    return from_dict(MetaWorldEnvConfig, {k: v for k, v in d.items() if k != "task"}, where="env")
 
 
 def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], episodes_per_task: int = 20, *,

@@ -29,7 +29,12 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from pointact.policy.config import POLICY_CONFIGS, PolicyConfig, policy_config_from_dict, register_policy_config
+from pointact.policy.config import (
+    POLICY_CONFIGS,
+    PolicyConfig,
+    policy_config_from_dict,
+    register_policy_config,
+)
 from pointact.policy.eo1.configuration_eo1 import EO1Config
 from pointact.policy.gr00t.configuration_gr00t import Gr00tConfig
 from pointact.policy.pointact.configuration_pointact import ClassificationConfig, PointACTConfig

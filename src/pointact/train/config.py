@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pointact.config_io import JsonConfig, from_dict, to_dict
+from pointact.config_io import JsonConfig, from_dict, strip_legacy_tags, to_dict
 from pointact.data.config import DataConfig
 from pointact.policy.config import PolicyConfig
 
@@ -206,14 +206,19 @@ RESUMABLE_CHANGES = frozenset(
 )
 
 
-def config_fingerprint(cfg_dict: dict[str, Any]) -> dict[str, Any]:
-    """The part of a serialised :class:`TrainConfig` a resumed run must share with its checkpoint.
+def canonical_train_dict(cfg_dict: dict[str, Any]) -> dict[str, Any]:
+    """A serialised :class:`TrainConfig` in today's form, whichever pointact version wrote it
+    (``_type`` tags, fields added or removed since: :mod:`pointact.config_io`), for comparisons."""
+    try:
+        return to_dict(from_dict(TrainConfig, cfg_dict, where="train_config"))
+    except ValueError:  # a policy config outside the registry (a duck-typed test policy): compare as written
+        return strip_legacy_tags(cfg_dict)
 
-    ``cfg_dict`` is read in whichever form a pointact version wrote it (``_type`` tags, fields
-    added or removed since: :mod:`pointact.config_io`) and compared in today's form.
-    """
-    canonical = to_dict(from_dict(TrainConfig, cfg_dict, where="train_config"))
-    return {k: v for k, v in canonical.items() if k not in RESUMABLE_CHANGES}
+
+def config_fingerprint(cfg_dict: dict[str, Any]) -> dict[str, Any]:
+    """The part of a serialised :class:`TrainConfig` a resumed run must share with its checkpoint
+    (read through :func:`canonical_train_dict`)."""
+    return {k: v for k, v in canonical_train_dict(cfg_dict).items() if k not in RESUMABLE_CHANGES}
 
 
 def diff_dicts(a: Any, b: Any, prefix: str = "") -> list[str]:

@@ -31,7 +31,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from pointact.registry import Registry
-
 from pointact.train.config import OptimConfig, ScheduleConfig, TrainConfig
 from pointact.train.overrides import apply_overrides
 

@@ -1,0 +1,248 @@
+"""The demo pipeline (``pointact demo`` / ``make demo``) as a library: collect -> train -> evaluate on Meta-World.
+
+1. :func:`stage_collect`: scripted-expert demonstrations of the demo tasks (parallel workers),
+2. :func:`stage_train`: the ``metaworld_demo`` experiment (:func:`demo_train_config`), a small
+   PointACT with the *tiny offline Qwen2.5-VL* backbone (random weights: no model download; the
+   policy learns from points + state),
+3. :func:`stage_eval`: unseen seeds, the success table, chart and videos.
+
+:func:`run_demo` runs the three for a :class:`DemoConfig` and returns a :class:`DemoResult`;
+:func:`format_demo_report` is what ``pointact demo`` prints. Everything goes under
+``DemoConfig.out``. A re-run reuses the collected store, the finished training run and the
+evaluation results when their settings match; ``force`` redoes everything. ``pointact bench
+ablation`` reuses the stages for its other methods.
+
+Here, not in ``pointact.train``: the pipeline evaluates, and evaluation sits above training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from pointact.config_io import JsonConfig
+
+if TYPE_CHECKING:
+    from pointact.train.config import TrainConfig
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["DemoConfig", "DemoResult", "demo_env_config", "demo_train_config", "format_demo_report", "run_demo",
+           "stage_collect", "stage_eval", "stage_train"]
+
+#: Successful expert episodes collected per task.
+DEFAULT_EPISODES = 25
+#: Evaluation episodes per task.
+DEFAULT_EVAL_EPISODES = 20
+#: Evaluation step limit per episode.
+DEFAULT_EVAL_MAX_STEPS = 250
+
+
+
+@dataclass(frozen=True)
+class DemoConfig(JsonConfig):
+    """One demo run.
+
+    Attributes:
+        out: output directory (store, training run, evaluation).
+        tasks: Meta-World tasks; ``()`` = :data:`pointact.envs.metaworld.DEMO_TASKS`.
+        episodes: successful expert episodes collected per task.
+        eval_episodes: evaluation episodes per task (unseen seeds).
+        eval_max_steps: evaluation step limit per episode.
+        steps: training steps; ``None`` = the experiment's.
+        workers: collection worker processes.
+        experiment: training experiment name (``pointact train --list``).
+        overrides: training config overrides, ``"key=value"`` items.
+        videos: rollout GIFs per task.
+        force: redo collection, training and evaluation.
+        progress: progress bars.
+    """
+
+    out: str = "outputs/demo"
+    tasks: tuple[str, ...] = ()
+    episodes: int = DEFAULT_EPISODES
+    eval_episodes: int = DEFAULT_EVAL_EPISODES
+    eval_max_steps: int = DEFAULT_EVAL_MAX_STEPS
+    steps: int | None = None
+    workers: int = 2
+    experiment: str = "metaworld_demo"
+    overrides: tuple[str, ...] = ()
+    videos: int = 1
+    force: bool = False
+    progress: bool = True
+
+
+@dataclass
+class DemoResult:
+    """What :func:`run_demo` produced: the evaluation results dict, the checkpoint, stage wall times (s)."""
+
+    tasks: list[str]
+    results: dict[str, Any]
+    checkpoint: Path
+    out: Path
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def demo_env_config():
+    """Cameras and image size of the demo's recordings (and therefore of its evaluation)."""
+    from pointact.envs.metaworld import MetaWorldEnvConfig
+
+    return MetaWorldEnvConfig(image_size=128, cameras=("corner4", "topview"))
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, force: bool,
+                  progress: bool) -> dict[str, Any]:
+    """Collect unless a complete store with the same tasks / episode count exists."""
+    from pointact.config_io import to_dict
+    from pointact.envs.collect import collect_metaworld
+
+    store = out / "episodes"
+    marker = out / "collect_summary.json"
+    env_cfg = demo_env_config()
+    # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
+    want = json.loads(json.dumps({"tasks": tasks, "episodes_per_task": episodes, "env": to_dict(env_cfg)}))
+    done = _read_json(marker)
+    if not force and done and done.get("request") == want and store.is_dir():
+        logger.info("reusing %d collected episodes in %s (--force to re-collect)", done["episodes"], store)
+        return done
+    if store.exists():
+        shutil.rmtree(store)
+    summary = collect_metaworld(tasks, episodes, store, workers=workers, seed=0, env=env_cfg, progress=progress)
+    summary["request"] = want
+    marker.write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def demo_train_config(out: Path, store: Path, experiment: str = "metaworld_demo",
+                      overrides: Sequence[str] = (), steps: int | None = None) -> TrainConfig:
+    """The training config of a demo run under ``out`` on the episode store ``store``.
+
+    ``overrides``: ``"key=value"`` items (``optim.lr=1e-3``) applied after the run's paths;
+    ``steps`` last, so a smaller ``schedule.warmup_steps`` among them is already in place.
+    """
+    from pointact.train.experiments import get_config
+
+    changes = {"data.root": str(store), "output_dir": str(out / "train"), "vlm_cache_dir": str(out / "vlm_cache")}
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"a demo override needs KEY=VALUE (e.g. optim.lr=1e-3), got {item!r}")
+        k, v = item.split("=", 1)
+        changes[k.strip()] = v.strip()
+    if steps is not None:
+        changes["steps"] = str(steps)
+    return get_config(experiment, changes)
+
+
+def stage_train(cfg, force: bool, progress: bool = True) -> Path:
+    """Train unless the run directory holds a finished run of the same config; returns its checkpoint."""
+    from pointact.train.config import canonical_train_dict
+    from pointact.train.trainer import train
+
+    run_dir = Path(cfg.run_dir)
+    last = run_dir / "checkpoints" / "last"
+    state = _read_json(last / "training_state" / "state.json") or _read_json(last / "state" / "state.json")
+    saved_cfg = _read_json(run_dir / "train_config.json")
+    saved_cfg = canonical_train_dict(saved_cfg) if saved_cfg is not None else None  # any version's form
+    if (not force and last.exists() and saved_cfg == cfg.to_dict()
+            and state is not None and int(state.get("step", -1)) >= cfg.steps):
+        logger.info("reusing the finished training run %s (--force to retrain)", run_dir)
+        return last
+    if force or saved_cfg != cfg.to_dict():
+        if run_dir.exists():
+            shutil.rmtree(run_dir)
+        resume = False
+    else:
+        resume = last.exists()  # an interrupted run of the same config: continue it
+    vlm = getattr(cfg.policy, "vlm", None)
+    if vlm is not None and getattr(vlm, "model_path", "") == "tiny":
+        logger.warning("the demo's VLM is the tiny offline Qwen2.5-VL with RANDOM weights (no download): "
+                       "it gives the policy no pretrained vision-language knowledge; points + state carry the task")
+    t0 = time.perf_counter()  # train() sets the thread policy (cores - data workers, TrainConfig.num_threads)
+    result = train(cfg, resume=resume, progress=progress)
+    logger.info("trained %d steps in %.0f s -> %s", result.step, time.perf_counter() - t0, result.last_checkpoint)
+    from accelerate import PartialState
+
+    PartialState().destroy_process_group()
+    return Path(result.last_checkpoint or last)
+
+
+def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,
+               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS) -> dict[str, Any]:
+    from pointact.eval.metaworld import evaluate_metaworld
+
+    eval_dir = out / "eval"
+    weights = checkpoint / "model.safetensors"
+    stamp = {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0,
+             "tasks": tasks, "episodes": episodes, "max_steps": max_steps}
+    prev = _read_json(eval_dir / "results.json")
+    if not force and prev and prev.get("demo_stamp") == stamp:
+        logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
+        return prev
+    env = dataclasses.replace(demo_env_config(), max_episode_steps=max_steps)
+    results = evaluate_metaworld(checkpoint, tasks, episodes, out_dir=eval_dir, env=env,
+                                 videos_per_task=videos, progress=progress, batch_envs=min(episodes, 20))
+    results["demo_stamp"] = stamp
+    (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
+    return results
+
+
+def run_demo(cfg: DemoConfig) -> DemoResult:
+    """Collect, train and evaluate (reusing finished stages); writes ``demo_timings.json`` under ``cfg.out``."""
+    from pointact.envs.metaworld import DEMO_TASKS, canonical_task_name
+
+    t0 = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = [canonical_task_name(t) for t in (cfg.tasks or DEMO_TASKS)]
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    collected = stage_collect(out, tasks, cfg.episodes, cfg.workers, cfg.force, cfg.progress)
+    timings["collect_s"] = time.perf_counter() - t
+    logger.info("[1/3] demonstrations: %d episodes, %d steps", collected["episodes"], collected["steps"])
+
+    t = time.perf_counter()
+    train_cfg = demo_train_config(out, out / "episodes", cfg.experiment, cfg.overrides, cfg.steps)
+    checkpoint = stage_train(train_cfg, cfg.force, cfg.progress)
+    timings["train_s"] = time.perf_counter() - t
+    logger.info("[2/3] policy: %s", checkpoint)
+
+    t = time.perf_counter()
+    results = stage_eval(checkpoint, out, tasks, cfg.eval_episodes, cfg.videos, cfg.force, cfg.progress,
+                         cfg.eval_max_steps)
+    timings["eval_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    (out / "demo_timings.json").write_text(json.dumps(timings, indent=2))
+    return DemoResult(tasks=tasks, results=results, checkpoint=checkpoint, out=out, timings=timings)
+
+
+def format_demo_report(result: DemoResult, eval_episodes: int) -> str:
+    """The per-task success table, wall times and where the chart / results / videos / policy are."""
+    from pointact.eval.metaworld import format_results_table
+
+    t, out = result.timings, result.out
+    return "\n".join([
+        "",
+        f"PointACT demo on Meta-World ({len(result.tasks)} tasks, {eval_episodes} unseen-seed episodes each)",
+        format_results_table(result.results),
+        f"wall time: collect {t['collect_s']:.0f} s, train {t['train_s']:.0f} s, "
+        f"eval {t['eval_s']:.0f} s, total {t['total_s'] / 60:.1f} min (reused stages count ~0)",
+        f"chart:   {result.results.get('chart')}",
+        f"results: {out / 'eval' / 'results.json'}",
+        f"videos:  {out / 'eval' / 'videos'}",
+        f"policy:  {result.checkpoint}",
+    ])
