@@ -7,6 +7,10 @@ listing the nearest registered names. A registry built with ``lazy=True`` may ho
 ``"package.module:Name"`` strings, imported on first ``get`` (so registering a heavy class does not
 import torch).
 
+:func:`load_plugins` imports the code of other packages that registers into these tables (a
+policy, an experiment, an environment): the modules named in ``$POINTACT_PLUGINS`` and the
+``pointact.plugins`` entry points of installed distributions. The command line calls it first.
+
 :func:`require_extra` is the one way an optional dependency is imported: it returns the module or
 raises an ``ImportError`` naming the extra to install (``pip install 'pointact[sim]'``).
 
@@ -17,11 +21,28 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import importlib.metadata
+import os
 from collections.abc import Callable, Iterator
 from types import ModuleType
 from typing import Any, Generic, TypeVar, overload
 
-__all__ = ["Registry", "UnknownNameError", "import_string", "missing_extra", "nearest_names", "require_extra"]
+__all__ = [
+    "PLUGINS_ENV",
+    "PLUGIN_ENTRY_POINTS",
+    "Registry",
+    "UnknownNameError",
+    "import_string",
+    "load_plugins",
+    "missing_extra",
+    "nearest_names",
+    "require_extra",
+]
+
+#: comma-separated modules imported by :func:`load_plugins` (e.g. ``POINTACT_PLUGINS=my_policies``)
+PLUGINS_ENV = "POINTACT_PLUGINS"
+#: entry-point group of installed plugin distributions (``[project.entry-points."pointact.plugins"]``)
+PLUGIN_ENTRY_POINTS = "pointact.plugins"
 
 T = TypeVar("T")
 
@@ -108,6 +129,8 @@ class Registry(Generic[T]):
 
     def get(self, name: str) -> T:
         """The entry ``name`` (a lazy string is imported once); ``UnknownNameError`` lists near names."""
+        if name not in self._entries and not _PLUGIN_SCAN_DONE:
+            load_plugins()  # a process that did not start from the CLI (a spawned worker, a script)
         if name not in self._entries:
             listed = f"registered: {sorted(self._entries)}" if self.list_names else ""
             tail = "; ".join(p for p in (listed, self.hint) if p)
@@ -188,3 +211,35 @@ def require_extra(module: str, extra: str, what: str, note: str = "") -> ModuleT
         return importlib.import_module(module)
     except ImportError as err:
         raise missing_extra(extra, what, err, note) from err
+
+
+_LOADED_PLUGINS: list[str] = []
+_PLUGIN_SCAN_DONE = False  # load_plugins() ran with the environment's list (a registry miss triggers it once)
+
+
+def load_plugins(modules: str | None = None) -> list[str]:
+    """Import the plugin modules (``modules``, default ``$POINTACT_PLUGINS``, comma-separated) and the
+    ``pointact.plugins`` entry points; returns the names imported (each one once per process).
+
+    A plugin registers on import (``register_policy_config``, ``register_policy``,
+    ``pointact.train.experiments.register``). A module that does not import raises ``ImportError``
+    naming the variable it came from.
+    """
+    global _PLUGIN_SCAN_DONE
+    if modules is None:
+        _PLUGIN_SCAN_DONE = True  # before importing: a plugin's own registry misses must not recurse
+    names = [m.strip() for m in (os.environ.get(PLUGINS_ENV, "") if modules is None else modules).split(",")]
+    for name in filter(None, names):
+        if name in _LOADED_PLUGINS:
+            continue
+        try:
+            importlib.import_module(name)
+        except ImportError as err:
+            raise ImportError(f"plugin module {name!r} (from ${PLUGINS_ENV}) does not import: {err}; "
+                              "put its directory on PYTHONPATH or install it") from err
+        _LOADED_PLUGINS.append(name)
+    for ep in importlib.metadata.entry_points(group=PLUGIN_ENTRY_POINTS):
+        if ep.value not in _LOADED_PLUGINS:
+            ep.load()
+            _LOADED_PLUGINS.append(ep.value)
+    return list(_LOADED_PLUGINS)

@@ -52,7 +52,10 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from pointact.registry import load_plugins
+
     argv = sys.argv[1:] if argv is None else list(argv)
+    load_plugins()  # policies / experiments / environments of other packages ($POINTACT_PLUGINS, entry points)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(

@@ -22,6 +22,7 @@ from torch import nn
 from pointact.policy.config import PolicyConfig, policy_config_from_dict
 from pointact.policy.normalize import Normalizer, NormStats
 from pointact.ptv3 import offset_to_batch
+from pointact.registry import UnknownNameError
 
 __all__ = ["VLM_PREFIX", "Policy", "PolicyContext", "load_ptv3_into"]
 
@@ -427,6 +428,8 @@ def _read_config(path: Path) -> PolicyConfig:
         raise ValueError(f"checkpoint config {path} must hold a JSON object, got {type(data).__name__}")
     try:
         return policy_config_from_dict(data)
+    except UnknownNameError as err:  # a policy of another package that is not imported here
+        raise ValueError(f"checkpoint config {path}: {err}") from err
     except (TypeError, KeyError, ValueError) as err:
         raise ValueError(
             f"checkpoint config {path} does not describe a valid policy ({type(err).__name__}: {err}); it was "

@@ -18,7 +18,7 @@ if TYPE_CHECKING:
 __all__ = ["POLICY_CLASSES", "load_policy", "make_policy", "register_policy"]
 
 #: policy_type -> modeling class, as "module:Class" (imported on first use, so no torch before it).
-POLICY_CLASSES: Registry[type[Policy]] = Registry("policy_type", lazy=True)
+POLICY_CLASSES: Registry[type[Policy]] = Registry("policy_type", lazy=True, hint=POLICY_CONFIGS.hint)
 
 
 def register_policy(policy_type: str, target: str | type[Policy], *, replace: bool = False) -> None:

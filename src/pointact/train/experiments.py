@@ -53,8 +53,9 @@ class Experiment:
     factory: Callable[[], TrainConfig]
 
 
-EXPERIMENTS: Registry[Experiment] = Registry("experiment", hint="see `pointact train --list` for all names",
-                                              list_names=False)
+EXPERIMENTS: Registry[Experiment] = Registry(
+    "experiment", hint="see `pointact train --list` for all names (another package's: set POINTACT_PLUGINS=<its module>)",
+    list_names=False)
 
 
 def register(name: str, description: str) -> Callable[[Callable[[], TrainConfig]], Callable[[], TrainConfig]]:
