@@ -23,6 +23,7 @@ import difflib
 import importlib
 import importlib.metadata
 import os
+import sys
 from collections.abc import Callable, Iterator
 from types import ModuleType
 from typing import Any, Generic, TypeVar, overload
@@ -33,6 +34,7 @@ __all__ = [
     "Registry",
     "UnknownNameError",
     "import_string",
+    "lazy_exports",
     "load_plugins",
     "missing_extra",
     "nearest_names",
@@ -79,6 +81,30 @@ def import_string(target: str) -> Any:
         except AttributeError as err:
             raise ImportError(f"{module_name} has no {attr!r} (import target {target!r})") from err
     return obj
+
+
+def lazy_exports(package: str, where: dict[str, str]) -> tuple[Callable[[str], Any], Callable[[], list[str]]]:
+    """``__getattr__`` and ``__dir__`` of a package whose public names load on first access (PEP 562).
+
+    ``where``: name -> the submodule defining it, relative to ``package`` (``"backbone"``) or absolute.
+    Use as ``__getattr__, __dir__ = lazy_exports(__name__, {...})``, so importing the package (e.g.
+    for its torch-free config) imports no heavy submodule.
+    """
+    namespace = sys.modules[package].__dict__
+
+    def __getattr__(name: str) -> Any:
+        if name not in where:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        target = where[name]
+        module = importlib.import_module(target if "." in target else f"{package}.{target}")
+        value = getattr(module, name)
+        namespace[name] = value  # later accesses skip __getattr__
+        return value
+
+    def __dir__() -> list[str]:
+        return sorted(set(namespace) | set(where))
+
+    return __getattr__, __dir__
 
 
 class Registry(Generic[T]):

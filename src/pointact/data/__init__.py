@@ -15,8 +15,7 @@ Names load lazily, so ``from pointact.data.config import DataConfig`` imports ne
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from pointact.registry import lazy_exports
 
 _NAMES = {
     "store": ("EpisodeWriter", "EpisodeStore", "StoreMetadata", "StoreError", "SCHEMA_VERSION"),
@@ -41,15 +40,4 @@ _WHERE = {name: mod for mod, names in _NAMES.items() for name in names}
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str) -> Any:
-    mod = _WHERE.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'pointact.data' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"pointact.data.{mod}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

@@ -26,9 +26,6 @@ Layout (one folder per policy, as in LeRobot): ``config.py`` (``PolicyConfig``, 
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
 from pointact.policy.config import (
     POLICY_CONFIGS,
     PolicyConfig,
@@ -38,6 +35,7 @@ from pointact.policy.config import (
 from pointact.policy.eo1.configuration_eo1 import EO1Config
 from pointact.policy.gr00t.configuration_gr00t import Gr00tConfig
 from pointact.policy.pointact.configuration_pointact import ClassificationConfig, PointACTConfig
+from pointact.registry import lazy_exports
 
 __all__ = [
     "POLICY_CONFIGS",
@@ -67,8 +65,4 @@ _LAZY = {
     "register_policy": "pointact.policy.factory",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'pointact.policy' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)

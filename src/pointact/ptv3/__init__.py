@@ -13,8 +13,7 @@ Quick start::
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from pointact.registry import lazy_exports
 
 from .config import VALID_ORDERS, PTv3Config
 
@@ -31,17 +30,7 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
-
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 __all__ = [
     "MLP",

@@ -8,8 +8,7 @@ Names load lazily: ``from pointact.train import TrainConfig`` imports no torch.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from pointact.registry import lazy_exports
 
 _WHERE = {
     "TrainConfig": "config",
@@ -27,11 +26,4 @@ _WHERE = {
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str) -> Any:
-    mod = _WHERE.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'pointact.train' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"pointact.train.{mod}"), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

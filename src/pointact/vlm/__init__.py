@@ -9,9 +9,7 @@
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
+from pointact.registry import lazy_exports
 from pointact.vlm.config import DEFAULT_SYSTEM_PROMPT, TinyQwenConfig, VLMConfig
 
 __all__ = [
@@ -35,8 +33,4 @@ _LAZY = {
     "make_tiny_qwen25vl": "pointact.vlm.tiny",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'pointact.vlm' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
