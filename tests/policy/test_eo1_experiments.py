@@ -75,6 +75,6 @@ def test_bench_ablation_eo1_rows_at_ci_size(tmp_path, capsys):
         row = result["results"][method]
         assert row["reach"]["trials"] == 1 and 0.0 <= row["mean"]["rate"] <= 1.0
         saved = json.loads((tmp_path / method / "train" / "train_config.json").read_text())
-        assert saved["policy"]["_type"] == "EO1Config" and not saved["vlm_cache_dir"]
+        assert saved["policy"]["policy_type"] == "eo1" and not saved["vlm_cache_dir"]
     assert not (tmp_path / "vlm_cache").exists() or not any((tmp_path / "vlm_cache").rglob("*.safetensors"))
     assert (tmp_path / "ablation.png").is_file() and "eo1_point" in capsys.readouterr().out

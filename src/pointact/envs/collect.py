@@ -19,12 +19,13 @@ import multiprocessing as mp
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pointact.config_io import to_dict
 from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig, canonical_task_name
 
 logger = logging.getLogger(__name__)
@@ -197,7 +198,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
     """
     from tqdm.auto import tqdm
 
-    env_cfg = {k: v for k, v in asdict(cfg.env).items() if k != "task"}
+    env_cfg = {k: v for k, v in to_dict(cfg.env).items() if k != "task"}
     n = cfg.episodes_per_task
     total = n * len(cfg.tasks)
     bar = tqdm(total=total, desc="collect metaworld", unit="ep", disable=not progress)
@@ -332,7 +333,7 @@ def collect_metaworld(
     t0 = time.perf_counter()
     extra = {"source": "metaworld-scripted-experts", "collect": {
         "tasks": list(cfg.tasks), "episodes_per_task": cfg.episodes_per_task, "seed": cfg.seed,
-        "env": {k: v for k, v in asdict(cfg.env).items() if k != "task"}}}
+        "env": {k: v for k, v in to_dict(cfg.env).items() if k != "task"}}}
     attempts: dict[str, dict[str, int]] = {}
     summary = write_episodes(iter_expert_episodes(cfg, progress=progress, attempts=attempts), out, env_cfg=cfg.env,
                              extra=extra)
