@@ -34,11 +34,14 @@ from __future__ import annotations
 import json
 import logging
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from pointact.config_io import JsonConfig
+from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
 
@@ -60,11 +63,7 @@ MIN_ZARR_WRITE_VERSION = (3, 1, 3)
 
 
 def _zarr():
-    try:
-        import zarr
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("the episode store needs zarr>=3.1.3: pip install 'pointact[data]'") from err
-    return zarr
+    return require_extra("zarr", "data", "the episode store (zarr>=3.1.3)")
 
 
 def _check_atomic_writes(version: str) -> None:
@@ -81,7 +80,7 @@ def _check_atomic_writes(version: str) -> None:
 
 
 @dataclass
-class StoreMetadata:
+class StoreMetadata(JsonConfig):
     """Recording metadata of a store (JSON in the root attributes).
 
     Attributes:
@@ -122,14 +121,6 @@ class StoreMetadata:
         self.cameras = list(self.cameras)
         self.has_depth = list(self.has_depth)
         self.image_hw = {k: [int(v[0]), int(v[1])] for k, v in self.image_hw.items()}
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> StoreMetadata:
-        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
-        return cls(**known)
 
 
 def _encode_depth(depth_m: np.ndarray, unit: str) -> np.ndarray:

@@ -41,6 +41,7 @@ from pointact.envs.base import (
     mujoco_intrinsics,
     render_mujoco_camera,
 )
+from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
 
@@ -216,9 +217,10 @@ class MetaWorldEnvConfig:
     sensor_noise: Any = None
 
     def __post_init__(self) -> None:
+        from pointact.config_io import as_config
         from pointact.geometry.sensor import SensorNoiseConfig
 
-        self.sensor_noise = SensorNoiseConfig.from_dict(self.sensor_noise)
+        self.sensor_noise = as_config(SensorNoiseConfig, self.sensor_noise, "env.sensor_noise")
         self.task = canonical_task_name(self.task)
         self.cameras = tuple(self.cameras)
         if not self.cameras:
@@ -281,14 +283,8 @@ def _track(env: MetaWorldEnv) -> None:
 
 
 def _require_metaworld():
-    try:
-        import metaworld  # noqa: F401
-        import mujoco
-    except ImportError as exc:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "Meta-World is not installed; install the simulator extra: pip install -e '.[sim]'"
-        ) from exc
-    return mujoco
+    require_extra("metaworld", "sim", "Meta-World")
+    return require_extra("mujoco", "sim", "Meta-World (MuJoCo)")
 
 
 class MetaWorldEnv:

@@ -43,8 +43,9 @@ __all__ = [
 #: demo tasks), 20 simulators in lockstep, the policy's own replanning horizon.
 METAWORLD_PROTOCOL = EvalProtocol(episodes_per_task=20, max_steps=250, parallel_envs=20, first_seed=EVAL_SEED_BASE)
 
-#: The env settings a checkpoint was trained with, if written next to it (nothing in pointact
-#: writes it today; otherwise they come from the training store's collection metadata).
+#: An optional file beside a checkpoint (or in its run directory) with the env settings it was trained
+#: with, for checkpoints whose training store is gone: a JSON object of ``MetaWorldEnvConfig`` fields.
+#: pointact never writes it; the settings normally come from the store's collection record.
 ENV_CONFIG_NAME = "metaworld_env.json"
 
 
@@ -124,10 +125,10 @@ def load_env_config(checkpoint: str | Path, default: MetaWorldEnvConfig | None =
 
 
 def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
-    d = {k: v for k, v in d.items() if k in MetaWorldEnvConfig.__dataclass_fields__ and k != "task"}
-    if "cameras" in d:
-        d["cameras"] = tuple(d["cameras"])
-    return MetaWorldEnvConfig(**d)
+    """The recorded env settings (any task: the evaluation sets its own) as a config."""
+    from pointact.config_io import from_dict
+
+    return from_dict(MetaWorldEnvConfig, {k: v for k, v in d.items() if k != "task"}, where="env")
 
 
 def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], protocol: EvalProtocol = METAWORLD_PROTOCOL, *,

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from pointact.registry import require_extra
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["PolicyInputs", "ViewerConfig", "default_blueprint", "dim_names", "log_episode", "policy_inputs", "record",
@@ -38,11 +40,7 @@ __all__ = ["PolicyInputs", "ViewerConfig", "default_blueprint", "dim_names", "lo
 
 
 def _rerun():
-    try:
-        import rerun as rr
-    except ImportError as err:
-        raise ImportError("the 3-D viewer needs rerun-sdk: pip install 'pointact[viewer]'") from err
-    return rr
+    return require_extra("rerun", "viewer", "the 3-D viewer (rerun-sdk)")
 
 
 @dataclass
