@@ -38,7 +38,7 @@ def test_envs_ending_at_different_steps_keep_their_own_chunk_queues():
 def test_registry_errors_say_what_to_do():
     with pytest.raises(ValueError, match="did you mean 'toy-reach'"):
         get_env_spec("toy-rech")
-    with pytest.raises(ValueError, match="already registered"):
+    with pytest.raises(ValueError, match="registered twice"):
         register_env("toy-reach", lambda task: ToyReachEnv(task))
     with pytest.raises(ValueError, match="cannot import"):
         get_env_spec("no_such_module_xyz:toy")

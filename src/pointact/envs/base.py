@@ -27,7 +27,6 @@ float32 (3, 3), ``T_world_cam[cam]`` float32 (4, 4) camera (OpenCV) -> world, ``
 
 from __future__ import annotations
 
-import difflib
 import importlib
 import math
 from collections.abc import Callable, Sequence
@@ -36,7 +35,10 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from pointact.registry import Registry
+
 __all__ = [
+    "ENVS",
     "Env",
     "EnvFactory",
     "EnvSpec",
@@ -87,28 +89,27 @@ class EnvSpec:
     tasks: tuple[str, ...] = ()
 
 
-_ENVS: dict[str, EnvSpec] = {}
+#: The environments ``pointact eval --env`` knows, by name (the generic registry: nearest-name errors).
+ENVS: Registry[EnvSpec] = Registry(
+    "environment", hint="call pointact.envs.base.register_env in a module and pass --env module:name")
 
 
-def register_env(name: str, factory: EnvFactory, *, tasks: Sequence[str] = (), overwrite: bool = False) -> EnvSpec:
+def register_env(name: str, factory: EnvFactory, *, tasks: Sequence[str] = (), replace: bool = False) -> EnvSpec:
     """Register ``factory(task) -> Env`` under ``name`` for ``pointact eval --env name``.
 
     ``tasks``: the default task names (``--tasks`` overrides them). Registering a taken name
-    raises unless ``overwrite``.
+    raises unless ``replace`` (or it is the same factory again, as when a module is re-imported).
     """
     if not name or ":" in name:
         raise ValueError(f"environment name must be non-empty and contain no ':', got {name!r}")
     if not callable(factory):
         raise ValueError(f"register_env({name!r}, ...): factory must be callable(task) -> Env, got {factory!r}")
-    if name in _ENVS and not overwrite and _ENVS[name].factory is not factory:
-        raise ValueError(f"environment {name!r} is already registered; pick another name or pass overwrite=True")
-    spec = EnvSpec(name, factory, tuple(tasks))
-    _ENVS[name] = spec
-    return spec
+    same = name in ENVS and ENVS.target(name).factory is factory
+    return ENVS.register(name, EnvSpec(name, factory, tuple(tasks)), replace=replace or same)
 
 
 def registered_envs() -> list[str]:
-    return sorted(_ENVS)
+    return ENVS.names()
 
 
 def get_env_spec(name: str) -> EnvSpec:
@@ -120,12 +121,7 @@ def get_env_spec(name: str) -> EnvSpec:
         except ImportError as err:
             raise ValueError(f"--env {name!r}: cannot import {module!r} ({err}); is it on PYTHONPATH?") from err
         name = short
-    if name not in _ENVS:
-        close = difflib.get_close_matches(name, _ENVS, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"no environment {name!r} is registered (registered: {registered_envs()}){hint}; "
-                         "call pointact.envs.base.register_env in a module and pass --env module:name")
-    return _ENVS[name]
+    return ENVS.get(name)
 
 
 # ------------------------------------------------------------------------------ MuJoCo cameras
