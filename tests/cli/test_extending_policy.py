@@ -1,34 +1,20 @@
-"""docs/extending_policy.md holds: a policy of another package (``examples/toy_policy``, three files, no change
+"""docs/extending.md holds: a policy of another package (``examples/toy_policy``, three files, no change
 to pointact) is registered by ``POINTACT_PLUGINS``, trained by ``pointact train`` and evaluated by ``pointact eval``."""
 
 from __future__ import annotations
 
 import json
-import os
-import sys
 
 import numpy as np
 import pytest
 
-from tests.cli.conftest import cli_env, explain
-from tests.conftest import REPO_ROOT
+from tests.cli.conftest import explain, run_cli
 
 pytestmark = pytest.mark.sim
 
-EXAMPLES = REPO_ROOT / "examples"
-
 
 def _run(*args: str, plugins: bool = True, timeout: float = 300):
-    import subprocess
-
-    env = cli_env()
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (env.get("PYTHONPATH"), str(EXAMPLES)) if p)
-    if plugins:
-        env["POINTACT_PLUGINS"] = "toy_policy"
-    else:
-        env.pop("POINTACT_PLUGINS", None)
-    return subprocess.run([sys.executable, "-m", "pointact.cli.main", *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout, env=env, cwd=REPO_ROOT)
+    return run_cli(*args, timeout=timeout, plugins="toy_policy" if plugins else None)
 
 
 def test_a_policy_from_outside_the_package_trains_and_evaluates_through_the_cli(demo_dir, tmp_path):
@@ -56,27 +42,6 @@ def test_a_policy_from_outside_the_package_trains_and_evaluates_through_the_cli(
                 "--no-progress", "--out", tmp_path / "eval2", plugins=False)
     assert proc.returncode != 0 and "unknown policy_type 'toy_mlp'" in proc.stderr, explain(proc)
     assert "POINTACT_PLUGINS" in proc.stderr, explain(proc)
-
-
-@pytest.fixture
-def toy_policy_imported():
-    """``toy_policy`` imported in this process, and unregistered afterwards (the registries are process-wide)."""
-    from pointact.policy.config import POLICY_CONFIGS
-    from pointact.policy.factory import POLICY_CLASSES
-    from pointact.train.experiments import EXPERIMENTS
-
-    sys.path.insert(0, str(EXAMPLES))
-    try:
-        import toy_policy
-
-        yield toy_policy
-    finally:
-        sys.path.remove(str(EXAMPLES))
-        POLICY_CONFIGS.unregister("toy_mlp")
-        POLICY_CLASSES.unregister("toy_mlp")
-        EXPERIMENTS.unregister("toy_mlp_metaworld")
-        for name in [m for m in sys.modules if m == "toy_policy" or m.startswith("toy_policy.")]:
-            del sys.modules[name]
 
 
 def test_the_toy_policy_works_through_the_policy_api(toy_policy_imported, tmp_path):

@@ -1,10 +1,11 @@
 """The one rollout loop (per-env chunk queues, lazy rendering, records) and the environment
-registry, with a toy environment from outside the package run through the real ``pointact eval``."""
+registry, with a toy environment from outside the package (``examples/toy_reach``) run through the real ``pointact eval``."""
 
 from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,21 @@ import pytest
 from pointact.envs.base import Env, get_env_spec, register_env
 from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy, EvalProtocol, rollout
 from pointact.eval.stats import wilson_interval
-from tests.eval.toy_env import INSTRUCTIONS, ToyReachEnv, tiny_toy_checkpoint
+from toy_reach.env import CAMERA, INSTRUCTIONS, ToyReachEnv
+
+
+def tiny_toy_checkpoint(directory: Path) -> Path:
+    """A real (untrained) tiny PointACT reading the toy-reach camera and state, with its processor."""
+    from pointact.data.config import DataConfig
+    from pointact.data.processor import build_processor, write_processor
+    from pointact.geometry import PointCloudConfig
+    from pointact.policy import PointACTConfig, make_policy
+
+    cloud = PointCloudConfig(cameras=(CAMERA,), voxel_size_m=0.02, max_points=256)
+    cfg = PointACTConfig.tiny(state_dim=3, action_dim=3, chunk_size=4, n_action_steps=2, point_cloud=cloud)
+    make_policy(cfg).save_pretrained(directory)
+    write_processor(directory, build_processor(cfg, DataConfig(vlm_cameras=(CAMERA,))))
+    return directory
 
 
 def test_envs_ending_at_different_steps_keep_their_own_chunk_queues():
@@ -52,7 +67,7 @@ def test_an_outside_environment_runs_through_pointact_eval(tmp_path):
 
     ckpt = tiny_toy_checkpoint(tmp_path / "ckpt")
     out = tmp_path / "eval"
-    proc = run_cli("eval", ckpt, "--env", "tests.eval.toy_env:toy-reach", "--episodes", "3", "--batch-envs", "2",
+    proc = run_cli("eval", ckpt, "--env", "toy_reach.env:toy-reach", "--episodes", "3", "--batch-envs", "2",
                    "--max-steps", "6", "--videos", "1", "--no-progress", "--out", out)
     assert proc.returncode == 0, explain(proc)
     res = json.loads((out / "results.json").read_text())
@@ -78,4 +93,4 @@ def test_evaluation_output_defaults_outside_the_checkpoint(tmp_path):
     ckpt = tmp_path / "demo" / "train" / "checkpoints" / "step_00000002"
     ckpt.mkdir(parents=True)
     assert default_out_dir(ckpt, "metaworld").as_posix() == "outputs/eval/train_step_00000002_metaworld"
-    assert default_out_dir(ckpt, "tests.eval.toy_env:toy-reach").name == "train_step_00000002_toy-reach"
+    assert default_out_dir(ckpt, "toy_reach.env:toy-reach").name == "train_step_00000002_toy-reach"

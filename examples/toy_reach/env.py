@@ -1,11 +1,13 @@
-"""A toy environment that lives outside the package: a point hand reaching a goal, seen by one
-depth camera. Importing this module registers it as ``toy-reach`` (``pointact eval --env
-tests.eval.toy_env:toy-reach``); ``tiny_toy_checkpoint`` writes a real tiny PointACT checkpoint
-that reads its camera and state."""
+"""An environment added from outside pointact (docs/extending.md): a point hand reaching a goal,
+seen by one depth camera. Importing this module registers it as ``toy-reach`` (``pointact eval
+--env toy_reach.env:toy-reach`` with ``examples/`` on ``PYTHONPATH``).
+
+:func:`scripted_action` is the task's scripted solution; ``toy_reach.convert`` records it in this
+robot's own format and converts the recordings into an episode store.
+"""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -74,18 +76,10 @@ class ToyReachEnv:
         pass
 
 
+def scripted_action(env: ToyReachEnv) -> np.ndarray:
+    """The expert: full speed towards the goal, ``(3,)`` in [-1, 1] (it solves both tasks)."""
+    return np.clip((env.goal - env.hand) / STEP_M, -1.0, 1.0).astype(np.float32)
+
+
 register_env("toy-reach", ToyReachEnv, tasks=("near", "far"))
 
-
-def tiny_toy_checkpoint(directory: Path) -> Path:
-    """A real (untrained) tiny PointACT reading the toy camera and state, with its processor."""
-    from pointact.data.config import DataConfig
-    from pointact.data.processor import build_processor, write_processor
-    from pointact.geometry import PointCloudConfig
-    from pointact.policy import PointACTConfig, make_policy
-
-    cloud = PointCloudConfig(cameras=(CAMERA,), voxel_size_m=0.02, max_points=256)
-    cfg = PointACTConfig.tiny(state_dim=3, action_dim=3, chunk_size=4, n_action_steps=2, point_cloud=cloud)
-    make_policy(cfg).save_pretrained(directory)
-    write_processor(directory, build_processor(cfg, DataConfig(vlm_cameras=(CAMERA,))))
-    return directory
