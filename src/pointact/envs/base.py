@@ -22,7 +22,7 @@ float32 (3, 3), ``T_world_cam[cam]`` float32 (4, 4) camera (OpenCV) -> world, ``
 (S,), ``instruction`` str.
 
 :func:`register_env` makes an environment from outside the package evaluable through
-``pointact eval --env NAME`` (see ``docs/extending_env.md``).
+``pointact eval --env NAME`` (see ``docs/extending.md``).
 """
 
 from __future__ import annotations

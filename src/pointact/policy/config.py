@@ -148,7 +148,7 @@ class PolicyConfig(JsonConfig):
 #: policy_type -> config class; the tag of the ``PolicyConfig`` config family (:mod:`pointact.config_io`).
 POLICY_CONFIGS: Registry[type[PolicyConfig]] = Registry(
     "policy_type", hint="a policy of another package registers when imported: set POINTACT_PLUGINS=<its module> "
-    "(docs/extending_policy.md)")
+    "(docs/extending.md)")
 register_family(PolicyConfig, "policy_type", POLICY_CONFIGS)
 
 

@@ -1,7 +1,7 @@
 """Policy registry: ``policy_type`` -> modeling class (imported lazily), ``make_policy``, ``load_policy``.
 
 A new policy registers its config (``@register_policy_config``) and its modeling class
-(``register_policy("name", "package.module:Class")`` or the class itself); see docs/extending_policy.md.
+(``register_policy("name", "package.module:Class")`` or the class itself); see docs/extending.md.
 """
 
 from __future__ import annotations
