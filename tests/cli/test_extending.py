@@ -82,8 +82,9 @@ def test_own_dataset_format_trains_the_toy_policy_and_evaluates_in_the_toy_env(t
 
 def test_the_store_refuses_frames_that_do_not_match_it(tmp_path):
     """What docs/extending.md says the writer checks: a missing camera key and a wrong shape, named."""
-    from pointact.data.store import EpisodeWriter, StoreMetadata
     from toy_reach.env import CAMERA, ToyReachEnv
+
+    from pointact.data.store import EpisodeWriter, StoreMetadata
 
     obs, _ = ToyReachEnv("far").reset(seed=0)
     metadata = StoreMetadata(cameras=[CAMERA], has_depth=[CAMERA], state_dim=3, action_dim=3)

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from toy_reach.env import CAMERA, INSTRUCTIONS, ToyReachEnv
 
 from pointact.envs.base import Env, get_env_spec, register_env
 from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy, EvalProtocol, rollout
 from pointact.eval.stats import wilson_interval
-from toy_reach.env import CAMERA, INSTRUCTIONS, ToyReachEnv
 
 
 def tiny_toy_checkpoint(directory: Path) -> Path:
