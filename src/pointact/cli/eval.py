@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             spec = get_env_spec(args.env)
         except ValueError as err:
-            logger.error("%s", err)
+            logger.error("%s (built in: %s)", err, ", ".join(sorted(BUILTIN_ENVS)))
             return 2
         if args.sensor_noise is not None or args.extrinsic_error is not None:
             logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only")
