@@ -42,6 +42,7 @@ __all__ = [
     "Env",
     "EnvFactory",
     "EnvSpec",
+    "check_action",
     "get_env_spec",
     "make_fast_renderer",
     "mujoco_extrinsics",
@@ -122,6 +123,19 @@ def get_env_spec(name: str) -> EnvSpec:
             raise ValueError(f"--env {name!r}: cannot import {module!r} ({err}); is it on PYTHONPATH?") from err
         name = short
     return ENVS.get(name)
+
+
+def check_action(action: Any, dim: int, layout: str, dtype: Any = np.float32) -> np.ndarray:
+    """``action`` as a flat ``(dim,)`` array of ``dtype``; a wrong size or a non-finite value is refused.
+
+    ``layout`` names the components for the message, e.g. ``"dx, dy, dz, gripper"``.
+    """
+    action = np.asarray(action, dtype=dtype).reshape(-1)
+    if action.shape != (dim,):
+        raise ValueError(f"actions are {dim}-D ({layout}), got shape {action.shape}")
+    if not np.all(np.isfinite(action)):
+        raise ValueError(f"action must be finite, got {action}")
+    return action
 
 
 # ------------------------------------------------------------------------------ MuJoCo cameras

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from pointact.envs.base import (
+    check_action,
     make_fast_renderer,
     mujoco_extrinsics,
     mujoco_far_m,
@@ -396,11 +397,7 @@ class MetaWorldEnv:
 
         Returns ``(obs, reward, terminated, truncated, info)``; ``info["success"]`` is a bool.
         """
-        action = np.asarray(action, dtype=np.float32).reshape(-1)
-        if action.shape != (4,):
-            raise ValueError(f"Meta-World actions are 4-D (dx, dy, dz, gripper), got shape {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action}")
+        action = check_action(action, 4, "Meta-World: dx, dy, dz, gripper")
         if self.seed is None:
             raise ValueError("call reset() before step()")
         action = np.clip(action, -1.0, 1.0)

@@ -380,11 +380,9 @@ class LiberoEnv:
 
         Returns ``(obs, reward, terminated, truncated, info)``; ``info["success"]`` is a bool.
         """
-        action = np.asarray(action, dtype=np.float64).reshape(-1)
-        if action.shape != (7,):
-            raise ValueError(f"LIBERO actions are 7-D (dx, dy, dz, drx, dry, drz, gripper), got shape {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action}")
+        from pointact.envs.base import check_action
+
+        action = check_action(action, 7, "LIBERO: dx, dy, dz, drx, dry, drz, gripper", np.float64)
         if not self._started:
             raise ValueError("call reset() before step()")
         _, reward, _, info = self._env.step(np.clip(action, -1.0, 1.0))
