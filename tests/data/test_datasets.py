@@ -12,7 +12,6 @@ from pointact.data import (
     KeyframeDataset,
     collate_samples,
     compute_dataset_stats,
-    keyframes_from_signals,
     make_dataset,
 )
 from pointact.data.transforms import Segment, StateActionLayout
@@ -52,12 +51,19 @@ def test_keyframe_targets(tiny_store):
     np.testing.assert_array_equal(dense.target_frames, [2, 2, 4, 4])
 
 
-def test_keyframes_from_signals():
-    grip = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1])
-    vel = np.ones((12, 2))
+def test_discover_keyframes_shared_rule():
+    from pointact.data.keyframes import discover_keyframes, keyframe_flags
+
+    grip = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1])
+    vel = np.ones((13, 2))
     vel[6] = 0.0  # a stop with the gripper steady
-    np.testing.assert_array_equal(keyframes_from_signals(grip, vel, debounce=2), [3, 6, 10, 11])
-    np.testing.assert_array_equal(keyframes_from_signals(grip), [3, 10, 11])
+    assert discover_keyframes(grip, vel, debounce=2) == [3, 6, 10, 12]
+    assert discover_keyframes(grip) == [3, 10, 12]  # no velocities: gripper changes + last frame
+    # the last two adjacent: the earlier one is dropped
+    assert discover_keyframes(grip[:12], vel[:12], debounce=2) == [3, 6, 11]
+    np.testing.assert_array_equal(np.flatnonzero(keyframe_flags(13, [3, 10, 12])), [3, 10, 12])
+    with pytest.raises(ValueError, match="outside"):
+        keyframe_flags(5, [7])
 
 
 # ----------------------------------------------------------------------------- rotation augmentation

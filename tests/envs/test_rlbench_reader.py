@@ -293,7 +293,7 @@ def test_keyframes_on_a_crafted_trajectory():
     late[28:] = 1.0  # gripper opens at 28, adjacent to the last frame: 28 is dropped
     assert discover_keyframes(late, vel) == [10, 18, 29]
     assert next_keyframe_index(30, [10, 18, 29]).tolist()[:12] == [10] * 10 + [18, 18]
-    with pytest.raises(ValueError, match="joint_velocities"):
+    with pytest.raises(ValueError, match="velocities must be"):
         discover_keyframes(grip, vel[:5])
 
 

@@ -5,7 +5,8 @@ Public API: ``EpisodeWriter``, ``EpisodeStore``, ``StoreMetadata``, ``StoreError
 ``RandomYawRotation``, ``RandomTranslation``, ``PointJitter``, ``ColorJitter``, ``SelectImages``,
 ``DropKeys``, ``StateActionLayout``, ``Segment``); ``ChunkDataset``, ``KeyframeDataset``,
 ``make_dataset``, ``collate_samples``, ``compute_dataset_stats``, ``compute_feature_stats``,
-``keyframes_from_signals``; the checkpoint's inference chain (``build_processor``,
+``discover_keyframes``, ``keyframe_flags``, ``next_keyframe_index`` (the one keyframe rule);
+the checkpoint's inference chain (``build_processor``,
 ``processor_transforms``, ``Preprocessor``, ``load_processor``, ``write_processor``,
 ``CheckpointPolicy``, ``load_checkpoint_policy``); ``import_lerobot``, ``export_lerobot``,
 ``LeRobotExportConfig``, ``DepthQuantization`` (LeRobot datasets, depth included).
@@ -27,8 +28,9 @@ _NAMES = {
     ),
     "datasets": (
         "ChunkDataset", "KeyframeDataset", "make_dataset", "collate_samples",
-        "compute_dataset_stats", "compute_feature_stats", "keyframes_from_signals",
+        "compute_dataset_stats", "compute_feature_stats",
     ),
+    "keyframes": ("discover_keyframes", "keyframe_flags", "next_keyframe_index"),
     "processor": (
         "CheckpointPolicy", "Preprocessor", "build_processor", "load_checkpoint_policy", "load_processor",
         "processor_transforms", "write_processor",

@@ -33,7 +33,6 @@ __all__ = [
     "KeyframeDataset",
     "collate_samples",
     "compute_dataset_stats",
-    "keyframes_from_signals",
     "make_dataset",
     "repeat_episodes_by_task",
 ]
@@ -124,38 +123,6 @@ class ChunkDataset(_StoreDataset):
         sample = self.store.get_frame(g)
         sample["action"], sample["action_is_pad"] = self.action_chunk(g)
         return self._finish(sample, i)
-
-
-def keyframes_from_signals(gripper_open: np.ndarray, joint_velocities: np.ndarray | None = None,
-                           velocity_eps: float = 0.1, debounce: int = 4) -> np.ndarray:
-    """Keyframe indices ``(K,)`` of one episode (RLBench / PerAct heuristic).
-
-    A frame is a keyframe when the gripper state changes (``gripper_open (T,)`` thresholded at
-    0.5), or when all joint velocities ``(T, J)`` are below ``velocity_eps`` with the gripper
-    steady, more than ``debounce`` frames after the previous stop keyframe (and not the
-    second-to-last frame); the last frame is always a keyframe.
-    """
-    g = np.asarray(gripper_open, dtype=np.float64) > 0.5
-    n = len(g)
-    if n == 0:
-        return np.zeros(0, np.int64)
-    change = np.zeros(n, bool)
-    change[1:] = g[1:] != g[:-1]
-    stopped = np.zeros(n, bool)
-    if joint_velocities is not None:
-        v = np.asarray(joint_velocities, dtype=np.float64).reshape(n, -1)
-        stopped = np.all(np.abs(v) < velocity_eps, axis=1)
-    keys, last_stop = [], -(10**9)
-    for t in range(1, n):  # O(T) once per episode at dataset build time, not in the sample path
-        steady = t + 1 < n and g[t - 1] == g[t] == g[t + 1]
-        is_stop = stopped[t] and t - last_stop > debounce and t != n - 2 and steady
-        if change[t] or is_stop:
-            keys.append(t)
-        if is_stop:
-            last_stop = t
-    if not keys or keys[-1] != n - 1:
-        keys.append(n - 1)
-    return np.asarray(keys, dtype=np.int64)
 
 
 class KeyframeDataset(_StoreDataset):

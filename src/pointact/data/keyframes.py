@@ -1,0 +1,89 @@
+"""Keyframe discovery: the one rule (PerAct / HybridVLA family) every demonstration source uses.
+
+A frame ``i > 0`` is a keyframe when
+
+- the gripper state changes (``gripper_open[i] != gripper_open[i - 1]``), or
+- the arm has stopped: every velocity component is within ``stop_atol`` of 0, the gripper state was
+  constant over ``i - 2 .. i + 1``, ``i`` is not the second-to-last frame, and no stop was
+  detected in the previous ``debounce`` frames (one keyframe per pause), or
+- it is the last frame.
+
+When the last two keyframes are adjacent frames, the earlier one is dropped.
+
+Sources differ only in the signals they feed in: RLBench gives the recorded gripper state and joint
+velocities (:mod:`pointact.envs.rlbench.importer`); Meta-World a settled gripper state and the hand's
+Cartesian velocity (:func:`pointact.envs.metaworld_keyframes.metaworld_keyframes`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["discover_keyframes", "keyframe_flags", "next_keyframe_index"]
+
+
+def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None = None,
+                       stop_atol: float = 0.1, debounce: int = 4) -> list[int]:
+    """Keyframe indices (ascending) of one demonstration.
+
+    Args:
+        gripper_open: (T,) gripper state per frame (truthy / > 0.5 = open).
+        velocities: (T, J) velocities whose all-near-zero marks a stop (RLBench: joint velocities in
+            rad/s; Meta-World: hand velocity in m/s); ``None`` = no stop keyframes.
+        stop_atol: |velocity| at or below which a component counts as stopped (units of ``velocities``).
+        debounce: frames after a detected stop during which no new stop is detected.
+    """
+    g = np.asarray(gripper_open, dtype=np.float64).reshape(-1) > 0.5
+    n = len(g)
+    if n == 0:
+        raise ValueError("cannot find keyframes in an empty demonstration")
+    if velocities is None:
+        v = np.full((n, 1), np.inf)
+    else:
+        v = np.asarray(velocities, dtype=np.float64)
+        if v.ndim == 1:
+            v = v[:, None]
+        if v.ndim != 2 or len(v) != n:
+            raise ValueError(f"velocities must be (T, J) with T = {n} like gripper_open, got {v.shape}")
+    if stop_atol < 0 or debounce < 0:
+        raise ValueError(f"stop_atol and debounce must be >= 0, got {stop_atol} and {debounce}")
+    still = np.all(np.abs(v) <= stop_atol, axis=1)
+    # gripper constant over i-2 .. i+1 (only defined for 2 <= i <= n - 3)
+    steady = np.zeros(n, dtype=bool)
+    if n >= 5:
+        i = np.arange(2, n - 2)
+        steady[i] = (g[i] == g[i + 1]) & (g[i] == g[i - 1]) & (g[i - 2] == g[i - 1])
+    changed = np.zeros(n, dtype=bool)
+    changed[1:] = g[1:] != g[:-1]
+    keyframes: list[int] = []
+    cooldown = 0  # frames left in which a stop is not detected again
+    for t in range(n):  # sequential by nature (the debounce depends on earlier decisions)
+        stopped = cooldown <= 0 and still[t] and steady[t] and t != n - 2
+        cooldown = debounce if stopped else cooldown - 1
+        if t > 0 and (changed[t] or stopped or t == n - 1):
+            keyframes.append(t)
+    if n == 1:
+        keyframes = [0]
+    if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
+        keyframes.pop(-2)
+    return keyframes
+
+
+def keyframe_flags(num_frames: int, keyframes: list[int] | np.ndarray) -> np.ndarray:
+    """Per-frame bool ``(T,)``, True at the keyframes (the stored ``extra/keyframe`` column)."""
+    flags = np.zeros(int(num_frames), dtype=bool)
+    kf = np.asarray(keyframes, dtype=np.int64)
+    if len(kf) and (kf.min() < 0 or kf.max() >= num_frames):
+        raise ValueError(f"keyframes {kf.tolist()} outside [0, {num_frames})")
+    flags[kf] = True
+    return flags
+
+
+def next_keyframe_index(num_frames: int, keyframes: list[int]) -> np.ndarray:
+    """For every frame, the first keyframe strictly after it (the last keyframe for frames at or
+    after it): int64 (T,). Training pairs ``(frame t, pose at next_keyframe[t])``."""
+    if not keyframes:
+        raise ValueError("need at least one keyframe (the last frame always is one)")
+    kf = np.asarray(sorted(keyframes), dtype=np.int64)
+    pos = np.searchsorted(kf, np.arange(num_frames), side="right")
+    return kf[np.minimum(pos, len(kf) - 1)]
