@@ -372,6 +372,22 @@ class MetaWorldEnv:
         """End-effector (hand) position, float64 (3,), world frame, metres."""
         return np.asarray(self._env.tcp_center, dtype=np.float64).copy()
 
+    def hand_workspace(self) -> tuple[np.ndarray, np.ndarray]:
+        """The box (world frame, metres, float64 ``(3,)`` low and high) the hand can be moved in:
+        Meta-World clamps its mocap target to it."""
+        return np.asarray(self._env.mocap_low, np.float64).copy(), np.asarray(self._env.mocap_high, np.float64).copy()
+
+    def gripper_opening(self) -> float:
+        """Measured gripper opening in [0, 1] (``state[3]``)."""
+        return float(self._expert_obs[3])
+
+    def observe(self) -> dict[str, Any]:
+        """A fully rendered observation of the current state (what ``step(render=True)`` returns),
+        for callers that stepped without rendering and now need the cameras."""
+        if self.seed is None:
+            raise ValueError("call reset() before observe()")
+        return self._observe(True)
+
     def reset(self, seed: int | None = None, *, instruction_index: int | None = None,
               render: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
         """Start an episode whose object / goal positions are drawn from ``seed``.

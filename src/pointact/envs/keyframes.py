@@ -1,0 +1,113 @@
+"""Keyframes of embedded-simulator demonstrations (Meta-World), from the shared rule.
+
+:func:`pointact.data.keyframes.discover_keyframes` is fed with
+
+- a *settled* gripper state: the expert's command (effort ``> closed_effort`` = closed) takes
+  effect at the frame where the hand is slowest between the command change and the fingers
+  settling (measured opening, ``state[3]``, changing by less than ``settle_tol`` per step). The
+  Meta-World experts start closing while still descending and stop the hand while the fingers
+  close, so this frame is the grasp (or release) pose, which a keypoint executor reaches first and
+  then actuates the gripper at (the PerAct keyframe semantics);
+- the hand's Cartesian velocity (m/s) for stops, with the initial acceleration from rest (frames
+  before the hand first moves faster than ``stop_speed_mps``) not counted as a stop.
+
+The keyframe target of the point-anchored classification head is the pose at a keyframe,
+``[hand xyz (m, world), 0, 0, 0 (Euler 'xyz': Meta-World's hand orientation is fixed), open (0/1)]``
+(:func:`metaworld_keyframe_poses`), stored with the episodes as ``extra/keyframe`` (bool) and
+``extra/keyframe_pose`` (7,) by :mod:`pointact.envs.collect`, or computed for an existing store.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from pointact.data.keyframes import discover_keyframes
+
+__all__ = [
+    "KEYFRAME_FLAG_KEY",
+    "KEYFRAME_POSE_KEY",
+    "metaworld_episode_keyframes",
+    "metaworld_gripper_open",
+    "metaworld_keyframe_poses",
+    "metaworld_keyframes",
+]
+
+#: Store extras written at collect time.
+KEYFRAME_FLAG_KEY = "keyframe"
+KEYFRAME_POSE_KEY = "keyframe_pose"
+#: Meta-World control rate (frame_skip 5 x 2.5 ms): 80 actions per second.
+_FPS = 80.0
+
+
+def _hand_speed(state: np.ndarray, fps: float) -> np.ndarray:
+    """Backward-difference hand speed ``(T,)`` in m/s (frame 0: 0)."""
+    xyz = np.asarray(state, np.float64)[:, :3]
+    speed = np.zeros(len(xyz))
+    speed[1:] = np.linalg.norm(np.diff(xyz, axis=0), axis=1) * fps
+    return speed
+
+
+def metaworld_gripper_open(state: np.ndarray, action: np.ndarray, closed_effort: float = 0.3,
+                           settle_tol: float = 0.01, fps: float = _FPS) -> np.ndarray:
+    """Settled gripper state ``(T,)`` bool (True = open) of one expert episode (see module doc).
+
+    Args:
+        state: (T, 4) hand xyz (m) + measured gripper opening in [0, 1].
+        action: (T, 4) expert actions; ``action[:, 3]`` is the gripper effort (-1 open, +1 close).
+        closed_effort: efforts above this command a closed gripper (the experts use 0.6-1.0).
+        settle_tol: opening change per step below which the fingers count as settled.
+    """
+    state, action = np.asarray(state, np.float64), np.asarray(action, np.float64)
+    if state.ndim != 2 or state.shape[1] < 4 or action.shape[:1] != state.shape[:1] or action.shape[-1] < 4:
+        raise ValueError(f"need state (T, 4) and action (T, 4) of one episode, got {state.shape} and {action.shape}")
+    commanded_open = action[:, 3] <= closed_effort
+    n = len(commanded_open)
+    speed = _hand_speed(state, fps)
+    opening = state[:, 3]
+    out = commanded_open.copy()
+    changes = np.flatnonzero(commanded_open[1:] != commanded_open[:-1]) + 1
+    for i, tc in enumerate(changes):  # a handful per episode
+        end = int(changes[i + 1]) if i + 1 < len(changes) else n
+        settle = end - 1
+        for t in range(tc + 2, end):  # the fingers need a step to start moving
+            if abs(opening[t] - opening[t - 1]) < settle_tol:
+                settle = t
+                break
+        flip = tc + int(np.argmin(speed[tc : settle + 1]))
+        out[tc:flip] = commanded_open[tc - 1]
+    return out
+
+
+def metaworld_keyframes(state: np.ndarray, action: np.ndarray, stop_speed_mps: float = 0.2, debounce: int = 4,
+                        fps: float = _FPS, **gripper_kw: Any) -> list[int]:
+    """Keyframe indices of one Meta-World expert episode (the shared rule on Meta-World's signals).
+
+    ``stop_speed_mps``: hand speed (m/s) at or below which the hand counts as stopped (0.2 m/s =
+    2.5 mm per step; the experts slow to ~1.5-3 mm per step at their waypoints and move at 5-15).
+    """
+    speed = _hand_speed(state, fps)
+    moving = np.flatnonzero(speed > stop_speed_mps)
+    speed_for_stops = speed.copy()
+    speed_for_stops[: int(moving[0]) if len(moving) else len(speed)] = np.inf  # leaving rest is no stop
+    grip = metaworld_gripper_open(state, action, fps=fps, **gripper_kw)
+    return discover_keyframes(grip, speed_for_stops[:, None], stop_atol=stop_speed_mps, debounce=debounce)
+
+
+def metaworld_keyframe_poses(state: np.ndarray, action: np.ndarray, **gripper_kw: Any) -> np.ndarray:
+    """Per-frame keyframe targets ``(T, 7)`` float32: ``[hand xyz, 0, 0, 0, open]`` (open = settled state)."""
+    state = np.asarray(state, np.float32)
+    grip = metaworld_gripper_open(state, action, **gripper_kw)
+    out = np.zeros((len(state), 7), np.float32)
+    out[:, :3] = state[:, :3]
+    out[:, 6] = grip
+    return out
+
+
+def metaworld_episode_keyframes(episode: dict[str, Any]) -> np.ndarray:
+    """Keyframes of a stored episode (:meth:`pointact.data.store.EpisodeStore.episode`): the stored
+    ``keyframe`` flags when present, else computed from its state and actions."""
+    if KEYFRAME_FLAG_KEY in episode:
+        return np.flatnonzero(np.asarray(episode[KEYFRAME_FLAG_KEY]).reshape(-1))
+    return np.asarray(metaworld_keyframes(episode["state"], episode["action"]), np.int64)
