@@ -88,6 +88,11 @@ class DataConfig:
         augment: training augmentation.
         keyframes_from: name of a per-frame bool extra (``frames/extra/<name>``) marking
             keyframes; set it to get a :class:`~pointact.data.datasets.KeyframeDataset`.
+        keyframe_target: what a keyframe sample's target is, read at the next keyframe:
+            ``"action"``, ``"state"`` or ``"extra/<key>"`` (Meta-World stores:
+            ``"extra/keyframe_pose"``, the ``[xyz, euler, open]`` pose of the classification head).
+        keyframe_samples: which frames are observations: ``"keyframes"`` (frame 0 and every keyframe
+            but the last, PerAct) or ``"all"`` (every frame before the last keyframe).
         episodes: restrict to these episode indices (``None`` = all).
         task_repeat: oversampling, ``{task: k}``: every episode of ``task`` appears ``k`` times per
             epoch (``k >= 1``; unnamed tasks once). Tasks that need finer behaviour than the rest of
@@ -104,6 +109,8 @@ class DataConfig:
     layout: StateActionLayout = field(default_factory=StateActionLayout)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     keyframes_from: str | None = None
+    keyframe_target: str = "action"
+    keyframe_samples: str = "keyframes"
     episodes: tuple[int, ...] | None = None
     task_repeat: dict[str, int] | None = None
     seed: int | None = None
@@ -115,6 +122,8 @@ class DataConfig:
             raise ValueError(
                 f"keyframe datasets predict one target (H = 1); set data.chunk_size=1, got {self.chunk_size}"
             )
+        if self.keyframe_samples not in ("keyframes", "all"):
+            raise ValueError(f"data.keyframe_samples must be 'keyframes' or 'all', got {self.keyframe_samples!r}")
         if self.image_size is not None and self.image_size <= 0:
             raise ValueError(f"data.image_size must be > 0 pixels or None, got {self.image_size}")
         if isinstance(self.vlm_cameras, str):

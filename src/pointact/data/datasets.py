@@ -207,7 +207,8 @@ def make_dataset(cfg: DataConfig, train: bool = True, policy_config: Any = None)
     if cfg.task_repeat and train:
         episodes = repeat_episodes_by_task(store, episodes, cfg.task_repeat)
     if cfg.keyframes_from is not None:
-        ds = KeyframeDataset(store, keyframe_key=cfg.keyframes_from, transforms=transforms,
+        ds = KeyframeDataset(store, keyframe_key=cfg.keyframes_from, transforms=transforms, target=cfg.keyframe_target,
+                             sample_frames=cfg.keyframe_samples,
                              episodes=episodes, seed=cfg.seed, deterministic=not train)
     else:
         ds = ChunkDataset(store, processor.chunk_size, transforms, episodes=episodes, seed=cfg.seed,

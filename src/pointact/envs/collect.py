@@ -25,6 +25,13 @@ from typing import Any
 
 import numpy as np
 
+from pointact.data.keyframes import keyframe_flags
+from pointact.envs.keyframes import (
+    KEYFRAME_FLAG_KEY,
+    KEYFRAME_POSE_KEY,
+    metaworld_keyframe_poses,
+    metaworld_keyframes,
+)
 from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig, canonical_task_name
 
 logger = logging.getLogger(__name__)
@@ -272,9 +279,11 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
                    extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Append episodes to the episode store at ``out`` (created if missing); returns a summary.
 
-    Every episode records its ``task``, ``seed``, ``instruction`` and ``success``; frames hold the
-    raw observation (images, depths in millimetres on disk, K_cam, T_world_cam, state) and the
-    expert's ``action``.
+    Every episode records its ``task``, ``seed``, ``instruction``, ``success`` and (in ``info``) its
+    keyframes; frames hold the raw observation (images, depths in millimetres on disk, K_cam,
+    T_world_cam, state), the expert's ``action`` and the keyframe extras of
+    :mod:`pointact.envs.keyframes`: ``extra/keyframe`` (bool (1,)) and ``extra/keyframe_pose``
+    (float32 (7,) ``[hand xyz, 0, 0, 0, open]``, the classification head's target).
     """
     from pointact.data.store import EpisodeWriter, StoreMetadata
 
@@ -298,8 +307,12 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
     with EpisodeWriter(out, metadata) as writer:
         for ep in episodes:
             frames = [ep.observation(t) for t in range(ep.length)]
+            keyframes = metaworld_keyframes(ep.state, ep.action)
+            flags = keyframe_flags(ep.length, keyframes)
+            poses = metaworld_keyframe_poses(ep.state, ep.action)
+            extras = [{KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]} for t in range(ep.length)]
             writer.add_episode(frames, ep.action, ep.instruction, success=ep.success, task=ep.task,
-                               seed=ep.seed, info={"env": "metaworld"})
+                               seed=ep.seed, extras=extras, info={"env": "metaworld", "keyframes": keyframes})
             per_task[ep.task] = per_task.get(ep.task, 0) + 1
             seeds.setdefault(ep.task, []).append(ep.seed)
             steps += ep.length

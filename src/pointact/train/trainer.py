@@ -138,7 +138,12 @@ def build_training_data(cfg: TrainConfig) -> tuple[Any, Callable | None, dict[st
     if getattr(data_cfg, "seed", 0) is None:
         data_cfg = dataclasses.replace(data_cfg, seed=cfg.seed)
     dataset = pdata.make_dataset(data_cfg, train=True, policy_config=cfg.policy)
-    stats = pdata.compute_dataset_stats(dataset.store, episodes=getattr(data_cfg, "episodes", None))
+    # the statistics of what the policy predicts: a keyframe dataset's target column (e.g. the
+    # stored keyframe poses), not necessarily the store's low-level actions
+    target = getattr(dataset, "target", "action")
+    stats = pdata.compute_dataset_stats(dataset.store, keys=("state", target),
+                                        episodes=getattr(data_cfg, "episodes", None))
+    stats["action"] = stats.pop(target)
     return dataset, pdata.collate_samples, stats
 
 

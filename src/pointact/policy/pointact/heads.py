@@ -238,6 +238,22 @@ class PointClassificationHead(nn.Module):
         loss = pos_loss + rot_loss + open_loss
         return loss, {"pos_kl": pos_loss, "rot_ce": rot_loss, "open_bce": open_loss}
 
+    def anchor_points(
+        self, outputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor], coord: torch.Tensor, batch: torch.Tensor
+    ) -> torch.Tensor:
+        """The cloud point each prediction is anchored on, ``(B, H, 3)`` metres: per sample and step
+        the point whose best bins score highest summed over the three axes (first in packed order
+        on ties). For display and diagnostics; :meth:`decode` picks each axis independently."""
+        pos_logits = outputs[0]
+        n_seg = outputs[1].shape[0]
+        score = pos_logits.float().amax(-1).sum(-1)  # (N, H)
+        seg_best = segment_reduce(score, batch, n_seg, "amax")
+        n = score.shape[0]
+        row_id = torch.arange(n, device=score.device).view(n, 1).expand_as(score)
+        key = torch.where(score == seg_best[batch], row_id, torch.full_like(row_id, n))
+        first = segment_reduce(key, batch, n_seg, "amin").clamp_max(n - 1).long()  # (B, H)
+        return coord[first]
+
     def decode(
         self, outputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor], coord: torch.Tensor, batch: torch.Tensor
     ) -> torch.Tensor:

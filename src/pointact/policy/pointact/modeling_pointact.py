@@ -430,6 +430,21 @@ class PointACTPolicy(Policy):
         out = self.head(point.feat, point.batch, chunk)
         return self.head.loss(out, point.coord.float(), point.batch, action, valid)
 
+    @torch.no_grad()
+    def predict_keyposes(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Classification head only: keyposes ``(B, H, 7)`` ``[xyz, euler xyz, open]`` in robot units
+        (what :meth:`predict_action_chunk` returns) and their anchor points ``(B, H, 3)`` metres
+        (:meth:`PointClassificationHead.anchor_points`)."""
+        if self.config.head != "classification":
+            raise ValueError(f"predict_keyposes needs the classification head; this policy has head={self.config.head!r}")
+        if self.config.validate_inputs:
+            self._validate(batch, training=False)
+        ctx = self.build_context(batch)
+        point, z_a = self._expert(ctx)
+        out = self.head(point.feat, point.batch, z_a[:, 1:])
+        coord = point.coord.float()
+        return self.head.decode(out, coord, point.batch).float(), self.head.anchor_points(out, coord, point.batch)
+
     def predict_normalized(self, ctx: PolicyContext) -> torch.Tensor:
         point, z_a = self._expert(ctx)
         chunk = z_a[:, 1:]

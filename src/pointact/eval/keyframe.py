@@ -1,0 +1,404 @@
+"""Keyframe control: a keypose policy + a keypoint executor as a rollout actor, and its evaluation.
+
+:class:`KeyframeActor` follows the rollout actor protocol (``reset`` / ``act`` / ``episode_info``)
+of the shared batched loop: per environment it asks the policy for the next keyframe pose once
+(one batched prediction for all environments that need one this step, rendering only those),
+hands it to a :class:`pointact.envs.executor.KeypointExecutor` that emits low-level actions until
+the pose is reached (then the gripper is actuated) or fails, and then predicts again.
+
+An executor error (a pose outside the workspace, unreachable, timed out) is recorded in the
+episode's :meth:`KeyframeActor.episode_info` and ends the episode as a failure
+(``info["aborted"]``); it never raises out of :meth:`KeyframeActor.act`.
+
+:func:`evaluate_keyframe_policy` runs a classification-head checkpoint on Meta-World tasks with
+:func:`run_actor_episodes` (a minimal lockstep loop over the protocol) and reports success with 95%
+intervals, keyframes per episode and executor failures; GIFs draw the predicted target pose and
+its anchor point into the frames.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pointact.envs.executor import ExecutorError, KeyPose, KeypointExecutor, MetaWorldExecutor
+from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
+from pointact.eval.metaworld import EvalConfig, load_env_config
+from pointact.eval.plots import save_success_chart, save_video
+from pointact.eval.stats import SuccessStats
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "KeyframeActor",
+    "KeyposeFn",
+    "draw_keypose",
+    "evaluate_keyframe_policy",
+    "expert_keypose_fn",
+    "policy_keypose_fn",
+    "run_actor_episodes",
+]
+
+#: ``fn(observations) -> (keyposes (B, 7) [xyz, euler, open], anchors (B, 3) metres or None)``.
+KeyposeFn = Callable[[list[dict[str, Any]]], tuple[np.ndarray, np.ndarray | None]]
+
+
+def policy_keypose_fn(model: Any) -> KeyposeFn:
+    """A loaded classification-head checkpoint (``pointact.data.CheckpointPolicy``) as a keypose
+    function: observations -> its processor -> one batched prediction (+ anchor points)."""
+    import torch
+
+    if getattr(model.policy.config, "head", None) != "classification":
+        raise ValueError("keyframe control needs a checkpoint with the classification head "
+                         f"(policy.head='classification'); this one has {getattr(model.policy.config, 'head', None)!r}")
+
+    def fn(observations: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+        batch = model.batch(observations)
+        with torch.no_grad():
+            poses, anchors = model.policy.predict_keyposes(batch)
+        return poses[:, 0].cpu().numpy(), anchors[:, 0].cpu().numpy()
+
+    return fn
+
+
+def expert_keypose_fn(keyposes: dict[int, list[np.ndarray]]) -> KeyposeFn:
+    """Replays given keypose sequences (``{env_index: [pose (7,), ...]}``, e.g. discovered on the
+    expert's own episode of the same seed): an upper bound of the keyframe path (executor + rule).
+    Environments past their last pose get the last one again. Observations must carry
+    ``"env_index"``."""
+    counters: dict[int, int] = {}
+
+    def fn(observations: list[dict[str, Any]]) -> tuple[np.ndarray, None]:
+        out = []
+        for o in observations:
+            i = int(o["env_index"])
+            k = counters.get(i, 0)
+            seq = keyposes[i]
+            out.append(seq[min(k, len(seq) - 1)])
+            counters[i] = k + 1
+        return np.stack(out).astype(np.float32), None
+
+    return fn
+
+
+def _hold_action(gripper_open: bool) -> np.ndarray:
+    return np.array([0.0, 0.0, 0.0, -1.0 if gripper_open else 1.0], np.float32)
+
+
+class KeyframeActor:
+    """Keyframe control of a batch of environments (the rollout actor protocol).
+
+    Args:
+        predict: the keypose function (:func:`policy_keypose_fn`).
+        make_executor: ``env -> KeypointExecutor`` (default: :class:`MetaWorldExecutor` on the env's
+            hand workspace).
+        max_keyframes: predictions per episode before it is ended (a policy that keeps predicting
+            poses it is already at, or wanders).
+        max_idle_predictions: consecutive predictions that ask for no motion (already reached,
+            same gripper) before the episode is ended.
+    """
+
+    def __init__(self, predict: KeyposeFn, make_executor: Callable[[Any], KeypointExecutor] | None = None,
+                 max_keyframes: int = 12, max_idle_predictions: int = 3):
+        if max_keyframes < 1 or max_idle_predictions < 1:
+            raise ValueError(f"max_keyframes and max_idle_predictions must be >= 1, got {max_keyframes}, "
+                             f"{max_idle_predictions}")
+        self.predict = predict
+        self.make_executor = make_executor or (lambda env: MetaWorldExecutor(env.hand_workspace()))
+        self.max_keyframes = int(max_keyframes)
+        self.max_idle_predictions = int(max_idle_predictions)
+        self._executors: list[KeypointExecutor | None] = []
+        self._info: list[dict[str, Any]] = []
+
+    def reset(self, num_envs: int) -> None:
+        """Forget all episodes; the next :meth:`act` starts ``num_envs`` new ones."""
+        n = int(num_envs)
+        self._executors = [None] * n
+        self._busy = [False] * n  # an executor is moving toward a pose
+        self._ended = [False] * n
+        self._idle = [0] * n
+        self._info = [{"keyframes": 0, "targets": [], "anchors": [], "target_steps": [], "executor_failures": [],
+                       "aborted": False, "abort_reason": None, "steps": 0} for _ in range(n)]
+
+    def episode_info(self, env_index: int) -> dict[str, Any]:
+        """Per-episode extras: ``keyframes`` (predictions made), ``targets`` ([x, y, z, open] per
+        prediction), ``anchors`` (metres), ``target_steps`` (step of each prediction),
+        ``executor_failures`` ([{kind, message, keyframe}]), ``aborted`` / ``abort_reason``."""
+        return self._info[env_index]
+
+    def end_episode(self, env_index: int) -> None:
+        """The loop finished this slot's episode (success / truncation): no more predictions for it."""
+        self._ended[env_index] = True
+
+    def current_target(self, env_index: int) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """The last predicted pose ``[x, y, z, open]`` and its anchor ``(3,)`` (for drawing), or None."""
+        info = self._info[env_index]
+        if not info["targets"]:
+            return None
+        anchor = np.asarray(info["anchors"][-1]) if info["anchors"] else None
+        return np.asarray(info["targets"][-1]), anchor
+
+    def act(self, observations: Sequence[dict], envs: Sequence[Any]) -> np.ndarray:
+        """``(num_envs, 4)`` float32 low-level actions for this step (ended / aborted slots: hold still)."""
+        n = len(self._executors)
+        if len(observations) != n or len(envs) != n:
+            raise ValueError(f"act got {len(observations)} observations / {len(envs)} envs for {n} episodes; "
+                             "call reset(num_envs) first")
+        actions = [_hold_action(self._held_open(i)) for i in range(n)]
+        pending = [i for i in range(n) if not (self._ended[i] or self._info[i]["aborted"])]
+        for _ in range(2):  # a reached pose is followed by a fresh prediction in the same step
+            need = [i for i in pending if not self._busy[i]]
+            if need:
+                self._predict(need, observations, envs)
+            reached = []
+            for i in pending:
+                if self._info[i]["aborted"]:
+                    continue
+                try:
+                    a = self._executors[i].command(np.asarray(observations[i]["state"], np.float64))
+                except ExecutorError as err:
+                    self._fail(i, err)
+                    continue
+                if a is None:  # reached and gripper actuated
+                    self._busy[i] = False
+                    reached.append(i)
+                else:
+                    self._idle[i] = 0
+                    actions[i] = a
+            pending = reached
+        for i in pending:  # a fresh pose that was reached at once: nothing to do this step
+            self._idle[i] += 1
+            if self._idle[i] >= self.max_idle_predictions:
+                self._abort(i, "idle: the policy keeps predicting the pose the hand is at")
+        for i in range(n):
+            self._info[i]["steps"] += 1
+        return np.stack(actions).astype(np.float32)
+
+    # ------------------------------------------------------------------ internals
+    def _held_open(self, i: int) -> bool:
+        targets = self._info[i]["targets"]
+        return bool(targets[-1][-1] > 0.5) if targets else True
+
+    def _abort(self, i: int, reason: str) -> None:
+        self._info[i]["aborted"] = True
+        self._info[i]["abort_reason"] = reason
+        self._busy[i] = False
+
+    def _fail(self, i: int, err: ExecutorError) -> None:
+        info = self._info[i]
+        info["executor_failures"].append({"kind": err.kind, "message": str(err), "keyframe": info["keyframes"]})
+        self._abort(i, f"executor: {err.kind}")
+
+    def _predict(self, need: list[int], observations: Sequence[dict], envs: Sequence[Any]) -> None:
+        for i in need:
+            if self._info[i]["keyframes"] >= self.max_keyframes:
+                self._abort(i, f"max_keyframes: {self.max_keyframes} predictions")
+        need = [i for i in need if not self._info[i]["aborted"]]
+        if not need:
+            return
+        full = []
+        for i in need:
+            o = observations[i]
+            if "images" not in o and hasattr(envs[i], "observe"):  # the loop stepped without rendering
+                o = envs[i].observe()
+            full.append({**o, "env_index": i})
+        poses, anchors = self.predict(full)
+        poses = np.asarray(poses, np.float32).reshape(len(need), -1)
+        for row, i in enumerate(need):
+            info = self._info[i]
+            info["keyframes"] += 1
+            pose = poses[row]
+            info["targets"].append([float(v) for v in pose[:3]] + [float(pose[-1] > 0.5)])
+            info["target_steps"].append(info["steps"])
+            if anchors is not None:
+                info["anchors"].append([float(v) for v in np.asarray(anchors)[row]])
+            if self._executors[i] is None:
+                self._executors[i] = self.make_executor(envs[i])
+            try:
+                self._executors[i].start(KeyPose.from_action(pose), np.asarray(full[row]["state"], np.float64))
+            except ExecutorError as err:
+                self._fail(i, err)
+                continue
+            self._busy[i] = True
+
+
+def run_actor_episodes(actor: Any, task: str, seeds: Sequence[int], env_cfg: MetaWorldEnvConfig,
+                       record: int = 0, draw: bool = True) -> list[dict[str, Any]]:
+    """One episode per seed in lockstep, driven by ``actor`` (the rollout actor protocol).
+
+    Cameras render only when the actor asks (``env.observe()``) or for recorded episodes (the first
+    ``record``); an episode ends at success, truncation, or when ``actor.episode_info(i)["aborted"]``.
+    Returns per-episode records: ``seed``, ``success``, ``steps``, ``info`` (the actor's extras) and
+    ``frames`` (recorded episodes, with the current target drawn when ``draw``).
+    """
+    envs = [MetaWorldEnv(replace(env_cfg, task=task)) for _ in seeds]
+    try:
+        obs = [env.reset(seed=int(s), render=False)[0] for env, s in zip(envs, seeds)]
+        records = [{"seed": int(s), "success": False, "steps": 0, "frames": [] if i < record else None}
+                   for i, s in enumerate(seeds)]
+        actor.reset(len(envs))
+        active = set(range(len(envs)))
+        while active:
+            actions = actor.act(obs, envs)
+            for i in sorted(active):
+                env, rec = envs[i], records[i]
+                o, _, terminated, truncated, info = env.step(actions[i], render=False)
+                rec["steps"] += 1
+                if rec["frames"] is not None:
+                    frame = env.render_rgb()
+                    target = actor.current_target(i) if draw and hasattr(actor, "current_target") else None
+                    rec["frames"].append(draw_keypose(frame, env, *target) if target is not None else frame)
+                rec["success"] = rec["success"] or bool(info["success"])
+                obs[i] = o
+                if terminated or truncated or actor.episode_info(i).get("aborted"):
+                    active.discard(i)
+                    if hasattr(actor, "end_episode"):
+                        actor.end_episode(i)
+        for i, rec in enumerate(records):
+            rec["info"] = actor.episode_info(i)
+        return records
+    finally:
+        for env in envs:
+            env.close()
+
+
+def draw_keypose(frame: np.ndarray, env: MetaWorldEnv, pose: np.ndarray, anchor: np.ndarray | None,
+                 cam: str | None = None) -> np.ndarray:
+    """``frame (H, W, 3)`` uint8 of ``cam`` with the target position (a ring: green open, red closed)
+    and its anchor point (a blue dot) projected into it."""
+    from pointact.geometry.camera import project_points
+
+    cam = cam or env.cfg.cameras[0]
+    out = np.array(frame, copy=True)
+    pts = [np.asarray(pose[:3], np.float64)] + ([np.asarray(anchor, np.float64)] if anchor is not None else [])
+    uv, z = project_points(np.stack(pts), env._K[cam], env.camera_extrinsics(cam))
+    h, w = out.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    colours = [(40, 220, 40) if pose[-1] > 0.5 else (230, 40, 40), (40, 90, 255)]
+    for k, ((u, v), depth) in enumerate(zip(uv, z)):
+        if depth <= 0:
+            continue
+        r2 = (xx - u) ** 2 + (yy - v) ** 2
+        radius = max(2.0, h / 40)
+        mask = (r2 <= (radius + 1) ** 2) & (r2 >= (radius - 1) ** 2) if k == 0 else r2 <= (radius * 0.6) ** 2
+        out[mask] = colours[k]
+    return out
+
+
+def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str], episodes_per_task: int = 20, *,
+                             out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
+                             max_keyframes: int = 12, **overrides: Any) -> dict[str, Any]:
+    """Evaluate a classification-head checkpoint with keyframe control on Meta-World.
+
+    ``overrides`` are :class:`pointact.eval.metaworld.EvalConfig` fields (``seed``, ``batch_envs``,
+    ``videos_per_task``, ``env``, ``max_episode_steps``). Results (also ``results.json`` in
+    ``out_dir``): per task the success stats with a 95% Wilson interval, ``keyframes_per_episode``,
+    ``executor_failures`` (counts by kind), ``aborted``; ``success.png`` and GIFs in ``videos/``.
+    """
+    from pointact.data.processor import load_checkpoint_policy
+
+    path = Path(checkpoint)
+    model = load_checkpoint_policy(path, device=device)
+    env_cfg = overrides.pop("env", None) or load_env_config(path)
+    if "max_episode_steps" in overrides:
+        env_cfg = replace(env_cfg, max_episode_steps=overrides.pop("max_episode_steps"))
+    model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env")
+    cfg = EvalConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, env=env_cfg,
+                     out_dir=str(out_dir) if out_dir is not None else None, **overrides)
+    actor = KeyframeActor(policy_keypose_fn(model), max_keyframes=max_keyframes)
+    results = evaluate_actor(actor, cfg, progress=progress, label="pointact-keyframe")
+    results["checkpoint"] = str(path)
+    if cfg.out_dir:
+        (Path(cfg.out_dir) / "results.json").write_text(json.dumps(results, indent=2))
+    return results
+
+
+def evaluate_actor(actor: Any, cfg: EvalConfig, progress: bool = True, label: str = "keyframe") -> dict[str, Any]:
+    """Evaluate an actor on ``cfg.tasks`` (waves of ``cfg.batch_envs``); the results dict."""
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    out_dir = Path(cfg.out_dir) if cfg.out_dir else None
+    tasks_out: dict[str, Any] = {}
+    bar = tqdm(total=cfg.episodes_per_task * len(cfg.tasks), desc=f"eval {label}", unit="ep", disable=not progress)
+    try:
+        for ti, task in enumerate(cfg.tasks):
+            seeds = cfg.task_seeds(ti)
+            records: list[dict[str, Any]] = []
+            for start in range(0, len(seeds), cfg.batch_envs):
+                wave = seeds[start : start + cfg.batch_envs]
+                record = max(0, cfg.videos_per_task - start) if out_dir is not None else 0
+                records += run_actor_episodes(actor, task, wave, cfg.env, record)
+                bar.update(len(wave))
+            stats = SuccessStats.from_outcomes([r["success"] for r in records])
+            failures: dict[str, int] = {}
+            for r in records:
+                for f in r["info"]["executor_failures"]:
+                    failures[f["kind"]] = failures.get(f["kind"], 0) + 1
+            videos = []
+            if out_dir is not None:
+                for r in records:
+                    if r["frames"]:
+                        tag = "success" if r["success"] else "fail"
+                        videos.append(str(save_video(r["frames"][::2], out_dir / "videos" /
+                                                     f"{task}_seed{r['seed']}_{tag}.gif", fps=20)))
+            kpe = [int(r["info"]["keyframes"]) for r in records]
+            tasks_out[task] = {
+                **stats.to_dict(),
+                "seeds": [r["seed"] for r in records],
+                "success_per_episode": [bool(r["success"]) for r in records],
+                "steps_per_episode": [int(r["steps"]) for r in records],
+                "keyframes_per_episode": kpe,
+                "mean_keyframes": float(np.mean(kpe)),
+                "executor_failures": failures,
+                "aborted": [r["info"]["abort_reason"] for r in records],
+                "targets": [r["info"]["targets"] for r in records],
+                "videos": videos,
+            }
+            logger.info("%s: %d/%d success (%.0f%%, 95%% CI %.0f-%.0f%%), %.1f keyframes/episode, failures %s",
+                        task, stats.successes, stats.trials, 100 * stats.rate, 100 * stats.ci_low,
+                        100 * stats.ci_high, np.mean(kpe), failures or "none")
+    finally:
+        bar.close()
+    overall = SuccessStats.from_outcomes([s for t in tasks_out.values() for s in t["success_per_episode"]])
+    results = {
+        "label": label,
+        "control": "keyframe",
+        "tasks": tasks_out,
+        "mean_success": float(np.mean([t["rate"] for t in tasks_out.values()])),
+        "overall": overall.to_dict(),
+        "episodes_per_task": cfg.episodes_per_task,
+        "max_episode_steps": cfg.env.max_episode_steps,
+        "first_seed": cfg.seed,
+        "env": asdict(cfg.env),
+        "wall_s": time.perf_counter() - t0,
+    }
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        chart = {label: dict(tasks_out)}
+        chart[label]["mean"] = {"rate": results["mean_success"], "ci_low": overall.ci_low,
+                                "ci_high": overall.ci_high, "trials": overall.trials}
+        results["chart"] = str(save_success_chart(chart, out_dir / "success.png"))
+        (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    return results
+
+
+def format_keyframe_table(results: dict[str, Any]) -> str:
+    """Plain-text table: task, successes, rate, 95% CI, keyframes per episode, executor failures."""
+    lines = [f"{'task':<24} {'success':>9} {'rate':>6}   {'95% CI':<10} {'kf/ep':>5}  executor failures", "-" * 72]
+    for task, r in results["tasks"].items():
+        fails = ", ".join(f"{k} {v}" for k, v in sorted(r["executor_failures"].items())) or "-"
+        lines.append(f"{task:<24} {r['successes']:>4}/{r['trials']:<4} {100 * r['rate']:>5.0f}%  "
+                     f"[{100 * r['ci_low']:.0f}, {100 * r['ci_high']:.0f}]{'':<3} {r['mean_keyframes']:>5.1f}  {fails}")
+    o = results["overall"]
+    lines.append("-" * 72)
+    lines.append(f"{'mean':<24} {o['successes']:>4}/{o['trials']:<4} {100 * results['mean_success']:>5.0f}%  "
+                 f"[{100 * o['ci_low']:.0f}, {100 * o['ci_high']:.0f}]")
+    return "\n".join(lines)
