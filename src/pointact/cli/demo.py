@@ -5,6 +5,11 @@
    backbone (random weights: no model download; the policy learns from points + state),
 3. evaluate on unseen seeds and print the success table and where the chart / videos are.
 
+``--head classification`` runs the keyframe path instead: the collected episodes carry their
+keyframes (:mod:`pointact.envs.keyframes`), ``metaworld_demo_keyframe`` trains the point-anchored
+classification head on next-keyframe poses, and the evaluation drives a keypoint executor with its
+predictions (:mod:`pointact.eval.keyframe`), reporting keyframes per episode and executor failures.
+
 Everything goes under ``--out`` (default ``outputs/demo/``). A re-run reuses the collected
 store, the finished training run and the evaluation results when their settings match;
 ``--force`` redoes everything.
@@ -28,6 +33,9 @@ DEFAULT_EPISODES = 25
 DEFAULT_EVAL_EPISODES = 20
 #: Evaluation step limit per episode.
 DEFAULT_EVAL_MAX_STEPS = 250
+#: ``--head`` choices -> (default experiment, default output directory).
+HEADS = {"regression": ("metaworld_demo", "outputs/demo"),
+         "classification": ("metaworld_demo_keyframe", "outputs/demo_keyframe")}
 
 
 def _csv(text: str) -> list[str]:
@@ -35,14 +43,21 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="outputs/demo", help="output directory (default outputs/demo)")
-    parser.add_argument("--tasks", type=_csv, default=None, help="comma-separated Meta-World tasks "
-                        "(default: pick-place, door-open, drawer-open, push, drawer-close, button-press-topdown)")
+    parser.add_argument("--head", choices=HEADS, default="regression",
+                        help="regression: action chunks, closed-loop delta control (experiment metaworld_demo); "
+                             "classification: the point-anchored keyframe head + a keypoint executor "
+                             "(experiment metaworld_demo_keyframe)")
+    parser.add_argument("--out", default=None,
+                        help="output directory (default outputs/demo, outputs/demo_keyframe with --head classification)")
+    parser.add_argument("--tasks", type=_csv, default=None, help="comma-separated Meta-World tasks (default: "
+                        "pick-place, door-open, drawer-open, push, drawer-close, button-press-topdown; with "
+                        "--head classification: pick-place, push, drawer-open, button-press-topdown)")
     parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="expert episodes per task")
     parser.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES, help="eval episodes per task")
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the experiment's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
-    parser.add_argument("--experiment", default="metaworld_demo", help="training experiment name")
+    parser.add_argument("--experiment", default=None,
+                        help="training experiment name (default: metaworld_demo, or metaworld_demo_keyframe)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="training config override, repeatable (e.g. --set optim.lr=1e-3)")
     parser.add_argument("--eval-max-steps", type=int, default=DEFAULT_EVAL_MAX_STEPS,
@@ -137,13 +152,17 @@ def stage_train(cfg, force: bool, progress: bool = True) -> Path:
 
 
 def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,
-               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS) -> dict[str, Any]:
+               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS, head: str = "regression") -> dict[str, Any]:
+    """Evaluate unless results of the same checkpoint and settings exist: closed-loop chunks
+    (regression head) or keyframe control (classification head, :mod:`pointact.eval.keyframe`)."""
     from pointact.eval.metaworld import evaluate_metaworld
 
     eval_dir = out / "eval"
     weights = checkpoint / "model.safetensors"
     stamp = {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0,
              "tasks": tasks, "episodes": episodes, "max_steps": max_steps}
+    if head != "regression":
+        stamp["head"] = head
     prev = _read_json(eval_dir / "results.json")
     if not force and prev and prev.get("demo_stamp") == stamp:
         logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
@@ -151,8 +170,14 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
     from dataclasses import replace
 
     env = replace(demo_env_config(), max_episode_steps=max_steps)
-    results = evaluate_metaworld(checkpoint, tasks, episodes, out_dir=eval_dir, env=env,
-                                 videos_per_task=videos, progress=progress, batch_envs=min(episodes, 20))
+    if head == "classification":
+        from pointact.eval.keyframe import evaluate_keyframe_policy
+
+        results = evaluate_keyframe_policy(checkpoint, tasks, episodes, out_dir=eval_dir, env=env,
+                                           videos_per_task=videos, progress=progress, batch_envs=min(episodes, 20))
+    else:
+        results = evaluate_metaworld(checkpoint, tasks, episodes, out_dir=eval_dir, env=env,
+                                     videos_per_task=videos, progress=progress, batch_envs=min(episodes, 20))
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
     return results
@@ -160,12 +185,18 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
 
 def run(args: argparse.Namespace) -> int:
     from pointact.envs.metaworld import DEMO_TASKS, canonical_task_name
+    from pointact.eval.keyframe import format_keyframe_table
     from pointact.eval.metaworld import format_results_table
+    from pointact.train.experiments import KEYFRAME_DEMO_TASKS
 
     t0 = time.perf_counter()
-    out = Path(args.out)
+    head = getattr(args, "head", "regression")
+    default_experiment, default_out = HEADS[head]
+    args.experiment = args.experiment or default_experiment
+    out = Path(args.out or default_out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = [canonical_task_name(t) for t in (args.tasks or DEMO_TASKS)]
+    default_tasks = KEYFRAME_DEMO_TASKS if head == "classification" else DEMO_TASKS
+    tasks = [canonical_task_name(t) for t in (args.tasks or default_tasks)]
     progress = not args.no_progress
     timings: dict[str, float] = {}
 
@@ -182,15 +213,16 @@ def run(args: argparse.Namespace) -> int:
 
     t = time.perf_counter()
     results = stage_eval(checkpoint, out, tasks, args.eval_episodes, args.videos, args.force, progress,
-                         args.eval_max_steps)
+                         args.eval_max_steps, head=head)
     timings["eval_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     (out / "demo_timings.json").write_text(json.dumps(timings, indent=2))
 
     lines = [
         "",
-        f"PointACT demo on Meta-World ({len(tasks)} tasks, {args.eval_episodes} unseen-seed episodes each)",
-        format_results_table(results),
+        f"PointACT demo on Meta-World, {head} head ({len(tasks)} tasks, {args.eval_episodes} unseen-seed "
+        "episodes each)",
+        format_keyframe_table(results) if head == "classification" else format_results_table(results),
         f"wall time: collect {timings['collect_s']:.0f} s, train {timings['train_s']:.0f} s, "
         f"eval {timings['eval_s']:.0f} s, total {timings['total_s'] / 60:.1f} min (reused stages count ~0)",
         f"chart:   {results.get('chart')}",

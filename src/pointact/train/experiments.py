@@ -12,7 +12,8 @@ cosine decay, 20k-50k steps, yaw-rotation augmentation.
   unfrozen VLM.
 - The monolithic baselines of Table III on LIBERO-Spatial and RLBench-10
   (``libero_spatial_eo1``, ``libero_spatial_eo1_point``, ``rlbench10_eo1``, ``rlbench10_eo1_point``).
-- ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`).
+- ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`); ``metaworld_demo_keyframe``:
+  the same with the point-anchored classification head and keyframe control.
 
 Local paths the configs expect (override them on the command line):
 ``--policy.vlm.model_path`` (Qwen2.5-VL-3B-Instruct directory, default
@@ -377,6 +378,46 @@ def metaworld_demo() -> TrainConfig:
 
 
 # ======== end of metaworld_demo ========
+
+
+#: The keyframe demo's tasks: both puck tasks, an articulated drawer, and a button.
+KEYFRAME_DEMO_TASKS: tuple[str, ...] = ("pick-place", "push", "drawer-open", "button-press-topdown")
+
+
+@register("metaworld_demo_keyframe",
+          "Keyframe control on Meta-World: small PointACT with the point-anchored classification head "
+          "(next keyframe pose [xyz, euler, open], H=1) on the demo's clouds; CPU minutes")
+def metaworld_demo_keyframe() -> TrainConfig:
+    """The ``pointact demo --head classification`` training run.
+
+    The same small PointACT, clouds and tiny offline VLM as :func:`metaworld_demo`, with the
+    point-anchored classification head (DESIGN.md §2: a score per cloud point, per-axis offset
+    bins of 1 cm, Euler bins, gripper) predicting the next keyframe pose
+    (``extra/keyframe_pose`` of the collected store, :mod:`pointact.envs.keyframes`) from every frame
+    before the episode's last keyframe. A keypoint executor (:mod:`pointact.envs.executor`) turns the
+    poses into Meta-World actions at evaluation (:mod:`pointact.eval.keyframe`).
+    """
+    from pointact.data.transforms import Segment, StateActionLayout
+
+    base = metaworld_demo()
+    policy = dataclasses.replace(
+        base.policy, head="classification", chunk_size=1, n_action_steps=1, action_dim=7, action_norm="identity",
+    )
+    from pointact.policy.pointact.configuration_pointact import ClassificationConfig
+
+    policy = dataclasses.replace(policy, classification=ClassificationConfig(hidden=64))
+    data = dataclasses.replace(
+        base.data,
+        root="outputs/demo_keyframe/episodes",
+        keyframes_from="keyframe",
+        keyframe_target="extra/keyframe_pose",
+        keyframe_samples="all",
+        # the target is an absolute pose: it moves with the scene under the translation augmentation
+        layout=StateActionLayout(state=(Segment("position", 0, 3),),
+                                 action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler"))),
+    )
+    return dataclasses.replace(base, name="metaworld_demo_keyframe", policy=policy, data=data, steps=1500,
+                               vlm_cache_dir="outputs/demo_keyframe/vlm_cache")
 
 
 @register("metaworld_demo_sensor_noise",

@@ -1,0 +1,138 @@
+"""Keyframe discovery on real Meta-World expert episodes and the keypoint executor in the real simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from pointact.envs.executor import ExecutorError, KeyPose, MetaWorldExecutor, MetaWorldExecutorConfig
+from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
+
+pytestmark = pytest.mark.sim
+
+
+def _env(task: str) -> MetaWorldEnv:
+    return MetaWorldEnv(MetaWorldEnvConfig(task=task, render_depth=False, image_size=32, cameras=("corner4",)))
+
+
+def _execute(env, executor, obs, target: KeyPose, limit: int = 400):
+    executor.start(target, obs["state"])
+    for _ in range(limit):
+        a = executor.command(obs["state"])
+        if a is None:
+            return obs
+        obs = env.step(a, render=False)[0]
+    raise AssertionError("the executor neither finished nor raised within the step limit")
+
+
+def test_executor_reaches_commanded_poses_within_1cm():
+    env = _env("reach")
+    try:
+        obs, _ = env.reset(seed=3, render=False)
+        ex = MetaWorldExecutor(env.hand_workspace())
+        targets = [(0.1, 0.6, 0.15), (-0.15, 0.7, 0.25), (0.0, 0.55, 0.1), (0.2, 0.8, 0.3)]
+        for xyz in targets:
+            obs = _execute(env, ex, obs, KeyPose(np.array(xyz)))
+            # the executor works in the observation's hand position (Meta-World's hand body; its
+            # tcp_center between the fingers is ~4.5 cm lower)
+            err = np.linalg.norm(obs["state"][:3] - np.array(xyz))
+            assert err < 0.01, f"hand {obs['state'][:3]} is {err * 100:.1f} cm from {xyz}"
+        # the gripper is actuated at the reached pose and held afterwards
+        opening_before = env.gripper_opening()
+        obs = _execute(env, ex, obs, KeyPose(np.array(targets[-1]), gripper_open=False))
+        assert env.gripper_opening() < opening_before - 0.3 and not ex.gripper_open
+    finally:
+        env.close()
+
+
+def test_executor_errors_are_clear():
+    env = _env("reach")
+    try:
+        obs, _ = env.reset(seed=0, render=False)
+        ex = MetaWorldExecutor(env.hand_workspace())
+        with pytest.raises(ExecutorError, match="outside the hand's workspace") as err:
+            ex.start(KeyPose(np.array([0.0, 1.6, 0.2])), obs["state"])
+        assert err.value.kind == "outside_workspace"
+        with pytest.raises(ExecutorError, match="not finite") as err:
+            KeyPose.from_action(np.array([np.nan, 0, 0, 0, 0, 0, 1]))
+        assert err.value.kind == "invalid"
+        quick = MetaWorldExecutor(env.hand_workspace(), MetaWorldExecutorConfig(max_steps=3))
+        with pytest.raises(ExecutorError, match="not reached in 3 steps") as err:
+            _execute(env, quick, obs, KeyPose(np.array([0.3, 0.8, 0.3])))
+        assert err.value.kind == "timeout"
+    finally:
+        env.close()
+
+
+def test_executor_reports_a_blocked_target_as_unreachable():
+    env = _env("button-press-topdown")
+    try:
+        obs, _ = env.reset(seed=1, render=False)
+        button = env.expert_obs[4:7]
+        ex = MetaWorldExecutor(env.hand_workspace())
+        with pytest.raises(ExecutorError, match="blocked") as err:  # 12 cm down into the button's box
+            _execute(env, ex, obs, KeyPose(button - np.array([0.0, 0.0, 0.12])))
+        assert err.value.kind == "unreachable"
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", ["pick-place", "push"])
+def test_discovery_finds_the_grasp_on_real_expert_episodes(task):
+    from pointact.envs.collect import record_expert_episode
+    from pointact.envs.keyframes import metaworld_gripper_open, metaworld_keyframe_poses, metaworld_keyframes
+
+    env = _env(task)
+    try:
+        for seed in (11, 12):
+            puck = env.reset(seed=seed, render=False)[0] and env.expert_obs[4:7].copy()
+            ep = record_expert_episode(env, seed)
+            assert ep.success
+            kf = metaworld_keyframes(ep.state, ep.action)
+            grip = metaworld_gripper_open(ep.state, ep.action)
+            closes = [k for k in kf if not grip[k] and grip[k - 1]]
+            assert len(closes) == 1, f"one grasp keyframe expected, got keyframes {kf}"
+            grasp = closes[0]
+            # the grasp keyframe is at the puck (the observed hand is ~4.5 cm above the fingertips'
+            # centre), after the close command, before the fingers settled
+            assert np.linalg.norm(ep.state[grasp, :2] - puck[:2]) < 0.02
+            assert 0.0 < ep.state[grasp, 2] - puck[2] < 0.07
+            first_close_cmd = int(np.flatnonzero(ep.action[:, 3] > 0.3)[0])
+            assert first_close_cmd <= grasp <= first_close_cmd + 15
+            assert kf[-1] == ep.length - 1
+            poses = metaworld_keyframe_poses(ep.state, ep.action)
+            assert poses[grasp, 6] == 0 and poses[0, 6] == 1
+            np.testing.assert_allclose(poses[kf, :3], ep.state[kf, :3])
+    finally:
+        env.close()
+
+
+def test_discovery_finds_a_release():
+    """A grasp -> release episode from the real simulator (the executor drives it: no Meta-World expert of
+    the demo tasks opens its gripper again), recorded like an expert episode."""
+    from pointact.envs.keyframes import metaworld_keyframes
+
+    env = _env("pick-place")
+    try:
+        obs, _ = env.reset(seed=5, render=False)
+        puck = env.expert_obs[4:7].copy()
+        ex = MetaWorldExecutor(env.hand_workspace())
+        states, actions = [], []
+        for pose in (KeyPose(puck + [0, 0, 0.04], gripper_open=False),
+                     KeyPose(puck + [0.0, 0.1, 0.15], gripper_open=False),
+                     KeyPose(puck + [0.0, 0.1, 0.15], gripper_open=True)):
+            ex.start(pose, obs["state"])
+            while (a := ex.command(obs["state"])) is not None:
+                states.append(obs["state"])
+                actions.append(a)
+                obs = env.step(a, render=False)[0]
+        states, actions = np.array(states), np.array(actions)
+        kf = metaworld_keyframes(states, actions)
+        closing = int(np.flatnonzero(actions[:, 3] > 0)[0])
+        opening = int(np.flatnonzero((actions[:, 3] < 0) & (np.arange(len(actions)) > closing))[0])
+        assert any(closing <= k <= closing + 15 for k in kf), (kf, closing)
+        assert any(opening <= k <= opening + 15 for k in kf), (kf, opening)
+    finally:
+        env.close()
