@@ -33,6 +33,9 @@ DEFAULT_EPISODES = 25
 DEFAULT_EVAL_EPISODES = 20
 #: Evaluation step limit per episode.
 DEFAULT_EVAL_MAX_STEPS = 250
+#: Expert steps recorded past the first success for the keyframe path: the last keyframe pose is
+#: then inside the success region, not on its boundary (the experts stop at the first success).
+KEYFRAME_POST_SUCCESS_STEPS = 8
 #: ``--head`` choices -> (default experiment, default output directory).
 HEADS = {"regression": ("metaworld_demo", "outputs/demo"),
          "classification": ("metaworld_demo_keyframe", "outputs/demo_keyframe")}
@@ -83,7 +86,7 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, force: bool,
-                  progress: bool) -> dict[str, Any]:
+                  progress: bool, post_success_steps: int = 0) -> dict[str, Any]:
     """Collect unless a complete store with the same tasks / episode count exists."""
     from dataclasses import asdict
 
@@ -94,13 +97,16 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
     env_cfg = demo_env_config()
     # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
     want = json.loads(json.dumps({"tasks": tasks, "episodes_per_task": episodes, "env": asdict(env_cfg)}))
+    if post_success_steps:
+        want["post_success_steps"] = post_success_steps
     done = _read_json(marker)
     if not force and done and done.get("request") == want and store.is_dir():
         logger.info("reusing %d collected episodes in %s (--force to re-collect)", done["episodes"], store)
         return done
     if store.exists():
         shutil.rmtree(store)
-    summary = collect_metaworld(tasks, episodes, store, workers=workers, seed=0, env=env_cfg, progress=progress)
+    summary = collect_metaworld(tasks, episodes, store, workers=workers, seed=0, env=env_cfg, progress=progress,
+                                post_success_steps=post_success_steps)
     summary["request"] = want
     marker.write_text(json.dumps(summary, indent=2))
     return summary
@@ -201,7 +207,8 @@ def run(args: argparse.Namespace) -> int:
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
-    collected = stage_collect(out, tasks, args.episodes, args.workers, args.force, progress)
+    collected = stage_collect(out, tasks, args.episodes, args.workers, args.force, progress,
+                              KEYFRAME_POST_SUCCESS_STEPS if head == "classification" else 0)
     timings["collect_s"] = time.perf_counter() - t
     logger.info("[1/3] demonstrations: %d episodes, %d steps", collected["episodes"], collected["steps"])
 

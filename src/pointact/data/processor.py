@@ -84,6 +84,18 @@ def _data_only_facts(data: DataConfig, meta: StoreMetadata | None) -> dict[str, 
             "action_dim": meta.action_dim, "chunk_size": data.chunk_size, "n_action_steps": data.chunk_size}
 
 
+def _column_width(store: Any, key: str) -> int | None:
+    """Width of a per-frame column (``"extra/<k>"``) of a store given as a store or path; None if unknown."""
+    if isinstance(store, StoreMetadata) or store is None:
+        return None
+    s = store if isinstance(store, EpisodeStore) else EpisodeStore(store)
+    if key.startswith("extra/") and key[len("extra/"):] not in s.extra_keys():
+        raise ValueError(f"data.keyframe_target is {key!r}, but the episode store {s.path} has extras "
+                         f"{s.extra_keys()}; collect the store with keyframes (pointact collect) or pick another target")
+    x = s.lowdim(key)
+    return int(x.shape[-1]) if x.ndim > 1 else 1
+
+
 def build_processor(policy_config: Any, data_config: DataConfig,
                     store: EpisodeStore | StoreMetadata | str | os.PathLike | None = None,
                     source: str = "train") -> ProcessorConfig:
@@ -106,11 +118,15 @@ def build_processor(policy_config: Any, data_config: DataConfig,
         data = data_config.resolve(policy_config)
         expected = ProcessorConfig.expected_from_policy(policy_config)
     if meta is not None:
+        target = data.keyframe_target if data.keyframes_from is not None else "action"
         for key in ("state_dim", "action_dim"):
             have, want = getattr(meta, key), expected[key]
+            what = key
+            if key == "action_dim" and target != "action":  # the policy predicts the keyframe target column
+                have, what = _column_width(store, target), f"{target} width"
             if have and have != want:
                 raise ValueError(
-                    f"policy.{key} is {want} but {where} records {key}={have}; set --policy.{key}={have} "
+                    f"policy.{key} is {want} but {where} records {what}={have}; set --policy.{key}={have} "
                     "(or train on a store recorded for this robot)"
                 )
     image_cams = tuple(data.vlm_cameras)

@@ -96,6 +96,8 @@ class CollectConfig:
         workers: worker processes (each owns its simulators and renderer).
         env: camera / image settings of the recorded observations.
         max_attempts_factor: give up on a task after ``factor * episodes_per_task + 5`` seeds.
+        post_success_steps: expert steps recorded after the first success
+            (:func:`record_expert_episode`).
     """
 
     tasks: tuple[str, ...]
@@ -104,6 +106,7 @@ class CollectConfig:
     workers: int = 2
     env: MetaWorldEnvConfig = field(default_factory=MetaWorldEnvConfig)
     max_attempts_factor: float = 3.0
+    post_success_steps: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.tasks, str):
@@ -117,6 +120,8 @@ class CollectConfig:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.post_success_steps < 0:
+            raise ValueError(f"post_success_steps must be >= 0, got {self.post_success_steps}")
         if self.max_attempts_factor < 1.0:
             raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
         last = self.seed + len(self.tasks) * SEED_STRIDE_PER_TASK
@@ -136,8 +141,13 @@ class CollectConfig:
         return iter(range(base, base + self.max_attempts(self.episodes_per_task)))
 
 
-def record_expert_episode(env: MetaWorldEnv, seed: int) -> ExpertEpisode:
-    """Run the scripted expert of ``env.task`` from ``reset(seed)`` until success or time-out."""
+def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int = 0) -> ExpertEpisode:
+    """Run the scripted expert of ``env.task`` from ``reset(seed)`` until success or time-out.
+
+    ``post_success_steps``: keep recording this many expert steps after the first success (the
+    expert goes on toward its goal), so an episode's last frame lies inside the success region
+    rather than on its boundary, which a keyframe policy's last pose is learned from.
+    """
     from metaworld.policies import ENV_POLICY_MAP
 
     expert = ENV_POLICY_MAP[f"{env.task}-v3"]()
@@ -145,14 +155,17 @@ def record_expert_episode(env: MetaWorldEnv, seed: int) -> ExpertEpisode:
     frames: list[dict[str, Any]] = []
     actions: list[np.ndarray] = []
     success = False
+    extra = 0
     while True:
         action = np.clip(expert.get_action(env.expert_obs), -1.0, 1.0).astype(np.float32)
         frames.append(obs)
         actions.append(action)
+        if success:
+            extra += 1
         obs, _, terminated, truncated, step_info = env.step(action)
         if step_info["success"]:
             success = True
-        if terminated or truncated:
+        if truncated or (success and extra >= post_success_steps) or (terminated and not success):
             break
     cams = env.cfg.cameras
     return ExpertEpisode(
@@ -172,11 +185,13 @@ def record_expert_episode(env: MetaWorldEnv, seed: int) -> ExpertEpisode:
 # --------------------------------------------------------------------------- worker processes
 _WORKER_ENVS: dict[str, MetaWorldEnv] = {}
 _WORKER_ENV_CFG: dict[str, Any] = {}
+_WORKER_POST_SUCCESS = [0]
 
 
-def _init_worker(env_cfg: dict[str, Any]) -> None:
+def _init_worker(env_cfg: dict[str, Any], post_success_steps: int = 0) -> None:
     _WORKER_ENV_CFG.clear()
     _WORKER_ENV_CFG.update(env_cfg)
+    _WORKER_POST_SUCCESS[0] = int(post_success_steps)
     try:
         import torch
 
@@ -191,7 +206,7 @@ def _worker_episode(job: tuple[str, int]) -> ExpertEpisode:
     if env is None:
         env = MetaWorldEnv(MetaWorldEnvConfig(**{**_WORKER_ENV_CFG, "task": task}))
         _WORKER_ENVS[task] = env
-    return record_expert_episode(env, seed)
+    return record_expert_episode(env, seed, _WORKER_POST_SUCCESS[0])
 
 
 def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[ExpertEpisode]:
@@ -208,7 +223,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[
     bar = tqdm(total=total, desc="collect metaworld", unit="ep", disable=not progress)
     try:
         if cfg.workers == 1:
-            _init_worker(env_cfg)
+            _init_worker(env_cfg, cfg.post_success_steps)
             try:
                 for ti, task in enumerate(cfg.tasks):
                     yield from _task_episodes(task, cfg.task_seeds(ti), n, map, _worker_episode, bar)
@@ -217,7 +232,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[
             return
         ctx = mp.get_context("spawn")  # fresh processes: no inherited OpenGL / torch thread state
         with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(env_cfg,)) as pool:
+                                 initargs=(env_cfg, cfg.post_success_steps)) as pool:
             for ti, task in enumerate(cfg.tasks):
                 yield from _task_episodes(task, cfg.task_seeds(ti), n, _pool_map(pool, cfg.workers),
                                           _worker_episode, bar)
@@ -329,16 +344,18 @@ def collect_metaworld(
     *,
     env: MetaWorldEnvConfig | None = None,
     progress: bool = True,
+    post_success_steps: int = 0,
 ) -> dict[str, Any]:
     """Record ``episodes_per_task`` successful expert episodes of every task into the store ``out``.
 
     Returns the summary of :func:`write_episodes` plus ``wall_s``.
     """
     cfg = CollectConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, seed=seed, workers=workers,
-                        env=env or MetaWorldEnvConfig())
+                        env=env or MetaWorldEnvConfig(), post_success_steps=post_success_steps)
     t0 = time.perf_counter()
     extra = {"source": "metaworld-scripted-experts", "collect": {
         "tasks": list(cfg.tasks), "episodes_per_task": cfg.episodes_per_task, "seed": cfg.seed,
+        "post_success_steps": cfg.post_success_steps,
         "env": {k: v for k, v in asdict(cfg.env).items() if k != "task"}}}
     summary = write_episodes(iter_expert_episodes(cfg, progress=progress), out, env_cfg=cfg.env, extra=extra)
     summary["wall_s"] = time.perf_counter() - t0

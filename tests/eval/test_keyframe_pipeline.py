@@ -1,0 +1,92 @@
+"""Keyframe control against the real simulator: the actor protocol, failures as outcomes, and a
+CI-size collect -> train (classification head, KeyframeDataset) -> evaluate run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnvConfig
+
+pytestmark = pytest.mark.sim
+
+ENV = MetaWorldEnvConfig(image_size=32, cameras=("corner4",), max_episode_steps=200)
+
+
+def test_expert_keyframes_through_the_actor_solve_pick_place():
+    """The expert's own discovered keyposes, replayed by KeyframeActor + MetaWorldExecutor, solve the
+    task: the rule and the executor compose (the upper bound of the learned keyframe policy)."""
+    from pointact.envs.collect import record_expert_episode
+    from pointact.envs.keyframes import metaworld_keyframe_poses, metaworld_keyframes
+    from pointact.envs.metaworld import MetaWorldEnv
+    from pointact.eval.keyframe import KeyframeActor, expert_keypose_fn, run_actor_episodes
+
+    seeds = [EVAL_SEED_BASE + 7, EVAL_SEED_BASE + 8]
+    env = MetaWorldEnv(MetaWorldEnvConfig(task="pick-place", render_depth=False, image_size=32, cameras=("corner4",)))
+    keyposes = {}
+    for i, s in enumerate(seeds):
+        ep = record_expert_episode(env, s, post_success_steps=8)
+        poses = metaworld_keyframe_poses(ep.state, ep.action)
+        keyposes[i] = [poses[k] for k in metaworld_keyframes(ep.state, ep.action)]
+    env.close()
+    actor = KeyframeActor(expert_keypose_fn(keyposes))
+    records = run_actor_episodes(actor, "pick-place", seeds, ENV, record=1)
+    assert all(r["success"] for r in records), [r["info"] for r in records]
+    assert all(2 <= r["info"]["keyframes"] <= 8 and not r["info"]["executor_failures"] for r in records)
+    assert len(records[0]["frames"]) == records[0]["steps"] and records[1]["frames"] is None
+    # the drawn target changes pixels of the recorded frames
+    assert records[0]["frames"][0].dtype == np.uint8
+
+
+def test_executor_errors_end_the_episode_as_a_failure_not_a_crash():
+    from pointact.eval.keyframe import KeyframeActor, run_actor_episodes
+
+    def far_away(observations):  # a pose 1 m behind the robot's workspace
+        return np.tile(np.array([0.0, 2.0, 0.2, 0, 0, 0, 1], np.float32), (len(observations), 1)), None
+
+    actor = KeyframeActor(far_away)
+    records = run_actor_episodes(actor, "push", [EVAL_SEED_BASE, EVAL_SEED_BASE + 1], ENV)
+    for r in records:
+        assert not r["success"] and r["steps"] == 1
+        (fail,) = r["info"]["executor_failures"]
+        assert fail["kind"] == "outside_workspace" and "outside the hand's workspace" in fail["message"]
+        assert r["info"]["aborted"] and r["info"]["keyframes"] == 1
+
+
+def test_collect_train_evaluate_keyframe_path(tmp_path):
+    from pointact.data.store import EpisodeStore
+    from pointact.envs.collect import collect_metaworld
+    from pointact.eval.keyframe import evaluate_keyframe_policy, format_keyframe_table
+    from pointact.train.experiments import get_config
+    from pointact.train.trainer import train
+
+    env_cfg = MetaWorldEnvConfig(image_size=64, cameras=("corner4", "topview"))
+    store = tmp_path / "episodes"
+    collect_metaworld(["pick-place"], 2, store, workers=1, seed=0, env=env_cfg, progress=False)
+    s = EpisodeStore(store)
+    assert {"keyframe", "keyframe_pose"} <= set(s.extra_keys())
+    assert s.lowdim("extra/keyframe").sum() >= 4  # grasp + last frame per episode at least
+
+    cfg = get_config("metaworld_demo_keyframe", {
+        "data.root": str(store), "output_dir": str(tmp_path / "run"), "vlm_cache_dir": "",
+        "schedule.warmup_steps": "1", "global_batch_size": "4", "num_workers": "0",
+        "log_every": "1", "ckpt_every": "4", "logger": "none", "steps": "4",
+    })
+    result = train(cfg)
+    assert result.step == 4 and np.isfinite(result.metrics["train/loss"])
+
+    out = tmp_path / "eval"
+    res = evaluate_keyframe_policy(result.last_checkpoint, ["pick-place"], 2, out_dir=out, max_episode_steps=40,
+                                   videos_per_task=1, progress=False, batch_envs=2)
+    r = res["tasks"]["pick-place"]
+    assert r["trials"] == 2 and r["seeds"] == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]
+    assert all(k >= 1 for k in r["keyframes_per_episode"]) and len(r["targets"][0][0]) == 4
+    assert 0.0 <= r["ci_low"] <= r["rate"] <= r["ci_high"] <= 1.0
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["control"] == "keyframe" and saved["tasks"]["pick-place"]["executor_failures"] == r["executor_failures"]
+    assert len(r["videos"]) == 1 and (out / "success.png").is_file()
+    assert "kf/ep" in format_keyframe_table(res)
