@@ -68,8 +68,30 @@ def _print_summary(store) -> dict:
         lines.append(f"  action range: {_fmt_range(s['action_min'], s['action_max'])}")
         lengths = store.episode_lengths
         lines.append(f"  episode length: min {lengths.min()}  mean {lengths.mean():.1f}  max {lengths.max()}")
+    keyframes = _keyframe_summary(store)
+    if keyframes is not None:
+        s["keyframes"] = keyframes
+        counts = np.array(keyframes["per_episode"])
+        lines.append(f"  keyframes ({keyframes['source']}): per episode min {counts.min()}  mean {counts.mean():.1f}  "
+                     f"max {counts.max()}")
+        for e, kf in list(keyframes["episodes"].items())[:3]:
+            lines.append(f"    episode {e} ({store.tasks[int(e)]}, {store.episode_lengths[int(e)]} frames): {kf}")
     print("\n".join(lines))  # noqa: T201 - CLI output
     return s
+
+
+def _keyframe_summary(store) -> dict | None:
+    """Keyframes of the store's episodes (stored, or computed for Meta-World stores), JSON-friendly."""
+    from pointact.envs.keyframes import store_keyframes
+
+    if store.num_episodes == 0:
+        return None
+    found = store_keyframes(store)
+    if found is None:
+        return None
+    per_episode, source = found
+    return {"source": source, "per_episode": [len(v) for v in per_episode.values()],
+            "episodes": {str(e): [int(i) for i in v] for e, v in per_episode.items()}}
 
 
 def render_frame(store, i: int, out_png: Path, cloud_cfg) -> Path:
@@ -216,7 +238,13 @@ def run(args: argparse.Namespace) -> int:
     except StoreError as err:
         logger.error("%s", err)
         return 1
-    summary = _print_summary(store) if not args.json else store.summary()
+    if args.json:
+        summary = store.summary()
+        keyframes = _keyframe_summary(store)
+        if keyframes is not None:
+            summary["keyframes"] = keyframes
+    else:
+        summary = _print_summary(store)
     if args.json:
         print(json.dumps(summary, indent=2))  # noqa: T201 - CLI output
     if args.calib:

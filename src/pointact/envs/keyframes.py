@@ -32,6 +32,7 @@ __all__ = [
     "metaworld_gripper_open",
     "metaworld_keyframe_poses",
     "metaworld_keyframes",
+    "store_keyframes",
 ]
 
 #: Store extras written at collect time.
@@ -111,3 +112,19 @@ def metaworld_episode_keyframes(episode: dict[str, Any]) -> np.ndarray:
     if KEYFRAME_FLAG_KEY in episode:
         return np.flatnonzero(np.asarray(episode[KEYFRAME_FLAG_KEY]).reshape(-1))
     return np.asarray(metaworld_keyframes(episode["state"], episode["action"]), np.int64)
+
+
+def store_keyframes(store: Any) -> tuple[dict[int, np.ndarray], str] | None:
+    """Keyframes of every episode of an episode store: ``({episode: indices}, source)``.
+
+    ``source`` is ``"stored"`` (the ``extra/keyframe`` flags written at collect time) or
+    ``"computed"`` (a Meta-World store collected without them: the rule run on its state and
+    actions); ``None`` for other stores without stored keyframes.
+    """
+    stored = KEYFRAME_FLAG_KEY in store.extra_keys()
+    if not stored and store.metadata.env != "metaworld":
+        return None
+    out = {}
+    for e in range(store.num_episodes):  # low-dim arrays only (cached)
+        out[e] = metaworld_episode_keyframes(store.episode(e))
+    return out, "stored" if stored else "computed"
