@@ -70,6 +70,10 @@ def test_collect_train_evaluate_keyframe_path(tmp_path):
     s = EpisodeStore(store)
     assert {"keyframe", "keyframe_pose"} <= set(s.extra_keys())
     assert s.lowdim("extra/keyframe").sum() >= 4  # grasp + last frame per episode at least
+    from pointact.cli.inspect import _keyframe_summary
+
+    shown = _keyframe_summary(s)
+    assert shown["source"] == "stored" and min(shown["per_episode"]) >= 2
 
     cfg = get_config("metaworld_demo_keyframe", {
         "data.root": str(store), "output_dir": str(tmp_path / "run"), "vlm_cache_dir": "",

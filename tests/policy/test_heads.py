@@ -105,3 +105,20 @@ def test_regression_loss_ignores_padded_steps():
     pad = torch.tensor([[False, False, False], [False, False, True]])
     assert float(RegressionHead.loss(pred, target, ~pad, "l2")) == pytest.approx(1.0)
     assert float(RegressionHead.loss(pred, 2 * target, ~pad, "l1")) == pytest.approx(2.0)
+
+
+def test_anchor_points_are_the_highest_scoring_point_of_each_sample():
+    coord, offset, batch = _cloud([30, 12])
+    head = PointClassificationHead(8, 8, 16, pos_bins=10, bin_size_m=0.01, rot_bins=8)
+    pos = torch.zeros(len(coord), 1, 3, 10)
+    pos[5, 0, :, 3] = 4.0  # sample 0: point 5 wins on every axis
+    pos[30 + 9, 0, 0, 1] = 2.0  # sample 1: point 9 wins on x only ...
+    pos[30 + 4, 0, 1:, 7] = 1.5  # ... point 4 on y and z: summed over axes it scores higher
+    out = (pos, torch.zeros(2, 1, 3, 8), torch.zeros(2, 1))
+    anchors = head.anchor_points(out, coord, batch)
+    assert anchors.shape == (2, 1, 3)
+    torch.testing.assert_close(anchors[0, 0], coord[5])
+    torch.testing.assert_close(anchors[1, 0], coord[30 + 4])
+    # the decoded position of sample 0 is that anchor plus the winning bin's offset
+    xyz = head.decode(out, coord, batch)[0, 0, :3]
+    torch.testing.assert_close(xyz, coord[5] + (3 - 5) * 0.01)
