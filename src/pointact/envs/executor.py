@@ -88,9 +88,11 @@ class MetaWorldExecutorConfig:
         max_step: clip of the xyz action (1 = Meta-World's limit, 1 cm per step).
         reach_tol_m: the pose counts as reached within this distance.
         max_steps: step limit for one keypoint (motion + gripper) -> ``timeout``.
-        stall_steps / stall_progress_m: ``unreachable`` when the distance to the current waypoint
-            shrank by less than ``stall_progress_m`` over ``stall_steps`` steps while still more than
-            ``2 * reach_tol_m`` away.
+        stall_steps / stall_progress_m / contact_tol_m: the hand is stalled when the distance to the
+            current waypoint shrank by less than ``stall_progress_m`` over ``stall_steps`` steps while
+            still more than ``2 * reach_tol_m`` away. Stalled within ``contact_tol_m`` of a waypoint
+            counts as reached (contact: a pressed button, a pushed object, an approach point against
+            a fixture); farther away the keypose is ``unreachable``.
         workspace_margin_m: targets up to this far outside the hand's box are clamped into it
             (finger / mocap offsets); farther is ``outside_workspace``.
         approach_height_m / approach_min_horizontal_m / holding_opening: unless the hand holds
@@ -111,8 +113,9 @@ class MetaWorldExecutorConfig:
     max_steps: int = 120
     stall_steps: int = 15
     stall_progress_m: float = 0.002
+    contact_tol_m: float = 0.03
     workspace_margin_m: float = 0.03
-    approach_height_m: float = 0.06
+    approach_height_m: float = 0.1
     approach_min_horizontal_m: float = 0.02
     holding_opening: float = 0.2
     gripper_steps_min: int = 3
@@ -220,8 +223,16 @@ class MetaWorldExecutor:
             self._history = []
         if self._waypoints:
             wp = self._waypoints[0]
-            self._check_progress(dist, hand)
-            return self._action(wp - hand, self.gripper_open)
+            if not self._stalled(dist):
+                return self._action(wp - hand, self.gripper_open)
+            if dist > c.contact_tol_m:
+                self._unreachable(dist, hand)
+            # in contact just short of the waypoint: an approach point is skipped, the final pose
+            # counts as reached (a pressed button, a pushed object)
+            self._waypoints.pop(0)
+            self._history = []
+            if self._waypoints:
+                return self._action(self._waypoints[0] - hand, self.gripper_open)
         # reached: actuate the gripper at the pose (hold the position meanwhile)
         if self.target.gripper_open != self.gripper_open or self._gripper_steps > 0:
             self._gripper_steps += 1
@@ -239,17 +250,23 @@ class MetaWorldExecutor:
         xyz = np.clip(error_m * c.gain, -c.max_step, c.max_step)
         return np.array([*xyz, -1.0 if gripper_open else c.close_effort], np.float32)
 
-    def _check_progress(self, dist: float, hand: np.ndarray) -> None:
+    def _stalled(self, dist: float) -> bool:
+        """Whether the hand made less than ``stall_progress_m`` progress over ``stall_steps`` steps while
+        more than ``2 * reach_tol_m`` from the current waypoint."""
         c = self.cfg
         self._history.append(dist)
-        if len(self._history) > c.stall_steps:
-            before = self._history[-c.stall_steps - 1]
-            if dist > 2 * c.reach_tol_m and before - dist < c.stall_progress_m:
-                target = self.target
-                self.target = None
-                raise ExecutorError(
-                    "unreachable",
-                    f"the hand stopped {dist * 100:.1f} cm short of keypose "
-                    f"{np.round(target.position, 3).tolist()} m (at {np.round(hand, 3).tolist()}; "
-                    f"{(before - dist) * 1000:.1f} mm progress in {c.stall_steps} steps): blocked",
-                )
+        if len(self._history) <= c.stall_steps:
+            return False
+        before = self._history[-c.stall_steps - 1]
+        return dist > 2 * c.reach_tol_m and before - dist < c.stall_progress_m
+
+    def _unreachable(self, dist: float, hand: np.ndarray) -> None:
+        c = self.cfg
+        target = self.target
+        progress = self._history[-c.stall_steps - 1] - dist
+        self.target = None
+        raise ExecutorError(
+            "unreachable",
+            f"the hand stopped {dist * 100:.1f} cm short of keypose {np.round(target.position, 3).tolist()} m "
+            f"(at {np.round(hand, 3).tolist()}; {progress * 1000:.1f} mm progress in {c.stall_steps} steps): blocked",
+        )
