@@ -359,6 +359,7 @@ def evaluate_actor(actor: Any, cfg: EvalConfig, progress: bool = True, label: st
                 "mean_keyframes": float(np.mean(kpe)),
                 "executor_failures": failures,
                 "aborted": [r["info"]["abort_reason"] for r in records],
+                "executor_failure_messages": [[f["message"] for f in r["info"]["executor_failures"]] for r in records],
                 "targets": [r["info"]["targets"] for r in records],
                 "videos": videos,
             }
