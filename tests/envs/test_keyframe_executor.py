@@ -87,7 +87,8 @@ def test_discovery_finds_the_grasp_on_real_expert_episodes(task):
     env = _env(task)
     try:
         for seed in (11, 12):
-            puck = env.reset(seed=seed, render=False)[0] and env.expert_obs[4:7].copy()
+            env.reset(seed=seed, render=False)
+            puck = env.expert_obs[4:7].copy()
             ep = record_expert_episode(env, seed)
             assert ep.success
             kf = metaworld_keyframes(ep.state, ep.action)
@@ -120,9 +121,9 @@ def test_discovery_finds_a_release():
         puck = env.expert_obs[4:7].copy()
         ex = MetaWorldExecutor(env.hand_workspace())
         states, actions = [], []
-        for pose in (KeyPose(puck + [0, 0, 0.04], gripper_open=False),
-                     KeyPose(puck + [0.0, 0.1, 0.15], gripper_open=False),
-                     KeyPose(puck + [0.0, 0.1, 0.15], gripper_open=True)):
+        for pose in (KeyPose(puck + np.array([0, 0, 0.04]), gripper_open=False),
+                     KeyPose(puck + np.array([0.0, 0.1, 0.15]), gripper_open=False),
+                     KeyPose(puck + np.array([0.0, 0.1, 0.15]), gripper_open=True)):
             ex.start(pose, obs["state"])
             while (a := ex.command(obs["state"])) is not None:
                 states.append(obs["state"])

@@ -97,7 +97,7 @@ def test_timeout_stops_the_arm():
 
     ex = URExecutor(rtde, rtde, lambda open_: None, URExecutorConfig(timeout_s=5.0), clock=clock)
     ex.start(TARGET)
-    with pytest.raises(ExecutorError, match="not reached in 5.0 s") as err:
+    with pytest.raises(ExecutorError, match=r"not reached in 5\.0 s") as err:
         _run(ex)
     assert err.value.kind == "timeout" and len(rtde.stops) == 1
 

@@ -108,7 +108,7 @@ def test_regression_loss_ignores_padded_steps():
 
 
 def test_anchor_points_are_the_highest_scoring_point_of_each_sample():
-    coord, offset, batch = _cloud([30, 12])
+    coord, _, batch = _cloud([30, 12])
     head = PointClassificationHead(8, 8, 16, pos_bins=10, bin_size_m=0.01, rot_bins=8)
     pos = torch.zeros(len(coord), 1, 3, 10)
     pos[5, 0, :, 3] = 4.0  # sample 0: point 5 wins on every axis

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from pointact.envs.executor import ExecutorError, KeyPose, KeypointExecutor, MetaWorldExecutor
+from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose, MetaWorldExecutor
 from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
 from pointact.eval.metaworld import EvalConfig, load_env_config
 from pointact.eval.plots import save_success_chart, save_video
