@@ -20,9 +20,8 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +29,7 @@ import numpy as np
 
 from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose, MetaWorldExecutor
 from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
-from pointact.eval.metaworld import EvalConfig, load_env_config
-from pointact.eval.plots import save_success_chart, save_video
-from pointact.eval.stats import SuccessStats
+from pointact.eval.metaworld import EvalConfig, evaluate_rollouts, load_env_config
 
 logger = logging.getLogger(__name__)
 
@@ -321,73 +318,32 @@ def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str], episo
 
 
 def evaluate_actor(actor: Any, cfg: EvalConfig, progress: bool = True, label: str = "keyframe") -> dict[str, Any]:
-    """Evaluate an actor on ``cfg.tasks`` (waves of ``cfg.batch_envs``); the results dict."""
-    from tqdm.auto import tqdm
+    """Evaluate a rollout actor on ``cfg.tasks`` (:func:`pointact.eval.metaworld.evaluate_rollouts` over
+    :func:`run_actor_episodes`), with keyframes per episode and executor failures per task."""
 
-    t0 = time.perf_counter()
-    out_dir = Path(cfg.out_dir) if cfg.out_dir else None
-    tasks_out: dict[str, Any] = {}
-    bar = tqdm(total=cfg.episodes_per_task * len(cfg.tasks), desc=f"eval {label}", unit="ep", disable=not progress)
-    try:
-        for ti, task in enumerate(cfg.tasks):
-            seeds = cfg.task_seeds(ti)
-            records: list[dict[str, Any]] = []
-            for start in range(0, len(seeds), cfg.batch_envs):
-                wave = seeds[start : start + cfg.batch_envs]
-                record = max(0, cfg.videos_per_task - start) if out_dir is not None else 0
-                records += run_actor_episodes(actor, task, wave, cfg.env, record)
-                bar.update(len(wave))
-            stats = SuccessStats.from_outcomes([r["success"] for r in records])
-            failures: dict[str, int] = {}
-            for r in records:
-                for f in r["info"]["executor_failures"]:
-                    failures[f["kind"]] = failures.get(f["kind"], 0) + 1
-            videos = []
-            if out_dir is not None:
-                for r in records:
-                    if r["frames"]:
-                        tag = "success" if r["success"] else "fail"
-                        videos.append(str(save_video(r["frames"][::2], out_dir / "videos" /
-                                                     f"{task}_seed{r['seed']}_{tag}.gif", fps=20)))
-            kpe = [int(r["info"]["keyframes"]) for r in records]
-            tasks_out[task] = {
-                **stats.to_dict(),
-                "seeds": [r["seed"] for r in records],
-                "success_per_episode": [bool(r["success"]) for r in records],
-                "steps_per_episode": [int(r["steps"]) for r in records],
-                "keyframes_per_episode": kpe,
-                "mean_keyframes": float(np.mean(kpe)),
-                "executor_failures": failures,
-                "aborted": [r["info"]["abort_reason"] for r in records],
-                "executor_failure_messages": [[f["message"] for f in r["info"]["executor_failures"]] for r in records],
-                "targets": [r["info"]["targets"] for r in records],
-                "videos": videos,
-            }
-            logger.info("%s: %d/%d success (%.0f%%, 95%% CI %.0f-%.0f%%), %.1f keyframes/episode, failures %s",
-                        task, stats.successes, stats.trials, 100 * stats.rate, 100 * stats.ci_low,
-                        100 * stats.ci_high, np.mean(kpe), failures or "none")
-    finally:
-        bar.close()
-    overall = SuccessStats.from_outcomes([s for t in tasks_out.values() for s in t["success_per_episode"]])
-    results = {
-        "label": label,
-        "control": "keyframe",
-        "tasks": tasks_out,
-        "mean_success": float(np.mean([t["rate"] for t in tasks_out.values()])),
-        "overall": overall.to_dict(),
-        "episodes_per_task": cfg.episodes_per_task,
-        "max_episode_steps": cfg.env.max_episode_steps,
-        "first_seed": cfg.seed,
-        "env": asdict(cfg.env),
-        "wall_s": time.perf_counter() - t0,
-    }
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        chart = {label: dict(tasks_out)}
-        chart[label]["mean"] = {"rate": results["mean_success"], "ci_low": overall.ci_low,
-                                "ci_high": overall.ci_high, "trials": overall.trials}
-        results["chart"] = str(save_success_chart(chart, out_dir / "success.png"))
-        (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    def rollout(task: str, seeds: list[int], record: int) -> list[dict[str, Any]]:
+        return run_actor_episodes(actor, task, seeds, cfg.env, record)
+
+    def task_extra(records: list[dict[str, Any]]) -> dict[str, Any]:
+        failures: dict[str, int] = {}
+        for r in records:
+            for f in r["info"]["executor_failures"]:
+                failures[f["kind"]] = failures.get(f["kind"], 0) + 1
+        kpe = [int(r["info"]["keyframes"]) for r in records]
+        return {
+            "keyframes_per_episode": kpe,
+            "mean_keyframes": float(np.mean(kpe)),
+            "executor_failures": failures,
+            "aborted": [r["info"]["abort_reason"] for r in records],
+            "executor_failure_messages": [[f["message"] for f in r["info"]["executor_failures"]] for r in records],
+            "targets": [r["info"]["targets"] for r in records],
+        }
+
+    results = evaluate_rollouts(rollout, cfg, progress=progress, label=label, task_extra=task_extra,
+                                extra={"control": "keyframe"})
+    for task, r in results["tasks"].items():
+        logger.info("%s: %.1f keyframes/episode, executor failures %s", task, r["mean_keyframes"],
+                    r["executor_failures"] or "none")
     return results
 
 

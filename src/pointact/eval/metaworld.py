@@ -33,6 +33,7 @@ __all__ = [
     "EvalConfig",
     "evaluate_chunk_fn",
     "evaluate_metaworld",
+    "evaluate_rollouts",
     "expert_chunk_fn",
     "format_results_table",
     "policy_chunk_fn",
@@ -168,9 +169,29 @@ def _rollout_wave(task: str, seeds: list[int], fn: ChunkFn, n_exec: int, env_cfg
 def evaluate_chunk_fn(fn: ChunkFn, cfg: EvalConfig, n_action_steps: int, progress: bool = True,
                       label: str = "policy") -> dict[str, Any]:
     """Evaluate a chunk function on ``cfg.tasks``; returns the results dict (also written to disk)."""
+    n_exec = cfg.n_action_steps or n_action_steps
+
+    def rollout(task: str, seeds: list[int], record: int) -> list[dict[str, Any]]:
+        return _rollout_wave(task, seeds, fn, n_exec, cfg.env, record)
+
+    return evaluate_rollouts(rollout, cfg, progress=progress, label=label, extra={"n_action_steps": n_exec})
+
+
+#: ``rollout(task, seeds, record) -> records`` (``seed``, ``success``, ``steps``, ``frames`` or None).
+RolloutFn = Callable[[str, list[int], int], list[dict[str, Any]]]
+
+
+def evaluate_rollouts(rollout: RolloutFn, cfg: EvalConfig, progress: bool = True, label: str = "policy",
+                      task_extra: Callable[[list[dict[str, Any]]], dict[str, Any]] | None = None,
+                      extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The evaluation loop shared by chunk functions and rollout actors: waves of ``cfg.batch_envs``
+    seeds per task through ``rollout``, success stats with 95% Wilson intervals, GIFs of the first
+    ``cfg.videos_per_task`` episodes, ``results.json`` and ``success.png`` in ``cfg.out_dir``.
+
+    ``task_extra(records)`` adds per-task fields, ``extra`` top-level ones.
+    """
     from tqdm.auto import tqdm
 
-    n_exec = cfg.n_action_steps or n_action_steps
     t0 = time.perf_counter()
     out_dir = Path(cfg.out_dir) if cfg.out_dir else None
     tasks_out: dict[str, Any] = {}
@@ -183,7 +204,7 @@ def evaluate_chunk_fn(fn: ChunkFn, cfg: EvalConfig, n_action_steps: int, progres
             for start in range(0, len(seeds), cfg.batch_envs):
                 wave = seeds[start : start + cfg.batch_envs]
                 record = max(0, cfg.videos_per_task - start) if out_dir is not None else 0
-                records += _rollout_wave(task, wave, fn, n_exec, cfg.env, record)
+                records += rollout(task, wave, record)
                 bar.update(len(wave))
                 bar.set_postfix(task=task, success=f"{np.mean([r['success'] for r in records]):.2f}")
             stats = SuccessStats.from_outcomes([r["success"] for r in records])
@@ -200,6 +221,7 @@ def evaluate_chunk_fn(fn: ChunkFn, cfg: EvalConfig, n_action_steps: int, progres
                 "seeds": [r["seed"] for r in records],
                 "success_per_episode": [bool(r["success"]) for r in records],
                 "steps_per_episode": [int(r["steps"]) for r in records],
+                **(task_extra(records) if task_extra is not None else {}),
                 "videos": videos,
             }
             logger.info("%s: %d/%d success (%.0f%%, 95%% CI %.0f-%.0f%%)", task, stats.successes, stats.trials,
@@ -214,7 +236,7 @@ def evaluate_chunk_fn(fn: ChunkFn, cfg: EvalConfig, n_action_steps: int, progres
         "mean_success": float(np.mean([t["rate"] for t in tasks_out.values()])),
         "overall": overall.to_dict(),
         "episodes_per_task": cfg.episodes_per_task,
-        "n_action_steps": n_exec,
+        **(extra or {}),
         "max_episode_steps": cfg.env.max_episode_steps,
         "first_seed": cfg.seed,
         "env": asdict(cfg.env),
