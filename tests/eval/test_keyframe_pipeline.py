@@ -94,3 +94,45 @@ def test_collect_train_evaluate_keyframe_path(tmp_path):
     assert saved["control"] == "keyframe" and saved["tasks"]["pick-place"]["executor_failures"] == r["executor_failures"]
     assert len(r["videos"]) == 1 and (out / "success.png").is_file()
     assert "kf/ep" in format_keyframe_table(res)
+
+
+def test_actor_reads_only_the_active_envs_of_a_step_observations_loop():
+    """The shared loop's contract: ``observations.active`` are running, finished rows are None,
+    ``observations.state(i)`` does not render; the actor must neither touch finished rows nor render
+    envs that do not need a prediction."""
+    from pointact.envs.metaworld import MetaWorldEnv
+    from pointact.eval.keyframe import KeyframeActor
+
+    class Obs(list):
+        def __init__(self, rows, active):
+            super().__init__(rows)
+            self.active, self.reads = list(active), []
+
+        def __getitem__(self, i):
+            self.reads.append(i)
+            return list.__getitem__(self, i)
+
+        def state(self, i):
+            return list.__getitem__(self, i)["state"]
+
+    envs = [MetaWorldEnv(replace_env(ENV, "reach")) for _ in range(2)]
+    try:
+        first = [env.reset(seed=EVAL_SEED_BASE + k)[0] for k, env in enumerate(envs)]
+        actor = KeyframeActor(lambda obs: (np.tile([0.0, 0.7, 0.25, 0, 0, 0, 1], (len(obs), 1)), None))
+        actor.reset(2)
+        step0 = Obs(first, [0, 1])
+        a0 = actor.act(step0, envs)
+        assert a0.shape == (2, 4) and sorted(step0.reads) == [0, 1]  # both predicted once
+        step1 = Obs([envs[0].observe(render=False), None], [0])  # env 1 finished
+        a1 = actor.act(step1, envs)
+        assert step1.reads == [] and np.abs(a1[0, :3]).max() > 0  # moving, nothing rendered or read
+        assert actor.episode_info(0)["keyframes"] == 1 and actor.episode_info(1)["keyframes"] == 1
+    finally:
+        for env in envs:
+            env.close()
+
+
+def replace_env(cfg, task):
+    from dataclasses import replace
+
+    return replace(cfg, task=task)

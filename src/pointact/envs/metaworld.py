@@ -381,12 +381,12 @@ class MetaWorldEnv:
         """Measured gripper opening in [0, 1] (``state[3]``)."""
         return float(self._expert_obs[3])
 
-    def observe(self) -> dict[str, Any]:
-        """A fully rendered observation of the current state (what ``step(render=True)`` returns),
-        for callers that stepped without rendering and now need the cameras."""
+    def observe(self, render: bool = True) -> dict[str, Any]:
+        """The observation of the current state (``render``: with cameras, what ``step(render=True)``
+        returns), for callers that stepped without rendering and now need the cameras."""
         if self.seed is None:
             raise ValueError("call reset() before observe()")
-        return self._observe(True)
+        return self._observe(render)
 
     def reset(self, seed: int | None = None, *, instruction_index: int | None = None,
               render: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -149,6 +149,10 @@ class KeyframeActor:
             raise ValueError(f"act got {len(observations)} observations / {len(envs)} envs for {n} episodes; "
                              "call reset(num_envs) first")
         actions = [_hold_action(self._held_open(i)) for i in range(n)]
+        active = getattr(observations, "active", None)  # the shared loop's StepObservations
+        if active is not None:
+            for i in set(range(n)) - set(active):
+                self._ended[i] = True
         pending = [i for i in range(n) if not (self._ended[i] or self._info[i]["aborted"])]
         for _ in range(2):  # a reached pose is followed by a fresh prediction in the same step
             need = [i for i in pending if not self._busy[i]]
@@ -159,7 +163,7 @@ class KeyframeActor:
                 if self._info[i]["aborted"]:
                     continue
                 try:
-                    a = self._executors[i].command(np.asarray(observations[i]["state"], np.float64))
+                    a = self._executors[i].command(_state(observations, i))
                 except ExecutorError as err:
                     self._fail(i, err)
                     continue
@@ -202,9 +206,9 @@ class KeyframeActor:
             return
         full = []
         for i in need:
-            o = observations[i]
-            if "images" not in o and hasattr(envs[i], "observe"):  # the loop stepped without rendering
-                o = envs[i].observe()
+            o = observations[i]  # StepObservations render here, on first access
+            if "images" not in o and hasattr(envs[i], "observe"):  # a loop that stepped without rendering
+                o = envs[i].observe(render=True)
             full.append({**o, "env_index": i})
         poses, anchors = self.predict(full)
         poses = np.asarray(poses, np.float32).reshape(len(need), -1)
@@ -226,11 +230,19 @@ class KeyframeActor:
             self._busy[i] = True
 
 
+def _state(observations: Sequence[dict], i: int) -> np.ndarray:
+    """Env ``i``'s proprioceptive state without rendering (``StepObservations.state``) where the loop offers it."""
+    if hasattr(observations, "state"):
+        return np.asarray(observations.state(i), np.float64)
+    return np.asarray(observations[i]["state"], np.float64)
+
+
 def run_actor_episodes(actor: Any, task: str, seeds: Sequence[int], env_cfg: MetaWorldEnvConfig,
                        record: int = 0, draw: bool = True) -> list[dict[str, Any]]:
     """One episode per seed in lockstep, driven by ``actor`` (the rollout actor protocol).
 
-    Cameras render only when the actor asks (``env.observe()``) or for recorded episodes (the first
+    A stand-in for the shared loop (:mod:`pointact.eval.rollout` where it exists): cameras render
+    only when the actor asks (``env.observe()``) or for recorded episodes (the first
     ``record``); an episode ends at success, truncation, or when ``actor.episode_info(i)["aborted"]``.
     Returns per-episode records: ``seed``, ``success``, ``steps``, ``info`` (the actor's extras) and
     ``frames`` (recorded episodes, with the current target drawn when ``draw``).
