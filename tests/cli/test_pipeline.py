@@ -98,16 +98,17 @@ def test_eval_writes_results_and_refuses_bad_usage(demo_dir, tmp_path):
     results = json.loads((tmp_path / "eval/results.json").read_text())
     assert results["tasks"]["reach"]["trials"] == 1 and results["tasks"]["reach"]["steps_per_episode"] == [3]
     assert "results:" in proc.stdout
+    assert results["env"]["tasks"] == ["reach"] and results["protocol"]["parallel_envs"] == 1
     proc = run_cli("eval", ckpt, "--env", "gazebo")
-    assert proc.returncode == 2 and "invalid choice: 'gazebo'" in proc.stderr, explain(proc)
+    assert proc.returncode == 2 and "unknown environment 'gazebo'" in proc.stderr and "built in: libero, metaworld" in proc.stderr, explain(proc)
     proc = run_cli("eval")
     assert proc.returncode == 2 and "checkpoint" in proc.stderr, explain(proc)
 
 
 def test_serve_answers_health_metadata_and_inference_then_stops_on_sigterm(demo_dir, tmp_path):
-    from pointact.cli.demo import demo_env_config
     from pointact.client import WebsocketClientPolicy
     from pointact.envs.metaworld import MetaWorldEnv
+    from pointact.eval.demo import demo_env_config
     from pointact.policy import load_policy
 
     ckpt = demo_dir / "train/checkpoints/last"

@@ -23,7 +23,8 @@ def test_expert_keyframes_through_the_actor_solve_pick_place():
     from pointact.envs.collect import record_expert_episode
     from pointact.envs.keyframes import metaworld_keyframe_poses, metaworld_keyframes
     from pointact.envs.metaworld import MetaWorldEnv
-    from pointact.eval.keyframe import KeyframeActor, expert_keypose_fn, run_actor_episodes
+    from pointact.eval.keyframe import KeyframeActor, expert_keypose_fn
+    from pointact.eval.rollout import rollout
 
     seeds = [EVAL_SEED_BASE + 7, EVAL_SEED_BASE + 8]
     env = MetaWorldEnv(MetaWorldEnvConfig(task="pick-place", render_depth=False, image_size=32, cameras=("corner4",)))
@@ -34,33 +35,49 @@ def test_expert_keyframes_through_the_actor_solve_pick_place():
         keyposes[i] = [poses[k] for k in metaworld_keyframes(ep.state, ep.action)]
     env.close()
     actor = KeyframeActor(expert_keypose_fn(keyposes))
-    records = run_actor_episodes(actor, "pick-place", seeds, ENV, record=1)
-    assert all(r["success"] for r in records), [r["info"] for r in records]
-    assert all(2 <= r["info"]["keyframes"] <= 8 and not r["info"]["executor_failures"] for r in records)
-    assert len(records[0]["frames"]) == records[0]["steps"] and records[1]["frames"] is None
-    # the drawn target changes pixels of the recorded frames
-    assert records[0]["frames"][0].dtype == np.uint8
+    envs = [MetaWorldEnv(replace_env(ENV, "pick-place")) for _ in seeds]
+    try:
+        records = rollout(envs, seeds, actor, task="pick-place", record_video=1)
+        plain = envs[0].render_rgb()
+        drawn = actor.annotate_frame(0, plain, envs[0])
+    finally:
+        for e in envs:
+            e.close()
+    assert all(r.success for r in records), [r.info for r in records]
+    assert all(2 <= r.info["keyframes"] <= 8 and not r.info["executor_failures"] for r in records)
+    assert len(records[0].frames) == records[0].steps and records[1].frames is None
+    # the drawn target (ring + anchor-free) changes pixels of the recorded frames
+    assert records[0].frames[0].dtype == np.uint8 and (drawn != plain).any()
 
 
 def test_executor_errors_end_the_episode_as_a_failure_not_a_crash():
-    from pointact.eval.keyframe import KeyframeActor, run_actor_episodes
+    from pointact.envs.metaworld import MetaWorldEnv
+    from pointact.eval.keyframe import KeyframeActor
+    from pointact.eval.rollout import rollout
 
     def far_away(observations):  # a pose 1 m behind the robot's workspace
         return np.tile(np.array([0.0, 2.0, 0.2, 0, 0, 0, 1], np.float32), (len(observations), 1)), None
 
     actor = KeyframeActor(far_away)
-    records = run_actor_episodes(actor, "push", [EVAL_SEED_BASE, EVAL_SEED_BASE + 1], ENV)
+    envs = [MetaWorldEnv(replace_env(ENV, "push")) for _ in range(2)]
+    try:
+        records = rollout(envs, [EVAL_SEED_BASE, EVAL_SEED_BASE + 1], actor, task="push")
+    finally:
+        for e in envs:
+            e.close()
     for r in records:
-        assert not r["success"] and r["steps"] == 1
-        (fail,) = r["info"]["executor_failures"]
+        assert not r.success and r.steps == 1
+        (fail,) = r.info["executor_failures"]
         assert fail["kind"] == "outside_workspace" and "outside the hand's workspace" in fail["message"]
-        assert r["info"]["aborted"] and r["info"]["keyframes"] == 1
+        assert r.info["aborted"] and r.info["abort_reason"] == "executor: outside_workspace"
+        assert r.info["keyframes"] == 1
 
 
 def test_collect_train_evaluate_keyframe_path(tmp_path):
     from pointact.data.store import EpisodeStore
     from pointact.envs.collect import collect_metaworld
     from pointact.eval.keyframe import evaluate_keyframe_policy, format_keyframe_table
+    from pointact.eval.rollout import EvalProtocol
     from pointact.train.experiments import get_config
     from pointact.train.trainer import train
 
@@ -84,11 +101,13 @@ def test_collect_train_evaluate_keyframe_path(tmp_path):
     assert result.step == 4 and np.isfinite(result.metrics["train/loss"])
 
     out = tmp_path / "eval"
-    res = evaluate_keyframe_policy(result.last_checkpoint, ["pick-place"], 2, out_dir=out, max_episode_steps=40,
-                                   videos_per_task=1, progress=False, batch_envs=2)
+    protocol = EvalProtocol(episodes_per_task=2, max_steps=40, parallel_envs=2, first_seed=EVAL_SEED_BASE)
+    res = evaluate_keyframe_policy(result.last_checkpoint, ["pick-place"], protocol, out_dir=out, progress=False)
     r = res["tasks"]["pick-place"]
     assert r["trials"] == 2 and r["seeds"] == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]
-    assert all(k >= 1 for k in r["keyframes_per_episode"]) and len(r["targets"][0][0]) == 4
+    assert all(k >= 1 for k in r["keyframes_per_episode"]) and r["keyframes_per_episode"] == [
+        e["keyframes"] for e in res["episodes"]]
+    assert len(res["episodes"][0]["targets"][0]) == 4 and all(1 <= e["steps"] <= 40 for e in res["episodes"])
     assert 0.0 <= r["ci_low"] <= r["rate"] <= r["ci_high"] <= 1.0
     saved = json.loads((out / "results.json").read_text())
     assert saved["control"] == "keyframe" and saved["tasks"]["pick-place"]["executor_failures"] == r["executor_failures"]

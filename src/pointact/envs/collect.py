@@ -19,12 +19,13 @@ import multiprocessing as mp
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pointact.config_io import to_dict
 from pointact.data.keyframes import keyframe_flags
 from pointact.envs.keyframes import (
     KEYFRAME_FLAG_KEY,
@@ -209,15 +210,17 @@ def _worker_episode(job: tuple[str, int]) -> ExpertEpisode:
     return record_expert_episode(env, seed, _WORKER_POST_SUCCESS[0])
 
 
-def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[ExpertEpisode]:
+def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
+                         attempts: dict[str, dict[str, int]] | None = None) -> Iterator[ExpertEpisode]:
     """Yield the first ``cfg.episodes_per_task`` successful episodes of every task.
 
     Episodes of one task come in seed order; failed expert rollouts are dropped (and logged).
     Jobs run in ``cfg.workers`` spawned processes (``workers == 1``: in this process).
+    ``attempts``, when given, is filled with ``{task: {"tried": seeds rolled out, "failed": dropped}}``.
     """
     from tqdm.auto import tqdm
 
-    env_cfg = {k: v for k, v in asdict(cfg.env).items() if k != "task"}
+    env_cfg = {k: v for k, v in to_dict(cfg.env).items() if k != "task"}
     n = cfg.episodes_per_task
     total = n * len(cfg.tasks)
     bar = tqdm(total=total, desc="collect metaworld", unit="ep", disable=not progress)
@@ -226,7 +229,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[
             _init_worker(env_cfg, cfg.post_success_steps)
             try:
                 for ti, task in enumerate(cfg.tasks):
-                    yield from _task_episodes(task, cfg.task_seeds(ti), n, map, _worker_episode, bar)
+                    yield from _task_episodes(task, cfg.task_seeds(ti), n, map, _worker_episode, bar, attempts)
             finally:
                 _close_worker_envs()
             return
@@ -235,7 +238,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True) -> Iterator[
                                  initargs=(env_cfg, cfg.post_success_steps)) as pool:
             for ti, task in enumerate(cfg.tasks):
                 yield from _task_episodes(task, cfg.task_seeds(ti), n, _pool_map(pool, cfg.workers),
-                                          _worker_episode, bar)
+                                          _worker_episode, bar, attempts)
     finally:
         bar.close()
 
@@ -268,13 +271,16 @@ def _pool_map(pool: ProcessPoolExecutor, workers: int) -> Callable:
     return _map
 
 
-def _task_episodes(task, seeds, n, mapper, fn, bar) -> Iterator[ExpertEpisode]:
+def _task_episodes(task, seeds, n, mapper, fn, bar, attempts=None) -> Iterator[ExpertEpisode]:
     kept, tried = 0, 0
+    attempts = {} if attempts is None else attempts
     results = mapper(fn, ((task, s) for s in seeds))
     for ep in results:
         tried += 1
+        attempts[task] = {"tried": tried, "failed": tried - kept - int(ep.success)}
         if not ep.success:
             logger.info("expert failed on %s seed %d (%d steps); dropped", task, ep.seed, ep.length)
+            bar.set_postfix(expert_failed=sum(a["failed"] for a in attempts.values()))
             continue
         kept += 1
         bar.update(1)
@@ -348,7 +354,8 @@ def collect_metaworld(
 ) -> dict[str, Any]:
     """Record ``episodes_per_task`` successful expert episodes of every task into the store ``out``.
 
-    Returns the summary of :func:`write_episodes` plus ``wall_s``.
+    Returns the summary of :func:`write_episodes` plus ``wall_s`` and ``expert_attempts``
+    (``{task: {"tried": n, "failed": n}}``: the scripted expert's rollouts, failed ones dropped).
     """
     cfg = CollectConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, seed=seed, workers=workers,
                         env=env or MetaWorldEnvConfig(), post_success_steps=post_success_steps)
@@ -356,9 +363,14 @@ def collect_metaworld(
     extra = {"source": "metaworld-scripted-experts", "collect": {
         "tasks": list(cfg.tasks), "episodes_per_task": cfg.episodes_per_task, "seed": cfg.seed,
         "post_success_steps": cfg.post_success_steps,
-        "env": {k: v for k, v in asdict(cfg.env).items() if k != "task"}}}
-    summary = write_episodes(iter_expert_episodes(cfg, progress=progress), out, env_cfg=cfg.env, extra=extra)
+        "env": {k: v for k, v in to_dict(cfg.env).items() if k != "task"}}}
+    attempts: dict[str, dict[str, int]] = {}
+    summary = write_episodes(iter_expert_episodes(cfg, progress=progress, attempts=attempts), out, env_cfg=cfg.env,
+                             extra=extra)
     summary["wall_s"] = time.perf_counter() - t0
-    logger.info("collected %d episodes (%d steps) of %d tasks into %s in %.0f s", summary["episodes"],
-                summary["steps"], len(cfg.tasks), out, summary["wall_s"])
+    summary["expert_attempts"] = attempts
+    tried, failed = sum(a["tried"] for a in attempts.values()), sum(a["failed"] for a in attempts.values())
+    logger.info("collected %d episodes (%d steps) of %d tasks into %s in %.0f s; the scripted expert failed %d of "
+                "%d attempts (dropped)", summary["episodes"], summary["steps"], len(cfg.tasks), out, summary["wall_s"],
+                failed, tried)
     return summary

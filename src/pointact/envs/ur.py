@@ -117,11 +117,10 @@ class URExecutor:
     @classmethod
     def connect(cls, robot_ip: str, gripper: Callable[[bool], None], cfg: URExecutorConfig | None = None) -> URExecutor:
         """Open RTDE control + receive interfaces to the robot at ``robot_ip``."""
-        try:
-            import rtde_control
-            import rtde_receive
-        except ImportError as err:  # pragma: no cover - optional dependency
-            raise ImportError("the UR executor needs ur-rtde: pip install 'pointact[ur]'") from err
+        from pointact.registry import require_extra
+
+        rtde_control = require_extra("rtde_control", "ur", "the UR executor (ur-rtde)")
+        rtde_receive = require_extra("rtde_receive", "ur", "the UR executor (ur-rtde)")
         return cls(rtde_control.RTDEControlInterface(robot_ip), rtde_receive.RTDEReceiveInterface(robot_ip), gripper, cfg)
 
     @property

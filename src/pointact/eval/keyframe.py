@@ -10,18 +10,17 @@ An executor error (a pose outside the workspace, unreachable, timed out) is reco
 episode's :meth:`KeyframeActor.episode_info` and ends the episode as a failure
 (``info["aborted"]``); it never raises out of :meth:`KeyframeActor.act`.
 
-:func:`evaluate_keyframe_policy` runs a classification-head checkpoint on Meta-World tasks with
-:func:`run_actor_episodes` (a minimal lockstep loop over the protocol) and reports success with 95%
-intervals, keyframes per episode and executor failures; GIFs draw the predicted target pose and
-its anchor point into the frames.
+:func:`evaluate_keyframe_policy` runs a classification-head checkpoint on Meta-World tasks through
+the shared loop (:func:`pointact.eval.metaworld.evaluate_actor` -> :mod:`pointact.eval.rollout`, the
+results writer :mod:`pointact.eval.results`) and reports success with 95% intervals, keyframes per
+episode and executor failures (:func:`add_keyframe_stats`); GIFs draw the predicted target pose and
+its anchor point into the frames (:meth:`KeyframeActor.annotate_frame`).
 """
 
 from __future__ import annotations
 
-import json
 import logging
-from collections.abc import Callable, Sequence
-from dataclasses import replace
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,18 +28,20 @@ import numpy as np
 
 from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose, MetaWorldExecutor
 from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
-from pointact.eval.metaworld import EvalConfig, evaluate_rollouts, load_env_config
+from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_actor, load_env_config
+from pointact.eval.rollout import EvalProtocol
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "KeyframeActor",
     "KeyposeFn",
+    "add_keyframe_stats",
     "draw_keypose",
     "evaluate_keyframe_policy",
     "expert_keypose_fn",
+    "format_keyframe_table",
     "policy_keypose_fn",
-    "run_actor_episodes",
 ]
 
 #: ``fn(observations) -> (keyposes (B, 7) [xyz, euler, open], anchors (B, 3) metres or None)``.
@@ -121,18 +122,15 @@ class KeyframeActor:
         self._busy = [False] * n  # an executor is moving toward a pose
         self._ended = [False] * n
         self._idle = [0] * n
+        self._steps = [0] * n  # act calls so far (the step a prediction is made at)
         self._info = [{"keyframes": 0, "targets": [], "anchors": [], "target_steps": [], "executor_failures": [],
-                       "aborted": False, "abort_reason": None, "steps": 0} for _ in range(n)]
+                       "aborted": False, "abort_reason": None} for _ in range(n)]
 
     def episode_info(self, env_index: int) -> dict[str, Any]:
         """Per-episode extras: ``keyframes`` (predictions made), ``targets`` ([x, y, z, open] per
         prediction), ``anchors`` (metres), ``target_steps`` (step of each prediction),
         ``executor_failures`` ([{kind, message, keyframe}]), ``aborted`` / ``abort_reason``."""
         return self._info[env_index]
-
-    def end_episode(self, env_index: int) -> None:
-        """The loop finished this slot's episode (success / truncation): no more predictions for it."""
-        self._ended[env_index] = True
 
     def current_target(self, env_index: int) -> tuple[np.ndarray, np.ndarray | None] | None:
         """The last predicted pose ``[x, y, z, open]`` and its anchor ``(3,)`` (for drawing), or None."""
@@ -141,6 +139,11 @@ class KeyframeActor:
             return None
         anchor = np.asarray(info["anchors"][-1]) if info["anchors"] else None
         return np.asarray(info["targets"][-1]), anchor
+
+    def annotate_frame(self, env_index: int, frame: np.ndarray, env: MetaWorldEnv) -> np.ndarray:
+        """A recorded video frame with the current target and its anchor drawn (:func:`draw_keypose`)."""
+        target = self.current_target(env_index)
+        return draw_keypose(frame, env, *target) if target is not None else frame
 
     def act(self, observations: Sequence[dict], envs: Sequence[Any]) -> np.ndarray:
         """``(num_envs, 4)`` float32 low-level actions for this step (ended / aborted slots: hold still)."""
@@ -179,7 +182,7 @@ class KeyframeActor:
             if self._idle[i] >= self.max_idle_predictions:
                 self._abort(i, "idle: the policy keeps predicting the pose the hand is at")
         for i in range(n):
-            self._info[i]["steps"] += 1
+            self._steps[i] += 1
         return np.stack(actions).astype(np.float32)
 
     # ------------------------------------------------------------------ internals
@@ -217,7 +220,7 @@ class KeyframeActor:
             info["keyframes"] += 1
             pose = poses[row]
             info["targets"].append([float(v) for v in pose[:3]] + [float(pose[-1] > 0.5)])
-            info["target_steps"].append(info["steps"])
+            info["target_steps"].append(self._steps[i])
             if anchors is not None:
                 info["anchors"].append([float(v) for v in np.asarray(anchors)[row]])
             if self._executors[i] is None:
@@ -235,47 +238,6 @@ def _state(observations: Sequence[dict], i: int) -> np.ndarray:
     if hasattr(observations, "state"):
         return np.asarray(observations.state(i), np.float64)
     return np.asarray(observations[i]["state"], np.float64)
-
-
-def run_actor_episodes(actor: Any, task: str, seeds: Sequence[int], env_cfg: MetaWorldEnvConfig,
-                       record: int = 0, draw: bool = True) -> list[dict[str, Any]]:
-    """One episode per seed in lockstep, driven by ``actor`` (the rollout actor protocol).
-
-    A stand-in for the shared loop (:mod:`pointact.eval.rollout` where it exists): cameras render
-    only when the actor asks (``env.observe()``) or for recorded episodes (the first
-    ``record``); an episode ends at success, truncation, or when ``actor.episode_info(i)["aborted"]``.
-    Returns per-episode records: ``seed``, ``success``, ``steps``, ``info`` (the actor's extras) and
-    ``frames`` (recorded episodes, with the current target drawn when ``draw``).
-    """
-    envs = [MetaWorldEnv(replace(env_cfg, task=task)) for _ in seeds]
-    try:
-        obs = [env.reset(seed=int(s), render=False)[0] for env, s in zip(envs, seeds)]
-        records = [{"seed": int(s), "success": False, "steps": 0, "frames": [] if i < record else None}
-                   for i, s in enumerate(seeds)]
-        actor.reset(len(envs))
-        active = set(range(len(envs)))
-        while active:
-            actions = actor.act(obs, envs)
-            for i in sorted(active):
-                env, rec = envs[i], records[i]
-                o, _, terminated, truncated, info = env.step(actions[i], render=False)
-                rec["steps"] += 1
-                if rec["frames"] is not None:
-                    frame = env.render_rgb()
-                    target = actor.current_target(i) if draw and hasattr(actor, "current_target") else None
-                    rec["frames"].append(draw_keypose(frame, env, *target) if target is not None else frame)
-                rec["success"] = rec["success"] or bool(info["success"])
-                obs[i] = o
-                if terminated or truncated or actor.episode_info(i).get("aborted"):
-                    active.discard(i)
-                    if hasattr(actor, "end_episode"):
-                        actor.end_episode(i)
-        for i, rec in enumerate(records):
-            rec["info"] = actor.episode_info(i)
-        return records
-    finally:
-        for env in envs:
-            env.close()
 
 
 def draw_keypose(frame: np.ndarray, env: MetaWorldEnv, pose: np.ndarray, anchor: np.ndarray | None,
@@ -301,61 +263,56 @@ def draw_keypose(frame: np.ndarray, env: MetaWorldEnv, pose: np.ndarray, anchor:
     return out
 
 
-def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str], episodes_per_task: int = 20, *,
+def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
+                             protocol: EvalProtocol = METAWORLD_PROTOCOL, *, env: MetaWorldEnvConfig | None = None,
                              out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
-                             max_keyframes: int = 12, **overrides: Any) -> dict[str, Any]:
-    """Evaluate a classification-head checkpoint with keyframe control on Meta-World.
+                             max_keyframes: int = 12) -> dict[str, Any]:
+    """Evaluate a classification-head checkpoint with keyframe control on Meta-World under ``protocol``.
 
-    ``overrides`` are :class:`pointact.eval.metaworld.EvalConfig` fields (``seed``, ``batch_envs``,
-    ``videos_per_task``, ``env``, ``max_episode_steps``). Results (also ``results.json`` in
-    ``out_dir``): per task the success stats with a 95% Wilson interval, ``keyframes_per_episode``,
-    ``executor_failures`` (counts by kind), ``aborted``; ``success.png`` and GIFs in ``videos/``.
+    ``env`` defaults to the checkpoint's training env settings (:func:`load_env_config`). Results
+    (:func:`pointact.eval.metaworld.evaluate_actor`, also ``results.json`` in ``out_dir``): per task
+    the success stats with a 95% Wilson interval plus :func:`add_keyframe_stats`; per episode
+    (``episodes``) the actor's :meth:`KeyframeActor.episode_info`; ``success.png`` and GIFs in ``videos/``.
     """
     from pointact.data.processor import load_checkpoint_policy
+    from pointact.eval.results import write_results
 
     path = Path(checkpoint)
     model = load_checkpoint_policy(path, device=device)
-    env_cfg = overrides.pop("env", None) or load_env_config(path)
-    if "max_episode_steps" in overrides:
-        env_cfg = replace(env_cfg, max_episode_steps=overrides.pop("max_episode_steps"))
+    env_cfg = env or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env")
-    cfg = EvalConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, env=env_cfg,
-                     out_dir=str(out_dir) if out_dir is not None else None, **overrides)
     actor = KeyframeActor(policy_keypose_fn(model), max_keyframes=max_keyframes)
-    results = evaluate_actor(actor, cfg, progress=progress, label="pointact-keyframe")
-    results["checkpoint"] = str(path)
-    if cfg.out_dir:
-        (Path(cfg.out_dir) / "results.json").write_text(json.dumps(results, indent=2))
-    return results
-
-
-def evaluate_actor(actor: Any, cfg: EvalConfig, progress: bool = True, label: str = "keyframe") -> dict[str, Any]:
-    """Evaluate a rollout actor on ``cfg.tasks`` (:func:`pointact.eval.metaworld.evaluate_rollouts` over
-    :func:`run_actor_episodes`), with keyframes per episode and executor failures per task."""
-
-    def rollout(task: str, seeds: list[int], record: int) -> list[dict[str, Any]]:
-        return run_actor_episodes(actor, task, seeds, cfg.env, record)
-
-    def task_extra(records: list[dict[str, Any]]) -> dict[str, Any]:
-        failures: dict[str, int] = {}
-        for r in records:
-            for f in r["info"]["executor_failures"]:
-                failures[f["kind"]] = failures.get(f["kind"], 0) + 1
-        kpe = [int(r["info"]["keyframes"]) for r in records]
-        return {
-            "keyframes_per_episode": kpe,
-            "mean_keyframes": float(np.mean(kpe)),
-            "executor_failures": failures,
-            "aborted": [r["info"]["abort_reason"] for r in records],
-            "executor_failure_messages": [[f["message"] for f in r["info"]["executor_failures"]] for r in records],
-            "targets": [r["info"]["targets"] for r in records],
-        }
-
-    results = evaluate_rollouts(rollout, cfg, progress=progress, label=label, task_extra=task_extra,
-                                extra={"control": "keyframe"})
+    results = evaluate_actor(actor, tasks, protocol, env=env_cfg, out_dir=out_dir, progress=progress,
+                             label="pointact-keyframe", control="keyframe", max_keyframes=max_keyframes,
+                             checkpoint=str(path))
+    add_keyframe_stats(results)
     for task, r in results["tasks"].items():
         logger.info("%s: %.1f keyframes/episode, executor failures %s", task, r["mean_keyframes"],
                     r["executor_failures"] or "none")
+    if out_dir is not None:
+        write_results(results, out_dir, chart=False)  # the chart is drawn; results.json gets the keyframe stats
+    return results
+
+
+def add_keyframe_stats(results: dict[str, Any]) -> dict[str, Any]:
+    """Per task of a keyframe evaluation's ``results`` (in place, from its ``episodes``):
+    ``keyframes_per_episode``, ``mean_keyframes``, ``executor_failures`` (counts by kind) and
+    ``aborted`` (each episode's abort reason or None)."""
+    by_task: dict[str, list[Mapping[str, Any]]] = {}
+    for e in results["episodes"]:
+        by_task.setdefault(str(e["task"]), []).append(e)
+    for task, episodes in by_task.items():
+        failures: dict[str, int] = {}
+        for e in episodes:
+            for f in e["executor_failures"]:
+                failures[f["kind"]] = failures.get(f["kind"], 0) + 1
+        kpe = [int(e["keyframes"]) for e in episodes]
+        results["tasks"][task].update({
+            "keyframes_per_episode": kpe,
+            "mean_keyframes": float(np.mean(kpe)),
+            "executor_failures": failures,
+            "aborted": [e["abort_reason"] for e in episodes],
+        })
     return results
 
 

@@ -26,13 +26,16 @@ Layout (one folder per policy, as in LeRobot): ``config.py`` (``PolicyConfig``, 
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
-from pointact.policy.config import POLICY_CONFIGS, PolicyConfig, policy_config_from_dict
+from pointact.policy.config import (
+    POLICY_CONFIGS,
+    PolicyConfig,
+    policy_config_from_dict,
+    register_policy_config,
+)
 from pointact.policy.eo1.configuration_eo1 import EO1Config
 from pointact.policy.gr00t.configuration_gr00t import Gr00tConfig
 from pointact.policy.pointact.configuration_pointact import ClassificationConfig, PointACTConfig
+from pointact.registry import lazy_exports
 
 __all__ = [
     "POLICY_CONFIGS",
@@ -48,6 +51,8 @@ __all__ = [
     "load_policy",
     "make_policy",
     "policy_config_from_dict",
+    "register_policy",
+    "register_policy_config",
 ]
 
 _LAZY = {
@@ -57,10 +62,7 @@ _LAZY = {
     "EO1Policy": "pointact.policy.eo1.modeling_eo1",
     "make_policy": "pointact.policy.factory",
     "load_policy": "pointact.policy.factory",
+    "register_policy": "pointact.policy.factory",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'pointact.policy' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)

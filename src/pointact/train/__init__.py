@@ -2,14 +2,14 @@
 
 Public API: ``TrainConfig``, ``OptimConfig``, ``ScheduleConfig`` (torch-free configs);
 ``get_config(name, overrides)``, ``list_experiments()``, ``EXPERIMENTS`` (the registry);
-``apply_overrides``; ``train(cfg, ...) -> TrainResult``; ``CheckpointError``.
+``apply_overrides``; ``train(cfg, ...) -> TrainResult`` (``Trainer(cfg, ...).run()``, the loop in parts);
+``TrainablePolicy`` (what the trainer needs from a policy); ``CheckpointError``.
 Names load lazily: ``from pointact.train import TrainConfig`` imports no torch.
 """
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from pointact.registry import lazy_exports
 
 _WHERE = {
     "TrainConfig": "config",
@@ -20,6 +20,8 @@ _WHERE = {
     "EXPERIMENTS": "experiments",
     "apply_overrides": "overrides",
     "train": "trainer",
+    "Trainer": "trainer",
+    "TrainablePolicy": "protocol",
     "TrainResult": "trainer",
     "EvalFn": "trainer",
     "CheckpointError": "checkpoint",
@@ -27,11 +29,4 @@ _WHERE = {
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str) -> Any:
-    mod = _WHERE.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'pointact.train' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"pointact.train.{mod}"), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

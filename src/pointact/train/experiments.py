@@ -28,10 +28,10 @@ Choices the paper leaves open are marked "ours": the step count within 20k-50k p
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from pointact.registry import Registry
 from pointact.train.config import OptimConfig, ScheduleConfig, TrainConfig
 from pointact.train.overrides import apply_overrides
 
@@ -54,23 +54,23 @@ class Experiment:
     factory: Callable[[], TrainConfig]
 
 
-EXPERIMENTS: dict[str, Experiment] = {}
+EXPERIMENTS: Registry[Experiment] = Registry(
+    "experiment", hint="see `pointact train --list` for all names (another package's: set POINTACT_PLUGINS=<its module>)",
+    list_names=False)
 
 
 def register(name: str, description: str) -> Callable[[Callable[[], TrainConfig]], Callable[[], TrainConfig]]:
     """Decorator: register ``factory`` (no arguments -> a fresh :class:`TrainConfig`) under ``name``."""
 
     def wrap(factory: Callable[[], TrainConfig]) -> Callable[[], TrainConfig]:
-        if name in EXPERIMENTS:
-            raise ValueError(f"experiment {name!r} is registered twice")
-        EXPERIMENTS[name] = Experiment(name, description, factory)
+        EXPERIMENTS.register(name, Experiment(name, description, factory))
         return factory
 
     return wrap
 
 
 def list_experiments() -> list[Experiment]:
-    return [EXPERIMENTS[k] for k in sorted(EXPERIMENTS)]
+    return EXPERIMENTS.values()
 
 
 def get_config(name: str, overrides: dict[str, str] | list[str] | None = None) -> TrainConfig:
@@ -78,11 +78,7 @@ def get_config(name: str, overrides: dict[str, str] | list[str] | None = None) -
 
     An unknown name raises ``ValueError`` listing the nearest names.
     """
-    if name not in EXPERIMENTS:
-        close = difflib.get_close_matches(name, list(EXPERIMENTS), n=3, cutoff=0.4)
-        hint = f"did you mean {', '.join(repr(c) for c in close)}? " if close else ""
-        raise ValueError(f"unknown experiment {name!r}; {hint}see `pointact train --list` for all names")
-    cfg = EXPERIMENTS[name].factory()
+    cfg = EXPERIMENTS.get(name).factory()
     if overrides:
         cfg = apply_overrides(cfg, overrides)
     return cfg
@@ -368,7 +364,7 @@ def metaworld_demo() -> TrainConfig:
         global_batch_size=16,
         num_workers=1,
         mixed_precision="no",  # fp32 is faster than bf16 autocast on most CPUs
-        vlm_cache_dir="outputs/demo/vlm_cache",
+        vlm_cache_dir="{run_dir}/vlm_cache",  # the run's own (pointact demo passes <out>/vlm_cache)
         log_every=25,
         ckpt_every=250,
         eval_every=0,

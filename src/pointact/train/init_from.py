@@ -30,7 +30,8 @@ from typing import Any
 
 from torch import nn
 
-from pointact.data.config import strip_type_tags
+from pointact.config_io import from_dict, to_dict
+from pointact.data.transforms import StateActionLayout
 from pointact.train.config import diff_dicts
 
 log = logging.getLogger(__name__)
@@ -101,13 +102,14 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def _layout(train_config: dict[str, Any] | None, part: str) -> Any:
-    """``data.layout.<part>`` of a serialised TrainConfig (type tags stripped), or None when unknown."""
+    """``data.layout.<part>`` of a serialised TrainConfig (in today's JSON form, whichever version wrote it),
+    or None when unknown."""
     if not train_config:
         return None
     layout = (train_config.get("data") or {}).get("layout")
     if not isinstance(layout, dict):
         return None
-    return strip_type_tags(layout.get(part, []))
+    return to_dict(from_dict(StateActionLayout, layout))[part]
 
 
 def _group_of(key: str, groups: dict[str, tuple[str, ...]]) -> str:
@@ -140,9 +142,7 @@ def init_from_checkpoint(
     Raises:
         InitFromError: not a checkpoint, another policy type, or an expert that does not fit.
     """
-    from safetensors.torch import load_file
-
-    from pointact.policy.base import CONFIG_NAME, VLM_PREFIX, WEIGHTS_NAME
+    from pointact.policy.base import CONFIG_NAME, VLM_PREFIX, WEIGHTS_NAME, read_checkpoint_weights
 
     d = Path(directory)
     src_cfg = _read_json(d / CONFIG_NAME)
@@ -177,7 +177,10 @@ def init_from_checkpoint(
     else:
         diffs += diff_dicts(vlm_src, vlm_dst, "policy.vlm")
 
-    sd = load_file(str(d / WEIGHTS_NAME))
+    try:
+        sd = read_checkpoint_weights(d)
+    except ValueError as exc:
+        raise InitFromError(f"--init_from {d}: {exc}") from exc
     own = policy.state_dict()
     skip_vlm = bool(getattr(policy, "vlm_frozen", False))
     missing = [k for k in own if k not in sd and _group_of(k, groups) == "expert"
