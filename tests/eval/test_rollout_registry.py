@@ -50,6 +50,37 @@ def test_envs_ending_at_different_steps_keep_their_own_chunk_queues():
     np.testing.assert_allclose(moved_y, [0.02 * (0.1 * 2 + 0.2), 0.02 * (0.1 * 2 + 0.2 * 2 + 0.3)], atol=1e-6)
 
 
+class AbortAfter:
+    """Moves every hand along +x; aborts env 0's episode after ``abort_at`` of its steps."""
+
+    def __init__(self, abort_at: int) -> None:
+        self.abort_at = abort_at
+
+    def reset(self, num_envs: int) -> None:
+        self.steps = [0] * num_envs
+        self.info = [{"aborted": False, "abort_reason": None} for _ in range(num_envs)]
+
+    def act(self, observations, envs):
+        for i in observations.active:
+            self.steps[i] += 1
+            if i == 0 and self.steps[i] == self.abort_at:
+                self.info[i] = {"aborted": True, "abort_reason": "executor: unreachable"}
+        return np.tile(np.array([1.0, 0.0, 0.0], np.float32), (len(envs), 1))
+
+    def episode_info(self, env_index: int):
+        return self.info[env_index]
+
+
+def test_an_actor_ends_an_episode_early_as_a_failure_with_its_reason():
+    envs = [ToyReachEnv("far", limit=8), ToyReachEnv("far", limit=8)]
+    records = rollout(envs, [3, 3], AbortAfter(abort_at=3), task="far", max_steps=6)
+    # env 0: the aborting step's action still runs, then the episode ends; env 1 goes on to max_steps
+    assert [r.steps for r in records] == [3, 6] and not records[0].success
+    assert records[0].to_dict()["aborted"] and records[0].info["abort_reason"] == "executor: unreachable"
+    assert not records[1].info["aborted"] and records[1].info["abort_reason"] is None
+    np.testing.assert_allclose(envs[0].hand[0] - envs[1].hand[0], -3 * 0.02, atol=1e-9)  # same start: env 0 stopped moving
+
+
 def test_registry_errors_say_what_to_do():
     with pytest.raises(ValueError, match="did you mean 'toy-reach'"):
         get_env_spec("toy-rech")

@@ -1,7 +1,9 @@
 """``pointact demo`` (= ``make demo``): collect -> train -> evaluate on the embedded Meta-World suite.
 
 The stages live in :mod:`pointact.eval.demo` (``run_demo(DemoConfig(...))`` from Python); this
-module is their command line. Everything goes under ``--out`` (default ``outputs/demo/``). A re-run
+module is their command line. ``--head classification`` runs the keyframe path (the point-anchored
+classification head + a keypoint executor, experiment ``metaworld_demo_keyframe``). Everything goes
+under ``--out`` (default ``outputs/demo/``, ``outputs/demo_keyframe/`` for the keyframe path). A re-run
 reuses the collected store, the finished training run and the evaluation results when their
 settings match; ``--force`` redoes everything.
 """
@@ -11,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pointact.eval.demo import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_MAX_STEPS
+from pointact.eval.demo import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_MAX_STEPS, HEADS
 
 
 def _csv(text: str) -> list[str]:
@@ -19,15 +21,22 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="outputs/demo", help="output directory (default outputs/demo)")
-    parser.add_argument("--tasks", type=_csv, default=None, help="comma-separated Meta-World tasks "
-                        "(default: pick-place, door-open, drawer-open, push, drawer-close, button-press-topdown)")
+    parser.add_argument("--head", choices=HEADS, default="regression",
+                        help="regression: action chunks, closed-loop delta control (experiment metaworld_demo); "
+                             "classification: the point-anchored keyframe head + a keypoint executor "
+                             "(experiment metaworld_demo_keyframe)")
+    parser.add_argument("--out", default=None,
+                        help="output directory (default outputs/demo, outputs/demo_keyframe with --head classification)")
+    parser.add_argument("--tasks", type=_csv, default=None, help="comma-separated Meta-World tasks (default: "
+                        "pick-place, door-open, drawer-open, push, drawer-close, button-press-topdown; with "
+                        "--head classification: pick-place, push, drawer-open, button-press-topdown)")
     parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="expert episodes per task")
     parser.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
                         help=f"eval episodes per task (default {DEFAULT_EVAL_EPISODES}, as pointact eval)")
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the experiment's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
-    parser.add_argument("--experiment", default="metaworld_demo", help="training experiment name")
+    parser.add_argument("--experiment", default=None,
+                        help="training experiment name (default: metaworld_demo, or metaworld_demo_keyframe)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="training config override, repeatable (e.g. --set optim.lr=1e-3)")
     parser.add_argument("--eval-max-steps", type=int, default=DEFAULT_EVAL_MAX_STEPS,
@@ -41,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pointact.eval.demo import DemoConfig, format_demo_report, run_demo
 
-    cfg = DemoConfig(out=args.out, tasks=tuple(args.tasks or ()), episodes=args.episodes,
+    cfg = DemoConfig(head=getattr(args, "head", "regression"), out=args.out, tasks=tuple(args.tasks or ()), episodes=args.episodes,
                      eval_episodes=args.eval_episodes, eval_max_steps=args.eval_max_steps, steps=args.steps,
                      workers=args.workers, experiment=args.experiment, overrides=tuple(args.overrides),
                      videos=args.videos, force=args.force, progress=not args.no_progress)

@@ -26,6 +26,13 @@ from typing import Any
 import numpy as np
 
 from pointact.config_io import to_dict
+from pointact.data.keyframes import keyframe_flags
+from pointact.envs.keyframes import (
+    KEYFRAME_FLAG_KEY,
+    KEYFRAME_POSE_KEY,
+    metaworld_keyframe_poses,
+    metaworld_keyframes,
+)
 from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig, canonical_task_name
 
 logger = logging.getLogger(__name__)
@@ -90,6 +97,8 @@ class CollectConfig:
         workers: worker processes (each owns its simulators and renderer).
         env: camera / image settings of the recorded observations.
         max_attempts_factor: give up on a task after ``factor * episodes_per_task + 5`` seeds.
+        post_success_steps: expert steps recorded after the first success
+            (:func:`record_expert_episode`).
     """
 
     tasks: tuple[str, ...]
@@ -98,6 +107,7 @@ class CollectConfig:
     workers: int = 2
     env: MetaWorldEnvConfig = field(default_factory=MetaWorldEnvConfig)
     max_attempts_factor: float = 3.0
+    post_success_steps: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.tasks, str):
@@ -111,6 +121,8 @@ class CollectConfig:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.post_success_steps < 0:
+            raise ValueError(f"post_success_steps must be >= 0, got {self.post_success_steps}")
         if self.max_attempts_factor < 1.0:
             raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
         last = self.seed + len(self.tasks) * SEED_STRIDE_PER_TASK
@@ -130,8 +142,13 @@ class CollectConfig:
         return iter(range(base, base + self.max_attempts(self.episodes_per_task)))
 
 
-def record_expert_episode(env: MetaWorldEnv, seed: int) -> ExpertEpisode:
-    """Run the scripted expert of ``env.task`` from ``reset(seed)`` until success or time-out."""
+def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int = 0) -> ExpertEpisode:
+    """Run the scripted expert of ``env.task`` from ``reset(seed)`` until success or time-out.
+
+    ``post_success_steps``: keep recording this many expert steps after the first success (the
+    expert goes on toward its goal), so an episode's last frame lies inside the success region
+    rather than on its boundary, which a keyframe policy's last pose is learned from.
+    """
     from metaworld.policies import ENV_POLICY_MAP
 
     expert = ENV_POLICY_MAP[f"{env.task}-v3"]()
@@ -139,14 +156,17 @@ def record_expert_episode(env: MetaWorldEnv, seed: int) -> ExpertEpisode:
     frames: list[dict[str, Any]] = []
     actions: list[np.ndarray] = []
     success = False
+    extra = 0
     while True:
         action = np.clip(expert.get_action(env.expert_obs), -1.0, 1.0).astype(np.float32)
         frames.append(obs)
         actions.append(action)
+        if success:
+            extra += 1
         obs, _, terminated, truncated, step_info = env.step(action)
         if step_info["success"]:
             success = True
-        if terminated or truncated:
+        if truncated or (success and extra >= post_success_steps) or (terminated and not success):
             break
     cams = env.cfg.cameras
     return ExpertEpisode(
@@ -166,11 +186,13 @@ def record_expert_episode(env: MetaWorldEnv, seed: int) -> ExpertEpisode:
 # --------------------------------------------------------------------------- worker processes
 _WORKER_ENVS: dict[str, MetaWorldEnv] = {}
 _WORKER_ENV_CFG: dict[str, Any] = {}
+_WORKER_POST_SUCCESS = [0]
 
 
-def _init_worker(env_cfg: dict[str, Any]) -> None:
+def _init_worker(env_cfg: dict[str, Any], post_success_steps: int = 0) -> None:
     _WORKER_ENV_CFG.clear()
     _WORKER_ENV_CFG.update(env_cfg)
+    _WORKER_POST_SUCCESS[0] = int(post_success_steps)
     try:
         import torch
 
@@ -185,7 +207,7 @@ def _worker_episode(job: tuple[str, int]) -> ExpertEpisode:
     if env is None:
         env = MetaWorldEnv(MetaWorldEnvConfig(**{**_WORKER_ENV_CFG, "task": task}))
         _WORKER_ENVS[task] = env
-    return record_expert_episode(env, seed)
+    return record_expert_episode(env, seed, _WORKER_POST_SUCCESS[0])
 
 
 def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
@@ -204,7 +226,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
     bar = tqdm(total=total, desc="collect metaworld", unit="ep", disable=not progress)
     try:
         if cfg.workers == 1:
-            _init_worker(env_cfg)
+            _init_worker(env_cfg, cfg.post_success_steps)
             try:
                 for ti, task in enumerate(cfg.tasks):
                     yield from _task_episodes(task, cfg.task_seeds(ti), n, map, _worker_episode, bar, attempts)
@@ -213,7 +235,7 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
             return
         ctx = mp.get_context("spawn")  # fresh processes: no inherited OpenGL / torch thread state
         with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(env_cfg,)) as pool:
+                                 initargs=(env_cfg, cfg.post_success_steps)) as pool:
             for ti, task in enumerate(cfg.tasks):
                 yield from _task_episodes(task, cfg.task_seeds(ti), n, _pool_map(pool, cfg.workers),
                                           _worker_episode, bar, attempts)
@@ -278,9 +300,11 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
                    extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Append episodes to the episode store at ``out`` (created if missing); returns a summary.
 
-    Every episode records its ``task``, ``seed``, ``instruction`` and ``success``; frames hold the
-    raw observation (images, depths in millimetres on disk, K_cam, T_world_cam, state) and the
-    expert's ``action``.
+    Every episode records its ``task``, ``seed``, ``instruction``, ``success`` and (in ``info``) its
+    keyframes; frames hold the raw observation (images, depths in millimetres on disk, K_cam,
+    T_world_cam, state), the expert's ``action`` and the keyframe extras of
+    :mod:`pointact.envs.keyframes`: ``extra/keyframe`` (bool (1,)) and ``extra/keyframe_pose``
+    (float32 (7,) ``[hand xyz, 0, 0, 0, open]``, the classification head's target).
     """
     from pointact.data.store import EpisodeWriter, StoreMetadata
 
@@ -304,8 +328,12 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
     with EpisodeWriter(out, metadata) as writer:
         for ep in episodes:
             frames = [ep.observation(t) for t in range(ep.length)]
+            keyframes = metaworld_keyframes(ep.state, ep.action)
+            flags = keyframe_flags(ep.length, keyframes)
+            poses = metaworld_keyframe_poses(ep.state, ep.action)
+            extras = [{KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]} for t in range(ep.length)]
             writer.add_episode(frames, ep.action, ep.instruction, success=ep.success, task=ep.task,
-                               seed=ep.seed, info={"env": "metaworld"})
+                               seed=ep.seed, extras=extras, info={"env": "metaworld", "keyframes": keyframes})
             per_task[ep.task] = per_task.get(ep.task, 0) + 1
             seeds.setdefault(ep.task, []).append(ep.seed)
             steps += ep.length
@@ -322,6 +350,7 @@ def collect_metaworld(
     *,
     env: MetaWorldEnvConfig | None = None,
     progress: bool = True,
+    post_success_steps: int = 0,
 ) -> dict[str, Any]:
     """Record ``episodes_per_task`` successful expert episodes of every task into the store ``out``.
 
@@ -329,10 +358,11 @@ def collect_metaworld(
     (``{task: {"tried": n, "failed": n}}``: the scripted expert's rollouts, failed ones dropped).
     """
     cfg = CollectConfig(tasks=tuple(tasks), episodes_per_task=episodes_per_task, seed=seed, workers=workers,
-                        env=env or MetaWorldEnvConfig())
+                        env=env or MetaWorldEnvConfig(), post_success_steps=post_success_steps)
     t0 = time.perf_counter()
     extra = {"source": "metaworld-scripted-experts", "collect": {
         "tasks": list(cfg.tasks), "episodes_per_task": cfg.episodes_per_task, "seed": cfg.seed,
+        "post_success_steps": cfg.post_success_steps,
         "env": {k: v for k, v in to_dict(cfg.env).items() if k != "task"}}}
     attempts: dict[str, dict[str, int]] = {}
     summary = write_episodes(iter_expert_episodes(cfg, progress=progress, attempts=attempts), out, env_cfg=cfg.env,

@@ -6,6 +6,12 @@
    policy learns from points + state),
 3. :func:`stage_eval`: unseen seeds, the success table, chart and videos.
 
+``DemoConfig(head="classification")`` (``pointact demo --head classification``) runs the keyframe
+path instead: the collected episodes carry their keyframes (:mod:`pointact.envs.keyframes`),
+``metaworld_demo_keyframe`` trains the point-anchored classification head on next-keyframe poses,
+and the evaluation drives a keypoint executor with its predictions (:mod:`pointact.eval.keyframe`),
+reporting keyframes per episode and executor failures.
+
 :func:`run_demo` runs the three for a :class:`DemoConfig` and returns a :class:`DemoResult`;
 :func:`format_demo_report` is what ``pointact demo`` prints. Everything goes under
 ``DemoConfig.out``. A re-run reuses the collected store, the finished training run and the
@@ -35,7 +41,7 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DemoConfig", "DemoResult", "demo_env_config", "demo_train_config", "format_demo_report", "run_demo",
+__all__ = ["HEADS", "DemoConfig", "DemoResult", "demo_env_config", "demo_train_config", "format_demo_report", "run_demo",
            "stage_collect", "stage_eval", "stage_train"]
 
 #: Successful expert episodes collected per task.
@@ -43,6 +49,12 @@ DEFAULT_EPISODES = 25
 #: Evaluation episodes per task and step limit: the Meta-World protocol ``pointact eval`` uses too.
 DEFAULT_EVAL_EPISODES = METAWORLD_PROTOCOL.episodes_per_task
 DEFAULT_EVAL_MAX_STEPS = METAWORLD_PROTOCOL.max_steps
+#: Expert steps recorded past the first success for the keyframe path: the last keyframe pose is
+#: then inside the success region, not on its boundary (the experts stop at the first success).
+KEYFRAME_POST_SUCCESS_STEPS = 8
+#: ``DemoConfig.head`` choices -> (default experiment, default output directory).
+HEADS = {"regression": ("metaworld_demo", "outputs/demo"),
+         "classification": ("metaworld_demo_keyframe", "outputs/demo_keyframe")}
 
 
 @dataclass(frozen=True)
@@ -50,32 +62,53 @@ class DemoConfig(JsonConfig):
     """One demo run.
 
     Attributes:
-        out: output directory (store, training run, evaluation).
-        tasks: Meta-World tasks; ``()`` = :data:`pointact.envs.metaworld.DEMO_TASKS`.
+        head: ``"regression"`` (action chunks, closed-loop delta control) or ``"classification"``
+            (the point-anchored keyframe head + a keypoint executor); picks the defaults of
+            ``out`` / ``experiment`` / ``tasks`` (:data:`HEADS`).
+        out: output directory (store, training run, evaluation); ``None`` = the head's
+            (``outputs/demo``, ``outputs/demo_keyframe``).
+        tasks: Meta-World tasks; ``()`` = :data:`pointact.envs.metaworld.DEMO_TASKS`
+            (classification: :data:`pointact.train.experiments.KEYFRAME_DEMO_TASKS`).
         episodes: successful expert episodes collected per task.
         eval_episodes: evaluation episodes per task (unseen seeds).
         eval_max_steps: evaluation step limit per episode.
         steps: training steps; ``None`` = the experiment's.
         workers: collection worker processes.
-        experiment: training experiment name (``pointact train --list``).
+        experiment: training experiment name (``pointact train --list``); ``None`` = the head's
+            (``metaworld_demo``, ``metaworld_demo_keyframe``).
         overrides: training config overrides, ``"key=value"`` items.
         videos: rollout GIFs per task.
         force: redo collection, training and evaluation.
         progress: progress bars.
     """
 
-    out: str = "outputs/demo"
+    head: str = "regression"
+    out: str | None = None
     tasks: tuple[str, ...] = ()
     episodes: int = DEFAULT_EPISODES
     eval_episodes: int = DEFAULT_EVAL_EPISODES
     eval_max_steps: int = DEFAULT_EVAL_MAX_STEPS
     steps: int | None = None
     workers: int = 2
-    experiment: str = "metaworld_demo"
+    experiment: str | None = None
     overrides: tuple[str, ...] = ()
     videos: int = 1
     force: bool = False
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.head not in HEADS:
+            raise ValueError(f"DemoConfig.head must be one of {sorted(HEADS)}, got {self.head!r}")
+
+    @property
+    def out_dir(self) -> Path:
+        """``out``, or the head's default directory."""
+        return Path(self.out or HEADS[self.head][1])
+
+    @property
+    def experiment_name(self) -> str:
+        """``experiment``, or the head's default experiment."""
+        return self.experiment or HEADS[self.head][0]
 
 
 @dataclass
@@ -87,6 +120,7 @@ class DemoResult:
     checkpoint: Path
     out: Path
     timings: dict[str, float] = field(default_factory=dict)
+    head: str = "regression"
 
 
 def demo_env_config():
@@ -104,8 +138,11 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, force: bool,
-                  progress: bool) -> dict[str, Any]:
-    """Collect unless a complete store with the same tasks / episode count exists."""
+                  progress: bool, post_success_steps: int = 0) -> dict[str, Any]:
+    """Collect unless a complete store with the same tasks / episode count exists.
+
+    ``post_success_steps``: expert steps recorded past the first success (the keyframe path).
+    """
     from pointact.config_io import to_dict
     from pointact.envs.collect import collect_metaworld
 
@@ -114,13 +151,16 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
     env_cfg = demo_env_config()
     # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
     want = json.loads(json.dumps({"tasks": tasks, "episodes_per_task": episodes, "env": to_dict(env_cfg)}))
+    if post_success_steps:
+        want["post_success_steps"] = post_success_steps
     done = _read_json(marker)
     if not force and done and done.get("request") == want and store.is_dir():
         logger.info("reusing %d collected episodes in %s (--force to re-collect)", done["episodes"], store)
         return done
     if store.exists():
         shutil.rmtree(store)
-    summary = collect_metaworld(tasks, episodes, store, workers=workers, seed=0, env=env_cfg, progress=progress)
+    summary = collect_metaworld(tasks, episodes, store, workers=workers, seed=0, env=env_cfg, progress=progress,
+                                post_success_steps=post_success_steps)
     summary["request"] = want
     marker.write_text(json.dumps(summary, indent=2))
     return summary
@@ -180,9 +220,10 @@ def stage_train(cfg, force: bool, progress: bool = True) -> Path:
 
 
 def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,
-               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS) -> dict[str, Any]:
+               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS, head: str = "regression") -> dict[str, Any]:
     """Evaluate under the Meta-World protocol (``episodes`` / ``max_steps`` / ``videos`` replaced)
-    unless ``out/eval`` holds the results of the same request."""
+    unless ``out/eval`` holds the results of the same request: closed-loop chunks (regression
+    head) or keyframe control (classification head, :mod:`pointact.eval.keyframe`)."""
     from pointact.eval.metaworld import evaluate_metaworld
 
     protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=episodes, videos_per_task=videos,
@@ -191,12 +232,20 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
     weights = checkpoint / "model.safetensors"
     stamp = {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0,
              "tasks": tasks, "episodes": episodes, "max_steps": max_steps}
+    if head != "regression":
+        stamp["head"] = head
     prev = _read_json(eval_dir / "results.json")
     if not force and prev and prev.get("demo_stamp") == stamp:
         logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
         return prev
-    results = evaluate_metaworld(checkpoint, tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
-                                 progress=progress)
+    if head == "classification":
+        from pointact.eval.keyframe import evaluate_keyframe_policy
+
+        results = evaluate_keyframe_policy(checkpoint, tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
+                                           progress=progress)
+    else:
+        results = evaluate_metaworld(checkpoint, tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
+                                     progress=progress)
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
     return results
@@ -205,31 +254,35 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
 def run_demo(cfg: DemoConfig) -> DemoResult:
     """Collect, train and evaluate (reusing finished stages); writes ``demo_timings.json`` under ``cfg.out``."""
     from pointact.envs.metaworld import DEMO_TASKS, canonical_task_name
+    from pointact.train.experiments import KEYFRAME_DEMO_TASKS
 
     t0 = time.perf_counter()
-    out = Path(cfg.out)
+    out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    tasks = [canonical_task_name(t) for t in (cfg.tasks or DEMO_TASKS)]
+    keyframe = cfg.head == "classification"
+    tasks = [canonical_task_name(t) for t in (cfg.tasks or (KEYFRAME_DEMO_TASKS if keyframe else DEMO_TASKS))]
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
-    collected = stage_collect(out, tasks, cfg.episodes, cfg.workers, cfg.force, cfg.progress)
+    collected = stage_collect(out, tasks, cfg.episodes, cfg.workers, cfg.force, cfg.progress,
+                              KEYFRAME_POST_SUCCESS_STEPS if keyframe else 0)
     timings["collect_s"] = time.perf_counter() - t
     logger.info("[1/3] demonstrations: %d episodes, %d steps", collected["episodes"], collected["steps"])
 
     t = time.perf_counter()
-    train_cfg = demo_train_config(out, out / "episodes", cfg.experiment, cfg.overrides, cfg.steps)
+    train_cfg = demo_train_config(out, out / "episodes", cfg.experiment_name, cfg.overrides, cfg.steps)
     checkpoint = stage_train(train_cfg, cfg.force, cfg.progress)
     timings["train_s"] = time.perf_counter() - t
     logger.info("[2/3] policy: %s", checkpoint)
 
     t = time.perf_counter()
     results = stage_eval(checkpoint, out, tasks, cfg.eval_episodes, cfg.videos, cfg.force, cfg.progress,
-                         cfg.eval_max_steps)
+                         cfg.eval_max_steps, head=cfg.head)
     timings["eval_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     (out / "demo_timings.json").write_text(json.dumps(timings, indent=2))
-    return DemoResult(tasks=tasks, results=results, checkpoint=checkpoint, out=out, timings=timings)
+    return DemoResult(tasks=tasks, results=results, checkpoint=checkpoint, out=out, timings=timings,
+                      head=cfg.head)
 
 
 def format_demo_report(result: DemoResult, eval_episodes: int) -> str:
@@ -237,10 +290,16 @@ def format_demo_report(result: DemoResult, eval_episodes: int) -> str:
     from pointact.eval.results import format_results_table
 
     t, out = result.timings, result.out
+    if result.head == "classification":
+        from pointact.eval.keyframe import format_keyframe_table
+
+        head, table = ", classification head", format_keyframe_table(result.results)
+    else:  # the regression demo's report as before
+        head, table = "", format_results_table(result.results)
     return "\n".join([
         "",
-        f"PointACT demo on Meta-World ({len(result.tasks)} tasks, {eval_episodes} unseen-seed episodes each)",
-        format_results_table(result.results),
+        f"PointACT demo on Meta-World{head} ({len(result.tasks)} tasks, {eval_episodes} unseen-seed episodes each)",
+        table,
         f"wall time: collect {t['collect_s']:.0f} s, train {t['train_s']:.0f} s, "
         f"eval {t['eval_s']:.0f} s, total {t['total_s'] / 60:.1f} min (reused stages count ~0)",
         f"chart:   {result.results.get('chart')}",

@@ -21,7 +21,12 @@ An **actor** decides every low-level action of every environment:
   the environment itself (experts read privileged state from it; a keypoint executor may read
   the hand pose).
 - ``episode_info(env_index)`` after the episode: extra fields of that episode's record (may be
-  ``{}``), e.g. the number of chunks or keyframes predicted.
+  ``{}``), e.g. the number of chunks or keyframes predicted. The loop also reads it after every
+  step: an actor ends an episode early, as a failure, by setting ``episode_info(i)["aborted"]``
+  (e.g. its executor could not reach a pose) and says why in ``"abort_reason"``; both stay in the
+  record (that step's action was still executed; success counts only if the goal held by then).
+- optional ``annotate_frame(env_index, frame, env) -> frame``: draws into a recorded video frame
+  (``(H, W, 3)`` uint8), e.g. the predicted target pose.
 
 :class:`ChunkActor` executes action chunks through a policy's own per-env chunk queue
 (``CheckpointPolicy.select_action`` -> ``Policy.select_action``); :class:`ChunkFunctionPolicy`
@@ -244,8 +249,10 @@ def rollout(envs: Sequence[Env], seeds: Sequence[int], actor: Actor, *, task: st
     """One episode per env (env ``i`` reset with ``seeds[i]``), all in lockstep, until every one ended.
 
     An episode ends when the env terminates (success, if it ends episodes there) or truncates
-    (its own limit), or after ``max_steps`` steps. The first ``record_video`` envs keep an RGB
-    frame per step (:meth:`Env.render_rgb`).
+    (its own limit), after ``max_steps`` steps, or when the actor aborts it
+    (``actor.episode_info(i)["aborted"]``, a failure unless the goal already held). The first
+    ``record_video`` envs keep an RGB frame per step (:meth:`Env.render_rgb`, drawn into by the
+    actor's ``annotate_frame`` if it has one).
     """
     if len(envs) != len(seeds) or not envs:
         raise ValueError(f"need one seed per env and at least one env, got {len(envs)} envs, {len(seeds)} seeds")
@@ -253,6 +260,7 @@ def rollout(envs: Sequence[Env], seeds: Sequence[int], actor: Actor, *, task: st
     records = [EpisodeRecord(task=task, seed=int(s), frames=[] if i < record_video else None)
                for i, s in enumerate(seeds)]
     actor.reset(n)
+    annotate = getattr(actor, "annotate_frame", None)
     obs = StepObservations(envs)
     for i, (env, seed) in enumerate(zip(envs, seeds)):
         first, info = env.reset(seed=int(seed), render=False)
@@ -269,10 +277,12 @@ def rollout(envs: Sequence[Env], seeds: Sequence[int], actor: Actor, *, task: st
             o, _, terminated, truncated, info = env.step(actions[i], render=False)
             rec.steps += 1
             if rec.frames is not None:
-                rec.frames.append(env.render_rgb())
+                frame = env.render_rgb()
+                rec.frames.append(annotate(i, frame, env) if annotate is not None else frame)
             if info["success"]:
                 rec.success = True
-            if terminated or truncated or (max_steps is not None and rec.steps >= max_steps):
+            if (terminated or truncated or (max_steps is not None and rec.steps >= max_steps)
+                    or (actor.episode_info(i) or {}).get("aborted")):
                 obs._finish(i)
             else:
                 obs._set(i, o)
