@@ -211,10 +211,30 @@ def _km_points(o: dict) -> None:
     o["points"][:, :3] *= 1000.0  # a cloud spread over a kilometre (|xyz| within the schema's bound)
 
 
+def _depth_in_millimetres(o: dict) -> None:
+    o["depths"][CAMERAS[0]] = o["depths"][CAMERAS[0]] * 1000.0  # a RealSense's raw z16 values given as metres
+
+
+def _intrinsics_of_640x480(o: dict) -> None:
+    from pointact.geometry import make_intrinsics
+
+    o["K_cam"][CAMERAS[0]] = make_intrinsics(600.0, 600.0, 319.5, 239.5)  # the device's K, the image resized
+
+
+def _reflected_pose(o: dict) -> None:
+    T = np.array(o["T_world_cam"][CAMERAS[0]], np.float32)
+    T[:3, 2] *= -1  # z axis flipped alone (det R = -1): camera axes left unconverted
+    o["T_world_cam"][CAMERAS[0]] = T
+
+
 @pytest.mark.parametrize(
     ("use_points", "mutate", "message"),
-    [(True, _km_points, "more than 65535 grid cells"), (False, _far_depth, "point cloud is empty")],
-    ids=["points-over-a-km", "no-point-survives-the-recipe"],
+    [(True, _km_points, "more than 65535 grid cells"), (False, _far_depth, "point cloud is empty"),
+     # the three camera mistakes of docs/real_depth.md, each answered with its fix
+     (False, _depth_in_millimetres, r"look like millimetres.*depth_to_metres\(depth, 'mm'\)"),
+     (False, _intrinsics_of_640x480, r"480x640.*scale_intrinsics"),
+     (False, _reflected_pose, r"reflection.*diag\(1, -1, -1\)")],
+    ids=["points-over-a-km", "no-point-survives-the-recipe", "depth-in-mm", "K-of-another-size", "reflected-pose"],
 )
 def test_observations_the_model_cannot_take_are_invalid_requests(served, use_points, mutate, message):
     """What only the checkpoint's recipe rejects still gets the "invalid request" answer (1007), not a

@@ -49,7 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lib.add_argument("hdf5", nargs="+", help="HDF5 files or folders of them (searched for *.hdf5)")
     lib.add_argument("--out", required=True, help="episode store to create or append to")
     lib.add_argument("--suite", default=None, help="spatial|object|goal|10|90 (default: from the folder / task name)")
-    lib.add_argument("--cameras", type=_csv, default=["agentview"], help="comma-separated (agentview,robot0_eye_in_hand)")
+    lib.add_argument("--cameras", type=_csv, default=["agentview"],
+                     help="comma-separated: agentview, robot0_eye_in_hand (the protocol's), frontview, sideview, "
+                          "birdview (extra fixed views, e.g. for `inspect --calib`)")
     lib.add_argument("--image-size", type=int, default=256, help="rendered image size in pixels")
     lib.add_argument("--max-demos", type=int, default=None, help="at most this many demos per file")
     lib.add_argument("--no-model-xml", action="store_true",

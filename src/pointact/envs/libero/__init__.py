@@ -5,6 +5,7 @@ Importing this package needs no simulator; :class:`LiberoEnv` imports LIBERO whe
 
 from pointact.envs.libero.env import (
     CAMERAS,
+    EXTRA_CAMERAS,
     NOOP_ACTION,
     NUM_WAIT_STEPS,
     SUITE_MAX_STEPS,
@@ -21,6 +22,7 @@ from pointact.envs.libero.env import (
 
 __all__ = [
     "CAMERAS",
+    "EXTRA_CAMERAS",
     "NOOP_ACTION",
     "NUM_WAIT_STEPS",
     "SUITES",

@@ -67,8 +67,12 @@ SUITE_MAX_STEPS: dict[str, int] = {
 NUM_WAIT_STEPS = 10
 #: The no-op action: zero deltas, gripper open.
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
-#: Cameras of the LIBERO scenes.
+#: Cameras of the LIBERO scenes (the protocol's two views: fixed agent view, wrist camera).
 CAMERAS = ("agentview", "robot0_eye_in_hand")
+#: Further fixed world cameras that every LIBERO scene defines (front of the table, its side, from
+#: above). Not used by the protocol; they give a recording second and third fixed views, which
+#: the calibration check needs to align a camera with (``docs/real_depth.md``).
+EXTRA_CAMERAS = ("frontview", "sideview", "birdview")
 
 #: Workspace box (metres, world axes). x is relative to the robot base (from the base to 1.3 m in
 #: front of it: the wall behind the robot is dropped), y is absolute (the table is centred on
@@ -164,7 +168,7 @@ class LiberoEnvConfig:
     Attributes:
         suite: ``spatial | object | goal | 10 | 90`` (or the ``libero_*`` name).
         task_id: index of the task in the suite (0..9 for the 10-task suites).
-        cameras: rendered cameras, a subset of :data:`CAMERAS`.
+        cameras: rendered cameras, a subset of :data:`CAMERAS` + :data:`EXTRA_CAMERAS`.
         image_size: images are ``(image_size, image_size)`` pixels (the protocol uses 256).
         render_depth: also render depth (needed for point clouds).
         with_points: add ``points`` (N, 6), the world-frame cloud of :func:`libero_point_cloud_config`.
@@ -194,9 +198,9 @@ class LiberoEnvConfig:
         self.cameras = tuple(self.cameras)
         if not self.cameras:
             raise ValueError("cameras must name at least one camera, e.g. ('agentview',)")
-        bad = [c for c in self.cameras if c not in CAMERAS]
+        bad = [c for c in self.cameras if c not in CAMERAS + EXTRA_CAMERAS]
         if bad:
-            raise ValueError(f"cameras {bad} are not LIBERO cameras; choose from {CAMERAS}")
+            raise ValueError(f"cameras {bad} are not LIBERO cameras; choose from {CAMERAS + EXTRA_CAMERAS}")
         if not 16 <= self.image_size <= 1024:
             raise ValueError(f"image_size must be in [16, 1024] pixels, got {self.image_size}")
         if self.task_id < 0:
@@ -280,7 +284,8 @@ class LiberoEnv:
             self._renderer = mujoco.Renderer(model, self.cfg.image_size, self.cfg.image_size)
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-            self._cam_ids = {c: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in CAMERAS}
+            self._cam_ids = {c: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c)
+                             for c in dict.fromkeys(CAMERAS + self.cfg.cameras)}
             missing = [c for c, i in self._cam_ids.items() if i < 0]
             if missing:
                 raise ValueError(f"cameras {missing} are not in this LIBERO scene; use {CAMERAS}")
@@ -342,7 +347,8 @@ class LiberoEnv:
         """One frame of ``cam``: uint8 (H, W, 3) RGB, or float32 (H, W) depth in metres (0 = nothing hit)."""
         renderer = self._ensure_renderer()
         if cam not in self._cam_ids:
-            raise ValueError(f"camera {cam!r} is not a LIBERO camera; choose from {CAMERAS}")
+            raise ValueError(f"camera {cam!r} is not a rendered camera; choose from {tuple(self._cam_ids)} "
+                             "(LiberoEnvConfig.cameras adds the others)")
         if depth:
             renderer.enable_depth_rendering()
         renderer.update_scene(self.sim.data._data, camera=self._cam_ids[cam])

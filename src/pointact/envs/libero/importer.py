@@ -122,6 +122,20 @@ def task_of_file(path: Path, data_attrs: dict[str, Any], suite: str | None = Non
     )
 
 
+def libero_store_metadata(cameras: Sequence[str], image_size: int, **extra: Any):
+    """The :class:`~pointact.data.store.StoreMetadata` of a store of :class:`LiberoEnv` observations
+    (``cameras`` with depth in millimetres, workspace-cropped, ``image_size`` pixels square, 20 Hz);
+    ``extra`` adds entries to its ``extra`` (e.g. ``replayed_from``)."""
+    from pointact.data.store import StoreMetadata
+
+    cameras = list(cameras)
+    return StoreMetadata(
+        fps=20.0, env="libero", cameras=cameras, image_hw={c: [image_size, image_size] for c in cameras},
+        has_depth=cameras, depth_unit="mm", state_dim=LiberoEnv.state_dim, action_dim=LiberoEnv.action_dim,
+        state_space=STATE_SPACE, action_space=ACTION_SPACE, extra={"cropped_depth": True, **extra},
+    )
+
+
 def import_libero(
     hdf5_paths: Sequence[str | Path],
     dst: str | Path,
@@ -141,7 +155,7 @@ def import_libero(
     h5py = _require_h5py()
     from tqdm import tqdm
 
-    from pointact.data.store import EpisodeStore, EpisodeWriter, StoreMetadata
+    from pointact.data.store import EpisodeStore, EpisodeWriter
 
     paths = [Path(p) for p in hdf5_paths]
     if not paths:
@@ -212,13 +226,7 @@ def import_libero(
                 logger.info("%s: final state fails the goal of %s; filtered out", source, env.task_name)
                 continue
             if writer is None:
-                writer = EpisodeWriter(dst, StoreMetadata(
-                    fps=20.0, env="libero", cameras=list(cameras),
-                    image_hw={c: [image_size, image_size] for c in cameras}, has_depth=list(cameras),
-                    depth_unit="mm", state_dim=LiberoEnv.state_dim, action_dim=LiberoEnv.action_dim,
-                    state_space=STATE_SPACE, action_space=ACTION_SPACE,
-                    extra={"cropped_depth": True, "replayed_from": "hdf5 states"},
-                ))
+                writer = EpisodeWriter(dst, libero_store_metadata(cameras, image_size, replayed_from="hdf5 states"))
             writer.begin_episode(instruction or env.instruction, task=env.task_name, info={
                 "source": source, "suite": suite_name, "task_id": task_id, "file": str(p), "demo": key})
             try:
