@@ -160,7 +160,10 @@ def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     T_a, T_b = np.asarray(T_a, np.float64), np.asarray(T_b, np.float64)
     dt = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
     dR = T_a[:3, :3].T @ T_b[:3, :3]
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0))))
+    # atan2(sin, cos), not arccos(cos): arccos loses small angles (a float32 pose's trace can exceed 3,
+    # which reads as 0 below ~0.03 degrees)
+    sin = 0.5 * np.linalg.norm([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+    ang = float(np.degrees(np.arctan2(sin, (np.trace(dR) - 1) / 2)))
     return dt, ang
 
 
