@@ -88,3 +88,43 @@ def test_bench_robustness_end_to_end_on_a_tiny_checkpoint(tmp_path):
     assert (out / "robustness.png").is_file()
     noisy = json.loads(next(out.glob("*/noise2_ext0cm0deg/results.json")).read_text())
     assert noisy["env"]["sensor_noise"]["axial_sigma_m"] == pytest.approx(0.002)  # the rollouts saw the noise
+    # run again with one more level: the three settings already evaluated are read back, only level 4 runs
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/*/results.json")}
+    rc = main(["bench", "robustness", str(ckpt), "--tasks", "reach", "--eval-episodes", "1", "--eval-max-steps", "8",
+               "--levels", "0,2,4", "--extrinsic", "0:0,3:3", "--out", str(out), "--no-progress"])
+    assert rc == 0 and len(stamps) == 3  # (0, 0) is shared by both axes
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    again = json.loads((out / "robustness.json").read_text())["curves"]
+    assert again[next(iter(again))]["noise"][:2] == curve["noise"]
+    assert next(out.glob("*/noise4_ext0cm0deg/results.json")).is_file()
+    rc = main(["bench", "robustness", str(ckpt), "--tasks", "reach", "--eval-episodes", "1", "--eval-max-steps", "8",
+               "--levels", "0", "--extrinsic", "0:0", "--out", str(out), "--no-progress", "--force"])
+    assert rc == 0
+    clean = next(out.glob("*/noise0_ext0cm0deg/results.json"))
+    assert clean.stat().st_mtime_ns != stamps[clean]  # --force evaluated it again
+
+
+def test_sweep_reuses_only_results_of_the_same_setting_and_weights(tmp_path):
+    import os
+
+    from pointact.envs.metaworld import MetaWorldEnvConfig
+    from pointact.eval.robustness import _reusable
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "model.safetensors").write_bytes(b"weights")
+    cfg = RobustnessConfig(tasks=("reach", "push"), episodes_per_task=3)
+    env = MetaWorldEnvConfig(sensor_noise=SensorNoiseConfig.level(1.0))
+    path = tmp_path / "results.json"
+    # the fields evaluate_metaworld writes that decide what was evaluated
+    written = {"checkpoint": str(ckpt), "env": dataclasses.asdict(env), "episodes_per_task": 3,
+               "first_seed": cfg.seed, "tasks": {"push": {}, "reach": {}}}
+    path.write_text(json.dumps(written))
+    assert _reusable(path, ckpt, env, cfg) is not None
+    assert _reusable(path, ckpt, dataclasses.replace(env, sensor_noise=SensorNoiseConfig.level(2.0)), cfg) is None
+    assert _reusable(path, ckpt, env, dataclasses.replace(cfg, episodes_per_task=4)) is None
+    assert _reusable(path, ckpt, env, RobustnessConfig(tasks=("reach",), episodes_per_task=3)) is None
+    assert _reusable(tmp_path / "missing.json", ckpt, env, cfg) is None
+    later = path.stat().st_mtime + 10
+    os.utime(ckpt / "model.safetensors", (later, later))  # retrained after the evaluation
+    assert _reusable(path, ckpt, env, cfg) is None

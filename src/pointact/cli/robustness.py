@@ -57,7 +57,7 @@ def run_robustness(args: argparse.Namespace) -> int:
                            noise_levels=tuple(args.levels), extrinsic_errors=tuple(args.extrinsic),
                            max_episode_steps=args.eval_max_steps, batch_envs=args.batch_envs)
     res = robustness_sweep(dict(zip(labels, args.checkpoints)), cfg, args.out or "outputs/bench_robustness",
-                           progress=not args.no_progress, device=args.device)
+                           progress=not args.no_progress, device=args.device, force=args.force)
     lines = []
     for label, c in res["curves"].items():
         lines.append(f"{label}  ({c['checkpoint']})")

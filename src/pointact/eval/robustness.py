@@ -72,9 +72,36 @@ def _point(results: dict[str, Any], **key: float) -> dict[str, Any]:
             "trials": o["trials"], "successes": o["successes"], "tasks": {t: r["rate"] for t, r in results["tasks"].items()}}
 
 
+def _reusable(path: Path, ckpt: str | Path, env: Any, cfg: RobustnessConfig) -> dict[str, Any] | None:
+    """The results in ``path`` if they are this setting's evaluation of the current ``ckpt`` weights, else ``None``.
+
+    Same checkpoint directory, written after its weights, same env (sensor model included), tasks,
+    episodes and first seed: the evaluation is deterministic in these, so it would give the same numbers.
+    """
+    if not path.is_file():
+        return None
+    weights = Path(ckpt) / "model.safetensors"
+    if weights.exists() and path.stat().st_mtime < weights.stat().st_mtime:
+        return None
+    try:
+        prev = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    same = (Path(str(prev.get("checkpoint", ""))).resolve() == Path(ckpt).resolve()
+            and prev.get("env") == json.loads(json.dumps(dataclasses.asdict(env)))
+            and prev.get("episodes_per_task") == cfg.episodes_per_task and prev.get("first_seed") == cfg.seed
+            and sorted(prev.get("tasks", {})) == sorted(cfg.tasks))
+    return prev if same else None
+
+
 def robustness_sweep(checkpoints: Mapping[str, str | Path], cfg: RobustnessConfig, out_dir: str | Path,
-                     progress: bool = True, device: str = "cpu") -> dict[str, Any]:
-    """Evaluate every ``checkpoints[label]`` at every setting of ``cfg``; writes JSON and chart in ``out_dir``."""
+                     progress: bool = True, device: str = "cpu", force: bool = False) -> dict[str, Any]:
+    """Evaluate every ``checkpoints[label]`` at every setting of ``cfg``; writes JSON and chart in ``out_dir``.
+
+    A setting whose ``out_dir/<label>/<setting>/results.json`` already holds this evaluation (see
+    :func:`_reusable`) is read back, not re-run (``force``: re-run everything): an interrupted sweep
+    resumes, and adding a checkpoint evaluates only that one.
+    """
     from pointact.eval.metaworld import evaluate_metaworld, load_env_config
     from pointact.geometry.sensor import SensorNoiseConfig
 
@@ -94,6 +121,11 @@ def robustness_sweep(checkpoints: Mapping[str, str | Path], cfg: RobustnessConfi
                 noise = SensorNoiseConfig.level(level, extrinsic_cm=cm, extrinsic_deg=deg)
                 env = dataclasses.replace(base_env, sensor_noise=None if noise.is_off else noise)
                 tag = f"noise{level:g}_ext{cm:g}cm{deg:g}deg"
+                prev = None if force else _reusable(out / label / tag / "results.json", ckpt, env, cfg)
+                if prev is not None:
+                    logger.info("robustness %s: %s reused from %s (--force to re-run)", label, tag, out / label / tag)
+                    cache[key] = prev
+                    return prev
                 logger.info("robustness %s: %s", label, tag)
                 cache[key] = evaluate_metaworld(ckpt, cfg.tasks, cfg.episodes_per_task, out_dir=out / label / tag,
                                                 env=env, videos_per_task=0, progress=progress, device=device,
