@@ -13,7 +13,12 @@ import pytest
 pytest.importorskip("libero.libero")
 pytest.importorskip("scipy")
 
-from pointact.geometry.calibration import CalibrationConfig, CalibrationFrames, calibration_report, pose_difference
+from pointact.geometry.calibration import (
+    CalibrationConfig,
+    CalibrationFrames,
+    calibration_report,
+    pose_difference,
+)
 from pointact.geometry.sensor import SensorNoiseConfig, random_pose_error
 
 pytestmark = pytest.mark.sim
