@@ -36,7 +36,7 @@ def frames(tmp_path_factory):
     path = tmp_path_factory.mktemp("calib") / "libero.zarr"
     writer = EpisodeWriter(path, libero_store_metadata(CAMERAS, 128, recorded_by="test_calibration_libero"))
     try:
-        obs, _ = env.reset(init_state_id=0)
+        obs, _ = env.reset(seed=0)  # LIBERO: the seed is the fixed init state number
         writer.begin_episode(env.instruction, task=env.task_name)
         for k in range(16):  # the hand moves down and sideways, then back up: the arm in different places
             action = np.array([0.5 * np.sin(k / 3), 0.6 * np.cos(k / 4), -0.4 if k < 8 else 0.4, 0, 0, 0, -1],
