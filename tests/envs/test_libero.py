@@ -272,6 +272,13 @@ def test_hdf5_import_replays_recorded_states(tmp_path, spatial_env, capsys):
     assert diff.mean() < 1.0
     assert not np.array_equal(ep["images"]["agentview"][0], ep["images"]["agentview"][-1])
     assert (ep["depths"]["agentview"] > 0).mean() > 0.1  # depth kept inside the workspace
+    # keyframes are stored with the episode: the LIBERO rule on the replayed state and the actions
+    from pointact.envs.libero.keyframes import libero_keyframe_poses, libero_keyframes
+
+    assert {"keyframe", "keyframe_pose"} <= set(store.extra_keys())
+    flags = np.asarray(ep["keyframe"]).reshape(-1)
+    assert np.flatnonzero(flags).tolist() == libero_keyframes(ep["state"], ep["action"]) and flags[-1]
+    np.testing.assert_allclose(ep["keyframe_pose"], libero_keyframe_poses(ep["state"], ep["action"]), atol=1e-6)
     # resume through the CLI (a folder argument): nothing is replayed twice, imported or filtered
     from pointact.cli.main import main
 

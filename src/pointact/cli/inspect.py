@@ -81,7 +81,7 @@ def _print_summary(store) -> dict:
 
 
 def _keyframe_summary(store) -> dict | None:
-    """Keyframes of the store's episodes (stored, or computed for Meta-World stores), JSON-friendly."""
+    """Keyframes of the store's episodes (stored, or computed for Meta-World and LIBERO stores), JSON-friendly."""
     from pointact.envs.keyframes import store_keyframes
 
     if store.num_episodes == 0:

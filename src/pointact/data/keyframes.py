@@ -11,15 +11,16 @@ A frame ``i > 0`` is a keyframe when
 When the last two keyframes are adjacent frames, the earlier one is dropped.
 
 Sources differ only in the signals they feed in: RLBench gives the recorded gripper state and joint
-velocities (:mod:`pointact.envs.rlbench.importer`); Meta-World a settled gripper state and the hand's
-Cartesian velocity (:func:`pointact.envs.metaworld_keyframes.metaworld_keyframes`).
+velocities (:mod:`pointact.envs.rlbench.importer`); Meta-World and LIBERO a settled gripper state
+(:func:`settled_gripper_open`) and the hand's Cartesian velocity
+(:func:`pointact.envs.keyframes.metaworld_keyframes`, :func:`pointact.envs.libero.keyframes.libero_keyframes`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["discover_keyframes", "keyframe_flags", "next_keyframe_index"]
+__all__ = ["discover_keyframes", "keyframe_flags", "next_keyframe_index", "settled_gripper_open"]
 
 
 def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None = None,
@@ -67,6 +68,41 @@ def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None =
     if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
         keyframes.pop(-2)
     return keyframes
+
+
+def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed: np.ndarray,
+                         settle_tol: float) -> np.ndarray:
+    """The gripper state ``(T,)`` bool (True = open) at the frame a command takes effect.
+
+    Teleoperators and scripted experts command the gripper while the hand still moves and stop it
+    while the fingers close, so a change of the *commanded* state is moved to the frame where the
+    hand is slowest between the command change and the fingers settling (the opening changing by
+    less than ``settle_tol`` per step): the grasp (or release) pose, which a keypoint executor
+    reaches first and then actuates the gripper at (the PerAct keyframe semantics).
+
+    Args:
+        commanded_open: (T,) bool, the commanded gripper state per frame.
+        opening: (T,) the measured gripper opening (any unit; ``settle_tol`` is in it).
+        speed: (T,) the hand's speed (any unit: only its minimum matters).
+        settle_tol: opening change per step below which the fingers count as settled.
+    """
+    commanded_open = np.asarray(commanded_open, bool).reshape(-1)
+    opening, speed = np.asarray(opening, np.float64).reshape(-1), np.asarray(speed, np.float64).reshape(-1)
+    n = len(commanded_open)
+    if opening.shape != (n,) or speed.shape != (n,):
+        raise ValueError(f"commanded_open, opening and speed must all be (T,), got {n}, {opening.shape}, {speed.shape}")
+    out = commanded_open.copy()
+    changes = np.flatnonzero(commanded_open[1:] != commanded_open[:-1]) + 1
+    for i, tc in enumerate(changes):  # a handful per episode
+        end = int(changes[i + 1]) if i + 1 < len(changes) else n
+        settle = end - 1
+        for t in range(tc + 2, end):  # the fingers need a step to start moving
+            if abs(opening[t] - opening[t - 1]) < settle_tol:
+                settle = t
+                break
+        flip = tc + int(np.argmin(speed[tc : settle + 1]))
+        out[tc:flip] = commanded_open[tc - 1]
+    return out
 
 
 def keyframe_flags(num_frames: int, keyframes: list[int] | np.ndarray) -> np.ndarray:

@@ -9,29 +9,47 @@ arm's control loop drive it the same way:
   e.g. ``outside_workspace``) and plans the motion;
 - ``command(state)`` returns the next low-level command, or ``None`` once the pose is reached and
   the gripper has been actuated; it raises :class:`ExecutorError` (``unreachable``: no progress;
-  ``timeout``: the step limit) when it cannot get there.
+  ``timeout``: the step limit) when it cannot get there;
+- ``hold(state, gripper_open)`` is the command that keeps the robot where it is (a batched loop
+  sends it to environments that wait for a prediction; ``state`` is ``None`` for a slot whose
+  episode has ended, whose command is not sent).
 
 Semantics (PerAct keyframes): the arm moves with the gripper held as it is, and the gripper is
-actuated at the reached pose. Implementations: :class:`MetaWorldExecutor` (Cartesian P-control
-in Meta-World's delta action space); :class:`pointact.envs.ur.URExecutor` (a UR arm over
-``ur-rtde``, optional). LIBERO's operational-space controller takes the same delta-pose commands
-as Meta-World's (plus rotation), and RLBench's planner path takes the absolute pose directly: both
-fit ``start`` / ``command`` but are not wired here (no LIBERO keyframe store, no CoppeliaSim).
+actuated at the reached pose. Implementations:
+
+- :class:`MetaWorldExecutor`: Cartesian P-control in Meta-World's delta action space (position
+  only: the hand's orientation is fixed);
+- :class:`LiberoExecutor`: the same Cartesian machinery on LIBERO's OSC_POSE controller (delta
+  position and delta rotation, world frame);
+- :class:`RLBenchPlannerExecutor`: RLBench's planner path, one absolute-pose step per keypose
+  (``EndEffectorPoseViaPlanning`` plans and executes the motion inside the simulator step);
+- :class:`pointact.envs.ur.URExecutor`: a UR arm over ``ur-rtde`` (optional extra ``ur``).
+
+The two simulator executors share :class:`CartesianKeypointExecutor` (waypoints with an approach
+from above, a step limit, a reach tolerance, stall / contact detection, gripper settling); a
+subclass says how to read its robot's state and how to write one command.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
 
 __all__ = [
+    "RLBENCH_SCENE_BOUNDS_M",
+    "CartesianExecutorConfig",
+    "CartesianKeypointExecutor",
     "ExecutorError",
     "KeyPose",
     "KeypointExecutor",
+    "LiberoExecutor",
+    "LiberoExecutorConfig",
     "MetaWorldExecutor",
     "MetaWorldExecutorConfig",
+    "RLBenchPlannerExecutor",
 ]
 
 FailureKind = Literal["outside_workspace", "unreachable", "timeout", "invalid"]
@@ -69,6 +87,11 @@ class KeyPose:
             raise ExecutorError("invalid", f"the predicted keypose is not finite: {a.tolist()}")
         return cls(a[:3].copy(), a[3:6].copy(), bool(a[6] > 0.5))
 
+    def to_action(self) -> np.ndarray:
+        """The ``(7,)`` float32 row ``[x, y, z, rx, ry, rz, open]``."""
+        return np.array([*np.asarray(self.position, np.float64).reshape(3),
+                         *np.asarray(self.euler_xyz, np.float64).reshape(3), float(self.gripper_open)], np.float32)
+
 
 class KeypointExecutor(Protocol):
     """The interface every keypoint executor implements (see the module docstring)."""
@@ -77,16 +100,32 @@ class KeypointExecutor(Protocol):
 
     def command(self, state: np.ndarray) -> np.ndarray | None: ...
 
+    def hold(self, state: np.ndarray | None, gripper_open: bool) -> np.ndarray: ...
+
+
+def _check_position(target: KeyPose) -> np.ndarray:
+    pos = np.asarray(target.position, np.float64).reshape(-1)
+    if pos.shape != (3,) or not np.all(np.isfinite(pos)):
+        raise ExecutorError("invalid", f"keypose position must be 3 finite metres, got {target.position}")
+    return pos
+
+
+def _check_inside(pos: np.ndarray, low: np.ndarray, high: np.ndarray, margin_m: float, what: str) -> None:
+    if np.any(pos < low - margin_m) or np.any(pos > high + margin_m):
+        raise ExecutorError(
+            "outside_workspace",
+            f"keypose {np.round(pos, 3).tolist()} m is outside {what} "
+            f"{np.round(low, 3).tolist()} .. {np.round(high, 3).tolist()} m (margin {margin_m} m)",
+        )
+
 
 @dataclass(frozen=True)
-class MetaWorldExecutorConfig:
-    """Meta-World keypoint execution.
+class CartesianExecutorConfig:
+    """What every Cartesian keypoint executor shares (:class:`CartesianKeypointExecutor`).
 
     Attributes:
-        gain: P gain, action units per metre of error (1 unit moves the hand target 1 cm); 25 =
-            full speed (1 cm per step) from 4 cm away, proportional closer in.
-        max_step: clip of the xyz action (1 = Meta-World's limit, 1 cm per step).
         reach_tol_m: the pose counts as reached within this distance.
+        reach_tol_rad: ... and within this rotation angle (executors that control orientation).
         max_steps: step limit for one keypoint (motion + gripper) -> ``timeout``.
         stall_steps / stall_progress_m / contact_tol_m: the hand is stalled when the distance to the
             current waypoint shrank by less than ``stall_progress_m`` over ``stall_steps`` steps while
@@ -104,12 +143,10 @@ class MetaWorldExecutorConfig:
         gripper_steps_min / gripper_steps_max / gripper_settle_tol: after a gripper change, hold the
             pose for at least / at most these many steps, done once the opening changes by less than
             the tolerance per step.
-        close_effort: gripper effort commanded for "closed" (Meta-World: -1 open, +1 close).
     """
 
-    gain: float = 25.0
-    max_step: float = 1.0
     reach_tol_m: float = 0.004
+    reach_tol_rad: float = math.radians(3.0)
     max_steps: int = 120
     stall_steps: int = 15
     stall_progress_m: float = 0.002
@@ -121,10 +158,9 @@ class MetaWorldExecutorConfig:
     gripper_steps_min: int = 3
     gripper_steps_max: int = 15
     gripper_settle_tol: float = 0.01
-    close_effort: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("gain", "max_step", "reach_tol_m", "stall_progress_m"):
+        for name in ("reach_tol_m", "reach_tol_rad", "stall_progress_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
         if self.max_steps < 1 or self.stall_steps < 1:
@@ -134,52 +170,64 @@ class MetaWorldExecutorConfig:
                              f"{self.gripper_steps_min}, {self.gripper_steps_max}")
 
 
-class MetaWorldExecutor:
-    """Keypoints -> Meta-World's 4-D actions ``[dx, dy, dz, gripper effort]`` (Cartesian interpolation
-    by P-control toward one or two waypoints, a step limit, a reach tolerance).
+class CartesianKeypointExecutor:
+    """Keypoints -> Cartesian motion toward one or two waypoints (an approach from above unless the
+    hand holds something), a step limit, a reach tolerance, stall / contact detection, and the
+    gripper actuated at the reached pose (see :class:`CartesianExecutorConfig`).
 
-    ``state`` is Meta-World's ``(4,)`` observation state (hand xyz in metres + gripper opening).
-    The orientation of a keypose is ignored: Meta-World's hand orientation is fixed.
+    Subclasses implement :meth:`read_state` (hand position, orientation or ``None``, gripper
+    opening) and :meth:`action` (one command from the position and rotation errors). Executors
+    whose :meth:`read_state` returns an orientation also rotate toward the keypose's orientation,
+    and reach it only within ``reach_tol_rad``.
 
     Args:
-        workspace: ``(low (3,), high (3,))`` metres, the hand's box (``MetaWorldEnv.hand_workspace()``).
-        cfg: :class:`MetaWorldExecutorConfig`.
+        workspace: ``(low (3,), high (3,))`` metres, the hand's box (world frame).
+        cfg: the subclass's config (a :class:`CartesianExecutorConfig`).
         gripper_open: the gripper state held before the first keypose.
     """
 
-    def __init__(self, workspace: tuple[np.ndarray, np.ndarray], cfg: MetaWorldExecutorConfig | None = None,
+    cfg: CartesianExecutorConfig
+    #: ``hold`` servos to the last reached pose (a force-controlled arm, whose zero delta lets it
+    #: coast); False: a zero delta (a position-controlled hand such as Meta-World's mocap).
+    hold_at_last_pose: bool = False
+
+    def __init__(self, workspace: tuple[np.ndarray, np.ndarray], cfg: CartesianExecutorConfig,
                  gripper_open: bool = True):
-        self.cfg = cfg or MetaWorldExecutorConfig()
+        self.cfg = cfg
         self.low, self.high = (np.asarray(w, np.float64).reshape(3) for w in workspace)
         if np.any(self.low >= self.high):
             raise ValueError(f"workspace low {self.low} must be below high {self.high} on every axis")
         self.gripper_open = bool(gripper_open)
         self.target: KeyPose | None = None
+        self._target_R: np.ndarray | None = None
+        self._last_pose: tuple[np.ndarray, np.ndarray | None] | None = None  # the last reached (xyz, R)
         self._waypoints: list[np.ndarray] = []
         self._steps = 0
         self._gripper_steps = 0
         self._history: list[float] = []
         self._last_opening: float | None = None
 
+    # ------------------------------------------------------------------ subclass hooks
+    def read_state(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """``(hand xyz (3,) m, hand rotation (3, 3) world or None, gripper opening)`` of ``state``."""
+        raise NotImplementedError
+
+    def action(self, error_m: np.ndarray, rot_error: np.ndarray | None, gripper_open: bool) -> np.ndarray:
+        """One command from the position error ``(3,)`` m and the rotation error (an axis-angle
+        ``(3,)`` rad, world frame: target = exp(error) @ current; ``None`` without orientation)."""
+        raise NotImplementedError
+
     # ------------------------------------------------------------------ interface
     def start(self, target: KeyPose, state: np.ndarray) -> None:
-        """Validate ``target`` and plan the waypoints from the hand position ``state[:3]``."""
-        pos = np.asarray(target.position, np.float64).reshape(-1)
-        if pos.shape != (3,) or not np.all(np.isfinite(pos)):
-            raise ExecutorError("invalid", f"keypose position must be 3 finite metres, got {target.position}")
-        m = self.cfg.workspace_margin_m
-        if np.any(pos < self.low - m) or np.any(pos > self.high + m):
-            raise ExecutorError(
-                "outside_workspace",
-                f"keypose {np.round(pos, 3).tolist()} m is outside the hand's workspace "
-                f"{np.round(self.low, 3).tolist()} .. {np.round(self.high, 3).tolist()} m (margin {m} m)",
-            )
-        goal = np.clip(pos, self.low, self.high)
-        hand = np.asarray(state, np.float64)[:3]
+        """Validate ``target`` and plan the waypoints from the hand position in ``state``."""
+        pos = _check_position(target)
         c = self.cfg
+        _check_inside(pos, self.low, self.high, c.workspace_margin_m, "the hand's workspace")
+        goal = np.clip(pos, self.low, self.high)
+        hand, R, opening = self.read_state(np.asarray(state, np.float64).reshape(-1))
         waypoints = []
         horizontal = float(np.linalg.norm(goal[:2] - hand[:2]))
-        holding = not self.gripper_open and float(np.asarray(state, np.float64)[3]) > c.holding_opening
+        holding = not self.gripper_open and opening > c.holding_opening
         if not holding and horizontal > c.approach_min_horizontal_m:
             if goal[2] >= hand[2]:  # rising to the target: come down onto it from above
                 via_z = goal[2] + c.approach_height_m
@@ -190,7 +238,14 @@ class MetaWorldExecutor:
             if via_z is not None:
                 waypoints.append(np.array([goal[0], goal[1], min(via_z, self.high[2])]))
         waypoints.append(goal)
-        self.target = KeyPose(goal, np.asarray(target.euler_xyz, np.float64), bool(target.gripper_open))
+        euler = np.asarray(target.euler_xyz, np.float64).reshape(-1)
+        if R is not None:
+            if euler.shape != (3,) or not np.all(np.isfinite(euler)):
+                raise ExecutorError("invalid", f"keypose orientation must be 3 finite Euler angles, got {target.euler_xyz}")
+            from pointact.geometry.rotations import euler_to_matrix
+
+            self._target_R = euler_to_matrix(euler)
+        self.target = KeyPose(goal, euler, bool(target.gripper_open))
         self._waypoints = waypoints
         self._steps = 0
         self._gripper_steps = 0
@@ -202,29 +257,40 @@ class MetaWorldExecutor:
         """Whether a keypose is being executed (``start`` called, not yet done)."""
         return self.target is not None
 
+    def hold(self, state: np.ndarray | None, gripper_open: bool) -> np.ndarray:
+        """The command that keeps the hand where it is with the gripper ``gripper_open``: a zero delta,
+        or (``hold_at_last_pose``) the servo to the last reached pose."""
+        if self.hold_at_last_pose and state is not None and self._last_pose is not None:
+            hand, R, _ = self.read_state(np.asarray(state, np.float64).reshape(-1))
+            goal, goal_R = self._last_pose
+            rot = None if R is None or goal_R is None else self._rotation_error(R, goal_R)
+            return self.action(goal - hand, rot, gripper_open)
+        return self.action(np.zeros(3), None if self._target_R is None else np.zeros(3), gripper_open)
+
     def command(self, state: np.ndarray) -> np.ndarray | None:
-        """The next action ``(4,)`` float32, or ``None`` when the keypose is done (reached + gripper)."""
+        """The next command, or ``None`` when the keypose is done (reached + gripper)."""
         if self.target is None:
             raise RuntimeError("command() before start(): give the executor a keypose first")
         c = self.cfg
-        state = np.asarray(state, np.float64).reshape(-1)
-        hand, opening = state[:3], float(state[3])
+        hand, R, opening = self.read_state(np.asarray(state, np.float64).reshape(-1))
         if self._steps >= c.max_steps:
             target = self.target
             self.target = None
             raise ExecutorError("timeout", f"keypose {np.round(target.position, 3).tolist()} m not reached in "
                                            f"{c.max_steps} steps (hand at {np.round(hand, 3).tolist()})")
         self._steps += 1
+        rot_error = self._rotation_error(R)
+        turned = rot_error is None or float(np.linalg.norm(rot_error)) <= c.reach_tol_rad
         while self._waypoints:
             dist = float(np.linalg.norm(self._waypoints[0] - hand))
-            if dist > c.reach_tol_m:
+            if dist > c.reach_tol_m or (len(self._waypoints) == 1 and not turned):
                 break
             self._waypoints.pop(0)
             self._history = []
         if self._waypoints:
             wp = self._waypoints[0]
             if not self._stalled(dist):
-                return self._action(wp - hand, self.gripper_open)
+                return self.action(wp - hand, rot_error, self.gripper_open)
             if dist > c.contact_tol_m:
                 self._unreachable(dist, hand)
             # in contact just short of the waypoint: an approach point is skipped, the final pose
@@ -232,23 +298,27 @@ class MetaWorldExecutor:
             self._waypoints.pop(0)
             self._history = []
             if self._waypoints:
-                return self._action(self._waypoints[0] - hand, self.gripper_open)
+                return self.action(self._waypoints[0] - hand, rot_error, self.gripper_open)
         # reached: actuate the gripper at the pose (hold the position meanwhile)
         if self.target.gripper_open != self.gripper_open or self._gripper_steps > 0:
             self._gripper_steps += 1
             settled = (self._last_opening is not None and abs(opening - self._last_opening) < c.gripper_settle_tol)
             self._last_opening = opening
             if self._gripper_steps <= c.gripper_steps_max and not (settled and self._gripper_steps > c.gripper_steps_min):
-                return self._action(self.target.position - hand, self.target.gripper_open)
+                return self.action(self.target.position - hand, rot_error, self.target.gripper_open)
         self.gripper_open = self.target.gripper_open
+        self._last_pose = (np.asarray(self.target.position, np.float64), self._target_R)
         self.target = None
         return None
 
     # ------------------------------------------------------------------ internals
-    def _action(self, error_m: np.ndarray, gripper_open: bool) -> np.ndarray:
-        c = self.cfg
-        xyz = np.clip(error_m * c.gain, -c.max_step, c.max_step)
-        return np.array([*xyz, -1.0 if gripper_open else c.close_effort], np.float32)
+    def _rotation_error(self, R: np.ndarray | None, goal_R: np.ndarray | None = None) -> np.ndarray | None:
+        goal_R = self._target_R if goal_R is None else goal_R
+        if R is None or goal_R is None:
+            return None
+        from pointact.geometry.rotations import matrix_to_axis_angle
+
+        return np.asarray(matrix_to_axis_angle(goal_R @ R.T), np.float64)
 
     def _stalled(self, dist: float) -> bool:
         """Whether the hand made less than ``stall_progress_m`` progress over ``stall_steps`` steps while
@@ -270,3 +340,187 @@ class MetaWorldExecutor:
             f"the hand stopped {dist * 100:.1f} cm short of keypose {np.round(target.position, 3).tolist()} m "
             f"(at {np.round(hand, 3).tolist()}; {progress * 1000:.1f} mm progress in {c.stall_steps} steps): blocked",
         )
+
+
+@dataclass(frozen=True)
+class MetaWorldExecutorConfig(CartesianExecutorConfig):
+    """Meta-World keypoint execution (the shared fields: :class:`CartesianExecutorConfig`).
+
+    Attributes:
+        gain: P gain, action units per metre of error (1 unit moves the hand target 1 cm); 25 =
+            full speed (1 cm per step) from 4 cm away, proportional closer in.
+        max_step: clip of the xyz action (1 = Meta-World's limit, 1 cm per step).
+        close_effort: gripper effort commanded for "closed" (Meta-World: -1 open, +1 close).
+    """
+
+    gain: float = 25.0
+    max_step: float = 1.0
+    close_effort: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("gain", "max_step"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
+
+
+class MetaWorldExecutor(CartesianKeypointExecutor):
+    """Keypoints -> Meta-World's 4-D actions ``[dx, dy, dz, gripper effort]`` (Cartesian interpolation
+    by P-control toward one or two waypoints, a step limit, a reach tolerance).
+
+    ``state`` is Meta-World's ``(4,)`` observation state (hand xyz in metres + gripper opening).
+    The orientation of a keypose is ignored: Meta-World's hand orientation is fixed.
+
+    Args:
+        workspace: ``(low (3,), high (3,))`` metres, the hand's box (``MetaWorldEnv.hand_workspace()``).
+        cfg: :class:`MetaWorldExecutorConfig`.
+        gripper_open: the gripper state held before the first keypose.
+    """
+
+    cfg: MetaWorldExecutorConfig
+
+    def __init__(self, workspace: tuple[np.ndarray, np.ndarray], cfg: MetaWorldExecutorConfig | None = None,
+                 gripper_open: bool = True):
+        super().__init__(workspace, cfg or MetaWorldExecutorConfig(), gripper_open)
+
+    def read_state(self, state: np.ndarray) -> tuple[np.ndarray, None, float]:
+        return state[:3], None, float(state[3])
+
+    def action(self, error_m: np.ndarray, rot_error: np.ndarray | None, gripper_open: bool) -> np.ndarray:
+        c = self.cfg
+        xyz = np.clip(error_m * c.gain, -c.max_step, c.max_step)
+        return np.array([*xyz, -1.0 if gripper_open else c.close_effort], np.float32)
+
+
+@dataclass(frozen=True)
+class LiberoExecutorConfig(CartesianExecutorConfig):
+    """LIBERO keypoint execution on robosuite's OSC_POSE controller (20 Hz).
+
+    Attributes:
+        max_delta_m / max_delta_rad: what one unit of action moves the controller's goal (LIBERO's
+            OSC_POSE: 5 cm and 0.5 rad per step).
+        gain: fraction of the remaining error commanded per step; the command is scaled down
+            uniformly (keeping its direction: straight-line motion) when a component exceeds 1.
+        The shared fields in LIBERO's units: finger width in metres for the gripper opening
+        (Panda: ~0.08 open, ~0 closed on nothing).
+    """
+
+    reach_tol_m: float = 0.005
+    max_steps: int = 100
+    stall_steps: int = 10
+    contact_tol_m: float = 0.02
+    workspace_margin_m: float = 0.05
+    approach_height_m: float = 0.08
+    holding_opening: float = 0.004
+    gripper_steps_min: int = 4
+    gripper_steps_max: int = 20
+    gripper_settle_tol: float = 0.0005
+    max_delta_m: float = 0.05
+    max_delta_rad: float = 0.5
+    gain: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("max_delta_m", "max_delta_rad", "gain"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
+
+
+def _unit_limited(v: np.ndarray) -> np.ndarray:
+    """``v`` scaled down uniformly so that no component exceeds 1 in magnitude (direction kept)."""
+    m = float(np.max(np.abs(v)))
+    return v / m if m > 1.0 else v
+
+
+class LiberoExecutor(CartesianKeypointExecutor):
+    """Keypoints -> LIBERO's 7-D OSC_POSE actions ``[dx, dy, dz, drx, dry, drz, gripper]``.
+
+    ``state`` is the LIBERO adapter's ``(8,)`` state (end-effector xyz in metres, its axis-angle
+    orientation in the world frame, the two finger joint positions in metres); the gripper
+    opening is the finger width ``q_left - q_right``. Position and orientation are both
+    controlled: the rotation command is the world-frame axis-angle ``R_target @ R_hand^T`` (the
+    controller applies deltas on the left, in the world frame).
+
+    Args:
+        workspace: ``(low (3,), high (3,))`` metres (``LiberoEnv.workspace_box()``: the scene's crop box).
+        cfg: :class:`LiberoExecutorConfig`.
+        gripper_open: the gripper state held before the first keypose.
+    """
+
+    cfg: LiberoExecutorConfig
+    hold_at_last_pose = True  # OSC is a spring-damper around a goal reset every step: zero deltas coast
+
+    def __init__(self, workspace: tuple[np.ndarray, np.ndarray], cfg: LiberoExecutorConfig | None = None,
+                 gripper_open: bool = True):
+        super().__init__(workspace, cfg or LiberoExecutorConfig(), gripper_open)
+
+    def read_state(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        from pointact.geometry.rotations import axis_angle_to_matrix
+
+        if state.shape[0] < 8:
+            raise ValueError(f"LIBERO state is (8,) [eef xyz, eef axis-angle, 2 finger qpos], got {state.shape}")
+        return state[:3], np.asarray(axis_angle_to_matrix(state[3:6]), np.float64), float(state[6] - state[7])
+
+    def action(self, error_m: np.ndarray, rot_error: np.ndarray | None, gripper_open: bool) -> np.ndarray:
+        c = self.cfg
+        xyz = _unit_limited(error_m * (c.gain / c.max_delta_m))
+        rot = np.zeros(3) if rot_error is None else _unit_limited(rot_error * (c.gain / c.max_delta_rad))
+        return np.array([*xyz, *rot, -1.0 if gripper_open else 1.0], np.float32)
+
+
+#: PerAct / HybridVLA RLBench scene bounds (metres, world frame): ``(low, high)``.
+RLBENCH_SCENE_BOUNDS_M = (np.array([-0.3, -0.5, 0.6]), np.array([0.7, 0.5, 1.6]))
+
+
+class RLBenchPlannerExecutor:
+    """Keypoints -> RLBench's planner path: one ``[x, y, z, euler xyz, open]`` step per keypose.
+
+    RLBench's ``EndEffectorPoseViaPlanning`` plans and executes the whole motion inside one
+    simulator step (a planning failure is the env's error, recorded per episode), so
+    :meth:`command` returns the keypose once and ``None`` at the next tick. ``start`` refuses a
+    non-finite pose and one outside the scene bounds (``workspace``, default
+    :data:`RLBENCH_SCENE_BOUNDS_M`, plus ``margin_m``), before the planner sees it.
+
+    ``state`` is the RLBench adapter's ``(8,)`` state ``[x, y, z, qx, qy, qz, qw, open]``.
+    """
+
+    def __init__(self, workspace: tuple[np.ndarray, np.ndarray] = RLBENCH_SCENE_BOUNDS_M, margin_m: float = 0.0):
+        self.low, self.high = (np.asarray(w, np.float64).reshape(3) for w in workspace)
+        if np.any(self.low >= self.high):
+            raise ValueError(f"workspace low {self.low} must be below high {self.high} on every axis")
+        self.margin_m = float(margin_m)
+        self.target: KeyPose | None = None
+        self._sent = False
+
+    @property
+    def active(self) -> bool:
+        return self.target is not None
+
+    def start(self, target: KeyPose, state: np.ndarray | None = None) -> None:
+        pos = _check_position(target)
+        euler = np.asarray(target.euler_xyz, np.float64).reshape(-1)
+        if euler.shape != (3,) or not np.all(np.isfinite(euler)):
+            raise ExecutorError("invalid", f"keypose orientation must be 3 finite Euler angles, got {target.euler_xyz}")
+        _check_inside(pos, self.low, self.high, self.margin_m, "RLBench's scene bounds")
+        self.target = KeyPose(pos, euler, bool(target.gripper_open))
+        self._sent = False
+
+    def command(self, state: np.ndarray | None = None) -> np.ndarray | None:
+        if self.target is None:
+            raise RuntimeError("command() before start(): give the executor a keypose first")
+        if self._sent:  # the planner step has run: the pose is reached (or the env recorded why not)
+            self.target = None
+            return None
+        self._sent = True
+        return self.target.to_action()
+
+    def hold(self, state: np.ndarray | None, gripper_open: bool) -> np.ndarray:
+        """The current gripper pose as a keypose action (the planner's no-op); zeros for an ended slot."""
+        from pointact.geometry.rotations import quat_to_euler
+
+        if state is None:
+            return KeyPose(np.zeros(3), np.zeros(3), bool(gripper_open)).to_action()
+        s = np.asarray(state, np.float64).reshape(-1)
+        if s.shape[0] < 7:
+            raise ValueError(f"RLBench state is (8,) [x, y, z, qx, qy, qz, qw, open], got {s.shape}")
+        return KeyPose(s[:3], np.asarray(quat_to_euler(s[3:7]), np.float64), bool(gripper_open)).to_action()

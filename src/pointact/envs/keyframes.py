@@ -1,4 +1,5 @@
-"""Keyframes of embedded-simulator demonstrations (Meta-World), from the shared rule.
+"""Keyframes of embedded-simulator demonstrations (Meta-World here; LIBERO's rule is
+:mod:`pointact.envs.libero.keyframes`), from the shared rule, and the keyframes of a store.
 
 :func:`pointact.data.keyframes.discover_keyframes` is fed with
 
@@ -23,12 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from pointact.data.keyframes import discover_keyframes
+from pointact.data.keyframes import discover_keyframes, settled_gripper_open
 
 __all__ = [
     "KEYFRAME_FLAG_KEY",
     "KEYFRAME_POSE_KEY",
-    "metaworld_episode_keyframes",
+    "episode_keyframes",
     "metaworld_gripper_open",
     "metaworld_keyframe_poses",
     "metaworld_keyframes",
@@ -63,22 +64,7 @@ def metaworld_gripper_open(state: np.ndarray, action: np.ndarray, closed_effort:
     state, action = np.asarray(state, np.float64), np.asarray(action, np.float64)
     if state.ndim != 2 or state.shape[1] < 4 or action.shape[:1] != state.shape[:1] or action.shape[-1] < 4:
         raise ValueError(f"need state (T, 4) and action (T, 4) of one episode, got {state.shape} and {action.shape}")
-    commanded_open = action[:, 3] <= closed_effort
-    n = len(commanded_open)
-    speed = _hand_speed(state, fps)
-    opening = state[:, 3]
-    out = commanded_open.copy()
-    changes = np.flatnonzero(commanded_open[1:] != commanded_open[:-1]) + 1
-    for i, tc in enumerate(changes):  # a handful per episode
-        end = int(changes[i + 1]) if i + 1 < len(changes) else n
-        settle = end - 1
-        for t in range(tc + 2, end):  # the fingers need a step to start moving
-            if abs(opening[t] - opening[t - 1]) < settle_tol:
-                settle = t
-                break
-        flip = tc + int(np.argmin(speed[tc : settle + 1]))
-        out[tc:flip] = commanded_open[tc - 1]
-    return out
+    return settled_gripper_open(action[:, 3] <= closed_effort, state[:, 3], _hand_speed(state, fps), settle_tol)
 
 
 def metaworld_keyframes(state: np.ndarray, action: np.ndarray, stop_speed_mps: float = 0.2, debounce: int = 4,
@@ -106,25 +92,41 @@ def metaworld_keyframe_poses(state: np.ndarray, action: np.ndarray, **gripper_kw
     return out
 
 
-def metaworld_episode_keyframes(episode: dict[str, Any]) -> np.ndarray:
+def _computed_keyframes(env: str):
+    """The keyframe rule of an embedded simulator's store (``state``, ``action`` -> indices), or None."""
+    if env == "metaworld":
+        return metaworld_keyframes
+    if env == "libero":
+        from pointact.envs.libero.keyframes import libero_keyframes
+
+        return libero_keyframes
+    return None
+
+
+def episode_keyframes(episode: dict[str, Any], env: str = "metaworld") -> np.ndarray:
     """Keyframes of a stored episode (:meth:`pointact.data.store.EpisodeStore.episode`): the stored
-    ``keyframe`` flags when present, else computed from its state and actions."""
+    ``keyframe`` flags when present, else computed by ``env``'s rule (``metaworld`` / ``libero``)."""
     if KEYFRAME_FLAG_KEY in episode:
         return np.flatnonzero(np.asarray(episode[KEYFRAME_FLAG_KEY]).reshape(-1))
-    return np.asarray(metaworld_keyframes(episode["state"], episode["action"]), np.int64)
+    rule = _computed_keyframes(env)
+    if rule is None:
+        raise ValueError(f"episodes of env {env!r} carry no stored keyframes and have no keyframe rule here; "
+                         "store extra/keyframe flags with them (pointact.data.keyframes.keyframe_flags)")
+    return np.asarray(rule(episode["state"], episode["action"]), np.int64)
 
 
 def store_keyframes(store: Any) -> tuple[dict[int, np.ndarray], str] | None:
     """Keyframes of every episode of an episode store: ``({episode: indices}, source)``.
 
-    ``source`` is ``"stored"`` (the ``extra/keyframe`` flags written at collect time) or
-    ``"computed"`` (a Meta-World store collected without them: the rule run on its state and
+    ``source`` is ``"stored"`` (the ``extra/keyframe`` flags written at collect / import time) or
+    ``"computed"`` (a Meta-World or LIBERO store without them: the env's rule run on its state and
     actions); ``None`` for other stores without stored keyframes.
     """
     stored = KEYFRAME_FLAG_KEY in store.extra_keys()
-    if not stored and store.metadata.env != "metaworld":
+    env = store.metadata.env
+    if not stored and _computed_keyframes(env) is None:
         return None
     out = {}
     for e in range(store.num_episodes):  # low-dim arrays only (cached)
-        out[e] = metaworld_episode_keyframes(store.episode(e))
+        out[e] = episode_keyframes(store.episode(e), env)
     return out, "stored" if stored else "computed"

@@ -360,6 +360,12 @@ class MetaWorldEnv:
         Meta-World clamps its mocap target to it."""
         return np.asarray(self._env.mocap_low, np.float64).copy(), np.asarray(self._env.mocap_high, np.float64).copy()
 
+    def keypoint_executor(self, cfg=None):
+        """A :class:`pointact.envs.executor.MetaWorldExecutor` on this hand's workspace (keyframe control)."""
+        from pointact.envs.executor import MetaWorldExecutor
+
+        return MetaWorldExecutor(self.hand_workspace(), cfg)
+
     def gripper_opening(self) -> float:
         """Measured gripper opening in [0, 1] (``state[3]``)."""
         return float(self._expert_obs[3])

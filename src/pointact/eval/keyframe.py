@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose, MetaWorldExecutor
+from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose
 from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
 from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_actor, load_env_config
 from pointact.eval.rollout import EvalProtocol
@@ -38,6 +38,7 @@ __all__ = [
     "KeyposeFn",
     "add_keyframe_stats",
     "draw_keypose",
+    "env_keypoint_executor",
     "evaluate_keyframe_policy",
     "expert_keypose_fn",
     "format_keyframe_table",
@@ -86,8 +87,13 @@ def expert_keypose_fn(keyposes: dict[int, list[np.ndarray]]) -> KeyposeFn:
     return fn
 
 
-def _hold_action(gripper_open: bool) -> np.ndarray:
-    return np.array([0.0, 0.0, 0.0, -1.0 if gripper_open else 1.0], np.float32)
+def env_keypoint_executor(env: Any) -> KeypointExecutor:
+    """The environment's own keypoint executor (``env.keypoint_executor()``: Meta-World, LIBERO, RLBench)."""
+    make = getattr(env, "keypoint_executor", None)
+    if make is None:
+        raise TypeError(f"{type(env).__name__} has no keypoint_executor(); pass KeyframeActor(make_executor=...) "
+                        "with an executor of pointact.envs.executor for this robot")
+    return make()
 
 
 class KeyframeActor:
@@ -95,8 +101,8 @@ class KeyframeActor:
 
     Args:
         predict: the keypose function (:func:`policy_keypose_fn`).
-        make_executor: ``env -> KeypointExecutor`` (default: :class:`MetaWorldExecutor` on the env's
-            hand workspace).
+        make_executor: ``env -> KeypointExecutor`` (default: the env's own,
+            :func:`env_keypoint_executor`).
         max_keyframes: predictions per episode before it is ended (a policy that keeps predicting
             poses it is already at, or wanders).
         max_idle_predictions: consecutive predictions that ask for no motion (already reached,
@@ -109,7 +115,7 @@ class KeyframeActor:
             raise ValueError(f"max_keyframes and max_idle_predictions must be >= 1, got {max_keyframes}, "
                              f"{max_idle_predictions}")
         self.predict = predict
-        self.make_executor = make_executor or (lambda env: MetaWorldExecutor(env.hand_workspace()))
+        self.make_executor = make_executor or env_keypoint_executor
         self.max_keyframes = int(max_keyframes)
         self.max_idle_predictions = int(max_idle_predictions)
         self._executors: list[KeypointExecutor | None] = []
@@ -146,16 +152,22 @@ class KeyframeActor:
         return draw_keypose(frame, env, *target) if target is not None else frame
 
     def act(self, observations: Sequence[dict], envs: Sequence[Any]) -> np.ndarray:
-        """``(num_envs, 4)`` float32 low-level actions for this step (ended / aborted slots: hold still)."""
+        """``(num_envs, action_dim)`` float32 low-level actions for this step (ended / aborted slots:
+        the executor's hold command)."""
         n = len(self._executors)
         if len(observations) != n or len(envs) != n:
             raise ValueError(f"act got {len(observations)} observations / {len(envs)} envs for {n} episodes; "
                              "call reset(num_envs) first")
-        actions = [_hold_action(self._held_open(i)) for i in range(n)]
+        for i in range(n):
+            if self._executors[i] is None:
+                self._executors[i] = self.make_executor(envs[i])
         active = getattr(observations, "active", None)  # the shared loop's StepObservations
-        if active is not None:
-            for i in set(range(n)) - set(active):
-                self._ended[i] = True
+        running = set(range(n)) if active is None else set(active)
+        # an ended slot's command is not sent (the executor gets no state for it)
+        actions = [self._executors[i].hold(_state(observations, i) if i in running else None, self._held_open(i))
+                   for i in range(n)]
+        for i in set(range(n)) - running:
+            self._ended[i] = True
         pending = [i for i in range(n) if not (self._ended[i] or self._info[i]["aborted"])]
         for _ in range(2):  # a reached pose is followed by a fresh prediction in the same step
             need = [i for i in pending if not self._busy[i]]
@@ -223,8 +235,6 @@ class KeyframeActor:
             info["target_steps"].append(self._steps[i])
             if anchors is not None:
                 info["anchors"].append([float(v) for v in np.asarray(anchors)[row]])
-            if self._executors[i] is None:
-                self._executors[i] = self.make_executor(envs[i])
             try:
                 self._executors[i].start(KeyPose.from_action(pose), np.asarray(full[row]["state"], np.float64))
             except ExecutorError as err:

@@ -14,8 +14,9 @@ they arrive. ``<out_dir>/results.json`` (per-task and overall success with 95% W
 intervals), ``success.png`` and MP4 videos in ``videos/`` are written at the end.
 
 Episodes run through the shared rollout loop (:func:`pointact.eval.rollout.rollout`, the
-checkpoint's own chunk queue via :class:`~pointact.eval.rollout.ChunkActor`; the init state id
-is the episode's seed) and are written by :mod:`pointact.eval.results`.
+checkpoint's own chunk queue via :class:`~pointact.eval.rollout.ChunkActor`, or keyframe control
+for a classification-head checkpoint: :func:`libero_actor`; the init state id is the episode's
+seed) and are written by :mod:`pointact.eval.results`.
 
 Smoke mode (``smoke=True``) runs ``smoke_tasks`` tasks x ``smoke_episodes`` init states, for CPU.
 """
@@ -124,8 +125,22 @@ class LiberoEvalConfig:
 
 
 # ------------------------------------------------------------------------------ rollouts
-def libero_actor(policy: Any, replan_steps: int) -> ChunkActor:
-    """A loaded checkpoint (``CheckpointPolicy``) or an ``fn(obs) -> (H, 7)`` chunk function as an actor."""
+#: Keypose predictions per LIBERO episode under keyframe control (LIBERO's long tasks have ~10 keyframes).
+LIBERO_MAX_KEYFRAMES = 25
+
+
+def libero_actor(policy: Any, replan_steps: int):
+    """A loaded checkpoint (``CheckpointPolicy``) or an ``fn(obs) -> (H, 7)`` chunk function as an actor.
+
+    A checkpoint with the point-anchored classification head gets keyframe control instead
+    (:class:`pointact.eval.keyframe.KeyframeActor`: each predicted keypose executed by the env's
+    :class:`pointact.envs.executor.LiberoExecutor` on the OSC controller; ``replan_steps`` unused).
+    """
+    config = getattr(getattr(policy, "policy", None), "config", None)
+    if getattr(config, "head", None) == "classification":
+        from pointact.eval.keyframe import KeyframeActor, policy_keypose_fn
+
+        return KeyframeActor(policy_keypose_fn(policy), max_keyframes=LIBERO_MAX_KEYFRAMES)
     if callable(policy) and not hasattr(policy, "select_action"):
         fn = policy
         policy = ChunkFunctionPolicy(lambda observations: np.stack([fn(o) for o in observations]), replan_steps)

@@ -12,7 +12,9 @@ object layout are reproducible; at each step the policy predicts the next keyfra
 pose through the planner (``EndEffectorPoseViaPlanning``) and a discrete gripper, for at most
 ``max_keyframes`` (25) steps; a planning failure ends the episode as a failure. Each task runs
 behind the :class:`pointact.envs.base.Env` protocol (:class:`RLBenchTaskEnv`) in the shared
-rollout loop (:mod:`pointact.eval.rollout`). Results per episode go to
+rollout loop (:mod:`pointact.eval.rollout`), driven by the keyframe actor of every simulator
+(:class:`PlannerKeyframeActor` on the keypoint-executor interface: a pose outside the scene
+bounds is refused before the planner sees it). Results per episode go to
 ``<out_dir>/episodes.jsonl`` (resumable, like LIBERO), the summary to ``results.json``
 (:mod:`pointact.eval.results`).
 """
@@ -28,12 +30,13 @@ from typing import Any
 
 from pointact.envs.rlbench.env import RLBenchTaskEnv, rlbench_observation_to_raw
 from pointact.envs.rlbench.importer import HYBRIDVLA_TASKS
+from pointact.eval.keyframe import KeyframeActor, KeyposeFn, policy_keypose_fn
 from pointact.eval.results import EpisodeLog, build_results, write_results
-from pointact.eval.rollout import ChunkActor, EvalProtocol, rollout
+from pointact.eval.rollout import EvalProtocol, rollout
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RLBenchEvalConfig", "RLBenchTaskEnv", "evaluate_rlbench", "require_rlbench", "rlbench_observation_to_raw"]
+__all__ = ["PlannerKeyframeActor", "RLBenchEvalConfig", "RLBenchTaskEnv", "evaluate_rlbench", "require_rlbench", "rlbench_observation_to_raw"]
 
 EPISODES_FILE = "episodes.jsonl"
 
@@ -107,11 +110,13 @@ def _observation_config(api: dict[str, Any], cfg: RLBenchEvalConfig):
     return oc
 
 
-class _KeyframeActor(ChunkActor):
-    """A keyframe policy (one action per chunk) whose episode records carry the env's planner error."""
+class PlannerKeyframeActor(KeyframeActor):
+    """Keyframe control through RLBench's planner (:class:`pointact.envs.executor.RLBenchPlannerExecutor`,
+    the env's own executor: one planner step per keypose); episode records also carry the env's
+    planner error."""
 
-    def __init__(self, policy: Any, envs: list[RLBenchTaskEnv]) -> None:
-        super().__init__(policy, 1)
+    def __init__(self, predict: KeyposeFn, envs: list[RLBenchTaskEnv], max_keyframes: int) -> None:
+        super().__init__(predict, max_keyframes=max_keyframes)
         self.envs = envs
 
     def episode_info(self, env_index: int) -> dict[str, Any]:
@@ -155,7 +160,7 @@ def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None,
             if not todo:
                 continue
             task_env = RLBenchTaskEnv(env.get_task(api["task_file_to_task_class"](name)), cfg.cameras)
-            actor = _KeyframeActor(model, [task_env])
+            actor = PlannerKeyframeActor(policy_keypose_fn(model), [task_env], cfg.max_keyframes)
             for k in tqdm(todo, desc=f"rlbench {name}", unit="ep", disable=not progress):
                 start = time.perf_counter()
                 (rec,) = rollout([task_env], [cfg.seed + k], actor, task=name, max_steps=cfg.max_keyframes)

@@ -339,6 +339,12 @@ class LiberoEnv:
         hi = (base_x + WORKSPACE_X_REL_BASE_M[1], WORKSPACE_Y_M[1], surface_z + WORKSPACE_Z_REL_SURFACE_M[1])
         return np.asarray(lo, np.float32), np.asarray(hi, np.float32)
 
+    def keypoint_executor(self, cfg=None):
+        """A :class:`pointact.envs.executor.LiberoExecutor` on this scene's workspace box (keyframe control)."""
+        from pointact.envs.executor import LiberoExecutor
+
+        return LiberoExecutor(self.workspace_box(), cfg)
+
     def render(self, cam: str, depth: bool = False) -> np.ndarray:
         """One frame of ``cam``: uint8 (H, W, 3) RGB, or float32 (H, W) depth in metres (0 = nothing hit)."""
         renderer = self._ensure_renderer()

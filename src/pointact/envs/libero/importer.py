@@ -10,7 +10,9 @@ placement, which is not part of the state — then each recorded MuJoCo state is
 simulator of its task and the cameras are rendered there (RGB, depth with
 the per-scene workspace crop, OpenCV camera parameters; see :mod:`pointact.envs.libero.env`).
 The stored state is the adapter's 8-D proprioception of the replayed state, the action the
-recorded one.
+recorded one; every frame also carries the keyframe extras ``extra/keyframe`` (bool (1,)) and
+``extra/keyframe_pose`` ((7,) ``[eef xyz, Euler 'xyz', open]``) of
+:mod:`pointact.envs.libero.keyframes`, as Meta-World's collected episodes do.
 
 Demonstrations whose final state does not satisfy the task's goal are filtered out (listed in
 ``<store>/libero_import_filtered.json``). Imported demonstrations are recognised by their source
@@ -28,7 +30,10 @@ from typing import Any
 
 import numpy as np
 
+from pointact.data.keyframes import keyframe_flags
+from pointact.envs.keyframes import KEYFRAME_FLAG_KEY, KEYFRAME_POSE_KEY
 from pointact.envs.libero.env import SUITES, LiberoEnv, LiberoEnvConfig, canonical_suite
+from pointact.envs.libero.keyframes import libero_keyframe_poses, libero_keyframes
 from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
@@ -226,9 +231,14 @@ def import_libero(
                 writer = EpisodeWriter(dst, libero_store_metadata(cameras, image_size, replayed_from="hdf5 states"))
             writer.begin_episode(instruction or env.instruction, task=env.task_name, info={
                 "source": source, "suite": suite_name, "task_id": task_id, "file": str(p), "demo": key})
+            # keyframes need the whole episode's proprioception: a cheap pass without cameras first
+            proprio = np.stack([env.set_state(states[t], render=False)["state"] for t in range(len(states))])
+            flags = keyframe_flags(len(states), libero_keyframes(proprio, actions))
+            poses = libero_keyframe_poses(proprio, actions)
             try:
                 for t in range(len(states)):
-                    writer.add_frame(env.set_state(states[t]), actions[t])
+                    writer.add_frame(env.set_state(states[t]), actions[t],
+                                     {KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]})
             except BaseException:
                 writer.discard_episode()
                 raise

@@ -57,6 +57,12 @@ class RLBenchTaskEnv:
         success = reward >= 1.0
         return self.observe(), float(reward), bool(success or terminate), False, {"success": bool(success)}
 
+    def keypoint_executor(self):
+        """A :class:`pointact.envs.executor.RLBenchPlannerExecutor` (one planner step per keypose)."""
+        from pointact.envs.executor import RLBenchPlannerExecutor
+
+        return RLBenchPlannerExecutor()
+
     def observe(self, render: bool = True) -> dict[str, Any]:
         return rlbench_observation_to_raw(self._obs, self.cameras, self.instruction)
 
