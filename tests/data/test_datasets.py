@@ -1,5 +1,7 @@
 """Chunk / keyframe datasets, the transform chain, collate and statistics."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -304,3 +306,74 @@ def test_feature_stats_cover_evenly_spaced_samples():
     np.testing.assert_allclose(two.mean, np.concatenate([samples[0]["feat"], samples[9]["feat"]]).mean(0), rtol=1e-6)
     with pytest.raises(ValueError, match="dataset is empty"):
         compute_feature_stats([])
+
+
+def _same_sample(x: dict, y: dict) -> None:
+    assert x.keys() == y.keys()
+    for k, vx in x.items():
+        vy = y[k]
+        if isinstance(vx, np.ndarray):
+            np.testing.assert_array_equal(vx, vy, err_msg=k)
+        elif isinstance(vx, list):
+            assert len(vx) == len(vy) and all(np.array_equal(a, b) for a, b in zip(vx, vy)), k
+        else:
+            assert vx == vy, k
+
+
+def test_split_cloud_chain_makes_the_one_shot_chains_samples(tiny_store):
+    """The processor's chain voxelizes, selects the VLM views and drops the camera keys before it
+    samples and augments the cloud; the samples are those of the one-shot ``PointCloud`` chain with
+    the views last, draw for draw."""
+    from pointact.data.transforms import Compose, DropKeys, PointCloud, SampleCloud, SelectImages, VoxelizeCloud
+
+    ds = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=0), train=True)
+    chain = list(ds.transforms.transforms)
+    names = [type(t).__name__ for t in chain]
+    assert names.index("VoxelizeCloud") < names.index("SelectImages") < names.index("SampleCloud")
+    one_shot = [PointCloud(t.config) if isinstance(t, VoxelizeCloud) else t for t in chain
+                if not isinstance(t, (SelectImages, DropKeys, SampleCloud))]
+    one_shot = Compose((*one_shot, *[t for t in chain if isinstance(t, (SelectImages, DropKeys))]))
+    for i in range(len(ds)):
+        g = int(ds.frames[i])
+        raw = ds.store.get_frame(g)
+        raw["action"], raw["action_is_pad"] = ds.action_chunk(g)
+        _same_sample(one_shot(dict(raw), ds._rng(i)), ds.transforms(dict(raw), ds._rng(i)))
+
+
+def test_frame_cache_keeps_samples_and_skips_the_store(tiny_store):
+    cached = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=64), train=True)
+    plain = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=0), train=True)
+    assert plain._prefix is None and [type(t).__name__ for t in cached._prefix.transforms] == [
+        "StoredDepth", "VoxelizeCloud", "SelectImages", "DropKeys"]
+    first = [cached[i] for i in range(len(cached))]
+    assert len(cached._cache) == len(cached) and cached._cache_bytes > 0
+    for epoch in (0, 1):
+        cached.set_epoch(epoch)
+        plain.set_epoch(epoch)
+        for i in range(len(plain)):
+            _same_sample(plain[i], cached[i])
+    first[0]["images"][0][:] = 0  # a caller writing into a sample (a cached VLM view) does not reach the cache
+    cached.set_epoch(0)
+    plain.set_epoch(0)
+    _same_sample(plain[0], cached[0])
+
+    def no_reads(g):
+        raise AssertionError(f"frame {g} was read from the store again")
+
+    cached.store.get_frame = no_reads  # every frame is cached: the store is not read any more
+    cached.set_epoch(3)
+    plain.set_epoch(3)
+    for i in range(len(plain)):
+        _same_sample(plain[i], cached[i])
+    # a worker process starts with an empty cache, not a pickled copy of the parent's
+    import pickle
+
+    assert pickle.loads(pickle.dumps(make_dataset(_cfg(tiny_store), train=True)))._cache == {}
+    # the cap: a tiny cache holds what fits and serves the rest from the store
+    capped = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=1e-3), train=True)
+    capped.set_epoch(3)
+    for i in range(len(capped)):
+        _same_sample(plain[i], capped[i])
+    assert capped._cache_bytes <= 1e-3 * 2**20 and len(capped._cache) < len(capped)
+    with pytest.raises(ValueError, match="frame_cache_mb must be >= 0"):
+        dataclasses.replace(_cfg(tiny_store), frame_cache_mb=-1)

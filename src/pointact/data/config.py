@@ -90,6 +90,9 @@ class DataConfig(JsonConfig):
             epoch (``k >= 1``; unnamed tasks once). Tasks that need finer behaviour than the rest of
             a multi-task mix (e.g. locating a small object) get more of the same training budget.
         seed: base seed of the per-sample augmentation randomness (``None`` = OS entropy).
+        frame_cache_mb: per DataLoader worker, cache up to this many MB of what the sample chain's
+            deterministic part makes of each frame (the store read, the voxelized cloud, the VLM
+            views; not with sensor noise or random voxel points); 0 = off. Samples are unchanged.
     """
 
     root: str = ""
@@ -106,8 +109,11 @@ class DataConfig(JsonConfig):
     episodes: tuple[int, ...] | None = None
     task_repeat: dict[str, int] | None = None
     seed: int | None = None
+    frame_cache_mb: float = 2048.0
 
     def __post_init__(self) -> None:
+        if not self.frame_cache_mb >= 0:
+            raise ValueError(f"data.frame_cache_mb must be >= 0 (0 = no cache), got {self.frame_cache_mb}")
         if self.chunk_size is not None and (int(self.chunk_size) != self.chunk_size or self.chunk_size < 1):
             raise ValueError(f"data.chunk_size must be a positive integer or None (the policy's), got {self.chunk_size}")
         if self.keyframes_from is not None and self.chunk_size not in (None, 1):

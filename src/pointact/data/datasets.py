@@ -23,7 +23,7 @@ from torch.utils.data import Dataset
 
 from pointact.data.config import DataConfig
 from pointact.data.store import EpisodeStore
-from pointact.data.transforms import Transform
+from pointact.data.transforms import Compose, Transform
 from pointact.policy.normalize import NormStats, compute_norm_stats
 
 logger = logging.getLogger(__name__)
@@ -51,17 +51,77 @@ def _episode_indices(store: EpisodeStore, episodes: Sequence[int] | None) -> np.
     return eps
 
 
+def _copy_arrays(x: Any) -> Any:
+    """``x`` with every numpy array copied (dicts, lists and tuples walked): a cached sample is never
+    handed out to transforms that might write into it."""
+    if isinstance(x, np.ndarray):
+        return x.copy()
+    if isinstance(x, dict):
+        return {k: _copy_arrays(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return type(x)(_copy_arrays(v) for v in x)
+    return x
+
+
+def _nbytes(x: Any) -> int:
+    if isinstance(x, np.ndarray):
+        return x.nbytes
+    if isinstance(x, dict):
+        return sum(_nbytes(v) for v in x.values())
+    if isinstance(x, list | tuple):
+        return sum(_nbytes(v) for v in x)
+    return 64
+
+
 class _StoreDataset(Dataset):
-    """Shared plumbing: store, episode subset, per-sample rng, transforms."""
+    """Shared plumbing: store, episode subset, per-sample rng, transforms, the per-frame cache.
+
+    ``frame_cache_mb`` > 0 keeps, per store frame, what the leading transforms that draw no
+    randomness make of it (:meth:`pointact.data.transforms.Compose.split_deterministic`: reading
+    the frame, the voxelized cloud, the VLM views) until the cache holds that many MB; later
+    epochs then skip the store read and the back-projection. Samples are the same with and
+    without it (tested); each DataLoader worker process has its own.
+    """
 
     def __init__(self, store, transforms: Transform | None, episodes: Sequence[int] | None, seed: int | None,
-                 deterministic: bool = False):
+                 deterministic: bool = False, frame_cache_mb: float = 0.0):
         self.store = _open(store)
         self.transforms = transforms
         self.seed = seed
         self.deterministic = bool(deterministic)
         self.epoch = 0
         self.episodes = _episode_indices(self.store, episodes)
+        if frame_cache_mb < 0:
+            raise ValueError(f"frame_cache_mb must be >= 0 (0 = no cache), got {frame_cache_mb}")
+        self.frame_cache_mb = float(frame_cache_mb)
+        self._prefix: Transform | None = None
+        self._rest: Transform | None = transforms
+        if self.frame_cache_mb > 0 and isinstance(transforms, Compose):
+            prefix, rest = transforms.split_deterministic()
+            if prefix.transforms:
+                self._prefix, self._rest = prefix, rest
+        self._cache: dict[int, dict] = {}
+        self._cache_bytes = 0
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)  # workers start with an empty cache (not a pickled copy)
+        state["_cache"], state["_cache_bytes"] = {}, 0
+        return state
+
+    def _frame(self, g: int) -> dict:
+        """Store frame ``g`` after the cacheable prefix of the transforms (from the cache when there)."""
+        if self._prefix is None:
+            return self.store.get_frame(g)
+        hit = self._cache.get(g)
+        if hit is not None:
+            return _copy_arrays(hit)
+        sample = self._prefix(self.store.get_frame(g), None)
+        size = _nbytes(sample)
+        if self._cache_bytes + size <= self.frame_cache_mb * 2**20:
+            self._cache[g] = sample
+            self._cache_bytes += size
+            return _copy_arrays(sample)
+        return sample
 
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation randomness of a seeded dataset (call once per epoch)."""
@@ -73,9 +133,10 @@ class _StoreDataset(Dataset):
         return np.random.default_rng([self.seed, self.epoch, int(i)])
 
     def _finish(self, sample: dict, i: int) -> dict:
-        if self.transforms is None:
+        """The transforms after :meth:`_frame`'s prefix, with sample ``i``'s rng."""
+        if self._rest is None:
             return sample
-        return self.transforms(sample, None if self.deterministic else self._rng(i))
+        return self._rest(sample, None if self.deterministic else self._rng(i))
 
 
 class ChunkDataset(_StoreDataset):
@@ -89,11 +150,13 @@ class ChunkDataset(_StoreDataset):
         seed: augmentation seed (``None`` = fresh OS entropy per sample).
         deterministic: run ``transforms`` without an rng (the inference chain: no random point
             sub-sampling, no augmentation), as evaluation and serving do.
+        frame_cache_mb: per-frame cache of the deterministic transforms (see ``_StoreDataset``).
     """
 
     def __init__(self, store, chunk_size: int, transforms: Transform | None = None,
-                 episodes: Sequence[int] | None = None, seed: int | None = None, deterministic: bool = False):
-        super().__init__(store, transforms, episodes, seed, deterministic)
+                 episodes: Sequence[int] | None = None, seed: int | None = None, deterministic: bool = False,
+                 frame_cache_mb: float = 0.0):
+        super().__init__(store, transforms, episodes, seed, deterministic, frame_cache_mb)
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         self.chunk_size = int(chunk_size)
@@ -120,7 +183,7 @@ class ChunkDataset(_StoreDataset):
         if not 0 <= i < len(self.frames):
             raise IndexError(f"sample {i} out of range for a dataset of {len(self.frames)} frames")
         g = int(self.frames[i])
-        sample = self.store.get_frame(g)
+        sample = self._frame(g)
         sample["action"], sample["action_is_pad"] = self.action_chunk(g)
         return self._finish(sample, i)
 
@@ -138,8 +201,9 @@ class KeyframeDataset(_StoreDataset):
     def __init__(self, store, keyframes: dict[int, Sequence[int]] | None = None,
                  find_keyframes: Callable[[dict], np.ndarray] | None = None, keyframe_key: str | None = None,
                  transforms: Transform | None = None, target: str = "action", sample_frames: str = "keyframes",
-                 episodes: Sequence[int] | None = None, seed: int | None = None, deterministic: bool = False):
-        super().__init__(store, transforms, episodes, seed, deterministic)
+                 episodes: Sequence[int] | None = None, seed: int | None = None, deterministic: bool = False,
+                 frame_cache_mb: float = 0.0):
+        super().__init__(store, transforms, episodes, seed, deterministic, frame_cache_mb)
         if sum(x is not None for x in (keyframes, find_keyframes, keyframe_key)) != 1:
             raise ValueError("give exactly one of keyframes, find_keyframes or keyframe_key")
         if sample_frames not in ("keyframes", "all"):
@@ -177,7 +241,7 @@ class KeyframeDataset(_StoreDataset):
         if not 0 <= i < len(self.frames):
             raise IndexError(f"sample {i} out of range for a dataset of {len(self.frames)} samples")
         g, k = int(self.frames[i]), int(self.target_frames[i])
-        sample = self.store.get_frame(g)
+        sample = self._frame(g)
         sample["action"] = self.store.lowdim(self.target)[k][None].astype(np.float32)
         sample["action_is_pad"] = np.zeros(1, bool)
         sample["keyframe_index"] = int(self.store.frame_index[k])
@@ -208,11 +272,11 @@ def make_dataset(cfg: DataConfig, train: bool = True, policy_config: Any = None)
         episodes = repeat_episodes_by_task(store, episodes, cfg.task_repeat)
     if cfg.keyframes_from is not None:
         ds = KeyframeDataset(store, keyframe_key=cfg.keyframes_from, transforms=transforms, target=cfg.keyframe_target,
-                             sample_frames=cfg.keyframe_samples,
-                             episodes=episodes, seed=cfg.seed, deterministic=not train)
+                             sample_frames=cfg.keyframe_samples, episodes=episodes, seed=cfg.seed,
+                             deterministic=not train, frame_cache_mb=cfg.frame_cache_mb)
     else:
         ds = ChunkDataset(store, processor.chunk_size, transforms, episodes=episodes, seed=cfg.seed,
-                          deterministic=not train)
+                          deterministic=not train, frame_cache_mb=cfg.frame_cache_mb)
     ds.processor = processor
     return ds
 

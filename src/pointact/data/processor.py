@@ -35,15 +35,16 @@ from pointact.data.transforms import (
     Compose,
     DropKeys,
     ImageJitter,
-    PointCloud,
     PointJitter,
     RandomTranslation,
     RandomYawRotation,
+    SampleCloud,
     SelectImages,
     SensorNoise,
     StateActionLayout,
     StoredDepth,
     Transform,
+    VoxelizeCloud,
 )
 from pointact.policy.processor import PROCESSOR_NAME, ProcessorConfig
 
@@ -171,11 +172,15 @@ def build_processor(policy_config: Any, data_config: DataConfig,
 def processor_transforms(processor: ProcessorConfig, augment: AugmentConfig | None = None,
                          layout: StateActionLayout | None = None,
                          yaw_centre: tuple[float, float, float] | None = None) -> Compose:
-    """The per-sample chain of ``processor``: (training) sensor noise -> cloud -> (``augment``) -> VLM views -> drop camera keys.
+    """The per-sample chain of ``processor``: (training) sensor noise -> voxelized cloud -> VLM views
+    -> drop camera keys -> cloud sampling -> (``augment``).
 
     ``augment`` (training only; ``None`` or disabled = inference) acts after the cloud is made, on
     points, state and actions through ``layout`` (default: the processor's), about ``yaw_centre``
-    (default: the workspace centre).
+    (default: the workspace centre). Everything before the cloud sampling draws nothing from the
+    rng (unless sensor noise or a random voxel point is on), so a training dataset caches it per
+    frame (:meth:`Compose.split_deterministic`); the VLM views and the dropped keys touch none of
+    what the sampling and the augmentations read, so their place in the chain changes no sample.
     """
     chain: list[Transform] = []
     pc = processor.cloud_config() if processor.use_points else None
@@ -185,7 +190,11 @@ def processor_transforms(processor: ProcessorConfig, augment: AugmentConfig | No
             chain.append(StoredDepth(processor.depth_unit))
         if augment is not None and pc.sensor_noise is not None and not pc.sensor_noise.is_off:
             chain.append(SensorNoise(pc.sensor_noise))  # training only, whether or not augment.enabled
-        chain.append(PointCloud(pc))
+        chain.append(VoxelizeCloud(pc))
+    chain.append(SelectImages(processor.image_cameras, processor.image_size))
+    chain.append(DropKeys(("K_cam", "T_world_cam", "depths", "points")))
+    if pc is not None:
+        chain.append(SampleCloud(pc))
     if augment is not None and augment.enabled:
         if layout is None:
             layout = StateActionLayout.from_dict(processor.layout) if processor.layout else StateActionLayout()
@@ -198,10 +207,8 @@ def processor_transforms(processor: ProcessorConfig, augment: AugmentConfig | No
             chain.append(PointJitter(augment.point_jitter_m, 2.5 * augment.point_jitter_m, slices))
             if "rgb" in slices:
                 chain.append(ColorJitter(augment.color_brightness, augment.color_contrast, augment.color_shift, slices))
-    chain.append(SelectImages(processor.image_cameras, processor.image_size))
     if augment is not None and augment.enabled and (augment.image_brightness or augment.image_contrast):
         chain.append(ImageJitter(augment.image_brightness, augment.image_contrast))
-    chain.append(DropKeys(("K_cam", "T_world_cam", "depths", "points")))
     return Compose(tuple(chain))
 
 

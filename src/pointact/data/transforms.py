@@ -28,7 +28,7 @@ import numpy as np
 
 from pointact.config_io import JsonConfig
 from pointact.geometry import rotations as rot
-from pointact.geometry.pointcloud import PointCloudConfig, make_point_cloud
+from pointact.geometry.pointcloud import PointCloudConfig, make_point_cloud, sample_cloud, voxelized_points
 from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
 
 __all__ = [
@@ -40,12 +40,15 @@ __all__ = [
     "PointJitter",
     "RandomTranslation",
     "RandomYawRotation",
+    "SampleCloud",
     "Segment",
     "SelectImages",
     "SensorNoise",
     "StateActionLayout",
     "StoredDepth",
     "Transform",
+    "VOXELIZED_KEY",
+    "VoxelizeCloud",
     "apply_rigid_to_sample",
 ]
 
@@ -201,7 +204,14 @@ def apply_rigid_to_sample(
 
 
 class Transform:
-    """Base class: ``__call__(sample, rng) -> sample`` on one unbatched sample."""
+    """Base class: ``__call__(sample, rng) -> sample`` on one unbatched sample.
+
+    ``uses_rng``: whether the transform may draw from ``rng``. A training dataset caches, per
+    frame, what the leading transforms of its chain that draw nothing make
+    (:meth:`Compose.split_deterministic`); a transform that is not sure says True.
+    """
+
+    uses_rng: bool = True
 
     def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:  # pragma: no cover
         raise NotImplementedError
@@ -217,6 +227,19 @@ class Compose(Transform):
         for t in self.transforms:
             sample = t(sample, rng)
         return sample
+
+    @property
+    def uses_rng(self) -> bool:  # type: ignore[override]
+        return any(t.uses_rng for t in self.transforms)
+
+    def split_deterministic(self) -> tuple[Compose, Compose]:
+        """``(prefix, rest)``: the leading transforms that draw nothing from ``rng`` and the others;
+        ``rest(prefix(sample), rng)`` is ``self(sample, rng)``, and ``prefix`` is a function of the
+        frame alone (cacheable)."""
+        k = 0
+        while k < len(self.transforms) and not self.transforms[k].uses_rng:
+            k += 1
+        return Compose(self.transforms[:k]), Compose(self.transforms[k:])
 
 
 @dataclass(frozen=True)
@@ -238,11 +261,51 @@ class PointCloud(Transform):
         return out
 
 
+#: The sample key that carries a :func:`pointact.geometry.pointcloud.voxelized_points` cloud from
+#: :class:`VoxelizeCloud` to :class:`SampleCloud`.
+VOXELIZED_KEY = "_voxelized_points"
+
+
+@dataclass(frozen=True)
+class VoxelizeCloud(Transform):
+    """The deterministic half of :class:`PointCloud`: views -> world -> crop -> voxelize
+    (:func:`voxelized_points`), kept in ``sample[VOXELIZED_KEY]`` for :class:`SampleCloud`;
+    ``depths`` / ``points`` are dropped."""
+
+    config: PointCloudConfig = field(default_factory=PointCloudConfig)
+
+    @property
+    def uses_rng(self) -> bool:  # type: ignore[override]
+        return bool(self.config.random_voxel_point)
+
+    def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:
+        out = dict(sample)
+        out[VOXELIZED_KEY] = voxelized_points(sample, self.config, rng=rng)
+        for k in ("depths", "points"):
+            out.pop(k, None)
+        return out
+
+
+@dataclass(frozen=True)
+class SampleCloud(Transform):
+    """The random half of :class:`PointCloud`: at most ``max_points`` of ``sample[VOXELIZED_KEY]``
+    -> ``coord (N, 3)`` / ``feat (N, C)`` (:func:`sample_cloud`)."""
+
+    config: PointCloudConfig = field(default_factory=PointCloudConfig)
+
+    def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:
+        out = dict(sample)
+        coord, feat = sample_cloud(out.pop(VOXELIZED_KEY), sample, self.config, rng)
+        out["coord"], out["feat"] = coord, feat
+        return out
+
+
 @dataclass(frozen=True)
 class StoredDepth(Transform):
     """``depths`` as the training store returned them (``pointact.data.store.as_stored_depth``):
     rounded to millimetres for ``unit="mm"``, invalid readings 0. Idempotent on store frames."""
 
+    uses_rng = False
     unit: str = "mm"
 
     def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:
@@ -389,6 +452,7 @@ class SelectImages(Transform):
     ``size``: resize each view to ``(size, size)`` (bilinear, PIL) for the VLM; ``None`` keeps it.
     """
 
+    uses_rng = False
     cameras: tuple[str, ...] = ()
     size: int | None = None
 
@@ -416,6 +480,7 @@ class SelectImages(Transform):
 class DropKeys(Transform):
     """Remove keys not needed downstream (e.g. ``K_cam``, ``T_world_cam`` after the cloud is made)."""
 
+    uses_rng = False
     keys: tuple[str, ...] = ("K_cam", "T_world_cam")
 
     def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:

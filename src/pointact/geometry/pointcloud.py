@@ -30,11 +30,14 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "FEATURE_LAYOUTS",
     "PointCloudConfig",
+    "VoxelizedPoints",
     "crop_to_box",
     "farthest_point_sampling",
     "make_point_cloud",
+    "sample_cloud",
     "sample_points",
     "voxel_downsample",
+    "voxelized_points",
 ]
 
 SamplingMethod = Literal["random", "fps"]
@@ -348,12 +351,24 @@ def make_point_cloud(
     ``obs`` is the raw observation of ``docs/architecture.md``: either ``depths`` + ``K_cam`` +
     ``T_world_cam`` (+ ``images`` for colours) per camera, or a ready ``points (N, 6)`` array
     (used when there are no depths). Steps: back-project each view -> world -> merge -> crop to
-    the workspace box -> voxelize -> sample at most ``max_points`` -> features per ``cfg.features``.
-    Points are returned in ascending source order (views in camera order, pixels row-major).
+    the workspace box -> voxelize (:func:`voxelized_points`) -> sample at most ``max_points`` ->
+    features per ``cfg.features`` (:func:`sample_cloud`). Points are returned in ascending source
+    order (views in camera order, pixels row-major).
 
     ``rng``: randomness for sampling (and the per-voxel choice with ``random_voxel_point``);
     ``None`` is deterministic (inference).
     """
+    return sample_cloud(voxelized_points(obs, cfg, rng), obs, cfg, rng)
+
+
+#: ``(xyz (M, 3), rgb (M, 3) or None, normals (M, 3) or None)``: a cropped, voxelized cloud before sampling.
+VoxelizedPoints = tuple[np.ndarray, "np.ndarray | None", "np.ndarray | None"]
+
+
+def voxelized_points(obs: dict, cfg: PointCloudConfig, rng: np.random.Generator | None = None) -> VoxelizedPoints:
+    """The first half of :func:`make_point_cloud`: views -> world -> merge -> robot mask -> crop ->
+    voxelize. Deterministic unless ``cfg.random_voxel_point`` (then ``rng`` picks each voxel's point),
+    so a training dataset can cache it per frame."""
     if not isinstance(obs, dict):
         raise ValueError(f"make_point_cloud needs the raw observation dict, got {type(obs).__name__}")
     groups = [g for g, _ in FEATURE_LAYOUTS[cfg.features]]
@@ -388,16 +403,25 @@ def make_point_cloud(
             )
     elif n_before == 0:
         raise ValueError("point cloud is empty: no valid depth readings / points in the observation")
-    idx = np.arange(len(xyz))
-    if cfg.voxel_size_m is not None:
-        idx = voxel_downsample(xyz, cfg.voxel_size_m, rng if cfg.random_voxel_point else None)
-    sub = sample_points(xyz[idx], cfg.max_points, cfg.sampling, rng)
-    idx = idx[sub]
-    cols = {"xyz": xyz[idx]}
-    if need_rgb:
-        cols["rgb"] = rgb[idx]
-    if need_normals:
-        cols["normal"] = normals[idx]
+    if cfg.voxel_size_m is None:
+        return xyz, rgb, normals
+    idx = voxel_downsample(xyz, cfg.voxel_size_m, rng if cfg.random_voxel_point else None)
+    return xyz[idx], rgb[idx] if rgb is not None else None, normals[idx] if normals is not None else None
+
+
+def sample_cloud(points: VoxelizedPoints, obs: dict, cfg: PointCloudConfig,
+                 rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The second half of :func:`make_point_cloud`: sample at most ``cfg.max_points`` of the
+    :func:`voxelized_points` ``points`` (``rng``; ``None`` = deterministic) and build the features
+    (``ee`` offsets read the end-effector position from ``obs["state"]``)."""
+    xyz, rgb, normals = points
+    groups = [g for g, _ in FEATURE_LAYOUTS[cfg.features]]
+    sub = sample_points(xyz, cfg.max_points, cfg.sampling, rng)
+    cols = {"xyz": xyz[sub]}
+    if "rgb" in groups:
+        cols["rgb"] = rgb[sub]
+    if "normal" in groups:
+        cols["normal"] = normals[sub]
     if "ee" in groups:
         cols["ee"] = cols["xyz"] - _ee_position(obs, cfg)
     coord = np.ascontiguousarray(cols["xyz"], dtype=np.float32)
