@@ -324,7 +324,14 @@ def test_split_cloud_chain_makes_the_one_shot_chains_samples(tiny_store):
     """The processor's chain voxelizes, selects the VLM views and drops the camera keys before it
     samples and augments the cloud; the samples are those of the one-shot ``PointCloud`` chain with
     the views last, draw for draw."""
-    from pointact.data.transforms import Compose, DropKeys, PointCloud, SampleCloud, SelectImages, VoxelizeCloud
+    from pointact.data.transforms import (
+        Compose,
+        DropKeys,
+        PointCloud,
+        SampleCloud,
+        SelectImages,
+        VoxelizeCloud,
+    )
 
     ds = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=0), train=True)
     chain = list(ds.transforms.transforms)

@@ -32,6 +32,7 @@ from pointact.geometry.pointcloud import PointCloudConfig, make_point_cloud, sam
 from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
 
 __all__ = [
+    "VOXELIZED_KEY",
     "ColorJitter",
     "Compose",
     "DropKeys",
@@ -47,7 +48,6 @@ __all__ = [
     "StateActionLayout",
     "StoredDepth",
     "Transform",
-    "VOXELIZED_KEY",
     "VoxelizeCloud",
     "apply_rigid_to_sample",
 ]
