@@ -109,7 +109,7 @@ class DataConfig(JsonConfig):
     episodes: tuple[int, ...] | None = None
     task_repeat: dict[str, int] | None = None
     seed: int | None = None
-    frame_cache_mb: float = 2048.0
+    frame_cache_mb: float = 1024.0
 
     def __post_init__(self) -> None:
         if not self.frame_cache_mb >= 0:
