@@ -1,7 +1,7 @@
 """Episode store, datasets, per-sample transforms, normalisation statistics, collate, importers.
 
 Public API: ``EpisodeWriter``, ``EpisodeStore``, ``StoreMetadata``, ``StoreError`` (zarr store);
-``DataConfig``, ``AugmentConfig`` (torch-free configs); transforms (``Compose``, ``PointCloud``,
+``DataConfig``, ``AugmentConfig`` (torch-free configs); transforms (``Compose``, ``PointCloud`` = ``VoxelizeCloud`` + ``SampleCloud``,
 ``RandomYawRotation``, ``RandomTranslation``, ``PointJitter``, ``ColorJitter``, ``SelectImages``,
 ``DropKeys``, ``StateActionLayout``, ``Segment``); ``ChunkDataset``, ``KeyframeDataset``,
 ``make_dataset``, ``collate_samples``, ``compute_dataset_stats``, ``compute_feature_stats``,
@@ -22,7 +22,7 @@ _NAMES = {
     "store": ("EpisodeWriter", "EpisodeStore", "StoreMetadata", "StoreError", "SCHEMA_VERSION"),
     "config": ("DataConfig", "AugmentConfig"),
     "transforms": (
-        "Compose", "PointCloud", "RandomYawRotation", "RandomTranslation", "PointJitter", "ColorJitter",
+        "Compose", "PointCloud", "VoxelizeCloud", "SampleCloud", "RandomYawRotation", "RandomTranslation", "PointJitter", "ColorJitter",
         "SelectImages", "StoredDepth", "SensorNoise", "DropKeys", "ImageJitter", "StateActionLayout", "Segment", "Transform", "apply_rigid_to_sample",
     ),
     "datasets": (
