@@ -384,3 +384,15 @@ def test_frame_cache_keeps_samples_and_skips_the_store(tiny_store):
     assert capped._cache_bytes <= 1e-3 * 2**20 and len(capped._cache) < len(capped)
     with pytest.raises(ValueError, match="frame_cache_mb must be >= 0"):
         dataclasses.replace(_cfg(tiny_store), frame_cache_mb=-1)
+
+
+def test_settled_gripper_moves_the_change_to_the_slowest_frame():
+    from pointact.data import keyframes
+
+    commanded = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, 0], bool)  # close commanded at frame 3
+    opening = np.array([8, 8, 8, 8, 6, 4, 2, 1, 1, 1], float)  # settled at frame 8 (change < 0.5)
+    speed = np.array([5, 5, 5, 4, 3, 1, 2, 3, 3, 3], float)  # the hand is slowest at frame 5
+    grip = keyframes.settled_gripper_open(commanded, opening, speed, settle_tol=0.5)
+    assert grip.tolist() == [True] * 5 + [False] * 5
+    with pytest.raises(ValueError, match="must all be"):
+        keyframes.settled_gripper_open(commanded, opening[:-1], speed, 0.5)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pointact.data.keyframes import settled_gripper_open
+pytest.importorskip("libero.libero", reason="LIBERO not installed: pip install -e '.[libero]'")
+
 from pointact.envs.executor import ExecutorError, KeyPose, LiberoExecutor, LiberoExecutorConfig
 from pointact.geometry.rotations import (
     axis_angle_to_matrix,
@@ -13,25 +14,6 @@ from pointact.geometry.rotations import (
     matrix_to_axis_angle,
     matrix_to_euler,
 )
-
-try:
-    import libero.libero  # noqa: F401
-
-    HAVE_LIBERO = True
-except ImportError:  # pragma: no cover - depends on the install
-    HAVE_LIBERO = False
-
-needs_libero = pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO not installed: pip install -e '.[libero]'")
-
-
-def test_settled_gripper_moves_the_change_to_the_slowest_frame():
-    commanded = np.array([1, 1, 1, 0, 0, 0, 0, 0, 0, 0], bool)  # close commanded at frame 3
-    opening = np.array([8, 8, 8, 8, 6, 4, 2, 1, 1, 1], float)  # settled at frame 8 (change < 0.5)
-    speed = np.array([5, 5, 5, 4, 3, 1, 2, 3, 3, 3], float)  # the hand is slowest at frame 5
-    grip = settled_gripper_open(commanded, opening, speed, settle_tol=0.5)
-    assert grip.tolist() == [True] * 5 + [False] * 5
-    with pytest.raises(ValueError, match="must all be"):
-        settled_gripper_open(commanded, opening[:-1], speed, 0.5)
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +63,6 @@ def _drive(env, executor, obs, target: KeyPose, log: list, pause: int = 0, limit
 
 
 @pytest.mark.sim
-@needs_libero
 def test_executor_reaches_position_orientation_and_gripper(libero_env):
     obs, _ = libero_env.reset(seed=0, render=False)
     ex = libero_env.keypoint_executor()
@@ -101,7 +82,6 @@ def test_executor_reaches_position_orientation_and_gripper(libero_env):
 
 
 @pytest.mark.sim
-@needs_libero
 def test_executor_errors_are_clear(libero_env):
     obs, _ = libero_env.reset(seed=0, render=False)
     ex = libero_env.keypoint_executor()
@@ -118,7 +98,6 @@ def test_executor_errors_are_clear(libero_env):
 
 
 @pytest.mark.sim
-@needs_libero
 def test_discovery_recovers_executed_keyposes(libero_env):
     """An episode driven through four keyposes with a teleoperator-like pause after each: the LIBERO
     rule finds a keyframe at every keypose, with its position, orientation and gripper state."""
@@ -150,7 +129,6 @@ def test_discovery_recovers_executed_keyposes(libero_env):
 
 
 @pytest.mark.sim
-@needs_libero
 def test_keyframe_actor_drives_libero_in_the_shared_loop(libero_env):
     """The rollout actor of keyframe control on LIBERO: 7-D commands from the env's own executor."""
     from pointact.eval.keyframe import KeyframeActor, expert_keypose_fn
@@ -172,7 +150,6 @@ def test_keyframe_actor_drives_libero_in_the_shared_loop(libero_env):
 
 
 @pytest.mark.sim
-@needs_libero
 def test_classification_checkpoint_gets_keyframe_control_in_the_libero_harness(tmp_path):
     """A (tiny, untrained) classification-head PointACT through the LIBERO harness: its keyposes go
     to the OSC executor, and each episode records its keyframes and any executor failure."""
