@@ -152,6 +152,33 @@ def test_new_store_killed_during_its_first_frame_can_be_reopened(tmp_path):
         np.testing.assert_array_equal(s.get_frame(s.num_frames - 1)["images"]["wrist"], make_frame(2, 7)["images"]["wrist"])
 
 
+def test_arrays_half_made_by_a_killed_first_frame_are_replaced(tmp_path):
+    """The moment the kill test above can only hit by chance (seen on a loaded machine): the writer
+    died after creating some of the new store's arrays; the next writer replaces them."""
+    from tests.conftest import REPO_ROOT
+
+    path = tmp_path / "half.zarr"
+    script = textwrap.dedent(f"""
+        import os
+        from pointact.data.store import EpisodeWriter, StoreMetadata
+        w = EpisodeWriter({str(path)!r}, StoreMetadata(fps=10, env="synthetic"), flush_every=1)
+        w._group.create_array("frames/state", shape=(0, 4), chunks=(64, 4), dtype="float32")
+        w._group.create_array("frames/images/front", shape=(0, 2, 2, 3), chunks=(1, 2, 2, 3), dtype="uint8")
+        # zarr writes an array's metadata and its implicit parent groups' concurrently: killed in
+        # between, the array exists under a "frames" that is not a group
+        os.remove(os.path.join({str(path)!r}, "frames", "zarr.json"))
+        os._exit(0)  # gone without closing, like a SIGKILL here
+    """)
+    env = dict(os.environ, PYTHONPATH=f"{REPO_ROOT / 'src'}{os.pathsep}{REPO_ROOT}")
+    subprocess.run([sys.executable, "-c", script], env=env, check=True, timeout=120)
+    assert EpisodeStore(path).num_episodes == 0
+    with EpisodeWriter(path) as w:
+        w.add_episode([make_frame(t, 7) for t in range(3)], make_actions(3, 7), "after the kill")
+    s = EpisodeStore(path)
+    assert s.num_episodes == 1 and s.num_frames == 3 and s.instructions == ["after the kill"]
+    np.testing.assert_array_equal(s.get_frame(2)["images"]["front"], make_frame(2, 7)["images"]["front"])
+
+
 def test_writer_needs_a_zarr_with_atomic_writes():
     from pointact.data.store import _check_atomic_writes
 

@@ -300,7 +300,12 @@ class EpisodeWriter:
         md.action_dim = md.action_dim or int(np.asarray(action).shape[0])
         c = self.lowdim_chunk
         g = self._group
-        create = g.create_array
+
+        def create(name: str, **kw: Any):
+            # nothing is committed before the first frame: arrays already here are what a writer
+            # killed while creating them left behind, so they are replaced, not an error
+            return g.create_array(name, overwrite=True, **kw)
+
         create("frames/state", shape=(0, md.state_dim), chunks=(c, md.state_dim), dtype="float32")
         create("frames/action", shape=(0, md.action_dim), chunks=(c, md.action_dim), dtype="float32")
         for cam in md.cameras:
@@ -314,12 +319,12 @@ class EpisodeWriter:
         for key, val in extras.items():
             val = np.asarray(val)
             create(f"frames/extra/{key}", shape=(0, *val.shape), chunks=(c, *val.shape), dtype=val.dtype)
-        g.create_array("episodes/start", shape=(0,), chunks=(4096,), dtype="int64")
-        g.create_array("episodes/length", shape=(0,), chunks=(4096,), dtype="int64")
-        g.create_array("episodes/success", shape=(0,), chunks=(4096,), dtype="bool")
-        g.create_array("episodes/seed", shape=(0,), chunks=(4096,), dtype="int64")
+        create("episodes/start", shape=(0,), chunks=(4096,), dtype="int64")
+        create("episodes/length", shape=(0,), chunks=(4096,), dtype="int64")
+        create("episodes/success", shape=(0,), chunks=(4096,), dtype="bool")
+        create("episodes/seed", shape=(0,), chunks=(4096,), dtype="int64")
         for k in ("instruction", "task", "info"):
-            g.create_array(f"episodes/{k}", shape=(0,), chunks=(4096,), dtype=str)
+            create(f"episodes/{k}", shape=(0,), chunks=(4096,), dtype=str)
         self._initialised = True
         self._extra_cache = None
         g.attrs.update(self._root_attrs())
