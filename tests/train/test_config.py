@@ -123,6 +123,12 @@ def test_fingerprint_ignores_run_length_and_logging_only():
     assert diff_dicts(config_fingerprint(a), config_fingerprint(b)) == []
     c = apply_overrides(get_config("metaworld_demo"), ["--optim.lr=0.0123"]).to_dict()
     assert diff_dicts(config_fingerprint(a), config_fingerprint(c)) == [f"optim.lr: {a['optim']['lr']!r} != 0.0123"]
+    # the frame cache serves identical samples: a run resumes (and the demo reuses it) whatever its size
+    d = apply_overrides(get_config("metaworld_demo"), ["--data.frame_cache_mb=0"]).to_dict()
+    assert d["data"]["frame_cache_mb"] == 0 and diff_dicts(config_fingerprint(a), config_fingerprint(d)) == []
+    from pointact.train.config import result_fields
+
+    assert result_fields(a) == result_fields(d) and result_fields(a) != result_fields(c)
 
 
 def test_the_demo_experiment_keeps_its_vlm_cache_with_the_run(tmp_path):

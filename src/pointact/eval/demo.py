@@ -188,19 +188,20 @@ def demo_train_config(out: Path, store: Path, experiment: str = "metaworld_demo"
 
 def stage_train(cfg, force: bool, progress: bool = True) -> Path:
     """Train unless the run directory holds a finished run of the same config; returns its checkpoint."""
-    from pointact.train.config import canonical_train_dict
+    from pointact.train.config import result_fields
     from pointact.train.trainer import train
 
     run_dir = Path(cfg.run_dir)
     last = run_dir / "checkpoints" / "last"
     state = _read_json(last / "training_state" / "state.json") or _read_json(last / "state" / "state.json")
     saved_cfg = _read_json(run_dir / "train_config.json")
-    saved_cfg = canonical_train_dict(saved_cfg) if saved_cfg is not None else None  # any version's form
-    if (not force and last.exists() and saved_cfg == cfg.to_dict()
+    # any version's form, without fields that change no result (a cache setting)
+    same = saved_cfg is not None and result_fields(saved_cfg) == result_fields(cfg.to_dict())
+    if (not force and last.exists() and same
             and state is not None and int(state.get("step", -1)) >= cfg.steps):
         logger.info("reusing the finished training run %s (--force to retrain)", run_dir)
         return last
-    if force or saved_cfg != cfg.to_dict():
+    if force or not same:
         if run_dir.exists():
             shutil.rmtree(run_dir)
         resume = False

@@ -228,10 +228,24 @@ def canonical_train_dict(cfg_dict: dict[str, Any]) -> dict[str, Any]:
         return strip_legacy_tags(cfg_dict)
 
 
+#: Nested fields that cannot change a training result (a cache of identical samples).
+RUNTIME_ONLY_FIELDS = (("data", "frame_cache_mb"),)
+
+
+def result_fields(cfg_dict: dict[str, Any]) -> dict[str, Any]:
+    """A serialised :class:`TrainConfig` in today's form (:func:`canonical_train_dict`) without the
+    :data:`RUNTIME_ONLY_FIELDS`: two runs whose ``result_fields`` agree train the same policy."""
+    out = canonical_train_dict(cfg_dict)
+    for section, name in RUNTIME_ONLY_FIELDS:
+        if isinstance(out.get(section), dict):
+            out[section] = {k: v for k, v in out[section].items() if k != name}
+    return out
+
+
 def config_fingerprint(cfg_dict: dict[str, Any]) -> dict[str, Any]:
     """The part of a serialised :class:`TrainConfig` a resumed run must share with its checkpoint
-    (read through :func:`canonical_train_dict`)."""
-    return {k: v for k, v in canonical_train_dict(cfg_dict).items() if k not in RESUMABLE_CHANGES}
+    (:func:`result_fields` without the run-length and logging fields of :data:`RESUMABLE_CHANGES`)."""
+    return {k: v for k, v in result_fields(cfg_dict).items() if k not in RESUMABLE_CHANGES}
 
 
 def diff_dicts(a: Any, b: Any, prefix: str = "") -> list[str]:
