@@ -66,6 +66,9 @@ def test_reaches_the_keypose_then_actuates_the_gripper():
     np.testing.assert_allclose(pose, goal)
     assert (speed, acc, asynchronous) == (0.2, 0.5, True)
     assert calls == [False] and not ex.gripper_open and not rtde.stops
+    # hold: the actual TCP pose, and nothing is sent to the arm
+    np.testing.assert_allclose(ex.hold(None, ex.gripper_open), rtde.getActualTCPPose())
+    assert len(rtde.moves) == 1 and not rtde.stops
 
 
 def test_outside_workspace_is_refused_before_moving():

@@ -20,7 +20,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["discover_keyframes", "keyframe_flags", "next_keyframe_index", "settled_gripper_open"]
+__all__ = [
+    "cartesian_speed",
+    "discover_keyframes",
+    "ignore_initial_rest",
+    "keyframe_flags",
+    "next_keyframe_index",
+    "settled_gripper_open",
+]
 
 
 def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None = None,
@@ -68,6 +75,23 @@ def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None =
     if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
         keyframes.pop(-2)
     return keyframes
+
+
+def cartesian_speed(xyz: np.ndarray, fps: float) -> np.ndarray:
+    """Backward-difference speed ``(T,)`` of a hand trajectory ``xyz (T, 3)`` (units per second; frame 0: 0)."""
+    xyz = np.asarray(xyz, np.float64)
+    speed = np.zeros(len(xyz))
+    speed[1:] = np.linalg.norm(np.diff(xyz, axis=0), axis=1) * fps
+    return speed
+
+
+def ignore_initial_rest(speed: np.ndarray, stop_speed: float) -> np.ndarray:
+    """``speed (T,)`` with the frames before the hand first moves faster than ``stop_speed`` set to
+    infinity: leaving rest at the start of an episode is no stop keyframe."""
+    out = np.array(speed, np.float64, copy=True)
+    moving = np.flatnonzero(out > stop_speed)
+    out[: int(moving[0]) if len(moving) else len(out)] = np.inf
+    return out
 
 
 def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed: np.ndarray,

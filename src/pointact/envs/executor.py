@@ -50,6 +50,9 @@ __all__ = [
     "MetaWorldExecutor",
     "MetaWorldExecutorConfig",
     "RLBenchPlannerExecutor",
+    "check_in_workspace",
+    "check_keypose_orientation",
+    "check_keypose_position",
 ]
 
 FailureKind = Literal["outside_workspace", "unreachable", "timeout", "invalid"]
@@ -103,14 +106,24 @@ class KeypointExecutor(Protocol):
     def hold(self, state: np.ndarray | None, gripper_open: bool) -> np.ndarray: ...
 
 
-def _check_position(target: KeyPose) -> np.ndarray:
+def check_keypose_position(target: KeyPose) -> np.ndarray:
+    """``target.position`` as float64 ``(3,)``; ``ExecutorError("invalid")`` unless 3 finite metres."""
     pos = np.asarray(target.position, np.float64).reshape(-1)
     if pos.shape != (3,) or not np.all(np.isfinite(pos)):
         raise ExecutorError("invalid", f"keypose position must be 3 finite metres, got {target.position}")
     return pos
 
 
-def _check_inside(pos: np.ndarray, low: np.ndarray, high: np.ndarray, margin_m: float, what: str) -> None:
+def check_keypose_orientation(target: KeyPose) -> np.ndarray:
+    """``target.euler_xyz`` as float64 ``(3,)``; ``ExecutorError("invalid")`` unless 3 finite angles."""
+    euler = np.asarray(target.euler_xyz, np.float64).reshape(-1)
+    if euler.shape != (3,) or not np.all(np.isfinite(euler)):
+        raise ExecutorError("invalid", f"keypose orientation must be 3 finite Euler angles, got {target.euler_xyz}")
+    return euler
+
+
+def check_in_workspace(pos: np.ndarray, low: np.ndarray, high: np.ndarray, margin_m: float, what: str) -> None:
+    """``ExecutorError("outside_workspace")`` naming ``what`` unless ``pos`` is within ``margin_m`` of the box."""
     if np.any(pos < low - margin_m) or np.any(pos > high + margin_m):
         raise ExecutorError(
             "outside_workspace",
@@ -220,9 +233,9 @@ class CartesianKeypointExecutor:
     # ------------------------------------------------------------------ interface
     def start(self, target: KeyPose, state: np.ndarray) -> None:
         """Validate ``target`` and plan the waypoints from the hand position in ``state``."""
-        pos = _check_position(target)
+        pos = check_keypose_position(target)
         c = self.cfg
-        _check_inside(pos, self.low, self.high, c.workspace_margin_m, "the hand's workspace")
+        check_in_workspace(pos, self.low, self.high, c.workspace_margin_m, "the hand's workspace")
         goal = np.clip(pos, self.low, self.high)
         hand, R, opening = self.read_state(np.asarray(state, np.float64).reshape(-1))
         waypoints = []
@@ -240,8 +253,7 @@ class CartesianKeypointExecutor:
         waypoints.append(goal)
         euler = np.asarray(target.euler_xyz, np.float64).reshape(-1)
         if R is not None:
-            if euler.shape != (3,) or not np.all(np.isfinite(euler)):
-                raise ExecutorError("invalid", f"keypose orientation must be 3 finite Euler angles, got {target.euler_xyz}")
+            euler = check_keypose_orientation(target)
             from pointact.geometry.rotations import euler_to_matrix
 
             self._target_R = euler_to_matrix(euler)
@@ -497,11 +509,8 @@ class RLBenchPlannerExecutor:
         return self.target is not None
 
     def start(self, target: KeyPose, state: np.ndarray | None = None) -> None:
-        pos = _check_position(target)
-        euler = np.asarray(target.euler_xyz, np.float64).reshape(-1)
-        if euler.shape != (3,) or not np.all(np.isfinite(euler)):
-            raise ExecutorError("invalid", f"keypose orientation must be 3 finite Euler angles, got {target.euler_xyz}")
-        _check_inside(pos, self.low, self.high, self.margin_m, "RLBench's scene bounds")
+        pos, euler = check_keypose_position(target), check_keypose_orientation(target)
+        check_in_workspace(pos, self.low, self.high, self.margin_m, "RLBench's scene bounds")
         self.target = KeyPose(pos, euler, bool(target.gripper_open))
         self._sent = False
 

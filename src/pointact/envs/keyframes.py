@@ -24,7 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from pointact.data.keyframes import discover_keyframes, settled_gripper_open
+from pointact.data.keyframes import (
+    cartesian_speed,
+    discover_keyframes,
+    ignore_initial_rest,
+    settled_gripper_open,
+)
 
 __all__ = [
     "KEYFRAME_FLAG_KEY",
@@ -43,14 +48,6 @@ KEYFRAME_POSE_KEY = "keyframe_pose"
 _FPS = 80.0
 
 
-def _hand_speed(state: np.ndarray, fps: float) -> np.ndarray:
-    """Backward-difference hand speed ``(T,)`` in m/s (frame 0: 0)."""
-    xyz = np.asarray(state, np.float64)[:, :3]
-    speed = np.zeros(len(xyz))
-    speed[1:] = np.linalg.norm(np.diff(xyz, axis=0), axis=1) * fps
-    return speed
-
-
 def metaworld_gripper_open(state: np.ndarray, action: np.ndarray, closed_effort: float = 0.3,
                            settle_tol: float = 0.01, fps: float = _FPS) -> np.ndarray:
     """Settled gripper state ``(T,)`` bool (True = open) of one expert episode (see module doc).
@@ -64,7 +61,8 @@ def metaworld_gripper_open(state: np.ndarray, action: np.ndarray, closed_effort:
     state, action = np.asarray(state, np.float64), np.asarray(action, np.float64)
     if state.ndim != 2 or state.shape[1] < 4 or action.shape[:1] != state.shape[:1] or action.shape[-1] < 4:
         raise ValueError(f"need state (T, 4) and action (T, 4) of one episode, got {state.shape} and {action.shape}")
-    return settled_gripper_open(action[:, 3] <= closed_effort, state[:, 3], _hand_speed(state, fps), settle_tol)
+    return settled_gripper_open(action[:, 3] <= closed_effort, state[:, 3], cartesian_speed(state[:, :3], fps),
+                                settle_tol)
 
 
 def metaworld_keyframes(state: np.ndarray, action: np.ndarray, stop_speed_mps: float = 0.2, debounce: int = 4,
@@ -74,12 +72,9 @@ def metaworld_keyframes(state: np.ndarray, action: np.ndarray, stop_speed_mps: f
     ``stop_speed_mps``: hand speed (m/s) at or below which the hand counts as stopped (0.2 m/s =
     2.5 mm per step; the experts slow to ~1.5-3 mm per step at their waypoints and move at 5-15).
     """
-    speed = _hand_speed(state, fps)
-    moving = np.flatnonzero(speed > stop_speed_mps)
-    speed_for_stops = speed.copy()
-    speed_for_stops[: int(moving[0]) if len(moving) else len(speed)] = np.inf  # leaving rest is no stop
+    speed = ignore_initial_rest(cartesian_speed(np.asarray(state)[:, :3], fps), stop_speed_mps)
     grip = metaworld_gripper_open(state, action, fps=fps, **gripper_kw)
-    return discover_keyframes(grip, speed_for_stops[:, None], stop_atol=stop_speed_mps, debounce=debounce)
+    return discover_keyframes(grip, speed[:, None], stop_atol=stop_speed_mps, debounce=debounce)
 
 
 def metaworld_keyframe_poses(state: np.ndarray, action: np.ndarray, **gripper_kw: Any) -> np.ndarray:

@@ -24,7 +24,13 @@ from typing import Protocol
 
 import numpy as np
 
-from pointact.envs.executor import ExecutorError, KeyPose
+from pointact.envs.executor import (
+    ExecutorError,
+    KeyPose,
+    check_in_workspace,
+    check_keypose_orientation,
+    check_keypose_position,
+)
 
 __all__ = ["URExecutor", "URExecutorConfig"]
 
@@ -129,13 +135,10 @@ class URExecutor:
 
     def start(self, target: KeyPose, state: np.ndarray | None = None) -> None:
         """Validate ``target`` against the workspace box; the move is sent on the next :meth:`command`."""
-        pos = np.asarray(target.position, np.float64).reshape(-1)
-        if pos.shape != (3,) or not np.all(np.isfinite(pos)) or not np.all(np.isfinite(target.euler_xyz)):
-            raise ExecutorError("invalid", f"keypose must be a finite position (3,) and Euler angles (3,), got {target}")
-        lo, hi = np.asarray(self.cfg.workspace_min_m), np.asarray(self.cfg.workspace_max_m)
-        if np.any(pos < lo) or np.any(pos > hi):
-            raise ExecutorError("outside_workspace", f"keypose {np.round(pos, 3).tolist()} m is outside the UR workspace "
-                                                     f"box {lo.tolist()} .. {hi.tolist()} m (URExecutorConfig)")
+        pos = check_keypose_position(target)
+        check_keypose_orientation(target)
+        check_in_workspace(pos, np.asarray(self.cfg.workspace_min_m), np.asarray(self.cfg.workspace_max_m), 0.0,
+                      "the UR workspace box (URExecutorConfig)")
         self.target = target
         self._tcp_target = keypose_to_tcp(target)
         self._sent = False
@@ -169,6 +172,10 @@ class URExecutor:
             self._fail("unreachable", f"the linear move ended {dist * 100:.1f} cm / {np.degrees(rot):.1f} deg short "
                                       "of the keypose (blocked, or a protective stop)")
         return self._tcp_target.copy()
+
+    def hold(self, state: np.ndarray | None = None, gripper_open: bool = True) -> np.ndarray:
+        """The arm's actual TCP pose ``(6,)``: nothing is sent, so the arm stays where it is."""
+        return np.asarray(self.receive.getActualTCPPose(), np.float64)
 
     def _fail(self, kind: str, message: str) -> None:
         self.control.stopL(self.cfg.stop_deceleration_mps2)

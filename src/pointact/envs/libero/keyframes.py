@@ -21,7 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from pointact.data.keyframes import discover_keyframes, settled_gripper_open
+from pointact.data.keyframes import (
+    cartesian_speed,
+    discover_keyframes,
+    ignore_initial_rest,
+    settled_gripper_open,
+)
 
 __all__ = ["libero_gripper_open", "libero_keyframe_poses", "libero_keyframes"]
 
@@ -37,17 +42,12 @@ def _check(state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return state, action
 
 
-def _eef_speed(state: np.ndarray, fps: float) -> np.ndarray:
-    speed = np.zeros(len(state))
-    speed[1:] = np.linalg.norm(np.diff(state[:, :3], axis=0), axis=1) * fps
-    return speed
-
-
 def libero_gripper_open(state: np.ndarray, action: np.ndarray, settle_tol_m: float = 0.0005,
                         fps: float = _FPS) -> np.ndarray:
     """Settled gripper state ``(T,)`` bool (True = open) of one LIBERO episode (see the module doc)."""
     state, action = _check(state, action)
-    return settled_gripper_open(action[:, 6] <= 0.0, state[:, 6] - state[:, 7], _eef_speed(state, fps), settle_tol_m)
+    return settled_gripper_open(action[:, 6] <= 0.0, state[:, 6] - state[:, 7], cartesian_speed(state[:, :3], fps),
+                                settle_tol_m)
 
 
 def libero_keyframes(state: np.ndarray, action: np.ndarray, stop_speed_mps: float = 0.01, debounce: int = 10,
@@ -60,9 +60,7 @@ def libero_keyframes(state: np.ndarray, action: np.ndarray, stop_speed_mps: floa
     also still while the fingers close or open, which takes LIBERO's gripper 10-15 steps).
     """
     state, action = _check(state, action)
-    speed = _eef_speed(state, fps)
-    moving = np.flatnonzero(speed > stop_speed_mps)
-    speed[: int(moving[0]) if len(moving) else len(speed)] = np.inf  # leaving rest is no stop
+    speed = ignore_initial_rest(cartesian_speed(state[:, :3], fps), stop_speed_mps)
     grip = libero_gripper_open(state, action, fps=fps, **gripper_kw)
     return discover_keyframes(grip, speed[:, None], stop_atol=stop_speed_mps, debounce=debounce)
 
