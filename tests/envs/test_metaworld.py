@@ -141,3 +141,35 @@ def test_point_cloud_is_cropped_world_frame_and_sees_the_goal():
     near = pts[d < 0.045]
     assert len(near) >= 3
     assert np.mean(near[:, 5] > near[:, 3] + 0.3) > 0.5, "points on the goal marker should be blue"
+
+
+@pytest.mark.parametrize("task", ["pick-place", "door-open", "button-press-topdown"])
+def test_one_pass_rgbd_render_gives_the_two_pass_images_bit_for_bit(task):
+    """`render_mujoco_rgbd` (one colour pass, both buffers read) = a colour pass + a depth-only pass,
+    on every fixed camera (the flipped corners and the upright top view) along an expert episode."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from pointact.envs.base import render_mujoco_camera, render_mujoco_rgbd
+    from pointact.envs.metaworld import _FLIPPED_CAMERAS
+
+    env = MetaWorldEnv(MetaWorldEnvConfig(task=task, cameras=FIXED_CAMERAS, image_size=64))
+    try:
+        expert = ENV_POLICY_MAP[f"{task}-v3"]()
+        env.reset(seed=5)
+        sky = 0
+        for step in range(40):
+            if step % 8 == 0:
+                for cam in FIXED_CAMERAS:
+                    args = (env._renderer, env._env.data, env._cam_ids[cam], env._far_m)
+                    flip = cam in _FLIPPED_CAMERAS
+                    rgb, depth = render_mujoco_rgbd(*args, rotated_180=flip)
+                    np.testing.assert_array_equal(rgb, render_mujoco_camera(*args, depth=False, rotated_180=flip))
+                    np.testing.assert_array_equal(depth, render_mujoco_camera(*args, depth=True, rotated_180=flip))
+                    assert rgb.flags.c_contiguous and depth.flags.c_contiguous and depth.dtype == np.float32
+                    sky += int((depth == 0).sum())
+            env.step(np.clip(expert.get_action(env.expert_obs), -1, 1).astype(np.float32))
+        assert sky > 0  # some camera sees the sky: the skybox pixels were there to be masked
+        obs = env.observe()
+        assert set(obs["images"]) == set(obs["depths"]) == set(FIXED_CAMERAS)
+    finally:
+        env.close()

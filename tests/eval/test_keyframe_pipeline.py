@@ -114,6 +114,21 @@ def test_collect_train_evaluate_keyframe_path(tmp_path):
     assert len(r["videos"]) == 1 and (out / "success.png").is_file()
     assert "kf/ep" in format_keyframe_table(res)
 
+    # two tasks over two worker processes: the episodes (with every predicted target) of one process
+    import torch
+
+    two = ["pick-place", "push"]
+    protocol = EvalProtocol(episodes_per_task=1, max_steps=30, parallel_envs=1, first_seed=EVAL_SEED_BASE)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = evaluate_keyframe_policy(result.last_checkpoint, two, protocol, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    spread = evaluate_keyframe_policy(result.last_checkpoint, two, protocol, progress=False, workers=2)
+    assert spread["workers"] == 2 and list(spread["tasks"]) == two
+    assert spread["episodes"] == one["episodes"] and all(e["targets"] for e in one["episodes"])
+
 
 def test_actor_reads_only_the_active_envs_of_a_step_observations_loop():
     """The shared loop's contract: ``observations.active`` are running, finished rows are None,

@@ -66,6 +66,26 @@ def test_collect_train_evaluate_end_to_end(tmp_path):
     assert episode["seed"] == EVAL_SEED_BASE and episode["steps"] == r["steps_per_episode"][0]
     assert episode["chunks"] == -(-episode["steps"] // saved["protocol"]["n_action_steps"])
 
+    # tasks spread over worker processes: the same episodes as one process at one thread, bit for bit
+    import torch
+
+    two = [TASK, "reach"]
+    protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=2, max_steps=12, videos_per_task=2,
+                                   parallel_envs=2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = evaluate_metaworld(ckpt, two, protocol, out_dir=tmp_path / "one", progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    spread = evaluate_metaworld(ckpt, two, protocol, out_dir=tmp_path / "spread", progress=False, workers=2)
+    assert list(spread["tasks"]) == two and spread["workers"] == 2
+    assert spread["episodes"] == one["episodes"] and len(one["episodes"]) == 4
+    for task in two:  # the recorded videos hold every executed step's frame
+        gifs = [sorted((tmp_path / run / "videos").glob(f"{task}*")) for run in ("one", "spread")]
+        assert len(gifs[0]) == 2 and [g.name for g in gifs[0]] == [g.name for g in gifs[1]]
+        assert all(a.read_bytes() == b.read_bytes() for a, b in zip(*gifs))
+
 
 def test_expert_through_the_harness_solves_an_arbitrary_task(tmp_path):
     """The rollout loop / statistics with a known-good actor (the scripted expert), then a chunk

@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
                         help=f"eval episodes per task (default {DEFAULT_EVAL_EPISODES}, as pointact eval)")
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the experiment's)")
-    parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes of the collection and the evaluation")
     parser.add_argument("--experiment", default=None,
                         help="training experiment name (default: metaworld_demo, or metaworld_demo_keyframe)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

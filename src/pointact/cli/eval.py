@@ -49,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--videos", type=int, default=None, help="rollout videos saved per task (default 1)")
     parser.add_argument("--max-steps", type=int, default=None,
                         help="episode step limit (default: the protocol's, metaworld 250; Meta-World allows <= 500)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="worker processes (metaworld: tasks spread over them, one torch thread each; "
+                             "libero: episodes spread over them)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--sensor-noise", type=float, default=None, metavar="LEVEL",
                         help="metaworld: depth-sensor noise level on every observation (SensorNoiseConfig.level; "
@@ -94,8 +97,9 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as err:
             logger.error("%s (built in: %s)", err, ", ".join(sorted(BUILTIN_ENVS)))
             return 2
-        if args.sensor_noise is not None or args.extrinsic_error is not None:
-            logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only")
+        if args.sensor_noise is not None or args.extrinsic_error is not None or args.workers != 1:
+            logger.error("--sensor-noise / --extrinsic-error / --workers are implemented for the built-in "
+                         "environments only (metaworld; libero: --workers)")
             return 2
         results = evaluate_registered(args.checkpoint, spec, args.tasks, _protocol(args, EvalProtocol()),
                                       out_dir=out, device=args.device, progress=progress)
@@ -108,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
             tasks = all_task_names()
         env = _noisy_env(args) if args.sensor_noise is not None or args.extrinsic_error is not None else None
         results = evaluate_metaworld(args.checkpoint, tasks, _protocol(args, METAWORLD_PROTOCOL), env=env,
-                                     out_dir=out, device=args.device, progress=progress)
+                                     out_dir=out, device=args.device, progress=progress, workers=args.workers)
     else:
         if args.sensor_noise is not None or args.extrinsic_error is not None:
             logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only; for %s apply "
@@ -117,6 +121,11 @@ def run(args: argparse.Namespace) -> int:
         from pointact.eval import evaluate
 
         opts: dict = {"out_dir": out, "device": args.device, "progress": progress}
+        if args.workers != 1:
+            if args.env != "libero":
+                logger.error("--workers is implemented for --env metaworld and libero; %s runs in one process", args.env)
+                return 2
+            opts["workers"] = args.workers
         for key, val in (("tasks", args.tasks), ("episodes", args.episodes), ("seed", args.seed),
                          ("n_action_steps", args.n_action_steps), ("max_steps", args.max_steps),
                          ("videos_per_task", args.videos)):

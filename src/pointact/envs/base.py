@@ -51,10 +51,16 @@ __all__ = [
     "register_env",
     "registered_envs",
     "render_mujoco_camera",
+    "render_mujoco_rgbd",
 ]
 
 #: Depth beyond this fraction of MuJoCo's far plane is "nothing hit" (set to 0 = invalid).
 FAR_PLANE_FRACTION = 0.95
+#: In a colour pass MuJoCo draws the skybox into the depth buffer at about half the far plane
+#: (0.54-0.71 of it for the Meta-World cameras); a depth-only pass does not draw it. The one-pass
+#: RGB-D render treats depth beyond this fraction as the sky (0 = invalid): far enough that no
+#: tabletop surface is cut (22 m in Meta-World), near enough for cameras of up to ~120° field of view.
+SKY_DEPTH_FRACTION = 0.2
 
 
 @runtime_checkable
@@ -203,3 +209,53 @@ def render_mujoco_camera(renderer: Any, data: Any, cam_id: int, far_m: float, de
     img = np.array(img, dtype=np.float32, copy=True, order="C")
     img[img > FAR_PLANE_FRACTION * far_m] = 0.0
     return img
+
+
+def _opengl_depth_to_metres(z: np.ndarray, model: Any) -> np.ndarray:
+    """Depth-buffer values (reversed Z, as MuJoCo renders) -> float32 metres along the optical axis.
+
+    The arithmetic of ``mujoco.Renderer.render`` in depth mode (float32 projection coefficients,
+    float64 division), so both give the same bits.
+    """
+    extent = model.stat.extent
+    zfar, znear = np.float32(model.vis.map.zfar * extent), np.float32(model.vis.map.znear * extent)
+    c_coef = -(zfar + znear) / (zfar - znear)
+    d_coef = -(np.float32(2) * zfar * znear) / (zfar - znear)
+    c_coef, d_coef = np.float32(-0.5) * c_coef - np.float32(0.5), np.float32(-0.5) * d_coef  # reversed Z
+    return (d_coef / (z.astype(np.float64) + c_coef)).astype(np.float32)
+
+
+def render_mujoco_rgbd(renderer: Any, data: Any, cam_id: int, far_m: float,
+                       rotated_180: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """RGB uint8 (H, W, 3) and depth float32 (H, W) metres of ``cam_id`` from **one** render pass.
+
+    The same images as two :func:`render_mujoco_camera` calls (colour, then depth) at about half
+    the cost: one ``mjr_render`` whose colour and depth buffers are both read. The colour pass also
+    draws the skybox into the depth buffer; those pixels (beyond :data:`SKY_DEPTH_FRACTION` of
+    ``far_m``) become 0, as the depth-only pass leaves them (tested pixel for pixel on the
+    Meta-World cameras). Not for every scene: in LIBERO's, the colour pass's depth differs from
+    the depth-only pass in ~15 % of the pixels (by up to 2 m), so LIBERO keeps the two passes.
+    Uses the renderer's GL context directly; a ``mujoco.Renderer`` without those members (another
+    MuJoCo release) falls back to the two passes.
+    """
+    rect, scene, context = (getattr(renderer, name, None) for name in ("_rect", "_scene", "_mjr_context"))
+    if rect is None or scene is None or context is None:
+        return (render_mujoco_camera(renderer, data, cam_id, far_m, depth=False, rotated_180=rotated_180),
+                render_mujoco_camera(renderer, data, cam_id, far_m, depth=True, rotated_180=rotated_180))
+    from mujoco import _render
+
+    renderer.update_scene(data, camera=cam_id)
+    gl_context = getattr(renderer, "_gl_context", None)
+    if gl_context is not None:
+        gl_context.make_current()
+    h, w = renderer.height, renderer.width
+    rgb, z = np.empty((h, w, 3), np.uint8), np.empty((h, w), np.float32)
+    _render.mjr_render(rect, scene, context)
+    _render.mjr_readPixels(rgb, z, rect, context)  # OpenGL rows: bottom first
+    depth = _opengl_depth_to_metres(z, renderer.model)
+    rows = slice(None) if rotated_180 else slice(None, None, -1)  # flip rows; a 180° turn flips them back
+    cols = slice(None, None, -1) if rotated_180 else slice(None)
+    rgb = np.ascontiguousarray(rgb[rows, cols])
+    depth = np.ascontiguousarray(depth[rows, cols])
+    depth[depth > SKY_DEPTH_FRACTION * far_m] = 0.0
+    return rgb, depth

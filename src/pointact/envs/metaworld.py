@@ -41,6 +41,7 @@ from pointact.envs.base import (
     mujoco_far_m,
     mujoco_intrinsics,
     render_mujoco_camera,
+    render_mujoco_rgbd,
 )
 from pointact.registry import require_extra
 
@@ -455,9 +456,13 @@ class MetaWorldEnv:
         obs: dict[str, Any] = {"state": self.state(), "instruction": self.instruction}
         if not render:
             return obs
-        obs["images"] = {c: self._render(c, depth=False) for c in self.cfg.cameras}
-        if self.cfg.render_depth:
-            obs["depths"] = {c: self._render(c, depth=True) for c in self.cfg.cameras}  # background: 0 = invalid
+        if self.cfg.render_depth:  # one render pass per camera for both images (background depth: 0 = invalid)
+            views = {c: render_mujoco_rgbd(self._renderer, self._env.data, self._cam_ids[c], self._far_m,
+                                           rotated_180=c in _FLIPPED_CAMERAS) for c in self.cfg.cameras}
+            obs["images"] = {c: rgb for c, (rgb, _) in views.items()}
+            obs["depths"] = {c: depth for c, (_, depth) in views.items()}
+        else:
+            obs["images"] = {c: self._render(c, depth=False) for c in self.cfg.cameras}
         obs["K_cam"] = {c: self._K[c].copy() for c in self.cfg.cameras}
         obs["T_world_cam"] = {c: self.camera_extrinsics(c) for c in self.cfg.cameras}
         if self._noise_rng is not None:

@@ -73,7 +73,7 @@ class DemoConfig(JsonConfig):
         eval_episodes: evaluation episodes per task (unseen seeds).
         eval_max_steps: evaluation step limit per episode.
         steps: training steps; ``None`` = the experiment's.
-        workers: collection worker processes.
+        workers: worker processes of the collection and of the evaluation.
         experiment: training experiment name (``pointact train --list``); ``None`` = the head's
             (``metaworld_demo``, ``metaworld_demo_keyframe``).
         overrides: training config overrides, ``"key=value"`` items.
@@ -221,7 +221,8 @@ def stage_train(cfg, force: bool, progress: bool = True) -> Path:
 
 
 def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,
-               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS, head: str = "regression") -> dict[str, Any]:
+               progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS, head: str = "regression",
+               workers: int = 1) -> dict[str, Any]:
     """Evaluate under the Meta-World protocol (``episodes`` / ``max_steps`` / ``videos`` replaced)
     unless ``out/eval`` holds the results of the same request: closed-loop chunks (regression
     head) or keyframe control (classification head, :mod:`pointact.eval.keyframe`)."""
@@ -243,10 +244,10 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
         from pointact.eval.keyframe import evaluate_keyframe_policy
 
         results = evaluate_keyframe_policy(checkpoint, tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
-                                           progress=progress)
+                                           progress=progress, workers=workers)
     else:
         results = evaluate_metaworld(checkpoint, tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
-                                     progress=progress)
+                                     progress=progress, workers=workers)
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
     return results
@@ -278,7 +279,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
 
     t = time.perf_counter()
     results = stage_eval(checkpoint, out, tasks, cfg.eval_episodes, cfg.videos, cfg.force, cfg.progress,
-                         cfg.eval_max_steps, head=cfg.head)
+                         cfg.eval_max_steps, head=cfg.head, workers=cfg.workers)
     timings["eval_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     (out / "demo_timings.json").write_text(json.dumps(timings, indent=2))

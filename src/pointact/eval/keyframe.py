@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Mapping, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,7 @@ import numpy as np
 
 from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose
 from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
-from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_actor, load_env_config
+from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_actor, evaluate_in_workers, load_env_config
 from pointact.eval.rollout import EvalProtocol
 
 logger = logging.getLogger(__name__)
@@ -42,6 +43,7 @@ __all__ = [
     "evaluate_keyframe_policy",
     "expert_keypose_fn",
     "format_keyframe_table",
+    "policy_keyframe_actor",
     "policy_keypose_fn",
 ]
 
@@ -273,16 +275,22 @@ def draw_keypose(frame: np.ndarray, env: MetaWorldEnv, pose: np.ndarray, anchor:
     return out
 
 
+def policy_keyframe_actor(model: Any, max_keyframes: int = 12) -> KeyframeActor:
+    """Keyframe control by a loaded classification-head checkpoint (``load_checkpoint_policy``)."""
+    return KeyframeActor(policy_keypose_fn(model), max_keyframes=max_keyframes)
+
+
 def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
                              protocol: EvalProtocol = METAWORLD_PROTOCOL, *, env: MetaWorldEnvConfig | None = None,
                              out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
-                             max_keyframes: int = 12) -> dict[str, Any]:
+                             max_keyframes: int = 12, workers: int = 1) -> dict[str, Any]:
     """Evaluate a classification-head checkpoint with keyframe control on Meta-World under ``protocol``.
 
     ``env`` defaults to the checkpoint's training env settings (:func:`load_env_config`). Results
     (:func:`pointact.eval.metaworld.evaluate_actor`, also ``results.json`` in ``out_dir``): per task
     the success stats with a 95% Wilson interval plus :func:`add_keyframe_stats`; per episode
     (``episodes``) the actor's :meth:`KeyframeActor.episode_info`; ``success.png`` and GIFs in ``videos/``.
+    ``workers > 1``: the tasks spread over processes (:func:`pointact.eval.metaworld.evaluate_in_workers`).
     """
     from pointact.data.processor import load_checkpoint_policy
     from pointact.eval.results import write_results
@@ -291,10 +299,14 @@ def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
     model = load_checkpoint_policy(path, device=device)
     env_cfg = env or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env")
-    actor = KeyframeActor(policy_keypose_fn(model), max_keyframes=max_keyframes)
-    results = evaluate_actor(actor, tasks, protocol, env=env_cfg, out_dir=out_dir, progress=progress,
-                             label="pointact-keyframe", control="keyframe", max_keyframes=max_keyframes,
-                             checkpoint=str(path))
+    opts = dict(out_dir=out_dir, progress=progress, label="pointact-keyframe", control="keyframe",
+                max_keyframes=max_keyframes)
+    if workers > 1 and len(tasks) > 1:
+        results = evaluate_in_workers(path, partial(policy_keyframe_actor, max_keyframes=max_keyframes), tasks,
+                                      protocol, env=env_cfg, workers=workers, device=device, **opts)
+    else:
+        results = evaluate_actor(policy_keyframe_actor(model, max_keyframes), tasks, protocol, env=env_cfg,
+                                 checkpoint=str(path), **opts)
     add_keyframe_stats(results)
     for task, r in results["tasks"].items():
         logger.info("%s: %.1f keyframes/episode, executor failures %s", task, r["mean_keyframes"],

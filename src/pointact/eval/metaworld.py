@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,7 @@ __all__ = [
     "METAWORLD_PROTOCOL",
     "ExpertActor",
     "evaluate_actor",
+    "evaluate_in_workers",
     "evaluate_metaworld",
     "format_results_table",
     "load_env_config",
@@ -73,6 +75,23 @@ class ExpertActor:
         return {}
 
 
+def _run_setup(tasks: Sequence[str] | str, protocol: EvalProtocol, env: MetaWorldEnvConfig | None
+               ) -> tuple[list[str], EvalProtocol, MetaWorldEnvConfig, dict[str, Any]]:
+    """Canonical task names, the protocol with the env's step limit, the env config and the ``env`` block."""
+    tasks = [canonical_task_name(t) for t in ([tasks] if isinstance(tasks, str) else tasks)]
+    if not tasks:
+        raise ValueError("tasks must name at least one Meta-World task")
+    if protocol.first_seed < EVAL_SEED_BASE:
+        raise ValueError(f"evaluation seeds must start at >= EVAL_SEED_BASE={EVAL_SEED_BASE} (training uses lower "
+                         f"seeds), got first_seed={protocol.first_seed}")
+    env_cfg = env or MetaWorldEnvConfig()
+    if protocol.max_steps is not None:
+        env_cfg = replace(env_cfg, max_episode_steps=protocol.max_steps)
+    protocol = replace(protocol, max_steps=env_cfg.max_episode_steps)
+    block = {"benchmark": "metaworld", **{k: v for k, v in asdict(env_cfg).items() if k != "task"}}
+    return tasks, protocol, env_cfg, block
+
+
 def evaluate_actor(actor: Any, tasks: Sequence[str], protocol: EvalProtocol = METAWORLD_PROTOCOL, *,
                    env: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None,
                    progress: bool = True, label: str = "policy", n_action_steps: int | None = None,
@@ -84,19 +103,9 @@ def evaluate_actor(actor: Any, tasks: Sequence[str], protocol: EvalProtocol = ME
     Returns the results dict (:func:`pointact.eval.results.build_results`), also written to
     ``out_dir`` when given.
     """
-    tasks = [canonical_task_name(t) for t in ([tasks] if isinstance(tasks, str) else tasks)]
-    if not tasks:
-        raise ValueError("tasks must name at least one Meta-World task")
-    if protocol.first_seed < EVAL_SEED_BASE:
-        raise ValueError(f"evaluation seeds must start at >= EVAL_SEED_BASE={EVAL_SEED_BASE} (training uses lower "
-                         f"seeds), got first_seed={protocol.first_seed}")
-    env_cfg = env or MetaWorldEnvConfig()
-    if protocol.max_steps is not None:
-        env_cfg = replace(env_cfg, max_episode_steps=protocol.max_steps)
-    protocol = replace(protocol, max_steps=env_cfg.max_episode_steps)
-    settings = {k: v for k, v in asdict(env_cfg).items() if k != "task"}
+    tasks, protocol, env_cfg, block = _run_setup(tasks, protocol, env)
     return evaluate_episodes(lambda task: MetaWorldEnv(replace(env_cfg, task=task)), tasks, actor, protocol,
-                             env={"benchmark": "metaworld", **settings}, out_dir=out_dir, label=label,
+                             env=block, out_dir=out_dir, label=label,
                              progress=progress, n_action_steps=n_action_steps,
                              chart_title="Meta-World success rate (95% Wilson CI)", **extra)
 
@@ -133,19 +142,95 @@ def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
 
 def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], protocol: EvalProtocol = METAWORLD_PROTOCOL, *,
                        env: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None,
-                       device: str = "cpu", progress: bool = True) -> dict[str, Any]:
+                       device: str = "cpu", progress: bool = True, workers: int = 1) -> dict[str, Any]:
     """Load a checkpoint (policy + processor, ``pointact.data.load_checkpoint_policy``) and evaluate it on Meta-World.
 
     ``env`` defaults to the checkpoint's training env settings (:func:`load_env_config`) and must
-    render the processor's cameras at the recorded size.
+    render the processor's cameras at the recorded size. ``workers > 1`` spreads the tasks over
+    that many processes (each loads the checkpoint, one torch thread, its own simulators; a task's
+    waves stay together, so every episode sees the same seeds and batches as in one process): a
+    deterministic policy (the regression and classification heads) gives the results of one
+    process at one thread, bit for bit. A sampling policy's draws start from each task's first
+    seed there (``torch.manual_seed``), so they do not depend on which worker ran the task.
     """
     from pointact.data.processor import load_checkpoint_policy
 
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     path = Path(checkpoint)
     model = load_checkpoint_policy(path, device=device)
     env_cfg = env or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env (metaworld_env.json)")
     n_exec = protocol.n_action_steps or model.processor.n_action_steps
-    return evaluate_actor(ChunkActor(model, n_exec), tasks, protocol, env=env_cfg, out_dir=out_dir,
-                          progress=progress, label=model.processor.policy_type, n_action_steps=n_exec,
-                          checkpoint=str(path))
+    if workers == 1 or len(tasks) < 2:
+        return evaluate_actor(ChunkActor(model, n_exec), tasks, protocol, env=env_cfg, out_dir=out_dir,
+                              progress=progress, label=model.processor.policy_type, n_action_steps=n_exec,
+                              checkpoint=str(path))
+    return evaluate_in_workers(path, partial(ChunkActor, n_action_steps=n_exec), tasks, protocol, env=env_cfg,
+                               workers=workers, out_dir=out_dir, device=device, progress=progress,
+                               label=model.processor.policy_type, n_action_steps=n_exec)
+
+
+# ------------------------------------------------------------------------------ worker processes
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(checkpoint: str, device: str, make_actor: Callable[[Any], Any]) -> None:
+    import torch
+
+    from pointact.data.processor import load_checkpoint_policy
+
+    torch.set_num_threads(1)  # one core per worker; also the demo's in-process evaluation thread count
+    _WORKER["actor"] = make_actor(load_checkpoint_policy(checkpoint, device=device))
+
+
+def _worker_task(job: tuple[str, int, EvalProtocol, MetaWorldEnvConfig, bool]) -> list[Any]:
+    import torch
+
+    from pointact.eval.rollout import run_task_episodes
+
+    task, task_index, protocol, env_cfg, record_videos = job
+    torch.manual_seed(protocol.task_seeds(task_index)[0])
+    return run_task_episodes(lambda t: MetaWorldEnv(replace(env_cfg, task=t)), task, task_index, _WORKER["actor"],
+                             protocol, record_videos=record_videos)
+
+
+def evaluate_in_workers(checkpoint: str | Path, make_actor: Callable[[Any], Any], tasks: Sequence[str],
+                        protocol: EvalProtocol, *, env: MetaWorldEnvConfig, workers: int,
+                        out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
+                        label: str = "policy", **extra: Any) -> dict[str, Any]:
+    """:func:`evaluate_actor` with the tasks spread over ``workers`` spawned processes.
+
+    Each worker loads the checkpoint (``load_checkpoint_policy``), makes its actor with
+    ``make_actor(policy)`` (a picklable callable: a module-level function or a ``partial`` of
+    one), runs one torch thread and whole tasks (task ``i`` of ``tasks`` gets the seeds of index
+    ``i``, its waves as in one process). ``extra`` goes into the results like
+    :func:`evaluate_actor`'s.
+    """
+    import multiprocessing as mp
+    import time
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm.auto import tqdm
+
+    from pointact.eval.rollout import log_task_result, summarize_episodes
+
+    tasks, protocol, env_cfg, block = _run_setup(tasks, protocol, env)
+    t0 = time.perf_counter()
+    by_task: dict[str, list[Any]] = {}
+    ctx = mp.get_context("spawn")  # fresh processes: no inherited OpenGL context or torch thread state
+    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_worker_init,
+                             initargs=(str(checkpoint), device, make_actor)) as pool, \
+            tqdm(total=protocol.episodes_per_task * len(tasks), desc=f"eval {label}", unit="ep",
+                 disable=not progress) as bar:
+        futures = {pool.submit(_worker_task, (task, ti, protocol, env_cfg, out_dir is not None)): task
+                   for ti, task in enumerate(tasks)}
+        for fut in as_completed(futures):
+            task = futures[fut]
+            by_task[task] = fut.result()
+            log_task_result(task, by_task[task])
+            bar.update(len(by_task[task]))
+    by_task = {task: by_task[task] for task in tasks}  # the given order, whatever finished first
+    return summarize_episodes(by_task, protocol, env=block, out_dir=out_dir, label=label,
+                              chart_title="Meta-World success rate (95% Wilson CI)", wall_s=time.perf_counter() - t0,
+                              checkpoint=str(checkpoint), workers=workers, **extra)

@@ -60,6 +60,8 @@ __all__ = [
     "StepObservations",
     "rollout",
     "run_episodes",
+    "run_task_episodes",
+    "summarize_episodes",
 ]
 
 
@@ -291,11 +293,34 @@ def rollout(envs: Sequence[Env], seeds: Sequence[int], actor: Actor, *, task: st
     return records
 
 
+def run_task_episodes(make_env: Callable[[str], Env], task: str, task_index: int, actor: Actor,
+                      protocol: EvalProtocol, *, record_videos: bool = True,
+                      on_wave: Callable[[list[EpisodeRecord]], None] | None = None) -> list[EpisodeRecord]:
+    """Task ``task``'s episodes (seeds ``protocol.task_seeds(task_index)``) in waves of
+    ``parallel_envs`` fresh envs; ``on_wave`` gets the records so far after each wave."""
+    seeds = protocol.task_seeds(task_index)
+    records: list[EpisodeRecord] = []
+    for start in range(0, len(seeds), protocol.parallel_envs):
+        wave = seeds[start : start + protocol.parallel_envs]
+        record = max(0, protocol.videos_per_task - start) if record_videos else 0
+        envs: list[Env] = []
+        try:
+            envs = [make_env(task) for _ in wave]
+            records += rollout(envs, wave, actor, task=task, max_steps=protocol.max_steps, record_video=record)
+        finally:
+            for env in envs:
+                env.close()
+        if on_wave is not None:
+            on_wave(records)
+    return records
+
+
 def run_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], actor: Actor, protocol: EvalProtocol, *,
                  record_videos: bool = True, progress: bool = True, label: str = "policy",
                  on_task: Callable[[str, list[EpisodeRecord]], None] | None = None
                  ) -> dict[str, list[EpisodeRecord]]:
-    """Every task's ``protocol.task_seeds``, in waves of ``parallel_envs`` fresh envs; records per task.
+    """Every task's ``protocol.task_seeds`` (:func:`run_task_episodes`, task ``i`` of the list
+    with seeds of index ``i``); records per task.
 
     ``make_env(task)`` builds one environment; a wave's envs are closed after it. ``on_task`` is
     called with each finished task's records (logging).
@@ -306,24 +331,14 @@ def run_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], actor: Ac
     bar = tqdm(total=protocol.episodes_per_task * len(tasks), desc=f"eval {label}", unit="ep", disable=not progress)
     try:
         for ti, task in enumerate(tasks):
-            seeds = protocol.task_seeds(ti)
-            records: list[EpisodeRecord] = []
-            for start in range(0, len(seeds), protocol.parallel_envs):
-                wave = seeds[start : start + protocol.parallel_envs]
-                record = max(0, protocol.videos_per_task - start) if record_videos else 0
-                envs: list[Env] = []
-                try:
-                    envs = [make_env(task) for _ in wave]
-                    records += rollout(envs, wave, actor, task=task, max_steps=protocol.max_steps,
-                                       record_video=record)
-                finally:
-                    for env in envs:
-                        env.close()
-                bar.update(len(wave))
+            def wave_done(records: list[EpisodeRecord], task: str = task, before: int = bar.n) -> None:
+                bar.update(before + len(records) - bar.n)
                 bar.set_postfix(task=task, success=f"{np.mean([r.success for r in records]):.2f}")
-            out[task] = records
+
+            out[task] = run_task_episodes(make_env, task, ti, actor, protocol, record_videos=record_videos,
+                                          on_wave=wave_done)
             if on_task is not None:
-                on_task(task, records)
+                on_task(task, out[task])
     finally:
         bar.close()
     return out
@@ -341,16 +356,27 @@ def evaluate_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], acto
     """
     import time
 
+    t0 = time.perf_counter()
+    by_task = run_episodes(make_env, tasks, actor, protocol, record_videos=out_dir is not None, progress=progress,
+                           label=label, on_task=log_task_result)
+    return summarize_episodes(by_task, protocol, env=env, out_dir=out_dir, label=label, n_action_steps=n_action_steps,
+                              chart_title=chart_title, wall_s=time.perf_counter() - t0, **extra)
+
+
+def log_task_result(task: str, records: list[EpisodeRecord]) -> None:
+    """One log line per finished task: successes out of episodes."""
+    k = sum(r.success for r in records)
+    logger.info("%s: %d/%d success (%.0f%%)", task, k, len(records), 100 * k / len(records))
+
+
+def summarize_episodes(by_task: dict[str, list[EpisodeRecord]], protocol: EvalProtocol, *, env: dict[str, Any],
+                       out_dir: Any = None, label: str = "policy", n_action_steps: int | None = None,
+                       chart_title: str = "success rate (95% Wilson CI)", wall_s: float = 0.0,
+                       **extra: Any) -> dict[str, Any]:
+    """The results of finished episodes (tasks in ``by_task``'s order), written with videos and
+    chart into ``out_dir`` when given; the second half of :func:`evaluate_episodes`."""
     from pointact.eval.results import build_results, save_episode_videos, write_results
 
-    t0 = time.perf_counter()
-
-    def log_task(task: str, records: list[EpisodeRecord]) -> None:
-        k = sum(r.success for r in records)
-        logger.info("%s: %d/%d success (%.0f%%)", task, k, len(records), 100 * k / len(records))
-
-    by_task = run_episodes(make_env, tasks, actor, protocol, record_videos=out_dir is not None, progress=progress,
-                           label=label, on_task=log_task)
     records = [r for rs in by_task.values() for r in rs]
     videos = save_episode_videos(records, out_dir) if out_dir is not None else {}
     n_exec = n_action_steps or protocol.n_action_steps
@@ -359,7 +385,7 @@ def evaluate_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], acto
         protocol={**protocol.to_dict(), "n_action_steps": n_exec}, env=env,
         # flat copies of the protocol, read by older consumers (examples/served_vs_eval.py)
         episodes_per_task=protocol.episodes_per_task, n_action_steps=n_exec, max_episode_steps=protocol.max_steps,
-        first_seed=protocol.first_seed, wall_s=time.perf_counter() - t0, **extra)
+        first_seed=protocol.first_seed, wall_s=wall_s, **extra)
     if out_dir is not None:
         write_results(results, out_dir, chart_title=chart_title)
     return results
