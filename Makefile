@@ -46,6 +46,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/preprocess.py
 	$(PY) benchmarks/vlm_backbone.py
 	$(PY) benchmarks/serve.py
+	$(PY) benchmarks/render.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

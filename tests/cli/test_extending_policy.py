@@ -37,6 +37,15 @@ def test_a_policy_from_outside_the_package_trains_and_evaluates_through_the_cli(
     reach = json.loads((tmp_path / "eval" / "results.json").read_text())["tasks"]["reach"]
     assert reach["trials"] == 2 and reach["steps_per_episode"] == [5, 5]
 
+    # two tasks over two worker processes: the plugin is loaded there too, the records are one process's
+    proc = _run("eval", ckpt, "--env", "metaworld", "--tasks", "reach,push", "--episodes", "2", "--max-steps", "5",
+                "--videos", "0", "--batch-envs", "2", "--no-progress", "--workers", "2", "--out", tmp_path / "eval_w")
+    assert proc.returncode == 0, explain(proc)
+    spread = json.loads((tmp_path / "eval_w" / "results.json").read_text())
+    assert spread["workers"] == 2 and list(spread["tasks"]) == ["reach", "push"]
+    assert [e for e in spread["episodes"] if e["task"] == "reach"] == json.loads(
+        (tmp_path / "eval" / "results.json").read_text())["episodes"]
+
     # without the plugin the checkpoint's policy_type is unknown, and the error says how to fix it
     proc = _run("eval", ckpt, "--tasks", "reach", "--episodes", "1", "--max-steps", "2", "--videos", "0",
                 "--no-progress", "--out", tmp_path / "eval2", plugins=False)

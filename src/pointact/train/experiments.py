@@ -412,7 +412,8 @@ def metaworld_demo_keyframe() -> TrainConfig:
         layout=StateActionLayout(state=(Segment("position", 0, 3),),
                                  action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler"))),
     )
-    return dataclasses.replace(base, name="metaworld_demo_keyframe", policy=policy, data=data, steps=1500,
+    # 3000 steps: 1500 gave 69% mean (pick-place 35%), 3000 gave 85% (pick-place 65%) on the same store and seeds
+    return dataclasses.replace(base, name="metaworld_demo_keyframe", policy=policy, data=data, steps=3000,
                                vlm_cache_dir="outputs/demo_keyframe/vlm_cache")
 
 
