@@ -29,7 +29,7 @@ import numpy as np
 
 from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose
 from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
-from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_actor, evaluate_in_workers, load_env_config
+from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_checkpoint, load_env_config
 from pointact.eval.rollout import EvalProtocol
 
 logger = logging.getLogger(__name__)
@@ -290,7 +290,7 @@ def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
     (:func:`pointact.eval.metaworld.evaluate_actor`, also ``results.json`` in ``out_dir``): per task
     the success stats with a 95% Wilson interval plus :func:`add_keyframe_stats`; per episode
     (``episodes``) the actor's :meth:`KeyframeActor.episode_info`; ``success.png`` and GIFs in ``videos/``.
-    ``workers > 1``: the tasks spread over processes (:func:`pointact.eval.metaworld.evaluate_in_workers`).
+    ``workers > 1``: the tasks spread over processes (:func:`pointact.eval.metaworld.evaluate_checkpoint`).
     """
     from pointact.data.processor import load_checkpoint_policy
     from pointact.eval.results import write_results
@@ -299,14 +299,10 @@ def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
     model = load_checkpoint_policy(path, device=device)
     env_cfg = env or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env")
-    opts = dict(out_dir=out_dir, progress=progress, label="pointact-keyframe", control="keyframe",
-                max_keyframes=max_keyframes)
-    if workers > 1 and len(tasks) > 1:
-        results = evaluate_in_workers(path, partial(policy_keyframe_actor, max_keyframes=max_keyframes), tasks,
-                                      protocol, env=env_cfg, workers=workers, device=device, **opts)
-    else:
-        results = evaluate_actor(policy_keyframe_actor(model, max_keyframes), tasks, protocol, env=env_cfg,
-                                 checkpoint=str(path), **opts)
+    results = evaluate_checkpoint(path, partial(policy_keyframe_actor, max_keyframes=max_keyframes), tasks, protocol,
+                                  env=env_cfg, workers=workers, model=model, out_dir=out_dir, device=device,
+                                  progress=progress, label="pointact-keyframe", control="keyframe",
+                                  max_keyframes=max_keyframes)
     add_keyframe_stats(results)
     for task, r in results["tasks"].items():
         logger.info("%s: %.1f keyframes/episode, executor failures %s", task, r["mean_keyframes"],

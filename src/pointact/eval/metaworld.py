@@ -34,7 +34,7 @@ __all__ = [
     "METAWORLD_PROTOCOL",
     "ExpertActor",
     "evaluate_actor",
-    "evaluate_in_workers",
+    "evaluate_checkpoint",
     "evaluate_metaworld",
     "format_results_table",
     "load_env_config",
@@ -155,19 +155,13 @@ def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], protocol: E
     """
     from pointact.data.processor import load_checkpoint_policy
 
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
     path = Path(checkpoint)
     model = load_checkpoint_policy(path, device=device)
     env_cfg = env or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env (metaworld_env.json)")
     n_exec = protocol.n_action_steps or model.processor.n_action_steps
-    if workers == 1 or len(tasks) < 2:
-        return evaluate_actor(ChunkActor(model, n_exec), tasks, protocol, env=env_cfg, out_dir=out_dir,
-                              progress=progress, label=model.processor.policy_type, n_action_steps=n_exec,
-                              checkpoint=str(path))
-    return evaluate_in_workers(path, partial(ChunkActor, n_action_steps=n_exec), tasks, protocol, env=env_cfg,
-                               workers=workers, out_dir=out_dir, device=device, progress=progress,
+    return evaluate_checkpoint(path, partial(ChunkActor, n_action_steps=n_exec), tasks, protocol, env=env_cfg,
+                               workers=workers, model=model, out_dir=out_dir, device=device, progress=progress,
                                label=model.processor.policy_type, n_action_steps=n_exec)
 
 
@@ -195,17 +189,20 @@ def _worker_task(job: tuple[str, int, EvalProtocol, MetaWorldEnvConfig, bool]) -
                              protocol, record_videos=record_videos)
 
 
-def evaluate_in_workers(checkpoint: str | Path, make_actor: Callable[[Any], Any], tasks: Sequence[str],
-                        protocol: EvalProtocol, *, env: MetaWorldEnvConfig, workers: int,
+def evaluate_checkpoint(checkpoint: str | Path, make_actor: Callable[[Any], Any], tasks: Sequence[str] | str,
+                        protocol: EvalProtocol, *, env: MetaWorldEnvConfig, workers: int = 1, model: Any = None,
                         out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
                         label: str = "policy", **extra: Any) -> dict[str, Any]:
-    """:func:`evaluate_actor` with the tasks spread over ``workers`` spawned processes.
+    """:func:`evaluate_actor` with the actor ``make_actor(policy)`` of a checkpoint, in this process
+    or with the tasks spread over ``workers`` spawned processes.
 
-    Each worker loads the checkpoint (``load_checkpoint_policy``), makes its actor with
-    ``make_actor(policy)`` (a picklable callable: a module-level function or a ``partial`` of
-    one), runs one torch thread and whole tasks (task ``i`` of ``tasks`` gets the seeds of index
-    ``i``, its waves as in one process). ``extra`` goes into the results like
-    :func:`evaluate_actor`'s.
+    One process (``workers == 1`` or a single task): ``model`` (the loaded checkpoint, else it is
+    loaded here) acts at the caller's torch threads. Workers: each loads the checkpoint
+    (``load_checkpoint_policy``), makes its actor with ``make_actor`` (a picklable callable: a
+    module-level function or a ``partial`` of one), runs one torch thread and whole tasks (task
+    ``i`` of ``tasks`` gets the seeds of index ``i``, its waves as in one process). ``extra`` goes
+    into the results like :func:`evaluate_actor`'s; both record ``checkpoint``, workers also
+    ``workers``.
     """
     import multiprocessing as mp
     import time
@@ -215,7 +212,16 @@ def evaluate_in_workers(checkpoint: str | Path, make_actor: Callable[[Any], Any]
 
     from pointact.eval.rollout import log_task_result, summarize_episodes
 
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     tasks, protocol, env_cfg, block = _run_setup(tasks, protocol, env)
+    if workers == 1 or len(tasks) == 1:
+        if model is None:
+            from pointact.data.processor import load_checkpoint_policy
+
+            model = load_checkpoint_policy(checkpoint, device=device)
+        return evaluate_actor(make_actor(model), tasks, protocol, env=env_cfg, out_dir=out_dir, progress=progress,
+                              label=label, checkpoint=str(checkpoint), **extra)
     t0 = time.perf_counter()
     by_task: dict[str, list[Any]] = {}
     ctx = mp.get_context("spawn")  # fresh processes: no inherited OpenGL context or torch thread state
