@@ -63,6 +63,16 @@ def test_discover_keyframes_shared_rule():
     assert discover_keyframes(grip) == [3, 10, 12]  # no velocities: gripper changes + last frame
     # the last two adjacent: the earlier one is dropped
     assert discover_keyframes(grip[:12], vel[:12], debounce=2) == [3, 6, 11]
+    # merge_gap: a keyframe with the next within that many frames is dropped (a stop 2 frames before a grasp)
+    early = np.ones((13, 2))
+    early[3] = 0.0  # the arm stops 2 frames before the gripper closes at 5, which opens again at 9
+    grip_late = np.array([1, 1, 1, 1, 1, 0, 0, 0, 0, 1, 1, 1, 1])
+    assert discover_keyframes(grip_late, early, debounce=1) == [3, 5, 9, 12]
+    assert discover_keyframes(grip_late, early, debounce=1, merge_gap=2) == [5, 9, 12]
+    assert discover_keyframes(grip_late, early, debounce=1, merge_gap=1) == [3, 5, 9, 12]
+    assert discover_keyframes(grip_late, early, debounce=1, merge_gap=3) == [5, 12]  # the last frame stays
+    with pytest.raises(ValueError, match="merge_gap"):
+        discover_keyframes(grip, vel, merge_gap=-1)
     np.testing.assert_array_equal(np.flatnonzero(keyframe_flags(13, [3, 10, 12])), [3, 10, 12])
     with pytest.raises(ValueError, match="outside"):
         keyframe_flags(5, [7])

@@ -79,29 +79,36 @@ def test_executor_reports_a_blocked_target_as_unreachable():
         env.close()
 
 
-@pytest.mark.parametrize("task", ["pick-place", "push"])
-def test_discovery_finds_the_grasp_on_real_expert_episodes(task):
+@pytest.mark.parametrize("task,seeds", [("pick-place", (10, 12)), ("push", (11, 12))])
+def test_discovery_finds_the_grasp_on_real_expert_episodes(task, seeds):
     from pointact.envs.collect import record_expert_episode
     from pointact.envs.keyframes import metaworld_gripper_open, metaworld_keyframe_poses, metaworld_keyframes
 
     env = _env(task)
     try:
-        for seed in (11, 12):
+        for seed in seeds:
             env.reset(seed=seed, render=False)
             puck = env.expert_obs[4:7].copy()
             ep = record_expert_episode(env, seed)
             assert ep.success
             kf = metaworld_keyframes(ep.state, ep.action)
             grip = metaworld_gripper_open(ep.state, ep.action)
-            closes = [k for k in kf if not grip[k] and grip[k - 1]]
-            assert len(closes) == 1, f"one grasp keyframe expected, got keyframes {kf}"
-            grasp = closes[0]
+            closed = [k for k in kf if not grip[k]]
+            grasp = closed[0]
+            assert grip[:grasp].all() and not grip[grasp:].any(), f"one grasp expected, got keyframes {kf}"
             # the grasp keyframe is at the puck (the observed hand is ~4.5 cm above the fingertips'
             # centre), after the close command, before the fingers settled
             assert np.linalg.norm(ep.state[grasp, :2] - puck[:2]) < 0.02
             assert 0.0 < ep.state[grasp, 2] - puck[2] < 0.07
             first_close_cmd = int(np.flatnonzero(ep.action[:, 3] > 0.3)[0])
             assert first_close_cmd <= grasp <= first_close_cmd + 15
+            if task == "pick-place":
+                # no second keyframe at the puck: the expert's stop 2 frames before its grasp (seed 10)
+                # is merged into it, so every frame before the grasp has the one target "close here"
+                assert kf == [grasp, ep.length - 1]
+                if seed == 10:
+                    unmerged = metaworld_keyframes(ep.state, ep.action, merge_gap=0)
+                    assert len(unmerged) == 3 and unmerged[1] == grasp and grip[unmerged[0]]
             assert kf[-1] == ep.length - 1
             poses = metaworld_keyframe_poses(ep.state, ep.action)
             assert poses[grasp, 6] == 0 and poses[0, 6] == 1

@@ -8,7 +8,11 @@ A frame ``i > 0`` is a keyframe when
   detected in the previous ``debounce`` frames (one keyframe per pause), or
 - it is the last frame.
 
-When the last two keyframes are adjacent frames, the earlier one is dropped.
+When the last two keyframes are adjacent frames, the earlier one is dropped. With ``merge_gap > 0``
+every keyframe followed by another within ``merge_gap`` frames is dropped too (one pause, one
+keyframe): a stop two frames before a gripper change is the same pose, and keeping both gives the
+frames before it two different targets for one situation (open at the grasp pose in some
+demonstrations, closed in the others).
 
 Sources differ only in the signals they feed in: RLBench gives the recorded gripper state and joint
 velocities (:mod:`pointact.envs.rlbench.importer`); Meta-World and LIBERO a settled gripper state
@@ -31,7 +35,7 @@ __all__ = [
 
 
 def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None = None,
-                       stop_atol: float = 0.1, debounce: int = 4) -> list[int]:
+                       stop_atol: float = 0.1, debounce: int = 4, merge_gap: int = 0) -> list[int]:
     """Keyframe indices (ascending) of one demonstration.
 
     Args:
@@ -40,6 +44,8 @@ def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None =
             rad/s; Meta-World: hand velocity in m/s); ``None`` = no stop keyframes.
         stop_atol: |velocity| at or below which a component counts as stopped (units of ``velocities``).
         debounce: frames after a detected stop during which no new stop is detected.
+        merge_gap: a keyframe with the next one at most this many frames later is dropped (the later
+            one, e.g. the gripper change after a stop, stays); 0 = PerAct's rule (the last pair only).
     """
     g = np.asarray(gripper_open, dtype=np.float64).reshape(-1) > 0.5
     n = len(g)
@@ -53,8 +59,8 @@ def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None =
             v = v[:, None]
         if v.ndim != 2 or len(v) != n:
             raise ValueError(f"velocities must be (T, J) with T = {n} like gripper_open, got {v.shape}")
-    if stop_atol < 0 or debounce < 0:
-        raise ValueError(f"stop_atol and debounce must be >= 0, got {stop_atol} and {debounce}")
+    if stop_atol < 0 or debounce < 0 or merge_gap < 0:
+        raise ValueError(f"stop_atol, debounce and merge_gap must be >= 0, got {stop_atol}, {debounce} and {merge_gap}")
     still = np.all(np.abs(v) <= stop_atol, axis=1)
     # gripper constant over i-2 .. i+1 (only defined for 2 <= i <= n - 3)
     steady = np.zeros(n, dtype=bool)
@@ -74,6 +80,10 @@ def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None =
         keyframes = [0]
     if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
         keyframes.pop(-2)
+    if merge_gap > 0 and len(keyframes) > 1:
+        kf = np.asarray(keyframes)
+        keep = np.append(np.diff(kf) > merge_gap, True)  # the last keyframe (last frame) always stays
+        keyframes = kf[keep].tolist()
     return keyframes
 
 

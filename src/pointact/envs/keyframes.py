@@ -66,15 +66,19 @@ def metaworld_gripper_open(state: np.ndarray, action: np.ndarray, closed_effort:
 
 
 def metaworld_keyframes(state: np.ndarray, action: np.ndarray, stop_speed_mps: float = 0.2, debounce: int = 4,
-                        fps: float = _FPS, **gripper_kw: Any) -> list[int]:
+                        merge_gap: int = 2, fps: float = _FPS, **gripper_kw: Any) -> list[int]:
     """Keyframe indices of one Meta-World expert episode (the shared rule on Meta-World's signals).
 
     ``stop_speed_mps``: hand speed (m/s) at or below which the hand counts as stopped (0.2 m/s =
     2.5 mm per step; the experts slow to ~1.5-3 mm per step at their waypoints and move at 5-15).
+    ``merge_gap``: keyframes at most this many frames before the next are dropped. The pick-place
+    expert stops ~2 frames (3 mm) before its settled grasp in about half of its episodes; without
+    the merge those episodes teach "go to the puck, gripper open" where the others teach "go to the
+    puck and close", and a learned policy at the puck kept asking for the open pose.
     """
     speed = ignore_initial_rest(cartesian_speed(np.asarray(state)[:, :3], fps), stop_speed_mps)
     grip = metaworld_gripper_open(state, action, fps=fps, **gripper_kw)
-    return discover_keyframes(grip, speed[:, None], stop_atol=stop_speed_mps, debounce=debounce)
+    return discover_keyframes(grip, speed[:, None], stop_atol=stop_speed_mps, debounce=debounce, merge_gap=merge_gap)
 
 
 def metaworld_keyframe_poses(state: np.ndarray, action: np.ndarray, **gripper_kw: Any) -> np.ndarray:
