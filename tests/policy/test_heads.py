@@ -13,7 +13,10 @@ from pointact.policy.pointact.heads import (
     encode_euler_bins,
     encode_position_labels,
     segment_log_softmax,
+    segment_soft_label_kl,
+    sparse_position_labels,
 )
+from pointact.policy.pointact.heads import _dense_position_labels as dense_position_labels
 from pointact.ptv3 import offset_to_batch
 
 
@@ -62,6 +65,51 @@ def test_segment_log_softmax_matches_per_sample_softmax():
         ref = logits[s:e].permute(1, 2, 0, 3).reshape(2, 3, -1).log_softmax(-1)
         torch.testing.assert_close(out[s:e].permute(1, 2, 0, 3).reshape(2, 3, -1), ref)
     assert b == 2
+
+
+@pytest.mark.parametrize("bin_size", [0.01, 0.02])
+def test_sparse_labels_equal_the_labels_over_all_candidates(bin_size):
+    """The 4-candidate window holds every non-zero label: bit-identical to the dense computation,
+    also for targets at the edge of the candidate range; a target out of every point's range (the
+    nearest-candidate fallback) is left to the dense labels."""
+    coord, offset, batch = _cloud([40, 7, 90, 33], seed=3)
+    g = torch.Generator().manual_seed(4)
+    target = torch.rand(4, 2, 3, generator=g) * 0.5
+    target[3, 0] = coord[offset[2]] + torch.tensor([0.5 * 100 * bin_size - 1e-4, -0.5 * 100 * bin_size, 0.0])
+    target[1, 1] = coord[offset[0] + 2] + 3 * bin_size  # exactly on a candidate
+    dense = dense_position_labels(coord, batch, target, 100, bin_size)
+    idx, value = sparse_position_labels(coord, batch, target, 100, bin_size)
+    assert idx.shape == value.shape == (coord.shape[0], 2, 3, 4)
+    rebuilt = torch.zeros_like(dense).scatter_add_(-1, idx, value)
+    assert torch.equal(rebuilt, dense)
+    assert torch.equal(encode_position_labels(coord, batch, target, 100, bin_size), dense)
+    target[2, 1, 2] = 9.0
+    assert sparse_position_labels(coord, batch, target, 100, bin_size) is None
+    assert torch.equal(encode_position_labels(coord, batch, target, 100, bin_size),
+                       dense_position_labels(coord, batch, target, 100, bin_size))
+
+
+def test_fused_soft_label_kl_matches_autograd_through_the_segment_softmax():
+    coord, offset, batch = _cloud([40, 7, 90])
+    g = torch.Generator().manual_seed(5)
+    target = coord[offset - 1].unsqueeze(1) + torch.randn(3, 2, 3, generator=g) * 0.02
+    logits = (torch.randn(coord.shape[0], 2, 3, 100, generator=g) * 3).requires_grad_()
+    weights = torch.rand(3, 2, 3, generator=g)
+    dense = dense_position_labels(coord, batch, target, 100, 0.01)
+    ref = segment_soft_label_kl(logits, batch, 3, dense)  # segment_log_softmax + xlogy through autograd
+    (ref_grad,) = torch.autograd.grad((ref * weights).sum(), logits)
+    kl = segment_soft_label_kl(logits, batch, 3, sparse_position_labels(coord, batch, target, 100, 0.01))
+    (grad,) = torch.autograd.grad((kl * weights).sum(), logits)
+    torch.testing.assert_close(kl, ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grad, ref_grad, rtol=1e-5, atol=1e-7)
+    assert (kl >= -1e-5).all()
+    # float64 finite differences on a small case (the backward may also run twice)
+    b2 = torch.tensor([0, 0, 0, 1, 1])
+    c2 = torch.rand(5, 3, dtype=torch.float64, generator=g) * 0.05
+    labels2 = sparse_position_labels(c2, b2, c2[[1, 3]].unsqueeze(1) + 0.004, 10, 0.01)
+    z = torch.randn(5, 1, 3, 10, dtype=torch.float64, requires_grad=True, generator=g)
+    w2 = torch.randn(2, 1, 3, dtype=torch.float64, generator=g)
+    assert torch.autograd.gradcheck(lambda z: (segment_soft_label_kl(z, b2, 2, labels2) * w2).sum(), (z,))
 
 
 def test_euler_bins_wrap_around():

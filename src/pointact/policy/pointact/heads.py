@@ -35,6 +35,8 @@ __all__ = [
     "encode_position_labels",
     "segment_log_softmax",
     "segment_reduce",
+    "segment_soft_label_kl",
+    "sparse_position_labels",
 ]
 
 
@@ -108,19 +110,36 @@ def _candidate_positions(coord: torch.Tensor, pos_bins: int, bin_size_m: float) 
     return coord.unsqueeze(-1) + offs  # (N, 3, nb)
 
 
-def encode_position_labels(
-    coord: torch.Tensor,
-    batch: torch.Tensor,
-    target_xyz: torch.Tensor,
-    pos_bins: int,
-    bin_size_m: float,
-) -> torch.Tensor:
-    """Soft per-axis labels ``(N, H, 3, nb)`` for targets ``target_xyz (B, H, 3)`` (metres).
+_WINDOW = 4  # candidate bins per (point, step, axis) that can lie within one bin of a target
 
-    Within every (sample, step, axis) the labels sum to 1 over that sample's (point, bin) pairs.
-    Weights are ``max(0, 1 - |candidate - target| / bin_size)``; a (sample, step, axis) with no
-    candidate that close puts all mass on its nearest candidate.
+
+def _label_window(
+    coord: torch.Tensor, batch: torch.Tensor, target_xyz: torch.Tensor, pos_bins: int, bin_size_m: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The only candidates a soft label can weight: ``(idx, w)``, both ``(N, H, 3, 4)``.
+
+    Candidates within one bin of the target lie around the target's fractional bin index
+    ``r = (target - p) / bin + nb/2``: bins ``floor(r) - 1 .. floor(r) + 2`` hold them all (with slack
+    for rounding). ``w`` is the triangular weight ``max(0, 1 - |candidate - target| / bin)``,
+    computed with the same float operations as over all ``nb`` candidates; bins outside
+    ``[0, nb)`` get weight 0 (their ``idx`` is clamped into range).
     """
+    t = target_xyz[batch]  # (N, H, 3)
+    offs = (torch.arange(pos_bins, device=coord.device, dtype=coord.dtype) - pos_bins // 2) * bin_size_m
+    r = (t - coord.unsqueeze(1)) / bin_size_m + pos_bins // 2
+    raw = torch.floor(r).long().unsqueeze(-1) - 1 + torch.arange(_WINDOW, device=coord.device)
+    inside = (raw >= 0) & (raw < pos_bins)
+    idx = raw.clamp(0, pos_bins - 1)
+    cand = coord[:, None, :, None] + offs[idx]  # = _candidate_positions(...)[:, None] at idx
+    dist = (cand - t.unsqueeze(-1)).abs()
+    w = torch.where(inside, (1.0 - dist / bin_size_m).clamp_min(0.0), torch.zeros_like(dist))
+    return idx, w
+
+
+def _dense_position_labels(
+    coord: torch.Tensor, batch: torch.Tensor, target_xyz: torch.Tensor, pos_bins: int, bin_size_m: float
+) -> torch.Tensor:
+    """:func:`encode_position_labels` over all candidates, the nearest-candidate fallback included."""
     n_seg = target_xyz.shape[0]
     cand = _candidate_positions(coord, pos_bins, bin_size_m)  # (N, 3, nb)
     dist = (cand.unsqueeze(1) - target_xyz[batch].unsqueeze(-1)).abs()  # (N, H, 3, nb)
@@ -135,6 +154,95 @@ def encode_position_labels(
     w = torch.where(use_fallback, near, w)
     total = segment_reduce(w.sum(-1), batch, n_seg, "sum")
     return w / total[batch].unsqueeze(-1).clamp_min(1e-12)
+
+
+def sparse_position_labels(
+    coord: torch.Tensor, batch: torch.Tensor, target_xyz: torch.Tensor, pos_bins: int, bin_size_m: float
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The soft labels of :func:`encode_position_labels` as ``(idx, value)``, both ``(N, H, 3, 4)``:
+    the dense labels are 0 except ``labels[..., idx] = value`` (summed over repeated ``idx``).
+
+    ``None`` when some (sample, step, axis) has no candidate within one bin of its target (the
+    target is over ``nb/2`` bins from every point along that axis): the nearest-candidate fallback
+    of the dense labels is not windowed. One host sync.
+    """
+    n_seg = target_xyz.shape[0]
+    idx, w = _label_window(coord, batch, target_xyz, pos_bins, bin_size_m)
+    total = segment_reduce(w.sum(-1), batch, n_seg, "sum")  # (B, H, 3)
+    if bool((total <= 0).any()):
+        return None
+    return idx, w / total[batch].unsqueeze(-1)
+
+
+def encode_position_labels(
+    coord: torch.Tensor,
+    batch: torch.Tensor,
+    target_xyz: torch.Tensor,
+    pos_bins: int,
+    bin_size_m: float,
+) -> torch.Tensor:
+    """Soft per-axis labels ``(N, H, 3, nb)`` for targets ``target_xyz (B, H, 3)`` (metres).
+
+    Within every (sample, step, axis) the labels sum to 1 over that sample's (point, bin) pairs.
+    Weights are ``max(0, 1 - |candidate - target| / bin_size)``; a (sample, step, axis) with no
+    candidate that close puts all mass on its nearest candidate.
+    """
+    sparse = sparse_position_labels(coord, batch, target_xyz, pos_bins, bin_size_m)
+    if sparse is None:
+        return _dense_position_labels(coord, batch, target_xyz, pos_bins, bin_size_m)
+    idx, value = sparse
+    return value.new_zeros(*idx.shape[:-1], pos_bins).scatter_add_(-1, idx, value)
+
+
+class _SegmentSoftLabelKL(torch.autograd.Function):
+    """``KL(labels || segment softmax(logits))`` per (segment, step, axis) with sparse labels.
+
+    The value and gradient of ``segment_reduce((xlogy(l, l) - l * segment_log_softmax(z)).sum(-1))``
+    for the dense labels ``l`` of ``(idx, value)``, in a few passes over the ``(N, S, nb)`` logits
+    instead of autograd's ~20: ``d KL / d z = softmax(z) * sum(l) - l`` per segment.
+    """
+
+    @staticmethod
+    def forward(ctx, logits, batch, n_seg, idx, value):
+        # shapes: logits (N, S, nb) float32, batch (N,), idx / value (N, S, K) -> (n_seg, S)
+        seg_max = segment_reduce(logits.detach().amax(-1), batch, n_seg, "amax")  # (n_seg, S)
+        e = (logits - seg_max[batch].unsqueeze(-1)).exp_()  # (N, S, nb)
+        seg_sum = segment_reduce(e.sum(-1), batch, n_seg, "sum")
+        lse = seg_sum.log() + seg_max
+        label_sum = segment_reduce(value.sum(-1), batch, n_seg, "sum")
+        label_logit = segment_reduce((value * logits.gather(-1, idx)).sum(-1), batch, n_seg, "sum")
+        entropy = segment_reduce(torch.xlogy(value, value).sum(-1), batch, n_seg, "sum")
+        ctx.save_for_backward(e, seg_sum, label_sum, batch, idx, value)
+        return entropy - label_logit + label_sum * lse
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        e, seg_sum, label_sum, batch, idx, value = ctx.saved_tensors
+        scale = (grad * label_sum / seg_sum)[batch].unsqueeze(-1)  # (N, S, 1)
+        grad_logits = e * scale  # softmax * sum(l) * g (not in place: backward may run twice)
+        grad_logits.scatter_add_(-1, idx, -value * grad[batch].unsqueeze(-1))
+        return grad_logits, None, None, None, None
+
+
+def segment_soft_label_kl(
+    logits: torch.Tensor, batch: torch.Tensor, n_segments: int, labels: torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+) -> torch.Tensor:
+    """``KL(labels || softmax)`` per (segment, *S) of ``logits (N, *S, nb)`` -> ``(n_segments, *S)``.
+
+    ``labels``: dense ``(N, *S, nb)`` or sparse ``(idx, value)`` (:func:`sparse_position_labels`);
+    the softmax runs over each segment's (row, bin) pairs as in :func:`segment_log_softmax`.
+    """
+    if isinstance(labels, tuple):
+        idx, value = labels
+        flat = logits.reshape(logits.shape[0], -1, logits.shape[-1])
+        kl = _SegmentSoftLabelKL.apply(flat, batch, n_segments, idx.reshape(*flat.shape[:2], -1),
+                                       value.reshape(*flat.shape[:2], -1))
+        return kl.reshape(n_segments, *logits.shape[1:-1])
+    logp = segment_log_softmax(logits, batch, n_segments)
+    # KL = cross-entropy - label entropy: the same gradients as the cross-entropy, 0 at the optimum
+    kl_rows = (torch.xlogy(labels, labels) - labels * logp).sum(-1)
+    return segment_reduce(kl_rows, batch, n_segments, "sum")
 
 
 def decode_position_logits(
@@ -222,12 +330,14 @@ class PointClassificationHead(nn.Module):
         gripper BCE, each averaged over the valid steps ``(B, H)``; returns (sum, terms)."""
         pos_logits, rot_logits, open_logit = outputs
         n_seg = action.shape[0]
-        labels = encode_position_labels(coord, batch, action[..., :3], self.pos_bins, self.bin_size_m)
-        logp = segment_log_softmax(pos_logits.float(), batch, n_seg)  # (N, H, 3, nb)
+        xyz = action[..., :3].to(coord.dtype)
         # KL(labels || softmax) = cross-entropy - label entropy: the same gradients as the
-        # cross-entropy, but 0 at the optimum (the soft labels have entropy > 0).
-        kl_rows = (torch.xlogy(labels, labels) - labels * logp).sum(-1)  # (N, H, 3)
-        kl = segment_reduce(kl_rows, batch, n_seg, "sum")  # (B, H, 3)
+        # cross-entropy, but 0 at the optimum (the soft labels have entropy > 0). The labels are
+        # sparse (<= 4 candidates per point and axis) unless a target is out of every point's range.
+        labels = sparse_position_labels(coord, batch, xyz, self.pos_bins, self.bin_size_m)
+        if labels is None:
+            labels = _dense_position_labels(coord, batch, xyz, self.pos_bins, self.bin_size_m)
+        kl = segment_soft_label_kl(pos_logits.float(), batch, n_seg, labels)  # (B, H, 3)
         pos_loss = masked_mean(kl, valid)
         rot_target = encode_euler_bins(action[..., 3:6], self.rot_bins)  # (B, H, 3)
         rot_ce = F.cross_entropy(rot_logits.float().flatten(0, -2), rot_target.flatten(), reduction="none")
