@@ -1,8 +1,10 @@
 """The implementations before issue 15 (commit 6a69752), kept for the before/after benchmarks only.
 
 ``with baseline():`` swaps them into :mod:`pointact.ptv3.sparse_conv` (the submanifold
-convolution's CPU pair path: per-offset gathers, GEMMs and ``index_add_`` under autograd) so one
-process can time "before" and "after" interleaved on the same inputs. Not used by the library.
+convolution's CPU pair path: per-offset gathers, GEMMs and ``index_add_`` under autograd) and
+:mod:`pointact.policy.pointact.heads` (the classification head's dense soft labels and its position
+KL through autograd, :func:`dense_head`) so one process can time "before" and "after" interleaved on
+the same inputs. Not used by the library.
 """
 
 from __future__ import annotations
@@ -59,25 +61,44 @@ def submconv3d(feat: Tensor, weight: Tensor, neighbors: Tensor, bias: Tensor | N
     return out
 
 
-_PATCHES = {"pointact.ptv3.sparse_conv": {"submconv3d": submconv3d}}
+def _no_sparse_labels(*args, **kwargs) -> None:
+    """``heads.sparse_position_labels`` before issue 15: none, so the loss takes the dense labels
+    over all ``pos_bins`` candidates and the KL goes through ``segment_log_softmax`` under autograd."""
+    return None
 
 
-@contextlib.contextmanager
-def baseline() -> Iterator[None]:
-    """Run the block with the pre-issue-15 implementations patched in."""
+_HEAD_PATCHES = {"pointact.policy.pointact.heads": {"sparse_position_labels": _no_sparse_labels}}
+_PATCHES = {"pointact.ptv3.sparse_conv": {"submconv3d": submconv3d}, **_HEAD_PATCHES}
+
+
+def _patched(patches: dict) -> contextlib.AbstractContextManager:
     import importlib
 
-    saved = []
-    for module_name, attrs in _PATCHES.items():
-        module = importlib.import_module(module_name)
-        for name, value in attrs.items():
-            saved.append((module, name, getattr(module, name)))
-            setattr(module, name, value)
-    try:
-        yield
-    finally:
-        for module, name, value in reversed(saved):
-            setattr(module, name, value)
+    @contextlib.contextmanager
+    def ctx() -> Iterator[None]:
+        saved = []
+        for module_name, attrs in patches.items():
+            module = importlib.import_module(module_name)
+            for name, value in attrs.items():
+                saved.append((module, name, getattr(module, name)))
+                setattr(module, name, value)
+        try:
+            yield
+        finally:
+            for module, name, value in reversed(saved):
+                setattr(module, name, value)
+
+    return ctx()
 
 
-__all__ = ["F", "baseline", "submconv3d"]
+def baseline() -> contextlib.AbstractContextManager:
+    """Run the step with all the pre-issue-15 implementations patched in."""
+    return _patched(_PATCHES)
+
+
+def dense_head() -> contextlib.AbstractContextManager:
+    """Only the classification head's pre-issue-15 loss (dense labels, autograd KL) patched in."""
+    return _patched(_HEAD_PATCHES)
+
+
+__all__ = ["F", "baseline", "dense_head", "submconv3d"]

@@ -6,6 +6,10 @@ Cases (``--cases``):
   settings, fp32, batch 16, clouds of <= 256 points at 1 cm shaped like the demo's cropped
   Meta-World clouds, the tiny VLM's cached tokens (35 x 64)), with the compute threads the
   trainer's thread policy picks for the experiment (cores - its one data worker);
+- ``keyframe``: the ``metaworld_demo_keyframe`` step (the same small PointACT and clouds with the
+  point-anchored classification head, 100 position bins, H = 1, keyframe targets next to a cloud
+  point), threads as ``demo``; the row also times the current code with only the head's old loss
+  (``dense head``), so the head's share of the ratio is visible;
 - ``small4k``: PointACT-S on one 4096-point tabletop cloud with precomputed VLM tokens of the 3B
   width (113 x 2048), fp32, ``--threads`` threads (default 2).
 
@@ -56,12 +60,12 @@ def demo_like_cloud(max_points: int, seed: int) -> torch.Tensor:
     return (cells.float() + 0.5) * 0.01
 
 
-def demo_case(batch_size: int = 16, max_points: int = 256):
+def demo_case(batch_size: int = 16, max_points: int = 256, experiment: str = "metaworld_demo"):
     from pointact.policy import make_policy
     from pointact.train.experiments import get_config
     from pointact.train.threads import compute_threads
 
-    cfg = get_config("metaworld_demo")
+    cfg = get_config(experiment)
     torch.manual_seed(0)
     policy = make_policy(cfg.policy)
     g = torch.Generator().manual_seed(0)
@@ -82,6 +86,11 @@ def demo_case(batch_size: int = 16, max_points: int = 256):
         "action": torch.randn(batch_size, chunk, action_dim, generator=g),
         "action_is_pad": torch.zeros(batch_size, chunk, dtype=torch.bool),
     }
+    if cfg.policy.head == "classification":  # next keyframe pose [xyz, euler, open]: 2 cm off a cloud point
+        first = torch.cumsum(counts, 0) - counts
+        xyz = coord[first + 5] + 0.02 * torch.randn(batch_size, 3, generator=g)
+        open_ = (torch.rand(batch_size, 1, generator=g) > 0.5).float()
+        batch["action"] = torch.cat([xyz, torch.zeros(batch_size, 3), open_], 1).unsqueeze(1)
     threads = compute_threads(cfg.num_workers, cfg.num_threads)
     info = {"points": int(counts.sum()), "batch": batch_size, "threads": threads, "dtype": "fp32"}
     return policy, batch, cfg.optim, threads, info
@@ -118,12 +127,18 @@ def make_step(policy, batch, optim_cfg):
 
 
 def run_case(name: str, args: argparse.Namespace) -> dict:
-    from _baseline import baseline
+    from _baseline import baseline, dense_head
 
-    policy, batch, optim_cfg, threads, info = demo_case() if name == "demo" else small4k_case(args.threads)
+    if name == "small4k":
+        policy, batch, optim_cfg, threads, info = small4k_case(args.threads)
+    else:
+        policy, batch, optim_cfg, threads, info = demo_case(
+            experiment="metaworld_demo_keyframe" if name == "keyframe" else "metaworld_demo")
     torch.set_num_threads(threads)
     step = make_step(policy, batch, optim_cfg)
     impls = {"before": baseline, "after": contextlib.nullcontext}
+    if name == "keyframe":
+        impls["dense head"] = dense_head
     times: dict[str, list[float]] = {k: [] for k in impls}
     cpu: dict[str, list[float]] = {k: [] for k in impls}
     for r in range(args.repeats + args.warmup):
@@ -159,7 +174,8 @@ def run_case(name: str, args: argparse.Namespace) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", nargs="+", default=["demo", "small4k"], choices=["demo", "small4k"])
+    parser.add_argument("--cases", nargs="+", default=["demo", "keyframe", "small4k"],
+                        choices=["demo", "keyframe", "small4k"])
     parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2, help="threads of the small4k case")
@@ -178,6 +194,11 @@ def main() -> int:
               f"{b['min_ms']:>10.1f} / {b['median_ms']:<7.1f} {a['min_ms']:>9.1f} / {a['median_ms']:<7.1f} "
               f"{b['steps_per_s']:>14.2f} {a['steps_per_s']:>6.2f} {row['ratio_min']:>8.2f}x {row['ratio_median']:>6.2f}x "
               f"{row['ratio_cpu_min']:>4.2f}x", flush=True)
+        if "dense head" in row:
+            d = row["dense head"]
+            print(f"{'':8} current code with the head's old loss: {d['min_ms']:.1f} / {d['median_ms']:.1f} ms "
+                  f"-> {d['min_ms'] / a['min_ms']:.2f}x (min) {d['median_ms'] / a['median_ms']:.2f}x (median) from the "
+                  "sparse labels + fused KL alone", flush=True)
     print(f"load average: {os.getloadavg()[0]:.1f} (shared machine: compare the ratios of one run, not absolute times)")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"torch": torch.__version__, "cpu_count": os.cpu_count(), "rows": rows}, indent=1))
