@@ -114,6 +114,20 @@ def test_collect_train_evaluate_keyframe_path(tmp_path):
     assert len(r["videos"]) == 1 and (out / "success.png").is_file()
     assert "kf/ep" in format_keyframe_table(res)
 
+    # the documented way from outside: `pointact eval <checkpoint>` picks keyframe control for this head
+    import contextlib
+    import io
+
+    from pointact.cli.main import main as cli_main
+
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        rc = cli_main(["eval", str(result.last_checkpoint), "--tasks", "pick-place", "--episodes", "2",
+                       "--max-steps", "40", "--out", str(tmp_path / "cli_eval"), "--no-progress"])
+    assert rc == 0 and "kf/ep" in printed.getvalue()
+    cli = json.loads((tmp_path / "cli_eval" / "results.json").read_text())
+    assert cli["control"] == "keyframe" and cli["episodes"] == saved["episodes"]
+
     # two tasks over two worker processes: the episodes (with every predicted target) of one process
     import torch
 

@@ -132,7 +132,11 @@ def run(args: argparse.Namespace) -> int:
             if val is not None:
                 opts[key] = val
         results = evaluate(args.checkpoint, env=args.env, **opts)
-    if results.get("tasks"):
+    if results.get("tasks") and results.get("control") == "keyframe":
+        from pointact.eval.keyframe import format_keyframe_table
+
+        print(format_keyframe_table(results))  # noqa: T201 - CLI output
+    elif results.get("tasks"):
         print(format_results_table(results))  # noqa: T201 - CLI output
     print(f"results: {out / 'results.json'}\nchart:   {results.get('chart')}")  # noqa: T201 - CLI output
     return 0

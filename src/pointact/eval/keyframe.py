@@ -283,7 +283,7 @@ def policy_keyframe_actor(model: Any, max_keyframes: int = 12) -> KeyframeActor:
 def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
                              protocol: EvalProtocol = METAWORLD_PROTOCOL, *, env: MetaWorldEnvConfig | None = None,
                              out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
-                             max_keyframes: int = 12, workers: int = 1) -> dict[str, Any]:
+                             max_keyframes: int = 12, workers: int = 1, model: Any = None) -> dict[str, Any]:
     """Evaluate a classification-head checkpoint with keyframe control on Meta-World under ``protocol``.
 
     ``env`` defaults to the checkpoint's training env settings (:func:`load_env_config`). Results
@@ -291,12 +291,14 @@ def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
     the success stats with a 95% Wilson interval plus :func:`add_keyframe_stats`; per episode
     (``episodes``) the actor's :meth:`KeyframeActor.episode_info`; ``success.png`` and GIFs in ``videos/``.
     ``workers > 1``: the tasks spread over processes (:func:`pointact.eval.metaworld.evaluate_checkpoint`).
+    ``model``: the checkpoint already loaded (``load_checkpoint_policy``), else it is loaded here.
     """
     from pointact.data.processor import load_checkpoint_policy
     from pointact.eval.results import write_results
 
     path = Path(checkpoint)
-    model = load_checkpoint_policy(path, device=device)
+    if model is None:
+        model = load_checkpoint_policy(path, device=device)
     env_cfg = env or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env")
     results = evaluate_checkpoint(path, partial(policy_keyframe_actor, max_keyframes=max_keyframes), tasks, protocol,

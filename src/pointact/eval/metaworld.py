@@ -152,11 +152,19 @@ def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], protocol: E
     deterministic policy (the regression and classification heads) gives the results of one
     process at one thread, bit for bit. A sampling policy's draws start from each task's first
     seed there (``torch.manual_seed``), so they do not depend on which worker ran the task.
+
+    A checkpoint with the point-anchored classification head is evaluated with keyframe control
+    (:func:`pointact.eval.keyframe.evaluate_keyframe_policy`, its results and ``control="keyframe"``).
     """
     from pointact.data.processor import load_checkpoint_policy
 
     path = Path(checkpoint)
     model = load_checkpoint_policy(path, device=device)
+    if getattr(model.policy.config, "head", None) == "classification":
+        from pointact.eval.keyframe import evaluate_keyframe_policy  # it builds on this module
+
+        return evaluate_keyframe_policy(path, tasks, protocol, env=env, out_dir=out_dir, device=device,
+                                        progress=progress, workers=workers, model=model)
     env_cfg = env or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env (metaworld_env.json)")
     n_exec = protocol.n_action_steps or model.processor.n_action_steps
