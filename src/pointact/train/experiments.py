@@ -412,8 +412,9 @@ def metaworld_demo_keyframe() -> TrainConfig:
         layout=StateActionLayout(state=(Segment("position", 0, 3),),
                                  action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler"))),
     )
-    # 2700 steps (~15 CPU minutes): on the demo's store and seeds with the merged keyframes 2500 / 2700 / 3000 steps
-    # gave pick-place 65% / 85% / 80% and 84% / 92% / 92% mean; before the merge 1500 / 3000 gave 69% / 85%
+    # 2700 steps (~13 CPU minutes): on the demo's store and seeds with the merged keyframes 2700 / 3000 steps gave
+    # 92% / 92% mean (pick-place 85% / 80%), 2500 steps with the old dense head loss 84% (65%); before the merge
+    # 1500 / 3000 steps gave 69% / 85% (pick-place 35% / 65%)
     return dataclasses.replace(base, name="metaworld_demo_keyframe", policy=policy, data=data, steps=2700,
                                vlm_cache_dir="outputs/demo_keyframe/vlm_cache")
 
