@@ -187,11 +187,20 @@ def encode_position_labels(
     Weights are ``max(0, 1 - |candidate - target| / bin_size)``; a (sample, step, axis) with no
     candidate that close puts all mass on its nearest candidate.
     """
-    sparse = sparse_position_labels(coord, batch, target_xyz, pos_bins, bin_size_m)
-    if sparse is None:
-        return _dense_position_labels(coord, batch, target_xyz, pos_bins, bin_size_m)
-    idx, value = sparse
+    labels = _position_labels(coord, batch, target_xyz, pos_bins, bin_size_m)
+    if not isinstance(labels, tuple):
+        return labels
+    idx, value = labels
     return value.new_zeros(*idx.shape[:-1], pos_bins).scatter_add_(-1, idx, value)
+
+
+def _position_labels(
+    coord: torch.Tensor, batch: torch.Tensor, target_xyz: torch.Tensor, pos_bins: int, bin_size_m: float
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """The soft labels sparse (:func:`sparse_position_labels`) where they can be, else dense (the
+    nearest-candidate fallback): the form :func:`segment_soft_label_kl` takes."""
+    sparse = sparse_position_labels(coord, batch, target_xyz, pos_bins, bin_size_m)
+    return _dense_position_labels(coord, batch, target_xyz, pos_bins, bin_size_m) if sparse is None else sparse
 
 
 class _SegmentSoftLabelKL(torch.autograd.Function):
@@ -334,9 +343,7 @@ class PointClassificationHead(nn.Module):
         # KL(labels || softmax) = cross-entropy - label entropy: the same gradients as the
         # cross-entropy, but 0 at the optimum (the soft labels have entropy > 0). The labels are
         # sparse (<= 4 candidates per point and axis) unless a target is out of every point's range.
-        labels = sparse_position_labels(coord, batch, xyz, self.pos_bins, self.bin_size_m)
-        if labels is None:
-            labels = _dense_position_labels(coord, batch, xyz, self.pos_bins, self.bin_size_m)
+        labels = _position_labels(coord, batch, xyz, self.pos_bins, self.bin_size_m)
         kl = segment_soft_label_kl(pos_logits.float(), batch, n_seg, labels)  # (B, H, 3)
         pos_loss = masked_mean(kl, valid)
         rot_target = encode_euler_bins(action[..., 3:6], self.rot_bins)  # (B, H, 3)
