@@ -357,6 +357,20 @@ def test_split_cloud_chain_makes_the_one_shot_chains_samples(tiny_store):
         _same_sample(one_shot(dict(raw), ds._rng(i)), ds.transforms(dict(raw), ds._rng(i)))
 
 
+def test_frame_cache_holds_all_estimates_from_the_frames_cached_size(tiny_store):
+    """The trainer's test for "the worker's cache holds every frame": mean size of probed frames x frames."""
+    probe = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=64), train=True)
+    for i in range(len(probe)):
+        probe[i]
+    per_frame_mb = probe._cache_bytes / len(probe._cache) / 2**20
+    total_mb = per_frame_mb * len(probe)
+    fits = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=1.5 * total_mb), train=True)
+    tight = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=0.9 * total_mb), train=True)
+    off = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=0), train=True)
+    assert fits.frame_cache_holds_all() and not tight.frame_cache_holds_all() and not off.frame_cache_holds_all()
+    assert fits._cache == {}  # probing caches nothing
+
+
 def test_frame_cache_keeps_samples_and_skips_the_store(tiny_store):
     cached = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=64), train=True)
     plain = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=0), train=True)

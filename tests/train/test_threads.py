@@ -47,3 +47,73 @@ def test_num_threads_config_field() -> None:
     assert apply_overrides(cfg, ["--num_threads=none"]).num_threads is None
     with pytest.raises(ValueError, match="num_threads"):
         TrainConfig(num_threads=0)
+
+
+class _CachedTinyDataset:
+    """TinyDataset that reports a frame cache holding all of it (as ``ChunkDataset.frame_cache_holds_all``)."""
+
+    def __init__(self, holds: bool) -> None:
+        from tests.train._tiny import TinyDataset
+
+        self.data, self.holds = TinyDataset(), holds
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def __getitem__(self, i: int) -> dict:
+        return self.data[i]
+
+    def frame_cache_holds_all(self) -> bool:
+        return self.holds
+
+
+def _trainer(tmp_path, holds=True, resume=False, **kw):
+    from pointact.train.trainer import Trainer
+    from tests.train._tiny import TinyPolicy, tiny_collate, tiny_train_config
+
+    kw = {"num_workers": 1, "steps": 10, "ckpt_every": 5, **kw}
+    cfg = tiny_train_config(tmp_path, **kw)  # 24 samples / batch 4: 6 steps a pass
+    torch.manual_seed(0)
+    return Trainer(cfg, resume=resume, policy=TinyPolicy(cfg.policy), dataset=_CachedTinyDataset(holds),
+                   collate_fn=tiny_collate, progress=False)
+
+
+def test_trainer_takes_the_worker_core_once_its_cache_is_warm(tmp_path, monkeypatch, restore_threads) -> None:
+    """One worker whose cache holds the data: 1 compute thread for the first pass, then both cores; the count
+    is a function of the step, so a run resumed after the switch starts on 2 threads."""
+    monkeypatch.setattr(th, "available_cores", lambda: 2)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    torch.set_num_threads(2)
+    trainer = _trainer(tmp_path / "a")
+    assert (trainer.threads, trainer.warm_step, trainer.warm_threads) == (1, 6, 2)
+    seen = []
+    for step in range(8):
+        trainer.step(step)
+        seen.append(torch.get_num_threads())
+    assert seen == [1] * 6 + [2] * 2
+    del trainer
+
+    torch.set_num_threads(2)
+    first = _trainer(tmp_path / "b")
+    first.run()  # 10 steps, checkpoints at 5 and 10
+    torch.set_num_threads(2)
+    resumed = _trainer(tmp_path / "b", resume=True, steps=12)
+    assert resumed.start_step == 10 and resumed.threads == 2 and torch.get_num_threads() == 2
+
+
+@pytest.mark.parametrize("kw", [{"holds": False}, {"num_threads": 1}, {"num_workers": 2}])
+def test_no_switch_without_a_warm_single_worker_cache(tmp_path, monkeypatch, restore_threads, kw) -> None:
+    monkeypatch.setattr(th, "available_cores", lambda: 4)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    torch.set_num_threads(4)
+    holds = kw.pop("holds", True)
+    trainer = _trainer(tmp_path, holds=holds, **kw)
+    assert trainer.warm_step is None and trainer.warm_threads == trainer.threads
+
+
+def test_warm_threads_keep_the_users_ceiling(monkeypatch) -> None:
+    monkeypatch.setattr(th, "available_cores", lambda: 8)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    assert th.warm_cache_threads(initial_threads=8) == 8
+    assert th.warm_cache_threads(initial_threads=3) == 3  # OMP_NUM_THREADS=3 stays the ceiling
+    assert th.warm_cache_threads(initial_threads=8, processes=2) == 4

@@ -123,6 +123,20 @@ class _StoreDataset(Dataset):
             return _copy_arrays(sample)
         return sample
 
+    def frame_cache_holds_all(self, probes: int = 16, margin: float = 1.25) -> bool:
+        """Whether the per-frame cache is estimated to hold every frame the samples read.
+
+        Runs the cacheable prefix on ``probes`` frames spread over the dataset (in this process, not
+        cached) and compares ``margin`` x their mean size x the number of distinct frames with
+        ``frame_cache_mb``; False without a cacheable prefix. Deterministic for a given store.
+        """
+        frames = np.unique(getattr(self, "frames", np.zeros(0, np.int64)))
+        if self._prefix is None or len(frames) == 0:
+            return False
+        picks = frames[np.linspace(0, len(frames) - 1, min(probes, len(frames))).astype(np.int64)]
+        mean = float(np.mean([_nbytes(self._prefix(self.store.get_frame(int(g)), None)) for g in picks]))
+        return margin * mean * len(frames) <= self.frame_cache_mb * 2**20
+
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation randomness of a seeded dataset (call once per epoch)."""
         self.epoch = int(epoch)

@@ -25,7 +25,11 @@ LoggerKind = Literal["tensorboard", "wandb", "none"]
 class OptimConfig(JsonConfig):
     """AdamW. ``lr`` is the peak learning rate (reached at the end of warm-up).
 
-    Biases, norm weights and 1-D parameters get no weight decay.
+    Biases, norm weights and 1-D parameters get no weight decay. ``fused``: torch's single-kernel
+    AdamW (one pass over every parameter instead of ~10 ops per tensor: 9 -> 1.7 ms per step on the
+    CPU demo's 301 tensors); ``None`` = fused wherever every parameter is a floating tensor on a
+    device torch fuses for (CPU, CUDA). It rounds differently from the per-tensor loop (~3e-8 per
+    step), so ``False`` reproduces runs made before it.
     """
 
     lr: float = 5e-5
@@ -33,6 +37,7 @@ class OptimConfig(JsonConfig):
     eps: float = 1e-8
     weight_decay: float = 1e-4
     grad_clip_norm: float = 1.0  # max global L2 norm of the gradients; 0 disables clipping
+    fused: bool | None = None
 
     def __post_init__(self) -> None:
         if not self.lr > 0:

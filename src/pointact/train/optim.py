@@ -28,8 +28,23 @@ def lr_at(step: int, optim: OptimConfig, schedule: ScheduleConfig, total_steps: 
     return floor + 0.5 * (peak - floor) * (1.0 + math.cos(math.pi * progress))
 
 
+#: Devices torch's fused AdamW runs on.
+_FUSED_DEVICES = ("cpu", "cuda")
+
+
+def _use_fused(params: list[torch.Tensor], fused: bool | None) -> bool:
+    """``fused`` when given; else whether every parameter is a floating tensor on a fused device."""
+    if fused is not None:
+        return fused
+    return all(p.is_floating_point() and p.device.type in _FUSED_DEVICES for p in params)
+
+
 def build_optimizer(model: nn.Module, optim: OptimConfig) -> torch.optim.AdamW:
-    """AdamW over the trainable parameters; tensors with < 2 dims (biases, norms) get no weight decay."""
+    """AdamW over the trainable parameters; tensors with < 2 dims (biases, norms) get no weight decay.
+
+    Fused (one kernel for all parameters) unless ``optim.fused`` is False or a parameter sits where
+    torch does not fuse (see :class:`~pointact.train.config.OptimConfig`).
+    """
     decay, no_decay = [], []
     for _, p in sorted(model.named_parameters(), key=lambda kv: kv[0]):
         if not p.requires_grad:
@@ -41,4 +56,5 @@ def build_optimizer(model: nn.Module, optim: OptimConfig) -> torch.optim.AdamW:
         {"params": decay, "weight_decay": optim.weight_decay},
         {"params": no_decay, "weight_decay": 0.0},
     ]
-    return torch.optim.AdamW(groups, lr=optim.lr, betas=optim.betas, eps=optim.eps)
+    fused = _use_fused(decay + no_decay, optim.fused)
+    return torch.optim.AdamW(groups, lr=optim.lr, betas=optim.betas, eps=optim.eps, fused=fused or None)

@@ -3,6 +3,11 @@
 On a small CPU, torch's default (one thread per core) makes the compute threads compete with the
 data-loader workers for the same cores; OpenMP threads then spin-wait and a step runs several
 times slower (measured on 2 cores with one worker: 1.7 instead of 2.3 steps/s).
+
+A worker that serves every sample from its per-frame cache (``data.frame_cache_mb``) no longer
+needs its core: on the 2-core demo it then uses ~25 ms of CPU per step. From the first step after
+one pass over such a dataset the trainer takes that core back (:func:`warm_cache_threads`; the
+demo's steps after the first pass: ~260 -> ~200 ms).
 """
 
 from __future__ import annotations
@@ -59,3 +64,11 @@ def apply_thread_policy(num_workers: int, num_threads: int | None = None, proces
     log.info("using %d torch compute thread(s) next to %d data worker(s)%s", threads, num_workers,
              "" if num_threads is None else " (num_threads)")
     return threads
+
+
+def warm_cache_threads(initial_threads: int, processes: int | None = None) -> int:
+    """Compute threads once the data worker reads every sample from its frame cache: the process's
+    whole share of the cores, at most ``initial_threads`` (torch's count before the policy lowered it,
+    so an ``OMP_NUM_THREADS`` chosen by the user stays the ceiling)."""
+    share = max(1, available_cores() // (processes or processes_per_node()))
+    return min(share, initial_threads)

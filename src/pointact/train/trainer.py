@@ -59,7 +59,7 @@ from pointact.train.loggers import make_logger
 from pointact.train.optim import build_optimizer, lr_at
 from pointact.train.protocol import TrainablePolicy, check_trainable_policy
 from pointact.train.sampler import GlobalBatchSampler, PositionSeededDataset
-from pointact.train.threads import apply_thread_policy
+from pointact.train.threads import apply_thread_policy, warm_cache_threads
 
 log = logging.getLogger(__name__)
 
@@ -251,7 +251,8 @@ class Trainer:
         self.rank, self.world = acc.process_index, acc.num_processes
         self.is_main, self.device = acc.is_main_process, acc.device
         self.micro_batch_size = cfg.per_process_batch_size(self.world)  # refuses an indivisible global batch first
-        apply_thread_policy(cfg.num_workers, cfg.num_threads)  # cores left after the data workers
+        self.initial_threads = torch.get_num_threads()
+        self.threads = apply_thread_policy(cfg.num_workers, cfg.num_threads)  # cores left after the data workers
         self.run_dir = cfg.run_dir
         self.ckpt_root = self.run_dir / "checkpoints"
         self.cfg_dict = cfg.to_dict()
@@ -271,6 +272,9 @@ class Trainer:
         self.policy = self._build_policy(policy, dataset, stats)
         self.model, self.optimizer = acc.prepare(self.policy, self._build_optimizer())
         self._build_batches(dataset, collate_fn)
+        self.warm_step, self.warm_threads = self._cache_warm_point(dataset)
+        if self.warm_step is not None and self.start_step >= self.warm_step:
+            self._take_worker_cores()
         self._seed_model_rng()
         self._build_reporting()
 
@@ -375,6 +379,31 @@ class Trainer:
         )
         self.batches: Iterator = iter(loader)
 
+    def _cache_warm_point(self, dataset: Any) -> tuple[int | None, int]:
+        """``(step, threads)``: from ``step`` on, the one data worker serves every sample from its frame
+        cache and the trainer computes on ``threads`` instead; ``(None, threads now)`` when that never holds.
+
+        Only for one process with one worker and no ``num_threads`` (with more workers each sees a
+        random part of an epoch's frames, so their caches fill over many epochs) and a dataset whose
+        cache is estimated to hold all its frames; the step is the first after one pass over the data.
+        The thread count is a function of the step, so a resumed run computes as the uninterrupted one.
+        """
+        cfg = self.cfg
+        holds_all = getattr(dataset, "frame_cache_holds_all", None)
+        if cfg.num_threads is not None or cfg.num_workers != 1 or self.world != 1 or holds_all is None:
+            return None, self.threads
+        threads = warm_cache_threads(self.initial_threads)
+        if threads <= self.threads or not holds_all():
+            return None, self.threads
+        return math.ceil(len(dataset) / cfg.global_batch_size), threads
+
+    def _take_worker_cores(self) -> None:
+        torch.set_num_threads(self.warm_threads)
+        if self.is_main:
+            log.info("the data worker's frame cache holds every frame: %d -> %d torch compute threads",
+                     self.threads, self.warm_threads)
+        self.threads = self.warm_threads
+
     def _seed_model_rng(self) -> None:
         """RNG streams of model-side randomness (dropout, noise, shuffled orders): the checkpoint's, or fresh."""
         loaded = self.loaded
@@ -454,6 +483,8 @@ class Trainer:
         Reads nothing back from the device: the metrics go into the window as tensors.
         """
         cfg, acc = self.cfg, self.accelerator
+        if step == self.warm_step:
+            self._take_worker_cores()
         lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
