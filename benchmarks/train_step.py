@@ -10,12 +10,17 @@ Cases (``--cases``):
   point-anchored classification head, 100 position bins, H = 1, keyframe targets next to a cloud
   point), threads as ``demo``; the row also times the current code with only the head's old loss
   (``dense head``), so the head's share of the ratio is visible;
+- ``demo_warm``: the ``demo`` step as the trainer runs it after the first pass over the data, when
+  its one data worker serves every sample from the frame cache and the trainer computes on the
+  worker's core too (:func:`pointact.train.threads.warm_cache_threads`: 2 threads on 2 cores);
+  "before" keeps the pre-issue-15 single compute thread;
 - ``small4k``: PointACT-S on one 4096-point tabletop cloud with precomputed VLM tokens of the 3B
   width (113 x 2048), fp32, ``--threads`` threads (default 2).
 
 A step is what the trainer does per optimiser step: forward, backward, gradient clipping and the
 AdamW step. "before" runs the pre-issue-15 implementations (``benchmarks/_baseline.py``), "after"
-the current code, alternating on the same policy and batch, ``--repeats`` rounds after a warm-up;
+the current code (fused AdamW where the trainer fuses it; "before": torch's per-tensor AdamW loop),
+alternating on the same policy and batch, ``--repeats`` rounds after a warm-up;
 the table gives the min (and median) step time, steps/s and the ratio. On a shared machine only
 ratios from one run mean something. ``--profile DIR`` also writes ``torch.profiler`` tables
 (``<case>_<before|after>.txt``).
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import os
@@ -41,6 +47,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 
 log = logging.getLogger("train_step")
+
+INITIAL_THREADS = torch.get_num_threads()  # torch's count at start (each case sets its own after)
 
 
 def demo_like_cloud(max_points: int, seed: int) -> torch.Tensor:
@@ -110,6 +118,7 @@ def small4k_case(threads: int):
 
 
 def make_step(policy, batch, optim_cfg):
+    """One training step of ``policy`` on ``batch`` with its own AdamW (built as the trainer builds it)."""
     from pointact.train.optim import build_optimizer
 
     optimizer = build_optimizer(policy, optim_cfg)
@@ -128,21 +137,27 @@ def make_step(policy, batch, optim_cfg):
 
 def run_case(name: str, args: argparse.Namespace) -> dict:
     from _baseline import baseline, dense_head
+    from pointact.train.threads import warm_cache_threads
 
+    initial_threads = INITIAL_THREADS
     if name == "small4k":
         policy, batch, optim_cfg, threads, info = small4k_case(args.threads)
     else:
         policy, batch, optim_cfg, threads, info = demo_case(
             experiment="metaworld_demo_keyframe" if name == "keyframe" else "metaworld_demo")
-    torch.set_num_threads(threads)
-    step = make_step(policy, batch, optim_cfg)
-    impls = {"before": baseline, "after": contextlib.nullcontext}
+    after_threads = warm_cache_threads(initial_threads) if name == "demo_warm" else threads
+    info = {**info, "threads": threads, "threads_after": after_threads}
+    before_step = make_step(policy, batch, dataclasses.replace(optim_cfg, fused=False))
+    after_step = make_step(policy, batch, optim_cfg)
+    # name -> (patches, step, compute threads)
+    impls = {"before": (baseline, before_step, threads), "after": (contextlib.nullcontext, after_step, after_threads)}
     if name == "keyframe":
-        impls["dense head"] = dense_head
+        impls["dense head"] = (dense_head, after_step, threads)
     times: dict[str, list[float]] = {k: [] for k in impls}
     cpu: dict[str, list[float]] = {k: [] for k in impls}
     for r in range(args.repeats + args.warmup):
-        for impl_name, impl in impls.items():
+        for impl_name, (impl, step, n_threads) in impls.items():
+            torch.set_num_threads(n_threads)
             with impl():
                 c0, t0 = time.process_time(), time.perf_counter()
                 step()
@@ -161,7 +176,8 @@ def run_case(name: str, args: argparse.Namespace) -> dict:
         from torch.profiler import ProfilerActivity, profile
 
         args.profile.mkdir(parents=True, exist_ok=True)
-        for impl_name, impl in impls.items():
+        for impl_name, (impl, step, n_threads) in impls.items():
+            torch.set_num_threads(n_threads)
             with impl(), profile(activities=[ProfilerActivity.CPU]) as prof:
                 for _ in range(3):
                     step()
@@ -174,8 +190,8 @@ def run_case(name: str, args: argparse.Namespace) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", nargs="+", default=["demo", "keyframe", "small4k"],
-                        choices=["demo", "keyframe", "small4k"])
+    parser.add_argument("--cases", nargs="+", default=["demo", "demo_warm", "keyframe", "small4k"],
+                        choices=["demo", "demo_warm", "keyframe", "small4k"])
     parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2, help="threads of the small4k case")
@@ -184,13 +200,14 @@ def main() -> int:
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     rows = []
-    print(f"{'case':8} {'points':>6} {'batch':>5} {'thr':>3} {'before ms (min/med)':>20} {'after ms (min/med)':>19} "
+    print(f"{'case':9} {'points':>6} {'batch':>5} {'thr':>5} {'before ms (min/med)':>20} {'after ms (min/med)':>19} "
           f"{'steps/s before':>14} {'after':>6} {'ratio min':>9} {'median':>7} {'CPU':>5}")
     for name in args.cases:
         row = run_case(name, args)
         rows.append(row)
         b, a = row["before"], row["after"]
-        print(f"{name:8} {row['points']:>6} {row['batch']:>5} {row['threads']:>3} "
+        thr = f"{row['threads']}/{row['threads_after']}" if row["threads_after"] != row["threads"] else str(row["threads"])
+        print(f"{name:9} {row['points']:>6} {row['batch']:>5} {thr:>5} "
               f"{b['min_ms']:>10.1f} / {b['median_ms']:<7.1f} {a['min_ms']:>9.1f} / {a['median_ms']:<7.1f} "
               f"{b['steps_per_s']:>14.2f} {a['steps_per_s']:>6.2f} {row['ratio_min']:>8.2f}x {row['ratio_median']:>6.2f}x "
               f"{row['ratio_cpu_min']:>4.2f}x", flush=True)
