@@ -414,7 +414,9 @@ def metaworld_demo_keyframe() -> TrainConfig:
     )
     # 2700 steps (~13 CPU minutes): on the demo's store and seeds with the merged keyframes 2700 / 3000 steps gave
     # 92% / 92% mean (pick-place 85% / 80%), 2500 steps with the old dense head loss 84% (65%); before the merge
-    # 1500 / 3000 steps gave 69% / 85% (pick-place 35% / 65%)
+    # 1500 / 3000 steps gave 69% / 85% (pick-place 35% / 65%). Those are single training draws: with fused AdamW and
+    # the warm-cache thread switch, training seeds 0 / 1 / 2 gave 82 / 78 / 74% (pick-place 50 / 50 / 25%), and seed 1
+    # with the old numerics 80% (50%): pick-place spreads by ~30 points between draws
     return dataclasses.replace(base, name="metaworld_demo_keyframe", policy=policy, data=data, steps=2700,
                                vlm_cache_dir="outputs/demo_keyframe/vlm_cache")
 
