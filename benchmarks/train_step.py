@@ -139,13 +139,12 @@ def run_case(name: str, args: argparse.Namespace) -> dict:
     from _baseline import baseline, dense_head
     from pointact.train.threads import warm_cache_threads
 
-    initial_threads = INITIAL_THREADS
     if name == "small4k":
         policy, batch, optim_cfg, threads, info = small4k_case(args.threads)
     else:
         policy, batch, optim_cfg, threads, info = demo_case(
             experiment="metaworld_demo_keyframe" if name == "keyframe" else "metaworld_demo")
-    after_threads = warm_cache_threads(initial_threads) if name == "demo_warm" else threads
+    after_threads = warm_cache_threads(INITIAL_THREADS) if name == "demo_warm" else threads
     info = {**info, "threads": threads, "threads_after": after_threads}
     before_step = make_step(policy, batch, dataclasses.replace(optim_cfg, fused=False))
     after_step = make_step(policy, batch, optim_cfg)

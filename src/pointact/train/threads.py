@@ -70,5 +70,4 @@ def warm_cache_threads(initial_threads: int, processes: int | None = None) -> in
     """Compute threads once the data worker reads every sample from its frame cache: the process's
     whole share of the cores, at most ``initial_threads`` (torch's count before the policy lowered it,
     so an ``OMP_NUM_THREADS`` chosen by the user stays the ceiling)."""
-    share = max(1, available_cores() // (processes or processes_per_node()))
-    return min(share, initial_threads)
+    return min(compute_threads(num_workers=0, processes=processes), initial_threads)
