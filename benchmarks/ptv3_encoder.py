@@ -9,11 +9,14 @@ runs in its own subprocess so the thread count and the peak memory are clean.
 
     .venv/bin/python benchmarks/ptv3_encoder.py                      # full table, JSON to benchmarks/results/
     .venv/bin/python benchmarks/ptv3_encoder.py --batch 1 --threads 2 --modes fwd --repeats 3
-    .venv/bin/python benchmarks/ptv3_encoder.py --compare --repeats 7    # before/after issue 15, one process
+    .venv/bin/python benchmarks/ptv3_encoder.py --compare --repeats 7    # before/after issue 15
 
 ``--compare`` times the pre-issue-15 implementation (``benchmarks/_baseline.py``) and the current
 one interleaved in one process on the same model and cloud (fp32, batch 1, one thread by default)
 and prints min / median of each and their ratio: on a shared machine only such ratios are meaningful.
+A second process repeats both under the trainer's malloc policy (``pointact.train.malloc``: freed
+memory stays in the process; a process-wide setting), so the table shows the code's gain, the
+allocator's, and "after kept" against "before" = the step as the trainer now runs it.
 
 Prints a table and writes JSON. Timings on a shared machine are noisy: the JSON records the load
 average before and after each run. On an oversubscribed machine OpenMP's spin-waiting makes 2
@@ -144,7 +147,10 @@ def _compare_worker(spec: dict) -> dict:
     sys.path.insert(0, str(Path(__file__).parent))
     from _baseline import baseline
     from pointact.ptv3 import Point, PointTransformerV3, PTv3Config
+    from pointact.train.malloc import keep_freed_memory
 
+    if spec["malloc"] == "keep" and not keep_freed_memory():
+        raise SystemExit("keep_freed_memory() did not apply (not glibc, POINTACT_MALLOC=default or MALLOC_*_ set)")
     torch.set_num_threads(spec["threads"])
     torch.manual_seed(0)
     cfg = getattr(PTv3Config, spec["config"])()
@@ -184,7 +190,7 @@ def _compare_worker(spec: dict) -> dict:
                    "cpu_min_ms": min(cpu[name]), "cpu_times_ms": cpu[name]}
             for name, t in times.items()
         }
-        if spec.get("profile"):
+        if spec.get("profile") and spec["malloc"] == "default":
             from torch.profiler import ProfilerActivity, profile
 
             out_dir = Path(spec["profile"])
@@ -202,27 +208,44 @@ def _compare_worker(spec: dict) -> dict:
 
 
 def _run_compare(args: argparse.Namespace, omp_env: dict) -> dict:
+    """Two worker processes, each timing "before" and "after" interleaved: one with glibc's malloc
+    defaults, one with the trainer's malloc policy (:func:`pointact.train.malloc.keep_freed_memory`,
+    a process setting, so it needs its own process)."""
     spec = dict(config=args.config, points=args.points, grid_size=args.grid_size, threads=args.threads[0],
                 modes=args.modes, repeats=args.repeats, profile=str(args.profile) if args.profile else None)
-    proc = subprocess.run(
-        [sys.executable, __file__, "--compare-worker", json.dumps(spec)], capture_output=True, text=True,
-        check=False, env={**os.environ, "OMP_NUM_THREADS": str(spec["threads"]), **omp_env},
-    )
-    if proc.returncode != 0:
-        raise SystemExit(f"compare worker failed: {proc.stderr.strip()[-2000:]}")
-    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "POINTACT_MALLOC"}
+    runs = {}
+    for malloc in ("default", "keep"):
+        proc = subprocess.run(
+            [sys.executable, __file__, "--compare-worker", json.dumps({**spec, "malloc": malloc})],
+            capture_output=True, text=True, check=False,
+            env={**env, "OMP_NUM_THREADS": str(spec["threads"]), **omp_env},
+        )
+        if proc.returncode != 0:
+            raise SystemExit(f"compare worker failed: {proc.stderr.strip()[-2000:]}")
+        runs[malloc] = json.loads(proc.stdout.strip().splitlines()[-1])
+    row = {**runs["default"], "malloc_keep": runs["keep"]}
     print(f"PTv3 {args.config}, {args.points} points, grid {args.grid_size} m, {spec['threads']} thread(s), fp32, "
-          f"batch 1, before = pre-issue-15 (benchmarks/_baseline.py), interleaved, {args.repeats} repeats")
-    print(f"{'mode':8} {'before min / median ms':>24} {'after min / median ms':>24} {'min ratio':>10} "
-          f"{'median ratio':>13} {'thread-CPU min ratio':>21}")
+          f"batch 1, before = pre-issue-15 (benchmarks/_baseline.py), interleaved, {args.repeats} repeats; "
+          f"'kept': the trainer's malloc policy (pointact.train.malloc), in a second process")
+    print(f"{'mode':8} {'before':>13} {'after':>13} {'after kept':>13} {'before kept':>13}   "
+          f"{'after/before':>12} {'after kept/before':>17} {'kept/kept':>9}   (min / median ms; ratios of the min)")
     for mode, res in row["results"].items():
         b, a = res["before"], res["after"]
+        kb, ka = runs["keep"]["results"][mode]["before"], runs["keep"]["results"][mode]["after"]
+        res["after_kept"], res["before_kept"] = ka, kb
         res["ratio_min"] = b["min_ms"] / a["min_ms"]
         res["ratio_median"] = b["median_ms"] / a["median_ms"]
         res["ratio_cpu_min"] = b["cpu_min_ms"] / a["cpu_min_ms"]
-        print(f"{mode:8} {b['min_ms']:>11.0f} / {b['median_ms']:<10.0f} {a['min_ms']:>11.0f} / {a['median_ms']:<10.0f} "
-              f"{res['ratio_min']:>9.2f}x {res['ratio_median']:>12.2f}x {res['ratio_cpu_min']:>20.2f}x")
-    print(f"load average after: {row['loadavg_after']:.1f} (shared machine: compare ratios, not absolute times)")
+        res["ratio_kept_min"] = b["min_ms"] / ka["min_ms"]  # as the trainer runs it vs the pre-issue-15 code
+        res["ratio_kept_kept_min"] = kb["min_ms"] / ka["min_ms"]  # the code alone, both with the malloc policy
+
+        def cell(t: dict) -> str:
+            return f"{t['min_ms']:>6.0f} / {t['median_ms']:<5.0f}"
+
+        print(f"{mode:8} {cell(b)} {cell(a)} {cell(ka)} {cell(kb)}   {res['ratio_min']:>11.2f}x "
+              f"{res['ratio_kept_min']:>16.2f}x {res['ratio_kept_kept_min']:>8.2f}x")
+    print(f"load average after: {runs['keep']['loadavg_after']:.1f} (shared machine: compare ratios, not absolute times)")
     return row
 
 

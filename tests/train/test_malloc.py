@@ -1,0 +1,78 @@
+"""The trainer's malloc policy: buffers freed by a step are reused, not page-faulted in again.
+
+Each case runs in a fresh interpreter: ``mallopt`` settings are process-wide and permanent.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc malloc settings"
+)
+
+# Rounds of a step-like pattern: a dozen ~8 MB tensors alive together, then all freed. Prints
+# keep_freed_memory()'s answer and the minor page faults of ten rounds after a first one.
+_PROBE = """
+import resource, sys, torch
+from pointact.train.malloc import keep_freed_memory
+applied = keep_freed_memory() if sys.argv[1] == "keep" else None
+
+def step_like():
+    buffers = [torch.ones(2_000_000 + 1000 * i) for i in range(12)]
+    del buffers
+
+step_like()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(10):
+    step_like()
+print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def _probe(mode: str, **env: str) -> tuple[str, int]:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "POINTACT_MALLOC"}
+    out = subprocess.run([sys.executable, "-c", _PROBE, mode], env={**clean, **env}, capture_output=True,
+                         text=True, check=True, timeout=120).stdout.split()
+    return out[0], int(out[1])
+
+
+def test_freed_buffers_are_reused_without_page_faults() -> None:
+    _, faults_default = _probe("default")
+    applied, faults_kept = _probe("keep")
+    assert applied == "True"
+    # measured: ~47,000 faults with glibc's defaults (the heap top is trimmed and refaulted every round), ~10,000 kept
+    assert faults_kept * 2 < faults_default, (faults_kept, faults_default)
+
+
+def test_opt_out_and_the_users_own_glibc_settings_win() -> None:
+    applied, faults_opt_out = _probe("keep", POINTACT_MALLOC="default")
+    assert applied == "False"
+    applied, _ = _probe("keep", MALLOC_TRIM_THRESHOLD_="1048576")
+    assert applied == "False"
+    _, faults_default = _probe("default")
+    assert faults_opt_out > faults_default / 2  # glibc's defaults: the same faults as without the call
+
+
+def test_trainer_applies_it(tmp_path) -> None:
+    script = f"""
+import torch
+from pointact.train import malloc
+from pointact.train.trainer import Trainer
+from tests.train._tiny import TinyDataset, TinyPolicy, tiny_collate, tiny_train_config
+cfg = tiny_train_config({str(tmp_path)!r}, steps=1)
+assert not malloc._applied
+Trainer(cfg, policy=TinyPolicy(cfg.policy), dataset=TinyDataset(), collate_fn=tiny_collate, progress=False)
+print(malloc._applied)
+"""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "POINTACT_MALLOC"}
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out = subprocess.run([sys.executable, "-c", script], env=clean, cwd=root, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-1] == "True"
