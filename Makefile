@@ -55,6 +55,7 @@ demo: $(DEMO_STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/ptv3_encoder.py
+	$(PY) benchmarks/ptv3_floor.py
 	$(PY) benchmarks/policy.py
 	$(PY) benchmarks/preprocess.py
 	$(PY) benchmarks/vlm_backbone.py
