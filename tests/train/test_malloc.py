@@ -35,13 +35,27 @@ print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
+def _clean_env() -> dict[str, str]:
+    """This environment without glibc's malloc variables, the opt-out and torch's huge-page switch."""
+    drop = ("POINTACT_MALLOC", "THP_MEM_ALLOC_ENABLE")
+    return {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k not in drop}
+
+
+def _thp_always() -> bool:
+    try:
+        return "[always]" in open("/sys/kernel/mm/transparent_hugepage/enabled").read()
+    except OSError:
+        return False
+
+
 def _probe(mode: str, **env: str) -> tuple[str, int]:
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "POINTACT_MALLOC"}
+    clean = _clean_env()
     out = subprocess.run([sys.executable, "-c", _PROBE, mode], env={**clean, **env}, capture_output=True,
                          text=True, check=True, timeout=120).stdout.split()
     return out[0], int(out[1])
 
 
+@pytest.mark.skipif(_thp_always(), reason="transparent huge pages 'always': fresh 8 MB buffers fault in a few huge pages")
 def test_freed_buffers_are_reused_without_page_faults() -> None:
     _, faults_default = _probe("default")
     applied, faults_kept = _probe("keep")
@@ -50,6 +64,7 @@ def test_freed_buffers_are_reused_without_page_faults() -> None:
     assert faults_kept * 2 < faults_default, (faults_kept, faults_default)
 
 
+@pytest.mark.skipif(_thp_always(), reason="transparent huge pages 'always': fresh 8 MB buffers fault in a few huge pages")
 def test_opt_out_and_the_users_own_glibc_settings_win() -> None:
     applied, faults_opt_out = _probe("keep", POINTACT_MALLOC="default")
     assert applied == "False"
@@ -70,7 +85,7 @@ assert not malloc._applied
 Trainer(cfg, policy=TinyPolicy(cfg.policy), dataset=TinyDataset(), collate_fn=tiny_collate, progress=False)
 print(malloc._applied)
 """
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "POINTACT_MALLOC"}
+    clean = _clean_env()
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     out = subprocess.run([sys.executable, "-c", script], env=clean, cwd=root, capture_output=True, text=True,
                          timeout=300)
