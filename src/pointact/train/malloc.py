@@ -5,8 +5,9 @@ backward, gradients (``zero_grad(set_to_none=True)`` frees them), the sparse con
 pair rows. With its defaults glibc serves allocations above its mmap threshold (128 KiB, adapting
 up to 32 MiB) with fresh ``mmap`` pages and returns the free top of the heap to the OS beyond its
 trim threshold, so each step page-faults (and the kernel zeroes) much of the same memory again.
-On PTv3 Large (4096 points, one thread, fp32) that is ~1 s of system time per four
-forward+backward steps and one step in five (``benchmarks/ptv3_encoder.py --compare``).
+On PTv3 Large (4096 points, one thread, fp32) that was ~1 s of system time per four
+forward+backward steps, and a step took 2310 ms against 1857 ms with :func:`keep_freed_memory`
+(one measurement; ``benchmarks/ptv3_encoder.py --compare`` gave 1.13x in another run).
 
 :func:`keep_freed_memory` sets, through ``mallopt``: the mmap threshold to glibc's largest (32 MiB),
 the trim threshold to 2 GiB - 1 and a 256 MiB pad for each heap extension. Freed memory is then
@@ -59,7 +60,7 @@ def keep_freed_memory() -> bool:
     if libc is None:
         return False
     for param, value in KEEP_FREED_SETTINGS.items():
-        if libc.mallopt(ctypes.c_int(param), ctypes.c_int(value)) != 1:
+        if libc.mallopt(param, value) != 1:  # argtypes set in _glibc()
             log.warning("malloc: mallopt(%d, %d) failed; keeping glibc's defaults", param, value)
             return False
     _applied = True
