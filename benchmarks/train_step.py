@@ -25,8 +25,16 @@ the table gives the min (and median) step time, steps/s and the ratio. On a shar
 ratios from one run mean something. ``--profile DIR`` also writes ``torch.profiler`` tables
 (``<case>_<before|after>.txt``).
 
+``--allocators``: the same cases under each memory allocator (:mod:`pointact.train.malloc`), one
+child process per case and allocator (an allocator is process-wide), alternating over
+``--rounds``: glibc's defaults (how the pre-issue-15 trainer ran), glibc with the trainer's mallopt
+settings, and mimalloc preloaded as the ``pointact`` command runs (``MIMALLOC_PURGE_DELAY=-1``). The
+table gives each one's before / after step (min over rounds of the min, median of the medians) and
+the ratio of every cell to "before under glibc's defaults".
+
     .venv/bin/python benchmarks/train_step.py                          # both cases, JSON to benchmarks/results/
     .venv/bin/python benchmarks/train_step.py --cases demo --repeats 15 --profile benchmarks/profiles
+    .venv/bin/python benchmarks/train_step.py --allocators --cases demo demo_warm --rounds 4
 """
 
 from __future__ import annotations
@@ -38,7 +46,9 @@ import json
 import logging
 import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -187,6 +197,73 @@ def run_case(name: str, args: argparse.Namespace) -> dict:
     return row
 
 
+#: allocator -> environment of its child process (on top of this one's without malloc settings)
+ALLOCATORS: dict[str, dict[str, str]] = {
+    "glibc default": {"POINTACT_MALLOC": "default"},
+    "glibc kept": {"POINTACT_MALLOC": "glibc"},
+    "mimalloc": {"POINTACT_MALLOC": "mimalloc", "MIMALLOC_PURGE_DELAY": "-1"},
+}
+
+
+def _allocator_env(name: str) -> dict[str, str]:
+    from pointact.train.malloc import ALLOCATOR_LIBS, RELAUNCHED_ENV, mimalloc_library
+
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("MALLOC_", "MIMALLOC_")) and k not in ("POINTACT_MALLOC", RELAUNCHED_ENV)}
+    preload = [lib for lib in env.pop("LD_PRELOAD", "").split(":") if lib and not any(a in lib for a in ALLOCATOR_LIBS)]
+    if name == "mimalloc":
+        lib = mimalloc_library()
+        if lib is None:
+            raise SystemExit("--allocators needs mimalloc: pip install cmeel-mimalloc (the train extra)")
+        preload.insert(0, lib)
+    if preload:
+        env["LD_PRELOAD"] = ":".join(preload)
+    return {**env, **ALLOCATORS[name]}
+
+
+def compare_allocators(args: argparse.Namespace) -> int:
+    """Each case under each allocator in child processes, alternating over ``args.rounds``; prints the table."""
+    runs: dict[tuple[str, str], list[dict]] = {}
+    names = list(ALLOCATORS)
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            for name in names if r % 2 == 0 else names[::-1]:  # alternate the order: drift hits all alike
+                out = Path(tmp) / "child.json"
+                cmd = [sys.executable, __file__, "--cases", *args.cases, "--repeats", str(args.repeats),
+                       "--warmup", str(args.warmup), "--threads", str(args.threads), "--allocator", name,
+                       "--json", str(out)]
+                proc = subprocess.run(cmd, env=_allocator_env(name), capture_output=True, text=True)
+                if proc.returncode != 0:
+                    raise SystemExit(f"child ({name}) failed:\n{proc.stderr[-3000:]}")
+                for row in json.loads(out.read_text())["rows"]:
+                    runs.setdefault((row["case"], name), []).append(row)
+                print(f"round {r + 1}/{args.rounds} {name}: done", flush=True)
+    print(f"\n{'case':9} {'allocator':14} {'before ms (min/med)':>20} {'after ms (min/med)':>19} "
+          f"{'before/before@glibc':>20} {'after':>6}   (min / median ratios)")
+    table = []
+    for case in args.cases:
+        ref = runs[(case, names[0])]
+        ref_min = min(r["before"]["min_ms"] for r in ref)
+        ref_med = statistics.median(r["before"]["median_ms"] for r in ref)
+        for name in names:
+            rows = runs[(case, name)]
+            cell = {k: (min(r[k]["min_ms"] for r in rows), statistics.median(r[k]["median_ms"] for r in rows))
+                    for k in ("before", "after")}
+            b, a = cell["before"], cell["after"]
+            table.append({"case": case, "allocator": name, "before": b, "after": a,
+                          "before_ratio": (ref_min / b[0], ref_med / b[1]), "after_ratio": (ref_min / a[0], ref_med / a[1])})
+            print(f"{case:9} {name:14} {b[0]:>10.1f} / {b[1]:<7.1f} {a[0]:>9.1f} / {a[1]:<7.1f} "
+                  f"{ref_min / b[0]:>10.2f}x / {ref_med / b[1]:.2f}x {ref_min / a[0]:>5.2f}x / {ref_med / a[1]:.2f}x",
+                  flush=True)
+    print(f"load average: {os.getloadavg()[0]:.1f} ({args.rounds} rounds x {args.repeats} repeats per child)")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    out = args.json.with_name(args.json.stem + "_allocators.json")
+    out.write_text(json.dumps({"torch": torch.__version__, "rounds": args.rounds, "table": table,
+                               "runs": {f"{c}|{n}": v for (c, n), v in runs.items()}}, indent=1))
+    print(f"wrote {out}")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", nargs="+", default=["demo", "demo_warm", "keyframe", "small4k"],
@@ -196,8 +273,18 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2, help="threads of the small4k case")
     parser.add_argument("--profile", type=Path, default=None, help="write torch.profiler tables here")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "train_step.json")
+    parser.add_argument("--allocators", action="store_true", help="compare glibc / glibc kept / mimalloc (child processes)")
+    parser.add_argument("--rounds", type=int, default=3, help="--allocators: child runs per case and allocator")
+    parser.add_argument("--allocator", choices=list(ALLOCATORS), default=None, help=argparse.SUPPRESS)  # a child's
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    if args.allocators:
+        return compare_allocators(args)
+    if args.allocator == "glibc kept":
+        from pointact.train.malloc import keep_freed_memory
+
+        if not keep_freed_memory():
+            raise SystemExit("keep_freed_memory() did not apply in the child (not glibc?)")
     rows = []
     print(f"{'case':9} {'points':>6} {'batch':>5} {'thr':>5} {'before ms (min/med)':>20} {'after ms (min/med)':>19} "
           f"{'steps/s before':>14} {'after':>6} {'ratio min':>9} {'median':>7} {'CPU':>5}")

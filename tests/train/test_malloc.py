@@ -91,3 +91,85 @@ print(malloc._applied)
                          timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[-1] == "True"
+
+
+# ---------------------------------------------------------------- mimalloc, preloaded by the command
+def _mimalloc() -> str | None:
+    from pointact.train.malloc import mimalloc_library
+
+    return mimalloc_library()
+
+
+needs_mimalloc = pytest.mark.skipif(_mimalloc() is None, reason="cmeel-mimalloc (the train extra) not installed")
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _command_env(**env: str) -> dict[str, str]:
+    """A clean environment (no allocator preloaded, no relaunch mark) plus ``env``."""
+    from pointact.train.malloc import RELAUNCHED_ENV
+
+    clean = {k: v for k, v in _clean_env().items() if not k.startswith("MIMALLOC_") and k not in ("LD_PRELOAD", RELAUNCHED_ENV)}
+    return {**clean, **env}
+
+
+def _pointact(*args: str, **env: str) -> subprocess.CompletedProcess:
+    """``python -m pointact.cli.main ARGS`` (how `make demo` runs the command), from the repository root."""
+    return subprocess.run([sys.executable, "-m", "pointact.cli.main", *args], env=_command_env(**env), cwd=_ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+@needs_mimalloc
+def test_the_command_relaunches_itself_under_mimalloc() -> None:
+    out = _pointact("-v", "train", "--list")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "malloc: mimalloc (preloaded)" in out.stderr
+    assert "metaworld_demo" in out.stdout  # the relaunched process ran the command with its arguments
+    assert _pointact("no-such-command").returncode == 2  # argparse's exit status comes through the exec
+
+
+@needs_mimalloc
+def test_relaunch_opt_outs() -> None:
+    from pointact.train.malloc import RELAUNCHED_ENV
+
+    assert "malloc: glibc" in _pointact("-v", "train", "--list", POINTACT_MALLOC="glibc").stderr
+    # a process marked as relaunched never execs again (no loop when the preload did not take)
+    assert "malloc: glibc" in _pointact("-v", "train", "--list", **{RELAUNCHED_ENV: "1"}).stderr
+    # an allocator the user preloads is kept (here mimalloc itself, without the relaunch's mark)
+    out = _pointact("-v", "train", "--list", LD_PRELOAD=_mimalloc())
+    assert "malloc: mimalloc (preloaded)" in out.stderr
+    bad = _pointact("train", "--list", POINTACT_MALLOC="jemalloc")
+    assert bad.returncode != 0 and "use mimalloc (the default), glibc or default" in bad.stderr
+
+
+_STEPS = """
+import hashlib, torch
+from pointact.policy import PointACTConfig, make_policy
+from pointact.train.malloc import keep_freed_memory, preloaded_allocator
+from tests.policy._synth import TOKEN_DIM, make_batch
+kept = keep_freed_memory()
+torch.manual_seed(0)
+torch.set_num_threads(1)
+policy = make_policy(PointACTConfig.tiny(vlm=None, vlm_token_dim=TOKEN_DIM, state_dim=3, action_dim=2))
+opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+for seed in range(3):
+    loss, _ = policy(make_batch([60, 23, 150], seed=seed, chunk=policy.config.chunk_size))
+    loss.backward()
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+print(preloaded_allocator(), kept, hashlib.sha1(b"".join(p.detach().numpy().tobytes() for p in policy.parameters())).hexdigest())
+"""
+
+
+@needs_mimalloc
+def test_training_steps_are_bitwise_the_same_under_mimalloc() -> None:
+    """The allocator changes addresses only: three AdamW steps of a tiny PointACT give equal bits."""
+    results = {}
+    for name, env in {"glibc": {}, "mimalloc": {"LD_PRELOAD": _mimalloc(), "MIMALLOC_PURGE_DELAY": "-1"}}.items():
+        out = subprocess.run([sys.executable, "-c", _STEPS], env=_command_env(**env), cwd=_ROOT, capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        results[name] = out.stdout.split()
+    assert results["glibc"][:2] == ["None", "True"]  # glibc serves it: the trainer's mallopt settings apply
+    assert results["mimalloc"][:2] == ["mimalloc", "False"]  # mimalloc serves it: glibc's settings do not
+    assert results["glibc"][2] == results["mimalloc"][2]

@@ -3,6 +3,10 @@
 Each subcommand lives in its own module ``pointact.cli.<name>`` exposing
 ``add_arguments(parser)`` and ``run(args) -> int``; modules are imported only when their
 command runs, so ``pointact --help`` stays fast and optional extras load on demand.
+
+:func:`entry` (the ``pointact`` script and ``python -m pointact.cli.main``) first re-executes the
+process with mimalloc preloaded where it is installed (:mod:`pointact.train.malloc`); :func:`main`
+is the same command line without that, for callers inside a running interpreter.
 """
 
 from __future__ import annotations
@@ -66,9 +70,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    from pointact.train.malloc import describe_allocator
+
+    logging.getLogger(__name__).debug(describe_allocator())
     module = importlib.import_module(args._module)
     return int(module.run(args) or 0)
 
 
-if __name__ == "__main__":
+def entry() -> None:
+    """The ``pointact`` console script: mimalloc preloaded (one re-exec, before anything else), then :func:`main`."""
+    from pointact.train.malloc import relaunch_with_mimalloc
+
+    relaunch_with_mimalloc()
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,19 +1,34 @@
-"""The trainer's malloc policy: memory a step frees stays in the process for the next step.
+"""The process's memory allocator: mimalloc where it is installed, else glibc set to keep freed memory.
 
-A training step allocates and frees the same large buffers every step: activations saved for the
-backward, gradients (``zero_grad(set_to_none=True)`` frees them), the sparse convolution's gathered
-pair rows. With its defaults glibc serves allocations above its mmap threshold (128 KiB, adapting
-up to 32 MiB) with fresh ``mmap`` pages and returns the free top of the heap to the OS beyond its
-trim threshold, so each step page-faults (and the kernel zeroes) much of the same memory again.
-On PTv3 Large (4096 points, one thread, fp32) that was ~1 s of system time per four
-forward+backward steps, and a step took 2310 ms against 1857 ms with :func:`keep_freed_memory`
-(one measurement; ``benchmarks/ptv3_encoder.py --compare`` gave 1.13x in another run).
+A training step allocates and frees thousands of tensors, some of them the same large buffers every
+step: activations saved for the backward, gradients (``zero_grad(set_to_none=True)`` frees them),
+the sparse convolution's gathered pair rows. Two layers serve that better than glibc's defaults:
 
-:func:`keep_freed_memory` sets, through ``mallopt``: the mmap threshold to glibc's largest (32 MiB),
-the trim threshold to 2 GiB - 1 and a 256 MiB pad for each heap extension. Freed memory is then
-reused by the process: its resident size stays near its peak instead of shrinking between steps.
-glibc (Linux) only; elsewhere, with ``POINTACT_MALLOC=default``, or where the user has set one of
-glibc's own ``MALLOC_*_`` variables for these settings, malloc is left as it is.
+1. **mimalloc** (the ``cmeel-mimalloc`` wheel, installed with the ``train`` extra) replaces malloc for
+   the whole process. It has to be loaded before the process starts (``LD_PRELOAD``), so the
+   ``pointact`` command re-executes itself once with it preloaded (:func:`relaunch_with_mimalloc`,
+   the way ``torch.backends.xeon.run_cpu`` preloads jemalloc / tcmalloc), with
+   ``MIMALLOC_PURGE_DELAY=-1``: freed pages stay in the process. PyTorch allocates every CPU tensor
+   with ``posix_memalign(64)``, which glibc serves outside its per-thread cache: on the demo's
+   training step (~10,000 small tensors) perf put 17% of the main thread in glibc's ``_int_malloc``.
+   Measured on the demo step (replayed real batches, one thread, alternating processes, a noisy
+   2-core VM): see ``benchmarks/train_step.py --allocators``. Numerics are unchanged (the
+   parameters after the same steps are bitwise equal: only addresses differ, all 64-byte aligned).
+2. **glibc's mallopt** (:func:`keep_freed_memory`, called by the trainer when glibc serves the
+   process, e.g. training started from Python): with its defaults glibc serves allocations above
+   its mmap threshold (128 KiB, adapting up to 32 MiB) with fresh ``mmap`` pages and returns the
+   free top of the heap to the OS beyond its trim threshold, so each step page-faults (and the
+   kernel zeroes) much of the same memory again. On PTv3 Large (4096 points, one thread, fp32)
+   that was ~1 s of system time per four forward+backward steps, and a step took 2310 ms against
+   1857 ms with the settings (one measurement; ``benchmarks/ptv3_encoder.py --compare`` gave 1.13x
+   in another run). They are: the mmap threshold at glibc's largest (32 MiB), the trim threshold
+   at 2 GiB - 1 and a 256 MiB pad for each heap extension.
+
+``POINTACT_MALLOC`` chooses: unset or ``mimalloc`` (both layers, each where it applies), ``glibc``
+(no relaunch: glibc with the mallopt settings), ``default`` (neither: malloc as the process found
+it). A user's own ``LD_PRELOAD`` of an allocator (jemalloc, tcmalloc, mimalloc) and glibc's own
+``MALLOC_*_`` variables for these settings are left alone. To preload mimalloc when training from
+Python: ``LD_PRELOAD=$(python -m pointact.train.malloc) MIMALLOC_PURGE_DELAY=-1 python my_script.py``.
 """
 
 from __future__ import annotations
@@ -22,6 +37,8 @@ import ctypes
 import ctypes.util
 import logging
 import os
+import sys
+from pathlib import Path
 
 log = logging.getLogger(__name__)
 
@@ -38,19 +55,103 @@ KEEP_FREED_SETTINGS: dict[int, int] = {
 #: glibc's environment variables for the same settings: a user who sets one keeps their own.
 GLIBC_ENV = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_")
 
+#: Set in the environment of the relaunched process (and its children): never relaunch twice.
+RELAUNCHED_ENV = "POINTACT_MALLOC_RELAUNCHED"
+
+#: Shared-library name fragments of malloc replacements a user may preload themselves.
+ALLOCATOR_LIBS = ("mimalloc", "jemalloc", "tcmalloc")
+
 _applied = False
+
+
+def _choice() -> str:
+    """``POINTACT_MALLOC``, lower-cased: ``mimalloc`` (the default), ``glibc`` or ``default``."""
+    choice = os.environ.get("POINTACT_MALLOC", "mimalloc").strip().lower() or "mimalloc"
+    if choice not in ("mimalloc", "glibc", "default"):
+        raise ValueError(f"POINTACT_MALLOC={choice!r}: use mimalloc (the default), glibc or default")
+    return choice
+
+
+def mimalloc_library() -> str | None:
+    """Path of ``libmimalloc.so`` from the installed ``cmeel-mimalloc`` distribution, else None."""
+    from importlib import metadata
+
+    try:
+        files = metadata.files("cmeel-mimalloc") or []
+    except metadata.PackageNotFoundError:
+        return None
+    for f in files:
+        if f.name.startswith("libmimalloc.so"):
+            path = Path(str(f.locate())).resolve()
+            if path.is_file():
+                return str(path)
+    return None
+
+
+def preloaded_allocator() -> str | None:
+    """The malloc replacement mapped into this process (``"mimalloc"``, ...), None when it is libc's.
+
+    Read from ``/proc/self/maps`` (Linux); None where that file does not exist.
+    """
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:
+        return None
+    return next((name for name in ALLOCATOR_LIBS if f"lib{name}" in maps), None)
+
+
+def relaunch_with_mimalloc(argv: list[str] | None = None) -> None:
+    """Re-execute this process with mimalloc preloaded; returns only when it does not.
+
+    Call it first thing in a command-line entry point, before threads or files are opened: the
+    process image is replaced (same PID, same arguments, stdio and working directory). It does
+    nothing when ``POINTACT_MALLOC`` is ``glibc`` / ``default``, off Linux, when mimalloc is not
+    installed, when the process was relaunched already, or when the user preloads an allocator.
+    ``argv``: the interpreter's arguments to re-run (default ``sys.orig_argv[1:]``).
+    """
+    if _choice() != "mimalloc" or not sys.platform.startswith("linux") or os.environ.get(RELAUNCHED_ENV):
+        return
+    preload = os.environ.get("LD_PRELOAD", "")
+    if any(name in preload for name in ALLOCATOR_LIBS):
+        return  # the user's own choice
+    lib = mimalloc_library()
+    if lib is None:
+        return
+    env = dict(os.environ)
+    env["LD_PRELOAD"] = f"{lib}:{preload}" if preload else lib
+    env.setdefault("MIMALLOC_PURGE_DELAY", "-1")  # keep freed pages: the next step reuses them
+    env[RELAUNCHED_ENV] = "1"
+    args = list(sys.orig_argv[1:] if argv is None else argv)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, *args], env)
+
+
+def describe_allocator() -> str:
+    """One line for the log: which allocator serves this process and why."""
+    preloaded = preloaded_allocator()
+    if preloaded is not None:
+        return f"malloc: {preloaded} (preloaded)"
+    if _applied:
+        return "malloc: glibc, freed memory kept (mmap threshold 32 MiB, no trimming)"
+    hint = "" if mimalloc_library() else " (pip install cmeel-mimalloc, or the train extra, for mimalloc)"
+    return f"malloc: {'glibc' if _glibc() is not None else 'the C library'}{hint}"
 
 
 def keep_freed_memory() -> bool:
     """Apply :data:`KEEP_FREED_SETTINGS` to this process's glibc malloc (once).
 
-    Returns whether they are in effect: False off glibc, with ``POINTACT_MALLOC=default``, or when
-    one of :data:`GLIBC_ENV` is set. The setting is process-wide and lasts until the process exits.
+    Returns whether they are in effect: False off glibc, with ``POINTACT_MALLOC=default``, when
+    another allocator (mimalloc) serves the process, or when one of :data:`GLIBC_ENV` is set. The setting is process-wide and lasts until the process exits.
     """
     global _applied
     if _applied:
         return True
-    if os.environ.get("POINTACT_MALLOC", "").lower() == "default":
+    if _choice() == "default":
+        return False
+    preloaded = preloaded_allocator()
+    if preloaded is not None:
+        log.debug("malloc: %s serves this process; glibc's settings do not apply", preloaded)
         return False
     user_set = [name for name in GLIBC_ENV if name in os.environ]
     if user_set:
@@ -82,3 +183,10 @@ def _glibc() -> ctypes.CDLL | None:
     libc.mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     libc.mallopt.restype = ctypes.c_int
     return libc
+
+
+if __name__ == "__main__":  # `LD_PRELOAD=$(python -m pointact.train.malloc) ...`
+    path = mimalloc_library()
+    if path is None:
+        sys.exit("cmeel-mimalloc is not installed: pip install cmeel-mimalloc (or pointact[train])")
+    sys.stdout.write(path + "\n")

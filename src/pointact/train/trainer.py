@@ -56,7 +56,7 @@ from pointact.train.checkpoint import (
 )
 from pointact.train.config import TrainConfig, config_fingerprint, diff_dicts
 from pointact.train.loggers import make_logger
-from pointact.train.malloc import keep_freed_memory
+from pointact.train.malloc import describe_allocator, keep_freed_memory
 from pointact.train.optim import build_optimizer, lr_at
 from pointact.train.protocol import TrainablePolicy, check_trainable_policy
 from pointact.train.sampler import GlobalBatchSampler, PositionSeededDataset
@@ -254,7 +254,8 @@ class Trainer:
         self.micro_batch_size = cfg.per_process_batch_size(self.world)  # refuses an indivisible global batch first
         self.initial_threads = torch.get_num_threads()
         self.threads = apply_thread_policy(cfg.num_workers, cfg.num_threads)  # cores left after the data workers
-        keep_freed_memory()  # no page faults for the buffers every step frees and allocates again
+        keep_freed_memory()  # glibc: no page faults for the buffers every step frees and allocates again
+        log.info(describe_allocator())  # mimalloc when the `pointact` command preloaded it
         self.run_dir = cfg.run_dir
         self.ckpt_root = self.run_dir / "checkpoints"
         self.cfg_dict = cfg.to_dict()
