@@ -14,9 +14,11 @@ runs in its own subprocess so the thread count and the peak memory are clean.
 ``--compare`` times the pre-issue-15 implementation (``benchmarks/_baseline.py``) and the current
 one interleaved in one process on the same model and cloud (fp32, batch 1, one thread by default)
 and prints min / median of each and their ratio: on a shared machine only such ratios are meaningful.
-A second process repeats both under the trainer's malloc policy (``pointact.train.malloc``: freed
-memory stays in the process; a process-wide setting), so the table shows the code's gain, the
-allocator's, and "after kept" against "before" = the step as the trainer now runs it.
+A second process repeats both under the trainer's glibc malloc policy (``pointact.train.malloc``:
+freed memory stays in the process; a process-wide setting), a third with mimalloc preloaded as the
+``pointact`` command runs (when ``cmeel-mimalloc`` is installed), so the table shows the code's
+gain, each allocator's, and "after mimalloc" / "after kept" against "before" = the step as the
+``pointact`` command / a trainer started from Python (glibc) now runs it.
 
 Prints a table and writes JSON. Timings on a shared machine are noisy: the JSON records the load
 average before and after each run. On an oversubscribed machine OpenMP's spin-waiting makes 2
@@ -147,10 +149,12 @@ def _compare_worker(spec: dict) -> dict:
     sys.path.insert(0, str(Path(__file__).parent))
     from _baseline import baseline
     from pointact.ptv3 import Point, PointTransformerV3, PTv3Config
-    from pointact.train.malloc import keep_freed_memory
+    from pointact.train.malloc import keep_freed_memory, preloaded_allocator
 
     if spec["malloc"] == "keep" and not keep_freed_memory():
         raise SystemExit("keep_freed_memory() did not apply (not glibc, POINTACT_MALLOC=default or MALLOC_*_ set)")
+    if spec["malloc"] == "mimalloc" and preloaded_allocator() != "mimalloc":
+        raise SystemExit("mimalloc is not preloaded in the mimalloc worker")
     torch.set_num_threads(spec["threads"])
     torch.manual_seed(0)
     cfg = getattr(PTv3Config, spec["config"])()
@@ -208,28 +212,33 @@ def _compare_worker(spec: dict) -> dict:
 
 
 def _run_compare(args: argparse.Namespace, omp_env: dict) -> dict:
-    """Two worker processes, each timing "before" and "after" interleaved: one with glibc's malloc
-    defaults, one with the trainer's malloc policy (:func:`pointact.train.malloc.keep_freed_memory`,
-    a process setting, so it needs its own process)."""
+    """Worker processes, each timing "before" and "after" interleaved: one with glibc's malloc
+    defaults, one with the trainer's glibc policy (:func:`pointact.train.malloc.keep_freed_memory`,
+    a process setting, so it needs its own process), one with mimalloc preloaded (if installed)."""
+    from pointact.train.malloc import allocator_env, mimalloc_library
+
     spec = dict(config=args.config, points=args.points, grid_size=args.grid_size, threads=args.threads[0],
                 modes=args.modes, repeats=args.repeats, profile=str(args.profile) if args.profile else None)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "POINTACT_MALLOC"}
+    allocators = {"default": "default", "keep": "glibc"}  # worker -> POINTACT_MALLOC of its process
+    if mimalloc_library() is not None:
+        allocators["mimalloc"] = "mimalloc"
     runs = {}
-    for malloc in ("default", "keep"):
+    for malloc, choice in allocators.items():
         proc = subprocess.run(
             [sys.executable, __file__, "--compare-worker", json.dumps({**spec, "malloc": malloc})],
             capture_output=True, text=True, check=False,
-            env={**env, "OMP_NUM_THREADS": str(spec["threads"]), **omp_env},
+            env={**allocator_env(choice), "OMP_NUM_THREADS": str(spec["threads"]), **omp_env},
         )
         if proc.returncode != 0:
             raise SystemExit(f"compare worker failed: {proc.stderr.strip()[-2000:]}")
         runs[malloc] = json.loads(proc.stdout.strip().splitlines()[-1])
-    row = {**runs["default"], "malloc_keep": runs["keep"]}
+    row = {**runs["default"], "malloc_keep": runs["keep"], "malloc_mimalloc": runs.get("mimalloc")}
     print(f"PTv3 {args.config}, {args.points} points, grid {args.grid_size} m, {spec['threads']} thread(s), fp32, "
           f"batch 1, before = pre-issue-15 (benchmarks/_baseline.py), interleaved, {args.repeats} repeats; "
-          f"'kept': the trainer's malloc policy (pointact.train.malloc), in a second process")
-    print(f"{'mode':8} {'before':>13} {'after':>13} {'after kept':>13} {'before kept':>13}   "
-          f"{'after/before':>12} {'after kept/before':>17} {'kept/kept':>9}   (min / median ms; ratios of the min)")
+          f"'kept': the trainer's glibc malloc policy, 'mi': mimalloc preloaded (pointact.train.malloc), "
+          f"each in its own process")
+    print(f"{'mode':8} {'before':>13} {'after':>13} {'after kept':>13} {'before kept':>13} {'after mi':>13}   "
+          f"{'after/before':>12} {'kept/before':>11} {'mi/before':>9} {'kept/kept':>9}   (min / median ms; ratios of the min)")
     for mode, res in row["results"].items():
         b, a = res["before"], res["after"]
         kb, ka = runs["keep"]["results"][mode]["before"], runs["keep"]["results"][mode]["after"]
@@ -237,14 +246,19 @@ def _run_compare(args: argparse.Namespace, omp_env: dict) -> dict:
         res["ratio_min"] = b["min_ms"] / a["min_ms"]
         res["ratio_median"] = b["median_ms"] / a["median_ms"]
         res["ratio_cpu_min"] = b["cpu_min_ms"] / a["cpu_min_ms"]
-        res["ratio_kept_min"] = b["min_ms"] / ka["min_ms"]  # as the trainer runs it vs the pre-issue-15 code
+        res["ratio_kept_min"] = b["min_ms"] / ka["min_ms"]  # as a glibc trainer runs it vs the pre-issue-15 code
         res["ratio_kept_kept_min"] = kb["min_ms"] / ka["min_ms"]  # the code alone, both with the malloc policy
+        mi = runs["mimalloc"]["results"][mode]["after"] if "mimalloc" in runs else None
+        if mi is not None:
+            res["after_mimalloc"] = mi
+            res["ratio_mimalloc_min"] = b["min_ms"] / mi["min_ms"]  # as the `pointact` command runs it
 
-        def cell(t: dict) -> str:
-            return f"{t['min_ms']:>6.0f} / {t['median_ms']:<5.0f}"
+        def cell(t: dict | None) -> str:
+            return f"{t['min_ms']:>6.0f} / {t['median_ms']:<5.0f}" if t else f"{'-':>13}"
 
-        print(f"{mode:8} {cell(b)} {cell(a)} {cell(ka)} {cell(kb)}   {res['ratio_min']:>11.2f}x "
-              f"{res['ratio_kept_min']:>16.2f}x {res['ratio_kept_kept_min']:>8.2f}x")
+        mi_ratio = f"{res['ratio_mimalloc_min']:>8.2f}x" if mi is not None else f"{'-':>9}"
+        print(f"{mode:8} {cell(b)} {cell(a)} {cell(ka)} {cell(kb)} {cell(mi)}   {res['ratio_min']:>11.2f}x "
+              f"{res['ratio_kept_min']:>10.2f}x {mi_ratio} {res['ratio_kept_kept_min']:>8.2f}x")
     print(f"load average after: {runs['keep']['loadavg_after']:.1f} (shared machine: compare ratios, not absolute times)")
     return row
 

@@ -197,32 +197,14 @@ def run_case(name: str, args: argparse.Namespace) -> dict:
     return row
 
 
-#: allocator -> environment of its child process (on top of this one's without malloc settings)
-ALLOCATORS: dict[str, dict[str, str]] = {
-    "glibc default": {"POINTACT_MALLOC": "default"},
-    "glibc kept": {"POINTACT_MALLOC": "glibc"},
-    "mimalloc": {"POINTACT_MALLOC": "mimalloc", "MIMALLOC_PURGE_DELAY": "-1"},
-}
-
-
-def _allocator_env(name: str) -> dict[str, str]:
-    from pointact.train.malloc import ALLOCATOR_LIBS, RELAUNCHED_ENV, mimalloc_library
-
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("MALLOC_", "MIMALLOC_")) and k not in ("POINTACT_MALLOC", RELAUNCHED_ENV)}
-    preload = [lib for lib in env.pop("LD_PRELOAD", "").split(":") if lib and not any(a in lib for a in ALLOCATOR_LIBS)]
-    if name == "mimalloc":
-        lib = mimalloc_library()
-        if lib is None:
-            raise SystemExit("--allocators needs mimalloc: pip install cmeel-mimalloc (the train extra)")
-        preload.insert(0, lib)
-    if preload:
-        env["LD_PRELOAD"] = ":".join(preload)
-    return {**env, **ALLOCATORS[name]}
+#: the allocators compared: table name -> POINTACT_MALLOC of the child (pointact.train.malloc.allocator_env)
+ALLOCATORS: dict[str, str] = {"glibc default": "default", "glibc kept": "glibc", "mimalloc": "mimalloc"}
 
 
 def compare_allocators(args: argparse.Namespace) -> int:
     """Each case under each allocator in child processes, alternating over ``args.rounds``; prints the table."""
+    from pointact.train.malloc import allocator_env
+
     runs: dict[tuple[str, str], list[dict]] = {}
     names = list(ALLOCATORS)
     with tempfile.TemporaryDirectory() as tmp:
@@ -232,7 +214,7 @@ def compare_allocators(args: argparse.Namespace) -> int:
                 cmd = [sys.executable, __file__, "--cases", *args.cases, "--repeats", str(args.repeats),
                        "--warmup", str(args.warmup), "--threads", str(args.threads), "--allocator", name,
                        "--json", str(out)]
-                proc = subprocess.run(cmd, env=_allocator_env(name), capture_output=True, text=True)
+                proc = subprocess.run(cmd, env=allocator_env(ALLOCATORS[name]), capture_output=True, text=True)
                 if proc.returncode != 0:
                     raise SystemExit(f"child ({name}) failed:\n{proc.stderr[-3000:]}")
                 for row in json.loads(out.read_text())["rows"]:

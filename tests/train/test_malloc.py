@@ -106,10 +106,11 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__
 
 
 def _command_env(**env: str) -> dict[str, str]:
-    """A clean environment (no allocator preloaded, no relaunch mark) plus ``env``."""
-    from pointact.train.malloc import RELAUNCHED_ENV
+    """A clean environment (no malloc setting, no allocator preloaded, no relaunch mark) plus ``env``."""
+    from pointact.train.malloc import allocator_env
 
-    clean = {k: v for k, v in _clean_env().items() if not k.startswith("MIMALLOC_") and k not in ("LD_PRELOAD", RELAUNCHED_ENV)}
+    clean = allocator_env("default", _clean_env())
+    del clean["POINTACT_MALLOC"]
     return {**clean, **env}
 
 
@@ -165,9 +166,11 @@ print(preloaded_allocator(), kept, hashlib.sha1(b"".join(p.detach().numpy().toby
 def test_training_steps_are_bitwise_the_same_under_mimalloc() -> None:
     """The allocator changes addresses only: three AdamW steps of a tiny PointACT give equal bits."""
     results = {}
-    for name, env in {"glibc": {}, "mimalloc": {"LD_PRELOAD": _mimalloc(), "MIMALLOC_PURGE_DELAY": "-1"}}.items():
-        out = subprocess.run([sys.executable, "-c", _STEPS], env=_command_env(**env), cwd=_ROOT, capture_output=True,
-                             text=True, timeout=300)
+    from pointact.train.malloc import allocator_env
+
+    for name in ("glibc", "mimalloc"):
+        out = subprocess.run([sys.executable, "-c", _STEPS], env=allocator_env(name, _clean_env()), cwd=_ROOT,
+                             capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
         results[name] = out.stdout.split()
     assert results["glibc"][:2] == ["None", "True"]  # glibc serves it: the trainer's mallopt settings apply

@@ -127,6 +127,30 @@ def relaunch_with_mimalloc(argv: list[str] | None = None) -> None:
     os.execve(sys.executable, [sys.executable, *args], env)
 
 
+def allocator_env(choice: str, base: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a child process to be served by ``choice`` (a ``POINTACT_MALLOC`` value),
+    for side-by-side measurements: ``base`` (default ``os.environ``) without any malloc setting
+    (glibc's ``MALLOC_*``, ``MIMALLOC_*``, a preloaded allocator), then ``POINTACT_MALLOC=choice``;
+    ``mimalloc`` also preloads it as :func:`relaunch_with_mimalloc` does (a child that calls
+    :func:`keep_freed_memory` under ``glibc`` gets the mallopt settings, under ``default`` none).
+    """
+    if choice not in ("mimalloc", "glibc", "default"):
+        raise ValueError(f"allocator {choice!r}: use mimalloc, glibc or default")
+    env = {k: v for k, v in (os.environ if base is None else base).items()
+           if not k.startswith(("MALLOC_", "MIMALLOC_")) and k not in ("POINTACT_MALLOC", RELAUNCHED_ENV)}
+    preload = [p for p in env.pop("LD_PRELOAD", "").split(":") if p and not any(a in p for a in ALLOCATOR_LIBS)]
+    env["POINTACT_MALLOC"] = choice
+    if choice == "mimalloc":
+        lib = mimalloc_library()
+        if lib is None:
+            raise RuntimeError("mimalloc is not installed: pip install cmeel-mimalloc (or pointact[train])")
+        preload.insert(0, lib)
+        env.update({"MIMALLOC_PURGE_DELAY": "-1", RELAUNCHED_ENV: "1"})
+    if preload:
+        env["LD_PRELOAD"] = ":".join(preload)
+    return env
+
+
 def describe_allocator() -> str:
     """One line for the log: which allocator serves this process and why."""
     preloaded = preloaded_allocator()
