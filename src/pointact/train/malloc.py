@@ -9,11 +9,13 @@ the sparse convolution's gathered pair rows. Two layers serve that better than g
    ``pointact`` command re-executes itself once with it preloaded (:func:`relaunch_with_mimalloc`,
    the way ``torch.backends.xeon.run_cpu`` preloads jemalloc / tcmalloc), with
    ``MIMALLOC_PURGE_DELAY=-1``: freed pages stay in the process. PyTorch allocates every CPU tensor
-   with ``posix_memalign(64)``, which glibc serves outside its per-thread cache: on the demo's
-   training step (~10,000 small tensors) perf put 17% of the main thread in glibc's ``_int_malloc``.
-   Measured on the demo step (replayed real batches, one thread, alternating processes, a noisy
-   2-core VM): see ``benchmarks/train_step.py --allocators``. Numerics are unchanged (the
-   parameters after the same steps are bitwise equal: only addresses differ, all 64-byte aligned).
+   with ``posix_memalign(64)``, ~10,000 of them per demo step; perf put 17% of the demo trainer's
+   main thread (glibc 2.36) in glibc's ``_int_malloc``, the general path behind its caches.
+   Measured with ``benchmarks/train_step.py --allocators`` (the demo step, one child process per
+   allocator, 4 alternating rounds, a noisy 2-core VM): median 194 -> 161 ms (1.20x) on one thread,
+   159 -> 125 ms (1.27x) on two after the first pass, against glibc with the settings below.
+   Numerics are unchanged: only addresses differ, all 64-byte aligned (tested: the parameters
+   after the same training steps are bitwise equal).
 2. **glibc's mallopt** (:func:`keep_freed_memory`, called by the trainer when glibc serves the
    process, e.g. training started from Python): with its defaults glibc serves allocations above
    its mmap threshold (128 KiB, adapting up to 32 MiB) with fresh ``mmap`` pages and returns the
