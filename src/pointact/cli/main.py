@@ -81,7 +81,10 @@ def entry() -> None:
     """The ``pointact`` console script: mimalloc preloaded (one re-exec, before anything else), then :func:`main`."""
     from pointact.train.malloc import relaunch_with_mimalloc
 
-    relaunch_with_mimalloc()
+    try:
+        relaunch_with_mimalloc()
+    except ValueError as exc:  # a bad POINTACT_MALLOC
+        sys.exit(f"pointact: {exc}")
     sys.exit(main())
 
 

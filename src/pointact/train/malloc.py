@@ -111,7 +111,8 @@ def relaunch_with_mimalloc(argv: list[str] | None = None) -> None:
     installed, when the process was relaunched already, or when the user preloads an allocator.
     ``argv``: the interpreter's arguments to re-run (default ``sys.orig_argv[1:]``).
     """
-    if _choice() != "mimalloc" or not sys.platform.startswith("linux") or os.environ.get(RELAUNCHED_ENV):
+    if (_choice() != "mimalloc" or not sys.platform.startswith("linux") or os.environ.get(RELAUNCHED_ENV)
+            or not sys.executable):
         return
     preload = os.environ.get("LD_PRELOAD", "")
     if any(name in preload for name in ALLOCATOR_LIBS):
