@@ -16,6 +16,8 @@ pytestmark = pytest.mark.skipif(
     platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc malloc settings"
 )
 
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
+
 # Rounds of a step-like pattern: a dozen ~8 MB tensors alive together, then all freed. Prints
 # keep_freed_memory()'s answer and the minor page faults of ten rounds after a first one.
 _PROBE = """
@@ -85,9 +87,7 @@ assert not malloc._applied
 Trainer(cfg, policy=TinyPolicy(cfg.policy), dataset=TinyDataset(), collate_fn=tiny_collate, progress=False)
 print(malloc._applied)
 """
-    clean = _clean_env()
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    out = subprocess.run([sys.executable, "-c", script], env=clean, cwd=root, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", script], env=_clean_env(), cwd=_ROOT, capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[-1] == "True"
@@ -101,8 +101,6 @@ def _mimalloc() -> str | None:
 
 
 needs_mimalloc = pytest.mark.skipif(_mimalloc() is None, reason="cmeel-mimalloc (the train extra) not installed")
-
-_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _command_env(**env: str) -> dict[str, str]:

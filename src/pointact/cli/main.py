@@ -70,9 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    from pointact.train.malloc import describe_allocator
+    log = logging.getLogger(__name__)
+    if log.isEnabledFor(logging.DEBUG):  # (-v) reads /proc/self/maps: not on every command's start
+        from pointact.train.malloc import describe_allocator
 
-    logging.getLogger(__name__).debug(describe_allocator())
+        log.debug(describe_allocator())
     module = importlib.import_module(args._module)
     return int(module.run(args) or 0)
 

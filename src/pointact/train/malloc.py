@@ -63,13 +63,16 @@ RELAUNCHED_ENV = "POINTACT_MALLOC_RELAUNCHED"
 #: Shared-library name fragments of malloc replacements a user may preload themselves.
 ALLOCATOR_LIBS = ("mimalloc", "jemalloc", "tcmalloc")
 
+#: The values of ``POINTACT_MALLOC``.
+CHOICES = ("mimalloc", "glibc", "default")
+
 _applied = False
 
 
 def _choice() -> str:
     """``POINTACT_MALLOC``, lower-cased: ``mimalloc`` (the default), ``glibc`` or ``default``."""
     choice = os.environ.get("POINTACT_MALLOC", "mimalloc").strip().lower() or "mimalloc"
-    if choice not in ("mimalloc", "glibc", "default"):
+    if choice not in CHOICES:
         raise ValueError(f"POINTACT_MALLOC={choice!r}: use mimalloc (the default), glibc or default")
     return choice
 
@@ -120,14 +123,21 @@ def relaunch_with_mimalloc(argv: list[str] | None = None) -> None:
     lib = mimalloc_library()
     if lib is None:
         return
-    env = dict(os.environ)
-    env["LD_PRELOAD"] = f"{lib}:{preload}" if preload else lib
-    env.setdefault("MIMALLOC_PURGE_DELAY", "-1")  # keep freed pages: the next step reuses them
-    env[RELAUNCHED_ENV] = "1"
+    env = _with_mimalloc(dict(os.environ), lib)
     args = list(sys.orig_argv[1:] if argv is None else argv)
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, [sys.executable, *args], env)
+
+
+def _with_mimalloc(env: dict[str, str], lib: str) -> dict[str, str]:
+    """``env`` with ``lib`` first in ``LD_PRELOAD``, freed pages kept (unless the user set the
+    purge delay) and the relaunch mark: how a process is started under mimalloc."""
+    preload = env.get("LD_PRELOAD")
+    env["LD_PRELOAD"] = f"{lib}:{preload}" if preload else lib
+    env.setdefault("MIMALLOC_PURGE_DELAY", "-1")  # keep freed pages: the next step reuses them
+    env[RELAUNCHED_ENV] = "1"
+    return env
 
 
 def allocator_env(choice: str, base: dict[str, str] | None = None) -> dict[str, str]:
@@ -137,20 +147,19 @@ def allocator_env(choice: str, base: dict[str, str] | None = None) -> dict[str, 
     ``mimalloc`` also preloads it as :func:`relaunch_with_mimalloc` does (a child that calls
     :func:`keep_freed_memory` under ``glibc`` gets the mallopt settings, under ``default`` none).
     """
-    if choice not in ("mimalloc", "glibc", "default"):
+    if choice not in CHOICES:
         raise ValueError(f"allocator {choice!r}: use mimalloc, glibc or default")
     env = {k: v for k, v in (os.environ if base is None else base).items()
            if not k.startswith(("MALLOC_", "MIMALLOC_")) and k not in ("POINTACT_MALLOC", RELAUNCHED_ENV)}
     preload = [p for p in env.pop("LD_PRELOAD", "").split(":") if p and not any(a in p for a in ALLOCATOR_LIBS)]
     env["POINTACT_MALLOC"] = choice
+    if preload:
+        env["LD_PRELOAD"] = ":".join(preload)
     if choice == "mimalloc":
         lib = mimalloc_library()
         if lib is None:
             raise RuntimeError("mimalloc is not installed: pip install cmeel-mimalloc (or pointact[train])")
-        preload.insert(0, lib)
-        env.update({"MIMALLOC_PURGE_DELAY": "-1", RELAUNCHED_ENV: "1"})
-    if preload:
-        env["LD_PRELOAD"] = ":".join(preload)
+        _with_mimalloc(env, lib)
     return env
 
 
@@ -169,7 +178,8 @@ def keep_freed_memory() -> bool:
     """Apply :data:`KEEP_FREED_SETTINGS` to this process's glibc malloc (once).
 
     Returns whether they are in effect: False off glibc, with ``POINTACT_MALLOC=default``, when
-    another allocator (mimalloc) serves the process, or when one of :data:`GLIBC_ENV` is set. The setting is process-wide and lasts until the process exits.
+    another allocator (mimalloc) serves the process, or when one of :data:`GLIBC_ENV` is set.
+    The setting is process-wide and lasts until the process exits.
     """
     global _applied
     if _applied:
