@@ -410,6 +410,47 @@ def test_frame_cache_keeps_samples_and_skips_the_store(tiny_store):
         dataclasses.replace(_cfg(tiny_store), frame_cache_mb=-1)
 
 
+def test_frame_cache_export_hands_the_full_cache_to_another_process(tiny_store, tmp_path):
+    """How the trainer takes a warm cache from its data worker: the worker's dataset writes its cache
+    once it holds every frame (not before), and a dataset adopting the file serves every sample as
+    the store would, without reading the store."""
+    cfg = dataclasses.replace(_cfg(tiny_store), frame_cache_mb=64)
+    path = tmp_path / "frames.pkl"
+    worker = make_dataset(cfg, train=True)
+    worker.export_frame_cache_to(path)
+    order = np.random.default_rng(0).permutation(len(worker))
+    for i in order[:-1]:
+        worker[int(i)]
+        assert not path.exists()
+    worker[int(order[-1])]
+    assert path.exists() and not list(tmp_path.glob("*.tmp"))
+    mtime = path.stat().st_mtime_ns
+    worker[0]  # written once
+    assert path.stat().st_mtime_ns == mtime
+
+    trainer_side, plain = make_dataset(cfg, train=True), make_dataset(dataclasses.replace(cfg, frame_cache_mb=0))
+
+    def no_reads(g):
+        raise AssertionError(f"frame {g} was read from the store")
+
+    trainer_side.adopt_frame_cache(path)
+    trainer_side.store.get_frame = no_reads
+    for epoch in (0, 2):
+        trainer_side.set_epoch(epoch)
+        plain.set_epoch(epoch)
+        for i in range(len(plain)):
+            _same_sample(plain[i], trainer_side[i])
+
+    other = make_dataset(dataclasses.replace(cfg, episodes=(0, 2)), train=True)
+    with pytest.raises(ValueError, match="another dataset"):
+        other.adopt_frame_cache(path)
+    capped = make_dataset(dataclasses.replace(cfg, frame_cache_mb=1e-3), train=True)  # never holds every frame
+    capped.export_frame_cache_to(tmp_path / "capped.pkl")
+    for i in range(len(capped)):
+        capped[i]
+    assert not (tmp_path / "capped.pkl").exists()
+
+
 def test_settled_gripper_moves_the_change_to_the_slowest_frame():
     from pointact.data import keyframes
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -117,3 +118,55 @@ def test_warm_threads_keep_the_users_ceiling(monkeypatch) -> None:
     assert th.warm_cache_threads(initial_threads=8) == 8
     assert th.warm_cache_threads(initial_threads=3) == 3  # OMP_NUM_THREADS=3 stays the ceiling
     assert th.warm_cache_threads(initial_threads=8, processes=2) == 4
+
+
+def _record_batches(model: torch.nn.Module) -> list[dict]:
+    """Every batch ``model`` is called with from now on, in order."""
+    seen, forward = [], model.forward
+    model.forward = lambda batch: forward(seen.append(batch) or batch)
+    return seen
+
+
+def test_worker_hands_its_warm_cache_to_the_trainer(tmp_path, monkeypatch, restore_threads) -> None:
+    """One worker on 2 cores with a real store: after the first pass the batches are built in the training
+    process from the cache the worker exported, the worker stops, and the batches and losses are the ones
+    the worker would have given (the model's RNG stream is untouched by the new loader)."""
+    from pointact.train.trainer import Trainer
+    from tests.train._store import tiny_pointact_config, write_tiny_store
+
+    monkeypatch.setattr(th, "available_cores", lambda: 2)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    store = write_tiny_store(tmp_path / "store.zarr")  # 18 frames: 5 steps a pass at batch 4
+
+    def run(name: str, handoff: bool) -> tuple[Trainer, list[float], list[dict]]:
+        torch.set_num_threads(2)
+        cfg = tiny_pointact_config(store, tmp_path / name, steps=9, num_workers=1, mixed_precision="no",
+                                   ckpt_every=100, vlm_cache_dir=str(tmp_path / "vlm"))
+        with monkeypatch.context() as patch:
+            if not handoff:  # the worker keeps building the batches from its cache (as before the handoff)
+                patch.setattr(Trainer, "_prepare_cache_handoff", lambda self, dataset: None)
+            trainer = Trainer(cfg, progress=False)
+        handoff_dir = trainer.cache_handoff.parent if handoff else None
+        batches = _record_batches(trainer.model)
+        losses, workers = [], []
+        for step in range(cfg.steps):
+            trainer.step(step)
+            losses.append(float(trainer.window.means(trainer.device)[1][0]))
+            trainer.window.reset()
+            workers.append(trainer.loader_workers)
+        expected = [1] * 5 + ([0] * 4 if handoff else [1] * 4)  # from the warm step (5) on, when handed off
+        assert workers == expected and trainer.warm_step == 5
+        assert trainer.cache_handoff is None and (handoff_dir is None or not handoff_dir.exists())  # removed
+        return trainer, losses, batches
+
+    worker_run, worker_losses, worker_batches = run("worker", handoff=False)
+    handed_run, handed_losses, handed_batches = run("handed", handoff=True)
+    assert handed_run.dataset._cache and len(handed_run.dataset._cache) == 18  # the worker's, adopted
+    assert len(worker_batches) == len(handed_batches) == 9
+    for a, b in zip(worker_batches, handed_batches, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            if isinstance(a[k], torch.Tensor):
+                assert torch.equal(a[k], b[k]), k
+    np.testing.assert_allclose(handed_losses, worker_losses, rtol=1e-5)
+    del worker_run, handed_run

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -102,6 +104,8 @@ class _StoreDataset(Dataset):
                 self._prefix, self._rest = prefix, rest
         self._cache: dict[int, dict] = {}
         self._cache_bytes = 0
+        self.frame_cache_export: Path | None = None  # see export_frame_cache_to
+        self._exported = False
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)  # workers start with an empty cache (not a pickled copy)
@@ -120,8 +124,49 @@ class _StoreDataset(Dataset):
         if self._cache_bytes + size <= self.frame_cache_mb * 2**20:
             self._cache[g] = sample
             self._cache_bytes += size
+            if self.frame_cache_export is not None and not self._exported:
+                self._export_when_full()
             return _copy_arrays(sample)
         return sample
+
+    def export_frame_cache_to(self, path: str | os.PathLike | None) -> None:
+        """Have the process whose cache first holds every frame the samples read write it to ``path``.
+
+        How a DataLoader worker hands its warm cache to the training process (which then builds the
+        batches itself, :meth:`adopt_frame_cache`, and the worker's core computes): one pickle,
+        written under a temporary name and renamed, so the file is whole once it exists. Set it
+        before the workers start (they inherit it); ``None`` turns it off.
+        """
+        self.frame_cache_export = None if path is None else Path(path)
+        self._exported = False
+
+    def _export_when_full(self) -> None:
+        frames = self._distinct_frames()
+        if len(self._cache) < len(frames) or not all(int(g) in self._cache for g in frames):
+            return
+        path = self.frame_cache_export
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump({"frames": frames, "cache": self._cache, "bytes": self._cache_bytes}, f, protocol=5)
+        os.replace(tmp, path)
+        self._exported = True
+
+    def _distinct_frames(self) -> np.ndarray:
+        """The store frames the samples read, sorted, once (``frames`` is set by the subclass)."""
+        if getattr(self, "_distinct", None) is None:
+            self._distinct = np.unique(getattr(self, "frames", np.zeros(0, np.int64)))
+        return self._distinct
+
+    def adopt_frame_cache(self, path: str | os.PathLike) -> None:
+        """Serve every frame from the cache another process exported (:meth:`export_frame_cache_to`).
+
+        Replaces this process's own cache; refuses a file written for other frames.
+        """
+        with open(path, "rb") as f:
+            exported = pickle.load(f)
+        if not np.array_equal(exported["frames"], self._distinct_frames()):
+            raise ValueError(f"{path} holds the frame cache of another dataset (other frames); export it from this one")
+        self._cache, self._cache_bytes = exported["cache"], exported["bytes"]
 
     def frame_cache_holds_all(self, probes: int = 16, margin: float = 1.25) -> bool:
         """Whether the per-frame cache is estimated to hold every frame the samples read.
@@ -130,7 +175,7 @@ class _StoreDataset(Dataset):
         cached) and compares ``margin`` x their mean size x the number of distinct frames with
         ``frame_cache_mb``; False without a cacheable prefix. Deterministic for a given store.
         """
-        frames = np.unique(getattr(self, "frames", np.zeros(0, np.int64)))
+        frames = self._distinct_frames()
         if self._prefix is None or len(frames) == 0:
             return False
         picks = frames[np.linspace(0, len(frames) - 1, min(probes, len(frames))).astype(np.int64)]

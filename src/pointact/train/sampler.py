@@ -133,7 +133,8 @@ class PositionSeededDataset(Dataset):
         with torch.random.fork_rng(devices=[]):
             random.seed(sample_seed)
             np.random.seed(sample_seed)
-            torch.manual_seed(sample_seed)
+            torch.default_generator.manual_seed(sample_seed)  # the CPU one fork_rng restores (manual_seed also
+            # seeds every accelerator's and, before CUDA starts, queues that with a formatted stack: ~70 us a sample)
             if hasattr(self.dataset, "set_epoch"):  # datasets with their own (seed, epoch, index) RNG
                 self.dataset.set_epoch(pos // len(self.dataset))
             try:

@@ -29,9 +29,12 @@ import datetime
 import logging
 import math
 import random
+import shutil
 import signal
+import tempfile
 import threading
 import time
+import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -274,8 +277,10 @@ class Trainer:
                         "will rebuild it from train_config.json; build the dataset with pointact.data.make_dataset")
         self.policy = self._build_policy(policy, dataset, stats)
         self.model, self.optimizer = acc.prepare(self.policy, self._build_optimizer())
-        self._build_batches(dataset, collate_fn)
+        self.dataset, self.collate_fn = dataset, collate_fn
         self.warm_step, self.warm_threads = self._cache_warm_point(dataset)
+        self.cache_handoff = self._prepare_cache_handoff(dataset)
+        self._build_batches(self.start_step, cfg.num_workers)
         if self.warm_step is not None and self.start_step >= self.warm_step:
             self._take_worker_cores()
         self._seed_model_rng()
@@ -360,27 +365,29 @@ class Trainer:
                 raise CheckpointError(f"optimizer state of {self.loaded.path} does not fit this policy: {exc}") from exc
         return optimizer
 
-    def _build_batches(self, dataset: Any, collate_fn: Callable | None) -> None:
-        """``self.sampler`` (the data position of every step) and ``self.batches`` (this process's micro-batches)."""
+    def _build_batches(self, start_step: int, num_workers: int) -> None:
+        """``self.sampler`` (the data position of every step from ``start_step``) and ``self.batches``
+        (this process's micro-batches, built by ``num_workers`` worker processes or, with 0, here)."""
         cfg = self.cfg
         self.sampler = GlobalBatchSampler(
-            len(dataset),
+            len(self.dataset),
             cfg.global_batch_size,
             world_size=self.world,
             rank=self.rank,
             grad_accum_steps=cfg.grad_accum_steps,
             seed=cfg.seed,
-            start_step=self.start_step,
+            start_step=start_step,
         )
         loader = DataLoader(
-            PositionSeededDataset(dataset, cfg.seed),
+            PositionSeededDataset(self.dataset, cfg.seed),
             batch_sampler=self.sampler,
-            collate_fn=collate_fn,
-            num_workers=cfg.num_workers,
+            collate_fn=self.collate_fn,
+            num_workers=num_workers,
             pin_memory=self.device.type == "cuda",
-            persistent_workers=cfg.num_workers > 0,
+            persistent_workers=num_workers > 0,
         )
         self.batches: Iterator = iter(loader)
+        self.loader_workers = num_workers
 
     def _cache_warm_point(self, dataset: Any) -> tuple[int | None, int]:
         """``(step, threads)``: from ``step`` on, the one data worker serves every sample from its frame
@@ -406,6 +413,40 @@ class Trainer:
             log.info("the data worker's frame cache holds every frame: %d -> %d torch compute threads",
                      self.threads, self.warm_threads)
         self.threads = self.warm_threads
+
+    def _prepare_cache_handoff(self, dataset: Any) -> Path | None:
+        """Where the data worker writes its frame cache once it holds every frame, when the warm point
+        applies and the dataset can export it (``export_frame_cache_to``); else None.
+
+        Why: even reading every sample from its cache, a worker process beside two compute threads on
+        two cores slows the step more than building the batch here does (the demo's steps after the
+        first pass: 221 ms with the worker, 174 ms built in the training process, measured).
+        """
+        if self.warm_step is None or not hasattr(dataset, "export_frame_cache_to"):
+            return None
+        tmp = Path(tempfile.mkdtemp(prefix="pointact-frame-cache-"))
+        self._handoff_cleanup = weakref.finalize(self, shutil.rmtree, tmp, True)
+        path = tmp / "frames.pkl"
+        dataset.export_frame_cache_to(path)  # before the worker starts: it inherits the setting
+        return path
+
+    def _build_batches_here(self, step: int) -> None:
+        """From ``step`` on, build the batches in this process from the worker's exported frame cache
+        (the same batches: the data order and every sample's randomness are functions of the step)
+        and stop the worker."""
+        path, self.cache_handoff = self.cache_handoff, None
+        self.dataset.export_frame_cache_to(None)
+        self.dataset.adopt_frame_cache(path)
+        self._handoff_cleanup()
+        worker_batches = self.batches
+        with torch.random.fork_rng(devices=[]):  # a new loader draws its base seed: keep the model's RNG stream
+            self._build_batches(step, num_workers=0)
+        shutdown = getattr(worker_batches, "_shutdown_workers", None)
+        if shutdown is not None:
+            shutdown()
+        if self.is_main:
+            log.info("step %d: the data worker's frame cache moved into the training process; batches are built "
+                     "here from now on", step)
 
     def _seed_model_rng(self) -> None:
         """RNG streams of model-side randomness (dropout, noise, shuffled orders): the checkpoint's, or fresh."""
@@ -488,6 +529,8 @@ class Trainer:
         cfg, acc = self.cfg, self.accelerator
         if step == self.warm_step:
             self._take_worker_cores()
+        if self.cache_handoff is not None and step >= self.warm_step and self.cache_handoff.exists():
+            self._build_batches_here(step)
         lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
