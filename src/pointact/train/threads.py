@@ -7,7 +7,10 @@ times slower (measured on 2 cores with one worker: 1.7 instead of 2.3 steps/s).
 A worker that serves every sample from its per-frame cache (``data.frame_cache_mb``) no longer
 needs its core: on the 2-core demo it then uses ~25 ms of CPU per step. From the first step after
 one pass over such a dataset the trainer takes that core back (:func:`warm_cache_threads`; the
-demo's steps after the first pass: ~260 -> ~200 ms).
+demo's steps after the first pass: ~260 -> ~200 ms), and as soon as the worker has exported its
+full cache it builds the batches in its own process and stops the worker (a process waking beside
+two compute threads on two cores stalls their parallel regions: 221 -> 166 ms, measured on the
+demo; see ``Trainer._prepare_cache_handoff``).
 """
 
 from __future__ import annotations
