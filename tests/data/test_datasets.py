@@ -1,6 +1,7 @@
 """Chunk / keyframe datasets, the transform chain, collate and statistics."""
 
 import dataclasses
+import logging
 
 import numpy as np
 import pytest
@@ -410,7 +411,7 @@ def test_frame_cache_keeps_samples_and_skips_the_store(tiny_store):
         dataclasses.replace(_cfg(tiny_store), frame_cache_mb=-1)
 
 
-def test_frame_cache_export_hands_the_full_cache_to_another_process(tiny_store, tmp_path):
+def test_frame_cache_export_hands_the_full_cache_to_another_process(tiny_store, tmp_path, caplog):
     """How the trainer takes a warm cache from its data worker: the worker's dataset writes its cache
     once it holds every frame (not before), and a dataset adopting the file serves every sample as
     the store would, without reading the store."""
@@ -449,6 +450,12 @@ def test_frame_cache_export_hands_the_full_cache_to_another_process(tiny_store, 
     for i in range(len(capped)):
         capped[i]
     assert not (tmp_path / "capped.pkl").exists()
+    unwritable = make_dataset(cfg, train=True)  # a failed write costs a warning, not the sample
+    unwritable.export_frame_cache_to(tmp_path / "missing" / "frames.pkl")
+    with caplog.at_level(logging.WARNING, logger="pointact.data.datasets"):
+        for i in range(len(unwritable)):
+            unwritable[i]
+    assert "could not export the frame cache" in caplog.text and not (tmp_path / "missing").exists()
 
 
 def test_settled_gripper_moves_the_change_to_the_slowest_frame():

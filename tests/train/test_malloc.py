@@ -72,8 +72,10 @@ def test_opt_out_and_the_users_own_glibc_settings_win() -> None:
     assert applied == "False"
     applied, _ = _probe("keep", MALLOC_TRIM_THRESHOLD_="1048576")
     assert applied == "False"
-    _, faults_default = _probe("default")
-    assert faults_opt_out > faults_default / 2  # glibc's defaults: the same faults as without the call
+    _, faults_kept = _probe("keep")
+    # glibc's defaults: faults like without the call (47,000-162,000 measured in different runs), not the
+    # ~10,000 of the settings applied; against the applied case, not the noisy defaults' count
+    assert faults_opt_out > 2 * faults_kept, (faults_opt_out, faults_kept)
 
 
 def test_trainer_applies_it(tmp_path) -> None:

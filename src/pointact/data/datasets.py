@@ -146,10 +146,15 @@ class _StoreDataset(Dataset):
             return
         path = self.frame_cache_export
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            pickle.dump({"frames": frames, "cache": self._cache, "bytes": self._cache_bytes}, f, protocol=5)
-        os.replace(tmp, path)
-        self._exported = True
+        self._exported = True  # once, written or not
+        try:
+            with open(tmp, "wb") as f:
+                pickle.dump({"frames": frames, "cache": self._cache, "bytes": self._cache_bytes}, f, protocol=5)
+            os.replace(tmp, path)
+        except OSError as exc:  # a full or missing temp dir: the samples keep coming from this process
+            tmp.unlink(missing_ok=True)
+            logger.warning("could not export the frame cache to %s (%s); this process keeps serving the samples",
+                           path, exc)
 
     def _distinct_frames(self) -> np.ndarray:
         """The store frames the samples read, sorted, once (``frames`` is set by the subclass)."""
