@@ -1,7 +1,8 @@
 """The implementations before issue 15 (commit 6a69752), kept for the before/after benchmarks only.
 
 ``with baseline():`` swaps them into :mod:`pointact.ptv3.sparse_conv` (the submanifold
-convolution's CPU pair path: per-offset gathers, GEMMs and ``index_add_`` under autograd) and
+convolution's CPU pair path: per-offset gathers, GEMMs and ``index_add_`` under autograd),
+:mod:`pointact.ptv3.structure` (no query trim: tail windows attend with all their queries) and
 :mod:`pointact.policy.pointact.heads` (the classification head's dense soft labels and its position
 KL through autograd, :func:`dense_head`) so one process can time "before" and "after" interleaved on
 the same inputs. Not used by the library.
@@ -68,7 +69,9 @@ def _no_sparse_labels(*args, **kwargs) -> None:
 
 
 _HEAD_PATCHES = {"pointact.policy.pointact.heads": {"sparse_position_labels": _no_sparse_labels}}
-_PATCHES = {"pointact.ptv3.sparse_conv": {"submconv3d": submconv3d}, **_HEAD_PATCHES}
+# the attention of every window with all its queries: no query trim before issue 15
+_PATCHES = {"pointact.ptv3.sparse_conv": {"submconv3d": submconv3d},
+            "pointact.ptv3.structure": {"QUERY_TRIM_MIN_SAVING": float("inf")}, **_HEAD_PATCHES}
 
 
 def _patched(patches: dict) -> contextlib.AbstractContextManager:

@@ -111,3 +111,44 @@ def test_options_the_expert_cannot_honour_raise(option, message):
     ptv3 = replace(tiny_ptv3_config(), **{option: option == "enc_mode"})
     with pytest.raises(ValueError, match=message):
         PointACTExpert(PointACTConfig.tiny(vlm=None, vlm_token_dim=TOKEN_DIM, ptv3=ptv3))
+
+
+@pytest.mark.parametrize("grad", [False, True], ids=["no_grad", "grad"])
+def test_expert_outputs_do_not_depend_on_the_query_trim(grad, monkeypatch):
+    """The tail windows' trimmed queries (``PatchLayout.query_trim``) change no output of the whole
+    expert (points, action tokens, VLM cross-attention): bit for bit without autograd, and the
+    gradients to float rounding."""
+    import pointact.ptv3.structure as structure
+
+    ptv3 = tiny_ptv3_config(patch_size=16)
+    cfg = PointACTConfig.tiny(vlm=None, vlm_token_dim=TOKEN_DIM, state_dim=3, action_dim=2, ptv3=ptv3)
+    expert = PointACTExpert(cfg).eval()
+    set_weights(expert)
+    gen = torch.Generator().manual_seed(3)
+    counts = (150, 9, 40)  # tails writing 6 and 8 of 16 slots at stage 0
+    coord = torch.cat([make_cloud(n, gen) for n in counts])
+    feat = torch.cat([coord, torch.rand(coord.shape[0], 3, generator=gen)], 1)
+    offset = torch.cumsum(torch.tensor(counts), 0)
+    state, ctx = torch.randn(3, 3, generator=gen), torch.randn(3, 5, cfg.vlm_proj_dim, generator=gen)
+    ctx_mask = torch.ones(3, 5, dtype=torch.bool)
+    runs = []
+    for min_saving in (structure.QUERY_TRIM_MIN_SAVING, 2.0):  # 2.0: never trim
+        monkeypatch.setattr(structure, "QUERY_TRIM_MIN_SAVING", min_saving)
+        expert.zero_grad(set_to_none=True)
+        with torch.set_grad_enabled(grad):
+            point, z_a = expert(coord, feat, offset, state, ctx, ctx_mask)
+            if grad:
+                (point.feat.square().mean() + z_a.square().mean()).backward()
+        layouts = [v for k, v in point.cache.items() if k[0] == "patch"]  # the output stage's (stage 0)
+        assert layouts and all((lay.query_trim is not None) == (min_saving < 1) for lay in layouts)
+        runs.append((point.feat.detach(), z_a.detach(), {n: p.grad for n, p in expert.named_parameters()}))
+    (feat_t, z_t, grad_t), (feat_u, z_u, grad_u) = runs
+    assert z_t.abs().max() > 0.1
+    if grad:
+        torch.testing.assert_close(feat_t, feat_u, atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(z_t, z_u, atol=1e-6, rtol=1e-6)
+        for name, g in grad_u.items():
+            if g is not None:
+                torch.testing.assert_close(grad_t[name], g, atol=1e-6, rtol=1e-5, msg=lambda m, n=name: f"{n}: {m}")
+    else:
+        assert torch.equal(feat_t, feat_u) and torch.equal(z_t, z_u)

@@ -118,3 +118,30 @@ def test_grid_unpooling_formula() -> None:
     torch.testing.assert_close(out.feat, expected)
     assert torch.equal(out.grid_coord, point.grid_coord)
     assert torch.equal(pooled.grid_coord[pooled.pooling_inverse], point.grid_coord // 2)
+
+
+def test_query_trim_leaves_out_only_the_overlap_queries() -> None:
+    """Tail patches (n > K, n mod K != 0) move last and attend with their last R = max(n mod K) queries;
+    every output is the untrimmed one bit for bit, and the gradients agree to float rounding."""
+    import dataclasses
+
+    counts, k, c, heads = [70, 64, 20, 33], 32, 8, 2
+    point = _point(counts, seed=4)
+    layout = patch_partition(point, 1, k)
+    trim = layout.query_trim
+    assert trim is not None and trim.num_full == 6 and trim.query_width == 6  # tails write 6 (70) and 1 (33)
+    assert trim.patch_batch.tolist() == [0, 0, 1, 1, 2, 3, 0, 3]  # full patches in order, then the tails
+    rows = trim.output_rows(k)
+    assert len(set(rows.tolist())) == point.num_points and int(rows.max()) < 6 * k + 2 * 6
+    plain = dataclasses.replace(layout, query_trim=None)
+    qkv = torch.randn(point.num_points, 3 * c, requires_grad=True)
+    out, ref = patch_attention(qkv, layout, heads), patch_attention(qkv, plain, heads)
+    assert torch.equal(out, ref)
+    g = torch.randn_like(out)
+    grad, grad_ref = (torch.autograd.grad((o * g).sum(), qkv)[0] for o in (out, ref))
+    torch.testing.assert_close(grad, grad_ref, rtol=1e-5, atol=1e-6)
+    # nothing to trim: multiples of K, or single patches
+    assert patch_partition(_point([64, 96]), 0, 32).query_trim is None
+    assert patch_partition(_point([20, 31]), 0, 32).query_trim is None
+    # a saving under QUERY_TRIM_MIN_SAVING is not worth a second attention call
+    assert patch_partition(_point([1023 + 1024]), 0, 1024).query_trim is None

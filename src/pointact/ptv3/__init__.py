@@ -26,7 +26,7 @@ _LAZY = {
     **dict.fromkeys(("encode", "hilbert_encode", "serialize", "z_order_encode"), "serialization"),
     **dict.fromkeys(("SubMConv3d", "submconv3d"), "sparse_conv"),
     **dict.fromkeys(("PatchLayout", "Point", "batch_to_offset", "compute_grid_coord", "grid_sample", "neighbor_table",
-                     "offset_to_batch", "patch_partition"), "structure"),
+                     "offset_to_batch", "patch_partition", "QueryTrim"), "structure"),
 }
 
 
@@ -46,6 +46,7 @@ __all__ = [
     "PatchLayout",
     "Point",
     "PointTransformerV3",
+    "QueryTrim",
     "SerializedAttention",
     "StageOutput",
     "SubMConv3d",

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .sparse_conv import SubMConv3d
-from .structure import PatchLayout, Point, batch_to_offset
+from .structure import PatchLayout, Point, QueryTrim, batch_to_offset
 
 __all__ = [
     "MLP",
@@ -29,6 +29,7 @@ __all__ = [
     "LayerScale",
     "SerializedAttention",
     "patch_attention",
+    "trimmed_attention",
 ]
 
 
@@ -117,21 +118,49 @@ def patch_attention(
 
     Returns:
         (N, C) attention output per point (before the output projection).
+
+    Where the layout has a :class:`~pointact.ptv3.structure.QueryTrim`, the tail patches attend
+    with only the queries whose outputs are kept (same outputs, fewer query rows).
     """
     c3 = qkv.shape[1]
     c = c3 // 3
     head_dim = c // num_heads
-    x = layout.gather(qkv)  # (P, W, 3C)
+    trim = layout.query_trim
+    x = qkv[trim.index] if trim is not None else layout.gather(qkv)  # (P, W, 3C)
     p, w = x.shape[0], x.shape[1]
     x = x.view(p, w, 3, num_heads, head_dim).permute(2, 0, 3, 1, 4)  # (3, P, H, W, hd)
     q, k, v = x.unbind(0)
     if upcast:
         q, k, v = q.float(), k.float(), v.float()
-    out = F.scaled_dot_product_attention(
-        q, k, v, attn_mask=layout.attn_mask(), dropout_p=dropout_p, scale=scale
-    )  # (P, H, W, hd)
-    out = out.transpose(1, 2).reshape(p, w, c).to(qkv.dtype)  # (P, W, C)
-    return layout.scatter(out)
+    if trim is None:
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=layout.attn_mask(), dropout_p=dropout_p, scale=scale
+        )  # (P, H, W, hd)
+        out = out.transpose(1, 2).reshape(p, w, c).to(qkv.dtype)  # (P, W, C)
+        return layout.scatter(out)
+    rows = trimmed_attention(q, k, v, trim, trim.valid if layout.has_padding else None, dropout_p, scale)
+    return torch.cat([r.transpose(1, 2).reshape(-1, c) for r in rows]).to(qkv.dtype)[trim.output_rows(w)]
+
+
+def trimmed_attention(
+    q: Tensor, k: Tensor, v: Tensor, trim: QueryTrim, valid: Tensor | None, dropout_p: float, scale: float | None
+) -> tuple[Tensor, Tensor]:
+    """SDPA over the patches of ``trim``'s order, the tail patches with their last queries only.
+
+    ``q, k, v``: (P, H, L, hd) with ``L = W + T`` (the W slots, then T >= 0 appended tokens that
+    every patch keeps as queries); ``valid``: (P, W) key mask of the slots, or None.
+    Returns the full patches' ``(P_f, H, L, hd)`` and the tail patches' ``(P - P_f, H, R + T, hd)``
+    outputs (R = ``trim.query_width``).
+    """
+    pf, length = trim.num_full, q.shape[2]
+    mask = None
+    if valid is not None:  # tail patches hold n > K points: never padded, they need no mask
+        extra = valid.new_ones(pf, length - valid.shape[1])
+        mask = torch.cat([valid[:pf], extra], 1)[:, None, None, :]
+    full = F.scaled_dot_product_attention(q[:pf], k[:pf], v[:pf], attn_mask=mask, dropout_p=dropout_p, scale=scale)
+    start = trim.index.shape[1] - trim.query_width
+    tail = F.scaled_dot_product_attention(q[pf:, :, start:], k[pf:], v[pf:], dropout_p=dropout_p, scale=scale)
+    return full, tail
 
 
 class SerializedAttention(nn.Module):

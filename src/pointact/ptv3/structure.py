@@ -20,6 +20,7 @@ from .serialization import MAX_DEPTH
 __all__ = [
     "PatchLayout",
     "Point",
+    "QueryTrim",
     "batch_to_offset",
     "compute_grid_coord",
     "grid_sample",
@@ -110,6 +111,51 @@ def neighbor_table(grid_coord: Tensor, batch: Tensor) -> Tensor:
     return torch.where(found, perm[pos], torch.full_like(pos, n))
 
 
+#: A layout trims its tail patches' queries (:class:`QueryTrim`) when that saves at least this share
+#: of the attention's query rows: below it the second attention call is not worth it.
+QUERY_TRIM_MIN_SAVING = 0.05
+
+
+@dataclass(eq=False)
+class QueryTrim:
+    """A layout's patches with the queries the overlap of tail patches does not need left out.
+
+    A sample with n > K points whose n is not a multiple of K ends in a tail patch (its last K
+    curve positions) that writes only its last ``r = n mod K`` slots: the other queries' outputs
+    are computed and thrown away. Here the patches are reordered, full patches first (in the
+    layout's order) and tail patches last (in sample order, so each sample's patches keep their
+    relative order); an attention runs the full patches as before and the tail patches with
+    their last ``query_width`` slots as queries (all slots as keys). Each query row depends only on
+    its own query and the keys, so every point's output is the untrimmed one, bit for bit.
+
+    Attributes:
+        index: (P, W) int64 the layout's ``index`` in this order.
+        valid: (P, W) bool the layout's ``valid`` in this order (tail patches are never padded).
+        patch_batch: (P,) int64 sample of each patch in this order.
+        num_full: P_f, patches ``[0, P_f)`` keep every query; ``[P_f, P)`` are the tail patches.
+        query_width: R, the tail patches' queries are their slots ``[W - R, W)`` (R = max r).
+        point_patch / point_pos: (N,) int64 patch (in this order) and slot that write each point.
+    """
+
+    index: Tensor
+    valid: Tensor
+    patch_batch: Tensor
+    num_full: int
+    query_width: int
+    point_patch: Tensor
+    point_pos: Tensor
+
+    def output_rows(self, width: int, extra: int = 0) -> Tensor:
+        """(N,) row of each point's output in the packed attention output
+        ``[full patches (P_f·(W+extra)); tail patches ((P - P_f)·(R+extra))]``, where each patch's
+        rows are its query slots followed by ``extra`` appended tokens (the action tokens)."""
+        length, tail_length = width + extra, self.query_width + extra
+        tail = self.point_patch >= self.num_full
+        tail_row = (self.num_full * length + (self.point_patch - self.num_full) * tail_length
+                    + self.point_pos - (width - self.query_width))
+        return torch.where(tail, tail_row, self.point_patch * length + self.point_pos)
+
+
 @dataclass(eq=False)
 class PatchLayout:
     """Serialized attention windows of one stage and one curve order (the flash patch rule).
@@ -126,6 +172,8 @@ class PatchLayout:
         patches_per_sample: (B,) int64 number of patches of each sample.
         point_slot: (N,) int64 flat slot ``p * W + w`` that writes point i's output.
         has_padding: whether any slot is invalid (an attention mask is needed).
+        query_trim: the same patches with the tail patches' unneeded queries left out
+            (:class:`QueryTrim`), or None where that saves less than :data:`QUERY_TRIM_MIN_SAVING`.
     """
 
     index: Tensor
@@ -135,6 +183,7 @@ class PatchLayout:
     patches_per_sample: Tensor
     point_slot: Tensor
     has_padding: bool
+    query_trim: QueryTrim | None = None
 
     @property
     def num_patches(self) -> int:
@@ -156,11 +205,13 @@ class PatchLayout:
         """Key mask for ``F.scaled_dot_product_attention``: (P, 1, 1, W) bool (True = attend), or None."""
         return self.valid[:, None, None, :] if self.has_padding else None
 
-    def mean_over_patches(self, y: Tensor) -> Tensor:
-        """Average per-patch ``y (P, ...)`` over each sample's patches -> ``(B, ...)``."""
+    def mean_over_patches(self, y: Tensor, trimmed: bool = False) -> Tensor:
+        """Average per-patch ``y (P, ...)`` over each sample's patches -> ``(B, ...)``;
+        ``trimmed``: ``y``'s patches are in :attr:`query_trim`'s order (same sums, same order per sample)."""
         num_samples = self.patches_per_sample.shape[0]
+        patch_batch = self.query_trim.patch_batch if trimmed else self.patch_batch
         out = y.new_zeros((num_samples, *y.shape[1:]))
-        out = out.index_add(0, self.patch_batch, y)
+        out = out.index_add(0, patch_batch, y)
         return out / self.patches_per_sample.to(y.dtype).view(-1, *([1] * (y.dim() - 1)))
 
 
@@ -181,8 +232,12 @@ def patch_partition(point: Point, order_index: int, patch_size: int) -> PatchLay
     counts = offset - starts
     k = patch_size
     n_patches = torch.where(counts > k, (counts + k - 1) // k, torch.ones_like(counts))
-    sizes = torch.stack([n_patches.sum(), counts.max(), counts.min()]).tolist()
+    tail_writes = counts - (n_patches - 1) * k  # r: slots the last patch writes
+    overlaps = (counts > k) & (tail_writes < k)  # samples whose last patch is a tail with an overlap
+    sizes = torch.stack([n_patches.sum(), counts.max(), counts.min(), overlaps.sum(),
+                         torch.where(overlaps, tail_writes, 0).max()]).tolist()
     num_patches, width, min_count = int(sizes[0]), min(k, int(sizes[1])), int(sizes[2])
+    num_tails, query_width = int(sizes[3]), int(sizes[4])
     patch_batch = torch.repeat_interleave(
         torch.arange(offset.shape[0], device=device), n_patches, output_size=num_patches
     )
@@ -199,6 +254,15 @@ def patch_partition(point: Point, order_index: int, patch_size: int) -> PatchLay
     slots = torch.arange(num_patches * width, device=device).view(num_patches, width)
     point_slot = torch.empty(order.shape[0], dtype=torch.long, device=device)
     point_slot[index[write]] = slots[write]
+    trim = None
+    if num_tails and num_tails * (width - query_width) >= QUERY_TRIM_MIN_SAVING * num_patches * width:
+        is_overlap_tail = is_tail & overlaps[patch_batch]
+        order_trim = torch.argsort(is_overlap_tail.to(torch.int8), stable=True)  # full patches, then tails
+        rank = torch.empty_like(order_trim)
+        rank[order_trim] = torch.arange(num_patches, device=device)
+        trim = QueryTrim(index=index[order_trim], valid=valid[order_trim], patch_batch=patch_batch[order_trim],
+                         num_full=num_patches - num_tails, query_width=query_width,
+                         point_patch=rank[point_slot // width], point_pos=point_slot % width)
     return PatchLayout(
         index=index,
         valid=valid,
@@ -207,6 +271,7 @@ def patch_partition(point: Point, order_index: int, patch_size: int) -> PatchLay
         patches_per_sample=n_patches,
         point_slot=point_slot,
         has_padding=min_count < width,
+        query_trim=trim,
     )
 
 

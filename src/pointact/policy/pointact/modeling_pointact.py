@@ -42,7 +42,7 @@ from pointact.policy.layers import CrossAttention, FeedForward, packed_to_padded
 from pointact.policy.pointact.configuration_pointact import PointACTConfig
 from pointact.policy.pointact.heads import PointClassificationHead, RegressionHead
 from pointact.ptv3.model import BlockFactory, PointTransformerV3
-from pointact.ptv3.modules import MLP, Block, SerializedAttention
+from pointact.ptv3.modules import MLP, Block, SerializedAttention, trimmed_attention
 from pointact.ptv3.structure import PatchLayout, Point, grid_sample
 
 __all__ = [
@@ -67,12 +67,15 @@ class _WindowLayout:
             window's points, then its sample's action tokens.
         mask: (P, 1, 1, W+T) bool SDPA key mask, or None when no window is padded.
         slot_patch / slot_pos: (N,) int64 window and position that write each point's output.
+        output_rows: with the layout's query trim (``index`` then in :class:`QueryTrim`'s order),
+            (N,) row of each point's output in the packed attention rows; else None.
     """
 
     index: torch.Tensor
     mask: torch.Tensor | None
     slot_patch: torch.Tensor
     slot_pos: torch.Tensor
+    output_rows: torch.Tensor | None = None
 
 
 def _window_layout(point: Point, attn: SerializedAttention, t: int) -> tuple[PatchLayout, _WindowLayout]:
@@ -83,12 +86,16 @@ def _window_layout(point: Point, attn: SerializedAttention, t: int) -> tuple[Pat
     lay = point.cache.get(key)
     if lay is None:
         n, w = point.num_points, layout.width
-        act = n + layout.patch_batch[:, None] * t + torch.arange(t, device=layout.index.device)  # (P, T)
+        trim = layout.query_trim
+        index, valid, patch_batch = (trim.index, trim.valid, trim.patch_batch) if trim else (
+            layout.index, layout.valid, layout.patch_batch)
+        act = n + patch_batch[:, None] * t + torch.arange(t, device=index.device)  # (P, T)
         mask = None
         if layout.has_padding:
-            mask = torch.cat([layout.valid, layout.valid.new_ones(layout.num_patches, t)], 1)[:, None, None, :]
-        lay = _WindowLayout(index=torch.cat([layout.index, act], 1), mask=mask,
-                            slot_patch=layout.point_slot // w, slot_pos=layout.point_slot % w)
+            mask = torch.cat([valid, valid.new_ones(layout.num_patches, t)], 1)[:, None, None, :]
+        lay = _WindowLayout(index=torch.cat([index, act], 1), mask=mask,
+                            slot_patch=layout.point_slot // w, slot_pos=layout.point_slot % w,
+                            output_rows=trim.output_rows(w, t) if trim else None)
         point.cache[key] = lay
     return layout, lay
 
@@ -243,10 +250,21 @@ class PointActionBlock(Block):
         q, k, v = qkv.view(p, length, 3, heads, hd).permute(2, 0, 3, 1, 4).unbind(0)  # (P, heads, W+T, hd)
         if attn.upcast_attention:
             q, k, v = q.float(), k.float(), v.float()
-        out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=lay.mask, dropout_p=attn.attn_drop if self.training else 0.0, scale=attn.scale
-        )  # (P, heads, W+T, hd)
+        dropout_p = attn.attn_drop if self.training else 0.0
         w = layout.width
+        trim = layout.query_trim
+        if trim is not None:  # tail windows attend with the queries they write (and the actions)
+            full, tail = trimmed_attention(q, k, v, trim, trim.valid if layout.has_padding else None, dropout_p,
+                                           attn.scale)
+            r = trim.query_width
+            flat_full, flat_tail = (o.transpose(1, 2).reshape(-1, c) for o in (full, tail))
+            out_p = torch.cat([flat_full, flat_tail])[lay.output_rows]  # (N, C)
+            out_a = torch.cat([flat_full.view(-1, length, c)[:, w:], flat_tail.view(-1, r + t, c)[:, r:]])
+            out_a = layout.mean_over_patches(out_a.to(x.dtype), trimmed=True)  # (B, T, C)
+            return self._finish(point, x, z_a, out_p, out_a, ctx, ctx_mask)
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=lay.mask, dropout_p=dropout_p, scale=attn.scale
+        )  # (P, heads, W+T, hd)
         if torch.is_grad_enabled():  # (P·(W+T), C) rows: a cheap row-scatter backward
             flat = out.transpose(1, 2).reshape(p * length, c)
             out_p = flat[lay.slot_patch * length + lay.slot_pos]  # (N, C): the writing window
@@ -255,6 +273,12 @@ class PointActionBlock(Block):
             out_p = out[lay.slot_patch, :, lay.slot_pos].reshape(x.shape[0], c)  # (N, C)
             out_a = layout.mean_over_patches(out[:, :, w:].to(x.dtype))  # (B, heads, T, hd): mean over windows
             out_a = out_a.transpose(1, 2).reshape(b, t, c)
+        return self._finish(point, x, z_a, out_p, out_a, ctx, ctx_mask)
+
+    def _finish(self, point: Point, x: torch.Tensor, z_a: torch.Tensor, out_p: torch.Tensor, out_a: torch.Tensor,
+                ctx: torch.Tensor | None, ctx_mask: torch.Tensor | None) -> tuple[Point, torch.Tensor]:
+        """The block after its window attention: projections, residuals, FFNs, the VLM cross-attention."""
+        attn = self.attn
         if not torch.is_autocast_enabled(x.device.type):  # under autocast `proj` recasts anyway
             out_p = out_p.to(x.dtype)
         x = x + self.drop_path(self.ls1(attn.proj_drop(attn.proj(out_p))))
