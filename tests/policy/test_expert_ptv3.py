@@ -131,6 +131,7 @@ def test_expert_outputs_do_not_depend_on_the_query_trim(grad, monkeypatch):
     offset = torch.cumsum(torch.tensor(counts), 0)
     state, ctx = torch.randn(3, 3, generator=gen), torch.randn(3, 5, cfg.vlm_proj_dim, generator=gen)
     ctx_mask = torch.ones(3, 5, dtype=torch.bool)
+    monkeypatch.setattr(structure, "QUERY_TRIM_MIN_PAIRS", 0)  # trim these small windows too
     runs = []
     for min_saving in (structure.QUERY_TRIM_MIN_SAVING, 2.0):  # 2.0: never trim
         monkeypatch.setattr(structure, "QUERY_TRIM_MIN_SAVING", min_saving)

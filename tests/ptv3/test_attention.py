@@ -2,9 +2,21 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
+import pointact.ptv3.structure as structure
 from pointact.ptv3 import Point, patch_attention, patch_partition
+
+
+@pytest.fixture(params=[False, True], ids=["untrimmed", "trimmed"])
+def trim_small_windows(request, monkeypatch) -> bool:
+    """Run a test with the query trim off, then on for windows of any size (its pair floor at 0)."""
+    if request.param:
+        monkeypatch.setattr(structure, "QUERY_TRIM_MIN_PAIRS", 0)
+    else:
+        monkeypatch.setattr(structure, "QUERY_TRIM_MIN_SAVING", float("inf"))
+    return request.param
 
 
 def _point(counts: list[int], seed: int = 0) -> Point:
@@ -66,12 +78,14 @@ def test_width_shrinks_to_largest_sample() -> None:
     assert full.width == 25 and not full.has_padding and full.attn_mask() is None
 
 
-def test_patch_attention_matches_naive_loop() -> None:
+def test_patch_attention_matches_naive_loop(trim_small_windows) -> None:
     counts, k, heads = [70, 20, 45], 32, 2
     point = _point(counts, seed=1)
     c = 8
     qkv = torch.randn(point.num_points, 3 * c, dtype=torch.float64)
-    out = patch_attention(qkv, point.patch_layout(0, k), heads)
+    layout = point.patch_layout(0, k)
+    assert (layout.query_trim is not None) == trim_small_windows  # tails of 70 and 45 points write 6 and 13
+    out = patch_attention(qkv, layout, heads)
     expected = torch.zeros(point.num_points, c, dtype=torch.float64)
     order = point.serialized_order[0]
     starts = [0, *torch.cumsum(torch.tensor(counts), 0).tolist()[:-1]]
@@ -95,11 +109,12 @@ def test_mean_over_patches() -> None:
     assert layout.mean_over_patches(y)[:, 0].tolist() == [1.0, 3.0]
 
 
-def test_block_gradcheck_float64() -> None:
+def test_block_gradcheck_float64(trim_small_windows) -> None:
     """Gradients through xCPE, patch gather/scatter (with overlap and padding), attention and MLP."""
     from pointact.ptv3 import Block
 
     point = _point([40, 9], seed=2)
+    assert (point.patch_layout(1, 16).query_trim is not None) == trim_small_windows
     block = Block(8, 2, patch_size=16, order_index=1).double()
     feat = torch.randn(point.num_points, 8, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda f: block(point.with_feat(f)).feat, (feat,))
@@ -120,11 +135,16 @@ def test_grid_unpooling_formula() -> None:
     assert torch.equal(pooled.grid_coord[pooled.pooling_inverse], point.grid_coord // 2)
 
 
-def test_query_trim_leaves_out_only_the_overlap_queries() -> None:
+def test_query_trim_leaves_out_only_the_overlap_queries(monkeypatch) -> None:
     """Tail patches (n > K, n mod K != 0) move last and attend with their last R = max(n mod K) queries;
     every output is the untrimmed one bit for bit, and the gradients agree to float rounding."""
     import dataclasses
 
+    # the default pair floor keeps small windows untrimmed (the second call costs more than it saves)
+    assert patch_partition(_point([70, 64, 20, 33]), 1, 32).query_trim is None
+    big = patch_partition(_point([1100]), 0, 1024).query_trim  # 1024 - 76 query rows of 1024 keys saved
+    assert big is not None and big.query_width == 76 and big.num_full == 1
+    monkeypatch.setattr(structure, "QUERY_TRIM_MIN_PAIRS", 0)
     counts, k, c, heads = [70, 64, 20, 33], 32, 8, 2
     point = _point(counts, seed=4)
     layout = patch_partition(point, 1, k)

@@ -112,8 +112,13 @@ def neighbor_table(grid_coord: Tensor, batch: Tensor) -> Tensor:
 
 
 #: A layout trims its tail patches' queries (:class:`QueryTrim`) when that saves at least this share
-#: of the attention's query rows: below it the second attention call is not worth it.
+#: of the attention's query rows ...
 QUERY_TRIM_MIN_SAVING = 0.05
+#: ... and at least this many (query, key) pairs per head: below it the second attention call, the
+#: query slice and the packed output cost more than they save (measured on CPU, f+b: windows of 128
+#: with 16 tails saving 59k pairs ran 7% slower trimmed, one 512-window tail saving 211k pairs 25%
+#: faster, a 1024-window tail saving 977k pairs 1.5x).
+QUERY_TRIM_MIN_PAIRS = 1 << 17
 
 
 @dataclass(eq=False)
@@ -173,7 +178,8 @@ class PatchLayout:
         point_slot: (N,) int64 flat slot ``p * W + w`` that writes point i's output.
         has_padding: whether any slot is invalid (an attention mask is needed).
         query_trim: the same patches with the tail patches' unneeded queries left out
-            (:class:`QueryTrim`), or None where that saves less than :data:`QUERY_TRIM_MIN_SAVING`.
+            (:class:`QueryTrim`), or None where that saves less than :data:`QUERY_TRIM_MIN_SAVING`
+            of the query rows or :data:`QUERY_TRIM_MIN_PAIRS` (query, key) pairs.
     """
 
     index: Tensor
@@ -255,7 +261,9 @@ def patch_partition(point: Point, order_index: int, patch_size: int) -> PatchLay
     point_slot = torch.empty(order.shape[0], dtype=torch.long, device=device)
     point_slot[index[write]] = slots[write]
     trim = None
-    if num_tails and num_tails * (width - query_width) >= QUERY_TRIM_MIN_SAVING * num_patches * width:
+    saved_rows = num_tails * (width - query_width)
+    if (num_tails and saved_rows >= QUERY_TRIM_MIN_SAVING * num_patches * width
+            and saved_rows * width >= QUERY_TRIM_MIN_PAIRS):
         is_overlap_tail = is_tail & overlaps[patch_batch]
         order_trim = torch.argsort(is_overlap_tail.to(torch.int8), stable=True)  # full patches, then tails
         rank = torch.empty_like(order_trim)
