@@ -138,25 +138,23 @@ def patch_attention(
         )  # (P, H, W, hd)
         out = out.transpose(1, 2).reshape(p, w, c).to(qkv.dtype)  # (P, W, C)
         return layout.scatter(out)
-    rows = trimmed_attention(q, k, v, trim, trim.valid if layout.has_padding else None, dropout_p, scale)
+    mask = trim.valid[:, None, None, :] if layout.has_padding else None
+    rows = trimmed_attention(q, k, v, trim, mask, dropout_p, scale)
     return torch.cat([r.transpose(1, 2).reshape(-1, c) for r in rows]).to(qkv.dtype)[trim.output_rows(w)]
 
 
 def trimmed_attention(
-    q: Tensor, k: Tensor, v: Tensor, trim: QueryTrim, valid: Tensor | None, dropout_p: float, scale: float | None
+    q: Tensor, k: Tensor, v: Tensor, trim: QueryTrim, attn_mask: Tensor | None, dropout_p: float, scale: float | None
 ) -> tuple[Tensor, Tensor]:
     """SDPA over the patches of ``trim``'s order, the tail patches with their last queries only.
 
     ``q, k, v``: (P, H, L, hd) with ``L = W + T`` (the W slots, then T >= 0 appended tokens that
-    every patch keeps as queries); ``valid``: (P, W) key mask of the slots, or None.
-    Returns the full patches' ``(P_f, H, L, hd)`` and the tail patches' ``(P - P_f, H, R + T, hd)``
-    outputs (R = ``trim.query_width``).
+    every patch keeps as queries); ``attn_mask``: (P, 1, 1, L) bool key mask in ``trim``'s order,
+    or None. Returns the full patches' ``(P_f, H, L, hd)`` and the tail patches'
+    ``(P - P_f, H, R + T, hd)`` outputs (R = ``trim.query_width``).
     """
-    pf, length = trim.num_full, q.shape[2]
-    mask = None
-    if valid is not None:  # tail patches hold n > K points: never padded, they need no mask
-        extra = valid.new_ones(pf, length - valid.shape[1])
-        mask = torch.cat([valid[:pf], extra], 1)[:, None, None, :]
+    pf = trim.num_full
+    mask = None if attn_mask is None else attn_mask[:pf]  # tail patches hold n > K points: never padded
     full = F.scaled_dot_product_attention(q[:pf], k[:pf], v[:pf], attn_mask=mask, dropout_p=dropout_p, scale=scale)
     start = trim.index.shape[1] - trim.query_width
     tail = F.scaled_dot_product_attention(q[pf:, :, start:], k[pf:], v[pf:], dropout_p=dropout_p, scale=scale)

@@ -65,7 +65,8 @@ class _WindowLayout:
     Attributes:
         index: (P, W+T) int64 rows of the table ``[point rows (N); action rows (B·T)]``: the
             window's points, then its sample's action tokens.
-        mask: (P, 1, 1, W+T) bool SDPA key mask, or None when no window is padded.
+        mask: (P, 1, 1, W+T) bool SDPA key mask (in ``index``'s window order), or None when no window
+            is padded.
         slot_patch / slot_pos: (N,) int64 window and position that write each point's output.
         output_rows: with the layout's query trim (``index`` then in :class:`QueryTrim`'s order),
             (N,) row of each point's output in the packed attention rows; else None.
@@ -254,8 +255,7 @@ class PointActionBlock(Block):
         w = layout.width
         trim = layout.query_trim
         if trim is not None:  # tail windows attend with the queries they write (and the actions)
-            full, tail = trimmed_attention(q, k, v, trim, trim.valid if layout.has_padding else None, dropout_p,
-                                           attn.scale)
+            full, tail = trimmed_attention(q, k, v, trim, lay.mask, dropout_p, attn.scale)
             r = trim.query_width
             flat_full, flat_tail = (o.transpose(1, 2).reshape(-1, c) for o in (full, tail))
             out_p = torch.cat([flat_full, flat_tail])[lay.output_rows]  # (N, C)
