@@ -211,6 +211,45 @@ def test_missing_and_corrupt_keys_name_key_and_file(tiny_store):
         EpisodeStore(tiny_store / "nope")
 
 
+@pytest.mark.parametrize("depth_unit", ["m", "mm"])
+def test_frame_reads_from_chunk_files_equal_zarrs(tmp_path, depth_unit):
+    """Images and depths are read from their chunk files (not through zarr's event loop): the same
+    arrays as zarr's, writable and fresh; a chunk without a file and another codec go through zarr."""
+    import zarr
+
+    path = tmp_path / "s.zarr"
+    write_store(path, lengths=(4, 3), depth_unit=depth_unit)
+    s = EpisodeStore(path)
+    ref = zarr.open_group(str(path), mode="r")
+    frame_keys = [f"frames/{kind}/{cam}" for kind in ("images", "depths") for cam in ("front", "wrist")]
+    for key in frame_keys:
+        for i in range(s.num_frames):
+            got, want = s.read(key, i), ref[key][i]
+            assert got.dtype == want.dtype and got.shape == want.shape
+            np.testing.assert_array_equal(got, want)
+        assert s._frame_readers[key] is not None, f"{key} was read through zarr"
+    assert s.read("frames/depths/front", 0).dtype == (np.uint16 if depth_unit == "mm" else np.float32)
+    img = s.read("frames/images/front", 2)
+    img[:] = 0  # a fresh writable array: the next read is unchanged
+    np.testing.assert_array_equal(s.read("frames/images/front", 2), ref["frames/images/front"][2])
+    s.read("frames/state", 1)
+    assert s._frame_readers.get("frames/state") is None  # chunks of many frames: zarr reads them
+
+    # a chunk without a file is zarr's fill value
+    (path / "frames" / "images" / "wrist" / "c" / "5" / "0" / "0" / "0").unlink()
+    fresh = EpisodeStore(path)
+    np.testing.assert_array_equal(fresh.read("frames/images/wrist", 5), np.zeros((24, 32, 3), np.uint8))
+    # another codec (uncompressed): zarr reads it
+    data = ref["frames/images/front"][:]
+    group = zarr.open_group(str(path), mode="a")
+    arr = group.create_array("frames/images/front", shape=data.shape, chunks=(1, *data.shape[1:]),
+                             dtype="uint8", compressors=None, overwrite=True)
+    arr[:] = data
+    other = EpisodeStore(path)
+    np.testing.assert_array_equal(other.get_frame(4)["images"]["front"], data[4])
+    assert other._frame_readers["frames/images/front"] is None
+
+
 def _worker_read(args):
     store, i = args
     return int(store.get_frame(i)["episode_index"]), float(store.get_frame(i)["images"]["front"].mean())

@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -506,6 +507,64 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+class _FrameChunkReader:
+    """Reads one frame of a one-frame-per-chunk array straight from its chunk file.
+
+    zarr's synchronous ``array[i]`` goes through its event-loop thread, indexers and codec
+    pipeline: ~1.5 ms for a 128 x 128 image whose file read and zstd decode take ~0.25 ms, so an
+    uncached training sample spent half of its time in four such reads. This reader handles only
+    the layout :class:`EpisodeWriter` creates — a local store, regular chunks of one frame,
+    codecs ``bytes`` (native byte order) then ``zstd`` — and decodes with the numcodecs Zstd that
+    zarr's own codec uses, so it returns the same array; :meth:`for_array` gives ``None`` for
+    anything else, and :meth:`read` gives ``None`` for a chunk without a file (zarr then answers
+    with the fill value).
+    """
+
+    def __init__(self, chunk_dir: Path, metadata: Any, frame_shape: tuple[int, ...], dtype: np.dtype) -> None:
+        from numcodecs import Zstd
+
+        self._chunk_dir, self._metadata = chunk_dir, metadata
+        self._tail = (0,) * len(frame_shape)
+        self.frame_shape, self.dtype = frame_shape, dtype
+        self._zstd = Zstd()
+
+    @classmethod
+    def for_array(cls, arr: Any) -> _FrameChunkReader | None:
+        try:
+            from zarr.codecs import BytesCodec, ZstdCodec
+            from zarr.storage import LocalStore
+        except ImportError:  # another zarr layout of these names: zarr reads everything
+            return None
+        md = arr.metadata
+        chunks = getattr(getattr(md, "chunk_grid", None), "chunk_shape", None)
+        codecs = getattr(md, "codecs", ())
+        if (
+            not isinstance(arr.store, LocalStore)
+            or chunks is None
+            or tuple(chunks) != (1, *arr.shape[1:])
+            or getattr(md, "storage_transformers", ())
+            or len(codecs) != 2
+            or not isinstance(codecs[0], BytesCodec)
+            or not isinstance(codecs[1], ZstdCodec)
+        ):
+            return None
+        dtype = np.dtype(arr.dtype)
+        endian = getattr(codecs[0].endian, "value", codecs[0].endian)
+        if dtype.itemsize > 1 and endian != sys.byteorder:
+            return None
+        return cls(Path(arr.store.root) / arr.path, md, tuple(arr.shape[1:]), dtype)
+
+    def read(self, i: int) -> np.ndarray | None:
+        """Frame ``i`` as a new writable array, or ``None`` when its chunk has no file."""
+        try:
+            data = (self._chunk_dir / self._metadata.encode_chunk_key((i, *self._tail))).read_bytes()
+        except FileNotFoundError:
+            return None
+        out = np.empty(self.frame_shape, self.dtype)
+        self._zstd.decode(data, out=out)
+        return out
+
+
 def _iter_arrays(group, prefix: str = ""):
     for name, arr in group.arrays():
         yield f"{prefix}{name}", arr
@@ -534,6 +593,7 @@ class EpisodeStore:
         self._pid: int | None = None
         self._group = None
         self._arrays: dict[str, Any] = {}
+        self._frame_readers: dict[str, _FrameChunkReader | None] = {}
         self._lowdim: dict[str, np.ndarray] = {}
         self._extra: list[str] | None = None
         self._load_index()
@@ -541,13 +601,13 @@ class EpisodeStore:
     # ----------------------------------------------------------- process-local handles
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state.update(_pid=None, _group=None, _arrays={}, _lowdim={})
+        state.update(_pid=None, _group=None, _arrays={}, _frame_readers={}, _lowdim={})
         return state
 
     def _root(self):
         if self._group is None or self._pid != os.getpid():
             self._group = _zarr().open_group(str(self.path), mode="r")
-            self._pid, self._arrays, self._lowdim = os.getpid(), {}, {}
+            self._pid, self._arrays, self._frame_readers, self._lowdim = os.getpid(), {}, {}, {}
         return self._group
 
     def _array(self, key: str):
@@ -567,9 +627,19 @@ class EpisodeStore:
         return self._arrays[key]
 
     def read(self, key: str, sel: Any = slice(None)) -> np.ndarray:
-        """Read ``key`` (e.g. ``"frames/state"``) at ``sel``; errors name the key and the file."""
+        """Read ``key`` (e.g. ``"frames/state"``) at ``sel``; errors name the key and the file.
+
+        One frame (an int ``sel``) of a one-frame-per-chunk array (images, depths) is read from its
+        chunk file directly (:class:`_FrameChunkReader`, the same array as zarr's).
+        """
         arr = self._array(key)
         try:
+            if isinstance(sel, (int, np.integer)) and 0 <= sel < arr.shape[0]:
+                if key not in self._frame_readers:
+                    self._frame_readers[key] = _FrameChunkReader.for_array(arr)
+                reader = self._frame_readers[key]
+                if reader is not None and (frame := reader.read(int(sel))) is not None:
+                    return frame
             return np.asarray(arr[sel])
         except Exception as err:  # corrupt chunk: codec / decode errors of several types
             raise StoreError(
