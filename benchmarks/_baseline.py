@@ -2,7 +2,8 @@
 
 ``with baseline():`` swaps them into :mod:`pointact.ptv3.sparse_conv` (the submanifold
 convolution's CPU pair path: per-offset gathers, GEMMs and ``index_add_`` under autograd),
-:mod:`pointact.ptv3.structure` (no query trim: tail windows attend with all their queries) and
+:mod:`pointact.ptv3.structure` (no query trim: tail windows attend with all their queries; neighbour
+tables from sorted keys only), :mod:`pointact.ptv3.serialization` (the bit loops, no key tables) and
 :mod:`pointact.policy.pointact.heads` (the classification head's dense soft labels and its position
 KL through autograd, :func:`dense_head`) so one process can time "before" and "after" interleaved on
 the same inputs. Not used by the library.
@@ -69,9 +70,19 @@ def _no_sparse_labels(*args, **kwargs) -> None:
 
 
 _HEAD_PATCHES = {"pointact.policy.pointact.heads": {"sparse_position_labels": _no_sparse_labels}}
-# the attention of every window with all its queries: no query trim before issue 15
+
+
+def _no_table(grid_coord: Tensor, bits: int) -> bool:
+    """``serialization._in_range`` patched to say no: z-order keys spread bit by bit, as before issue 15."""
+    return False
+
+
+# before issue 15: the attention of every window with all its queries (no query trim), neighbour
+# tables by sorted keys only, the curves' bit loops only
 _PATCHES = {"pointact.ptv3.sparse_conv": {"submconv3d": submconv3d},
-            "pointact.ptv3.structure": {"QUERY_TRIM_MIN_SAVING": float("inf")}, **_HEAD_PATCHES}
+            "pointact.ptv3.structure": {"QUERY_TRIM_MIN_SAVING": float("inf"), "NEIGHBOR_DENSE_MAX_CELLS": 0},
+            "pointact.ptv3.serialization": {"HILBERT_TABLE_MAX_DEPTH": -1, "_in_range": _no_table},
+            **_HEAD_PATCHES}
 
 
 def _patched(patches: dict) -> contextlib.AbstractContextManager:

@@ -105,3 +105,29 @@ def test_too_large_grid_raises() -> None:
     grid = torch.tensor([[0, 0, 0], [1 << 16, 3, 3]])
     with pytest.raises(ValueError, match="serialization depth"):
         serialize(grid, torch.zeros(2, dtype=torch.long), 1, ("z",))
+
+
+def test_lookup_tables_give_the_bit_loops_keys() -> None:
+    """z-order and Hilbert keys come from tables built by the bit loops: the same keys for per-point
+    depths up to the table depth; deeper curves and points outside their cube run the loop itself."""
+    from pointact.ptv3 import serialization as ser
+
+    gen = torch.Generator().manual_seed(0)
+    top = ser.HILBERT_TABLE_MAX_DEPTH
+    depth = torch.randint(1, top + 1, (4000,), generator=gen)
+    g = (torch.rand(4000, 3, generator=gen) * (1 << depth)[:, None]).long()
+    g[:8] = (1 << depth[:8, None]) - 1  # the far corner of each cube
+    assert torch.equal(hilbert_encode(g, depth, top), ser._hilbert_loop(g, depth, top))
+    assert ("hilbert", top, "cpu") in ser._TABLES, "the table path was not taken"
+    for d in (1, 5):
+        cube = _cube(d)
+        assert torch.equal(hilbert_encode(cube, d), ser._hilbert_loop(cube, torch.full((len(cube),), d), d))
+    outside = g.clone()
+    outside[0, 1] = 1 << int(depth[0])  # one coordinate beyond its curve's cube
+    assert torch.equal(hilbert_encode(outside, depth, top), ser._hilbert_loop(outside, depth, top))
+    deep = torch.randint(0, 1 << 12, (500, 3), generator=gen)
+    assert torch.equal(hilbert_encode(deep, 12), ser._hilbert_loop(deep, torch.full((500,), 12), 12))
+
+    for bits in (16, 21):  # the spread table covers 16 bits; wider coordinates are spread bit by bit
+        g = torch.randint(0, 1 << bits, (3000, 3), generator=gen)
+        assert torch.equal(z_order_encode(g), ser.interleave3(g[:, 0], g[:, 1], g[:, 2]))

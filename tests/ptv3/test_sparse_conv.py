@@ -55,6 +55,34 @@ def test_neighbor_table_is_symmetric_and_centred() -> None:
     assert torch.equal(delta, expected)
 
 
+def test_dense_grid_and_sorted_keys_give_the_same_neighbor_table(monkeypatch) -> None:
+    """The dense-grid lookup (small bounding boxes) and the sorted-key search build the same table,
+    over several samples with empty and one-point samples in between; the dense one is the default
+    at these sizes."""
+    from pointact.ptv3 import structure
+
+    gen = torch.Generator().manual_seed(5)
+    parts, batch = [], []
+    for b, (n, size) in enumerate([(300, 9), (0, 1), (1, 1), (120, 30), (0, 1), (50, 4)]):
+        if n:
+            parts.append(_sparse_grid(n, size, 10 + b) + torch.randint(0, 3, (1, 3), generator=gen))
+            batch.append(torch.full((n,), b))
+    grid, batch = torch.cat(parts), torch.cat(batch)
+
+    def boom(*args, **kwargs):
+        raise AssertionError("the sorted-key search ran")
+
+    with monkeypatch.context() as m:
+        m.setattr(torch, "searchsorted", boom)
+        dense = neighbor_table(grid, batch)
+    monkeypatch.setattr(structure, "NEIGHBOR_DENSE_MAX_CELLS", 0)
+    searched = neighbor_table(grid, batch)
+    assert dense.dtype == searched.dtype == torch.long
+    assert torch.equal(dense, searched)
+    assert int((dense < len(grid)).sum()) > 2 * len(grid), "neighbours were found, not only the centres"
+    assert neighbor_table(grid[:0], batch[:0]).shape == (0, 27)
+
+
 def test_gradcheck_float64() -> None:
     grid = _sparse_grid(30, 4, 3)
     nbr = neighbor_table(grid, torch.zeros(30, dtype=torch.long))

@@ -8,6 +8,12 @@ device. Bit conventions follow the PTv3 reference:
   the interleaved bit string (x most significant) and Gray-decoded.
 - ``-trans`` orders swap x and y before encoding.
 - The batched code is ``batch << 3·shift_depth | key``.
+
+Both curves are also looked up in tables built once per process and device by the bit loops
+themselves (so the keys are the same): a 16-bit spread table for z-order, a table of every cell's
+key per Hilbert depth up to :data:`HILBERT_TABLE_MAX_DEPTH`. A small model's step serializes a few
+thousand points along four curves at every stage, and the bit loops are ~40 elementwise ops per bit
+level: op overhead, not arithmetic, where a lookup is a handful of ops.
 """
 
 from __future__ import annotations
@@ -31,12 +37,35 @@ _SPREAD_MASKS = (
 )
 
 
+#: Hilbert keys of curves up to this depth come from a table of all 8**depth cells (depth 7: 2M
+#: cells, 16 MB of int64, built in ~1 s once per process); deeper curves run the bit loop.
+HILBERT_TABLE_MAX_DEPTH = 7
+
+_TABLES: dict[tuple[str, int, str], Tensor] = {}  # (curve, depth, device) -> key table
+
+
 def _spread_bits(v: Tensor) -> Tensor:
     """Insert two zero bits between the low 21 bits of ``v`` (int64): bit i -> bit 3i."""
     v = v & 0x1FFFFF
     for shift, mask in _SPREAD_MASKS:
         v = (v | (v << shift)) & mask
     return v
+
+
+def _spread_table(device: torch.device) -> Tensor:
+    """``_spread_bits`` of every 16-bit value, ``(2**16,) int64``, cached per device."""
+    key = ("spread", MAX_DEPTH, str(device))
+    if key not in _TABLES:
+        _TABLES[key] = _spread_bits(torch.arange(1 << MAX_DEPTH, device=device))
+    return _TABLES[key]
+
+
+def _in_range(g: Tensor, bits: int) -> bool:
+    """Whether every value of ``g`` is in ``[0, 2**bits)`` (one host sync)."""
+    if g.numel() == 0:
+        return False
+    lo, hi = torch.aminmax(g)
+    return int(lo) >= 0 and int(hi) < (1 << bits)
 
 
 def interleave3(x: Tensor, y: Tensor, z: Tensor) -> Tensor:
@@ -47,6 +76,9 @@ def interleave3(x: Tensor, y: Tensor, z: Tensor) -> Tensor:
 def z_order_encode(grid_coord: Tensor) -> Tensor:
     """Z-order key of ``grid_coord (N, 3) int64`` -> ``(N,) int64``; independent of the depth."""
     g = grid_coord.long()
+    if _in_range(g, MAX_DEPTH):  # three lookups instead of the 5-step spread of each axis
+        spread = _spread_table(g.device)[g]
+        return (spread[:, 0] << 2) | (spread[:, 1] << 1) | spread[:, 2]
     return interleave3(g[:, 0], g[:, 1], g[:, 2])
 
 
@@ -72,6 +104,31 @@ def hilbert_encode(grid_coord: Tensor, depth: Tensor | int, max_depth: int | Non
     else:
         depth_t = depth.long().expand(n)
         max_depth = MAX_DEPTH if max_depth is None else max_depth
+    if max_depth <= HILBERT_TABLE_MAX_DEPTH and n > 0 and bool((g >> depth_t[:, None] == 0).all()):
+        # every point inside its own curve's cube: look its key up (see _hilbert_table)
+        cell = (g[:, 0] << (2 * depth_t)) | (g[:, 1] << depth_t) | g[:, 2]
+        first_of_depth = ((1 << (3 * depth_t)) - 1) // 7  # 8**0 + ... + 8**(d-1)
+        return _hilbert_table(max_depth, g.device)[first_of_depth + cell]
+    return _hilbert_loop(g, depth_t, max_depth)
+
+
+def _hilbert_table(max_depth: int, device: torch.device) -> Tensor:
+    """Keys of every cell of the curves of depth 0..``max_depth``, concatenated: the key of cell
+    ``(x, y, z)`` on the depth-``d`` curve is at ``8**0 + ... + 8**(d-1) + (x << 2d | y << d | z)``.
+    Computed by :func:`_hilbert_loop` (so the keys are its keys), cached per depth and device."""
+    key = ("hilbert", max_depth, str(device))
+    if key not in _TABLES:
+        parts = []
+        for d in range(max_depth + 1):
+            r = torch.arange(1 << d, device=device)
+            cells = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+            parts.append(_hilbert_loop(cells, torch.full((len(cells),), d, device=device), d))
+        _TABLES[key] = torch.cat(parts)
+    return _TABLES[key]
+
+
+def _hilbert_loop(g: Tensor, depth_t: Tensor, max_depth: int) -> Tensor:
+    """Skilling's transform over the bit levels (see :func:`hilbert_encode`); ``depth_t (N,)``."""
     x = [g[:, 0].clone(), g[:, 1].clone(), g[:, 2].clone()]
     for level in range(max_depth - 1, -1, -1):
         active = depth_t > level  # this bit level exists on the point's curve

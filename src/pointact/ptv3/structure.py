@@ -86,24 +86,49 @@ def grid_sample(
     return index, batch_to_offset(batch[index], offset.shape[0])
 
 
+#: Neighbour tables look the voxels up in a dense grid over the batch's bounding box (one int32 per
+#: cell) when it has at most this many cells per point ...
+NEIGHBOR_DENSE_CELLS_PER_POINT = 1024
+#: ... and at most this many cells in all (64 MB); sparser or larger batches sort their voxel keys
+#: and binary-search them. The table is the same either way; the dense grid is ~2.5x faster at the
+#: demo's sizes (three stages of 16 clouds, 3880 / 3055 / 1640 points: 8.4 -> 3.4 ms, 1 thread).
+NEIGHBOR_DENSE_MAX_CELLS = 1 << 24
+
+
+def _neighbor_deltas(device: torch.device) -> Tensor:
+    """The 27 offsets ``(a - 1, b - 1, c - 1)`` in table order, ``(27, 3)`` int64."""
+    r = torch.arange(-1, 2, device=device)
+    return torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(27, 3)
+
+
 def neighbor_table(grid_coord: Tensor, batch: Tensor) -> Tensor:
     """3x3x3 neighbour table of a submanifold convolution.
 
     Args:
         grid_coord: (N, 3) int64 voxel coordinates, one point per voxel per sample.
-        batch: (N,) int64 sample of each point.
+        batch: (N,) int64 sample of each point (non-decreasing).
 
     Returns:
         (N, 27) int64: entry ``[i, 9a + 3b + c]`` is the row of the same sample's point at voxel
         ``grid_coord[i] + (a - 1, b - 1, c - 1)``, or ``N`` (an appended zero row) if that voxel
-        is empty. Built from sorted keys + ``searchsorted``; the relation is symmetric:
+        is empty. Built from a dense voxel grid where it is small (:data:`NEIGHBOR_DENSE_CELLS_PER_POINT`),
+        else from sorted keys + ``searchsorted``; the relation is symmetric:
         ``table[i, k] == j`` iff ``table[j, 26 - k] == i``.
     """
     n = grid_coord.shape[0]
+    if n > 0:
+        g = grid_coord.long() + 1  # one empty cell below each axis ...
+        dx, dy, dz, samples = torch.cat([g.amax(0) + 2, batch[-1:].long() + 1]).tolist()  # ... and above
+        cells = samples * dx * dy * dz
+        if cells <= min(NEIGHBOR_DENSE_MAX_CELLS, NEIGHBOR_DENSE_CELLS_PER_POINT * n):
+            cell = ((batch.long() * dx + g[:, 0]) * dy + g[:, 1]) * dz + g[:, 2]
+            grid = torch.full((cells,), n, dtype=torch.int32, device=g.device)
+            grid[cell] = torch.arange(n, dtype=torch.int32, device=g.device)
+            d = _neighbor_deltas(g.device)
+            return grid[cell[:, None] + ((d[:, 0] * dy + d[:, 1]) * dz + d[:, 2])].long()
     keys = _voxel_keys(grid_coord, batch)
     sorted_keys, perm = torch.sort(keys)
-    r = torch.arange(-1, 2, device=grid_coord.device)
-    deltas = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(27, 3)
+    deltas = _neighbor_deltas(grid_coord.device)
     delta_keys = (deltas[:, 0] << 34) + (deltas[:, 1] << 17) + deltas[:, 2]  # (27,)
     queries = keys[:, None] + delta_keys[None, :]  # (N, 27)
     pos = torch.searchsorted(sorted_keys, queries).clamp_(max=n - 1)
