@@ -14,11 +14,15 @@ the frames is short and the steps after it count):
 - ``after``: this checkout's ``python -m pointact.cli.main train`` (it relaunches itself under
   mimalloc, sets its thread policy and hands the worker's frame cache over after the first pass).
 
+``--same-env`` compares a later revision's code alone: ``--before REV`` then runs in the
+environment of ``after`` (mimalloc, the thread policy of its own code).
+
 The figures come from each run's ``metrics.jsonl`` (``perf/s_per_step``, evaluation and checkpoint
 time excluded): the training time of all steps, the median step in the first pass over the frames
 and after it. On a shared machine only the ratios of one run mean something.
 
     .venv/bin/python benchmarks/train_run.py --root outputs/demo/episodes --vlm-cache outputs/demo/vlm_cache
+    .venv/bin/python benchmarks/train_run.py --root ... --vlm-cache ... --before f6890c5 --same-env
 """
 
 from __future__ import annotations
@@ -45,12 +49,14 @@ def _unpack(rev: str, into: Path) -> Path:
     return into / "src"
 
 
-def _variants(before_src: Path) -> dict[str, dict[str, str]]:
+def _variants(before_src: Path, rev: str, same_env: bool) -> dict[str, dict[str, str]]:
     """Environment of each variant's child process."""
     from pointact.train.malloc import allocator_env
 
     before = {**allocator_env("default"), "PYTHONPATH": str(before_src)}
     after = {k: v for k, v in allocator_env("mimalloc").items() if k != "PYTHONPATH"}
+    if same_env:  # the code change alone: the revision run exactly as this checkout is
+        return {f"{rev} (same env)": {**after, "PYTHONPATH": str(before_src)}, "after": after}
     return {
         "before, pointact train": before,
         "before, as make demo": {**before, "OMP_NUM_THREADS": "1"},
@@ -78,6 +84,8 @@ def main() -> int:
     parser.add_argument("--every", type=int, default=5, help="train on every k-th episode")
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--same-env", action="store_true",
+                        help="run --before exactly as this checkout (mimalloc, its own thread policy): the code change alone")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "train_run.json")
     args = parser.parse_args()
 
@@ -89,9 +97,11 @@ def main() -> int:
     first_pass = math.ceil(int(lengths.sum()) / batch)  # steps of one pass over the frames
     results: dict[str, list[dict[str, float]]] = {}
     with tempfile.TemporaryDirectory(prefix="pointact-train-run-") as tmp:
-        variants = _variants(_unpack(args.before, Path(tmp)))
+        variants = _variants(_unpack(args.before, Path(tmp)), args.before, args.same_env)
         for round_ in range(args.rounds):
-            for i, (name, env) in enumerate(variants.items()):
+            order = list(variants.items()) if round_ % 2 == 0 else list(variants.items())[::-1]  # drift hits all alike
+            for name, env in order:
+                i = list(variants).index(name)
                 out = Path(tmp) / f"round{round_}_variant{i}"
                 cmd = [sys.executable, "-m", "pointact.cli.main", "train", args.experiment,
                        f"--data.root={args.root}", f"--vlm_cache_dir={args.vlm_cache}", f"--output_dir={out}",

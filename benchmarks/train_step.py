@@ -20,6 +20,7 @@ Cases (``--cases``):
 A step is what the trainer does per optimiser step: forward, backward, gradient clipping and the
 AdamW step. "before" runs the pre-issue-15 implementations (``benchmarks/_baseline.py``), "after"
 the current code (fused AdamW where the trainer fuses it; "before": torch's per-tensor AdamW loop),
+each on the same batch of a round (``--store``: real batches of the demo's trainer, taken in turn),
 alternating on the same policy and batch, ``--repeats`` rounds after a warm-up;
 the table gives the min (and median) step time, steps/s and the ratio. On a shared machine only
 ratios from one run mean something. ``--profile DIR`` also writes ``torch.profiler`` tables
@@ -35,6 +36,8 @@ the ratio of every cell to "before under glibc's defaults".
     .venv/bin/python benchmarks/train_step.py                          # both cases, JSON to benchmarks/results/
     .venv/bin/python benchmarks/train_step.py --cases demo --repeats 15 --profile benchmarks/profiles
     .venv/bin/python benchmarks/train_step.py --allocators --cases demo demo_warm --rounds 4
+    .venv/bin/python benchmarks/train_step.py --allocators --cases demo demo_warm --rounds 2 \
+        --store outputs/demo/episodes --vlm-cache outputs/demo/vlm_cache     # real batches (see demo_store_case)
 """
 
 from __future__ import annotations
@@ -114,6 +117,36 @@ def demo_case(batch_size: int = 16, max_points: int = 256, experiment: str = "me
     return policy, batch, cfg.optim, threads, info
 
 
+def demo_store_case(store: Path, vlm_cache: Path | None, batches: int = 8, experiment: str = "metaworld_demo"):
+    """The demo step on real batches: the trainer of ``experiment`` on the collected ``store`` (its
+    data chain, feature statistics and VLM feature cache), ``batches`` of its first steps.
+
+    Real Meta-World clouds are sparse samples of the scene's surfaces, so pooling keeps most of their
+    points (16 clouds: ~3900 / 3050 / 1640 points over the three stages, against 3736 / 1579 / 388 of
+    :func:`demo_like_cloud`'s box surfaces): a step costs ~1.6x the synthetic one.
+    """
+    import atexit
+    import shutil
+
+    from pointact.train.experiments import get_config
+    from pointact.train.threads import compute_threads
+    from pointact.train.trainer import Trainer
+
+    cfg = get_config(experiment)
+    out = Path(tempfile.mkdtemp(prefix="pointact-train-step-"))
+    atexit.register(shutil.rmtree, out, True)
+    cfg = dataclasses.replace(
+        cfg, data=dataclasses.replace(cfg.data, root=str(store)), output_dir=str(out), logger="none", num_workers=0,
+        vlm_cache_dir=None if vlm_cache is None else str(vlm_cache), steps=10**6)
+    threads = compute_threads(get_config(experiment).num_workers, None)
+    trainer = Trainer(cfg, progress=False)
+    real = [next(trainer.batches) for _ in range(batches)]
+    points = [int(b["offset"][-1]) for b in real]
+    info = {"points": round(statistics.mean(points)), "batch": cfg.global_batch_size, "threads": threads,
+            "dtype": "fp32", "store": str(store)}
+    return trainer.policy, real, cfg.optim, threads, info
+
+
 def small4k_case(threads: int):
     from pointact.policy import make_policy
     from pointact.train.config import OptimConfig
@@ -127,15 +160,18 @@ def small4k_case(threads: int):
     return policy, batch, OptimConfig(), threads, info
 
 
-def make_step(policy, batch, optim_cfg):
-    """One training step of ``policy`` on ``batch`` with its own AdamW (built as the trainer builds it)."""
+def make_step(policy, batches, optim_cfg):
+    """One training step of ``policy`` on a batch of ``batches`` (a batch or a list, taken in turn)
+    with its own AdamW (built as the trainer builds it)."""
     from pointact.train.optim import build_optimizer
 
     optimizer = build_optimizer(policy, optim_cfg)
     policy.train()
+    batches = batches if isinstance(batches, list) else [batches]
+    position = iter(range(10**9))
 
     def step():
-        loss, _ = policy(batch)
+        loss, _ = policy(batches[next(position) % len(batches)])
         loss.backward()
         if optim_cfg.grad_clip_norm > 0:
             torch.nn.utils.clip_grad_norm_(policy.parameters(), optim_cfg.grad_clip_norm)
@@ -151,6 +187,8 @@ def run_case(name: str, args: argparse.Namespace) -> dict:
 
     if name == "small4k":
         policy, batch, optim_cfg, threads, info = small4k_case(args.threads)
+    elif args.store is not None and name in ("demo", "demo_warm"):
+        policy, batch, optim_cfg, threads, info = demo_store_case(args.store, args.vlm_cache)
     else:
         policy, batch, optim_cfg, threads, info = demo_case(
             experiment="metaworld_demo_keyframe" if name == "keyframe" else "metaworld_demo")
@@ -214,6 +252,8 @@ def compare_allocators(args: argparse.Namespace) -> int:
                 cmd = [sys.executable, __file__, "--cases", *args.cases, "--repeats", str(args.repeats),
                        "--warmup", str(args.warmup), "--threads", str(args.threads), "--allocator", name,
                        "--json", str(out)]
+                if args.store is not None:
+                    cmd += ["--store", str(args.store)] + (["--vlm-cache", str(args.vlm_cache)] if args.vlm_cache else [])
                 proc = subprocess.run(cmd, env=allocator_env(ALLOCATORS[name]), capture_output=True, text=True)
                 if proc.returncode != 0:
                     raise SystemExit(f"child ({name}) failed:\n{proc.stderr[-3000:]}")
@@ -257,6 +297,9 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "train_step.json")
     parser.add_argument("--allocators", action="store_true", help="compare glibc / glibc kept / mimalloc (child processes)")
     parser.add_argument("--rounds", type=int, default=3, help="--allocators: child runs per case and allocator")
+    parser.add_argument("--store", type=Path, default=None,
+                        help="demo cases on real batches of this collected store (e.g. outputs/demo/episodes)")
+    parser.add_argument("--vlm-cache", type=Path, default=None, help="--store's VLM feature cache (e.g. outputs/demo/vlm_cache)")
     parser.add_argument("--allocator", choices=list(ALLOCATORS), default=None, help=argparse.SUPPRESS)  # a child's
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
