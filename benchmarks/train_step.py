@@ -3,9 +3,9 @@
 Cases (``--cases``):
 
 - ``demo``: the ``metaworld_demo`` experiment's training step (its policy config, optimiser
-  settings, fp32, batch 16, clouds of <= 256 points at 1 cm shaped like the demo's cropped
-  Meta-World clouds, the tiny VLM's cached tokens (35 x 64)), with the compute threads the
-  trainer's thread policy picks for the experiment (cores - its one data worker);
+  settings, fp32, batch 16, clouds of <= 256 points at 1 cm of the demo's size, the tiny VLM's
+  cached tokens (35 x 64); with ``--store``, real batches of the demo's trainer instead), with the
+  compute threads the trainer's thread policy picks for the experiment (cores - its one data worker);
 - ``keyframe``: the ``metaworld_demo_keyframe`` step (the same small PointACT and clouds with the
   point-anchored classification head, 100 position bins, H = 1, keyframe targets next to a cloud
   point), threads as ``demo``; the row also times the current code with only the head's old loss
@@ -66,7 +66,9 @@ INITIAL_THREADS = torch.get_num_threads()  # torch's count at start (each case s
 
 def demo_like_cloud(max_points: int, seed: int) -> torch.Tensor:
     """Surface voxels (1 cm) of a few objects in a 0.5 x 0.4 x 0.3 m box, at most ``max_points``:
-    the size and local density of the demo's cropped Meta-World clouds. ``(n, 3)`` metres."""
+    the size of the demo's cropped Meta-World clouds, but denser (whole box surfaces: pooling keeps
+    42% and 10% of the points where the real clouds keep 78% and 42%; ``--store`` replays real
+    batches). ``(n, 3)`` metres."""
     g = torch.Generator().manual_seed(seed)
     cells = []
     for _ in range(4):
