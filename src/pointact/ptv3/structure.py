@@ -106,7 +106,7 @@ def neighbor_table(grid_coord: Tensor, batch: Tensor) -> Tensor:
 
     Args:
         grid_coord: (N, 3) int64 voxel coordinates, one point per voxel per sample.
-        batch: (N,) int64 sample of each point (non-decreasing).
+        batch: (N,) int64 sample of each point.
 
     Returns:
         (N, 27) int64: entry ``[i, 9a + 3b + c]`` is the row of the same sample's point at voxel
@@ -118,7 +118,7 @@ def neighbor_table(grid_coord: Tensor, batch: Tensor) -> Tensor:
     n = grid_coord.shape[0]
     if n > 0:
         g = grid_coord.long() + 1  # one empty cell below each axis ...
-        dx, dy, dz, samples = torch.cat([g.amax(0) + 2, batch[-1:].long() + 1]).tolist()  # ... and above
+        dx, dy, dz, samples = torch.cat([g.amax(0) + 2, batch.long().amax().reshape(1) + 1]).tolist()  # ... and above
         cells = samples * dx * dy * dz
         if cells <= min(NEIGHBOR_DENSE_MAX_CELLS, NEIGHBOR_DENSE_CELLS_PER_POINT * n):
             cell = ((batch.long() * dx + g[:, 0]) * dy + g[:, 1]) * dz + g[:, 2]
