@@ -37,8 +37,9 @@ _SPREAD_MASKS = (
 )
 
 
-#: Hilbert keys of curves up to this depth come from a table of all 8**depth cells (depth 7: 2M
-#: cells, 16 MB of int64, built in ~1 s once per process); deeper curves run the bit loop.
+#: Hilbert keys of curves up to this depth come from a table of all 8**d cells of each depth d up to
+#: it (depth 7: 2.4M cells, 19 MB of int64, built in ~0.6 s once per process and device; depth 6:
+#: 0.3M cells, 0.08 s); deeper curves run the bit loop.
 HILBERT_TABLE_MAX_DEPTH = 7
 
 _TABLES: dict[tuple[str, int, str], Tensor] = {}  # (curve, depth, device) -> key table
