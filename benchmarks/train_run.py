@@ -99,9 +99,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="pointact-train-run-") as tmp:
         variants = _variants(_unpack(args.before, Path(tmp)), args.before, args.same_env)
         for round_ in range(args.rounds):
-            order = list(variants.items()) if round_ % 2 == 0 else list(variants.items())[::-1]  # drift hits all alike
-            for name, env in order:
-                i = list(variants).index(name)
+            numbered = list(enumerate(variants.items()))
+            for i, (name, env) in numbered if round_ % 2 == 0 else numbered[::-1]:  # drift hits all alike
                 out = Path(tmp) / f"round{round_}_variant{i}"
                 cmd = [sys.executable, "-m", "pointact.cli.main", "train", args.experiment,
                        f"--data.root={args.root}", f"--vlm_cache_dir={args.vlm_cache}", f"--output_dir={out}",

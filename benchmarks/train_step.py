@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import itertools
 import json
 import logging
 import os
@@ -135,12 +136,12 @@ def demo_store_case(store: Path, vlm_cache: Path | None, batches: int = 8, exper
     from pointact.train.trainer import Trainer
 
     cfg = get_config(experiment)
+    threads = compute_threads(cfg.num_workers, None)  # as the experiment's trainer runs (its worker beside it)
     out = Path(tempfile.mkdtemp(prefix="pointact-train-step-"))
     atexit.register(shutil.rmtree, out, True)
-    cfg = dataclasses.replace(
+    cfg = dataclasses.replace(  # the batches built here (no worker), nothing logged
         cfg, data=dataclasses.replace(cfg.data, root=str(store)), output_dir=str(out), logger="none", num_workers=0,
         vlm_cache_dir=None if vlm_cache is None else str(vlm_cache), steps=10**6)
-    threads = compute_threads(get_config(experiment).num_workers, None)
     trainer = Trainer(cfg, progress=False)
     real = [next(trainer.batches) for _ in range(batches)]
     points = [int(b["offset"][-1]) for b in real]
@@ -170,7 +171,7 @@ def make_step(policy, batches, optim_cfg):
     optimizer = build_optimizer(policy, optim_cfg)
     policy.train()
     batches = batches if isinstance(batches, list) else [batches]
-    position = iter(range(10**9))
+    position = itertools.count()
 
     def step():
         loss, _ = policy(batches[next(position) % len(batches)])

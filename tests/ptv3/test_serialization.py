@@ -118,7 +118,8 @@ def test_lookup_tables_give_the_bit_loops_keys() -> None:
     g = (torch.rand(4000, 3, generator=gen) * (1 << depth)[:, None]).long()
     g[:8] = (1 << depth[:8, None]) - 1  # the far corner of each cube
     assert torch.equal(hilbert_encode(g, depth, top), ser._hilbert_loop(g, depth, top))
-    assert ("hilbert", top, "cpu") in ser._TABLES, "the table path was not taken"
+    table = ser._TABLES.get(("hilbert", "cpu"))
+    assert table is not None and table.numel() == (8 ** (top + 1) - 1) // 7, "the table path was not taken"
     for d in (1, 5):
         cube = _cube(d)
         assert torch.equal(hilbert_encode(cube, d), ser._hilbert_loop(cube, torch.full((len(cube),), d), d))

@@ -42,7 +42,7 @@ _SPREAD_MASKS = (
 #: 0.3M cells, 0.08 s); deeper curves run the bit loop.
 HILBERT_TABLE_MAX_DEPTH = 7
 
-_TABLES: dict[tuple[str, int, str], Tensor] = {}  # (curve, depth, device) -> key table
+_TABLES: dict[tuple[str, str], Tensor] = {}  # (table, device) -> the table
 
 
 def _spread_bits(v: Tensor) -> Tensor:
@@ -55,7 +55,7 @@ def _spread_bits(v: Tensor) -> Tensor:
 
 def _spread_table(device: torch.device) -> Tensor:
     """``_spread_bits`` of every 16-bit value, ``(2**16,) int64``, cached per device."""
-    key = ("spread", MAX_DEPTH, str(device))
+    key = ("spread", str(device))
     if key not in _TABLES:
         _TABLES[key] = _spread_bits(torch.arange(1 << MAX_DEPTH, device=device))
     return _TABLES[key]
@@ -114,18 +114,23 @@ def hilbert_encode(grid_coord: Tensor, depth: Tensor | int, max_depth: int | Non
 
 
 def _hilbert_table(max_depth: int, device: torch.device) -> Tensor:
-    """Keys of every cell of the curves of depth 0..``max_depth``, concatenated: the key of cell
-    ``(x, y, z)`` on the depth-``d`` curve is at ``8**0 + ... + 8**(d-1) + (x << 2d | y << d | z)``.
-    Computed by :func:`_hilbert_loop` (so the keys are its keys), cached per depth and device."""
-    key = ("hilbert", max_depth, str(device))
-    if key not in _TABLES:
-        parts = []
-        for d in range(max_depth + 1):
+    """Keys of every cell of the curves of depth 0..``max_depth`` (at least), concatenated: the key
+    of cell ``(x, y, z)`` on the depth-``d`` curve is at ``8**0 + ... + 8**(d-1) + (x << 2d | y << d | z)``.
+    Computed by :func:`_hilbert_loop` (so the keys are its keys). A shallower table is a prefix of a
+    deeper one, so one table per device is kept and extended when a deeper curve comes."""
+    key = ("hilbert", str(device))
+    table = _TABLES.get(key, torch.zeros(0, dtype=torch.long, device=device))
+    built = 0  # depths the table holds: 8**0 + ... + 8**(built-1) cells
+    while table.numel() > ((1 << (3 * built)) - 1) // 7:
+        built += 1
+    if built <= max_depth:
+        parts = [table]
+        for d in range(built, max_depth + 1):
             r = torch.arange(1 << d, device=device)
             cells = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
             parts.append(_hilbert_loop(cells, torch.full((len(cells),), d, device=device), d))
-        _TABLES[key] = torch.cat(parts)
-    return _TABLES[key]
+        table = _TABLES[key] = torch.cat(parts)
+    return table
 
 
 def _hilbert_loop(g: Tensor, depth_t: Tensor, max_depth: int) -> Tensor:
