@@ -387,7 +387,7 @@ def metaworld_demo_keyframe() -> TrainConfig:
     """The ``pointact demo --head classification`` training run.
 
     The same small PointACT, clouds and tiny offline VLM as :func:`metaworld_demo`, with the
-    point-anchored classification head (DESIGN.md §2: a score per cloud point, per-axis offset
+    point-anchored classification head (docs/architecture.md, "Heads": a score per cloud point, per-axis offset
     bins of 1 cm, Euler bins, gripper) predicting the next keyframe pose
     (``extra/keyframe_pose`` of the collected store, :mod:`pointact.envs.keyframes`) from every frame
     before the episode's last keyframe. A keypoint executor (:mod:`pointact.envs.executor`) turns the

@@ -19,7 +19,7 @@ __all__ = ["ClassificationConfig", "PointACTConfig"]
 
 @dataclass
 class ClassificationConfig(JsonConfig):
-    """Point-anchored keypoint classification (DESIGN.md §2).
+    """Point-anchored keypoint classification (docs/architecture.md, "Heads").
 
     Attributes:
         pos_bins: candidate offsets per point and axis, ``(b - pos_bins/2)·bin_size_m``.

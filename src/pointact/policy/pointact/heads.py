@@ -3,7 +3,7 @@
 Both heads read the final action tokens of an action expert. The classification head also reads
 the final per-point features (packed ``(N_total, C)`` + ``offset (B,)``).
 
-Point-anchored classification (DESIGN.md §2): every point ``p`` of a sample, with feature ``f_p``
+Point-anchored classification (docs/architecture.md, "Heads"): every point ``p`` of a sample, with feature ``f_p``
 concatenated with the chunk-step token ``t_h``, predicts per axis ``a`` logits over ``pos_bins``
 candidate positions ``p_a + (b - pos_bins/2)·bin_size_m``. Per sample, chunk step and axis one
 softmax runs over all (point, bin) pairs of that sample (a packed segment softmax). The target puts
