@@ -1,4 +1,4 @@
-"""The implementations before issue 15 (commit 6a69752), kept for the before/after benchmarks only.
+"""The baseline implementations (the code of commit 6a69752), kept for the before/after benchmarks only.
 
 ``with baseline():`` swaps them into :mod:`pointact.ptv3.sparse_conv` (the submanifold
 convolution's CPU pair path: per-offset gathers, GEMMs and ``index_add_`` under autograd),
@@ -64,7 +64,7 @@ def submconv3d(feat: Tensor, weight: Tensor, neighbors: Tensor, bias: Tensor | N
 
 
 def _no_sparse_labels(*args, **kwargs) -> None:
-    """``heads.sparse_position_labels`` before issue 15: none, so the loss takes the dense labels
+    """``heads.sparse_position_labels`` in the baseline: none, so the loss takes the dense labels
     over all ``pos_bins`` candidates and the KL goes through ``segment_log_softmax`` under autograd."""
     return None
 
@@ -73,11 +73,11 @@ _HEAD_PATCHES = {"pointact.policy.pointact.heads": {"sparse_position_labels": _n
 
 
 def _no_table(grid_coord: Tensor, bits: int) -> bool:
-    """``serialization._in_range`` patched to say no: z-order keys spread bit by bit, as before issue 15."""
+    """``serialization._in_range`` patched to say no: z-order keys spread bit by bit, as in the baseline."""
     return False
 
 
-# before issue 15: the attention of every window with all its queries (no query trim), neighbour
+# the baseline: the attention of every window with all its queries (no query trim), neighbour
 # tables by sorted keys only, the curves' bit loops only
 _PATCHES = {"pointact.ptv3.sparse_conv": {"submconv3d": submconv3d},
             "pointact.ptv3.structure": {"QUERY_TRIM_MIN_SAVING": float("inf"), "NEIGHBOR_DENSE_MAX_CELLS": 0},
@@ -106,12 +106,12 @@ def _patched(patches: dict) -> contextlib.AbstractContextManager:
 
 
 def baseline() -> contextlib.AbstractContextManager:
-    """Run the step with all the pre-issue-15 implementations patched in."""
+    """Run the step with all the baseline implementations patched in."""
     return _patched(_PATCHES)
 
 
 def dense_head() -> contextlib.AbstractContextManager:
-    """Only the classification head's pre-issue-15 loss (dense labels, autograd KL) patched in."""
+    """Only the classification head's baseline loss (dense labels, autograd KL) patched in."""
     return _patched(_HEAD_PATCHES)
 
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One-shot GPU check (issue 15): on a CUDA machine, run the gpu-marked tests, then the PTv3 / policy
+# One-shot GPU check: on a CUDA machine, run the gpu-marked tests, then the PTv3 / policy
 # / serving / VLM benchmarks on CUDA; write gpu_check.json and gpu_check.md under OUT_DIR.
 # Budget: under 8 minutes in all (each step has its own timeout; a failed step is recorded, the
 # others still run; the exit status is non-zero if any step failed).

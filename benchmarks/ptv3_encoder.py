@@ -9,9 +9,9 @@ runs in its own subprocess so the thread count and the peak memory are clean.
 
     .venv/bin/python benchmarks/ptv3_encoder.py                      # full table, JSON to benchmarks/results/
     .venv/bin/python benchmarks/ptv3_encoder.py --batch 1 --threads 2 --modes fwd --repeats 3
-    .venv/bin/python benchmarks/ptv3_encoder.py --compare --repeats 7    # before/after issue 15
+    .venv/bin/python benchmarks/ptv3_encoder.py --compare --repeats 7    # baseline (6a69752) against this checkout
 
-``--compare`` times the pre-issue-15 implementation (``benchmarks/_baseline.py``) and the current
+``--compare`` times the baseline implementation (``benchmarks/_baseline.py``) and the current
 one interleaved in one process on the same model and cloud (fp32, batch 1, one thread by default)
 and prints min / median of each and their ratio: on a shared machine only such ratios are meaningful.
 A second process repeats both under the trainer's glibc malloc policy (``pointact.train.malloc``:
@@ -203,7 +203,7 @@ def _compare_worker(spec: dict) -> dict:
                 with impl(), profile(activities=[ProfilerActivity.CPU]) as prof:
                     step()
                 header = (f"# PTv3 {spec['config']} {mode}, {spec['points']} points, grid {spec['grid_size']}, "
-                          f"{spec['threads']} thread(s) fp32, {name} issue 15, torch.profiler (self CPU), "
+                          f"{spec['threads']} thread(s) fp32, {name} (before = the code of 6a69752), torch.profiler (self CPU), "
                           f"shared machine (load {os.getloadavg()[0]:.1f})\n")
                 table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25)
                 tag = mode.replace("+", "_")
@@ -234,7 +234,7 @@ def _run_compare(args: argparse.Namespace, omp_env: dict) -> dict:
         runs[malloc] = json.loads(proc.stdout.strip().splitlines()[-1])
     row = {**runs["default"], "malloc_keep": runs["keep"], "malloc_mimalloc": runs.get("mimalloc")}
     print(f"PTv3 {args.config}, {args.points} points, grid {args.grid_size} m, {spec['threads']} thread(s), fp32, "
-          f"batch 1, before = pre-issue-15 (benchmarks/_baseline.py), interleaved, {args.repeats} repeats; "
+          f"batch 1, before = the baseline (benchmarks/_baseline.py), interleaved, {args.repeats} repeats; "
           f"'kept': the trainer's glibc malloc policy, 'mi': mimalloc preloaded (pointact.train.malloc), "
           f"each in its own process")
     print(f"{'mode':8} {'before':>13} {'after':>13} {'after kept':>13} {'before kept':>13} {'after mi':>13}   "
@@ -246,7 +246,7 @@ def _run_compare(args: argparse.Namespace, omp_env: dict) -> dict:
         res["ratio_min"] = b["min_ms"] / a["min_ms"]
         res["ratio_median"] = b["median_ms"] / a["median_ms"]
         res["ratio_cpu_min"] = b["cpu_min_ms"] / a["cpu_min_ms"]
-        res["ratio_kept_min"] = b["min_ms"] / ka["min_ms"]  # as a glibc trainer runs it vs the pre-issue-15 code
+        res["ratio_kept_min"] = b["min_ms"] / ka["min_ms"]  # as a glibc trainer runs it vs the baseline code
         res["ratio_kept_kept_min"] = kb["min_ms"] / ka["min_ms"]  # the code alone, both with the malloc policy
         mi = runs["mimalloc"]["results"][mode]["after"] if "mimalloc" in runs else None
         if mi is not None:
@@ -287,7 +287,7 @@ def main() -> int:
                         help="passive: OMP_WAIT_POLICY=PASSIVE, GOMP_SPINCOUNT=0 (shared machines)")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "ptv3_encoder.json")
     parser.add_argument("--compare", action="store_true",
-                        help="before/after issue 15 in one process (fp32, batch 1, first --threads value)")
+                        help="the baseline (6a69752) against this checkout in one process (fp32, batch 1, first --threads value)")
     parser.add_argument("--profile", type=Path, default=None,
                         help="with --compare: write torch.profiler tables of one step of each to this directory")
     parser.add_argument("--worker", help=argparse.SUPPRESS)

@@ -1,4 +1,4 @@
-"""How far PTv3's CPU step is from this machine's arithmetic floor (issue 15's PTv3 targets).
+"""How far PTv3's CPU step is from this machine's arithmetic floor (how much a faster implementation could still gain).
 
 For PTv3 Large on the 4096-point tabletop cloud of ``ptv3_encoder.py`` (grid 0.01, fp32, one
 thread, the trainer's malloc policy) this measures, in one process:

@@ -1,4 +1,4 @@
-"""The whole trainer before / after issue 15: ``pointact train`` of the demo experiment on a collected
+"""The whole trainer, baseline against this checkout: ``pointact train`` of the demo experiment on a collected
 store, the code of a git revision against this checkout, in alternating child processes.
 
 ``benchmarks/train_step.py`` times the model's step on replayed batches; this times what a user

@@ -1,4 +1,4 @@
-"""Training-step throughput before / after issue 15, measured interleaved in one process.
+"""Training-step throughput, the baseline (``_baseline.py``) against the current code, interleaved in one process.
 
 Cases (``--cases``):
 
@@ -13,12 +13,12 @@ Cases (``--cases``):
 - ``demo_warm``: the ``demo`` step as the trainer runs it after the first pass over the data, when
   its one data worker serves every sample from the frame cache and the trainer computes on the
   worker's core too (:func:`pointact.train.threads.warm_cache_threads`: 2 threads on 2 cores);
-  "before" keeps the pre-issue-15 single compute thread;
+  "before" keeps the baseline's single compute thread;
 - ``small4k``: PointACT-S on one 4096-point tabletop cloud with precomputed VLM tokens of the 3B
   width (113 x 2048), fp32, ``--threads`` threads (default 2).
 
 A step is what the trainer does per optimiser step: forward, backward, gradient clipping and the
-AdamW step. "before" runs the pre-issue-15 implementations (``benchmarks/_baseline.py``), "after"
+AdamW step. "before" runs the baseline implementations (``benchmarks/_baseline.py``), "after"
 the current code (fused AdamW where the trainer fuses it; "before": torch's per-tensor AdamW loop),
 each on the same batch of a round (``--store``: real batches of the demo's trainer, taken in turn),
 alternating on the same policy and batch, ``--repeats`` rounds after a warm-up;
@@ -28,7 +28,7 @@ ratios from one run mean something. ``--profile DIR`` also writes ``torch.profil
 
 ``--allocators``: the same cases under each memory allocator (:mod:`pointact.train.malloc`), one
 child process per case and allocator (an allocator is process-wide), alternating over
-``--rounds``: glibc's defaults (how the pre-issue-15 trainer ran), glibc with the trainer's mallopt
+``--rounds``: glibc's defaults (how the baseline trainer ran), glibc with the trainer's mallopt
 settings, and mimalloc preloaded as the ``pointact`` command runs (``MIMALLOC_PURGE_DELAY=-1``). The
 table gives each one's before / after step (min over rounds of the min, median of the medians) and
 the ratio of every cell to "before under glibc's defaults".
@@ -232,7 +232,7 @@ def run_case(name: str, args: argparse.Namespace) -> dict:
                 for _ in range(3):
                     step()
             table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=30)
-            header = (f"# {name} training step ({info}), {impl_name} issue 15, 3 steps, torch.profiler "
+            header = (f"# {name} training step ({info}), {impl_name} (before = the code of 6a69752), 3 steps, torch.profiler "
                       f"(self CPU), shared machine (load {os.getloadavg()[0]:.1f})\n")
             (args.profile / f"train_step_{name}_{impl_name}.txt").write_text(header + table + "\n")
     return row
