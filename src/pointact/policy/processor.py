@@ -180,7 +180,7 @@ class ProcessorConfig(JsonConfig):
             )
 
     def cloud_config(self) -> PointCloudConfig:
-        """The cloud recipe with its cameras resolved to :attr:`depth_cameras` (what :func:`make_point_cloud` runs)."""
+        """The cloud recipe with its cameras resolved to :attr:`depth_cameras` (what :func:`~pointact.geometry.make_point_cloud` runs)."""
         if not self.use_points:
             raise ValueError("this processor builds no point cloud (use_points is False)")
         return dataclasses.replace(self.point_cloud, cameras=self.depth_cameras)

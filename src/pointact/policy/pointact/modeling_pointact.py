@@ -68,7 +68,7 @@ class _WindowLayout:
         mask: (P, 1, 1, W+T) bool SDPA key mask (in ``index``'s window order), or None when no window
             is padded.
         slot_patch / slot_pos: (N,) int64 window and position that write each point's output.
-        output_rows: with the layout's query trim (``index`` then in :class:`QueryTrim`'s order),
+        output_rows: with the layout's query trim (``index`` then in :class:`~pointact.ptv3.structure.QueryTrim`'s order),
             (N,) row of each point's output in the packed attention rows; else None.
     """
 
