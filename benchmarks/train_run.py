@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-BEFORE_ISSUE_15 = "6a69752"
+BASELINE_COMMIT = "6a69752"
 
 
 def _unpack(rev: str, into: Path) -> Path:
@@ -80,7 +80,7 @@ def main() -> int:
     parser.add_argument("--root", required=True, help="the collected store (e.g. outputs/demo/episodes)")
     parser.add_argument("--vlm-cache", required=True, help="its VLM feature cache (e.g. outputs/demo/vlm_cache)")
     parser.add_argument("--experiment", default="metaworld_demo")
-    parser.add_argument("--before", default=BEFORE_ISSUE_15, help="git revision of 'before'")
+    parser.add_argument("--before", default=BASELINE_COMMIT, help="git revision of 'before'")
     parser.add_argument("--every", type=int, default=5, help="train on every k-th episode")
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--rounds", type=int, default=2)
