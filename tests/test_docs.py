@@ -145,10 +145,11 @@ def _references(text: str) -> set[str]:
     return {m.rstrip(".") for m in _DOTTED.findall(text)} - NOT_MODULES
 
 
-def _all_texts() -> list[tuple[str, str]]:
+@cache
+def _all_texts() -> tuple[tuple[str, str], ...]:
     texts = [(str(p.relative_to(ROOT)), _text_of_python(p)) for p in _python_files()]
     texts += [(name, (ROOT / name).read_text(encoding="utf-8")) for name in MARKDOWN]
-    return texts
+    return tuple(texts)
 
 
 def test_markdown_relative_links_resolve():
