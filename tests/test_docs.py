@@ -1,6 +1,6 @@
 """The project's text points at things that exist.
 
-Three checks, all static (no imports of the project, so they run in well under a second):
+Four checks, all static (the project is parsed, never imported, so they take a few seconds at most):
 
 - every relative link of the Markdown files (README, ``docs/``, the rooms' READMEs) names a file or
   folder of the repository;
