@@ -363,13 +363,13 @@ def test_frame_cache_holds_all_estimates_from_the_frames_cached_size(tiny_store)
     probe = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=64), train=True)
     for i in range(len(probe)):
         probe[i]
-    per_frame_mb = probe._cache_bytes / len(probe._cache) / 2**20
+    per_frame_mb = probe.frame_cache.nbytes / len(probe.frame_cache.entries) / 2**20
     total_mb = per_frame_mb * len(probe)
     fits = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=1.5 * total_mb), train=True)
     tight = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=0.9 * total_mb), train=True)
     off = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=0), train=True)
     assert fits.frame_cache_holds_all() and not tight.frame_cache_holds_all() and not off.frame_cache_holds_all()
-    assert fits._cache == {}  # probing caches nothing
+    assert fits.frame_cache.entries == {}  # probing caches nothing
 
 
 def test_frame_cache_keeps_samples_and_skips_the_store(tiny_store):
@@ -378,7 +378,7 @@ def test_frame_cache_keeps_samples_and_skips_the_store(tiny_store):
     assert plain._prefix is None and [type(t).__name__ for t in cached._prefix.transforms] == [
         "StoredDepth", "VoxelizeCloud", "SelectImages", "DropKeys"]
     first = [cached[i] for i in range(len(cached))]
-    assert len(cached._cache) == len(cached) and cached._cache_bytes > 0
+    assert len(cached.frame_cache.entries) == len(cached) and cached.frame_cache.nbytes > 0
     for epoch in (0, 1):
         cached.set_epoch(epoch)
         plain.set_epoch(epoch)
@@ -400,13 +400,13 @@ def test_frame_cache_keeps_samples_and_skips_the_store(tiny_store):
     # a worker process starts with an empty cache, not a pickled copy of the parent's
     import pickle
 
-    assert pickle.loads(pickle.dumps(make_dataset(_cfg(tiny_store), train=True)))._cache == {}
+    assert pickle.loads(pickle.dumps(make_dataset(_cfg(tiny_store), train=True))).frame_cache.entries == {}
     # the cap: a tiny cache holds what fits and serves the rest from the store
     capped = make_dataset(dataclasses.replace(_cfg(tiny_store), frame_cache_mb=1e-3), train=True)
     capped.set_epoch(3)
     for i in range(len(capped)):
         _same_sample(plain[i], capped[i])
-    assert capped._cache_bytes <= 1e-3 * 2**20 and len(capped._cache) < len(capped)
+    assert capped.frame_cache.nbytes <= 1e-3 * 2**20 and len(capped.frame_cache.entries) < len(capped)
     with pytest.raises(ValueError, match="frame_cache_mb must be >= 0"):
         dataclasses.replace(_cfg(tiny_store), frame_cache_mb=-1)
 
@@ -452,7 +452,7 @@ def test_frame_cache_export_hands_the_full_cache_to_another_process(tiny_store, 
     assert not (tmp_path / "capped.pkl").exists()
     unwritable = make_dataset(cfg, train=True)  # a failed write costs a warning, not the sample
     unwritable.export_frame_cache_to(tmp_path / "missing" / "frames.pkl")
-    with caplog.at_level(logging.WARNING, logger="pointact.data.datasets"):
+    with caplog.at_level(logging.WARNING, logger="pointact.data.frame_cache"):
         for i in range(len(unwritable)):
             unwritable[i]
     assert "could not export the frame cache" in caplog.text and not (tmp_path / "missing").exists()

@@ -86,7 +86,8 @@ def test_trainer_takes_the_worker_core_once_its_cache_is_warm(tmp_path, monkeypa
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
     torch.set_num_threads(2)
     trainer = _trainer(tmp_path / "a")
-    assert (trainer.threads, trainer.warm_step, trainer.warm_threads) == (1, 6, 2)
+    cpu = trainer.cpu_tuning
+    assert (cpu.threads, cpu.warm_step, cpu.warm_threads) == (1, 6, 2)
     seen = []
     for step in range(8):
         trainer.step(step)
@@ -99,7 +100,7 @@ def test_trainer_takes_the_worker_core_once_its_cache_is_warm(tmp_path, monkeypa
     first.run()  # 10 steps, checkpoints at 5 and 10
     torch.set_num_threads(2)
     resumed = _trainer(tmp_path / "b", resume=True, steps=12)
-    assert resumed.start_step == 10 and resumed.threads == 2 and torch.get_num_threads() == 2
+    assert resumed.start_step == 10 and resumed.cpu_tuning.threads == 2 and torch.get_num_threads() == 2
 
 
 @pytest.mark.parametrize("kw", [{"holds": False}, {"num_threads": 1}, {"num_workers": 2}])
@@ -109,7 +110,8 @@ def test_no_switch_without_a_warm_single_worker_cache(tmp_path, monkeypatch, res
     torch.set_num_threads(4)
     holds = kw.pop("holds", True)
     trainer = _trainer(tmp_path, holds=holds, **kw)
-    assert trainer.warm_step is None and trainer.warm_threads == trainer.threads
+    cpu = trainer.cpu_tuning
+    assert cpu.warm_step is None and cpu.warm_threads == cpu.threads
 
 
 def test_warm_threads_keep_the_users_ceiling(monkeypatch) -> None:
@@ -131,6 +133,7 @@ def test_worker_hands_its_warm_cache_to_the_trainer(tmp_path, monkeypatch, resto
     """One worker on 2 cores with a real store: after the first pass the batches are built in the training
     process from the cache the worker exported, the worker stops, and the batches and losses are the ones
     the worker would have given (the model's RNG stream is untouched by the new loader)."""
+    from pointact.train.cpu_tuning import CpuTuning
     from pointact.train.trainer import Trainer
     from tests.train._store import tiny_pointact_config, write_tiny_store
 
@@ -144,9 +147,9 @@ def test_worker_hands_its_warm_cache_to_the_trainer(tmp_path, monkeypatch, resto
                                    ckpt_every=100, vlm_cache_dir=str(tmp_path / "vlm"))
         with monkeypatch.context() as patch:
             if not handoff:  # the worker keeps building the batches from its cache (as before the handoff)
-                patch.setattr(Trainer, "_prepare_cache_handoff", lambda self, dataset: None)
+                patch.setattr(CpuTuning, "_prepare_cache_handoff", lambda self, dataset: None)
             trainer = Trainer(cfg, progress=False)
-        handoff_dir = trainer.cache_handoff.parent if handoff else None
+        handoff_dir = trainer.cpu_tuning.cache_handoff.parent if handoff else None
         batches = _record_batches(trainer.model)
         losses, workers = [], []
         for step in range(cfg.steps):
@@ -155,13 +158,13 @@ def test_worker_hands_its_warm_cache_to_the_trainer(tmp_path, monkeypatch, resto
             trainer.window.reset()
             workers.append(trainer.loader_workers)
         expected = [1] * 5 + ([0] * 4 if handoff else [1] * 4)  # from the warm step (5) on, when handed off
-        assert workers == expected and trainer.warm_step == 5
-        assert trainer.cache_handoff is None and (handoff_dir is None or not handoff_dir.exists())  # removed
+        assert workers == expected and trainer.cpu_tuning.warm_step == 5
+        assert trainer.cpu_tuning.cache_handoff is None and (handoff_dir is None or not handoff_dir.exists())  # removed
         return trainer, losses, batches
 
     worker_run, worker_losses, worker_batches = run("worker", handoff=False)
     handed_run, handed_losses, handed_batches = run("handed", handoff=True)
-    assert handed_run.dataset._cache and len(handed_run.dataset._cache) == 18  # the worker's, adopted
+    assert len(handed_run.dataset.frame_cache.entries) == 18  # the worker's, adopted
     assert len(worker_batches) == len(handed_batches) == 9
     for a, b in zip(worker_batches, handed_batches, strict=True):
         assert a.keys() == b.keys()

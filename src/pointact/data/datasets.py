@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
-import pickle
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +22,7 @@ import torch
 from torch.utils.data import Dataset
 
 from pointact.data.config import DataConfig
+from pointact.data.frame_cache import FrameCache, copy_arrays, nbytes
 from pointact.data.store import EpisodeStore
 from pointact.data.transforms import Compose, Transform
 from pointact.policy.normalize import NormStats, compute_norm_stats
@@ -53,36 +52,15 @@ def _episode_indices(store: EpisodeStore, episodes: Sequence[int] | None) -> np.
     return eps
 
 
-def _copy_arrays(x: Any) -> Any:
-    """``x`` with every numpy array copied (dicts, lists and tuples walked): a cached sample is never
-    handed out to transforms that might write into it."""
-    if isinstance(x, np.ndarray):
-        return x.copy()
-    if isinstance(x, dict):
-        return {k: _copy_arrays(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return type(x)(_copy_arrays(v) for v in x)
-    return x
-
-
-def _nbytes(x: Any) -> int:
-    if isinstance(x, np.ndarray):
-        return x.nbytes
-    if isinstance(x, dict):
-        return sum(_nbytes(v) for v in x.values())
-    if isinstance(x, list | tuple):
-        return sum(_nbytes(v) for v in x)
-    return 64
-
-
 class _StoreDataset(Dataset):
     """Shared plumbing: store, episode subset, per-sample rng, transforms, the per-frame cache.
 
     ``frame_cache_mb`` > 0 keeps, per store frame, what the leading transforms that draw no
     randomness make of it (:meth:`pointact.data.transforms.Compose.split_deterministic`: reading
-    the frame, the voxelized cloud, the VLM views) until the cache holds that many MB; later
-    epochs then skip the store read and the back-projection. Samples are the same with and
-    without it (tested); each DataLoader worker process has its own.
+    the frame, the voxelized cloud, the VLM views) until the cache holds that many MB
+    (:class:`~pointact.data.frame_cache.FrameCache`); later epochs then skip the store read and the
+    back-projection. Samples are the same with and without it (tested); each DataLoader worker
+    process has its own.
     """
 
     def __init__(self, store, transforms: Transform | None, episodes: Sequence[int] | None, seed: int | None,
@@ -102,59 +80,31 @@ class _StoreDataset(Dataset):
             prefix, rest = transforms.split_deterministic()
             if prefix.transforms:
                 self._prefix, self._rest = prefix, rest
-        self._cache: dict[int, dict] = {}
-        self._cache_bytes = 0
-        self.frame_cache_export: Path | None = None  # see export_frame_cache_to
-        self._exported = False
-
-    def __getstate__(self) -> dict:
-        state = dict(self.__dict__)  # workers start with an empty cache (not a pickled copy)
-        state["_cache"], state["_cache_bytes"] = {}, 0
-        return state
+        self.frame_cache = FrameCache(self.frame_cache_mb)
 
     def _frame(self, g: int) -> dict:
         """Store frame ``g`` after the cacheable prefix of the transforms (from the cache when there)."""
         if self._prefix is None:
             return self.store.get_frame(g)
-        hit = self._cache.get(g)
+        hit = self.frame_cache.get(g)
         if hit is not None:
-            return _copy_arrays(hit)
+            return hit
         sample = self._prefix(self.store.get_frame(g), None)
-        size = _nbytes(sample)
-        if self._cache_bytes + size <= self.frame_cache_mb * 2**20:
-            self._cache[g] = sample
-            self._cache_bytes += size
-            if self.frame_cache_export is not None and not self._exported:
-                self._export_when_full()
-            return _copy_arrays(sample)
+        if self.frame_cache.add(g, sample):
+            if self.frame_cache.export_pending:
+                self.frame_cache.export_if_full(self._distinct_frames())
+            return copy_arrays(sample)
         return sample
 
     def export_frame_cache_to(self, path: str | os.PathLike | None) -> None:
-        """Have the process whose cache first holds every frame the samples read write it to ``path``.
+        """Have the process whose cache first holds every frame the samples read write it to ``path``
+        (:meth:`FrameCache.export_to <pointact.data.frame_cache.FrameCache.export_to>`; ``None`` turns it off).
 
         How a DataLoader worker hands its warm cache to the training process (which then builds the
-        batches itself, :meth:`adopt_frame_cache`, and the worker's core computes): one pickle,
-        written under a temporary name and renamed, so the file is whole once it exists. Set it
-        before the workers start (they inherit it); ``None`` turns it off.
+        batches itself, :meth:`adopt_frame_cache`, and the worker's core computes). Set it before the
+        workers start (they inherit it).
         """
-        self.frame_cache_export = None if path is None else Path(path)
-        self._exported = False
-
-    def _export_when_full(self) -> None:
-        frames = self._distinct_frames()
-        if len(self._cache) < len(frames) or not all(int(g) in self._cache for g in frames):
-            return
-        path = self.frame_cache_export
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        self._exported = True  # once, written or not
-        try:
-            with open(tmp, "wb") as f:
-                pickle.dump({"frames": frames, "cache": self._cache, "bytes": self._cache_bytes}, f, protocol=5)
-            os.replace(tmp, path)
-        except OSError as exc:  # a full or missing temp dir: the samples keep coming from this process
-            tmp.unlink(missing_ok=True)
-            logger.warning("could not export the frame cache to %s (%s); this process keeps serving the samples",
-                           path, exc)
+        self.frame_cache.export_to(path)
 
     def _distinct_frames(self) -> np.ndarray:
         """The store frames the samples read, sorted, once (``frames`` is set by the subclass)."""
@@ -167,11 +117,7 @@ class _StoreDataset(Dataset):
 
         Replaces this process's own cache; refuses a file written for other frames.
         """
-        with open(path, "rb") as f:
-            exported = pickle.load(f)
-        if not np.array_equal(exported["frames"], self._distinct_frames()):
-            raise ValueError(f"{path} holds the frame cache of another dataset (other frames); export it from this one")
-        self._cache, self._cache_bytes = exported["cache"], exported["bytes"]
+        self.frame_cache.adopt(path, self._distinct_frames())
 
     def frame_cache_holds_all(self, probes: int = 16, margin: float = 1.25) -> bool:
         """Whether the per-frame cache is estimated to hold every frame the samples read.
@@ -184,8 +130,8 @@ class _StoreDataset(Dataset):
         if self._prefix is None or len(frames) == 0:
             return False
         picks = frames[np.linspace(0, len(frames) - 1, min(probes, len(frames))).astype(np.int64)]
-        mean = float(np.mean([_nbytes(self._prefix(self.store.get_frame(int(g)), None)) for g in picks]))
-        return margin * mean * len(frames) <= self.frame_cache_mb * 2**20
+        mean = float(np.mean([nbytes(self._prefix(self.store.get_frame(int(g)), None)) for g in picks]))
+        return self.frame_cache.fits(margin * mean * len(frames))
 
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation randomness of a seeded dataset (call once per epoch)."""

@@ -29,12 +29,9 @@ import datetime
 import logging
 import math
 import random
-import shutil
 import signal
-import tempfile
 import threading
 import time
-import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,12 +55,11 @@ from pointact.train.checkpoint import (
     write_checkpoint,
 )
 from pointact.train.config import TrainConfig, config_fingerprint, diff_dicts
+from pointact.train.cpu_tuning import CpuTuning
 from pointact.train.loggers import make_logger
-from pointact.train.malloc import describe_allocator, keep_freed_memory
 from pointact.train.optim import build_optimizer, lr_at
 from pointact.train.protocol import TrainablePolicy, check_trainable_policy
 from pointact.train.sampler import GlobalBatchSampler, PositionSeededDataset
-from pointact.train.threads import apply_thread_policy, warm_cache_threads
 
 log = logging.getLogger(__name__)
 
@@ -255,10 +251,7 @@ class Trainer:
         self.rank, self.world = acc.process_index, acc.num_processes
         self.is_main, self.device = acc.is_main_process, acc.device
         self.micro_batch_size = cfg.per_process_batch_size(self.world)  # refuses an indivisible global batch first
-        self.initial_threads = torch.get_num_threads()
-        self.threads = apply_thread_policy(cfg.num_workers, cfg.num_threads)  # cores left after the data workers
-        keep_freed_memory()  # glibc: no page faults for the buffers every step frees and allocates again
-        log.info(describe_allocator())  # mimalloc when the `pointact` command preloaded it
+        self.cpu_tuning = CpuTuning(cfg, world=self.world, is_main=self.is_main)  # threads, allocator
         self.run_dir = cfg.run_dir
         self.ckpt_root = self.run_dir / "checkpoints"
         self.cfg_dict = cfg.to_dict()
@@ -278,11 +271,9 @@ class Trainer:
         self.policy = self._build_policy(policy, dataset, stats)
         self.model, self.optimizer = acc.prepare(self.policy, self._build_optimizer())
         self.dataset, self.collate_fn = dataset, collate_fn
-        self.warm_step, self.warm_threads = self._cache_warm_point(dataset)
-        self.cache_handoff = self._prepare_cache_handoff(dataset)
+        self.cpu_tuning.plan(dataset)  # the warm step and the frame-cache handoff, before the worker starts
         self._build_batches(self.start_step, cfg.num_workers)
-        if self.warm_step is not None and self.start_step >= self.warm_step:
-            self._take_worker_cores()
+        self.cpu_tuning.start_at(self.start_step)
         self._seed_model_rng()
         self._build_reporting()
 
@@ -389,55 +380,10 @@ class Trainer:
         self.batches: Iterator = iter(loader)
         self.loader_workers = num_workers
 
-    def _cache_warm_point(self, dataset: Any) -> tuple[int | None, int]:
-        """``(step, threads)``: from ``step`` on, the one data worker serves every sample from its frame
-        cache and the trainer computes on ``threads`` instead; ``(None, threads now)`` when that never holds.
-
-        Only for one process with one worker and no ``num_threads`` (with more workers each sees a
-        random part of an epoch's frames, so their caches fill over many epochs) and a dataset whose
-        cache is estimated to hold all its frames; the step is the first after one pass over the data.
-        The thread count is a function of the step, so a resumed run computes as the uninterrupted one.
-        """
-        cfg = self.cfg
-        holds_all = getattr(dataset, "frame_cache_holds_all", None)
-        if cfg.num_threads is not None or cfg.num_workers != 1 or self.world != 1 or holds_all is None:
-            return None, self.threads
-        threads = warm_cache_threads(self.initial_threads)
-        if threads <= self.threads or not holds_all():
-            return None, self.threads
-        return math.ceil(len(dataset) / cfg.global_batch_size), threads
-
-    def _take_worker_cores(self) -> None:
-        torch.set_num_threads(self.warm_threads)
-        if self.is_main:
-            log.info("the data worker's frame cache holds every frame: %d -> %d torch compute threads",
-                     self.threads, self.warm_threads)
-        self.threads = self.warm_threads
-
-    def _prepare_cache_handoff(self, dataset: Any) -> Path | None:
-        """Where the data worker writes its frame cache once it holds every frame, when the warm point
-        applies and the dataset can export it (``export_frame_cache_to``); else None.
-
-        Why: even reading every sample from its cache, a worker process beside two compute threads on
-        two cores slows the step more than building the batch here does (the demo's steps after the
-        first pass: 221 ms with the worker, 174 ms built in the training process, measured).
-        """
-        if self.warm_step is None or not hasattr(dataset, "export_frame_cache_to"):
-            return None
-        tmp = Path(tempfile.mkdtemp(prefix="pointact-frame-cache-"))
-        self._handoff_cleanup = weakref.finalize(self, shutil.rmtree, tmp, True)
-        path = tmp / "frames.pkl"
-        dataset.export_frame_cache_to(path)  # before the worker starts: it inherits the setting
-        return path
-
     def _build_batches_here(self, step: int) -> None:
-        """From ``step`` on, build the batches in this process from the worker's exported frame cache
-        (the same batches: the data order and every sample's randomness are functions of the step)
-        and stop the worker."""
-        path, self.cache_handoff = self.cache_handoff, None
-        self.dataset.export_frame_cache_to(None)
-        self.dataset.adopt_frame_cache(path)
-        self._handoff_cleanup()
+        """From ``step`` on, build the batches in this process (the dataset serves every frame from the
+        cache it adopted; the same batches: the data order and every sample's randomness are functions
+        of the step) and stop the worker."""
         worker_batches = self.batches
         with torch.random.fork_rng(devices=[]):  # a new loader draws its base seed: keep the model's RNG stream
             self._build_batches(step, num_workers=0)
@@ -527,9 +473,7 @@ class Trainer:
         Reads nothing back from the device: the metrics go into the window as tensors.
         """
         cfg, acc = self.cfg, self.accelerator
-        if step == self.warm_step:
-            self._take_worker_cores()
-        if self.cache_handoff is not None and step >= self.warm_step and self.cache_handoff.exists():
+        if self.cpu_tuning.before_step(step):  # the worker's frame cache moved into this process
             self._build_batches_here(step)
         lr = lr_at(step, cfg.optim, cfg.schedule, cfg.steps)
         for group in self.optimizer.param_groups:
