@@ -142,16 +142,51 @@ def init_from_checkpoint(
     Raises:
         InitFromError: not a checkpoint, another policy type, or an expert that does not fit.
     """
-    from pointact.policy.base import CONFIG_NAME, VLM_PREFIX, WEIGHTS_NAME, read_checkpoint_weights
+    from pointact.policy.base import VLM_PREFIX, read_checkpoint_weights
 
     d = Path(directory)
+    src_cfg = _read_source_config(d)
+    dst_cfg = policy.config.to_dict()
+    groups = _embodiment_groups(d, src_cfg, dst_cfg, reinit)
+    diffs, vlm_src, vlm_dst = _expert_config_diffs(src_cfg, dst_cfg)
+    try:
+        sd = read_checkpoint_weights(d)
+    except ValueError as exc:
+        raise InitFromError(f"--init_from {d}: {exc}") from exc
+    own = policy.state_dict()
+    frozen_vlm = VLM_PREFIX if getattr(policy, "vlm_frozen", False) else None  # its tensors are not copied
+    _check_expert_fits(d, diffs, own, sd, groups, frozen_vlm)
+    decisions = _decide_groups(d, src_cfg, dst_cfg, groups, own, sd, train_config, reinit)
+    report, take = _plan_tensors(d, dst_cfg.get("policy_type"), groups, decisions, own, sd, frozen_vlm)
+    if frozen_vlm is not None:
+        report.groups["vlm"] = "frozen, rebuilt from policy.vlm (same model as the checkpoint's)"
+        if vlm_src != vlm_dst:
+            report.notes.append(f"vlm config differs only in {sorted(_FREE_VLM_FIELDS)} fields: "
+                                + "; ".join(diff_dicts(vlm_src, vlm_dst, "policy.vlm")))
+    policy.load_state_dict(take, strict=False)
+    if hasattr(policy, "clear_low_precision_cache"):
+        policy.clear_low_precision_cache()
+    _log_report(d, report, decisions)
+    return report
+
+
+def _read_source_config(d: Path) -> dict[str, Any]:
+    """The checkpoint's ``config.json``; refuses a directory that is not a policy checkpoint."""
+    from pointact.policy.base import CONFIG_NAME, WEIGHTS_NAME
+
     src_cfg = _read_json(d / CONFIG_NAME)
     if src_cfg is None or not (d / WEIGHTS_NAME).is_file():
         raise InitFromError(
             f"--init_from {d}: not a policy checkpoint (needs {CONFIG_NAME} and {WEIGHTS_NAME}); pass a "
             "<run_dir>/checkpoints/<step or last> directory or a save_pretrained one"
         )
-    dst_cfg = policy.config.to_dict()
+    return src_cfg
+
+
+def _embodiment_groups(d: Path, src_cfg: dict[str, Any], dst_cfg: dict[str, Any],
+                       reinit: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
+    """The policy type's embodiment groups (:data:`EMBODIMENT_GROUPS`); refuses another policy type,
+    a type without groups and an unknown ``reinit`` group."""
     src_type, dst_type = src_cfg.get("policy_type"), dst_cfg.get("policy_type")
     if src_type != dst_type:
         raise InitFromError(
@@ -165,8 +200,12 @@ def init_from_checkpoint(
     for name in reinit:
         if name not in groups:
             raise InitFromError(f"init_reinit names unknown group {name!r}; choose from {sorted(groups)}")
+    return groups
 
-    # -- the expert must be the same network (fields that shape it, and the VLM it reads)
+
+def _expert_config_diffs(src_cfg: dict[str, Any], dst_cfg: dict[str, Any]) -> tuple[list[str], Any, Any]:
+    """``(differences, checkpoint vlm config, run vlm config)``: the config fields that shape the expert
+    and the VLM it reads (the free fields left out) that differ between the checkpoint and the run."""
     expert_src = {k: v for k, v in src_cfg.items() if k not in _FREE_FIELDS and k != "vlm"}
     expert_dst = {k: v for k, v in dst_cfg.items() if k not in _FREE_FIELDS and k != "vlm"}
     diffs = diff_dicts(expert_src, expert_dst, "policy")
@@ -176,15 +215,15 @@ def init_from_checkpoint(
                             {k: v for k, v in vlm_dst.items() if k not in _FREE_VLM_FIELDS}, "policy.vlm")
     else:
         diffs += diff_dicts(vlm_src, vlm_dst, "policy.vlm")
+    return diffs, vlm_src, vlm_dst
 
-    try:
-        sd = read_checkpoint_weights(d)
-    except ValueError as exc:
-        raise InitFromError(f"--init_from {d}: {exc}") from exc
-    own = policy.state_dict()
-    skip_vlm = bool(getattr(policy, "vlm_frozen", False))
+
+def _check_expert_fits(d: Path, diffs: list[str], own: dict[str, Any], sd: dict[str, Any],
+                       groups: dict[str, tuple[str, ...]], frozen_vlm_prefix: str | None) -> None:
+    """Refuse an expert whose config differs (``diffs``) or whose tensors are absent or of another shape
+    (the frozen VLM's tensors, under ``frozen_vlm_prefix``, need not be in the checkpoint)."""
     missing = [k for k in own if k not in sd and _group_of(k, groups) == "expert"
-               and not (skip_vlm and k.startswith(VLM_PREFIX))]
+               and not (frozen_vlm_prefix is not None and k.startswith(frozen_vlm_prefix))]
     wrong = [f"{k}: checkpoint {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}"
              for k in own if k in sd and _group_of(k, groups) == "expert" and sd[k].shape != own[k].shape]
     if diffs or missing or wrong:
@@ -199,7 +238,12 @@ def init_from_checkpoint(
             + "\nset these fields as in the checkpoint's config.json (e.g. --policy.ptv3...=...), or train from scratch"
         )
 
-    # -- decide each embodiment group
+
+def _decide_groups(d: Path, src_cfg: dict[str, Any], dst_cfg: dict[str, Any], groups: dict[str, tuple[str, ...]],
+                   own: dict[str, Any], sd: dict[str, Any], train_config: dict[str, Any] | None,
+                   reinit: tuple[str, ...]) -> dict[str, str]:
+    """Group -> ``"kept"`` or why it is re-initialised (its config fields, its data layout, ``reinit``,
+    or its tensors' shapes differ)."""
     decisions: dict[str, str] = {}
     for name in groups:
         reasons = [f"{f}: {src_cfg.get(f)!r} -> {dst_cfg.get(f)!r}" for f in _GROUP_FIELDS[name]
@@ -214,12 +258,19 @@ def init_from_checkpoint(
         if shapes and not reasons:
             reasons.append(f"tensor shapes differ ({shapes[0]})")
         decisions[name] = "; ".join(reasons) if reasons else "kept"
+    return decisions
 
-    report = InitReport(source=str(d.resolve()), policy_type=dst_type)
+
+def _plan_tensors(d: Path, policy_type: str, groups: dict[str, tuple[str, ...]], decisions: dict[str, str],
+                  own: dict[str, Any], sd: dict[str, Any],
+                  frozen_vlm_prefix: str | None) -> tuple[InitReport, dict[str, Any]]:
+    """``(report, tensors to copy)``: every tensor of the new policy kept or re-initialised, every
+    checkpoint tensor without a place dropped (the frozen VLM's tensors are neither: it is rebuilt)."""
+    report = InitReport(source=str(d.resolve()), policy_type=policy_type)
     take = {}
     for key in own:
         group = _group_of(key, groups)
-        if skip_vlm and key.startswith(VLM_PREFIX):
+        if frozen_vlm_prefix is not None and key.startswith(frozen_vlm_prefix):
             continue  # the frozen VLM is rebuilt from config.vlm (same model: checked above)
         if group == "normalisation":
             report.reinitialised[key] = "statistics of the fine-tuning data"
@@ -234,18 +285,13 @@ def init_from_checkpoint(
         elif key not in take and _group_of(key, groups) != "normalisation":
             report.dropped[key] = report.reinitialised[key]
     report.groups = {"expert": "kept", **decisions, "normalisation": "statistics of the fine-tuning data"}
-    if skip_vlm:
-        report.groups["vlm"] = "frozen, rebuilt from policy.vlm (same model as the checkpoint's)"
-        if vlm_src != vlm_dst:
-            report.notes.append(f"vlm config differs only in {sorted(_FREE_VLM_FIELDS)} fields: "
-                                + "; ".join(diff_dicts(vlm_src, vlm_dst, "policy.vlm")))
-    policy.load_state_dict(take, strict=False)
-    if hasattr(policy, "clear_low_precision_cache"):
-        policy.clear_low_precision_cache()
+    return report, take
+
+
+def _log_report(d: Path, report: InitReport, decisions: dict[str, str]) -> None:
     log.info(
         "init_from %s: kept %d tensors (expert%s), re-initialised %d (%s), dropped %d",
         d, len(report.kept), "".join(f" + {g}" for g, v in decisions.items() if v == "kept"),
         len(report.reinitialised), "; ".join(f"{g}: {v}" for g, v in decisions.items() if v != "kept") or "normalisation",
         len(report.dropped),
     )  # fmt: skip
-    return report

@@ -25,6 +25,7 @@ import json
 import logging
 import re
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -157,31 +158,13 @@ def import_libero(
     h5py = _require_h5py()
     from tqdm import tqdm
 
-    from pointact.data.store import EpisodeStore, EpisodeWriter
+    from pointact.data.store import EpisodeWriter
 
-    paths = [Path(p) for p in hdf5_paths]
-    if not paths:
-        raise ValueError("no HDF5 files given; pass LIBERO demonstration files, e.g. libero_spatial/*.hdf5")
-    for p in paths:
-        if not p.is_file():
-            raise FileNotFoundError(f"LIBERO HDF5 file not found: {p}")
-    if max_demos_per_file is not None and max_demos_per_file <= 0:
-        raise ValueError(f"max_demos_per_file must be > 0 (or None), got {max_demos_per_file}")
+    paths = _checked_paths(hdf5_paths, max_demos_per_file)
     dst = Path(dst)
-    done: set[str] = set()
-    if (dst / "zarr.json").exists():
-        done = {json.loads(i or "{}").get("source", "") for i in EpisodeStore(dst).infos}
+    done, filtered = _already_done(dst)
     filtered_path = dst / FILTERED_FILE
-    filtered: list[str] = json.loads(filtered_path.read_text()) if filtered_path.is_file() else []
-    done.update(filtered)
-
-    jobs: list[tuple[Path, str]] = []
-    for p in paths:
-        with h5py.File(p, "r") as f:
-            if "data" not in f:
-                raise ValueError(f"{p} has no 'data' group; is it a LIBERO demonstration file?")
-            keys = demo_keys(f["data"])[:max_demos_per_file]
-        jobs.extend((p, k) for k in keys)
+    jobs = _list_demos(h5py, paths, max_demos_per_file)
 
     counts = {"imported": 0, "skipped": 0, "filtered": 0, "frames": 0}
     writer: EpisodeWriter | None = None
@@ -194,33 +177,15 @@ def import_libero(
             if source in done:
                 counts["skipped"] += 1
                 continue
-            with h5py.File(p, "r") as f:
-                suite_name, task_id, instruction = task_of_file(p, dict(f["data"].attrs), suite)
-                grp = f["data"][key]
-                for k in ("actions", "states"):
-                    if k not in grp:
-                        raise ValueError(f"{p}: data/{key} has no {k!r} dataset (LIBERO schema: actions, states, obs)")
-                actions = np.asarray(grp["actions"], np.float32)
-                states = np.asarray(grp["states"], np.float64)
-                model_xml = _attr_str(grp.attrs.get("model_file", ""))
-            if len(actions) != len(states) or len(states) == 0:
-                raise ValueError(f"{p}: data/{key} has {len(actions)} actions and {len(states)} states; they must match")
-            if env_key != (suite_name, task_id):
+            demo = _read_demo(h5py, p, key, suite)
+            if env_key != (demo.suite, demo.task_id):  # a new task: its simulator
                 if env is not None:
                     env.close()
-                env = LiberoEnv(LiberoEnvConfig(suite=suite_name, task_id=task_id, cameras=cameras,
-                                                image_size=image_size, num_wait_steps=0))
-                env_key = (suite_name, task_id)
-            if use_model_xml and "<mujoco" in model_xml:
-                env.load_model_xml(remap_model_xml(model_xml))
-            sim_dim = env.get_state().shape[0]
-            if states.shape[1] != sim_dim:
-                raise ValueError(
-                    f"{p}: data/{key}/states rows have {states.shape[1]} values, the {env.task_name} simulator "
-                    f"state has {sim_dim}; the file does not belong to this task / LIBERO version"
-                )
-            env.set_state(states[-1], render=False)
-            if not env.check_success():
+                env = _task_env(demo, cameras, image_size)
+                env_key = (demo.suite, demo.task_id)
+            if use_model_xml and "<mujoco" in demo.model_xml:
+                env.load_model_xml(remap_model_xml(demo.model_xml))
+            if not _reaches_goal(env, demo):
                 counts["filtered"] += 1
                 filtered.append(source)
                 dst.mkdir(parents=True, exist_ok=True)
@@ -229,22 +194,9 @@ def import_libero(
                 continue
             if writer is None:
                 writer = EpisodeWriter(dst, libero_store_metadata(cameras, image_size, replayed_from="hdf5 states"))
-            writer.begin_episode(instruction or env.instruction, task=env.task_name, info={
-                "source": source, "suite": suite_name, "task_id": task_id, "file": str(p), "demo": key})
-            # keyframes need the whole episode's proprioception: a cheap pass without cameras first
-            proprio = np.stack([env.set_state(states[t], render=False)["state"] for t in range(len(states))])
-            flags = keyframe_flags(len(states), libero_keyframes(proprio, actions))
-            poses = libero_keyframe_poses(proprio, actions)
-            try:
-                for t in range(len(states)):
-                    writer.add_frame(env.set_state(states[t]), actions[t],
-                                     {KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]})
-            except BaseException:
-                writer.discard_episode()
-                raise
-            writer.end_episode(success=True)
+            _replay_into(writer, env, demo, source)
             counts["imported"] += 1
-            counts["frames"] += len(states)
+            counts["frames"] += len(demo.states)
             bar.set_postfix(imported=counts["imported"], filtered=counts["filtered"])
     finally:
         bar.close()
@@ -254,6 +206,111 @@ def import_libero(
             env.close()
     logger.info("libero import into %s: %s", dst, counts)
     return counts
+
+
+@dataclass
+class _Demo:
+    """One demonstration as read from its HDF5 file (``states`` are the recorded MuJoCo states)."""
+
+    path: Path
+    key: str
+    suite: str
+    task_id: int
+    instruction: str
+    actions: np.ndarray  # (T, 7) float32
+    states: np.ndarray  # (T, D) float64
+    model_xml: str
+
+
+def _checked_paths(hdf5_paths: Sequence[str | Path], max_demos_per_file: int | None) -> list[Path]:
+    """The HDF5 files as paths; refuses none, a missing file and a non-positive ``max_demos_per_file``."""
+    paths = [Path(p) for p in hdf5_paths]
+    if not paths:
+        raise ValueError("no HDF5 files given; pass LIBERO demonstration files, e.g. libero_spatial/*.hdf5")
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"LIBERO HDF5 file not found: {p}")
+    if max_demos_per_file is not None and max_demos_per_file <= 0:
+        raise ValueError(f"max_demos_per_file must be > 0 (or None), got {max_demos_per_file}")
+    return paths
+
+
+def _already_done(dst: Path) -> tuple[set[str], list[str]]:
+    """``(sources to skip, sources filtered by earlier runs)``: what an earlier import of ``dst`` did."""
+    from pointact.data.store import EpisodeStore
+
+    done: set[str] = set()
+    if (dst / "zarr.json").exists():
+        done = {json.loads(i or "{}").get("source", "") for i in EpisodeStore(dst).infos}
+    filtered_path = dst / FILTERED_FILE
+    filtered: list[str] = json.loads(filtered_path.read_text()) if filtered_path.is_file() else []
+    done.update(filtered)
+    return done, filtered
+
+
+def _list_demos(h5py: Any, paths: list[Path], max_demos_per_file: int | None) -> list[tuple[Path, str]]:
+    """``(file, demo key)`` of every demonstration to import, in file order."""
+    jobs: list[tuple[Path, str]] = []
+    for p in paths:
+        with h5py.File(p, "r") as f:
+            if "data" not in f:
+                raise ValueError(f"{p} has no 'data' group; is it a LIBERO demonstration file?")
+            keys = demo_keys(f["data"])[:max_demos_per_file]
+        jobs.extend((p, k) for k in keys)
+    return jobs
+
+
+def _read_demo(h5py: Any, p: Path, key: str, suite: str | None) -> _Demo:
+    """Demonstration ``key`` of file ``p``, its task and its arrays checked."""
+    with h5py.File(p, "r") as f:
+        suite_name, task_id, instruction = task_of_file(p, dict(f["data"].attrs), suite)
+        grp = f["data"][key]
+        for k in ("actions", "states"):
+            if k not in grp:
+                raise ValueError(f"{p}: data/{key} has no {k!r} dataset (LIBERO schema: actions, states, obs)")
+        actions = np.asarray(grp["actions"], np.float32)
+        states = np.asarray(grp["states"], np.float64)
+        model_xml = _attr_str(grp.attrs.get("model_file", ""))
+    if len(actions) != len(states) or len(states) == 0:
+        raise ValueError(f"{p}: data/{key} has {len(actions)} actions and {len(states)} states; they must match")
+    return _Demo(p, key, suite_name, task_id, instruction, actions, states, model_xml)
+
+
+def _task_env(demo: _Demo, cameras: tuple[str, ...], image_size: int) -> LiberoEnv:
+    """The simulator of ``demo``'s task, rendering ``cameras`` at ``image_size`` pixels, no settling steps."""
+    return LiberoEnv(LiberoEnvConfig(suite=demo.suite, task_id=demo.task_id, cameras=cameras,
+                                     image_size=image_size, num_wait_steps=0))
+
+
+def _reaches_goal(env: LiberoEnv, demo: _Demo) -> bool:
+    """Whether ``demo``'s final state satisfies its task's goal; refuses states of another simulator."""
+    sim_dim = env.get_state().shape[0]
+    if demo.states.shape[1] != sim_dim:
+        raise ValueError(
+            f"{demo.path}: data/{demo.key}/states rows have {demo.states.shape[1]} values, the {env.task_name} "
+            f"simulator state has {sim_dim}; the file does not belong to this task / LIBERO version"
+        )
+    env.set_state(demo.states[-1], render=False)
+    return env.check_success()
+
+
+def _replay_into(writer: Any, env: LiberoEnv, demo: _Demo, source: str) -> None:
+    """Write ``demo`` as one episode: every recorded state set and rendered, with the keyframe extras."""
+    states, actions = demo.states, demo.actions
+    writer.begin_episode(demo.instruction or env.instruction, task=env.task_name, info={
+        "source": source, "suite": demo.suite, "task_id": demo.task_id, "file": str(demo.path), "demo": demo.key})
+    # keyframes need the whole episode's proprioception: a cheap pass without cameras first
+    proprio = np.stack([env.set_state(states[t], render=False)["state"] for t in range(len(states))])
+    flags = keyframe_flags(len(states), libero_keyframes(proprio, actions))
+    poses = libero_keyframe_poses(proprio, actions)
+    try:
+        for t in range(len(states)):
+            writer.add_frame(env.set_state(states[t]), actions[t],
+                             {KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]})
+    except BaseException:
+        writer.discard_episode()
+        raise
+    writer.end_episode(success=True)
 
 
 def expand_hdf5_paths(items: Iterable[str | Path]) -> list[Path]:
