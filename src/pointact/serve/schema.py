@@ -265,19 +265,40 @@ def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | 
     limits = limits or ServeLimits()
     if not isinstance(obs, dict):
         raise ObservationError(f"the request must be a dict (msgpack map), got {type(obs).__name__}")
-    out: dict[str, Any] = {}
-    pixels = 0
+    pixels = _PixelBudget(limits.max_pixels)
+    out: dict[str, Any] = {"images": _validate_images(obs, spec, limits, pixels)}
+    if spec.point_source == "points" and "points" not in obs:
+        raise ObservationError(f"observation is missing key 'points' (float32 (N, {spec.point_channels}))")
+    if spec.point_source == "none":
+        pass
+    elif "points" in obs and spec.point_source != "depth":
+        out["points"] = _validate_points(obs["points"], spec, limits)
+    else:
+        out.update(_validate_depths(obs, spec, limits, out["images"], pixels))
+    out["state"] = _validate_state(obs, spec, limits)
+    out["instruction"] = _validate_instruction(obs, spec, limits)
+    return out
 
-    def count_pixels(where: str, hw: tuple[int, ...]) -> None:
-        nonlocal pixels
-        pixels += int(hw[0]) * int(hw[1])
-        if pixels > limits.max_pixels:
+
+class _PixelBudget:
+    """The pixels of one request over all its cameras (images, and depths without an image), capped."""
+
+    def __init__(self, max_pixels: int) -> None:
+        self.max_pixels, self.pixels = max_pixels, 0
+
+    def count(self, where: str, hw: tuple[int, ...]) -> None:
+        self.pixels += int(hw[0]) * int(hw[1])
+        if self.pixels > self.max_pixels:
             raise ObservationError(
-                f"{where} brings the request to {pixels} pixels; the server accepts at most {limits.max_pixels} "
+                f"{where} brings the request to {self.pixels} pixels; the server accepts at most {self.max_pixels} "
                 "pixels over all cameras of one request (resize the images, or start the server with a larger "
                 "--max-pixels)"
             )
 
+
+def _validate_images(obs: dict, spec: ObservationSpec, limits: ServeLimits,
+                     pixels: _PixelBudget) -> dict[str, np.ndarray]:
+    """``obs['images']``: the spec's cameras as C-contiguous uint8 ``(H, W, 3)`` copies."""
     images_in = _camera_dict(obs, "images", spec.image_cameras, limits) if spec.image_cameras else {}
     images: dict[str, np.ndarray] = {}
     for cam in spec.image_cameras:
@@ -289,67 +310,77 @@ def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | 
         _check_shape(img, where, (None, None, 3))
         if max(img.shape[:2]) > limits.max_image_side or min(img.shape[:2]) < 1:
             raise ObservationError(f"{where} has size {img.shape[:2]}; each side must be 1..{limits.max_image_side}")
-        count_pixels(where, img.shape[:2])
+        pixels.count(where, img.shape[:2])
         images[cam] = np.array(img, order="C")
-    out["images"] = images
+    return images
 
-    use_points = "points" in obs and spec.point_source != "depth"
-    if spec.point_source == "points" and "points" not in obs:
-        raise ObservationError(f"observation is missing key 'points' (float32 (N, {spec.point_channels}))")
-    if spec.point_source == "none":
-        pass
-    elif use_points:
-        pts = obs["points"]
-        if isinstance(pts, np.ndarray) and pts.ndim >= 1 and pts.shape[0] > limits.max_points:
-            raise ObservationError(f"obs['points'] has {pts.shape[0]} points, the limit is {limits.max_points}")
-        out["points"] = _float_array(pts, "obs['points']", (None, None), finite=True)
-        if not spec.point_channels <= out["points"].shape[1] <= 16:
-            raise ObservationError(
-                f"obs['points'] must have shape (N, {spec.point_channels}) [{_POINT_COLUMNS.get(spec.point_channels, 'xyz, ...')}], "
-                f"got {out['points'].shape}"
-            )
-        if out["points"].shape[0] == 0:
-            raise ObservationError("obs['points'] is empty; send at least one point")
-        _check_points(out["points"], limits)
-    else:
-        cams = tuple(spec.depth_cameras or ())
-        depths_in = _camera_dict(obs, "depths", cams, limits)
-        k_in = _camera_dict(obs, "K_cam", cams, limits)
-        t_in = _camera_dict(obs, "T_world_cam", cams, limits)
-        depths, ks, ts = {}, {}, {}
-        any_valid = False
-        for cam in cams:
-            where = f"obs['depths'][{cam!r}]"
-            raw = depths_in[cam]
-            if isinstance(raw, np.ndarray) and raw.ndim == 2 and max(raw.shape) > limits.max_image_side:
-                raise ObservationError(f"{where} has size {raw.shape}; each side must be <= {limits.max_image_side}")
-            if isinstance(raw, np.ndarray) and raw.ndim == 2 and cam not in images:
-                count_pixels(where, raw.shape)
-            depth = _float_array(raw, where, (None, None), finite=False)
-            if cam in images and images[cam].shape[:2] != depth.shape:
-                raise ObservationError(
-                    f"{where} has shape {depth.shape} but obs['images'][{cam!r}] is {images[cam].shape[:2]}; "
-                    "depth and RGB of one camera must be aligned"
-                )
-            any_valid = any_valid or bool(((depth > 0) & np.isfinite(depth)).any())
-            depths[cam] = depth
-            ks[cam] = _float_array(k_in[cam], f"obs['K_cam'][{cam!r}]", (3, 3), finite=True)
-            _check_intrinsics(ks[cam], f"obs['K_cam'][{cam!r}]", limits)
-            t = _float_array(t_in[cam], f"obs['T_world_cam'][{cam!r}]", (4, 4), finite=True)
-            _check_pose(t, f"obs['T_world_cam'][{cam!r}]", limits)
-            ts[cam] = t
-        if cams and not any_valid:
-            raise ObservationError(
-                f"obs['depths'] has no valid pixel in cameras {list(cams)} (all 0 / inf / NaN): no point cloud "
-                "can be built; check the depth stream (metres along the camera z axis)"
-            )
-        out.update(depths=depths, K_cam=ks, T_world_cam=ts)
 
+def _validate_points(pts: Any, spec: ObservationSpec, limits: ServeLimits) -> np.ndarray:
+    """``obs['points']``: float32 ``(N, C)``, ``1 <= N <= max_points``, finite and within the limits."""
+    if isinstance(pts, np.ndarray) and pts.ndim >= 1 and pts.shape[0] > limits.max_points:
+        raise ObservationError(f"obs['points'] has {pts.shape[0]} points, the limit is {limits.max_points}")
+    points = _float_array(pts, "obs['points']", (None, None), finite=True)
+    if not spec.point_channels <= points.shape[1] <= 16:
+        raise ObservationError(
+            f"obs['points'] must have shape (N, {spec.point_channels}) [{_POINT_COLUMNS.get(spec.point_channels, 'xyz, ...')}], "
+            f"got {points.shape}"
+        )
+    if points.shape[0] == 0:
+        raise ObservationError("obs['points'] is empty; send at least one point")
+    _check_points(points, limits)
+    return points
+
+
+def _validate_depths(obs: dict, spec: ObservationSpec, limits: ServeLimits, images: dict[str, np.ndarray],
+                     pixels: _PixelBudget) -> dict[str, dict[str, np.ndarray]]:
+    """``{"depths", "K_cam", "T_world_cam"}`` of the spec's depth cameras: depth float32 ``(H, W)`` aligned
+    with the camera's image (at least one valid pixel over all cameras), ``K`` ``(3, 3)``, pose ``(4, 4)``."""
+    cams = tuple(spec.depth_cameras or ())
+    depths_in = _camera_dict(obs, "depths", cams, limits)
+    k_in = _camera_dict(obs, "K_cam", cams, limits)
+    t_in = _camera_dict(obs, "T_world_cam", cams, limits)
+    depths, ks, ts = {}, {}, {}
+    any_valid = False
+    for cam in cams:
+        where = f"obs['depths'][{cam!r}]"
+        raw = depths_in[cam]
+        if isinstance(raw, np.ndarray) and raw.ndim == 2 and max(raw.shape) > limits.max_image_side:
+            raise ObservationError(f"{where} has size {raw.shape}; each side must be <= {limits.max_image_side}")
+        if isinstance(raw, np.ndarray) and raw.ndim == 2 and cam not in images:
+            pixels.count(where, raw.shape)
+        depth = _float_array(raw, where, (None, None), finite=False)
+        if cam in images and images[cam].shape[:2] != depth.shape:
+            raise ObservationError(
+                f"{where} has shape {depth.shape} but obs['images'][{cam!r}] is {images[cam].shape[:2]}; "
+                "depth and RGB of one camera must be aligned"
+            )
+        any_valid = any_valid or bool(((depth > 0) & np.isfinite(depth)).any())
+        depths[cam] = depth
+        ks[cam] = _float_array(k_in[cam], f"obs['K_cam'][{cam!r}]", (3, 3), finite=True)
+        _check_intrinsics(ks[cam], f"obs['K_cam'][{cam!r}]", limits)
+        t = _float_array(t_in[cam], f"obs['T_world_cam'][{cam!r}]", (4, 4), finite=True)
+        _check_pose(t, f"obs['T_world_cam'][{cam!r}]", limits)
+        ts[cam] = t
+    if cams and not any_valid:
+        raise ObservationError(
+            f"obs['depths'] has no valid pixel in cameras {list(cams)} (all 0 / inf / NaN): no point cloud "
+            "can be built; check the depth stream (metres along the camera z axis)"
+        )
+    return {"depths": depths, "K_cam": ks, "T_world_cam": ts}
+
+
+def _validate_state(obs: dict, spec: ObservationSpec, limits: ServeLimits) -> np.ndarray:
+    """``obs['state']``: float32 ``(state_dim,)``, finite, within ``max_abs_value``."""
     if "state" not in obs:
         raise ObservationError(f"observation is missing key 'state' (float32 ({spec.state_dim},), robot units)")
-    out["state"] = _float_array(obs["state"], "obs['state']", (spec.state_dim,), finite=True)
-    _check_bound(out["state"], "obs['state']", limits.max_abs_value)
+    state = _float_array(obs["state"], "obs['state']", (spec.state_dim,), finite=True)
+    _check_bound(state, "obs['state']", limits.max_abs_value)
+    return state
 
+
+def _validate_instruction(obs: dict, spec: ObservationSpec, limits: ServeLimits) -> str:
+    """``obs['instruction']`` (or its ``prompt`` alias; both only when equal) as ``str``, ``""`` when absent
+    and not required."""
     given = {k: _instruction(obs[k], k) for k in ("instruction", "prompt") if obs.get(k) is not None}
     if len(set(given.values())) > 1:
         raise ObservationError("obs has both 'instruction' and 'prompt' and they differ; send one of them")
@@ -364,5 +395,4 @@ def validate_observation(obs: Any, spec: ObservationSpec, limits: ServeLimits | 
         )
     if spec.require_instruction and not instruction.strip():
         raise ObservationError("obs['instruction'] is empty; say the task in words")
-    out["instruction"] = instruction
-    return out
+    return instruction
