@@ -17,6 +17,7 @@ Already imported demonstrations (same ``task/variation/episode``) are skipped: r
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -88,19 +89,14 @@ def import_rlbench(
 ) -> dict[str, int]:
     """Import raw RLBench demos under ``root`` (``<root>/<task>/variation*/episodes/episode*``) into
     the episode store ``dst``. Returns ``{"imported", "skipped", "frames"}``."""
-    from pointact.data.store import EpisodeStore, EpisodeWriter, StoreMetadata
+    from pointact.data.store import EpisodeWriter
 
     if episodes_per_task is not None and episodes_per_task <= 0:
         raise ValueError(f"episodes_per_task must be > 0 (or None for all), got {episodes_per_task}")
     if not tasks:
         raise ValueError("tasks is empty; name at least one RLBench task, e.g. close_box")
     dst = Path(dst)
-    done: set[str] = set()
-    if (dst / "zarr.json").exists():
-        store = EpisodeStore(dst)
-        import json
-
-        done = {json.loads(i or "{}").get("source", "") for i in store.infos}
+    done = _imported_sources(dst)
     paths = {t: find_episodes(root, t)[: episodes_per_task] for t in tasks}
     total = sum(len(p) for p in paths.values())
     counts = {"imported": 0, "skipped": 0, "frames": 0}
@@ -117,40 +113,11 @@ def import_rlbench(
                 if source in done:
                     counts["skipped"] += 1
                     continue
-                demo = ep.demo
-                grip = np.array([float(o.gripper_open) for o in demo])
-                vel = np.stack([np.asarray(o.joint_velocities, np.float64).reshape(-1) for o in demo])
-                keyframes = discover_keyframes(grip, vel, stop_atol=stop_atol)
-                nxt = next_keyframe_index(len(demo), keyframes)
+                keyframes, nxt = _episode_keyframes(ep.demo, stop_atol)
                 frames = list(range(keyframes[-1])) if all_frames else [0, *keyframes[:-1]]
                 if writer is None:
-                    first = ep.frame(0, cameras)
-                    md = StoreMetadata(
-                        fps=20.0, env="rlbench", cameras=list(cameras),
-                        image_hw={c: list(first["images"][c].shape[:2]) for c in cameras},
-                        has_depth=list(cameras), depth_unit="mm", state_dim=8, action_dim=7,
-                        state_space=STATE_SPACE, action_space=ACTION_SPACE,
-                        extra={"keyframes": not all_frames, "workspace_min": list(WORKSPACE_MIN_M),
-                               "workspace_max": list(WORKSPACE_MAX_M), "cropped_depth": crop},
-                    )
-                    writer = EpisodeWriter(dst, md)
-                writer.begin_episode(ep.instruction, task=task, info={
-                    "source": source, "variation": ep.variation, "descriptions": ep.descriptions,
-                    "keyframes": [int(k) for k in keyframes], "random_seed": repr(demo.random_seed)})
-                for t in frames:
-                    obs = ep.frame(t, cameras)
-                    if crop:
-                        for c in cameras:
-                            obs["depths"][c] = mask_depth_to_box(obs["depths"][c], obs["K_cam"][c],
-                                                                 obs["T_world_cam"][c], WORKSPACE_MIN_M, WORKSPACE_MAX_M)
-                    target = demo[int(nxt[t])]
-                    ignore = float(target.ignore_collisions) if target.ignore_collisions is not None else 0.0
-                    writer.add_frame(obs, pose_to_action(target), extras={
-                        "ignore_collisions": np.array([ignore], np.float32),
-                        "source_frame": np.array([t], np.int64),
-                        "target_frame": np.array([int(nxt[t])], np.int64),
-                    })
-                writer.end_episode(success=True)
+                    writer = EpisodeWriter(dst, _store_metadata(ep.frame(0, cameras), cameras, all_frames, crop))
+                _write_episode(writer, ep, task, source, keyframes, nxt, frames, cameras, crop)
                 counts["imported"] += 1
                 counts["frames"] += len(frames)
         bar.close()
@@ -159,3 +126,57 @@ def import_rlbench(
             writer.close()
     logger.info("rlbench import into %s: %s", dst, counts)
     return counts
+
+
+def _imported_sources(dst: Path) -> set[str]:
+    """The ``source`` of every episode an earlier import wrote into ``dst`` (empty without a store)."""
+    from pointact.data.store import EpisodeStore
+
+    if not (dst / "zarr.json").exists():
+        return set()
+    return {json.loads(i or "{}").get("source", "") for i in EpisodeStore(dst).infos}
+
+
+def _episode_keyframes(demo: Any, stop_atol: float) -> tuple[list[int], np.ndarray]:
+    """``(keyframes, next keyframe of every frame)`` of a demo (gripper changes and stops of the arm)."""
+    grip = np.array([float(o.gripper_open) for o in demo])
+    vel = np.stack([np.asarray(o.joint_velocities, np.float64).reshape(-1) for o in demo])
+    keyframes = discover_keyframes(grip, vel, stop_atol=stop_atol)
+    return keyframes, next_keyframe_index(len(demo), keyframes)
+
+
+def _store_metadata(first: dict, cameras: tuple[str, ...], all_frames: bool, crop: bool) -> Any:
+    """The store's metadata, its image sizes taken from the first imported frame ``first``."""
+    from pointact.data.store import StoreMetadata
+
+    return StoreMetadata(
+        fps=20.0, env="rlbench", cameras=list(cameras),
+        image_hw={c: list(first["images"][c].shape[:2]) for c in cameras},
+        has_depth=list(cameras), depth_unit="mm", state_dim=8, action_dim=7,
+        state_space=STATE_SPACE, action_space=ACTION_SPACE,
+        extra={"keyframes": not all_frames, "workspace_min": list(WORKSPACE_MIN_M),
+               "workspace_max": list(WORKSPACE_MAX_M), "cropped_depth": crop},
+    )
+
+
+def _write_episode(writer: Any, ep: Any, task: str, source: str, keyframes: list[int], nxt: np.ndarray,
+                   frames: list[int], cameras: tuple[str, ...], crop: bool) -> None:
+    """Write ``frames`` of ``ep`` as one episode, each with the pose of its next keyframe as the action."""
+    demo = ep.demo
+    writer.begin_episode(ep.instruction, task=task, info={
+        "source": source, "variation": ep.variation, "descriptions": ep.descriptions,
+        "keyframes": [int(k) for k in keyframes], "random_seed": repr(demo.random_seed)})
+    for t in frames:
+        obs = ep.frame(t, cameras)
+        if crop:
+            for c in cameras:
+                obs["depths"][c] = mask_depth_to_box(obs["depths"][c], obs["K_cam"][c],
+                                                     obs["T_world_cam"][c], WORKSPACE_MIN_M, WORKSPACE_MAX_M)
+        target = demo[int(nxt[t])]
+        ignore = float(target.ignore_collisions) if target.ignore_collisions is not None else 0.0
+        writer.add_frame(obs, pose_to_action(target), extras={
+            "ignore_collisions": np.array([ignore], np.float32),
+            "source_frame": np.array([t], np.int64),
+            "target_frame": np.array([int(nxt[t])], np.int64),
+        })
+    writer.end_episode(success=True)
