@@ -220,7 +220,7 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
     """Log ``cfg.episodes`` of ``store`` into the rerun recording ``rec``; returns counts and, with a policy,
     the per-frame mean absolute error of the predicted chunk vs the demonstrated one (robot units)."""
     rr = _rerun()
-    from pointact.data import ChunkDataset, collate_samples
+    from pointact.data import ChunkDataset
 
     md = store.metadata
     H = int(inputs.policy.config.chunk_size) if inputs.policy is not None else cfg.chunk_size
@@ -228,12 +228,7 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
     names_s, names_a = ([rr.escape_entity_path_part(n) for n in dim_names(space, dim, prefix)]
                         for space, dim, prefix in ((md.state_space, md.state_dim, "s"),
                                                    (md.action_space, md.action_dim, "a")))
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    pc = inputs.point_cloud
-    if pc is not None and pc.workspace_min is not None:
-        lo, hi = np.asarray(pc.workspace_min), np.asarray(pc.workspace_max)
-        rec.log("world/workspace", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(110, 110, 120)],
-                                              fill_mode="MajorWireframe"), static=True)
+    _log_world(rec, rr, inputs)
     blueprint_sent = False
     n_logged, points, errors = 0, [], []
     for e in cfg.episodes:
@@ -248,26 +243,10 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
             rec.set_time("t", sequence=t)
             if t == lo_t:
                 rec.log("instruction", rr.TextDocument(f"episode {e}: {obs['instruction']}"))
-            for cam in md.cameras:
-                K, T = obs["K_cam"][cam], obs["T_world_cam"][cam]
-                if not (np.isfinite(K).all() and np.isfinite(T).all()):
-                    continue
-                h, w = md.image_hw[cam]
-                rec.log(f"world/cams/{cam}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-                rec.log(f"world/cams/{cam}", rr.Pinhole(image_from_camera=K, width=w, height=h,
-                                                        camera_xyz=rr.ViewCoordinates.RDF))
-                if cfg.images:
-                    rec.log(f"world/cams/{cam}/rgb", rr.Image(obs["images"][cam]))
-                    if cam in obs["depths"]:
-                        rec.log(f"world/cams/{cam}/depth", rr.DepthImage(obs["depths"][cam], meter=1.0))
+            _log_cameras(rec, rr, md, obs, cfg)
             raw = {k: v for k, v in obs.items() if k not in ("action", "episode_index", "frame_index")}
             sample = inputs.transforms(raw, None)
-            coord, feat = np.asarray(sample["coord"]), np.asarray(sample["feat"])
-            names = inputs.feature_names if len(inputs.feature_names) == feat.shape[1] else [
-                f"f{i}" for i in range(feat.shape[1])]
-            colors = np.clip(feat[:, 3:6], 0, 1) if names[3:6] == ["r", "g", "b"] else None
-            rec.log("world/cloud", rr.Points3D(coord, colors=colors, radii=cfg.point_radius_m))
-            rec.log("world/cloud", rr.AnyValues(**{nm: feat[:, i] for i, nm in enumerate(names)}))
+            coord = _log_cloud(rec, rr, inputs, sample, cfg)
             points.append(len(coord))
             if not blueprint_sent:  # the 3-D views start looking at the first cloud
                 rec.send_blueprint(default_blueprint(md.cameras, names_a, saliency=cfg.saliency and inputs.policy
@@ -282,38 +261,90 @@ def log_episode(rec: Any, store: Any, inputs: PolicyInputs, cfg: ViewerConfig) -
             demo = demo[~pad]
             pred = None
             if inputs.policy is not None:
-                import torch
-
-                with torch.no_grad():
-                    pred = inputs.policy.predict_action_chunk(collate_samples([sample]))[0].float().cpu().numpy()
+                pred = _log_prediction(rec, rr, inputs, sample, coord, cfg)
                 errors.append(float(np.abs(pred[: len(demo)] - demo).mean()))
-                if cfg.saliency:
-                    from pointact.viz.probe import point_saliency
-
-                    sal = point_saliency(inputs.policy, collate_samples([sample]))
-                    # saliency is heavy-tailed: scale to its 95th percentile so more than a few points show
-                    u = np.clip(sal / max(float(np.quantile(sal, 0.95)), 1e-12), 0.0, 1.0)[:, None]
-                    rgb = (u * np.array([230, 40, 40]) + (1 - u) * np.array([40, 60, 230])).astype(np.uint8)
-                    rec.log("world/cloud_saliency", rr.Points3D(coord, colors=rgb, radii=cfg.point_radius_m))
-                    rec.log("world/cloud_saliency", rr.AnyValues(saliency=sal))
-            for i, nm in enumerate(names_a):
-                rec.log(f"chunk/{nm}/demo", rr.BarChart(demo[:, i]))
-                if pred is not None:
-                    rec.log(f"chunk/{nm}/pred", rr.BarChart(pred[:, i]))
-            draw = md.action_dim >= 3 and (cfg.absolute_xyz or (cfg.delta_scale_m is not None and md.state_dim >= 3))
-            for name, chunk, colour in (("demo", demo, (40, 200, 80)), ("pred", pred, (230, 60, 60))):
-                if not draw or chunk is None:
-                    continue
-                xyz = chunk[:, :3] if cfg.absolute_xyz else _chunk_path(state, chunk, cfg.delta_scale_m)
-                rec.log(f"world/chunk/{name}", rr.LineStrips3D([xyz], colors=[colour], radii=0.004))
-                if cfg.absolute_xyz:
-                    rec.log(f"world/chunk/{name}_targets", rr.Points3D(xyz, colors=[colour], radii=0.012))
+            _log_chunks(rec, rr, md, cfg, names_a, state, demo, pred)
             n_logged += 1
     out: dict[str, Any] = {"frames": n_logged, "points_mean": float(np.mean(points)) if points else 0.0}
     if errors:
         out["pred_vs_demo_mae"] = float(np.mean(errors))
     return out
 
+
+def _log_world(rec: Any, rr: Any, inputs: PolicyInputs) -> None:
+    """The static scene: z-up world axes and, when the point-cloud config has one, the workspace box."""
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    pc = inputs.point_cloud
+    if pc is not None and pc.workspace_min is not None:
+        lo, hi = np.asarray(pc.workspace_min), np.asarray(pc.workspace_max)
+        rec.log("world/workspace", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(110, 110, 120)],
+                                              fill_mode="MajorWireframe"), static=True)
+
+
+def _log_cameras(rec: Any, rr: Any, md: Any, obs: dict, cfg: ViewerConfig) -> None:
+    """Every camera with finite calibration: its pose and pinhole, and with ``cfg.images`` its RGB and depth."""
+    for cam in md.cameras:
+        K, T = obs["K_cam"][cam], obs["T_world_cam"][cam]
+        if not (np.isfinite(K).all() and np.isfinite(T).all()):
+            continue
+        h, w = md.image_hw[cam]
+        rec.log(f"world/cams/{cam}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        rec.log(f"world/cams/{cam}", rr.Pinhole(image_from_camera=K, width=w, height=h,
+                                                camera_xyz=rr.ViewCoordinates.RDF))
+        if cfg.images:
+            rec.log(f"world/cams/{cam}/rgb", rr.Image(obs["images"][cam]))
+            if cam in obs["depths"]:
+                rec.log(f"world/cams/{cam}/depth", rr.DepthImage(obs["depths"][cam], meter=1.0))
+
+
+def _log_cloud(rec: Any, rr: Any, inputs: PolicyInputs, sample: dict, cfg: ViewerConfig) -> np.ndarray:
+    """The policy's point cloud of ``sample`` (colours when its features hold rgb, every feature as a
+    value); returns its coordinates ``(N, 3)`` in metres."""
+    coord, feat = np.asarray(sample["coord"]), np.asarray(sample["feat"])
+    names = inputs.feature_names if len(inputs.feature_names) == feat.shape[1] else [
+        f"f{i}" for i in range(feat.shape[1])]
+    colors = np.clip(feat[:, 3:6], 0, 1) if names[3:6] == ["r", "g", "b"] else None
+    rec.log("world/cloud", rr.Points3D(coord, colors=colors, radii=cfg.point_radius_m))
+    rec.log("world/cloud", rr.AnyValues(**{nm: feat[:, i] for i, nm in enumerate(names)}))
+    return coord
+
+
+def _log_prediction(rec: Any, rr: Any, inputs: PolicyInputs, sample: dict, coord: np.ndarray,
+                    cfg: ViewerConfig) -> np.ndarray:
+    """The policy's action chunk for ``sample`` ``(H, A)``; with ``cfg.saliency`` its point saliency is logged."""
+    import torch
+
+    from pointact.data import collate_samples
+
+    with torch.no_grad():
+        pred = inputs.policy.predict_action_chunk(collate_samples([sample]))[0].float().cpu().numpy()
+    if cfg.saliency:
+        from pointact.viz.probe import point_saliency
+
+        sal = point_saliency(inputs.policy, collate_samples([sample]))
+        # saliency is heavy-tailed: scale to its 95th percentile so more than a few points show
+        u = np.clip(sal / max(float(np.quantile(sal, 0.95)), 1e-12), 0.0, 1.0)[:, None]
+        rgb = (u * np.array([230, 40, 40]) + (1 - u) * np.array([40, 60, 230])).astype(np.uint8)
+        rec.log("world/cloud_saliency", rr.Points3D(coord, colors=rgb, radii=cfg.point_radius_m))
+        rec.log("world/cloud_saliency", rr.AnyValues(saliency=sal))
+    return pred
+
+
+def _log_chunks(rec: Any, rr: Any, md: Any, cfg: ViewerConfig, names_a: list[str], state: np.ndarray,
+                demo: np.ndarray, pred: np.ndarray | None) -> None:
+    """The demonstrated (and predicted) chunk per action dimension and, where it can be placed, as a 3-D path."""
+    for i, nm in enumerate(names_a):
+        rec.log(f"chunk/{nm}/demo", rr.BarChart(demo[:, i]))
+        if pred is not None:
+            rec.log(f"chunk/{nm}/pred", rr.BarChart(pred[:, i]))
+    draw = md.action_dim >= 3 and (cfg.absolute_xyz or (cfg.delta_scale_m is not None and md.state_dim >= 3))
+    for name, chunk, colour in (("demo", demo, (40, 200, 80)), ("pred", pred, (230, 60, 60))):
+        if not draw or chunk is None:
+            continue
+        xyz = chunk[:, :3] if cfg.absolute_xyz else _chunk_path(state, chunk, cfg.delta_scale_m)
+        rec.log(f"world/chunk/{name}", rr.LineStrips3D([xyz], colors=[colour], radii=0.004))
+        if cfg.absolute_xyz:
+            rec.log(f"world/chunk/{name}_targets", rr.Points3D(xyz, colors=[colour], radii=0.012))
 
 def record(store_path: str | Path, cfg: ViewerConfig, *, checkpoint: str | Path | None = None,
            point_cloud: Any = None, save: str | Path | None = None, spawn: bool = False,
