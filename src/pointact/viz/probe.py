@@ -127,9 +127,7 @@ def _held_out(checkpoint: Path, store: Any, cfg: ProbeConfig) -> tuple[list[int]
 
 def probe(checkpoint: str | Path, store_path: str | Path, cfg: ProbeConfig | None = None) -> dict[str, Any]:
     """Run the three probes; returns a JSON-friendly report (see the module docstring)."""
-    import torch
-
-    from pointact.data import ChunkDataset, collate_samples
+    from pointact.data import ChunkDataset
     from pointact.data.store import EpisodeStore
     from pointact.viz.rerun_viewer import policy_inputs
 
@@ -144,74 +142,111 @@ def probe(checkpoint: str | Path, store_path: str | Path, cfg: ProbeConfig | Non
     bad = [e for e in episodes if not 0 <= e < store.num_episodes]
     if bad:
         raise ValueError(f"episodes {bad} are not in the store {store.path} ({store.num_episodes} episodes)")
-    H, A = int(policy.config.chunk_size), int(policy.config.action_dim)
+    H = int(policy.config.chunk_size)
     chunks = ChunkDataset(store, H)
-    frames = np.concatenate([np.arange(store.episode_starts[e], store.episode_starts[e] + store.episode_lengths[e])
-                             for e in episodes])
-    frames = frames[np.unique(np.linspace(0, len(frames) - 1, min(cfg.max_frames, len(frames))).round().astype(int))]
-    ee = tuple(inputs.point_cloud.ee_state_slice)
-    names = inputs.feature_names
-    xyz_cols = [[names.index(c) for c in group] for group in _XYZ_COLUMNS if all(c in names for c in group)]
-
-    preds, demos, valids, phase_of = [], [], [], []
-    sal_share: dict[str, list[float]] = {}
-    pt_share: dict[str, list[float]] = {}
-    sens: dict[str, list[np.ndarray]] = {}
+    frames = _probe_frames(store, episodes, cfg.max_frames)
+    acc = _ProbeSums()
     for b0 in range(0, len(frames), cfg.batch_size):
-        gs = frames[b0 : b0 + cfg.batch_size]
-        samples = []
-        for g in gs:
-            obs = {k: v for k, v in store.get_frame(int(g)).items() if k not in ("action", "episode_index", "frame_index")}
-            samples.append(inputs.transforms(obs, None))
-            demo, pad = chunks.action_chunk(int(g))
-            demos.append(demo)
-            valids.append(~pad)
-            e = int(store.episode_index[g])
-            phase_of.append(min(cfg.phases - 1, int(cfg.phases * store.frame_index[g] / store.episode_lengths[e])))
-        batch = collate_samples(samples)
-        with torch.no_grad():
-            base = policy.predict_action_chunk(batch).float().cpu().numpy()  # (B, H, A)
-        preds.append(base)
-        sal = point_saliency(policy, batch)
-        offsets = np.concatenate([[0], batch["offset"].numpy()])
-        masks = [_object_masks(np.asarray(s["coord"]), np.asarray(s["state"]), cfg, ee) for s in samples]
-        for i, m in enumerate(masks):
-            s_i = sal[offsets[i] : offsets[i + 1]]
-            for name, mask in m.items():
-                sal_share.setdefault(name, []).append(float(s_i[mask].sum() / max(s_i.sum(), 1e-12)))
-                pt_share.setdefault(name, []).append(float(mask.mean()))
-        for name in masks[0]:
-            if name == "rest":
-                continue
-            change = np.zeros((len(samples), A))
-            for axis in (0, 1):
-                moved = []
-                for s, m in zip(samples, masks):
-                    mask = m[name]
-                    coord, feat = np.array(s["coord"]), np.array(s["feat"])
-                    coord[mask, axis] += cfg.displace_m
-                    for cols in xyz_cols:
-                        feat[mask, cols[axis]] += cfg.displace_m
-                    moved.append({**s, "coord": coord, "feat": feat})
-                with torch.no_grad():
-                    out = policy.predict_action_chunk(collate_samples(moved)).float().cpu().numpy()
-                change += np.abs(out - base).mean(1) / 2
-            sens.setdefault(name, []).append(change)
-    pred, demo, valid = np.concatenate(preds), np.stack(demos), np.stack(valids)
-    phase = np.repeat(np.asarray(phase_of)[:, None], H, axis=1)
-    r2 = _r2(pred[valid], demo[valid])
-    r2_phase = {f"phase_{p}": _r2(pred[valid & (phase == p)], demo[valid & (phase == p)]).tolist()
-                for p in range(cfg.phases) if (valid & (phase == p)).sum() > 1}
-    objects = {}
-    for name in sal_share:
-        s_share, p_share = float(np.mean(sal_share[name])), float(np.mean(pt_share[name]))
-        objects[name] = {"saliency_share": s_share, "point_share": p_share,
-                         "ratio": s_share / p_share if p_share > 0 else None}
-        if name in sens:
-            objects[name]["displacement_change"] = np.concatenate(sens[name]).mean(0).tolist()
+        _probe_batch(acc, inputs, store, chunks, frames[b0 : b0 + cfg.batch_size], cfg)
     return {"checkpoint": str(checkpoint), "store": str(store.path), "episodes": episodes, "episodes_from": how,
             "frames": len(frames), "chunk_size": H, "action_space": store.metadata.action_space,
-            "r2": r2.tolist(), "r2_by_phase": r2_phase, "objects": objects, "displace_m": cfg.displace_m}
+            **acc.summary(H, cfg.phases), "displace_m": cfg.displace_m}
+
+
+def _probe_frames(store: Any, episodes: list[int], max_frames: int) -> np.ndarray:
+    """At most ``max_frames`` global frame indices spread evenly over ``episodes``."""
+    frames = np.concatenate([np.arange(store.episode_starts[e], store.episode_starts[e] + store.episode_lengths[e])
+                             for e in episodes])
+    return frames[np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int))]
+
+
+@dataclass
+class _ProbeSums:
+    """Per-frame results of the probes, gathered batch by batch (see :meth:`summary`)."""
+
+    preds: list[np.ndarray] = field(default_factory=list)  # (B, H, A) per batch
+    demos: list[np.ndarray] = field(default_factory=list)  # (H, A) per frame
+    valids: list[np.ndarray] = field(default_factory=list)  # (H,) per frame
+    phase_of: list[int] = field(default_factory=list)
+    sal_share: dict[str, list[float]] = field(default_factory=dict)
+    pt_share: dict[str, list[float]] = field(default_factory=dict)
+    sens: dict[str, list[np.ndarray]] = field(default_factory=dict)  # (B, A) per batch
+
+    def summary(self, H: int, phases: int) -> dict[str, Any]:
+        """``{"r2", "r2_by_phase", "objects"}`` of the report."""
+        pred, demo, valid = np.concatenate(self.preds), np.stack(self.demos), np.stack(self.valids)
+        phase = np.repeat(np.asarray(self.phase_of)[:, None], H, axis=1)
+        r2 = _r2(pred[valid], demo[valid])
+        r2_phase = {f"phase_{p}": _r2(pred[valid & (phase == p)], demo[valid & (phase == p)]).tolist()
+                    for p in range(phases) if (valid & (phase == p)).sum() > 1}
+        objects = {}
+        for name in self.sal_share:
+            s_share, p_share = float(np.mean(self.sal_share[name])), float(np.mean(self.pt_share[name]))
+            objects[name] = {"saliency_share": s_share, "point_share": p_share,
+                             "ratio": s_share / p_share if p_share > 0 else None}
+            if name in self.sens:
+                objects[name]["displacement_change"] = np.concatenate(self.sens[name]).mean(0).tolist()
+        return {"r2": r2.tolist(), "r2_by_phase": r2_phase, "objects": objects}
+
+
+def _probe_batch(acc: _ProbeSums, inputs: Any, store: Any, chunks: Any, gs: np.ndarray, cfg: ProbeConfig) -> None:
+    """The three probes on the frames ``gs``: teacher-forced chunks, saliency shares, displacement changes."""
+    import torch
+
+    from pointact.data import collate_samples
+
+    policy = inputs.policy
+    samples = []
+    for g in gs:
+        obs = {k: v for k, v in store.get_frame(int(g)).items() if k not in ("action", "episode_index", "frame_index")}
+        samples.append(inputs.transforms(obs, None))
+        demo, pad = chunks.action_chunk(int(g))
+        acc.demos.append(demo)
+        acc.valids.append(~pad)
+        e = int(store.episode_index[g])
+        acc.phase_of.append(min(cfg.phases - 1, int(cfg.phases * store.frame_index[g] / store.episode_lengths[e])))
+    batch = collate_samples(samples)
+    with torch.no_grad():
+        base = policy.predict_action_chunk(batch).float().cpu().numpy()  # (B, H, A)
+    acc.preds.append(base)
+    sal = point_saliency(policy, batch)
+    offsets = np.concatenate([[0], batch["offset"].numpy()])
+    ee = tuple(inputs.point_cloud.ee_state_slice)
+    masks = [_object_masks(np.asarray(s["coord"]), np.asarray(s["state"]), cfg, ee) for s in samples]
+    for i, m in enumerate(masks):
+        s_i = sal[offsets[i] : offsets[i + 1]]
+        for name, mask in m.items():
+            acc.sal_share.setdefault(name, []).append(float(s_i[mask].sum() / max(s_i.sum(), 1e-12)))
+            acc.pt_share.setdefault(name, []).append(float(mask.mean()))
+    for name in masks[0]:
+        if name != "rest":
+            acc.sens.setdefault(name, []).append(_displacement_change(inputs, samples, masks, name, base, cfg))
+
+
+def _displacement_change(inputs: Any, samples: list[dict], masks: list[dict[str, np.ndarray]], name: str,
+                         base: np.ndarray, cfg: ProbeConfig) -> np.ndarray:
+    """Mean absolute change of each action dimension ``(B, A)`` when object ``name``'s points move by
+    ``cfg.displace_m`` along x, then along y (the two moves averaged)."""
+    import torch
+
+    from pointact.data import collate_samples
+
+    names = inputs.feature_names
+    xyz_cols = [[names.index(c) for c in group] for group in _XYZ_COLUMNS if all(c in names for c in group)]
+    change = np.zeros((len(samples), int(inputs.policy.config.action_dim)))
+    for axis in (0, 1):
+        moved = []
+        for s, m in zip(samples, masks):
+            mask = m[name]
+            coord, feat = np.array(s["coord"]), np.array(s["feat"])
+            coord[mask, axis] += cfg.displace_m
+            for cols in xyz_cols:
+                feat[mask, cols[axis]] += cfg.displace_m
+            moved.append({**s, "coord": coord, "feat": feat})
+        with torch.no_grad():
+            out = inputs.policy.predict_action_chunk(collate_samples(moved)).float().cpu().numpy()
+        change += np.abs(out - base).mean(1) / 2
+    return change
 
 
 def save_probe_figure(report: dict[str, Any], path: str | Path) -> Path:
