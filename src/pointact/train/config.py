@@ -26,9 +26,9 @@ class OptimConfig(JsonConfig):
     """AdamW. ``lr`` is the peak learning rate (reached at the end of warm-up).
 
     Biases, norm weights and 1-D parameters get no weight decay. ``fused``: torch's single-kernel
-    AdamW (one pass over every parameter instead of ~10 ops per tensor: 9 -> 1.7 ms per step on the
-    CPU demo's 301 tensors); ``None`` = fused wherever every parameter is a floating tensor on a
-    device torch fuses for (CPU, CUDA). It rounds differently from the per-tensor loop (~3e-8 per
+    AdamW (one pass over every parameter instead of ~10 ops per tensor; see ``docs/performance.md``);
+    ``None`` = fused wherever every parameter is a floating tensor on a device torch fuses for (CPU,
+    CUDA). It rounds differently from the per-tensor loop (~3e-8 per
     step), so ``False`` reproduces runs made before it.
     """
 

@@ -306,7 +306,6 @@ for _bench, _label in (("libero_spatial", "LIBERO-Spatial"), ("rlbench10", "RLBe
 
 
 # ---- the Meta-World CPU demo ----
-# ======== metaworld_demo: owned by the Meta-World / demo engineer (issue 7), tune freely ========
 
 
 @register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")

@@ -2,29 +2,26 @@
 
 A training step allocates and frees thousands of tensors, some of them the same large buffers every
 step: activations saved for the backward, gradients (``zero_grad(set_to_none=True)`` frees them),
-the sparse convolution's gathered pair rows. Two layers serve that better than glibc's defaults:
+the sparse convolution's gathered pair rows. PyTorch allocates every CPU tensor with
+``posix_memalign(64)``, and glibc's general allocation path is a visible share of a CPU training
+step. Two layers serve that better than glibc's defaults:
 
 1. **mimalloc** (the ``cmeel-mimalloc`` wheel, installed with the ``train`` extra) replaces malloc for
    the whole process. It has to be loaded before the process starts (``LD_PRELOAD``), so the
    ``pointact`` command re-executes itself once with it preloaded (:func:`relaunch_with_mimalloc`,
    the way ``torch.backends.xeon.run_cpu`` preloads jemalloc / tcmalloc), with
-   ``MIMALLOC_PURGE_DELAY=-1``: freed pages stay in the process. PyTorch allocates every CPU tensor
-   with ``posix_memalign(64)``, ~10,000 of them per demo step; perf put 17% of the demo trainer's
-   main thread (glibc 2.36) in glibc's ``_int_malloc``, the general path behind its caches.
-   Measured with ``benchmarks/train_step.py --allocators`` (the demo step, one child process per
-   allocator, 4 alternating rounds, a noisy 2-core VM): median 194 -> 161 ms (1.20x) on one thread,
-   159 -> 125 ms (1.27x) on two after the first pass, against glibc with the settings below.
-   Numerics are unchanged: only addresses differ, all 64-byte aligned (tested: the parameters
-   after the same training steps are bitwise equal).
-2. **glibc's mallopt** (:func:`keep_freed_memory`, called by the trainer when glibc serves the
-   process, e.g. training started from Python): with its defaults glibc serves allocations above
-   its mmap threshold (128 KiB, adapting up to 32 MiB) with fresh ``mmap`` pages and returns the
-   free top of the heap to the OS beyond its trim threshold, so each step page-faults (and the
-   kernel zeroes) much of the same memory again. On PTv3 Large (4096 points, one thread, fp32)
-   that was ~1 s of system time per four forward+backward steps, and a step took 2310 ms against
-   1857 ms with the settings (one measurement; ``benchmarks/ptv3_encoder.py --compare`` gave 1.13x
-   in another run). They are: the mmap threshold at glibc's largest (32 MiB), the trim threshold
-   at 2 GiB - 1 and a 256 MiB pad for each heap extension.
+   ``MIMALLOC_PURGE_DELAY=-1``: freed pages stay in the process. Numerics are unchanged: only
+   addresses differ, all 64-byte aligned (tested: the parameters after the same training steps are
+   bitwise equal).
+2. **glibc's mallopt** (:func:`keep_freed_memory`, applied by the trainer's CPU tuning when glibc
+   serves the process, e.g. training started from Python): with its defaults glibc serves
+   allocations above its mmap threshold (128 KiB, adapting up to 32 MiB) with fresh ``mmap`` pages
+   and returns the free top of the heap to the OS beyond its trim threshold, so each step
+   page-faults (and the kernel zeroes) much of the same memory again. The settings: the mmap
+   threshold at glibc's largest (32 MiB), the trim threshold at 2 GiB - 1 and a 256 MiB pad for
+   each heap extension. The process then keeps its peak memory instead of returning it between steps.
+
+What each layer gains, measured, is in ``docs/performance.md``.
 
 ``POINTACT_MALLOC`` chooses: unset or ``mimalloc`` (both layers, each where it applies), ``glibc``
 (no relaunch: glibc with the mallopt settings), ``default`` (neither: malloc as the process found

@@ -6,17 +6,13 @@ dataclasses are addressed with dots). Every touched dataclass is rebuilt with
 ``dataclasses.replace``, so its ``__post_init__`` validation runs again. An unknown field
 raises ``ValueError`` naming the nearest existing fields.
 
-Why this is not built on a library (``tyro`` was declared for it and is no longer a dependency):
-tried with tyro 1.0.17 on ``metaworld_demo``, ``tyro.cli(TrainConfig, default=cfg, args=...)``
-(1) turns every optional nested section (``data.point_cloud``, ``policy.point_cloud.sensor_noise``,
-``robot_mask``) into a subcommand, so ``--data.point_cloud.max_points=512`` needs a subcommand
-token first and the ``--a.b=value`` syntax cannot be kept; (2) reports errors by printing a panel
-and raising ``SystemExit(2)``, and lists subcommands instead of the nearest field for a typo
-(``--stpes=3``), where callers here (``get_config``, ``pointact train``, tests) need a
-``ValueError`` naming ``--steps``; (3) parses values its own way (``--steps 2e3``,
-``--optim.betas=0.8,0.9``, ``--num_threads=none`` are all rejected), so keeping today's syntax
-needs a custom constructor per field type — as much code as this module; (4) took 0.46 s per
-call against 0.2 ms here. This module uses the standard library only.
+Why the standard library and not a CLI library: the ``--a.b=value`` syntax on optional nested
+sections, a ``ValueError`` that names the nearest field for a typo (``--stpes=3`` -> ``--steps``),
+which ``get_config``, ``pointact train`` and the tests rely on, and today's value syntax
+(``--steps 2e3``, ``--optim.betas=0.8,0.9``, ``--num_threads=none``). ``tyro`` (1.0.17) turns every
+optional nested section (``data.point_cloud``, ``policy.point_cloud.sensor_noise``) into a
+subcommand, reports errors by printing and raising ``SystemExit(2)``, rejects those values, and
+parses a call in ~0.46 s against ~0.2 ms here.
 """
 
 from __future__ import annotations

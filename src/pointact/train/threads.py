@@ -2,15 +2,14 @@
 
 On a small CPU, torch's default (one thread per core) makes the compute threads compete with the
 data-loader workers for the same cores; OpenMP threads then spin-wait and a step runs several
-times slower (measured on 2 cores with one worker: 1.7 instead of 2.3 steps/s).
+times slower. :func:`apply_thread_policy` gives each training process its share of the cores
+minus its data workers (or ``num_threads`` when the user names a count).
 
-A worker that serves every sample from its per-frame cache (``data.frame_cache_mb``) no longer
-needs its core: on the 2-core demo it then uses ~25 ms of CPU per step. From the first step after
-one pass over such a dataset the trainer takes that core back (:func:`warm_cache_threads`; the
-demo's steps after the first pass: ~260 -> ~200 ms), and as soon as the worker has exported its
-full cache it builds the batches in its own process and stops the worker (a process waking beside
-two compute threads on two cores stalls their parallel regions: 221 -> 166 ms, measured on the
-demo; see ``Trainer._prepare_cache_handoff``).
+A worker that serves every sample from its per-frame cache (``data.frame_cache_mb``) hardly needs
+its core any more: from the first step after one pass over such a dataset the trainer computes on
+:func:`warm_cache_threads` instead (when, and the cache handoff that follows, are decided by
+:class:`pointact.train.cpu_tuning.CpuTuning`). The measurements behind these choices are in
+``docs/performance.md``.
 """
 
 from __future__ import annotations
