@@ -13,6 +13,9 @@ One explicit loop, in the spirit of nanoGPT's ``train.py``:
 
 The policy is anything with the :class:`~pointact.train.protocol.TrainablePolicy` members; it
 encodes its own context (the frozen-VLM feature cache is attached to it, not driven from here).
+What the trainer does for a CPU's sake (compute threads, the allocator, moving the data worker's
+frame cache into this process) sits behind :class:`~pointact.train.cpu_tuning.CpuTuning`, which the
+setup and :meth:`Trainer.step` call at named points; it changes the speed, never the numbers.
 
 Distribution goes through ``accelerate``: one process per GPU (``accelerate launch`` /
 ``torchrun``), DDP over NCCL, or over gloo for several CPU processes. The data order is a
