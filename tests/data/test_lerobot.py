@@ -55,7 +55,8 @@ FEATURES = {
     "action": {"dtype": "float32", "shape": [2], "names": ["a0", "a1"]},
     "observation.images.front": {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"]},
     "observation.images.wrist": {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]},
-    "observation.images.wrist_depth": {"dtype": "image", "shape": [H, W, 1], "names": ["height", "width", "channels"]},
+    "observation.images.wrist_depth": {"dtype": "image", "shape": [H, W, 1], "names": ["height", "width", "channels"],
+                                       "info": {"is_depth_map": True}},
     "timestamp": {"dtype": "float32", "shape": [1]},
     "frame_index": {"dtype": "int64", "shape": [1]},
     "episode_index": {"dtype": "int64", "shape": [1]},
@@ -180,3 +181,25 @@ def test_import_errors_name_the_file(tmp_path):
     assert EpisodeStore(tmp_path / "b.zarr").num_episodes == 1  # episode 0 was committed
     with pytest.raises(ValueError, match=r"meta/info.json is missing"):
         import_lerobot(tmp_path / "nothing", tmp_path / "c.zarr")
+
+
+def test_depth_is_what_the_metadata_says_not_what_the_key_says(tmp_path, caplog):
+    """A feature named ``*_depth`` that LeRobot's metadata does not flag is an RGB camera (with a hint);
+    ``depth_keys`` names it depth; a flagged feature with any name is depth."""
+    src = tmp_path / "lerobot"
+    write_v30(src)
+    info = json.loads((src / "meta/info.json").read_text())
+    info["features"]["observation.images.wrist_depth"]["info"] = {}
+    (src / "meta/info.json").write_text(json.dumps(info))
+    out = import_lerobot(src, tmp_path / "a.zarr", require_camera_params=False)
+    assert out["cameras"] == ["front", "wrist", "wrist_depth"] and out["depth_cameras"] == []
+    assert "--depth-key CAM=observation.images.wrist_depth" in caplog.text
+    out = import_lerobot(src, tmp_path / "b.zarr", require_camera_params=False,
+                         depth_keys={"wrist": "observation.images.wrist_depth"})
+    assert out["cameras"] == ["front", "wrist"] and out["depth_cameras"] == ["wrist"]
+    np.testing.assert_allclose(EpisodeStore(tmp_path / "b.zarr").get_frame(0)["depths"]["wrist"], _depth_mm(0) / 1e3,
+                               atol=1e-6)
+    info["features"]["observation.images.wrist_depth"]["info"] = {"video.is_depth_map": True}  # LeRobot 0.4's key
+    (src / "meta/info.json").write_text(json.dumps(info))
+    out = import_lerobot(src, tmp_path / "c.zarr", require_camera_params=False)
+    assert out["depth_cameras"] == ["wrist"]

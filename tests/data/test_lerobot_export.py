@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pointact.data.lerobot import import_lerobot
-from pointact.data.lerobot_depth import DepthQuantization
+from pointact.data.lerobot_depth import DepthQuantization, VideoWriter
 from pointact.data.lerobot_export import LeRobotExportConfig, export_lerobot
 from pointact.data.store import EpisodeStore, EpisodeWriter, StoreMetadata
 from pointact.geometry import look_at, make_intrinsics
@@ -50,7 +50,8 @@ def write_range_store(path, fps=10.0):
                          ids=["log", "linear"])
 def test_export_import_round_trip(tmp_path, quant):
     src = write_range_store(tmp_path / "s.zarr")
-    out = export_lerobot(src, tmp_path / "le", LeRobotExportConfig(depth=quant, episodes_per_file=2))
+    out = export_lerobot(src, tmp_path / "le", LeRobotExportConfig(rgb_codec="hevc-lossless", depth=quant,
+                                                                   episodes_per_file=2))
     assert out["episodes"] == 3 and out["frames"] == sum(LENGTHS) and out["per_frame_camera_params"] == ["wrist"]
 
     # The layout LeRobot v3.0 reads.
@@ -121,6 +122,8 @@ def test_lossy_rgb_codec_and_export_errors(tmp_path):
         export_lerobot(write_range_store(tmp_path / "f.zarr", fps=12.5), tmp_path / "le2")
     with pytest.raises(ValueError, match="rgb_codec must be one of"):
         LeRobotExportConfig(rgb_codec="mjpeg")
+    with pytest.raises(ValueError, match=r"av1 video \(yuv420p\) needs an even width and height, got 27x20.*hevc-lossless"):
+        VideoWriter(tmp_path / "odd.mp4", 10, 27, 20, "av1")
 
 
 @pytest.mark.sim
@@ -135,7 +138,7 @@ def test_metaworld_store_round_trip_through_the_cli(tmp_path):
 
     env = MetaWorldEnvConfig(image_size=64, cameras=("corner4", "topview"), max_episode_steps=60)
     collect_metaworld(["reach"], 1, tmp_path / "mw", workers=1, seed=3, env=env, progress=False)
-    assert main(["export", "lerobot", str(tmp_path / "mw"), str(tmp_path / "le")]) == 0
+    assert main(["export", "lerobot", str(tmp_path / "mw"), str(tmp_path / "le"), "--rgb-codec", "hevc-lossless"]) == 0
     assert main(["import", "lerobot", str(tmp_path / "le"), "--out", str(tmp_path / "back")]) == 0
     s0, s1 = EpisodeStore(tmp_path / "mw"), EpisodeStore(tmp_path / "back")
     assert (s1.num_episodes, s1.num_frames) == (s0.num_episodes, s0.num_frames) and s1.instructions == s0.instructions

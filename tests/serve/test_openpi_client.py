@@ -1,19 +1,14 @@
 """The real ``openpi-client`` (its PyPI release) against ``pointact serve``.
 
-openpi-client pins ``numpy < 2`` (we use numpy 2), so it runs in a second virtual environment,
-``.venv-openpi/`` in the repository root (gitignored), built on first use and reused while its stamp
-(python version + requirement specs) matches: seconds after the first run. The test skips only when
-PyPI cannot be reached.
+openpi-client pins ``numpy < 2`` (we use numpy 2), so it runs in the cached side environment
+``.venv-openpi/`` (``tests/side_envs.py``: built on first use, reused while its stamp matches; the test
+skips only when PyPI cannot be reached).
 """
 
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
-import sys
-import urllib.error
-import urllib.request
 
 import numpy as np
 import pytest
@@ -22,51 +17,16 @@ from pointact.serve import validate_observation
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT, TESTS_DIR
 from tests.serve.tiny_policy import make_observation
+from tests.side_envs import OPENPI_ENV, side_python
 
-#: typing-extensions: imported by openpi-client 0.1.2 but missing from its declared dependencies
-OPENPI_REQUIREMENTS = ("openpi-client==0.1.2", "numpy<2", "typing-extensions")
-VENV = REPO_ROOT / ".venv-openpi"
-STAMP = VENV / "pointact-stamp.json"
 CLIENT_SCRIPT = TESTS_DIR / "serve" / "_openpi_client_script.py"
 CAMERAS = ("corner4", "topview")
 S = A = 4
 
 
-def _pypi_reachable() -> str | None:
-    """None if PyPI answers, else why not."""
-    try:
-        with urllib.request.urlopen("https://pypi.org/simple/openpi-client/", timeout=15):
-            return None
-    except (urllib.error.URLError, OSError) as exc:
-        return str(exc)
-
-
-def openpi_python():
-    """The python of the cached ``.venv-openpi`` (built when missing or stale)."""
-    stamp = {"python": list(sys.version_info[:2]), "requirements": list(OPENPI_REQUIREMENTS)}
-    python = VENV / "bin" / "python"
-    try:
-        if python.exists() and json.loads(STAMP.read_text()) == stamp:
-            return python
-    except (OSError, ValueError):
-        pass
-    shutil.rmtree(VENV, ignore_errors=True)
-    subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True, capture_output=True, timeout=300)
-    pip = subprocess.run([str(python), "-m", "pip", "install", "--disable-pip-version-check", "-q",
-                          *OPENPI_REQUIREMENTS], capture_output=True, text=True, timeout=600)
-    if pip.returncode != 0:
-        shutil.rmtree(VENV, ignore_errors=True)
-        why = _pypi_reachable()
-        if why is not None:
-            pytest.skip(f"PyPI is unreachable ({why}): cannot build .venv-openpi with {' '.join(OPENPI_REQUIREMENTS)}")
-        pytest.fail(f"pip could not install {OPENPI_REQUIREMENTS} into {VENV}:\n{pip.stdout[-2000:]}\n{pip.stderr[-2000:]}")
-    STAMP.write_text(json.dumps(stamp))
-    return python
-
-
 @pytest.fixture(scope="module")
 def openpi_env():
-    return openpi_python()
+    return side_python(OPENPI_ENV)
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,10 @@
 """``pointact export lerobot STORE OUT``: an episode store -> a LeRobot v3.0 dataset (RGB-D, cameras, stats).
 
     pointact export lerobot outputs/demo/episodes data/demo_lerobot
-    pointact export lerobot data/mw data/mw_lerobot --rgb-codec h264 --depth-min 0.2 --depth-max 3
+    pointact export lerobot data/mw data/mw_lerobot --rgb-codec hevc-lossless --depth-min 0.2 --depth-max 3
 
-Depth is written in LeRobot's own encoding (12-bit ``gray12le`` HEVC, lossless, log quantisation by
+RGB is AV1 by default, as LeRobot's own encoder writes it (``--rgb-codec hevc-lossless`` for bit-exact
+frames). Depth is written in LeRobot's own encoding (12-bit ``gray12le`` HEVC, lossless, log quantisation by
 default) with its parameters in ``meta/info.json``; each camera's ``K_cam`` / ``T_world_cam`` goes into
 its features' ``info``, so ``pointact import lerobot OUT`` rebuilds the same clouds.
 """
@@ -26,8 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ler = sub.add_parser("lerobot", help="a LeRobot v3.0 dataset folder")
     ler.add_argument("store", help="episode store (pointact collect / import)")
     ler.add_argument("out", help="dataset folder to write (must be new or empty; --overwrite replaces it)")
-    ler.add_argument("--rgb-codec", choices=("hevc-lossless", "h264", "av1"), default="hevc-lossless",
-                     help="RGB videos: bit-exact HEVC (default) or smaller lossy yuv420p h264 / av1")
+    ler.add_argument("--rgb-codec", choices=("av1", "hevc-lossless", "h264"), default="av1",
+                     help="RGB videos: LeRobot's default AV1 (lossy yuv420p, played by LeRobot and browsers; "
+                          "the default), bit-exact HEVC, or lossy h264")
     ler.add_argument("--depth-min", type=float, default=0.01, help="depth at code 0, metres (LeRobot default 0.01)")
     ler.add_argument("--depth-max", type=float, default=10.0, help="depth at code 4095, metres (LeRobot default 10)")
     ler.add_argument("--depth-shift", type=float, default=3.5, help="pre-log shift, metres (LeRobot default 3.5)")

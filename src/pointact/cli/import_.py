@@ -26,6 +26,13 @@ def _ints(text: str) -> list[int]:
     return [int(t) for t in _csv(text)]
 
 
+def _cam_key(text: str) -> tuple[str, str]:
+    cam, sep, key = text.partition("=")
+    if not sep or not cam.strip() or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is not CAM=KEY, e.g. front=observation.images.front_depth")
+    return cam.strip(), key.strip()
+
+
 def _camera_file(path: str) -> tuple[dict, dict]:
     """``{cam: K_cam (3, 3)}``, ``{cam: T_world_cam (4, 4)}`` from a JSON camera file."""
     import numpy as np
@@ -81,6 +88,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="metres per stored unit for depth images, and per grey level for legacy 8-bit depth videos")
     ler.add_argument("--depth-unit", choices=("mm", "m"), default="mm",
                      help="how the store keeps depth: uint16 mm (default) or float32 m")
+    ler.add_argument("--depth-key", type=_cam_key, action="append", default=None, metavar="CAM=KEY",
+                     help="the depth feature of camera CAM, for one the dataset's metadata does not flag as depth "
+                          "(info.is_depth_map); repeatable")
     ler.add_argument("--state-key", default="observation.state", help="parquet column of the state")
     ler.add_argument("--action-key", default="action", help="parquet column of the action")
     ler.add_argument("--episodes", type=_ints, default=None, help="comma-separated LeRobot episode indices")
@@ -114,7 +124,8 @@ def run(args: argparse.Namespace) -> int:
                 args.src, args.out, state_key=args.state_key, action_key=args.action_key, intrinsics=K, extrinsics=T,
                 require_camera_params=not args.no_camera_params, depth_scale=args.depth_scale,
                 depth_quantization=DepthQuantization.parse(args.depth_quant) if args.depth_quant else None,
-                episodes=args.episodes, depth_unit=args.depth_unit)
+                episodes=args.episodes, depth_unit=args.depth_unit,
+                depth_keys=dict(args.depth_key) if args.depth_key else None)
         except ValueError as err:
             logger.error("%s", err)
             return 1

@@ -1,7 +1,7 @@
 """Import LeRobot datasets (format v2.1 and v3.0, as on disk) into a pointact episode store.
 
 Read directly with pyarrow (parquet) and PyAV (mp4) — not the ``lerobot`` package, whose torch pin
-conflicts with ours. Supported layouts:
+conflicts with ours (``tests/data/test_lerobot_package.py`` imports what LeRobot's own code writes). Supported layouts:
 
 - **v2.1**: ``meta/info.json``, ``meta/episodes.jsonl``, ``meta/tasks.jsonl``, one parquet file
   per episode (``data_path`` template with ``episode_chunk`` / ``episode_index``) and one mp4
@@ -12,8 +12,9 @@ conflicts with ours. Supported layouts:
   video files hold many episodes each.
 
 Features of dtype ``video`` (mp4) or ``image`` (PNG/TIFF/JPEG bytes in parquet, or a path) become
-cameras. Depth features (LeRobot's ``is_depth_map`` flag, or ``depth`` in the key) are attached
-to the camera given in ``depth_keys`` (or auto-matched: ``observation.images.top_depth`` -> ``top``)
+cameras. Depth features (flagged by LeRobot's metadata, ``info.is_depth_map`` / ``video.is_depth_map``,
+or named in ``depth_keys``) are attached to the camera given in ``depth_keys`` (or auto-matched:
+``observation.images.top_depth`` -> ``top``)
 and read as LeRobot writes them (:mod:`pointact.data.lerobot_depth`): 12-bit ``gray12le`` video
 dequantised with the parameters in the feature's metadata, or uint16 (mm) / float32 (m) images.
 LeRobot has no standard camera parameters: they come from ``camera.K_cam`` / ``camera.T_world_cam``
@@ -28,6 +29,7 @@ import json
 import logging
 import os
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -80,17 +82,24 @@ def _camera_name(key: str) -> str:
 
 
 def _column(table, key: str, path: Path) -> np.ndarray:
-    """A parquet column of scalars or fixed-length lists -> ``(N, ...)`` numpy."""
+    """A parquet column of scalars or fixed-length (nested) lists -> ``(N,)`` or ``(N, D)`` numpy (an n-D
+    feature, which LeRobot writes as nested lists, flattened row-major)."""
     import pyarrow as pa
 
     if key not in table.column_names:
         raise ValueError(f"{path}: column {key!r} is missing (has {table.column_names})")
     col = table.column(key).combine_chunks()
     n = len(col)
-    if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type):
-        flat = col.flatten().to_numpy(zero_copy_only=False)
-        return flat.reshape(n, -1) if n else flat.reshape(0, 0)
-    return col.to_numpy(zero_copy_only=False)
+
+    def is_list(t) -> bool:
+        return pa.types.is_list(t) or pa.types.is_fixed_size_list(t) or pa.types.is_large_list(t)
+
+    if not is_list(col.type):
+        return col.to_numpy(zero_copy_only=False)
+    while is_list(col.type):
+        col = col.flatten()
+    flat = col.to_numpy(zero_copy_only=False)
+    return flat.reshape(n, -1) if n else flat.reshape(0, 0)
 
 
 def _decode_image_cell(cell: Any, root: Path, key: str) -> np.ndarray:
@@ -223,11 +232,12 @@ def import_lerobot(
 ) -> dict[str, Any]:
     """Append a LeRobot dataset (v2.1 / v3.0 on disk) to the episode store ``dst_store``.
 
-    Depth (features flagged ``is_depth_map`` or with ``depth`` in their key) is read as LeRobot
-    writes it: 12-bit video (``gray12le``) decoded with the quantisation parameters of its
-    ``features[key]["info"]`` (:class:`~pointact.data.lerobot_depth.DepthQuantization`); image
-    features (TIFF / PNG in parquet or on disk) as uint16 millimetres or float32 metres (the
-    feature's ``info.depth_unit``, else the dtype: integer = mm, float = m).
+    Depth features are those LeRobot's metadata flags (:func:`~pointact.data.lerobot_depth.is_depth_feature`)
+    and those named in ``depth_keys``. They are read as LeRobot writes them: 12-bit video (``gray12le``)
+    decoded with the quantisation parameters of its ``features[key]["info"]``
+    (:class:`~pointact.data.lerobot_depth.DepthQuantization`); image features (TIFF / PNG in parquet or on
+    disk) as uint16 millimetres or float32 metres (the feature's ``info.depth_unit``, else the dtype:
+    integer = mm, float = m).
 
     Camera parameters, first found wins: ``intrinsics`` / ``extrinsics`` given here (a camera file);
     per-frame columns ``observation.cameras.<cam>.K_cam`` / ``.T_world_cam``; ``camera.K_cam`` /
@@ -236,12 +246,13 @@ def import_lerobot(
     Args:
         src_dir: dataset root (contains ``meta/info.json``).
         dst_store: episode store path (created or appended to).
-        state_key / action_key: parquet columns of ``state (S,)`` and ``action (A,)``.
+        state_key / action_key: parquet columns of ``state`` and ``action`` (n-D features are flattened
+            row-major to ``(S,)`` / ``(A,)``).
         cameras: ``{lerobot feature key: store camera name}``; default every non-depth
             ``video`` / ``image`` feature, named after the key's last part
             (``observation.images.top`` -> ``top``).
-        depth_keys: ``{store camera name: lerobot depth feature key}``; default: depth features
-            whose name minus ``depth`` matches a camera (``observation.images.top_depth`` -> ``top``).
+        depth_keys: ``{store camera name: lerobot depth feature key}``; default: each flagged depth
+            feature whose name minus ``depth`` matches a camera (``observation.images.top_depth`` -> ``top``).
         depth_scale: metres per stored unit for depth *images* (overrides ``info.depth_unit``) and
             for legacy 8-bit depth *videos* (grey level x scale; required for those).
         depth_quantization: quantisation of 12-bit depth videos whose metadata lacks it (or to
@@ -264,9 +275,47 @@ def import_lerobot(
     src = _Source(root, info)
     feats: dict[str, dict] = info["features"]
     visual = {k: f for k, f in feats.items() if f.get("dtype") in ("video", "image")}
-    depth_feats = {k for k in visual if is_depth_feature(k, visual[k])}
+    cameras, depth_keys = _select_cameras(root, visual, cameras, depth_keys)
+    decoders = {c: _depth_decoder(c, k, visual[k], depth_scale, depth_quantization, code0_invalid)
+                for c, k in depth_keys.items()}
+    params = _camera_params(root, feats, cameras, depth_keys, intrinsics, extrinsics, require_camera_params)
+    metadata = StoreMetadata(
+        fps=src.fps,
+        env=env if env is not None else str(info.get("robot_type") or "lerobot"),
+        cameras=list(cameras.values()),
+        has_depth=list(depth_keys),
+        depth_unit=depth_unit,
+        state_space=_space(feats.get(state_key) or {}),
+        action_space=_space(feats.get(action_key) or {}),
+        extra={"source": "lerobot", "lerobot_version": str(info["codebase_version"]), "src_dir": str(root),
+               "lerobot_features": {c: k for k, c in cameras.items()}, "depth_features": dict(depth_keys),
+               "camera_params": params.origin},
+    )
+    wanted = None if episodes is None else {int(e) for e in episodes}
+    n_eps = n_frames = 0
+    with EpisodeWriter(dst_store, metadata) as writer:
+        for ep in src.episodes:
+            if wanted is not None and int(ep["episode_index"]) not in wanted:
+                continue
+            n = _import_episode(src, ep, writer, state_key, action_key, cameras, visual, decoders, params)
+            n_eps, n_frames = n_eps + (n > 0), n_frames + n
+    logger.info("imported %d episodes / %d frames from %s into %s", n_eps, n_frames, root, dst_store)
+    return {"episodes": n_eps, "frames": n_frames, "cameras": list(cameras.values()),
+            "depth_cameras": list(depth_keys), "version": str(info["codebase_version"]), "camera_params": params.origin}
+
+
+def _select_cameras(root: Path, visual: dict[str, dict], cameras: Mapping[str, str] | None,
+                    depth_keys: Mapping[str, str] | None) -> tuple[dict[str, str], dict[str, str]]:
+    """``{feature key: camera}`` of the RGB cameras and ``{camera: depth feature key}``, defaults filled in and
+    checked against the dataset's image / video features ``visual``."""
+    named_depth = set((depth_keys or {}).values())
+    depth_feats = {k for k in visual if is_depth_feature(visual[k])} | named_depth
     if cameras is None:
         cameras = {k: _camera_name(k) for k in visual if k not in depth_feats}
+        for k in cameras:
+            if "depth" in k.lower():
+                logger.warning("feature %r is named like depth but its metadata does not flag it (info.is_depth_map); "
+                               "imported as an RGB camera. If it is depth, name it: --depth-key CAM=%s", k, k)
     unknown = [k for k in cameras if k not in visual]
     if unknown:
         raise ValueError(f"cameras {unknown} are not image/video features of {root}; it has {sorted(visual)}")
@@ -283,111 +332,99 @@ def import_lerobot(
     if bad:
         raise ValueError(f"depth_keys {bad}: cameras must be among {sorted(cameras.values())} and keys among "
                          f"the dataset's image/video features {sorted(visual)}")
-    cam_names = list(cameras.values())
-    rgb_key = {c: k for k, c in cameras.items()}
-    decoders = {c: _depth_decoder(c, k, visual[k], depth_scale, depth_quantization, code0_invalid)
-                for c, k in depth_keys.items()}
+    return dict(cameras), dict(depth_keys)
 
-    # Camera parameters: argument > per-frame columns > feature metadata.
+
+@dataclass
+class _CameraParams:
+    """Per store camera: static ``K (3, 3)`` / ``T (4, 4)`` (NaN when unknown) and where they come from
+    (``"argument" | "columns" | "metadata" | "none"``; ``"columns"``: per-frame parquet columns)."""
+
+    K: dict[str, np.ndarray]
+    T: dict[str, np.ndarray]
+    origin: dict[str, str]
+
+
+def _camera_params(root: Path, feats: dict[str, dict], cameras: dict[str, str], depth_keys: dict[str, str],
+                   intrinsics: Mapping[str, np.ndarray] | None, extrinsics: Mapping[str, np.ndarray] | None,
+                   require: bool) -> _CameraParams:
+    """Camera parameters: argument > per-frame columns > feature metadata; a depth camera without any is an
+    error when ``require``."""
     nan_k, nan_t = np.full((3, 3), np.nan, np.float32), np.full((4, 4), np.nan, np.float32)
-    K: dict[str, np.ndarray] = {}
-    T: dict[str, np.ndarray] = {}
-    origin: dict[str, str] = {}
-    for c in cam_names:
-        meta_feats = [feats[rgb_key[c]], *([feats[depth_keys[c]]] if c in depth_keys else [])]
-        k_meta = next(((f.get("info") or {}).get(K_INFO_KEY) for f in meta_feats
-                       if (f.get("info") or {}).get(K_INFO_KEY) is not None), None)
-        t_meta = next(((f.get("info") or {}).get(T_INFO_KEY) for f in meta_feats
-                       if (f.get("info") or {}).get(T_INFO_KEY) is not None), None)
-        col_k, col_t = (CAMERA_COLUMN.format(cam=c, param=p) for p in ("K_cam", "T_world_cam"))
-        has_cols = col_k in feats and col_t in feats
+    rgb_key = {c: k for k, c in cameras.items()}
+    params = _CameraParams({}, {}, {})
+    for c in cameras.values():
+        infos = [feats[rgb_key[c]].get("info") or {}, *([feats[depth_keys[c]].get("info") or {}]
+                                                          if c in depth_keys else [])]
+        k_meta = next((i[K_INFO_KEY] for i in infos if i.get(K_INFO_KEY) is not None), None)
+        t_meta = next((i[T_INFO_KEY] for i in infos if i.get(T_INFO_KEY) is not None), None)
+        has_cols = all(CAMERA_COLUMN.format(cam=c, param=p) in feats for p in ("K_cam", "T_world_cam"))
         if c in (intrinsics or {}) or c in (extrinsics or {}):
-            origin[c] = "argument"
+            params.origin[c] = "argument"
         elif has_cols:
-            origin[c] = "columns"
-        elif k_meta is not None and t_meta is not None:
-            origin[c] = "metadata"
+            params.origin[c] = "columns"
         else:
-            origin[c] = "none"
-        K[c] = np.asarray((intrinsics or {}).get(c, k_meta if k_meta is not None else nan_k), np.float32)
-        T[c] = np.asarray((extrinsics or {}).get(c, t_meta if t_meta is not None else nan_t), np.float32)
-        if K[c].shape != (3, 3) or T[c].shape != (4, 4):
+            params.origin[c] = "metadata" if k_meta is not None and t_meta is not None else "none"
+        params.K[c] = np.asarray((intrinsics or {}).get(c, k_meta if k_meta is not None else nan_k), np.float32)
+        params.T[c] = np.asarray((extrinsics or {}).get(c, t_meta if t_meta is not None else nan_t), np.float32)
+        if params.K[c].shape != (3, 3) or params.T[c].shape != (4, 4):
             raise ValueError(f"camera {c!r}: intrinsics must be (3, 3) and extrinsics (4, 4), got "
-                             f"{K[c].shape} and {T[c].shape}")
-    missing_params = [c for c in depth_keys if origin[c] == "none"
-                      or (origin[c] != "columns" and not (np.isfinite(K[c]).all() and np.isfinite(T[c]).all()))]
-    if missing_params and require_camera_params:
+                             f"{params.K[c].shape} and {params.T[c].shape}")
+    missing = [c for c in depth_keys if params.origin[c] == "none" or (
+        params.origin[c] != "columns" and not (np.isfinite(params.K[c]).all() and np.isfinite(params.T[c]).all()))]
+    if missing and require:
         raise ValueError(
-            f"depth cameras {missing_params} of {root} have no intrinsics/extrinsics: the dataset's metadata has no "
+            f"depth cameras {missing} of {root} have no intrinsics/extrinsics: the dataset's metadata has no "
             f"{K_INFO_KEY!r} / {T_INFO_KEY!r} in their features' info (nor per-frame "
             f"{CAMERA_COLUMN.format(cam='<cam>', param='K_cam')} columns), so no point cloud can be made. Pass a "
             "camera file: `pointact import lerobot SRC --out STORE --camera-file cams.json` with "
             '{"<cam>": {"K_cam": [[fx,0,cx],[0,fy,cy],[0,0,1]], "T_world_cam": 4x4 camera->world (OpenCV)}}, '
             "or intrinsics= / extrinsics= in Python; `--no-camera-params` imports them without"
         )
-    if missing_params:
-        logger.warning("depth cameras %s have no intrinsics/extrinsics: their point clouds cannot be made", missing_params)
+    if missing:
+        logger.warning("depth cameras %s have no intrinsics/extrinsics: their point clouds cannot be made", missing)
+    return params
 
-    state_feat, action_feat = feats.get(state_key) or {}, feats.get(action_key) or {}
-    metadata = StoreMetadata(
-        fps=src.fps,
-        env=env if env is not None else str(info.get("robot_type") or "lerobot"),
-        cameras=cam_names,
-        has_depth=list(depth_keys),
-        depth_unit=depth_unit,
-        state_space=_space(state_feat),
-        action_space=_space(action_feat),
-        extra={"source": "lerobot", "lerobot_version": str(info["codebase_version"]), "src_dir": str(root),
-               "lerobot_features": {c: k for k, c in cameras.items()}, "depth_features": dict(depth_keys),
-               "camera_params": origin},
-    )
-    wanted = None if episodes is None else {int(e) for e in episodes}
-    n_eps = n_frames = 0
-    with EpisodeWriter(dst_store, metadata) as writer:
-        for ep in src.episodes:
-            e = int(ep["episode_index"])
-            if wanted is not None and e not in wanted:
-                continue
-            table, path = src.data_table(ep)
-            n = table.num_rows
-            if n == 0:
-                logger.warning("episode %d has no frames in %s; skipped", e, path)
-                continue
-            action = _column(table, action_key, path).astype(np.float32).reshape(n, -1)
-            state = (_column(table, state_key, path).astype(np.float32).reshape(n, -1)
-                     if state_key in table.column_names else np.zeros((n, 0), np.float32))
-            images = {name: _visual(src, ep, table, key, visual[key], n, path) for key, name in cameras.items()}
-            depths = {cam: decoders[cam](src, ep, table, n, path) for cam in depth_keys}
-            for name, im in images.items():
-                if im.ndim == 3:  # grey images -> RGB
-                    images[name] = np.repeat(im[..., None], 3, axis=-1)
-                images[name] = images[name].astype(np.uint8)
-            Ks = {c: np.broadcast_to(K[c], (n, 3, 3)) for c in cam_names}
-            Ts = {c: np.broadcast_to(T[c], (n, 4, 4)) for c in cam_names}
-            for c in cam_names:
-                if origin[c] == "columns":
-                    Ks[c] = _column(table, CAMERA_COLUMN.format(cam=c, param="K_cam"), path).reshape(n, 3, 3)
-                    Ts[c] = _column(table, CAMERA_COLUMN.format(cam=c, param="T_world_cam"), path).reshape(n, 4, 4)
-            instruction = _instruction(src, ep, table, path)
-            success = bool(ep.get("pointact/success", True))
-            if "next.success" in table.column_names:
-                success = bool(_column(table, "next.success", path).reshape(n, -1)[-1, 0])
-            frames = [
-                {"images": {c: images[c][t] for c in cam_names}, "depths": {c: depths[c][t] for c in depths},
-                 "K_cam": {c: Ks[c][t] for c in cam_names}, "T_world_cam": {c: Ts[c][t] for c in cam_names},
-                 "state": state[t]}
-                for t in range(n)
-            ]
-            seed = ep.get("pointact/seed")
-            writer.add_episode(frames, action, instruction, success=success,
-                               task=str(ep.get("pointact/task") or instruction),
-                               seed=None if seed is None or int(seed) < 0 else int(seed),
-                               info={"lerobot_episode_index": e})
-            n_eps += 1
-            n_frames += n
-    logger.info("imported %d episodes / %d frames from %s into %s", n_eps, n_frames, root, dst_store)
-    return {"episodes": n_eps, "frames": n_frames, "cameras": cam_names, "depth_cameras": list(depth_keys),
-            "version": str(info["codebase_version"]), "camera_params": origin}
+
+def _import_episode(src: _Source, ep: dict, writer: EpisodeWriter, state_key: str, action_key: str,
+                    cameras: dict[str, str], visual: dict[str, dict], decoders: dict, params: _CameraParams) -> int:
+    """Episode ``ep`` of ``src`` appended to ``writer``; returns its frame count (0: empty, skipped)."""
+    e = int(ep["episode_index"])
+    table, path = src.data_table(ep)
+    n = table.num_rows
+    if n == 0:
+        logger.warning("episode %d has no frames in %s; skipped", e, path)
+        return 0
+    action = _column(table, action_key, path).astype(np.float32).reshape(n, -1)
+    state = (_column(table, state_key, path).astype(np.float32).reshape(n, -1)
+             if state_key in table.column_names else np.zeros((n, 0), np.float32))
+    images = {name: _visual(src, ep, table, key, visual[key], n, path) for key, name in cameras.items()}
+    depths = {cam: decode(src, ep, table, n, path) for cam, decode in decoders.items()}
+    for name, im in images.items():
+        if im.ndim == 3:  # grey images -> RGB
+            images[name] = np.repeat(im[..., None], 3, axis=-1)
+        images[name] = images[name].astype(np.uint8)
+    cam_names = list(cameras.values())
+    Ks = {c: np.broadcast_to(params.K[c], (n, 3, 3)) for c in cam_names}
+    Ts = {c: np.broadcast_to(params.T[c], (n, 4, 4)) for c in cam_names}
+    for c in cam_names:
+        if params.origin[c] == "columns":
+            Ks[c] = _column(table, CAMERA_COLUMN.format(cam=c, param="K_cam"), path).reshape(n, 3, 3)
+            Ts[c] = _column(table, CAMERA_COLUMN.format(cam=c, param="T_world_cam"), path).reshape(n, 4, 4)
+    instruction = _instruction(src, ep, table, path)
+    success = bool(ep.get("pointact/success", True))
+    if "next.success" in table.column_names:  # a scalar column (LeRobot) or a one-element list
+        success = bool(_column(table, "next.success", path).reshape(n, -1)[-1, 0])
+    frames = [
+        {"images": {c: images[c][t] for c in cam_names}, "depths": {c: depths[c][t] for c in depths},
+         "K_cam": {c: Ks[c][t] for c in cam_names}, "T_world_cam": {c: Ts[c][t] for c in cam_names},
+         "state": state[t]}
+        for t in range(n)
+    ]
+    seed = ep.get("pointact/seed")
+    writer.add_episode(frames, action, instruction, success=success, task=str(ep.get("pointact/task") or instruction),
+                       seed=None if seed is None or int(seed) < 0 else int(seed), info={"lerobot_episode_index": e})
+    return n
 
 
 def _depth_decoder(cam: str, key: str, feat: dict, depth_scale: float | None,

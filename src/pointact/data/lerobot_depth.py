@@ -41,10 +41,12 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "DEPTH_INFO_KEYS",
     "TWELVE_BIT_FORMATS",
+    "VIDEO_CODECS",
     "DepthQuantization",
     "VideoWriter",
     "is_depth_feature",
     "read_video_frames",
+    "video_feature_info",
 ]
 
 #: The ``features[key]["info"]`` keys that hold the quantisation parameters.
@@ -55,14 +57,15 @@ TWELVE_BIT_FORMATS = ("gray12le", "gray12be", "yuv420p12le", "yuv422p12le", "yuv
 EIGHT_BIT_FORMATS = ("gray", "yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "rgb24", "gbrp")
 
 
-def is_depth_feature(key: str, feature: Mapping[str, Any]) -> bool:
-    """Whether a LeRobot feature is a depth map: LeRobot's flag (``info.is_depth_map``, or the legacy
-    ``video.is_depth_map`` in ``info`` / ``video_info``), or, for older datasets, ``depth`` in its key."""
+def is_depth_feature(feature: Mapping[str, Any]) -> bool:
+    """Whether a LeRobot feature is a depth map, by LeRobot's own metadata: ``info.is_depth_map`` (current
+    LeRobot), ``info.video.is_depth_map`` (LeRobot 0.4's spelling) or ``video_info.video.is_depth_map``
+    (v2.x datasets). A key name is no evidence: ``pointact import lerobot --depth-key CAM=KEY`` names a
+    depth feature whose metadata does not say so."""
     info = feature.get("info") or {}
     video_info = feature.get("video_info")
-    flagged = bool(info.get("is_depth_map") or info.get("video.is_depth_map")
-                   or (isinstance(video_info, Mapping) and video_info.get("video.is_depth_map")))
-    return flagged or "depth" in key.lower()
+    return bool(_as_bool(info.get("is_depth_map", False)) or _as_bool(info.get("video.is_depth_map", False))
+                or (isinstance(video_info, Mapping) and _as_bool(video_info.get("video.is_depth_map", False))))
 
 
 @dataclass(frozen=True)
@@ -226,16 +229,39 @@ def read_video_frames(path: Path, from_s: float, n_frames: int, fps: float, kind
     return np.stack(frames), pix_fmt
 
 
-#: Codec settings of :class:`VideoWriter`: ``name -> (encoder, pix_fmt, options)``.
+#: Codec settings of :class:`VideoWriter`: ``name -> (encoder, pix_fmt, options)``. Every stream has a
+#: keyframe every 2 frames (``g = 2``, LeRobot's encoder default), so a random frame decodes from at most
+#: one frame before it, and no B-frames: with reordered frames a keyframe's decode time precedes an
+#: earlier frame's, and the keyframe seek of LeRobot's pyav decoder lands after the frame it asked for.
 VIDEO_CODECS: dict[str, tuple[str, str, dict[str, str]]] = {
-    # RGB, bit-exact: HEVC on planar RGB (no YUV conversion), x265 lossless.
-    "hevc-lossless": ("libx265", "gbrp", {"x265-params": "lossless=1"}),
-    # RGB, lossy but small and playable everywhere (LeRobot's visualiser, browsers).
-    "h264": ("libx264", "yuv420p", {"crf": "18", "g": "2"}),
+    # RGB, LeRobot's default (``encode_video_frames``: libsvtav1, yuv420p, crf 30, preset 12): lossy, small,
+    # played by LeRobot's decoders and by browsers.
     "av1": ("libsvtav1", "yuv420p", {"crf": "30", "g": "2", "preset": "12"}),
+    # RGB, bit-exact: HEVC on planar RGB (no YUV conversion), x265 lossless.
+    "hevc-lossless": ("libx265", "gbrp", {"x265-params": "lossless=1:bframes=0", "g": "2"}),
+    # RGB, lossy, the most widely played codec.
+    "h264": ("libx264", "yuv420p", {"crf": "18", "g": "2", "bf": "0"}),
     # Depth: LeRobot's DepthEncoderConfig defaults (HEVC, gray12le, lossless).
-    "depth": ("libx265", "gray12le", {"x265-params": "lossless=1"}),
+    "depth": ("libx265", "gray12le", {"x265-params": "lossless=1:bframes=0", "g": "2"}),
 }
+#: What LeRobot records as ``video.codec`` (PyAV's canonical codec name) per encoder.
+_CODEC_NAMES = {"libsvtav1": "av1", "libx265": "hevc", "libx264": "h264"}
+#: Options that only quiet an encoder's own logging (not recorded in the feature's metadata).
+_QUIET_OPTIONS = {"libx265": ("x265-params", ":log-level=error")}
+
+
+def video_feature_info(codec: str, width: int, height: int, fps: int) -> dict[str, Any]:
+    """The ``features[key]["info"]`` entries of a video written with ``codec`` (a :data:`VIDEO_CODECS` key), as
+    LeRobot records them (``video.height`` ... ``has_audio``; the depth flag in both spellings, ``is_depth_map``
+    and LeRobot 0.4's ``video.is_depth_map``), plus the encoder settings (``video.g``, ``video.crf``, ...)."""
+    encoder, pix_fmt, opts = VIDEO_CODECS[codec]
+    depth = codec == "depth"
+    return {"video.height": height, "video.width": width, "video.codec": _CODEC_NAMES[encoder],
+            "video.pix_fmt": pix_fmt, "video.is_depth_map": depth, "video.fps": int(fps),
+            "video.channels": 1 if pix_fmt.startswith("gray") else 3, "has_audio": False,
+            "video.g": int(opts["g"]), "video.crf": int(opts["crf"]) if "crf" in opts else None,
+            "video.extra_options": {k: v for k, v in opts.items() if k not in ("g", "crf")},
+            "is_depth_map": depth}
 
 
 class VideoWriter:
@@ -250,11 +276,15 @@ class VideoWriter:
         if codec not in VIDEO_CODECS:
             raise ValueError(f"unknown video codec {codec!r}; choose from {sorted(VIDEO_CODECS)}")
         self.encoder, self.pix_fmt, opts = VIDEO_CODECS[codec]
+        if self.pix_fmt == "yuv420p" and (width % 2 or height % 2):
+            raise ValueError(f"{codec} video ({self.pix_fmt}) needs an even width and height, got {width}x{height}; "
+                             "choose rgb_codec='hevc-lossless' (--rgb-codec hevc-lossless) for odd image sizes")
         self.codec, self.path, self.fps, self.width, self.height = codec, Path(path), int(fps), width, height
         self.path.parent.mkdir(parents=True, exist_ok=True)
         options = dict(opts)
-        if self.encoder == "libx265":
-            options["x265-params"] = options["x265-params"] + ":log-level=error"
+        if self.encoder in _QUIET_OPTIONS:
+            key, quiet = _QUIET_OPTIONS[self.encoder]
+            options[key] = options[key] + quiet if key in options else quiet
         self._container = av.open(str(self.path), "w")
         self._stream = self._container.add_stream(self.encoder, rate=self.fps, options=options)
         self._stream.pix_fmt, self._stream.width, self._stream.height = self.pix_fmt, width, height
@@ -280,15 +310,3 @@ class VideoWriter:
         for pkt in self._stream.encode():
             self._container.mux(pkt)
         self._container.close()
-
-    def feature_info(self) -> dict[str, Any]:
-        """The stream-derived ``video.*`` entries LeRobot keeps in ``features[key]["info"]``."""
-        _, _, opts = VIDEO_CODECS[self.codec]
-        return {"video.height": self.height, "video.width": self.width,
-                "video.codec": "hevc" if self.encoder == "libx265" else ("h264" if self.encoder == "libx264" else "av1"),
-                "video.pix_fmt": self.pix_fmt, "video.fps": self.fps,
-                "video.channels": 1 if self.pix_fmt.startswith("gray") else 3,
-                "video.extra_options": {k: v for k, v in opts.items() if k == "x265-params"},
-                "video.g": int(opts["g"]) if "g" in opts else None,
-                "video.crf": int(opts["crf"]) if "crf" in opts else None,
-                "is_depth_map": self.pix_fmt == "gray12le"}
