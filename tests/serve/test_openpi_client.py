@@ -76,6 +76,7 @@ def test_openpi_client_gets_metadata_actions_and_a_clear_error(openpi_env, serve
     meta = out["metadata"]
     assert (meta["action_dim"], meta["chunk_size"]) == (A, policy.config.chunk_size)
     assert meta["policy_type"] == policy.config.policy_type
+    assert meta["pointact_extensions"] == ["reset"]  # advertised; openpi's client needs none of it
     actions = np.asarray(out["actions"])
     assert actions.shape == (policy.config.chunk_size, A) and out["actions_dtype"] == "float32"
     np.testing.assert_allclose(actions, want, rtol=1e-4, atol=1e-4)

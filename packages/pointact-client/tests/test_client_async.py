@@ -16,7 +16,6 @@ import pytest
 from pointact_client import (
     AsyncChunkBroker,
     AsyncConfig,
-    StaleReplyError,
     WebsocketClientPolicy,
     packb,
     unpackb,
@@ -142,10 +141,13 @@ def test_replies_with_the_wrong_id_are_never_executed(server):
 
 
 @pytest.mark.parametrize("server", [{"echo": False}], indirect=True)
-def test_a_server_that_does_not_echo_ids_is_an_error(server):
+def test_a_server_that_does_not_echo_ids_is_paired_by_round_trip(server):
+    """openpi's own server echoes no ``request_id``: each reply is the answer to the round trip that brought it."""
     policy = WebsocketClientPolicy("127.0.0.1", server.port)
-    with AsyncChunkBroker(policy) as broker, pytest.raises(StaleReplyError, match="carries no request_id"):
-        broker.infer({"t": np.int64(0)})
+    with AsyncChunkBroker(policy, AsyncConfig(request_at=2)) as broker:
+        out = [broker.infer({"t": np.int64(t)}) for t in range(12)]
+    np.testing.assert_array_equal(np.floor([o["actions"][0] for o in out]), np.arange(12))
+    assert broker.stats["requests"] >= 2 and broker.stats["discarded_mismatched"] == 0
 
 
 def test_config_is_validated():

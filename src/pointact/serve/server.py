@@ -12,7 +12,9 @@ Per connection (as ``openpi.serving.websocket_policy_server``):
    for internal errors). Other connections are not affected.
 
 A request ``{"__ctrl__": "reset"}`` calls ``PolicyRunner.reset`` and is acknowledged with
-``{"__ack__": "reset"}``; other ``__ctrl__`` values are acknowledged with ``"ignored"`` (as openpi).
+``{"__ack__": "reset"}``; other ``__ctrl__`` values are acknowledged with ``"ignored"``. These control
+frames are pointact's extension of openpi's protocol: the metadata lists them under
+``pointact_extensions`` (``["reset"]``), and ``pointact_client`` sends them only to a server that does.
 
 Inference runs in one worker thread (the model is never entered concurrently); decoding,
 validation and encoding run in a small pool of their own (``ServerConfig.codec_threads``), so the event loop keeps serving
@@ -44,12 +46,15 @@ from pathlib import Path
 from typing import Any
 
 from pointact.client import msgpack_numpy
+from pointact.client.websocket_client_policy import EXTENSIONS_KEY, RESET
 from pointact.serve.runner import NonFiniteActionsError, PolicyRunner
 from pointact.serve.schema import ObservationError, ServeLimits, validate_observation
 
 logger = logging.getLogger(__name__)
 
 PROTOCOL = "openpi-websocket-msgpack-numpy/1"
+#: The extensions of openpi's protocol this server understands, advertised in its metadata.
+EXTENSIONS = (RESET,)
 
 
 @dataclass(frozen=True)
@@ -118,6 +123,7 @@ class PolicyServer:
             "protocol": PROTOCOL,
             "server": f"pointact {_version()}",
             "max_frame_bytes": self.config.limits.max_frame_bytes,
+            EXTENSIONS_KEY: list(EXTENSIONS),
         }
         self._metadata_frame = msgpack_numpy.packb(self._metadata)
         self._model_lock = threading.Lock()
@@ -126,6 +132,11 @@ class PolicyServer:
         self._connections: set[Any] = set()
         self.bound_port: int | None = None
         self.requests_served = 0
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The metadata frame every connection gets first (a copy)."""
+        return dict(self._metadata)
 
     # -- handshake -------------------------------------------------------------------------------
     def _process_request(self, connection, request):

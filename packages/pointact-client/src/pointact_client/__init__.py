@@ -22,7 +22,7 @@ from pointact_client import (
     websocket_client_policy,
 )
 from pointact_client.action_chunk_broker import ActionChunkBroker
-from pointact_client.async_runtime import AsyncChunkBroker, AsyncConfig, StaleReplyError
+from pointact_client.async_runtime import AsyncChunkBroker, AsyncConfig
 from pointact_client.msgpack_numpy import DecodeError, DecodeLimits, Packer, packb, unpackb
 from pointact_client.websocket_client_policy import AuthenticationError, ServerError, WebsocketClientPolicy
 
@@ -40,7 +40,6 @@ __all__ = [
     "DecodeLimits",
     "Packer",
     "ServerError",
-    "StaleReplyError",
     "WebsocketClientPolicy",
     "action_chunk_broker",
     "async_runtime",

@@ -13,10 +13,12 @@ soon as it arrives:
 - **staleness bound**: a row more than ``max_staleness`` steps after its observation is never
   executed: the broker waits for the pending reply instead (the robot holds, as in synchronous
   mode); a reply that arrives with no usable row left is discarded and a fresh request is sent;
-- **request ids**: each request carries ``request_id`` (the server echoes it). A reply whose id
-  is not the one awaited (a request abandoned on ``reset``, a reordered or duplicated reply) is
-  counted in ``stats["discarded_mismatched"]`` and never executed; a reply without an id is an
-  error (the server must echo ids: ``pointact serve`` does; use the synchronous broker otherwise).
+- **request ids**: each request carries ``request_id``. The background thread makes one round trip
+  at a time on the connection (the protocol answers frames in order), so each reply is paired with
+  the request it answers; a server that echoes the id (``pointact serve`` does) is also held to it,
+  while openpi's own server, which echoes nothing, is paired by the round trip alone. A reply that is
+  not the one awaited (a request abandoned on ``reset``, or an echoed id that differs) is counted in
+  ``stats["discarded_mismatched"]`` and never executed.
 
 This is the scheme of openpi's and LeRobot's asynchronous inference (chunk requested before the
 queue runs dry, overlapping chunks aggregated), written for this protocol.
@@ -35,15 +37,11 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["AsyncChunkBroker", "AsyncConfig", "StaleReplyError"]
+__all__ = ["AsyncChunkBroker", "AsyncConfig"]
 
 
 class _ChunkPolicy(Protocol):
     def infer(self, obs: dict) -> dict: ...
-
-
-class StaleReplyError(RuntimeError):
-    """A reply that cannot be matched to its request (no ``request_id`` echoed by the server)."""
 
 
 @dataclass(frozen=True)
@@ -166,12 +164,8 @@ class AsyncChunkBroker:
                 raise reply
             if kind == "reset":
                 continue
-            echoed = reply.get("request_id") if isinstance(reply, dict) else None
-            if echoed is None:
-                raise StaleReplyError(
-                    "the server's reply carries no request_id, so a stale or reordered chunk cannot be detected; "
-                    "serve with `pointact serve` (it echoes request_id) or use the synchronous ActionChunkBroker"
-                )
+            # the id the server echoed, else (openpi's server) the id of the round trip that brought it
+            echoed = reply.get("request_id", sent_id) if isinstance(reply, dict) else sent_id
             want_id, origin = self._pending
             if echoed != want_id or sent_id != want_id:
                 self.stats["discarded_mismatched"] += 1

@@ -4,6 +4,11 @@ Protocol (same as ``openpi_client.WebsocketClientPolicy``): after the handshake 
 one binary metadata frame; then each binary observation frame the client sends is answered by
 one binary frame with the action chunk (``{"actions": (H, A) float32, "server_timing": {...}}``),
 or by a text frame with an error message, after which the server closes the connection.
+
+Extensions beyond openpi's protocol (today one: ``"reset"``, a ``{"__ctrl__": "reset"}`` frame answered
+with ``{"__ack__": "reset"}``) are sent only to a server whose metadata lists them under
+:data:`EXTENSIONS_KEY` (``pointact serve`` does). openpi's own server knows none: it would hand such a
+frame to its policy as an observation, so to it ``reset()`` sends nothing, as openpi's client does.
 """
 
 from __future__ import annotations
@@ -25,6 +30,12 @@ logger = logging.getLogger(__name__)
 # object instead of a context manager.
 _CONNECT_PARAMS = inspect.signature(websockets.sync.client.connect).parameters
 _CONNECT_KW = {k: v for k, v in (("proxy", None), ("legacy", True)) if k in _CONNECT_PARAMS}
+
+
+#: The server metadata key listing the protocol extensions a server understands (e.g. ``["reset"]``).
+EXTENSIONS_KEY = "pointact_extensions"
+#: The extension a ``{"__ctrl__": "reset"}`` frame needs.
+RESET = "reset"
 
 
 def _close_detail(err: websockets.exceptions.ConnectionClosed) -> str:
@@ -78,6 +89,12 @@ class WebsocketClientPolicy:
     def get_server_metadata(self) -> dict:
         """The metadata frame the server sent on connect (policy type, action dim, schema, ...)."""
         return self._server_metadata
+
+    def supports(self, extension: str) -> bool:
+        """Whether the server's metadata lists ``extension`` (e.g. ``"reset"``) under :data:`EXTENSIONS_KEY`."""
+        meta = self._server_metadata
+        listed = meta.get(EXTENSIONS_KEY) if isinstance(meta, dict) else None
+        return isinstance(listed, list | tuple) and extension in listed
 
     def _wait_for_server(self, wait_timeout_s: float | None):
         headers = {"Authorization": f"Api-Key {self._api_key}"} if self._api_key else None
@@ -141,9 +158,21 @@ class WebsocketClientPolicy:
         return self._recv(self._ws, timeout_s)
 
     def reset(self) -> None:
-        """Tell the server a new episode starts (policies with an internal queue clear it)."""
-        self._ws.send(self._packer.pack({"__ctrl__": "reset"}))
-        self._recv(self._ws, timeout_s=30.0)
+        """Tell the server a new episode starts (policies with an internal queue clear it), if it understands
+        that (:meth:`supports` ``("reset")``); to any other server (openpi's) nothing is sent."""
+        if not self.supports(RESET):
+            logger.debug("server at %s does not advertise %r in %r: reset is local only", self._uri, RESET,
+                         EXTENSIONS_KEY)
+            return
+        try:
+            self._ws.send(self._packer.pack({"__ctrl__": RESET}))
+        except websockets.exceptions.ConnectionClosed as err:
+            raise ServerError(
+                f"server closed the connection ({_close_detail(err)}); make a new client to continue"
+            ) from err
+        reply = self._recv(self._ws, timeout_s=30.0)
+        if not (isinstance(reply, dict) and reply.get("__ack__") == RESET):
+            raise ServerError(f"server at {self._uri} answered the reset control with {reply!r}, not its ack")
 
     def close(self) -> None:
         self._ws.close()
