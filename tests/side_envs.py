@@ -12,7 +12,8 @@ exact install steps) matches. A test skips only when PyPI cannot be reached.
   resolved). PyPI's torchvision does not import beside that torch, so the two torchvision entry
   points LeRobot's dataset code calls are stood in by ``tests/lerobot_standin/torchvision`` (put on
   ``PYTHONPATH`` by :func:`run_in_side_env`): ``transforms.ToTensor`` and ``io.VideoReader`` with
-  ``set_video_backend("pyav")``, a PyAV frame reader. Everything above it (``LeRobotDataset``, its
+  ``set_video_backend("pyav")``, a PyAV frame reader; ``transforms.functional`` exists for
+  ``lerobot.robots``' import of it, with no functions. Everything above it (``LeRobotDataset``, its
   metadata, parquet / ``datasets`` loading, timestamp queries and tolerance checks,
   ``decode_video_frames_torchvision``; ``LeRobotDataset.create / add_frame / save_episode / finalize``
   and LeRobot's own video encoder; ``SOFollower`` and its config) is LeRobot's code.
@@ -70,6 +71,8 @@ LEROBOT_ENV = SideEnv(".venv-lerobot", (
      "packaging>=24.2,<26.0", "draccus==0.10.0", "pyserial>=3.5,<4.0", "deepdiff>=7.0.1,<9.0.0",
      "termcolor>=2.4.0,<4.0.0", "accelerate>=1.10.0,<2.0.0", "einops>=0.8.0,<0.9.0",
      "opencv-python-headless>=4.9.0,<4.13.0", "imageio>=2.34.0,<3.0.0", "pandas", "pyarrow", "pillow",
+     # LeRobot's "feetech" extra: the SDK its FeetechMotorsBus (the SO follower's motor bus) is built on
+     "feetech-servo-sdk>=1.0.0,<2.0.0",
      # what the bridge example needs of pointact-client (its source is put on PYTHONPATH)
      "msgpack", "websockets"),
 ), "https://pypi.org/simple/lerobot/")
