@@ -75,6 +75,8 @@ LEROBOT_ENV = SideEnv(".venv-lerobot", (
      "feetech-servo-sdk>=1.0.0,<2.0.0",
      # what the bridge example needs of pointact-client (its source is put on PYTHONPATH)
      "msgpack", "websockets"),
+    # LeRobot's "intelrealsense" extra: the RealSense SDK, whose software device makes real frames
+    ("pyrealsense2>=2.55.1.6486,<2.57.0",),
 ), "https://pypi.org/simple/lerobot/")
 
 
@@ -88,20 +90,29 @@ def _pypi_unreachable(url: str) -> str | None:
 
 
 def side_python(env: SideEnv) -> Path:
-    """The python of ``env``, built (once, then cached) when missing or stale."""
+    """The python of ``env``, built (once, then cached) when missing or stale.
+
+    A venv whose stamp holds the first steps of ``env.steps`` gets only the steps after them; any other
+    difference (python version, a changed step) rebuilds it."""
     stamp_path = env.path / "pointact-stamp.json"
-    stamp = {"python": list(sys.version_info[:2]), "steps": [list(s) for s in env.steps]}
+    want = [list(s) for s in env.steps]
+    stamp = {"python": list(sys.version_info[:2]), "steps": want}
     try:
-        if env.python.exists() and json.loads(stamp_path.read_text()) == stamp:
-            return env.python
+        have = json.loads(stamp_path.read_text()) if env.python.exists() else None
     except (OSError, ValueError):
-        pass
-    shutil.rmtree(env.path, ignore_errors=True)
+        have = None
+    if have == stamp:
+        return env.python
+    done = 0
+    if have is not None and have.get("python") == stamp["python"] and have.get("steps") == want[: len(have["steps"])]:
+        done = len(have["steps"])
+    else:
+        shutil.rmtree(env.path, ignore_errors=True)
+        subprocess.run([sys.executable, "-m", "venv", str(env.path)], check=True, capture_output=True, timeout=300)
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "venv", str(env.path)], check=True, capture_output=True, timeout=300)
     constraints = env.path / "constraints.txt"
     constraints.write_text(_TORCH_PIN + "\n")
-    for step in env.steps:
+    for step in env.steps[done:]:
         pip = subprocess.run([str(env.python), "-m", "pip", "install", "--disable-pip-version-check", "-q",
                               "-c", str(constraints), *step], capture_output=True, text=True, timeout=1500)
         if pip.returncode != 0:
@@ -111,7 +122,7 @@ def side_python(env: SideEnv) -> Path:
                 pytest.skip(f"PyPI is unreachable ({why}): cannot build {env.name}")
             pytest.fail(f"pip could not install {step} into {env.path}:\n{pip.stdout[-2000:]}\n{pip.stderr[-2000:]}")
     stamp_path.write_text(json.dumps(stamp))
-    sys.stderr.write(f"built {env.name} in {time.perf_counter() - start:.0f} s\n")
+    sys.stderr.write(f"built {env.name} ({len(env.steps) - done} pip steps) in {time.perf_counter() - start:.0f} s\n")
     return env.python
 
 

@@ -85,3 +85,32 @@ def test_device_depth_scale():
     np.testing.assert_allclose(depth_raw_to_metres(raw, 0.001), [[0.0, 1.0, 65.535]], rtol=1e-6)
     with pytest.raises(ValueError, match="uint16"):
         depth_raw_to_metres(raw.astype(np.float32), 0.001)
+
+
+def _libusb_missing() -> bool:
+    import ctypes.util
+
+    return ctypes.util.find_library("usb-1.0") is None
+
+
+@pytest.mark.skipif(_libusb_missing(), reason="pyrealsense2 loads libusb-1.0 (Debian: apt-get install libusb-1.0-0)")
+def test_realsense_read_on_frames_made_by_pyrealsense2(tmp_path):
+    """``RealSenseSource.read`` on a depth + colour frameset from pyrealsense2's own software device, syncer and
+    align (the SDK from PyPI in ``.venv-lerobot``; ``tests/lerobot_side/realsense_frames.py``): uint16 depth
+    times the device's depth units (a D405's 0.1 mm, a D435's 1 mm) in metres, 0 kept invalid, the colour
+    frame unchanged, the frameset's timestamp in seconds."""
+    from tests.conftest import REPO_ROOT, TESTS_DIR
+    from tests.side_envs import LEROBOT_ENV, run_in_side_env
+
+    run_in_side_env(LEROBOT_ENV, TESTS_DIR / "lerobot_side" / "realsense_frames.py", str(tmp_path / "out.npz"),
+                    cwd=tmp_path, extra_path=(REPO_ROOT / "src",))
+    with np.load(tmp_path / "out.npz") as out:
+        raw, color = out["depth_raw"], out["color"]
+        for units in (0.0001, 0.001):
+            assert float(out[f"scale_{units}"]) == pytest.approx(units, rel=1e-6)  # float32 in the SDK
+            depth_m = out[f"depth_m_{units}"]
+            assert depth_m.dtype == np.float32 and depth_m.shape == raw.shape
+            np.testing.assert_allclose(depth_m, raw * units, rtol=1e-6)
+            assert np.all(depth_m[raw == 0] == 0) and np.all(depth_m[raw > 0] > 0)
+            np.testing.assert_array_equal(out[f"image_{units}"], color)
+            assert float(out[f"timestamp_s_{units}"]) == pytest.approx(1.0333, abs=1e-3)
