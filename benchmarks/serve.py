@@ -80,9 +80,12 @@ def bench_config(name: str, args, workdir: Path) -> dict:
     import torch
 
     from pointact.client import WebsocketClientPolicy, packb
+    from pointact.data.config import DataConfig
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
     from pointact.policy import make_policy
     from pointact.serve import validate_observation
-    from pointact.serve.policy_runner import load_runner
+    from pointact.serve.policy_runner import PolicyCheckpointRunner
     from pointact.serve.process import ServerProcess, python_module_argv
 
     n_req = args.requests if name == "tiny" else args.requests_big
@@ -91,14 +94,14 @@ def bench_config(name: str, args, workdir: Path) -> dict:
     policy = make_policy(cfg)
     n_params = policy.num_parameters(trainable_only=True)
     ckpt = workdir / f"ckpt-{name}"
-    policy.save_pretrained(ckpt)
+    InferencePolicy(policy, build_processor(cfg, DataConfig(vlm_cameras=(CAMERA,)))).save_pretrained(ckpt)
     del policy
     gc.collect()
 
     rng = np.random.default_rng(0)
     obs = make_observation(rng, args.height, args.width)
 
-    runner = load_runner(ckpt, device=args.device)
+    runner = PolicyCheckpointRunner(InferencePolicy.from_checkpoint(ckpt, device=args.device))
     clean = validate_observation(obs, runner.spec)
     n_points = _n_points(clean, runner)
 

@@ -28,11 +28,12 @@ def main() -> None:
     args = parser.parse_args()
     import torch
 
-    from pointact.serve.policy_runner import load_runner
+    from pointact.data.inference import InferencePolicy
+    from pointact.serve.policy_runner import PolicyCheckpointRunner
     from pointact.serve.vlm_reuse import VLMTokenReuse
 
     torch.set_num_threads(args.threads)
-    plain, reusing = load_runner(args.checkpoint), load_runner(args.checkpoint)
+    plain, reusing = (PolicyCheckpointRunner(InferencePolicy.from_checkpoint(args.checkpoint)) for _ in range(2))
     reusing.vlm_reuse = VLMTokenReuse(max_age_s=3600.0)
     cams = tuple(dict.fromkeys([*plain.spec.image_cameras, *plain.spec.depth_cameras]))
     from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig

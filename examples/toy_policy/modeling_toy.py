@@ -2,7 +2,8 @@
 
 :class:`pointact.policy.Policy` does the rest: batch checks, the VLM context (``ctx.vlm``
 ``(B, L, vlm_proj_dim)`` with ``ctx.vlm_mask`` ``(B, L)``), the normalised state ``ctx.state``
-``(B, S)``, action normalisation, the chunk queue of ``select_action``, save / load.
+``(B, S)``, action normalisation, save / load (closed-loop control on raw observations:
+``pointact.data.InferencePolicy``).
 """
 
 from __future__ import annotations

@@ -54,7 +54,7 @@ def test_a_policy_from_outside_the_package_trains_and_evaluates_through_the_cli(
 
 
 def test_the_toy_policy_works_through_the_policy_api(toy_policy_imported, tmp_path):
-    """In-process: the plugin's classes behave as a policy (chunk, chunk queue, save / load round trip)."""
+    """In-process: the plugin's classes behave as a policy (chunk, save / load round trip)."""
     import torch
 
     from pointact.policy import load_policy, make_policy
@@ -67,8 +67,6 @@ def test_the_toy_policy_works_through_the_policy_api(toy_policy_imported, tmp_pa
     batch = {"state": torch.randn(3, 3), "vlm_tokens": torch.randn(3, 5, 8)}
     chunk = policy.predict_action_chunk(batch)
     assert chunk.shape == (3, 4, 2) and torch.isfinite(chunk).all()
-    torch.testing.assert_close(policy.select_action(batch), chunk[:, 0])  # select_action replays the chunk
-    torch.testing.assert_close(policy.select_action(batch), chunk[:, 1])
     policy.save_pretrained(tmp_path / "ckpt")
     back = load_policy(tmp_path / "ckpt").eval()
     assert back.config == cfg and type(back) is type(policy)

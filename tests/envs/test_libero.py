@@ -14,6 +14,7 @@ from pointact.envs.libero import (
     unflip_robosuite_image,
 )
 from pointact.eval.libero import EPISODES_FILE, LiberoEvalConfig
+from tests.serve.tiny_policy import save_checkpoint
 
 try:
     import libero.libero  # noqa: F401
@@ -78,13 +79,14 @@ def tiny_policy_fn():
     import torch
 
     from pointact.data.config import DataConfig
-    from pointact.data.processor import CheckpointPolicy, build_processor
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
     from pointact.envs.libero import libero_point_cloud_config
     from pointact.policy import PointACTConfig, make_policy
 
     cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=16, n_action_steps=8,
                               point_cloud=libero_point_cloud_config(max_points=512, cameras=("agentview",)))
-    model = CheckpointPolicy(make_policy(cfg), build_processor(cfg, DataConfig(vlm_cameras=("agentview",))))
+    model = InferencePolicy(make_policy(cfg).eval(), build_processor(cfg, DataConfig(vlm_cameras=("agentview",))))
     calls = []
 
     def fn(obs):
@@ -302,7 +304,7 @@ def test_checkpoint_eval_with_worker_processes(tmp_path):
     cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=16, n_action_steps=8,
                               point_cloud=libero_point_cloud_config(max_points=512, cameras=("agentview",)))
     ckpt = tmp_path / "ckpt"
-    make_policy(cfg).save_pretrained(ckpt)
+    save_checkpoint(make_policy(cfg), ckpt)
     kwargs = dict(tasks=["spatial:1"], episodes=3, workers=2, max_steps=8, videos_per_task=0,
                   out_dir=tmp_path / "eval", progress=False)
     res = evaluate_libero(ckpt, **kwargs)

@@ -154,7 +154,8 @@ def test_classification_checkpoint_gets_keyframe_control_in_the_libero_harness(t
     """A (tiny, untrained) classification-head PointACT through the LIBERO harness: its keyposes go
     to the OSC executor, and each episode records its keyframes and any executor failure."""
     from pointact.data.config import DataConfig
-    from pointact.data.processor import CheckpointPolicy, build_processor
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
     from pointact.envs.libero import libero_point_cloud_config
     from pointact.eval.keyframe import KeyframeActor
     from pointact.eval.libero import LiberoEvalConfig, libero_actor, run_libero_episodes
@@ -163,7 +164,7 @@ def test_classification_checkpoint_gets_keyframe_control_in_the_libero_harness(t
     cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=1, n_action_steps=1, head="classification",
                               action_norm="identity",
                               point_cloud=libero_point_cloud_config(max_points=256, cameras=("agentview",)))
-    model = CheckpointPolicy(make_policy(cfg), build_processor(cfg, DataConfig(vlm_cameras=("agentview",))))
+    model = InferencePolicy(make_policy(cfg).eval(), build_processor(cfg, DataConfig(vlm_cameras=("agentview",))))
     assert isinstance(libero_actor(model, 8), KeyframeActor)
     eval_cfg = LiberoEvalConfig(suite="spatial", tasks=(0,), episodes_per_task=1, max_steps=40, image_size=64,
                                 out_dir=str(tmp_path), videos_per_task=0)

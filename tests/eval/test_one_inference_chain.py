@@ -19,7 +19,8 @@ import torch
 from pointact.client import ServerError, WebsocketClientPolicy
 from pointact.data import collate_samples
 from pointact.data.config import AugmentConfig, DataConfig
-from pointact.data.processor import load_checkpoint_policy, write_processor
+from pointact.data.inference import InferencePolicy
+from pointact.data.processor import write_processor
 from pointact.serve import PolicyServer, ServerConfig
 from pointact.serve.policy_runner import PolicyCheckpointRunner
 
@@ -107,7 +108,7 @@ def _three_ways(policy, data: DataConfig, frames: list[int], live_obs: dict | No
     want = [collate_samples([ds[i]]) for i in frames]
     raw = [ds.store.get_frame(int(ds.frames[i])) for i in frames]
 
-    model = load_checkpoint_policy(ckpt)  # what `pointact eval` and `pointact serve` load
+    model = InferencePolicy.from_checkpoint(ckpt)  # what `pointact eval` and `pointact serve` load
     seen: list[dict] = []
     batch_fn = model.batch
     model.batch = lambda observations: seen.append(batch_fn(observations)) or seen[-1]
@@ -125,7 +126,7 @@ def _three_ways(policy, data: DataConfig, frames: list[int], live_obs: dict | No
     if live_obs is not None:  # the simulator re-rendered at evaluation: the recorded first frame exactly
         assert_batches_equal(model.batch([live_obs]), want[0], "eval path on the live simulator")
 
-    runner = _RecordingRunner(load_checkpoint_policy(ckpt))
+    runner = _RecordingRunner(InferencePolicy.from_checkpoint(ckpt))
     with _ThreadServer(runner) as port, WebsocketClientPolicy("127.0.0.1", port, wait_timeout_s=10) as client:
         meta = client.get_server_metadata()
         assert meta["processor"] == ds.processor.to_dict()

@@ -1,4 +1,4 @@
-"""The policy API on every registered policy type: forward / predict / select_action / save-load /
+"""The policy API on every registered policy type: forward / predict / save-load /
 batch invariance / gradients / input errors."""
 
 import json
@@ -95,24 +95,6 @@ def test_loading_into_another_config_is_a_clear_error(tmp_path):
         Gr00tPolicy.from_pretrained(tmp_path / "a")
     with pytest.raises(ValueError, match=r"config\.json"):
         load_policy(tmp_path / "missing")
-
-
-def test_select_action_replans_every_n_action_steps():
-    cfg = VARIANTS["pointact_regression"](chunk_size=4, n_action_steps=2)
-    policy = make_policy(cfg).eval()
-    b1 = _batch_for(cfg, seed=1)
-    b2 = _batch_for(cfg, seed=2)
-    chunk1 = policy.predict_action_chunk(b1)
-    chunk2 = policy.predict_action_chunk(b2)
-    assert not torch.allclose(chunk1, chunk2)
-    got = [policy.select_action(b1), policy.select_action(b2), policy.select_action(b2), policy.select_action(b1)]
-    torch.testing.assert_close(got[0], chunk1[:, 0])
-    torch.testing.assert_close(got[1], chunk1[:, 1])  # still the first chunk's queue
-    torch.testing.assert_close(got[2], chunk2[:, 0])  # replanned after n_action_steps
-    torch.testing.assert_close(got[3], chunk2[:, 1])
-    policy.select_action(b1)
-    policy.reset()
-    torch.testing.assert_close(policy.select_action(b2), chunk2[:, 0])
 
 
 @pytest.mark.parametrize("name", ["pointact_regression", "pointact_classification", "gr00t_multiscale"])

@@ -36,17 +36,20 @@ def test_named_experiments_sit_beside_pointacts_runs(bench):
 
 
 def test_served_eo1_checkpoint_predicts_what_the_policy_predicts(tiny_dir, tmp_path):  # noqa: F811
+    from pointact.data.config import DataConfig
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
     from pointact.geometry import PointCloudConfig
     from pointact.policy import load_policy, make_policy
-    from pointact.serve import validate_observation
-    from pointact.serve.policy_runner import load_runner
+    from pointact.serve import PolicyCheckpointRunner, validate_observation
     from tests.serve.tiny_policy import make_observation
 
     cloud = PointCloudConfig(cameras=("corner4",), voxel_size_m=0.05, max_points=128)
     cfg = _cfg(tiny_dir, use_points=True, point_cloud=cloud)
     torch.manual_seed(0)
-    make_policy(cfg).save_pretrained(tmp_path / "ckpt")
-    runner = load_runner(tmp_path / "ckpt", cameras=("corner4",))
+    InferencePolicy(make_policy(cfg), build_processor(cfg, DataConfig(vlm_cameras=("corner4",)))).save_pretrained(
+        tmp_path / "ckpt")
+    runner = PolicyCheckpointRunner(InferencePolicy.from_checkpoint(tmp_path / "ckpt"))
     obs = validate_observation(make_observation(np.random.default_rng(0), cameras=("corner4",), state_dim=3),
                                runner.spec)
     out = runner.infer(obs)

@@ -9,7 +9,8 @@ import pytest
 
 from pointact.client import ActionChunkBroker, ServerError, WebsocketClientPolicy
 from pointact.data.config import DataConfig
-from pointact.data.processor import CheckpointPolicy, build_processor, load_processor, write_processor
+from pointact.data.inference import InferencePolicy
+from pointact.data.processor import build_processor, load_processor, write_processor
 from pointact.serve import validate_observation
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT
@@ -64,7 +65,7 @@ def served(request, tmp_path_factory):
 def _runner(policy, directory):
     from pointact.serve.policy_runner import PolicyCheckpointRunner
 
-    return PolicyCheckpointRunner(CheckpointPolicy(policy, load_processor(directory, policy.config)))
+    return PolicyCheckpointRunner(InferencePolicy(policy, load_processor(directory, policy.config)))
 
 
 def test_served_chunks_equal_in_process_predict_action_chunk(served):
@@ -144,41 +145,22 @@ def test_missing_camera_is_named_with_the_checkpoints_cameras(served):
         client.infer(obs)
 
 
-def test_legacy_checkpoint_gets_its_processor_from_train_config(served, tmp_path, caplog):
-    """A checkpoint written before processor.json: rebuilt from train_config.json (tagged, as `pointact train`
-    writes it) with a warning; without any camera information it is refused with how to fix it."""
-    import json
+def test_checkpoint_without_processor_is_refused_with_how_to_write_one(served, tmp_path):
+    """No processor.json: the observation chain is unknown; the error gives the call that writes it,
+    and the checkpoint loads once it ran."""
     import shutil
 
-    from pointact.config_io import to_dict as config_to_dict
-    from pointact.serve.policy_runner import load_runner
+    from pointact.policy.processor import ProcessorConfig
 
     _, policy, directory = served
     ckpt = tmp_path / "ckpt"
     shutil.copytree(directory, ckpt)
     (ckpt / "processor.json").unlink()
-    data = DataConfig(root="/somewhere/else", vlm_cameras=("topview", "corner4"), image_size=64)
-    (ckpt / "train_config.json").write_text(json.dumps({"name": "run", "data": config_to_dict(data)}))
-    with caplog.at_level("WARNING"):
-        runner = load_runner(ckpt)
-    assert "no processor.json" in caplog.text and "write_processor" in caplog.text
-    p = runner.processor
-    assert p.image_cameras == ("topview", "corner4") and p.image_size == 64 and p.source.startswith("rebuilt")
-    # the checkpoint's recipe (none for a policy that reads no points)
-    assert p.point_cloud == (policy.config.point_cloud if policy.config.uses_points else None)
-    batch = runner.make_batch(validate_observation(_obs(np.random.default_rng(3)), runner.spec))
-    assert [v.shape for v in batch["images"][0]] == [(64, 64, 3), (64, 64, 3)]
-    if policy.config.uses_points:
-        assert 0 < batch["coord"].shape[0] <= policy.config.point_cloud.max_points
-    else:  # GR00T(arch) without points: no cloud is built
-        assert "coord" not in batch
-    (ckpt / "train_config.json").unlink()
-    assert load_runner(ckpt).processor.image_cameras == CAMERAS  # falls back to point_cloud.cameras
-    cfg = json.loads((ckpt / "config.json").read_text())
-    cfg["point_cloud"]["cameras"] = None
-    (ckpt / "config.json").write_text(json.dumps(cfg))
-    with pytest.raises(ValueError, match="does not say which cameras it was trained on"):
-        load_runner(ckpt)
+    with pytest.raises(ValueError, match=r"processor.json is missing.*write_processor\(.*build_processor\("
+                                         r"policy_config, data_config"):
+        InferencePolicy.from_checkpoint(ckpt)
+    write_processor(ckpt, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS)))
+    assert InferencePolicy.from_checkpoint(ckpt).processor == ProcessorConfig.read(directory)
 
 
 def test_processor_that_disagrees_with_the_policy_is_refused(served, tmp_path):
@@ -186,7 +168,6 @@ def test_processor_that_disagrees_with_the_policy_is_refused(served, tmp_path):
     import shutil
 
     from pointact.policy.processor import ProcessorMismatchError
-    from pointact.serve.policy_runner import load_runner
 
     _, policy, directory = served
     ckpt = tmp_path / "ckpt"
@@ -197,9 +178,7 @@ def test_processor_that_disagrees_with_the_policy_is_refused(served, tmp_path):
     (ckpt / "processor.json").write_text(json.dumps(d))
     want = rf"chunk_size: processor.json has {policy.config.chunk_size + 4}, config.json has {policy.config.chunk_size}"
     with pytest.raises(ProcessorMismatchError, match=want):
-        load_runner(ckpt)
-    with pytest.raises(ValueError, match=r"differ from the VLM views \('corner4', 'topview'\)"):
-        load_runner(directory, cameras=("topview",))
+        InferencePolicy.from_checkpoint(ckpt)
 
 
 def _far_depth(o: dict) -> None:

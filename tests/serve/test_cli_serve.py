@@ -15,7 +15,7 @@ import websockets.sync.client
 from pointact.client import packb, unpackb
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT
-from tests.serve.tiny_policy import make_observation
+from tests.serve.tiny_policy import make_observation, save_checkpoint
 
 CAMERAS = ("corner4", "topview")
 S = A = 4
@@ -33,8 +33,7 @@ def checkpoint(tmp_path_factory):
     cloud = PointCloudConfig(cameras=CAMERAS, voxel_size_m=0.02, max_points=256)
     policy = make_policy(PointACTConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud))
     directory = tmp_path_factory.mktemp("ckpt")
-    policy.save_pretrained(directory)
-    return directory
+    return save_checkpoint(policy, directory)
 
 
 def _serve_in_process(capsys, monkeypatch, *args: str, env: dict[str, str] | None = None) -> tuple[int, str]:
@@ -102,9 +101,10 @@ def _truncate(path) -> None:
         ("model.safetensors", _truncate, "cannot be read (SafetensorError"),
         ("config.json", lambda p: p.write_text('{"policy_type": "pointact", '), "cannot be read (JSONDecodeError"),
         ("config.json", lambda p: p.write_text(json.dumps({"policy_type": "pointact", "chunk_size": "x"})), "does not describe a valid policy"),
-        ("train_config.json", lambda p: p.write_text("{not json"), "cannot be read (JSONDecodeError"),
+        ("processor.json", lambda p: p.write_text("{not json"), "is not a valid processor description"),
+        ("processor.json", lambda p: p.unlink(), "is missing, so the observation chain"),
     ],
-    ids=["truncated-weights", "truncated-config", "invalid-config", "bad-train-config"],
+    ids=["truncated-weights", "truncated-config", "invalid-config", "bad-processor", "no-processor"],
 )
 def test_broken_checkpoint_exits_1_with_one_line_naming_the_file(
     checkpoint, tmp_path, capsys, monkeypatch, name, damage, message

@@ -20,6 +20,7 @@ import pytest
 
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT
+from tests.serve.tiny_policy import save_checkpoint
 
 PACKAGE = Path(REPO_ROOT) / "packages" / "pointact-client"
 
@@ -99,7 +100,7 @@ def test_the_installed_client_talks_to_a_real_server(client_python, tmp_path):
 
     torch.manual_seed(0)
     cfg = PointACTConfig.tiny(state_dim=4, action_dim=4, point_cloud=PointCloudConfig(cameras=("corner4",)))
-    ckpt = make_policy(cfg).save_pretrained(tmp_path / "ckpt")
+    ckpt = save_checkpoint(make_policy(cfg), tmp_path / "ckpt")
     argv = python_module_argv("pointact.cli.main", "serve", str(ckpt), "--port", "0", "--threads", "1")
     with ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT) as srv:
         script = tmp_path / "client.py"

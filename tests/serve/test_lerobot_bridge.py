@@ -11,6 +11,7 @@ import pytest
 
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT
+from tests.serve.tiny_policy import save_checkpoint
 from tests.train._store import write_tiny_store
 
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "gripper")  # the recorded 4-D state, named as joints
@@ -55,7 +56,7 @@ def test_recorded_episode_through_the_bridge_and_a_real_server(tmp_path):
     store = EpisodeStore(write_tiny_store(tmp_path / "rec.zarr", lengths=(8,), cams=("front",)))
     torch.manual_seed(0)
     pc = PointCloudConfig((-0.5, -0.5, -0.05), (0.5, 0.5, 0.3), voxel_size_m=0.05, max_points=64, cameras=("front",))
-    ckpt = make_policy(PointACTConfig.tiny(state_dim=4, action_dim=4, point_cloud=pc)).save_pretrained(tmp_path / "ckpt")
+    ckpt = save_checkpoint(make_policy(PointACTConfig.tiny(state_dim=4, action_dim=4, point_cloud=pc)), tmp_path / "ckpt")
     robot = ReplayRobot(store)
     first = store.get_frame(0)
     cameras = {"front": bridge.CameraParams(first["K_cam"]["front"], first["T_world_cam"]["front"], "front_depth")}

@@ -21,7 +21,8 @@ def runner():
     import torch
 
     from pointact.data.config import DataConfig
-    from pointact.data.processor import CheckpointPolicy, build_processor
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
     from pointact.geometry import PointCloudConfig
     from pointact.policy import PointACTConfig, make_policy
     from pointact.serve.policy_runner import PolicyCheckpointRunner
@@ -29,7 +30,7 @@ def runner():
     torch.manual_seed(0)
     cloud = PointCloudConfig(cameras=CAMERAS, voxel_size_m=0.02, max_points=256)
     policy = make_policy(PointACTConfig.tiny(state_dim=S, action_dim=A, point_cloud=cloud)).eval()
-    return PolicyCheckpointRunner(CheckpointPolicy(policy, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS))))
+    return PolicyCheckpointRunner(InferencePolicy(policy, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS))))
 
 
 def _float_leaves(obs: dict, path: tuple = ()):

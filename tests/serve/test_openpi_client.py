@@ -21,7 +21,7 @@ import pytest
 from pointact.serve import validate_observation
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT, TESTS_DIR
-from tests.serve.tiny_policy import make_observation
+from tests.serve.tiny_policy import make_observation, save_checkpoint
 
 #: typing-extensions: imported by openpi-client 0.1.2 but missing from its declared dependencies
 OPENPI_REQUIREMENTS = ("openpi-client==0.1.2", "numpy<2", "typing-extensions")
@@ -83,8 +83,7 @@ def served(tmp_path_factory):
     rng = np.random.default_rng(0)
     policy.set_norm_stats({"state": compute_norm_stats(rng.normal(1.0, 2.0, (64, S))),
                            "action": compute_norm_stats(rng.normal(-20.0, 3.0, (64, A)))})
-    directory = tmp_path_factory.mktemp("openpi-ckpt")
-    policy.save_pretrained(directory)
+    directory = save_checkpoint(policy, tmp_path_factory.mktemp("openpi-ckpt"))
     argv = python_module_argv("pointact.cli.main", "serve", str(directory), "--port", "0", "--threads", "1")
     srv = ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT).start(wait=False)
     try:
@@ -96,12 +95,13 @@ def served(tmp_path_factory):
 
 def test_openpi_client_gets_metadata_actions_and_a_clear_error(openpi_env, served, tmp_path):
     from pointact.data.config import DataConfig
-    from pointact.data.processor import CheckpointPolicy, build_processor
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
     from pointact.serve.policy_runner import PolicyCheckpointRunner
 
     srv, policy = served
     obs = make_observation(np.random.default_rng(1), cameras=CAMERAS, state_dim=S)
-    runner = PolicyCheckpointRunner(CheckpointPolicy(policy, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS))))
+    runner = PolicyCheckpointRunner(InferencePolicy(policy, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS))))
     want = policy.predict_action_chunk(runner.make_batch(validate_observation(obs, runner.spec)))[0].numpy()
     flat = {"state": obs["state"]}
     for group in ("images", "depths", "K_cam", "T_world_cam"):

@@ -222,11 +222,11 @@ def test_server_config_and_runner_info_validate():
         RunnerInfo("x", action_dim=2, chunk_size=4, n_action_steps=5)
 
 
-def test_load_runner_refuses_a_directory_that_is_no_checkpoint(tmp_path):
-    from pointact.serve.policy_runner import load_runner
+def test_loading_refuses_a_directory_that_is_no_checkpoint(tmp_path):
+    from pointact.data.inference import InferencePolicy
 
     with pytest.raises(ValueError, match="not a checkpoint directory"):
-        load_runner(tmp_path)
+        InferencePolicy.from_checkpoint(tmp_path)
 
 
 def test_client_gives_up_when_no_server_listens():

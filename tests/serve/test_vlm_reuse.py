@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from pointact.serve.policy_runner import load_runner
+from pointact.data.inference import InferencePolicy
+from pointact.serve.policy_runner import PolicyCheckpointRunner
 from pointact.serve.vlm_reuse import VLMTokenReuse
 from tests.serve.tiny_policy import make_observation
 
@@ -17,16 +18,25 @@ CAMERAS = ("corner4",)
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
+    from pointact.data.config import DataConfig
+    from pointact.data.processor import build_processor
     from pointact.geometry import PointCloudConfig
     from pointact.policy import PointACTConfig, make_policy
 
     torch.manual_seed(0)
     cfg = PointACTConfig.tiny(state_dim=4, action_dim=4, point_cloud=PointCloudConfig(cameras=CAMERAS))
-    return make_policy(cfg).save_pretrained(tmp_path_factory.mktemp("ckpt"))
+    policy = make_policy(cfg)
+    directory = tmp_path_factory.mktemp("ckpt")
+    InferencePolicy(policy, build_processor(cfg, DataConfig(vlm_cameras=CAMERAS))).save_pretrained(directory)
+    return directory
+
+
+def _runner(checkpoint):
+    return PolicyCheckpointRunner(InferencePolicy.from_checkpoint(checkpoint))
 
 
 def test_tokens_are_reused_until_the_instruction_changes_or_they_age(checkpoint):
-    plain, reusing = load_runner(checkpoint), load_runner(checkpoint)
+    plain, reusing = _runner(checkpoint), _runner(checkpoint)
     reusing.vlm_reuse = VLMTokenReuse(max_age_s=600.0)
     rng = np.random.default_rng(0)
     first = make_observation(rng, cameras=CAMERAS, state_dim=4, instruction="open the drawer")

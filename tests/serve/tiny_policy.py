@@ -96,6 +96,18 @@ def make_observation(
     return obs
 
 
+def save_checkpoint(policy, directory: str | Path, cameras: tuple[str, ...] | None = None) -> Path:
+    """``policy`` saved as training saves it: with its ``processor.json`` (VLM views ``cameras``,
+    default the cloud's cameras); returns the directory."""
+    from pointact.data.config import DataConfig
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
+
+    views = tuple(cameras or policy.config.point_cloud.cameras)
+    InferencePolicy(policy, build_processor(policy.config, DataConfig(vlm_cameras=views))).save_pretrained(directory)
+    return Path(directory)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--port", type=int, default=0)

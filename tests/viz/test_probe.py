@@ -51,7 +51,9 @@ def test_probe_on_a_tiny_checkpoint(tmp_path):
 
     from pointact.cli.main import main
     from pointact.data import collate_samples
-    from pointact.data.processor import load_checkpoint_policy
+    from pointact.data.config import DataConfig
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
     from pointact.data.store import EpisodeStore
     from pointact.geometry import PointCloudConfig
     from pointact.policy import PointACTConfig, make_policy
@@ -67,7 +69,7 @@ def test_probe_on_a_tiny_checkpoint(tmp_path):
     policy.set_norm_stats({"state": compute_norm_stats(s.lowdim("state")),
                            "action": compute_norm_stats(s.lowdim("action"))})
     ckpt = tmp_path / "ckpt"
-    policy.save_pretrained(ckpt)
+    InferencePolicy(policy, build_processor(policy.config, DataConfig(), s)).save_pretrained(ckpt)  # as training does
     out = tmp_path / "probe.json"
     assert main(["probe", str(ckpt), str(store), "--episodes", "1,2", "--object", "left=-1,-1,-1,0,1,1",
                  "--hand-radius", "0.1", "--json", str(out), "--plot", str(tmp_path / "probe.png")]) == 0
@@ -81,7 +83,7 @@ def test_probe_on_a_tiny_checkpoint(tmp_path):
         assert 0.0 <= o["saliency_share"] <= 1.0 and 0.0 <= o["point_share"] <= 1.0
     assert obj["left"]["point_share"] > 0.1 and all(v > 0 for v in obj["left"]["displacement_change"])
     # Saliency of a batch is each sample's own (the encoder is batch-invariant).
-    chain = load_checkpoint_policy(ckpt, store=store).preprocessor.transforms
+    chain = InferencePolicy.from_checkpoint(ckpt).preprocessor.transforms
     samples = [chain({k: v for k, v in s.get_frame(g).items()
                                   if k not in ("action", "episode_index", "frame_index")}, None) for g in (0, 7)]
     both = point_saliency(policy, collate_samples(samples))

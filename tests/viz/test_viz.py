@@ -10,7 +10,8 @@ from rerun.chunk import RrdReader  # noqa: E402
 
 from pointact.cli.main import main  # noqa: E402
 from pointact.data.config import DataConfig  # noqa: E402
-from pointact.data.processor import Preprocessor, build_processor, load_checkpoint_policy  # noqa: E402
+from pointact.data.inference import InferencePolicy  # noqa: E402
+from pointact.data.processor import Preprocessor, build_processor  # noqa: E402
 from pointact.data.store import EpisodeStore  # noqa: E402
 from pointact.geometry import PointCloudConfig  # noqa: E402
 from tests.train._store import write_tiny_store  # noqa: E402
@@ -95,12 +96,12 @@ def test_checkpoint_recording_draws_the_predicted_chunk(tmp_path):
     policy.set_norm_stats({"state": compute_norm_stats(s.lowdim("state")),
                            "action": compute_norm_stats(s.lowdim("action"))})
     ckpt = tmp_path / "ckpt"
-    policy.save_pretrained(ckpt)
+    InferencePolicy(policy, build_processor(policy.config, DataConfig(), s)).save_pretrained(ckpt)  # as training does
     rrd = tmp_path / "pred.rrd"
     assert main(["viz", str(ckpt), "--store", str(store), "--save", str(rrd), "--delta-scale", "1", "--saliency"]) == 0
     pred = _columns(rrd, "/chunk/a1/pred", "BarChart:values")
     assert sorted(pred) == [0, 1, 2]
-    model = load_checkpoint_policy(ckpt, store=store)  # what eval and serve run
+    model = InferencePolicy.from_checkpoint(ckpt)  # what eval and serve run
     obs = {k: v for k, v in s.get_frame(1).items() if k not in ("action", "episode_index", "frame_index")}
     want = model.predict([obs])[0]
     np.testing.assert_allclose(_bars(pred[1]), want[:, 1], rtol=1e-4, atol=1e-5)

@@ -18,14 +18,13 @@ logger = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("checkpoint", help="a save_pretrained directory (config.json + model.safetensors)")
+    parser.add_argument("checkpoint", help="a checkpoint directory (config.json, model.safetensors, processor.json)")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; 0.0.0.0 = all interfaces)")
     parser.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port; see --ready-file)")
     parser.add_argument(
         "--api-key", default=None,
         help="require 'Authorization: Api-Key <key>' (default: $POINTACT_API_KEY, else no key)",
     )
-    parser.add_argument("--cameras", default=None, help="comma-separated camera names in training order (default: from the checkpoint)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--max-frame-mb", type=float, default=64.0, help="largest request frame in MiB (default 64)")
@@ -57,8 +56,8 @@ def _fail(message: str, code: int) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pointact.serve import PolicyServer, ServeLimits, ServerConfig
-    from pointact.serve.policy_runner import load_runner
+    from pointact.data.inference import InferencePolicy
+    from pointact.serve import PolicyCheckpointRunner, PolicyServer, ServeLimits, ServerConfig
 
     api_key, source = args.api_key, "--api-key"
     if api_key is None:
@@ -96,9 +95,8 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
     try:
-        runner = load_runner(args.checkpoint, cameras=cameras, device=args.device)
+        runner = PolicyCheckpointRunner(InferencePolicy.from_checkpoint(args.checkpoint, device=args.device))
     except (ValueError, OSError) as err:
         if getattr(args, "verbose", False):
             raise

@@ -6,9 +6,9 @@ Public API: ``EpisodeWriter``, ``EpisodeStore``, ``StoreMetadata``, ``StoreError
 ``DropKeys``, ``StateActionLayout``, ``Segment``); ``ChunkDataset``, ``KeyframeDataset``,
 ``make_dataset``, ``collate_samples``, ``compute_dataset_stats``, ``compute_feature_stats``,
 ``discover_keyframes``, ``keyframe_flags``, ``next_keyframe_index`` (the one keyframe rule);
-the checkpoint's inference chain (``build_processor``,
-``processor_transforms``, ``Preprocessor``, ``load_processor``, ``write_processor``,
-``CheckpointPolicy``, ``load_checkpoint_policy``); ``import_lerobot``, ``export_lerobot``,
+the checkpoint's processor (``build_processor``, ``processor_transforms``, ``Preprocessor``,
+``load_processor``, ``write_processor``) and the loaded checkpoint that acts
+(``InferencePolicy``, loaded by ``InferencePolicy.from_checkpoint``); ``import_lerobot``, ``export_lerobot``,
 ``LeRobotExportConfig``, ``DepthQuantization`` (LeRobot datasets, depth included).
 
 Names load lazily, so ``from pointact.data.config import DataConfig`` imports neither torch nor zarr.
@@ -30,10 +30,8 @@ _NAMES = {
         "compute_dataset_stats", "compute_feature_stats",
     ),
     "keyframes": ("discover_keyframes", "keyframe_flags", "next_keyframe_index"),
-    "processor": (
-        "CheckpointPolicy", "Preprocessor", "build_processor", "load_checkpoint_policy", "load_processor",
-        "processor_transforms", "write_processor",
-    ),
+    "processor": ("Preprocessor", "build_processor", "load_processor", "processor_transforms", "write_processor"),
+    "inference": ("InferencePolicy",),
     "lerobot": ("import_lerobot",),
     "lerobot_depth": ("DepthQuantization",),
     "lerobot_export": ("export_lerobot", "LeRobotExportConfig"),

@@ -46,7 +46,7 @@ def evaluate_registered(checkpoint: str | Path, env: Any, tasks: Sequence[str] |
     ``tasks``: default the spec's; ``protocol``: an :class:`~pointact.eval.rollout.EvalProtocol`
     (default its defaults). The checkpoint acts through its own chunk queue.
     """
-    from pointact.data.processor import load_checkpoint_policy
+    from pointact.data.inference import InferencePolicy
     from pointact.envs.base import EnvSpec, get_env_spec
     from pointact.eval.rollout import ChunkActor, EvalProtocol, evaluate_episodes
 
@@ -55,7 +55,7 @@ def evaluate_registered(checkpoint: str | Path, env: Any, tasks: Sequence[str] |
     if not tasks:
         raise ValueError(f"environment {spec.name!r} was registered without default tasks; pass tasks (--tasks)")
     protocol = protocol or EvalProtocol()
-    model = load_checkpoint_policy(checkpoint, device=device)
+    model = InferencePolicy.from_checkpoint(checkpoint, device=device)
     n_exec = protocol.n_action_steps or model.processor.n_action_steps
     return evaluate_episodes(spec.factory, tasks, ChunkActor(model, n_exec), protocol, env={"benchmark": spec.name},
                              out_dir=out_dir, label=model.processor.policy_type, progress=progress,

@@ -52,7 +52,7 @@ KeyposeFn = Callable[[list[dict[str, Any]]], tuple[np.ndarray, np.ndarray | None
 
 
 def policy_keypose_fn(model: Any) -> KeyposeFn:
-    """A loaded classification-head checkpoint (``pointact.data.CheckpointPolicy``) as a keypose
+    """A loaded classification-head checkpoint (``pointact.data.InferencePolicy``) as a keypose
     function: observations -> its processor -> one batched prediction (+ anchor points)."""
     import torch
 
@@ -276,7 +276,7 @@ def draw_keypose(frame: np.ndarray, env: MetaWorldEnv, pose: np.ndarray, anchor:
 
 
 def policy_keyframe_actor(model: Any, max_keyframes: int = 12) -> KeyframeActor:
-    """Keyframe control by a loaded classification-head checkpoint (``load_checkpoint_policy``)."""
+    """Keyframe control by a loaded classification-head checkpoint (``InferencePolicy.from_checkpoint``)."""
     return KeyframeActor(policy_keypose_fn(model), max_keyframes=max_keyframes)
 
 
@@ -291,14 +291,14 @@ def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
     the success stats with a 95% Wilson interval plus :func:`add_keyframe_stats`; per episode
     (``episodes``) the actor's :meth:`KeyframeActor.episode_info`; ``success.png`` and GIFs in ``videos/``.
     ``workers > 1``: the tasks spread over processes (:func:`pointact.eval.metaworld.evaluate_checkpoint`).
-    ``model``: the checkpoint already loaded (``load_checkpoint_policy``), else it is loaded here.
+    ``model``: the checkpoint already loaded (``InferencePolicy.from_checkpoint``), else it is loaded here.
     """
-    from pointact.data.processor import load_checkpoint_policy
+    from pointact.data.inference import InferencePolicy
     from pointact.eval.results import write_results
 
     path = Path(checkpoint)
     if model is None:
-        model = load_checkpoint_policy(path, device=device)
+        model = InferencePolicy.from_checkpoint(path, device=device)
     env_cfg = env or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env")
     results = evaluate_checkpoint(path, partial(policy_keyframe_actor, max_keyframes=max_keyframes), tasks, protocol,

@@ -45,7 +45,7 @@ from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy, EvalProtocol,
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EPISODES_FILE", "LiberoEvalConfig", "evaluate_libero", "load_libero_policy", "run_libero_episodes"]
+__all__ = ["EPISODES_FILE", "LiberoEvalConfig", "evaluate_libero", "run_libero_episodes"]
 
 EPISODES_FILE = "episodes.jsonl"
 #: ``fn(obs) -> float32 (H, A)`` action chunk in robot units for one raw observation.
@@ -130,7 +130,7 @@ LIBERO_MAX_KEYFRAMES = 25
 
 
 def libero_actor(policy: Any, replan_steps: int):
-    """A loaded checkpoint (``CheckpointPolicy``) or an ``fn(obs) -> (H, 7)`` chunk function as an actor.
+    """A loaded checkpoint (``InferencePolicy``) or an ``fn(obs) -> (H, 7)`` chunk function as an actor.
 
     A checkpoint with the point-anchored classification head gets keyframe control instead
     (:class:`pointact.eval.keyframe.KeyframeActor`: each predicted keypose executed by the env's
@@ -188,17 +188,16 @@ def run_libero_episodes(policy: Any, cfg: LiberoEvalConfig, plan: Sequence[tuple
 
 
 # ------------------------------------------------------------------------------ policies
-def load_libero_policy(checkpoint: str | Path, device: str = "cpu", cameras: Sequence[str] = ("agentview",),
-                       image_size: int | None = None):
-    """Load a checkpoint (policy + processor) and check it reads what the simulator renders.
+def _load_checked_policy(checkpoint: str | Path, device: str = "cpu", cameras: Sequence[str] = ("agentview",),
+                         image_size: int | None = None):
+    """``InferencePolicy.from_checkpoint``, checked to read what the simulator renders.
 
     ``cameras`` / ``image_size``: what the simulator renders; they must cover the processor's
-    cameras at the recorded size. ``cameras`` also names the VLM views of a checkpoint written
-    before processors existed, when its run does not.
+    cameras at the recorded size.
     """
-    from pointact.data.processor import load_checkpoint_policy
+    from pointact.data.inference import InferencePolicy
 
-    model = load_checkpoint_policy(checkpoint, device=device, legacy_cameras=tuple(cameras))
+    model = InferencePolicy.from_checkpoint(checkpoint, device=device)
     model.processor.check_render(tuple(cameras), image_size, "the evaluation env")
     return model
 
@@ -212,7 +211,7 @@ def _worker_init(checkpoint: str, device: str, cfg_dict: dict[str, Any]) -> None
 
     torch.set_num_threads(1)
     cfg = LiberoEvalConfig(**cfg_dict)
-    _WORKER.update(cfg=cfg, policy=load_libero_policy(checkpoint, device, cfg.cameras, cfg.image_size))
+    _WORKER.update(cfg=cfg, policy=_load_checked_policy(checkpoint, device, cfg.cameras, cfg.image_size))
 
 
 def _worker_run(job: tuple[int, int]) -> dict[str, Any]:
@@ -303,7 +302,7 @@ def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tas
 
     t0 = time.perf_counter()
     if plan and cfg.workers == 1:
-        policy = policy_fn or load_libero_policy(checkpoint, device, cfg.cameras, cfg.image_size)
+        policy = policy_fn or _load_checked_policy(checkpoint, device, cfg.cameras, cfg.image_size)
         run_libero_episodes(policy, cfg, plan, on_result=append, progress=progress)
     elif plan:
         import multiprocessing as mp

@@ -143,7 +143,7 @@ def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
 def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], protocol: EvalProtocol = METAWORLD_PROTOCOL, *,
                        env: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None,
                        device: str = "cpu", progress: bool = True, workers: int = 1) -> dict[str, Any]:
-    """Load a checkpoint (policy + processor, ``pointact.data.load_checkpoint_policy``) and evaluate it on Meta-World.
+    """Load a checkpoint (policy + processor, ``pointact.data.InferencePolicy.from_checkpoint``) and evaluate it on Meta-World.
 
     ``env`` defaults to the checkpoint's training env settings (:func:`load_env_config`) and must
     render the processor's cameras at the recorded size. ``workers > 1`` spreads the tasks over
@@ -156,10 +156,10 @@ def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], protocol: E
     A checkpoint with the point-anchored classification head is evaluated with keyframe control
     (:func:`pointact.eval.keyframe.evaluate_keyframe_policy`, its results and ``control="keyframe"``).
     """
-    from pointact.data.processor import load_checkpoint_policy
+    from pointact.data.inference import InferencePolicy
 
     path = Path(checkpoint)
-    model = load_checkpoint_policy(path, device=device)
+    model = InferencePolicy.from_checkpoint(path, device=device)
     if getattr(model.policy.config, "head", None) == "classification":
         from pointact.eval.keyframe import evaluate_keyframe_policy  # it builds on this module
 
@@ -180,10 +180,10 @@ _WORKER: dict[str, Any] = {}
 def _worker_init(checkpoint: str, device: str, make_actor: Callable[[Any], Any]) -> None:
     import torch
 
-    from pointact.data.processor import load_checkpoint_policy
+    from pointact.data.inference import InferencePolicy
 
     torch.set_num_threads(1)  # one core per worker; also the demo's in-process evaluation thread count
-    _WORKER["actor"] = make_actor(load_checkpoint_policy(checkpoint, device=device))
+    _WORKER["actor"] = make_actor(InferencePolicy.from_checkpoint(checkpoint, device=device))
 
 
 def _worker_task(job: tuple[str, int, EvalProtocol, MetaWorldEnvConfig, bool]) -> list[Any]:
@@ -206,7 +206,7 @@ def evaluate_checkpoint(checkpoint: str | Path, make_actor: Callable[[Any], Any]
 
     One process (``workers == 1`` or a single task): ``model`` (the loaded checkpoint, else it is
     loaded here) acts at the caller's torch threads. Workers: each loads the checkpoint
-    (``load_checkpoint_policy``), makes its actor with ``make_actor`` (a picklable callable: a
+    (``InferencePolicy.from_checkpoint``), makes its actor with ``make_actor`` (a picklable callable: a
     module-level function or a ``partial`` of one), runs one torch thread and whole tasks (task
     ``i`` of ``tasks`` gets the seeds of index ``i``, its waves as in one process). ``extra`` goes
     into the results like :func:`evaluate_actor`'s; both record ``checkpoint``, workers also
@@ -225,9 +225,9 @@ def evaluate_checkpoint(checkpoint: str | Path, make_actor: Callable[[Any], Any]
     tasks, protocol, env_cfg, block = _run_setup(tasks, protocol, env)
     if workers == 1 or len(tasks) == 1:
         if model is None:
-            from pointact.data.processor import load_checkpoint_policy
+            from pointact.data.inference import InferencePolicy
 
-            model = load_checkpoint_policy(checkpoint, device=device)
+            model = InferencePolicy.from_checkpoint(checkpoint, device=device)
         return evaluate_actor(make_actor(model), tasks, protocol, env=env_cfg, out_dir=out_dir, progress=progress,
                               label=label, checkpoint=str(checkpoint), **extra)
     t0 = time.perf_counter()

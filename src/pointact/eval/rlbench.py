@@ -134,7 +134,7 @@ def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None,
     api = require_rlbench()
     from tqdm import tqdm
 
-    from pointact.data.processor import load_checkpoint_policy
+    from pointact.data.inference import InferencePolicy
 
     overrides.pop("n_action_steps", None)
     overrides.pop("videos_per_task", None)
@@ -144,7 +144,7 @@ def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None,
     cfg = RLBenchEvalConfig(tasks=tuple(tasks) if tasks else HYBRIDVLA_TASKS,
                             episodes_per_task=episodes if episodes is not None else episodes_per_task,
                             seed=seed, out_dir=str(out_dir), **overrides)
-    model = load_checkpoint_policy(checkpoint, device=device, legacy_cameras=cfg.cameras)
+    model = InferencePolicy.from_checkpoint(checkpoint, device=device)
     model.processor.check_render(cfg.cameras, cfg.image_size, "the evaluation env")
     out = Path(cfg.out_dir)
     log = EpisodeLog(out / EPISODES_FILE)

@@ -29,8 +29,8 @@ An **actor** decides every low-level action of every environment:
   (``(H, W, 3)`` uint8), e.g. the predicted target pose.
 
 :class:`ChunkActor` executes action chunks through a policy's own per-env chunk queue
-(``CheckpointPolicy.select_action`` -> ``Policy.select_action``); :class:`ChunkFunctionPolicy`
-gives a plain ``fn(observations) -> (B, H, A)`` chunk function the same queue.
+(``InferencePolicy.select_action``); :class:`ChunkFunctionPolicy` gives a plain
+``fn(observations) -> (B, H, A)`` chunk function the same queue.
 
 :func:`rollout` runs one wave (one episode per env, in lockstep) and returns an
 :class:`EpisodeRecord` per env: success (the goal held at some step), length (steps executed)
@@ -48,6 +48,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from pointact.envs.base import Env
+from pointact.policy.action_queue import ChunkQueuePolicy
 
 logger = logging.getLogger(__name__)
 
@@ -172,7 +173,7 @@ class ChunkActor:
     ``policy``: anything with ``reset(num_envs, n_action_steps)``,
     ``select_action(observations, env_indices) -> (num_envs, A)`` and an ``action_queue``
     (:class:`pointact.policy.action_queue.ActionQueue`): a loaded checkpoint
-    (:class:`pointact.data.processor.CheckpointPolicy`) or a :class:`ChunkFunctionPolicy`.
+    (:class:`pointact.data.inference.InferencePolicy`) or a :class:`ChunkFunctionPolicy`.
     ``n_action_steps`` overrides the policy's replanning horizon. ``episode_info``:
     ``{"chunks": n}``, the chunks predicted in that episode.
     """
@@ -196,35 +197,18 @@ def _active(observations: Sequence[dict | None]) -> list[int]:
     return list(active) if active is not None else [i for i, o in enumerate(observations) if o is not None]
 
 
-class ChunkFunctionPolicy:
-    """A plain chunk function ``fn(observations: list[dict]) -> float32 (B, H, A)`` with the same
-    per-env queue as ``Policy.select_action``: env ``i``'s observation goes to ``fn`` (batched with
-    the other envs that replan) when its ``n_action_steps`` queued actions are spent."""
+class ChunkFunctionPolicy(ChunkQueuePolicy):
+    """A plain chunk function ``fn(observations: list[dict]) -> float32 (B, H, A)`` acting through the
+    same per-env queue as a loaded checkpoint (:class:`~pointact.policy.action_queue.ChunkQueuePolicy`):
+    env ``i``'s observation goes to ``fn`` (batched with the other envs that replan) when its
+    ``n_action_steps`` queued actions are spent."""
 
     def __init__(self, fn: Callable[[list[dict[str, Any]]], np.ndarray], n_action_steps: int) -> None:
-        from pointact.policy.action_queue import ActionQueue
-
+        super().__init__(n_action_steps)
         self.fn = fn
-        self.n_action_steps = n_action_steps
-        self.action_queue = ActionQueue(1, n_action_steps)
 
-    def reset(self, num_envs: int = 1, n_action_steps: int | None = None) -> None:
-        self.action_queue.reset(num_envs, n_action_steps or self.n_action_steps)
-
-    def select_action(self, observations: Sequence[dict | None], env_indices: Sequence[int] | None = None
-                      ) -> np.ndarray:
-        indices = _active(observations) if env_indices is None else list(env_indices)
-        pending = self.action_queue.pending(indices)
-        if pending:
-            chunk = np.asarray(self.fn([observations[i] for i in pending]), np.float32)
-            if chunk.ndim != 3 or chunk.shape[0] != len(pending):
-                raise ValueError(f"the chunk function must return (B={len(pending)}, H, A) actions, got {chunk.shape}")
-            self.action_queue.refill(pending, chunk)
-        actions = self.action_queue.pop(indices)
-        out = np.zeros((len(observations), actions[0].shape[-1] if actions else 0), np.float32)
-        if indices:
-            out[indices] = np.stack(actions)
-        return out
+    def predict(self, observations: Sequence[dict[str, Any]]) -> np.ndarray:
+        return self.fn(list(observations))
 
 
 # ------------------------------------------------------------------------------ the loop

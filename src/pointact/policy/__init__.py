@@ -5,8 +5,9 @@
     policy.set_norm_stats({"state": stats_s, "action": stats_a})
     loss, metrics = policy(batch)                        # batch: docs/architecture.md "policy batch"
     chunk = policy.predict_action_chunk(batch)           # (B, H, A) robot units
-    action = policy.select_action(batch)                 # (B, A), replans every n_action_steps
     policy.save_pretrained("ckpt"); policy = load_policy("ckpt")
+
+Acting on raw observations (processor, per-env chunk queue) is ``pointact.data.InferencePolicy``.
 
 Policy types (``policy_type`` in config.json): ``pointact`` (``PointACTConfig``: head
 ``regression`` | ``classification``; ablations ``vlm.use_images=False`` and ``vlm.freeze=False``)

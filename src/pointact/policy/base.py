@@ -1,4 +1,4 @@
-"""The policy base class: batch validation, VLM context, normalisation, action queue, save/load;
+"""The policy base class: batch validation, VLM context, normalisation, save/load;
 and ``load_ptv3_into``, which initialises any policy's point path from a PTv3 checkpoint.
 
 Checkpoint directory (``save_pretrained``): ``config.json`` (the policy config with its
@@ -12,14 +12,12 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
-from pointact.policy.action_queue import ActionQueue
 from pointact.policy.config import PolicyConfig, policy_config_from_dict
 from pointact.policy.normalize import Normalizer, NormStats
 from pointact.ptv3 import offset_to_batch
@@ -96,7 +94,6 @@ class Policy(nn.Module):
             token_dim = token_dim or int(self.vlm_backbone.hidden_size)
         self.vlm_token_dim = token_dim
         self.vlm_proj = nn.Sequential(nn.LayerNorm(token_dim), nn.Linear(token_dim, config.vlm_proj_dim))
-        self.action_queue = ActionQueue(1, config.n_action_steps)
 
     # ------------------------------------------------------------------------------ properties
     @property
@@ -368,37 +365,6 @@ class Policy(nn.Module):
         if mode:
             self.clear_low_precision_cache()  # training never uses it: free the memory
         return super().train(mode)
-
-    @torch.no_grad()
-    def select_action(self, batch: dict[str, Any] | None, env_indices: Sequence[int] | None = None) -> torch.Tensor:
-        """Next action ``(len(env_indices), A)`` of each environment, from its own queue (:attr:`action_queue`).
-
-        ``batch`` holds one row per env of ``env_indices`` (default ``0..B-1``). When any of those
-        queues is empty the batch's chunk is predicted and its first ``n_action_steps`` actions are
-        queued for the envs that were empty; so batch exactly the envs of
-        ``action_queue.pending(indices)`` (``batch`` may be None when none is pending).
-        """
-        queue = self.action_queue
-        if env_indices is None:
-            if batch is None:
-                raise ValueError("select_action(None) needs env_indices (the envs whose queued actions to pop)")
-            env_indices = range(int(batch["state"].shape[0]))
-            if len(env_indices) != queue.num_envs and len(queue.pending(range(queue.num_envs))) == queue.num_envs:
-                queue.reset(len(env_indices))  # a fresh batch of B lockstep envs: B queues
-        indices = list(env_indices)
-        pending = self.action_queue.pending(indices)
-        if pending:
-            if batch is None:
-                raise ValueError(f"envs {pending} have no queued action: pass their observations' batch")
-            chunk = self.predict_action_chunk(batch)
-            rows = [indices.index(i) for i in pending]
-            queue.refill(pending, chunk[rows])
-        return torch.stack(queue.pop(indices))
-
-    def reset(self, num_envs: int = 1, n_action_steps: int | None = None) -> None:
-        """Forget queued actions (call at the start of every episode): ``num_envs`` empty queues,
-        ``n_action_steps`` actions executed per chunk (None: ``config.n_action_steps``)."""
-        self.action_queue.reset(num_envs, n_action_steps or self.config.n_action_steps)
 
     # ------------------------------------------------------------------------------ save / load
     def checkpoint_state_dict(self) -> dict[str, torch.Tensor]:

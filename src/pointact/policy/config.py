@@ -79,7 +79,7 @@ class PolicyConfig(JsonConfig):
 
     Attributes:
         chunk_size: H, actions predicted per call.
-        n_action_steps: actions executed from a chunk before replanning (``select_action``).
+        n_action_steps: actions executed from a chunk before replanning (``InferencePolicy.select_action``).
         state_dim / action_dim: S and A in robot units.
         state_norm / action_norm: ``mean_std`` | ``quantile`` | ``identity`` (see ``Normalizer``).
         feat_norm: the same for the per-point input features ``feat`` (point policies; statistics

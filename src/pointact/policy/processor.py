@@ -19,9 +19,9 @@ order they run on one raw observation (``docs/architecture.md``):
 
 ``camera_hw`` records the image size every camera was recorded at, ``layout`` the geometric
 meaning of state / action columns (training augmentation only) and ``source`` where the
-description came from. This module is torch-free; :mod:`pointact.data.processor` builds the
-transform chain from it, writes it at training and loads it (rebuilding it for checkpoints
-written before processors existed).
+description came from. This module is torch-free; :mod:`pointact.data.processor` builds it at
+training, turns it into the transform chain, writes and loads it, and
+:class:`pointact.data.inference.InferencePolicy` runs a checkpoint through it.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 The transport (``pointact.serve.server``) knows only this interface, so anything that maps a
 validated raw observation (``pointact.serve.schema``) to an ``(H, A)`` chunk can be served.
-:class:`CallableRunner` wraps a plain function; ``pointact.serve.pointact_runner`` wraps a
-checkpoint directory.
+:class:`CallableRunner` wraps a plain function; ``pointact.serve.policy_runner`` wraps a loaded
+checkpoint (``pointact.data.InferencePolicy``).
 """
 
 from __future__ import annotations

@@ -170,17 +170,14 @@ def _policy_config_for_training(cfg: TrainConfig) -> Any:
     return policy_cfg
 
 
-class _WithProcessor:
-    """``save_pretrained`` of the policy plus the run's ``processor.json`` (its inference chain)."""
+def _with_processor(policy: TrainablePolicy, processor: Any) -> Any:
+    """What a checkpoint saves: the policy with the run's processor as the inference object (its
+    ``save_pretrained`` writes ``processor.json`` too), or the bare policy when the dataset has none."""
+    if processor is None:
+        return policy
+    from pointact.data.inference import InferencePolicy
 
-    def __init__(self, policy: TrainablePolicy, processor: Any) -> None:
-        self.policy, self.processor = policy, processor
-
-    def save_pretrained(self, directory: str | Path) -> Path:
-        out = self.policy.save_pretrained(directory)
-        if self.processor is not None:
-            self.processor.save(directory)
-        return out
+    return InferencePolicy(policy, processor)
 
 
 class _MetricWindow:
@@ -623,7 +620,7 @@ class Trainer:
             self.last_ckpt = write_checkpoint(
                 self.ckpt_root,
                 done,
-                policy=_WithProcessor(acc.unwrap_model(self.model), self.processor),
+                policy=_with_processor(acc.unwrap_model(self.model), self.processor),
                 optimizer_state=self.optimizer.state_dict(),
                 rng_states=rng_states,
                 state=state,

@@ -116,14 +116,13 @@ def policy_inputs(checkpoint: str | Path | None = None, point_cloud: Any = None,
     ``pointact eval`` and ``pointact serve`` run), or, for a store alone, a processor built from
     ``point_cloud`` and the store's metadata (``store`` required then).
 
-    ``cameras`` only matter for a checkpoint written before processors existed that does not name
-    its views (or to pick the views shown for a store alone).
+    ``cameras`` pick the views shown for a store alone (a checkpoint's processor names its own).
     """
-    from pointact.data.processor import Preprocessor, build_processor, load_checkpoint_policy
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor, processor_transforms
 
     if checkpoint is not None:
-        model = load_checkpoint_policy(checkpoint, legacy_cameras=cameras or None,
-                                       store=getattr(store, "path", None))
+        model = InferencePolicy.from_checkpoint(checkpoint)
         p = model.processor
         pc = p.cloud_config() if p.use_points else None
         return PolicyInputs(model.preprocessor.transforms, pc, _feature_names(pc), model.policy,
@@ -135,7 +134,7 @@ def policy_inputs(checkpoint: str | Path | None = None, point_cloud: Any = None,
     data = DataConfig(point_cloud=point_cloud, vlm_cameras=tuple(cameras), image_size=None, chunk_size=1,
                       use_points=True)
     pc_proc = build_processor(None, data, store, source="viewer")
-    return PolicyInputs(Preprocessor(pc_proc).transforms, pc_proc.cloud_config(), _feature_names(point_cloud))
+    return PolicyInputs(processor_transforms(pc_proc), pc_proc.cloud_config(), _feature_names(point_cloud))
 
 
 def default_point_cloud(store: Any) -> Any:
