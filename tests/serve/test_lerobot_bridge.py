@@ -13,6 +13,7 @@ import pytest
 
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT, TESTS_DIR
+from tests.serve.tiny_policy import save_checkpoint
 from tests.side_envs import LEROBOT_ENV, run_in_side_env
 from tests.train._store import write_tiny_store
 
@@ -51,7 +52,7 @@ def recording(tmp_path_factory):
     np.savez(tmp / "frames.npz", **frames)
     torch.manual_seed(0)
     pc = PointCloudConfig((-0.5, -0.5, -0.05), (0.5, 0.5, 0.3), voxel_size_m=0.05, max_points=64, cameras=("front",))
-    ckpt = make_policy(PointACTConfig.tiny(state_dim=6, action_dim=6, point_cloud=pc)).save_pretrained(tmp / "ckpt")
+    ckpt = save_checkpoint(make_policy(PointACTConfig.tiny(state_dim=6, action_dim=6, point_cloud=pc)), tmp / "ckpt")
     argv = python_module_argv("pointact.cli.main", "serve", str(ckpt), "--port", "0", "--threads", "1")
     with ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT) as srv:
         yield tmp, frames, srv

@@ -16,7 +16,7 @@ import pytest
 from pointact.serve import validate_observation
 from pointact.serve.process import ServerProcess, python_module_argv
 from tests.conftest import REPO_ROOT, TESTS_DIR
-from tests.serve.tiny_policy import make_observation
+from tests.serve.tiny_policy import make_observation, save_checkpoint
 from tests.side_envs import OPENPI_ENV, side_python
 
 CLIENT_SCRIPT = TESTS_DIR / "serve" / "_openpi_client_script.py"
@@ -43,8 +43,7 @@ def served(tmp_path_factory):
     rng = np.random.default_rng(0)
     policy.set_norm_stats({"state": compute_norm_stats(rng.normal(1.0, 2.0, (64, S))),
                            "action": compute_norm_stats(rng.normal(-20.0, 3.0, (64, A)))})
-    directory = tmp_path_factory.mktemp("openpi-ckpt")
-    policy.save_pretrained(directory)
+    directory = save_checkpoint(policy, tmp_path_factory.mktemp("openpi-ckpt"))
     argv = python_module_argv("pointact.cli.main", "serve", str(directory), "--port", "0", "--threads", "1")
     srv = ServerProcess(argv, ready_timeout_s=120, cwd=REPO_ROOT).start(wait=False)
     try:
