@@ -40,7 +40,8 @@ NOT_MODULES = frozenset({"pointact.plugins", "pointact.episode_store", "pointact
 _PATH = re.compile(r"(?<![\w./<>{}*-])((?:\.\./)?[\w.-]+(?:/[\w.-]+)+\.(?:py|md|json|sh|toml|txt|yaml))\b")
 #: paths that are not this repository's files: what the tools write, and other projects' files
 NOT_REPOSITORY_PATHS = frozenset({
-    "eval/results.json", "meta/info.json", "OUT/meta/info.json", "OUT/meta/stats.json",  # outputs
+    "eval/results.json", "meta/info.json", "meta/stats.json", "OUT/meta/info.json", "OUT/meta/stats.json",  # outputs
+    ".venv-lerobot/constraints.txt",  # written by tests/side_envs.py
     "benchmarks/results/eo1_inference.json",  # written by the benchmark
     "configs/video.py",  # huggingface/lerobot
     "eo/model/modeling_eo1.py",  # the EO-1 authors' repository

@@ -55,12 +55,13 @@ def served(tmp_path_factory):
 
 def test_openpi_client_gets_metadata_actions_and_a_clear_error(openpi_env, served, tmp_path):
     from pointact.data.config import DataConfig
-    from pointact.data.processor import CheckpointPolicy, build_processor
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import build_processor
     from pointact.serve.policy_runner import PolicyCheckpointRunner
 
     srv, policy = served
     obs = make_observation(np.random.default_rng(1), cameras=CAMERAS, state_dim=S)
-    runner = PolicyCheckpointRunner(CheckpointPolicy(policy, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS))))
+    runner = PolicyCheckpointRunner(InferencePolicy(policy, build_processor(policy.config, DataConfig(vlm_cameras=CAMERAS))))
     want = policy.predict_action_chunk(runner.make_batch(validate_observation(obs, runner.spec)))[0].numpy()
     flat = {"state": obs["state"]}
     for group in ("images", "depths", "K_cam", "T_world_cam"):
