@@ -27,7 +27,7 @@ def time_task(task: str, repeats: int) -> dict:
     from metaworld.policies import ENV_POLICY_MAP
 
     from pointact.envs.base import render_mujoco_camera, render_mujoco_rgbd
-    from pointact.envs.metaworld import _FLIPPED_CAMERAS, MetaWorldEnv
+    from pointact.envs.metaworld.env import _FLIPPED_CAMERAS, MetaWorldEnv
     from pointact.eval.demo import demo_env_config
 
     env = MetaWorldEnv(dataclasses.replace(demo_env_config(), task=task))

@@ -129,8 +129,8 @@ def test_metaworld_store_round_trip_through_the_cli(tmp_path):
     the policy's cloud (crop + 1 cm voxels) rebuilt from the imported store matches within one voxel."""
     pytest.importorskip("metaworld")
     from pointact.cli.main import main
-    from pointact.envs.collect import collect_metaworld
     from pointact.envs.metaworld import MetaWorldEnvConfig, metaworld_point_cloud_config
+    from pointact.envs.metaworld.collect import collect_metaworld
     from pointact.geometry import make_point_cloud
 
     env = MetaWorldEnvConfig(image_size=64, cameras=("corner4", "topview"), max_episode_steps=60)

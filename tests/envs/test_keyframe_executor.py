@@ -7,8 +7,9 @@ import pytest
 
 pytest.importorskip("metaworld")
 
-from pointact.envs.executor import ExecutorError, KeyPose, MetaWorldExecutor, MetaWorldExecutorConfig
+from pointact.envs.executor import ExecutorError, KeyPose
 from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
+from pointact.envs.metaworld.executor import MetaWorldExecutor, MetaWorldExecutorConfig
 
 pytestmark = pytest.mark.sim
 
@@ -81,8 +82,12 @@ def test_executor_reports_a_blocked_target_as_unreachable():
 
 @pytest.mark.parametrize("task,seeds", [("pick-place", (10, 12)), ("push", (11, 12))])
 def test_discovery_finds_the_grasp_on_real_expert_episodes(task, seeds):
-    from pointact.envs.collect import record_expert_episode
-    from pointact.envs.keyframes import metaworld_gripper_open, metaworld_keyframe_poses, metaworld_keyframes
+    from pointact.envs.metaworld.collect import record_expert_episode
+    from pointact.envs.metaworld.keyframes import (
+        metaworld_gripper_open,
+        metaworld_keyframe_poses,
+        metaworld_keyframes,
+    )
 
     env = _env(task)
     try:
@@ -120,7 +125,7 @@ def test_discovery_finds_the_grasp_on_real_expert_episodes(task, seeds):
 def test_discovery_finds_a_release():
     """A grasp -> release episode from the real simulator (the executor drives it: no Meta-World expert of
     the demo tasks opens its gripper again), recorded like an expert episode."""
-    from pointact.envs.keyframes import metaworld_keyframes
+    from pointact.envs.metaworld.keyframes import metaworld_keyframes
 
     env = _env("pick-place")
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -151,13 +152,17 @@ def test_actions_move_the_end_effector(spatial_env):
 @pytest.mark.sim
 @needs_libero
 def test_policy_in_the_loop_resumable_jsonl(tmp_path):
-    from pointact.eval.libero import evaluate_libero
+    from pointact.envs.libero import LIBERO_PROTOCOL
+    from pointact.eval import evaluate
+    from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy
 
     fn, calls = tiny_policy_fn()
     out = tmp_path / "eval"
-    kwargs = dict(suite="spatial", tasks=[0], episodes_per_task=1, out_dir=out, policy_fn=fn,
-                  max_steps=16, replan_steps=8, videos_per_task=1, progress=False)
-    res = evaluate_libero(None, **kwargs)
+    actor = ChunkActor(ChunkFunctionPolicy(lambda observations: np.stack([fn(o) for o in observations]), 8), 8)
+    protocol = dataclasses.replace(LIBERO_PROTOCOL, episodes_per_task=1, max_steps=16, n_action_steps=8,
+                                   videos_per_task=1)
+    kwargs = dict(suite="spatial", out_dir=out, progress=False)
+    res = evaluate(actor, "libero", [0], protocol, **kwargs)
     assert len(calls) == 2  # 16 steps, a new chunk every 8
     assert len(res["episodes"]) == 1 and res["protocol"]["n_action_steps"] == 8
     assert res["protocol"]["max_steps"] == 16 and res["env"]["suite"] == "libero_spatial"
@@ -169,7 +174,7 @@ def test_policy_in_the_loop_resumable_jsonl(tmp_path):
     obs = calls[0]
     assert obs["state"].shape == (8,) and obs["images"]["agentview"].shape == (256, 256, 3)
     # resume: the finished episode is not run again
-    again = evaluate_libero(None, **kwargs)
+    again = evaluate(actor, "libero", [0], protocol, **kwargs)
     assert len(calls) == 2 and len(again["episodes"]) == 1
     assert len((out / EPISODES_FILE).read_text().splitlines()) == 1
 
@@ -295,19 +300,19 @@ def test_hdf5_import_replays_recorded_states(tmp_path, spatial_env, capsys):
 @needs_libero
 def test_checkpoint_eval_with_worker_processes(tmp_path):
     """A saved checkpoint evaluated by 2 spawned workers (each loads it once, keeps its env)."""
-    from pointact.envs.libero import libero_point_cloud_config
-    from pointact.eval.libero import evaluate_libero
+    from pointact.envs.libero import LIBERO_PROTOCOL, libero_point_cloud_config
+    from pointact.eval import evaluate
     from pointact.policy import PointACTConfig, make_policy
 
     cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=16, n_action_steps=8,
                               point_cloud=libero_point_cloud_config(max_points=512, cameras=("agentview",)))
     ckpt = tmp_path / "ckpt"
     make_policy(cfg).save_pretrained(ckpt)
-    kwargs = dict(tasks=["spatial:1"], episodes=3, workers=2, max_steps=8, videos_per_task=0,
-                  out_dir=tmp_path / "eval", progress=False)
-    res = evaluate_libero(ckpt, **kwargs)
+    protocol = dataclasses.replace(LIBERO_PROTOCOL, episodes_per_task=3, max_steps=8, videos_per_task=0)
+    kwargs = dict(workers=2, out_dir=tmp_path / "eval", progress=False)
+    res = evaluate(ckpt, "libero", ["spatial:1"], protocol, **kwargs)
     lines = [json.loads(x) for x in (tmp_path / "eval" / EPISODES_FILE).read_text().splitlines()]
     assert sorted(r["init_state_id"] for r in lines) == [0, 1, 2] and all(r["steps"] == 8 for r in lines)
     assert len(res["episodes"]) == 3 and "table" in res
-    assert len(evaluate_libero(ckpt, **kwargs)["episodes"]) == 3  # resumed: nothing reruns
+    assert len(evaluate(ckpt, "libero", ["spatial:1"], protocol, **kwargs)["episodes"]) == 3  # resumed: nothing reruns
     assert len((tmp_path / "eval" / EPISODES_FILE).read_text().splitlines()) == 3

@@ -7,7 +7,8 @@ import pytest
 
 pytest.importorskip("libero.libero", reason="LIBERO not installed: pip install -e '.[libero]'")
 
-from pointact.envs.executor import ExecutorError, KeyPose, LiberoExecutor, LiberoExecutorConfig
+from pointact.envs.executor import ExecutorError, KeyPose
+from pointact.envs.libero.executor import LiberoExecutor, LiberoExecutorConfig
 from pointact.geometry.rotations import (
     axis_angle_to_matrix,
     euler_to_matrix,
@@ -167,7 +168,7 @@ def test_classification_checkpoint_gets_keyframe_control_in_the_libero_harness(t
     assert isinstance(libero_actor(model, 8), KeyframeActor)
     eval_cfg = LiberoEvalConfig(suite="spatial", tasks=(0,), episodes_per_task=1, max_steps=40, image_size=64,
                                 out_dir=str(tmp_path), videos_per_task=0)
-    (record,) = run_libero_episodes(model, eval_cfg, [(0, 0)], progress=False)
+    (record,) = run_libero_episodes(libero_actor(model, 8), eval_cfg, [(0, 0)], progress=False)
     assert record["keyframes"] >= 1 and len(record["targets"]) == record["keyframes"]
     assert record["steps"] <= 40 and all(len(t) == 4 for t in record["targets"])
     assert all(f["kind"] in ("outside_workspace", "unreachable", "timeout") for f in record["executor_failures"])

@@ -150,7 +150,7 @@ def test_one_pass_rgbd_render_gives_the_two_pass_images_bit_for_bit(task):
     from metaworld.policies import ENV_POLICY_MAP
 
     from pointact.envs.base import render_mujoco_camera, render_mujoco_rgbd
-    from pointact.envs.metaworld import _FLIPPED_CAMERAS
+    from pointact.envs.metaworld.env import _FLIPPED_CAMERAS
 
     env = MetaWorldEnv(MetaWorldEnvConfig(task=task, cameras=FIXED_CAMERAS, image_size=64))
     try:

@@ -7,8 +7,8 @@ import pytest
 
 pytest.importorskip("metaworld")
 
-from pointact.envs.collect import CollectConfig, collect_metaworld, record_expert_episode
 from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig
+from pointact.envs.metaworld.collect import CollectConfig, collect_metaworld, record_expert_episode
 
 pytestmark = pytest.mark.sim
 

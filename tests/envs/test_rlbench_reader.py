@@ -331,13 +331,14 @@ def test_import_into_store_and_resume(dataset, tmp_path):
 
 def test_eval_client_needs_rlbench_and_converts_live_observations(dataset):
     root, E, K = dataset
-    from pointact.eval.rlbench import RLBenchEvalConfig, evaluate_rlbench, rlbench_observation_to_raw
+    from pointact.eval import EvalProtocol, evaluate
+    from pointact.eval.rlbench import RLBenchEvalConfig, rlbench_observation_to_raw
 
     for name in [m for m in sys.modules if m == "rlbench" or m.startswith("rlbench.")]:
         del sys.modules[name]
     sys.path[:] = [p for p in sys.path if "fake_rlbench" not in p]
     with pytest.raises(ImportError, match="CoppeliaSim"):
-        evaluate_rlbench("no-checkpoint", tasks=["close_box"], episodes=1)
+        evaluate("no-checkpoint", "rlbench", ["close_box"], EvalProtocol(episodes_per_task=1, parallel_envs=1))
     assert RLBenchEvalConfig().tasks[0] == "close_box" and len(RLBenchEvalConfig().tasks) == 10
     # a live observation: images and depth (metres) as attributes, cameras in misc
     demo = load_episode(find_episodes(root, "close_box")[0]).demo

@@ -20,9 +20,9 @@ ENV = MetaWorldEnvConfig(image_size=32, cameras=("corner4",), max_episode_steps=
 def test_expert_keyframes_through_the_actor_solve_pick_place():
     """The expert's own discovered keyposes, replayed by KeyframeActor + MetaWorldExecutor, solve the
     task: the rule and the executor compose (the upper bound of the learned keyframe policy)."""
-    from pointact.envs.collect import record_expert_episode
-    from pointact.envs.keyframes import metaworld_keyframe_poses, metaworld_keyframes
     from pointact.envs.metaworld import MetaWorldEnv
+    from pointact.envs.metaworld.collect import record_expert_episode
+    from pointact.envs.metaworld.keyframes import metaworld_keyframe_poses, metaworld_keyframes
     from pointact.eval.keyframe import KeyframeActor, expert_keypose_fn
     from pointact.eval.rollout import rollout
 
@@ -75,8 +75,9 @@ def test_executor_errors_end_the_episode_as_a_failure_not_a_crash():
 
 def test_collect_train_evaluate_keyframe_path(tmp_path):
     from pointact.data.store import EpisodeStore
-    from pointact.envs.collect import collect_metaworld
-    from pointact.eval.keyframe import evaluate_keyframe_policy, format_keyframe_table
+    from pointact.envs.metaworld.collect import collect_metaworld
+    from pointact.eval import evaluate
+    from pointact.eval.keyframe import format_keyframe_table
     from pointact.eval.rollout import EvalProtocol
     from pointact.train.experiments import get_config
     from pointact.train.trainer import train
@@ -102,7 +103,7 @@ def test_collect_train_evaluate_keyframe_path(tmp_path):
 
     out = tmp_path / "eval"
     protocol = EvalProtocol(episodes_per_task=2, max_steps=40, parallel_envs=2, first_seed=EVAL_SEED_BASE)
-    res = evaluate_keyframe_policy(result.last_checkpoint, ["pick-place"], protocol, out_dir=out, progress=False)
+    res = evaluate(result.last_checkpoint, "metaworld", ["pick-place"], protocol, out_dir=out, progress=False)
     r = res["tasks"]["pick-place"]
     assert r["trials"] == 2 and r["seeds"] == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]
     assert all(k >= 1 for k in r["keyframes_per_episode"]) and r["keyframes_per_episode"] == [
@@ -136,10 +137,10 @@ def test_collect_train_evaluate_keyframe_path(tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        one = evaluate_keyframe_policy(result.last_checkpoint, two, protocol, progress=False)
+        one = evaluate(result.last_checkpoint, "metaworld", two, protocol, progress=False)
     finally:
         torch.set_num_threads(threads)
-    spread = evaluate_keyframe_policy(result.last_checkpoint, two, protocol, progress=False, workers=2)
+    spread = evaluate(result.last_checkpoint, "metaworld", two, protocol, progress=False, workers=2)
     assert spread["workers"] == 2 and list(spread["tasks"]) == two
     assert spread["episodes"] == one["episodes"] and all(e["targets"] for e in one["episodes"])
 

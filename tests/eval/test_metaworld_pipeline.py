@@ -28,8 +28,10 @@ TASK = "coffee-button"  # not in the demo suite
 
 def test_collect_train_evaluate_end_to_end(tmp_path):
     from pointact.data.store import EpisodeStore
-    from pointact.envs.collect import collect_metaworld
-    from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_metaworld, format_results_table
+    from pointact.envs.metaworld import METAWORLD_PROTOCOL
+    from pointact.envs.metaworld.collect import collect_metaworld
+    from pointact.eval import evaluate
+    from pointact.eval.results import format_results_table
     from pointact.train.experiments import get_config
     from pointact.train.trainer import train
 
@@ -51,7 +53,7 @@ def test_collect_train_evaluate_end_to_end(tmp_path):
 
     out = tmp_path / "eval"
     protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=1, max_steps=24, videos_per_task=1)
-    res = evaluate_metaworld(ckpt, [TASK], protocol, out_dir=out, progress=False)
+    res = evaluate(ckpt, "metaworld", [TASK], protocol, out_dir=out, progress=False)
     r = res["tasks"][TASK]
     assert r["trials"] == 1 and r["seeds"] == [EVAL_SEED_BASE]
     assert 1 <= r["steps_per_episode"][0] <= 24
@@ -75,10 +77,10 @@ def test_collect_train_evaluate_end_to_end(tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        one = evaluate_metaworld(ckpt, two, protocol, out_dir=tmp_path / "one", progress=False)
+        one = evaluate(ckpt, "metaworld", two, protocol, out_dir=tmp_path / "one", progress=False)
     finally:
         torch.set_num_threads(threads)
-    spread = evaluate_metaworld(ckpt, two, protocol, out_dir=tmp_path / "spread", progress=False, workers=2)
+    spread = evaluate(ckpt, "metaworld", two, protocol, out_dir=tmp_path / "spread", progress=False, workers=2)
     assert list(spread["tasks"]) == two and spread["workers"] == 2
     assert spread["episodes"] == one["episodes"] and len(one["episodes"]) == 4
     for task in two:  # the recorded videos hold every executed step's frame
@@ -90,12 +92,14 @@ def test_collect_train_evaluate_end_to_end(tmp_path):
 def test_expert_through_the_harness_solves_an_arbitrary_task(tmp_path):
     """The rollout loop / statistics with a known-good actor (the scripted expert), then a chunk
     function that does nothing: it never succeeds, runs to the step limit, replans every 4 steps."""
-    from pointact.eval.metaworld import METAWORLD_PROTOCOL, ExpertActor, evaluate_actor
+    from pointact.envs.metaworld import METAWORLD_PROTOCOL
+    from pointact.eval import evaluate
+    from pointact.eval.metaworld import ExpertActor
     from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy
 
     env = MetaWorldEnvConfig(image_size=32, cameras=("corner4",))
     protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=2, parallel_envs=2, videos_per_task=0)
-    res = evaluate_actor(ExpertActor(), ["plate-slide"], protocol, env=env, progress=False, label="expert")
+    res = evaluate(ExpertActor(), "metaworld", ["plate-slide"], protocol, env=env, progress=False, label="expert")
     assert res["tasks"]["plate-slide"]["successes"] == 2
     assert res["env"]["tasks"] == ["plate-slide"] and res["protocol"]["parallel_envs"] == 2
     seen: list[int] = []
@@ -106,7 +110,7 @@ def test_expert_through_the_harness_solves_an_arbitrary_task(tmp_path):
         return np.zeros((len(observations), 8, 4), np.float32)
 
     short = dataclasses.replace(protocol, max_steps=16)
-    res0 = evaluate_actor(ChunkActor(ChunkFunctionPolicy(zeros, 4)), ["plate-slide"], short, env=env,
+    res0 = evaluate(ChunkActor(ChunkFunctionPolicy(zeros, 4)), "metaworld", ["plate-slide"], short, env=env,
                           progress=False, label="zeros", n_action_steps=4)
     assert res0["tasks"]["plate-slide"]["successes"] == 0
     assert res0["tasks"]["plate-slide"]["steps_per_episode"] == [16, 16]

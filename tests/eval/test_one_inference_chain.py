@@ -139,8 +139,8 @@ def _three_ways(policy, data: DataConfig, frames: list[int], live_obs: dict | No
 
 def test_metaworld_frames_batch_the_same_in_training_eval_and_serving(tmp_path):
     pytest.importorskip("metaworld", reason="needs the sim extra: pip install 'pointact[sim]'")
-    from pointact.envs.collect import collect_metaworld
     from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig, metaworld_point_cloud_config
+    from pointact.envs.metaworld.collect import collect_metaworld
 
     env_cfg = MetaWorldEnvConfig(task="reach", image_size=64, cameras=("corner4", "topview"))
     store = tmp_path / "episodes"

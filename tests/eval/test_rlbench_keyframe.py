@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pointact.envs.executor import ExecutorError, KeyPose, RLBenchPlannerExecutor
+from pointact.envs.executor import ExecutorError, KeyPose
 from pointact.envs.rlbench.env import RLBenchTaskEnv
+from pointact.envs.rlbench.executor import RLBenchPlannerExecutor
 from pointact.envs.rlbench.reader import Observation, action_to_pose
 from pointact.eval.keyframe import expert_keypose_fn
 from pointact.eval.rlbench import PlannerKeyframeActor

@@ -67,8 +67,8 @@ def test_cli_parses_sweep_arguments():
 def test_bench_robustness_end_to_end_on_a_tiny_checkpoint(tmp_path):
     pytest.importorskip("metaworld")
     from pointact.cli.main import main
-    from pointact.envs.collect import collect_metaworld
     from pointact.envs.metaworld import MetaWorldEnvConfig
+    from pointact.envs.metaworld.collect import collect_metaworld
     from pointact.train.experiments import get_config
     from pointact.train.trainer import train
 
@@ -116,7 +116,7 @@ def test_sweep_reuses_only_results_of_the_same_setting_and_weights(tmp_path):
     cfg = RobustnessConfig(tasks=("reach", "push"), episodes_per_task=3)
     env = MetaWorldEnvConfig(sensor_noise=SensorNoiseConfig.level(1.0))
     path = tmp_path / "results.json"
-    # written as evaluate_metaworld writes it: the shared results writer's env / protocol / tasks blocks
+    # written as the Meta-World runner writes it: the shared results writer's env / protocol / tasks blocks
     from pointact.eval.results import build_results
     from pointact.eval.rollout import EvalProtocol
 

@@ -24,8 +24,8 @@ CAMERAS = ("corner3", "corner4", "topview")
 
 @pytest.fixture(scope="module")
 def store_path(tmp_path_factory):
-    from pointact.envs.collect import record_expert_episode, write_episodes
     from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
+    from pointact.envs.metaworld.collect import record_expert_episode, write_episodes
 
     cfg = MetaWorldEnvConfig(task="pick-place", cameras=CAMERAS, image_size=128, max_episode_steps=60,
                              terminate_on_success=False)

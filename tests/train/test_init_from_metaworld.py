@@ -20,8 +20,8 @@ from safetensors.torch import load_file
 pytest.importorskip("metaworld")
 
 from pointact.data.store import EpisodeWriter, StoreMetadata
-from pointact.envs.collect import CollectConfig, iter_expert_episodes, write_episodes
 from pointact.envs.metaworld import MetaWorldEnvConfig
+from pointact.envs.metaworld.collect import CollectConfig, iter_expert_episodes, write_episodes
 
 pytestmark = pytest.mark.sim
 

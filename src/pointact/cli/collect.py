@@ -44,8 +44,8 @@ def _expand_tasks(tasks: list[str]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pointact.envs.collect import collect_metaworld
     from pointact.envs.metaworld import MetaWorldEnvConfig
+    from pointact.envs.metaworld.collect import collect_metaworld
 
     env_kw = {"image_size": args.image_size}
     if args.cameras:

@@ -2,10 +2,11 @@
 
 Closed-loop evaluation of a ``save_pretrained`` checkpoint: success per task with 95% Wilson
 intervals, ``results.json`` (per-episode records, the protocol, the evaluated tasks), a bar chart
-and a few rollout GIFs. ``--env libero|rlbench`` dispatch to ``pointact.eval.libero`` /
-``pointact.eval.rlbench``; any other name is an environment registered with
-``pointact.envs.base.register_env`` (``--env package.module:name`` imports the module first).
-Output goes to ``outputs/eval/<run>_<env>`` unless ``--out`` says otherwise.
+and a few rollout GIFs, through :func:`pointact.eval.evaluate`. ``--env`` names an environment of
+the registry (``pointact.envs.base.register_env``): the built-in ``metaworld``, ``libero`` and
+``rlbench``, or a plugin's (``--env package.module:name`` imports the module first); the options
+override its registered protocol. Output goes to ``outputs/eval/<run>_<env>`` unless ``--out`` says
+otherwise.
 """
 
 from __future__ import annotations
@@ -15,9 +16,6 @@ import logging
 from pathlib import Path
 
 logger = logging.getLogger(__name__)
-
-BUILTIN_ENVS = ("metaworld", "libero", "rlbench")
-
 
 def _csv(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
@@ -83,55 +81,29 @@ def _protocol(args: argparse.Namespace, base):
 
 
 def run(args: argparse.Namespace) -> int:
+    from pointact.envs.base import get_env_spec, registered_envs
+    from pointact.eval import evaluate
     from pointact.eval.results import format_results_table
 
     out = Path(args.out) if args.out else default_out_dir(args.checkpoint, args.env)
-    progress = not args.no_progress
-    if args.env not in BUILTIN_ENVS:
-        from pointact.envs.base import get_env_spec
-        from pointact.eval import evaluate_registered
-        from pointact.eval.rollout import EvalProtocol
-
-        try:
-            spec = get_env_spec(args.env)
-        except ValueError as err:
-            logger.error("%s (built in: %s)", err, ", ".join(sorted(BUILTIN_ENVS)))
-            return 2
-        if args.sensor_noise is not None or args.extrinsic_error is not None or args.workers != 1:
-            logger.error("--sensor-noise / --extrinsic-error / --workers are implemented for the built-in "
-                         "environments only (metaworld; libero: --workers)")
-            return 2
-        results = evaluate_registered(args.checkpoint, spec, args.tasks, _protocol(args, EvalProtocol()),
-                                      out_dir=out, device=args.device, progress=progress)
-    elif args.env == "metaworld":
-        from pointact.envs.metaworld import DEMO_TASKS, all_task_names
-        from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_metaworld
-
-        tasks = args.tasks or list(DEMO_TASKS)
-        if tasks == ["all"]:
-            tasks = all_task_names()
-        env = _noisy_env(args) if args.sensor_noise is not None or args.extrinsic_error is not None else None
-        results = evaluate_metaworld(args.checkpoint, tasks, _protocol(args, METAWORLD_PROTOCOL), env=env,
-                                     out_dir=out, device=args.device, progress=progress, workers=args.workers)
-    else:
-        if args.sensor_noise is not None or args.extrinsic_error is not None:
+    try:
+        spec = get_env_spec(args.env)
+    except ValueError as err:
+        logger.error("%s (registered: %s)", err, ", ".join(registered_envs()))
+        return 2
+    options = {}
+    if args.sensor_noise is not None or args.extrinsic_error is not None:
+        if spec.name != "metaworld":
             logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only; for %s apply "
                          "pointact.geometry.sensor.apply_sensor_noise to the observations yourself", args.env)
             return 2
-        from pointact.eval import evaluate
-
-        opts: dict = {"out_dir": out, "device": args.device, "progress": progress}
-        if args.workers != 1:
-            if args.env != "libero":
-                logger.error("--workers is implemented for --env metaworld and libero; %s runs in one process", args.env)
-                return 2
-            opts["workers"] = args.workers
-        for key, val in (("tasks", args.tasks), ("episodes", args.episodes), ("seed", args.seed),
-                         ("n_action_steps", args.n_action_steps), ("max_steps", args.max_steps),
-                         ("videos_per_task", args.videos)):
-            if val is not None:
-                opts[key] = val
-        results = evaluate(args.checkpoint, env=args.env, **opts)
+        options["env"] = _noisy_env(args)
+    try:
+        results = evaluate(args.checkpoint, spec, args.tasks, _protocol(args, spec.protocol), out_dir=out,
+                           device=args.device, progress=not args.no_progress, workers=args.workers, **options)
+    except ValueError as err:
+        logger.error("%s", err)
+        return 2
     if results.get("tasks") and results.get("control") == "keyframe":
         from pointact.eval.keyframe import format_keyframe_table
 

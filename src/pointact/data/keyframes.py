@@ -17,7 +17,7 @@ demonstrations, closed in the others).
 Sources differ only in the signals they feed in: RLBench gives the recorded gripper state and joint
 velocities (:mod:`pointact.envs.rlbench.importer`); Meta-World and LIBERO a settled gripper state
 (:func:`settled_gripper_open`) and the hand's Cartesian velocity
-(:func:`pointact.envs.keyframes.metaworld_keyframes`, :func:`pointact.envs.libero.keyframes.libero_keyframes`).
+(:func:`pointact.envs.metaworld.keyframes.metaworld_keyframes`, :func:`pointact.envs.libero.keyframes.libero_keyframes`).
 """
 
 from __future__ import annotations

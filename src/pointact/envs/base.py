@@ -21,8 +21,10 @@ top, ``depths[cam]`` float32 (H, W) metres along the OpenCV z axis (0 = invalid)
 float32 (3, 3), ``T_world_cam[cam]`` float32 (4, 4) camera (OpenCV) -> world, ``state`` float32
 (S,), ``instruction`` str.
 
-:func:`register_env` makes an environment from outside the package evaluable through
-``pointact eval --env NAME`` (see ``docs/extending.md``).
+:func:`register_env` makes an environment evaluable through ``pointact eval --env NAME`` and
+``pointact.eval.evaluate``, with the :class:`EvalProtocol` it is evaluated under. The built-in
+simulators register themselves the same way (``pointact.envs.metaworld``, ``.libero``, ``.rlbench``,
+imported on the first registry lookup); a plugin does it in its own module (``docs/extending.md``).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from __future__ import annotations
 import importlib
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -38,10 +40,12 @@ import numpy as np
 from pointact.registry import Registry
 
 __all__ = [
+    "BUILTIN_ENV_MODULES",
     "ENVS",
     "Env",
     "EnvFactory",
     "EnvSpec",
+    "EvalProtocol",
     "check_action",
     "get_env_spec",
     "make_fast_renderer",
@@ -82,6 +86,53 @@ class Env(Protocol):
     def close(self) -> None: ...
 
 
+# ------------------------------------------------------------------------------ protocol
+@dataclass(frozen=True)
+class EvalProtocol:
+    """How a benchmark is evaluated (written to ``results.json`` as ``protocol``).
+
+    Attributes:
+        episodes_per_task: episodes per task.
+        max_steps: control steps per episode at most (``None``: the environment's own limit).
+        parallel_envs: environments run in lockstep (one batched inference per replanning step).
+        first_seed: episode ``k`` of task ``t`` (in the order given) has seed
+            ``first_seed + t * SEED_STRIDE + k``.
+        n_action_steps: actions executed from each chunk before replanning (``None``: the policy's).
+        videos_per_task: the first episodes of each task saved as videos.
+    """
+
+    episodes_per_task: int = 20
+    max_steps: int | None = 250
+    parallel_envs: int = 20
+    first_seed: int = 0
+    n_action_steps: int | None = None
+    videos_per_task: int = 1
+
+    #: seeds of consecutive tasks start this far apart
+    SEED_STRIDE = 10_000
+
+    def __post_init__(self) -> None:
+        for name in ("episodes_per_task", "parallel_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1 or None (the env's limit), got {self.max_steps}")
+        if self.n_action_steps is not None and self.n_action_steps < 1:
+            raise ValueError(f"n_action_steps must be >= 1 or None (the policy's), got {self.n_action_steps}")
+        if self.first_seed < 0 or self.videos_per_task < 0:
+            raise ValueError(f"first_seed and videos_per_task must be >= 0, got {self.first_seed}, "
+                             f"{self.videos_per_task}")
+        if self.episodes_per_task > self.SEED_STRIDE:
+            raise ValueError(f"episodes_per_task must be <= {self.SEED_STRIDE} (seeds of tasks would overlap)")
+
+    def task_seeds(self, task_index: int) -> list[int]:
+        base = self.first_seed + task_index * self.SEED_STRIDE
+        return list(range(base, base + self.episodes_per_task))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
 # ------------------------------------------------------------------------------ registry
 #: ``factory(task) -> Env``: a new environment of ``task`` (one of the spec's task names).
 EnvFactory = Callable[[str], Env]
@@ -89,38 +140,68 @@ EnvFactory = Callable[[str], Env]
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """A registered environment: its name, factory and the tasks evaluated when none are given."""
+    """A registered environment.
+
+    Attributes:
+        name: what ``--env`` says.
+        factory: ``factory(task) -> Env``.
+        tasks: the tasks evaluated when none are given.
+        protocol: the :class:`EvalProtocol` it is evaluated under unless the caller gives one.
+        runner: ``"package.module:function"`` (or the function) that evaluates it, for a benchmark
+            whose episodes need more than ``factory`` and the shared rollout loop (its own settings
+            read from the checkpoint, a resumable episode log, one simulator launch for all tasks);
+            ``None``: the shared runner, :func:`pointact.eval.runner.run_registered`. Called as
+            ``runner(policy, spec, tasks, protocol, **options)``; a string is imported only then.
+    """
 
     name: str
     factory: EnvFactory
     tasks: tuple[str, ...] = ()
+    protocol: EvalProtocol = EvalProtocol()
+    runner: str | Callable[..., dict[str, Any]] | None = None
 
 
 #: The environments ``pointact eval --env`` knows, by name (the generic registry: nearest-name errors).
 ENVS: Registry[EnvSpec] = Registry(
     "environment", hint="call pointact.envs.base.register_env in a module and pass --env module:name")
 
+#: The built-in simulators' packages; each registers its environment when imported (no simulator import).
+BUILTIN_ENV_MODULES = ("pointact.envs.metaworld", "pointact.envs.libero", "pointact.envs.rlbench")
 
-def register_env(name: str, factory: EnvFactory, *, tasks: Sequence[str] = (), replace: bool = False) -> EnvSpec:
+
+def register_env(name: str, factory: EnvFactory, *, tasks: Sequence[str] = (), protocol: EvalProtocol | None = None,
+                 runner: str | Callable[..., dict[str, Any]] | None = None, replace: bool = False) -> EnvSpec:
     """Register ``factory(task) -> Env`` under ``name`` for ``pointact eval --env name``.
 
-    ``tasks``: the default task names (``--tasks`` overrides them). Registering a taken name
-    raises unless ``replace`` (or it is the same factory again, as when a module is re-imported).
+    ``tasks``: the default task names (``--tasks`` overrides them); ``protocol``: the benchmark's
+    :class:`EvalProtocol` (default ``EvalProtocol()``; the command line's options override its
+    fields); ``runner``: see :class:`EnvSpec`. Registering a taken name raises unless ``replace``
+    (or it is the same factory again, as when a module is re-imported).
     """
     if not name or ":" in name:
         raise ValueError(f"environment name must be non-empty and contain no ':', got {name!r}")
     if not callable(factory):
         raise ValueError(f"register_env({name!r}, ...): factory must be callable(task) -> Env, got {factory!r}")
+    if protocol is not None and not isinstance(protocol, EvalProtocol):
+        raise ValueError(f"register_env({name!r}, ...): protocol must be an EvalProtocol, got {protocol!r}")
     same = name in ENVS and ENVS.target(name).factory is factory
-    return ENVS.register(name, EnvSpec(name, factory, tuple(tasks)), replace=replace or same)
+    spec = EnvSpec(name, factory, tuple(tasks), protocol or EvalProtocol(), runner)
+    return ENVS.register(name, spec, replace=replace or same)
+
+
+def _register_builtin_envs() -> None:
+    for module in BUILTIN_ENV_MODULES:
+        importlib.import_module(module)
 
 
 def registered_envs() -> list[str]:
+    _register_builtin_envs()
     return ENVS.names()
 
 
 def get_env_spec(name: str) -> EnvSpec:
     """The spec of ``name``; ``"package.module:name"`` imports the module (which registers) first."""
+    _register_builtin_envs()
     module, sep, short = name.rpartition(":")
     if sep:
         try:

@@ -15,14 +15,16 @@ arm's control loop drive it the same way:
   episode has ended, whose command is not sent).
 
 Semantics (PerAct keyframes): the arm moves with the gripper held as it is, and the gripper is
-actuated at the reached pose. Implementations:
+actuated at the reached pose. This module holds the interface and the shared Cartesian machinery;
+each robot's executor lives with its simulator:
 
-- :class:`MetaWorldExecutor`: Cartesian P-control in Meta-World's delta action space (position
-  only: the hand's orientation is fixed);
-- :class:`LiberoExecutor`: the same Cartesian machinery on LIBERO's OSC_POSE controller (delta
-  position and delta rotation, world frame);
-- :class:`RLBenchPlannerExecutor`: RLBench's planner path, one absolute-pose step per keypose
-  (``EndEffectorPoseViaPlanning`` plans and executes the motion inside the simulator step);
+- :class:`pointact.envs.metaworld.executor.MetaWorldExecutor`: Cartesian P-control in Meta-World's
+  delta action space (position only: the hand's orientation is fixed);
+- :class:`pointact.envs.libero.executor.LiberoExecutor`: the same Cartesian machinery on LIBERO's
+  OSC_POSE controller (delta position and delta rotation, world frame);
+- :class:`pointact.envs.rlbench.executor.RLBenchPlannerExecutor`: RLBench's planner path, one
+  absolute-pose step per keypose (``EndEffectorPoseViaPlanning`` plans and executes the motion
+  inside the simulator step);
 - :class:`pointact.envs.ur.URExecutor`: a UR arm over ``ur-rtde`` (optional extra ``ur``).
 
 The two simulator executors share :class:`CartesianKeypointExecutor` (waypoints with an approach
@@ -39,17 +41,11 @@ from typing import Literal, Protocol
 import numpy as np
 
 __all__ = [
-    "RLBENCH_SCENE_BOUNDS_M",
     "CartesianExecutorConfig",
     "CartesianKeypointExecutor",
     "ExecutorError",
     "KeyPose",
     "KeypointExecutor",
-    "LiberoExecutor",
-    "LiberoExecutorConfig",
-    "MetaWorldExecutor",
-    "MetaWorldExecutorConfig",
-    "RLBenchPlannerExecutor",
     "check_in_workspace",
     "check_keypose_orientation",
     "check_keypose_position",
@@ -352,184 +348,3 @@ class CartesianKeypointExecutor:
             f"the hand stopped {dist * 100:.1f} cm short of keypose {np.round(target.position, 3).tolist()} m "
             f"(at {np.round(hand, 3).tolist()}; {progress * 1000:.1f} mm progress in {c.stall_steps} steps): blocked",
         )
-
-
-@dataclass(frozen=True)
-class MetaWorldExecutorConfig(CartesianExecutorConfig):
-    """Meta-World keypoint execution (the shared fields: :class:`CartesianExecutorConfig`).
-
-    Attributes:
-        gain: P gain, action units per metre of error (1 unit moves the hand target 1 cm); 25 =
-            full speed (1 cm per step) from 4 cm away, proportional closer in.
-        max_step: clip of the xyz action (1 = Meta-World's limit, 1 cm per step).
-        close_effort: gripper effort commanded for "closed" (Meta-World: -1 open, +1 close).
-    """
-
-    gain: float = 25.0
-    max_step: float = 1.0
-    close_effort: float = 1.0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        for name in ("gain", "max_step"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
-
-
-class MetaWorldExecutor(CartesianKeypointExecutor):
-    """Keypoints -> Meta-World's 4-D actions ``[dx, dy, dz, gripper effort]`` (Cartesian interpolation
-    by P-control toward one or two waypoints, a step limit, a reach tolerance).
-
-    ``state`` is Meta-World's ``(4,)`` observation state (hand xyz in metres + gripper opening).
-    The orientation of a keypose is ignored: Meta-World's hand orientation is fixed.
-
-    Args:
-        workspace: ``(low (3,), high (3,))`` metres, the hand's box (``MetaWorldEnv.hand_workspace()``).
-        cfg: :class:`MetaWorldExecutorConfig`.
-        gripper_open: the gripper state held before the first keypose.
-    """
-
-    cfg: MetaWorldExecutorConfig
-
-    def __init__(self, workspace: tuple[np.ndarray, np.ndarray], cfg: MetaWorldExecutorConfig | None = None,
-                 gripper_open: bool = True):
-        super().__init__(workspace, cfg or MetaWorldExecutorConfig(), gripper_open)
-
-    def read_state(self, state: np.ndarray) -> tuple[np.ndarray, None, float]:
-        return state[:3], None, float(state[3])
-
-    def action(self, error_m: np.ndarray, rot_error: np.ndarray | None, gripper_open: bool) -> np.ndarray:
-        c = self.cfg
-        xyz = np.clip(error_m * c.gain, -c.max_step, c.max_step)
-        return np.array([*xyz, -1.0 if gripper_open else c.close_effort], np.float32)
-
-
-@dataclass(frozen=True)
-class LiberoExecutorConfig(CartesianExecutorConfig):
-    """LIBERO keypoint execution on robosuite's OSC_POSE controller (20 Hz).
-
-    Attributes:
-        max_delta_m / max_delta_rad: what one unit of action moves the controller's goal (LIBERO's
-            OSC_POSE: 5 cm and 0.5 rad per step).
-        gain: fraction of the remaining error commanded per step; the command is scaled down
-            uniformly (keeping its direction: straight-line motion) when a component exceeds 1.
-        The shared fields in LIBERO's units: finger width in metres for the gripper opening
-        (Panda: ~0.08 open, ~0 closed on nothing).
-    """
-
-    reach_tol_m: float = 0.005
-    max_steps: int = 100
-    stall_steps: int = 10
-    contact_tol_m: float = 0.02
-    workspace_margin_m: float = 0.05
-    approach_height_m: float = 0.08
-    holding_opening: float = 0.004
-    gripper_steps_min: int = 4
-    gripper_steps_max: int = 20
-    gripper_settle_tol: float = 0.0005
-    max_delta_m: float = 0.05
-    max_delta_rad: float = 0.5
-    gain: float = 1.0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        for name in ("max_delta_m", "max_delta_rad", "gain"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
-
-
-def _unit_limited(v: np.ndarray) -> np.ndarray:
-    """``v`` scaled down uniformly so that no component exceeds 1 in magnitude (direction kept)."""
-    m = float(np.max(np.abs(v)))
-    return v / m if m > 1.0 else v
-
-
-class LiberoExecutor(CartesianKeypointExecutor):
-    """Keypoints -> LIBERO's 7-D OSC_POSE actions ``[dx, dy, dz, drx, dry, drz, gripper]``.
-
-    ``state`` is the LIBERO adapter's ``(8,)`` state (end-effector xyz in metres, its axis-angle
-    orientation in the world frame, the two finger joint positions in metres); the gripper
-    opening is the finger width ``q_left - q_right``. Position and orientation are both
-    controlled: the rotation command is the world-frame axis-angle ``R_target @ R_hand^T`` (the
-    controller applies deltas on the left, in the world frame).
-
-    Args:
-        workspace: ``(low (3,), high (3,))`` metres (``LiberoEnv.workspace_box()``: the scene's crop box).
-        cfg: :class:`LiberoExecutorConfig`.
-        gripper_open: the gripper state held before the first keypose.
-    """
-
-    cfg: LiberoExecutorConfig
-    hold_at_last_pose = True  # OSC is a spring-damper around a goal reset every step: zero deltas coast
-
-    def __init__(self, workspace: tuple[np.ndarray, np.ndarray], cfg: LiberoExecutorConfig | None = None,
-                 gripper_open: bool = True):
-        super().__init__(workspace, cfg or LiberoExecutorConfig(), gripper_open)
-
-    def read_state(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        from pointact.geometry.rotations import axis_angle_to_matrix
-
-        if state.shape[0] < 8:
-            raise ValueError(f"LIBERO state is (8,) [eef xyz, eef axis-angle, 2 finger qpos], got {state.shape}")
-        return state[:3], np.asarray(axis_angle_to_matrix(state[3:6]), np.float64), float(state[6] - state[7])
-
-    def action(self, error_m: np.ndarray, rot_error: np.ndarray | None, gripper_open: bool) -> np.ndarray:
-        c = self.cfg
-        xyz = _unit_limited(error_m * (c.gain / c.max_delta_m))
-        rot = np.zeros(3) if rot_error is None else _unit_limited(rot_error * (c.gain / c.max_delta_rad))
-        return np.array([*xyz, *rot, -1.0 if gripper_open else 1.0], np.float32)
-
-
-#: PerAct / HybridVLA RLBench scene bounds (metres, world frame): ``(low, high)``.
-RLBENCH_SCENE_BOUNDS_M = (np.array([-0.3, -0.5, 0.6]), np.array([0.7, 0.5, 1.6]))
-
-
-class RLBenchPlannerExecutor:
-    """Keypoints -> RLBench's planner path: one ``[x, y, z, euler xyz, open]`` step per keypose.
-
-    RLBench's ``EndEffectorPoseViaPlanning`` plans and executes the whole motion inside one
-    simulator step (a planning failure is the env's error, recorded per episode), so
-    :meth:`command` returns the keypose once and ``None`` at the next tick. ``start`` refuses a
-    non-finite pose and one outside the scene bounds (``workspace``, default
-    :data:`RLBENCH_SCENE_BOUNDS_M`, plus ``margin_m``), before the planner sees it.
-
-    ``state`` is the RLBench adapter's ``(8,)`` state ``[x, y, z, qx, qy, qz, qw, open]``.
-    """
-
-    def __init__(self, workspace: tuple[np.ndarray, np.ndarray] = RLBENCH_SCENE_BOUNDS_M, margin_m: float = 0.0):
-        self.low, self.high = (np.asarray(w, np.float64).reshape(3) for w in workspace)
-        if np.any(self.low >= self.high):
-            raise ValueError(f"workspace low {self.low} must be below high {self.high} on every axis")
-        self.margin_m = float(margin_m)
-        self.target: KeyPose | None = None
-        self._sent = False
-
-    @property
-    def active(self) -> bool:
-        return self.target is not None
-
-    def start(self, target: KeyPose, state: np.ndarray | None = None) -> None:
-        pos, euler = check_keypose_position(target), check_keypose_orientation(target)
-        check_in_workspace(pos, self.low, self.high, self.margin_m, "RLBench's scene bounds")
-        self.target = KeyPose(pos, euler, bool(target.gripper_open))
-        self._sent = False
-
-    def command(self, state: np.ndarray | None = None) -> np.ndarray | None:
-        if self.target is None:
-            raise RuntimeError("command() before start(): give the executor a keypose first")
-        if self._sent:  # the planner step has run: the pose is reached (or the env recorded why not)
-            self.target = None
-            return None
-        self._sent = True
-        return self.target.to_action()
-
-    def hold(self, state: np.ndarray | None, gripper_open: bool) -> np.ndarray:
-        """The current gripper pose as a keypose action (the planner's no-op); zeros for an ended slot."""
-        from pointact.geometry.rotations import quat_to_euler
-
-        if state is None:
-            return KeyPose(np.zeros(3), np.zeros(3), bool(gripper_open)).to_action()
-        s = np.asarray(state, np.float64).reshape(-1)
-        if s.shape[0] < 7:
-            raise ValueError(f"RLBench state is (8,) [x, y, z, qx, qy, qz, qw, open], got {s.shape}")
-        return KeyPose(s[:3], np.asarray(quat_to_euler(s[3:7]), np.float64), bool(gripper_open)).to_action()

@@ -7,7 +7,7 @@
 3. :func:`stage_eval`: unseen seeds, the success table, chart and videos.
 
 ``DemoConfig(head="classification")`` (``pointact demo --head classification``) runs the keyframe
-path instead: the collected episodes carry their keyframes (:mod:`pointact.envs.keyframes`),
+path instead: the collected episodes carry their keyframes (:mod:`pointact.envs.metaworld.keyframes`),
 ``metaworld_demo_keyframe`` trains the point-anchored classification head on next-keyframe poses,
 and the evaluation drives a keypoint executor with its predictions (:mod:`pointact.eval.keyframe`),
 reporting keyframes per episode and executor failures.
@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pointact.config_io import JsonConfig
-from pointact.eval.metaworld import METAWORLD_PROTOCOL
+from pointact.envs.metaworld import METAWORLD_PROTOCOL
 
 if TYPE_CHECKING:
     from pointact.train.config import TrainConfig
@@ -144,7 +144,7 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
     ``post_success_steps``: expert steps recorded past the first success (the keyframe path).
     """
     from pointact.config_io import to_dict
-    from pointact.envs.collect import collect_metaworld
+    from pointact.envs.metaworld.collect import collect_metaworld
 
     store = out / "episodes"
     marker = out / "collect_summary.json"
@@ -225,8 +225,9 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
                workers: int = 1) -> dict[str, Any]:
     """Evaluate under the Meta-World protocol (``episodes`` / ``max_steps`` / ``videos`` replaced)
     unless ``out/eval`` holds the results of the same request: closed-loop chunks (regression
-    head) or keyframe control (classification head, :mod:`pointact.eval.keyframe`)."""
-    from pointact.eval.metaworld import evaluate_metaworld
+    head) or keyframe control (classification head, :mod:`pointact.eval.keyframe`), as
+    :func:`pointact.eval.control.checkpoint_control` chooses from the checkpoint."""
+    from pointact.eval import evaluate
 
     protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=episodes, videos_per_task=videos,
                                    max_steps=max_steps)
@@ -240,14 +241,8 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
     if not force and prev and prev.get("demo_stamp") == stamp:
         logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
         return prev
-    if head == "classification":
-        from pointact.eval.keyframe import evaluate_keyframe_policy
-
-        results = evaluate_keyframe_policy(checkpoint, tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
-                                           progress=progress, workers=workers)
-    else:
-        results = evaluate_metaworld(checkpoint, tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
-                                     progress=progress, workers=workers)
+    results = evaluate(checkpoint, "metaworld", tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
+                       progress=progress, workers=workers)
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
     return results

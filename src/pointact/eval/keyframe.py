@@ -10,27 +10,22 @@ An executor error (a pose outside the workspace, unreachable, timed out) is reco
 episode's :meth:`KeyframeActor.episode_info` and ends the episode as a failure
 (``info["aborted"]``); it never raises out of :meth:`KeyframeActor.act`.
 
-:func:`evaluate_keyframe_policy` runs a classification-head checkpoint on Meta-World tasks through
-the shared loop (:func:`pointact.eval.metaworld.evaluate_actor` -> :mod:`pointact.eval.rollout`, the
-results writer :mod:`pointact.eval.results`) and reports success with 95% intervals, keyframes per
-episode and executor failures (:func:`add_keyframe_stats`); GIFs draw the predicted target pose and
-its anchor point into the frames (:meth:`KeyframeActor.annotate_frame`).
+:func:`pointact.eval.control.checkpoint_control` gives a classification-head checkpoint this
+control in every benchmark runner; :func:`finish_keyframe_results` adds keyframes per episode and
+executor failures to its results (:func:`add_keyframe_stats`); GIFs draw the predicted target pose
+and its anchor point into the frames (:meth:`KeyframeActor.annotate_frame`).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Mapping, Sequence
-from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose
-from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
-from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_checkpoint, load_env_config
-from pointact.eval.rollout import EvalProtocol
 
 logger = logging.getLogger(__name__)
 
@@ -40,8 +35,8 @@ __all__ = [
     "add_keyframe_stats",
     "draw_keypose",
     "env_keypoint_executor",
-    "evaluate_keyframe_policy",
     "expert_keypose_fn",
+    "finish_keyframe_results",
     "format_keyframe_table",
     "policy_keyframe_actor",
     "policy_keypose_fn",
@@ -148,7 +143,7 @@ class KeyframeActor:
         anchor = np.asarray(info["anchors"][-1]) if info["anchors"] else None
         return np.asarray(info["targets"][-1]), anchor
 
-    def annotate_frame(self, env_index: int, frame: np.ndarray, env: MetaWorldEnv) -> np.ndarray:
+    def annotate_frame(self, env_index: int, frame: np.ndarray, env: Any) -> np.ndarray:
         """A recorded video frame with the current target and its anchor drawn (:func:`draw_keypose`)."""
         target = self.current_target(env_index)
         return draw_keypose(frame, env, *target) if target is not None else frame
@@ -252,7 +247,7 @@ def _state(observations: Sequence[dict], i: int) -> np.ndarray:
     return np.asarray(observations[i]["state"], np.float64)
 
 
-def draw_keypose(frame: np.ndarray, env: MetaWorldEnv, pose: np.ndarray, anchor: np.ndarray | None,
+def draw_keypose(frame: np.ndarray, env: Any, pose: np.ndarray, anchor: np.ndarray | None,
                  cam: str | None = None) -> np.ndarray:
     """``frame (H, W, 3)`` uint8 of ``cam`` with the target position (a ring: green open, red closed)
     and its anchor point (a blue dot) projected into it."""
@@ -280,37 +275,17 @@ def policy_keyframe_actor(model: Any, max_keyframes: int = 12) -> KeyframeActor:
     return KeyframeActor(policy_keypose_fn(model), max_keyframes=max_keyframes)
 
 
-def evaluate_keyframe_policy(checkpoint: str | Path, tasks: Sequence[str],
-                             protocol: EvalProtocol = METAWORLD_PROTOCOL, *, env: MetaWorldEnvConfig | None = None,
-                             out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
-                             max_keyframes: int = 12, workers: int = 1, model: Any = None) -> dict[str, Any]:
-    """Evaluate a classification-head checkpoint with keyframe control on Meta-World under ``protocol``.
-
-    ``env`` defaults to the checkpoint's training env settings (:func:`load_env_config`). Results
-    (:func:`pointact.eval.metaworld.evaluate_actor`, also ``results.json`` in ``out_dir``): per task
-    the success stats with a 95% Wilson interval plus :func:`add_keyframe_stats`; per episode
-    (``episodes``) the actor's :meth:`KeyframeActor.episode_info`; ``success.png`` and GIFs in ``videos/``.
-    ``workers > 1``: the tasks spread over processes (:func:`pointact.eval.metaworld.evaluate_checkpoint`).
-    ``model``: the checkpoint already loaded (``load_checkpoint_policy``), else it is loaded here.
-    """
-    from pointact.data.processor import load_checkpoint_policy
+def finish_keyframe_results(results: dict[str, Any], out_dir: str | Path | None) -> dict[str, Any]:
+    """A keyframe evaluation's results with :func:`add_keyframe_stats`, logged per task and written
+    again to ``out_dir/results.json`` when given (the chart is already drawn)."""
     from pointact.eval.results import write_results
 
-    path = Path(checkpoint)
-    if model is None:
-        model = load_checkpoint_policy(path, device=device)
-    env_cfg = env or load_env_config(path)
-    model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env")
-    results = evaluate_checkpoint(path, partial(policy_keyframe_actor, max_keyframes=max_keyframes), tasks, protocol,
-                                  env=env_cfg, workers=workers, model=model, out_dir=out_dir, device=device,
-                                  progress=progress, label="pointact-keyframe", control="keyframe",
-                                  max_keyframes=max_keyframes)
     add_keyframe_stats(results)
     for task, r in results["tasks"].items():
         logger.info("%s: %.1f keyframes/episode, executor failures %s", task, r["mean_keyframes"],
                     r["executor_failures"] or "none")
     if out_dir is not None:
-        write_results(results, out_dir, chart=False)  # the chart is drawn; results.json gets the keyframe stats
+        write_results(results, out_dir, chart=False)
     return results
 
 

@@ -1,4 +1,4 @@
-"""LIBERO evaluation with the standard protocol, resumable and parallel.
+"""The LIBERO runner of :func:`pointact.eval.evaluate`: the standard protocol, resumable and parallel.
 
 Protocol (as the openpi / OpenVLA LIBERO clients): every task of a suite is started from each of
 its 50 fixed init states; the first :data:`~pointact.envs.libero.NUM_WAIT_STEPS` steps are no-ops
@@ -13,10 +13,11 @@ spreads episodes over processes (each loads the checkpoint once); the parent app
 they arrive. ``<out_dir>/results.json`` (per-task and overall success with 95% Wilson
 intervals), ``success.png`` and MP4 videos in ``videos/`` are written at the end.
 
-Episodes run through the shared rollout loop (:func:`pointact.eval.rollout.rollout`, the
-checkpoint's own chunk queue via :class:`~pointact.eval.rollout.ChunkActor`, or keyframe control
-for a classification-head checkpoint: :func:`libero_actor`; the init state id is the episode's
-seed) and are written by :mod:`pointact.eval.results`.
+Episodes run through the shared rollout loop (:func:`pointact.eval.rollout.rollout`, with the
+control :func:`pointact.eval.control.checkpoint_control` chooses: :func:`libero_actor`; the init
+state id is the episode's seed), workers through :class:`pointact.envs.pool.WorkerPool`, and are
+written by :mod:`pointact.eval.results`. The protocol's fields map onto :class:`LiberoEvalConfig`
+(``episodes_per_task``, ``max_steps``, ``n_action_steps`` = ``replan_steps``, ``videos_per_task``).
 
 Smoke mode (``smoke=True``) runs ``smoke_tasks`` tasks x ``smoke_episodes`` init states, for CPU.
 """
@@ -27,13 +28,15 @@ import logging
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pointact.envs.base import EnvSpec, EvalProtocol
 from pointact.envs.libero.env import (
+    LIBERO_PROTOCOL,
     NUM_WAIT_STEPS,
     SUITE_MAX_STEPS,
     LiberoEnv,
@@ -41,20 +44,19 @@ from pointact.envs.libero.env import (
     canonical_suite,
 )
 from pointact.eval.results import EpisodeLog, build_results, format_results_table, write_results
-from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy, EvalProtocol, rollout
+from pointact.eval.rollout import rollout
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EPISODES_FILE", "LiberoEvalConfig", "evaluate_libero", "load_libero_policy", "run_libero_episodes"]
+__all__ = ["EPISODES_FILE", "LiberoEvalConfig", "libero_actor", "load_libero_policy", "run_libero",
+           "run_libero_episodes"]
 
 EPISODES_FILE = "episodes.jsonl"
-#: ``fn(obs) -> float32 (H, A)`` action chunk in robot units for one raw observation.
-ObsChunkFn = Callable[[dict[str, Any]], np.ndarray]
 
 
 @dataclass
 class LiberoEvalConfig:
-    """What :func:`evaluate_libero` runs.
+    """What :func:`run_libero` runs.
 
     Attributes:
         suite: ``spatial | object | goal | 10`` (or ``libero_*``).
@@ -129,37 +131,30 @@ class LiberoEvalConfig:
 LIBERO_MAX_KEYFRAMES = 25
 
 
-def libero_actor(policy: Any, replan_steps: int):
-    """A loaded checkpoint (``CheckpointPolicy``) or an ``fn(obs) -> (H, 7)`` chunk function as an actor.
-
-    A checkpoint with the point-anchored classification head gets keyframe control instead
-    (:class:`pointact.eval.keyframe.KeyframeActor`: each predicted keypose executed by the env's
-    :class:`pointact.envs.executor.LiberoExecutor` on the OSC controller; ``replan_steps`` unused).
+def libero_actor(model: Any, replan_steps: int) -> Any:
+    """A loaded checkpoint (``CheckpointPolicy``) as an actor, with the control
+    :func:`pointact.eval.control.checkpoint_control` chooses: its chunk queue executing
+    ``replan_steps`` actions per chunk, or, for the classification head, keyframe control (each
+    predicted keypose executed by the env's :class:`pointact.envs.libero.executor.LiberoExecutor` on
+    the OSC controller, at most :data:`LIBERO_MAX_KEYFRAMES` per episode).
     """
-    config = getattr(getattr(policy, "policy", None), "config", None)
-    if getattr(config, "head", None) == "classification":
-        from pointact.eval.keyframe import KeyframeActor, policy_keypose_fn
+    from pointact.eval.control import checkpoint_control
 
-        return KeyframeActor(policy_keypose_fn(policy), max_keyframes=LIBERO_MAX_KEYFRAMES)
-    if callable(policy) and not hasattr(policy, "select_action"):
-        fn = policy
-        policy = ChunkFunctionPolicy(lambda observations: np.stack([fn(o) for o in observations]), replan_steps)
-    return ChunkActor(policy, replan_steps)
+    return checkpoint_control(model, n_action_steps=replan_steps, max_keyframes=LIBERO_MAX_KEYFRAMES).make_actor(model)
 
 
-def run_libero_episodes(policy: Any, cfg: LiberoEvalConfig, plan: Sequence[tuple[int, int]],
+def run_libero_episodes(actor: Any, cfg: LiberoEvalConfig, plan: Sequence[tuple[int, int]],
                         on_result: Callable[[dict[str, Any]], None] | None = None,
                         progress: bool = True, env_cache: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Run ``plan`` ``(task_id, init_state_id)`` in this process through the rollout loop; one env per task.
 
-    ``policy``: see :func:`libero_actor`. ``env_cache``: a dict that keeps the last env open
-    between calls (worker processes). Cameras render only when the policy replans.
+    ``actor``: a rollout actor (:func:`libero_actor` of a checkpoint). ``env_cache``: a dict that
+    keeps the last env open between calls (worker processes). Cameras render only when the policy replans.
     """
     from tqdm import tqdm
 
     from pointact.eval.results import save_episode_videos
 
-    actor = libero_actor(policy, cfg.replan_steps)
     out: list[dict[str, Any]] = []
     env: LiberoEnv | None = env_cache.get("env") if env_cache is not None else None
     try:
@@ -203,20 +198,33 @@ def load_libero_policy(checkpoint: str | Path, device: str = "cpu", cameras: Seq
     return model
 
 
-_WORKER: dict[str, Any] = {}
+@dataclass
+class _EpisodeWorker:
+    """Runs single episodes ``(task_id, init_state_id)`` of a checkpoint (a
+    :class:`pointact.envs.pool.WorkerPool` worker: one torch thread, the checkpoint loaded once,
+    the last env kept open between jobs)."""
 
+    checkpoint: str
+    device: str
+    cfg: LiberoEvalConfig
+    actor: Any = field(default=None, repr=False)
+    env_cache: dict[str, Any] = field(default_factory=dict, repr=False)
 
-def _worker_init(checkpoint: str, device: str, cfg_dict: dict[str, Any]) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
+    def setup(self) -> None:
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        import torch
 
-    torch.set_num_threads(1)
-    cfg = LiberoEvalConfig(**cfg_dict)
-    _WORKER.update(cfg=cfg, policy=load_libero_policy(checkpoint, device, cfg.cameras, cfg.image_size))
+        torch.set_num_threads(1)
+        model = load_libero_policy(self.checkpoint, self.device, self.cfg.cameras, self.cfg.image_size)
+        self.actor = libero_actor(model, self.cfg.replan_steps)
 
+    def __call__(self, job: tuple[int, int]) -> dict[str, Any]:
+        return run_libero_episodes(self.actor, self.cfg, [job], progress=False, env_cache=self.env_cache)[0]
 
-def _worker_run(job: tuple[int, int]) -> dict[str, Any]:
-    return run_libero_episodes(_WORKER["policy"], _WORKER["cfg"], [job], progress=False, env_cache=_WORKER)[0]
+    def close(self) -> None:
+        env = self.env_cache.pop("env", None)
+        if env is not None:
+            env.close()
 
 
 def resolve_tasks(suite: str | None, tasks: Sequence[int | str] | None) -> tuple[str, tuple[int, ...] | None]:
@@ -255,37 +263,30 @@ def resolve_tasks(suite: str | None, tasks: Sequence[int | str] | None) -> tuple
     return name, (None if all_tasks or not ids else tuple(ids))
 
 
-def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tasks: Sequence[int | str] | None = None,
-                    episodes_per_task: int = 50, workers: int = 1, out_dir: str | Path = "runs/eval_libero",
-                    smoke: bool = False, device: str = "cpu", policy_fn: ObsChunkFn | None = None,
-                    progress: bool = True, episodes: int | None = None, n_action_steps: int | None = None,
-                    seed: int | None = None, **overrides: Any) -> dict[str, Any]:
-    """Evaluate a checkpoint (or an in-process ``policy_fn``) on a LIBERO suite; see the module doc.
+def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | str] | None, protocol: EvalProtocol,
+               *, out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
+               suite: str | None = None, smoke: bool = False, **overrides: Any) -> dict[str, Any]:
+    """Evaluate a checkpoint directory (or an actor, in this process) on a LIBERO suite; see the module doc.
 
     ``tasks``: see :func:`resolve_tasks` (e.g. ``["spatial"]``, ``["goal:3"]``, ``[0, 1]``).
-    ``episodes`` / ``n_action_steps`` are aliases of ``episodes_per_task`` / ``replan_steps``
-    (the names of ``pointact eval``); ``seed`` is ignored: LIBERO's init states are fixed.
-    ``overrides``: other :class:`LiberoEvalConfig` fields (``replan_steps``, ``max_steps``,
-    ``smoke_tasks``, ``smoke_episodes``, ``videos_per_task``, ``cameras``, ``image_size``).
-    Returns the summary also written to ``<out_dir>/results.json``.
+    ``protocol.first_seed`` and ``parallel_envs`` are not used: LIBERO's init states are fixed and
+    each process runs one simulator. ``overrides``: other :class:`LiberoEvalConfig` fields
+    (``smoke_tasks``, ``smoke_episodes``, ``cameras``, ``image_size``, ``num_wait_steps``).
+    Returns the summary also written to ``<out_dir>/results.json`` (default ``runs/eval_libero``).
     """
     from pointact.envs.libero.env import list_tasks
 
-    if episodes is not None:
-        episodes_per_task = episodes
-    if n_action_steps is not None:
-        overrides["replan_steps"] = n_action_steps
-    if seed is not None:
-        logger.info("libero: seed %s ignored (episodes start from the fixed init states)", seed)
-    if "videos_per_task" in overrides and overrides["videos_per_task"] is None:
-        overrides.pop("videos_per_task")
+    if protocol.first_seed or protocol.parallel_envs != 1:
+        logger.info("libero: first_seed %s / parallel_envs %s not used (episodes start from the fixed init states, "
+                    "one simulator per process)", protocol.first_seed, protocol.parallel_envs)
+    checkpoint = policy if isinstance(policy, (str, Path)) else None
+    if checkpoint is None and workers > 1:
+        raise ValueError("an actor runs in this process (workers=1); pass a checkpoint directory to use workers")
     suite_name, task_ids = resolve_tasks(suite, tasks)
-    cfg = LiberoEvalConfig(suite=suite_name, tasks=task_ids, episodes_per_task=episodes_per_task, workers=workers,
-                           smoke=smoke, out_dir=str(out_dir), **overrides)
-    if (checkpoint is None) == (policy_fn is None):
-        raise ValueError("pass exactly one of checkpoint (a save_pretrained directory) or policy_fn")
-    if policy_fn is not None and cfg.workers > 1:
-        raise ValueError("an in-process policy_fn runs with workers=1; pass a checkpoint path to use workers")
+    cfg = LiberoEvalConfig(suite=suite_name, tasks=task_ids, episodes_per_task=protocol.episodes_per_task,
+                           replan_steps=protocol.n_action_steps or LIBERO_PROTOCOL.n_action_steps,
+                           max_steps=protocol.max_steps, videos_per_task=protocol.videos_per_task, workers=workers,
+                           smoke=smoke, out_dir=str(out_dir or LiberoEvalConfig.out_dir), **overrides)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     log = EpisodeLog(out / EPISODES_FILE)
@@ -303,21 +304,18 @@ def evaluate_libero(checkpoint: str | Path | None, suite: str | None = None, tas
 
     t0 = time.perf_counter()
     if plan and cfg.workers == 1:
-        policy = policy_fn or load_libero_policy(checkpoint, device, cfg.cameras, cfg.image_size)
-        run_libero_episodes(policy, cfg, plan, on_result=append, progress=progress)
+        actor = policy if checkpoint is None else libero_actor(
+            load_libero_policy(checkpoint, device, cfg.cameras, cfg.image_size), cfg.replan_steps)
+        run_libero_episodes(actor, cfg, plan, on_result=append, progress=progress)
     elif plan:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
         from tqdm import tqdm
 
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(str(checkpoint), device, asdict(cfg))) as pool:
-            futures = [pool.submit(_worker_run, job) for job in plan]
-            for fut in tqdm(as_completed(futures), total=len(futures), desc=f"libero {cfg.suite}",
-                            unit="ep", disable=not progress):
-                append(fut.result())
+        from pointact.envs.pool import WorkerPool
+
+        with WorkerPool(_EpisodeWorker(str(checkpoint), device, cfg), cfg.workers) as pool:
+            for _, record in tqdm(pool.as_completed(plan), total=len(plan), desc=f"libero {cfg.suite}", unit="ep",
+                                  disable=not progress):
+                append(record)
     wanted = set(full_plan)
     kept = sorted((r for r in records if (r["task_id"], r["init_state_id"]) in wanted),
                   key=lambda r: (full_plan.index((r["task_id"], r["init_state_id"]))))

@@ -1,12 +1,13 @@
-"""Closed-loop evaluation on the embedded Meta-World suite: an adapter over :mod:`pointact.eval.rollout`.
+"""The Meta-World runner of :func:`pointact.eval.evaluate`: the embedded suite, on a CPU.
 
 Episodes run in waves of ``protocol.parallel_envs`` simulators per task in lockstep
-(:func:`pointact.eval.rollout.run_episodes`); a checkpoint acts through its own per-env chunk
-queue (:class:`~pointact.eval.rollout.ChunkActor`), so one batched ``predict_action_chunk`` serves
-every env that replans, and cameras render only at replanning steps. Evaluation seeds start at
-:data:`pointact.envs.metaworld.EVAL_SEED_BASE` and never overlap the training seeds of
-:mod:`pointact.envs.collect`. :data:`METAWORLD_PROTOCOL` is the protocol of ``pointact eval`` and
-``pointact demo`` alike.
+(:func:`pointact.eval.rollout.run_episodes`). A checkpoint acts through the control
+:func:`pointact.eval.control.checkpoint_control` chooses for it: its own per-env chunk queue (one
+batched ``predict_action_chunk`` serves every env that replans, cameras render only at replanning
+steps) or keyframe control. Evaluation seeds start at :data:`pointact.envs.metaworld.EVAL_SEED_BASE`
+and never overlap the training seeds of :mod:`pointact.envs.metaworld.collect`;
+:data:`pointact.envs.metaworld.METAWORLD_PROTOCOL` is the protocol ``pointact.envs.metaworld``
+registers, of ``pointact eval`` and ``pointact demo`` alike.
 
 Outputs in ``out_dir`` (:mod:`pointact.eval.results`): ``results.json``, ``success.png`` and a few
 rollout GIFs in ``videos/``.
@@ -17,38 +18,32 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, replace
-from functools import partial
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig, canonical_task_name
-from pointact.eval.results import format_results_table
-from pointact.eval.rollout import ChunkActor, EvalProtocol, evaluate_episodes
+from pointact.envs.base import EnvSpec, EvalProtocol
+from pointact.envs.metaworld import (
+    EVAL_SEED_BASE,
+    MetaWorldEnv,
+    MetaWorldEnvConfig,
+    all_task_names,
+    canonical_task_name,
+)
+from pointact.eval.rollout import evaluate_episodes
 
 logger = logging.getLogger(__name__)
 
-__all__ = [
-    "METAWORLD_PROTOCOL",
-    "ExpertActor",
-    "evaluate_actor",
-    "evaluate_checkpoint",
-    "evaluate_metaworld",
-    "format_results_table",
-    "load_env_config",
-]
-
-#: The Meta-World benchmark protocol of ``pointact eval`` and ``pointact demo``: 20 episodes per
-#: task on unseen seeds, 250 steps (Meta-World's own limit is 500; the experts need <= ~110 on the
-#: demo tasks), 20 simulators in lockstep, the policy's own replanning horizon.
-METAWORLD_PROTOCOL = EvalProtocol(episodes_per_task=20, max_steps=250, parallel_envs=20, first_seed=EVAL_SEED_BASE)
+__all__ = ["ExpertActor", "load_env_config", "run_metaworld"]
 
 #: An optional file beside a checkpoint (or in its run directory) with the env settings it was trained
 #: with, for checkpoints whose training store is gone: a JSON object of ``MetaWorldEnvConfig`` fields.
 #: pointact never writes it; the settings normally come from the store's collection record.
 ENV_CONFIG_NAME = "metaworld_env.json"
+#: The results chart's title.
+CHART_TITLE = "Meta-World success rate (95% Wilson CI)"
 
 
 class ExpertActor:
@@ -75,6 +70,49 @@ class ExpertActor:
         return {}
 
 
+def run_metaworld(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[str] | None, protocol: EvalProtocol, *,
+                  env: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None, device: str = "cpu",
+                  progress: bool = True, workers: int = 1, max_keyframes: int = 12, label: str = "policy",
+                  **extra: Any) -> dict[str, Any]:
+    """Evaluate a checkpoint directory, or an actor (:class:`pointact.eval.rollout.Actor`, e.g.
+    :class:`ExpertActor`, in this process under ``label``), on Meta-World ``tasks`` (``["all"]``: the 50).
+
+    ``env``: simulator / camera settings, default the checkpoint's training settings
+    (:func:`load_env_config`); they must render the processor's cameras at the recorded size, and
+    ``max_episode_steps`` becomes ``protocol.max_steps`` when that is set. ``workers > 1`` spreads
+    the tasks over that many processes (each loads the checkpoint, one torch thread, its own
+    simulators; a task's waves stay together, so every episode sees the same seeds and batches as
+    in one process): a deterministic policy (the regression and classification heads) gives the
+    results of one process at one thread, bit for bit. A sampling policy's draws start from each
+    task's first seed there (``torch.manual_seed``), so they do not depend on which worker ran the
+    task. A classification-head checkpoint runs with keyframe control (``max_keyframes``
+    predictions per episode at most; its results get :func:`pointact.eval.keyframe.add_keyframe_stats`).
+    """
+    tasks = list(tasks or spec.tasks)
+    if tasks == ["all"]:
+        tasks = all_task_names()
+    if not isinstance(policy, (str, Path)):
+        if workers != 1:
+            raise ValueError("an actor runs in this process (workers=1); pass a checkpoint directory to use workers")
+        return _run_actor(policy, tasks, protocol, env=env, out_dir=out_dir, progress=progress, label=label, **extra)
+    from pointact.data.processor import load_checkpoint_policy
+    from pointact.eval.control import checkpoint_control
+
+    path = Path(policy)
+    model = load_checkpoint_policy(path, device=device)
+    control = checkpoint_control(model, n_action_steps=protocol.n_action_steps, max_keyframes=max_keyframes)
+    env_cfg = env or load_env_config(path)
+    model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env (metaworld_env.json)")
+    results = _run_checkpoint(path, control.make_actor, tasks, protocol, env=env_cfg, workers=workers, model=model,
+                              out_dir=out_dir, device=device, progress=progress, label=control.label,
+                              **control.results, **extra)
+    if control.kind == "keyframe":
+        from pointact.eval.keyframe import finish_keyframe_results
+
+        finish_keyframe_results(results, out_dir)
+    return results
+
+
 def _run_setup(tasks: Sequence[str] | str, protocol: EvalProtocol, env: MetaWorldEnvConfig | None
                ) -> tuple[list[str], EvalProtocol, MetaWorldEnvConfig, dict[str, Any]]:
     """Canonical task names, the protocol with the env's step limit, the env config and the ``env`` block."""
@@ -92,22 +130,23 @@ def _run_setup(tasks: Sequence[str] | str, protocol: EvalProtocol, env: MetaWorl
     return tasks, protocol, env_cfg, block
 
 
-def evaluate_actor(actor: Any, tasks: Sequence[str], protocol: EvalProtocol = METAWORLD_PROTOCOL, *,
-                   env: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None,
-                   progress: bool = True, label: str = "policy", n_action_steps: int | None = None,
-                   **extra: Any) -> dict[str, Any]:
-    """Run ``actor`` (:class:`pointact.eval.rollout.Actor`) on Meta-World ``tasks`` under ``protocol``.
+@dataclass
+class _EnvOfTask:
+    """A picklable ``make_env(task)``: a Meta-World env of ``task`` with the settings ``env_cfg``."""
 
-    ``env``: simulator / camera settings (``max_episode_steps`` becomes ``protocol.max_steps``
-    when that is set). ``n_action_steps``: the executed steps per chunk, for the protocol block.
-    Returns the results dict (:func:`pointact.eval.results.build_results`), also written to
-    ``out_dir`` when given.
-    """
+    env_cfg: MetaWorldEnvConfig
+
+    def __call__(self, task: str) -> MetaWorldEnv:
+        return MetaWorldEnv(replace(self.env_cfg, task=task))
+
+
+def _run_actor(actor: Any, tasks: Sequence[str], protocol: EvalProtocol, *, env: MetaWorldEnvConfig | None = None,
+               out_dir: str | Path | None = None, progress: bool = True, label: str = "policy",
+               n_action_steps: int | None = None, **extra: Any) -> dict[str, Any]:
+    """``actor`` on ``tasks`` in this process; the results, also written to ``out_dir`` when given."""
     tasks, protocol, env_cfg, block = _run_setup(tasks, protocol, env)
-    return evaluate_episodes(lambda task: MetaWorldEnv(replace(env_cfg, task=task)), tasks, actor, protocol,
-                             env=block, out_dir=out_dir, label=label,
-                             progress=progress, n_action_steps=n_action_steps,
-                             chart_title="Meta-World success rate (95% Wilson CI)", **extra)
+    return evaluate_episodes(_EnvOfTask(env_cfg), tasks, actor, protocol, env=block, out_dir=out_dir, label=label,
+                             progress=progress, n_action_steps=n_action_steps, chart_title=CHART_TITLE, **extra)
 
 
 def load_env_config(checkpoint: str | Path, default: MetaWorldEnvConfig | None = None) -> MetaWorldEnvConfig:
@@ -140,111 +179,72 @@ def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
     return from_dict(MetaWorldEnvConfig, {k: v for k, v in d.items() if k != "task"}, where="env")
 
 
-def evaluate_metaworld(checkpoint: str | Path, tasks: Sequence[str], protocol: EvalProtocol = METAWORLD_PROTOCOL, *,
-                       env: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None,
-                       device: str = "cpu", progress: bool = True, workers: int = 1) -> dict[str, Any]:
-    """Load a checkpoint (policy + processor, ``pointact.data.load_checkpoint_policy``) and evaluate it on Meta-World.
-
-    ``env`` defaults to the checkpoint's training env settings (:func:`load_env_config`) and must
-    render the processor's cameras at the recorded size. ``workers > 1`` spreads the tasks over
-    that many processes (each loads the checkpoint, one torch thread, its own simulators; a task's
-    waves stay together, so every episode sees the same seeds and batches as in one process): a
-    deterministic policy (the regression and classification heads) gives the results of one
-    process at one thread, bit for bit. A sampling policy's draws start from each task's first
-    seed there (``torch.manual_seed``), so they do not depend on which worker ran the task.
-
-    A checkpoint with the point-anchored classification head is evaluated with keyframe control
-    (:func:`pointact.eval.keyframe.evaluate_keyframe_policy`, its results and ``control="keyframe"``).
-    """
-    from pointact.data.processor import load_checkpoint_policy
-
-    path = Path(checkpoint)
-    model = load_checkpoint_policy(path, device=device)
-    if getattr(model.policy.config, "head", None) == "classification":
-        from pointact.eval.keyframe import evaluate_keyframe_policy  # it builds on this module
-
-        return evaluate_keyframe_policy(path, tasks, protocol, env=env, out_dir=out_dir, device=device,
-                                        progress=progress, workers=workers, model=model)
-    env_cfg = env or load_env_config(path)
-    model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env (metaworld_env.json)")
-    n_exec = protocol.n_action_steps or model.processor.n_action_steps
-    return evaluate_checkpoint(path, partial(ChunkActor, n_action_steps=n_exec), tasks, protocol, env=env_cfg,
-                               workers=workers, model=model, out_dir=out_dir, device=device, progress=progress,
-                               label=model.processor.policy_type, n_action_steps=n_exec)
-
-
 # ------------------------------------------------------------------------------ worker processes
-_WORKER: dict[str, Any] = {}
+@dataclass
+class _TaskWorker:
+    """Runs whole tasks ``(task, task_index, protocol, record_videos)`` with the actor
+    ``make_actor(checkpoint)`` (a :class:`pointact.envs.pool.WorkerPool` worker: one torch thread;
+    the checkpoint is loaded with ``load_checkpoint_policy`` in the worker process)."""
+
+    checkpoint: str
+    device: str
+    make_actor: Callable[[Any], Any]
+    env_cfg: MetaWorldEnvConfig
+    actor: Any = field(default=None, repr=False)
+
+    def setup(self) -> None:
+        import torch
+
+        from pointact.data.processor import load_checkpoint_policy
+
+        torch.set_num_threads(1)  # one core per worker; also the demo's in-process evaluation thread count
+        self.actor = self.make_actor(load_checkpoint_policy(self.checkpoint, device=self.device))
+
+    def __call__(self, job: tuple[str, int, EvalProtocol, bool]) -> list[Any]:
+        import torch
+
+        from pointact.eval.rollout import run_task_episodes
+
+        task, task_index, protocol, record_videos = job
+        torch.manual_seed(protocol.task_seeds(task_index)[0])
+        return run_task_episodes(_EnvOfTask(self.env_cfg), task, task_index, self.actor, protocol,
+                                 record_videos=record_videos)
+
+    def close(self) -> None:
+        self.actor = None
 
 
-def _worker_init(checkpoint: str, device: str, make_actor: Callable[[Any], Any]) -> None:
-    import torch
-
-    from pointact.data.processor import load_checkpoint_policy
-
-    torch.set_num_threads(1)  # one core per worker; also the demo's in-process evaluation thread count
-    _WORKER["actor"] = make_actor(load_checkpoint_policy(checkpoint, device=device))
-
-
-def _worker_task(job: tuple[str, int, EvalProtocol, MetaWorldEnvConfig, bool]) -> list[Any]:
-    import torch
-
-    from pointact.eval.rollout import run_task_episodes
-
-    task, task_index, protocol, env_cfg, record_videos = job
-    torch.manual_seed(protocol.task_seeds(task_index)[0])
-    return run_task_episodes(lambda t: MetaWorldEnv(replace(env_cfg, task=t)), task, task_index, _WORKER["actor"],
-                             protocol, record_videos=record_videos)
-
-
-def evaluate_checkpoint(checkpoint: str | Path, make_actor: Callable[[Any], Any], tasks: Sequence[str] | str,
-                        protocol: EvalProtocol, *, env: MetaWorldEnvConfig, workers: int = 1, model: Any = None,
-                        out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True,
-                        label: str = "policy", **extra: Any) -> dict[str, Any]:
-    """:func:`evaluate_actor` with the actor ``make_actor(policy)`` of a checkpoint, in this process
-    or with the tasks spread over ``workers`` spawned processes.
-
-    One process (``workers == 1`` or a single task): ``model`` (the loaded checkpoint, else it is
-    loaded here) acts at the caller's torch threads. Workers: each loads the checkpoint
-    (``load_checkpoint_policy``), makes its actor with ``make_actor`` (a picklable callable: a
-    module-level function or a ``partial`` of one), runs one torch thread and whole tasks (task
-    ``i`` of ``tasks`` gets the seeds of index ``i``, its waves as in one process). ``extra`` goes
-    into the results like :func:`evaluate_actor`'s; both record ``checkpoint``, workers also
-    ``workers``.
-    """
-    import multiprocessing as mp
+def _run_checkpoint(checkpoint: Path, make_actor: Callable[[Any], Any], tasks: Sequence[str], protocol: EvalProtocol,
+                    *, env: MetaWorldEnvConfig, workers: int, model: Any, out_dir: str | Path | None, device: str,
+                    progress: bool, label: str, **extra: Any) -> dict[str, Any]:
+    """The actor ``make_actor(model)`` of a loaded checkpoint on ``tasks``, in this process or with the
+    tasks spread over ``workers`` processes (:class:`pointact.envs.pool.WorkerPool`, task ``i`` of
+    ``tasks`` with the seeds of index ``i``, its waves as in one process). ``extra`` goes into the
+    results; both record ``checkpoint``, workers also ``workers``."""
     import time
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm.auto import tqdm
 
+    from pointact.envs.pool import WorkerPool
     from pointact.eval.rollout import log_task_result, summarize_episodes
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     tasks, protocol, env_cfg, block = _run_setup(tasks, protocol, env)
     if workers == 1 or len(tasks) == 1:
-        if model is None:
-            from pointact.data.processor import load_checkpoint_policy
-
-            model = load_checkpoint_policy(checkpoint, device=device)
-        return evaluate_actor(make_actor(model), tasks, protocol, env=env_cfg, out_dir=out_dir, progress=progress,
-                              label=label, checkpoint=str(checkpoint), **extra)
+        return _run_actor(make_actor(model), tasks, protocol, env=env_cfg, out_dir=out_dir, progress=progress,
+                          label=label, checkpoint=str(checkpoint), **extra)
     t0 = time.perf_counter()
     by_task: dict[str, list[Any]] = {}
-    ctx = mp.get_context("spawn")  # fresh processes: no inherited OpenGL context or torch thread state
-    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_worker_init,
-                             initargs=(str(checkpoint), device, make_actor)) as pool, \
+    jobs = [(task, ti, protocol, out_dir is not None) for ti, task in enumerate(tasks)]
+    worker = _TaskWorker(str(checkpoint), device, make_actor, env_cfg)
+    with WorkerPool(worker, min(workers, len(tasks))) as pool, \
             tqdm(total=protocol.episodes_per_task * len(tasks), desc=f"eval {label}", unit="ep",
                  disable=not progress) as bar:
-        futures = {pool.submit(_worker_task, (task, ti, protocol, env_cfg, out_dir is not None)): task
-                   for ti, task in enumerate(tasks)}
-        for fut in as_completed(futures):
-            task = futures[fut]
-            by_task[task] = fut.result()
-            log_task_result(task, by_task[task])
-            bar.update(len(by_task[task]))
+        for (task, *_), records in pool.as_completed(jobs):
+            by_task[task] = records
+            log_task_result(task, records)
+            bar.update(len(records))
     by_task = {task: by_task[task] for task in tasks}  # the given order, whatever finished first
-    return summarize_episodes(by_task, protocol, env=block, out_dir=out_dir, label=label,
-                              chart_title="Meta-World success rate (95% Wilson CI)", wall_s=time.perf_counter() - t0,
-                              checkpoint=str(checkpoint), workers=workers, **extra)
+    return summarize_episodes(by_task, protocol, env=block, out_dir=out_dir, label=label, chart_title=CHART_TITLE,
+                              wall_s=time.perf_counter() - t0, checkpoint=str(checkpoint), workers=workers, **extra)

@@ -1,9 +1,11 @@
-"""RLBench evaluation client: keyframe policies through the motion planner, fixed seeds.
+"""The RLBench runner of :func:`pointact.eval.evaluate`: keyframe policies through the motion planner, fixed seeds.
 
 Needs RLBench, PyRep and CoppeliaSim, which the user installs (``pip install`` of RLBench /
 PyRep from their repositories, ``COPPELIASIM_ROOT`` set, a display or ``xvfb-run``); importing
-this module without them works, calling :func:`evaluate_rlbench` raises an ``ImportError`` that
-says what to install.
+this module without them works, running :func:`run_rlbench` raises an ``ImportError`` that
+says what to install (:func:`pointact.envs.rlbench.env.require_rlbench`). The protocol's fields map
+onto :class:`RLBenchEvalConfig`: ``episodes_per_task``, ``first_seed`` = ``seed``, ``max_steps`` =
+``max_keyframes``.
 
 Protocol (HybridVLA / PerAct style): for each task, ``episodes_per_task`` (100) episodes, episode
 ``k`` seeded with ``seed + k`` (numpy and ``random``) before ``task.reset()``, so the variation and
@@ -28,43 +30,28 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pointact.envs.rlbench.env import RLBenchTaskEnv, rlbench_observation_to_raw
+from pointact.envs.base import EnvSpec, EvalProtocol
+from pointact.envs.rlbench.env import (
+    RLBenchTaskEnv,
+    launch_rlbench,
+    require_rlbench,
+    rlbench_observation_to_raw,
+)
 from pointact.envs.rlbench.importer import HYBRIDVLA_TASKS
 from pointact.eval.keyframe import KeyframeActor, KeyposeFn, policy_keypose_fn
 from pointact.eval.results import EpisodeLog, build_results, write_results
-from pointact.eval.rollout import EvalProtocol, rollout
+from pointact.eval.rollout import rollout
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PlannerKeyframeActor", "RLBenchEvalConfig", "RLBenchTaskEnv", "evaluate_rlbench", "require_rlbench", "rlbench_observation_to_raw"]
+__all__ = ["PlannerKeyframeActor", "RLBenchEvalConfig", "RLBenchTaskEnv", "rlbench_observation_to_raw", "run_rlbench"]
 
 EPISODES_FILE = "episodes.jsonl"
 
 
-def require_rlbench():
-    """Import RLBench's environment API or fail with what to install."""
-    try:
-        from rlbench.action_modes.action_mode import MoveArmThenGripper
-        from rlbench.action_modes.arm_action_modes import EndEffectorPoseViaPlanning
-        from rlbench.action_modes.gripper_action_modes import Discrete
-        from rlbench.backend.utils import task_file_to_task_class
-        from rlbench.environment import Environment
-        from rlbench.observation_config import ObservationConfig
-    except ImportError as err:
-        raise ImportError(
-            "RLBench evaluation needs CoppeliaSim 4.1, PyRep and RLBench, which pip cannot install here: "
-            "download CoppeliaSim, export COPPELIASIM_ROOT (and LD_LIBRARY_PATH / QT_QPA_PLATFORM_PLUGIN_PATH), "
-            "then `pip install git+https://github.com/stepjam/PyRep.git git+https://github.com/stepjam/RLBench.git`. "
-            f"(import failed: {err})"
-        ) from err
-    return {"Environment": Environment, "MoveArmThenGripper": MoveArmThenGripper,
-            "EndEffectorPoseViaPlanning": EndEffectorPoseViaPlanning, "Discrete": Discrete,
-            "ObservationConfig": ObservationConfig, "task_file_to_task_class": task_file_to_task_class}
-
-
 @dataclass
 class RLBenchEvalConfig:
-    """What :func:`evaluate_rlbench` runs.
+    """What :func:`run_rlbench` runs.
 
     Attributes:
         tasks: RLBench task names (default: the 10 HybridVLA tasks).
@@ -98,20 +85,8 @@ class RLBenchEvalConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
 
 
-def _observation_config(api: dict[str, Any], cfg: RLBenchEvalConfig):
-    oc = api["ObservationConfig"]()
-    oc.set_all(False)
-    oc.gripper_pose = oc.gripper_open = oc.joint_velocities = True
-    for cam in cfg.cameras:
-        cam_cfg = getattr(oc, f"{cam}_camera")
-        cam_cfg.rgb = cam_cfg.depth = True
-        cam_cfg.depth_in_meters = True
-        cam_cfg.image_size = (cfg.image_size, cfg.image_size)
-    return oc
-
-
 class PlannerKeyframeActor(KeyframeActor):
-    """Keyframe control through RLBench's planner (:class:`pointact.envs.executor.RLBenchPlannerExecutor`,
+    """Keyframe control through RLBench's planner (:class:`pointact.envs.rlbench.executor.RLBenchPlannerExecutor`,
     the env's own executor: one planner step per keypose); episode records also carry the env's
     planner error."""
 
@@ -123,37 +98,36 @@ class PlannerKeyframeActor(KeyframeActor):
         return {**super().episode_info(env_index), "error": self.envs[env_index].error}
 
 
-def evaluate_rlbench(checkpoint: str | Path, tasks: Sequence[str] | None = None, episodes_per_task: int = 100, *,
-                     out_dir: str | Path = "runs/eval_rlbench", device: str = "cpu", seed: int = 0,
-                     episodes: int | None = None, progress: bool = True, **overrides: Any) -> dict[str, Any]:
-    """Evaluate a keyframe checkpoint on RLBench (see the module docstring); returns the summary.
+def run_rlbench(policy: str | Path, spec: EnvSpec, tasks: Sequence[str] | None, protocol: EvalProtocol, *,
+                out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
+                **overrides: Any) -> dict[str, Any]:
+    """Evaluate a keyframe checkpoint directory on RLBench (see the module docstring); returns the summary.
 
-    ``episodes`` is an alias of ``episodes_per_task`` (the name ``pointact eval`` uses);
-    ``max_steps`` of ``max_keyframes``; ``overrides``: other :class:`RLBenchEvalConfig` fields.
+    ``overrides``: other :class:`RLBenchEvalConfig` fields (``cameras``, ``image_size``, ``headless``);
+    results go to ``out_dir`` (default ``runs/eval_rlbench``).
     """
+    if not isinstance(policy, (str, Path)):
+        raise ValueError("RLBench evaluates a checkpoint directory (its keyposes go to the planner), got "
+                         f"{type(policy).__name__}")
+    if workers != 1:
+        raise ValueError("RLBench runs in one process (one CoppeliaSim launch); workers are implemented for "
+                         "metaworld and libero")
+    checkpoint = policy
     api = require_rlbench()
     from tqdm import tqdm
 
     from pointact.data.processor import load_checkpoint_policy
 
-    overrides.pop("n_action_steps", None)
-    overrides.pop("videos_per_task", None)
-    if overrides.get("max_steps") is not None:
-        overrides["max_keyframes"] = overrides.pop("max_steps")
-    overrides.pop("max_steps", None)
-    cfg = RLBenchEvalConfig(tasks=tuple(tasks) if tasks else HYBRIDVLA_TASKS,
-                            episodes_per_task=episodes if episodes is not None else episodes_per_task,
-                            seed=seed, out_dir=str(out_dir), **overrides)
+    cfg = RLBenchEvalConfig(tasks=tuple(tasks or spec.tasks), episodes_per_task=protocol.episodes_per_task,
+                            seed=protocol.first_seed, max_keyframes=protocol.max_steps or RLBenchEvalConfig.max_keyframes,
+                            out_dir=str(out_dir or RLBenchEvalConfig.out_dir), **overrides)
     model = load_checkpoint_policy(checkpoint, device=device, legacy_cameras=cfg.cameras)
     model.processor.check_render(cfg.cameras, cfg.image_size, "the evaluation env")
     out = Path(cfg.out_dir)
     log = EpisodeLog(out / EPISODES_FILE)
     records = [r for r in log.load() if "seed" in r]
     done = {(r["task"], r["episode"]) for r in records}
-    action_mode = api["MoveArmThenGripper"](arm_action_mode=api["EndEffectorPoseViaPlanning"](),
-                                            gripper_action_mode=api["Discrete"]())
-    env = api["Environment"](action_mode, obs_config=_observation_config(api, cfg), headless=cfg.headless)
-    env.launch()
+    env = launch_rlbench(api, cfg.cameras, cfg.image_size, cfg.headless)
     try:
         for name in cfg.tasks:
             todo = [k for k in range(cfg.episodes_per_task) if (name, k) not in done]

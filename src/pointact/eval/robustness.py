@@ -106,7 +106,9 @@ def robustness_sweep(checkpoints: Mapping[str, str | Path], cfg: RobustnessConfi
     :func:`_reusable`) is read back, not re-run (``force``: re-run everything): an interrupted sweep
     resumes, and adding a checkpoint evaluates only that one.
     """
-    from pointact.eval.metaworld import METAWORLD_PROTOCOL, evaluate_metaworld, load_env_config
+    from pointact.envs.metaworld import METAWORLD_PROTOCOL
+    from pointact.eval import evaluate
+    from pointact.eval.metaworld import load_env_config
     from pointact.geometry.sensor import SensorNoiseConfig
 
     out = Path(out_dir)
@@ -135,8 +137,8 @@ def robustness_sweep(checkpoints: Mapping[str, str | Path], cfg: RobustnessConfi
                     METAWORLD_PROTOCOL, episodes_per_task=cfg.episodes_per_task, first_seed=cfg.seed,
                     parallel_envs=min(cfg.batch_envs, cfg.episodes_per_task), videos_per_task=0,
                     max_steps=base_env.max_episode_steps)
-                cache[key] = evaluate_metaworld(ckpt, cfg.tasks, protocol, env=env, out_dir=out / label / tag,
-                                                progress=progress, device=device)
+                cache[key] = evaluate(ckpt, "metaworld", cfg.tasks, protocol, env=env, out_dir=out / label / tag,
+                                      progress=progress, device=device)
             return cache[key]
 
         curves[label] = {

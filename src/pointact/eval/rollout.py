@@ -35,19 +35,19 @@ gives a plain ``fn(observations) -> (B, H, A)`` chunk function the same queue.
 :func:`rollout` runs one wave (one episode per env, in lockstep) and returns an
 :class:`EpisodeRecord` per env: success (the goal held at some step), length (steps executed)
 and the actor's ``episode_info``. :func:`run_episodes` runs the waves of an
-:class:`EvalProtocol` over tasks; :mod:`pointact.eval.results` writes them.
+:class:`~pointact.envs.base.EvalProtocol` over tasks; :mod:`pointact.eval.results` writes them.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from pointact.envs.base import Env
+from pointact.envs.base import Env, EvalProtocol
 
 logger = logging.getLogger(__name__)
 
@@ -56,60 +56,12 @@ __all__ = [
     "ChunkActor",
     "ChunkFunctionPolicy",
     "EpisodeRecord",
-    "EvalProtocol",
     "StepObservations",
     "rollout",
     "run_episodes",
     "run_task_episodes",
     "summarize_episodes",
 ]
-
-
-# ------------------------------------------------------------------------------ protocol
-@dataclass(frozen=True)
-class EvalProtocol:
-    """How a benchmark is evaluated (written to ``results.json`` as ``protocol``).
-
-    Attributes:
-        episodes_per_task: episodes per task.
-        max_steps: control steps per episode at most (``None``: the environment's own limit).
-        parallel_envs: environments run in lockstep (one batched inference per replanning step).
-        first_seed: episode ``k`` of task ``t`` (in the order given) has seed
-            ``first_seed + t * SEED_STRIDE + k``.
-        n_action_steps: actions executed from each chunk before replanning (``None``: the policy's).
-        videos_per_task: the first episodes of each task saved as videos.
-    """
-
-    episodes_per_task: int = 20
-    max_steps: int | None = 250
-    parallel_envs: int = 20
-    first_seed: int = 0
-    n_action_steps: int | None = None
-    videos_per_task: int = 1
-
-    #: seeds of consecutive tasks start this far apart
-    SEED_STRIDE = 10_000
-
-    def __post_init__(self) -> None:
-        for name in ("episodes_per_task", "parallel_envs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1 or None (the env's limit), got {self.max_steps}")
-        if self.n_action_steps is not None and self.n_action_steps < 1:
-            raise ValueError(f"n_action_steps must be >= 1 or None (the policy's), got {self.n_action_steps}")
-        if self.first_seed < 0 or self.videos_per_task < 0:
-            raise ValueError(f"first_seed and videos_per_task must be >= 0, got {self.first_seed}, "
-                             f"{self.videos_per_task}")
-        if self.episodes_per_task > self.SEED_STRIDE:
-            raise ValueError(f"episodes_per_task must be <= {self.SEED_STRIDE} (seeds of tasks would overlap)")
-
-    def task_seeds(self, task_index: int) -> list[int]:
-        base = self.first_seed + task_index * self.SEED_STRIDE
-        return list(range(base, base + self.episodes_per_task))
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 # ------------------------------------------------------------------------------ actors

@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from pointact.envs.base import EvalProtocol
 from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
@@ -68,6 +69,11 @@ SUITE_MAX_STEPS: dict[str, int] = {
 }
 #: No-op steps at the start of every episode while the objects settle (not counted in max steps).
 NUM_WAIT_STEPS = 10
+#: The standard LIBERO protocol (as the openpi / OpenVLA clients): every task from each of its 50
+#: fixed init states (the init state id is the episode's seed), the suite's step limit
+#: (``max_steps=None``: :data:`SUITE_MAX_STEPS`), one simulator per process, 8 actions executed per chunk.
+LIBERO_PROTOCOL = EvalProtocol(episodes_per_task=50, max_steps=None, parallel_envs=1, first_seed=0, n_action_steps=8,
+                               videos_per_task=1)
 #: The no-op action: zero deltas, gripper open.
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
 #: Cameras of the LIBERO scenes (the protocol's two views: fixed agent view, wrist camera).
@@ -340,8 +346,8 @@ class LiberoEnv:
         return np.asarray(lo, np.float32), np.asarray(hi, np.float32)
 
     def keypoint_executor(self, cfg=None):
-        """A :class:`pointact.envs.executor.LiberoExecutor` on this scene's workspace box (keyframe control)."""
-        from pointact.envs.executor import LiberoExecutor
+        """A :class:`pointact.envs.libero.executor.LiberoExecutor` on this scene's workspace box (keyframe control)."""
+        from pointact.envs.libero.executor import LiberoExecutor
 
         return LiberoExecutor(self.workspace_box(), cfg)
 
@@ -493,3 +499,11 @@ class LiberoEnv:
             self._renderer.close()
             self._renderer = None
         self._env.close()
+
+
+def make_libero_env(task: str) -> LiberoEnv:
+    """The registered factory: task ``"suite:index"`` (e.g. ``"spatial:0"``) with the default settings."""
+    suite, sep, index = str(task).replace("/", ":").partition(":")
+    if not sep or not index.isdigit():
+        raise ValueError(f"a LIBERO task is 'suite:index' (e.g. 'spatial:0'), got {task!r}")
+    return LiberoEnv(LiberoEnvConfig(suite=suite, task_id=int(index)))

@@ -1,9 +1,14 @@
-"""RLBench: a reader of raw demonstrations, keyframe discovery and the store importer.
+"""RLBench: a reader of raw demonstrations, keyframe discovery, the store importer, the live task
+env and its planner executor.
 
-None of this needs RLBench / CoppeliaSim (pickles are read with a restricted unpickler); only the
-evaluation client :mod:`pointact.eval.rlbench` does.
+Importing this package registers the ``rlbench`` environment (:func:`pointact.envs.base.register_env`,
+with :data:`RLBENCH_PROTOCOL` and the runner :func:`pointact.eval.rlbench.run_rlbench`). None of
+it needs RLBench / CoppeliaSim (pickles are read with a restricted unpickler) until a live task
+is made.
 """
 
+from pointact.envs.base import register_env
+from pointact.envs.rlbench.env import RLBENCH_PROTOCOL, make_rlbench_env
 from pointact.envs.rlbench.importer import (
     HYBRIDVLA_TASKS,
     WORKSPACE_MAX_M,
@@ -36,6 +41,7 @@ __all__ = [
     "CAMERAS",
     "DEPTH_SCALE",
     "HYBRIDVLA_TASKS",
+    "RLBENCH_PROTOCOL",
     "WORKSPACE_MAX_M",
     "WORKSPACE_MIN_M",
     "Demo",
@@ -50,6 +56,7 @@ __all__ = [
     "import_rlbench",
     "load_demo",
     "load_episode",
+    "make_rlbench_env",
     "mask_depth_to_box",
     "next_keyframe_index",
     "observation_state",
@@ -58,3 +65,6 @@ __all__ = [
     "rlbench_camera_to_opencv",
     "rlbench_point_cloud_config",
 ]
+
+register_env("rlbench", make_rlbench_env, tasks=HYBRIDVLA_TASKS, protocol=RLBENCH_PROTOCOL,
+             runner="pointact.eval.rlbench:run_rlbench")

@@ -1,5 +1,6 @@
 """A live RLBench task behind the environment protocol of :mod:`pointact.envs.base` (needs
-RLBench / CoppeliaSim at run time, which ``pointact.eval.rlbench.require_rlbench`` checks)."""
+RLBench / CoppeliaSim at run time, which :func:`require_rlbench` checks), and the launch of
+RLBench's environment with the keyframe action mode."""
 
 from __future__ import annotations
 
@@ -9,15 +10,44 @@ from typing import Any
 
 import numpy as np
 
+from pointact.envs.base import EvalProtocol
 from pointact.envs.rlbench.reader import Observation, action_to_pose, observation_to_raw
 
-__all__ = ["RLBenchTaskEnv", "rlbench_observation_to_raw"]
+__all__ = ["RLBENCH_PROTOCOL", "RLBenchTaskEnv", "launch_rlbench", "make_rlbench_env", "require_rlbench",
+           "rlbench_observation_to_raw"]
+
+#: The HybridVLA / PerAct protocol: 100 episodes per task, episode ``k`` seeded with ``first_seed + k``,
+#: at most 25 keyframes (``max_steps``: one planner step per keyframe), one simulator, no videos.
+RLBENCH_PROTOCOL = EvalProtocol(episodes_per_task=100, max_steps=25, parallel_envs=1, first_seed=0, n_action_steps=1,
+                                videos_per_task=0)
+
 
 
 def rlbench_observation_to_raw(obs: Any, cameras: Sequence[str], instruction: str) -> dict[str, Any]:
     """A live ``rlbench`` observation (depth in metres) -> the raw observation dict (OpenCV cameras)."""
     fields = {k: getattr(obs, k) for k in dir(obs) if not k.startswith("_")}
     return observation_to_raw(Observation(**fields), tuple(cameras), instruction)
+
+
+def require_rlbench():
+    """Import RLBench's environment API or fail with what to install."""
+    try:
+        from rlbench.action_modes.action_mode import MoveArmThenGripper
+        from rlbench.action_modes.arm_action_modes import EndEffectorPoseViaPlanning
+        from rlbench.action_modes.gripper_action_modes import Discrete
+        from rlbench.backend.utils import task_file_to_task_class
+        from rlbench.environment import Environment
+        from rlbench.observation_config import ObservationConfig
+    except ImportError as err:
+        raise ImportError(
+            "RLBench evaluation needs CoppeliaSim 4.1, PyRep and RLBench, which pip cannot install here: "
+            "download CoppeliaSim, export COPPELIASIM_ROOT (and LD_LIBRARY_PATH / QT_QPA_PLATFORM_PLUGIN_PATH), "
+            "then `pip install git+https://github.com/stepjam/PyRep.git git+https://github.com/stepjam/RLBench.git`. "
+            f"(import failed: {err})"
+        ) from err
+    return {"Environment": Environment, "MoveArmThenGripper": MoveArmThenGripper,
+            "EndEffectorPoseViaPlanning": EndEffectorPoseViaPlanning, "Discrete": Discrete,
+            "ObservationConfig": ObservationConfig, "task_file_to_task_class": task_file_to_task_class}
 
 
 class RLBenchTaskEnv:
@@ -31,8 +61,9 @@ class RLBenchTaskEnv:
 
     action_dim = 7
 
-    def __init__(self, task: Any, cameras: Sequence[str]) -> None:
+    def __init__(self, task: Any, cameras: Sequence[str], environment: Any = None) -> None:
         self._task = task
+        self._environment = environment  # a launched RLBench this env owns (shut down by close), or None
         self.cameras = tuple(cameras)
         self.instruction = ""
         self._obs: Any = None
@@ -58,8 +89,8 @@ class RLBenchTaskEnv:
         return self.observe(), float(reward), bool(success or terminate), False, {"success": bool(success)}
 
     def keypoint_executor(self):
-        """A :class:`pointact.envs.executor.RLBenchPlannerExecutor` (one planner step per keypose)."""
-        from pointact.envs.executor import RLBenchPlannerExecutor
+        """A :class:`pointact.envs.rlbench.executor.RLBenchPlannerExecutor` (one planner step per keypose)."""
+        from pointact.envs.rlbench.executor import RLBenchPlannerExecutor
 
         return RLBenchPlannerExecutor()
 
@@ -70,4 +101,33 @@ class RLBenchTaskEnv:
         return self.observe()["images"][cam or self.cameras[0]]
 
     def close(self) -> None:
-        """The task belongs to the launched RLBench environment (shut down by the harness)."""
+        """Shut down the RLBench this env launched; a task of a shared launch is left to its owner."""
+        if self._environment is not None:
+            self._environment.shutdown()
+            self._environment = None
+
+
+def launch_rlbench(api: dict[str, Any], cameras: Sequence[str], image_size: int, headless: bool = True) -> Any:
+    """A launched RLBench ``Environment`` (``api``: :func:`require_rlbench`) with the keyframe action mode
+    (``EndEffectorPoseViaPlanning`` + a discrete gripper) rendering RGB-D of ``cameras`` at ``image_size``."""
+    oc = api["ObservationConfig"]()
+    oc.set_all(False)
+    oc.gripper_pose = oc.gripper_open = oc.joint_velocities = True
+    for cam in cameras:
+        cam_cfg = getattr(oc, f"{cam}_camera")
+        cam_cfg.rgb = cam_cfg.depth = True
+        cam_cfg.depth_in_meters = True
+        cam_cfg.image_size = (image_size, image_size)
+    action_mode = api["MoveArmThenGripper"](arm_action_mode=api["EndEffectorPoseViaPlanning"](),
+                                            gripper_action_mode=api["Discrete"]())
+    env = api["Environment"](action_mode, obs_config=oc, headless=headless)
+    env.launch()
+    return env
+
+
+def make_rlbench_env(task: str) -> RLBenchTaskEnv:
+    """The registered factory: a task in its own launched RLBench (front camera, 256 px, headless),
+    shut down when the env is closed."""
+    api = require_rlbench()
+    env = launch_rlbench(api, ("front",), 256)
+    return RLBenchTaskEnv(env.get_task(api["task_file_to_task_class"](task)), ("front",), environment=env)

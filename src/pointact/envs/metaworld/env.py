@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from pointact.envs.base import (
+    EvalProtocol,
     check_action,
     make_fast_renderer,
     mujoco_extrinsics,
@@ -51,10 +52,16 @@ logger = logging.getLogger(__name__)
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
+#: Meta-World control rate: frame_skip 5 x 2.5 ms MuJoCo steps = 12.5 ms per action.
+METAWORLD_FPS = 80.0
 #: Seeds of training (expert) episodes start here; evaluation seeds never overlap them.
 TRAIN_SEED_BASE = 0
 #: Evaluation seeds start here (far above any training seed range).
 EVAL_SEED_BASE = 1_000_000
+#: The Meta-World benchmark protocol of ``pointact eval`` and ``pointact demo``: 20 episodes per
+#: task on unseen seeds, 250 steps (Meta-World's own limit is 500; the experts need <= ~110 on the
+#: demo tasks), 20 simulators in lockstep, the policy's own replanning horizon.
+METAWORLD_PROTOCOL = EvalProtocol(episodes_per_task=20, max_steps=250, parallel_envs=20, first_seed=EVAL_SEED_BASE)
 
 #: Meta-World workspace box (world frame, metres) for point-cloud cropping: the table top in
 #: front of the robot, from 1 cm above the table surface (z = 0) to 35 cm, and up to y = 0.95,
@@ -362,8 +369,8 @@ class MetaWorldEnv:
         return np.asarray(self._env.mocap_low, np.float64).copy(), np.asarray(self._env.mocap_high, np.float64).copy()
 
     def keypoint_executor(self, cfg=None):
-        """A :class:`pointact.envs.executor.MetaWorldExecutor` on this hand's workspace (keyframe control)."""
-        from pointact.envs.executor import MetaWorldExecutor
+        """A :class:`pointact.envs.metaworld.executor.MetaWorldExecutor` on this hand's workspace (keyframe control)."""
+        from pointact.envs.metaworld.executor import MetaWorldExecutor
 
         return MetaWorldExecutor(self.hand_workspace(), cfg)
 
@@ -481,3 +488,8 @@ class MetaWorldEnv:
 DEMO_TASKS: tuple[str, ...] = (
     "pick-place", "door-open", "drawer-open", "push", "drawer-close", "button-press-topdown",
 )
+
+
+def make_metaworld_env(task: str) -> MetaWorldEnv:
+    """The registered factory: ``task`` with the default :class:`MetaWorldEnvConfig` settings."""
+    return MetaWorldEnv(MetaWorldEnvConfig(task=task))

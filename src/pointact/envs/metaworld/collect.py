@@ -15,10 +15,8 @@ evaluation episodes never reuse a training layout.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,20 +25,20 @@ import numpy as np
 
 from pointact.config_io import to_dict
 from pointact.data.keyframes import keyframe_flags
-from pointact.envs.keyframes import (
-    KEYFRAME_FLAG_KEY,
-    KEYFRAME_POSE_KEY,
-    metaworld_keyframe_poses,
-    metaworld_keyframes,
+from pointact.envs.keyframes import KEYFRAME_FLAG_KEY, KEYFRAME_POSE_KEY
+from pointact.envs.metaworld.env import (
+    EVAL_SEED_BASE,
+    METAWORLD_FPS,
+    MetaWorldEnv,
+    MetaWorldEnvConfig,
+    canonical_task_name,
 )
-from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig, canonical_task_name
+from pointact.envs.metaworld.keyframes import metaworld_keyframe_poses, metaworld_keyframes
 
 logger = logging.getLogger(__name__)
 
 #: Seed offset between consecutive tasks of one collection.
 SEED_STRIDE_PER_TASK = 10_000
-#: Meta-World control rate: frame_skip 5 x 2.5 ms MuJoCo steps = 12.5 ms per action.
-METAWORLD_FPS = 80.0
 
 
 @dataclass
@@ -184,30 +182,34 @@ def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int 
 
 
 # --------------------------------------------------------------------------- worker processes
-_WORKER_ENVS: dict[str, MetaWorldEnv] = {}
-_WORKER_ENV_CFG: dict[str, Any] = {}
-_WORKER_POST_SUCCESS = [0]
+@dataclass
+class ExpertWorker:
+    """Records expert episodes of ``(task, seed)`` jobs (a :class:`pointact.envs.pool.WorkerPool`
+    worker): one torch thread, one simulator per task kept open between jobs."""
 
+    env_cfg: dict[str, Any]
+    post_success_steps: int = 0
+    envs: dict[str, MetaWorldEnv] = field(default_factory=dict, repr=False)
 
-def _init_worker(env_cfg: dict[str, Any], post_success_steps: int = 0) -> None:
-    _WORKER_ENV_CFG.clear()
-    _WORKER_ENV_CFG.update(env_cfg)
-    _WORKER_POST_SUCCESS[0] = int(post_success_steps)
-    try:
-        import torch
+    def setup(self) -> None:
+        try:
+            import torch
 
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover - torch is a core dependency
-        pass
+            torch.set_num_threads(1)
+        except ImportError:  # pragma: no cover - torch is a core dependency
+            pass
 
+    def __call__(self, job: tuple[str, int]) -> ExpertEpisode:
+        task, seed = job
+        env = self.envs.get(task)
+        if env is None:
+            env = self.envs[task] = MetaWorldEnv(MetaWorldEnvConfig(**{**self.env_cfg, "task": task}))
+        return record_expert_episode(env, seed, self.post_success_steps)
 
-def _worker_episode(job: tuple[str, int]) -> ExpertEpisode:
-    task, seed = job
-    env = _WORKER_ENVS.get(task)
-    if env is None:
-        env = MetaWorldEnv(MetaWorldEnvConfig(**{**_WORKER_ENV_CFG, "task": task}))
-        _WORKER_ENVS[task] = env
-    return record_expert_episode(env, seed, _WORKER_POST_SUCCESS[0])
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
 
 
 def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
@@ -220,61 +222,24 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
     """
     from tqdm.auto import tqdm
 
+    from pointact.envs.pool import WorkerPool
+
     env_cfg = {k: v for k, v in to_dict(cfg.env).items() if k != "task"}
     n = cfg.episodes_per_task
-    total = n * len(cfg.tasks)
-    bar = tqdm(total=total, desc="collect metaworld", unit="ep", disable=not progress)
+    bar = tqdm(total=n * len(cfg.tasks), desc="collect metaworld", unit="ep", disable=not progress)
     try:
-        if cfg.workers == 1:
-            _init_worker(env_cfg, cfg.post_success_steps)
-            try:
-                for ti, task in enumerate(cfg.tasks):
-                    yield from _task_episodes(task, cfg.task_seeds(ti), n, map, _worker_episode, bar, attempts)
-            finally:
-                _close_worker_envs()
-            return
-        ctx = mp.get_context("spawn")  # fresh processes: no inherited OpenGL / torch thread state
-        with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(env_cfg, cfg.post_success_steps)) as pool:
+        with WorkerPool(ExpertWorker(env_cfg, cfg.post_success_steps), cfg.workers) as pool:
             for ti, task in enumerate(cfg.tasks):
-                yield from _task_episodes(task, cfg.task_seeds(ti), n, _pool_map(pool, cfg.workers),
-                                          _worker_episode, bar, attempts)
+                yield from _task_episodes(task, cfg.task_seeds(ti), n, pool, bar, attempts)
     finally:
         bar.close()
 
 
-def _close_worker_envs() -> None:
-    for env in _WORKER_ENVS.values():
-        env.close()
-    _WORKER_ENVS.clear()
-
-
-def _pool_map(pool: ProcessPoolExecutor, workers: int) -> Callable:
-    """A lazy ``map`` over the pool keeping ``2 * workers`` jobs in flight, results in order."""
-
-    def _map(fn: Callable, jobs: Iterable) -> Iterator:
-        jobs = iter(jobs)
-        pending = []
-        for job in jobs:
-            pending.append(pool.submit(fn, job))
-            if len(pending) >= 2 * workers:
-                break
-        while pending:
-            fut = pending.pop(0)
-            nxt = next(jobs, None)
-            if nxt is not None:
-                pending.append(pool.submit(fn, nxt))
-            yield fut.result()
-        for fut in pending:
-            fut.cancel()
-
-    return _map
-
-
-def _task_episodes(task, seeds, n, mapper, fn, bar, attempts=None) -> Iterator[ExpertEpisode]:
+def _task_episodes(task: str, seeds: Iterator[int], n: int, pool: Any, bar: Any,
+                   attempts: dict[str, dict[str, int]] | None = None) -> Iterator[ExpertEpisode]:
     kept, tried = 0, 0
     attempts = {} if attempts is None else attempts
-    results = mapper(fn, ((task, s) for s in seeds))
+    results = pool.imap((task, s) for s in seeds)
     for ep in results:
         tried += 1
         attempts[task] = {"tried": tried, "failed": tried - kept - int(ep.success)}
@@ -286,8 +251,7 @@ def _task_episodes(task, seeds, n, mapper, fn, bar, attempts=None) -> Iterator[E
         bar.update(1)
         yield ep
         if kept == n:
-            if hasattr(results, "close"):
-                results.close()
+            results.close()
             return
     raise RuntimeError(
         f"the scripted expert succeeded on only {kept} of {tried} seeds of {task!r}; "
@@ -303,7 +267,7 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
     Every episode records its ``task``, ``seed``, ``instruction``, ``success`` and (in ``info``) its
     keyframes; frames hold the raw observation (images, depths in millimetres on disk, K_cam,
     T_world_cam, state), the expert's ``action`` and the keyframe extras of
-    :mod:`pointact.envs.keyframes`: ``extra/keyframe`` (bool (1,)) and ``extra/keyframe_pose``
+    :mod:`pointact.envs.metaworld.keyframes`: ``extra/keyframe`` (bool (1,)) and ``extra/keyframe_pose``
     (float32 (7,) ``[hand xyz, 0, 0, 0, open]``, the classification head's target).
     """
     from pointact.data.store import EpisodeWriter, StoreMetadata
