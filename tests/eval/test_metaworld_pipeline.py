@@ -99,7 +99,7 @@ def test_expert_through_the_harness_solves_an_arbitrary_task(tmp_path):
 
     env = MetaWorldEnvConfig(image_size=32, cameras=("corner4",))
     protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=2, parallel_envs=2, videos_per_task=0)
-    res = evaluate(ExpertActor(), "metaworld", ["plate-slide"], protocol, env=env, progress=False, label="expert")
+    res = evaluate(ExpertActor(), "metaworld", ["plate-slide"], protocol, env_config=env, progress=False, label="expert")
     assert res["tasks"]["plate-slide"]["successes"] == 2
     assert res["env"]["tasks"] == ["plate-slide"] and res["protocol"]["parallel_envs"] == 2
     seen: list[int] = []
@@ -110,7 +110,7 @@ def test_expert_through_the_harness_solves_an_arbitrary_task(tmp_path):
         return np.zeros((len(observations), 8, 4), np.float32)
 
     short = dataclasses.replace(protocol, max_steps=16)
-    res0 = evaluate(ChunkActor(ChunkFunctionPolicy(zeros, 4)), "metaworld", ["plate-slide"], short, env=env,
+    res0 = evaluate(ChunkActor(ChunkFunctionPolicy(zeros, 4)), "metaworld", ["plate-slide"], short, env_config=env,
                           progress=False, label="zeros", n_action_steps=4)
     assert res0["tasks"]["plate-slide"]["successes"] == 0
     assert res0["tasks"]["plate-slide"]["steps_per_episode"] == [16, 16]

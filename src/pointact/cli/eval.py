@@ -81,15 +81,15 @@ def _protocol(args: argparse.Namespace, base):
 
 
 def run(args: argparse.Namespace) -> int:
-    from pointact.envs.base import get_env_spec, registered_envs
+    from pointact.envs.base import get_env_spec
     from pointact.eval import evaluate
     from pointact.eval.results import format_results_table
 
     out = Path(args.out) if args.out else default_out_dir(args.checkpoint, args.env)
     try:
         spec = get_env_spec(args.env)
-    except ValueError as err:
-        logger.error("%s (registered: %s)", err, ", ".join(registered_envs()))
+    except ValueError as err:  # names the registered environments and how to add one
+        logger.error("%s", err)
         return 2
     options = {}
     if args.sensor_noise is not None or args.extrinsic_error is not None:
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
             logger.error("--sensor-noise / --extrinsic-error are implemented for --env metaworld only; for %s apply "
                          "pointact.geometry.sensor.apply_sensor_noise to the observations yourself", args.env)
             return 2
-        options["env"] = _noisy_env(args)
+        options["env_config"] = _noisy_env(args)
     try:
         results = evaluate(args.checkpoint, spec, args.tasks, _protocol(args, spec.protocol), out_dir=out,
                            device=args.device, progress=not args.no_progress, workers=args.workers, **options)

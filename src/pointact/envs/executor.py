@@ -169,14 +169,18 @@ class CartesianExecutorConfig:
     gripper_settle_tol: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("reach_tol_m", "reach_tol_rad", "stall_progress_m"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
+        self.require_positive("reach_tol_m", "reach_tol_rad", "stall_progress_m")
         if self.max_steps < 1 or self.stall_steps < 1:
             raise ValueError(f"executor.max_steps and stall_steps must be >= 1, got {self.max_steps}, {self.stall_steps}")
         if not 0 <= self.gripper_steps_min <= self.gripper_steps_max:
             raise ValueError("executor needs 0 <= gripper_steps_min <= gripper_steps_max, got "
                              f"{self.gripper_steps_min}, {self.gripper_steps_max}")
+
+    def require_positive(self, *names: str) -> None:
+        """A ``ValueError`` naming the first field of ``names`` that is not > 0 (subclasses check theirs)."""
+        for name in names:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
 
 
 class CartesianKeypointExecutor:

@@ -241,7 +241,7 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
     if not force and prev and prev.get("demo_stamp") == stamp:
         logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
         return prev
-    results = evaluate(checkpoint, "metaworld", tasks, protocol, env=demo_env_config(), out_dir=eval_dir,
+    results = evaluate(checkpoint, "metaworld", tasks, protocol, env_config=demo_env_config(), out_dir=eval_dir,
                        progress=progress, workers=workers)
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))

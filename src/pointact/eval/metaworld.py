@@ -71,13 +71,14 @@ class ExpertActor:
 
 
 def run_metaworld(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[str] | None, protocol: EvalProtocol, *,
-                  env: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None, device: str = "cpu",
-                  progress: bool = True, workers: int = 1, max_keyframes: int = 12, label: str = "policy",
+                  env_config: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None,
+                  device: str = "cpu", progress: bool = True, workers: int = 1, max_keyframes: int = 12,
+                  label: str = "policy",
                   **extra: Any) -> dict[str, Any]:
     """Evaluate a checkpoint directory, or an actor (:class:`pointact.eval.rollout.Actor`, e.g.
     :class:`ExpertActor`, in this process under ``label``), on Meta-World ``tasks`` (``["all"]``: the 50).
 
-    ``env``: simulator / camera settings, default the checkpoint's training settings
+    ``env_config``: simulator / camera settings, default the checkpoint's training settings
     (:func:`load_env_config`); they must render the processor's cameras at the recorded size, and
     ``max_episode_steps`` becomes ``protocol.max_steps`` when that is set. ``workers > 1`` spreads
     the tasks over that many processes (each loads the checkpoint, one torch thread, its own
@@ -94,14 +95,15 @@ def run_metaworld(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[str] 
     if not isinstance(policy, (str, Path)):
         if workers != 1:
             raise ValueError("an actor runs in this process (workers=1); pass a checkpoint directory to use workers")
-        return _run_actor(policy, tasks, protocol, env=env, out_dir=out_dir, progress=progress, label=label, **extra)
+        return _run_actor(policy, tasks, protocol, env=env_config, out_dir=out_dir, progress=progress, label=label,
+                          **extra)
     from pointact.data.processor import load_checkpoint_policy
     from pointact.eval.control import checkpoint_control
 
     path = Path(policy)
     model = load_checkpoint_policy(path, device=device)
     control = checkpoint_control(model, n_action_steps=protocol.n_action_steps, max_keyframes=max_keyframes)
-    env_cfg = env or load_env_config(path)
+    env_cfg = env_config or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env (metaworld_env.json)")
     results = _run_checkpoint(path, control.make_actor, tasks, protocol, env=env_cfg, workers=workers, model=model,
                               out_dir=out_dir, device=device, progress=progress, label=control.label,

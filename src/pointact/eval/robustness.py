@@ -137,7 +137,7 @@ def robustness_sweep(checkpoints: Mapping[str, str | Path], cfg: RobustnessConfi
                     METAWORLD_PROTOCOL, episodes_per_task=cfg.episodes_per_task, first_seed=cfg.seed,
                     parallel_envs=min(cfg.batch_envs, cfg.episodes_per_task), videos_per_task=0,
                     max_steps=base_env.max_episode_steps)
-                cache[key] = evaluate(ckpt, "metaworld", cfg.tasks, protocol, env=env, out_dir=out / label / tag,
+                cache[key] = evaluate(ckpt, "metaworld", cfg.tasks, protocol, env_config=env, out_dir=out / label / tag,
                                       progress=progress, device=device)
             return cache[key]
 

@@ -36,7 +36,7 @@ def evaluate(policy: str | Path | Any, env: str | EnvSpec = "metaworld", tasks: 
         tasks: task names (a single name is one task; default: the spec's).
         protocol: episodes, step limit, parallel envs, seeds (default: the spec's protocol).
         workers: processes the episodes are spread over (Meta-World, LIBERO).
-        options: the runner's own settings (Meta-World: ``env`` a ``MetaWorldEnvConfig``,
+        options: the runner's own settings (Meta-World: ``env_config`` a ``MetaWorldEnvConfig``,
             ``max_keyframes``; LIBERO: ``suite``, ``smoke``, ``cameras``, ``image_size``, ...).
     """
     spec = env if isinstance(env, EnvSpec) else get_env_spec(str(env))

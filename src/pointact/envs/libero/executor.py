@@ -43,9 +43,7 @@ class LiberoExecutorConfig(CartesianExecutorConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("max_delta_m", "max_delta_rad", "gain"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
+        self.require_positive("max_delta_m", "max_delta_rad", "gain")
 
 
 def _unit_limited(v: np.ndarray) -> np.ndarray:

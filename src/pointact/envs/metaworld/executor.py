@@ -31,9 +31,7 @@ class MetaWorldExecutorConfig(CartesianExecutorConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("gain", "max_step"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"executor.{name} must be > 0, got {getattr(self, name)}")
+        self.require_positive("gain", "max_step")
 
 
 class MetaWorldExecutor(CartesianKeypointExecutor):
