@@ -92,6 +92,73 @@ def test_registry_errors_say_what_to_do():
         EvalProtocol(max_steps=0)
 
 
+def test_the_built_in_simulators_register_as_a_plugin_does_without_importing_a_simulator():
+    import subprocess
+    import sys
+
+    code = ("import sys, pointact.eval\n"
+            "from pointact.envs.base import ENVS, get_env_spec, registered_envs\n"
+            "assert not ENVS.names(), ENVS.names()  # nothing registers at import\n"
+            "names = registered_envs()\n"
+            "heavy = sorted(m for m in ('mujoco', 'metaworld', 'libero', 'robosuite', 'rlbench', 'torch') "
+            "if m in sys.modules)\n"
+            "spec = get_env_spec('metaworld')\n"
+            "print(names, heavy, spec.protocol.first_seed, spec.runner, spec.factory.__module__)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["['libero',", "'metaworld',", "'rlbench']", "[]", "1000000",
+                                   "pointact.eval.metaworld:run_metaworld", "pointact.envs.metaworld.env"]
+    from pointact.envs.libero import LIBERO_PROTOCOL
+    from pointact.envs.metaworld import DEMO_TASKS, METAWORLD_PROTOCOL
+    from pointact.envs.rlbench import HYBRIDVLA_TASKS, RLBENCH_PROTOCOL
+
+    specs = {name: get_env_spec(name) for name in ("metaworld", "libero", "rlbench")}
+    assert specs["metaworld"].protocol == METAWORLD_PROTOCOL and specs["metaworld"].tasks == DEMO_TASKS
+    assert specs["libero"].protocol == LIBERO_PROTOCOL and specs["libero"].protocol.max_steps is None
+    assert specs["rlbench"].protocol == RLBENCH_PROTOCOL and specs["rlbench"].tasks == HYBRIDVLA_TASKS
+    with pytest.raises(ValueError, match="'suite:index'"):
+        specs["libero"].factory("spatial")
+    with pytest.raises(ValueError, match="protocol must be an EvalProtocol"):
+        register_env("toy-reach-2", ToyReachEnv, protocol={"episodes_per_task": 3})
+
+
+def test_one_place_chooses_chunk_or_keyframe_control():
+    from pointact.data.config import DataConfig
+    from pointact.data.processor import CheckpointPolicy, build_processor
+    from pointact.eval.control import checkpoint_control
+    from pointact.eval.keyframe import KeyframeActor
+    from pointact.geometry import PointCloudConfig
+    from pointact.policy import PointACTConfig, make_policy
+
+    cloud = PointCloudConfig(cameras=(CAMERA,), voxel_size_m=0.02, max_points=256)
+    controls = {}
+    for head, kw in (("regression", {}), ("classification", {"action_norm": "identity"})):
+        cfg = PointACTConfig.tiny(state_dim=3, action_dim=3 if head == "regression" else 7, chunk_size=4,
+                                  n_action_steps=2, point_cloud=cloud, head=head, **kw)
+        model = CheckpointPolicy(make_policy(cfg), build_processor(cfg, DataConfig(vlm_cameras=(CAMERA,))))
+        controls[head] = (checkpoint_control(model, max_keyframes=5), model)
+    chunk, model = controls["regression"]
+    assert (chunk.kind, chunk.label, chunk.results) == ("chunk", "pointact", {"n_action_steps": 2})
+    actor = chunk.make_actor(model)
+    assert isinstance(actor, ChunkActor) and actor.n_action_steps == 2
+    assert checkpoint_control(model, n_action_steps=3).results == {"n_action_steps": 3}
+    keyframe, model = controls["classification"]
+    assert (keyframe.kind, keyframe.label) == ("keyframe", "pointact-keyframe")
+    assert keyframe.results == {"control": "keyframe", "max_keyframes": 5}
+    actor = keyframe.make_actor(model)
+    assert isinstance(actor, KeyframeActor) and actor.max_keyframes == 5
+
+
+def test_the_shared_runner_refuses_what_it_cannot_do(tmp_path):
+    from pointact.eval import evaluate
+
+    spec = get_env_spec("toy_reach.env:toy-reach")
+    with pytest.raises(ValueError, match="takes no options"):
+        evaluate(tmp_path, spec, suite="spatial")
+    with pytest.raises(ValueError, match="runs in one process"):
+        evaluate(tmp_path, spec, workers=2)
+
+
 @pytest.mark.sim
 def test_an_outside_environment_runs_through_pointact_eval(tmp_path):
     from tests.cli.conftest import explain, run_cli

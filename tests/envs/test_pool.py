@@ -1,0 +1,71 @@
+"""The one process pool: the same worker gives the same results in this process and in spawned
+processes, in job order, lazily, and a worker is set up once per process."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import pytest
+
+from pointact.envs.pool import WorkerPool
+
+
+@dataclass
+class SquareWorker:
+    """Squares numbers; records the process it was set up in and how many jobs it ran there."""
+
+    offset: int = 0
+    setups: list[int] = field(default_factory=list)
+    closed: bool = False
+
+    def setup(self) -> None:
+        self.setups.append(os.getpid())
+
+    def __call__(self, job: int) -> tuple[int, int, int]:
+        if job < 0:
+            raise ValueError(f"negative job {job}")
+        return job * job + self.offset, os.getpid(), len(self.setups)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_in_process_runs_the_worker_here_lazily_and_closes_it():
+    worker = SquareWorker(offset=1)
+    with WorkerPool(worker, 1) as pool:
+        assert worker.setups == [os.getpid()]
+        seen = []
+
+        def jobs():
+            for j in range(100):
+                seen.append(j)
+                yield j
+
+        results = pool.imap(jobs())
+        assert [next(results)[0] for _ in range(3)] == [1, 2, 5]
+        assert seen == [0, 1, 2]  # one job per result asked for
+        results.close()
+        assert [(j, r[0]) for j, r in pool.as_completed([3, 4])] == [(3, 10), (4, 17)]
+    assert worker.closed
+
+
+def test_spawned_processes_give_the_same_results_in_job_order():
+    worker = SquareWorker(offset=2)
+    with WorkerPool(worker, 1) as pool:
+        here = [r[0] for r in pool.imap(range(12))]
+    with WorkerPool(SquareWorker(offset=2), 2) as pool:
+        spread = list(pool.imap(range(12)))
+        done = dict(pool.as_completed(range(5)))
+    assert [r[0] for r in spread] == here == [j * j + 2 for j in range(12)]
+    assert {pid for _, pid, _ in spread} - {os.getpid()}  # ran elsewhere
+    assert os.getpid() not in {pid for _, pid, _ in spread}
+    assert all(setups == 1 for _, _, setups in spread)  # each process set its worker up once
+    assert {j: r[0] for j, r in done.items()} == {j: j * j + 2 for j in range(5)}
+
+
+def test_a_failing_job_raises_in_the_caller_and_bad_sizes_are_refused():
+    with WorkerPool(SquareWorker(), 2) as pool, pytest.raises(ValueError, match="negative job -1"):
+        list(pool.imap([1, -1, 2]))
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        WorkerPool(SquareWorker(), 0)
