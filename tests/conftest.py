@@ -1,4 +1,4 @@
-"""Shared test configuration: CPU, few threads, deterministic, offline."""
+"""Shared test configuration: CPU, few threads, deterministic, offline; the fixtures, all in the repository."""
 
 import os
 from pathlib import Path
@@ -13,9 +13,11 @@ import pytest
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED_DIR = Path(os.environ.get("POINTACT_SHARED_DIR", REPO_ROOT.parent / "shared"))
-FIXTURES_DIR = SHARED_DIR / "fixtures"
 TESTS_DIR = Path(__file__).resolve().parent
+#: the fixtures the suite needs, all inside the repository (nothing beside it is read).
+FIXTURES_DIR = TESTS_DIR / "fixtures"
+#: optional: a folder of further ``ptv3_reference*`` sets to check as well (never required).
+EXTRA_FIXTURES_ENV = "POINTACT_EXTRA_FIXTURES_DIR"
 #: rooms whose tests run with one torch thread (see ``_one_torch_thread``).
 ONE_THREAD_ROOMS = frozenset({"policy", "ptv3", "vlm"})
 
@@ -46,5 +48,23 @@ def _one_torch_thread(request):
 
 
 @pytest.fixture(scope="session")
-def fixtures_dir() -> Path:
-    return FIXTURES_DIR
+def fixtures_dir(tmp_path_factory) -> Path:
+    """The repository's fixtures, complete: ``ptv3_reference/`` with its weights rebuilt from their
+    seed (``make_weights.py``; the repository keeps the recipe, not 16.8 MB of random draws), plus
+    the ``ptv3_reference*`` sets of ``$POINTACT_EXTRA_FIXTURES_DIR`` where that is set."""
+    import importlib.util
+
+    root = tmp_path_factory.mktemp("fixtures")
+    source = FIXTURES_DIR / "ptv3_reference"
+    target = root / "ptv3_reference"
+    target.mkdir()
+    for name in ("config.json", "reference.json", "input.npz", "expected.npz"):
+        (target / name).symlink_to(source / name)
+    spec = importlib.util.spec_from_file_location("ptv3_reference_weights", source / "make_weights.py")
+    make_weights = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_weights)
+    make_weights.write(target)
+    extra = os.environ.get(EXTRA_FIXTURES_ENV)
+    for i, path in enumerate(sorted(Path(extra).glob("ptv3_reference*")) if extra else []):
+        (root / f"ptv3_reference_extra{i}_{path.name}").symlink_to(path.resolve())
+    return root

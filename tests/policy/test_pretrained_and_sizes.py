@@ -15,8 +15,6 @@ from ._synth import TOKEN_DIM, make_batch
 
 def test_point_path_initialises_from_the_reference_ptv3_checkpoint(fixtures_dir, caplog):
     ckpt = fixtures_dir / "ptv3_reference"
-    if not (ckpt / "model.safetensors").is_file():
-        pytest.skip(f"PTv3 reference fixture not found in {ckpt}")
     import json
 
     ptv3 = PTv3Config.from_dict(json.loads((ckpt / "config.json").read_text()), enc_mode=False,
@@ -47,11 +45,15 @@ def test_point_path_initialises_from_the_reference_ptv3_checkpoint(fixtures_dir,
     assert torch.isfinite(loss)
 
 
-@pytest.mark.parametrize(("size", "paper_m"), [("small", 59), ("base", 167), ("large", 314)])
-def test_parameter_counts_match_the_paper(size, paper_m):
+@pytest.mark.parametrize(("size", "count", "paper_m"), [
+    ("small", 58_706_087, 59), ("base", 164_921_575, 167), ("large", 310_606_791, 314),
+])
+def test_parameter_counts_match_the_paper(size, count, paper_m):
+    """The README's 58.7M / 164.9M / 310.6M, exactly: a parameter count is deterministic, so any
+    architecture change shows here. The paper's rounded figures are within 1.5%."""
     cfg = getattr(PointACTConfig, size)(vlm=None, vlm_token_dim=2048)  # Qwen2.5-VL-3B hidden size
     with torch.device("meta"):
         policy = PointACTPolicy(cfg)
     n = policy.num_parameters()
-    print(f"PointACT-{size}: {n / 1e6:.1f}M parameters (paper ≈{paper_m}M)")
-    assert abs(n / 1e6 - paper_m) / paper_m < 0.03
+    assert n == count, f"PointACT-{size}: {n:,} parameters, the README states {count / 1e6:.1f}M ({count:,})"
+    assert abs(n / 1e6 - paper_m) / paper_m < 0.015

@@ -30,8 +30,7 @@ def _no_tf32():
 
 def test_reference_fixture_on_cuda(fixtures_dir: Path) -> None:
     dirs = sorted(p for p in fixtures_dir.glob("ptv3_reference*") if (p / "expected.npz").is_file())
-    if not dirs:
-        pytest.skip(f"no PTv3 reference fixture under {fixtures_dir}; set POINTACT_SHARED_DIR")
+    assert dirs, f"no PTv3 reference fixture under {fixtures_dir}"
     for fixture in dirs:
         model = load_pretrained(fixture, depth_mode="batch_global").eval().cuda()
         inputs = np.load(fixture / "input.npz", allow_pickle=False)

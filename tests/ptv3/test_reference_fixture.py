@@ -15,7 +15,13 @@ import torch
 
 from pointact.ptv3 import PTv3Config, load_pretrained
 
-FLOAT_TOL = 1e-4
+#: Measured on CPU (AMD EPYC, AVX2; 1 and 2 threads): feature max |diff| per stage 1.2e-6, 1.9e-6,
+#: 2.5e-6, 4.8e-6, 5.0e-6, every debug intermediate <= 5.0e-6 (|feat| <= 9.1, so ~5 float32 ulp).
+#: The tolerance is twice the largest: other CPUs' kernels may round differently, a wrong operation
+#: (a LayerNorm eps, a tanh GELU, a neighbour off by one) moves features by far more.
+FLOAT_TOL = 1e-5
+#: pooled coordinates are means of float32 coordinates: measured max |diff| 2.4e-7
+COORD_TOL = 1e-6
 
 
 def _fixture_dirs(root: Path) -> list[Path]:
@@ -28,9 +34,8 @@ def _fixture_dirs(root: Path) -> list[Path]:
 @pytest.fixture(scope="module")
 def fixture_sets(fixtures_dir: Path) -> list[Path]:
     dirs = _fixture_dirs(fixtures_dir)
-    if not dirs:
-        pytest.skip(f"no PTv3 reference fixture (ptv3_reference*/ with config.json, input.npz, expected.npz) "
-                    f"under {fixtures_dir}; set POINTACT_SHARED_DIR")
+    # the fixture ships in tests/fixtures/: its absence is a broken checkout, not a reason to skip
+    assert dirs, f"no PTv3 reference fixture (ptv3_reference*/ with config.json, input.npz, expected.npz) under {fixtures_dir}"
     return dirs
 
 
@@ -77,7 +82,7 @@ def test_reference_stages(fixture_sets: list[Path], depth_mode: str) -> None:
             if depth_mode == "batch_global" or not hilbert_shapes or depths_agree:
                 diff = np.abs(out.feat.numpy() - expected[f"feat_{s}"]).max()
                 assert diff <= FLOAT_TOL, f"{where}: feat max|diff| {diff:.3g} > {FLOAT_TOL}"
-            np.testing.assert_allclose(out.coord.numpy(), expected[f"coord_{s}"], rtol=0, atol=FLOAT_TOL,
+            np.testing.assert_allclose(out.coord.numpy(), expected[f"coord_{s}"], rtol=0, atol=COORD_TOL,
                                        err_msg=where)
             for name, value in (("grid_coord", out.grid_coord), ("offset", out.offset), ("batch", out.batch)):
                 np.testing.assert_array_equal(value.numpy(), expected[f"{name}_{s}"], err_msg=f"{where} {name}")
