@@ -29,4 +29,16 @@ def test_inspect_json_and_missing_store(tmp_path, tiny_store, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["num_frames"] == 15 and np.isclose(summary["success_rate"], 2 / 3)
     assert main(["inspect", str(tmp_path / "missing")]) == 1
-    assert callable(inspect_cli.render_frame)
+
+    # render_frame on its own: a frame's PNG shows that frame (two frames of the store render differently)
+    import matplotlib.image
+
+    from pointact.data.store import EpisodeStore
+    from pointact.geometry import PointCloudConfig
+
+    store = EpisodeStore(tiny_store)
+    cloud = PointCloudConfig(cameras=tuple(store.metadata.cameras))
+    first = matplotlib.image.imread(inspect_cli.render_frame(store, 0, tmp_path / "a.png", cloud))
+    last = matplotlib.image.imread(inspect_cli.render_frame(store, 14, tmp_path / "b.png", cloud))
+    assert first.shape == last.shape and first.shape[1] > 600 and first[..., :3].std() > 0.05
+    assert np.abs(first[..., :3] - last[..., :3]).mean() > 1e-3

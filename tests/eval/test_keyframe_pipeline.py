@@ -11,6 +11,7 @@ import pytest
 pytest.importorskip("metaworld")
 
 from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnvConfig
+from pointact.eval.stats import wilson_interval
 
 pytestmark = pytest.mark.sim
 
@@ -108,7 +109,9 @@ def test_collect_train_evaluate_keyframe_path(tmp_path):
     assert all(k >= 1 for k in r["keyframes_per_episode"]) and r["keyframes_per_episode"] == [
         e["keyframes"] for e in res["episodes"]]
     assert len(res["episodes"][0]["targets"][0]) == 4 and all(1 <= e["steps"] <= 40 for e in res["episodes"])
-    assert 0.0 <= r["ci_low"] <= r["rate"] <= r["ci_high"] <= 1.0
+    # the row is what its episodes say: successes counted, the rate and its Wilson interval from them
+    assert r["successes"] == sum(r["success_per_episode"]) and r["rate"] == r["successes"] / r["trials"]
+    assert (r["ci_low"], r["ci_high"]) == pytest.approx(wilson_interval(r["successes"], r["trials"]))
     saved = json.loads((out / "results.json").read_text())
     assert saved["control"] == "keyframe" and saved["tasks"]["pick-place"]["executor_failures"] == r["executor_failures"]
     assert len(r["videos"]) == 1 and (out / "success.png").is_file()

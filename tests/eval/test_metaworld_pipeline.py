@@ -20,6 +20,7 @@ from pointact.envs.metaworld import (
     MetaWorldEnvConfig,
     all_task_names,
 )
+from pointact.eval.stats import wilson_interval
 
 pytestmark = pytest.mark.sim
 
@@ -55,7 +56,9 @@ def test_collect_train_evaluate_end_to_end(tmp_path):
     r = res["tasks"][TASK]
     assert r["trials"] == 1 and r["seeds"] == [EVAL_SEED_BASE]
     assert 1 <= r["steps_per_episode"][0] <= 24
-    assert 0.0 <= r["ci_low"] <= r["rate"] <= r["ci_high"] <= 1.0
+    # the row is what its episodes say: successes counted, the rate and its Wilson interval from them
+    assert r["successes"] == sum(r["success_per_episode"]) and r["rate"] == r["successes"] / r["trials"]
+    assert (r["ci_low"], r["ci_high"]) == pytest.approx(wilson_interval(r["successes"], r["trials"]))
     saved = json.loads((out / "results.json").read_text())
     assert saved["tasks"][TASK]["success_per_episode"] == r["success_per_episode"]
     assert saved["env"]["image_size"] == 64, "eval must use the cameras / image size the data was recorded with"

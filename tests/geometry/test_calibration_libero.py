@@ -23,6 +23,10 @@ from pointact.geometry.sensor import SensorNoiseConfig, random_pose_error
 
 pytestmark = pytest.mark.sim
 CAMERAS = ("agentview", "frontview", "sideview")
+#: Refined-pose error accepted: measured on the four cases here (AMD EPYC) at most 1.26 mm / 0.073 deg
+#: (agentview 0.29 mm / 0.005 and 0.29 / 0.012, sideview 1.26 / 0.073, frontview 0.24 / 0.006); the
+#: criterion leaves ~1.3x of that.
+MAX_REFINED_M, MAX_REFINED_DEG = 1.6e-3, 0.1
 CFG = CalibrationConfig(iterations_per_stage=6)
 
 
@@ -76,4 +80,4 @@ def test_perturbed_camera_is_flagged_and_recovered(frames, cam, cm, deg, seed):
     report = calibration_report(bad, CFG)
     assert [c for c, r in report.items() if r["flagged"]] == [cam]
     dt, da = pose_difference(np.asarray(report[cam]["refined_T_world_cam"]), truth)
-    assert dt < 0.005 and da < 0.5, (dt, da)
+    assert dt < MAX_REFINED_M and da < MAX_REFINED_DEG, (dt, da)

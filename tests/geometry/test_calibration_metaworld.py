@@ -56,6 +56,10 @@ def _perturbed(T, cm, deg, seed):
     return np.asarray(T, np.float64) @ E
 
 
+#: Refined-pose error accepted: measured on the five cases here (AMD EPYC) at most 0.28 mm / 0.017 deg
+#: (topview 0.20 mm / 0.017, corner4 0.04 / 0.005, corner3 0.28 / 0.013, two cameras 0.24 / 0.002,
+#: the CLI 0.05 / 0.006); the criterion leaves ~1.5x of that.
+MAX_REFINED_M, MAX_REFINED_DEG = 0.4e-3, 0.03
 CFG = CalibrationConfig(iterations_per_stage=6)
 
 
@@ -80,7 +84,7 @@ def test_perturbed_camera_is_flagged_and_recovered(frames, cam, cm, deg, seed):
     report = calibration_report(bad, CFG)
     assert [c for c, r in report.items() if r["flagged"]] == [cam]
     dt, da = pose_difference(np.asarray(report[cam]["refined_T_world_cam"]), truth)
-    assert dt < 0.005 and da < 0.5, (dt, da)
+    assert dt < MAX_REFINED_M and da < MAX_REFINED_DEG, (dt, da)
     # the end-effector moves away from its gripper points in the perturbed camera only
     near_bad = np.nanmedian(ee_residuals(bad, cam)["nearest_m"])
     near_ok = np.nanmedian(ee_residuals(frames, cam)["nearest_m"])
@@ -100,7 +104,7 @@ def test_two_disagreeing_cameras_need_a_reference(frames):
     report = calibration_report(bad, CFG, reference="corner4")
     assert report["topview"]["flagged"] and not report["corner4"]["flagged"]
     dt, da = pose_difference(np.asarray(report["topview"]["refined_T_world_cam"]), truth)
-    assert dt < 0.005 and da < 0.5
+    assert dt < MAX_REFINED_M and da < MAX_REFINED_DEG
 
 
 @pytest.mark.slow
@@ -127,4 +131,4 @@ def test_inspect_calib_cli_flags_writes_overlays_and_calibration(store_path, tmp
     assert [c for c, r in report.items() if r["flagged"]] == ["corner4"]
     poses = load_calibration(calib)
     dt, da = pose_difference(poses["corner4"]["T_world_cam"], truth)
-    assert dt < 0.005 and da < 0.5
+    assert dt < MAX_REFINED_M and da < MAX_REFINED_DEG

@@ -73,7 +73,12 @@ def test_bench_ablation_eo1_rows_at_ci_size(tmp_path, capsys):
     assert set(result["results"]) == {"eo1", "eo1_point"}
     for method in ("eo1", "eo1_point"):
         row = result["results"][method]
-        assert row["reach"]["trials"] == 1 and 0.0 <= row["mean"]["rate"] <= 1.0
+        # the row is the method's own evaluation, read back from its results.json; one task: mean = task
+        evaluated = json.loads((tmp_path / method / "eval" / "results.json").read_text())
+        assert row["reach"]["trials"] == 1 and row["reach"]["success_per_episode"] == (
+            evaluated["tasks"]["reach"]["success_per_episode"])
+        assert row["mean"]["rate"] == row["reach"]["rate"] == evaluated["mean_success"] == (
+            sum(row["reach"]["success_per_episode"]) / 1)
         saved = json.loads((tmp_path / method / "train" / "train_config.json").read_text())
         assert saved["policy"]["policy_type"] == "eo1" and not saved["vlm_cache_dir"]
     assert not (tmp_path / "vlm_cache").exists() or not any((tmp_path / "vlm_cache").rglob("*.safetensors"))
