@@ -82,6 +82,43 @@ def test_short_api_key_and_negative_idle_timeout_are_usage_errors(checkpoint, ca
     assert code == 2 and "--idle-timeout must be >= 0" in err, err
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--threads", "0"), "--threads must be >= 1"),
+        (("--threads", "-2"), "--threads must be >= 1"),
+        (("--vlm-reuse-s", "-1"), "--vlm-reuse-s must be >= 0 seconds"),
+        (("--vlm-reuse-s", "nan"), "--vlm-reuse-s must be a finite number"),
+        (("--max-frame-mb", "0"), "--max-frame-mb must be > 0 MiB"),
+        (("--max-frame-mb", "inf"), "--max-frame-mb must be a finite number"),
+        (("--idle-timeout", "nan"), "--idle-timeout must be a finite number"),
+        (("--max-connections", "0"), "max_connections must be an int >= 1"),
+    ],
+    ids=["threads-0", "threads-negative", "vlm-reuse-negative", "vlm-reuse-nan", "max-frame-0", "max-frame-inf",
+         "idle-nan", "max-connections-0"],
+)
+def test_invalid_option_values_exit_2_with_one_line(checkpoint, capsys, monkeypatch, args, message):
+    code, err = _serve_in_process(capsys, monkeypatch, str(checkpoint), *args)
+    assert code == 2, err
+    assert err.strip().splitlines() == [err.strip()] and err.startswith(f"pointact serve: {message}"), err
+
+
+def test_threads_0_through_the_real_process():
+    result = _serve("no-such-checkpoint", "--threads", "0", timeout_s=60)  # options are checked first
+    assert result.returncode == 2 and "pointact serve: --threads must be >= 1" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(("choice", "host", "expected"), [
+    ("auto", "127.0.0.1", True), ("auto", "::1", True), ("auto", "0.0.0.0", False),
+    ("on", "0.0.0.0", True), ("off", "127.0.0.1", False),
+])
+def test_tracebacks_option(choice, host, expected):
+    from pointact.cli.serve import send_tracebacks
+
+    assert send_tracebacks(choice, host) is expected
+
+
 def _broken_copy(checkpoint, tmp_path, name: str, damage) -> os.PathLike:
     import shutil
 

@@ -189,6 +189,52 @@ def test_internal_error_sends_traceback_closes_1011_and_server_keeps_serving(ser
         np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
 
 
+def test_text_frame_is_refused_1007_and_server_keeps_serving(server, runner):
+    with websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}", proxy=None) as ws:
+        unpackb(ws.recv(timeout=10))
+        ws.send('{"state": [0, 0, 0, 0, 0]}')  # JSON in a text frame, as a hand-written client might send
+        msg = ws.recv(timeout=10)
+        assert isinstance(msg, str) and msg.startswith("invalid request:") and "binary msgpack" in msg, msg
+        assert "Traceback" not in msg
+        with pytest.raises(websockets.exceptions.ConnectionClosed) as info:
+            ws.recv(timeout=10)
+        assert info.value.rcvd.code == 1007
+    assert server.alive()
+    obs = make_observation(np.random.default_rng(15))
+    with _client(server) as client:
+        np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("request_id", [True, 1.5, [1], {"id": 1}, "r" * 65],
+                         ids=["bool", "float", "list", "dict", "65-characters"])
+def test_invalid_request_id_is_refused_1007_valid_ones_are_echoed(server, runner, request_id):
+    rng = np.random.default_rng(16)
+    answer, code = _send_raw(server, {**make_observation(rng), "request_id": request_id})
+    assert isinstance(answer, str), "the server answered a request with an invalid request_id"
+    assert answer.startswith("invalid request: 'request_id' must be an int or a string of <= 64 characters"), answer
+    assert code == 1007 and server.alive()
+    obs = make_observation(rng)
+    with _client(server) as client:
+        for good in (7, "r" * 64):
+            reply = client.infer({**obs, "request_id": good})
+            assert reply["request_id"] == good
+            np.testing.assert_allclose(reply["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+
+
+def test_tracebacks_off_sends_the_error_line_only(runner):
+    """``send_tracebacks=False`` (``pointact serve --tracebacks off``): an internal error's frame names
+    the error, not the server's files; the connection closes 1011 and the server serves on."""
+    rng = np.random.default_rng(17)
+    with _server("--tracebacks", "off") as srv:
+        answer, code = _send_raw(srv, make_observation(rng, instruction="fail please"))
+        assert answer == "RuntimeError: tiny policy failed on purpose", answer
+        assert code == 1011
+        assert "Traceback" in srv.log()  # the server's own log keeps it
+        obs = make_observation(rng)
+        with _client(srv) as client:
+            np.testing.assert_allclose(client.infer(obs)["actions"], _expected(runner, obs), rtol=1e-5, atol=1e-6)
+
+
 def test_control_frames(server):
     with _client(server) as client:
         assert client.infer({"__ctrl__": "episode_start", "__task__": "x"}) == {"__ack__": "ignored"}

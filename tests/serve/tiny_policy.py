@@ -106,6 +106,7 @@ def main() -> None:
     parser.add_argument("--max-pixels", type=int, default=ServeLimits().max_pixels)
     parser.add_argument("--idle-timeout", type=float, default=None)
     parser.add_argument("--max-queued-frames", type=int, default=ServerConfig().max_queued_frames)
+    parser.add_argument("--tracebacks", choices=("on", "off"), default="on")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(1)
@@ -113,7 +114,7 @@ def main() -> None:
         host="127.0.0.1", port=args.port, api_key=args.api_key,
         limits=ServeLimits(max_frame_bytes=args.max_frame_bytes, max_pixels=args.max_pixels),
         max_connections=args.max_connections, idle_timeout_s=args.idle_timeout,
-        max_queued_frames=args.max_queued_frames,
+        max_queued_frames=args.max_queued_frames, send_tracebacks=args.tracebacks == "on",
     )
     PolicyServer(make_tiny_runner(), config).serve_forever(ready_file=args.ready_file)
 

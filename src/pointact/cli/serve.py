@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import sys
 
@@ -51,6 +52,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def send_tracebacks(choice: str, host: str) -> bool:
+    """``--tracebacks``: ``on`` / ``off``, or ``auto`` = on only when bound to a loopback address
+    (a traceback tells a remote client about the server's files and code)."""
+    return {"on": True, "off": False, "auto": host in LOOPBACK_HOSTS}[choice]
+
+
+def _option_error(args: argparse.Namespace) -> str | None:
+    """The first invalid option value, as the message to print, or None."""
+    for flag, value in (("--idle-timeout", args.idle_timeout), ("--vlm-reuse-s", args.vlm_reuse_s),
+                        ("--max-frame-mb", args.max_frame_mb)):
+        if not math.isfinite(value):
+            return f"{flag} must be a finite number, got {value}"
+    if args.idle_timeout < 0:
+        return f"--idle-timeout must be >= 0 seconds (0 = never), got {args.idle_timeout}"
+    if args.vlm_reuse_s < 0:
+        return f"--vlm-reuse-s must be >= 0 seconds (0 = encode every request), got {args.vlm_reuse_s}"
+    if args.threads is not None and args.threads < 1:
+        return f"--threads must be >= 1 (or left out for torch's choice), got {args.threads}"
+    if not args.max_frame_mb > 0:
+        return f"--max-frame-mb must be > 0 MiB, got {args.max_frame_mb}"
+    return None
+
+
 def _fail(message: str, code: int) -> int:
     print(f"pointact serve: {message}", file=sys.stderr)  # noqa: T201 - CLI error line
     return code
@@ -69,16 +96,11 @@ def run(args: argparse.Namespace) -> int:
             "or leave both --api-key and POINTACT_API_KEY unset for no key",
             2,
         )
-    if args.idle_timeout < 0:
-        return _fail(f"--idle-timeout must be >= 0 seconds (0 = never), got {args.idle_timeout}", 2)
-    if args.vlm_reuse_s < 0:
-        return _fail(f"--vlm-reuse-s must be >= 0 seconds, got {args.vlm_reuse_s}", 2)
-    if args.threads is not None and args.threads < 1:
-        return _fail(f"--threads must be >= 1, got {args.threads}", 2)
-    if not args.max_frame_mb > 0:
-        return _fail(f"--max-frame-mb must be > 0, got {args.max_frame_mb}", 2)
-    loopback = args.host in ("127.0.0.1", "localhost", "::1")
-    tracebacks = {"on": True, "off": False, "auto": loopback}[args.tracebacks]
+    problem = _option_error(args)
+    if problem is not None:
+        return _fail(problem, 2)
+    loopback = args.host in LOOPBACK_HOSTS
+    tracebacks = send_tracebacks(args.tracebacks, args.host)
     try:
         limits = ServeLimits(
             max_frame_bytes=int(args.max_frame_mb * 1024 * 1024), max_points=args.max_points, max_pixels=args.max_pixels
@@ -90,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as err:
         return _fail(str(err), 2)
+    logger.info("error frames %s the server traceback (--tracebacks %s)",
+                "carry" if tracebacks else "do not carry", args.tracebacks)
     if not loopback and config.api_key is None:
         logger.warning("serving on %s without an API key: anyone who can reach this port can use the policy", args.host)
     if args.threads is not None:
