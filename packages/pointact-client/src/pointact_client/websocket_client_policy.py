@@ -13,6 +13,7 @@ import logging
 import time
 from typing import Any
 
+import numpy as np
 import websockets.exceptions
 import websockets.sync.client
 
@@ -111,6 +112,9 @@ class WebsocketClientPolicy:
                 continue
             try:
                 metadata = self._recv(conn, timeout_s=30.0)
+                if not isinstance(metadata, dict):
+                    raise ServerError(f"the server at {self._uri} sent a malformed metadata frame: expected a dict, "
+                                      f"got {type(metadata).__name__}; is it a pointact / openpi policy server?")
             except BaseException:
                 conn.close()
                 raise
@@ -123,13 +127,38 @@ class WebsocketClientPolicy:
             raise ServerError(f"server closed the connection ({_close_detail(err)})") from err
         if isinstance(frame, str):
             raise ServerError(f"error in policy server:\n{frame}")
-        return msgpack_numpy.unpackb(frame)
+        try:
+            return msgpack_numpy.unpackb(frame)
+        except msgpack_numpy.DecodeError as err:
+            raise ServerError(f"the server at {self._uri} sent a frame that is not msgpack-numpy ({err}); "
+                              "is it a pointact / openpi policy server?") from err
+
+    def _check_reply(self, reply: Any, control: bool) -> dict:
+        """A reply is a dict: ``{"__ack__": str}`` for a control request, else with ``"actions"`` a
+        finite (H, A) float array; anything else is a :class:`ServerError` naming what is wrong."""
+        where = f"the server at {self._uri} sent a malformed reply"
+        if not isinstance(reply, dict):
+            raise ServerError(f"{where}: expected a dict, got {type(reply).__name__}")
+        if control:
+            if not isinstance(reply.get("__ack__"), str):
+                raise ServerError(f"{where} to a control request: expected {{'__ack__': str}}, got keys {sorted(map(str, reply))}")
+            return reply
+        actions = reply.get("actions")
+        if not isinstance(actions, np.ndarray):
+            raise ServerError(f"{where}: 'actions' must be an array, got "
+                              f"{'no actions' if actions is None else type(actions).__name__} (keys {sorted(map(str, reply))})")
+        if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] < 1 or actions.dtype.kind != "f":
+            raise ServerError(f"{where}: 'actions' must be a (H, A) float array, got dtype {actions.dtype} shape {actions.shape}")
+        if not np.isfinite(actions).all():
+            raise ServerError(f"{where}: 'actions' holds NaN or inf")
+        return reply
 
     def infer(self, obs: dict, timeout_s: float | None = None) -> dict:
         """Send one raw observation (see ``pointact.serve.schema``), return the server's reply.
 
-        Raises :class:`ServerError` with the server's message when the request was refused;
-        the server then closes this connection, so make a new client to continue.
+        Raises :class:`ServerError` with the server's message when the request was refused (the
+        server then closes this connection, so make a new client to continue), or when the reply is
+        not a valid answer (not msgpack-numpy, no finite (H, A) ``actions``).
         """
         data = self._packer.pack(obs)
         try:
@@ -138,12 +167,12 @@ class WebsocketClientPolicy:
             raise ServerError(
                 f"server closed the connection ({_close_detail(err)}); make a new client to continue"
             ) from err
-        return self._recv(self._ws, timeout_s)
+        return self._check_reply(self._recv(self._ws, timeout_s), control="__ctrl__" in obs)
 
     def reset(self) -> None:
         """Tell the server a new episode starts (policies with an internal queue clear it)."""
         self._ws.send(self._packer.pack({"__ctrl__": "reset"}))
-        self._recv(self._ws, timeout_s=30.0)
+        self._check_reply(self._recv(self._ws, timeout_s=30.0), control=True)
 
     def close(self) -> None:
         self._ws.close()
