@@ -247,8 +247,10 @@ def test_cli_import_refuses_a_hostile_pickle_instead_of_running_it(dataset, tmp_
          "--tasks", "close_box", "--no-progress"],
         capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path,
     )
-    assert proc.returncode != 0, proc.stdout + proc.stderr
+    assert proc.returncode == 1, proc.stdout + proc.stderr
     assert f"{pkl}: refusing to unpickle numpy.f2py.__main__._reconstruct" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stderr.strip().splitlines()[-1].startswith(
+        "pointact import rlbench: "), proc.stderr  # one line, not a traceback
     assert "usage" not in (proc.stdout + proc.stderr).lower().replace("pointact", ""), proc.stdout  # f2py did not run
 
 
@@ -370,5 +372,8 @@ def test_cli_import_rlbench(dataset, tmp_path, capsys):
     assert out["imported"] == 2 and out["frames"] == 6
     assert main(["import", "rlbench", str(root), "--out", str(dst), "--tasks", "close_box", "--no-progress"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["skipped"] == 2
-    with pytest.raises(FileNotFoundError, match="no RLBench episodes for task 'water_plants'"):
-        main(["import", "rlbench", str(root), "--out", str(dst), "--tasks", "water_plants", "--no-progress"])
+    # a task with no demonstrations: exit 1 and one line that names it, not a FileNotFoundError traceback
+    assert main(["import", "rlbench", str(root), "--out", str(dst), "--tasks", "water_plants", "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("pointact import rlbench: no RLBench episodes for task 'water_plants'"), err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err

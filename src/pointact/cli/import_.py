@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from pathlib import Path
 
 logger = logging.getLogger(__name__)
@@ -89,6 +90,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Exit 1 with one line on stderr naming the file when a source is missing, unreadable or not
+    of the importer's format (``pointact -v import ...`` shows the traceback)."""
+    try:
+        return _import(args)
+    except (OSError, ValueError) as err:
+        if getattr(args, "verbose", False):
+            raise
+        print(f"pointact import {args.source}: {err}", file=sys.stderr)  # noqa: T201 - CLI error line
+        return 1
+
+
+def _import(args: argparse.Namespace) -> int:
     if args.source == "libero":
         from pointact.envs.libero.importer import expand_hdf5_paths, import_libero
 

@@ -177,7 +177,11 @@ def import_libero(
 
     jobs: list[tuple[Path, str]] = []
     for p in paths:
-        with h5py.File(p, "r") as f:
+        try:
+            f = h5py.File(p, "r")
+        except OSError as err:  # h5py's message ("file signature not found") does not name the file
+            raise ValueError(f"{p} cannot be read as HDF5 ({err}); is it a LIBERO demonstration file?") from err
+        with f:
             if "data" not in f:
                 raise ValueError(f"{p} has no 'data' group; is it a LIBERO demonstration file?")
             keys = demo_keys(f["data"])[:max_demos_per_file]
