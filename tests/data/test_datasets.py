@@ -468,3 +468,30 @@ def test_settled_gripper_moves_the_change_to_the_slowest_frame():
     assert grip.tolist() == [True] * 5 + [False] * 5
     with pytest.raises(ValueError, match="must all be"):
         keyframes.settled_gripper_open(commanded, opening[:-1], speed, 0.5)
+
+
+@pytest.mark.parametrize(("damage", "message"), [
+    (lambda p: p.write_bytes(p.read_bytes()[:100]), r"is not a whole frame cache \((UnpicklingError|EOFError)"),
+    (lambda p: p.write_bytes(b"not a pickle at all"), r"is not a whole frame cache \(UnpicklingError"),
+    (lambda p: p.write_bytes(__import__("pickle").dumps([1, 2])), r"is not a whole frame cache \(TypeError"),
+    (lambda p: p.write_bytes(__import__("pickle").dumps({"frames": [], "cache": 3, "bytes": 0})),
+     r"its 'cache' is a int, not a dict"),
+    (lambda p: p.unlink(), r"is not a whole frame cache \(FileNotFoundError"),
+], ids=["truncated", "garbage", "not-a-dict", "cache-not-a-dict", "missing"])
+def test_a_damaged_frame_cache_file_is_refused_naming_it(tiny_store, tmp_path, damage, message):
+    """``adopt_frame_cache`` on a damaged export: a ValueError naming the file, and the dataset keeps
+    its own cache and serves the samples the store gives."""
+    cfg = dataclasses.replace(_cfg(tiny_store), frame_cache_mb=64)
+    path = tmp_path / "frames.pkl"
+    worker = make_dataset(cfg, train=True)
+    worker.export_frame_cache_to(path)
+    for i in range(len(worker)):
+        worker[i]
+    assert path.exists()
+    damage(path)
+    trainer_side, plain = make_dataset(cfg, train=True), make_dataset(dataclasses.replace(cfg, frame_cache_mb=0))
+    with pytest.raises(ValueError, match=message) as info:
+        trainer_side.adopt_frame_cache(path)
+    assert str(path) in str(info.value)
+    for i in range(len(plain)):
+        _same_sample(plain[i], trainer_side[i])

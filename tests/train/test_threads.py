@@ -170,3 +170,55 @@ def test_worker_hands_its_warm_cache_to_the_trainer(tmp_path, monkeypatch, resto
                 assert torch.equal(a[k], b[k]), k
     np.testing.assert_allclose(handed_losses, worker_losses, rtol=1e-5)
     del worker_run, handed_run
+
+
+class _DamagedExportTinyDataset(_CachedTinyDataset):
+    """A warm single-worker cache whose export arrives damaged (a truncated pickle): the worker
+    writes it as soon as it is asked to export, the training process adopts it with the real
+    reader, :func:`pointact.data.datasets.load_frame_cache`."""
+
+    def __init__(self) -> None:
+        super().__init__(holds=True)
+        self.export: str | None = None
+
+    def export_frame_cache_to(self, path) -> None:
+        self.export = None if path is None else str(path)
+
+    def __getitem__(self, i: int) -> dict:
+        if self.export is not None:  # once, as the real dataset writes its export
+            import pickle
+            from pathlib import Path
+
+            data = pickle.dumps({"frames": np.arange(len(self)), "cache": {}, "bytes": 0})
+            Path(self.export).write_bytes(data[: len(data) // 2])
+            self.export = None
+        return self.data[i]
+
+    def adopt_frame_cache(self, path) -> None:
+        from pointact.data.datasets import load_frame_cache
+
+        load_frame_cache(path, np.arange(len(self)))
+
+
+def test_a_damaged_frame_cache_export_keeps_the_worker(tmp_path, monkeypatch, restore_threads, caplog) -> None:
+    """A frame cache file that does not unpickle costs the hand-off, not the run: a warning naming
+    the file, the worker goes on building the batches and every step runs."""
+    import logging
+
+    from pointact.train.trainer import Trainer
+    from tests.train._tiny import TinyPolicy, tiny_collate, tiny_train_config
+
+    monkeypatch.setattr(th, "available_cores", lambda: 2)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    torch.set_num_threads(2)
+    cfg = tiny_train_config(tmp_path, num_workers=1, steps=8, ckpt_every=8)
+    torch.manual_seed(0)
+    trainer = Trainer(cfg, policy=TinyPolicy(cfg.policy), dataset=_DamagedExportTinyDataset(),
+                      collate_fn=tiny_collate, progress=False)
+    assert trainer.warm_step == 6 and trainer.cache_handoff is not None
+    with caplog.at_level(logging.WARNING, logger="pointact.train.trainer"):
+        result = trainer.run()
+    assert result.step == 8 and np.isfinite(result.metrics["train/loss"])
+    assert "is not a whole frame cache (UnpicklingError" in caplog.text or "is not a whole frame cache (EOFError" in (
+        caplog.text), caplog.text
+    assert "the data worker keeps building the batches" in caplog.text

@@ -75,6 +75,25 @@ def _nbytes(x: Any) -> int:
     return 64
 
 
+
+def load_frame_cache(path: str | os.PathLike, frames: np.ndarray) -> tuple[dict, int]:
+    """``(cache, bytes)`` of a frame cache exported for the store frames ``frames``.
+
+    Raises ``ValueError`` naming ``path`` when the file cannot be read or unpickled, is not an
+    export (``{"frames", "cache", "bytes"}``), or was written for other frames.
+    """
+    try:
+        with open(path, "rb") as f:
+            exported = pickle.load(f)
+        saved, cache, nbytes = exported["frames"], exported["cache"], int(exported["bytes"])
+    except (OSError, EOFError, pickle.UnpicklingError, KeyError, TypeError, ValueError, AttributeError) as err:
+        raise ValueError(f"{path} is not a whole frame cache ({type(err).__name__}: {err})") from err
+    if not isinstance(cache, dict):
+        raise ValueError(f"{path} is not a whole frame cache (its 'cache' is a {type(cache).__name__}, not a dict)")
+    if not np.array_equal(saved, frames):
+        raise ValueError(f"{path} holds the frame cache of another dataset (other frames); export it from this one")
+    return cache, nbytes
+
 class _StoreDataset(Dataset):
     """Shared plumbing: store, episode subset, per-sample rng, transforms, the per-frame cache.
 
@@ -165,13 +184,10 @@ class _StoreDataset(Dataset):
     def adopt_frame_cache(self, path: str | os.PathLike) -> None:
         """Serve every frame from the cache another process exported (:meth:`export_frame_cache_to`).
 
-        Replaces this process's own cache; refuses a file written for other frames.
+        Replaces this process's own cache; refuses (``ValueError``, the cache unchanged) a file
+        written for other frames or one that is not a whole export.
         """
-        with open(path, "rb") as f:
-            exported = pickle.load(f)
-        if not np.array_equal(exported["frames"], self._distinct_frames()):
-            raise ValueError(f"{path} holds the frame cache of another dataset (other frames); export it from this one")
-        self._cache, self._cache_bytes = exported["cache"], exported["bytes"]
+        self._cache, self._cache_bytes = load_frame_cache(path, self._distinct_frames())
 
     def frame_cache_holds_all(self, probes: int = 16, margin: float = 1.25) -> bool:
         """Whether the per-frame cache is estimated to hold every frame the samples read.

@@ -436,7 +436,12 @@ class Trainer:
         and stop the worker."""
         path, self.cache_handoff = self.cache_handoff, None
         self.dataset.export_frame_cache_to(None)
-        self.dataset.adopt_frame_cache(path)
+        try:
+            self.dataset.adopt_frame_cache(path)
+        except ValueError as err:  # a damaged file costs the speed-up, not the run
+            self._handoff_cleanup()
+            log.warning("step %d: %s; the data worker keeps building the batches", step, err)
+            return
         self._handoff_cleanup()
         worker_batches = self.batches
         with torch.random.fork_rng(devices=[]):  # a new loader draws its base seed: keep the model's RNG stream
