@@ -81,6 +81,45 @@ def test_an_actor_ends_an_episode_early_as_a_failure_with_its_reason():
     np.testing.assert_allclose(envs[0].hand[0] - envs[1].hand[0], -3 * 0.02, atol=1e-9)  # same start: env 0 stopped moving
 
 
+def test_nan_actions_stop_the_rollout_naming_the_episode_before_any_env_steps():
+    envs = [ToyReachEnv("far", limit=8), ToyReachEnv("far", limit=8)]
+    calls = []
+
+    def fn(observations):  # a policy that diverges on its second chunk, for env 1 only
+        calls.append(len(observations))
+        chunk = np.full((len(observations), 4, 3), 0.5, np.float32)
+        if len(calls) == 2:
+            chunk[1, 0, 2] = np.nan
+        return chunk
+
+    with pytest.raises(ValueError, match=r"non-finite actions \(NaN or inf\) for task 'far', seed 5, at step 3"):
+        rollout(envs, [4, 5], ChunkActor(ChunkFunctionPolicy(fn, 2)), task="far")
+    assert np.isfinite(envs[1].hand).all() and [e.steps for e in envs] == [2, 2]  # the NaN never reached an env
+
+
+@pytest.mark.sim
+def test_pointact_eval_of_a_checkpoint_that_returns_nan_exits_1_with_one_line(tmp_path):
+    """Before the fix, the NaN went into the env and came back as a NaN state, which the policy then
+    refused as a bad observation ("clean the observation"), with a traceback."""
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    from tests.cli.conftest import explain, run_cli
+
+    ckpt = tiny_toy_checkpoint(tmp_path / "ckpt")
+    weights = load_file(str(ckpt / "model.safetensors"))
+    last = sorted(k for k in weights if k.startswith("head.") and k.endswith(".bias"))[-1]  # the output layer
+    weights[last] = torch.full_like(weights[last], float("nan"))
+    save_file(weights, str(ckpt / "model.safetensors"))
+    proc = run_cli("eval", ckpt, "--env", "toy_reach.env:toy-reach", "--episodes", "1", "--max-steps", "4",
+                   "--no-progress", "--out", tmp_path / "eval")
+    assert proc.returncode == 1, explain(proc)
+    assert "Traceback" not in proc.stderr, explain(proc)
+    line = proc.stderr.strip().splitlines()[-1]
+    assert line.startswith("pointact eval: the policy returned non-finite actions (NaN or inf) for task 'near', "
+                           "seed 0, at step 1"), line
+
+
 def test_registry_errors_say_what_to_do():
     with pytest.raises(ValueError, match="did you mean 'toy-reach'"):
         get_env_spec("toy-rech")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 
 logger = logging.getLogger(__name__)
@@ -83,6 +84,18 @@ def _protocol(args: argparse.Namespace, base):
 
 
 def run(args: argparse.Namespace) -> int:
+    """Exit 1 with one line on stderr when the evaluation cannot go on (a checkpoint that does not
+    load, a policy that returns NaN actions); ``pointact -v eval ...`` shows the traceback."""
+    try:
+        return _evaluate(args)
+    except (OSError, ValueError) as err:
+        if getattr(args, "verbose", False):
+            raise
+        print(f"pointact eval: {err}", file=sys.stderr)  # noqa: T201 - CLI error line
+        return 1
+
+
+def _evaluate(args: argparse.Namespace) -> int:
     from pointact.eval.results import format_results_table
 
     out = Path(args.out) if args.out else default_out_dir(args.checkpoint, args.env)

@@ -274,6 +274,13 @@ def rollout(envs: Sequence[Env], seeds: Sequence[int], actor: Actor, *, task: st
         dims = {int(envs[i].action_dim) for i in obs.active}
         if actions.ndim != 2 or actions.shape[0] != n or actions.shape[1] not in dims:
             raise ValueError(f"the actor must return ({n}, action_dim={sorted(dims)}) actions, got {actions.shape}")
+        bad = [i for i in obs.active if not np.isfinite(actions[i]).all()]
+        if bad:  # before any env steps: a NaN reaching an env would come back as a NaN state, blamed on the observation
+            i = bad[0]
+            raise ValueError(
+                f"the policy returned non-finite actions (NaN or inf) for task {task!r}, seed {records[i].seed}, at "
+                f"step {records[i].steps + 1}: {actions[i].tolist()}; the checkpoint's weights or normalisation "
+                "statistics may hold NaN / inf, or the model diverged on this observation")
         for i in list(obs.active):
             env, rec = envs[i], records[i]
             o, _, terminated, truncated, info = env.step(actions[i], render=False)
