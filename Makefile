@@ -11,7 +11,7 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: install test test-slow lint demo bench clean
+.PHONY: install test test-slow test-gpu lint demo bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -46,6 +46,19 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m "slow" -q
+
+# `make test-gpu`: the tests marked `gpu` (the PTv3 reference fixture, batch invariance and a
+# deterministic sparse-conv backward on CUDA; the VLM on CUDA), then benchmarks/gpu_check.sh (the CUDA
+# benchmarks; JSON + markdown under $$OUT_DIR, default benchmarks/results/gpu_check). Neither `make
+# test` nor `make test-slow` selects them. Without a CUDA device it says so, the gpu tests skip and
+# the benchmarks do not run (exit 0).
+test-gpu: $(STAMP)
+	@if $(PY) -c "import sys, torch; sys.exit(0 if torch.cuda.is_available() else 1)"; then \
+		$(PY) -m pytest -m gpu -q -rs && PYTHON=$(PY) benchmarks/gpu_check.sh; \
+	else \
+		echo "test-gpu: no CUDA device visible to $(PY): the gpu tests skip, benchmarks/gpu_check.sh does not run"; \
+		$(PY) -m pytest -m gpu -q -rs; \
+	fi
 
 lint: $(STAMP)
 	$(PY) -m ruff check src tests benchmarks packages
