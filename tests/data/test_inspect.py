@@ -41,4 +41,5 @@ def test_inspect_json_and_missing_store(tmp_path, tiny_store, capsys):
     first = matplotlib.image.imread(inspect_cli.render_frame(store, 0, tmp_path / "a.png", cloud))
     last = matplotlib.image.imread(inspect_cli.render_frame(store, 14, tmp_path / "b.png", cloud))
     assert first.shape == last.shape and first.shape[1] > 600 and first[..., :3].std() > 0.05
-    assert np.abs(first[..., :3] - last[..., :3]).mean() > 1e-3
+    # measured: 0.053 between frames 0 and 14; 0.0008 when both show frame 0 (only the titles differ)
+    assert np.abs(first[..., :3] - last[..., :3]).mean() > 0.01

@@ -97,8 +97,10 @@ def test_short_api_key_and_negative_idle_timeout_are_usage_errors(checkpoint, ca
     ids=["threads-0", "threads-negative", "vlm-reuse-negative", "vlm-reuse-nan", "max-frame-0", "max-frame-inf",
          "idle-nan", "max-connections-0"],
 )
-def test_invalid_option_values_exit_2_with_one_line(checkpoint, capsys, monkeypatch, args, message):
-    code, err = _serve_in_process(capsys, monkeypatch, str(checkpoint), *args)
+def test_invalid_option_values_exit_2_with_one_line(tmp_path, capsys, monkeypatch, args, message):
+    # options are checked before the checkpoint loads: with none there, a value let through exits 1
+    # (cannot serve) instead of serving from inside the test
+    code, err = _serve_in_process(capsys, monkeypatch, str(tmp_path / "no-checkpoint"), *args)
     assert code == 2, err
     assert err.strip().splitlines() == [err.strip()] and err.startswith(f"pointact serve: {message}"), err
 
