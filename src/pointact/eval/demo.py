@@ -186,8 +186,22 @@ def demo_train_config(out: Path, store: Path, experiment: str = "metaworld_demo"
     return get_config(experiment, changes)
 
 
+def _set_aside(run_dir: Path) -> Path:
+    """Rename ``run_dir`` to ``<name>.previous-<n>`` beside it (the first free ``n``); returns the new path."""
+    for n in range(1, 10_000):
+        kept = run_dir.with_name(f"{run_dir.name}.previous-{n}")
+        if not kept.exists():
+            run_dir.rename(kept)
+            return kept
+    raise RuntimeError(f"{run_dir}: 9999 earlier runs are kept beside it; remove some or pass --force")
+
+
 def stage_train(cfg, force: bool, progress: bool = True) -> Path:
-    """Train unless the run directory holds a finished run of the same config; returns its checkpoint."""
+    """Train unless the run directory holds a finished run of the same config; returns its checkpoint.
+
+    A run of another config there is renamed to ``<run>.previous-<n>`` beside it, never deleted;
+    ``force`` deletes it (and a run of the same config) and trains anew.
+    """
     from pointact.train.config import result_fields
     from pointact.train.trainer import train
 
@@ -202,8 +216,12 @@ def stage_train(cfg, force: bool, progress: bool = True) -> Path:
         logger.info("reusing the finished training run %s (--force to retrain)", run_dir)
         return last
     if force or not same:
-        if run_dir.exists():
+        if run_dir.exists() and force:
             shutil.rmtree(run_dir)
+        elif run_dir.exists():  # another config's run (an upgrade changed a default): kept, renamed, not deleted
+            kept = _set_aside(run_dir)
+            logger.warning("the training run in %s has another config; kept it as %s and training anew "
+                           "(--force replaces a run instead of keeping it)", run_dir, kept)
         resume = False
     else:
         resume = last.exists()  # an interrupted run of the same config: continue it
