@@ -115,6 +115,17 @@ class _StopOnSignal:
             signal.signal(sig, handler)
 
 
+def _data_worker_ignores_stop_signals(worker_id: int) -> None:
+    """``worker_init_fn`` of the DataLoader workers: they ignore SIGTERM / SIGUSR1.
+
+    A scheduler (SLURM, Kubernetes) signals the whole process group; a worker killed by it makes
+    PyTorch's SIGCHLD handler raise inside the checkpoint the trainer writes on that very signal, and
+    the run exits without it. The trainer shuts its workers down itself when it stops.
+    """
+    for sig in _StopOnSignal.SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+
+
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch (all devices)."""
     random.seed(seed)
@@ -385,6 +396,7 @@ class Trainer:
             num_workers=num_workers,
             pin_memory=self.device.type == "cuda",
             persistent_workers=num_workers > 0,
+            worker_init_fn=_data_worker_ignores_stop_signals if num_workers > 0 else None,
         )
         self.batches: Iterator = iter(loader)
         self.loader_workers = num_workers
