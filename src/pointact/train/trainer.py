@@ -126,6 +126,20 @@ def _data_worker_ignores_stop_signals(worker_id: int) -> None:
         signal.signal(sig, signal.SIG_IGN)
 
 
+def _log_cpu_precision(mixed_precision: str) -> None:
+    """Say which precision a CPU run trains in and whether this CPU suits it: bf16 autocast without
+    bf16 hardware (AMX-BF16 / AVX512-BF16) is emulated and several times slower than float32."""
+    from pointact.cpu import cpu_has_fast_bf16, describe_cpu
+
+    if mixed_precision != "bf16":
+        log.info("training in float32 on %s", describe_cpu())
+    elif cpu_has_fast_bf16():
+        log.info("training under bf16 autocast on %s", describe_cpu())
+    else:
+        log.warning("training under bf16 autocast on %s: bf16 matmuls are emulated here and run several times "
+                    "slower than float32; --mixed_precision=no trains in float32", describe_cpu())
+
+
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch (all devices)."""
     random.seed(seed)
@@ -495,6 +509,8 @@ class Trainer:
             if cfg.mixed_precision == "bf16"
             else contextlib.nullcontext()
         )
+        if self.device.type == "cpu" and self.is_main:
+            _log_cpu_precision(cfg.mixed_precision)
         from tqdm.auto import tqdm
 
         self.bar = tqdm(total=cfg.steps, initial=self.start_step, disable=not (self.is_main and self.progress),
