@@ -97,7 +97,7 @@ def test_configs_written_before_config_io_still_load():
     assert diff_dicts(config_fingerprint(old_train), config_fingerprint(lr_changed)) == ["optim.lr: 0.001 != 0.5"]
 
 
-def test_the_shared_ptv3_reference_config_loads():
+def test_the_ptv3_reference_fixture_config_loads():
     path = FIXTURES_DIR / "ptv3_reference" / "config.json"
     cfg = PTv3Config.from_dict(_json(path))
     assert cfg.enc_channels == (16, 32, 64, 128, 256) and PTv3Config.from_dict(cfg.to_dict()) == cfg
