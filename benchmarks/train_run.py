@@ -1,4 +1,4 @@
-"""The whole trainer before / after issue 15: ``pointact train`` of the demo experiment on a collected
+"""The whole trainer, baseline against this checkout: ``pointact train`` of the demo experiment on a collected
 store, the code of a git revision against this checkout, in alternating child processes.
 
 ``benchmarks/train_step.py`` times the model's step on replayed batches; this times what a user
@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-BEFORE_ISSUE_15 = "6a69752"
+BASELINE_COMMIT = "6a69752"
 
 
 def _unpack(rev: str, into: Path) -> Path:
@@ -80,7 +80,7 @@ def main() -> int:
     parser.add_argument("--root", required=True, help="the collected store (e.g. outputs/demo/episodes)")
     parser.add_argument("--vlm-cache", required=True, help="its VLM feature cache (e.g. outputs/demo/vlm_cache)")
     parser.add_argument("--experiment", default="metaworld_demo")
-    parser.add_argument("--before", default=BEFORE_ISSUE_15, help="git revision of 'before'")
+    parser.add_argument("--before", default=BASELINE_COMMIT, help="git revision of 'before'")
     parser.add_argument("--every", type=int, default=5, help="train on every k-th episode")
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--rounds", type=int, default=2)

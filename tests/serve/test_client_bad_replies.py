@@ -71,9 +71,9 @@ def test_malformed_reply_is_a_server_error_naming_it(reply, message):
 def test_control_request_needs_an_ack():
     with (_answering(GOOD_REPLY) as port, _client(port) as client,
           pytest.raises(ServerError, match=r"control request: expected \{'__ack__': str\}")):
-        client.reset()
-    with _answering(packb({"__ack__": "reset"})) as port, _client(port) as client:
-        client.reset()
+        client.infer({"__ctrl__": "episode_start"})
+    with _answering(packb({"__ack__": "ignored"})) as port, _client(port) as client:
+        assert client.infer({"__ctrl__": "episode_start"}) == {"__ack__": "ignored"}
 
 
 @pytest.mark.parametrize(("metadata", "message"), [

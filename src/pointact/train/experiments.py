@@ -306,7 +306,6 @@ for _bench, _label in (("libero_spatial", "LIBERO-Spatial"), ("rlbench10", "RLBe
 
 
 # ---- the Meta-World CPU demo ----
-# ======== metaworld_demo: owned by the Meta-World / demo engineer (issue 7), tune freely ========
 
 
 @register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")
@@ -387,7 +386,7 @@ def metaworld_demo_keyframe() -> TrainConfig:
     """The ``pointact demo --head classification`` training run.
 
     The same small PointACT, clouds and tiny offline VLM as :func:`metaworld_demo`, with the
-    point-anchored classification head (DESIGN.md §2: a score per cloud point, per-axis offset
+    point-anchored classification head (docs/architecture.md, "Heads": a score per cloud point, per-axis offset
     bins of 1 cm, Euler bins, gripper) predicting the next keyframe pose
     (``extra/keyframe_pose`` of the collected store, :mod:`pointact.envs.keyframes`) from every frame
     before the episode's last keyframe. A keypoint executor (:mod:`pointact.envs.executor`) turns the
