@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -98,3 +99,24 @@ def test_process_group_sigterm_checkpoints_exits_143_and_resumes_exactly(store, 
     got = load_policy(last).state_dict()
     for key, want in uninterrupted.items():
         torch.testing.assert_close(got[key], want, rtol=0, atol=0, msg=f"{key} differs from the uninterrupted run")
+
+
+_HOLD_AND_FAIL = """
+import sys, torch
+from pathlib import Path
+from pointact.train.trainer import Trainer
+from tests.train._tiny import TinyDataset, TinyPolicy, tiny_collate, tiny_train_config
+cfg = tiny_train_config(Path(sys.argv[1]), num_workers=2, steps=4)
+TRAINER = Trainer(cfg, policy=TinyPolicy(cfg.policy), dataset=TinyDataset(), collate_fn=tiny_collate, progress=False)
+TRAINER.step(0)  # the workers are up and busy; the trainer stays referenced until the interpreter exits
+raise SystemExit(3)
+"""
+
+
+def test_a_process_that_exits_with_its_data_workers_alive_still_exits(tmp_path):
+    """The workers outlive a group SIGTERM, not their process's own exit: multiprocessing's exit
+    handler still ends them (it would wait for them forever if they ignored its SIGTERM)."""
+    env = {**cli_env(), "PYTHONPATH": f"{cli_env()['PYTHONPATH']}{os.pathsep}{REPO_ROOT}"}
+    proc = subprocess.run([sys.executable, "-c", _HOLD_AND_FAIL, str(tmp_path / "run")], capture_output=True,
+                          text=True, timeout=120, env=env, cwd=REPO_ROOT)
+    assert proc.returncode == 3, proc.stderr[-3000:]

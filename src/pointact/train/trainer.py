@@ -29,8 +29,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import functools
 import logging
 import math
+import os
 import random
 import signal
 import threading
@@ -114,15 +116,38 @@ class _StopOnSignal:
             signal.signal(sig, handler)
 
 
-def _data_worker_ignores_stop_signals(worker_id: int) -> None:
-    """``worker_init_fn`` of the DataLoader workers: they ignore SIGTERM / SIGUSR1.
+_workers_released: Any = None  # multiprocessing.Event, set when this process exits (see _stop_signal_guard)
 
-    A scheduler (SLURM, Kubernetes) signals the whole process group; a worker killed by it makes
-    PyTorch's SIGCHLD handler raise inside the checkpoint the trainer writes on that very signal, and
-    the run exits without it. The trainer shuts its workers down itself when it stops.
+
+def _stop_signal_guard() -> functools.partial:
+    """``worker_init_fn`` of the DataLoader workers: they outlive a SIGTERM / SIGUSR1 sent to the
+    whole process group (SLURM, Kubernetes), until the training process itself exits.
+
+    Why: a worker killed by the scheduler's signal makes PyTorch's SIGCHLD handler raise inside the
+    checkpoint the trainer writes on that very signal, and the run exits without it. The trainer
+    stops its workers itself (the DataLoader's shutdown); when this process exits, the event is set
+    first (``atexit`` runs it before multiprocessing's exit handler), so the SIGTERM that
+    multiprocessing then sends to any worker still alive ends it as before.
     """
+    global _workers_released
+    if _workers_released is None:
+        import atexit
+        import multiprocessing
+
+        _workers_released = multiprocessing.Event()
+        atexit.register(_workers_released.set)
+    return functools.partial(_guard_worker_stop_signals, _workers_released)
+
+
+def _guard_worker_stop_signals(released: Any, worker_id: int) -> None:
+    def on_stop_signal(signum: int, frame: Any) -> None:
+        if released.is_set():  # the training process is exiting and stops its workers: go
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+        # else the scheduler signalled the group: the trainer checkpoints, then stops this worker
+
     for sig in _StopOnSignal.SIGNALS:
-        signal.signal(sig, signal.SIG_IGN)
+        signal.signal(sig, on_stop_signal)
 
 
 def _log_cpu_precision(mixed_precision: str) -> None:
@@ -404,7 +429,7 @@ class Trainer:
             num_workers=num_workers,
             pin_memory=self.device.type == "cuda",
             persistent_workers=num_workers > 0,
-            worker_init_fn=_data_worker_ignores_stop_signals if num_workers > 0 else None,
+            worker_init_fn=_stop_signal_guard() if num_workers > 0 else None,
         )
         self.batches: Iterator = iter(loader)
         self.loader_workers = num_workers
