@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 
 logger = logging.getLogger(__name__)
@@ -81,9 +82,22 @@ def _protocol(args: argparse.Namespace, base):
 
 
 def run(args: argparse.Namespace) -> int:
+    """Exit 1 with one line on stderr when the evaluation cannot go on (a checkpoint that does not
+    load, a policy that returns NaN actions); ``pointact -v eval ...`` shows the traceback."""
+    try:
+        return _evaluate(args)
+    except (OSError, ValueError) as err:
+        if getattr(args, "verbose", False):
+            raise
+        print(f"pointact eval: {err}", file=sys.stderr)  # noqa: T201 - CLI error line
+        return 1
+
+
+def _evaluate(args: argparse.Namespace) -> int:
     from pointact.envs.base import get_env_spec
     from pointact.eval import evaluate
     from pointact.eval.results import format_results_table
+    from pointact.eval.rollout import NonFiniteActionError
 
     out = Path(args.out) if args.out else default_out_dir(args.checkpoint, args.env)
     try:
@@ -101,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         results = evaluate(args.checkpoint, spec, args.tasks, _protocol(args, spec.protocol), out_dir=out,
                            device=args.device, progress=not args.no_progress, workers=args.workers, **options)
+    except NonFiniteActionError:
+        raise  # a failure of the run, not of the arguments: run() reports it with exit 1
     except ValueError as err:
         logger.error("%s", err)
         return 2

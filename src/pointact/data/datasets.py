@@ -115,7 +115,8 @@ class _StoreDataset(Dataset):
     def adopt_frame_cache(self, path: str | os.PathLike) -> None:
         """Serve every frame from the cache another process exported (:meth:`export_frame_cache_to`).
 
-        Replaces this process's own cache; refuses a file written for other frames.
+        Replaces this process's own cache; refuses (``ValueError``, the cache unchanged) a file
+        written for other frames or one that is not a whole export.
         """
         self.frame_cache.adopt(path, self._distinct_frames())
 

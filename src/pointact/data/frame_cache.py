@@ -24,7 +24,7 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["FrameCache", "copy_arrays", "nbytes"]
+__all__ = ["FrameCache", "copy_arrays", "load_frame_cache", "nbytes"]
 
 
 def copy_arrays(x: Any) -> Any:
@@ -122,9 +122,25 @@ class FrameCache:
                            path, exc)
 
     def adopt(self, path: str | os.PathLike, frames: np.ndarray) -> None:
-        """Replace the entries by those another process exported for the same ``frames``; refuses other frames."""
+        """Replace the entries by those another process exported for the same ``frames``; refuses
+        (``ValueError``, the entries unchanged) other frames and a file that is not a whole export."""
+        self.entries, self.nbytes = load_frame_cache(path, frames)
+
+
+def load_frame_cache(path: str | os.PathLike, frames: np.ndarray) -> tuple[dict, int]:
+    """``(entries, bytes)`` of a frame cache exported for the store frames ``frames``.
+
+    Raises ``ValueError`` naming ``path`` when the file cannot be read or unpickled, is not an
+    export (``{"frames", "cache", "bytes"}``), or was written for other frames.
+    """
+    try:
         with open(path, "rb") as f:
             exported = pickle.load(f)
-        if not np.array_equal(exported["frames"], frames):
-            raise ValueError(f"{path} holds the frame cache of another dataset (other frames); export it from this one")
-        self.entries, self.nbytes = exported["cache"], exported["bytes"]
+        saved, entries, nbytes = exported["frames"], exported["cache"], int(exported["bytes"])
+    except (OSError, EOFError, pickle.UnpicklingError, KeyError, TypeError, ValueError, AttributeError) as err:
+        raise ValueError(f"{path} is not a whole frame cache ({type(err).__name__}: {err})") from err
+    if not isinstance(entries, dict):
+        raise ValueError(f"{path} is not a whole frame cache (its 'cache' is a {type(entries).__name__}, not a dict)")
+    if not np.array_equal(saved, frames):
+        raise ValueError(f"{path} holds the frame cache of another dataset (other frames); export it from this one")
+    return entries, nbytes

@@ -87,8 +87,7 @@ class CpuTuning:
         if step == self.warm_step:
             self._take_worker_cores()
         if self.cache_handoff is not None and step >= self.warm_step and self.cache_handoff.exists():
-            self._adopt_worker_cache()
-            return True
+            return self._adopt_worker_cache(step)
         return False
 
     # ------------------------------------------------------------------------------ their parts
@@ -132,9 +131,16 @@ class CpuTuning:
         dataset.export_frame_cache_to(path)  # before the worker starts: it inherits the setting
         return path
 
-    def _adopt_worker_cache(self) -> None:
-        """Serve every frame in this process from the worker's exported cache; remove the file."""
+    def _adopt_worker_cache(self, step: int) -> bool:
+        """Serve every frame in this process from the worker's exported cache; remove the file.
+        False (a warning; the worker keeps building the batches) when the file is damaged."""
         path, self.cache_handoff = self.cache_handoff, None
         self._dataset.export_frame_cache_to(None)
-        self._dataset.adopt_frame_cache(path)
-        self._handoff_cleanup()
+        try:
+            self._dataset.adopt_frame_cache(path)
+        except ValueError as err:  # a damaged file costs the speed-up, not the run
+            log.warning("step %d: %s; the data worker keeps building the batches", step, err)
+            return False
+        finally:
+            self._handoff_cleanup()
+        return True

@@ -29,8 +29,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import functools
 import logging
 import math
+import os
 import random
 import signal
 import threading
@@ -112,6 +114,54 @@ class _StopOnSignal:
     def __exit__(self, *exc: Any) -> None:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+
+
+_workers_released: Any = None  # multiprocessing.Event, set when this process exits (see _stop_signal_guard)
+
+
+def _stop_signal_guard() -> functools.partial:
+    """``worker_init_fn`` of the DataLoader workers: they outlive a SIGTERM / SIGUSR1 sent to the
+    whole process group (SLURM, Kubernetes), until the training process itself exits.
+
+    Why: a worker killed by the scheduler's signal makes PyTorch's SIGCHLD handler raise inside the
+    checkpoint the trainer writes on that very signal, and the run exits without it. The trainer
+    stops its workers itself (the DataLoader's shutdown); when this process exits, the event is set
+    first (``atexit`` runs it before multiprocessing's exit handler), so the SIGTERM that
+    multiprocessing then sends to any worker still alive ends it as before.
+    """
+    global _workers_released
+    if _workers_released is None:
+        import atexit
+        import multiprocessing
+
+        _workers_released = multiprocessing.Event()
+        atexit.register(_workers_released.set)
+    return functools.partial(_guard_worker_stop_signals, _workers_released)
+
+
+def _guard_worker_stop_signals(released: Any, worker_id: int) -> None:
+    def on_stop_signal(signum: int, frame: Any) -> None:
+        if released.is_set():  # the training process is exiting and stops its workers: go
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+        # else the scheduler signalled the group: the trainer checkpoints, then stops this worker
+
+    for sig in _StopOnSignal.SIGNALS:
+        signal.signal(sig, on_stop_signal)
+
+
+def _log_cpu_precision(mixed_precision: str) -> None:
+    """Say which precision a CPU run trains in and whether this CPU suits it: bf16 autocast without
+    bf16 hardware (AMX-BF16 / AVX512-BF16) is emulated and several times slower than float32."""
+    from pointact.cpu import cpu_has_fast_bf16, describe_cpu
+
+    if mixed_precision != "bf16":
+        log.info("training in float32 on %s", describe_cpu())
+    elif cpu_has_fast_bf16():
+        log.info("training under bf16 autocast on %s", describe_cpu())
+    else:
+        log.warning("training under bf16 autocast on %s: bf16 matmuls are emulated here and run several times "
+                    "slower than float32; --mixed_precision=no trains in float32", describe_cpu())
 
 
 def seed_everything(seed: int) -> None:
@@ -376,6 +426,7 @@ class Trainer:
             num_workers=num_workers,
             pin_memory=self.device.type == "cuda",
             persistent_workers=num_workers > 0,
+            worker_init_fn=_stop_signal_guard() if num_workers > 0 else None,
         )
         self.batches: Iterator = iter(loader)
         self.loader_workers = num_workers
@@ -424,6 +475,8 @@ class Trainer:
             if cfg.mixed_precision == "bf16"
             else contextlib.nullcontext()
         )
+        if self.device.type == "cpu" and self.is_main:
+            _log_cpu_precision(cfg.mixed_precision)
         from tqdm.auto import tqdm
 
         self.bar = tqdm(total=cfg.steps, initial=self.start_step, disable=not (self.is_main and self.progress),
