@@ -8,7 +8,8 @@ Examples::
         --policy.vlm.model_path=/models/Qwen2.5-VL-3B-Instruct
     pointact train libero_spatial_pointact --resume          # continue from <run_dir>/checkpoints/last
     pointact train metaworld_demo --no-progress > train.log  # log lines instead of bar redraws
-    pointact train so100_run --init_from outputs/libero/checkpoints/last   # fine-tune: expert kept, see init_from.json
+    pointact train so100_pointact --init_from outputs/libero_long_pointact/checkpoints/last  # fine-tune: see init_from.json
+    pointact train ur5_keypose_pointact --data.root=data/ur5 --init_from outputs/rlbench10_pointact/checkpoints/last
     accelerate launch --multi_gpu --num_processes 2 -m pointact.cli.main train libero_spatial_pointact
 
 SIGTERM / SIGUSR1 (preemption) end the run after the current step with a checkpoint and exit

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from pointact.config_io import JsonConfig, as_config
-from pointact.data.transforms import StateActionLayout
+from pointact.data.transforms import ImageJitter, StateActionLayout
 from pointact.geometry.pointcloud import PointCloudConfig
 
 __all__ = ["AugmentConfig", "DataConfig"]
@@ -27,8 +27,10 @@ class AugmentConfig(JsonConfig):
         translation_m: per-axis max of a uniform random scene shift (metres).
         point_jitter_m: std of per-point xyz noise (metres; clipped at 2.5 sigma).
         color_brightness / color_contrast / color_shift: point-colour jitter amplitudes.
-        image_brightness / image_contrast: jitter of the VLM input images (0 = off; keep off
-            with cached VLM features).
+        image_brightness / image_contrast / image_saturation / image_crop_scale: the VLM
+            views' augmentation (:class:`~pointact.data.transforms.ImageJitter`: one draw per
+            sample shared by all its views; amplitudes 0 and crop scale 1 = off). Training with a
+            VLM feature cache refuses it (augmented views never hit the cache).
     """
 
     enabled: bool = True
@@ -41,6 +43,8 @@ class AugmentConfig(JsonConfig):
     color_shift: float = 0.05
     image_brightness: float = 0.0
     image_contrast: float = 0.0
+    image_saturation: float = 0.0
+    image_crop_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_yaw_rad <= np.pi:
@@ -56,6 +60,19 @@ class AugmentConfig(JsonConfig):
                      "image_contrast"):
             if getattr(self, name) < 0:
                 raise ValueError(f"augment.{name} must be >= 0, got {getattr(self, name)}")
+        try:
+            self.image_transform()
+        except ValueError as err:
+            raise ValueError(f"augment.image_*: {err}") from err
+
+    @property
+    def augments_images(self) -> bool:
+        """Whether training changes the VLM views (a VLM feature cache cannot serve such a run)."""
+        return self.enabled and not self.image_transform().is_off
+
+    def image_transform(self) -> ImageJitter:
+        """The VLM-view augmentation these settings describe (a no-op when off)."""
+        return ImageJitter(self.image_brightness, self.image_contrast, self.image_saturation, self.image_crop_scale)
 
 
 @dataclass(frozen=True)

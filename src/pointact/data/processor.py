@@ -34,7 +34,6 @@ from pointact.data.transforms import (
     ColorJitter,
     Compose,
     DropKeys,
-    ImageJitter,
     PointJitter,
     RandomTranslation,
     RandomYawRotation,
@@ -207,8 +206,8 @@ def processor_transforms(processor: ProcessorConfig, augment: AugmentConfig | No
             chain.append(PointJitter(augment.point_jitter_m, 2.5 * augment.point_jitter_m, slices))
             if "rgb" in slices:
                 chain.append(ColorJitter(augment.color_brightness, augment.color_contrast, augment.color_shift, slices))
-    if augment is not None and augment.enabled and (augment.image_brightness or augment.image_contrast):
-        chain.append(ImageJitter(augment.image_brightness, augment.image_contrast))
+    if augment is not None and augment.augments_images:  # training only: inference has no augment
+        chain.append(augment.image_transform())
     return Compose(tuple(chain))
 
 

@@ -422,27 +422,69 @@ class ColorJitter(Transform):
 
 @dataclass(frozen=True)
 class ImageJitter(Transform):
-    """VLM views only (after :class:`SelectImages`): random brightness / contrast per sample.
+    """VLM views only (after :class:`SelectImages`): the image augmentation of the VLM input.
 
-    Point colours are jittered separately (:class:`ColorJitter`); cached VLM features
-    (``VLMFeatureCache``) assume un-augmented images, so keep this off when using a cache.
+    Per sample, ONE draw from ``rng`` is applied to every view of the sample (so a multi-view
+    sample stays consistent, and the sample's draw is a function of its rng alone): a random crop
+    keeping ``crop_scale`` of each side at a random offset, resized back to the view's size
+    (bilinear), then brightness (multiplicative, ``1 ± brightness``), contrast about the view's
+    mean (``1 ± contrast``) and saturation about the per-pixel grey level (``1 ± saturation``),
+    clipped to ``[0, 255]``. Without ``rng`` (inference) or with every amplitude 0 it returns the
+    sample unchanged and draws nothing.
+
+    Point colours are jittered separately (:class:`ColorJitter`). Cached VLM features
+    (``VLMFeatureCache``) are keyed by the views' bytes, so augmented views never hit the cache:
+    training refuses the combination (``TrainConfig``).
     """
 
     brightness: float = 0.1
     contrast: float = 0.1
+    saturation: float = 0.0
+    crop_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("brightness", "contrast", "saturation"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"image {name} amplitude must be in [0, 1), got {getattr(self, name)}")
+        if not 0 < self.crop_scale <= 1:
+            raise ValueError(f"image crop_scale (kept fraction of each side) must be in (0, 1], got {self.crop_scale}")
+
+    @property
+    def is_off(self) -> bool:
+        return not (self.brightness or self.contrast or self.saturation) and self.crop_scale == 1.0
+
+    def draw(self, rng: np.random.Generator) -> dict[str, float]:
+        """The sample's augmentation parameters (crop offsets as fractions of the free margin)."""
+        return {
+            "crop_x": float(rng.uniform(0, 1)), "crop_y": float(rng.uniform(0, 1)),
+            "brightness": float(rng.uniform(1 - self.brightness, 1 + self.brightness)),
+            "contrast": float(rng.uniform(1 - self.contrast, 1 + self.contrast)),
+            "saturation": float(rng.uniform(1 - self.saturation, 1 + self.saturation)),
+        }
+
+    def apply(self, view: np.ndarray, p: dict[str, float]) -> np.ndarray:
+        """One ``(H, W, 3)`` uint8 view augmented with the draw ``p`` (:meth:`draw`)."""
+        h, w = view.shape[:2]
+        if self.crop_scale < 1.0:
+            from PIL import Image
+
+            ch, cw = max(1, round(h * self.crop_scale)), max(1, round(w * self.crop_scale))
+            y0, x0 = round(p["crop_y"] * (h - ch)), round(p["crop_x"] * (w - cw))
+            crop = np.ascontiguousarray(view[y0 : y0 + ch, x0 : x0 + cw])
+            view = np.asarray(Image.fromarray(crop).resize((w, h), Image.BILINEAR))
+        f = view.astype(np.float32)
+        f = (f - f.mean()) * p["contrast"] + f.mean()
+        f = f * p["brightness"]
+        grey = f @ np.array([0.299, 0.587, 0.114], np.float32)
+        f = (f - grey[..., None]) * p["saturation"] + grey[..., None]
+        return np.clip(f, 0, 255).round().astype(np.uint8)
 
     def __call__(self, sample: dict, rng: np.random.Generator | None = None) -> dict:
         images = sample.get("images")
-        if rng is None or not isinstance(images, list) or not (self.brightness or self.contrast):
+        if rng is None or not isinstance(images, list) or self.is_off:
             return sample
-        b = rng.uniform(1 - self.brightness, 1 + self.brightness)
-        c = rng.uniform(1 - self.contrast, 1 + self.contrast)
-        out = []
-        for v in images:
-            f = v.astype(np.float32)
-            m = f.mean()
-            out.append(np.clip(((f - m) * c + m) * b, 0, 255).round().astype(np.uint8))
-        return dict(sample, images=out)
+        p = self.draw(rng)
+        return dict(sample, images=[self.apply(np.asarray(v), p) for v in images])
 
 
 @dataclass(frozen=True)

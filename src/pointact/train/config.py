@@ -154,6 +154,15 @@ class TrainConfig(JsonConfig):
         if self.init_reinit and not self.init_from:
             raise ValueError("init_reinit needs init_from; set --init_from=CHECKPOINT_DIR or drop --init_reinit")
         self._check_policy_matches_data()
+        augment = getattr(self.data, "augment", None)
+        if self.vlm_cache_dir and augment is not None and augment.augments_images:
+            raise ValueError(
+                "vlm_cache_dir is set but data.augment augments the VLM views (image_brightness / image_contrast / "
+                "image_saturation / image_crop_scale): augmented views never hit a feature cache; set "
+                "--vlm_cache_dir='' to encode every step, or turn the image augmentation off "
+                "(--data.augment.image_brightness=0 --data.augment.image_contrast=0 "
+                "--data.augment.image_saturation=0 --data.augment.image_crop_scale=1)"
+            )
 
     def _check_policy_matches_data(self) -> None:
         """The data pipeline must produce what the policy was configured for (same H, same cloud recipe)."""

@@ -3,7 +3,9 @@
 The paper's runs (PointACT, §IV-A): frozen Qwen2.5-VL-3B, PTv3-Large point-action expert
 initialised from Concerto, point clouds cropped to the workspace, 1 cm voxels, at most 4096
 points, one front RGB view at 256 x 256, global batch 128 (2 x H100), AdamW lr 5e-5 with
-cosine decay, 20k-50k steps, yaw-rotation augmentation.
+cosine decay, 20k-50k steps, yaw-rotation augmentation of the points and image augmentation of
+the VLM view (:func:`paper_augment`), the VLM context read by the action tokens only (Eq. 5:
+``cross_attn_points=False``).
 
 - LIBERO (``libero_{spatial,object,goal,long}_pointact``): regression head, H = 16, execute 8.
 - RLBench-10 (``rlbench10_pointact``): point-anchored classification head, H = 1, keyframes.
@@ -12,6 +14,10 @@ cosine decay, 20k-50k steps, yaw-rotation augmentation.
   unfrozen VLM.
 - The monolithic baselines of Table III on LIBERO-Spatial and RLBench-10
   (``libero_spatial_eo1``, ``libero_spatial_eo1_point``, ``rlbench10_eo1``, ``rlbench10_eo1_point``).
+- The real-robot fine-tuning runs (§V), both started with ``--init_from`` from a simulation
+  checkpoint: ``so100_pointact`` (SO-100, 6-D absolute joint positions, H = 16, a LeRobot dataset
+  imported with ``pointact import lerobot``, from a LIBERO checkpoint) and ``ur5_keypose_pointact``
+  (UR5, next-keypose classification, H = 1, from the ``rlbench10_pointact`` checkpoint).
 - ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`); ``metaworld_demo_keyframe``:
   the same with the point-anchored classification head and keyframe control.
 
@@ -22,7 +28,8 @@ checkpoint, default ``models/concerto_large.pth``; ``none`` trains from scratch)
 ``--data.root`` (episode store from ``pointact import`` / ``pointact collect``).
 
 Choices the paper leaves open are marked "ours": the step count within 20k-50k per suite,
-1000 warm-up steps, weight decay 1e-4, gradient clipping at 1.0.
+1000 warm-up steps, weight decay 1e-4, gradient clipping at 1.0, the image augmentation's kind
+and amplitudes, the real robots' workspace boxes and step counts.
 """
 
 from __future__ import annotations
@@ -37,6 +44,9 @@ from pointact.train.overrides import apply_overrides
 
 QWEN_3B_DIR = "models/Qwen2.5-VL-3B-Instruct"
 CONCERTO_LARGE_PATH = "models/concerto_large.pth"
+#: The simulation checkpoints the real-robot runs fine-tune (``--init_from`` overrides them).
+SO100_INIT_FROM = "outputs/libero_long_pointact/checkpoints/last"
+UR5_INIT_FROM = "outputs/rlbench10_pointact/checkpoints/last"
 
 # LIBERO suite -> (store directory under data/, optimiser steps (ours, within the paper's 20k-50k))
 LIBERO_SUITES: dict[str, tuple[str, int]] = {
@@ -105,6 +115,18 @@ def _paper_loop(name: str, policy, data, steps: int) -> TrainConfig:
     )
 
 
+def paper_augment(**kw):
+    """The paper's training augmentation: yaw about the gravity axis (±15°), a small scene shift, point and
+    colour jitter, and image augmentation of the VLM view (ours, the paper names no values: a 95 % random crop
+    resized back, brightness ±0.3, contrast ±0.4, saturation ±0.5, one draw per sample shared by its views,
+    none at evaluation). Augmented views cannot be served from a VLM feature cache: the paper runs encode
+    every step."""
+    from pointact.data.config import AugmentConfig
+
+    return AugmentConfig(**{"image_brightness": 0.3, "image_contrast": 0.4, "image_saturation": 0.5,
+                            "image_crop_scale": 0.95, **kw})
+
+
 def _qwen_3b(**kw):
     from pointact.vlm.config import VLMConfig
 
@@ -132,6 +154,7 @@ def _libero_data(suite: str):
         root=f"data/{store}",
         vlm_cameras=("agentview",),
         layout=_libero_layout(),
+        augment=paper_augment(),
         seed=0,
     )
 
@@ -153,6 +176,7 @@ def _libero_pointact_policy(**kw):
         action_dim=7,
         head="regression",
         loss="l2",
+        cross_attn_points=False,  # Eq. 5: the action tokens query the VLM tokens
         vlm=_qwen_3b(),
         pretrained_ptv3_path=CONCERTO_LARGE_PATH,
     )
@@ -189,6 +213,7 @@ def rlbench10_pointact() -> TrainConfig:
         state_dim=8,  # gripper pose [xyz, quat xyzw] + open
         action_dim=7,  # next keyframe [xyz, euler xyz, open]
         action_norm="identity",
+        cross_attn_points=False,  # Eq. 5: the action tokens query the VLM tokens
         vlm=_qwen_3b(),
         pretrained_ptv3_path=CONCERTO_LARGE_PATH,
     )
@@ -205,13 +230,80 @@ def _rlbench10_data():
     )
     # the importer writes one store frame per decision point with the next keyframe as action,
     # so a chunk of 1 is the keyframe target
-    return DataConfig(root="data/rlbench10", vlm_cameras=("front",), layout=layout, seed=0)
+    return DataConfig(root="data/rlbench10", vlm_cameras=("front",), layout=layout, augment=paper_augment(), seed=0)
 
 
 def _rlbench10_point_cloud():
     from pointact.envs.rlbench.importer import rlbench_point_cloud_config
 
     return rlbench_point_cloud_config(features="xyz_rgb_normal", cameras=("front",))
+
+
+# ---- the real-robot fine-tuning runs (§V), from the simulation checkpoints ----
+
+#: SO-100 workspace (ours): the 50 cm x 50 cm tabletop in the calibrated robot-base frame (metres),
+#: up to 40 cm above it; set ``--policy.point_cloud.workspace_min/max`` to your table.
+SO100_WORKSPACE_MIN_M = (-0.25, -0.25, -0.02)
+SO100_WORKSPACE_MAX_M = (0.25, 0.25, 0.40)
+#: UR5 workspace (ours): the 1 m x 1 m tabletop in the robot-base frame, up to 60 cm above it.
+UR5_WORKSPACE_MIN_M = (-0.5, -0.5, -0.02)
+UR5_WORKSPACE_MAX_M = (0.5, 0.5, 0.60)
+
+
+@register(
+    "so100_pointact",
+    "SO-100 fine-tuning from a LIBERO checkpoint (--init_from): 6-D absolute joint positions, regression, H=16, "
+    "execute 8, LeRobot dataset imported to data/so100",
+)
+def so100_pointact() -> TrainConfig:
+    """The paper's SO-100 run: the LIBERO PointACT (its expert and VLM projection, ``--init_from``) fine-tuned
+    on a LeRobot SO-100 dataset with the VLM frozen, H = 16.
+
+    Data: ``pointact import lerobot <dataset> --out data/so100 --camera-file cams.json`` (front RGB-D
+    camera with its intrinsics and base-frame extrinsics); state and action are the 6 joint positions
+    (5 arm joints + gripper, in the dataset's units, absolute), normalised by mean / std. The state
+    encoder and the action head start afresh (6 != LIBERO's 8 / 7 columns); the expert is the
+    checkpoint's, so the point features (``xyz_rgb_normal``), widths and VLM must stay the LIBERO run's.
+    Joint angles do not follow a rotated or shifted scene, so the geometric augmentations are off
+    (ours); point, colour and image jitter stay.
+    """
+    from pointact.data.config import DataConfig
+    from pointact.geometry import PointCloudConfig
+
+    pc = PointCloudConfig(cameras=("front",), workspace_min=SO100_WORKSPACE_MIN_M, workspace_max=SO100_WORKSPACE_MAX_M,
+                          voxel_size_m=0.01, max_points=4096, features="xyz_rgb_normal", max_depth_m=1.5)
+    policy = _libero_pointact_policy(point_cloud=pc, state_dim=6, action_dim=6)
+    data = DataConfig(root="data/so100", vlm_cameras=("front",), augment=paper_augment(max_yaw_rad=0.0,
+                      translation_m=(0.0, 0.0, 0.0)), seed=0)
+    cfg = _paper_loop("so100_pointact", policy, data, 20_000)  # steps: ours (150 demonstrations)
+    return dataclasses.replace(cfg, init_from=SO100_INIT_FROM)
+
+
+@register(
+    "ur5_keypose_pointact",
+    "UR5 keypose fine-tuning from the rlbench10_pointact checkpoint (--init_from): next-keypose classification, "
+    "H=1, 8-D end-effector state, data/ur5",
+)
+def ur5_keypose_pointact() -> TrainConfig:
+    """The paper's UR5 run: the RLBench-10 PointACT fine-tuned on joystick keypose demonstrations.
+
+    Data: an episode store at ``data/ur5`` in the RLBench importer's layout
+    (:mod:`pointact.envs.rlbench.importer`), written with :class:`pointact.data.store.EpisodeWriter`:
+    one frame per decision point (the first frame and every keypose but the last) with the front RGB-D
+    camera, state = the 8-D end-effector state ``[x, y, z (m, base frame), qx, qy, qz, qw, open]``,
+    action = the next keypose, the paper's 8-D pose with its orientation as the classification head's
+    Euler angles: ``[x, y, z, euler xyz (rad, extrinsic), open]``. Same state, action and head as the
+    RLBench checkpoint, so everything but the normalisation statistics is kept.
+    """
+    from pointact.geometry import PointCloudConfig
+
+    base = rlbench10_pointact()
+    pc = PointCloudConfig(cameras=("front",), workspace_min=UR5_WORKSPACE_MIN_M, workspace_max=UR5_WORKSPACE_MAX_M,
+                          voxel_size_m=0.01, max_points=4096, features="xyz_rgb_normal", max_depth_m=2.5)
+    policy = dataclasses.replace(base.policy, point_cloud=pc)
+    data = dataclasses.replace(base.data, root="data/ur5")
+    cfg = _paper_loop("ur5_keypose_pointact", policy, data, 5_000)  # steps: ours (60 demonstrations)
+    return dataclasses.replace(cfg, init_from=UR5_INIT_FROM)
 
 
 # ---- the ablations, all on LIBERO-Spatial ----

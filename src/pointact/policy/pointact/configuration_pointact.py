@@ -51,7 +51,11 @@ class PointACTConfig(PolicyConfig):
         head: ``regression`` (chunks, delta actions) or ``classification`` (keyframes, H = 1,
             action ``[xyz, euler xyz, open]``, ``action_dim == 7``).
         loss: ``l2`` or ``l1`` (regression head).
-        cross_attn_points: points also cross-attend the VLM tokens (the authors' code does).
+        cross_attn_points: points also cross-attend the VLM tokens after every block. The
+            paper's Eq. 5 queries with the action tokens only (``False``: the paper experiments
+            of ``pointact.train.experiments``); ``True`` (the default here, as the authors' code
+            does) gives the points the VLM context as well, at the cost of a cross-attention over
+            every point. A checkpoint's expert is only loadable with the value it was trained with.
         action_mlp_ratio / cross_mlp_ratio: FFN widths of the action branch and cross-attention.
         cross_attn: add the cross-attention block after every point block.
         head_hidden / head_layers: regression MLP.
