@@ -315,8 +315,8 @@ def run(args: argparse.Namespace) -> dict:
     policy.train()
     optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=5e-5)
     one = train_batch(1)
-    for name in ("expert_train_step_first", "expert_train_step"):  # the first allocates AdamW's moments
-        with Step(steps, name):
+    for name in ("expert_train_step_first", "expert_train_step")[: 0 if args.only_activations else 2]:
+        with Step(steps, name):  # the first allocates AdamW's moments
             with autocast:
                 loss, _ = policy(one)
             loss.backward()
@@ -332,6 +332,8 @@ def run(args: argparse.Namespace) -> dict:
                               "per_sample_bytes": per_sample, "autocast": args.autocast}
     # the paper's run holds the whole 36-layer VLM (bf16) whatever depth was measured here
     results["gpu_plan_h100_80gb"] = gpu_plan(trainable, full_qwen25_vl_3b_backbone_bytes(), per_sample)
+    if args.only_activations:
+        return results
     policy.eval()
     with Step(steps, "inference_vlm_plus_expert"), autocast:
         chunk = policy.predict_action_chunk(batch)
@@ -372,6 +374,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--autocast", choices=("bf16", "fp32"), default="bf16",
                         help="expert training / inference precision (the paper's run: bf16 autocast)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--only-activations", action="store_true",
+                        help="load, extract the VLM features and measure the expert's activations (the GPU plan) only")
     parser.add_argument("--rebuild", action="store_true", help="rewrite the model directory even if present")
     args = parser.parse_args(argv)
     results = run(args)
