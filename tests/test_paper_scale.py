@@ -37,6 +37,7 @@ def test_the_published_3b_configuration_and_the_gpu_arithmetic():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # minutes on a shared 2-core CPU: one PointACT-L step at full VLM width
 def test_full_width_reduced_depth_runs_end_to_end(tmp_path):
     bench = _bench()
     out = tmp_path / "paper_scale"
