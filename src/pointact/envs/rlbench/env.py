@@ -13,13 +13,18 @@ import numpy as np
 from pointact.envs.base import EvalProtocol
 from pointact.envs.rlbench.reader import Observation, action_to_pose, observation_to_raw
 
-__all__ = ["RLBENCH_PROTOCOL", "RLBenchTaskEnv", "launch_rlbench", "make_rlbench_env", "require_rlbench",
+__all__ = ["RLBENCH_EVAL_SEED_BASE", "RLBENCH_PROTOCOL", "RLBenchTaskEnv", "launch_rlbench", "make_rlbench_env", "require_rlbench",
            "rlbench_observation_to_raw"]
 
-#: The HybridVLA / PerAct protocol: 100 episodes per task, episode ``k`` seeded with ``first_seed + k``,
-#: at most 25 keyframes (``max_steps``: one planner step per keyframe), one simulator, no videos.
-RLBENCH_PROTOCOL = EvalProtocol(episodes_per_task=100, max_steps=25, parallel_envs=1, first_seed=0, n_action_steps=1,
-                                videos_per_task=0)
+#: First seed of the held-out evaluation split; training demonstrations recorded with integer seeds
+#: stay below it (RLBench's own demos carry a random state, checked by
+#: :func:`pointact.eval.rlbench.check_eval_split`).
+RLBENCH_EVAL_SEED_BASE = 1_000_000
+#: The HybridVLA / PerAct protocol: 100 episodes per task, episode ``k`` seeded with ``first_seed + k``
+#: (from the held-out range), at most 25 keyframes (``max_steps``: one planner step per keyframe), one
+#: simulator, no videos.
+RLBENCH_PROTOCOL = EvalProtocol(episodes_per_task=100, max_steps=25, parallel_envs=1,
+                                first_seed=RLBENCH_EVAL_SEED_BASE, n_action_steps=1, videos_per_task=0)
 
 
 
