@@ -1,4 +1,4 @@
-"""``collect metaworld`` and ``import lerobot`` through the real entry point, with their usage errors."""
+"""``collect metaworld``, ``collect libero``'s usage and ``import lerobot`` through the real entry point, with their usage errors."""
 
 from __future__ import annotations
 
@@ -32,6 +32,9 @@ def test_collect_bad_usage_exits_2(tmp_path):
     assert proc.returncode == 2 and "invalid choice: 'isaac'" in proc.stderr, explain(proc)
     proc = run_cli("collect", "metaworld", "--tasks", "reach", "--episodes", "many", "--out", tmp_path / "s")
     assert proc.returncode == 2 and "invalid int value" in proc.stderr, explain(proc)
+    proc = run_cli("collect", "libero", "--suite", "spatial", "--tasks", "bowl", "--episodes", "1", "--out",
+                   tmp_path / "s")
+    assert proc.returncode == 2 and "task indices" in proc.stderr, explain(proc)
 
 
 def test_import_lerobot_writes_a_store(tmp_path):

@@ -1,4 +1,5 @@
-"""``pointact collect metaworld --tasks pick-place,door-open --episodes 20 --out DIR``.
+"""``pointact collect metaworld --tasks pick-place,door-open --episodes 20 --out DIR`` and
+``pointact collect libero --suite spatial [--tasks 0,3] --episodes 10 --out DIR``.
 
 Records scripted-expert demonstrations into an episode store (parallel worker processes,
 progress bar, successful episodes only, seeds recorded). Other benchmarks' demonstrations are
@@ -19,17 +20,20 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("env", choices=["metaworld"], help="simulator whose scripted experts record the demos")
-    parser.add_argument("--tasks", type=_csv, required=True,
-                        help="comma-separated Meta-World task names (any of the 50, e.g. pick-place,door-open); "
-                             "'demo' = the make-demo suite, 'all' = all 50")
+    parser.add_argument("env", choices=["metaworld", "libero"], help="simulator whose scripted experts record the demos")
+    parser.add_argument("--tasks", type=_csv, default=None,
+                        help="metaworld (required): comma-separated task names (any of the 50, e.g. "
+                             "pick-place,door-open), 'demo' = the make-demo suite, 'all' = all 50; "
+                             "libero: comma-separated task indices of the suite (default: all)")
+    parser.add_argument("--suite", default="spatial", help="libero: spatial | object (default spatial)")
     parser.add_argument("--episodes", type=int, required=True, help="successful episodes to keep per task")
     parser.add_argument("--out", required=True, help="episode store directory (created, or appended to)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed (training range)")
     parser.add_argument("--image-size", type=int, default=128, help="rendered image side in pixels")
     parser.add_argument("--cameras", type=_csv, default=None,
-                        help="comma-separated fixed cameras (default: corner4,topview)")
+                        help="comma-separated cameras (default: metaworld corner4,topview; "
+                             "libero agentview,robot0_eye_in_hand)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -43,7 +47,32 @@ def _expand_tasks(tasks: list[str]) -> list[str]:
     return tasks
 
 
+def _run_libero(args: argparse.Namespace) -> int:
+    from pointact.envs.libero.collect import LiberoCollectConfig, collect_libero
+
+    task_ids = None
+    if args.tasks:
+        try:
+            task_ids = tuple(int(t) for t in args.tasks)
+        except ValueError:
+            logger.error("pointact collect libero: --tasks takes task indices of the suite such as 0,3,7; got %s",
+                         ",".join(args.tasks))
+            return 2
+    kw = {"cameras": tuple(args.cameras)} if args.cameras else {}
+    cfg = LiberoCollectConfig(suite=args.suite, task_ids=task_ids, episodes_per_task=args.episodes, seed=args.seed,
+                              workers=args.workers, image_size=args.image_size, **kw)
+    summary = collect_libero(cfg, args.out, progress=not args.no_progress)
+    print(json.dumps(summary, indent=2))  # noqa: T201 - CLI output
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.env == "libero":
+        return _run_libero(args)
+    if not args.tasks:
+        logger.error("pointact collect metaworld: the argument --tasks is required (e.g. pick-place,door-open, "
+                     "'demo' or 'all')")
+        return 2
     from pointact.envs.collect import collect_metaworld
     from pointact.envs.metaworld import MetaWorldEnvConfig
 

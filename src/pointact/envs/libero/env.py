@@ -386,6 +386,27 @@ class LiberoEnv:
                 "init_state_id": init_state_id, "instruction": self.instruction}
         return self.observe(render), info
 
+    def reset_sampled(self, seed: int, render: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Start from a layout drawn by the task's own placement samplers (not a fixed init state),
+        then run ``num_wait_steps`` no-op steps. Returns ``(obs, info)``; ``info["sampled_state"]``
+        is the drawn MuJoCo state before the wait steps.
+
+        LIBERO's samplers draw from numpy's global generator, so it is seeded with ``seed`` here
+        (and left in that stream): the same seed gives the same layout.
+        """
+        np.random.seed(int(seed))
+        self._raw_obs = self._env.reset()
+        sampled_state = self.get_state()
+        for _ in range(self.cfg.num_wait_steps):
+            self._env.step(NOOP_ACTION.astype(np.float64))
+        self._refresh()
+        self.init_state_id = None
+        self._steps = 0
+        self._started = True
+        info = {"seed": int(seed), "task": self.task_name, "task_id": self.cfg.task_id, "suite": self.cfg.suite,
+                "init_state_id": None, "instruction": self.instruction, "sampled_state": sampled_state}
+        return self.observe(render), info
+
     def step(self, action: np.ndarray, *, render: bool = True
              ) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         """Apply a 7-D action; ``render=False`` skips the cameras (obs has state + instruction only).

@@ -296,21 +296,42 @@ def _reaches_goal(env: LiberoEnv, demo: _Demo) -> bool:
 
 def _replay_into(writer: Any, env: LiberoEnv, demo: _Demo, source: str) -> None:
     """Write ``demo`` as one episode: every recorded state set and rendered, with the keyframe extras."""
-    states, actions = demo.states, demo.actions
-    writer.begin_episode(demo.instruction or env.instruction, task=env.task_name, info={
-        "source": source, "suite": demo.suite, "task_id": demo.task_id, "file": str(demo.path), "demo": demo.key})
+    states = demo.states
     # keyframes need the whole episode's proprioception: a cheap pass without cameras first
     proprio = np.stack([env.set_state(states[t], render=False)["state"] for t in range(len(states))])
-    flags = keyframe_flags(len(states), libero_keyframes(proprio, actions))
+    write_libero_episode(writer, (env.set_state(s) for s in states), proprio, demo.actions,
+                         demo.instruction or env.instruction, task=env.task_name, info={
+                             "source": source, "suite": demo.suite, "task_id": demo.task_id, "file": str(demo.path),
+                             "demo": demo.key})
+
+
+def write_libero_episode(writer: Any, frames: Iterable[dict[str, Any]], proprio: np.ndarray, actions: np.ndarray,
+                         instruction: str, task: str, info: dict[str, Any], seed: int | None = None) -> int:
+    """Write one successful LIBERO episode into an open ``EpisodeWriter``; returns its index.
+
+    ``frames``: the ``T`` raw :class:`LiberoEnv` observations (an iterable, so a replay renders one
+    frame at a time); ``proprio``: float32 (T, 8) their states (the keyframe rule needs the whole
+    episode before the first frame is written); ``actions``: float32 (T, 7) the OSC actions taken
+    at each frame. Every frame gets the keyframe extras ``extra/keyframe`` (bool (1,)) and
+    ``extra/keyframe_pose`` ((7,)) of :mod:`pointact.envs.libero.keyframes`.
+    """
+    proprio, actions = np.asarray(proprio, np.float32), np.asarray(actions, np.float32)
+    if len(proprio) != len(actions) or len(actions) == 0:
+        raise ValueError(f"an episode needs as many states as actions (> 0), got {len(proprio)} and {len(actions)}")
+    flags = keyframe_flags(len(actions), libero_keyframes(proprio, actions))
     poses = libero_keyframe_poses(proprio, actions)
+    writer.begin_episode(instruction, task=task, seed=seed, info=info)
     try:
-        for t in range(len(states)):
-            writer.add_frame(env.set_state(states[t]), actions[t],
-                             {KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]})
+        n = 0
+        for t, obs in enumerate(frames):
+            writer.add_frame(obs, actions[t], {KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]})
+            n += 1
+        if n != len(actions):
+            raise ValueError(f"got {n} frames for {len(actions)} actions; they must match one to one")
     except BaseException:
         writer.discard_episode()
         raise
-    writer.end_episode(success=True)
+    return writer.end_episode(success=True)
 
 
 def expand_hdf5_paths(items: Iterable[str | Path]) -> list[Path]:

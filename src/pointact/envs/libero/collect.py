@@ -1,0 +1,260 @@
+"""Scripted-expert demonstrations for LIBERO, recorded in parallel processes, resumable.
+
+Every job is one ``(task, seed)``: the worker draws the layout with the task's own placement
+samplers (:meth:`LiberoEnv.reset_sampled`), refuses it when it lies within
+:data:`pointact.envs.libero.expert.MIN_LAYOUT_DISTANCE_M` of one of the task's 50 standard
+evaluation init states, runs the scripted expert of :mod:`pointact.envs.libero.expert` without
+cameras (several times faster) and, only when it succeeds, sets the recorded MuJoCo states
+again and renders them (the importer's replay). The main process writes the successful
+episodes with the importer's :func:`pointact.envs.libero.importer.write_libero_episode`, so a
+collected store and an imported one hold the same keys (cameras' RGB-D, the 8-D state, the 7-D
+OSC actions, the keyframe extras, the instruction).
+
+Seeds: task ``task_id`` of a suite draws ``seed + task_id * SEED_STRIDE_PER_TASK + k``,
+``k = 0, 1, ...``. Each episode's info holds its ``source`` (``sampled/<suite>/<task_id>/<seed>``),
+so a second run on the same store skips what is there and goes on from the next seed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pointact.envs.collect import SEED_STRIDE_PER_TASK, _pool_map, _task_episodes
+from pointact.envs.libero.env import LiberoEnv, LiberoEnvConfig, canonical_suite, list_tasks
+from pointact.envs.libero.expert import (
+    MIN_LAYOUT_DISTANCE_M,
+    ExpertConfig,
+    layout_distance_m,
+    pick_place_goals,
+    run_expert,
+)
+
+logger = logging.getLogger(__name__)
+
+#: Suites whose every task the pick-and-place expert is meant for.
+COLLECT_SUITES = ("libero_spatial", "libero_object")
+
+
+@dataclass
+class LiberoEpisode:
+    """One expert rollout; ``frames`` (the rendered raw observations) only when it succeeded."""
+
+    suite: str
+    task_id: int
+    task: str
+    seed: int
+    instruction: str
+    success: bool
+    actions: np.ndarray
+    proprio: np.ndarray
+    frames: list[dict[str, Any]] = field(default_factory=list)
+    layout_distance_m: float = float("inf")
+    failure: str = ""
+
+    @property
+    def length(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def source(self) -> str:
+        return episode_source(self.suite, self.task_id, self.seed)
+
+
+def episode_source(suite: str, task_id: int, seed: int) -> str:
+    """The ``source`` recorded in an episode's info: ``sampled/<suite>/<task_id>/<seed>``."""
+    return f"sampled/{suite}/{task_id}/{seed}"
+
+
+@dataclass
+class LiberoCollectConfig:
+    """What :func:`collect_libero` records.
+
+    Attributes:
+        suite: ``spatial | object`` (the other suites: their pick-and-place tasks only).
+        task_ids: task indices within the suite (default: all of them).
+        episodes_per_task: successful episodes kept per task.
+        seed: first layout seed.
+        workers: worker processes (each owns its simulators and renderer).
+        cameras / image_size: the recorded cameras (RGB-D) and their square image side in pixels.
+        max_attempts_factor: give up on a task after ``factor * episodes_per_task + 5`` seeds.
+        expert: the scripted expert's keypose geometry.
+    """
+
+    suite: str = "spatial"
+    task_ids: tuple[int, ...] | None = None
+    episodes_per_task: int = 10
+    seed: int = 0
+    workers: int = 2
+    cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+    image_size: int = 128
+    max_attempts_factor: float = 3.0
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+
+    def __post_init__(self) -> None:
+        self.suite = canonical_suite(self.suite)
+        self.cameras = tuple(self.cameras)
+        if self.episodes_per_task < 1:
+            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.max_attempts_factor < 1.0:
+            raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
+        if self.max_attempts(self.episodes_per_task) > SEED_STRIDE_PER_TASK:
+            raise ValueError(f"episodes_per_task {self.episodes_per_task} is too large (max ~3000)")
+        LiberoEnvConfig(suite=self.suite, cameras=self.cameras, image_size=self.image_size)  # validates them
+        if self.task_ids is not None:
+            self.task_ids = tuple(int(t) for t in self.task_ids)
+            if not self.task_ids or len(set(self.task_ids)) != len(self.task_ids):
+                raise ValueError(f"task_ids must be distinct task indices, got {self.task_ids}")
+
+    def max_attempts(self, n: int) -> int:
+        return int(self.max_attempts_factor * n) + 5
+
+    def task_seeds(self, task_id: int) -> range:
+        base = self.seed + task_id * SEED_STRIDE_PER_TASK
+        return range(base, base + self.max_attempts(self.episodes_per_task))
+
+
+def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None = None,
+                          render: bool = True) -> LiberoEpisode:
+    """Draw layout ``seed``, run the expert without cameras, and render the states if it succeeded.
+
+    A layout within :data:`MIN_LAYOUT_DISTANCE_M` of a standard init state is not rolled out
+    (``success=False``, ``failure="standard layout"``).
+    """
+    goals = pick_place_goals(env.bddl_path)
+    _, info = env.reset_sampled(seed, render=False)
+    distance = float(layout_distance_m(env, info["sampled_state"], env.init_states).min())
+    base = {"suite": env.cfg.suite, "task_id": env.cfg.task_id, "task": env.task_name, "seed": int(seed),
+            "instruction": env.instruction, "layout_distance_m": distance}
+    if distance < MIN_LAYOUT_DISTANCE_M:
+        return LiberoEpisode(**base, success=False, actions=np.zeros((0, 7), np.float32),
+                             proprio=np.zeros((0, 8), np.float32), failure="standard layout")
+    rollout = run_expert(env, goals, expert)
+    frames = [env.set_state(s) for s in rollout.states] if rollout.success and render else []
+    return LiberoEpisode(**base, success=rollout.success, actions=rollout.actions, proprio=rollout.proprio,
+                         frames=frames, failure=rollout.failure)
+
+
+# --------------------------------------------------------------------------- worker processes
+_WORKER: dict[str, Any] = {"envs": {}, "cfg": None}
+
+
+def _init_worker(cfg: LiberoCollectConfig) -> None:
+    _WORKER["envs"] = {}
+    _WORKER["cfg"] = cfg
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _worker_episode(job: tuple[int, int]) -> LiberoEpisode:
+    task_id, seed = job
+    cfg: LiberoCollectConfig = _WORKER["cfg"]
+    env = _WORKER["envs"].get(task_id)
+    if env is None:
+        for other in _WORKER["envs"].values():  # one simulator per worker at a time (memory)
+            other.close()
+        _WORKER["envs"] = {}
+        env = LiberoEnv(LiberoEnvConfig(suite=cfg.suite, task_id=task_id, cameras=cfg.cameras,
+                                        image_size=cfg.image_size))
+        _WORKER["envs"][task_id] = env
+    return record_libero_episode(env, seed, cfg.expert)
+
+
+def _close_worker_envs() -> None:
+    for env in _WORKER["envs"].values():
+        env.close()
+    _WORKER["envs"] = {}
+
+
+def _done_sources(out: Path) -> set[str]:
+    from pointact.data.store import EpisodeStore
+
+    if not (out / "zarr.json").exists():
+        return set()
+    return {json.loads(i or "{}").get("source", "") for i in EpisodeStore(out).infos}
+
+
+def iter_libero_episodes(cfg: LiberoCollectConfig, task_ids: Sequence[int], remaining: dict[int, int],
+                         done: set[str], progress: bool = True,
+                         attempts: dict[str, dict[str, int]] | None = None) -> Iterator[LiberoEpisode]:
+    """Yield ``remaining[task_id]`` successful episodes of every task, in seed order, skipping the
+    seeds whose episode is already in the store (``done`` sources)."""
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=sum(remaining.values()), desc=f"collect {cfg.suite}", unit="ep", disable=not progress)
+
+    def seeds(task_id: int) -> Iterator[int]:  # _task_episodes makes the (task_id, seed) jobs
+        return (s for s in cfg.task_seeds(task_id) if episode_source(cfg.suite, task_id, s) not in done)
+
+    try:
+        if cfg.workers == 1:
+            _init_worker(cfg)
+            try:
+                for t in task_ids:
+                    if remaining[t]:
+                        yield from _task_episodes(t, seeds(t), remaining[t], map, _worker_episode, bar, attempts)
+            finally:
+                _close_worker_envs()
+            return
+        ctx = mp.get_context("spawn")  # fresh processes: no inherited OpenGL / torch thread state
+        with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg,)) as pool:
+            for t in task_ids:
+                if remaining[t]:
+                    yield from _task_episodes(t, seeds(t), remaining[t], _pool_map(pool, cfg.workers),
+                                              _worker_episode, bar, attempts)
+    finally:
+        bar.close()
+
+
+def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Record ``cfg.episodes_per_task`` successful expert episodes of every task into the store ``out``.
+
+    Resumes: episodes already in ``out`` (by their ``source``) count toward the target and their
+    seeds are skipped. Returns ``{"out", "episodes", "steps", "episodes_per_task", "expert_attempts",
+    "wall_s"}``; ``expert_attempts`` is ``{task_id: {"tried", "failed"}}`` of this run.
+    """
+    from pointact.data.store import EpisodeWriter
+    from pointact.envs.libero.importer import libero_store_metadata, write_libero_episode
+
+    out = Path(out)
+    tasks = list_tasks(cfg.suite)
+    task_ids = list(cfg.task_ids) if cfg.task_ids is not None else [t.task_id for t in tasks]
+    bad = [t for t in task_ids if not 0 <= t < len(tasks)]
+    if bad:
+        raise ValueError(f"task ids {bad} are not in {cfg.suite} (0..{len(tasks) - 1})")
+    for t in task_ids:
+        pick_place_goals(tasks[t].bddl_path)  # refuses a task the expert cannot do, before any worker starts
+    done = _done_sources(out)
+    have = {t: sum(1 for s in cfg.task_seeds(t) if episode_source(cfg.suite, t, s) in done) for t in task_ids}
+    remaining = {t: max(0, cfg.episodes_per_task - have[t]) for t in task_ids}
+    t0 = time.perf_counter()
+    attempts: dict[str, dict[str, int]] = {}
+    metadata = libero_store_metadata(cfg.cameras, cfg.image_size, source="libero-scripted-experts")
+    per_task: dict[int, int] = dict(have)
+    steps = 0
+    with EpisodeWriter(out, metadata) as writer:
+        for ep in iter_libero_episodes(cfg, task_ids, remaining, done, progress, attempts):
+            write_libero_episode(writer, ep.frames, ep.proprio, ep.actions, ep.instruction, task=ep.task,
+                                 seed=ep.seed, info={"source": ep.source, "suite": ep.suite, "task_id": ep.task_id,
+                                                     "layout_distance_m": ep.layout_distance_m})
+            per_task[ep.task_id] += 1
+            steps += ep.length
+    wall_s = time.perf_counter() - t0
+    logger.info("collected %d new episodes (%d steps) of %s into %s in %.0f s", sum(remaining.values()), steps,
+                cfg.suite, out, wall_s)
+    return {"out": str(out), "episodes": sum(per_task.values()), "new_episodes": sum(remaining.values()),
+            "steps": steps, "episodes_per_task": per_task, "expert_attempts": attempts, "wall_s": wall_s}
