@@ -49,6 +49,23 @@ def test_goals_that_are_not_pick_and_place_are_refused() -> None:
     assert [g.relation for g in pick_place_goals(two_step.bddl_path)] == ["in", "in"]
 
 
+def test_drawn_layouts_are_reproducible_and_none_of_the_standard_ones() -> None:
+    from pointact.envs.libero.env import LiberoEnv, LiberoEnvConfig
+    from pointact.envs.libero.expert import layout_distance_m, movable_positions
+
+    env = LiberoEnv(LiberoEnvConfig(suite="object", task_id=0, image_size=32, num_wait_steps=0))
+    try:
+        drawn = [env.reset_sampled(seed, render=False)[1]["sampled_state"] for seed in (0, 1, 0)]
+        np.testing.assert_array_equal(movable_positions(env, drawn[0]), movable_positions(env, drawn[2]))
+        assert np.max(np.abs(movable_positions(env, drawn[0]) - movable_positions(env, drawn[1]))) > 1e-3
+        for state in drawn[:2]:
+            distances = layout_distance_m(env, state, env.init_states)
+            assert distances.shape == (50,) and distances.min() >= MIN_LAYOUT_DISTANCE_M
+        assert layout_distance_m(env, env.init_states[7], env.init_states)[7] == 0.0  # the check sees a copy
+    finally:
+        env.close()
+
+
 @pytest.mark.slow
 def test_collect_one_spatial_episode_from_a_drawn_layout(tmp_path) -> None:
     from pointact.data.store import EpisodeStore

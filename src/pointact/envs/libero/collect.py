@@ -190,9 +190,12 @@ def _done_sources(out: Path) -> set[str]:
 
 def iter_libero_episodes(cfg: LiberoCollectConfig, task_ids: Sequence[int], remaining: dict[int, int],
                          done: set[str], progress: bool = True,
-                         attempts: dict[str, dict[str, int]] | None = None) -> Iterator[LiberoEpisode]:
+                         attempts: dict[str, dict[str, int]] | None = None,
+                         incomplete: list[int] | None = None) -> Iterator[LiberoEpisode]:
     """Yield ``remaining[task_id]`` successful episodes of every task, in seed order, skipping the
-    seeds whose episode is already in the store (``done`` sources)."""
+    seeds whose episode is already in the store (``done`` sources). Tasks whose expert fails on
+    too many seeds (``LiberoCollectConfig.max_attempts``) are appended to ``incomplete``."""
+    incomplete = [] if incomplete is None else incomplete
     from tqdm.auto import tqdm
 
     bar = tqdm(total=sum(remaining.values()), desc=f"collect {cfg.suite}", unit="ep", disable=not progress)
@@ -206,7 +209,7 @@ def iter_libero_episodes(cfg: LiberoCollectConfig, task_ids: Sequence[int], rema
             try:
                 for t in task_ids:
                     if remaining[t]:
-                        yield from _task_episodes(t, seeds(t), remaining[t], map, _worker_episode, bar, attempts)
+                        yield from _one_task(t, seeds(t), remaining[t], map, bar, attempts, incomplete)
             finally:
                 _close_worker_envs()
             return
@@ -214,18 +217,29 @@ def iter_libero_episodes(cfg: LiberoCollectConfig, task_ids: Sequence[int], rema
         with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg,)) as pool:
             for t in task_ids:
                 if remaining[t]:
-                    yield from _task_episodes(t, seeds(t), remaining[t], _pool_map(pool, cfg.workers),
-                                              _worker_episode, bar, attempts)
+                    yield from _one_task(t, seeds(t), remaining[t], _pool_map(pool, cfg.workers), bar, attempts,
+                                         incomplete)
     finally:
         bar.close()
+
+
+def _one_task(task_id, seeds, n, mapper, bar, attempts, incomplete: list[int]) -> Iterator[LiberoEpisode]:
+    """The episodes of one task; a task whose expert keeps failing is logged and listed in
+    ``incomplete``, and the collection goes on with the next task."""
+    try:
+        yield from _task_episodes(task_id, seeds, n, mapper, _worker_episode, bar, attempts)
+    except RuntimeError as err:
+        logger.warning("task %d: %s; going on with the next task", task_id, err)
+        incomplete.append(task_id)
 
 
 def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = True) -> dict[str, Any]:
     """Record ``cfg.episodes_per_task`` successful expert episodes of every task into the store ``out``.
 
     Resumes: episodes already in ``out`` (by their ``source``) count toward the target and their
-    seeds are skipped. Returns ``{"out", "episodes", "steps", "episodes_per_task", "expert_attempts",
-    "wall_s"}``; ``expert_attempts`` is ``{task_id: {"tried", "failed"}}`` of this run.
+    seeds are skipped. Returns ``{"out", "episodes", "new_episodes", "steps", "episodes_per_task",
+    "expert_attempts", "incomplete_tasks", "wall_s"}``; ``expert_attempts`` is ``{task_id: {"tried",
+    "failed"}}`` of this run; ``incomplete_tasks`` the tasks that got fewer than ``episodes_per_task``.
     """
     from pointact.data.store import EpisodeWriter
     from pointact.envs.libero.importer import libero_store_metadata, write_libero_episode
@@ -243,18 +257,20 @@ def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = T
     remaining = {t: max(0, cfg.episodes_per_task - have[t]) for t in task_ids}
     t0 = time.perf_counter()
     attempts: dict[str, dict[str, int]] = {}
+    incomplete: list[int] = []
     metadata = libero_store_metadata(cfg.cameras, cfg.image_size, source="libero-scripted-experts")
     per_task: dict[int, int] = dict(have)
     steps = 0
     with EpisodeWriter(out, metadata) as writer:
-        for ep in iter_libero_episodes(cfg, task_ids, remaining, done, progress, attempts):
+        for ep in iter_libero_episodes(cfg, task_ids, remaining, done, progress, attempts, incomplete):
             write_libero_episode(writer, ep.frames, ep.proprio, ep.actions, ep.instruction, task=ep.task,
                                  seed=ep.seed, info={"source": ep.source, "suite": ep.suite, "task_id": ep.task_id,
                                                      "layout_distance_m": ep.layout_distance_m})
             per_task[ep.task_id] += 1
             steps += ep.length
     wall_s = time.perf_counter() - t0
-    logger.info("collected %d new episodes (%d steps) of %s into %s in %.0f s", sum(remaining.values()), steps,
-                cfg.suite, out, wall_s)
-    return {"out": str(out), "episodes": sum(per_task.values()), "new_episodes": sum(remaining.values()),
-            "steps": steps, "episodes_per_task": per_task, "expert_attempts": attempts, "wall_s": wall_s}
+    new = sum(per_task.values()) - sum(have.values())
+    logger.info("collected %d new episodes (%d steps) of %s into %s in %.0f s", new, steps, cfg.suite, out, wall_s)
+    return {"out": str(out), "episodes": sum(per_task.values()), "new_episodes": new,
+            "steps": steps, "episodes_per_task": per_task, "expert_attempts": attempts,
+            "incomplete_tasks": incomplete, "wall_s": wall_s}

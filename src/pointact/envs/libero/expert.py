@@ -20,6 +20,8 @@ Initial states are drawn the way LIBERO draws them: the task's placement sampler
 samplers use (:meth:`LiberoEnv.reset_sampled`). :func:`layout_distance_m` measures how far a
 drawn layout is from a standard evaluation init state (the largest displacement of any movable
 object); the collector keeps only layouts farther than :data:`MIN_LAYOUT_DISTANCE_M` from all 50.
+The drawn layouts come from the same regions as the standard ones (as LIBERO's own
+demonstrations did): they are other states of the same distribution, not a held-out region.
 """
 
 from __future__ import annotations
@@ -36,8 +38,11 @@ from pointact.envs.libero.env import NOOP_ACTION, LiberoEnv
 logger = logging.getLogger(__name__)
 
 #: A drawn layout counts as a standard one when no movable object is farther than this from its
-#: position in that standard init state (metres).
-MIN_LAYOUT_DISTANCE_M = 0.01
+#: position in that standard init state (metres). LIBERO's placement regions are a few
+#: centimetres wide, and the 50 standard layouts of a task lie close together: 2.5 mm apart at the
+#: closest in LIBERO-Object task 0 (median nearest neighbour 5.8 mm), 9.2 mm in LIBERO-Spatial
+#: task 0. 2 mm is below both, so a layout within it is a copy of a standard one.
+MIN_LAYOUT_DISTANCE_M = 0.002
 #: Object categories grasped by the rim (hollow, wider than the 8 cm Panda gripper).
 RIM_GRASP_CATEGORIES = ("bowl", "ramekin")
 _RELATIONS = ("on", "in")
