@@ -392,10 +392,19 @@ class LiberoEnv:
         is the drawn MuJoCo state before the wait steps.
 
         LIBERO's samplers draw from numpy's global generator, so it is seeded with ``seed`` here
-        (and left in that stream): the same seed gives the same layout.
+        (and left in that stream): the same seed gives the same layout. The draw rebuilds the model
+        (robosuite's hard reset, LIBERO's default, ~2 s): fixtures are placed in the model, and the
+        objects placed on a fixture (a bowl on the cabinet or the stove) read its new pose; sampled
+        on the previous model, they land beside it.
         """
+        env = self._env.env
+        hard_reset = env.hard_reset
+        env.hard_reset, env.deterministic_reset = True, False  # a loaded model XML sets deterministic
         np.random.seed(int(seed))
-        self._raw_obs = self._env.reset()
+        try:
+            self._raw_obs = self._env.reset()
+        finally:
+            env.hard_reset = hard_reset
         sampled_state = self.get_state()
         for _ in range(self.cfg.num_wait_steps):
             self._env.step(NOOP_ACTION.astype(np.float64))
