@@ -10,7 +10,9 @@ object boxes from the simulator, and plans keyposes that fit the object:
   object is narrower along x than along y (the fingers close across the narrow side).
 
 The keyposes (grasp, lift, carry above the target, lower, release, retreat) go through
-:class:`pointact.envs.executor.LiberoExecutor`, which approaches the grasp from above. Goals with
+:class:`pointact.envs.executor.LiberoExecutor`, which approaches the grasp from above. A lowered
+object that stops on the target above the planned height (it slipped in the fingers) is released
+where the hand stopped. Goals with
 several ``On`` / ``In`` predicates compose one pick-and-place after the other, so the same expert
 also covers the LIBERO-Goal and LIBERO-10 tasks made only of these (:func:`pick_place_goals`
 refuses the others: opening a drawer, turning on a stove, ...).
@@ -279,7 +281,21 @@ def run_expert(env: LiberoEnv, goals: list[PickPlaceGoal], cfg: ExpertConfig | N
         for goal in goals:
             for key in plan_pick_place(env, goal, cfg):
                 executor.start(key, obs["state"])
-                while (cmd := executor.command(obs["state"])) is not None:
+                releasing = key.gripper_open and not executor.gripper_open
+                while True:
+                    try:
+                        cmd = executor.command(obs["state"])
+                    except ExecutorError as err:
+                        if not (releasing and err.kind == "unreachable"):
+                            raise
+                        # the carried object rests on the target short of the planned height
+                        # (it slipped in the fingers): release it where the hand stopped
+                        executor.start(KeyPose(obs["state"][:3].astype(np.float64), key.euler_xyz, True),
+                                       obs["state"])
+                        releasing = False
+                        continue
+                    if cmd is None:
+                        break
                     if act(cmd):
                         done = True
                         break
