@@ -6,17 +6,26 @@ load a checkpoint, set one torch thread, open simulators), ``__call__(job) -> re
 OpenGL context or torch thread state), or with ``processes == 1`` in this process, so the two
 cases run the same worker code. Results come back in job order (:meth:`WorkerPool.imap`, lazily,
 a bounded number in flight) or as they finish (:meth:`WorkerPool.as_completed`).
+
+Expert collection (Meta-World, LIBERO) keeps the first successful episodes of a seed stream per
+task (:func:`first_successes`), with seeds ``seed + task_index * SEED_STRIDE_PER_TASK + k``.
 """
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures import as_completed as futures_as_completed
 from typing import Any, Protocol
 
-__all__ = ["Worker", "WorkerPool"]
+__all__ = ["SEED_STRIDE_PER_TASK", "Worker", "WorkerPool", "first_successes"]
+
+logger = logging.getLogger(__name__)
+
+#: Seeds reserved per task in a collection: task ``i`` draws from ``seed + i * SEED_STRIDE_PER_TASK``.
+SEED_STRIDE_PER_TASK = 10_000
 
 
 class Worker(Protocol):
@@ -104,3 +113,34 @@ class WorkerPool:
         futures = {self._executor.submit(_run_job, job): job for job in jobs}
         for fut in futures_as_completed(futures):
             yield futures[fut], fut.result()
+
+
+def first_successes(task: Any, seeds: Iterator[int], n: int, pool: WorkerPool, bar: Any,
+                    attempts: dict[Any, dict[str, int]] | None = None) -> Iterator[Any]:
+    """The first ``n`` successful episodes of ``task`` over ``seeds``, in seed order.
+
+    The pool's worker is called with ``(task, seed)`` jobs and returns an episode with ``success``,
+    ``seed`` and ``length``; failed ones are dropped and logged. ``bar`` (a tqdm bar) counts the kept
+    episodes; ``attempts[task]`` is kept at ``{"tried": rolled out, "failed": dropped}``. Raises
+    ``RuntimeError`` when the seeds run out first.
+    """
+    kept, tried = 0, 0
+    attempts = {} if attempts is None else attempts
+    results = pool.imap((task, s) for s in seeds)
+    for ep in results:
+        tried += 1
+        attempts[task] = {"tried": tried, "failed": tried - kept - int(ep.success)}
+        if not ep.success:
+            logger.info("expert failed on %s seed %d (%d steps); dropped", task, ep.seed, ep.length)
+            bar.set_postfix(expert_failed=sum(a["failed"] for a in attempts.values()))
+            continue
+        kept += 1
+        bar.update(1)
+        yield ep
+        if kept == n:
+            results.close()
+            return
+    raise RuntimeError(
+        f"the scripted expert succeeded on only {kept} of {tried} seeds of {task!r}; "
+        f"lower episodes_per_task (asked {n}) or raise max_attempts_factor"
+    )

@@ -34,11 +34,9 @@ from pointact.envs.metaworld.env import (
     canonical_task_name,
 )
 from pointact.envs.metaworld.keyframes import metaworld_keyframe_poses, metaworld_keyframes
+from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, first_successes
 
 logger = logging.getLogger(__name__)
-
-#: Seed offset between consecutive tasks of one collection.
-SEED_STRIDE_PER_TASK = 10_000
 
 
 @dataclass
@@ -222,7 +220,6 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
     """
     from tqdm.auto import tqdm
 
-    from pointact.envs.pool import WorkerPool
 
     env_cfg = {k: v for k, v in to_dict(cfg.env).items() if k != "task"}
     n = cfg.episodes_per_task
@@ -230,33 +227,9 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
     try:
         with WorkerPool(ExpertWorker(env_cfg, cfg.post_success_steps), cfg.workers) as pool:
             for ti, task in enumerate(cfg.tasks):
-                yield from _task_episodes(task, cfg.task_seeds(ti), n, pool, bar, attempts)
+                yield from first_successes(task, cfg.task_seeds(ti), n, pool, bar, attempts)
     finally:
         bar.close()
-
-
-def _task_episodes(task: str, seeds: Iterator[int], n: int, pool: Any, bar: Any,
-                   attempts: dict[str, dict[str, int]] | None = None) -> Iterator[ExpertEpisode]:
-    kept, tried = 0, 0
-    attempts = {} if attempts is None else attempts
-    results = pool.imap((task, s) for s in seeds)
-    for ep in results:
-        tried += 1
-        attempts[task] = {"tried": tried, "failed": tried - kept - int(ep.success)}
-        if not ep.success:
-            logger.info("expert failed on %s seed %d (%d steps); dropped", task, ep.seed, ep.length)
-            bar.set_postfix(expert_failed=sum(a["failed"] for a in attempts.values()))
-            continue
-        kept += 1
-        bar.update(1)
-        yield ep
-        if kept == n:
-            results.close()
-            return
-    raise RuntimeError(
-        f"the scripted expert succeeded on only {kept} of {tried} seeds of {task!r}; "
-        f"lower episodes_per_task (asked {n}) or raise max_attempts_factor"
-    )
 
 
 # --------------------------------------------------------------------------- the store
