@@ -265,7 +265,8 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from pointact.data.config import DataConfig
-    from pointact.data.processor import Preprocessor, build_processor, load_checkpoint_policy, write_processor
+    from pointact.data.inference import InferencePolicy
+    from pointact.data.processor import Preprocessor, build_processor, write_processor
     from pointact.geometry import PointCloudConfig
     from pointact.policy import PointACTConfig, make_policy
     from pointact.vlm.config import VLMConfig
@@ -347,7 +348,7 @@ def run(args: argparse.Namespace) -> dict:
     del policy, optimizer, one, loss
     gc.collect()
     with Step(steps, "checkpoint_load"):
-        loaded = load_checkpoint_policy(ckpt)
+        loaded = InferencePolicy.from_checkpoint(ckpt)
     del loaded
     gc.collect()
     with Step(steps, "serve_one_request"):

@@ -226,9 +226,9 @@ def test_ur5_keyposes_fine_tune_from_an_rlbench_checkpoint(tmp_path):
     _assert_expert_kept(report, source, Path(result.last_checkpoint), set())  # same state, action, head: all kept
     assert all(k.startswith(("state_normalizer.", "action_normalizer.", "feat_normalizer."))
                for k in report["reinitialised"])
-    from pointact.data.processor import load_checkpoint_policy
+    from pointact.data.inference import InferencePolicy
 
-    model = load_checkpoint_policy(result.last_checkpoint)
+    model = InferencePolicy.from_checkpoint(result.last_checkpoint)
     frame = EpisodeStore(ur5).get_frame(0)
     pose = model.predict([frame])
     assert pose.shape == (1, 1, 7) and np.isfinite(pose).all()
