@@ -192,7 +192,9 @@ def test_so100_fine_tunes_from_a_libero_checkpoint_on_an_imported_lerobot_datase
 
     src = write_so100_lerobot(tmp_path / "so100_lerobot")
     store = tmp_path / "so100.zarr"
-    out = import_lerobot(src, store, intrinsics={"front": K}, extrinsics={"front": T_WORLD_CAM})
+    # the depth image carries no LeRobot depth flag (a plain image feature): named, as --depth-key does
+    out = import_lerobot(src, store, intrinsics={"front": K}, extrinsics={"front": T_WORLD_CAM},
+                         depth_keys={"front": "observation.images.front_depth"})
     assert out["cameras"] == ["front"] and out["depth_cameras"] == ["front"]
     meta = EpisodeStore(store).metadata
     assert (meta.state_dim, meta.action_dim, meta.env) == (6, 6, "so100")
