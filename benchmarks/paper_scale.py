@@ -32,7 +32,6 @@ import gc
 import json
 import math
 import os
-import platform
 import shutil
 import sys
 import time
@@ -356,14 +355,12 @@ def run(args: argparse.Namespace) -> dict:
     return results
 
 
+
+
 def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
+    from pointact.cpu import cpu_model  # imports torch: kept out of the module's import
+
+    return cpu_model()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -263,14 +263,12 @@ def _run_compare(args: argparse.Namespace, omp_env: dict) -> dict:
     return row
 
 
+
+
 def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
+    from pointact.cpu import cpu_model  # imports torch: kept out of the module's import
+
+    return cpu_model()
 
 
 def main() -> int:
