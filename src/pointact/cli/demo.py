@@ -11,8 +11,8 @@ settings match; ``--force`` redoes everything.
 from __future__ import annotations
 
 import argparse
-import sys
 
+from pointact.cli.errors import report_error
 from pointact.eval.demo import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_MAX_STEPS, HEADS
 
 
@@ -57,9 +57,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = run_demo(cfg)
     except ValueError as exc:  # a bad --set / experiment: the message says how to fix it
-        if getattr(args, "verbose", False):
-            raise
-        print(f"pointact demo: {exc}\n(run `pointact -v demo ...` for the traceback)", file=sys.stderr)  # noqa: T201
-        return 2
+        return report_error("demo", exc, args, code=2, hint=True)
     print(format_demo_report(result, cfg.eval_episodes))  # noqa: T201 - CLI output
     return 0

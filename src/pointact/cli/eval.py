@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 from pathlib import Path
+
+from pointact.cli.errors import report_error
 
 logger = logging.getLogger(__name__)
 
@@ -87,10 +88,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         return _evaluate(args)
     except (OSError, ValueError) as err:
-        if getattr(args, "verbose", False):
-            raise
-        print(f"pointact eval: {err}", file=sys.stderr)  # noqa: T201 - CLI error line
-        return 1
+        return report_error("eval", err, args)
 
 
 def _evaluate(args: argparse.Namespace) -> int:

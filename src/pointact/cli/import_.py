@@ -13,8 +13,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 from pathlib import Path
+
+from pointact.cli.errors import report_error
 
 logger = logging.getLogger(__name__)
 
@@ -105,10 +106,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         return _import(args)
     except (OSError, ValueError) as err:
-        if getattr(args, "verbose", False):
-            raise
-        print(f"pointact import {args.source}: {err}", file=sys.stderr)  # noqa: T201 - CLI error line
-        return 1
+        return report_error(f"import {args.source}", err, args)
 
 
 def _import(args: argparse.Namespace) -> int:

@@ -22,6 +22,8 @@ import argparse
 import logging
 import sys
 
+from pointact.cli.errors import report_error
+
 log = logging.getLogger(__name__)
 
 _FLAGS = ("--list", "--resume", "--print-config", "--no-progress")
@@ -89,10 +91,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = train(cfg, resume=args.resume, resume_from=args.resume_from, progress=not args.no_progress)
     except ValueError as exc:  # bad config / data / checkpoint: the message says how to fix it
-        if getattr(args, "verbose", False):
-            raise
-        print(f"pointact train: {exc}\n(run `pointact -v train ...` for the traceback)", file=sys.stderr)  # noqa: T201
-        return 2
+        return report_error("train", exc, args, code=2, hint=True)
     state = PartialState()
     if state.is_main_process:
         log.info("%s: %d steps, last checkpoint %s", "stopped by a signal" if result.stopped_early else "done",
