@@ -7,6 +7,11 @@ the registry (``pointact.envs.base.register_env``): the built-in ``metaworld``, 
 ``rlbench``, or a plugin's (``--env package.module:name`` imports the module first); the options
 override its registered protocol. Output goes to ``outputs/eval/<run>_<env>`` unless ``--out`` says
 otherwise.
+
+``--shard I/N`` runs shard ``I`` of ``N`` of the work list into ``OUT/shard-I-of-N/``
+(``--shard auto``: ``I/N`` of the SLURM array task or the ``torchrun`` rank, also taken without
+``--shard`` when those are set); ``pointact eval --merge OUT`` merges the shards into
+``OUT/results.json`` and the chart (:mod:`pointact.eval.shard`).
 """
 
 from __future__ import annotations
@@ -31,7 +36,8 @@ def default_out_dir(checkpoint: str | Path, env: str) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("checkpoint", help="checkpoint directory (config.json + model.safetensors)")
+    parser.add_argument("checkpoint", nargs="?", default=None,
+                        help="checkpoint directory (config.json + model.safetensors); not with --merge")
     parser.add_argument("--env", default="metaworld",
                         help="metaworld (default), libero, rlbench, or a registered environment (NAME or MODULE:NAME)")
     parser.add_argument("--tasks", type=_csv, default=None,
@@ -59,6 +65,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--extrinsic-error", type=float, nargs=2, default=None, metavar=("CM", "DEG"),
                         help="metaworld: every camera's pose off by CM centimetres and DEG degrees (random "
                              "direction per episode)")
+    parser.add_argument("--shard", default=None, metavar="I/N",
+                        help="run shard I of N (0-based) of the tasks x episodes into OUT/shard-I-of-N; 'auto': I/N of "
+                             "the SLURM array task (SLURM_ARRAY_TASK_ID / _COUNT) or torchrun (RANK / WORLD_SIZE), "
+                             "which are also used when --shard is not given; 0/1 = the whole work list")
+    parser.add_argument("--merge", default=None, metavar="OUT",
+                        help="merge the finished shards in OUT/shard-*-of-N into OUT/results.json and the chart "
+                             "(no CHECKPOINT)")
 
 
 def _noisy_env(args: argparse.Namespace):
@@ -85,19 +98,61 @@ def _protocol(args: argparse.Namespace, base):
 def run(args: argparse.Namespace) -> int:
     """Exit 1 with one line on stderr when the evaluation cannot go on (a checkpoint that does not
     load, a policy that returns NaN actions); ``pointact -v eval ...`` shows the traceback."""
+    if args.merge is not None:
+        if args.checkpoint is not None:
+            logger.error("pointact eval --merge OUT takes no CHECKPOINT (the shards name theirs); got %s",
+                         args.checkpoint)
+            return 2
+        try:
+            return _merge(args)
+        except ValueError as err:
+            return report_error("eval --merge", err, args, code=2)
+    if args.checkpoint is None:
+        logger.error("pointact eval: give the checkpoint directory to evaluate (pointact eval CHECKPOINT ...), or "
+                     "--merge OUT to merge the shards of a sharded evaluation")
+        return 2
     try:
         return _evaluate(args)
     except (OSError, ValueError) as err:
         return report_error("eval", err, args)
 
 
+def _print_results(results: dict) -> None:
+    from pointact.eval.results import format_results_table
+
+    if results.get("tasks") and results.get("control") == "keyframe":
+        from pointact.eval.keyframe import format_keyframe_table
+
+        print(format_keyframe_table(results))  # noqa: T201 - CLI output
+    elif results.get("tasks"):
+        print(format_results_table(results))  # noqa: T201 - CLI output
+
+
+def _merge(args: argparse.Namespace) -> int:
+    from pointact.eval.shard import merge_shards
+
+    results = merge_shards(args.merge)
+    _print_results(results)
+    out = Path(args.merge)
+    print(f"merged {results['shards']['count']} shards\nresults: {out / 'results.json'}\n"  # noqa: T201 - CLI output
+          f"chart:   {results.get('chart')}")
+    return 0
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from pointact.envs.base import get_env_spec
     from pointact.eval import evaluate
-    from pointact.eval.results import format_results_table
     from pointact.eval.rollout import NonFiniteActionError
+    from pointact.eval.shard import resolve_shard
 
     out = Path(args.out) if args.out else default_out_dir(args.checkpoint, args.env)
+    try:
+        shard = resolve_shard(args.shard)
+    except ValueError as err:
+        logger.error("%s", err)
+        return 2
+    if shard is not None and shard.count == 1:
+        shard = None
     try:
         spec = get_env_spec(args.env)
     except ValueError as err:  # names the registered environments and how to add one
@@ -112,17 +167,18 @@ def _evaluate(args: argparse.Namespace) -> int:
         options["env_config"] = _noisy_env(args)
     try:
         results = evaluate(args.checkpoint, spec, args.tasks, _protocol(args, spec.protocol), out_dir=out,
-                           device=args.device, progress=not args.no_progress, workers=args.workers, **options)
+                           device=args.device, progress=not args.no_progress, workers=args.workers, shard=shard,
+                           **options)
     except NonFiniteActionError:
         raise  # a failure of the run, not of the arguments: run() reports it with exit 1
     except ValueError as err:
         logger.error("%s", err)
         return 2
-    if results.get("tasks") and results.get("control") == "keyframe":
-        from pointact.eval.keyframe import format_keyframe_table
-
-        print(format_keyframe_table(results))  # noqa: T201 - CLI output
-    elif results.get("tasks"):
-        print(format_results_table(results))  # noqa: T201 - CLI output
+    _print_results(results)
+    if shard is not None:
+        print(f"shard {shard}: {len(results['episodes'])} of {results['shard']['episodes']} episodes\n"  # noqa: T201
+              f"results: {out / shard.dirname / 'results.json'}\n"
+              f"merge:   pointact eval --merge {out}   (once all {shard.count} shards finished)")
+        return 0
     print(f"results: {out / 'results.json'}\nchart:   {results.get('chart')}")  # noqa: T201 - CLI output
     return 0

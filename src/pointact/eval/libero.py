@@ -45,6 +45,7 @@ from pointact.envs.libero.env import (
 )
 from pointact.eval.results import EpisodeLog, build_results, format_results_table, write_results
 from pointact.eval.rollout import rollout
+from pointact.eval.shard import Shard, shard_block
 
 logger = logging.getLogger(__name__)
 
@@ -142,6 +143,11 @@ def libero_actor(model: Any, replan_steps: int) -> Any:
     return checkpoint_control(model, n_action_steps=replan_steps, max_keyframes=LIBERO_MAX_KEYFRAMES).make_actor(model)
 
 
+def _task_label(task_id: int, name: str) -> str:
+    """A LIBERO episode record's ``task``: ``"03 pick_up_the_black_bowl_..."``."""
+    return f"{task_id:02d} {name}"
+
+
 def run_libero_episodes(actor: Any, cfg: LiberoEvalConfig, plan: Sequence[tuple[int, int]],
                         on_result: Callable[[dict[str, Any]], None] | None = None,
                         progress: bool = True, env_cache: dict[str, Any] | None = None) -> list[dict[str, Any]]:
@@ -163,7 +169,7 @@ def run_libero_episodes(actor: Any, cfg: LiberoEvalConfig, plan: Sequence[tuple[
                     env.close()
                 env = LiberoEnv(cfg.env_config(task_id))
             start = time.perf_counter()
-            (rec,) = rollout([env], [ep], actor, task=f"{task_id:02d} {env.task_name}", max_steps=env.cfg.episode_steps,
+            (rec,) = rollout([env], [ep], actor, task=_task_label(task_id, env.task_name), max_steps=env.cfg.episode_steps,
                              record_video=int(ep < cfg.videos_per_task))
             record = {**rec.to_dict(), "suite": env.cfg.suite, "task_id": task_id, "init_state_id": int(ep),
                       "wall_s": round(time.perf_counter() - start, 3)}
@@ -263,14 +269,17 @@ def resolve_tasks(suite: str | None, tasks: Sequence[int | str] | None) -> tuple
 
 def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | str] | None, protocol: EvalProtocol,
                *, out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
-               suite: str | None = None, smoke: bool = False, **overrides: Any) -> dict[str, Any]:
+               suite: str | None = None, smoke: bool = False, shard: Shard | None = None,
+               **overrides: Any) -> dict[str, Any]:
     """Evaluate a checkpoint directory (or an actor, in this process) on a LIBERO suite; see the module doc.
 
     ``tasks``: see :func:`resolve_tasks` (e.g. ``["spatial"]``, ``["goal:3"]``, ``[0, 1]``).
     ``protocol.first_seed`` and ``parallel_envs`` are not used: LIBERO's init states are fixed and
     each process runs one simulator. ``overrides``: other :class:`LiberoEvalConfig` fields
     (``smoke_tasks``, ``smoke_episodes``, ``cameras``, ``image_size``, ``num_wait_steps``).
-    Returns the summary also written to ``<out_dir>/results.json`` (default ``runs/eval_libero``).
+    ``shard``: only its part of the episode plan (every ``N``-th ``(task, init state)`` pair,
+    :mod:`pointact.eval.shard`), resumable like the whole plan. Returns the summary also written to
+    ``<out_dir>/results.json`` (default ``runs/eval_libero``).
     """
     from pointact.envs.libero.env import list_tasks
 
@@ -290,7 +299,14 @@ def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | st
     log = EpisodeLog(out / EPISODES_FILE)
     records = [r for r in log.load() if r.get("suite") == cfg.suite and "seed" in r]
     done = {(r["task_id"], r["init_state_id"]) for r in records}
-    full_plan = cfg.episode_plan(len(list_tasks(cfg.suite)))
+    suite_tasks = list_tasks(cfg.suite)
+    full_plan = cfg.episode_plan(len(suite_tasks))
+    extra: dict[str, Any] = {}
+    title = f"LIBERO {cfg.suite} success rate (95% Wilson CI)"
+    if shard is not None:
+        extra["shard"] = shard_block(shard, [[(_task_label(t, suite_tasks[t].name), e)] for t, e in full_plan],
+                                     checkpoint, chart_title=title)
+        full_plan = shard.select(full_plan)
     plan = [job for job in full_plan if job not in done]
     logger.info("libero %s: %d episodes to run, %d already in %s", cfg.suite, len(plan), len(done), log.path)
 
@@ -327,8 +343,7 @@ def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | st
         env={"benchmark": "libero", "suite": cfg.suite, "cameras": list(cfg.cameras), "image_size": cfg.image_size},
         suite=cfg.suite, checkpoint=str(checkpoint) if checkpoint is not None else None,
         mean_wall_s_per_episode=float(np.mean([r["wall_s"] for r in kept])) if kept else 0.0,
-        wall_s=time.perf_counter() - t0)
+        wall_s=time.perf_counter() - t0, **extra)
     if results["tasks"]:
         results["table"] = format_results_table(results)
-    return write_results(results, out, chart=bool(results["tasks"]),
-                         chart_title=f"LIBERO {cfg.suite} success rate (95% Wilson CI)")
+    return write_results(results, out, chart=bool(results["tasks"]), chart_title=title)

@@ -32,7 +32,8 @@ from pointact.envs.metaworld import (
     all_task_names,
     canonical_task_name,
 )
-from pointact.eval.rollout import evaluate_episodes
+from pointact.eval.rollout import Wave, evaluate_episodes, waves_by_task, work_waves
+from pointact.eval.shard import Shard, shard_block
 
 logger = logging.getLogger(__name__)
 
@@ -73,7 +74,7 @@ class ExpertActor:
 def run_metaworld(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[str] | None, protocol: EvalProtocol, *,
                   env_config: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None,
                   device: str = "cpu", progress: bool = True, workers: int = 1, max_keyframes: int = 12,
-                  label: str = "policy",
+                  label: str = "policy", shard: Shard | None = None,
                   **extra: Any) -> dict[str, Any]:
     """Evaluate a checkpoint directory, or an actor (:class:`pointact.eval.rollout.Actor`, e.g.
     :class:`ExpertActor`, in this process under ``label``), on Meta-World ``tasks`` (``["all"]``: the 50).
@@ -88,6 +89,8 @@ def run_metaworld(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[str] 
     task's first seed there (``torch.manual_seed``), so they do not depend on which worker ran the
     task. A classification-head checkpoint runs with keyframe control (``max_keyframes``
     predictions per episode at most; its results get :func:`pointact.eval.keyframe.add_keyframe_stats`).
+    ``shard``: only its waves of the work list (:func:`pointact.eval.rollout.work_waves`, each with
+    the seeds of the unsharded run), its results with the ``shard`` block of :mod:`pointact.eval.shard`.
     """
     tasks = list(tasks or spec.tasks)
     if tasks == ["all"]:
@@ -96,7 +99,7 @@ def run_metaworld(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[str] 
         if workers != 1:
             raise ValueError("an actor runs in this process (workers=1); pass a checkpoint directory to use workers")
         return _run_actor(policy, tasks, protocol, env=env_config, out_dir=out_dir, progress=progress, label=label,
-                          **extra)
+                          shard=shard, **extra)
     from pointact.data.inference import InferencePolicy
     from pointact.eval.control import checkpoint_control
 
@@ -106,7 +109,7 @@ def run_metaworld(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[str] 
     env_cfg = env_config or load_env_config(path)
     model.processor.check_render(env_cfg.cameras, env_cfg.image_size, "the evaluation env (metaworld_env.json)")
     results = _run_checkpoint(path, control.make_actor, tasks, protocol, env=env_cfg, workers=workers, model=model,
-                              out_dir=out_dir, device=device, progress=progress, label=control.label,
+                              out_dir=out_dir, device=device, progress=progress, label=control.label, shard=shard,
                               **control.results, **extra)
     if control.kind == "keyframe":
         from pointact.eval.keyframe import finish_keyframe_results
@@ -142,13 +145,29 @@ class _EnvOfTask:
         return MetaWorldEnv(replace(self.env_cfg, task=task))
 
 
+def _shard_waves(tasks: Sequence[str], protocol: EvalProtocol, shard: Shard | None, checkpoint: str | Path | None,
+                 extra: dict[str, Any]) -> list[Wave]:
+    """The waves to run: the work list's, or ``shard``'s part of it (its ``shard`` block put into ``extra``)."""
+    work = work_waves(tasks, protocol)
+    if shard is None:
+        return work
+    extra["shard"] = shard_block(shard, [w.keys() for w in work], checkpoint, chart_title=CHART_TITLE)
+    return shard.select(work)
+
+
 def _run_actor(actor: Any, tasks: Sequence[str], protocol: EvalProtocol, *, env: MetaWorldEnvConfig | None = None,
                out_dir: str | Path | None = None, progress: bool = True, label: str = "policy",
-               n_action_steps: int | None = None, **extra: Any) -> dict[str, Any]:
-    """``actor`` on ``tasks`` in this process; the results, also written to ``out_dir`` when given."""
+               n_action_steps: int | None = None, shard: Shard | None = None, checkpoint: str | None = None,
+               **extra: Any) -> dict[str, Any]:
+    """``actor`` on ``tasks`` (``shard``: its part) in this process; the results, also written to
+    ``out_dir`` when given."""
     tasks, protocol, env_cfg, block = _run_setup(tasks, protocol, env)
+    waves = _shard_waves(tasks, protocol, shard, checkpoint, extra)
+    if checkpoint is not None:
+        extra["checkpoint"] = checkpoint
     return evaluate_episodes(_EnvOfTask(env_cfg), tasks, actor, protocol, env=block, out_dir=out_dir, label=label,
-                             progress=progress, n_action_steps=n_action_steps, chart_title=CHART_TITLE, **extra)
+                             progress=progress, n_action_steps=n_action_steps, chart_title=CHART_TITLE, waves=waves,
+                             **extra)
 
 
 def load_env_config(checkpoint: str | Path, default: MetaWorldEnvConfig | None = None) -> MetaWorldEnvConfig:
@@ -184,7 +203,7 @@ def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
 # ------------------------------------------------------------------------------ worker processes
 @dataclass
 class _TaskWorker:
-    """Runs whole tasks ``(task, task_index, protocol, record_videos)`` with the actor
+    """Runs a task's waves ``(task, task_index, protocol, record_videos, waves)`` with the actor
     ``make_actor(checkpoint)`` (a :class:`pointact.envs.pool.WorkerPool` worker: one torch thread;
     the checkpoint is loaded with ``InferencePolicy.from_checkpoint`` in the worker process)."""
 
@@ -202,15 +221,15 @@ class _TaskWorker:
         torch.set_num_threads(1)  # one core per worker; also the demo's in-process evaluation thread count
         self.actor = self.make_actor(InferencePolicy.from_checkpoint(self.checkpoint, device=self.device))
 
-    def __call__(self, job: tuple[str, int, EvalProtocol, bool]) -> list[Any]:
+    def __call__(self, job: tuple[str, int, EvalProtocol, bool, list[Wave]]) -> list[Any]:
         import torch
 
         from pointact.eval.rollout import run_task_episodes
 
-        task, task_index, protocol, record_videos = job
-        torch.manual_seed(protocol.task_seeds(task_index)[0])
+        task, task_index, protocol, record_videos, waves = job
+        torch.manual_seed(waves[0].seeds[0])
         return run_task_episodes(_EnvOfTask(self.env_cfg), task, task_index, self.actor, protocol,
-                                 record_videos=record_videos)
+                                 record_videos=record_videos, waves=waves)
 
     def close(self) -> None:
         self.actor = None
@@ -218,11 +237,12 @@ class _TaskWorker:
 
 def _run_checkpoint(checkpoint: Path, make_actor: Callable[[Any], Any], tasks: Sequence[str], protocol: EvalProtocol,
                     *, env: MetaWorldEnvConfig, workers: int, model: Any, out_dir: str | Path | None, device: str,
-                    progress: bool, label: str, **extra: Any) -> dict[str, Any]:
-    """The actor ``make_actor(model)`` of a loaded checkpoint on ``tasks``, in this process or with the
-    tasks spread over ``workers`` processes (:class:`pointact.envs.pool.WorkerPool`, task ``i`` of
-    ``tasks`` with the seeds of index ``i``, its waves as in one process). ``extra`` goes into the
-    results; both record ``checkpoint``, workers also ``workers``."""
+                    progress: bool, label: str, shard: Shard | None = None, **extra: Any) -> dict[str, Any]:
+    """The actor ``make_actor(model)`` of a loaded checkpoint on ``tasks`` (``shard``: its waves), in
+    this process or with the tasks spread over ``workers`` processes
+    (:class:`pointact.envs.pool.WorkerPool`, task ``i`` of ``tasks`` with the seeds of index ``i``,
+    its waves as in one process). ``extra`` goes into the results; both record ``checkpoint``,
+    workers also ``workers``."""
     import time
 
     from tqdm.auto import tqdm
@@ -233,20 +253,22 @@ def _run_checkpoint(checkpoint: Path, make_actor: Callable[[Any], Any], tasks: S
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     tasks, protocol, env_cfg, block = _run_setup(tasks, protocol, env)
-    if workers == 1 or len(tasks) == 1:
+    groups = waves_by_task(work_waves(tasks, protocol) if shard is None else shard.select(work_waves(tasks, protocol)))
+    if workers == 1 or len(groups) <= 1:
         return _run_actor(make_actor(model), tasks, protocol, env=env_cfg, out_dir=out_dir, progress=progress,
-                          label=label, checkpoint=str(checkpoint), **extra)
+                          label=label, checkpoint=str(checkpoint), shard=shard, **extra)
+    _shard_waves(tasks, protocol, shard, checkpoint, extra)
     t0 = time.perf_counter()
     by_task: dict[str, list[Any]] = {}
-    jobs = [(task, ti, protocol, out_dir is not None) for ti, task in enumerate(tasks)]
+    jobs = [(task, ti, protocol, out_dir is not None, waves) for (task, ti), waves in groups.items()]
     worker = _TaskWorker(str(checkpoint), device, make_actor, env_cfg)
-    with WorkerPool(worker, min(workers, len(tasks))) as pool, \
-            tqdm(total=protocol.episodes_per_task * len(tasks), desc=f"eval {label}", unit="ep",
+    with WorkerPool(worker, min(workers, len(jobs))) as pool, \
+            tqdm(total=sum(len(w.seeds) for ws in groups.values() for w in ws), desc=f"eval {label}", unit="ep",
                  disable=not progress) as bar:
         for (task, *_), records in pool.as_completed(jobs):
             by_task[task] = records
             log_task_result(task, records)
             bar.update(len(records))
-    by_task = {task: by_task[task] for task in tasks}  # the given order, whatever finished first
+    by_task = {task: by_task[task] for task, _ in groups}  # the given order, whatever finished first
     return summarize_episodes(by_task, protocol, env=block, out_dir=out_dir, label=label, chart_title=CHART_TITLE,
                               wall_s=time.perf_counter() - t0, checkpoint=str(checkpoint), workers=workers, **extra)

@@ -50,6 +50,7 @@ from pointact.envs.rlbench.importer import HYBRIDVLA_TASKS
 from pointact.eval.keyframe import KeyframeActor, KeyposeFn, policy_keypose_fn
 from pointact.eval.results import EpisodeLog, build_results, write_results
 from pointact.eval.rollout import rollout
+from pointact.eval.shard import Shard, shard_block
 
 logger = logging.getLogger(__name__)
 
@@ -195,14 +196,15 @@ class PlannerKeyframeActor(KeyframeActor):
 
 def run_rlbench(policy: str | Path, spec: EnvSpec, tasks: Sequence[str] | None, protocol: EvalProtocol, *,
                 out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
-                **overrides: Any) -> dict[str, Any]:
+                shard: Shard | None = None, **overrides: Any) -> dict[str, Any]:
     """Evaluate a keyframe checkpoint directory on RLBench (see the module docstring); returns the summary.
 
     Episode ``k`` is seeded with ``protocol.first_seed + k`` (the held-out range from
     :data:`RLBENCH_EVAL_SEED_BASE` by default). ``overrides``: other :class:`RLBenchEvalConfig` fields
     (``seeds``, ``train_store``, ``cameras``, ``image_size``, ``headless``); results go to ``out_dir``
     (default ``runs/eval_rlbench``). The split is checked (:func:`check_eval_split`) before
-    CoppeliaSim starts.
+    CoppeliaSim starts. ``shard``: only its part of the (task, episode) list, every ``N``-th
+    (:mod:`pointact.eval.shard`).
     """
     if not isinstance(policy, (str, Path)):
         raise ValueError("RLBench evaluates a checkpoint directory (its keyposes go to the planner), got "
@@ -220,6 +222,12 @@ def run_rlbench(policy: str | Path, spec: EnvSpec, tasks: Sequence[str] | None, 
     else:
         logger.warning("no training store found for %s (no data.root in its train_config.json): the evaluation "
                        "seeds are not checked against the training demos; pass train_store=...", checkpoint)
+    seeds = cfg.episode_seeds()
+    work = [(name, k) for name in cfg.tasks for k in range(cfg.episodes_per_task)]
+    extra: dict[str, Any] = {}
+    if shard is not None:
+        extra["shard"] = shard_block(shard, [[(name, seeds[k])] for name, k in work], checkpoint)
+        work = shard.select(work)
     api = require_rlbench()
     from tqdm import tqdm
 
@@ -229,7 +237,6 @@ def run_rlbench(policy: str | Path, spec: EnvSpec, tasks: Sequence[str] | None, 
     model.processor.check_render(cfg.cameras, cfg.image_size, "the evaluation env")
     out = Path(cfg.out_dir)
     log = EpisodeLog(out / EPISODES_FILE)
-    seeds = cfg.episode_seeds()
     # resume: episodes already run with the seeds of this split (another split's records are not reused)
     records = [r for r in log.load() if "seed" in r and 0 <= r.get("episode", -1) < len(seeds)
                and r["seed"] == seeds[r["episode"]]]
@@ -237,7 +244,7 @@ def run_rlbench(policy: str | Path, spec: EnvSpec, tasks: Sequence[str] | None, 
     env = launch_rlbench(api, cfg.cameras, cfg.image_size, cfg.headless)
     try:
         for name in cfg.tasks:
-            todo = [k for k in range(cfg.episodes_per_task) if (name, k) not in done]
+            todo = [k for task, k in work if task == name and (name, k) not in done]
             if not todo:
                 continue
             task_env = RLBenchTaskEnv(env.get_task(api["task_file_to_task_class"](name)), cfg.cameras)
@@ -251,7 +258,7 @@ def run_rlbench(policy: str | Path, spec: EnvSpec, tasks: Sequence[str] | None, 
                 records.append(record)
     finally:
         env.shutdown()
-    wanted = {(t, k) for t in cfg.tasks for k in range(cfg.episodes_per_task)}
+    wanted = set(work)
     kept = sorted((r for r in records if (r["task"], r["episode"]) in wanted),
                   key=lambda r: (cfg.tasks.index(r["task"]), r["episode"]))
     protocol = EvalProtocol(episodes_per_task=cfg.episodes_per_task, max_steps=cfg.max_keyframes, parallel_envs=1,
@@ -259,6 +266,6 @@ def run_rlbench(policy: str | Path, spec: EnvSpec, tasks: Sequence[str] | None, 
     results = build_results(kept, label="policy", protocol={**protocol.to_dict(), "max_keyframes": cfg.max_keyframes,
                                                     "seeds": seeds},
                             env={"benchmark": "rlbench", "cameras": list(cfg.cameras), "image_size": cfg.image_size},
-                            checkpoint=str(checkpoint))
+                            checkpoint=str(checkpoint), **extra)
     return write_results(results, out, chart=False)
 

@@ -34,8 +34,9 @@ An **actor** decides every low-level action of every environment:
 
 :func:`rollout` runs one wave (one episode per env, in lockstep) and returns an
 :class:`EpisodeRecord` per env: success (the goal held at some step), length (steps executed)
-and the actor's ``episode_info``. :func:`run_episodes` runs the waves of an
-:class:`~pointact.envs.base.EvalProtocol` over tasks; :mod:`pointact.eval.results` writes them.
+and the actor's ``episode_info``. :func:`run_episodes` runs the waves (:class:`Wave`, the work
+list :func:`work_waves`) of an :class:`~pointact.envs.base.EvalProtocol` over tasks, all of them or
+a shard's part (:mod:`pointact.eval.shard`); :mod:`pointact.eval.results` writes them.
 """
 
 from __future__ import annotations
@@ -59,10 +60,13 @@ __all__ = [
     "EpisodeRecord",
     "NonFiniteActionError",
     "StepObservations",
+    "Wave",
     "rollout",
     "run_episodes",
     "run_task_episodes",
     "summarize_episodes",
+    "task_waves",
+    "work_waves",
 ]
 
 
@@ -241,20 +245,51 @@ def rollout(envs: Sequence[Env], seeds: Sequence[int], actor: Actor, *, task: st
     return records
 
 
+@dataclass(frozen=True)
+class Wave:
+    """Episodes of one task run in lockstep (one batched inference per replanning step): the unit
+    of work of the shared loop, which a shard (:mod:`pointact.eval.shard`) takes whole.
+
+    ``task_index``: the task's place in the evaluated list (its seeds' block); ``start``: the
+    task's episode index of the wave's first episode (the first ``videos_per_task`` are recorded).
+    """
+
+    task: str
+    task_index: int
+    start: int
+    seeds: tuple[int, ...]
+
+    def keys(self) -> list[tuple[str, int]]:
+        """The ``(task, seed)`` of the wave's episodes (their records' ``task`` and ``seed``)."""
+        return [(self.task, int(s)) for s in self.seeds]
+
+
+def task_waves(task: str, task_index: int, protocol: EvalProtocol) -> list[Wave]:
+    """Task ``task``'s episodes (seeds ``protocol.task_seeds(task_index)``) in waves of ``parallel_envs``."""
+    seeds = protocol.task_seeds(task_index)
+    return [Wave(task, task_index, start, tuple(seeds[start : start + protocol.parallel_envs]))
+            for start in range(0, len(seeds), protocol.parallel_envs)]
+
+
+def work_waves(tasks: Sequence[str], protocol: EvalProtocol) -> list[Wave]:
+    """The work list of ``tasks`` under ``protocol``: every task's :func:`task_waves`, task-major."""
+    return [w for ti, task in enumerate(tasks) for w in task_waves(task, ti, protocol)]
+
+
 def run_task_episodes(make_env: Callable[[str], Env], task: str, task_index: int, actor: Actor,
                       protocol: EvalProtocol, *, record_videos: bool = True,
-                      on_wave: Callable[[list[EpisodeRecord]], None] | None = None) -> list[EpisodeRecord]:
+                      on_wave: Callable[[list[EpisodeRecord]], None] | None = None,
+                      waves: Sequence[Wave] | None = None) -> list[EpisodeRecord]:
     """Task ``task``'s episodes (seeds ``protocol.task_seeds(task_index)``) in waves of
-    ``parallel_envs`` fresh envs; ``on_wave`` gets the records so far after each wave."""
-    seeds = protocol.task_seeds(task_index)
+    ``parallel_envs`` fresh envs; ``on_wave`` gets the records so far after each wave.
+    ``waves``: only these of the task's :func:`task_waves` (a shard's part)."""
     records: list[EpisodeRecord] = []
-    for start in range(0, len(seeds), protocol.parallel_envs):
-        wave = seeds[start : start + protocol.parallel_envs]
-        record = max(0, protocol.videos_per_task - start) if record_videos else 0
+    for wave in task_waves(task, task_index, protocol) if waves is None else waves:
+        record = max(0, protocol.videos_per_task - wave.start) if record_videos else 0
         envs: list[Env] = []
         try:
-            envs = [make_env(task) for _ in wave]
-            records += rollout(envs, wave, actor, task=task, max_steps=protocol.max_steps, record_video=record)
+            envs = [make_env(task) for _ in wave.seeds]
+            records += rollout(envs, wave.seeds, actor, task=task, max_steps=protocol.max_steps, record_video=record)
         finally:
             for env in envs:
                 env.close()
@@ -263,28 +298,39 @@ def run_task_episodes(make_env: Callable[[str], Env], task: str, task_index: int
     return records
 
 
+def waves_by_task(waves: Sequence[Wave]) -> dict[tuple[str, int], list[Wave]]:
+    """``waves`` grouped by ``(task, task_index)``, in the order of each task's first wave."""
+    out: dict[tuple[str, int], list[Wave]] = {}
+    for w in waves:
+        out.setdefault((w.task, w.task_index), []).append(w)
+    return out
+
+
 def run_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], actor: Actor, protocol: EvalProtocol, *,
                  record_videos: bool = True, progress: bool = True, label: str = "policy",
-                 on_task: Callable[[str, list[EpisodeRecord]], None] | None = None
-                 ) -> dict[str, list[EpisodeRecord]]:
+                 on_task: Callable[[str, list[EpisodeRecord]], None] | None = None,
+                 waves: Sequence[Wave] | None = None) -> dict[str, list[EpisodeRecord]]:
     """Every task's ``protocol.task_seeds`` (:func:`run_task_episodes`, task ``i`` of the list
     with seeds of index ``i``); records per task.
 
     ``make_env(task)`` builds one environment; a wave's envs are closed after it. ``on_task`` is
-    called with each finished task's records (logging).
+    called with each finished task's records (logging). ``waves``: only these waves of the work
+    list :func:`work_waves` (a shard's part); tasks without one are left out.
     """
     from tqdm.auto import tqdm
 
+    groups = waves_by_task(work_waves(tasks, protocol) if waves is None else waves)
     out: dict[str, list[EpisodeRecord]] = {}
-    bar = tqdm(total=protocol.episodes_per_task * len(tasks), desc=f"eval {label}", unit="ep", disable=not progress)
+    bar = tqdm(total=sum(len(w.seeds) for ws in groups.values() for w in ws), desc=f"eval {label}", unit="ep",
+               disable=not progress)
     try:
-        for ti, task in enumerate(tasks):
+        for (task, ti), group in groups.items():
             def wave_done(records: list[EpisodeRecord], task: str = task, before: int = bar.n) -> None:
                 bar.update(before + len(records) - bar.n)
                 bar.set_postfix(task=task, success=f"{np.mean([r.success for r in records]):.2f}")
 
             out[task] = run_task_episodes(make_env, task, ti, actor, protocol, record_videos=record_videos,
-                                          on_wave=wave_done)
+                                          on_wave=wave_done, waves=group)
             if on_task is not None:
                 on_task(task, out[task])
     finally:
@@ -295,18 +341,19 @@ def run_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], actor: Ac
 def evaluate_episodes(make_env: Callable[[str], Env], tasks: Sequence[str], actor: Actor, protocol: EvalProtocol, *,
                       env: dict[str, Any], out_dir: Any = None, label: str = "policy", progress: bool = True,
                       n_action_steps: int | None = None, chart_title: str = "success rate (95% Wilson CI)",
-                      **extra: Any) -> dict[str, Any]:
+                      waves: Sequence[Wave] | None = None, **extra: Any) -> dict[str, Any]:
     """:func:`run_episodes`, then the results (:func:`pointact.eval.results.build_results`),
     written with videos and chart into ``out_dir`` when given.
 
     ``env``: the ``env`` block (benchmark name and settings; the tasks are filled in).
     ``n_action_steps``: the executed steps per chunk, recorded in the protocol block.
+    ``waves``: only these waves of the work list (a shard's part).
     """
     import time
 
     t0 = time.perf_counter()
     by_task = run_episodes(make_env, tasks, actor, protocol, record_videos=out_dir is not None, progress=progress,
-                           label=label, on_task=log_task_result)
+                           label=label, on_task=log_task_result, waves=waves)
     return summarize_episodes(by_task, protocol, env=env, out_dir=out_dir, label=label, n_action_steps=n_action_steps,
                               chart_title=chart_title, wall_s=time.perf_counter() - t0, **extra)
 

@@ -1,0 +1,176 @@
+"""Sharded evaluation: two ``pointact eval --shard`` processes, run at once, plus ``pointact eval --merge``
+give the per-episode records of one unsharded process (Meta-World, a tiny saved checkpoint); the merge
+refuses shards that do not belong together; ``--shard auto`` reads a SLURM array or torchrun."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from pointact.eval.shard import Shard, merge_shard_results, merge_shards, resolve_shard
+from tests.cli.conftest import cli_argv, cli_env, explain, run_cli
+from tests.conftest import REPO_ROOT
+
+#: 2 tasks x 2 episodes, one env per wave: 4 waves, so each shard runs one episode of each task
+EVAL = ["--env", "metaworld", "--tasks", "reach,push", "--episodes", "2", "--batch-envs", "1", "--max-steps", "3",
+        "--videos", "1", "--no-progress"]  # fmt: skip
+#: what a record must agree on between the sharded and the unsharded run
+RECORD_KEYS = ("task", "seed", "success", "steps", "instruction", "chunks")
+
+
+def _tiny_checkpoint(directory: Path) -> Path:
+    """A tiny PointACT (random weights, tiny VLM at 28 px) saved as training saves it, rendering Meta-World at 64 px."""
+    import torch
+
+    from pointact.envs.metaworld import metaworld_point_cloud_config
+    from pointact.policy import PointACTConfig, make_policy
+    from pointact.vlm.config import VLMConfig
+    from tests.serve.tiny_policy import save_checkpoint
+
+    torch.manual_seed(0)
+    cameras = ("corner4", "topview")
+    cfg = PointACTConfig.tiny(state_dim=4, action_dim=4, chunk_size=4, n_action_steps=2,
+                              point_cloud=metaworld_point_cloud_config(max_points=128, cameras=cameras),
+                              vlm=VLMConfig(model_path="tiny", image_size=28, dtype="float32"))
+    save_checkpoint(make_policy(cfg).eval(), directory, cameras=("corner4",))
+    (directory / "metaworld_env.json").write_text(json.dumps({"image_size": 64, "cameras": list(cameras)}))
+    return directory
+
+
+@pytest.fixture(scope="module")
+def sharded_run(tmp_path_factory):
+    """One unsharded ``pointact eval`` and its two shards (one by ``--shard 0/2``, one by a SLURM array's
+    variables with ``--shard auto``), the three processes at once."""
+    pytest.importorskip("metaworld", reason="needs the sim extra: pip install 'pointact[sim]'")
+    root = tmp_path_factory.mktemp("shard")
+    ckpt = _tiny_checkpoint(root / "ckpt")
+    slurm = {"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "2", "SLURM_ARRAY_TASK_MIN": "0"}
+    runs = {"whole": (["--out", root / "whole"], {}),
+            "shard0": (["--out", root / "sharded", "--shard", "0/2"], {}),
+            "shard1": (["--out", root / "sharded", "--shard", "auto"], slurm)}
+    procs = {name: subprocess.Popen(cli_argv("eval", ckpt, *EVAL, *args), env={**cli_env(), **extra}, cwd=REPO_ROOT,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for name, (args, extra) in runs.items()}
+    done = {}
+    try:
+        for name, proc in procs.items():
+            out, err = proc.communicate(timeout=300)
+            done[name] = subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    for name, proc in done.items():
+        assert proc.returncode == 0, f"{name}: {explain(proc)}"
+    return root, done
+
+
+def _records(results: dict) -> list[tuple]:
+    return [tuple(e[k] for k in RECORD_KEYS) for e in results["episodes"]]
+
+
+@pytest.mark.sim
+def test_two_shard_processes_merge_into_the_records_of_one(sharded_run):
+    root, procs = sharded_run
+    whole = json.loads((root / "whole/results.json").read_text())
+    parts = [json.loads((root / f"sharded/shard-{i}-of-2/results.json").read_text()) for i in range(2)]
+    # each shard ran its waves, every 2nd from its index, with the seeds of the unsharded run
+    seeds = {t: whole["tasks"][t]["seeds"] for t in ("reach", "push")}
+    assert [(e["task"], e["seed"]) for e in parts[0]["episodes"]] == [("reach", seeds["reach"][0]),
+                                                                      ("push", seeds["push"][0])]
+    assert [(e["task"], e["seed"]) for e in parts[1]["episodes"]] == [("reach", seeds["reach"][1]),
+                                                                      ("push", seeds["push"][1])]
+    assert parts[1]["shard"]["index"] == 1 and parts[1]["shard"]["count"] == 2  # from the SLURM array variables
+    assert parts[0]["shard"]["work_sha256"] == parts[1]["shard"]["work_sha256"]
+    assert "pointact eval --merge" in procs["shard0"].stdout, explain(procs["shard0"])
+
+    proc = run_cli("eval", "--merge", root / "sharded")
+    assert proc.returncode == 0, explain(proc)
+    merged = json.loads((root / "sharded/results.json").read_text())
+    assert _records(merged) == _records(whole) and len(merged["episodes"]) == 4
+    for key in ("tasks", "overall", "mean_success", "protocol", "label", "checkpoint", "first_seed"):
+        if key == "tasks":
+            strip = lambda tasks: {t: {k: v for k, v in b.items() if k != "videos"} for t, b in tasks.items()}  # noqa: E731
+            assert strip(merged["tasks"]) == strip(whole["tasks"])
+        else:
+            assert merged[key] == whole[key], key
+    assert merged["env"] == whole["env"] and merged["shards"]["count"] == 2
+    assert (root / "sharded/success.png").is_file() and "merged 2 shards" in proc.stdout
+    # the first episode of each task is recorded as in one process, by the shard that ran it
+    assert [Path(v).name for t in ("reach", "push") for v in merged["tasks"][t]["videos"]] == [
+        Path(v).name for t in ("reach", "push") for v in whole["tasks"][t]["videos"]]
+
+
+@pytest.mark.sim
+def test_the_merge_refuses_shards_that_do_not_belong_together(sharded_run, tmp_path):
+    root, _ = sharded_run
+    parts = [json.loads((root / f"sharded/shard-{i}-of-2/results.json").read_text()) for i in range(2)]
+    whole = json.loads((root / "whole/results.json").read_text())
+
+    def tampered(i: int, edit) -> list[dict]:
+        copy = json.loads(json.dumps(parts))
+        edit(copy[i])
+        return copy
+
+    with pytest.raises(ValueError, match=r"shards 1/2 are missing"):
+        merge_shard_results(parts[:1])
+    with pytest.raises(ValueError, match=r"shard 0/2 is given twice"):
+        merge_shard_results([parts[0], parts[0], parts[1]])
+    with pytest.raises(ValueError, match=r"evaluated another checkpoint"):
+        merge_shard_results(tampered(1, lambda r: r["shard"].update(checkpoint_sha256="0" * 64)))
+    with pytest.raises(ValueError, match=r"ran another protocol .*max_steps: 4 != 3"):
+        merge_shard_results(tampered(1, lambda r: r["protocol"].update(max_steps=4)))
+    with pytest.raises(ValueError, match=r"different work lists"):
+        merge_shard_results(tampered(1, lambda r: r["shard"].update(work_sha256="f" * 64)))
+    with pytest.raises(ValueError, match=r"a shard of 3"):
+        merge_shard_results(tampered(1, lambda r: r["shard"].update(count=3)))
+    with pytest.raises(ValueError, match=r"is in shard-1-of-2 twice or in two shards"):
+        merge_shard_results(tampered(1, lambda r: r["episodes"].append(parts[0]["episodes"][0])))
+    with pytest.raises(ValueError, match=r"holds other episodes than its part.*rerun it with --shard 1/2"):
+        merge_shard_results(tampered(1, lambda r: r["episodes"].pop()))
+    with pytest.raises(ValueError, match=r"not a shard's results"):
+        merge_shard_results([whole])
+
+    # on disk: an unfinished shard, shards of two splits, no shards at all; the CLI says so in one line
+    out = tmp_path / "out"
+    shutil.copytree(root / "sharded", out, ignore=shutil.ignore_patterns("results.json", "success.png"))
+    (out / "shard-0-of-2" / "results.json").write_text(json.dumps(parts[0]))
+    with pytest.raises(ValueError, match=r"shard-1-of-2 in .* have no results.json"):
+        merge_shards(out)
+    (out / "shard-1-of-2" / "results.json").write_text(json.dumps(parts[1]))
+    (out / "shard-2-of-3").mkdir()
+    with pytest.raises(ValueError, match=r"split \[2, 3\] ways"):
+        merge_shards(out)
+    (out / "shard-2-of-3").rmdir()
+    assert _records(merge_shards(out)) == _records(whole)
+    proc = run_cli("eval", "--merge", tmp_path / "empty_dir_that_is_not_there")
+    assert proc.returncode == 2 and "is not a directory" in proc.stderr, explain(proc)
+    (tmp_path / "no_shards").mkdir()
+    proc = run_cli("eval", "--merge", tmp_path / "no_shards")
+    assert proc.returncode == 2 and "holds no shard directories" in proc.stderr, explain(proc)
+
+
+def test_shards_slice_the_work_list_and_come_from_the_launchers():
+    units = list(range(7))
+    assert [Shard(i, 3).select(units) for i in range(3)] == [[0, 3, 6], [1, 4], [2, 5]]
+    assert sorted(u for i in range(3) for u in Shard(i, 3).select(units)) == units
+    assert Shard.parse(" 2/5 ") == Shard(2, 5) and Shard(2, 5).dirname == "shard-2-of-5"
+    for bad in ("2/2", "1", "-1/2", "a/b"):
+        with pytest.raises(ValueError, match=r"I/N"):
+            Shard.parse(bad)
+    # SLURM arrays (--array=0-3, or 1-4), torchrun / accelerate launch; nothing set: the whole work list
+    assert resolve_shard("auto", {"SLURM_ARRAY_TASK_ID": "3", "SLURM_ARRAY_TASK_COUNT": "4"}) == Shard(3, 4)
+    assert resolve_shard(None, {"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "4",
+                                "SLURM_ARRAY_TASK_MIN": "1"}) == Shard(0, 4)
+    assert resolve_shard("auto", {"RANK": "1", "WORLD_SIZE": "2"}) == Shard(1, 2)
+    assert resolve_shard(None, {}) is None
+    assert resolve_shard("0/1", {"RANK": "1", "WORLD_SIZE": "2"}) == Shard(0, 1)  # explicit wins
+    with pytest.raises(ValueError, match=r"none is set; pass --shard I/N"):
+        resolve_shard("auto", {})
+    with pytest.raises(ValueError, match=r"--array=0-N-1"):
+        resolve_shard("auto", {"SLURM_ARRAY_TASK_ID": "7", "SLURM_ARRAY_TASK_COUNT": "4"})
