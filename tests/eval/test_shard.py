@@ -174,3 +174,49 @@ def test_shards_slice_the_work_list_and_come_from_the_launchers():
         resolve_shard("auto", {})
     with pytest.raises(ValueError, match=r"--array=0-N-1"):
         resolve_shard("auto", {"SLURM_ARRAY_TASK_ID": "7", "SLURM_ARRAY_TASK_COUNT": "4"})
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_the_slurm_array_example_shards_libero_and_merges_into_one_run(tmp_path):
+    """``examples/slurm/eval_libero_array.sbatch`` run by bash as two array tasks (no SLURM here: the
+    variables a SLURM array sets), at a toy size; their merge holds the records of one unsharded run."""
+    pytest.importorskip("libero.libero", reason="needs LIBERO: pip install -e '.[libero]'")
+    import os
+    import sys
+
+    import torch
+
+    from pointact.envs.libero import libero_point_cloud_config
+    from pointact.policy import PointACTConfig, make_policy
+    from pointact.vlm.config import VLMConfig
+    from tests.serve.tiny_policy import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = PointACTConfig.tiny(state_dim=8, action_dim=7, chunk_size=16, n_action_steps=8,
+                              point_cloud=libero_point_cloud_config(max_points=256, cameras=("agentview",)),
+                              vlm=VLMConfig(model_path="tiny", image_size=28, dtype="float32"))
+    ckpt = save_checkpoint(make_policy(cfg).eval(), tmp_path / "ckpt")
+    toy = ["--tasks", "spatial:0,spatial:1", "--episodes", "2", "--max-steps", "9", "--videos", "0"]
+    script = REPO_ROOT / "examples/slurm/eval_libero_array.sbatch"
+    env = {**cli_env(), "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}", "SUITES": "spatial",
+           "SHARDS": "2", "DEVICE": "cpu", "EVAL_ARGS": " ".join(toy)}
+    procs = [subprocess.Popen(["bash", str(script), str(ckpt), str(tmp_path / "out")], cwd=REPO_ROOT,
+                              env={**env, "SLURM_ARRAY_TASK_ID": str(i), "SLURM_ARRAY_TASK_COUNT": "2"},
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    whole = run_cli("eval", ckpt, "--env", "libero", *toy, "--no-progress", "--out", tmp_path / "whole", timeout=1200)
+    outs = [p.communicate(timeout=1200)[0] for p in procs]
+    assert whole.returncode == 0, explain(whole)
+    for p, out in zip(procs, outs):
+        assert p.returncode == 0, out[-3000:]
+    suite = tmp_path / "out" / "libero_spatial"
+    ids = [[r["init_state_id"] for r in map(json.loads, (suite / f"shard-{i}-of-2/episodes.jsonl").read_text()
+                                            .splitlines())] for i in range(2)]
+    assert ids == [[0, 0], [1, 1]]  # (task 0, state 0), (task 1, state 0) | (task 0, state 1), (task 1, state 1)
+    proc = run_cli("eval", "--merge", suite)
+    assert proc.returncode == 0, explain(proc)
+    merged = json.loads((suite / "results.json").read_text())
+    want = json.loads((tmp_path / "whole/results.json").read_text())
+    keys = (*RECORD_KEYS, "task_id", "init_state_id", "suite")
+    assert [[e[k] for k in keys] for e in merged["episodes"]] == [[e[k] for k in keys] for e in want["episodes"]]
+    assert merged["table"] == want["table"] and merged["protocol"] == want["protocol"]

@@ -8,10 +8,10 @@ the registry (``pointact.envs.base.register_env``): the built-in ``metaworld``, 
 override its registered protocol. Output goes to ``outputs/eval/<run>_<env>`` unless ``--out`` says
 otherwise.
 
-``--shard I/N`` runs shard ``I`` of ``N`` of the work list into ``OUT/shard-I-of-N/``
+``--shard I/N`` runs shard ``I`` of ``N`` of the work list into ``<out>/shard-I-of-N/``
 (``--shard auto``: ``I/N`` of the SLURM array task or the ``torchrun`` rank, also taken without
 ``--shard`` when those are set); ``pointact eval --merge OUT`` merges the shards into
-``OUT/results.json`` and the chart (:mod:`pointact.eval.shard`).
+``<out>/results.json`` and the chart (:mod:`pointact.eval.shard`).
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the SLURM array task (SLURM_ARRAY_TASK_ID / _COUNT) or torchrun (RANK / WORLD_SIZE), "
                              "which are also used when --shard is not given; 0/1 = the whole work list")
     parser.add_argument("--merge", default=None, metavar="OUT",
-                        help="merge the finished shards in OUT/shard-*-of-N into OUT/results.json and the chart "
+                        help="merge the finished shards in OUT/shard-*-of-N into OUT (its results.json and chart) "
                              "(no CHECKPOINT)")
 
 

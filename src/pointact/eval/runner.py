@@ -9,7 +9,7 @@ episode log, :func:`pointact.eval.libero.run_libero`; RLBench: one CoppeliaSim l
 :func:`pointact.eval.rlbench.run_rlbench`). :func:`run_registered` is the runner of every other
 environment. Each runner lets :func:`pointact.eval.control.checkpoint_control` choose chunk or
 keyframe control from the checkpoint. Each runner also runs one shard of its work list
-(``shard=``, :mod:`pointact.eval.shard`) into ``out_dir/shard-I-of-N``;
+(``shard=``, :mod:`pointact.eval.shard`) into ``<out_dir>/shard-I-of-N``;
 :func:`pointact.eval.shard.merge_shards` joins the shards.
 """
 
@@ -42,7 +42,7 @@ def evaluate(policy: str | Path | Any, env: str | EnvSpec = "metaworld", tasks: 
         protocol: episodes, step limit, parallel envs, seeds (default: the spec's protocol).
         workers: processes the episodes are spread over (Meta-World, LIBERO).
         shard: run only shard ``I/N`` of the work list (a :class:`~pointact.eval.shard.Shard` or
-            ``"I/N"``), into ``out_dir/shard-I-of-N``; the results carry a ``shard`` block and
+            ``"I/N"``), into ``<out_dir>/shard-I-of-N``; the results carry a ``shard`` block and
             :func:`pointact.eval.shard.merge_shards` joins the ``N`` shards. ``0/1``: the whole list.
         options: the runner's own settings (Meta-World: ``env_config`` a ``MetaWorldEnvConfig``,
             ``max_keyframes``; LIBERO: ``suite``, ``smoke``, ``cameras``, ``image_size``, ...).

@@ -7,12 +7,12 @@ the units ``I, I + N, I + 2N, ...`` of the list, each with the seeds / init stat
 unsharded run; Meta-World waves stay whole, so every episode is batched with the same episodes as
 in one process, and a deterministic policy gives the same records bit for bit.
 
-A shard writes ``OUT/shard-I-of-N/`` (``results.json`` over its own episodes, plus what the
+A shard writes ``<out>/shard-I-of-N/`` (``results.json`` over its own episodes, plus what the
 runner writes: LIBERO's and RLBench's resumable ``episodes.jsonl``, videos); its ``results.json``
 carries a ``shard`` block: ``index``, ``count``, the full ``work`` list (each unit the
 ``[task, seed]`` keys of its episodes), its ``work_sha256`` and ``checkpoint_sha256`` (the
 checkpoint's files, so copies of one checkpoint on several machines match). :func:`merge_shards`
-checks that the shards belong together and writes the merged ``OUT/results.json`` and chart, with
+checks that the shards belong together and writes the merged ``<out>/results.json`` and chart, with
 the episodes in work-list order: the records of an unsharded run.
 
 :func:`resolve_shard` reads ``I/N`` from the command line, or from the launcher: a SLURM job array
@@ -186,7 +186,8 @@ def merge_shard_results(shards: Sequence[Mapping[str, Any]], names: Sequence[str
     """One results dict (:func:`pointact.eval.results.build_results`) from the results of all ``N``
     shards of one evaluation, in any order; ``names`` label them in errors (default ``shard-I-of-N``).
 
-    The episodes come in work-list order, so the records are those of the unsharded run. Raises
+    The episodes come in work-list order, so the records are those of the unsharded run; ``wall_s``
+    is the longest shard's, and ``shards`` holds the count, each shard's ``wall_s`` and the hashes. Raises
     ``ValueError`` for a shard given twice, a missing shard, shards of different work lists,
     protocols, environments or checkpoints, and a shard whose episodes are not its part of the work.
     """
@@ -272,8 +273,8 @@ def merge_shard_results(shards: Sequence[Mapping[str, Any]], names: Sequence[str
 
 
 def merge_shards(out_dir: str | Path, *, chart: bool = True) -> dict[str, Any]:
-    """Merge the shards in ``out_dir/shard-I-of-N/`` (:func:`merge_shard_results`) into
-    ``out_dir/results.json`` and, where the unsharded run draws one, the chart ``out_dir/success.png``;
+    """Merge the shards in ``<out_dir>/shard-I-of-N/`` (:func:`merge_shard_results`) into
+    ``<out_dir>/results.json`` and, where the unsharded run draws one, the chart ``<out_dir>/success.png``;
     returns the merged results."""
     from pointact.eval.results import write_results
 
