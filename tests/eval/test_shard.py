@@ -220,3 +220,49 @@ def test_the_slurm_array_example_shards_libero_and_merges_into_one_run(tmp_path)
     keys = (*RECORD_KEYS, "task_id", "init_state_id", "suite")
     assert [[e[k] for k in keys] for e in merged["episodes"]] == [[e[k] for k in keys] for e in want["episodes"]]
     assert merged["table"] == want["table"] and merged["protocol"] == want["protocol"]
+
+
+class _SpeedActor:
+    """Toward +x at a speed set by the goal's y (random per seed): some episodes reach the far goal in
+    time, at different steps, so success and length vary from episode to episode."""
+
+    def reset(self, num_envs: int) -> None:
+        self.num_envs = num_envs
+
+    def act(self, observations, envs):
+        import numpy as np
+
+        actions = np.zeros((len(envs), 3), np.float32)
+        for i in observations.active:
+            actions[i, 0] = 0.1 + 10.0 * abs(envs[i].goal[1])
+        return actions
+
+    def episode_info(self, env_index: int) -> dict:
+        return {}
+
+
+def test_a_registered_environment_shards_into_the_records_of_one_run(tmp_path):
+    """The shared runner (an outside environment, an actor): 3 shards of 2 tasks x 5 episodes in waves of 2."""
+    from pointact.envs.base import EvalProtocol
+    from pointact.eval import evaluate
+
+    protocol = EvalProtocol(episodes_per_task=5, parallel_envs=2, max_steps=20, videos_per_task=1)
+    env = "toy_reach.env:toy-reach"
+    whole = evaluate(_SpeedActor(), env, protocol=protocol, out_dir=tmp_path / "whole", progress=False)
+    far = [e for e in whole["episodes"] if e["task"] == "far"]
+    assert 0 < sum(e["success"] for e in far) < len(far) and len({e["steps"] for e in far}) > 2  # outcomes vary
+    parts = [evaluate(_SpeedActor(), env, protocol=protocol, out_dir=tmp_path / "sharded", progress=False,
+                      shard=f"{i}/3") for i in range(3)]
+    # the work list: near's waves [0, 1] [2, 3] [4], then far's: shard I runs waves I and I + 3
+    assert [[(e["task"], e["seed"] % 10_000) for e in p["episodes"]] for p in parts] == [
+        [("near", 0), ("near", 1), ("far", 0), ("far", 1)], [("near", 2), ("near", 3), ("far", 2), ("far", 3)],
+        [("near", 4), ("far", 4)]]
+    merged = merge_shards(tmp_path / "sharded")
+    assert merged["episodes"] == whole["episodes"]
+    assert {t: {k: v for k, v in b.items() if k != "videos"} for t, b in merged["tasks"].items()} == {
+        t: {k: v for k, v in b.items() if k != "videos"} for t, b in whole["tasks"].items()}
+    assert [[Path(v).name for v in b["videos"]] for b in merged["tasks"].values()] == [
+        [Path(v).name for v in b["videos"]] for b in whole["tasks"].values()]
+    assert merged["shards"]["checkpoint_sha256"] is None  # an actor, no checkpoint files
+    with pytest.raises(ValueError, match=r"pass out_dir"):
+        evaluate(_SpeedActor(), env, protocol=protocol, shard="0/2")

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from pointact.envs.base import EnvSpec, EvalProtocol, get_env_spec
-from pointact.eval.shard import Shard
+from pointact.eval.shard import Shard, resolve_shard
 from pointact.registry import import_string
 
 __all__ = ["evaluate", "run_registered"]
@@ -41,8 +41,9 @@ def evaluate(policy: str | Path | Any, env: str | EnvSpec = "metaworld", tasks: 
         tasks: task names (a single name is one task; default: the spec's).
         protocol: episodes, step limit, parallel envs, seeds (default: the spec's protocol).
         workers: processes the episodes are spread over (Meta-World, LIBERO).
-        shard: run only shard ``I/N`` of the work list (a :class:`~pointact.eval.shard.Shard` or
-            ``"I/N"``), into ``<out_dir>/shard-I-of-N``; the results carry a ``shard`` block and
+        shard: run only shard ``I/N`` of the work list (a :class:`~pointact.eval.shard.Shard`,
+            ``"I/N"`` or ``"auto"``: :func:`pointact.eval.shard.resolve_shard`) into
+            ``<out_dir>/shard-I-of-N``; the results carry a ``shard`` block, and
             :func:`pointact.eval.shard.merge_shards` joins the ``N`` shards. ``0/1``: the whole list.
         options: the runner's own settings (Meta-World: ``env_config`` a ``MetaWorldEnvConfig``,
             ``max_keyframes``; LIBERO: ``suite``, ``smoke``, ``cameras``, ``image_size``, ...).
@@ -54,7 +55,7 @@ def evaluate(policy: str | Path | Any, env: str | EnvSpec = "metaworld", tasks: 
     if isinstance(runner, str):
         runner = import_string(runner)
     if isinstance(shard, str):
-        shard = Shard.parse(shard)
+        shard = resolve_shard(shard)
     if shard is not None and shard.count > 1:
         if out_dir is None:
             raise ValueError(f"shard {shard} writes its results for the merge: pass out_dir (--out), the directory "
