@@ -107,7 +107,7 @@ def test_two_shard_processes_merge_into_the_records_of_one(sharded_run):
 
 
 @pytest.mark.sim
-def test_the_merge_refuses_shards_that_do_not_belong_together(sharded_run, tmp_path):
+def test_the_merge_refuses_shards_that_do_not_belong_together(sharded_run, tmp_path, capsys):
     root, _ = sharded_run
     parts = [json.loads((root / f"sharded/shard-{i}-of-2/results.json").read_text()) for i in range(2)]
     whole = json.loads((root / "whole/results.json").read_text())
@@ -148,11 +148,16 @@ def test_the_merge_refuses_shards_that_do_not_belong_together(sharded_run, tmp_p
         merge_shards(out)
     (out / "shard-2-of-3").rmdir()
     assert _records(merge_shards(out)) == _records(whole)
-    proc = run_cli("eval", "--merge", tmp_path / "empty_dir_that_is_not_there")
-    assert proc.returncode == 2 and "is not a directory" in proc.stderr, explain(proc)
+
+    from pointact.cli.main import main
+
+    capsys.readouterr()
+    assert main(["eval", "--merge", str(tmp_path / "not_there")]) == 2
+    assert "pointact eval --merge: " in (err := capsys.readouterr().err) and "is not a directory" in err
     (tmp_path / "no_shards").mkdir()
-    proc = run_cli("eval", "--merge", tmp_path / "no_shards")
-    assert proc.returncode == 2 and "holds no shard directories" in proc.stderr, explain(proc)
+    assert main(["eval", "--merge", str(tmp_path / "no_shards")]) == 2
+    assert "holds no shard directories" in capsys.readouterr().err
+    assert main(["eval", str(tmp_path), "--merge", str(out)]) == 2  # a checkpoint and --merge: which one?
 
 
 def test_shards_slice_the_work_list_and_come_from_the_launchers():
@@ -266,3 +271,18 @@ def test_a_registered_environment_shards_into_the_records_of_one_run(tmp_path):
     assert merged["shards"]["checkpoint_sha256"] is None  # an actor, no checkpoint files
     with pytest.raises(ValueError, match=r"pass out_dir"):
         evaluate(_SpeedActor(), env, protocol=protocol, shard="0/2")
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_shard_over_worker_processes_keeps_the_records(sharded_run, tmp_path):
+    """``--workers 2`` inside a shard: its tasks' waves go to two spawned processes, the records stay one run's."""
+    root, _ = sharded_run
+    proc = run_cli("eval", root / "ckpt", *EVAL, "--workers", "2", "--shard", "1/2", "--out", tmp_path / "out")
+    assert proc.returncode == 0, explain(proc)
+    part = json.loads((tmp_path / "out/shard-1-of-2/results.json").read_text())
+    want = json.loads((root / "sharded/shard-1-of-2/results.json").read_text())
+    assert part["workers"] == 2 and _records(part) == _records(want)
+    shutil.copytree(root / "sharded/shard-0-of-2", tmp_path / "out/shard-0-of-2")
+    whole = json.loads((root / "whole/results.json").read_text())
+    assert _records(merge_shards(tmp_path / "out")) == _records(whole)
