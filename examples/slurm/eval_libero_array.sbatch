@@ -4,8 +4,9 @@
 # array task per (suite, shard); array task 0 also queues the merge (`pointact eval --merge`),
 # which starts once every array task has finished.
 #
-#   sbatch examples/slurm/eval_libero_array.sbatch CHECKPOINT [OUT]
-#   # e.g. CHECKPOINT = outputs/libero_spatial_pointact/checkpoints/last, OUT = outputs/eval_libero
+#   sbatch examples/slurm/eval_libero_array.sbatch OUT CKPT_SPATIAL CKPT_OBJECT CKPT_GOAL CKPT_10
+#   sbatch examples/slurm/eval_libero_array.sbatch OUT CKPT        # one checkpoint for every suite
+#   # e.g. OUT = outputs/eval_libero, CKPT_SPATIAL = outputs/libero_spatial_pointact/checkpoints/last
 #
 # OUT/libero_<suite>/shard-I-of-N/ holds each shard's episodes.jsonl, results.json and videos;
 # OUT/libero_<suite>/results.json and success.png are the merged results of the suite.
@@ -24,9 +25,15 @@
 #SBATCH --output=slurm-%x-%A_%a.out
 set -euo pipefail
 
-CKPT=${1:?usage: sbatch eval_libero_array.sbatch CHECKPOINT [OUT]}
-OUT=${2:-outputs/eval_libero}
+usage="usage: sbatch eval_libero_array.sbatch OUT CHECKPOINT_PER_SUITE... (or one CHECKPOINT for all)"
+OUT=${1:?$usage}
+shift
 read -r -a suites <<< "${SUITES:-spatial object goal 10}"
+if (( $# != 1 && $# != ${#suites[@]} )); then
+  echo "$usage: got $# checkpoints for ${#suites[@]} suites (${suites[*]})" >&2
+  exit 2
+fi
+checkpoints=("$@")
 shards=${SHARDS:-10}
 id=${SLURM_ARRAY_TASK_ID:?run as a SLURM job array (sbatch --array=0-$((${#suites[@]} * shards - 1)))}
 if (( id >= ${#suites[@]} * shards )); then
@@ -35,6 +42,7 @@ if (( id >= ${#suites[@]} * shards )); then
 fi
 suite=${suites[id / shards]}
 shard=$((id % shards))
+ckpt=${checkpoints[$(( $# == 1 ? 0 : id / shards ))]}
 
 if (( id == 0 )) && [[ -n "${SLURM_ARRAY_JOB_ID:-}" ]] && command -v sbatch > /dev/null; then
   merge=""
@@ -45,5 +53,5 @@ fi
 
 # --tasks libero_10, not 10 (a task index); --shard I/N explicit: the array index also picks the suite
 # shellcheck disable=SC2086  # EVAL_ARGS is a list of options
-pointact eval "$CKPT" --env libero --tasks "libero_$suite" --shard "$shard/$shards" --out "$OUT/libero_$suite" \
+pointact eval "$ckpt" --env libero --tasks "libero_$suite" --shard "$shard/$shards" --out "$OUT/libero_$suite" \
   --device "${DEVICE:-cuda}" --no-progress ${EVAL_ARGS:-}

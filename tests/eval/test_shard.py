@@ -206,7 +206,7 @@ def test_the_slurm_array_example_shards_libero_and_merges_into_one_run(tmp_path)
     script = REPO_ROOT / "examples/slurm/eval_libero_array.sbatch"
     env = {**cli_env(), "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}", "SUITES": "spatial",
            "SHARDS": "2", "DEVICE": "cpu", "EVAL_ARGS": " ".join(toy)}
-    procs = [subprocess.Popen(["bash", str(script), str(ckpt), str(tmp_path / "out")], cwd=REPO_ROOT,
+    procs = [subprocess.Popen(["bash", str(script), str(tmp_path / "out"), str(ckpt)], cwd=REPO_ROOT,
                               env={**env, "SLURM_ARRAY_TASK_ID": str(i), "SLURM_ARRAY_TASK_COUNT": "2"},
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
     whole = run_cli("eval", ckpt, "--env", "libero", *toy, "--no-progress", "--out", tmp_path / "whole", timeout=1200)

@@ -231,6 +231,7 @@ def merge_shard_results(shards: Sequence[Mapping[str, Any]], names: Sequence[str
     if missing:
         raise ValueError(f"shards {', '.join(f'{m}/{count}' for m in missing)} are missing (found "
                          f"{', '.join(names)}): run them (`pointact eval ... --shard I/{count}`), then merge")
+    first = shards[by_index[0]]  # shard 0 has units whenever the work list has: its extra keys are the run's
     work = [[tuple(key) for key in unit] for unit in ref["work"]]
     position = {key: p for p, key in enumerate(k for unit in work for k in unit)}
     episodes: dict[tuple[str, int], Mapping[str, Any]] = {}
