@@ -170,8 +170,10 @@ def test_shards_slice_the_work_list_and_come_from_the_launchers():
             Shard.parse(bad)
     # SLURM arrays (--array=0-3, or 1-4), torchrun / accelerate launch; nothing set: the whole work list
     assert resolve_shard("auto", {"SLURM_ARRAY_TASK_ID": "3", "SLURM_ARRAY_TASK_COUNT": "4"}) == Shard(3, 4)
-    assert resolve_shard(None, {"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "4",
-                                "SLURM_ARRAY_TASK_MIN": "1"}) == Shard(0, 4)
+    assert resolve_shard("auto", {"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "4",
+                                  "SLURM_ARRAY_TASK_MIN": "1"}) == Shard(0, 4)
+    # not asked to shard: the launcher's variables are not read
+    assert resolve_shard(None, {"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "4"}) is None
     assert resolve_shard("auto", {"RANK": "1", "WORLD_SIZE": "2"}) == Shard(1, 2)
     assert resolve_shard(None, {}) is None
     assert resolve_shard("0/1", {"RANK": "1", "WORLD_SIZE": "2"}) == Shard(0, 1)  # explicit wins

@@ -9,8 +9,7 @@ override its registered protocol. Output goes to ``outputs/eval/<run>_<env>`` un
 otherwise.
 
 ``--shard I/N`` runs shard ``I`` of ``N`` of the work list into ``<out>/shard-I-of-N/``
-(``--shard auto``: ``I/N`` of the SLURM array task or the ``torchrun`` rank, also taken without
-``--shard`` when those are set); ``pointact eval --merge OUT`` merges the shards into
+(``--shard auto``: ``I/N`` of the SLURM array task or the ``torchrun`` rank); ``pointact eval --merge OUT`` merges the shards into
 ``<out>/results.json`` and the chart (:mod:`pointact.eval.shard`).
 """
 
@@ -67,8 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "direction per episode)")
     parser.add_argument("--shard", default=None, metavar="I/N",
                         help="run shard I of N (0-based) of the tasks x episodes into OUT/shard-I-of-N; 'auto': I/N of "
-                             "the SLURM array task (SLURM_ARRAY_TASK_ID / _COUNT) or torchrun (RANK / WORLD_SIZE), "
-                             "which are also used when --shard is not given; 0/1 = the whole work list")
+                             "the SLURM array task (SLURM_ARRAY_TASK_ID / _COUNT) or torchrun (RANK / WORLD_SIZE); "
+                             "without --shard the whole work list runs")
     parser.add_argument("--merge", default=None, metavar="OUT",
                         help="merge the finished shards in OUT/shard-*-of-N into OUT (its results.json and chart) "
                              "(no CHECKPOINT)")

@@ -116,20 +116,21 @@ def _launcher_shard(environ: Mapping[str, str]) -> Shard | None:
 
 def resolve_shard(text: str | None, environ: Mapping[str, str] | None = None) -> Shard | None:
     """The shard this process runs: ``"I/N"``; ``"auto"``: the SLURM array task, else the
-    ``torchrun`` rank (an error when neither is set); ``None``: the SLURM array task or the
-    ``torchrun`` rank when one is set, else ``None`` (the whole work list). ``0/1`` is the whole list."""
+    ``torchrun`` rank (an error when neither is set); ``None``: the whole work list. ``0/1`` is the
+    whole list too. The launcher's variables are read only when asked (``auto``): an evaluation
+    inside a SLURM array or a ``torchrun`` job that did not ask to be sharded runs whole."""
     environ = os.environ if environ is None else environ
-    if text is not None and text.strip().lower() != "auto":
+    if text is None:
+        return None
+    if text.strip().lower() != "auto":
         return Shard.parse(text)
     slurm = _slurm_array_shard(environ)
-    launcher = None if slurm is not None else _launcher_shard(environ)
-    found = slurm or launcher
-    if found is None and text is not None:
+    found = slurm if slurm is not None else _launcher_shard(environ)
+    if found is None:
         raise ValueError("--shard auto reads SLURM_ARRAY_TASK_ID / SLURM_ARRAY_TASK_COUNT (a SLURM job array) or "
                          "RANK / WORLD_SIZE (torchrun, accelerate launch), and none is set; pass --shard I/N")
-    if found is not None and found.count > 1:
-        source = "the SLURM array task" if slurm is not None else "RANK / WORLD_SIZE"
-        logger.info("evaluating shard %s (from %s; --shard 0/1 runs the whole work list)", found, source)
+    source = "the SLURM array task" if slurm is not None else "RANK / WORLD_SIZE"
+    logger.info("evaluating shard %s (from %s)", found, source)
     return found
 
 
