@@ -173,3 +173,42 @@ def test_one_pass_rgbd_render_gives_the_two_pass_images_bit_for_bit(task):
         assert set(obs["images"]) == set(obs["depths"]) == set(FIXED_CAMERAS)
     finally:
         env.close()
+
+
+def test_object_labels_name_the_puck_goal_and_gripper_pixels_where_they_are():
+    """Segmentation labels line up with the delivered depth (flipped cameras too) and land on the puck;
+    the demo's top view does not see the puck under the arm, corner does, and the arm mask keeps it."""
+    import dataclasses
+
+    from pointact.envs.metaworld import OBJECT_LABELS
+    from pointact.geometry import backproject_depth, make_point_cloud
+    from pointact.geometry.pointcloud import point_labels
+    from pointact.geometry.robot_mask import RobotMaskConfig
+    from pointact.train.experiments import metaworld_demo
+
+    env = MetaWorldEnv(MetaWorldEnvConfig(task="pick-place", cameras=("corner", "corner4", "topview"), image_size=128))
+    try:
+        obs, _ = env.reset(seed=3)
+        labels = {c: env.object_labels(c) for c in env.cfg.cameras}
+        puck = env.expert_obs[4:7]
+    finally:
+        env.close()
+    code = {n: i for i, n in enumerate(OBJECT_LABELS)}
+    for cam in ("corner", "corner4"):
+        lab, depth = labels[cam], obs["depths"][cam]
+        assert lab.shape == depth.shape and lab.dtype == np.int8
+        np.testing.assert_array_equal(lab == code["none"], depth == 0)  # the same pixels hit something
+        for name in ("object", "goal", "gripper", "table"):
+            assert (lab == code[name]).sum() > 3, (cam, name)
+        xyz, _ = backproject_depth(np.where(lab == code["object"], depth, 0), obs["K_cam"][cam], obs["T_world_cam"][cam])
+        assert np.abs(xyz[:, :2] - puck[:2]).max() < 0.03, cam  # the puck: a 2 cm radius cylinder
+    assert (labels["topview"] == code["object"]).sum() == 0  # hidden under the arm at the start
+    demo = metaworld_demo().policy.point_cloud
+    for cams, mask in ((("corner4", "topview"), None), (("corner", "corner4"), RobotMaskConfig.metaworld_arm())):
+        cfg = dataclasses.replace(demo, cameras=cams, robot_mask=mask)
+        _, _, source = make_point_cloud(obs, cfg, return_source=True)
+        lab = point_labels(source, labels, obs, cfg)
+        counts = {n: int((lab == code[n]).sum()) for n in ("object", "other")}
+        if mask is None:
+            old = counts
+    assert counts["object"] > 1.4 * old["object"] and counts["other"] < old["other"] / 4, (old, counts)

@@ -237,3 +237,33 @@ def test_end_effector_offsets_are_points_minus_the_state_position():
         make_point_cloud({**obs, "state": np.zeros(2)}, cfg)
     with pytest.raises(ValueError, match="ee_state_slice must be"):
         PointCloudConfig(features="xyz_rgb_ee", ee_state_slice=(0, 2))
+
+
+@pytest.mark.parametrize("features", ["xyz_rgb", "xyz_rgb_normal"])
+def test_point_sources_carry_pixel_labels_through_crop_voxels_sampling_and_robot_mask(features):
+    """``return_source``: each point's pixel; labels read there are the labels of the points themselves."""
+    from pointact.geometry import RobotBox, RobotMaskConfig
+    from pointact.geometry.pointcloud import point_labels
+
+    obs = _obs()
+    obs["state"] = np.array([0.05, 0.0, 0.0, 0.0], np.float32)
+    cfg = PointCloudConfig((-0.3, -0.3, -0.01), (0.3, 0.3, 0.2), voxel_size_m=0.02, max_points=150,
+                           features=features, robot_mask=RobotMaskConfig(boxes=(RobotBox((0, 0, 0), (0.05, 0.3, 0.1)),)))
+    coord, feat, source = make_point_cloud(obs, cfg, rng=np.random.default_rng(3), return_source=True)
+    c2, f2 = make_point_cloud(obs, cfg, rng=np.random.default_rng(3))
+    np.testing.assert_array_equal(coord, c2)  # tracking changes no point
+    np.testing.assert_array_equal(feat, f2)
+    assert source.dtype == np.int64 and source.shape == (150,)
+    # a label image that is the pixels' own world x (mm): read at the sources it gives each point's x
+    labels = {}
+    for cam in obs["depths"]:
+        xyz_hw, _ = organized_points(obs["depths"][cam], obs["K_cam"][cam], obs["T_world_cam"][cam])
+        labels[cam] = np.round(1000 * xyz_hw[..., 0]).astype(np.int64)
+    np.testing.assert_allclose(point_labels(source, labels, obs, cfg), 1000 * coord[:, 0], atol=1.0)
+    assert not (np.abs(coord[:, 0] - 0.05) < 0.05).any()  # the robot box took its points out
+    # both cameras' pixels are in the cloud (the side camera's sources start after the front's H * W)
+    assert (source < H * W).any() and (source >= H * W).any()
+    with pytest.raises(ValueError, match="label image for every cloud camera"):
+        point_labels(source, {"front": labels["front"]}, obs, cfg)
+    with pytest.raises(ValueError, match="like its depth image"):
+        point_labels(source, {c: lab[:-1] for c, lab in labels.items()}, obs, cfg)

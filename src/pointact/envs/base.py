@@ -292,6 +292,22 @@ def render_mujoco_camera(renderer: Any, data: Any, cam_id: int, far_m: float, de
     return img
 
 
+def render_mujoco_segmentation(renderer: Any, data: Any, cam_id: int, rotated_180: bool = False) -> np.ndarray:
+    """Per-pixel object ids of ``cam_id``: int32 ``(H, W, 2)``, ``[..., 0]`` the object id, ``[..., 1]``
+    its ``mjtObj`` type (``mjOBJ_GEOM`` or ``mjOBJ_SITE``); ``(-1, -1)`` where nothing is hit; row 0 =
+    top, ``rotated_180`` as in :func:`render_mujoco_camera`. The same scene and camera as the colour
+    and depth passes, so pixel ``(v, u)`` labels the depth reading ``(v, u)``."""
+    renderer.enable_segmentation_rendering()
+    try:
+        renderer.update_scene(data, camera=cam_id)
+        seg = renderer.render()
+    finally:
+        renderer.disable_segmentation_rendering()
+    if rotated_180:
+        seg = seg[::-1, ::-1]
+    return np.array(seg, dtype=np.int32, copy=True, order="C")
+
+
 def _opengl_depth_to_metres(z: np.ndarray, model: Any) -> np.ndarray:
     """Depth-buffer values (reversed Z, as MuJoCo renders) -> float32 metres along the optical axis.
 

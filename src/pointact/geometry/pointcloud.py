@@ -31,9 +31,11 @@ __all__ = [
     "FEATURE_LAYOUTS",
     "PointCloudConfig",
     "VoxelizedPoints",
+    "cloud_cameras",
     "crop_to_box",
     "farthest_point_sampling",
     "make_point_cloud",
+    "point_labels",
     "sample_cloud",
     "sample_points",
     "voxel_downsample",
@@ -260,10 +262,17 @@ class PointCloudConfig(JsonConfig):
 
 
 
+def cloud_cameras(obs: dict, cfg: PointCloudConfig) -> list[str]:
+    """The cameras whose depth makes the cloud of ``obs``, in the order their pixels enter it
+    (``cfg.cameras``, or every camera of ``obs["depths"]`` sorted by name)."""
+    return list(cfg.cameras) if cfg.cameras is not None else sorted(obs["depths"])
+
+
 def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_normals: bool):
     depths = obs["depths"]
-    cams = list(cfg.cameras) if cfg.cameras is not None else sorted(depths)
-    parts, normals = [], []
+    cams = cloud_cameras(obs, cfg)
+    parts, normals, sources = [], [], []
+    pixel_offset = 0
     for cam in cams:
         if cam not in depths:
             raise ValueError(f"camera {cam!r} of point_cloud.cameras has no depth image; obs has {sorted(depths)}")
@@ -303,10 +312,12 @@ def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
                 )
             rgb = rgb_to_unit(image[valid])  # mask first: converts only the kept pixels
         parts.append((xyz_cam, rgb))
+        sources.append(pixel_offset + np.flatnonzero(valid))  # row-major, as the points are
+        pixel_offset += valid.size
         if need_normals:
             normals.append(organized_normals(xyz_hw, valid, np.asarray(T, np.float64)[:3, 3])[valid])
     xyz, rgb = merge_views(parts)
-    return xyz, rgb, (np.concatenate(normals, axis=0) if need_normals else None)
+    return xyz, rgb, (np.concatenate(normals, axis=0) if need_normals else None), np.concatenate(sources)
 
 
 def _views_from_points(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_normals: bool):
@@ -318,8 +329,9 @@ def _views_from_points(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
             f"{', normal' if need_normals else ''}] for features {cfg.features!r}, got {pts.shape}"
         )
     keep = np.isfinite(pts[:, :need_cols]).all(axis=1)
+    source = np.flatnonzero(keep)
     pts = pts[keep]
-    return pts[:, :3], (pts[:, 3:6] if need_rgb else None), (pts[:, 6:9] if need_normals else None)
+    return pts[:, :3], (pts[:, 3:6] if need_rgb else None), (pts[:, 6:9] if need_normals else None), source
 
 
 def _ee_position(obs: dict, cfg: PointCloudConfig) -> np.ndarray:
@@ -344,8 +356,8 @@ def _ee_position(obs: dict, cfg: PointCloudConfig) -> np.ndarray:
 
 
 def make_point_cloud(
-    obs: dict, cfg: PointCloudConfig, rng: np.random.Generator | None = None
-) -> tuple[np.ndarray, np.ndarray]:
+    obs: dict, cfg: PointCloudConfig, rng: np.random.Generator | None = None, *, return_source: bool = False
+) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Raw observation -> ``coord (N, 3)`` float32 (world, metres) and ``feat (N, C)`` float32.
 
     ``obs`` is the raw observation of ``docs/architecture.md``: either ``depths`` + ``K_cam`` +
@@ -356,45 +368,74 @@ def make_point_cloud(
     order (views in camera order, pixels row-major).
 
     ``rng``: randomness for sampling (and the per-voxel choice with ``random_voxel_point``);
-    ``None`` is deterministic (inference).
+    ``None`` is deterministic (inference). ``return_source`` also returns ``source (N,)`` int64,
+    the pixel each point comes from (see :func:`voxelized_points`), so per-pixel labels (a
+    segmentation image) can follow the points through the crop, voxels and sampling.
     """
-    return sample_cloud(voxelized_points(obs, cfg, rng), obs, cfg, rng)
+    points, source = voxelized_points(obs, cfg, rng, return_source=True)
+    coord, feat, index = sample_cloud(points, obs, cfg, rng, return_index=True)
+    return (coord, feat, source[index]) if return_source else (coord, feat)
+
+
+def point_labels(source: np.ndarray, labels: dict[str, np.ndarray], obs: dict, cfg: PointCloudConfig) -> np.ndarray:
+    """The label of each cloud point: ``labels[cam] (H, W)`` (any dtype, one per cloud camera, the
+    shape of its depth image) read at the pixels ``source (N,)`` of :func:`make_point_cloud`
+    (``return_source=True``) came from. Returns ``(N,)`` of the labels' dtype."""
+    cams = cloud_cameras(obs, cfg)
+    missing = [c for c in cams if c not in labels]
+    if missing:
+        raise ValueError(f"point_labels needs a label image for every cloud camera {cams}; missing {missing}")
+    flat = []
+    for cam in cams:
+        lab = np.asarray(labels[cam])
+        if lab.shape != np.shape(obs["depths"][cam]):
+            raise ValueError(f"camera {cam!r}: labels must be {np.shape(obs['depths'][cam])} like its depth image, "
+                             f"got {lab.shape}")
+        flat.append(lab.reshape(-1))
+    return np.concatenate(flat)[np.asarray(source, dtype=np.int64)]
 
 
 #: ``(xyz (M, 3), rgb (M, 3) or None, normals (M, 3) or None)``: a cropped, voxelized cloud before sampling.
 VoxelizedPoints = tuple[np.ndarray, "np.ndarray | None", "np.ndarray | None"]
 
 
-def voxelized_points(obs: dict, cfg: PointCloudConfig, rng: np.random.Generator | None = None) -> VoxelizedPoints:
+def voxelized_points(obs: dict, cfg: PointCloudConfig, rng: np.random.Generator | None = None, *,
+                     return_source: bool = False) -> VoxelizedPoints | tuple[VoxelizedPoints, np.ndarray]:
     """The first half of :func:`make_point_cloud`: views -> world -> merge -> robot mask -> crop ->
     voxelize. Deterministic unless ``cfg.random_voxel_point`` (then ``rng`` picks each voxel's point),
-    so a training dataset can cache it per frame."""
+    so a training dataset can cache it per frame.
+
+    ``return_source`` also returns ``source (M,)`` int64: each kept point's pixel, indexed in the
+    cloud cameras' pixels concatenated in :func:`cloud_cameras` order (camera ``c``'s pixel
+    ``(v, u)`` is ``offset_c + v * W_c + u``, ``offset_c`` the pixel count of the cameras before it),
+    or its row of ``obs["points"]`` for a ready cloud.
+    """
     if not isinstance(obs, dict):
         raise ValueError(f"make_point_cloud needs the raw observation dict, got {type(obs).__name__}")
     groups = [g for g, _ in FEATURE_LAYOUTS[cfg.features]]
     need_rgb, need_normals = "rgb" in groups, "normal" in groups
     if obs.get("depths"):
-        xyz, rgb, normals = _views_from_depths(obs, cfg, need_rgb, need_normals)
+        xyz, rgb, normals, source = _views_from_depths(obs, cfg, need_rgb, need_normals)
     elif obs.get("points") is not None:
-        xyz, rgb, normals = _views_from_points(obs, cfg, need_rgb, need_normals)
+        xyz, rgb, normals, source = _views_from_points(obs, cfg, need_rgb, need_normals)
     else:
         raise ValueError(
             "observation has neither 'depths' (with K_cam, T_world_cam per camera) nor 'points'; "
             f"it has keys {sorted(obs)}"
         )
-    if cfg.robot_mask is not None:
-        state = obs.get("state")
-        robot = robot_point_mask(xyz, _ee_position(obs, cfg), cfg.robot_mask.rotation(state), cfg.robot_mask)
-        keep = ~robot
-        xyz = xyz[keep]
-        rgb = rgb[keep] if rgb is not None else None
-        normals = normals[keep] if normals is not None else None
-    n_before = len(xyz)
-    if cfg.workspace_min is not None:
-        mask = crop_to_box(xyz, cfg.workspace_min, cfg.workspace_max)
-        xyz = xyz[mask]
+
+    def keep(mask: np.ndarray) -> None:
+        nonlocal xyz, rgb, normals, source
+        xyz, source = xyz[mask], source[mask]
         rgb = rgb[mask] if rgb is not None else None
         normals = normals[mask] if normals is not None else None
+
+    if cfg.robot_mask is not None:
+        state = obs.get("state")
+        keep(~robot_point_mask(xyz, _ee_position(obs, cfg), cfg.robot_mask.rotation(state), cfg.robot_mask))
+    n_before = len(xyz)
+    if cfg.workspace_min is not None:
+        keep(crop_to_box(xyz, cfg.workspace_min, cfg.workspace_max))
         if len(xyz) == 0:
             raise ValueError(
                 f"point cloud is empty after cropping to the workspace box min={cfg.workspace_min} "
@@ -403,17 +444,18 @@ def voxelized_points(obs: dict, cfg: PointCloudConfig, rng: np.random.Generator 
             )
     elif n_before == 0:
         raise ValueError("point cloud is empty: no valid depth readings / points in the observation")
-    if cfg.voxel_size_m is None:
-        return xyz, rgb, normals
-    idx = voxel_downsample(xyz, cfg.voxel_size_m, rng if cfg.random_voxel_point else None)
-    return xyz[idx], rgb[idx] if rgb is not None else None, normals[idx] if normals is not None else None
+    if cfg.voxel_size_m is not None:
+        keep(voxel_downsample(xyz, cfg.voxel_size_m, rng if cfg.random_voxel_point else None))
+    return ((xyz, rgb, normals), source) if return_source else (xyz, rgb, normals)
 
 
 def sample_cloud(points: VoxelizedPoints, obs: dict, cfg: PointCloudConfig,
-                 rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 rng: np.random.Generator | None = None, *, return_index: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The second half of :func:`make_point_cloud`: sample at most ``cfg.max_points`` of the
     :func:`voxelized_points` ``points`` (``rng``; ``None`` = deterministic) and build the features
-    (``ee`` offsets read the end-effector position from ``obs["state"]``)."""
+    (``ee`` offsets read the end-effector position from ``obs["state"]``). ``return_index`` also
+    returns the sampled rows of ``points`` (``(N,)`` int64, ascending)."""
     xyz, rgb, normals = points
     groups = [g for g, _ in FEATURE_LAYOUTS[cfg.features]]
     sub = sample_points(xyz, cfg.max_points, cfg.sampling, rng)
@@ -426,4 +468,4 @@ def sample_cloud(points: VoxelizedPoints, obs: dict, cfg: PointCloudConfig,
         cols["ee"] = cols["xyz"] - _ee_position(obs, cfg)
     coord = np.ascontiguousarray(cols["xyz"], dtype=np.float32)
     feat = np.concatenate([cols[g] for g in groups], axis=1).astype(np.float32)
-    return coord, feat
+    return (coord, feat, sub) if return_index else (coord, feat)

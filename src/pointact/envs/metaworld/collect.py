@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -138,12 +138,15 @@ class CollectConfig:
         return iter(range(base, base + self.max_attempts(self.episodes_per_task)))
 
 
-def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int = 0) -> ExpertEpisode:
+def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int = 0,
+                          on_frame: Callable[[MetaWorldEnv, dict[str, Any]], None] | None = None) -> ExpertEpisode:
     """Run the scripted expert of ``env.task`` from ``reset(seed)`` until success or time-out.
 
     ``post_success_steps``: keep recording this many expert steps after the first success (the
     expert goes on toward its goal), so an episode's last frame lies inside the success region
     rather than on its boundary, which a keyframe policy's last pose is learned from.
+    ``on_frame(env, obs)`` is called on every recorded frame while the simulator is in that frame's
+    state (diagnostics render more of it there, e.g. :meth:`MetaWorldEnv.object_labels`).
     """
     from metaworld.policies import ENV_POLICY_MAP
 
@@ -155,6 +158,8 @@ def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int 
     extra = 0
     while True:
         action = np.clip(expert.get_action(env.expert_obs), -1.0, 1.0).astype(np.float32)
+        if on_frame is not None:
+            on_frame(env, obs)
         frames.append(obs)
         actions.append(action)
         if success:

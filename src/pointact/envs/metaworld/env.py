@@ -43,6 +43,7 @@ from pointact.envs.base import (
     mujoco_intrinsics,
     render_mujoco_camera,
     render_mujoco_rgbd,
+    render_mujoco_segmentation,
 )
 from pointact.registry import require_extra
 
@@ -74,6 +75,12 @@ METAWORLD_PROTOCOL = EvalProtocol(episodes_per_task=20, max_steps=250, parallel_
 #: ``workspace_max`` for those.
 WORKSPACE_MIN_M = (-0.55, 0.3, 0.01)
 WORKSPACE_MAX_M = (0.55, 0.95, 0.35)
+
+#: The codes of :meth:`MetaWorldEnv.object_labels`: the task's manipulated object (the body
+#: ``obj``: the puck of pick-place / push), the goal marker (site ``goal``), the gripper (the
+#: ``hand`` body and its fingers), the table, anything else (arm, walls, other fixtures, other
+#: sites), and pixels that hit nothing.
+OBJECT_LABELS: tuple[str, ...] = ("object", "goal", "gripper", "table", "other", "none")
 
 #: Cameras whose image MuJoCo renders upside-down (their ``up`` vector points down).
 _FLIPPED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
@@ -336,6 +343,8 @@ class MetaWorldEnv:
         self._pc_cfg = metaworld_point_cloud_config() if cfg.points else None
         self._noise_rng: np.random.Generator | None = None
         self._pose_errors: dict[str, np.ndarray] = {}
+        self._geom_label: np.ndarray | None = None  # geom id -> OBJECT_LABELS code, built on first use
+        self._goal_site = -1
         self._closed = False
         _track(self)
 
@@ -439,6 +448,43 @@ class MetaWorldEnv:
         if cam not in self._cam_ids:
             raise ValueError(f"camera {cam!r} is not configured; configured: {self.cfg.cameras}")
         return self._render(cam, depth=False)
+
+    def render_segmentation(self, cam: str) -> np.ndarray:
+        """Object ids of ``cam``'s pixels, int32 ``(H, W, 2)`` ``[id, mjtObj type]`` (``-1`` = nothing),
+        aligned with the delivered image and depth (:func:`pointact.envs.base.render_mujoco_segmentation`)."""
+        if cam not in self._cam_ids:
+            raise ValueError(f"camera {cam!r} is not configured; configured: {self.cfg.cameras}")
+        return render_mujoco_segmentation(self._renderer, self._env.data, self._cam_ids[cam],
+                                          rotated_180=cam in _FLIPPED_CAMERAS)
+
+    def object_labels(self, cam: str) -> np.ndarray:
+        """Which scene object each pixel of ``cam`` shows: int8 ``(H, W)`` codes of :data:`OBJECT_LABELS`
+        (the task's manipulated object, the goal marker, the gripper, the table, anything else, nothing)."""
+        mujoco, model = self._mujoco, self._env.model
+        if self._geom_label is None:
+            body_label = np.full(model.nbody, OBJECT_LABELS.index("other"), np.int8)
+            for b in range(model.nbody):
+                name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or ""
+                root = b
+                while root and (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, root) or "") != "hand":
+                    root = int(model.body_parentid[root])
+                if root:
+                    body_label[b] = OBJECT_LABELS.index("gripper")
+                elif name == "obj":
+                    body_label[b] = OBJECT_LABELS.index("object")
+                elif name == "tablelink":
+                    body_label[b] = OBJECT_LABELS.index("table")
+            self._geom_label = body_label[model.geom_bodyid]
+            self._goal_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        seg = self.render_segmentation(cam)
+        ids, types = seg[..., 0], seg[..., 1]
+        out = np.full(ids.shape, OBJECT_LABELS.index("none"), np.int8)
+        geom = (types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
+        out[geom] = self._geom_label[ids[geom]]
+        site = (types == int(mujoco.mjtObj.mjOBJ_SITE)) & (ids >= 0)
+        out[site] = OBJECT_LABELS.index("other")
+        out[site & (ids == self._goal_site)] = OBJECT_LABELS.index("goal")
+        return out
 
     def close(self) -> None:
         """Free the renderer's GL context and the simulator (idempotent)."""

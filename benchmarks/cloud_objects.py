@@ -1,0 +1,241 @@
+"""What the demo's point cloud holds of each scene object: points per frame on the puck, the goal, the gripper.
+
+Scripted-expert episodes of the puck tasks (pick-place, push) are rendered with the demo's cameras;
+every frame also gets a MuJoCo segmentation image per camera
+(:meth:`pointact.envs.metaworld.MetaWorldEnv.object_labels`: manipulated object, goal marker,
+gripper, table, other). The cloud is made by the processor's own code, the ``metaworld_demo`` recipe
+(stored millimetre depth, :func:`pointact.geometry.make_point_cloud`), with
+``return_source=True``: each point's source pixel, so the pixel labels follow the points through
+the crop, the voxels and the sampling (:func:`pointact.geometry.pointcloud.point_labels`). The
+first frame of every task is checked point for point against :class:`pointact.data.processor.Preprocessor`
+(the inference chain).
+
+Reported per task and cloud recipe (the demo's, and each ``--variant``): mean points per frame on
+each object in the sampled cloud (and before the sampling), the share of frames with fewer than
+``--few`` object points, the object pixels the cameras see and how many of those the crop keeps.
+With ``--checkpoint`` also each object's share of the input-gradient saliency
+(:func:`pointact.viz.probe.point_saliency`, the definition of ``pointact probe``) on the same frames.
+
+    python benchmarks/cloud_objects.py [--tasks pick-place,push] [--episodes 3] \\
+        [--variant 'corner=cameras:("corner","corner4")'] [--checkpoint CKPT] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import json
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from pointact.cpu import cpu_model
+from pointact.data.transforms import StoredDepth
+from pointact.envs.metaworld import OBJECT_LABELS, TRAIN_SEED_BASE, MetaWorldEnv
+from pointact.envs.metaworld.collect import record_expert_episode
+from pointact.eval.demo import demo_env_config
+from pointact.geometry import PointCloudConfig, backproject_depth, make_point_cloud
+from pointact.geometry.pointcloud import cloud_cameras, crop_to_box, point_labels, voxelized_points
+
+logger = logging.getLogger(__name__)
+COUNTED = ("object", "goal", "gripper", "table", "other")
+
+
+def demo_cloud_config() -> PointCloudConfig:
+    """The ``metaworld_demo`` recipe's cloud (what the demo's policy sees), its cameras named: the
+    demo's recordings' (``cameras=None`` reads them all, sorted), so more can be rendered here."""
+    from pointact.train.experiments import metaworld_demo
+
+    cfg = metaworld_demo().policy.point_cloud
+    return cfg if cfg.cameras is not None else dataclasses.replace(cfg, cameras=tuple(sorted(demo_env_config().cameras)))
+
+
+def parse_variant(text: str, base: PointCloudConfig) -> tuple[str, PointCloudConfig]:
+    """``NAME=field:value;field:value`` (Python literals) -> ``(NAME, base with those fields replaced)``."""
+    name, _, spec = text.partition("=")
+    if not name or not spec:
+        raise SystemExit(f"--variant {text!r}: write NAME=field:value[;field:value], e.g. fps=sampling:'fps'")
+    changes: dict[str, Any] = {}
+    for item in spec.split(";"):
+        key, _, value = item.partition(":")
+        try:
+            changes[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError) as err:
+            raise SystemExit(f"--variant {text!r}: {value!r} is not a Python literal") from err
+    return name, dataclasses.replace(base, **changes)
+
+
+def record_frames(task: str, episodes: int, every: int,
+                  cameras: tuple[str, ...]) -> list[tuple[dict, dict[str, np.ndarray]]]:
+    """``(observation with stored depth, {camera: object-label image})`` of every ``every``-th expert frame,
+    rendered from ``cameras`` (a recipe's ``cameras`` picks its cloud's among them)."""
+    env = MetaWorldEnv(dataclasses.replace(demo_env_config(), task=task, cameras=tuple(cameras)))
+    frames: list[tuple[dict, dict[str, np.ndarray]]] = []
+    stored = StoredDepth("mm")  # the store keeps depth in millimetres; training and inference read that
+    step = [0]
+
+    def keep(env_: MetaWorldEnv, obs: dict) -> None:
+        if step[0] % every == 0:
+            frames.append((stored(dict(obs)), {c: env_.object_labels(c) for c in env_.cfg.cameras}))
+        step[0] += 1
+
+    try:
+        for k in range(episodes):
+            step[0] = 0
+            record_expert_episode(env, TRAIN_SEED_BASE + k, on_frame=keep)
+    finally:
+        env.close()
+    return frames
+
+
+def check_against_processor(obs: dict, cfg: PointCloudConfig) -> None:
+    """Raise if ``make_point_cloud`` and the processor's inference chain disagree on ``obs``."""
+    from pointact.data.processor import Preprocessor, build_processor
+    from pointact.data.store import StoreMetadata
+    from pointact.train.experiments import metaworld_demo
+
+    demo = metaworld_demo()
+    policy = dataclasses.replace(demo.policy, point_cloud=cfg)
+    cams = list(obs["depths"])
+    meta = StoreMetadata(env="metaworld", cameras=cams, has_depth=cams, depth_unit="mm", state_dim=4, action_dim=4,
+                         image_hw={c: list(np.shape(obs["depths"][c])) for c in cams})
+    processor = build_processor(policy, dataclasses.replace(demo.data, root=""), meta)
+    coord = Preprocessor(processor).sample(obs)["coord"]
+    mine = make_point_cloud(obs, cfg)[0]
+    if coord.shape != mine.shape or not np.array_equal(coord, mine):
+        raise RuntimeError("make_point_cloud differs from the processor's cloud: this benchmark no longer measures "
+                           "what the policy sees")
+
+
+def count_objects(frames: list[tuple[dict, dict[str, np.ndarray]]], cfg: PointCloudConfig) -> dict[str, Any]:
+    """Per-object point counts per frame (sampled cloud, voxelized cloud, seen pixels, pixels in the crop)."""
+    codes = {n: OBJECT_LABELS.index(n) for n in COUNTED}
+    sampled = {n: [] for n in COUNTED}
+    voxels = {n: [] for n in COUNTED}
+    pixels, in_crop = [], []
+    t0 = time.perf_counter()
+    for obs, labels in frames:
+        _, _, source = make_point_cloud(obs, cfg, return_source=True)
+        lab = point_labels(source, labels, obs, cfg)
+        for n, c in codes.items():
+            sampled[n].append(int((lab == c).sum()))
+        _, vsource = voxelized_points(obs, cfg, return_source=True)
+        vlab = point_labels(vsource, labels, obs, cfg)
+        for n, c in codes.items():
+            voxels[n].append(int((vlab == c).sum()))
+        # the object's valid pixels, and how many of them the crop keeps
+        seen = kept = 0
+        for cam in cloud_cameras(obs, cfg):
+            d = np.asarray(obs["depths"][cam])
+            m = (labels[cam] == codes["object"]) & (d > 0)
+            seen += int(m.sum())
+            if m.any() and cfg.workspace_min is not None:  # back-project the object's pixels only
+                pts, _ = backproject_depth(np.where(m, d, 0.0), obs["K_cam"][cam], obs["T_world_cam"][cam])
+                kept += int(crop_to_box(pts, cfg.workspace_min, cfg.workspace_max).sum())
+            else:
+                kept += int(m.sum())
+        pixels.append(seen)
+        in_crop.append(kept)
+    ms = 1e3 * (time.perf_counter() - t0) / max(1, len(frames))
+    total = np.sum([sampled[n] for n in COUNTED], axis=0)
+    return {"frames": len(frames), "points": float(np.mean(total)),
+            "sampled": {n: float(np.mean(v)) for n, v in sampled.items()},
+            "voxelized": {n: float(np.mean(v)) for n, v in voxels.items()},
+            "object_min": int(np.min(sampled["object"])),
+            "object_per_frame": sampled["object"],
+            "object_pixels": float(np.mean(pixels)), "object_pixels_in_crop": float(np.mean(in_crop)),
+            "ms_per_frame_with_labels": ms}
+
+
+def saliency_shares(checkpoint: str, frames: list[tuple[dict, dict[str, np.ndarray]]],
+                    batch_size: int = 8) -> dict[str, float]:
+    """Each object's mean share of the input-gradient saliency of ``checkpoint``'s predicted chunk."""
+    from pointact.data import collate_samples
+    from pointact.viz.probe import point_saliency
+    from pointact.viz.rerun_viewer import policy_inputs
+
+    inputs = policy_inputs(checkpoint)
+    cfg = inputs.point_cloud
+    codes = {n: OBJECT_LABELS.index(n) for n in COUNTED}
+    shares: dict[str, list[float]] = {n: [] for n in COUNTED}
+    for b0 in range(0, len(frames), batch_size):
+        chunk = frames[b0 : b0 + batch_size]
+        samples, labs = [], []
+        for obs, labels in chunk:
+            sample = inputs.transforms(dict(obs), None)
+            coord, _, source = make_point_cloud(obs, cfg, return_source=True)
+            if not np.array_equal(coord, sample["coord"]):
+                raise RuntimeError("the checkpoint's chain and make_point_cloud disagree; saliency labels would be wrong")
+            samples.append(sample)
+            labs.append(point_labels(source, labels, obs, cfg))
+        batch = collate_samples(samples)
+        sal = point_saliency(inputs.policy, batch)
+        offsets = np.concatenate([[0], batch["offset"].numpy()])
+        for i, lab in enumerate(labs):
+            s = sal[offsets[i] : offsets[i + 1]]
+            for n, c in codes.items():
+                shares[n].append(float(s[lab == c].sum() / max(s.sum(), 1e-12)))
+    return {n: float(np.mean(v)) for n, v in shares.items()}
+
+
+def format_table(results: dict[str, dict[str, Any]], few: int) -> str:
+    head = (f"{'task':<11} {'cloud':<14} {'points':>6} " + " ".join(f"{n:>8}" for n in COUNTED)
+            + f"  {'obj<' + str(few):>6} {'obj min':>7} {'obj px':>7} {'in crop':>7}  {'before sampling (obj)':>22}")
+    lines = [head, "-" * len(head)]
+    for key, r in results.items():
+        task, variant = key.split("|")
+        few_share = 100 * np.mean(np.asarray(r["object_per_frame"]) < few)
+        lines.append(f"{task:<11} {variant:<14} {r['points']:>6.0f} "
+                     + " ".join(f"{r['sampled'][n]:>8.1f}" for n in COUNTED)
+                     + f"  {few_share:>5.0f}% {r['object_min']:>7d} {r['object_pixels']:>7.1f} "
+                       f"{r['object_pixels_in_crop']:>7.1f}  {r['voxelized']['object']:>22.1f}")
+        if "saliency" in r:
+            lines.append(f"{'':<11} {'  saliency %':<14} {'':>6} "
+                         + " ".join(f"{100 * r['saliency'][n]:>8.1f}" for n in COUNTED))
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tasks", default="pick-place,push", help="comma-separated Meta-World tasks")
+    parser.add_argument("--episodes", type=int, default=3, help="expert episodes per task (training seeds 0..)")
+    parser.add_argument("--every", type=int, default=1, help="keep every n-th frame")
+    parser.add_argument("--record-cameras", default="corner4,topview,corner",
+                        help="cameras rendered (the recipes' cloud cameras are picked among them)")
+    parser.add_argument("--few", type=int, default=5, help="report the share of frames with fewer object points")
+    parser.add_argument("--variant", action="append", default=[], metavar="NAME=field:value[;field:value]",
+                        help="another cloud recipe: the demo's with these PointCloudConfig fields replaced")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]CKPT",
+                        help="also the saliency share per object of this checkpoint (NAME: the variant it reads)")
+    parser.add_argument("--json", default=None, help="write the results here")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+
+    base = demo_cloud_config()
+    variants = {"demo": base, **dict(parse_variant(v, base) for v in args.variant)}
+    ckpts = dict((c.split("=", 1) if "=" in c else ("demo", c)) for c in args.checkpoint)
+    results: dict[str, dict[str, Any]] = {}
+    t0 = time.perf_counter()
+    for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
+        frames = record_frames(task, args.episodes, args.every, tuple(args.record_cameras.split(",")))
+        logger.info("%s: %d frames of %d expert episodes", task, len(frames), args.episodes)
+        for name, cfg in variants.items():
+            check_against_processor(frames[0][0], cfg)
+            r = count_objects(frames, cfg)
+            if name in ckpts:
+                r["saliency"] = saliency_shares(ckpts[name], frames)
+            r["config"] = cfg.to_dict()
+            results[f"{task}|{name}"] = r
+    print(format_table(results, args.few))
+    print(f"{time.perf_counter() - t0:.0f} s on {cpu_model()}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"results": results, "cpu": cpu_model(), "episodes": args.episodes, "every": args.every}, f,
+                      indent=2)
+
+
+if __name__ == "__main__":
+    main()
