@@ -1,4 +1,5 @@
-"""``pointact bench ablation`` / ``pointact bench robustness CKPT [CKPT ...]`` (see :mod:`pointact.cli.robustness`).
+"""``pointact bench ablation`` / ``pointact bench seeds`` / ``pointact bench robustness CKPT [CKPT ...]``
+(see :mod:`pointact.cli.robustness`).
 
 ``bench ablation``: the paper's Table III rows — EO1, EO1+Point, GR00T(arch), GR00T(arch)+Point,
 PointACT — on the same data and budget.
@@ -17,6 +18,16 @@ on every training step and prediction, without the cache.
 episode count), its VLM feature cache, its PointACT checkpoint and evaluation (the ``pointact``
 row), and its evaluation protocol (episodes, step limit) for every other method, so only the
 baselines train.
+
+``bench seeds``: one config (``--experiment``, default ``metaworld_demo``, with ``--set``
+overrides) trained with ``--seeds K`` training seeds (``seed`` and ``data.seed`` = 0 .. K-1: the
+initialisation, the sample order and the augmentation draws), each evaluated on the same unseen
+episodes; prints every seed's success per task, the mean ± sd over seeds and the pooled rate with
+its 95% Wilson interval (:mod:`pointact.eval.seeds`), and writes ``seeds.json`` and a chart.
+``--demo DIR`` trains on that demo run's store with its VLM feature cache and evaluates under its
+protocol; the seed-0 run of the demo's own config is the demo's (reused, not retrained).
+``--tasks`` keeps only those tasks' episodes for training and evaluation, ``--steps`` shortens
+every training: both make it a smaller problem than the demo's, to be reported as such.
 """
 
 from __future__ import annotations
@@ -42,11 +53,13 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("benchmark", choices=["ablation", "robustness"], help="which benchmark to run")
+    parser.add_argument("benchmark", choices=["ablation", "seeds", "robustness"], help="which benchmark to run")
     parser.add_argument("checkpoints", nargs="*", default=[],
                         help="robustness: checkpoint directories (one curve each)")
     parser.add_argument("--out", default=None, help="output directory (default outputs/bench_<benchmark>)")
-    parser.add_argument("--tasks", type=_csv, default=list(DEFAULT_TASKS), help="comma-separated Meta-World tasks")
+    parser.add_argument("--tasks", type=_csv, default=None,
+                        help="comma-separated Meta-World tasks (default: ablation "
+                             f"{','.join(DEFAULT_TASKS)}; seeds: the demo's, or pick-place,push)")
     parser.add_argument("--methods", type=_csv, default=list(METHODS), help=f"subset of {','.join(METHODS)}")
     parser.add_argument("--episodes", type=int, default=20, help="expert episodes per task")
     parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task")
@@ -56,6 +69,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--demo", default=None, metavar="DIR",
                         help="reuse a finished `pointact demo --out DIR` run: its episodes, VLM cache, PointACT "
                              "result and evaluation protocol (only the baselines train)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds: training seeds 0 .. K-1 (default 3)")
+    parser.add_argument("--experiment", default="metaworld_demo",
+                        help="seeds: the training experiment (default metaworld_demo; `pointact train --list`)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="seeds: training config override, repeatable (e.g. --set optim.lr=1e-3)")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     from pointact.cli.robustness import add_robustness_arguments
@@ -120,7 +138,16 @@ def run(args: argparse.Namespace) -> int:
     if args.benchmark == "robustness":
         from pointact.cli.robustness import run_robustness
 
+        if args.tasks is None:
+            args.tasks = list(DEFAULT_TASKS)
         return run_robustness(args)
+    if args.benchmark == "seeds":
+        from pointact.cli.errors import report_error
+
+        try:
+            return _run_seeds(args)
+        except ValueError as exc:  # a bad --set / --tasks / experiment: the message says how to fix it
+            return report_error("bench seeds", exc, args, code=2, hint=True)
     return _run_ablation(args)
 
 
@@ -139,7 +166,7 @@ def _run_ablation(args: argparse.Namespace) -> int:
         eval_episodes, eval_max_steps = demo["eval_episodes"], demo["eval_max_steps"]
         logger.info("reusing the demo run %s: %d tasks, PointACT row from its evaluation", demo["dir"], len(tasks))
     else:
-        tasks = [canonical_task_name(t) for t in args.tasks]
+        tasks = [canonical_task_name(t) for t in (args.tasks or DEFAULT_TASKS)]
         stage_collect(out, tasks, args.episodes, args.workers, args.force, progress)
         episodes_dir, vlm_cache = out / "episodes", out / "vlm_cache"
         eval_episodes, eval_max_steps = args.eval_episodes, args.eval_max_steps
@@ -170,4 +197,122 @@ def _run_ablation(args: argparse.Namespace) -> int:
         lines.append(f"{method:<12} " + " ".join(f"{c:>{width}}" for c in cells) + f"   {timing[method]:.0f}")
     lines.append(f"chart: {chart}   total {(time.perf_counter() - t0) / 60:.1f} min")
     print("\n".join(lines))  # noqa: T201 - CLI output
+    return 0
+
+
+def _seed_config(base: Any, seed: int, out: Path, episodes: tuple[int, ...] | None, vlm_cache: Path) -> Any:
+    """``base`` trained with ``seed`` (initialisation, sample order, augmentation) under ``out``."""
+    data = dataclasses.replace(base.data, seed=seed, episodes=episodes if episodes is not None else base.data.episodes)
+    return dataclasses.replace(base, seed=seed, data=data, output_dir=str(out / "train"), vlm_cache_dir=str(vlm_cache))
+
+
+def _reusable_demo_run(demo: dict[str, Any], cfg: Any, tasks: list[str], eval_episodes: int,
+                       eval_max_steps: int) -> dict[str, Any] | None:
+    """The demo's own evaluation when ``cfg`` is the demo's finished training run (same result fields but
+    for the paths) evaluated on the same tasks and protocol; else None."""
+    from pointact.train.config import result_fields
+
+    saved = demo["dir"] / "train" / "train_config.json"
+    stamp = demo["results"].get("demo_stamp") or {}
+    if not saved.is_file() or list(stamp.get("tasks", [])) != tasks:
+        return None
+    mine = dataclasses.replace(cfg, output_dir=str(demo["dir"] / "train"))
+    theirs = json.loads(saved.read_text())
+    def strip(d: dict[str, Any]) -> dict[str, Any]:  # paths aside: the store is the demo's by construction
+        out = {k: v for k, v in result_fields(d).items() if k not in ("output_dir", "vlm_cache_dir")}
+        return {**out, "data": {k: v for k, v in (out.get("data") or {}).items() if k != "root"}}
+
+    if strip(theirs) != strip(mine.to_dict()) or int(stamp["episodes"]) != eval_episodes \
+            or int(stamp["max_steps"]) != eval_max_steps:
+        return None
+    return demo["results"]
+
+
+def _task_episodes(store_dir: Path, tasks: list[str]) -> tuple[int, ...]:
+    """Indices of the store's episodes of ``tasks`` (ValueError naming the store's tasks when one is missing)."""
+    from pointact.data.store import EpisodeStore
+    from pointact.envs.metaworld import canonical_task_name
+
+    store = EpisodeStore(store_dir)
+    names = [canonical_task_name(t) for t in store.tasks]
+    missing = [t for t in tasks if t not in names]
+    if missing:
+        raise ValueError(f"--tasks names {missing}, but the store {store_dir} holds {sorted(set(names))}; "
+                         "pick tasks of the store, or leave --demo out to collect them")
+    return tuple(i for i, t in enumerate(names) if t in tasks)
+
+
+def _run_seeds(args: argparse.Namespace) -> int:
+    from pointact.envs.metaworld import canonical_task_name
+    from pointact.eval.demo import (
+        demo_train_config,
+        recording_cameras,
+        stage_collect,
+        stage_eval,
+        stage_train,
+    )
+    from pointact.eval.plots import save_success_chart
+    from pointact.eval.seeds import format_seeds_table, summarize_seeds
+
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1 (training seeds 0 .. K-1), got {args.seeds}")
+    t0 = time.perf_counter()
+    out = Path(args.out or "outputs/bench_seeds")
+    out.mkdir(parents=True, exist_ok=True)
+    progress = not args.no_progress
+    demo = _finished_demo(Path(args.demo)) if args.demo else None
+    store_tasks = demo["tasks"] if demo is not None else None
+    tasks = [canonical_task_name(t) for t in (args.tasks or store_tasks or ("pick-place", "push"))]
+    base = demo_train_config(out, out / "episodes", args.experiment, args.overrides, args.steps)
+    if demo is not None:
+        episodes_dir, vlm_cache = demo["dir"] / "episodes", demo["dir"] / "vlm_cache"
+        eval_episodes, eval_max_steps = demo["eval_episodes"], demo["eval_max_steps"]
+        subset = None if tasks == store_tasks else _task_episodes(episodes_dir, tasks)
+    else:
+        stage_collect(out, tasks, args.episodes, args.workers, args.force, progress,
+                      cameras=recording_cameras(base))
+        episodes_dir, vlm_cache = out / "episodes", out / "vlm_cache"
+        eval_episodes, eval_max_steps, subset = args.eval_episodes, args.eval_max_steps, None
+    base = dataclasses.replace(base, data=dataclasses.replace(base.data, root=str(episodes_dir)))
+    seeds = list(range(args.seeds))
+    results, wall = [], {}
+    for seed in seeds:
+        t = time.perf_counter()
+        run = out / f"seed_{seed}"
+        cfg = _seed_config(base, seed, run, subset, vlm_cache)
+        res = _reusable_demo_run(demo, cfg, tasks, eval_episodes, eval_max_steps) if demo is not None else None
+        if res is not None:
+            logger.info("seed %d: the demo run %s is this config's seed-0 run; reusing its evaluation", seed, demo["dir"])
+            wall[seed] = demo["train_eval_s"]
+        else:
+            ckpt = stage_train(cfg, args.force, progress)
+            res = stage_eval(ckpt, run, tasks, eval_episodes, 0, args.force, progress, eval_max_steps,
+                             workers=args.workers)
+            wall[seed] = time.perf_counter() - t
+        results.append(res)
+    summary = summarize_seeds(results, seeds)
+    rows: dict[str, dict[str, Any]] = {}
+    for seed, res in zip(seeds, results):
+        rows[f"seed {seed}"] = {t: res["tasks"][t] for t in tasks}
+    rows[f"{len(seeds)} seeds pooled"] = {t: summary["tasks"][t]["pooled"] for t in tasks}
+    rows[f"{len(seeds)} seeds pooled"]["mean"] = summary["mean"]["pooled"]
+    for seed, res in zip(seeds, results):
+        o = res["overall"]
+        rows[f"seed {seed}"]["mean"] = {"rate": summary["mean"]["rates"][seeds.index(seed)],
+                                        "ci_low": o["ci_low"], "ci_high": o["ci_high"], "trials": o["trials"]}
+    chart = save_success_chart(rows, out / "seeds.png",
+                               title=f"{args.experiment}: {len(seeds)} training seeds (95% Wilson CI)")
+    report = {"experiment": args.experiment, "overrides": list(args.overrides), "steps": base.steps, "tasks": tasks,
+              "demo": str(demo["dir"]) if demo is not None else None, "eval_episodes": eval_episodes,
+              "eval_max_steps": eval_max_steps, "train_episodes": list(subset) if subset is not None else "all",
+              "summary": summary, "wall_s": {str(k): v for k, v in wall.items()},
+              "total_s": time.perf_counter() - t0}
+    (out / "seeds.json").write_text(json.dumps(report, indent=2))
+    print("\n".join([  # noqa: T201 - CLI output
+        f"{args.experiment} ({base.steps} steps), {len(seeds)} training seeds, {eval_episodes} unseen episodes "
+        f"per task and seed",
+        format_seeds_table(summary),
+        "seed wall s: " + ", ".join(f"{s}: {w:.0f}" for s, w in wall.items()),
+        f"chart: {chart}   results: {out / 'seeds.json'}   total {(time.perf_counter() - t0) / 60:.1f} min",
+    ]))
     return 0
