@@ -41,9 +41,14 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["HEADS", "DemoConfig", "DemoResult", "demo_env_config", "demo_train_config", "format_demo_report", "run_demo",
-           "stage_collect", "stage_eval", "stage_train"]
+__all__ = ["DEMO_CAMERAS", "HEADS", "DemoConfig", "DemoResult", "demo_env_config", "demo_train_config",
+           "format_demo_report", "recording_cameras", "run_demo", "stage_collect", "stage_eval", "stage_train"]
 
+#: The demo's recording cameras: ``corner4`` (front right; the VLM view) and ``topview``. Seen
+#: through the demo's processor (``benchmarks/cloud_objects.py``) the top view shows the puck in
+#: under 5 % of the frames of pick-place / push expert episodes (the arm is above it); ``corner``
+#: sees it in every frame, which the ``metaworld_demo_objects`` recipe uses.
+DEMO_CAMERAS: tuple[str, ...] = ("corner4", "topview")
 #: Successful expert episodes collected per task.
 DEFAULT_EPISODES = 25
 #: Evaluation episodes per task and step limit: the Meta-World protocol ``pointact eval`` uses too.
@@ -123,11 +128,32 @@ class DemoResult:
     head: str = "regression"
 
 
-def demo_env_config():
-    """Cameras and image size of the demo's recordings (and therefore of its evaluation)."""
+def demo_env_config(cameras: Sequence[str] | None = None):
+    """Cameras and image size of the demo's recordings (and therefore of its evaluation).
+
+    ``cameras``: the cameras rendered; ``None`` = :data:`DEMO_CAMERAS`. A training config names
+    its own through :func:`recording_cameras`.
+    """
     from pointact.envs.metaworld import MetaWorldEnvConfig
 
-    return MetaWorldEnvConfig(image_size=128, cameras=("corner4", "topview"))
+    return MetaWorldEnvConfig(image_size=128, cameras=tuple(cameras) if cameras else DEMO_CAMERAS)
+
+
+def recording_cameras(cfg: TrainConfig) -> tuple[str, ...]:
+    """The cameras a demo store must hold for the training config ``cfg``: its VLM views, then its
+    point-cloud cameras; :data:`DEMO_CAMERAS` when the cloud reads every depth camera of the store
+    (``point_cloud.cameras = None``, the ``metaworld_demo`` recipe)."""
+    pc = getattr(cfg.policy, "point_cloud", None)
+    if pc is None or pc.cameras is None:
+        return DEMO_CAMERAS
+    return tuple(dict.fromkeys([*cfg.data.vlm_cameras, *pc.cameras]))
+
+
+def _checkpoint_cameras(checkpoint: Path) -> tuple[str, ...] | None:
+    """The cameras ``checkpoint``'s processor reads (VLM views first), ``None`` without a ``processor.json``."""
+    from pointact.policy.processor import PROCESSOR_NAME, ProcessorConfig
+
+    return ProcessorConfig.read(checkpoint).cameras if (checkpoint / PROCESSOR_NAME).is_file() else None
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -138,17 +164,19 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, force: bool,
-                  progress: bool, post_success_steps: int = 0) -> dict[str, Any]:
-    """Collect unless a complete store with the same tasks / episode count exists.
+                  progress: bool, post_success_steps: int = 0,
+                  cameras: Sequence[str] | None = None) -> dict[str, Any]:
+    """Collect unless a complete store with the same tasks / episode count / cameras exists.
 
     ``post_success_steps``: expert steps recorded past the first success (the keyframe path).
+    ``cameras``: the cameras recorded (:func:`demo_env_config`; ``None`` = :data:`DEMO_CAMERAS`).
     """
     from pointact.config_io import to_dict
     from pointact.envs.metaworld.collect import collect_metaworld
 
     store = out / "episodes"
     marker = out / "collect_summary.json"
-    env_cfg = demo_env_config()
+    env_cfg = demo_env_config(cameras)
     # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
     want = json.loads(json.dumps({"tasks": tasks, "episodes_per_task": episodes, "env": to_dict(env_cfg)}))
     if post_success_steps:
@@ -249,6 +277,7 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
 
     protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=episodes, videos_per_task=videos,
                                    max_steps=max_steps)
+    env_config = demo_env_config(_checkpoint_cameras(checkpoint))  # the cameras the policy reads
     eval_dir = out / "eval"
     weights = checkpoint / "model.safetensors"
     stamp = {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0,
@@ -259,7 +288,7 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
     if not force and prev and prev.get("demo_stamp") == stamp:
         logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
         return prev
-    results = evaluate(checkpoint, "metaworld", tasks, protocol, env_config=demo_env_config(), out_dir=eval_dir,
+    results = evaluate(checkpoint, "metaworld", tasks, protocol, env_config=env_config, out_dir=eval_dir,
                        progress=progress, workers=workers)
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
@@ -278,14 +307,14 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     tasks = [canonical_task_name(t) for t in (cfg.tasks or (KEYFRAME_DEMO_TASKS if keyframe else DEMO_TASKS))]
     timings: dict[str, float] = {}
 
+    train_cfg = demo_train_config(out, out / "episodes", cfg.experiment_name, cfg.overrides, cfg.steps)
     t = time.perf_counter()
     collected = stage_collect(out, tasks, cfg.episodes, cfg.workers, cfg.force, cfg.progress,
-                              KEYFRAME_POST_SUCCESS_STEPS if keyframe else 0)
+                              KEYFRAME_POST_SUCCESS_STEPS if keyframe else 0, recording_cameras(train_cfg))
     timings["collect_s"] = time.perf_counter() - t
     logger.info("[1/3] demonstrations: %d episodes, %d steps", collected["episodes"], collected["steps"])
 
     t = time.perf_counter()
-    train_cfg = demo_train_config(out, out / "episodes", cfg.experiment_name, cfg.overrides, cfg.steps)
     checkpoint = stage_train(train_cfg, cfg.force, cfg.progress)
     timings["train_s"] = time.perf_counter() - t
     logger.info("[2/3] policy: %s", checkpoint)

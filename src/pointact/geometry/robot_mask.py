@@ -81,6 +81,15 @@ class RobotMaskConfig(JsonConfig):
                           RobotBox((-0.01, 0.0, 0.14), (0.075, 0.07, 0.05))))
 
     @classmethod
+    def metaworld_arm(cls) -> RobotMaskConfig:
+        """Meta-World's Sawyer arm above its gripper (the wrist and the last forearm links), the fingers
+        kept: one world-aligned box from 5 to 30 cm above the tool centre (``state[:3]``), reaching
+        24 cm back toward the robot, fitted to the clouds of pick-place expert episodes seen from
+        ``corner``, ``corner4`` and ``topview`` (``benchmarks/cloud_objects.py``): it holds the arm
+        links' points (two thirds of the demo's cloud), no puck points and under 2 % of the fingers'."""
+        return cls(boxes=(RobotBox((0.04, -0.085, 0.175), (0.12, 0.155, 0.125)),))
+
+    @classmethod
     def libero(cls) -> RobotMaskConfig:
         """LIBERO's Panda hand: the end-effector frame's z axis points along the fingers
         (orientation from ``state[3:6]``, axis-angle). Sized from the Panda hand's nominal

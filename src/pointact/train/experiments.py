@@ -19,7 +19,8 @@ the VLM view (:func:`paper_augment`), the VLM context read by the action tokens 
   imported with ``pointact import lerobot``, from a LIBERO checkpoint) and ``ur5_keypose_pointact``
   (UR5, next-keypose classification, H = 1, from the ``rlbench10_pointact`` checkpoint).
 - ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`); ``metaworld_demo_keyframe``:
-  the same with the point-anchored classification head and keyframe control.
+  the same with the point-anchored classification head and keyframe control; ``metaworld_demo_objects``:
+  the demo with a cloud that keeps the small objects (other cameras, the arm masked out).
 
 Local paths the configs expect (override them on the command line):
 ``--policy.vlm.model_path`` (Qwen2.5-VL-3B-Instruct directory, default
@@ -406,8 +407,9 @@ def metaworld_demo() -> TrainConfig:
 
     What keeps the problem small enough for minutes of CPU training (measured on the demo suite):
     clouds of at most 256 points (1 cm voxels in the :data:`~pointact.envs.metaworld.WORKSPACE_MIN_M`
-    box: table, back wall and upper arm cropped, so pick-place / push keep all ~220 points, 16 on the
-    puck; the door / drawer clouds are subsampled), windows of 128 points (at most two per cloud:
+    box: table, back wall and upper arm cropped, so pick-place / push keep ~240 points, ~11 on the
+    puck, two thirds on the arm, per expert frame (``benchmarks/cloud_objects.py``); the door /
+    drawer clouds are subsampled), windows of 128 points (at most two per cloud:
     few appended action-token copies), the VLM context for action tokens only
     (``cross_attn_points=False``), H = 8 executed 4 at a time, mean/std-normalised state and
     actions, a small scene-translation augmentation, and a high learning rate for a tiny model.
@@ -465,6 +467,29 @@ def metaworld_demo() -> TrainConfig:
 
 
 # ======== end of metaworld_demo ========
+
+
+@register("metaworld_demo_objects",
+          "metaworld_demo whose cloud carries the puck: cameras corner + corner4 (not topview), the arm above "
+          "the gripper masked out")
+def metaworld_demo_objects() -> TrainConfig:
+    """The :func:`metaworld_demo` run with a cloud made for the small objects (``pointact demo
+    --experiment metaworld_demo_objects`` records the cameras it names).
+
+    Measured through the processor on pick-place / push expert frames (``benchmarks/cloud_objects.py``,
+    docs/results.md): the demo's ``topview`` shows the puck in under 5 % of the frames (the arm is
+    above it) and the arm's wrist and forearm links are two thirds of the cloud. Here the cloud
+    reads ``corner`` and ``corner4`` (the same rendering cost) and drops the points of
+    :meth:`~pointact.geometry.robot_mask.RobotMaskConfig.metaworld_arm`: ~23 instead of ~11 puck
+    points per frame, none of the frames under 5, in ~135 instead of ~245 points.
+    """
+    from pointact.geometry.robot_mask import RobotMaskConfig
+
+    base = metaworld_demo()
+    pc = dataclasses.replace(base.policy.point_cloud, cameras=("corner", "corner4"),
+                             robot_mask=RobotMaskConfig.metaworld_arm())
+    return dataclasses.replace(base, name="metaworld_demo_objects",
+                               policy=dataclasses.replace(base.policy, point_cloud=pc))
 
 
 #: The keyframe demo's tasks: both puck tasks, an articulated drawer, and a button.
