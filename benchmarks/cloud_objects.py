@@ -17,7 +17,8 @@ With ``--checkpoint`` also each object's share of the input-gradient saliency
 (:func:`pointact.viz.probe.point_saliency`, the definition of ``pointact probe``) on the same frames.
 
     python benchmarks/cloud_objects.py [--tasks pick-place,push] [--episodes 3] \\
-        [--variant 'corner=cameras:("corner","corner4")'] [--checkpoint CKPT] [--json out.json]
+        [--variant 'corner=cameras:("corner","corner4")'] [--variant objects=recipe:metaworld_demo_objects] \\
+        [--checkpoint [NAME=]CKPT] [--json out.json]
 """
 
 from __future__ import annotations
@@ -54,10 +55,15 @@ def demo_cloud_config() -> PointCloudConfig:
 
 
 def parse_variant(text: str, base: PointCloudConfig) -> tuple[str, PointCloudConfig]:
-    """``NAME=field:value;field:value`` (Python literals) -> ``(NAME, base with those fields replaced)``."""
+    """``NAME=field:value;field:value`` (Python literals) -> ``(NAME, base with those fields replaced)``;
+    ``NAME=recipe:EXPERIMENT`` -> that training experiment's cloud."""
     name, _, spec = text.partition("=")
     if not name or not spec:
         raise SystemExit(f"--variant {text!r}: write NAME=field:value[;field:value], e.g. fps=sampling:'fps'")
+    if spec.startswith("recipe:"):
+        from pointact.train.experiments import get_config
+
+        return name, get_config(spec[len("recipe:"):].strip()).policy.point_cloud
     changes: dict[str, Any] = {}
     for item in spec.split(";"):
         key, _, value = item.partition(":")
