@@ -156,6 +156,17 @@ def count_objects(frames: list[tuple[dict, dict[str, np.ndarray]]], cfg: PointCl
             "ms_per_frame_with_labels": ms}
 
 
+def camera_visibility(frames: list[tuple[dict, dict[str, np.ndarray]]]) -> dict[str, dict[str, float]]:
+    """Per rendered camera: mean object / goal pixels per frame and the share of frames without an object pixel."""
+    obj, goal = OBJECT_LABELS.index("object"), OBJECT_LABELS.index("goal")
+    out = {}
+    for cam in frames[0][1]:
+        px = np.array([(labels[cam] == obj).sum() for _, labels in frames])
+        out[cam] = {"object_pixels": float(px.mean()), "frames_without_object": float(np.mean(px == 0)),
+                    "goal_pixels": float(np.mean([(labels[cam] == goal).sum() for _, labels in frames]))}
+    return out
+
+
 def saliency_shares(checkpoint: str, frames: list[tuple[dict, dict[str, np.ndarray]]],
                     batch_size: int = 8) -> dict[str, float]:
     """Each object's mean share of the input-gradient saliency of ``checkpoint``'s predicted chunk."""
@@ -224,10 +235,12 @@ def main() -> None:
     variants = {"demo": base, **dict(parse_variant(v, base) for v in args.variant)}
     ckpts = dict((c.split("=", 1) if "=" in c else ("demo", c)) for c in args.checkpoint)
     results: dict[str, dict[str, Any]] = {}
+    visibility: dict[str, dict[str, dict[str, float]]] = {}
     t0 = time.perf_counter()
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         frames = record_frames(task, args.episodes, args.every, tuple(args.record_cameras.split(",")))
         logger.info("%s: %d frames of %d expert episodes", task, len(frames), args.episodes)
+        visibility[task] = camera_visibility(frames)
         for name, cfg in variants.items():
             check_against_processor(frames[0][0], cfg)
             r = count_objects(frames, cfg)
@@ -235,11 +248,16 @@ def main() -> None:
                 r["saliency"] = saliency_shares(ckpts[name], frames)
             r["config"] = cfg.to_dict()
             results[f"{task}|{name}"] = r
+    print("camera      " + " ".join(f"{t:>34}" for t in visibility))
+    print("            " + " ".join(f"{'object px  frames w/o obj  goal px':>34}" for _ in visibility))
+    for cam in next(iter(visibility.values())):
+        print(f"{cam:<12}" + " ".join(f"{v[cam]['object_pixels']:>9.1f} {100 * v[cam]['frames_without_object']:>15.0f}% "
+                                      f"{v[cam]['goal_pixels']:>7.1f}" for v in visibility.values()))
     print(format_table(results, args.few))
     print(f"{time.perf_counter() - t0:.0f} s on {cpu_model()}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"results": results, "cpu": cpu_model(), "episodes": args.episodes, "every": args.every}, f,
+            json.dump({"results": results, "cameras": visibility, "cpu": cpu_model(), "episodes": args.episodes, "every": args.every}, f,
                       indent=2)
 
 
