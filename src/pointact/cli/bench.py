@@ -58,12 +58,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robustness: checkpoint directories (one curve each)")
     parser.add_argument("--out", default=None, help="output directory (default outputs/bench_<benchmark>)")
     parser.add_argument("--tasks", type=_csv, default=None,
-                        help="comma-separated Meta-World tasks (default: ablation "
-                             f"{','.join(DEFAULT_TASKS)}; seeds: the demo's, or pick-place,push)")
+                        help="comma-separated Meta-World tasks (default: ablation, robustness "
+                             f"{','.join(DEFAULT_TASKS)}; seeds: the demo's six, or the --demo run's)")
     parser.add_argument("--methods", type=_csv, default=list(METHODS), help=f"subset of {','.join(METHODS)}")
-    parser.add_argument("--episodes", type=int, default=20, help="expert episodes per task")
-    parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task")
-    parser.add_argument("--eval-max-steps", type=int, default=300, help="evaluation episode step limit")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="expert episodes per task (default: ablation 20; seeds 25, the demo's)")
+    parser.add_argument("--eval-episodes", type=int, default=None,
+                        help="evaluation episodes per task (default: ablation, robustness 10; seeds 20, the demo's)")
+    parser.add_argument("--eval-max-steps", type=int, default=None,
+                        help="evaluation episode step limit (default: ablation, robustness 300; seeds 250, the demo's)")
     parser.add_argument("--steps", type=int, default=None, help="training steps per method (default: the demo's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
     parser.add_argument("--demo", default=None, metavar="DIR",
@@ -134,7 +137,25 @@ def _finished_demo(path: Path) -> dict[str, Any]:
     }
 
 
+#: ``--episodes``, ``--eval-episodes``, ``--eval-max-steps`` when not given: the ablation's and the
+#: robustness sweep's own, and the demo's for the seeds (its protocol, so seed 0 can be the demo's run).
+_DEFAULTS = {"ablation": (20, 10, 300), "robustness": (20, 10, 300), "seeds": None}
+
+
+def _fill_defaults(args: argparse.Namespace) -> None:
+    if _DEFAULTS[args.benchmark] is None:
+        from pointact.eval.demo import DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_MAX_STEPS
+
+        defaults = (DEFAULT_EPISODES, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_MAX_STEPS)
+    else:
+        defaults = _DEFAULTS[args.benchmark]
+    for name, value in zip(("episodes", "eval_episodes", "eval_max_steps"), defaults):
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+
+
 def run(args: argparse.Namespace) -> int:
+    _fill_defaults(args)
     if args.benchmark == "robustness":
         from pointact.cli.robustness import run_robustness
 
@@ -243,7 +264,7 @@ def _task_episodes(store_dir: Path, tasks: list[str]) -> tuple[int, ...]:
 
 
 def _run_seeds(args: argparse.Namespace) -> int:
-    from pointact.envs.metaworld import canonical_task_name
+    from pointact.envs.metaworld import DEMO_TASKS, canonical_task_name
     from pointact.eval.demo import (
         demo_train_config,
         recording_cameras,
@@ -262,7 +283,7 @@ def _run_seeds(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     demo = _finished_demo(Path(args.demo)) if args.demo else None
     store_tasks = demo["tasks"] if demo is not None else None
-    tasks = [canonical_task_name(t) for t in (args.tasks or store_tasks or ("pick-place", "push"))]
+    tasks = [canonical_task_name(t) for t in (args.tasks or store_tasks or DEMO_TASKS)]
     base = demo_train_config(out, out / "episodes", args.experiment, args.overrides, args.steps)
     if demo is not None:
         episodes_dir, vlm_cache = demo["dir"] / "episodes", demo["dir"] / "vlm_cache"
