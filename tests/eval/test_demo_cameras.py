@@ -5,16 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def test_recording_cameras_follow_the_recipe_and_the_default_is_unchanged(tmp_path):
+def test_recording_cameras_follow_the_recipe_and_the_default_is_unchanged():
     from pointact.eval.demo import (
         DEMO_CAMERAS,
-        _checkpoint_cameras,
         demo_env_config,
         demo_train_config,
         recording_cameras,
     )
     from pointact.geometry.robot_mask import RobotMaskConfig
-    from pointact.policy.processor import ProcessorConfig
 
     demo = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"))
     assert recording_cameras(demo) == DEMO_CAMERAS == ("corner4", "topview")
@@ -26,9 +24,3 @@ def test_recording_cameras_follow_the_recipe_and_the_default_is_unchanged(tmp_pa
     pc = objects.policy.point_cloud
     assert pc.voxel_size_m == demo.policy.point_cloud.voxel_size_m and pc.max_points == demo.policy.point_cloud.max_points
     assert (objects.steps, objects.optim, objects.data) == (demo.steps, demo.optim, demo.data)
-    # evaluation renders what the checkpoint's processor reads
-    assert _checkpoint_cameras(tmp_path) is None
-    ProcessorConfig(policy_type="pointact", image_size=56, image_cameras=("corner4",),
-                    depth_cameras=("corner", "corner4"), use_points=True,
-                    point_cloud=pc, state_dim=4, action_dim=4, chunk_size=8, n_action_steps=4).save(tmp_path)
-    assert _checkpoint_cameras(tmp_path) == ("corner4", "corner")

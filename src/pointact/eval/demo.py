@@ -149,13 +149,6 @@ def recording_cameras(cfg: TrainConfig) -> tuple[str, ...]:
     return tuple(dict.fromkeys([*cfg.data.vlm_cameras, *pc.cameras]))
 
 
-def _checkpoint_cameras(checkpoint: Path) -> tuple[str, ...] | None:
-    """The cameras ``checkpoint``'s processor reads (VLM views first), ``None`` without a ``processor.json``."""
-    from pointact.policy.processor import PROCESSOR_NAME, ProcessorConfig
-
-    return ProcessorConfig.read(checkpoint).cameras if (checkpoint / PROCESSOR_NAME).is_file() else None
-
-
 def _read_json(path: Path) -> dict[str, Any] | None:
     try:
         return json.loads(path.read_text())
@@ -277,7 +270,9 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
 
     protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=episodes, videos_per_task=videos,
                                    max_steps=max_steps)
-    env_config = demo_env_config(_checkpoint_cameras(checkpoint))  # the cameras the policy reads
+    from pointact.eval.metaworld import load_env_config
+
+    env_config = load_env_config(checkpoint, default=demo_env_config())  # as its store was recorded
     eval_dir = out / "eval"
     weights = checkpoint / "model.safetensors"
     stamp = {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0,
