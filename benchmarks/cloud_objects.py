@@ -13,7 +13,8 @@ first frame of every task is checked point for point against :class:`pointact.da
 Reported per task and cloud recipe (the demo's, and each ``--variant``): mean points per frame on
 each object in the sampled cloud (and before the sampling), the share of frames with fewer than
 ``--few`` object points, the object pixels the cameras see and how many of those the crop keeps.
-With ``--checkpoint`` also each object's share of the input-gradient saliency
+With ``--step-time`` also the training-step time of experiments (interleaved, real batches of
+small stores recorded with each one's cameras). With ``--checkpoint`` also each object's share of the input-gradient saliency
 (:func:`pointact.viz.probe.point_saliency`, the definition of ``pointact probe``) on the same frames.
 
     python benchmarks/cloud_objects.py [--tasks pick-place,push] [--episodes 3] \\
@@ -198,6 +199,41 @@ def saliency_shares(checkpoint: str, frames: list[tuple[dict, dict[str, np.ndarr
     return {n: float(np.mean(v)) for n, v in shares.items()}
 
 
+def step_times(experiments: list[str], tasks: list[str], rounds: int = 12) -> dict[str, dict[str, float]]:
+    """Training-step time of each experiment on real batches of its own small store (3 expert episodes per
+    task, recorded with the cameras it reads), alternating between the experiments ``rounds`` times
+    after a warm-up (one process, so the ratio holds on a shared machine)."""
+    import shutil
+    import statistics
+    import tempfile
+    from pathlib import Path
+
+    import torch
+
+    from pointact.eval.demo import demo_train_config, recording_cameras, stage_collect
+    from train_step import demo_store_case, make_step  # benchmarks/ is on the path of a benchmark script
+
+    root = Path(tempfile.mkdtemp(prefix="cloud-objects-step-"))
+    steps, info = {}, {}
+    for exp in experiments:
+        out = root / exp
+        stage_collect(out, tasks, 3, 1, False, False, cameras=recording_cameras(demo_train_config(out, out, exp)))
+        policy, batches, optim, threads, info[exp] = demo_store_case(out / "episodes", out / "vlm_cache", 8, exp)
+        torch.set_num_threads(threads)
+        steps[exp] = make_step(policy, batches, optim)
+        for _ in range(3):
+            steps[exp]()
+    times: dict[str, list[float]] = {e: [] for e in experiments}
+    for _ in range(rounds):
+        for exp, step in steps.items():
+            t = time.perf_counter()
+            step()
+            times[exp].append(time.perf_counter() - t)
+    shutil.rmtree(root, ignore_errors=True)
+    return {e: {"min_s": min(v), "median_s": statistics.median(v), "points_per_batch": info[e]["points"],
+                "threads": info[e]["threads"]} for e, v in times.items()}
+
+
 def format_table(results: dict[str, dict[str, Any]], few: int) -> str:
     head = (f"{'task':<11} {'cloud':<14} {'points':>6} " + " ".join(f"{n:>8}" for n in COUNTED)
             + f"  {'obj<' + str(few):>6} {'obj min':>7} {'obj px':>7} {'in crop':>7}  {'before sampling (obj)':>22}")
@@ -227,6 +263,8 @@ def main() -> None:
                         help="another cloud recipe: the demo's with these PointCloudConfig fields replaced")
     parser.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]CKPT",
                         help="also the saliency share per object of this checkpoint (NAME: the variant it reads)")
+    parser.add_argument("--step-time", default=None, metavar="EXP,EXP",
+                        help="also time the training step of these experiments on their own small stores")
     parser.add_argument("--json", default=None, help="write the results here")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -254,10 +292,18 @@ def main() -> None:
         print(f"{cam:<12}" + " ".join(f"{v[cam]['object_pixels']:>9.1f} {100 * v[cam]['frames_without_object']:>15.0f}% "
                                       f"{v[cam]['goal_pixels']:>7.1f}" for v in visibility.values()))
     print(format_table(results, args.few))
+    steps = {}
+    if args.step_time:
+        tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+        steps = step_times([e.strip() for e in args.step_time.split(",")], tasks)
+        first = next(iter(steps.values()))["median_s"]
+        for exp, r in steps.items():
+            print(f"training step {exp:<26} {r['points_per_batch']:>5} points per batch of 16, {r['threads']} thread(s): "
+                  f"min {r['min_s']:.3f} s, median {r['median_s']:.3f} s ({r['median_s'] / first:.2f}x)")
     print(f"{time.perf_counter() - t0:.0f} s on {cpu_model()}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"results": results, "cameras": visibility, "cpu": cpu_model(), "episodes": args.episodes, "every": args.every}, f,
+            json.dump({"results": results, "cameras": visibility, "step_times": steps, "cpu": cpu_model(), "episodes": args.episodes, "every": args.every}, f,
                       indent=2)
 
 
