@@ -46,7 +46,7 @@ __all__ = ["DEMO_CAMERAS", "HEADS", "DemoConfig", "DemoResult", "demo_env_config
 
 #: The demo's recording cameras: ``corner4`` (front right; the VLM view) and ``topview``. Seen
 #: through the demo's processor (``benchmarks/cloud_objects.py``) the top view shows the puck in
-#: under 5 % of the frames of pick-place / push expert episodes (the arm is above it); ``corner``
+#: 6 % of the frames of pick-place / push expert episodes (the arm is above it); ``corner``
 #: sees it in every frame, which the ``metaworld_demo_objects`` recipe uses.
 DEMO_CAMERAS: tuple[str, ...] = ("corner4", "topview")
 #: Successful expert episodes collected per task.

@@ -477,7 +477,7 @@ def metaworld_demo_objects() -> TrainConfig:
     --experiment metaworld_demo_objects`` records the cameras it names).
 
     Measured through the processor on pick-place / push expert frames (``benchmarks/cloud_objects.py``,
-    docs/results.md): the demo's ``topview`` shows the puck in under 5 % of the frames (the arm is
+    docs/results.md): the demo's ``topview`` shows the puck in 6 % of the frames (the arm is
     above it) and the arm's wrist and forearm links are two thirds of the cloud. Here the cloud
     reads ``corner`` and ``corner4`` (the same rendering cost) and drops the points of
     :meth:`~pointact.geometry.robot_mask.RobotMaskConfig.metaworld_arm`: ~23 instead of ~11 puck
