@@ -1,5 +1,6 @@
 """``pointact collect metaworld --tasks pick-place,door-open --episodes 20 --out DIR`` and
-``pointact collect libero --suite spatial [--tasks 0,3] --episodes 10 --out DIR``.
+``pointact collect libero --suite spatial [--tasks 0,3] --episodes 10 --out DIR`` and
+``pointact collect so101 --episodes 50 --out DIR`` (the SO-101 arm's scripted pick-and-place, joint targets).
 
 Records scripted-expert demonstrations into an episode store (parallel worker processes,
 progress bar, successful episodes only, seeds recorded). Other benchmarks' demonstrations are
@@ -20,7 +21,7 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("env", choices=["metaworld", "libero"], help="simulator whose scripted experts record the demos")
+    parser.add_argument("env", choices=["metaworld", "libero", "so101"], help="simulator whose scripted experts record the demos")
     parser.add_argument("--tasks", type=_csv, default=None,
                         help="metaworld (required): comma-separated task names (any of the 50, e.g. "
                              "pick-place,door-open), 'demo' = the make-demo suite, 'all' = all 50; "
@@ -33,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=128, help="rendered image side in pixels")
     parser.add_argument("--cameras", type=_csv, default=None,
                         help="comma-separated cameras (default: metaworld corner4,topview; "
-                             "libero agentview,robot0_eye_in_hand)")
+                             "libero agentview,robot0_eye_in_hand; so101 front)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -66,9 +67,28 @@ def _run_libero(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_so101(args: argparse.Namespace) -> int:
+    from pointact.envs.so101 import SO101EnvConfig
+    from pointact.envs.so101.collect import SO101CollectConfig, collect_so101
+
+    if args.tasks:
+        logger.error("pointact collect so101: the scene has one task (pick-place); drop --tasks")
+        return 2
+    env_kw = {"image_size": args.image_size}
+    if args.cameras:
+        env_kw["cameras"] = tuple(args.cameras)
+    cfg = SO101CollectConfig(episodes=args.episodes, seed=args.seed, workers=args.workers,
+                             env=SO101EnvConfig(**env_kw))
+    summary = collect_so101(cfg, args.out, progress=not args.no_progress)
+    print(json.dumps({k: v for k, v in summary.items() if k != "seeds"}, indent=2))  # noqa: T201 - CLI output
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     if args.env == "libero":
         return _run_libero(args)
+    if args.env == "so101":
+        return _run_so101(args)
     if not args.tasks:
         logger.error("pointact collect metaworld: the argument --tasks is required (e.g. pick-place,door-open, "
                      "'demo' or 'all')")

@@ -24,7 +24,7 @@ float32 (3, 3), ``T_world_cam[cam]`` float32 (4, 4) camera (OpenCV) -> world, ``
 :func:`register_env` makes an environment evaluable through ``pointact eval --env NAME`` and
 ``pointact.eval.evaluate``, with the :class:`EvalProtocol` it is evaluated under. The built-in
 simulators register themselves the same way (``pointact.envs.metaworld``, ``.libero``, ``.rlbench``,
-imported on the first registry lookup); a plugin does it in its own module (``docs/extending.md``).
+``.so101``, imported on the first registry lookup); a plugin does it in its own module (``docs/extending.md``).
 """
 
 from __future__ import annotations
@@ -166,7 +166,8 @@ ENVS: Registry[EnvSpec] = Registry(
     "environment", hint="call pointact.envs.base.register_env in a module and pass --env module:name")
 
 #: The built-in simulators' packages; each registers its environment when imported (no simulator import).
-BUILTIN_ENV_MODULES = ("pointact.envs.metaworld", "pointact.envs.libero", "pointact.envs.rlbench")
+BUILTIN_ENV_MODULES = ("pointact.envs.metaworld", "pointact.envs.libero", "pointact.envs.rlbench",
+                       "pointact.envs.so101")
 
 
 def register_env(name: str, factory: EnvFactory, *, tasks: Sequence[str] = (), protocol: EvalProtocol | None = None,
@@ -269,17 +270,20 @@ def make_fast_renderer(mujoco: Any, model: Any, height: int, width: int) -> Any:
 
 
 def render_mujoco_camera(renderer: Any, data: Any, cam_id: int, far_m: float, depth: bool = False,
-                         rotated_180: bool = False) -> np.ndarray:
+                         rotated_180: bool = False, decorate: Callable[[Any], None] | None = None) -> np.ndarray:
     """One frame of ``cam_id``: uint8 (H, W, 3) RGB or float32 (H, W) depth in metres, row 0 = top.
 
     ``mujoco.Renderer`` already linearises depth to metres along the optical axis; pixels beyond
     :data:`FAR_PLANE_FRACTION` of the far plane ``far_m`` (:func:`mujoco_far_m`: nothing hit) become
     0. ``rotated_180`` rotates the image by 180° (cameras whose up vector points down). Returns a
-    fresh contiguous array (the renderer may reuse its buffer).
+    fresh contiguous array (the renderer may reuse its buffer). ``decorate(scene)``, when given, adds
+    visual-only geoms to the ``mujoco.MjvScene`` after it is built (a goal marker the model lacks).
     """
     if depth:
         renderer.enable_depth_rendering()
     renderer.update_scene(data, camera=cam_id)
+    if decorate is not None:
+        decorate(renderer.scene)
     img = renderer.render()
     if depth:
         renderer.disable_depth_rendering()
@@ -306,8 +310,8 @@ def _opengl_depth_to_metres(z: np.ndarray, model: Any) -> np.ndarray:
     return (d_coef / (z.astype(np.float64) + c_coef)).astype(np.float32)
 
 
-def render_mujoco_rgbd(renderer: Any, data: Any, cam_id: int, far_m: float,
-                       rotated_180: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def render_mujoco_rgbd(renderer: Any, data: Any, cam_id: int, far_m: float, rotated_180: bool = False,
+                       decorate: Callable[[Any], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """RGB uint8 (H, W, 3) and depth float32 (H, W) metres of ``cam_id`` from **one** render pass.
 
     The same images as two :func:`render_mujoco_camera` calls (colour, then depth) at about half
@@ -317,15 +321,19 @@ def render_mujoco_rgbd(renderer: Any, data: Any, cam_id: int, far_m: float,
     Meta-World cameras). Not for every scene: in LIBERO's, the colour pass's depth differs from
     the depth-only pass in ~15 % of the pixels (by up to 2 m), so LIBERO keeps the two passes.
     Uses the renderer's GL context directly; a ``mujoco.Renderer`` without those members (another
-    MuJoCo release) falls back to the two passes.
+    MuJoCo release) falls back to the two passes. ``decorate``: as in :func:`render_mujoco_camera`.
     """
     rect, scene, context = (getattr(renderer, name, None) for name in ("_rect", "_scene", "_mjr_context"))
     if rect is None or scene is None or context is None:
-        return (render_mujoco_camera(renderer, data, cam_id, far_m, depth=False, rotated_180=rotated_180),
-                render_mujoco_camera(renderer, data, cam_id, far_m, depth=True, rotated_180=rotated_180))
+        return (render_mujoco_camera(renderer, data, cam_id, far_m, depth=False, rotated_180=rotated_180,
+                                     decorate=decorate),
+                render_mujoco_camera(renderer, data, cam_id, far_m, depth=True, rotated_180=rotated_180,
+                                     decorate=decorate))
     from mujoco import _render
 
     renderer.update_scene(data, camera=cam_id)
+    if decorate is not None:
+        decorate(scene)
     gl_context = getattr(renderer, "_gl_context", None)
     if gl_context is not None:
         gl_context.make_current()
