@@ -1,4 +1,5 @@
-"""``pointact bench ablation`` / ``pointact bench robustness CKPT [CKPT ...]`` (see :mod:`pointact.cli.robustness`).
+"""``pointact bench ablation`` / ``pointact bench robustness CKPT [CKPT ...]`` (see :mod:`pointact.cli.robustness`) /
+``pointact bench so101-finetune`` (see :mod:`pointact.cli.so101_finetune`).
 
 ``bench ablation``: the paper's Table III rows — EO1, EO1+Point, GR00T(arch), GR00T(arch)+Point,
 PointACT — on the same data and budget.
@@ -42,20 +43,31 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("benchmark", choices=["ablation", "robustness"], help="which benchmark to run")
+    parser.add_argument("benchmark", choices=["ablation", "robustness", "so101-finetune"], help="which benchmark to run")
     parser.add_argument("checkpoints", nargs="*", default=[],
                         help="robustness: checkpoint directories (one curve each)")
     parser.add_argument("--out", default=None, help="output directory (default outputs/bench_<benchmark>)")
     parser.add_argument("--tasks", type=_csv, default=list(DEFAULT_TASKS), help="comma-separated Meta-World tasks")
     parser.add_argument("--methods", type=_csv, default=list(METHODS), help=f"subset of {','.join(METHODS)}")
     parser.add_argument("--episodes", type=int, default=20, help="expert episodes per task")
-    parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task")
-    parser.add_argument("--eval-max-steps", type=int, default=300, help="evaluation episode step limit")
+    parser.add_argument("--eval-episodes", type=int, default=None,
+                        help="evaluation episodes per task (default 10; so101-finetune 20)")
+    parser.add_argument("--eval-max-steps", type=int, default=None,
+                        help="evaluation episode step limit (default 300; so101-finetune 100)")
     parser.add_argument("--steps", type=int, default=None, help="training steps per method (default: the demo's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
     parser.add_argument("--demo", default=None, metavar="DIR",
                         help="reuse a finished `pointact demo --out DIR` run: its episodes, VLM cache, PointACT "
                              "result and evaluation protocol (only the baselines train)")
+    parser.add_argument("--budgets", type=lambda t: [int(x) for x in _csv(t)], default=[10, 25, 50],
+                        help="so101-finetune: demonstration budgets, comma-separated (default 10,25,50)")
+    parser.add_argument("--init-from", default=None, metavar="CKPT",
+                        help="so101-finetune: the Meta-World checkpoint to fine-tune (a metaworld_demo_xyz_rgb run); "
+                             "default: trained here first")
+    parser.add_argument("--source-episodes", type=int, default=20,
+                        help="so101-finetune: Meta-World demo-suite episodes per task for the source run")
+    parser.add_argument("--source-steps", type=int, default=None,
+                        help="so101-finetune: training steps of the source run (default: the experiment's)")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     from pointact.cli.robustness import add_robustness_arguments
@@ -117,6 +129,14 @@ def _finished_demo(path: Path) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.benchmark == "so101-finetune":
+        from pointact.cli.so101_finetune import run_so101_finetune
+
+        args.eval_episodes = 20 if args.eval_episodes is None else args.eval_episodes
+        args.eval_max_steps = 100 if args.eval_max_steps is None else args.eval_max_steps
+        return run_so101_finetune(args)
+    args.eval_episodes = 10 if args.eval_episodes is None else args.eval_episodes
+    args.eval_max_steps = 300 if args.eval_max_steps is None else args.eval_max_steps
     if args.benchmark == "robustness":
         from pointact.cli.robustness import run_robustness
 

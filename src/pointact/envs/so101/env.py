@@ -208,6 +208,7 @@ class SO101Env:
         self._cartesian_apply = type(self._env).apply_action.__get__(self._env)
         self._env.apply_action = self._apply_joint_targets
         model = self._env.model
+        mujoco.mj_forward(model, self._env.data)  # camera poses (static) are valid before the first reset
         self._joint_ids = [model.joint(j).id for j in SO_FOLLOWER_JOINTS]
         self._qpos_adr = np.array([model.jnt_qposadr[i] for i in self._joint_ids])
         self._ctrl_ids = np.array([model.actuator(j).id for j in SO_FOLLOWER_JOINTS])

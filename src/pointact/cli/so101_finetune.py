@@ -1,0 +1,164 @@
+"""``pointact bench so101-finetune``: the paper's SO-100 claim in simulation — fine-tuning from a Meta-World
+checkpoint (``--init_from``) against training from scratch, on the SO-101 arm, over demonstration budgets.
+
+1. ``pointact collect so101``: ``max(--budgets)`` scripted pick-and-place demonstrations (joint targets),
+   resumable; the expert's success rate over every layout it tried (``expert.json``);
+2. the Meta-World source: ``--init-from CKPT``, or the ``metaworld_demo_xyz_rgb`` run trained here on
+   the demo suite (``--source-episodes`` per task, ``--source-steps``);
+3. per budget ``B``: ``so101_pick_place`` on the first ``B`` demonstrations, once from scratch and once
+   ``--init_from`` the source (same data, steps, batch, seed, shared VLM feature cache);
+4. each checkpoint evaluated on the same unseen seeds (``pointact eval --env so101``'s protocol:
+   seeds from 1 000 000, ``--eval-episodes``, ``--eval-max-steps``);
+5. a table (success with 95 % Wilson intervals, per budget and arm, the expert's rate), a chart
+   (``so101_finetune.png``) and ``so101_finetune.json`` under ``--out``.
+
+Finished stages are reused (same config); ``--force`` redoes them. The full run
+(``--budgets 10,25,50``, the experiments' steps, 20 evaluation episodes) is hours of CPU; ``--steps 4
+--budgets 2,3 --eval-episodes 2 --source-steps 4`` checks the whole path in minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+ARMS = ("scratch", "finetuned")
+SO101_EXPERIMENT = "so101_pick_place"
+SOURCE_EXPERIMENT = "metaworld_demo_xyz_rgb"
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _with_steps(cfg: Any, steps: int | None) -> Any:
+    """``cfg`` with ``steps`` (and a warm-up of at most a tenth of them)."""
+    if steps is None:
+        return cfg
+    warmup = min(cfg.schedule.warmup_steps, max(steps // 10, 0))
+    return dataclasses.replace(cfg, steps=steps, schedule=dataclasses.replace(cfg.schedule, warmup_steps=warmup))
+
+
+def collect_demonstrations(out: Path, episodes: int, workers: int, progress: bool) -> dict[str, Any]:
+    """The SO-101 demonstrations under ``out/episodes`` (resumed) and the expert's cumulative success rate."""
+    from pointact.envs.so101.collect import SO101CollectConfig, collect_so101
+
+    summary = collect_so101(SO101CollectConfig(episodes=episodes, workers=workers), out / "episodes", progress)
+    path = out / "expert.json"
+    before = _read_json(path) or {"tried": 0, "failed": 0}
+    tried = before["tried"] + summary["expert_attempts"]["tried"]
+    failed = before["failed"] + summary["expert_attempts"]["failed"]
+    expert = {"tried": tried, "failed": failed, "rate": (tried - failed) / tried if tried else None}
+    if tried:
+        from pointact.eval.stats import wilson_interval
+
+        expert["ci_low"], expert["ci_high"] = wilson_interval(tried - failed, tried)
+    path.write_text(json.dumps(expert, indent=2))
+    return expert
+
+
+def source_checkpoint(args: argparse.Namespace, out: Path, progress: bool) -> Path:
+    """``--init-from``, or the Meta-World ``metaworld_demo_xyz_rgb`` run trained under ``out/source``."""
+    if args.init_from:
+        return Path(args.init_from)
+    from pointact.envs.metaworld import DEMO_TASKS
+    from pointact.eval.demo import demo_train_config, stage_collect, stage_train
+
+    src = out / "source"
+    src.mkdir(parents=True, exist_ok=True)
+    stage_collect(src, list(DEMO_TASKS), args.source_episodes, args.workers, args.force, progress)
+    cfg = _with_steps(demo_train_config(src, src / "episodes", experiment=SOURCE_EXPERIMENT), args.source_steps)
+    return stage_train(cfg, args.force, progress)
+
+
+def arm_config(out: Path, arm: str, budget: int, source: Path, steps: int | None) -> Any:
+    """``so101_pick_place`` on the first ``budget`` demonstrations of ``out/episodes``; ``finetuned``
+    starts ``--init_from`` the source checkpoint."""
+    from pointact.train.experiments import get_config
+
+    cfg = get_config(SO101_EXPERIMENT, {"data.root": str(out / "episodes"),
+                                        "output_dir": str(out / f"{arm}_{budget}" / "train"),
+                                        "vlm_cache_dir": str(out / "vlm_cache")})
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, episodes=tuple(range(budget))),
+                              init_from=str(source) if arm == "finetuned" else "")
+    return _with_steps(cfg, steps)
+
+
+def evaluate_arm(checkpoint: Path, out: Path, episodes: int, max_steps: int, force: bool,
+                 progress: bool) -> dict[str, Any]:
+    """The checkpoint on the so101 protocol's unseen seeds (``out/eval/results.json``, reused unless ``force``)."""
+    from pointact.envs.base import EvalProtocol
+    from pointact.envs.so101 import EVAL_SEED_BASE
+    from pointact.eval import evaluate
+
+    path = out / "eval" / "results.json"
+    done = _read_json(path)
+    if (not force and done and done.get("checkpoint") == str(checkpoint) and done.get("episodes_per_task") == episodes
+            and done.get("max_episode_steps") == max_steps):
+        return done
+    protocol = EvalProtocol(episodes_per_task=episodes, max_steps=max_steps, parallel_envs=min(10, episodes),
+                            first_seed=EVAL_SEED_BASE, videos_per_task=1)
+    return evaluate(str(checkpoint), "so101", protocol=protocol, out_dir=out / "eval", progress=progress)
+
+
+def format_table(rows: dict[str, dict[str, dict[str, Any]]], budgets: list[int], expert: dict[str, Any]) -> str:
+    """Markdown: one row per arm, one column per budget, ``rate [ci_low, ci_high]`` in percent."""
+    head = "| start | " + " | ".join(f"{b} demos" for b in budgets) + " |"
+    lines = [head, "|---|" + "---|" * len(budgets)]
+    for arm in ARMS:
+        cells = [f"{100 * r['rate']:.0f}% [{100 * r['ci_low']:.0f}, {100 * r['ci_high']:.0f}] ({r['successes']}/{r['trials']})"
+                 for r in (rows[arm][str(b)] for b in budgets)]
+        lines.append(f"| {arm} | " + " | ".join(cells) + " |")
+    if expert.get("rate") is not None:
+        lines.append(f"\nscripted expert: {100 * expert['rate']:.1f}% [{100 * expert['ci_low']:.1f}, "
+                     f"{100 * expert['ci_high']:.1f}] ({expert['tried'] - expert['failed']}/{expert['tried']} layouts)")
+    return "\n".join(lines)
+
+
+def run_so101_finetune(args: argparse.Namespace) -> int:
+    from pointact.eval.demo import stage_train
+    from pointact.eval.plots import save_success_chart
+
+    t0 = time.perf_counter()
+    budgets = sorted(set(args.budgets))
+    if not budgets or budgets[0] < 1:
+        logger.error("pointact bench so101-finetune: --budgets must be positive episode counts, e.g. 10,25,50")
+        return 2
+    out = Path(args.out or "outputs/bench_so101_finetune")
+    out.mkdir(parents=True, exist_ok=True)
+    progress = not args.no_progress
+    expert = collect_demonstrations(out, budgets[-1], args.workers, progress)
+    source = source_checkpoint(args, out, progress)
+    rows: dict[str, dict[str, dict[str, Any]]] = {arm: {} for arm in ARMS}
+    timing: dict[str, float] = {}
+    for budget in budgets:
+        for arm in ARMS:
+            t = time.perf_counter()
+            cfg = arm_config(out, arm, budget, source, args.steps)
+            ckpt = stage_train(cfg, args.force, progress)
+            res = evaluate_arm(ckpt, out / f"{arm}_{budget}", args.eval_episodes, args.eval_max_steps, args.force,
+                               progress)
+            (task,) = res["tasks"].values()
+            rows[arm][str(budget)] = {k: task[k] for k in ("rate", "ci_low", "ci_high", "trials", "successes")}
+            timing[f"{arm}_{budget}"] = time.perf_counter() - t
+            logger.info("%s, %d demonstrations: %d/%d", arm, budget, task["successes"], task["trials"])
+    chart = save_success_chart(rows, out / "so101_finetune.png",
+                               title="SO-101 pick-place: success vs demonstrations (95% Wilson CI)")
+    table = format_table(rows, budgets, expert)
+    total = time.perf_counter() - t0
+    (out / "so101_finetune.json").write_text(json.dumps(
+        {"budgets": budgets, "results": rows, "expert": expert, "source_checkpoint": str(source),
+         "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_max_steps": args.eval_max_steps,
+         "wall_s": {**timing, "total": total}}, indent=2))
+    print(f"{table}\nchart: {chart}   total {total / 60:.1f} min")  # noqa: T201 - CLI output
+    return 0
