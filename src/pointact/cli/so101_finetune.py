@@ -96,7 +96,7 @@ def arm_config(out: Path, arm: str, budget: int, source: Path, steps: int | None
 
 def evaluate_arm(checkpoint: Path, out: Path, episodes: int, max_steps: int, force: bool,
                  progress: bool) -> dict[str, Any]:
-    """The checkpoint on the so101 protocol's unseen seeds (``out/eval/results.json``, reused unless ``force``)."""
+    """The checkpoint on the so101 protocol's unseen seeds (``results.json`` under ``<out>/eval``, reused unless ``force``)."""
     from pointact.envs.base import EvalProtocol
     from pointact.envs.so101 import EVAL_SEED_BASE
     from pointact.eval import evaluate
