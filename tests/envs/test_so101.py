@@ -65,7 +65,9 @@ def test_camera_model_projects_the_simulators_block_and_depth_is_millimetres(env
     obs, _ = env.reset(seed=7)
     K, T = obs["K_cam"]["front"], obs["T_world_cam"]["front"]
     depth = obs["depths"]["front"]
-    np.testing.assert_array_equal(depth, quantise_depth_mm(depth))  # whole millimetres, as LeRobot's RealSense
+    mm = depth.astype(np.float64) * 1000.0
+    assert np.abs(mm - np.rint(mm)).max() < 1e-3 and (depth > 0).mean() > 0.5  # whole millimetres, as a RealSense
+    np.testing.assert_array_equal(depth, quantise_depth_mm(depth))
     for point, colour in ((env.block_position, (0.6, 0.3, 0.6)), (env.goal_position, (0.15, 0.75, 0.2))):
         p_cam = np.linalg.inv(T.astype(np.float64)) @ np.r_[point, 1.0]
         u, v = (K @ p_cam[:3])[:2] / p_cam[2]
