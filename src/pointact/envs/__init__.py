@@ -1,1 +1,1 @@
-"""Simulator adapters (Meta-World, LIBERO, RLBench) and demonstration collection."""
+"""Simulator adapters (Meta-World, LIBERO, RLBench, SO-101) and demonstration collection."""

@@ -1,5 +1,5 @@
 """The environment protocol every simulator adapter follows, the environment registry, and the
-MuJoCo camera helpers shared by the Meta-World and LIBERO adapters.
+MuJoCo camera helpers shared by the Meta-World, LIBERO and SO-101 adapters.
 
 An environment (:class:`Env`) is one task of one benchmark, gymnasium-style:
 
