@@ -84,6 +84,29 @@ def test_camera_model_projects_the_simulators_block_and_depth_is_millimetres(env
     assert near_block.sum() >= 5 and near_goal.sum() >= 3 and coord[:, 2].min() > 0.0  # floor cropped
 
 
+def test_the_side_view_sees_the_block_where_its_camera_model_puts_it():
+    from pointact.geometry import make_point_cloud
+
+    side = SO101Env(SO101EnvConfig(cameras=("front", "side"), image_size=96))
+    try:
+        obs, _ = side.reset(seed=7)
+        K, T = obs["K_cam"]["side"], obs["T_world_cam"]["side"].astype(np.float64)
+        np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-5)
+        p_cam = np.linalg.inv(T) @ np.r_[side.block_position, 1.0]
+        u, v = (K @ p_cam[:3])[:2] / p_cam[2]
+        row, col = round(v), round(u)
+        px = obs["images"]["side"][row, col].astype(int)
+        assert px[0] > px[1] and px[2] > px[1], px  # purple
+        assert abs(obs["depths"]["side"][row, col] - p_cam[2]) < 0.03
+        # both views' clouds of the block agree (one world frame)
+        for cams in (("front",), ("side",)):
+            coord, _ = make_point_cloud(obs, so101_point_cloud_config(cameras=cams))
+            near = coord[np.linalg.norm(coord - side.block_position, axis=1) < 0.035]
+            assert len(near) >= 3 and np.linalg.norm(near.mean(0) - side.block_position) < 0.025, cams
+    finally:
+        side.close()
+
+
 def test_expert_targets_replay_to_the_same_episode(env):
     ep = record_expert_episode(env, seed=11, render=False)
     assert ep.success and 30 < ep.length < 80 and ep.actions.shape == (ep.length, 6)

@@ -17,7 +17,9 @@ SO-100 / SO-101 follower is driven through LeRobot and ``examples/lerobot_so100_
   fixed front camera, ``K_cam`` / ``T_world_cam`` from the MuJoCo model (world = the robot base
   frame). Depth is quantised to whole millimetres, as a RealSense gives it to LeRobot (uint16 mm),
   so the simulator, the episode store (millimetres on disk) and the bridge's conversion all see
-  the same numbers. The scene has no other camera (no wrist camera in the model).
+  the same numbers. The model has no other camera (no wrist camera); ``cameras=("front", "side")``
+  adds a fixed side view from the arm's right (:data:`SIDE_VIEW`, a MuJoCo free camera: ``K_cam``
+  from the model's free-camera field of view, ``T_world_cam`` from the rendered camera pose).
 
 The goal has no geometry in the package's scene; the adapter draws a green disc of the success
 radius on the table at the goal (visual only, added to the rendered scene), so the goal is in the
@@ -78,8 +80,13 @@ SO101_PROTOCOL = EvalProtocol(episodes_per_task=20, max_steps=100, parallel_envs
 #: The one task and its instruction.
 SO101_TASKS = ("pick-place",)
 SO101_INSTRUCTION = "pick up the purple cube and put it on the green disc"
-#: Cameras of the scene.
-SO101_CAMERAS = ("front",)
+#: Cameras the adapter renders: the model's ``front`` camera and the :data:`SIDE_VIEW` free camera.
+SO101_CAMERAS = ("front", "side")
+#: The cameras rendered unless configured otherwise (the real SO-100 setup's one front RGB-D camera).
+DEFAULT_CAMERAS = ("front",)
+#: The side view: a MuJoCo free camera looking at the table in front of the arm from its right
+#: (``lookat`` metres, base frame; ``distance`` metres; ``azimuth`` / ``elevation`` degrees).
+SIDE_VIEW = {"lookat": (0.22, 0.0, 0.05), "distance": 0.75, "azimuth": 90.0, "elevation": -35.0}
 
 #: Point-cloud crop (robot base frame, metres): the table in front of the arm, from 4 mm above the
 #: floor (drops the floor; keeps the 1 cm goal disc and the 4 cm cube) to 35 cm.
@@ -126,7 +133,7 @@ def so101_point_cloud_config(**overrides: Any):
 
     kwargs: dict[str, Any] = {"workspace_min": WORKSPACE_MIN_M, "workspace_max": WORKSPACE_MAX_M,
                               "voxel_size_m": 0.01, "max_points": 1024, "sampling": "random",
-                              "features": "xyz_rgb", "cameras": SO101_CAMERAS, "max_depth_m": 2.0}
+                              "features": "xyz_rgb", "cameras": DEFAULT_CAMERAS, "max_depth_m": 2.0}
     kwargs.update(overrides)
     return PointCloudConfig(**kwargs)
 
@@ -145,7 +152,7 @@ class SO101EnvConfig:
     """
 
     task: str = "pick-place"
-    cameras: tuple[str, ...] = SO101_CAMERAS
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
     image_size: int = 128
     max_episode_steps: int = 100
     render_depth: bool = True
@@ -157,7 +164,7 @@ class SO101EnvConfig:
         self.cameras = tuple(self.cameras)
         bad = [c for c in self.cameras if c not in SO101_CAMERAS]
         if not self.cameras or bad:
-            raise ValueError(f"cameras must be a non-empty subset of {SO101_CAMERAS} (the scene's cameras), "
+            raise ValueError(f"cameras must be a non-empty subset of {SO101_CAMERAS} (the rendered views), "
                              f"got {self.cameras}")
         if not 16 <= self.image_size <= 1024:
             raise ValueError(f"image_size must be in [16, 1024] pixels, got {self.image_size}")
@@ -218,9 +225,15 @@ class SO101Env:
         self._n_substeps = round(self._env.control_dt / model.opt.timestep)
         self._renderer = make_fast_renderer(mujoco, model, cfg.image_size, cfg.image_size)
         self._far_m = mujoco_far_m(model)
-        self._cam_ids = {c: model.camera(c).id for c in cfg.cameras}
+        # a model camera by id; the side view as a free camera (mujoco.MjvCamera), both taken by update_scene
+        self._cam_ids: dict[str, Any] = {c: model.camera(c).id for c in cfg.cameras if c != "side"}
         self._K = {c: mujoco_intrinsics(float(model.cam_fovy[self._cam_ids[c]]), cfg.image_size, cfg.image_size)
-                   for c in cfg.cameras}
+                   for c in self._cam_ids}
+        self._T_free: dict[str, np.ndarray] = {}
+        if "side" in cfg.cameras:
+            self._cam_ids["side"] = self._free_camera(SIDE_VIEW)
+            self._K["side"] = mujoco_intrinsics(float(model.vis.global_.fovy), cfg.image_size, cfg.image_size)
+            self._T_free["side"] = self._free_camera_extrinsics(self._cam_ids["side"])
         self.instruction = SO101_INSTRUCTION
         self.seed: int | None = None
         self._steps = 0
@@ -246,7 +259,30 @@ class SO101Env:
 
     def camera_extrinsics(self, cam: str) -> np.ndarray:
         """``T_world_cam`` (4, 4) float32 (OpenCV camera -> robot base frame) of ``cam``."""
+        if cam in self._T_free:
+            return self._T_free[cam].copy()
         return mujoco_extrinsics(self._env.data, self._cam_ids[cam])
+
+    def _free_camera(self, view: dict[str, Any]) -> Any:
+        cam = self._mujoco.MjvCamera()
+        cam.type = self._mujoco.mjtCamera.mjCAMERA_FREE
+        cam.lookat[:] = view["lookat"]
+        cam.distance, cam.azimuth, cam.elevation = view["distance"], view["azimuth"], view["elevation"]
+        return cam
+
+    def _free_camera_extrinsics(self, cam: Any) -> np.ndarray:
+        """``T_world_cam`` of a free camera as MuJoCo renders it: the mean of the scene's two eye cameras
+        (a mono render averages them), OpenGL (y up, looking along -z) turned into OpenCV axes."""
+        self._renderer.update_scene(self._env.data, camera=cam)
+        eyes = self._renderer.scene.camera
+        pos = np.mean([e.pos for e in eyes], axis=0)
+        forward = np.mean([e.forward for e in eyes], axis=0)
+        up = np.mean([e.up for e in eyes], axis=0)
+        forward, up = forward / np.linalg.norm(forward), up / np.linalg.norm(up)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([np.cross(forward, up), -up, forward], axis=1)
+        T[:3, 3] = pos
+        return T.astype(np.float32)
 
     def camera_intrinsics(self, cam: str) -> np.ndarray:
         """``K_cam`` (3, 3) float32 of ``cam`` at the configured image size."""
@@ -378,8 +414,26 @@ def make_so101_env(task: str) -> SO101Env:
 
 
 __all__ = [
-    "EVAL_SEED_BASE", "EXPERT_ACTION_SCALE", "GRIPPER_RANGE", "MM_PER_M", "SO101_CAMERAS", "SO101_FPS",
-    "SO101_INSTRUCTION", "SO101_PROTOCOL", "SO101_TASKS", "SO_FOLLOWER_JOINTS", "TRAIN_SEED_BASE",
-    "WORKSPACE_MAX_M", "WORKSPACE_MIN_M", "SO101Env", "SO101EnvConfig", "make_so101_env", "quantise_depth_mm",
-    "radians_to_units", "so101_point_cloud_config", "units_to_radians",
+    "DEFAULT_CAMERAS",
+    "EVAL_SEED_BASE",
+    "EXPERT_ACTION_SCALE",
+    "GRIPPER_RANGE",
+    "MM_PER_M",
+    "SIDE_VIEW",
+    "SO101_CAMERAS",
+    "SO101_FPS",
+    "SO101_INSTRUCTION",
+    "SO101_PROTOCOL",
+    "SO101_TASKS",
+    "SO_FOLLOWER_JOINTS",
+    "TRAIN_SEED_BASE",
+    "WORKSPACE_MAX_M",
+    "WORKSPACE_MIN_M",
+    "SO101Env",
+    "SO101EnvConfig",
+    "make_so101_env",
+    "quantise_depth_mm",
+    "radians_to_units",
+    "so101_point_cloud_config",
+    "units_to_radians",
 ]
