@@ -101,7 +101,7 @@ def test_eval_writes_results_and_refuses_bad_usage(demo_dir, tmp_path):
     assert results["env"]["tasks"] == ["reach"] and results["protocol"]["parallel_envs"] == 1
     proc = run_cli("eval", ckpt, "--env", "gazebo")
     assert proc.returncode == 2 and "unknown environment 'gazebo'" in proc.stderr, explain(proc)
-    assert "registered: ['libero', 'metaworld', 'rlbench']" in proc.stderr, explain(proc)  # the built-ins register
+    assert "registered: ['libero', 'metaworld', 'rlbench', 'so101']" in proc.stderr, explain(proc)  # the built-ins register
     proc = run_cli("eval", ckpt, "--env", "libero", "--sensor-noise", "1")
     assert proc.returncode == 2 and "--env metaworld only" in proc.stderr, explain(proc)
     proc = run_cli("eval")
