@@ -42,6 +42,11 @@ def _csv(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
+def budgets(text: str) -> list[int]:
+    """``"10,25,50"`` -> ``[10, 25, 50]`` (argparse names the function in its error: "invalid budgets value")."""
+    return [int(t) for t in _csv(text)]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("benchmark", choices=["ablation", "robustness", "so101-finetune"], help="which benchmark to run")
     parser.add_argument("checkpoints", nargs="*", default=[],
@@ -59,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--demo", default=None, metavar="DIR",
                         help="reuse a finished `pointact demo --out DIR` run: its episodes, VLM cache, PointACT "
                              "result and evaluation protocol (only the baselines train)")
-    parser.add_argument("--budgets", type=lambda t: [int(x) for x in _csv(t)], default=[10, 25, 50],
+    parser.add_argument("--budgets", type=budgets, default=[10, 25, 50],
                         help="so101-finetune: demonstration budgets, comma-separated (default 10,25,50)")
     parser.add_argument("--init-from", default=None, metavar="CKPT",
                         help="so101-finetune: the Meta-World checkpoint to fine-tune (a metaworld_demo_xyz_rgb run); "
