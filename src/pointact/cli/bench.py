@@ -1,5 +1,5 @@
 """``pointact bench ablation`` / ``pointact bench seeds`` / ``pointact bench robustness CKPT [CKPT ...]``
-(see :mod:`pointact.cli.robustness`).
+(see :mod:`pointact.cli.robustness`) / ``pointact bench so101-finetune`` (see :mod:`pointact.cli.so101_finetune`).
 
 ``bench ablation``: the paper's Table III rows — EO1, EO1+Point, GR00T(arch), GR00T(arch)+Point,
 PointACT — on the same data and budget.
@@ -52,8 +52,14 @@ def _csv(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
+def budgets(text: str) -> list[int]:
+    """``"10,25,50"`` -> ``[10, 25, 50]`` (argparse names the function in its error: "invalid budgets value")."""
+    return [int(t) for t in _csv(text)]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("benchmark", choices=["ablation", "seeds", "robustness"], help="which benchmark to run")
+    parser.add_argument("benchmark", choices=["ablation", "seeds", "robustness", "so101-finetune"],
+                        help="which benchmark to run")
     parser.add_argument("checkpoints", nargs="*", default=[],
                         help="robustness: checkpoint directories (one curve each)")
     parser.add_argument("--out", default=None, help="output directory (default outputs/bench_<benchmark>)")
@@ -64,9 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=None,
                         help="expert episodes per task (default: ablation 20; seeds 25, the demo's)")
     parser.add_argument("--eval-episodes", type=int, default=None,
-                        help="evaluation episodes per task (default: ablation, robustness 10; seeds 20, the demo's)")
+                        help="evaluation episodes per task (default: ablation, robustness 10; seeds 20, the demo's; so101-finetune 20)")
     parser.add_argument("--eval-max-steps", type=int, default=None,
-                        help="evaluation episode step limit (default: ablation, robustness 300; seeds 250, the demo's)")
+                        help="evaluation episode step limit (default: ablation, robustness 300; seeds 250, the demo's; so101-finetune 100)")
     parser.add_argument("--steps", type=int, default=None, help="training steps per method (default: the demo's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
     parser.add_argument("--demo", default=None, metavar="DIR",
@@ -77,6 +83,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seeds: the training experiment (default metaworld_demo; `pointact train --list`)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="seeds: training config override, repeatable (e.g. --set optim.lr=1e-3)")
+    parser.add_argument("--budgets", type=budgets, default=[10, 25, 50],
+                        help="so101-finetune: demonstration budgets, comma-separated (default 10,25,50)")
+    parser.add_argument("--init-from", default=None, metavar="CKPT",
+                        help="so101-finetune: the Meta-World checkpoint to fine-tune (a metaworld_demo_xyz_rgb run); "
+                             "default: trained here first")
+    parser.add_argument("--source-episodes", type=int, default=20,
+                        help="so101-finetune: Meta-World demo-suite episodes per task for the source run")
+    parser.add_argument("--source-steps", type=int, default=None,
+                        help="so101-finetune: training steps of the source run (default: the experiment's)")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     from pointact.cli.robustness import add_robustness_arguments
@@ -138,8 +153,9 @@ def _finished_demo(path: Path) -> dict[str, Any]:
 
 
 #: ``--episodes``, ``--eval-episodes``, ``--eval-max-steps`` when not given: the ablation's and the
-#: robustness sweep's own, and the demo's for the seeds (its protocol, so seed 0 can be the demo's run).
-_DEFAULTS = {"ablation": (20, 10, 300), "robustness": (20, 10, 300), "seeds": None}
+#: robustness sweep's own, the demo's for the seeds (its protocol, so seed 0 can be the demo's run), and
+#: the SO-101 protocol for so101-finetune (``--episodes`` is unused there).
+_DEFAULTS = {"ablation": (20, 10, 300), "robustness": (20, 10, 300), "seeds": None, "so101-finetune": (20, 20, 100)}
 
 
 def _fill_defaults(args: argparse.Namespace) -> None:
@@ -156,6 +172,10 @@ def _fill_defaults(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     _fill_defaults(args)
+    if args.benchmark == "so101-finetune":
+        from pointact.cli.so101_finetune import run_so101_finetune
+
+        return run_so101_finetune(args)
     if args.benchmark == "robustness":
         from pointact.cli.robustness import run_robustness
 
