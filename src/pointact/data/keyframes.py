@@ -18,6 +18,14 @@ Sources differ only in the signals they feed in: RLBench gives the recorded grip
 velocities (:mod:`pointact.envs.rlbench.importer`); Meta-World and LIBERO a settled gripper state
 (:func:`settled_gripper_open`) and the hand's Cartesian velocity
 (:func:`pointact.envs.metaworld.keyframes.metaworld_keyframes`, :func:`pointact.envs.libero.keyframes.libero_keyframes`).
+
+Pauses and gripper changes miss the motion of a demonstration that never stops mid-way (a hand
+that slides a window, turns a dial or sweeps a puck in one sweep). Two more sources of keyframes
+add it, merged with the pauses by priority (:func:`merge_keyframes`):
+
+- :func:`path_bends`: where the hand's path bends, by Ramer-Douglas-Peucker simplification within a
+  tolerance (straight segments between the kept frames stay within it of the recorded path);
+- :func:`motion_onsets`: where an object starts to move (the hand touched it: a contact onset).
 """
 
 from __future__ import annotations
@@ -29,7 +37,10 @@ __all__ = [
     "discover_keyframes",
     "ignore_initial_rest",
     "keyframe_flags",
+    "merge_keyframes",
+    "motion_onsets",
     "next_keyframe_index",
+    "path_bends",
     "settled_gripper_open",
 ]
 
@@ -87,6 +98,98 @@ def discover_keyframes(gripper_open: np.ndarray, velocities: np.ndarray | None =
     return keyframes
 
 
+def path_bends(xyz: np.ndarray, tol_m: float) -> list[int]:
+    """Frames where a path ``xyz (T, 3)`` bends: its Ramer-Douglas-Peucker simplification within
+    ``tol_m`` (units of ``xyz``), without the first and the last frame.
+
+    Every frame of the path lies within ``tol_m`` of the polyline through the first frame, the
+    returned frames and the last frame; a straight path (at any speed, with pauses) returns none.
+    """
+    xyz = np.asarray(xyz, np.float64)
+    if xyz.ndim != 2 or len(xyz) == 0:
+        raise ValueError(f"path_bends needs a path (T, D) with T >= 1, got shape {xyz.shape}")
+    if not tol_m > 0:
+        raise ValueError(f"path_bends needs tol_m > 0, got {tol_m}")
+    n = len(xyz)
+    keep = np.zeros(n, dtype=bool)
+    stack = [(0, n - 1)]
+    while stack:  # one entry per kept segment (a few dozen per episode); the distances are vectorised
+        a, b = stack.pop()
+        if b - a < 2:
+            continue
+        seg = xyz[b] - xyz[a]
+        rel = xyz[a + 1 : b] - xyz[a]
+        length2 = float(seg @ seg)
+        if length2 > 0:  # distance to the segment (not the line: a path that doubles back counts)
+            t = np.clip(rel @ seg / length2, 0.0, 1.0)
+            dist = np.linalg.norm(rel - t[:, None] * seg, axis=1)
+        else:
+            dist = np.linalg.norm(rel, axis=1)
+        k = int(np.argmax(dist))
+        if dist[k] > tol_m:
+            m = a + 1 + k
+            keep[m] = True
+            stack += [(a, m), (m, b)]
+    return np.flatnonzero(keep).tolist()
+
+
+def motion_onsets(positions: np.ndarray, fps: float, moving_speed: float, min_rest: int = 4) -> list[int]:
+    """Frames where an object starts to move after resting (a contact onset: the hand touched it).
+
+    Args:
+        positions: (T, 3 K) positions of K objects (any length unit); an absent object (a constant
+            placeholder) never moves.
+        fps: frames per second of the recording.
+        moving_speed: an object faster than this (units per second) counts as moving.
+        min_rest: frames an object must have rested before a start counts (a jittery motion is one start).
+    """
+    pos = np.asarray(positions, np.float64)
+    if pos.ndim != 2 or pos.shape[1] % 3 != 0:
+        raise ValueError(f"motion_onsets needs positions (T, 3 K), got shape {pos.shape}")
+    if min_rest < 1:
+        raise ValueError(f"motion_onsets needs min_rest >= 1, got {min_rest}")
+    n, k = len(pos), pos.shape[1] // 3
+    if n < 2 or k == 0:
+        return []
+    speed = np.zeros((n, k))
+    speed[1:] = np.linalg.norm(np.diff(pos.reshape(n, k, 3), axis=0), axis=2) * fps
+    moving = speed > moving_speed  # (T, K)
+    # resting over the min_rest frames before t: a sliding-window count of moving frames
+    counts = np.cumsum(np.vstack([np.zeros((1, k)), moving]), axis=0)
+    t = np.arange(n)
+    start = np.maximum(t - min_rest, 0)
+    rested = (counts[t] - counts[start] == 0) & (t >= min_rest)[:, None]
+    onset = moving & rested
+    return np.flatnonzero(onset.any(axis=1)).tolist()
+
+
+def merge_keyframes(candidates: dict[int, list[int] | np.ndarray], num_frames: int, merge_gap: int) -> list[int]:
+    """One keyframe per cluster of candidates at most ``merge_gap`` frames apart.
+
+    ``candidates`` maps a priority (higher wins) to frame indices, e.g. ``{3: gripper changes,
+    2: stops, 1: contact onsets, 0: path bends}``; the last frame (``num_frames - 1``) always stays.
+    Within a cluster the highest-priority candidate is kept, the latest one among equals (a stop two
+    frames before a gripper change is the same pose: the gripper change stays, as
+    :func:`discover_keyframes` does with ``merge_gap``). Returns ascending indices.
+    """
+    if merge_gap < 0:
+        raise ValueError(f"merge_gap must be >= 0, got {merge_gap}")
+    frames = [np.asarray(v, np.int64).reshape(-1) for v in candidates.values()]
+    prio = [np.full(len(f), p, np.int64) for p, f in zip(candidates, frames)]
+    last = int(num_frames) - 1
+    idx = np.concatenate([*frames, [last]])
+    pr = np.concatenate([*prio, [np.iinfo(np.int64).max]])
+    if len(idx) and (idx.min() < 0 or idx.max() > last):
+        raise ValueError(f"keyframe candidates outside [0, {num_frames})")
+    order = np.lexsort((pr, idx))
+    idx, pr = idx[order], pr[order]
+    cluster = np.concatenate([[0], np.cumsum(np.diff(idx) > merge_gap)])
+    # per cluster: the highest priority, then the latest frame (lexsort's last key is the primary one)
+    best = np.lexsort((idx, pr, cluster))
+    last_of_cluster = np.append(cluster[best][1:] != cluster[best][:-1], True)
+    return np.unique(idx[best][last_of_cluster]).tolist()
+
+
 def cartesian_speed(xyz: np.ndarray, fps: float) -> np.ndarray:
     """Backward-difference speed ``(T,)`` of a hand trajectory ``xyz (T, 3)`` (units per second; frame 0: 0)."""
     xyz = np.asarray(xyz, np.float64)
@@ -105,7 +208,7 @@ def ignore_initial_rest(speed: np.ndarray, stop_speed: float) -> np.ndarray:
 
 
 def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed: np.ndarray,
-                         settle_tol: float) -> np.ndarray:
+                         settle_tol: float, min_travel: float = 0.0, stop_speed: float | None = None) -> np.ndarray:
     """The gripper state ``(T,)`` bool (True = open) at the frame a command takes effect.
 
     Teleoperators and scripted experts command the gripper while the hand still moves and stop it
@@ -119,6 +222,13 @@ def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed:
         opening: (T,) the measured gripper opening (any unit; ``settle_tol`` is in it).
         speed: (T,) the hand's speed (any unit: only its minimum matters).
         settle_tol: opening change per step below which the fingers count as settled.
+        min_travel: the opening must have changed by more than this since the command before the
+            fingers count as settled (a gripper commanded at part effort starts closing slower
+            than ``settle_tol`` per step; 0 = from the second step after the command on).
+        stop_speed: when given, the change takes effect at the *first* frame between the command
+            and the settling with the hand at or below this speed (where it paused to grasp: an
+            expert that closes slowly and goes on moving has its slowest frame later, holding the
+            object already), the slowest frame when it never gets that slow.
     """
     commanded_open = np.asarray(commanded_open, bool).reshape(-1)
     opening, speed = np.asarray(opening, np.float64).reshape(-1), np.asarray(speed, np.float64).reshape(-1)
@@ -131,10 +241,12 @@ def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed:
         end = int(changes[i + 1]) if i + 1 < len(changes) else n
         settle = end - 1
         for t in range(tc + 2, end):  # the fingers need a step to start moving
-            if abs(opening[t] - opening[t - 1]) < settle_tol:
+            if abs(opening[t] - opening[t - 1]) < settle_tol and abs(opening[t] - opening[tc]) > min_travel:
                 settle = t
                 break
-        flip = tc + int(np.argmin(speed[tc : settle + 1]))
+        window = speed[tc : settle + 1]
+        slow = np.flatnonzero(window <= stop_speed) if stop_speed is not None else ()
+        flip = tc + int(slow[0] if len(slow) else np.argmin(window))
         out[tc:flip] = commanded_open[tc - 1]
     return out
 

@@ -52,6 +52,9 @@ class ExpertEpisode:
         K_cam: ``{cam: float32 (3, 3)}``; T_world_cam: ``{cam: float32 (4, 4)}`` (static cameras).
         state: float32 (T, 4) hand xyz (m, world) + gripper opening.
         action: float32 (T, 4) the expert's actions, clipped to [-1, 1].
+        objects: float32 (T, 6) the two object positions of Meta-World's privileged observation
+            (m, world; :func:`pointact.envs.metaworld.keyframes.metaworld_object_positions`), for
+            the keyframe rule's contact onsets; not stored with the episodes.
         instruction / task / seed / success: episode metadata.
     """
 
@@ -61,6 +64,7 @@ class ExpertEpisode:
     success: bool
     state: np.ndarray
     action: np.ndarray
+    objects: np.ndarray | None = None
     images: dict[str, np.ndarray] = field(default_factory=dict)
     depths: dict[str, np.ndarray] = field(default_factory=dict)
     K_cam: dict[str, np.ndarray] = field(default_factory=dict)
@@ -138,33 +142,40 @@ class CollectConfig:
         return iter(range(base, base + self.max_attempts(self.episodes_per_task)))
 
 
-def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int = 0) -> ExpertEpisode:
+def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int = 0,
+                          render: bool = True) -> ExpertEpisode:
     """Run the scripted expert of ``env.task`` from ``reset(seed)`` until success or time-out.
 
     ``post_success_steps``: keep recording this many expert steps after the first success (the
     expert goes on toward its goal), so an episode's last frame lies inside the success region
     rather than on its boundary, which a keyframe policy's last pose is learned from.
+    ``render=False``: states, actions and object positions only (no images: what the keyframe
+    rule needs).
     """
     from metaworld.policies import ENV_POLICY_MAP
 
+    from pointact.envs.metaworld.keyframes import metaworld_object_positions
+
     expert = ENV_POLICY_MAP[f"{env.task}-v3"]()
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, render=render)
     frames: list[dict[str, Any]] = []
     actions: list[np.ndarray] = []
+    privileged: list[np.ndarray] = []
     success = False
     extra = 0
     while True:
         action = np.clip(expert.get_action(env.expert_obs), -1.0, 1.0).astype(np.float32)
         frames.append(obs)
         actions.append(action)
+        privileged.append(np.array(env.expert_obs, np.float32))
         if success:
             extra += 1
-        obs, _, terminated, truncated, step_info = env.step(action)
+        obs, _, terminated, truncated, step_info = env.step(action, render=render)
         if step_info["success"]:
             success = True
         if truncated or (success and extra >= post_success_steps) or (terminated and not success):
             break
-    cams = env.cfg.cameras
+    cams = env.cfg.cameras if render else ()
     return ExpertEpisode(
         task=env.task,
         seed=int(seed),
@@ -172,8 +183,9 @@ def record_expert_episode(env: MetaWorldEnv, seed: int, post_success_steps: int 
         success=success,
         state=np.stack([f["state"] for f in frames]).astype(np.float32),
         action=np.stack(actions),
+        objects=metaworld_object_positions(np.stack(privileged)),
         images={c: np.stack([f["images"][c] for f in frames]) for c in cams},
-        depths={c: np.stack([f["depths"][c] for f in frames]) for c in cams} if env.cfg.render_depth else {},
+        depths={c: np.stack([f["depths"][c] for f in frames]) for c in cams} if render and env.cfg.render_depth else {},
         K_cam={c: frames[0]["K_cam"][c] for c in cams},
         T_world_cam={c: frames[0]["T_world_cam"][c] for c in cams},
     )
@@ -265,7 +277,7 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
     with EpisodeWriter(out, metadata) as writer:
         for ep in episodes:
             frames = [ep.observation(t) for t in range(ep.length)]
-            keyframes = metaworld_keyframes(ep.state, ep.action)
+            keyframes = metaworld_keyframes(ep.state, ep.action, ep.objects)
             flags = keyframe_flags(ep.length, keyframes)
             poses = metaworld_keyframe_poses(ep.state, ep.action)
             extras = [{KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]} for t in range(ep.length)]
