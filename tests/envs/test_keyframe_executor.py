@@ -108,12 +108,22 @@ def test_discovery_finds_the_grasp_on_real_expert_episodes(task, seeds):
             first_close_cmd = int(np.flatnonzero(ep.action[:, 3] > 0.3)[0])
             assert first_close_cmd <= grasp <= first_close_cmd + 15
             if task == "pick-place":
-                # no second keyframe at the puck: the expert's stop 2 frames before its grasp (seed 10)
+                # no second keyframe at the puck: the expert's stop 2 frames from its grasp (seed 10)
                 # is merged into it, so every frame before the grasp has the one target "close here"
-                assert kf == [grasp, ep.length - 1]
+                pauses = metaworld_keyframes(ep.state, ep.action, bend_tol_m=None)
+                # the pause rule (merge_gap drops the earlier of two keyframes): the grasp or the
+                # stop the fingers close in, closed, at most 2 frames later
+                assert len(pauses) == 2 and pauses[-1] == ep.length - 1 and 0 <= pauses[0] - grasp <= 2
+                assert not grip[pauses[0]]
+                assert not [k for k in kf if grasp - 2 <= k < grasp]
+                # the path bends add the motion (the descent onto the puck, the lift toward the goal)
+                # between them, and every pause-rule keyframe stays
+                assert ep.length - 1 in kf and len(kf) > len(pauses)
                 if seed == 10:
-                    unmerged = metaworld_keyframes(ep.state, ep.action, merge_gap=0)
-                    assert len(unmerged) == 3 and unmerged[1] == grasp and grip[unmerged[0]]
+                    unmerged = metaworld_keyframes(ep.state, ep.action, merge_gap=0, bend_tol_m=None)
+                    # two keyframes at the puck without the merge: the grasp and the stop the fingers close in
+                    assert len(unmerged) == 3 and unmerged[0] == grasp and 0 < unmerged[1] - grasp <= 2
+                    assert not [k for k in kf if grasp < k <= grasp + 2]
             assert kf[-1] == ep.length - 1
             poses = metaworld_keyframe_poses(ep.state, ep.action)
             assert poses[grasp, 6] == 0 and poses[0, 6] == 1
@@ -147,5 +157,60 @@ def test_discovery_finds_a_release():
         opening = int(np.flatnonzero((actions[:, 3] < 0) & (np.arange(len(actions)) > closing))[0])
         assert any(closing <= k <= closing + 15 for k in kf), (kf, closing)
         assert any(opening <= k <= opening + 15 for k in kf), (kf, opening)
+    finally:
+        env.close()
+
+
+def _hand_path(env, executor, obs, target: KeyPose):
+    executor.start(target, obs["state"])
+    path = [obs["state"][:3].copy()]
+    while (a := executor.command(obs["state"])) is not None:
+        obs = env.step(a, render=False)[0]
+        path.append(obs["state"][:3].copy())
+    return obs, np.array(path)
+
+
+def _off_line_m(path: np.ndarray) -> float:
+    a, b = path[0], path[-1]
+    seg = b - a
+    t = np.clip((path - a) @ seg / (seg @ seg), 0, 1)
+    return float(np.linalg.norm(path - a - t[:, None] * seg, axis=1).max())
+
+
+def test_executor_moves_in_a_straight_line_between_keyposes():
+    """Meta-World's executor follows the segment between consecutive keyposes (a push or a slide
+    needs the expert's line, not a per-axis staircase), and approaches from above only a grasp."""
+    env = _env("reach")
+    try:
+        obs, _ = env.reset(seed=3, render=False)
+        offset = np.array([0.15, 0.05, -0.08])  # x dominates: a per-axis clip finishes y and z first
+        line = MetaWorldExecutor(env.hand_workspace())
+        assert line.cfg.straight_line and line.cfg.approach == "free_space_grasps"
+        start = obs["state"][:3].copy()
+        obs, path = _hand_path(env, line, obs, KeyPose(start + offset))
+        assert np.linalg.norm(path[-1] - (start + offset)) < 0.005 and _off_line_m(path) < 0.006
+        # the executor before straight moves: per-axis clipped, and up and over a lower target
+        staircase = MetaWorldExecutor(env.hand_workspace(), MetaWorldExecutorConfig(
+            straight_line=False, approach="unless_holding"))
+        obs, _ = env.reset(seed=3, render=False)
+        obs, old = _hand_path(env, staircase, obs, KeyPose(start + offset))
+        assert _off_line_m(old) > 3 * max(_off_line_m(path), 0.005)
+        # free-space grasp: the open hand comes down onto a far, lower target from above ...
+        obs, _ = env.reset(seed=3, render=False)
+        grasp = KeyPose(start + np.array([0.15, 0.05, -0.12]), gripper_open=False)
+        line.start(grasp, obs["state"])
+        (above, goal) = line._waypoints  # across at the hand's height, then down onto it
+        np.testing.assert_allclose(above[:2], goal[:2])
+        assert above[2] > goal[2] + 0.05
+        obs, down = _hand_path(env, line, obs, grasp)
+        near = np.linalg.norm(down[:, :2] - goal[:2], axis=1) < 0.01
+        assert down[near, 2].max() > goal[2] + 0.05 and not line.gripper_open  # above it before it went down
+        # ... and a pose reached with the gripper as it is, from where the last one left the hand, goes straight
+        line.start(KeyPose(start + np.array([-0.1, 0.0, 0.12]), gripper_open=False), obs["state"])
+        assert len(line._waypoints) == 1
+        staircase.start(KeyPose(start + np.array([-0.1, 0.0, 0.12]), gripper_open=True), obs["state"])
+        assert len(staircase._waypoints) == 2
+        with pytest.raises(ValueError, match="approach must be"):
+            MetaWorldExecutorConfig(approach="sideways")
     finally:
         env.close()

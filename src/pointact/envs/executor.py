@@ -143,12 +143,21 @@ class CartesianExecutorConfig:
             a fixture); farther away the keypose is ``unreachable``.
         workspace_margin_m: targets up to this far outside the hand's box are clamped into it
             (finger / mocap offsets); farther is ``outside_workspace``.
-        approach_height_m / approach_min_horizontal_m / holding_opening: unless the hand holds
-            something (gripper closed with the opening above ``holding_opening``: an empty closed
-            gripper reads ~0), targets more than ``approach_min_horizontal_m`` away horizontally are
-            approached from above (a pre-grasp pose, so the fingers do not sweep into the object):
-            a higher target via ``target z + approach_height_m``, a target more than that lower
-            via ``max(hand z, target z + approach_height_m)``; about level targets go straight.
+        approach_height_m / approach_min_horizontal_m / holding_opening: targets more than
+            ``approach_min_horizontal_m`` away horizontally may be approached from above (a
+            pre-grasp pose, so the fingers do not sweep into the object): a higher target via
+            ``target z + approach_height_m``, a target more than that lower via
+            ``max(hand z, target z + approach_height_m)``; about level targets go straight.
+        approach: which targets get that approach. ``"unless_holding"``: every target unless the
+            hand holds something (gripper closed with the opening above ``holding_opening``: an
+            empty closed gripper reads ~0); ``"free_space_grasps"``: only a grasp (the target closes
+            an open gripper) that is not in contact (the hand left its last pose or starts free):
+            every other target (a push, a slide, a pose next to a surface) is a straight move;
+            ``"never"``: straight moves only.
+        straight_line / lookahead_m: follow the straight segment from where the move started to the
+            waypoint (aim at the point ``lookahead_m`` ahead of the hand's projection onto it, so
+            a hand pushed off the line by a contact comes back to it) instead of aiming at the
+            waypoint itself.
         gripper_steps_min / gripper_steps_max / gripper_settle_tol: after a gripper change, hold the
             pose for at least / at most these many steps, done once the opening changes by less than
             the tolerance per step.
@@ -164,6 +173,9 @@ class CartesianExecutorConfig:
     approach_height_m: float = 0.1
     approach_min_horizontal_m: float = 0.02
     holding_opening: float = 0.2
+    approach: Literal["unless_holding", "free_space_grasps", "never"] = "unless_holding"
+    straight_line: bool = False
+    lookahead_m: float = 0.04
     gripper_steps_min: int = 3
     gripper_steps_max: int = 15
     gripper_settle_tol: float = 0.01
@@ -172,6 +184,11 @@ class CartesianExecutorConfig:
         self.require_positive("reach_tol_m", "reach_tol_rad", "stall_progress_m")
         if self.max_steps < 1 or self.stall_steps < 1:
             raise ValueError(f"executor.max_steps and stall_steps must be >= 1, got {self.max_steps}, {self.stall_steps}")
+        if self.approach not in ("unless_holding", "free_space_grasps", "never"):
+            raise ValueError(f"executor.approach must be 'unless_holding', 'free_space_grasps' or 'never', "
+                             f"got {self.approach!r}")
+        if self.lookahead_m < 0:
+            raise ValueError(f"executor.lookahead_m must be >= 0, got {self.lookahead_m}")
         if not 0 <= self.gripper_steps_min <= self.gripper_steps_max:
             raise ValueError("executor needs 0 <= gripper_steps_min <= gripper_steps_max, got "
                              f"{self.gripper_steps_min}, {self.gripper_steps_max}")
@@ -215,10 +232,13 @@ class CartesianKeypointExecutor:
         self._target_R: np.ndarray | None = None
         self._last_pose: tuple[np.ndarray, np.ndarray | None] | None = None  # the last reached (xyz, R)
         self._waypoints: list[np.ndarray] = []
+        self._segment_start: np.ndarray | None = None
         self._steps = 0
         self._gripper_steps = 0
         self._history: list[float] = []
         self._last_opening: float | None = None
+        #: keyposes counted as reached in contact (stalled within ``contact_tol_m``), over this executor's life
+        self.contact_reaches = 0
 
     # ------------------------------------------------------------------ subclass hooks
     def read_state(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
@@ -240,8 +260,7 @@ class CartesianKeypointExecutor:
         hand, R, opening = self.read_state(np.asarray(state, np.float64).reshape(-1))
         waypoints = []
         horizontal = float(np.linalg.norm(goal[:2] - hand[:2]))
-        holding = not self.gripper_open and opening > c.holding_opening
-        if not holding and horizontal > c.approach_min_horizontal_m:
+        if horizontal > c.approach_min_horizontal_m and self._approach_from_above(target, float(goal[2]), hand, opening):
             if goal[2] >= hand[2]:  # rising to the target: come down onto it from above
                 via_z = goal[2] + c.approach_height_m
             elif goal[2] < hand[2] - c.approach_height_m:  # descending: across first, then down
@@ -259,6 +278,7 @@ class CartesianKeypointExecutor:
             self._target_R = euler_to_matrix(euler)
         self.target = KeyPose(goal, euler, bool(target.gripper_open))
         self._waypoints = waypoints
+        self._segment_start = hand.copy()
         self._steps = 0
         self._gripper_steps = 0
         self._history = []
@@ -297,20 +317,21 @@ class CartesianKeypointExecutor:
             dist = float(np.linalg.norm(self._waypoints[0] - hand))
             if dist > c.reach_tol_m or (len(self._waypoints) == 1 and not turned):
                 break
-            self._waypoints.pop(0)
+            self._segment_start = self._waypoints.pop(0)
             self._history = []
         if self._waypoints:
-            wp = self._waypoints[0]
             if not self._stalled(dist):
-                return self.action(wp - hand, rot_error, self.gripper_open)
+                return self.action(self._aim(hand) - hand, rot_error, self.gripper_open)
             if dist > c.contact_tol_m:
                 self._unreachable(dist, hand)
             # in contact just short of the waypoint: an approach point is skipped, the final pose
             # counts as reached (a pressed button, a pushed object)
             self._waypoints.pop(0)
+            self._segment_start = hand.copy()
             self._history = []
+            self.contact_reaches += 1
             if self._waypoints:
-                return self.action(self._waypoints[0] - hand, rot_error, self.gripper_open)
+                return self.action(self._aim(hand) - hand, rot_error, self.gripper_open)
         # reached: actuate the gripper at the pose (hold the position meanwhile)
         if self.target.gripper_open != self.gripper_open or self._gripper_steps > 0:
             self._gripper_steps += 1
@@ -324,6 +345,35 @@ class CartesianKeypointExecutor:
         return None
 
     # ------------------------------------------------------------------ internals
+    def _approach_from_above(self, target: KeyPose, target_z: float, hand: np.ndarray, opening: float) -> bool:
+        """Whether ``target`` is approached from above (``cfg.approach``)."""
+        c = self.cfg
+        if c.approach == "never":
+            return False
+        holding = not self.gripper_open and opening > c.holding_opening
+        if c.approach == "unless_holding":
+            return not holding
+        # a grasp reached downward (closing at a level or higher pose is no pick from a surface)
+        grasp = self.gripper_open and not bool(target.gripper_open) and target_z < hand[2] - c.approach_min_horizontal_m
+        # in contact: the hand is where the last keypose put it, e.g. pressed against a surface
+        left_last_pose = self._last_pose is None or float(np.linalg.norm(hand - self._last_pose[0])) > c.contact_tol_m
+        return grasp and left_last_pose
+
+    def _aim(self, hand: np.ndarray) -> np.ndarray:
+        """The point the hand is steered at: the current waypoint, or (``straight_line``) the point
+        ``lookahead_m`` ahead of the hand's projection onto the segment toward it."""
+        wp = self._waypoints[0]
+        start = self._segment_start
+        if not self.cfg.straight_line or start is None:
+            return wp
+        seg = wp - start
+        length = float(np.linalg.norm(seg))
+        if length < 1e-9:
+            return wp
+        u = seg / length
+        s = float(np.clip((hand - start) @ u + self.cfg.lookahead_m, 0.0, length))
+        return wp if s >= length else start + s * u
+
     def _rotation_error(self, R: np.ndarray | None, goal_R: np.ndarray | None = None) -> np.ndarray | None:
         goal_R = self._target_R if goal_R is None else goal_R
         if R is None or goal_R is None:

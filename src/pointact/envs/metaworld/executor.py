@@ -6,6 +6,7 @@ on the hand's workspace."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -23,11 +24,19 @@ class MetaWorldExecutorConfig(CartesianExecutorConfig):
             full speed (1 cm per step) from 4 cm away, proportional closer in.
         max_step: clip of the xyz action (1 = Meta-World's limit, 1 cm per step).
         close_effort: gripper effort commanded for "closed" (Meta-World: -1 open, +1 close).
+
+    Meta-World's defaults of the shared fields: straight moves along the segment between
+    consecutive keyposes (``straight_line``), the approach from above only for a grasp in free
+    space (``approach="free_space_grasps"``): the keyframe rule's path bends already follow the
+    expert's path, and an approach from above of a pose next to a surface (a handle, a button
+    face, a window) blocks on the fixture.
     """
 
     gain: float = 25.0
     max_step: float = 1.0
     close_effort: float = 1.0
+    approach: Literal["unless_holding", "free_space_grasps", "never"] = "free_space_grasps"
+    straight_line: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -58,6 +67,11 @@ class MetaWorldExecutor(CartesianKeypointExecutor):
 
     def action(self, error_m: np.ndarray, rot_error: np.ndarray | None, gripper_open: bool) -> np.ndarray:
         c = self.cfg
-        xyz = np.clip(error_m * c.gain, -c.max_step, c.max_step)
+        xyz = error_m * c.gain
+        peak = float(np.max(np.abs(xyz)))
+        if not c.straight_line:
+            xyz = np.clip(xyz, -c.max_step, c.max_step)
+        elif peak > c.max_step:  # scaled, not clipped per axis: the move keeps its direction (a straight line)
+            xyz = xyz * (c.max_step / peak)
         return np.array([*xyz, -1.0 if gripper_open else c.close_effort], np.float32)
 
