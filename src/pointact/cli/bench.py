@@ -1,4 +1,10 @@
-"""``pointact bench ablation`` / ``pointact bench robustness CKPT [CKPT ...]`` (see :mod:`pointact.cli.robustness`).
+"""``pointact bench ablation`` / ``pointact bench robustness CKPT [CKPT ...]`` (see :mod:`pointact.cli.robustness`) /
+``pointact bench keyframe-oracle``.
+
+``bench keyframe-oracle --tasks all|a,b,c --seeds N``: the ceiling of keyframe control on each
+Meta-World task, the expert's own keyframes replayed through the keypoint executor
+(:mod:`pointact.eval.keyframe_oracle`); writes ``oracle.json``, ``oracle.md`` (a markdown table)
+and ``oracle.png`` (``--baseline OLD/oracle.json`` adds an earlier run's bars and column).
 
 ``bench ablation``: the paper's Table III rows — EO1, EO1+Point, GR00T(arch), GR00T(arch)+Point,
 PointACT — on the same data and budget.
@@ -42,15 +48,17 @@ def _csv(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("benchmark", choices=["ablation", "robustness"], help="which benchmark to run")
+    parser.add_argument("benchmark", choices=["ablation", "robustness", "keyframe-oracle"], help="which benchmark to run")
     parser.add_argument("checkpoints", nargs="*", default=[],
                         help="robustness: checkpoint directories (one curve each)")
     parser.add_argument("--out", default=None, help="output directory (default outputs/bench_<benchmark>)")
-    parser.add_argument("--tasks", type=_csv, default=list(DEFAULT_TASKS), help="comma-separated Meta-World tasks")
+    parser.add_argument("--tasks", type=_csv, default=list(DEFAULT_TASKS),
+                        help="comma-separated Meta-World tasks (keyframe-oracle: 'all' = the 50)")
     parser.add_argument("--methods", type=_csv, default=list(METHODS), help=f"subset of {','.join(METHODS)}")
     parser.add_argument("--episodes", type=int, default=20, help="expert episodes per task")
     parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task")
-    parser.add_argument("--eval-max-steps", type=int, default=300, help="evaluation episode step limit")
+    parser.add_argument("--eval-max-steps", type=int, default=None,
+                        help="evaluation episode step limit (default 300; keyframe-oracle: the evaluation protocol's 250)")
     parser.add_argument("--steps", type=int, default=None, help="training steps per method (default: the demo's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
     parser.add_argument("--demo", default=None, metavar="DIR",
@@ -58,6 +66,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "result and evaluation protocol (only the baselines train)")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    oracle = parser.add_argument_group("keyframe-oracle")
+    oracle.add_argument("--seeds", type=int, default=10, help="episodes per task (seeds from the evaluation's first)")
+    oracle.add_argument("--max-keyframes", type=int, default=None,
+                        help="keypose predictions per episode (default: the keyframe evaluation's)")
+    oracle.add_argument("--bend-tol-cm", type=float, default=1.0,
+                        help="the keyframe rule's path-bend tolerance in cm; 0 = pauses and gripper changes only")
+    oracle.add_argument("--no-contact-onsets", action="store_true",
+                        help="the keyframe rule without contact onsets (frames where an object starts to move)")
+    oracle.add_argument("--executor-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="MetaWorldExecutorConfig override, repeatable (e.g. --executor-set straight_line=false)")
+    oracle.add_argument("--baseline", default=None, metavar="JSON",
+                        help="an earlier oracle.json: its success per task is shown beside this run's")
     from pointact.cli.robustness import add_robustness_arguments
 
     add_robustness_arguments(parser)
@@ -121,7 +141,54 @@ def run(args: argparse.Namespace) -> int:
         from pointact.cli.robustness import run_robustness
 
         return run_robustness(args)
+    if args.benchmark == "keyframe-oracle":
+        from pointact.cli.errors import report_error
+
+        try:
+            return _run_keyframe_oracle(args)
+        except ValueError as exc:  # a bad task name / setting: the message says how to fix it
+            return report_error("bench", exc, args, code=2)
     return _run_ablation(args)
+
+
+def _setting(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` -> ``(key, value)`` with the value read as JSON where it parses (numbers, true / false)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise ValueError(f"--executor-set takes KEY=VALUE (e.g. straight_line=false), got {text!r}")
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value
+    return key.strip(), parsed
+
+
+def _run_keyframe_oracle(args: argparse.Namespace) -> int:
+    from pointact.envs.metaworld import all_task_names
+    from pointact.eval.keyframe_oracle import (
+        OracleConfig,
+        format_oracle_markdown,
+        run_keyframe_oracle,
+        write_oracle_results,
+    )
+
+    tasks = all_task_names() if args.tasks == ["all"] else list(args.tasks)
+    if args.bend_tol_cm < 0:
+        raise ValueError(f"--bend-tol-cm must be >= 0 cm (0 = no path bends), got {args.bend_tol_cm}")
+    baseline = None
+    if args.baseline:
+        path = Path(args.baseline)
+        if not path.is_file():
+            raise ValueError(f"--baseline {path}: no such file; pass the oracle.json of an earlier run")
+        baseline = json.loads(path.read_text())
+    cfg = OracleConfig(seeds=args.seeds, max_steps=args.eval_max_steps, max_keyframes=args.max_keyframes,
+                       bend_tol_cm=args.bend_tol_cm or None, contact_onsets=not args.no_contact_onsets,
+                       executor=tuple(_setting(s) for s in args.executor_set))
+    results = run_keyframe_oracle(tasks, cfg, workers=args.workers, progress=not args.no_progress)
+    paths = write_oracle_results(results, Path(args.out or "outputs/bench_keyframe_oracle"), baseline)
+    print(format_oracle_markdown(results, baseline))  # noqa: T201 - CLI output
+    print(f"{results['wall_s']:.0f} s; wrote {paths['json']}, {paths['markdown']}, {paths['chart']}")  # noqa: T201
+    return 0
 
 
 def _run_ablation(args: argparse.Namespace) -> int:
@@ -142,7 +209,7 @@ def _run_ablation(args: argparse.Namespace) -> int:
         tasks = [canonical_task_name(t) for t in args.tasks]
         stage_collect(out, tasks, args.episodes, args.workers, args.force, progress)
         episodes_dir, vlm_cache = out / "episodes", out / "vlm_cache"
-        eval_episodes, eval_max_steps = args.eval_episodes, args.eval_max_steps
+        eval_episodes, eval_max_steps = args.eval_episodes, args.eval_max_steps or 300
     rows: dict[str, dict[str, Any]] = {}
     timing: dict[str, float] = {}
     for method in args.methods:

@@ -30,6 +30,7 @@ from pointact.envs.executor import ExecutorError, KeypointExecutor, KeyPose
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "METAWORLD_MAX_KEYFRAMES",
     "KeyframeActor",
     "KeyposeFn",
     "add_keyframe_stats",
@@ -41,6 +42,10 @@ __all__ = [
     "policy_keyframe_actor",
     "policy_keypose_fn",
 ]
+
+#: Predictions per Meta-World episode before keyframe control ends it (the evaluation's and the oracle's limit):
+#: the keyframe rule gives up to ~20 on the longest tasks (pick-out-of-hole, handle-pull).
+METAWORLD_MAX_KEYFRAMES = 24
 
 #: ``fn(observations) -> (keyposes (B, 7) [xyz, euler, open], anchors (B, 3) metres or None)``.
 KeyposeFn = Callable[[list[dict[str, Any]]], tuple[np.ndarray, np.ndarray | None]]
@@ -104,10 +109,14 @@ class KeyframeActor:
             poses it is already at, or wanders).
         max_idle_predictions: consecutive predictions that ask for no motion (already reached,
             same gripper) before the episode is ended.
+        needs_images: whether ``predict`` reads the rendered observation; ``False`` (a replay of
+            known poses, :func:`expert_keypose_fn`) gives it ``{"state", "env_index"}`` only and
+            nothing is rendered.
     """
 
     def __init__(self, predict: KeyposeFn, make_executor: Callable[[Any], KeypointExecutor] | None = None,
-                 max_keyframes: int = 12, max_idle_predictions: int = 3):
+                 max_keyframes: int = METAWORLD_MAX_KEYFRAMES, max_idle_predictions: int = 3,
+                 needs_images: bool = True):
         if max_keyframes < 1 or max_idle_predictions < 1:
             raise ValueError(f"max_keyframes and max_idle_predictions must be >= 1, got {max_keyframes}, "
                              f"{max_idle_predictions}")
@@ -115,6 +124,7 @@ class KeyframeActor:
         self.make_executor = make_executor or env_keypoint_executor
         self.max_keyframes = int(max_keyframes)
         self.max_idle_predictions = int(max_idle_predictions)
+        self.needs_images = bool(needs_images)
         self._executors: list[KeypointExecutor | None] = []
         self._info: list[dict[str, Any]] = []
 
@@ -218,6 +228,9 @@ class KeyframeActor:
             return
         full = []
         for i in need:
+            if not self.needs_images:
+                full.append({"state": _state(observations, i), "env_index": i})
+                continue
             o = observations[i]  # StepObservations render here, on first access
             if "images" not in o and hasattr(envs[i], "observe"):  # a loop that stepped without rendering
                 o = envs[i].observe(render=True)
@@ -270,7 +283,7 @@ def draw_keypose(frame: np.ndarray, env: Any, pose: np.ndarray, anchor: np.ndarr
     return out
 
 
-def policy_keyframe_actor(model: Any, max_keyframes: int = 12) -> KeyframeActor:
+def policy_keyframe_actor(model: Any, max_keyframes: int = METAWORLD_MAX_KEYFRAMES) -> KeyframeActor:
     """Keyframe control by a loaded classification-head checkpoint (``InferencePolicy.from_checkpoint``)."""
     return KeyframeActor(policy_keypose_fn(model), max_keyframes=max_keyframes)
 

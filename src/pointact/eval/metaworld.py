@@ -32,6 +32,7 @@ from pointact.envs.metaworld import (
     all_task_names,
     canonical_task_name,
 )
+from pointact.eval.keyframe import METAWORLD_MAX_KEYFRAMES
 from pointact.eval.rollout import evaluate_episodes
 
 logger = logging.getLogger(__name__)
@@ -72,7 +73,7 @@ class ExpertActor:
 
 def run_metaworld(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[str] | None, protocol: EvalProtocol, *,
                   env_config: MetaWorldEnvConfig | None = None, out_dir: str | Path | None = None,
-                  device: str = "cpu", progress: bool = True, workers: int = 1, max_keyframes: int = 12,
+                  device: str = "cpu", progress: bool = True, workers: int = 1, max_keyframes: int = METAWORLD_MAX_KEYFRAMES,
                   label: str = "policy",
                   **extra: Any) -> dict[str, Any]:
     """Evaluate a checkpoint directory, or an actor (:class:`pointact.eval.rollout.Actor`, e.g.

@@ -40,7 +40,9 @@ def save_success_chart(
     tasks = list(results[methods[0]])
     width = 0.8 / len(methods)
     x = np.arange(len(tasks), dtype=np.float64)
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(tasks) * max(1, len(methods)) ** 0.5 + 2), 4.2))
+    # wide enough for the labels, at most 28 in (a 50-task chart stays readable at full width)
+    width_in = min(28.0, max(6.0, 1.1 * len(tasks) * max(1, len(methods)) ** 0.5 + 2))
+    fig, ax = plt.subplots(figsize=(width_in, 4.2))
     for i, method in enumerate(methods):
         rows = [results[method].get(t) for t in tasks]
         rate = np.array([r["rate"] if r else np.nan for r in rows])
