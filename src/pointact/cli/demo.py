@@ -44,6 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "Meta-World's own is 500; the experts need <= ~110 steps on the demo tasks)")
     parser.add_argument("--videos", type=int, default=1, help="rollout GIFs per task")
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
+    parser.add_argument("--oracle-seeds", type=int, default=5,
+                        help="classification head: episodes per task of the keyframe oracle checked before training")
+    parser.add_argument("--skip-oracle-check", action="store_true",
+                        help="classification head: train even on tasks whose keyframe oracle fails")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -53,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = DemoConfig(head=getattr(args, "head", "regression"), out=args.out, tasks=tuple(args.tasks or ()), episodes=args.episodes,
                      eval_episodes=args.eval_episodes, eval_max_steps=args.eval_max_steps, steps=args.steps,
                      workers=args.workers, experiment=args.experiment, overrides=tuple(args.overrides),
-                     videos=args.videos, force=args.force, progress=not args.no_progress)
+                     videos=args.videos, force=args.force, progress=not args.no_progress,
+                     oracle_seeds=args.oracle_seeds, skip_oracle_check=args.skip_oracle_check)
     try:
         result = run_demo(cfg)
     except ValueError as exc:  # a bad --set / experiment: the message says how to fix it

@@ -10,7 +10,10 @@
 path instead: the collected episodes carry their keyframes (:mod:`pointact.envs.metaworld.keyframes`),
 ``metaworld_demo_keyframe`` trains the point-anchored classification head on next-keyframe poses,
 and the evaluation drives a keypoint executor with its predictions (:mod:`pointact.eval.keyframe`),
-reporting keyframes per episode and executor failures.
+reporting keyframes per episode and executor failures. Before anything is collected it replays the
+expert's own keyframes of every task on a few seeds (:mod:`pointact.eval.keyframe_oracle`) and
+stops with :class:`OracleCheckError`, naming the tasks whose oracle fails: no keyframe policy
+learns what the rule and the executor cannot do (``skip_oracle_check`` trains anyway).
 
 :func:`run_demo` runs the three for a :class:`DemoConfig` and returns a :class:`DemoResult`;
 :func:`format_demo_report` is what ``pointact demo`` prints. Everything goes under
@@ -41,8 +44,21 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["HEADS", "DemoConfig", "DemoResult", "demo_env_config", "demo_train_config", "format_demo_report", "run_demo",
-           "stage_collect", "stage_eval", "stage_train"]
+__all__ = [
+    "HEADS",
+    "ORACLE_CHECK_MIN_RATE",
+    "DemoConfig",
+    "DemoResult",
+    "OracleCheckError",
+    "check_keyframe_oracle",
+    "demo_env_config",
+    "demo_train_config",
+    "format_demo_report",
+    "run_demo",
+    "stage_collect",
+    "stage_eval",
+    "stage_train",
+]
 
 #: Successful expert episodes collected per task.
 DEFAULT_EPISODES = 25
@@ -52,6 +68,8 @@ DEFAULT_EVAL_MAX_STEPS = METAWORLD_PROTOCOL.max_steps
 #: Expert steps recorded past the first success for the keyframe path: the last keyframe pose is
 #: then inside the success region, not on its boundary (the experts stop at the first success).
 KEYFRAME_POST_SUCCESS_STEPS = 8
+#: The keyframe demo trains a task only if the oracle solves at least this share of its check episodes.
+ORACLE_CHECK_MIN_RATE = 0.8
 #: ``DemoConfig.head`` choices -> (default experiment, default output directory).
 HEADS = {"regression": ("metaworld_demo", "outputs/demo"),
          "classification": ("metaworld_demo_keyframe", "outputs/demo_keyframe")}
@@ -80,6 +98,9 @@ class DemoConfig(JsonConfig):
         videos: rollout GIFs per task.
         force: redo collection, training and evaluation.
         progress: progress bars.
+        oracle_seeds: classification head: episodes per task of the keyframe oracle checked before
+            collecting (:func:`check_keyframe_oracle`).
+        skip_oracle_check: train even on tasks whose oracle fails.
     """
 
     head: str = "regression"
@@ -95,10 +116,14 @@ class DemoConfig(JsonConfig):
     videos: int = 1
     force: bool = False
     progress: bool = True
+    oracle_seeds: int = 5
+    skip_oracle_check: bool = False
 
     def __post_init__(self) -> None:
         if self.head not in HEADS:
             raise ValueError(f"DemoConfig.head must be one of {sorted(HEADS)}, got {self.head!r}")
+        if self.oracle_seeds < 1:
+            raise ValueError(f"DemoConfig.oracle_seeds must be >= 1, got {self.oracle_seeds}")
 
     @property
     def out_dir(self) -> Path:
@@ -266,6 +291,45 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
     return results
 
 
+class OracleCheckError(ValueError):
+    """The keyframe oracle fails on some of the requested tasks (``failing``: task -> its oracle block)."""
+
+    def __init__(self, message: str, failing: dict[str, dict[str, Any]]):
+        super().__init__(message)
+        self.failing = failing
+
+
+def check_keyframe_oracle(tasks: Sequence[str], seeds: int, workers: int = 1, out: Path | None = None,
+                          min_rate: float = ORACLE_CHECK_MIN_RATE) -> dict[str, Any]:
+    """Replay the expert's keyframes of every task on ``seeds`` evaluation seeds; raise
+    :class:`OracleCheckError` naming each task the oracle solves less than ``min_rate`` of (with its
+    successes and how its episodes failed). Writes ``oracle_check.json`` into ``out`` when given;
+    returns the oracle's results."""
+    from pointact.eval.keyframe_oracle import OracleConfig, run_keyframe_oracle
+
+    results = run_keyframe_oracle(list(tasks), OracleConfig(seeds=seeds, post_success_steps=KEYFRAME_POST_SUCCESS_STEPS),
+                                  workers=workers)
+    if out is not None:
+        (out / "oracle_check.json").write_text(json.dumps(results, indent=2))
+    failing = {t: b for t, b in results["tasks"].items() if b["trials"] == 0 or b["rate"] < min_rate}
+    if failing:
+        def why(b: dict[str, Any]) -> str:
+            fails = {o: n for o, n in b.get("outcomes", {}).items() if o != "success"}
+            if b.get("expert_failures"):
+                fails["expert failed"] = b["expert_failures"]
+            return ", ".join(f"{o.replace('_', ' ')} {n}" for o, n in fails.items())
+
+        listed = "; ".join(f"{t} ({b['successes']}/{b['trials']}: {why(b)})" for t, b in failing.items())
+        raise OracleCheckError(
+            f"the keyframe oracle (the expert's own keyframes replayed through the keypoint executor) solves less "
+            f"than {100 * min_rate:.0f}% of {seeds} episodes of {len(failing)} task(s): {listed}. A keyframe policy "
+            f"cannot learn these; drop them from --tasks, use --head regression, or pass --skip-oracle-check to "
+            f"train anyway (`pointact bench keyframe-oracle --tasks {','.join(failing)}` shows more)", failing)
+    logger.info("keyframe oracle check: every task at >= %.0f%% (%s)", 100 * min_rate,
+                ", ".join(f"{t} {b['successes']}/{b['trials']}" for t, b in results["tasks"].items()))
+    return results
+
+
 def run_demo(cfg: DemoConfig) -> DemoResult:
     """Collect, train and evaluate (reusing finished stages); writes ``demo_timings.json`` under ``cfg.out``."""
     from pointact.envs.metaworld import DEMO_TASKS, canonical_task_name
@@ -277,6 +341,10 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     keyframe = cfg.head == "classification"
     tasks = [canonical_task_name(t) for t in (cfg.tasks or (KEYFRAME_DEMO_TASKS if keyframe else DEMO_TASKS))]
     timings: dict[str, float] = {}
+    if keyframe and not cfg.skip_oracle_check:
+        t = time.perf_counter()
+        check_keyframe_oracle(tasks, cfg.oracle_seeds, cfg.workers, out)
+        timings["oracle_check_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     collected = stage_collect(out, tasks, cfg.episodes, cfg.workers, cfg.force, cfg.progress,
