@@ -4,7 +4,7 @@
 ``bench keyframe-oracle --tasks all|a,b,c --seeds N``: the ceiling of keyframe control on each
 Meta-World task, the expert's own keyframes replayed through the keypoint executor
 (:mod:`pointact.eval.keyframe_oracle`); writes ``oracle.json``, ``oracle.md`` (a markdown table)
-and ``oracle.png`` (``--baseline OLD/oracle.json`` adds an earlier run's bars and column).
+and ``oracle.png`` (``--baseline`` with an earlier run's ``oracle.json`` adds its bars and column).
 
 ``bench ablation``: the paper's Table III rows — EO1, EO1+Point, GR00T(arch), GR00T(arch)+Point,
 PointACT — on the same data and budget.
