@@ -140,7 +140,9 @@ class CartesianExecutorConfig:
             current waypoint shrank by less than ``stall_progress_m`` over ``stall_steps`` steps while
             still more than ``2 * reach_tol_m`` away. Stalled within ``contact_tol_m`` of a waypoint
             counts as reached (contact: a pressed button, a pushed object, an approach point against
-            a fixture); farther away the keypose is ``unreachable``.
+            a fixture); farther away the keypose is ``unreachable`` ("blocked" without progress,
+            "pushed back" when the hand lost ground: an object in contact moves it away). A hand
+            that still closes in, however slowly, is pushing as intended and goes on.
         workspace_margin_m: targets up to this far outside the hand's box are clamped into it
             (finger / mocap offsets); farther is ``outside_workspace``.
         approach_height_m / approach_min_horizontal_m / holding_opening: targets more than
@@ -397,8 +399,10 @@ class CartesianKeypointExecutor:
         target = self.target
         progress = self._history[-c.stall_steps - 1] - dist
         self.target = None
+        # no progress: a fixture in the way; lost ground: something in contact pushes the hand back
+        how = "pushed back" if progress < -c.stall_progress_m else "blocked"
         raise ExecutorError(
             "unreachable",
             f"the hand stopped {dist * 100:.1f} cm short of keypose {np.round(target.position, 3).tolist()} m "
-            f"(at {np.round(hand, 3).tolist()}; {progress * 1000:.1f} mm progress in {c.stall_steps} steps): blocked",
+            f"(at {np.round(hand, 3).tolist()}; {progress * 1000:.1f} mm progress in {c.stall_steps} steps): {how}",
         )
