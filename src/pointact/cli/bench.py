@@ -85,7 +85,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--demo", default=None, metavar="DIR",
                         help="reuse a finished `pointact demo --out DIR` run: its episodes, VLM cache, PointACT "
                              "result and evaluation protocol (only the baselines train)")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds: training seeds 0 .. K-1 (default 3)")
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="seeds: training seeds 0 .. K-1 (default 3); keyframe-oracle: episodes per task, seeds "
+                             "from the evaluation's first (default 10)")
     parser.add_argument("--experiment", default="metaworld_demo",
                         help="seeds: the training experiment (default metaworld_demo; `pointact train --list`)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -102,7 +104,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="redo collection, training and evaluation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     oracle = parser.add_argument_group("keyframe-oracle")
-    oracle.add_argument("--seeds", type=int, default=10, help="episodes per task (seeds from the evaluation's first)")
     oracle.add_argument("--max-keyframes", type=int, default=None,
                         help="keypose predictions per episode (default: the keyframe evaluation's)")
     oracle.add_argument("--bend-tol-cm", type=float, default=1.0,
@@ -250,7 +251,7 @@ def _run_keyframe_oracle(args: argparse.Namespace) -> int:
         if not path.is_file():
             raise ValueError(f"--baseline {path}: no such file; pass the oracle.json of an earlier run")
         baseline = json.loads(path.read_text())
-    cfg = OracleConfig(seeds=args.seeds, max_steps=args.eval_max_steps, max_keyframes=args.max_keyframes,
+    cfg = OracleConfig(seeds=10 if args.seeds is None else args.seeds, max_steps=args.eval_max_steps, max_keyframes=args.max_keyframes,
                        bend_tol_cm=args.bend_tol_cm or None, contact_onsets=not args.no_contact_onsets,
                        executor=tuple(_setting(s) for s in args.executor_set))
     results = run_keyframe_oracle(tasks, cfg, workers=args.workers, progress=not args.no_progress)
@@ -363,6 +364,8 @@ def _run_seeds(args: argparse.Namespace) -> int:
     from pointact.eval.plots import save_success_chart
     from pointact.eval.seeds import format_seeds_table, summarize_seeds
 
+    if args.seeds is None:
+        args.seeds = 3
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1 (training seeds 0 .. K-1), got {args.seeds}")
     t0 = time.perf_counter()
