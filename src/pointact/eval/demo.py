@@ -1,4 +1,5 @@
-"""The demo pipeline (``pointact demo`` / ``make demo``) as a library: collect -> train -> evaluate on Meta-World.
+"""The demo pipeline (``pointact demo`` / ``make demo``) as a library: collect -> train -> evaluate,
+on Meta-World or on a LIBERO suite.
 
 1. :func:`stage_collect`: scripted-expert demonstrations of the demo tasks (parallel workers),
 2. :func:`stage_train`: the ``metaworld_demo`` experiment (:func:`demo_train_config`), a small
@@ -11,6 +12,12 @@ path instead: the collected episodes carry their keyframes (:mod:`pointact.envs.
 ``metaworld_demo_keyframe`` trains the point-anchored classification head on next-keyframe poses,
 and the evaluation drives a keypoint executor with its predictions (:mod:`pointact.eval.keyframe`),
 reporting keyframes per episode and executor failures.
+
+``DemoConfig(env="libero", suite="spatial" | "object")`` (``pointact demo --env libero``) runs the
+same three stages on LIBERO: the scripted pick-and-place experts of :mod:`pointact.envs.libero.collect`
+(worker processes, resumable), the ``libero_<suite>_demo`` experiment, and the standard protocol on
+the first ``eval_episodes`` fixed init states of every task, with the suite's episode limit and wait
+steps (:func:`pointact.eval.libero.run_libero`, resumable too).
 
 :func:`run_demo` runs the three for a :class:`DemoConfig` and returns a :class:`DemoResult`;
 :func:`format_demo_report` is what ``pointact demo`` prints. Everything goes under
@@ -34,6 +41,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pointact.config_io import JsonConfig
+from pointact.envs.libero.env import LIBERO_PROTOCOL, SUITE_MAX_STEPS, canonical_suite
 from pointact.envs.metaworld import METAWORLD_PROTOCOL
 
 if TYPE_CHECKING:
@@ -41,7 +49,7 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["HEADS", "DemoConfig", "DemoResult", "demo_env_config", "demo_train_config", "format_demo_report", "run_demo",
+__all__ = ["DEMO_ENVS", "HEADS", "DemoConfig", "DemoResult", "demo_env_config", "demo_train_config", "format_demo_report", "run_demo",
            "stage_collect", "stage_eval", "stage_train"]
 
 #: Successful expert episodes collected per task.
@@ -55,6 +63,14 @@ KEYFRAME_POST_SUCCESS_STEPS = 8
 #: ``DemoConfig.head`` choices -> (default experiment, default output directory).
 HEADS = {"regression": ("metaworld_demo", "outputs/demo"),
          "classification": ("metaworld_demo_keyframe", "outputs/demo_keyframe")}
+#: ``DemoConfig.env`` choices.
+DEMO_ENVS = ("metaworld", "libero")
+#: The LIBERO demo's defaults: successful expert episodes per task and standard init states evaluated per task
+#: (the budget of the ``libero_<suite>_demo`` experiments; the protocol's own is all 50).
+LIBERO_DEFAULT_EPISODES = 10
+LIBERO_DEFAULT_EVAL_EPISODES = 10
+#: Suites the LIBERO demo runs (those whose every task the scripted pick-and-place expert is meant for).
+LIBERO_DEMO_SUITES = ("spatial", "object")
 
 
 @dataclass(frozen=True)
@@ -62,32 +78,40 @@ class DemoConfig(JsonConfig):
     """One demo run.
 
     Attributes:
+        env: ``"metaworld"`` (default) or ``"libero"`` (:data:`DEMO_ENVS`).
+        suite: the LIBERO suite, ``"spatial"`` or ``"object"`` (``env="libero"`` only).
         head: ``"regression"`` (action chunks, closed-loop delta control) or ``"classification"``
             (the point-anchored keyframe head + a keypoint executor); picks the defaults of
             ``out`` / ``experiment`` / ``tasks`` (:data:`HEADS`).
         out: output directory (store, training run, evaluation); ``None`` = the head's
             (``outputs/demo``, ``outputs/demo_keyframe``).
         tasks: Meta-World tasks; ``()`` = :data:`pointact.envs.metaworld.DEMO_TASKS`
-            (classification: :data:`pointact.train.experiments.KEYFRAME_DEMO_TASKS`).
-        episodes: successful expert episodes collected per task.
-        eval_episodes: evaluation episodes per task (unseen seeds).
-        eval_max_steps: evaluation step limit per episode.
+            (classification: :data:`pointact.train.experiments.KEYFRAME_DEMO_TASKS`). LIBERO: task
+            indices of the suite (``("0", "3")``); ``()`` = :data:`pointact.train.experiments.LIBERO_DEMO_TASKS`.
+        episodes: successful expert episodes collected per task; ``None`` = the env's default
+            (Meta-World :data:`DEFAULT_EPISODES`, LIBERO :data:`LIBERO_DEFAULT_EPISODES`).
+        eval_episodes: evaluation episodes per task (Meta-World: unseen seeds; LIBERO: the first
+            standard init states); ``None`` = the env's default.
+        eval_max_steps: evaluation step limit per episode; ``None`` = the protocol's (Meta-World
+            :data:`DEFAULT_EVAL_MAX_STEPS`, LIBERO the suite's :data:`~pointact.envs.libero.SUITE_MAX_STEPS`).
         steps: training steps; ``None`` = the experiment's.
         workers: worker processes of the collection and of the evaluation.
         experiment: training experiment name (``pointact train --list``); ``None`` = the head's
-            (``metaworld_demo``, ``metaworld_demo_keyframe``).
+            (``metaworld_demo``, ``metaworld_demo_keyframe``; LIBERO ``libero_<suite>_demo``).
         overrides: training config overrides, ``"key=value"`` items.
         videos: rollout GIFs per task.
         force: redo collection, training and evaluation.
         progress: progress bars.
     """
 
+    env: str = "metaworld"
+    suite: str = "spatial"
     head: str = "regression"
     out: str | None = None
     tasks: tuple[str, ...] = ()
-    episodes: int = DEFAULT_EPISODES
-    eval_episodes: int = DEFAULT_EVAL_EPISODES
-    eval_max_steps: int = DEFAULT_EVAL_MAX_STEPS
+    episodes: int | None = None
+    eval_episodes: int | None = None
+    eval_max_steps: int | None = None
     steps: int | None = None
     workers: int = 2
     experiment: str | None = None
@@ -97,18 +121,60 @@ class DemoConfig(JsonConfig):
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if self.env not in DEMO_ENVS:
+            raise ValueError(f"DemoConfig.env must be one of {list(DEMO_ENVS)}, got {self.env!r}")
         if self.head not in HEADS:
             raise ValueError(f"DemoConfig.head must be one of {sorted(HEADS)}, got {self.head!r}")
+        if self.env == "libero":
+            short = canonical_suite(self.suite).removeprefix("libero_")
+            if short not in LIBERO_DEMO_SUITES:
+                raise ValueError(f"the LIBERO demo runs the suites {list(LIBERO_DEMO_SUITES)} (their scripted "
+                                 f"experts), got {self.suite!r}; evaluate other suites with pointact eval --env libero")
+            object.__setattr__(self, "suite", short)
+            if self.head != "regression":
+                raise ValueError("the LIBERO demo trains the regression head; --head classification runs on "
+                                 "--env metaworld")
+            bad = [t for t in self.tasks if not str(t).isdigit()]
+            if bad:
+                raise ValueError(f"LIBERO demo tasks are task indices of the suite such as 0,3; got {bad}")
+        for name in ("episodes", "eval_episodes", "eval_max_steps"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"DemoConfig.{name} must be >= 1 (or None for the default), got {value}")
+        if self.env == "libero" and self.eval_episodes is not None and self.eval_episodes > 50:
+            raise ValueError(f"eval_episodes must be <= 50 on LIBERO (each task has 50 init states), got "
+                             f"{self.eval_episodes}")
 
     @property
     def out_dir(self) -> Path:
-        """``out``, or the head's default directory."""
-        return Path(self.out or HEADS[self.head][1])
+        """``out``, or the head's (LIBERO: ``outputs/demo_libero_<suite>``) default directory."""
+        if self.out:
+            return Path(self.out)
+        return Path(f"outputs/demo_libero_{self.suite}" if self.env == "libero" else HEADS[self.head][1])
 
     @property
     def experiment_name(self) -> str:
-        """``experiment``, or the head's default experiment."""
-        return self.experiment or HEADS[self.head][0]
+        """``experiment``, or the head's (LIBERO: ``libero_<suite>_demo``) default experiment."""
+        if self.experiment:
+            return self.experiment
+        return f"libero_{self.suite}_demo" if self.env == "libero" else HEADS[self.head][0]
+
+    @property
+    def episodes_per_task(self) -> int:
+        """``episodes``, or the env's default."""
+        return self.episodes or (LIBERO_DEFAULT_EPISODES if self.env == "libero" else DEFAULT_EPISODES)
+
+    @property
+    def eval_episodes_per_task(self) -> int:
+        """``eval_episodes``, or the env's default."""
+        return self.eval_episodes or (LIBERO_DEFAULT_EVAL_EPISODES if self.env == "libero" else DEFAULT_EVAL_EPISODES)
+
+    @property
+    def eval_step_limit(self) -> int:
+        """``eval_max_steps``, or the protocol's (LIBERO: the suite's)."""
+        if self.eval_max_steps:
+            return self.eval_max_steps
+        return SUITE_MAX_STEPS[canonical_suite(self.suite)] if self.env == "libero" else DEFAULT_EVAL_MAX_STEPS
 
 
 @dataclass
@@ -121,6 +187,8 @@ class DemoResult:
     out: Path
     timings: dict[str, float] = field(default_factory=dict)
     head: str = "regression"
+    env: str = "metaworld"
+    suite: str = ""
 
 
 def demo_env_config():
@@ -128,6 +196,14 @@ def demo_env_config():
     from pointact.envs.metaworld import MetaWorldEnvConfig
 
     return MetaWorldEnvConfig(image_size=128, cameras=("corner4", "topview"))
+
+
+def libero_demo_env() -> dict[str, Any]:
+    """Cameras and image side of the LIBERO demo's recordings and evaluation renders (those the
+    ``libero_<suite>_demo`` experiments read): ``{"cameras": (...), "image_size": int}``."""
+    from pointact.train.experiments import LIBERO_DEMO_CAMERAS, LIBERO_DEMO_IMAGE_SIZE
+
+    return {"cameras": LIBERO_DEMO_CAMERAS, "image_size": LIBERO_DEMO_IMAGE_SIZE}
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -138,29 +214,53 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, force: bool,
-                  progress: bool, post_success_steps: int = 0) -> dict[str, Any]:
-    """Collect unless a complete store with the same tasks / episode count exists.
+                  progress: bool, post_success_steps: int = 0, env: str = "metaworld",
+                  suite: str = "spatial") -> dict[str, Any]:
+    """Collect unless a complete store with the same request (env, tasks, episode count) exists.
 
     ``post_success_steps``: expert steps recorded past the first success (the keyframe path).
+    ``env="libero"``: the scripted experts of ``suite`` on the task indices ``tasks``
+    (:func:`pointact.envs.libero.collect.collect_libero`); an interrupted collection of the same
+    request resumes (the episodes in the store count, their seeds are skipped).
     """
     from pointact.config_io import to_dict
-    from pointact.envs.metaworld.collect import collect_metaworld
 
     store = out / "episodes"
     marker = out / "collect_summary.json"
-    env_cfg = demo_env_config()
-    # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
-    want = json.loads(json.dumps({"tasks": tasks, "episodes_per_task": episodes, "env": to_dict(env_cfg)}))
+    started = out / "collect_request.json"  # written before collecting: an interrupted run of it resumes
+    env_cfg = libero_demo_env() if env == "libero" else to_dict(demo_env_config())
+    request: dict[str, Any] = {"tasks": tasks, "episodes_per_task": episodes, "env": env_cfg}
+    if env == "libero":
+        request = {"benchmark": "libero", "suite": canonical_suite(suite), **request}
     if post_success_steps:
-        want["post_success_steps"] = post_success_steps
+        request["post_success_steps"] = post_success_steps
+    # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
+    want = json.loads(json.dumps(request))
     done = _read_json(marker)
     if not force and done and done.get("request") == want and store.is_dir():
         logger.info("reusing %d collected episodes in %s (--force to re-collect)", done["episodes"], store)
         return done
-    if store.exists():
+    resume = env == "libero" and not force and _read_json(started) == want and store.is_dir()
+    if store.exists() and not resume:
         shutil.rmtree(store)
-    summary = collect_metaworld(tasks, episodes, store, workers=workers, seed=0, env=env_cfg, progress=progress,
-                                post_success_steps=post_success_steps)
+    marker.unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    started.write_text(json.dumps(want, indent=2))
+    if env == "libero":
+        from pointact.envs.libero.collect import LiberoCollectConfig, collect_libero
+
+        if resume:
+            logger.info("resuming the interrupted collection in %s", store)
+        cfg = LiberoCollectConfig(suite=suite, task_ids=tuple(int(t) for t in tasks), episodes_per_task=episodes,
+                                  seed=0, workers=workers, cameras=tuple(env_cfg["cameras"]),
+                                  image_size=int(env_cfg["image_size"]))
+        summary = collect_libero(cfg, store, progress=progress)
+        summary["episodes_per_task"] = {str(k): v for k, v in summary["episodes_per_task"].items()}
+    else:
+        from pointact.envs.metaworld.collect import collect_metaworld
+
+        summary = collect_metaworld(tasks, episodes, store, workers=workers, seed=0, env=demo_env_config(),
+                                    progress=progress, post_success_steps=post_success_steps)
     summary["request"] = want
     marker.write_text(json.dumps(summary, indent=2))
     return summary
@@ -240,27 +340,44 @@ def stage_train(cfg, force: bool, progress: bool = True) -> Path:
 
 def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,
                progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS, head: str = "regression",
-               workers: int = 1) -> dict[str, Any]:
-    """Evaluate under the Meta-World protocol (``episodes`` / ``max_steps`` / ``videos`` replaced)
+               workers: int = 1, env: str = "metaworld", suite: str = "spatial") -> dict[str, Any]:
+    """Evaluate under the env's protocol (``episodes`` / ``max_steps`` / ``videos`` replaced)
     unless ``out/eval`` holds the results of the same request: closed-loop chunks (regression
     head) or keyframe control (classification head, :mod:`pointact.eval.keyframe`), as
-    :func:`pointact.eval.control.checkpoint_control` chooses from the checkpoint."""
+    :func:`pointact.eval.control.checkpoint_control` chooses from the checkpoint.
+
+    ``env="libero"``: the task indices ``tasks`` of ``suite``, each from its first ``episodes``
+    standard init states after the protocol's wait steps; an interrupted evaluation of the same
+    request resumes from its episode log, another request's log is removed first.
+    """
     from pointact.eval import evaluate
 
-    protocol = dataclasses.replace(METAWORLD_PROTOCOL, episodes_per_task=episodes, videos_per_task=videos,
-                                   max_steps=max_steps)
+    base = LIBERO_PROTOCOL if env == "libero" else METAWORLD_PROTOCOL
+    protocol = dataclasses.replace(base, episodes_per_task=episodes, videos_per_task=videos, max_steps=max_steps)
     eval_dir = out / "eval"
     weights = checkpoint / "model.safetensors"
     stamp = {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0,
              "tasks": tasks, "episodes": episodes, "max_steps": max_steps}
     if head != "regression":
         stamp["head"] = head
+    if env == "libero":
+        stamp = {"benchmark": "libero", "suite": canonical_suite(suite), **stamp}
+    stamp = json.loads(json.dumps(stamp))
     prev = _read_json(eval_dir / "results.json")
     if not force and prev and prev.get("demo_stamp") == stamp:
         logger.info("reusing evaluation results in %s (--force to re-evaluate)", eval_dir)
         return prev
-    results = evaluate(checkpoint, "metaworld", tasks, protocol, env_config=demo_env_config(), out_dir=eval_dir,
-                       progress=progress, workers=workers)
+    if env == "libero":
+        started = eval_dir / "demo_stamp.json"  # the request whose episode log eval_dir holds
+        if eval_dir.exists() and (force or _read_json(started) != stamp):
+            shutil.rmtree(eval_dir)
+        eval_dir.mkdir(parents=True, exist_ok=True)
+        started.write_text(json.dumps(stamp, indent=2))
+        results = evaluate(checkpoint, "libero", tasks, protocol, out_dir=eval_dir, progress=progress,
+                           workers=workers, suite=suite, **libero_demo_env())
+    else:
+        results = evaluate(checkpoint, "metaworld", tasks, protocol, env_config=demo_env_config(), out_dir=eval_dir,
+                           progress=progress, workers=workers)
     results["demo_stamp"] = stamp
     (eval_dir / "results.json").write_text(json.dumps(results, indent=2))
     return results
@@ -275,12 +392,17 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
     keyframe = cfg.head == "classification"
-    tasks = [canonical_task_name(t) for t in (cfg.tasks or (KEYFRAME_DEMO_TASKS if keyframe else DEMO_TASKS))]
+    if cfg.env == "libero":
+        from pointact.train.experiments import LIBERO_DEMO_TASKS
+
+        tasks = [str(int(t)) for t in (cfg.tasks or LIBERO_DEMO_TASKS[cfg.suite])]
+    else:
+        tasks = [canonical_task_name(t) for t in (cfg.tasks or (KEYFRAME_DEMO_TASKS if keyframe else DEMO_TASKS))]
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
-    collected = stage_collect(out, tasks, cfg.episodes, cfg.workers, cfg.force, cfg.progress,
-                              KEYFRAME_POST_SUCCESS_STEPS if keyframe else 0)
+    collected = stage_collect(out, tasks, cfg.episodes_per_task, cfg.workers, cfg.force, cfg.progress,
+                              KEYFRAME_POST_SUCCESS_STEPS if keyframe else 0, env=cfg.env, suite=cfg.suite)
     timings["collect_s"] = time.perf_counter() - t
     logger.info("[1/3] demonstrations: %d episodes, %d steps", collected["episodes"], collected["steps"])
 
@@ -291,13 +413,15 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     logger.info("[2/3] policy: %s", checkpoint)
 
     t = time.perf_counter()
-    results = stage_eval(checkpoint, out, tasks, cfg.eval_episodes, cfg.videos, cfg.force, cfg.progress,
-                         cfg.eval_max_steps, head=cfg.head, workers=cfg.workers)
+    results = stage_eval(checkpoint, out, tasks, cfg.eval_episodes_per_task, cfg.videos, cfg.force, cfg.progress,
+                         cfg.eval_step_limit, head=cfg.head, workers=cfg.workers, env=cfg.env, suite=cfg.suite)
     timings["eval_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     (out / "demo_timings.json").write_text(json.dumps(timings, indent=2))
+    if cfg.env == "libero":
+        tasks = list(results.get("tasks", {})) or tasks  # "00 <task name>": the evaluation's labels
     return DemoResult(tasks=tasks, results=results, checkpoint=checkpoint, out=out, timings=timings,
-                      head=cfg.head)
+                      head=cfg.head, env=cfg.env, suite=canonical_suite(cfg.suite) if cfg.env == "libero" else "")
 
 
 def format_demo_report(result: DemoResult, eval_episodes: int) -> str:
@@ -311,9 +435,15 @@ def format_demo_report(result: DemoResult, eval_episodes: int) -> str:
         head, table = ", classification head", format_keyframe_table(result.results)
     else:  # the regression demo's report as before
         head, table = "", format_results_table(result.results)
+    if result.env == "libero":
+        suite = result.suite.removeprefix("libero_").capitalize()
+        title = (f"PointACT demo on LIBERO-{suite} ({len(result.tasks)} tasks, the first {eval_episodes} standard "
+                 f"init states each, {result.results['protocol']['max_steps']}-step limit)")
+    else:
+        title = f"PointACT demo on Meta-World{head} ({len(result.tasks)} tasks, {eval_episodes} unseen-seed episodes each)"
     return "\n".join([
         "",
-        f"PointACT demo on Meta-World{head} ({len(result.tasks)} tasks, {eval_episodes} unseen-seed episodes each)",
+        title,
         table,
         f"wall time: collect {t['collect_s']:.0f} s, train {t['train_s']:.0f} s, "
         f"eval {t['eval_s']:.0f} s, total {t['total_s'] / 60:.1f} min (reused stages count ~0)",

@@ -261,6 +261,29 @@ def resolve_tasks(suite: str | None, tasks: Sequence[int | str] | None) -> tuple
     return name, (None if all_tasks or not ids else tuple(ids))
 
 
+def checkpoint_render_settings(checkpoint: str | Path) -> dict[str, Any]:
+    """``{"cameras": ..., "image_size": ...}`` a checkpoint reads, from its ``processor.json`` (the VLM views,
+    then the cloud's cameras, at the recorded square side); ``{}`` where it records none or not one square size,
+    and :class:`LiberoEvalConfig`'s defaults apply."""
+    import json
+
+    from pointact.policy.processor import PROCESSOR_NAME
+
+    path = Path(checkpoint) / PROCESSOR_NAME
+    try:
+        proc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    out: dict[str, Any] = {}
+    cameras = tuple(dict.fromkeys([*(proc.get("image_cameras") or []), *(proc.get("depth_cameras") or [])]))
+    if cameras:
+        out["cameras"] = cameras
+    sizes = {tuple(hw) for hw in (proc.get("camera_hw") or {}).values()}
+    if len(sizes) == 1 and len(hw := sizes.pop()) == 2 and hw[0] == hw[1]:
+        out["image_size"] = int(hw[0])
+    return out
+
+
 def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | str] | None, protocol: EvalProtocol,
                *, out_dir: str | Path | None = None, device: str = "cpu", progress: bool = True, workers: int = 1,
                suite: str | None = None, smoke: bool = False, **overrides: Any) -> dict[str, Any]:
@@ -269,7 +292,8 @@ def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | st
     ``tasks``: see :func:`resolve_tasks` (e.g. ``["spatial"]``, ``["goal:3"]``, ``[0, 1]``).
     ``protocol.first_seed`` and ``parallel_envs`` are not used: LIBERO's init states are fixed and
     each process runs one simulator. ``overrides``: other :class:`LiberoEvalConfig` fields
-    (``smoke_tasks``, ``smoke_episodes``, ``cameras``, ``image_size``, ``num_wait_steps``).
+    (``smoke_tasks``, ``smoke_episodes``, ``cameras``, ``image_size``, ``num_wait_steps``); a checkpoint's
+    cameras and image size default to those it was trained on (:func:`checkpoint_render_settings`).
     Returns the summary also written to ``<out_dir>/results.json`` (default ``runs/eval_libero``).
     """
     from pointact.envs.libero.env import list_tasks
@@ -281,6 +305,8 @@ def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | st
     if checkpoint is None and workers > 1:
         raise ValueError("an actor runs in this process (workers=1); pass a checkpoint directory to use workers")
     suite_name, task_ids = resolve_tasks(suite, tasks)
+    if checkpoint is not None:
+        overrides = {**checkpoint_render_settings(checkpoint), **overrides}
     cfg = LiberoEvalConfig(suite=suite_name, tasks=task_ids, episodes_per_task=protocol.episodes_per_task,
                            replan_steps=protocol.n_action_steps or LIBERO_PROTOCOL.n_action_steps,
                            max_steps=protocol.max_steps, videos_per_task=protocol.videos_per_task, workers=workers,

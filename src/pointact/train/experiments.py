@@ -20,6 +20,8 @@ the VLM view (:func:`paper_augment`), the VLM context read by the action tokens 
   (UR5, next-keypose classification, H = 1, from the ``rlbench10_pointact`` checkpoint).
 - ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`); ``metaworld_demo_keyframe``:
   the same with the point-anchored classification head and keyframe control.
+- ``libero_spatial_demo`` / ``libero_object_demo``: the small CPU demo's model on scripted LIBERO
+  demonstrations (``pointact demo --env libero``; see :func:`libero_spatial_demo` for the budget).
 
 Local paths the configs expect (override them on the command line):
 ``--policy.vlm.model_path`` (Qwen2.5-VL-3B-Instruct directory, default
@@ -528,3 +530,99 @@ def metaworld_demo_sensor_noise() -> TrainConfig:
     pc = dataclasses.replace(base.policy.point_cloud, sensor_noise=noise)  # the data side reads the policy's recipe
     return dataclasses.replace(base, name="metaworld_demo_sensor_noise",
                                policy=dataclasses.replace(base.policy, point_cloud=pc))
+
+
+# ---- the LIBERO CPU demo (``pointact demo --env libero``) ----
+
+#: Camera and image side of the LIBERO demo's recordings, training views and evaluation renders.
+LIBERO_DEMO_CAMERAS: tuple[str, ...] = ("agentview",)
+LIBERO_DEMO_IMAGE_SIZE = 128
+#: LIBERO-Spatial tasks the pick-and-place expert solves (4: the bowl in the drawer, 9: the bowl on the
+#: cabinet, fail on every drawn layout; docs/results.md, "LIBERO scripted experts").
+LIBERO_DEMO_SPATIAL_TASKS: tuple[int, ...] = (0, 1, 2, 3, 5, 6, 7, 8)
+#: suite -> the demo's default task indices.
+LIBERO_DEMO_TASKS: dict[str, tuple[int, ...]] = {"spatial": LIBERO_DEMO_SPATIAL_TASKS, "object": tuple(range(10))}
+
+
+def _libero_demo(suite: str) -> TrainConfig:
+    """The ``pointact demo --env libero --suite {suite}`` training run; see :func:`libero_spatial_demo`."""
+    from pointact.data.config import AugmentConfig, DataConfig
+    from pointact.envs.libero.env import libero_point_cloud_config
+    from pointact.policy import PointACTConfig
+    from pointact.policy._tiny import tiny_ptv3_config
+    from pointact.vlm.config import VLMConfig
+
+    pc = libero_point_cloud_config(cameras=LIBERO_DEMO_CAMERAS, max_points=512, sampling="random",
+                                   features="xyz_rgb_ee")
+    policy = PointACTConfig.tiny(
+        ptv3=tiny_ptv3_config(in_channels=pc.in_channels, patch_size=128),
+        point_cloud=pc,
+        chunk_size=16,
+        n_action_steps=8,  # the LIBERO protocol's replanning period
+        state_dim=8,
+        action_dim=7,
+        cross_attn_points=False,
+        feat_norm="mean_std",
+        vlm=VLMConfig(model_path="tiny", image_size=56, dtype="float32"),
+    )
+    name = f"libero_{suite}_demo"
+    data = DataConfig(
+        root=f"outputs/demo_libero_{suite}/episodes",
+        vlm_cameras=LIBERO_DEMO_CAMERAS,
+        layout=_libero_layout(),
+        augment=AugmentConfig(max_yaw_rad=0.0, translation_m=(0.01, 0.01, 0.0)),
+        seed=0,
+    )
+    return TrainConfig(
+        name=name,
+        policy=policy,
+        data=data,
+        optim=OptimConfig(lr=1e-3, weight_decay=1e-4, grad_clip_norm=1.0),
+        schedule=ScheduleConfig(warmup_steps=50, decay="cosine", min_lr_ratio=0.05),
+        steps=2000,
+        global_batch_size=16,
+        num_workers=1,
+        mixed_precision="no",
+        vlm_cache_dir="{run_dir}/vlm_cache",
+        log_every=25,
+        ckpt_every=250,
+        eval_every=0,
+        keep_last_n=2,
+        logger="tensorboard",
+    )
+
+
+@register("libero_spatial_demo", "Small PointACT + tiny VLM on scripted LIBERO-Spatial demos (one 128 px agentview "
+          "RGB-D camera), H=16 execute 8; CPU, <= 60 min with collection and evaluation")
+def libero_spatial_demo() -> TrainConfig:
+    """The ``pointact demo --env libero --suite spatial`` training run, beside the paper-scale
+    ``libero_spatial_pointact``.
+
+    Budget (AMD EPYC, 2 cores; collect + train + evaluate within 60 min per suite): the
+    scripted expert solves 8 of the 10 Spatial tasks (:data:`LIBERO_DEMO_SPATIAL_TASKS`), 10
+    episodes each (~110 steps); 2000 training steps of batch 16; evaluation on the first 10
+    standard init states of every task with the suite's step limit and wait steps.
+
+    What each choice saves. Rendering is the cost of LIBERO on a CPU (45-65 simulator steps/s
+    without cameras, ~12 rendered RGB-D frames/s of one camera, and the image side matters
+    little: 73 ms per frame at 64 px, 86 ms at 128 px), so one camera is rendered, not the
+    protocol's two: ``agentview`` gives the VLM view and the whole cloud (the wrist camera sees
+    mostly the gripper). The experts run without cameras and only successful rollouts are
+    rendered again; the evaluation renders only at the steps the policy replans (every 8th).
+    The model is the Meta-World demo's small PointACT (:func:`metaworld_demo`): the tiny
+    offline Qwen2.5-VL with random weights (no download; its 56 px features are cached per
+    frame), a 3-stage PTv3 over clouds of at most 512 points (1 cm voxels of the per-scene
+    workspace crop: table dropped, bowls / cans / plate / basket and the arm kept) with each
+    point's offset from the hand, H = 16 executed 8 at a time (the LIBERO protocol's period),
+    mean / std-normalised 8-D state and 7-D OSC delta actions.
+    """
+    return _libero_demo("spatial")
+
+
+@register("libero_object_demo", "Small PointACT + tiny VLM on scripted LIBERO-Object demos (one 128 px agentview "
+          "RGB-D camera), H=16 execute 8; CPU, <= 60 min with collection and evaluation")
+def libero_object_demo() -> TrainConfig:
+    """The ``pointact demo --env libero --suite object`` training run: :func:`libero_spatial_demo`'s
+    model, camera and budget on LIBERO-Object, whose 10 tasks the expert all solves (10 episodes
+    each, ~115 steps)."""
+    return _libero_demo("object")

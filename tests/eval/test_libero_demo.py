@@ -1,0 +1,98 @@
+"""``pointact demo --env libero``: its settings, and (slow) the whole pipeline at toy size through the real
+entry point: the scripted LIBERO expert, a few training steps, the standard init states, table, chart, video."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.cli.conftest import explain, run_cli
+
+#: ``pointact demo --env libero`` at toy size: 1 Object task, 2 expert episodes, 4 training steps of batch 4,
+#: 2 standard init states with a 24-step limit, one video.
+TINY_LIBERO_DEMO = [
+    "demo", "--env", "libero", "--suite", "object", "--tasks", "0", "--episodes", "2", "--steps", "4",
+    "--eval-episodes", "2", "--eval-max-steps", "24", "--workers", "1", "--videos", "1", "--no-progress",
+    "--set", "global_batch_size=4", "--set", "num_workers=0", "--set", "schedule.warmup_steps=1", "--set", "log_every=1",
+    "--set", "logger=none",
+]  # fmt: skip
+
+
+def test_libero_demo_config_picks_the_suites_defaults_and_refuses_what_it_cannot_run():
+    import argparse
+
+    from pointact.cli.demo import add_arguments
+    from pointact.config_io import from_dict, to_dict
+    from pointact.eval.demo import DemoConfig
+    from pointact.train.experiments import LIBERO_DEMO_SPATIAL_TASKS, get_config
+
+    spatial = DemoConfig(env="libero")
+    assert (str(spatial.out_dir), spatial.experiment_name) == ("outputs/demo_libero_spatial", "libero_spatial_demo")
+    assert (spatial.episodes_per_task, spatial.eval_episodes_per_task, spatial.eval_step_limit) == (10, 10, 220)
+    obj = DemoConfig(env="libero", suite="libero_object", eval_max_steps=30)
+    assert (obj.suite, obj.experiment_name, obj.eval_step_limit) == ("object", "libero_object_demo", 30)
+    assert from_dict(DemoConfig, to_dict(obj)) == obj
+    assert DemoConfig().eval_step_limit == 250 and DemoConfig().episodes_per_task == 25  # Meta-World's, as before
+    assert 4 not in LIBERO_DEMO_SPATIAL_TASKS and 9 not in LIBERO_DEMO_SPATIAL_TASKS  # the expert cannot do them
+    for bad, message in [({"suite": "goal"}, "runs the suites"), ({"head": "classification"}, "regression head"),
+                         ({"tasks": ("pick-place",)}, "task indices"), ({"eval_episodes": 51}, "50 init states"),
+                         ({"episodes": 0}, "must be >= 1")]:
+        with pytest.raises(ValueError, match=message):
+            DemoConfig(env="libero", **bad)
+    # the experiments read what the demo records and the evaluation renders: one 128 px agentview camera
+    for suite in ("spatial", "object"):
+        cfg = get_config(f"libero_{suite}_demo")
+        assert cfg.policy.point_cloud.cameras == ("agentview",) and cfg.data.vlm_cameras == ("agentview",)
+        assert (cfg.policy.chunk_size, cfg.policy.n_action_steps, cfg.policy.state_dim, cfg.policy.action_dim) == (
+            16, 8, 8, 7)
+        assert cfg.policy.vlm.model_path == "tiny" and cfg.data.root == f"outputs/demo_libero_{suite}/episodes"
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--env", "libero", "--suite", "object", "--tasks", "0,3"])
+    assert (args.env, args.suite, args.tasks, args.episodes, args.eval_max_steps) == ("libero", "object", ["0", "3"],
+                                                                                       None, None)
+
+
+def test_libero_demo_bad_option_is_one_line_exit_2(tmp_path):
+    proc = run_cli("demo", "--env", "libero", "--tasks", "bowl", "--out", tmp_path, timeout=120)
+    assert proc.returncode == 2, explain(proc)
+    assert "task indices of the suite" in proc.stderr and "Traceback" not in proc.stderr, explain(proc)
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_libero_demo_end_to_end_at_toy_size_then_a_rerun_reuses_every_stage(tmp_path):
+    pytest.importorskip("libero.libero", reason="needs the libero extra: pip install 'pointact[libero]'")
+    from pointact.data.store import EpisodeStore
+
+    out = tmp_path / "demo"
+    proc = run_cli(*TINY_LIBERO_DEMO, "--out", out, timeout=1500)
+    assert proc.returncode == 0, explain(proc)
+    assert "PointACT demo on LIBERO-Object (1 tasks, the first 2 standard init states each, 24-step limit)" in proc.stdout
+    assert "pick_up_the_alphabet_soup_and_place_it_in_the_basket" in proc.stdout, explain(proc)
+
+    store = EpisodeStore(out / "episodes")
+    assert store.num_episodes == 2
+    frame = store.get_frame(0)
+    assert set(frame["images"]) == {"agentview"} and frame["images"]["agentview"].shape == (128, 128, 3)
+    assert json.loads(store.infos[0])["source"].startswith("sampled/libero_object/0/")
+
+    results = json.loads((out / "eval/results.json").read_text())
+    assert results["env"]["benchmark"] == "libero" and results["suite"] == "libero_object"
+    assert results["protocol"]["max_steps"] == 24 and results["protocol"]["num_wait_steps"] == 10
+    assert [(e["task_id"], e["init_state_id"]) for e in results["episodes"]] == [(0, 0), (0, 1)]
+    assert all(1 <= e["steps"] <= 24 for e in results["episodes"])
+    assert (out / "eval/success.png").is_file() and results["chart"].endswith("success.png")
+    assert len(list((out / "eval/videos").glob("*.mp4"))) == 1
+    assert (out / "train/checkpoints/last/model.safetensors").is_file()
+    timings = json.loads((out / "demo_timings.json").read_text())
+    assert all(timings[k] > 0 for k in ("collect_s", "train_s", "eval_s", "total_s"))
+
+    weights = out / "train/checkpoints/last/model.safetensors"
+    stamp = weights.stat().st_mtime_ns
+    again = run_cli(*TINY_LIBERO_DEMO, "--out", out, timeout=600)
+    assert again.returncode == 0, explain(again)
+    for stage in ("reusing 2 collected episodes", "reusing the finished training run", "reusing evaluation results"):
+        assert stage in again.stderr, explain(again)
+    assert weights.stat().st_mtime_ns == stamp
