@@ -1,5 +1,6 @@
 """``pointact demo --env libero``: its settings, and (slow) the whole pipeline at toy size through the real
-entry point: the scripted LIBERO expert, a few training steps, the standard init states, table, chart, video."""
+entry point: the scripted LIBERO expert, a few training steps, the standard init states, table, chart, video;
+a re-run reuses every stage, and an interrupted collection or evaluation resumes."""
 
 from __future__ import annotations
 
@@ -96,3 +97,14 @@ def test_libero_demo_end_to_end_at_toy_size_then_a_rerun_reuses_every_stage(tmp_
     for stage in ("reusing 2 collected episodes", "reusing the finished training run", "reusing evaluation results"):
         assert stage in again.stderr, explain(again)
     assert weights.stat().st_mtime_ns == stamp
+
+    # interrupted after collecting and in the middle of evaluating: the same request resumes both
+    (out / "collect_summary.json").unlink()
+    (out / "eval/results.json").unlink()
+    resumed = run_cli(*TINY_LIBERO_DEMO, "--out", out, timeout=600)
+    assert resumed.returncode == 0, explain(resumed)
+    for stage in ("resuming the interrupted collection", "collected 0 new episodes", "reusing the finished training run",
+                  "0 episodes to run, 2 already in"):
+        assert stage in resumed.stderr, explain(resumed)
+    assert EpisodeStore(out / "episodes").num_episodes == 2 and weights.stat().st_mtime_ns == stamp
+    assert json.loads((out / "eval/results.json").read_text())["episodes"] == results["episodes"]
