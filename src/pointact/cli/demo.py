@@ -46,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "classification: the point-anchored keyframe head + a keypoint executor "
                              "(experiment metaworld_demo_keyframe)")
     parser.add_argument("--out", default=None,
-                        help="output directory (default outputs/demo, outputs/demo_keyframe with --head classification)")
+                        help="output directory (default outputs/demo, outputs/demo_keyframe with --head classification, "
+                             "outputs/demo_libero_<suite> with --env libero)")
     parser.add_argument("--tasks", type=_csv, default=None, help="comma-separated Meta-World tasks (default: "
                         "pick-place, door-open, drawer-open, push, drawer-close, button-press-topdown; with "
                         "--head classification: pick-place, push, drawer-open, button-press-topdown); --env libero: "
@@ -59,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None, help="training steps (default: the experiment's)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes of the collection and the evaluation")
     parser.add_argument("--experiment", default=None,
-                        help="training experiment name (default: metaworld_demo, or metaworld_demo_keyframe)")
+                        help="training experiment name (default: metaworld_demo, or metaworld_demo_keyframe; "
+                             "--env libero: libero_<suite>_demo)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="training config override, repeatable (e.g. --set optim.lr=1e-3)")
     parser.add_argument("--eval-max-steps", type=int, default=None,

@@ -601,18 +601,23 @@ def libero_spatial_demo() -> TrainConfig:
     Budget (AMD EPYC, 2 cores; collect + train + evaluate within 60 min per suite): the
     scripted expert solves 8 of the 10 Spatial tasks (:data:`LIBERO_DEMO_SPATIAL_TASKS`), 10
     episodes each (~110 steps); 2000 training steps of batch 16; evaluation on the first 10
-    standard init states of every task with the suite's step limit and wait steps.
+    standard init states of every task with the suite's step limit and wait steps. From the
+    measured costs below (about 17 s of CPU per collected episode, 0.5 s per training step on one
+    thread, ~9 s per evaluated episode of the 280-step Object limit): collect ~14 min, train ~15
+    min, evaluate ~9 min on two quiet cores, ~40 min in all (an estimate from the parts; the
+    measured runs are in docs/results.md, "LIBERO demo").
 
     What each choice saves. Rendering is the cost of LIBERO on a CPU (45-65 simulator steps/s
     without cameras, ~12 rendered RGB-D frames/s of one camera, and the image side matters
     little: 73 ms per frame at 64 px, 86 ms at 128 px), so one camera is rendered, not the
-    protocol's two: ``agentview`` gives the VLM view and the whole cloud (the wrist camera sees
-    mostly the gripper). The experts run without cameras and only successful rollouts are
+    protocol's two: ``agentview`` gives the VLM view and the whole cloud (a wrist camera would
+    double the rendering; what it adds in success was not measured). The experts run without cameras and only successful rollouts are
     rendered again; the evaluation renders only at the steps the policy replans (every 8th).
     The model is the Meta-World demo's small PointACT (:func:`metaworld_demo`): the tiny
     offline Qwen2.5-VL with random weights (no download; its 56 px features are cached per
     frame), a 3-stage PTv3 over clouds of at most 512 points (1 cm voxels of the per-scene
-    workspace crop: table dropped, bowls / cans / plate / basket and the arm kept) with each
+    workspace crop, which drops the table and the walls; an Object frame has 1600-2300 such
+    voxels, drawn down to 512 at random: fewer points make a step cheaper) with each
     point's offset from the hand, H = 16 executed 8 at a time (the LIBERO protocol's period),
     mean / std-normalised 8-D state and 7-D OSC delta actions.
     """
