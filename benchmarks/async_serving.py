@@ -32,25 +32,11 @@ from pathlib import Path
 import numpy as np
 
 from pointact.client import AsyncConfig, WebsocketClientPolicy
-from pointact.client.runtime import mean_squared_jerk, run_episode
+from pointact.client.runtime import DelayedPolicy, mean_squared_jerk, run_episode
 from pointact.envs.metaworld import EVAL_SEED_BASE, MetaWorldEnv, MetaWorldEnvConfig
 from pointact.serve.process import ServerProcess, python_module_argv
 
 log = logging.getLogger("async_serving")
-
-
-class DelayedPolicy:
-    """``infer`` = sleep ``delay_s`` then the wrapped policy's ``infer`` (an artificial round-trip latency)."""
-
-    def __init__(self, policy: WebsocketClientPolicy, delay_s: float):
-        self.policy, self.delay_s = policy, delay_s
-
-    def infer(self, obs: dict) -> dict:
-        time.sleep(self.delay_s)
-        return self.policy.infer(obs)
-
-    def reset(self) -> None:
-        self.policy.reset()
 
 
 def run_mode(policy, meta, mode: str, args, env: MetaWorldEnv, task: str, seeds: list[int]) -> list[dict]:

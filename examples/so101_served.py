@@ -29,7 +29,6 @@ import json
 import logging
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +36,7 @@ import lerobot_so100_bridge as bridge
 import numpy as np
 
 from pointact.client import AsyncConfig, WebsocketClientPolicy
-from pointact.client.runtime import mean_squared_jerk, run_episode
+from pointact.client.runtime import DelayedPolicy, mean_squared_jerk, run_episode
 from pointact.envs.so101 import SO101_INSTRUCTION, SO101Env, SO101EnvConfig
 from pointact.envs.so101.robot import SimulatedSOFollower
 from pointact.serve.process import ServerProcess, python_module_argv
@@ -94,7 +93,7 @@ def run_served(port: int, seeds: list[int], max_steps: int, mode: str = "sync", 
     rows = []
     with WebsocketClientPolicy("127.0.0.1", port, wait_timeout_s=30) as client:
         meta = client.get_server_metadata()
-        policy: Any = client if not delay_ms else _Delayed(client, delay_ms / 1e3)
+        policy: Any = client if not delay_ms else DelayedPolicy(client, delay_ms / 1e3)
         async_cfg = None if mode == "sync" else AsyncConfig(request_at=request_at, overlap=mode.split("-")[1],
                                                               blend_weights=blend_weights)
         for seed in seeds:
@@ -115,20 +114,6 @@ def run_served(port: int, seeds: list[int], max_steps: int, mode: str = "sync", 
                                           + res["stats"].get("discarded_mismatched", 0))})
             logger.info("%s seed %d: success=%s steps=%d", mode, seed, res["success"], res["steps"])
     return rows
-
-
-class _Delayed:
-    """``infer`` after ``delay_s`` (an artificial round-trip latency), like ``benchmarks/async_serving.py``."""
-
-    def __init__(self, policy: WebsocketClientPolicy, delay_s: float):
-        self.policy, self.delay_s = policy, delay_s
-
-    def infer(self, obs: dict) -> dict:
-        time.sleep(self.delay_s)
-        return self.policy.infer(obs)
-
-    def reset(self) -> None:
-        self.policy.reset()
 
 
 def compare(evaluated: dict, served: list[dict]) -> list[dict]:

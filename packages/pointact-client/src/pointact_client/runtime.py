@@ -127,6 +127,22 @@ def run_episode(
     return out
 
 
+class DelayedPolicy:
+    """A policy whose ``infer`` first sleeps ``delay_s`` seconds: an artificial round-trip latency, to
+    measure how a rollout (synchronous or :class:`~pointact_client.async_runtime.AsyncChunkBroker`)
+    behaves behind a slow network or server. ``reset`` passes through."""
+
+    def __init__(self, policy: Any, delay_s: float):
+        self.policy, self.delay_s = policy, delay_s
+
+    def infer(self, obs: dict) -> dict:
+        time.sleep(self.delay_s)
+        return self.policy.infer(obs)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+
 def mean_squared_jerk(positions: np.ndarray) -> float:
     """Mean squared jerk of a trajectory ``(T, D)`` sampled once per control step: ``mean ||Δ³x||²``
     in the positions' units per step³, squared (0 for fewer than 4 samples)."""
