@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One-shot GPU check: on a CUDA machine, run the gpu-marked tests, then the PTv3 / policy
 # / serving / VLM benchmarks on CUDA; write gpu_check.json and gpu_check.md under OUT_DIR.
-# Budget: under 8 minutes in all (each step has its own timeout; a failed step is recorded, the
+# Budget: one 10-minute command (the step timeouts add up to 600 s; a failed step is recorded, the
 # others still run; the exit status is non-zero if any step failed).
 #
 #   benchmarks/gpu_check.sh                 # OUT_DIR defaults to $OUT, else benchmarks/results/gpu_check
@@ -47,21 +47,30 @@ step() {  # step NAME TIMEOUT_S COMMAND...
 step tests 150 "$PYTHON" -m pytest -m "gpu and not slow" tests -q -rs -p no:cacheprovider \
   --junitxml="$OUT_DIR/gpu_tests.xml"
 # 2. PTv3 Concerto-large and PointACT-S/L on CUDA (JSON + markdown)
-step bench 180 "$PYTHON" benchmarks/gpu_bench.py --out-dir "$OUT_DIR" --repeats 10 --warmup 3
+step bench 150 "$PYTHON" benchmarks/gpu_bench.py --out-dir "$OUT_DIR" --repeats 10 --warmup 3
 # 3. serving on CUDA (tiny and S configs, the tiny random VLM)
-step serve 90 "$PYTHON" benchmarks/serve.py --device cuda --configs tiny,S --requests 10 --requests-big 3 \
+step serve 75 "$PYTHON" benchmarks/serve.py --device cuda --configs tiny,S --requests 10 --requests-big 3 \
   --out "$OUT_DIR/serve.json"
 # 4. the tiny VLM backbone on CUDA
 step vlm 45 "$PYTHON" benchmarks/vlm_backbone.py --device cuda
+# 5. the paper's scale: a random-weight Qwen2.5-VL-3B (all 36 LLM layers, 32 ViT blocks) + PointACT-L at
+#    4096 points, bf16 autocast: the training step, inference Hz with the VLM encoded every call and with
+#    its tokens reused, peak GPU memory per step, the GPU plan for batch 128 on 2 GPUs
+step paper_scale 180 "$PYTHON" benchmarks/paper_scale.py --device cuda --autocast bf16 --repeats 10 \
+  --skip-serve --threads 8 --out "$OUT_DIR/paper_scale"
 
 {
   echo "# GPU check ($(date -u +%Y-%m-%dT%H:%MZ), $(cat "$OUT_DIR/device.txt"))"
   echo
   echo "| step | status | seconds |"
   echo "| --- | --- | ---: |"
-  for name in tests bench serve vlm; do echo "| $name | ${STATUS[$name]} | ${SECONDS_TAKEN[$name]} |"; done
+  for name in tests bench serve vlm paper_scale; do echo "| $name | ${STATUS[$name]} | ${SECONDS_TAKEN[$name]} |"; done
   echo
   if [[ -f "$OUT_DIR/gpu_bench.md" ]]; then cat "$OUT_DIR/gpu_bench.md"; fi
+  if [[ -f "$OUT_DIR/paper_scale/paper_scale.json" ]]; then
+    echo
+    "$PYTHON" benchmarks/paper_scale.py --markdown "$OUT_DIR/paper_scale/paper_scale.json"
+  fi
 } > "$OUT_DIR/gpu_check.md"
 
 "$PYTHON" - "$OUT_DIR" <<'PY'
@@ -70,12 +79,12 @@ out = pathlib.Path(sys.argv[1])
 result = {"device": (out / "device.txt").read_text().strip(), "steps": {}}
 for line in (out / "gpu_check.md").read_text().splitlines():
     cells = [c.strip() for c in line.strip("|").split("|")]
-    if len(cells) == 3 and cells[0] in ("tests", "bench", "serve", "vlm"):
+    if len(cells) == 3 and cells[0] in ("tests", "bench", "serve", "vlm", "paper_scale"):
         result["steps"][cells[0]] = {"status": cells[1], "seconds": int(cells[2])}
-for name in ("gpu_bench.json", "serve.json"):
+for name in ("gpu_bench.json", "serve.json", "paper_scale/paper_scale.json"):
     path = out / name
     if path.is_file():
-        result[name.removesuffix(".json")] = json.loads(path.read_text())
+        result[path.stem] = json.loads(path.read_text())
 (out / "gpu_check.json").write_text(json.dumps(result, indent=1))
 PY
 cat "$OUT_DIR/gpu_check.md"

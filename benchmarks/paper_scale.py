@@ -155,21 +155,55 @@ def _status_mib(field: str, pid: str = "self") -> float | None:
 
 
 class Step:
-    """``with Step(results, "name"):`` records seconds and the peak RSS (MiB) of the block."""
+    """``with Step(results, "name"):`` records seconds and the peak RSS (MiB) of the block; on a CUDA
+    ``device`` also the peak GPU memory allocated in it (``peak_gpu_mib``), with the kernels synchronised
+    at both ends so that the seconds are the GPU's."""
 
-    def __init__(self, results: dict, name: str) -> None:
-        self.results, self.name = results, name
+    def __init__(self, results: dict, name: str, device: str = "cpu") -> None:
+        self.results, self.name, self.cuda = results, name, device.startswith("cuda")
 
     def __enter__(self) -> Step:
         gc.collect()
         _reset_peak()
+        if self.cuda:
+            import torch
+
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
         self.start = time.perf_counter()
         return self
 
     def __exit__(self, *exc) -> None:
-        self.results[self.name] = {"seconds": round(time.perf_counter() - self.start, 3),
-                                   "peak_rss_mib": _status_mib("VmHWM"), "rss_after_mib": _status_mib("VmRSS")}
-        print(f"[paper_scale] {self.name}: {self.results[self.name]}", file=sys.stderr, flush=True)
+        if self.cuda:
+            import torch
+
+            torch.cuda.synchronize()
+        row = {"seconds": round(time.perf_counter() - self.start, 3),
+               "peak_rss_mib": _status_mib("VmHWM"), "rss_after_mib": _status_mib("VmRSS")}
+        if self.cuda:
+            row["peak_gpu_mib"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
+        self.results[self.name] = row
+        print(f"[paper_scale] {self.name}: {row}", file=sys.stderr, flush=True)
+
+
+def _rate(fn, repeats: int, device: str) -> dict:
+    """Median / min seconds of ``repeats`` calls of ``fn`` (after one warm-up call) and the median rate in Hz."""
+    import torch
+
+    cuda = device.startswith("cuda")
+    fn()
+    times = []
+    for _ in range(repeats):
+        if cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    median = float(np.median(times))
+    return {"repeats": repeats, "median_s": round(median, 4), "min_s": round(min(times), 4),
+            "hz": round(1.0 / median, 2)}
 
 
 def _observation(points_side: int, rng: np.random.Generator, image_size: int = 256) -> dict:
@@ -271,23 +305,27 @@ def run(args: argparse.Namespace) -> dict:
     from pointact.vlm.config import VLMConfig
 
     torch.set_num_threads(args.threads)
+    device = args.device
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"paper_scale: --device {device} but torch.cuda.is_available() is False; use --device cpu")
     out = Path(args.out)
     model_dir = out / "qwen2_5_vl_3b_random"
     results: dict = {"machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "torch": torch.__version__,
-                                 "load_average_at_start": os.getloadavg()[0]},
+                                 "load_average_at_start": os.getloadavg()[0],
+                                 "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None},
                      "args": vars(args), "steps": {}}
     steps = results["steps"]
     if not (model_dir / "model.safetensors.index.json").is_file() or args.rebuild:
         shutil.rmtree(model_dir, ignore_errors=True)
-        with Step(steps, "write_random_model_dir"):
+        with Step(steps, "write_random_model_dir", device):
             results["model_dir"] = write_random_model_dir(model_dir, args.llm_layers, args.vit_depth)
     pc = PointCloudConfig(cameras=("front",), voxel_size_m=0.01, max_points=args.points, features="xyz_rgb_normal")
     cfg = PointACTConfig.large(point_cloud=pc, chunk_size=16, n_action_steps=8, state_dim=8, action_dim=7,
                                cross_attn_points=False, vlm=VLMConfig(model_path=str(model_dir), image_size=256,
                                                                       dtype="bfloat16"))
-    with Step(steps, "load_vlm_and_build_pointact_l"):
+    with Step(steps, "load_vlm_and_build_pointact_l", device):
         torch.manual_seed(0)
-        policy = make_policy(cfg)
+        policy = make_policy(cfg).to(device)
     trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     vlm_bytes = sum(p.numel() * p.element_size() for p in policy.vlm_backbone.parameters())
     results["model"] = {"trainable_params": trainable, "frozen_vlm_params": sum(
@@ -297,26 +335,27 @@ def run(args: argparse.Namespace) -> dict:
     rng = np.random.default_rng(0)
     obs = _observation(args.points, rng)
     pre = Preprocessor(processor)
-    batch = pre.batch([obs])
+    batch = _on(pre.batch([obs]), device)
     results["input"] = {"points": int(batch["coord"].shape[0]), "image": list(batch["images"][0][0].shape)}
 
     for name in ("vlm_feature_extraction_first", "vlm_feature_extraction"):  # the first call warms up
-        with Step(steps, name), torch.no_grad():
+        with Step(steps, name, device), torch.no_grad():
             tokens, mask = policy.vlm_backbone.encode(batch["images"], list(batch["instruction"]))
     results["input"]["vlm_tokens"] = list(tokens.shape)
 
     def train_batch(b: int) -> dict:
-        many = pre.batch([_observation(args.points, np.random.default_rng(i)) for i in range(b)])
+        many = _on(pre.batch([_observation(args.points, np.random.default_rng(i)) for i in range(b)]), device)
         tok = tokens.float().expand(b, -1, -1).contiguous()
         return {**many, "vlm_tokens": tok, "vlm_mask": mask.expand(b, -1).contiguous(),
-                "action": torch.randn(b, 16, 7), "action_is_pad": torch.zeros(b, 16, dtype=torch.bool)}
+                "action": torch.randn(b, 16, 7, device=device),
+                "action_is_pad": torch.zeros(b, 16, dtype=torch.bool, device=device)}
 
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.autocast == "bf16")
+    autocast = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=args.autocast == "bf16")
     policy.train()
     optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=5e-5)
     one = train_batch(1)
     for name in ("expert_train_step_first", "expert_train_step")[: 0 if args.only_activations else 2]:
-        with Step(steps, name):  # the first allocates AdamW's moments
+        with Step(steps, name, device):  # the first allocates AdamW's moments
             with autocast:
                 loss, _ = policy(one)
             loss.backward()
@@ -335,26 +374,85 @@ def run(args: argparse.Namespace) -> dict:
     if args.only_activations:
         return results
     policy.eval()
-    with Step(steps, "inference_vlm_plus_expert"), autocast:
+    with Step(steps, "inference_vlm_plus_expert", device), autocast:
         chunk = policy.predict_action_chunk(batch)
     results["input"]["chunk"] = list(chunk.shape)
+    if args.repeats > 0:  # control rates: the VLM encoded every call, or its tokens reused (`--vlm-reuse-s`)
+        reused = {**batch, "vlm_tokens": tokens.float(), "vlm_mask": mask}
+
+        def infer(b, model=policy):
+            with torch.no_grad(), autocast:
+                model.predict_action_chunk(b)
+
+        results["inference_rate"] = {"vlm_plus_expert": _rate(lambda: infer(batch), args.repeats, device),
+                                     "expert_vlm_tokens_reused": _rate(lambda: infer(reused), args.repeats, device)}
+        print(f"[paper_scale] inference_rate: {results['inference_rate']}", file=sys.stderr, flush=True)
+    if args.skip_serve:
+        return results
     ckpt = out / "checkpoint"
     shutil.rmtree(ckpt, ignore_errors=True)
-    with Step(steps, "checkpoint_save"):
+    with Step(steps, "checkpoint_save", device):
         policy.save_pretrained(ckpt)
         write_processor(ckpt, processor)
     results["checkpoint_mib"] = round(sum(f.stat().st_size for f in ckpt.iterdir()) / 2**20, 1)
     del policy, optimizer, one, loss
     gc.collect()
-    with Step(steps, "checkpoint_load"):
+    with Step(steps, "checkpoint_load", device):
         loaded = InferencePolicy.from_checkpoint(ckpt)
     del loaded
     gc.collect()
-    with Step(steps, "serve_one_request"):
+    with Step(steps, "serve_one_request", device):
         results["serve"] = _serve_request(ckpt, obs, Path(__file__).resolve().parents[1])
     return results
 
 
+
+
+STEP_LABELS = {
+    "write_random_model_dir": "write the random-weight model directory (bf16 shards, one in memory at a time)",
+    "load_vlm_and_build_pointact_l": "load the VLM through `from_pretrained` + build PointACT-L",
+    "vlm_feature_extraction_first": "VLM feature extraction, first call",
+    "vlm_feature_extraction": "VLM feature extraction",
+    "expert_train_step_first": "expert training step, first (allocates AdamW's moments)",
+    "expert_train_step": "expert training step (frozen VLM, its tokens as input; forward + backward + AdamW)",
+    "inference_vlm_plus_expert": "one inference (VLM + expert)",
+    "checkpoint_save": "checkpoint save",
+    "checkpoint_load": "checkpoint load (`InferencePolicy.from_checkpoint`)",
+    "serve_one_request": "`pointact serve`: start + one request",
+}
+
+
+def markdown(results: dict) -> str:
+    """The run's JSON as markdown: one row per step (seconds, peak memory), the inference rates and the GPU plan."""
+    gpu = results["machine"].get("gpu")
+    model = results["model"]
+    lines = [f"{model['llm_layers']} LLM layers, {model['vit_depth']} ViT blocks; "
+             f"{results['input']['points']} points; expert autocast {results['args']['autocast']}; "
+             f"{gpu or results['machine']['cpu']}", "",
+             "| step | seconds | peak RSS (MiB) |" + (" peak GPU (MiB) |" if gpu else ""),
+             "| --- | ---: | ---: |" + (" ---: |" if gpu else "")]
+    for name, row in results["steps"].items():
+        cells = [STEP_LABELS.get(name, name), f"{row['seconds']:.1f}", f"{row['peak_rss_mib']:.0f}"]
+        if gpu:
+            cells.append(f"{row.get('peak_gpu_mib', 0):.0f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    for mode, rate in results.get("inference_rate", {}).items():
+        lines.append(f"\ninference, {mode.replace('_', ' ')}: {rate['hz']:.2f} Hz "
+                     f"(median {rate['median_s']:.3f} s over {rate['repeats']})")
+    plan = results.get("gpu_plan_h100_80gb")
+    if plan:
+        lines.append(f"\nbatch {plan['global_batch']} on {plan['gpus']} x {plan['gpu_gib']:.0f} GB: "
+                     f"{plan['activations_gib_per_sample']} GiB of activations a sample -> micro-batch "
+                     f"{plan['micro_batch']} x grad_accum_steps {plan['grad_accum_steps']} "
+                     f"({plan['peak_gib_at_micro_batch']} GiB per GPU)")
+    return "\n".join(lines) + "\n"
+
+
+def _on(batch: dict, device: str) -> dict:
+    """The batch's tensors on ``device`` (images and strings stay on the host: the VLM processor reads them there)."""
+    import torch
+
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
 def _cpu_model() -> str:
@@ -372,10 +470,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--autocast", choices=("bf16", "fp32"), default="bf16",
                         help="expert training / inference precision (the paper's run: bf16 autocast)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (on a GPU: the paper's bf16 autocast)")
+    parser.add_argument("--repeats", type=int, default=0,
+                        help="also time N inferences each with the VLM encoded and with its tokens reused (Hz)")
+    parser.add_argument("--skip-serve", action="store_true",
+                        help="stop after the inference timings (no checkpoint save / load / pointact serve)")
     parser.add_argument("--only-activations", action="store_true",
                         help="load, extract the VLM features and measure the expert's activations (the GPU plan) only")
     parser.add_argument("--rebuild", action="store_true", help="rewrite the model directory even if present")
+    parser.add_argument("--markdown", metavar="JSON", help="print a finished run's paper_scale.json as markdown and exit")
     args = parser.parse_args(argv)
+    if args.markdown:
+        print(markdown(json.loads(Path(args.markdown).read_text())), end="")
+        return 0
     results = run(args)
     text = json.dumps(results, indent=1)
     (Path(args.out) / "paper_scale.json").write_text(text)

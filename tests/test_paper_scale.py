@@ -42,7 +42,7 @@ def test_full_width_reduced_depth_runs_end_to_end(tmp_path):
     bench = _bench()
     out = tmp_path / "paper_scale"
     assert bench.main(["--out", str(out), "--llm-layers", "2", "--vit-depth", "2", "--points", "1024",
-                       "--autocast", "fp32"]) == 0
+                       "--autocast", "fp32", "--repeats", "1"]) == 0
     result = json.loads((out / "paper_scale.json").read_text())
     index = json.loads((out / "qwen2_5_vl_3b_random" / "model.safetensors.index.json").read_text())
     assert any(k.endswith("embed_tokens.weight") for k in index["weight_map"]) and result["model_dir"]["shards"] >= 1
@@ -56,3 +56,20 @@ def test_full_width_reduced_depth_runs_end_to_end(tmp_path):
     assert result["activations"]["per_sample_bytes"] > 0
     plan = result["gpu_plan_h100_80gb"]
     assert plan["micro_batch"] * plan["grad_accum_steps"] == 64
+    rates = result["inference_rate"]
+    assert set(rates) == {"vlm_plus_expert", "expert_vlm_tokens_reused"}
+    assert all(r["repeats"] == 1 and r["hz"] > 0 for r in rates.values())
+    table = bench.markdown(result)  # what benchmarks/gpu_check.sh prints
+    for step in result["steps"]:
+        assert bench.STEP_LABELS[step] in table
+    assert "tokens reused" in table and f"grad_accum_steps {plan['grad_accum_steps']}" in table
+
+
+def test_a_cuda_run_without_a_gpu_says_so(tmp_path, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is visible")
+    with pytest.raises(SystemExit, match="torch.cuda.is_available.. is False; use --device cpu"):
+        _bench().main(["--out", str(tmp_path / "ps"), "--device", "cuda"])
+    assert not (tmp_path / "ps").exists()
