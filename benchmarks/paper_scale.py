@@ -203,7 +203,7 @@ def _rate(fn, repeats: int, device: str) -> dict:
         times.append(time.perf_counter() - t0)
     median = float(np.median(times))
     return {"repeats": repeats, "median_s": round(median, 4), "min_s": round(min(times), 4),
-            "hz": round(1.0 / median, 2)}
+            "hz": round(1.0 / median, 4)}
 
 
 def _observation(points_side: int, rng: np.random.Generator, image_size: int = 256) -> dict:
@@ -361,16 +361,19 @@ def run(args: argparse.Namespace) -> dict:
             loss.backward()
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
-    acts = {}
-    for b in (1, 2):
-        tb = train_batch(b)
-        with autocast:
-            acts[b] = _saved_bytes(lambda tb=tb, model=policy: model(tb)[0])
-    per_sample = acts[2] - acts[1]
-    results["activations"] = {"saved_bytes_batch1": acts[1], "saved_bytes_batch2": acts[2],
-                              "per_sample_bytes": per_sample, "autocast": args.autocast}
-    # the paper's run holds the whole 36-layer VLM (bf16) whatever depth was measured here
-    results["gpu_plan_h100_80gb"] = gpu_plan(trainable, full_qwen25_vl_3b_backbone_bytes(), per_sample)
+    del optimizer, one  # AdamW's moments: not needed below
+    gc.collect()
+    if not args.skip_activations:
+        acts = {}
+        for b in (1, 2):
+            tb = train_batch(b)
+            with autocast:
+                acts[b] = _saved_bytes(lambda tb=tb, model=policy: model(tb)[0])
+        per_sample = acts[2] - acts[1]
+        results["activations"] = {"saved_bytes_batch1": acts[1], "saved_bytes_batch2": acts[2],
+                                  "per_sample_bytes": per_sample, "autocast": args.autocast}
+        # the paper's run holds the whole 36-layer VLM (bf16) whatever depth was measured here
+        results["gpu_plan_h100_80gb"] = gpu_plan(trainable, full_qwen25_vl_3b_backbone_bytes(), per_sample)
     if args.only_activations:
         return results
     policy.eval()
@@ -387,6 +390,7 @@ def run(args: argparse.Namespace) -> dict:
         results["inference_rate"] = {"vlm_plus_expert": _rate(lambda: infer(batch), args.repeats, device),
                                      "expert_vlm_tokens_reused": _rate(lambda: infer(reused), args.repeats, device)}
         print(f"[paper_scale] inference_rate: {results['inference_rate']}", file=sys.stderr, flush=True)
+        del infer, reused  # the closure holds the policy, which must go before the checkpoint load
     if args.skip_serve:
         return results
     ckpt = out / "checkpoint"
@@ -395,7 +399,7 @@ def run(args: argparse.Namespace) -> dict:
         policy.save_pretrained(ckpt)
         write_processor(ckpt, processor)
     results["checkpoint_mib"] = round(sum(f.stat().st_size for f in ckpt.iterdir()) / 2**20, 1)
-    del policy, optimizer, one, loss
+    del policy
     gc.collect()
     with Step(steps, "checkpoint_load", device):
         loaded = InferencePolicy.from_checkpoint(ckpt)
@@ -432,12 +436,15 @@ def markdown(results: dict) -> str:
              "| step | seconds | peak RSS (MiB) |" + (" peak GPU (MiB) |" if gpu else ""),
              "| --- | ---: | ---: |" + (" ---: |" if gpu else "")]
     for name, row in results["steps"].items():
-        cells = [STEP_LABELS.get(name, name), f"{row['seconds']:.1f}", f"{row['peak_rss_mib']:.0f}"]
+        peak = f"{row['peak_rss_mib']:.0f}"
+        if name == "serve_one_request" and results.get("serve", {}).get("server_peak_rss_mib"):
+            peak = f"{results['serve']['server_peak_rss_mib']:.0f} (the server)"
+        cells = [STEP_LABELS.get(name, name), f"{row['seconds']:.1f}", peak]
         if gpu:
             cells.append(f"{row.get('peak_gpu_mib', 0):.0f}")
         lines.append("| " + " | ".join(cells) + " |")
     for mode, rate in results.get("inference_rate", {}).items():
-        lines.append(f"\ninference, {mode.replace('_', ' ')}: {rate['hz']:.2f} Hz "
+        lines.append(f"\ninference, {mode.replace('_', ' ')}: {rate['hz']:.3g} Hz "
                      f"(median {rate['median_s']:.3f} s over {rate['repeats']})")
     plan = results.get("gpu_plan_h100_80gb")
     if plan:
@@ -477,6 +484,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="stop after the inference timings (no checkpoint save / load / pointact serve)")
     parser.add_argument("--only-activations", action="store_true",
                         help="load, extract the VLM features and measure the expert's activations (the GPU plan) only")
+    parser.add_argument("--skip-activations", action="store_true",
+                        help="no activation measurement and GPU plan (it holds a batch of 2's saved tensors, ~4 GB "
+                             "more at 4096 points; the expert's activations do not depend on the VLM's depth)")
     parser.add_argument("--rebuild", action="store_true", help="rewrite the model directory even if present")
     parser.add_argument("--markdown", metavar="JSON", help="print a finished run's paper_scale.json as markdown and exit")
     args = parser.parse_args(argv)
