@@ -42,7 +42,7 @@ _PATH = re.compile(r"(?<![\w./<>{}*-])((?:\.\./)?[\w.-]+(?:/[\w.-]+)+\.(?:py|md|
 NOT_REPOSITORY_PATHS = frozenset({
     "eval/results.json", "meta/info.json", "meta/stats.json", "OUT/meta/info.json", "OUT/meta/stats.json",  # outputs
     ".venv-lerobot/constraints.txt",  # written by tests/side_envs.py
-    "benchmarks/results/eo1_inference.json",  # written by the benchmark
+    "benchmarks/results/eo1_inference.json", "OUT/paper_scale.json",  # written by the benchmarks
     "configs/video.py",  # huggingface/lerobot
     "eo/model/modeling_eo1.py",  # the EO-1 authors' repository
     "tests/test_toy_reach.py",  # a plugin's own layout, drawn in docs/extending.md
