@@ -9,7 +9,7 @@ import torch
 from safetensors.torch import load_file
 
 from pointact.policy import Gr00tConfig, PointACTConfig, make_policy
-from pointact.train.init_from import InitFromError, init_from_checkpoint
+from pointact.train.init_from import InitFromError, check_init_from, init_from_checkpoint
 
 TOKEN_DIM = 16
 
@@ -124,3 +124,19 @@ def test_incompatible_expert_is_refused_naming_the_fields(tmp_path):
         init_from_checkpoint(_fresh(_gr00t(use_points="last_stage")), ckpt2)
     with pytest.raises(InitFromError, match="not a policy checkpoint"):
         init_from_checkpoint(_fresh(_pointact()), tmp_path)
+
+
+def test_check_init_from_refuses_before_training_from_the_config_alone(tmp_path):
+    from pointact.policy._tiny import tiny_ptv3_config
+
+    ckpt, _ = _checkpoint(tmp_path, _pointact(state_dim=4, action_dim=4))
+    check_init_from(ckpt, _pointact(state_dim=6, action_dim=6).to_dict())  # another embodiment: fine
+    wider = _pointact(ptv3=tiny_ptv3_config(in_channels=9), point_cloud={"features": "xyz_rgb_normal"})
+    with pytest.raises(InitFromError, match=r"policy\.ptv3\.in_channels: 6 != 9"):
+        check_init_from(ckpt, wider.to_dict())
+    with pytest.raises(InitFromError, match=r"'pointact' policy, this experiment trains a 'gr00t'"):
+        check_init_from(ckpt, _gr00t().to_dict())
+    with pytest.raises(InitFromError, match="no such directory"):
+        check_init_from(tmp_path / "missing", _pointact().to_dict())
+    with pytest.raises(InitFromError, match="not a policy checkpoint"):
+        check_init_from(tmp_path, _pointact().to_dict())

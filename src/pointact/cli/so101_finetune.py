@@ -94,21 +94,66 @@ def arm_config(out: Path, arm: str, budget: int, source: Path, steps: int | None
     return _with_steps(cfg, steps)
 
 
-def evaluate_arm(checkpoint: Path, out: Path, episodes: int, max_steps: int, force: bool,
-                 progress: bool) -> dict[str, Any]:
-    """The checkpoint on the so101 protocol's unseen seeds (``results.json`` under ``<out>/eval``, reused unless ``force``)."""
+def eval_protocol(episodes: int, max_steps: int) -> Any:
+    """The so101 evaluation protocol with ``episodes`` episodes of at most ``max_steps`` control steps
+    (seeds from :data:`pointact.envs.so101.EVAL_SEED_BASE`, never a training layout)."""
     from pointact.envs.base import EvalProtocol
     from pointact.envs.so101 import EVAL_SEED_BASE
+
+    return EvalProtocol(episodes_per_task=episodes, max_steps=max_steps, parallel_envs=min(10, episodes),
+                        first_seed=EVAL_SEED_BASE, videos_per_task=1)
+
+
+def eval_stamp(checkpoint: Path, episodes: int, max_steps: int) -> dict[str, Any]:
+    """What an evaluation's results depend on: the weights (:func:`pointact.eval.demo.checkpoint_stamp`)
+    and the protocol."""
+    from pointact.eval.demo import checkpoint_stamp
+
+    return {**checkpoint_stamp(checkpoint), "episodes": episodes, "max_steps": max_steps}
+
+
+def evaluate_arm(checkpoint: Path, out: Path, episodes: int, max_steps: int, force: bool,
+                 progress: bool) -> dict[str, Any]:
+    """The checkpoint on the so101 protocol's unseen seeds (``results.json`` under ``<out>/eval``, reused unless
+    ``force`` or its :func:`eval_stamp` differs)."""
     from pointact.eval import evaluate
 
     path = out / "eval" / "results.json"
     done = _read_json(path)
-    if (not force and done and done.get("checkpoint") == str(checkpoint) and done.get("episodes_per_task") == episodes
-            and done.get("max_episode_steps") == max_steps):
+    stamp = json.loads(json.dumps(eval_stamp(checkpoint, episodes, max_steps)))
+    if not force and done and done.get("so101_stamp") == stamp:
+        logger.info("reusing the evaluation in %s (--force to re-evaluate)", path.parent)
         return done
-    protocol = EvalProtocol(episodes_per_task=episodes, max_steps=max_steps, parallel_envs=min(10, episodes),
-                            first_seed=EVAL_SEED_BASE, videos_per_task=1)
-    return evaluate(str(checkpoint), "so101", protocol=protocol, out_dir=out / "eval", progress=progress)
+    results = evaluate(str(checkpoint), "so101", protocol=eval_protocol(episodes, max_steps), out_dir=out / "eval",
+                       progress=progress)
+    results["so101_stamp"] = stamp
+    path.write_text(json.dumps(results, indent=2))
+    return results
+
+
+def check_arguments(args: argparse.Namespace) -> list[int]:
+    """The sorted budgets, after refusing what would fail only after hours of training: counts below 1,
+    and an ``--init-from`` checkpoint that cannot start ``so101_pick_place`` (missing, not a
+    checkpoint, another policy type or another expert; :func:`pointact.train.init_from.check_init_from`).
+
+    Raises:
+        ValueError: the message names the flag and what to pass instead.
+    """
+    budgets = sorted(set(args.budgets))
+    if not budgets or budgets[0] < 1:
+        raise ValueError(f"--budgets must be positive episode counts, e.g. 10,25,50; got {args.budgets}")
+    counts = {"--eval-episodes": args.eval_episodes, "--eval-max-steps": args.eval_max_steps,
+              "--steps": args.steps, "--source-steps": args.source_steps, "--source-episodes": args.source_episodes,
+              "--workers": args.workers}
+    for flag, value in counts.items():
+        if value is not None and value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    if args.init_from:
+        from pointact.train.init_from import check_init_from
+
+        target = arm_config(Path(args.out or "."), "finetuned", budgets[0], Path(args.init_from), args.steps)
+        check_init_from(args.init_from, target.policy.to_dict())
+    return budgets
 
 
 def format_table(rows: dict[str, dict[str, dict[str, Any]]], budgets: list[int], expert: dict[str, Any]) -> str:
@@ -130,9 +175,10 @@ def run_so101_finetune(args: argparse.Namespace) -> int:
     from pointact.eval.plots import save_success_chart
 
     t0 = time.perf_counter()
-    budgets = sorted(set(args.budgets))
-    if not budgets or budgets[0] < 1:
-        logger.error("pointact bench so101-finetune: --budgets must be positive episode counts, e.g. 10,25,50")
+    try:
+        budgets = check_arguments(args)
+    except ValueError as exc:  # InitFromError is one
+        logger.error("pointact bench so101-finetune: %s", exc)
         return 2
     out = Path(args.out or "outputs/bench_so101_finetune")
     out.mkdir(parents=True, exist_ok=True)

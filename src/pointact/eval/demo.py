@@ -386,6 +386,14 @@ def stage_train(cfg, force: bool, progress: bool = True) -> Path:
     return Path(result.last_checkpoint or last)
 
 
+def checkpoint_stamp(checkpoint: Path) -> dict[str, Any]:
+    """Which weights an evaluation read: the checkpoint resolved (``last`` and its step directory are one)
+    and its weights' mtime (a retrained run of the same step count is another); part of the stamps that
+    decide whether a finished evaluation is reused."""
+    weights = checkpoint / "model.safetensors"
+    return {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0}
+
+
 def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, videos: int, force: bool,
                progress: bool, max_steps: int = DEFAULT_EVAL_MAX_STEPS, head: str = "regression",
                workers: int = 1, env: str = "metaworld", suite: str = "spatial") -> dict[str, Any]:
@@ -407,9 +415,7 @@ def stage_eval(checkpoint: Path, out: Path, tasks: list[str], episodes: int, vid
 
         env_config = load_env_config(checkpoint, default=demo_env_config())  # as its store was recorded
     eval_dir = out / "eval"
-    weights = checkpoint / "model.safetensors"
-    stamp = {"checkpoint": str(checkpoint.resolve()), "mtime": weights.stat().st_mtime if weights.exists() else 0,
-             "tasks": tasks, "episodes": episodes, "max_steps": max_steps}
+    stamp = {**checkpoint_stamp(checkpoint), "tasks": tasks, "episodes": episodes, "max_steps": max_steps}
     if head != "regression":
         stamp["head"] = head
     if env == "libero":

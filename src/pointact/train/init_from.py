@@ -36,7 +36,7 @@ from pointact.train.config import diff_dicts
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EMBODIMENT_GROUPS", "InitFromError", "InitReport", "init_from_checkpoint"]
+__all__ = ["EMBODIMENT_GROUPS", "InitFromError", "InitReport", "check_init_from", "init_from_checkpoint"]
 
 REPORT_NAME = "init_from.json"
 
@@ -170,10 +170,29 @@ def init_from_checkpoint(
     return report
 
 
+def check_init_from(directory: str | Path, policy_config: dict[str, Any]) -> None:
+    """Refuse, before anything is trained, a checkpoint that cannot start a policy of ``policy_config``
+    (a serialised policy config, ``PolicyConfig.to_dict()``): a missing directory, one that is not a
+    policy checkpoint, another policy type, or an expert config that differs. Reads the checkpoint's
+    ``config.json`` only; :func:`init_from_checkpoint` also compares the tensors when the run starts.
+
+    Raises:
+        InitFromError: the message says what differs and how to fix it.
+    """
+    d = Path(directory)
+    src_cfg = _read_source_config(d)
+    groups = _embodiment_groups(d, src_cfg, policy_config, ())
+    diffs, _, _ = _expert_config_diffs(src_cfg, policy_config)
+    _check_expert_fits(d, diffs, {}, {}, groups, None)
+
+
 def _read_source_config(d: Path) -> dict[str, Any]:
     """The checkpoint's ``config.json``; refuses a directory that is not a policy checkpoint."""
     from pointact.policy.base import CONFIG_NAME, WEIGHTS_NAME
 
+    if not d.is_dir():
+        raise InitFromError(f"--init_from {d}: no such directory; pass a <run_dir>/checkpoints/<step or last> "
+                            "directory of a finished training run")
     src_cfg = _read_json(d / CONFIG_NAME)
     if src_cfg is None or not (d / WEIGHTS_NAME).is_file():
         raise InitFromError(

@@ -1,0 +1,75 @@
+"""``pointact bench so101-finetune`` refuses bad input before collecting or training anything, and reuses an
+evaluation only for the weights it read (the whole path runs in ``tests/eval/test_so101_finetune.py``)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import pytest
+
+from pointact.cli.main import main
+from pointact.cli.so101_finetune import eval_stamp
+from pointact.policy import make_policy
+from pointact.train.experiments import get_config
+
+
+def _bench(out, *extra):
+    return main(["bench", "so101-finetune", "--out", str(out), "--no-progress", *extra])
+
+
+def _checkpoint(directory, experiment):
+    return make_policy(get_config(experiment).policy).save_pretrained(directory)
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--budgets", "0,10"], "--budgets must be positive"),
+    (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
+    (["--steps", "0"], "--steps must be >= 1, got 0"),
+    (["--source-steps", "-5"], "--source-steps must be >= 1, got -5"),
+])
+def test_bad_counts_are_refused_before_anything_runs(tmp_path, caplog, flags, message):
+    out = tmp_path / "bench"
+    with caplog.at_level(logging.ERROR):
+        assert _bench(out, *flags) == 2
+    assert message in caplog.text
+    assert not out.exists()
+
+
+def test_a_missing_or_incompatible_source_checkpoint_is_refused_before_collecting(tmp_path, caplog):
+    out = tmp_path / "bench"
+    with caplog.at_level(logging.ERROR):
+        assert _bench(out, "--init-from", str(tmp_path / "no_such_run")) == 2
+    assert "no such directory" in caplog.text and not out.exists()
+
+    # the Meta-World demo with hand-offset point features: another expert input than so101_pick_place's
+    hand_offset = _checkpoint(tmp_path / "metaworld_demo", "metaworld_demo")
+    caplog.clear()
+    with caplog.at_level(logging.ERROR):
+        assert _bench(out, "--init-from", str(hand_offset)) == 2
+    assert "policy.ptv3.in_channels: 9 != 6" in caplog.text and not out.exists()
+
+
+def test_the_source_experiments_checkpoint_passes_the_check(tmp_path):
+    from argparse import Namespace
+
+    from pointact.cli.so101_finetune import SOURCE_EXPERIMENT, check_arguments
+
+    source = _checkpoint(tmp_path / "source", SOURCE_EXPERIMENT)
+    args = Namespace(budgets=[25, 10, 25], eval_episodes=20, eval_max_steps=100, steps=None, source_steps=None,
+                     source_episodes=20, workers=2, init_from=str(source), out=str(tmp_path / "bench"))
+    assert check_arguments(args) == [10, 25]
+
+
+def test_an_evaluation_is_reused_only_for_the_weights_it_read(tmp_path):
+    step = _checkpoint(tmp_path / "checkpoints" / "step_00000200", "so101_pick_place")
+    last = tmp_path / "checkpoints" / "last"
+    last.symlink_to(step.name)
+    assert eval_stamp(last, 20, 100) == eval_stamp(step, 20, 100)  # the reused run returns `last`
+    assert eval_stamp(step, 20, 100) != eval_stamp(step, 10, 100)
+    before = eval_stamp(last, 20, 100)
+    weights = step / "model.safetensors"
+    later = time.time() + 5
+    os.utime(weights, (later, later))  # retrained to the same step count: other weights in the same place
+    assert eval_stamp(last, 20, 100) != before
