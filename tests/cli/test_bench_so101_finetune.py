@@ -28,6 +28,7 @@ def _checkpoint(directory, experiment):
     (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
     (["--steps", "0"], "--steps must be >= 1, got 0"),
     (["--source-steps", "-5"], "--source-steps must be >= 1, got -5"),
+    (["--budgets", "10,600000"], "--budgets 600000 is too large: training seeds"),
 ])
 def test_bad_counts_are_refused_before_anything_runs(tmp_path, caplog, flags, message):
     out = tmp_path / "bench"

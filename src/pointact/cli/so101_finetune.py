@@ -133,7 +133,7 @@ def evaluate_arm(checkpoint: Path, out: Path, episodes: int, max_steps: int, for
 
 def check_arguments(args: argparse.Namespace) -> list[int]:
     """The sorted budgets, after refusing what would fail only after hours of training: counts below 1,
-    and an ``--init-from`` checkpoint that cannot start ``so101_pick_place`` (missing, not a
+    a budget whose collection would reach the evaluation seeds, and an ``--init-from`` checkpoint that cannot start ``so101_pick_place`` (missing, not a
     checkpoint, another policy type or another expert; :func:`pointact.train.init_from.check_init_from`).
 
     Raises:
@@ -148,6 +148,12 @@ def check_arguments(args: argparse.Namespace) -> list[int]:
     for flag, value in counts.items():
         if value is not None and value < 1:
             raise ValueError(f"{flag} must be >= 1, got {value}")
+    from pointact.envs.so101.collect import SO101CollectConfig
+
+    try:  # the collection of max(budgets): its training seeds must stay below the evaluation seeds
+        SO101CollectConfig(episodes=budgets[-1], workers=args.workers)
+    except ValueError as exc:
+        raise ValueError(f"--budgets {budgets[-1]} is too large: {exc}") from exc
     if args.init_from:
         from pointact.train.init_from import check_init_from
 
