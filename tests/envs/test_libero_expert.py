@@ -108,3 +108,57 @@ def test_collect_one_spatial_episode_from_a_drawn_layout(tmp_path) -> None:
     # a second run resumes: the episode is there, nothing new is recorded
     again = collect_libero(cfg, out, progress=False)
     assert again["new_episodes"] == 0 and EpisodeStore(out).num_episodes == 1
+
+
+@pytest.mark.slow
+def test_collect_with_an_observation_stride_renders_every_kth_state_and_the_keyframes(tmp_path) -> None:
+    """Stride 4: the store holds every step's state and action, the cameras only at t % 4 == 0 and
+    at the keyframes, those frames equal to a full render of the same layout, and the chunk
+    dataset samples only them, with the dense actions."""
+    from pointact.data import ChunkDataset
+    from pointact.data.store import EpisodeStore
+    from pointact.envs.libero.collect import LiberoCollectConfig, collect_libero, record_libero_episode
+    from pointact.envs.libero.env import LiberoEnv, LiberoEnvConfig
+
+    stride = 4
+    cfg = LiberoCollectConfig(suite="object", task_ids=(0,), episodes_per_task=1, workers=1, image_size=32,
+                              cameras=("agentview",), observation_stride=stride)
+    summary = collect_libero(cfg, tmp_path / "store", progress=False)
+    store = EpisodeStore(tmp_path / "store")
+    assert store.num_episodes == 1 and summary["observation_stride"] == stride
+    n = store.num_frames
+    keyframes = np.flatnonzero(store.lowdim("extra/keyframe").reshape(-1))
+    expected = (np.arange(n) % stride == 0)
+    expected[keyframes] = True
+    np.testing.assert_array_equal(store.observed, expected)
+    assert summary["rendered_frames"] == int(expected.sum()) < n // 2
+
+    # the same layout rendered at every state: the stored observed frames are exactly those renders
+    env = LiberoEnv(LiberoEnvConfig(suite="object", task_id=0, cameras=("agentview",), image_size=32))
+    try:
+        full = record_libero_episode(env, store.seeds[0])
+    finally:
+        env.close()
+    assert full.success and full.length == n
+    np.testing.assert_allclose(store.lowdim("action"), full.actions)
+    np.testing.assert_allclose(store.lowdim("state"), full.proprio)
+    for t in range(n):
+        frame = store.get_frame(t)
+        if expected[t]:
+            np.testing.assert_array_equal(frame["images"]["agentview"], full.frames[t]["images"]["agentview"])
+        else:
+            assert not frame["images"]["agentview"].any() and not frame["depths"]["agentview"].any()
+
+    ds = ChunkDataset(store, chunk_size=16)
+    np.testing.assert_array_equal(ds.frames, np.flatnonzero(expected))
+    for i in range(len(ds)):
+        g = int(ds.frames[i])
+        action, pad = ds.action_chunk(g)
+        idx = g + np.arange(16)
+        np.testing.assert_array_equal(pad, idx >= n)
+        np.testing.assert_allclose(action, full.actions[np.minimum(idx, n - 1)])
+
+    # appending with another stride is refused, with the fix in the message
+    with pytest.raises(ValueError, match="observation stride"):
+        collect_libero(LiberoCollectConfig(suite="object", task_ids=(0,), episodes_per_task=2, workers=1,
+                                           image_size=32, cameras=("agentview",)), tmp_path / "store", progress=False)

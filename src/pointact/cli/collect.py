@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cameras", type=_csv, default=None,
                         help="comma-separated cameras (default: metaworld corner4,topview; "
                              "libero agentview,robot0_eye_in_hand; so101 front)")
+    parser.add_argument("--observation-stride", type=int, default=1,
+                        help="libero: render the cameras at every k-th state and the keyframes only (default 1 = "
+                             "every state; a policy executing k actions per chunk reads no other frame)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -61,7 +64,8 @@ def _run_libero(args: argparse.Namespace) -> int:
             return 2
     kw = {"cameras": tuple(args.cameras)} if args.cameras else {}
     cfg = LiberoCollectConfig(suite=args.suite, task_ids=task_ids, episodes_per_task=args.episodes, seed=args.seed,
-                              workers=args.workers, image_size=args.image_size, **kw)
+                              workers=args.workers, image_size=args.image_size,
+                              observation_stride=args.observation_stride, **kw)
     summary = collect_libero(cfg, args.out, progress=not args.no_progress)
     print(json.dumps(summary, indent=2))  # noqa: T201 - CLI output
     return 0

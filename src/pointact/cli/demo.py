@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="classification head: episodes per task of the keyframe oracle checked before training")
     parser.add_argument("--skip-oracle-check", action="store_true",
                         help="classification head: train even on tasks whose keyframe oracle fails")
+    parser.add_argument("--observation-stride", type=int, default=None,
+                        help="--env libero: render the recorded cameras at every k-th state and the keyframes only "
+                             "(default: the experiment's policy.n_action_steps, 8; 1 = every state)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -87,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
                          steps=args.steps, workers=args.workers, experiment=args.experiment,
                          overrides=tuple(args.overrides), videos=args.videos, force=args.force,
                          progress=not args.no_progress, oracle_seeds=args.oracle_seeds,
-                         skip_oracle_check=args.skip_oracle_check)
+                         skip_oracle_check=args.skip_oracle_check,
+                         observation_stride=getattr(args, "observation_stride", None))
         result = run_demo(cfg)
     except ValueError as exc:  # a bad option / --set / experiment: the message says how to fix it
         return report_error("demo", exc, args, code=2, hint=True)

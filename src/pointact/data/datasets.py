@@ -2,6 +2,9 @@
 
 - :class:`ChunkDataset`: one sample per frame ``t`` with the action chunk ``a_t .. a_{t+H-1}``;
   past the episode end the last action is repeated and ``action_is_pad`` is True.
+- Both sample only observed frames (:attr:`pointact.data.store.EpisodeStore.observed`): a store
+  recorded with an observation stride has rendered cameras at some frames only, and its actions
+  (every frame's) still fill the chunks.
 - :class:`KeyframeDataset`: ``H = 1``; the target of frame ``t`` is the action at the next
   keyframe strictly after ``t``.
 - :func:`make_dataset` runs the run's processor (``pointact.data.processor``: cloud -> augment ->
@@ -153,6 +156,9 @@ class _StoreDataset(Dataset):
 class ChunkDataset(_StoreDataset):
     """Per-frame samples with ``action (H, A)`` and ``action_is_pad (H,)`` (raw obs + chunk).
 
+    One sample per observed frame (every frame of a store recorded without an observation
+    stride); the chunk holds the store's dense actions ``a_t .. a_{t+H-1}`` whatever the stride.
+
     Args:
         store: an :class:`EpisodeStore` or its path.
         chunk_size: H.
@@ -173,9 +179,10 @@ class ChunkDataset(_StoreDataset):
         self.chunk_size = int(chunk_size)
         s = self.store
         starts, lengths = s.episode_starts[self.episodes], s.episode_lengths[self.episodes]
-        self.frames = np.concatenate(
+        frames = np.concatenate(
             [np.arange(a, a + n, dtype=np.int64) for a, n in zip(starts, lengths)]
         ) if len(starts) else np.zeros(0, np.int64)
+        self.frames = frames[s.observed[frames]]  # the frames whose cameras were rendered
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -206,7 +213,8 @@ class KeyframeDataset(_StoreDataset):
     ``find_keyframes(episode_dict) -> indices`` (called with :meth:`EpisodeStore.episode`), or
     from a per-frame bool extra named ``keyframe_key``. ``sample_frames="keyframes"`` uses frame 0
     and every keyframe but the last as observations (PerAct); ``"all"`` every frame before the
-    last keyframe. ``target``: ``"action"``, ``"state"`` or ``"extra/<key>"``.
+    last keyframe. ``target``: ``"action"``, ``"state"`` or ``"extra/<key>"``. Frames whose cameras
+    were not rendered (:attr:`pointact.data.store.EpisodeStore.observed`) are not observations.
     """
 
     def __init__(self, store, keyframes: dict[int, Sequence[int]] | None = None,
@@ -222,6 +230,7 @@ class KeyframeDataset(_StoreDataset):
         self.target = target
         s = self.store
         flags = s.lowdim(f"extra/{keyframe_key}").astype(bool).reshape(-1) if keyframe_key else None
+        observed = s.observed
         obs_frames, tgt_frames = [], []
         for e in self.episodes.tolist():  # dataset construction only
             a, n = int(s.episode_starts[e]), int(s.episode_lengths[e])
@@ -239,6 +248,7 @@ class KeyframeDataset(_StoreDataset):
                 logger.warning("episode %d has no keyframe after frame 0; skipped", e)
                 continue
             t = np.concatenate([[0], kf[:-1]]) if sample_frames == "keyframes" else np.arange(kf[-1])
+            t = t[observed[a + t]]
             nxt = kf[np.searchsorted(kf, t, side="right")]
             obs_frames.append(a + t)
             tgt_frames.append(a + nxt)

@@ -10,6 +10,7 @@ Layout (``S`` state dim, ``A`` action dim, ``T`` total frames, ``E`` episodes)::
       frames/K_cam/<cam>          (T, 3, 3) float32 OpenCV intrinsics
       frames/T_world_cam/<cam>    (T, 4, 4) float32 camera -> world
       frames/extra/<key>          (T, ...) any fixed-shape per-frame array (e.g. gripper pose)
+      frames/extra/observed       (T, 1) bool, optional: whether the frame's cameras were rendered
       episodes/start, length      (E,) int64  frame range of each episode
       episodes/success            (E,) bool
       episodes/seed               (E,) int64 (-1 = unknown)
@@ -27,6 +28,13 @@ store that the next writer re-initialises (nothing was committed in it).
 
 Readers (:class:`EpisodeStore`) open the zarr group lazily, once per process, so a store object
 can be handed to ``DataLoader`` worker processes.
+
+Observation stride: a recorder may render the cameras only at some frames (every k-th, the
+keyframes) while states, actions and the other extras stay dense, one row per simulator step.
+It then writes the per-frame extra ``extra/observed`` (:data:`OBSERVED_FLAG_KEY`); the frames it
+did not render hold :func:`placeholder_observation` (zero images and depths) and are never an
+observation: :attr:`EpisodeStore.observed` masks them, and the datasets sample only observed
+frames (with the dense action chunk). A store without that extra has every frame observed.
 """
 
 from __future__ import annotations
@@ -51,7 +59,47 @@ DEPTH_UNITS = ("m", "mm")
 _LOCK_NAME = ".writer.lock"
 _EP_KEYS = ("start", "length", "success", "seed", "instruction", "task", "info")
 
-__all__ = ["SCHEMA_VERSION", "EpisodeStore", "EpisodeWriter", "StoreError", "StoreMetadata"]
+__all__ = ["OBSERVED_FLAG_KEY", "SCHEMA_VERSION", "EpisodeStore", "EpisodeWriter", "StoreError", "StoreMetadata",
+           "observation_steps", "placeholder_observation"]
+
+#: Per-frame bool extra ``extra/observed`` ((1,)): True where the frame's cameras were rendered.
+OBSERVED_FLAG_KEY = "observed"
+
+
+def observation_steps(length: int, stride: int, also: Any = ()) -> np.ndarray:
+    """bool ``(length,)``: the frames a recorder with observation stride ``stride`` renders.
+
+    Frame ``t`` is rendered when ``t % stride == 0`` or ``t`` is in ``also`` (e.g. the keyframes,
+    which the keyframe datasets observe); ``stride = 1`` renders every frame.
+    """
+    if stride < 1:
+        raise ValueError(f"the observation stride must be >= 1 (1 = render every frame), got {stride}")
+    if length < 0:
+        raise ValueError(f"length must be >= 0, got {length}")
+    mask = np.arange(int(length)) % int(stride) == 0
+    extra = np.asarray(list(also), dtype=np.int64).reshape(-1)
+    if len(extra) and (extra.min() < 0 or extra.max() >= length):
+        raise ValueError(f"frames {extra.tolist()} outside [0, {length})")
+    mask[extra] = True
+    return mask
+
+
+def placeholder_observation(state: np.ndarray, observed: dict[str, Any]) -> dict[str, Any]:
+    """The raw observation stored at a frame whose cameras were not rendered.
+
+    ``state`` (S,): the frame's own state; ``observed``: an observation that was rendered (the
+    episode's last one), whose camera keys give the shapes. Images and depths are zeros (depth 0 =
+    invalid), ``K_cam`` / ``T_world_cam`` are ``observed``'s: placeholders that no dataset reads
+    (:attr:`EpisodeStore.observed`).
+    """
+    obs: dict[str, Any] = {"state": np.asarray(state, np.float32)}
+    for key in ("images", "depths"):
+        if key in observed:
+            obs[key] = {c: np.zeros_like(v) for c, v in observed[key].items()}
+    for key in ("K_cam", "T_world_cam"):
+        if key in observed:
+            obs[key] = dict(observed[key])
+    return obs
 
 
 class StoreError(ValueError):
@@ -710,6 +758,14 @@ class EpisodeStore:
             frames = self._root().get("frames", None)
             self._extra = sorted(frames["extra"].array_keys()) if frames is not None and "extra" in frames else []
         return self._extra
+
+    @property
+    def observed(self) -> np.ndarray:
+        """bool ``(T,)``: frames whose cameras were rendered (all of them in a store without
+        ``extra/observed``, :data:`OBSERVED_FLAG_KEY`); only these are observations."""
+        if OBSERVED_FLAG_KEY not in self.extra_keys():
+            return np.ones(self.num_frames, dtype=bool)
+        return self.lowdim(f"extra/{OBSERVED_FLAG_KEY}").astype(bool).reshape(self.num_frames)
 
     def _check_frame(self, i: int) -> int:
         if not -self.num_frames <= i < self.num_frames:

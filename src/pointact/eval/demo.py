@@ -131,6 +131,10 @@ class DemoConfig(JsonConfig):
         oracle_seeds: classification head: episodes per task of the keyframe oracle checked before
             collecting (:func:`check_keyframe_oracle`).
         skip_oracle_check: train even on tasks whose oracle fails.
+        observation_stride: LIBERO: render the recorded cameras at every ``k``-th state and the
+            keyframes only (:class:`pointact.envs.libero.collect.LiberoCollectConfig`); ``None`` =
+            the experiment's ``policy.n_action_steps`` (the policy reads one observation per
+            executed chunk).
     """
 
     env: str = "metaworld"
@@ -150,6 +154,7 @@ class DemoConfig(JsonConfig):
     progress: bool = True
     oracle_seeds: int = 5
     skip_oracle_check: bool = False
+    observation_stride: int | None = None
 
     def __post_init__(self) -> None:
         if self.env not in DEMO_ENVS:
@@ -158,6 +163,9 @@ class DemoConfig(JsonConfig):
             raise ValueError(f"DemoConfig.head must be one of {sorted(HEADS)}, got {self.head!r}")
         if self.oracle_seeds < 1:
             raise ValueError(f"DemoConfig.oracle_seeds must be >= 1, got {self.oracle_seeds}")
+        if self.observation_stride is not None and self.observation_stride < 1:
+            raise ValueError(f"DemoConfig.observation_stride must be >= 1 (1 = render every state), "
+                             f"got {self.observation_stride}")
         if self.env == "libero":
             short = canonical_suite(self.suite).removeprefix("libero_")
             if short not in LIBERO_DEMO_SUITES:
@@ -262,7 +270,7 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, force: bool,
                   progress: bool, post_success_steps: int = 0, cameras: Sequence[str] | None = None,
-                  env: str = "metaworld", suite: str = "spatial") -> dict[str, Any]:
+                  env: str = "metaworld", suite: str = "spatial", observation_stride: int = 1) -> dict[str, Any]:
     """Collect unless a complete store with the same request (env, tasks, episode count, cameras) exists.
 
     ``post_success_steps``: expert steps recorded past the first success (the keyframe path).
@@ -270,6 +278,7 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
     ``env="libero"``: the scripted experts of ``suite`` on the task indices ``tasks``
     (:func:`pointact.envs.libero.collect.collect_libero`); an interrupted collection of the same
     request resumes (the episodes in the store count, their seeds are skipped).
+    ``observation_stride``: LIBERO: the collector's (states rendered every ``k`` steps and at the keyframes).
     """
     from pointact.config_io import to_dict
 
@@ -282,6 +291,8 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
         request = {"benchmark": "libero", "suite": canonical_suite(suite), **request}
     if post_success_steps:
         request["post_success_steps"] = post_success_steps
+    if observation_stride > 1:
+        request["observation_stride"] = int(observation_stride)
     # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
     want = json.loads(json.dumps(request))
     done = _read_json(marker)
@@ -301,7 +312,7 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
             logger.info("resuming the interrupted collection in %s", store)
         cfg = LiberoCollectConfig(suite=suite, task_ids=tuple(int(t) for t in tasks), episodes_per_task=episodes,
                                   seed=0, workers=workers, cameras=tuple(env_cfg["cameras"]),
-                                  image_size=int(env_cfg["image_size"]))
+                                  image_size=int(env_cfg["image_size"]), observation_stride=observation_stride)
         summary = collect_libero(cfg, store, progress=progress)
         summary["episodes_per_task"] = {str(k): v for k, v in summary["episodes_per_task"].items()}
     else:
@@ -474,6 +485,15 @@ def check_keyframe_oracle(tasks: Sequence[str], seeds: int, workers: int = 1, ou
     return results
 
 
+def _observation_stride(cfg: DemoConfig, train_cfg: TrainConfig) -> int:
+    """The LIBERO collection's observation stride: ``cfg``'s, else the policy's ``n_action_steps``."""
+    if cfg.env != "libero":
+        return 1
+    if cfg.observation_stride is not None:
+        return cfg.observation_stride
+    return max(1, int(getattr(train_cfg.policy, "n_action_steps", 1) or 1))
+
+
 def run_demo(cfg: DemoConfig) -> DemoResult:
     """Collect, train and evaluate (reusing finished stages); writes ``demo_timings.json`` under ``cfg.out``."""
     from pointact.envs.metaworld import DEMO_TASKS, canonical_task_name
@@ -500,7 +520,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     collected = stage_collect(out, tasks, cfg.episodes_per_task, cfg.workers, cfg.force, cfg.progress,
                               KEYFRAME_POST_SUCCESS_STEPS if keyframe else 0,
                               None if cfg.env == "libero" else recording_cameras(train_cfg), env=cfg.env,
-                              suite=cfg.suite)
+                              suite=cfg.suite, observation_stride=_observation_stride(cfg, train_cfg))
     timings["collect_s"] = time.perf_counter() - t
     logger.info("[1/3] demonstrations: %d episodes, %d steps", collected["episodes"], collected["steps"])
 

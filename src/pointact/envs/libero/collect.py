@@ -5,7 +5,11 @@ samplers (:meth:`LiberoEnv.reset_sampled`), refuses it when it lies within
 :data:`pointact.envs.libero.expert.MIN_LAYOUT_DISTANCE_M` of one of the task's 50 standard
 evaluation init states, runs the scripted expert of :mod:`pointact.envs.libero.expert` without
 cameras (several times faster) and, only when it succeeds, sets the recorded MuJoCo states
-again and renders them (the importer's replay). The main process writes the successful
+again and renders them (the importer's replay). Rendering is the cost (one 128 px RGB-D camera
+takes several simulator steps' time), so ``observation_stride = k`` renders only every k-th
+state and the keyframes (:func:`pointact.data.store.observation_steps`): the policy reads an
+observation once per executed chunk, and the datasets sample only the rendered frames, with the
+dense actions in their chunks. States, actions, keyframes and the instruction stay per step. The main process writes the successful
 episodes with the importer's :func:`pointact.envs.libero.importer.write_libero_episode`, so a
 collected store and an imported one hold the same keys (cameras' RGB-D, the 8-D state, the 7-D
 OSC actions, the keyframe extras, the instruction).
@@ -45,7 +49,11 @@ COLLECT_SUITES = ("libero_spatial", "libero_object")
 
 @dataclass
 class LiberoEpisode:
-    """One expert rollout; ``frames`` (the rendered raw observations) only when it succeeded."""
+    """One expert rollout; ``frames`` (the rendered raw observations) only when it succeeded.
+
+    ``observed``: bool (T,) the states rendered (``None``: all of them, no observation stride);
+    ``frames`` is ``None`` at the others.
+    """
 
     suite: str
     task_id: int
@@ -55,7 +63,8 @@ class LiberoEpisode:
     success: bool
     actions: np.ndarray
     proprio: np.ndarray
-    frames: list[dict[str, Any]] = field(default_factory=list)
+    frames: list[dict[str, Any] | None] = field(default_factory=list)
+    observed: np.ndarray | None = None
     layout_distance_m: float = float("inf")
     failure: str = ""
 
@@ -84,6 +93,9 @@ class LiberoCollectConfig:
         seed: first layout seed.
         workers: worker processes (each owns its simulators and renderer).
         cameras / image_size: the recorded cameras (RGB-D) and their square image side in pixels.
+        observation_stride: render the cameras at every ``k``-th state and at the keyframes only
+            (1 = every state; the demo uses its policy's ``n_action_steps``). The other frames hold
+            placeholders flagged ``extra/observed`` False, which no dataset samples.
         max_attempts_factor: give up on a task after ``factor * episodes_per_task + 5`` seeds.
         expert: the scripted expert's keypose geometry.
     """
@@ -95,6 +107,7 @@ class LiberoCollectConfig:
     workers: int = 2
     cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
     image_size: int = 128
+    observation_stride: int = 1
     max_attempts_factor: float = 3.0
     expert: ExpertConfig = field(default_factory=ExpertConfig)
 
@@ -107,6 +120,8 @@ class LiberoCollectConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.observation_stride < 1:
+            raise ValueError(f"observation_stride must be >= 1 (1 = render every state), got {self.observation_stride}")
         if self.max_attempts_factor < 1.0:
             raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
         if self.max_attempts(self.episodes_per_task) > SEED_STRIDE_PER_TASK:
@@ -126,8 +141,11 @@ class LiberoCollectConfig:
 
 
 def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None = None,
-                          render: bool = True) -> LiberoEpisode:
+                          render: bool = True, observation_stride: int = 1) -> LiberoEpisode:
     """Draw layout ``seed``, run the expert without cameras, and render the states if it succeeded.
+
+    ``observation_stride > 1``: only every ``k``-th state and the keyframes are rendered
+    (``LiberoEpisode.observed``); 1 renders every state.
 
     A layout within :data:`MIN_LAYOUT_DISTANCE_M` of a standard init state is not rolled out
     (``success=False``, ``failure="standard layout"``).
@@ -141,9 +159,18 @@ def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None
         return LiberoEpisode(**base, success=False, actions=np.zeros((0, 7), np.float32),
                              proprio=np.zeros((0, 8), np.float32), failure="standard layout")
     rollout = run_expert(env, goals, expert)
-    frames = [env.set_state(s) for s in rollout.states] if rollout.success and render else []
+    observed = None
+    if observation_stride > 1:
+        from pointact.data.store import observation_steps
+        from pointact.envs.libero.keyframes import libero_keyframes
+
+        keyframes = libero_keyframes(rollout.proprio, rollout.actions) if len(rollout.actions) else []
+        observed = observation_steps(len(rollout.actions), observation_stride, keyframes)
+    frames: list[dict[str, Any] | None] = []
+    if rollout.success and render:
+        frames = [env.set_state(s) if observed is None or observed[t] else None for t, s in enumerate(rollout.states)]
     return LiberoEpisode(**base, success=rollout.success, actions=rollout.actions, proprio=rollout.proprio,
-                         frames=frames, failure=rollout.failure)
+                         frames=frames, observed=observed, failure=rollout.failure)
 
 
 # --------------------------------------------------------------------------- the pool's worker
@@ -168,12 +195,26 @@ class LiberoExpertWorker:
             env = LiberoEnv(LiberoEnvConfig(suite=self.cfg.suite, task_id=task_id, cameras=self.cfg.cameras,
                                             image_size=self.cfg.image_size))
             self.envs[task_id] = env
-        return record_libero_episode(env, seed, self.cfg.expert)
+        return record_libero_episode(env, seed, self.cfg.expert, observation_stride=self.cfg.observation_stride)
 
     def close(self) -> None:
         for env in self.envs.values():
             env.close()
         self.envs = {}
+
+
+def _check_stride_matches(out: Path, stride: int) -> None:
+    """Refuse to append to a store whose episodes were recorded with another observation stride
+    (an episode's info holds its ``observation_stride``; a store from before it has stride 1)."""
+    from pointact.data.store import EpisodeStore
+
+    if not (out / "zarr.json").exists():
+        return
+    strides = {int(json.loads(i or "{}").get("observation_stride", 1)) for i in EpisodeStore(out).infos}
+    if strides and strides != {stride}:
+        raise ValueError(f"the store {out} holds episodes recorded with observation stride {sorted(strides)} and "
+                         f"this collection has observation_stride={stride}; collect into a new --out or pass "
+                         f"the stride it was recorded with")
 
 
 def _done_sources(out: Path) -> set[str]:
@@ -223,8 +264,9 @@ def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = T
     """Record ``cfg.episodes_per_task`` successful expert episodes of every task into the store ``out``.
 
     Resumes: episodes already in ``out`` (by their ``source``) count toward the target and their
-    seeds are skipped. Returns ``{"out", "episodes", "new_episodes", "steps", "episodes_per_task",
-    "expert_attempts", "incomplete_tasks", "wall_s"}``; ``expert_attempts`` is ``{task_id: {"tried",
+    seeds are skipped. Returns ``{"out", "episodes", "new_episodes", "steps", "rendered_frames",
+    "observation_stride", "episodes_per_task", "expert_attempts", "incomplete_tasks", "wall_s"}``
+    (``steps`` and ``rendered_frames`` of the new episodes); ``expert_attempts`` is ``{task_id: {"tried",
     "failed"}}`` of this run; ``incomplete_tasks`` the tasks that got fewer than ``episodes_per_task``.
     """
     from pointact.data.store import EpisodeWriter
@@ -238,6 +280,7 @@ def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = T
         raise ValueError(f"task ids {bad} are not in {cfg.suite} (0..{len(tasks) - 1})")
     for t in task_ids:
         pick_place_goals(tasks[t].bddl_path)  # refuses a task the expert cannot do, before any worker starts
+    _check_stride_matches(out, cfg.observation_stride)
     done = _done_sources(out)
     have = {t: sum(1 for s in cfg.task_seeds(t) if episode_source(cfg.suite, t, s) in done) for t in task_ids}
     remaining = {t: max(0, cfg.episodes_per_task - have[t]) for t in task_ids}
@@ -246,17 +289,22 @@ def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = T
     incomplete: list[int] = []
     metadata = libero_store_metadata(cfg.cameras, cfg.image_size, source="libero-scripted-experts")
     per_task: dict[int, int] = dict(have)
-    steps = 0
+    steps = rendered = 0
     with EpisodeWriter(out, metadata) as writer:
         for ep in iter_libero_episodes(cfg, task_ids, remaining, done, progress, attempts, incomplete):
             write_libero_episode(writer, ep.frames, ep.proprio, ep.actions, ep.instruction, task=ep.task,
-                                 seed=ep.seed, info={"source": ep.source, "suite": ep.suite, "task_id": ep.task_id,
-                                                     "layout_distance_m": ep.layout_distance_m})
+                                 seed=ep.seed, observed=ep.observed,
+                                 info={"source": ep.source, "suite": ep.suite, "task_id": ep.task_id,
+                                       "layout_distance_m": ep.layout_distance_m,
+                                       "observation_stride": cfg.observation_stride})
             per_task[ep.task_id] += 1
             steps += ep.length
+            rendered += ep.length if ep.observed is None else int(ep.observed.sum())
     wall_s = time.perf_counter() - t0
     new = sum(per_task.values()) - sum(have.values())
-    logger.info("collected %d new episodes (%d steps) of %s into %s in %.0f s", new, steps, cfg.suite, out, wall_s)
+    logger.info("collected %d new episodes (%d steps, %d rendered) of %s into %s in %.0f s", new, steps, rendered,
+                cfg.suite, out, wall_s)
     return {"out": str(out), "episodes": sum(per_task.values()), "new_episodes": new,
-            "steps": steps, "episodes_per_task": per_task, "expert_attempts": attempts,
+            "steps": steps, "rendered_frames": rendered, "observation_stride": cfg.observation_stride,
+            "episodes_per_task": per_task, "expert_attempts": attempts,
             "incomplete_tasks": incomplete, "wall_s": wall_s}

@@ -309,8 +309,9 @@ def _replay_into(writer: Any, env: LiberoEnv, demo: _Demo, source: str) -> None:
                              "demo": demo.key})
 
 
-def write_libero_episode(writer: Any, frames: Iterable[dict[str, Any]], proprio: np.ndarray, actions: np.ndarray,
-                         instruction: str, task: str, info: dict[str, Any], seed: int | None = None) -> int:
+def write_libero_episode(writer: Any, frames: Iterable[dict[str, Any] | None], proprio: np.ndarray,
+                         actions: np.ndarray, instruction: str, task: str, info: dict[str, Any],
+                         seed: int | None = None, observed: np.ndarray | None = None) -> int:
     """Write one successful LIBERO episode into an open ``EpisodeWriter``; returns its index.
 
     ``frames``: the ``T`` raw :class:`LiberoEnv` observations (an iterable, so a replay renders one
@@ -318,17 +319,43 @@ def write_libero_episode(writer: Any, frames: Iterable[dict[str, Any]], proprio:
     episode before the first frame is written); ``actions``: float32 (T, 7) the OSC actions taken
     at each frame. Every frame gets the keyframe extras ``extra/keyframe`` (bool (1,)) and
     ``extra/keyframe_pose`` ((7,)) of :mod:`pointact.envs.libero.keyframes`.
+
+    ``observed``: bool (T,) the frames whose cameras were rendered (an observation stride,
+    :func:`pointact.data.store.observation_steps`; frame 0 must be one); ``frames`` is ``None`` at
+    the others, which are stored as :func:`pointact.data.store.placeholder_observation` with
+    ``extra/observed`` False. ``None`` (the default): every frame is rendered and no
+    ``extra/observed`` is written (the store every reader reads as fully observed).
     """
+    from pointact.data.store import OBSERVED_FLAG_KEY, placeholder_observation
+
     proprio, actions = np.asarray(proprio, np.float32), np.asarray(actions, np.float32)
     if len(proprio) != len(actions) or len(actions) == 0:
         raise ValueError(f"an episode needs as many states as actions (> 0), got {len(proprio)} and {len(actions)}")
+    if observed is not None:
+        observed = np.asarray(observed, bool).reshape(-1)
+        if observed.shape != (len(actions),):
+            raise ValueError(f"observed must be bool ({len(actions)},), one flag per frame, got {observed.shape}")
+        if not observed[0]:
+            raise ValueError("observed[0] is False: frame 0 must be rendered (observation_steps renders it)")
     flags = keyframe_flags(len(actions), libero_keyframes(proprio, actions))
     poses = libero_keyframe_poses(proprio, actions)
     writer.begin_episode(instruction, task=task, seed=seed, info=info)
     try:
-        n = 0
+        n, last = 0, None
         for t, obs in enumerate(frames):
-            writer.add_frame(obs, actions[t], {KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]})
+            extras = {KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]}
+            if observed is not None and t < len(observed):
+                if (obs is not None) != bool(observed[t]):
+                    raise ValueError(f"frame {t}: observed[{t}] is {bool(observed[t])} but the frame is "
+                                     f"{'missing' if obs is None else 'rendered'}; they must agree")
+                extras[OBSERVED_FLAG_KEY] = observed[t : t + 1]
+                if obs is None:
+                    obs = placeholder_observation(proprio[t], last)
+                else:
+                    last = obs
+            elif obs is None:
+                raise ValueError(f"frame {t} is None; pass observed= to record frames without cameras")
+            writer.add_frame(obs, actions[t], extras)
             n += 1
         if n != len(actions):
             raise ValueError(f"got {n} frames for {len(actions)} actions; they must match one to one")
