@@ -192,11 +192,12 @@ def test_executor_moves_in_a_straight_line_between_keyposes():
         # the executor before straight moves: per-axis clipped, and up and over a lower target
         staircase = MetaWorldExecutor(env.hand_workspace(), MetaWorldExecutorConfig(
             straight_line=False, approach="unless_holding"))
-        obs, _ = env.reset(seed=3, render=False)
+        obs, _ = env.reset(seed=3, render=False)  # a reset moves the mocap target: one executor per episode
         obs, old = _hand_path(env, staircase, obs, KeyPose(start + offset))
         assert _off_line_m(old) > 3 * max(_off_line_m(path), 0.005)
         # free-space grasp: the open hand comes down onto a far, lower target from above ...
         obs, _ = env.reset(seed=3, render=False)
+        line = MetaWorldExecutor(env.hand_workspace())
         grasp = KeyPose(start + np.array([0.15, 0.05, -0.12]), gripper_open=False)
         line.start(grasp, obs["state"])
         (above, goal) = line._waypoints  # across at the hand's height, then down onto it
@@ -212,5 +213,39 @@ def test_executor_moves_in_a_straight_line_between_keyposes():
         assert len(staircase._waypoints) == 2
         with pytest.raises(ValueError, match="approach must be"):
             MetaWorldExecutorConfig(approach="sideways")
+    finally:
+        env.close()
+
+
+def test_the_executor_follows_the_mocap_target_and_bounds_its_lead():
+    """Meta-World adds every action to its mocap target: pressed against a blocked pose, a velocity
+    P-control winds the target up far beyond the hand; the executor follows the target from its own
+    actions (as the simulator's own target shows) and keeps it within ``max_lead_m`` of the hand."""
+    env = _env("button-press-topdown")
+    try:
+        def max_lead(cfg: MetaWorldExecutorConfig) -> tuple[float, float]:
+            obs, _ = env.reset(seed=1, render=False)
+            blocked = env.expert_obs[4:7] - np.array([0.0, 0.0, 0.12])  # 12 cm down into the button's box
+            ex = MetaWorldExecutor(env.hand_workspace(), cfg)
+            ex.start(KeyPose(blocked), obs["state"])
+            lead, track = 0.0, 0.0
+            for _ in range(60):
+                try:
+                    a = ex.command(obs["state"])
+                except ExecutorError:
+                    break
+                obs = env.step(a, render=False)[0]
+                mocap = np.asarray(env._env.data.mocap_pos[0], np.float64)
+                lead = max(lead, float(np.linalg.norm(mocap - obs["state"][:3])))
+                if ex._mocap is not None:  # off by the hand's rest offset from its target at reset (mm)
+                    track = max(track, float(np.linalg.norm(ex._mocap - mocap)))
+            return lead, track
+
+        wound, _ = max_lead(MetaWorldExecutorConfig(max_lead_m=0.0))
+        bounded, track = max_lead(MetaWorldExecutorConfig(max_lead_m=0.04))
+        assert wound > 0.08, f"the velocity P-control's target led the blocked hand by only {wound * 100:.1f} cm"
+        assert bounded < 0.04 + 0.01 and track < 0.01, (bounded, track)
+        with pytest.raises(ValueError, match="max_lead_m must be >= 0"):
+            MetaWorldExecutorConfig(max_lead_m=-0.01)
     finally:
         env.close()

@@ -143,6 +143,10 @@ class CartesianExecutorConfig:
             a fixture); farther away the keypose is ``unreachable`` ("blocked" without progress,
             "pushed back" when the hand lost ground: an object in contact moves it away). A hand
             that still closes in, however slowly, is pushing as intended and goes on.
+        contact_stall_steps: the stall window within ``contact_tol_m`` of the waypoint (0 = ``stall_steps``):
+            a keypose on a constrained path (a lever's arc, a handle's slot), which the hand
+            meets 1-2 cm off, is reached in contact after this many steps without progress
+            instead of waiting out the whole stall window at every keypose.
         workspace_margin_m: targets up to this far outside the hand's box are clamped into it
             (finger / mocap offsets); farther is ``outside_workspace``.
         approach_height_m / approach_min_horizontal_m / holding_opening: targets more than
@@ -171,6 +175,7 @@ class CartesianExecutorConfig:
     stall_steps: int = 15
     stall_progress_m: float = 0.002
     contact_tol_m: float = 0.03
+    contact_stall_steps: int = 0
     workspace_margin_m: float = 0.03
     approach_height_m: float = 0.1
     approach_min_horizontal_m: float = 0.02
@@ -184,8 +189,9 @@ class CartesianExecutorConfig:
 
     def __post_init__(self) -> None:
         self.require_positive("reach_tol_m", "reach_tol_rad", "stall_progress_m")
-        if self.max_steps < 1 or self.stall_steps < 1:
-            raise ValueError(f"executor.max_steps and stall_steps must be >= 1, got {self.max_steps}, {self.stall_steps}")
+        if self.max_steps < 1 or self.stall_steps < 1 or self.contact_stall_steps < 0:
+            raise ValueError(f"executor.max_steps and stall_steps must be >= 1 and contact_stall_steps >= 0, got "
+                             f"{self.max_steps}, {self.stall_steps}, {self.contact_stall_steps}")
         if self.approach not in ("unless_holding", "free_space_grasps", "never"):
             raise ValueError(f"executor.approach must be 'unless_holding', 'free_space_grasps' or 'never', "
                              f"got {self.approach!r}")
@@ -389,9 +395,10 @@ class CartesianKeypointExecutor:
         more than ``2 * reach_tol_m`` from the current waypoint."""
         c = self.cfg
         self._history.append(dist)
-        if len(self._history) <= c.stall_steps:
+        window = c.contact_stall_steps if c.contact_stall_steps > 0 and dist <= c.contact_tol_m else c.stall_steps
+        if len(self._history) <= window:
             return False
-        before = self._history[-c.stall_steps - 1]
+        before = self._history[-window - 1]
         return dist > 2 * c.reach_tol_m and before - dist < c.stall_progress_m
 
     def _unreachable(self, dist: float, hand: np.ndarray) -> None:
