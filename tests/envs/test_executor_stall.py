@@ -19,8 +19,8 @@ GOAL = START + np.array([0.0, 0.1, 0.0])  # 10 cm ahead, level: a straight push
 
 def _drive(step_m: float, steps: int) -> MetaWorldExecutor:
     """Command toward GOAL while the hand moves ``step_m`` per step along +y (negative: back)."""
-    # no lead limit: these scripted hands follow no mocap target (the limit is tested in the simulator)
-    ex = MetaWorldExecutor(WORKSPACE, MetaWorldExecutorConfig(max_lead_m=0.0))
+    # no offset limit: these scripted hands follow no mocap target (the limit is tested in the simulator)
+    ex = MetaWorldExecutor(WORKSPACE, MetaWorldExecutorConfig(max_target_offset_m=0.0))
     ex.start(KeyPose(GOAL), np.r_[START, 1.0])
     for k in range(steps):
         action = ex.command(np.r_[START + np.array([0.0, step_m * k, 0.0]), 1.0])

@@ -217,18 +217,18 @@ def test_executor_moves_in_a_straight_line_between_keyposes():
         env.close()
 
 
-def test_the_executor_follows_the_mocap_target_and_bounds_its_lead():
+def test_the_executor_follows_the_mocap_target_and_bounds_its_offset():
     """Meta-World adds every action to its mocap target: pressed against a blocked pose, a velocity
     P-control winds the target up far beyond the hand; the executor follows the target from its own
-    actions (as the simulator's own target shows) and keeps it within ``max_lead_m`` of the hand."""
+    actions (as the simulator's own target shows) and keeps it within ``max_target_offset_m`` of the hand."""
     env = _env("button-press-topdown")
     try:
-        def max_lead(cfg: MetaWorldExecutorConfig) -> tuple[float, float]:
+        def max_offset(cfg: MetaWorldExecutorConfig) -> tuple[float, float]:
             obs, _ = env.reset(seed=1, render=False)
             blocked = env.expert_obs[4:7] - np.array([0.0, 0.0, 0.12])  # 12 cm down into the button's box
             ex = MetaWorldExecutor(env.hand_workspace(), cfg)
             ex.start(KeyPose(blocked), obs["state"])
-            lead, track = 0.0, 0.0
+            offset, track = 0.0, 0.0
             for _ in range(60):
                 try:
                     a = ex.command(obs["state"])
@@ -236,16 +236,16 @@ def test_the_executor_follows_the_mocap_target_and_bounds_its_lead():
                     break
                 obs = env.step(a, render=False)[0]
                 mocap = np.asarray(env._env.data.mocap_pos[0], np.float64)
-                lead = max(lead, float(np.linalg.norm(mocap - obs["state"][:3])))
+                offset = max(offset, float(np.linalg.norm(mocap - obs["state"][:3])))
                 if ex._mocap is not None:  # off by the hand's rest offset from its target at reset (mm)
                     track = max(track, float(np.linalg.norm(ex._mocap - mocap)))
-            return lead, track
+            return offset, track
 
-        wound, _ = max_lead(MetaWorldExecutorConfig(max_lead_m=0.0))
-        bounded, track = max_lead(MetaWorldExecutorConfig(max_lead_m=0.04))
-        assert wound > 0.08, f"the velocity P-control's target led the blocked hand by only {wound * 100:.1f} cm"
+        wound, _ = max_offset(MetaWorldExecutorConfig(max_target_offset_m=0.0))
+        bounded, track = max_offset(MetaWorldExecutorConfig(max_target_offset_m=0.04))
+        assert wound > 0.08, f"the velocity P-control's target ran ahead of the blocked hand by only {wound * 100:.1f} cm"
         assert bounded < 0.04 + 0.01 and track < 0.01, (bounded, track)
-        with pytest.raises(ValueError, match="max_lead_m must be >= 0"):
-            MetaWorldExecutorConfig(max_lead_m=-0.01)
+        with pytest.raises(ValueError, match="max_target_offset_m must be >= 0"):
+            MetaWorldExecutorConfig(max_target_offset_m=-0.01)
     finally:
         env.close()

@@ -53,7 +53,7 @@ def test_the_pause_rule_with_the_old_executor_fails_a_sliding_task(tmp_path):
     from pointact.eval.keyframe_oracle import OracleConfig, format_oracle_markdown, run_keyframe_oracle
 
     old = OracleConfig(seeds=2, bend_tol_cm=None, contact_onsets=False,
-                       executor=(("approach", "unless_holding"), ("straight_line", False), ("max_lead_m", 0.0),
+                       executor=(("approach", "unless_holding"), ("straight_line", False), ("max_target_offset_m", 0.0),
                                  ("contact_stall_steps", 0)))
     before = run_keyframe_oracle(["window-open"], old)
     after = run_keyframe_oracle(["window-open"], OracleConfig(seeds=2))

@@ -25,14 +25,14 @@ class MetaWorldExecutorConfig(CartesianExecutorConfig):
         max_step: clip of the xyz action (1 = Meta-World's limit, 1 cm per step).
         close_effort: gripper effort commanded for "closed" (Meta-World: -1 open, +1 close).
         action_scale_m: metres one action unit moves Meta-World's mocap target (its ``action_scale``).
-        max_lead_m: the most the mocap target may lead the hand (metres; 0 = no limit). Meta-World
+        max_target_offset_m: how far the mocap target may run ahead of the hand (metres; 0 = no limit). Meta-World
             adds every action to its mocap target, which the hand follows on a spring: a P-control
             whose hand is held back (a lever on its arc, a handle at its stop, a keypose 1-2 cm off
             the constrained path) winds the target up by centimetres per step, and the hand jumps
-            there once free (measured on lever-pull: 21 cm of lead, the hand thrown 10 cm off its
+            there once free (measured on lever-pull: the target 21 cm ahead, the hand thrown 10 cm off its
             next keypose). The executor follows the target (it knows every action it sent and the
             box the target is clamped to) and keeps it within this distance of the hand; the
-            scripted experts lead by 3-6 cm (median) and at most 5-16 cm.
+            scripted experts' targets run 3-6 cm ahead (median) and at most 5-16 cm.
 
     Meta-World's defaults of the shared fields: straight moves along the segment between
     consecutive keyposes (``straight_line``), the approach from above only for a grasp in free
@@ -48,7 +48,7 @@ class MetaWorldExecutorConfig(CartesianExecutorConfig):
     max_step: float = 1.0
     close_effort: float = 1.0
     action_scale_m: float = 0.01
-    max_lead_m: float = 0.06
+    max_target_offset_m: float = 0.06
     contact_stall_steps: int = 5
     approach: Literal["unless_holding", "free_space_grasps", "never"] = "free_space_grasps"
     straight_line: bool = True
@@ -56,8 +56,8 @@ class MetaWorldExecutorConfig(CartesianExecutorConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         self.require_positive("gain", "max_step", "action_scale_m")
-        if self.max_lead_m < 0:
-            raise ValueError(f"executor.max_lead_m must be >= 0 (0 = no limit), got {self.max_lead_m}")
+        if self.max_target_offset_m < 0:
+            raise ValueError(f"executor.max_target_offset_m must be >= 0 (0 = no limit), got {self.max_target_offset_m}")
 
 
 class MetaWorldExecutor(CartesianKeypointExecutor):
@@ -67,7 +67,7 @@ class MetaWorldExecutor(CartesianKeypointExecutor):
     ``state`` is Meta-World's ``(4,)`` observation state (hand xyz in metres + gripper opening).
     The orientation of a keypose is ignored: Meta-World's hand orientation is fixed. One executor
     per episode (as :class:`pointact.eval.keyframe.KeyframeActor` makes them): it follows the mocap
-    target from the actions it sent since the reset (``max_lead_m``).
+    target from the actions it sent since the reset (``max_target_offset_m``).
 
     Args:
         workspace: ``(low (3,), high (3,))`` metres, the hand's box (``MetaWorldEnv.hand_workspace()``).
@@ -99,20 +99,20 @@ class MetaWorldExecutor(CartesianKeypointExecutor):
             xyz = np.clip(xyz, -c.max_step, c.max_step)
         elif peak > c.max_step:  # scaled, not clipped per axis: the move keeps its direction (a straight line)
             xyz = xyz * (c.max_step / peak)
-        if c.max_lead_m > 0 and self._hand is not None:
-            xyz = self._limit_lead(xyz)
+        if c.max_target_offset_m > 0 and self._hand is not None:
+            xyz = self._limit_target_offset(xyz)
         return np.array([*xyz, -1.0 if gripper_open else c.close_effort], np.float32)
 
-    def _limit_lead(self, xyz: np.ndarray) -> np.ndarray:
-        """``xyz`` (action units) changed so the mocap target ends within ``max_lead_m`` of the hand."""
+    def _limit_target_offset(self, xyz: np.ndarray) -> np.ndarray:
+        """``xyz`` (action units) changed so the mocap target ends within ``max_target_offset_m`` of the hand."""
         c = self.cfg
         hand = self._hand
         mocap = hand.copy() if self._mocap is None else self._mocap  # at reset the target sits on the hand
         new = np.clip(mocap + np.clip(xyz, -1.0, 1.0) * c.action_scale_m, self.low, self.high)
-        lead = new - hand
-        norm = float(np.linalg.norm(lead))
-        if norm > c.max_lead_m:
-            new = hand + lead * (c.max_lead_m / norm)
+        offset = new - hand
+        norm = float(np.linalg.norm(offset))
+        if norm > c.max_target_offset_m:
+            new = hand + offset * (c.max_target_offset_m / norm)
             xyz = np.clip((new - mocap) / c.action_scale_m, -1.0, 1.0)  # at most 1 unit per step back toward it
             new = np.clip(mocap + xyz * c.action_scale_m, self.low, self.high)
         self._mocap = new
