@@ -1,11 +1,11 @@
-"""The demo records the cameras its training config reads; the default recipe keeps the demo's."""
+"""The demo records the cameras its training config reads."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 
-def test_recording_cameras_follow_the_recipe_and_the_default_is_unchanged():
+def test_recording_cameras_follow_the_recipe():
     from pointact.eval.demo import (
         DEMO_CAMERAS,
         demo_env_config,
@@ -15,12 +15,16 @@ def test_recording_cameras_follow_the_recipe_and_the_default_is_unchanged():
     from pointact.geometry.robot_mask import RobotMaskConfig
 
     demo = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"))
-    assert recording_cameras(demo) == DEMO_CAMERAS == ("corner4", "topview")
-    assert demo_env_config().cameras == DEMO_CAMERAS and demo.policy.point_cloud.robot_mask is None
-    objects = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"), "metaworld_demo_objects")
-    assert recording_cameras(objects) == ("corner4", "corner")  # the VLM view first, then the cloud's
-    assert objects.policy.point_cloud.robot_mask == RobotMaskConfig.metaworld_arm()
-    # the rest of the run is the demo's: only the cloud's cameras and mask differ
-    pc = objects.policy.point_cloud
+    assert demo.name == "metaworld_demo"
+    assert recording_cameras(demo) == ("corner4", "corner")  # the VLM view first, then the cloud's
+    assert demo.policy.point_cloud.robot_mask == RobotMaskConfig.metaworld_arm()
+    topview = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"), "metaworld_demo_topview")
+    assert recording_cameras(topview) == DEMO_CAMERAS == ("corner4", "topview")
+    assert demo_env_config().cameras == DEMO_CAMERAS and topview.policy.point_cloud.robot_mask is None
+    # the rest of the run is the same: only the cloud's cameras and mask differ
+    pc = topview.policy.point_cloud
     assert pc.voxel_size_m == demo.policy.point_cloud.voxel_size_m and pc.max_points == demo.policy.point_cloud.max_points
-    assert (objects.steps, objects.optim, objects.data) == (demo.steps, demo.optim, demo.data)
+    assert (topview.steps, topview.optim, topview.data) == (demo.steps, demo.optim, demo.data)
+    # the keyframe demo keeps the cloud it was measured with
+    keyframe = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"), "metaworld_demo_keyframe")
+    assert recording_cameras(keyframe) == DEMO_CAMERAS

@@ -43,7 +43,7 @@ def test_cli_trains_the_demo_experiment_and_resumes_exactly(tmp_path, capsys, ca
     from pointact.policy import load_policy
     from tests.train._store import write_tiny_store
 
-    store = write_tiny_store(tmp_path / "mw.zarr", cams=("corner4", "corner2"), gripper_action=True)
+    store = write_tiny_store(tmp_path / "mw.zarr", cams=("corner4", "corner"), gripper_action=True)
     common = [
         f"--data.root={store}", "--schedule.decay=constant", "--schedule.warmup_steps=0", "--global_batch_size=2",
         "--policy.point_cloud.max_points=64", "--logger=none", "--num_workers=0",  # the data side reads the policy's

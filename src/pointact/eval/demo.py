@@ -71,10 +71,10 @@ __all__ = [
     "stage_train",
 ]
 
-#: The demo's recording cameras: ``corner4`` (front right; the VLM view) and ``topview``. Seen
-#: through the demo's processor (``benchmarks/cloud_objects.py``) the top view shows the puck in
-#: 6 % of the frames of pick-place / push expert episodes (the arm is above it); ``corner``
-#: sees it in every frame, which the ``metaworld_demo_objects`` recipe uses.
+#: The cameras recorded for a recipe whose cloud reads every depth camera of the store
+#: (``point_cloud.cameras = None``: ``metaworld_demo_topview`` and the keyframe demo): ``corner4``
+#: (front right; the VLM view) and ``topview``. A recipe that names its cloud's cameras
+#: (``metaworld_demo``: ``corner`` + ``corner4``) records those (:func:`recording_cameras`).
 DEMO_CAMERAS: tuple[str, ...] = ("corner4", "topview")
 #: Successful expert episodes collected per task.
 DEFAULT_EPISODES = 25
@@ -246,7 +246,7 @@ def demo_env_config(cameras: Sequence[str] | None = None):
 def recording_cameras(cfg: TrainConfig) -> tuple[str, ...]:
     """The cameras a demo store must hold for the training config ``cfg``: its VLM views, then its
     point-cloud cameras; :data:`DEMO_CAMERAS` when the cloud reads every depth camera of the store
-    (``point_cloud.cameras = None``, the ``metaworld_demo`` recipe)."""
+    (``point_cloud.cameras = None``, the ``metaworld_demo_topview`` recipe)."""
     pc = getattr(cfg.policy, "point_cloud", None)
     if pc is None or pc.cameras is None:
         return DEMO_CAMERAS

@@ -18,9 +18,10 @@ the VLM view (:func:`paper_augment`), the VLM context read by the action tokens 
   checkpoint: ``so100_pointact`` (SO-100, 6-D absolute joint positions, H = 16, a LeRobot dataset
   imported with ``pointact import lerobot``, from a LIBERO checkpoint) and ``ur5_keypose_pointact``
   (UR5, next-keypose classification, H = 1, from the ``rlbench10_pointact`` checkpoint).
-- ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`); ``metaworld_demo_keyframe``:
-  the same with the point-anchored classification head and keyframe control; ``metaworld_demo_objects``:
-  the demo with a cloud that keeps the small objects (other cameras, the arm masked out).
+- ``metaworld_demo``: the small CPU demo (see :func:`metaworld_demo`), its cloud made to keep the
+  small objects (cameras ``corner`` + ``corner4``, the arm masked out); ``metaworld_demo_topview``: the
+  same with the cloud of ``corner4`` + ``topview`` and the arm kept; ``metaworld_demo_keyframe``: that
+  one with the point-anchored classification head and keyframe control.
 - ``so101_pick_place``: the SO-100 run in simulation, small enough for a CPU: the SO-101 arm
   (``pointact.envs.so101``), 6-D absolute joint targets, H = 16, from scratch or ``--init_from`` a
   Meta-World checkpoint of ``metaworld_demo_xyz_rgb`` (the demo with the same point features;
@@ -407,9 +408,12 @@ for _bench, _label in (("libero_spatial", "LIBERO-Spatial"), ("rlbench10", "RLBe
 # ---- the Meta-World CPU demo ----
 
 
-@register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")
-def metaworld_demo() -> TrainConfig:
-    """The ``pointact demo`` / ``make demo`` training run (CPU budget: ~18 minutes on 2 cores).
+@register("metaworld_demo_topview",
+          "metaworld_demo with the cloud of cameras corner4 + topview and the arm kept (the keyframe demo's cloud)")
+def metaworld_demo_topview() -> TrainConfig:
+    """The small CPU demo run with the cloud of ``corner4`` + ``topview``, arm included (the
+    :func:`metaworld_demo_keyframe` and :func:`metaworld_demo_xyz_rgb` runs build on it; the default
+    demo, :func:`metaworld_demo`, reads other cameras and masks the arm).
 
     What keeps the problem small enough for minutes of CPU training (measured on the demo suite):
     clouds of at most 256 points (1 cm voxels in the :data:`~pointact.envs.metaworld.WORKSPACE_MIN_M`
@@ -454,7 +458,7 @@ def metaworld_demo() -> TrainConfig:
         seed=0,
     )
     return TrainConfig(
-        name="metaworld_demo",
+        name="metaworld_demo_topview",
         policy=policy,
         data=data,
         optim=OptimConfig(lr=1e-3, weight_decay=1e-4, grad_clip_norm=1.0),
@@ -475,26 +479,25 @@ def metaworld_demo() -> TrainConfig:
 # ======== end of metaworld_demo ========
 
 
-@register("metaworld_demo_objects",
-          "metaworld_demo whose cloud carries the puck: cameras corner + corner4 (not topview), the arm above "
-          "the gripper masked out")
-def metaworld_demo_objects() -> TrainConfig:
-    """The :func:`metaworld_demo` run with a cloud made for the small objects (``pointact demo
-    --experiment metaworld_demo_objects`` records the cameras it names).
+@register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")
+def metaworld_demo() -> TrainConfig:
+    """The ``pointact demo`` / ``make demo`` training run (CPU budget: ~15 minutes on 2 cores).
 
-    Measured through the processor on pick-place / push expert frames (``benchmarks/cloud_objects.py``,
-    docs/results.md): the demo's ``topview`` shows the puck in 6 % of the frames (the arm is
-    above it) and the arm's wrist and forearm links are two thirds of the cloud. Here the cloud
-    reads ``corner`` and ``corner4`` (the same rendering cost) and drops the points of
-    :meth:`~pointact.geometry.robot_mask.RobotMaskConfig.metaworld_arm`: ~23 instead of ~11 puck
-    points per frame, none of the frames under 5, in ~135 instead of ~245 points.
+    :func:`metaworld_demo_topview` with a cloud made for the small objects: it reads ``corner`` and
+    ``corner4`` (the VLM view stays ``corner4``) and drops the points of
+    :meth:`~pointact.geometry.robot_mask.RobotMaskConfig.metaworld_arm` (a box 5-30 cm above the tool
+    centre, from the state). Measured through the processor on pick-place / push expert frames
+    (``benchmarks/cloud_objects.py``, docs/results.md): ``topview`` shows the puck in 6 % of the
+    frames (the arm is above it) and the arm's wrist and forearm links are two thirds of the cloud;
+    here ~23 instead of ~11 puck points per frame, none of the frames under 10, in ~135 instead of
+    ~245 points, at the same rendering cost (two 128 px cameras) and a cheaper training step.
     """
     from pointact.geometry.robot_mask import RobotMaskConfig
 
-    base = metaworld_demo()
+    base = metaworld_demo_topview()
     pc = dataclasses.replace(base.policy.point_cloud, cameras=("corner", "corner4"),
                              robot_mask=RobotMaskConfig.metaworld_arm())
-    return dataclasses.replace(base, name="metaworld_demo_objects",
+    return dataclasses.replace(base, name="metaworld_demo",
                                policy=dataclasses.replace(base.policy, point_cloud=pc))
 
 
@@ -504,11 +507,11 @@ KEYFRAME_DEMO_TASKS: tuple[str, ...] = ("pick-place", "push", "drawer-open", "bu
 
 @register("metaworld_demo_keyframe",
           "Keyframe control on Meta-World: small PointACT with the point-anchored classification head "
-          "(next keyframe pose [xyz, euler, open], H=1) on the demo's clouds; CPU minutes")
+          "(next keyframe pose [xyz, euler, open], H=1) on metaworld_demo_topview's clouds; CPU minutes")
 def metaworld_demo_keyframe() -> TrainConfig:
     """The ``pointact demo --head classification`` training run.
 
-    The same small PointACT, clouds and tiny offline VLM as :func:`metaworld_demo`, with the
+    The same small PointACT, clouds and tiny offline VLM as :func:`metaworld_demo_topview`, with the
     point-anchored classification head (docs/architecture.md, "Heads": a score per cloud point, per-axis offset
     bins of 1 cm, Euler bins, gripper) predicting the next keyframe pose
     (``extra/keyframe_pose`` of the collected store, :mod:`pointact.envs.keyframes`) from every frame
@@ -517,7 +520,7 @@ def metaworld_demo_keyframe() -> TrainConfig:
     """
     from pointact.data.transforms import Segment, StateActionLayout
 
-    base = metaworld_demo()
+    base = metaworld_demo_topview()
     policy = dataclasses.replace(
         base.policy, head="classification", chunk_size=1, n_action_steps=1, action_dim=7, action_norm="identity",
     )
@@ -572,7 +575,7 @@ def metaworld_demo_xyz_rgb() -> TrainConfig:
     mean success with these features against 65 % with the hand offset (see :func:`metaworld_demo`)."""
     from pointact.policy._tiny import tiny_ptv3_config
 
-    base = metaworld_demo()
+    base = metaworld_demo_topview()
     pc = dataclasses.replace(base.policy.point_cloud, features="xyz_rgb")
     policy = dataclasses.replace(base.policy, point_cloud=pc,
                                  ptv3=tiny_ptv3_config(in_channels=pc.in_channels, patch_size=128))
