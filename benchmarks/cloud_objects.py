@@ -18,7 +18,7 @@ small stores recorded with each one's cameras). With ``--checkpoint`` also each 
 (:func:`pointact.viz.probe.point_saliency`, the definition of ``pointact probe``) on the same frames.
 
     python benchmarks/cloud_objects.py [--tasks pick-place,push] [--episodes 3] \\
-        [--variant 'corner=cameras:("corner","corner4")'] [--variant objects=recipe:metaworld_demo_objects] \\
+        [--variant 'corner=cameras:("corner","corner4")'] [--variant topview=recipe:metaworld_demo_topview] \\
         [--checkpoint [NAME=]CKPT] [--json out.json]
 """
 

@@ -90,10 +90,10 @@ def test_configs_written_before_config_io_still_load():
     old_train = _json(LEGACY / "train_config.json")
     train = from_dict(TrainConfig, old_train)  # "_type" tags on every section
     assert train.policy == policy and train.data.layout.action[0].kind == "delta"
-    # today's demo experiment with the run's output_dir resumes that checkpoint: same fingerprint
-    today = get_config("metaworld_demo", ["--output_dir=outputs/demo/train"]).to_dict()
+    # that recipe is today's metaworld_demo_topview: under the run's name and output_dir it resumes the checkpoint
+    today = get_config("metaworld_demo_topview", ["--name=metaworld_demo", "--output_dir=outputs/demo/train"]).to_dict()
     assert diff_dicts(config_fingerprint(old_train), config_fingerprint(today)) == []
-    lr_changed = get_config("metaworld_demo", ["--optim.lr=0.5"]).to_dict()
+    lr_changed = get_config("metaworld_demo_topview", ["--name=metaworld_demo", "--optim.lr=0.5"]).to_dict()
     assert diff_dicts(config_fingerprint(old_train), config_fingerprint(lr_changed)) == ["optim.lr: 0.001 != 0.5"]
 
 

@@ -111,12 +111,13 @@ def test_eval_writes_results_and_refuses_bad_usage(demo_dir, tmp_path):
 def test_serve_answers_health_metadata_and_inference_then_stops_on_sigterm(demo_dir, tmp_path):
     from pointact.client import WebsocketClientPolicy
     from pointact.envs.metaworld import MetaWorldEnv
-    from pointact.eval.demo import demo_env_config
+    from pointact.eval.demo import demo_env_config, recording_cameras
     from pointact.policy import load_policy
+    from pointact.train.experiments import get_config
 
     ckpt = demo_dir / "train/checkpoints/last"
     cfg = load_policy(ckpt).config
-    env = MetaWorldEnv(dataclasses.replace(demo_env_config(), task="reach"))
+    env = MetaWorldEnv(dataclasses.replace(demo_env_config(recording_cameras(get_config("metaworld_demo"))), task="reach"))
     try:
         obs, _ = env.reset(seed=3)  # a real observation of the demo's cameras
     finally:

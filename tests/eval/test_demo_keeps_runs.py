@@ -22,7 +22,7 @@ def _cfg(store: Path, out: Path, lr: str):
 def test_a_changed_config_keeps_the_finished_run_beside_the_new_one(tmp_path):
     from tests.train._store import write_tiny_store
 
-    store = write_tiny_store(tmp_path / "mw.zarr", cams=("corner4", "corner2"), gripper_action=True)
+    store = write_tiny_store(tmp_path / "mw.zarr", cams=("corner4", "corner"), gripper_action=True)
     run = tmp_path / "train"
     first = stage_train(_cfg(store, run, "1e-3"), force=False, progress=False)
     weights = (first / "model.safetensors").read_bytes()

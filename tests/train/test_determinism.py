@@ -40,7 +40,7 @@ def _train(store: Path, out: Path) -> tuple[list[float], str]:
 def test_two_demo_config_trainings_log_equal_losses_bit_for_bit(tmp_path):
     from tests.train._store import write_tiny_store
 
-    store = write_tiny_store(tmp_path / "mw.zarr", cams=("corner4", "corner2"), gripper_action=True)
+    store = write_tiny_store(tmp_path / "mw.zarr", cams=("corner4", "corner"), gripper_action=True)
     first, log = _train(store, tmp_path / "a")
     second, _ = _train(store, tmp_path / "b")
     assert len(first) == STEPS

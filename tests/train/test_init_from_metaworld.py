@@ -25,6 +25,7 @@ from pointact.envs.metaworld.collect import CollectConfig, iter_expert_episodes,
 
 pytestmark = pytest.mark.sim
 
+#: one camera: the cloud of `metaworld_demo_topview` reads every depth camera of the store
 ENV = MetaWorldEnvConfig(image_size=32, cameras=("corner4",), max_episode_steps=150)
 REPO = Path(__file__).resolve().parents[2]
 
@@ -62,7 +63,7 @@ def source_checkpoint(stores):
     from pointact.train.experiments import get_config
     from pointact.train.trainer import train
 
-    result = train(get_config("metaworld_demo", _overrides(stores, "mix", "src")), progress=False)
+    result = train(get_config("metaworld_demo_topview", _overrides(stores, "mix", "src")), progress=False)
     return result.last_checkpoint
 
 
@@ -74,7 +75,7 @@ def test_fine_tune_onto_another_layout_keeps_the_expert(stores, source_checkpoin
 
     args = [*_overrides(stores, "other", "ft"), "--policy.state_dim=5", "--policy.action_dim=3",
             f"--init_from={source_checkpoint}"]
-    cfg = get_config("metaworld_demo", args)
+    cfg = get_config("metaworld_demo_topview", args)
 
     # step 0, built exactly as the trainer builds it: the expert is the checkpoint's, bit for bit
     dataset, _, stats = build_training_data(cfg)
@@ -95,7 +96,7 @@ def test_fine_tune_onto_another_layout_keeps_the_expert(stores, source_checkpoin
     np.testing.assert_allclose(own["action_normalizer.shift"].numpy(), stats["action"].mean, rtol=1e-6)
 
     # the user's path: a real `pointact train ... --init_from CKPT` process
-    proc = subprocess.run([sys.executable, "-m", "pointact.cli.main", "train", "metaworld_demo", *args],
+    proc = subprocess.run([sys.executable, "-m", "pointact.cli.main", "train", "metaworld_demo_topview", *args],
                           cwd=REPO, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "PYTHONPATH": str(REPO / "src")})
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -117,7 +118,7 @@ def test_init_from_a_gr00t_checkpoint_is_refused_by_the_cli(stores, source_check
     gr00t = make_policy(Gr00tConfig.tiny(state_dim=4, action_dim=4, vlm=None, vlm_token_dim=cfg["vlm_proj_dim"]))
     ckpt = gr00t.save_pretrained(tmp_path / "gr00t")
     args = [*_overrides(stores, "mix", "bad"), f"--init_from={ckpt}"]
-    proc = subprocess.run([sys.executable, "-m", "pointact.cli.main", "train", "metaworld_demo", *args],
+    proc = subprocess.run([sys.executable, "-m", "pointact.cli.main", "train", "metaworld_demo_topview", *args],
                           cwd=REPO, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "PYTHONPATH": str(REPO / "src")})
     assert proc.returncode == 2

@@ -35,7 +35,7 @@ def _common(store: Path, out: Path, workers: int) -> list[str]:
 def store(tmp_path_factory) -> Path:
     from tests.train._store import write_tiny_store
 
-    return write_tiny_store(tmp_path_factory.mktemp("store") / "mw.zarr", cams=("corner4", "corner2"),
+    return write_tiny_store(tmp_path_factory.mktemp("store") / "mw.zarr", cams=("corner4", "corner"),
                             gripper_action=True)
 
 
