@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -47,6 +48,7 @@ __all__ = [
     "EnvSpec",
     "EvalProtocol",
     "check_action",
+    "default_headless_gl",
     "get_env_spec",
     "make_fast_renderer",
     "mujoco_extrinsics",
@@ -227,6 +229,15 @@ def check_action(action: Any, dim: int, layout: str, dtype: Any = np.float32) ->
 
 
 # ------------------------------------------------------------------------------ MuJoCo cameras
+def default_headless_gl() -> None:
+    """Default MuJoCo (and PyOpenGL) to headless EGL unless the user chose a backend.
+
+    MuJoCo picks its OpenGL backend when it is first imported, so call this before ``import mujoco``.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
 def mujoco_intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
     """OpenCV ``K_cam`` (3, 3) float32 of a MuJoCo camera rendered at ``height x width`` pixels.
 

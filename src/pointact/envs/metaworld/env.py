@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import atexit
 import logging
-import os
 import weakref
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +36,7 @@ import numpy as np
 from pointact.envs.base import (
     EvalProtocol,
     check_action,
+    default_headless_gl,
     make_fast_renderer,
     mujoco_extrinsics,
     mujoco_far_m,
@@ -50,8 +50,7 @@ from pointact.registry import require_extra
 logger = logging.getLogger(__name__)
 
 # MuJoCo picks its OpenGL backend when it is first imported: headless EGL unless the user chose.
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+default_headless_gl()
 
 #: Meta-World control rate: frame_skip 5 x 2.5 ms MuJoCo steps = 12.5 ms per action.
 METAWORLD_FPS = 80.0

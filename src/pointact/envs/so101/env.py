@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import atexit
 import logging
-import os
 import weakref
 from dataclasses import dataclass
 from typing import Any
@@ -47,6 +46,7 @@ import numpy as np
 from pointact.envs.base import (
     EvalProtocol,
     check_action,
+    default_headless_gl,
     make_fast_renderer,
     mujoco_extrinsics,
     mujoco_far_m,
@@ -58,8 +58,7 @@ from pointact.registry import require_extra
 
 logger = logging.getLogger(__name__)
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+default_headless_gl()
 
 #: LeRobot's SO-100 / SO-101 follower motors, in its order (``lerobot.robots.so_follower``; the same
 #: tuple as ``SO100_JOINTS`` of ``examples/lerobot_so100_bridge.py``, which a test checks).
