@@ -84,14 +84,13 @@ def run(args: argparse.Namespace) -> int:
     from pointact.eval.demo import DemoConfig, format_demo_report, run_demo
 
     try:
-        cfg = DemoConfig(env=getattr(args, "env", "metaworld"), suite=getattr(args, "suite", "spatial"),
-                         head=getattr(args, "head", "regression"), out=args.out, tasks=tuple(args.tasks or ()),
+        cfg = DemoConfig(env=args.env, suite=args.suite, head=args.head, out=args.out, tasks=tuple(args.tasks or ()),
                          episodes=args.episodes, eval_episodes=args.eval_episodes, eval_max_steps=args.eval_max_steps,
                          steps=args.steps, workers=args.workers, experiment=args.experiment,
                          overrides=tuple(args.overrides), videos=args.videos, force=args.force,
                          progress=not args.no_progress, oracle_seeds=args.oracle_seeds,
                          skip_oracle_check=args.skip_oracle_check,
-                         observation_stride=getattr(args, "observation_stride", None))
+                         observation_stride=args.observation_stride)
         result = run_demo(cfg)
     except ValueError as exc:  # a bad option / --set / experiment: the message says how to fix it
         return report_error("demo", exc, args, code=2, hint=True)
