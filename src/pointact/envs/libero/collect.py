@@ -52,7 +52,9 @@ class LiberoEpisode:
     """One expert rollout; ``frames`` (the rendered raw observations) only when it succeeded.
 
     ``observed``: bool (T,) the states rendered (``None``: all of them, no observation stride);
-    ``frames`` is ``None`` at the others.
+    ``frames`` is ``None`` at the others. ``keyframes``: the keyframe indices
+    (:func:`pointact.envs.libero.keyframes.libero_keyframes`) the stride rendered, which the writer
+    reuses; ``None`` without a stride (the writer computes them).
     """
 
     suite: str
@@ -65,6 +67,7 @@ class LiberoEpisode:
     proprio: np.ndarray
     frames: list[dict[str, Any] | None] = field(default_factory=list)
     observed: np.ndarray | None = None
+    keyframes: list[int] | None = None
     layout_distance_m: float = float("inf")
     failure: str = ""
 
@@ -159,7 +162,7 @@ def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None
         return LiberoEpisode(**base, success=False, actions=np.zeros((0, 7), np.float32),
                              proprio=np.zeros((0, 8), np.float32), failure="standard layout")
     rollout = run_expert(env, goals, expert)
-    observed = None
+    observed, keyframes = None, None
     if observation_stride > 1:
         from pointact.data.store import observation_steps
         from pointact.envs.libero.keyframes import libero_keyframes
@@ -170,7 +173,7 @@ def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None
     if rollout.success and render:
         frames = [env.set_state(s) if observed is None or observed[t] else None for t, s in enumerate(rollout.states)]
     return LiberoEpisode(**base, success=rollout.success, actions=rollout.actions, proprio=rollout.proprio,
-                         frames=frames, observed=observed, failure=rollout.failure)
+                         frames=frames, observed=observed, keyframes=keyframes, failure=rollout.failure)
 
 
 # --------------------------------------------------------------------------- the pool's worker
@@ -293,7 +296,7 @@ def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = T
     with EpisodeWriter(out, metadata) as writer:
         for ep in iter_libero_episodes(cfg, task_ids, remaining, done, progress, attempts, incomplete):
             write_libero_episode(writer, ep.frames, ep.proprio, ep.actions, ep.instruction, task=ep.task,
-                                 seed=ep.seed, observed=ep.observed,
+                                 seed=ep.seed, observed=ep.observed, keyframes=ep.keyframes,
                                  info={"source": ep.source, "suite": ep.suite, "task_id": ep.task_id,
                                        "layout_distance_m": ep.layout_distance_m,
                                        "observation_stride": cfg.observation_stride})

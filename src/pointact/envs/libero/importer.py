@@ -311,7 +311,8 @@ def _replay_into(writer: Any, env: LiberoEnv, demo: _Demo, source: str) -> None:
 
 def write_libero_episode(writer: Any, frames: Iterable[dict[str, Any] | None], proprio: np.ndarray,
                          actions: np.ndarray, instruction: str, task: str, info: dict[str, Any],
-                         seed: int | None = None, observed: np.ndarray | None = None) -> int:
+                         seed: int | None = None, observed: np.ndarray | None = None,
+                         keyframes: Sequence[int] | None = None) -> int:
     """Write one successful LIBERO episode into an open ``EpisodeWriter``; returns its index.
 
     ``frames``: the ``T`` raw :class:`LiberoEnv` observations (an iterable, so a replay renders one
@@ -325,6 +326,9 @@ def write_libero_episode(writer: Any, frames: Iterable[dict[str, Any] | None], p
     the others, which are stored as :func:`pointact.data.store.placeholder_observation` with
     ``extra/observed`` False. ``None`` (the default): every frame is rendered and no
     ``extra/observed`` is written (the store every reader reads as fully observed).
+
+    ``keyframes``: the episode's keyframe indices when the caller already computed them
+    (``libero_keyframes(proprio, actions)``, which chose ``observed``); ``None``: computed here.
     """
     from pointact.data.store import OBSERVED_FLAG_KEY, placeholder_observation
 
@@ -337,7 +341,9 @@ def write_libero_episode(writer: Any, frames: Iterable[dict[str, Any] | None], p
             raise ValueError(f"observed must be bool ({len(actions)},), one flag per frame, got {observed.shape}")
         if not observed[0]:
             raise ValueError("observed[0] is False: frame 0 must be rendered (observation_steps renders it)")
-    flags = keyframe_flags(len(actions), libero_keyframes(proprio, actions))
+    if keyframes is None:
+        keyframes = libero_keyframes(proprio, actions)
+    flags = keyframe_flags(len(actions), keyframes)
     poses = libero_keyframe_poses(proprio, actions)
     writer.begin_episode(instruction, task=task, seed=seed, info=info)
     try:
