@@ -282,3 +282,15 @@ def test_extras_round_trip_and_keyframe_key(tmp_path):
     np.testing.assert_array_equal(ds.frames, [0, 2, 4, 6])
     np.testing.assert_array_equal(ds.target_frames, [2, 3, 6, 8])
     np.testing.assert_array_equal(ds[2]["action"], np.full((1, 7), 12))
+
+
+def test_stored_infos_and_sources_are_what_a_resumed_run_skips(tmp_path):
+    from pointact.data.store import stored_infos, stored_sources
+
+    path = tmp_path / "infos.zarr"
+    assert stored_infos(path) == [] and stored_sources(path) == set()  # no store yet
+    with EpisodeWriter(path, StoreMetadata(fps=5)) as w:
+        w.add_episode([make_frame(0, 0, ("front",))], make_actions(1, 0), "x", info={"source": "a/0", "k": 1})
+        w.add_episode([make_frame(0, 1, ("front",))], make_actions(1, 1), "x")
+    assert stored_infos(path) == [{"source": "a/0", "k": 1}, {}]
+    assert stored_sources(path) == {"a/0", ""}

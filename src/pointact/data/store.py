@@ -60,7 +60,7 @@ _LOCK_NAME = ".writer.lock"
 _EP_KEYS = ("start", "length", "success", "seed", "instruction", "task", "info")
 
 __all__ = ["OBSERVED_FLAG_KEY", "SCHEMA_VERSION", "EpisodeStore", "EpisodeWriter", "StoreError", "StoreMetadata",
-           "observation_steps", "placeholder_observation"]
+           "observation_steps", "placeholder_observation", "stored_infos", "stored_sources"]
 
 #: Per-frame bool extra ``extra/observed`` ((1,)): True where the frame's cameras were rendered.
 OBSERVED_FLAG_KEY = "observed"
@@ -851,3 +851,17 @@ class EpisodeStore:
                 out[f"{key}_max"] = x.max(0).tolist()
         return out
 
+
+
+def stored_infos(path: str | Path) -> list[dict[str, Any]]:
+    """The info dict of every episode in the store at ``path``, ``[]`` where there is no store yet
+    (what a resumable collection or import reads to skip the episodes an earlier run wrote)."""
+    path = Path(path)
+    if not (path / "zarr.json").exists():
+        return []
+    return [json.loads(i or "{}") for i in EpisodeStore(path).infos]
+
+
+def stored_sources(path: str | Path) -> set[str]:
+    """The ``source`` of every episode in the store at ``path`` (empty where there is no store yet)."""
+    return {info.get("source", "") for info in stored_infos(path)}

@@ -21,7 +21,6 @@ so a second run on the same store skips what is there and goes on from the next 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Iterator, Sequence
@@ -206,26 +205,21 @@ class LiberoExpertWorker:
         self.envs = {}
 
 
-def _check_stride_matches(out: Path, stride: int) -> None:
-    """Refuse to append to a store whose episodes were recorded with another observation stride
-    (an episode's info holds its ``observation_stride``; a store from before it has stride 1)."""
-    from pointact.data.store import EpisodeStore
+def _done_sources(out: Path, stride: int) -> set[str]:
+    """The ``source`` of every episode already in the store ``out`` (empty without a store).
 
-    if not (out / "zarr.json").exists():
-        return
-    strides = {int(json.loads(i or "{}").get("observation_stride", 1)) for i in EpisodeStore(out).infos}
+    Refuses to append to a store whose episodes were recorded with another observation stride
+    (an episode's info holds its ``observation_stride``; a store from before it has stride 1).
+    """
+    from pointact.data.store import stored_infos
+
+    infos = stored_infos(out)
+    strides = {int(info.get("observation_stride", 1)) for info in infos}
     if strides and strides != {stride}:
         raise ValueError(f"the store {out} holds episodes recorded with observation stride {sorted(strides)} and "
                          f"this collection has observation_stride={stride}; collect into a new --out or pass "
                          f"the stride it was recorded with")
-
-
-def _done_sources(out: Path) -> set[str]:
-    from pointact.data.store import EpisodeStore
-
-    if not (out / "zarr.json").exists():
-        return set()
-    return {json.loads(i or "{}").get("source", "") for i in EpisodeStore(out).infos}
+    return {info.get("source", "") for info in infos}
 
 
 def iter_libero_episodes(cfg: LiberoCollectConfig, task_ids: Sequence[int], remaining: dict[int, int],
@@ -283,8 +277,7 @@ def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = T
         raise ValueError(f"task ids {bad} are not in {cfg.suite} (0..{len(tasks) - 1})")
     for t in task_ids:
         pick_place_goals(tasks[t].bddl_path)  # refuses a task the expert cannot do, before any worker starts
-    _check_stride_matches(out, cfg.observation_stride)
-    done = _done_sources(out)
+    done = _done_sources(out, cfg.observation_stride)
     have = {t: sum(1 for s in cfg.task_seeds(t) if episode_source(cfg.suite, t, s) in done) for t in task_ids}
     remaining = {t: max(0, cfg.episodes_per_task - have[t]) for t in task_ids}
     t0 = time.perf_counter()
