@@ -237,11 +237,9 @@ def _checked_paths(hdf5_paths: Sequence[str | Path], max_demos_per_file: int | N
 
 def _already_done(dst: Path) -> tuple[set[str], list[str]]:
     """``(sources to skip, sources filtered by earlier runs)``: what an earlier import of ``dst`` did."""
-    from pointact.data.store import EpisodeStore
+    from pointact.data.store import stored_sources
 
-    done: set[str] = set()
-    if (dst / "zarr.json").exists():
-        done = {json.loads(i or "{}").get("source", "") for i in EpisodeStore(dst).infos}
+    done = stored_sources(dst)
     filtered_path = dst / FILTERED_FILE
     filtered: list[str] = json.loads(filtered_path.read_text()) if filtered_path.is_file() else []
     done.update(filtered)

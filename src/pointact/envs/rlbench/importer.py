@@ -17,7 +17,6 @@ Already imported demonstrations (same ``task/variation/episode``) are skipped: r
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -89,14 +88,14 @@ def import_rlbench(
 ) -> dict[str, int]:
     """Import raw RLBench demos under ``root`` (``<root>/<task>/variation*/episodes/episode*``) into
     the episode store ``dst``. Returns ``{"imported", "skipped", "frames"}``."""
-    from pointact.data.store import EpisodeWriter
+    from pointact.data.store import EpisodeWriter, stored_sources
 
     if episodes_per_task is not None and episodes_per_task <= 0:
         raise ValueError(f"episodes_per_task must be > 0 (or None for all), got {episodes_per_task}")
     if not tasks:
         raise ValueError("tasks is empty; name at least one RLBench task, e.g. close_box")
     dst = Path(dst)
-    done = _imported_sources(dst)
+    done = stored_sources(dst)
     paths = {t: find_episodes(root, t)[: episodes_per_task] for t in tasks}
     total = sum(len(p) for p in paths.values())
     counts = {"imported": 0, "skipped": 0, "frames": 0}
@@ -126,15 +125,6 @@ def import_rlbench(
             writer.close()
     logger.info("rlbench import into %s: %s", dst, counts)
     return counts
-
-
-def _imported_sources(dst: Path) -> set[str]:
-    """The ``source`` of every episode an earlier import wrote into ``dst`` (empty without a store)."""
-    from pointact.data.store import EpisodeStore
-
-    if not (dst / "zarr.json").exists():
-        return set()
-    return {json.loads(i or "{}").get("source", "") for i in EpisodeStore(dst).infos}
 
 
 def _episode_keyframes(demo: Any, stop_atol: float) -> tuple[list[int], np.ndarray]:

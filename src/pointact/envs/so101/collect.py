@@ -15,7 +15,6 @@ Seeds: ``seed + k``, ``k = 0, 1, ...``, all below :data:`pointact.envs.so101.EVA
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Iterator
@@ -149,14 +148,6 @@ class SO101ExpertWorker:
             self.env = None
 
 
-def _done_sources(out: Path) -> set[str]:
-    from pointact.data.store import EpisodeStore
-
-    if not (out / "zarr.json").exists():
-        return set()
-    return {json.loads(i or "{}").get("source", "") for i in EpisodeStore(out).infos}
-
-
 def so101_store_metadata(env_cfg: SO101EnvConfig, extra: dict[str, Any] | None = None):
     """The :class:`pointact.data.store.StoreMetadata` of an SO-101 store (LeRobot's joint names as spaces)."""
     from pointact.data.store import StoreMetadata
@@ -179,11 +170,11 @@ def collect_so101(cfg: SO101CollectConfig, out: str | Path, progress: bool = Tru
     """
     from tqdm.auto import tqdm
 
-    from pointact.data.store import EpisodeWriter
+    from pointact.data.store import EpisodeWriter, stored_sources
 
     out = Path(out)
     task = cfg.env.task
-    done = _done_sources(out)
+    done = stored_sources(out)
     have = sum(1 for s in cfg.seeds() if episode_source(task, s) in done)
     remaining = max(0, cfg.episodes - have)
     env_cfg = to_dict(cfg.env)
