@@ -64,14 +64,13 @@ EVAL_SEED_BASE = 1_000_000
 METAWORLD_PROTOCOL = EvalProtocol(episodes_per_task=20, max_steps=250, parallel_envs=20, first_seed=EVAL_SEED_BASE)
 
 #: Meta-World workspace box (world frame, metres) for point-cloud cropping: the table top in
-#: front of the robot, from 1 cm above the table surface (z = 0) to 35 cm, and up to y = 0.95,
-#: just in front of the table's back wall (y ~ 0.98-1.0). That drops the table, its rim and back
-#: wall, the floor, the background and the arm's upper links, and keeps the objects and goals of
-#: the demo tasks (pick-place goals reach z = 0.30, plus the 3.5 cm goal marker). Measured on
-#: pick-place with the demo cameras (1 cm voxels): ~1400 points with y <= 1.0, z <= 0.45, of
-#: which ~1200 wall and upper arm; in this box ~220, 16 of them on the puck. Tall fixtures of
-#: other tasks (window frames, the basketball hoop's top) are cut at 35 cm: raise
-#: ``workspace_max`` for those.
+#: front of the robot, x within +-0.55, y from 0.30 up to 0.95 (just in front of the table's back
+#: wall, y ~ 0.98-1.0), z from 1 cm above the table surface (z = 0) to 35 cm. That drops the
+#: table, its rim and back wall, the floor, the background and the arm's upper links, and keeps
+#: the objects and goals of the demo tasks (pick-place goals reach z = 0.30, plus the 3.5 cm goal
+#: marker); ``benchmarks/cloud_objects.py`` measures how many points a cloud keeps on each object.
+#: Tall fixtures of other tasks (window frames, the basketball hoop's top) are cut at 35 cm:
+#: raise ``workspace_max`` for those.
 WORKSPACE_MIN_M = (-0.55, 0.3, 0.01)
 WORKSPACE_MAX_M = (0.55, 0.95, 0.35)
 
