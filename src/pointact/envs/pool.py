@@ -20,7 +20,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures import as_completed as futures_as_completed
 from typing import Any, Protocol
 
-__all__ = ["SEED_STRIDE_PER_TASK", "Worker", "WorkerPool", "first_successes"]
+__all__ = ["SEED_STRIDE_PER_TASK", "Worker", "WorkerPool", "check_collection_counts", "first_successes"]
 
 logger = logging.getLogger(__name__)
 
@@ -113,6 +113,17 @@ class WorkerPool:
         futures = {self._executor.submit(_run_job, job): job for job in jobs}
         for fut in futures_as_completed(futures):
             yield futures[fut], fut.result()
+
+
+def check_collection_counts(episodes_field: str, episodes: int, workers: int, max_attempts_factor: float) -> None:
+    """The checks every expert collection config makes in ``__post_init__``: at least one episode
+    (its field named ``episodes_field``), one worker, and at least one seed tried per kept episode."""
+    if episodes < 1:
+        raise ValueError(f"{episodes_field} must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if max_attempts_factor < 1.0:
+        raise ValueError(f"max_attempts_factor must be >= 1, got {max_attempts_factor}")
 
 
 def first_successes(task: Any, seeds: Iterator[int], n: int, pool: WorkerPool, bar: Any,

@@ -38,7 +38,7 @@ from pointact.envs.libero.expert import (
     pick_place_goals,
     run_expert,
 )
-from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, first_successes
+from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, check_collection_counts, first_successes
 
 logger = logging.getLogger(__name__)
 
@@ -116,16 +116,11 @@ class LiberoCollectConfig:
     def __post_init__(self) -> None:
         self.suite = canonical_suite(self.suite)
         self.cameras = tuple(self.cameras)
-        if self.episodes_per_task < 1:
-            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        check_collection_counts("episodes_per_task", self.episodes_per_task, self.workers, self.max_attempts_factor)
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.observation_stride < 1:
             raise ValueError(f"observation_stride must be >= 1 (1 = render every state), got {self.observation_stride}")
-        if self.max_attempts_factor < 1.0:
-            raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
         if self.max_attempts(self.episodes_per_task) > SEED_STRIDE_PER_TASK:
             raise ValueError(f"episodes_per_task {self.episodes_per_task} is too large (max ~3000)")
         LiberoEnvConfig(suite=self.suite, cameras=self.cameras, image_size=self.image_size)  # validates them

@@ -34,7 +34,7 @@ from pointact.envs.metaworld.env import (
     canonical_task_name,
 )
 from pointact.envs.metaworld.keyframes import metaworld_keyframe_poses, metaworld_keyframes
-from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, first_successes
+from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, check_collection_counts, first_successes
 
 logger = logging.getLogger(__name__)
 
@@ -117,14 +117,9 @@ class CollectConfig:
             raise ValueError("tasks must name at least one Meta-World task, e.g. ('pick-place',)")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks contains duplicates: {self.tasks}")
-        if self.episodes_per_task < 1:
-            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        check_collection_counts("episodes_per_task", self.episodes_per_task, self.workers, self.max_attempts_factor)
         if self.post_success_steps < 0:
             raise ValueError(f"post_success_steps must be >= 0, got {self.post_success_steps}")
-        if self.max_attempts_factor < 1.0:
-            raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
         last = self.seed + len(self.tasks) * SEED_STRIDE_PER_TASK
         if self.seed < 0 or last >= EVAL_SEED_BASE:
             raise ValueError(

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from pointact.config_io import to_dict
-from pointact.envs.pool import WorkerPool, first_successes
+from pointact.envs.pool import WorkerPool, check_collection_counts, first_successes
 from pointact.envs.so101.env import (
     EVAL_SEED_BASE,
     EXPERT_ACTION_SCALE,
@@ -86,12 +86,7 @@ class SO101CollectConfig:
     max_attempts_factor: float = 2.0
 
     def __post_init__(self) -> None:
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
-        if self.max_attempts_factor < 1.0:
-            raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
+        check_collection_counts("episodes", self.episodes, self.workers, self.max_attempts_factor)
         if self.seed < 0 or self.seed + self.max_attempts() >= EVAL_SEED_BASE:
             raise ValueError(f"training seeds [{self.seed}, {self.seed + self.max_attempts()}) must lie in "
                              f"[0, {EVAL_SEED_BASE}) so they never overlap evaluation seeds; choose a smaller seed")
