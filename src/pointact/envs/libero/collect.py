@@ -21,7 +21,6 @@ so a second run on the same store skips what is there and goes on from the next 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Iterator, Sequence
@@ -39,7 +38,7 @@ from pointact.envs.libero.expert import (
     pick_place_goals,
     run_expert,
 )
-from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, first_successes
+from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, check_collection_counts, first_successes
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +51,9 @@ class LiberoEpisode:
     """One expert rollout; ``frames`` (the rendered raw observations) only when it succeeded.
 
     ``observed``: bool (T,) the states rendered (``None``: all of them, no observation stride);
-    ``frames`` is ``None`` at the others.
+    ``frames`` is ``None`` at the others. ``keyframes``: the keyframe indices
+    (:func:`pointact.envs.libero.keyframes.libero_keyframes`) the stride rendered, which the writer
+    reuses; ``None`` without a stride (the writer computes them).
     """
 
     suite: str
@@ -65,6 +66,7 @@ class LiberoEpisode:
     proprio: np.ndarray
     frames: list[dict[str, Any] | None] = field(default_factory=list)
     observed: np.ndarray | None = None
+    keyframes: list[int] | None = None
     layout_distance_m: float = float("inf")
     failure: str = ""
 
@@ -114,16 +116,11 @@ class LiberoCollectConfig:
     def __post_init__(self) -> None:
         self.suite = canonical_suite(self.suite)
         self.cameras = tuple(self.cameras)
-        if self.episodes_per_task < 1:
-            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        check_collection_counts("episodes_per_task", self.episodes_per_task, self.workers, self.max_attempts_factor)
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.observation_stride < 1:
             raise ValueError(f"observation_stride must be >= 1 (1 = render every state), got {self.observation_stride}")
-        if self.max_attempts_factor < 1.0:
-            raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
         if self.max_attempts(self.episodes_per_task) > SEED_STRIDE_PER_TASK:
             raise ValueError(f"episodes_per_task {self.episodes_per_task} is too large (max ~3000)")
         LiberoEnvConfig(suite=self.suite, cameras=self.cameras, image_size=self.image_size)  # validates them
@@ -159,7 +156,7 @@ def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None
         return LiberoEpisode(**base, success=False, actions=np.zeros((0, 7), np.float32),
                              proprio=np.zeros((0, 8), np.float32), failure="standard layout")
     rollout = run_expert(env, goals, expert)
-    observed = None
+    observed, keyframes = None, None
     if observation_stride > 1:
         from pointact.data.store import observation_steps
         from pointact.envs.libero.keyframes import libero_keyframes
@@ -170,7 +167,7 @@ def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None
     if rollout.success and render:
         frames = [env.set_state(s) if observed is None or observed[t] else None for t, s in enumerate(rollout.states)]
     return LiberoEpisode(**base, success=rollout.success, actions=rollout.actions, proprio=rollout.proprio,
-                         frames=frames, observed=observed, failure=rollout.failure)
+                         frames=frames, observed=observed, keyframes=keyframes, failure=rollout.failure)
 
 
 # --------------------------------------------------------------------------- the pool's worker
@@ -203,26 +200,21 @@ class LiberoExpertWorker:
         self.envs = {}
 
 
-def _check_stride_matches(out: Path, stride: int) -> None:
-    """Refuse to append to a store whose episodes were recorded with another observation stride
-    (an episode's info holds its ``observation_stride``; a store from before it has stride 1)."""
-    from pointact.data.store import EpisodeStore
+def _done_sources(out: Path, stride: int) -> set[str]:
+    """The ``source`` of every episode already in the store ``out`` (empty without a store).
 
-    if not (out / "zarr.json").exists():
-        return
-    strides = {int(json.loads(i or "{}").get("observation_stride", 1)) for i in EpisodeStore(out).infos}
+    Refuses to append to a store whose episodes were recorded with another observation stride
+    (an episode's info holds its ``observation_stride``; a store from before it has stride 1).
+    """
+    from pointact.data.store import stored_infos
+
+    infos = stored_infos(out)
+    strides = {int(info.get("observation_stride", 1)) for info in infos}
     if strides and strides != {stride}:
         raise ValueError(f"the store {out} holds episodes recorded with observation stride {sorted(strides)} and "
                          f"this collection has observation_stride={stride}; collect into a new --out or pass "
                          f"the stride it was recorded with")
-
-
-def _done_sources(out: Path) -> set[str]:
-    from pointact.data.store import EpisodeStore
-
-    if not (out / "zarr.json").exists():
-        return set()
-    return {json.loads(i or "{}").get("source", "") for i in EpisodeStore(out).infos}
+    return {info.get("source", "") for info in infos}
 
 
 def iter_libero_episodes(cfg: LiberoCollectConfig, task_ids: Sequence[int], remaining: dict[int, int],
@@ -280,8 +272,7 @@ def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = T
         raise ValueError(f"task ids {bad} are not in {cfg.suite} (0..{len(tasks) - 1})")
     for t in task_ids:
         pick_place_goals(tasks[t].bddl_path)  # refuses a task the expert cannot do, before any worker starts
-    _check_stride_matches(out, cfg.observation_stride)
-    done = _done_sources(out)
+    done = _done_sources(out, cfg.observation_stride)
     have = {t: sum(1 for s in cfg.task_seeds(t) if episode_source(cfg.suite, t, s) in done) for t in task_ids}
     remaining = {t: max(0, cfg.episodes_per_task - have[t]) for t in task_ids}
     t0 = time.perf_counter()
@@ -293,7 +284,7 @@ def collect_libero(cfg: LiberoCollectConfig, out: str | Path, progress: bool = T
     with EpisodeWriter(out, metadata) as writer:
         for ep in iter_libero_episodes(cfg, task_ids, remaining, done, progress, attempts, incomplete):
             write_libero_episode(writer, ep.frames, ep.proprio, ep.actions, ep.instruction, task=ep.task,
-                                 seed=ep.seed, observed=ep.observed,
+                                 seed=ep.seed, observed=ep.observed, keyframes=ep.keyframes,
                                  info={"source": ep.source, "suite": ep.suite, "task_id": ep.task_id,
                                        "layout_distance_m": ep.layout_distance_m,
                                        "observation_stride": cfg.observation_stride})

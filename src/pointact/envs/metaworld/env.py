@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import atexit
 import logging
-import os
 import weakref
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +36,7 @@ import numpy as np
 from pointact.envs.base import (
     EvalProtocol,
     check_action,
+    default_headless_gl,
     make_fast_renderer,
     mujoco_extrinsics,
     mujoco_far_m,
@@ -50,8 +50,7 @@ from pointact.registry import require_extra
 logger = logging.getLogger(__name__)
 
 # MuJoCo picks its OpenGL backend when it is first imported: headless EGL unless the user chose.
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+default_headless_gl()
 
 #: Meta-World control rate: frame_skip 5 x 2.5 ms MuJoCo steps = 12.5 ms per action.
 METAWORLD_FPS = 80.0
@@ -65,14 +64,13 @@ EVAL_SEED_BASE = 1_000_000
 METAWORLD_PROTOCOL = EvalProtocol(episodes_per_task=20, max_steps=250, parallel_envs=20, first_seed=EVAL_SEED_BASE)
 
 #: Meta-World workspace box (world frame, metres) for point-cloud cropping: the table top in
-#: front of the robot, from 1 cm above the table surface (z = 0) to 35 cm, and up to y = 0.95,
-#: just in front of the table's back wall (y ~ 0.98-1.0). That drops the table, its rim and back
-#: wall, the floor, the background and the arm's upper links, and keeps the objects and goals of
-#: the demo tasks (pick-place goals reach z = 0.30, plus the 3.5 cm goal marker). Measured on
-#: pick-place with the demo cameras (1 cm voxels): ~1400 points with y <= 1.0, z <= 0.45, of
-#: which ~1200 wall and upper arm; in this box ~220, 16 of them on the puck. Tall fixtures of
-#: other tasks (window frames, the basketball hoop's top) are cut at 35 cm: raise
-#: ``workspace_max`` for those.
+#: front of the robot, x within +-0.55, y from 0.30 up to 0.95 (just in front of the table's back
+#: wall, y ~ 0.98-1.0), z from 1 cm above the table surface (z = 0) to 35 cm. That drops the
+#: table, its rim and back wall, the floor, the background and the arm's upper links, and keeps
+#: the objects and goals of the demo tasks (pick-place goals reach z = 0.30, plus the 3.5 cm goal
+#: marker); ``benchmarks/cloud_objects.py`` measures how many points a cloud keeps on each object.
+#: Tall fixtures of other tasks (window frames, the basketball hoop's top) are cut at 35 cm:
+#: raise ``workspace_max`` for those.
 WORKSPACE_MIN_M = (-0.55, 0.3, 0.01)
 WORKSPACE_MAX_M = (0.55, 0.95, 0.35)
 

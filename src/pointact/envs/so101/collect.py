@@ -15,7 +15,6 @@ Seeds: ``seed + k``, ``k = 0, 1, ...``, all below :data:`pointact.envs.so101.EVA
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Iterator
@@ -26,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from pointact.config_io import to_dict
-from pointact.envs.pool import WorkerPool, first_successes
+from pointact.envs.pool import WorkerPool, check_collection_counts, first_successes
 from pointact.envs.so101.env import (
     EVAL_SEED_BASE,
     EXPERT_ACTION_SCALE,
@@ -87,12 +86,7 @@ class SO101CollectConfig:
     max_attempts_factor: float = 2.0
 
     def __post_init__(self) -> None:
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
-        if self.max_attempts_factor < 1.0:
-            raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor}")
+        check_collection_counts("episodes", self.episodes, self.workers, self.max_attempts_factor)
         if self.seed < 0 or self.seed + self.max_attempts() >= EVAL_SEED_BASE:
             raise ValueError(f"training seeds [{self.seed}, {self.seed + self.max_attempts()}) must lie in "
                              f"[0, {EVAL_SEED_BASE}) so they never overlap evaluation seeds; choose a smaller seed")
@@ -149,14 +143,6 @@ class SO101ExpertWorker:
             self.env = None
 
 
-def _done_sources(out: Path) -> set[str]:
-    from pointact.data.store import EpisodeStore
-
-    if not (out / "zarr.json").exists():
-        return set()
-    return {json.loads(i or "{}").get("source", "") for i in EpisodeStore(out).infos}
-
-
 def so101_store_metadata(env_cfg: SO101EnvConfig, extra: dict[str, Any] | None = None):
     """The :class:`pointact.data.store.StoreMetadata` of an SO-101 store (LeRobot's joint names as spaces)."""
     from pointact.data.store import StoreMetadata
@@ -179,11 +165,11 @@ def collect_so101(cfg: SO101CollectConfig, out: str | Path, progress: bool = Tru
     """
     from tqdm.auto import tqdm
 
-    from pointact.data.store import EpisodeWriter
+    from pointact.data.store import EpisodeWriter, stored_sources
 
     out = Path(out)
     task = cfg.env.task
-    done = _done_sources(out)
+    done = stored_sources(out)
     have = sum(1 for s in cfg.seeds() if episode_source(task, s) in done)
     remaining = max(0, cfg.episodes - have)
     env_cfg = to_dict(cfg.env)
