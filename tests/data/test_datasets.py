@@ -214,7 +214,7 @@ def test_make_dataset_collate_and_dataloader(tiny_store):
     np.testing.assert_array_equal(a["feat"], feat)
 
 
-def test_task_repeat_oversamples_whole_episodes_for_training_only(tiny_store):
+def test_task_repeat_oversamples_whole_episodes_for_training_only(tiny_store, caplog):
     # episodes 0, 1, 2 of tasks t0, t1, t2 have 5, 3, 7 frames
     cfg = _cfg(tiny_store, task_repeat={"t1": 3})
     ds = make_dataset(cfg, train=True)
@@ -226,8 +226,10 @@ def test_task_repeat_oversamples_whole_episodes_for_training_only(tiny_store):
     assert len(make_dataset(cfg, train=False)) == 15  # evaluation reads each frame once
     sub = make_dataset(_cfg(tiny_store, task_repeat={"t2": 2}, episodes=(1, 2)), train=True)
     assert sub.episodes.tolist() == [1, 2, 2]
-    with pytest.raises(ValueError, match=r"does not hold; its tasks are \['t0', 't1', 't2'\]"):
-        make_dataset(_cfg(tiny_store, task_repeat={"pick-place": 2}))
+    with caplog.at_level("WARNING", logger="pointact.data.datasets"):  # a task the store lacks: named, not repeated
+        absent = make_dataset(_cfg(tiny_store, task_repeat={"pick-place": 2, "t1": 2}), train=True)
+    assert absent.episodes.tolist() == [0, 1, 1, 2]
+    assert "['pick-place'] that the store" in caplog.text and "(its tasks: ['t0', 't1', 't2'])" in caplog.text
     with pytest.raises(ValueError, match="out of range: the store"):
         make_dataset(_cfg(tiny_store, task_repeat={"t2": 2}, episodes=(1, 5)))
     assert make_dataset(_cfg(tiny_store, task_repeat={"t2": 2}, episodes=()), train=True).episodes.tolist() == []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 
@@ -21,10 +22,12 @@ def test_recording_cameras_follow_the_recipe():
     topview = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"), "metaworld_demo_topview")
     assert recording_cameras(topview) == DEMO_CAMERAS == ("corner4", "topview")
     assert demo_env_config().cameras == DEMO_CAMERAS and topview.policy.point_cloud.robot_mask is None
-    # the rest of the run is the same: only the cloud's cameras and mask differ
+    # the rest of the run is the same but for the puck tasks' budget: the cloud's cameras and mask differ
     pc = topview.policy.point_cloud
     assert pc.voxel_size_m == demo.policy.point_cloud.voxel_size_m and pc.max_points == demo.policy.point_cloud.max_points
-    assert (topview.steps, topview.optim, topview.data) == (demo.steps, demo.optim, demo.data)
+    assert (topview.steps, demo.steps) == (3600, 5400) and topview.optim == demo.optim
+    assert demo.data.task_repeat == {"pick-place": 2, "push": 2} and topview.data.task_repeat is None
+    assert dataclasses.replace(demo.data, task_repeat=None) == topview.data
     # the keyframe demo keeps the cloud it was measured with
     keyframe = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"), "metaworld_demo_keyframe")
     assert recording_cameras(keyframe) == DEMO_CAMERAS

@@ -304,19 +304,18 @@ def make_dataset(cfg: DataConfig, train: bool = True, policy_config: Any = None)
 
 def repeat_episodes_by_task(store: EpisodeStore | str | os.PathLike, episodes: Sequence[int] | None,
                             task_repeat: dict[str, int]) -> tuple[int, ...]:
-    """``episodes`` (``None`` = all) with every episode of task ``t`` listed ``task_repeat[t]`` times.
+    """``episodes`` (``None`` = all) with every episode of task ``t`` listed ``task_repeat[t]`` times
+    (tasks of ``task_repeat`` that the store does not hold: a warning that names the store's tasks).
 
     The datasets index samples by position in this list, so a repeated episode's copies are
     distinct samples (their own augmentation draws) and the sampler's epochs stay exact.
     """
     s = _open(store)
     tasks = np.asarray(s.tasks, dtype=object)
-    unknown = sorted(set(task_repeat) - set(tasks.tolist()))
-    if unknown:
-        raise ValueError(
-            f"data.task_repeat names tasks {unknown} that the store {s.path} does not hold; "
-            f"its tasks are {sorted(set(tasks.tolist()))}"
-        )
+    absent = sorted(set(task_repeat) - set(tasks.tolist()))
+    if absent:  # an experiment's oversampling also runs on stores of other tasks (``pointact demo --tasks``)
+        logger.warning("data.task_repeat names tasks %s that the store %s does not hold (its tasks: %s): "
+                       "they are not oversampled", absent, s.path, sorted(set(tasks.tolist())))
     eps = _episode_indices(s, episodes)
     counts = np.array([task_repeat.get(t, 1) for t in tasks[eps]], dtype=np.int64)
     return tuple(int(e) for e in np.repeat(eps, counts))

@@ -491,13 +491,19 @@ def metaworld_demo() -> TrainConfig:
     frames (the arm is above it) and the arm's wrist and forearm links are two thirds of the cloud;
     here ~23 instead of ~11 puck points per frame, none of the frames under 10, in ~135 instead of
     ~245 points, at the same rendering cost (two 128 px cameras) and a cheaper training step.
+
+    The step saved goes to the puck tasks: 5400 steps with pick-place and push oversampled 2x
+    (``data.task_repeat``; a store without them trains on what it holds). Over three training seeds
+    on the demo's store and evaluation episodes (docs/results.md): this cloud at 3600 steps gave
+    pick-place 47 %, push 68 %; with the puck budget pick-place and push rise to the figures there.
     """
     from pointact.geometry.robot_mask import RobotMaskConfig
 
     base = metaworld_demo_topview()
     pc = dataclasses.replace(base.policy.point_cloud, cameras=("corner", "corner4"),
                              robot_mask=RobotMaskConfig.metaworld_arm())
-    return dataclasses.replace(base, name="metaworld_demo",
+    data = dataclasses.replace(base.data, task_repeat={"pick-place": 2, "push": 2})
+    return dataclasses.replace(base, name="metaworld_demo", steps=5400, data=data,
                                policy=dataclasses.replace(base.policy, point_cloud=pc))
 
 
