@@ -18,7 +18,7 @@ small stores recorded with each one's cameras). With ``--checkpoint`` also each 
 (:func:`pointact.viz.probe.point_saliency`, the definition of ``pointact probe``) on the same frames.
 
     python benchmarks/cloud_objects.py [--tasks pick-place,push] [--episodes 3] \\
-        [--variant 'corner=cameras:("corner","corner4")'] [--variant topview=recipe:metaworld_demo_topview] \\
+        [--variant 'corner=cameras:("corner","corner4")'] [--variant 'topview=cameras:("corner4","topview");robot_mask:None'] \\
         [--checkpoint [NAME=]CKPT] [--json out.json]
 """
 
@@ -169,8 +169,11 @@ def camera_visibility(frames: list[tuple[dict, dict[str, np.ndarray]]]) -> dict[
 
 
 def saliency_shares(checkpoint: str, frames: list[tuple[dict, dict[str, np.ndarray]]],
-                    batch_size: int = 8) -> dict[str, float]:
-    """Each object's mean share of the input-gradient saliency of ``checkpoint``'s predicted chunk."""
+                    cameras: tuple[str, ...] | None = None, batch_size: int = 8) -> dict[str, float]:
+    """Each object's mean share of the input-gradient saliency of ``checkpoint``'s predicted chunk.
+
+    ``cameras``: the depth cameras its cloud was trained on; the frames' other depth images are dropped
+    first, so a checkpoint whose cloud reads every depth camera (``cameras=None``) sees only its own."""
     from pointact.data import collate_samples
     from pointact.viz.probe import point_saliency
     from pointact.viz.rerun_viewer import policy_inputs
@@ -183,6 +186,8 @@ def saliency_shares(checkpoint: str, frames: list[tuple[dict, dict[str, np.ndarr
         chunk = frames[b0 : b0 + batch_size]
         samples, labs = [], []
         for obs, labels in chunk:
+            if cameras is not None:
+                obs = {**obs, "depths": {c: obs["depths"][c] for c in cameras}}
             sample = inputs.transforms(dict(obs), None)
             coord, _, source = make_point_cloud(obs, cfg, return_source=True)
             if not np.array_equal(coord, sample["coord"]):
@@ -283,7 +288,7 @@ def main() -> None:
             check_against_processor(frames[0][0], cfg)
             r = count_objects(frames, cfg)
             if name in ckpts:
-                r["saliency"] = saliency_shares(ckpts[name], frames)
+                r["saliency"] = saliency_shares(ckpts[name], frames, cloud_cameras(frames[0][0], cfg))
             r["config"] = cfg.to_dict()
             results[f"{task}|{name}"] = r
     print("camera      " + " ".join(f"{t:>34}" for t in visibility))

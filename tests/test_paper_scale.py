@@ -70,6 +70,6 @@ def test_a_cuda_run_without_a_gpu_says_so(tmp_path, capsys):
 
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is visible")
-    with pytest.raises(SystemExit, match="torch.cuda.is_available.. is False; use --device cpu"):
+    with pytest.raises(SystemExit, match=r"torch\.cuda\.is_available\(\) is False; use --device cpu"):
         _bench().main(["--out", str(tmp_path / "ps"), "--device", "cuda"])
     assert not (tmp_path / "ps").exists()

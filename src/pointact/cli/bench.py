@@ -263,7 +263,13 @@ def _run_keyframe_oracle(args: argparse.Namespace) -> int:
 
 def _run_ablation(args: argparse.Namespace) -> int:
     from pointact.envs.metaworld import canonical_task_name
-    from pointact.eval.demo import demo_train_config, stage_collect, stage_eval, stage_train
+    from pointact.eval.demo import (
+        demo_train_config,
+        recording_cameras,
+        stage_collect,
+        stage_eval,
+        stage_train,
+    )
     from pointact.eval.plots import save_success_chart
 
     t0 = time.perf_counter()
@@ -277,7 +283,9 @@ def _run_ablation(args: argparse.Namespace) -> int:
         logger.info("reusing the demo run %s: %d tasks, PointACT row from its evaluation", demo["dir"], len(tasks))
     else:
         tasks = [canonical_task_name(t) for t in (args.tasks or DEFAULT_TASKS)]
-        stage_collect(out, tasks, args.episodes, args.workers, args.force, progress)
+        # every method reads the demo recipe's cloud: the store holds its cameras
+        cameras = recording_cameras(demo_train_config(out, out / "episodes", steps=args.steps))
+        stage_collect(out, tasks, args.episodes, args.workers, args.force, progress, cameras=cameras)
         episodes_dir, vlm_cache = out / "episodes", out / "vlm_cache"
         eval_episodes, eval_max_steps = args.eval_episodes, args.eval_max_steps or 300
     rows: dict[str, dict[str, Any]] = {}

@@ -481,7 +481,7 @@ def metaworld_demo_topview() -> TrainConfig:
 
 @register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")
 def metaworld_demo() -> TrainConfig:
-    """The ``pointact demo`` / ``make demo`` training run (CPU budget: ~15 minutes on 2 cores).
+    """The ``pointact demo`` / ``make demo`` training run (~10 minutes on 2 quiet AMD EPYC cores).
 
     :func:`metaworld_demo_topview` with a cloud made for the small objects: it reads ``corner`` and
     ``corner4`` (the VLM view stays ``corner4``) and drops the points of
@@ -495,7 +495,7 @@ def metaworld_demo() -> TrainConfig:
     The step saved goes to the puck tasks: 5400 steps with pick-place and push oversampled 2x
     (``data.task_repeat``; a store without them trains on what it holds). Over three training seeds
     on the demo's store and evaluation episodes (docs/results.md): this cloud at 3600 steps gave
-    pick-place 47 %, push 68 %; with the puck budget pick-place and push rise to the figures there.
+    pick-place 47 %, push 68 %; with the puck budget 73 % and 98 %.
     """
     from pointact.geometry.robot_mask import RobotMaskConfig
 
