@@ -72,12 +72,13 @@ def source_checkpoint(args: argparse.Namespace, out: Path, progress: bool) -> Pa
     if args.init_from:
         return Path(args.init_from)
     from pointact.envs.metaworld import DEMO_TASKS
-    from pointact.eval.demo import demo_train_config, stage_collect, stage_train
+    from pointact.eval.demo import demo_train_config, recording_cameras, stage_collect, stage_train
 
     src = out / "source"
     src.mkdir(parents=True, exist_ok=True)
-    stage_collect(src, list(DEMO_TASKS), args.source_episodes, args.workers, args.force, progress)
     cfg = _with_steps(demo_train_config(src, src / "episodes", experiment=SOURCE_EXPERIMENT), args.source_steps)
+    stage_collect(src, list(DEMO_TASKS), args.source_episodes, args.workers, args.force, progress,
+                  cameras=recording_cameras(cfg))  # the cameras the source recipe's cloud reads
     return stage_train(cfg, args.force, progress)
 
 
