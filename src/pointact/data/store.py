@@ -852,7 +852,6 @@ class EpisodeStore:
         return out
 
 
-
 def stored_infos(path: str | Path) -> list[dict[str, Any]]:
     """The info dict of every episode in the store at ``path``, ``[]`` where there is no store yet
     (what a resumable collection or import reads to skip the episodes an earlier run wrote)."""
