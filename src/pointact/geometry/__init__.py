@@ -12,6 +12,7 @@ Public API (numpy, torch-free at import; ``pointact.geometry.rotations`` handles
 - the recipe: ``PointCloudConfig``, ``make_point_cloud``;
 - real depth: ``SensorNoiseConfig`` / ``apply_sensor_noise`` (:mod:`pointact.geometry.sensor`),
   ``RobotMaskConfig`` / ``RobotBox`` / ``robot_point_mask`` (:mod:`pointact.geometry.robot_mask`),
+  ``TablePlaneConfig`` / ``fit_table_planes`` / ``table_plane_mask`` (:mod:`pointact.geometry.table_plane`),
   calibration check and refinement in :mod:`pointact.geometry.calibration` (needs scipy);
 - ``rotations``: quaternion (xyzw), Euler (extrinsic 'xyz'), rot6d, matrices, axis-angle, yaw.
 """
@@ -47,6 +48,7 @@ from pointact.geometry.pointcloud import (
 )
 from pointact.geometry.robot_mask import RobotBox, RobotMaskConfig, robot_point_mask
 from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
+from pointact.geometry.table_plane import TablePlaneConfig, fit_table_planes, table_plane_mask
 
 __all__ = [
     "FEATURE_LAYOUTS",
@@ -55,6 +57,7 @@ __all__ = [
     "RobotBox",
     "RobotMaskConfig",
     "SensorNoiseConfig",
+    "TablePlaneConfig",
     "apply_sensor_noise",
     "backproject_depth",
     "check_depth_units",
@@ -63,6 +66,7 @@ __all__ = [
     "crop_to_box",
     "depth_to_metres",
     "farthest_point_sampling",
+    "fit_table_planes",
     "intrinsics_from_fov",
     "invert_transform",
     "look_at",
@@ -78,5 +82,6 @@ __all__ = [
     "rotations",
     "sample_points",
     "scale_intrinsics",
+    "table_plane_mask",
     "voxel_downsample",
 ]

@@ -1,4 +1,5 @@
-"""The point-cloud recipe: back-project -> world -> merge views -> crop -> voxelize -> sample -> features.
+"""The point-cloud recipe: back-project -> world -> merge views -> robot mask -> table plane -> crop ->
+voxelize -> sample -> features.
 
 :func:`make_point_cloud` is THE function used at training time, in every simulator and in the
 policy server, so that a policy always sees clouds made the same way. Its settings live in
@@ -24,6 +25,7 @@ from pointact.geometry.camera import (
 )
 from pointact.geometry.robot_mask import RobotMaskConfig, robot_point_mask
 from pointact.geometry.sensor import SensorNoiseConfig
+from pointact.geometry.table_plane import TablePlaneConfig, table_plane_mask
 
 logger = logging.getLogger(__name__)
 
@@ -182,10 +184,14 @@ class PointCloudConfig(JsonConfig):
         robot_mask: drop the points inside a gripper proxy placed from the state (training and
             inference alike, before the crop); ``None`` = keep them. See
             :mod:`pointact.geometry.robot_mask`.
+        table_plane: drop the table by a plane fitted per camera (training and inference alike,
+            after the robot mask and before the crop, so the crop floor can sit below the table
+            and still let the fit see it); ``None`` = off (the crop floor alone removes the
+            table). See :mod:`pointact.geometry.table_plane`.
     """
 
     # absent from the JSON while off, so the configs of older checkpoints are unchanged
-    __config_omit_none__: ClassVar[tuple[str, ...]] = ("sensor_noise", "robot_mask")
+    __config_omit_none__: ClassVar[tuple[str, ...]] = ("sensor_noise", "robot_mask", "table_plane")
 
     workspace_min: tuple[float, float, float] | None = None
     workspace_max: tuple[float, float, float] | None = None
@@ -200,10 +206,12 @@ class PointCloudConfig(JsonConfig):
     ee_state_slice: tuple[int, int] = (0, 3)
     sensor_noise: SensorNoiseConfig | None = None
     robot_mask: RobotMaskConfig | None = None
+    table_plane: TablePlaneConfig | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sensor_noise", as_config(SensorNoiseConfig, self.sensor_noise, "point_cloud.sensor_noise"))
         object.__setattr__(self, "robot_mask", as_config(RobotMaskConfig, self.robot_mask, "point_cloud.robot_mask"))
+        object.__setattr__(self, "table_plane", as_config(TablePlaneConfig, self.table_plane, "point_cloud.table_plane"))
         if (self.workspace_min is None) != (self.workspace_max is None):
             raise ValueError("set both point_cloud.workspace_min and workspace_max, or neither (no crop)")
         if self.workspace_min is not None:
@@ -320,6 +328,15 @@ def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
     return xyz, rgb, (np.concatenate(normals, axis=0) if need_normals else None), np.concatenate(sources)
 
 
+def _camera_index(obs: dict, cfg: PointCloudConfig, source: np.ndarray) -> np.ndarray | None:
+    """The cloud camera (position in :func:`cloud_cameras`) of each point ``(M,)`` int64, from its
+    pixel ``source (M,)``; ``None`` for a ready ``obs["points"]`` cloud (one camera)."""
+    if not obs.get("depths"):
+        return None
+    ends = np.cumsum([np.size(obs["depths"][cam]) for cam in cloud_cameras(obs, cfg)])  # pixel offsets
+    return np.searchsorted(ends, source, side="right").astype(np.int64)
+
+
 def _views_from_points(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_normals: bool):
     pts = np.asarray(obs["points"], dtype=np.float32)
     need_cols = 9 if need_normals else (6 if need_rgb else 3)
@@ -362,8 +379,8 @@ def make_point_cloud(
 
     ``obs`` is the raw observation of ``docs/architecture.md``: either ``depths`` + ``K_cam`` +
     ``T_world_cam`` (+ ``images`` for colours) per camera, or a ready ``points (N, 6)`` array
-    (used when there are no depths). Steps: back-project each view -> world -> merge -> crop to
-    the workspace box -> voxelize (:func:`voxelized_points`) -> sample at most ``max_points`` ->
+    (used when there are no depths). Steps: back-project each view -> world -> merge -> robot
+    mask -> table plane -> crop to the workspace box -> voxelize (:func:`voxelized_points`) -> sample at most ``max_points`` ->
     features per ``cfg.features`` (:func:`sample_cloud`). Points are returned in ascending source
     order (views in camera order, pixels row-major).
 
@@ -401,9 +418,10 @@ VoxelizedPoints = tuple[np.ndarray, "np.ndarray | None", "np.ndarray | None"]
 
 def voxelized_points(obs: dict, cfg: PointCloudConfig, rng: np.random.Generator | None = None, *,
                      return_source: bool = False) -> VoxelizedPoints | tuple[VoxelizedPoints, np.ndarray]:
-    """The first half of :func:`make_point_cloud`: views -> world -> merge -> robot mask -> crop ->
-    voxelize. Deterministic unless ``cfg.random_voxel_point`` (then ``rng`` picks each voxel's point),
-    so a training dataset can cache it per frame.
+    """The first half of :func:`make_point_cloud`: views -> world -> merge -> robot mask -> table
+    plane (one plane per camera, :mod:`pointact.geometry.table_plane`) -> crop -> voxelize.
+    Deterministic unless ``cfg.random_voxel_point`` (then ``rng`` picks each voxel's point; the
+    table fit has its own fixed seed), so a training dataset can cache it per frame.
 
     ``return_source`` also returns ``source (M,)`` int64: each kept point's pixel, indexed in the
     cloud cameras' pixels concatenated in :func:`cloud_cameras` order (camera ``c``'s pixel
@@ -433,6 +451,8 @@ def voxelized_points(obs: dict, cfg: PointCloudConfig, rng: np.random.Generator 
     if cfg.robot_mask is not None:
         state = obs.get("state")
         keep(~robot_point_mask(xyz, _ee_position(obs, cfg), cfg.robot_mask.rotation(state), cfg.robot_mask))
+    if cfg.table_plane is not None:
+        keep(table_plane_mask(xyz, _camera_index(obs, cfg, source), cfg.table_plane))
     n_before = len(xyz)
     if cfg.workspace_min is not None:
         keep(crop_to_box(xyz, cfg.workspace_min, cfg.workspace_max))

@@ -73,6 +73,13 @@ METAWORLD_PROTOCOL = EvalProtocol(episodes_per_task=20, max_steps=250, parallel_
 #: raise ``workspace_max`` for those.
 WORKSPACE_MIN_M = (-0.55, 0.3, 0.01)
 WORKSPACE_MAX_M = (0.55, 0.95, 0.35)
+#: The workspace box's lower corner for clouds that remove the table by a plane fitted per camera
+#: (``PointCloudConfig.table_plane``, :meth:`pointact.geometry.TablePlaneConfig.metaworld`): the
+#: floor 3 cm *below* the table, so a camera whose pose error puts its table (and the objects on
+#: it) up to 3 cm low keeps the bottoms of the objects; the plane removes the table itself:
+#: ``metaworld_point_cloud_config(workspace_min=WORKSPACE_MIN_TABLE_FIT_M,
+#: table_plane=TablePlaneConfig.metaworld())``.
+WORKSPACE_MIN_TABLE_FIT_M = (-0.55, 0.3, -0.03)
 
 #: The codes of :meth:`MetaWorldEnv.object_labels`: the task's manipulated object (the body
 #: ``obj``: the puck of pick-place / push), the goal marker (site ``goal``), the gripper (the
