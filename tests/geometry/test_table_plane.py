@@ -75,7 +75,7 @@ def test_the_plane_of_each_camera_removes_its_table_and_keeps_the_object():
     assert floor[(kind == TABLE) & (cam == 0)].mean() > 0.5
     assert (floor & (kind == TABLE)).sum() > 5 * (floor & (kind == OBJECT)).sum()
     assert floor[tall & (cam == 1)].mean() < 0.75
-    assert (keep & (kind == TABLE)).sum() < 0.01 * (keep & (kind == OBJECT)).sum() + 50  # 40 vs 2016 box points
+    assert (keep & (kind == TABLE)).sum() < 0.01 * (keep & (kind == OBJECT)).sum() + 50  # ~40 table vs ~2000 box points
 
 
 def test_removal_is_deterministic_and_per_camera():
@@ -84,7 +84,7 @@ def test_removal_is_deterministic_and_per_camera():
     np.testing.assert_array_equal(fit_table_planes(xyz, cam, cfg)[0], fit_table_planes(xyz, cam, cfg)[0])
     np.testing.assert_array_equal(table_plane_mask(xyz, cam, cfg), table_plane_mask(xyz, cam, cfg))
     # one plane for both cameras (no camera index) follows the high camera's table and cuts the
-    # low camera's box (5% of its points above 1.2 cm kept, against 98% with a plane per camera)
+    # low camera's box (~6% of its points above 1.2 cm kept, against ~98% with a plane per camera)
     one = table_plane_mask(xyz, None, cfg)
     tall_low = (kind == OBJECT) & (true_z > 0.012) & (cam == 1)
     assert one[tall_low].mean() < 0.3 and table_plane_mask(xyz, cam, cfg)[tall_low].mean() > 0.9

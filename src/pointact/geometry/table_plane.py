@@ -15,8 +15,8 @@ The fit is a RANSAC over all hypotheses at once: plane triplets drawn by a fixed
 (the same observation always gives the same planes, so inference is deterministic and per-frame
 caches stay valid), scored together by one matrix product over a fixed subsample of the
 candidate points (those within ``search_band_m`` of the nominal table height), the best refined
-by least squares on its inliers. A camera that sees too little table falls back to the nominal
-plane.
+by least squares on its inliers among them. A camera that sees too little table falls back to
+the nominal plane.
 """
 
 from __future__ import annotations
@@ -150,10 +150,12 @@ def _fit_one(xyz: np.ndarray, cfg: TablePlaneConfig, rng: np.random.Generator) -
     best = int(np.argmax(score))
     if score[best] < cfg.min_inliers:
         return cfg.nominal_plane, False
-    # least-squares refinement on the best hypothesis's inliers among all candidates
-    inl = cand[np.abs(cand @ normal[best] + offset[best]) <= cfg.inlier_m]  # (K, 3)
+    # least-squares refinement on the best hypothesis's inliers among the scored points (up to
+    # fit_points of them: enough to pin the plane far below the depth noise)
+    inl = fit[dist[:, best] <= cfg.inlier_m]  # (K, 3)
     centre = inl.mean(axis=0)
-    n = np.linalg.svd(inl - centre, full_matrices=False)[2][-1]  # direction of least spread
+    d = inl - centre
+    n = np.linalg.eigh(d.T @ d)[1][:, 0]  # (3,) direction of least spread (smallest eigenvalue)
     n = n if n @ hint >= 0 else -n
     if n @ hint < np.cos(cfg.max_tilt_rad):  # the refinement tilted away: keep the hypothesis
         n, centre = normal[best], tri[best, 0]
@@ -175,10 +177,12 @@ def fit_table_planes(xyz: np.ndarray, camera_index: np.ndarray | None, cfg: Tabl
     if len(cam) and cam.max() >= n_cam:
         raise ValueError(f"camera_index holds camera {int(cam.max())} but n_cameras is {n_cam}")
     planes, fitted = np.empty((n_cam, 4)), np.zeros(n_cam, dtype=bool)
-    order = np.argsort(cam, kind="stable")  # points grouped by camera
-    bounds = np.searchsorted(cam[order], np.arange(n_cam + 1))
+    if np.any(cam[1:] < cam[:-1]):  # group the points by camera (the cloud recipe's already are)
+        order = np.argsort(cam, kind="stable")
+        xyz, cam = xyz[order], cam[order]
+    bounds = np.searchsorted(cam, np.arange(n_cam + 1))
     for c in range(n_cam):  # a few cameras; everything inside is vectorised
-        planes[c], fitted[c] = _fit_one(xyz[order[bounds[c]:bounds[c + 1]]], cfg, np.random.default_rng(cfg.seed))
+        planes[c], fitted[c] = _fit_one(xyz[bounds[c]:bounds[c + 1]], cfg, np.random.default_rng(cfg.seed))
     return planes, fitted
 
 
