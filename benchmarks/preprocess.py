@@ -4,11 +4,14 @@ Measures frames/s of
   1. ``make_point_cloud`` alone on an in-memory observation,
   2. a full training sample (store read + cloud + yaw/translation/jitter/colour augmentation +
      VLM image resize) in one process,
-  3. the same through a ``DataLoader`` with 2 worker processes (batch 8, ``collate_samples``).
+  3. the same through a ``DataLoader`` with 2 worker processes (batch 8, ``collate_samples``);
+and, on a Meta-World-sized input (two 128x128 RGB-D views, at most 1024 points), the milliseconds
+per frame of ``make_point_cloud`` with the fixed crop floor and with per-camera table-plane
+removal (``PointCloudConfig.table_plane``; ``--cloud-only`` measures just this).
 The store is a synthetic ray-cast scene (table + box) written to a temporary directory.
 Prints one JSON object (and writes it to ``--out`` if given).
 
-    python benchmarks/preprocess.py [--frames 64] [--repeats 2] [--out results.json]
+    python benchmarks/preprocess.py [--frames 64] [--repeats 2] [--cloud-only] [--out results.json]
 """
 
 from __future__ import annotations
@@ -26,7 +29,13 @@ import torch
 
 from pointact.data import DataConfig, EpisodeWriter, StoreMetadata, collate_samples, make_dataset
 from pointact.data.transforms import Segment, StateActionLayout
-from pointact.geometry import PointCloudConfig, intrinsics_from_fov, look_at, make_point_cloud
+from pointact.geometry import (
+    PointCloudConfig,
+    TablePlaneConfig,
+    intrinsics_from_fov,
+    look_at,
+    make_point_cloud,
+)
 
 SIZE = 256
 
@@ -75,13 +84,46 @@ def timed(fn, n: int, repeats: int) -> float:
     return best
 
 
+def table_plane_timing(frames: int, repeats: int) -> dict:
+    """ms per frame of ``make_point_cloud`` on two 128x128 views, fixed crop floor vs table plane."""
+    views = {name: render_view(eye, size=128) for name, eye in (("a", [0.7, -0.5, 0.6]), ("b", [-0.4, -0.6, 0.8]))}
+    obs = {"images": {c: v[0] for c, v in views.items()}, "depths": {c: v[1] for c, v in views.items()},
+           "K_cam": {c: v[2] for c, v in views.items()}, "T_world_cam": {c: v[3] for c, v in views.items()}}
+    fixed = PointCloudConfig((-0.5, -0.5, 0.01), (0.5, 0.5, 0.4), voxel_size_m=0.01, max_points=1024)
+    plane = PointCloudConfig((-0.5, -0.5, -0.03), (0.5, 0.5, 0.4), voxel_size_m=0.01, max_points=1024,
+                             table_plane=TablePlaneConfig())
+    out = {"view": "2 x 128x128 RGB-D", "table_plane": plane.table_plane.to_dict()}
+    for name, cfg in (("fixed_floor", fixed), ("table_plane", plane)):
+        rng = np.random.default_rng(0)
+
+        def cloud(n, cfg=cfg, rng=rng):
+            for _ in range(n):
+                make_point_cloud(obs, cfg, rng)
+
+        out[f"{name}_points"] = len(make_point_cloud(obs, cfg)[0])
+        out[f"{name}_ms_per_frame"] = round(1000.0 / timed(cloud, frames, repeats), 2)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--cloud-only", action="store_true",
+                    help="only the two-view cloud timings (fixed floor vs table plane), no store or loader")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    machine = {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+               "torch": torch.__version__, "loadavg_1m": round(os.getloadavg()[0], 2)}
+    if args.cloud_only:
+        results = {"benchmark": "preprocess", **table_plane_timing(args.frames, args.repeats),
+                   "frames": args.frames, "repeats": args.repeats, "machine": machine}
+        text = json.dumps(results, indent=2)
+        print(text)
+        if args.out:
+            Path(args.out).write_text(text)
+        return
     pc = PointCloudConfig((-0.5, -0.5, -0.01), (0.5, 0.5, 0.4), voxel_size_m=0.01, max_points=4096)
     layout = StateActionLayout(state=(Segment("position", 0, 3),), action=(Segment("delta", 0, 3),))
     with tempfile.TemporaryDirectory() as tmp:
@@ -122,11 +164,10 @@ def main() -> None:
             "make_point_cloud_fps": round(timed(cloud_only, args.frames, args.repeats), 1),
             "sample_single_process_fps": round(timed(single, args.frames, args.repeats), 1),
             "dataloader_2_workers_fps": round(timed(loader, 3 * args.frames, args.repeats), 1),
+            "two_views": table_plane_timing(args.frames, args.repeats),
             "frames": args.frames,
             "repeats": args.repeats,
-            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-                        "python": platform.python_version(), "torch": torch.__version__,
-                        "loadavg_1m": round(os.getloadavg()[0], 2)},
+            "machine": machine,
         }
         results["wall_s"] = round(time.perf_counter() - t0, 1)
     text = json.dumps(results, indent=2)
