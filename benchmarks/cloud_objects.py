@@ -16,10 +16,15 @@ each object in the sampled cloud (and before the sampling), the share of frames 
 With ``--step-time`` also the training-step time of experiments (interleaved, real batches of
 small stores recorded with each one's cameras). With ``--checkpoint`` also each object's share of the input-gradient saliency
 (:func:`pointact.viz.probe.point_saliency`, the definition of ``pointact probe``) on the same frames.
+With ``--sensor-noise LEVEL [--pose-error CM,DEG]`` every frame first goes through the depth-sensor
+model (:func:`pointact.geometry.sensor.apply_sensor_noise`, a fixed generator per frame, the same
+noisy frames for every recipe; the pose error Gaussian per axis, as the
+``metaworld_demo_sensor_noise`` training augmentation draws it); the labels stay those of the clean
+pixels (a lateral-noise pixel may read a neighbour's depth).
 
     python benchmarks/cloud_objects.py [--tasks pick-place,push] [--episodes 3] \\
         [--variant 'corner=cameras:("corner","corner4")'] [--variant 'topview=cameras:("corner4","topview");robot_mask:None'] \\
-        [--checkpoint [NAME=]CKPT] [--json out.json]
+        [--checkpoint [NAME=]CKPT] [--sensor-noise 1 --pose-error 1,1] [--json out.json]
 """
 
 from __future__ import annotations
@@ -73,6 +78,17 @@ def parse_variant(text: str, base: PointCloudConfig) -> tuple[str, PointCloudCon
         except (ValueError, SyntaxError) as err:
             raise SystemExit(f"--variant {text!r}: {value!r} is not a Python literal") from err
     return name, dataclasses.replace(base, **changes)
+
+
+def noisy_frames(frames: list[tuple[dict, dict[str, np.ndarray]]], level: float, pose_cm: float, pose_deg: float
+                 ) -> list[tuple[dict, dict[str, np.ndarray]]]:
+    """``frames`` with every observation through the sensor model of ``level`` and a Gaussian camera-pose
+    error of ``pose_cm`` / ``pose_deg`` (std per axis), frame ``i`` drawn with ``default_rng(i)``."""
+    from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
+
+    cfg = dataclasses.replace(SensorNoiseConfig.level(level), extrinsic_trans_m=pose_cm / 100.0,
+                              extrinsic_rot_rad=float(np.deg2rad(pose_deg)), extrinsic_mode="gaussian")
+    return [(apply_sensor_noise(obs, cfg, np.random.default_rng(i)), labels) for i, (obs, labels) in enumerate(frames)]
 
 
 def record_frames(task: str, episodes: int, every: int,
@@ -270,6 +286,10 @@ def main() -> None:
                         help="also the saliency share per object of this checkpoint (NAME: the variant it reads)")
     parser.add_argument("--step-time", default=None, metavar="EXP,EXP",
                         help="also time the training step of these experiments on their own small stores")
+    parser.add_argument("--sensor-noise", type=float, default=0.0, metavar="LEVEL",
+                        help="pass every frame through the depth-sensor model of this level first (0 = off)")
+    parser.add_argument("--pose-error", default="0,0", metavar="CM,DEG",
+                        help="with --sensor-noise: Gaussian camera-pose error per axis (std), e.g. 1,1")
     parser.add_argument("--json", default=None, help="write the results here")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -283,9 +303,13 @@ def main() -> None:
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         frames = record_frames(task, args.episodes, args.every, tuple(args.record_cameras.split(",")))
         logger.info("%s: %d frames of %d expert episodes", task, len(frames), args.episodes)
+        clean = frames[0][0]  # the processor check runs on a clean frame (its chain rounds depth to mm)
+        if args.sensor_noise > 0 or args.pose_error != "0,0":
+            cm, deg = (float(v) for v in args.pose_error.split(","))
+            frames = noisy_frames(frames, args.sensor_noise, cm, deg)
         visibility[task] = camera_visibility(frames)
         for name, cfg in variants.items():
-            check_against_processor(frames[0][0], cfg)
+            check_against_processor(clean, cfg)
             r = count_objects(frames, cfg)
             if name in ckpts:
                 r["saliency"] = saliency_shares(ckpts[name], frames, cloud_cameras(frames[0][0], cfg))
@@ -308,7 +332,8 @@ def main() -> None:
     print(f"{time.perf_counter() - t0:.0f} s on {cpu_model()}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"results": results, "cameras": visibility, "step_times": steps, "cpu": cpu_model(), "episodes": args.episodes, "every": args.every}, f,
+            json.dump({"results": results, "cameras": visibility, "step_times": steps, "cpu": cpu_model(), "episodes": args.episodes, "every": args.every,
+                       "sensor_noise": args.sensor_noise, "pose_error": args.pose_error}, f,
                       indent=2)
 
 

@@ -73,7 +73,8 @@ def test_bench_robustness_end_to_end_on_a_tiny_checkpoint(tmp_path):
     from pointact.train.trainer import train
 
     store = tmp_path / "episodes"
-    collect_metaworld(["reach"], 1, store, workers=1, env=MetaWorldEnvConfig(image_size=64), progress=False)
+    collect_metaworld(["reach"], 1, store, workers=1, env=MetaWorldEnvConfig(image_size=64, cameras=("corner", "corner4")),
+                      progress=False)  # the demo recipe's cloud cameras
     ckpt = train(get_config("metaworld_demo_sensor_noise", {
         "data.root": str(store), "output_dir": str(tmp_path / "run"), "vlm_cache_dir": "",
         "schedule.warmup_steps": "1", "global_batch_size": "4", "num_workers": "0", "log_every": "1",

@@ -557,15 +557,28 @@ def metaworld_demo_keyframe() -> TrainConfig:
 def metaworld_demo_sensor_noise() -> TrainConfig:
     """The demo run with :class:`pointact.geometry.sensor.SensorNoiseConfig` level 1 as a training
     augmentation (depth noise, flying pixels, holes, and 1 cm / 1 degree Gaussian camera-pose
-    jitter per sample) — the "with augmentation" curve of ``pointact bench robustness``."""
+    jitter per sample) — the "with augmentation" curve of ``pointact bench robustness``.
+
+    The table is removed by a plane fitted per camera (:class:`pointact.geometry.table_plane.TablePlaneConfig`,
+    the crop floor lowered below the table so the fit sees it) instead of the demo's fixed crop floor:
+    under the 1 cm / 1 degree pose jitter each camera's table lands on its own shifted, tilted plane, and
+    the fixed floor keeps table in the cloud and in some draws cuts the puck away. Measured on noisy
+    expert frames (``benchmarks/cloud_objects.py --sensor-noise 1 --pose-error 1,1``, docs/results.md,
+    "Robustness"): of 256 sampled points the fixed floor leaves ~189 on the table and ~3 on the puck; the
+    plane with a 1.5 cm margin ~90 and ~11 (the lateral depth noise lifts table points up to ~2 cm;
+    the 1 cm margin left ~145 and ~9). On clean frames this cloud keeps ~21 of the demo's ~23 puck points."""
     import math
 
+    from pointact.envs.metaworld import WORKSPACE_MIN_TABLE_FIT_M
     from pointact.geometry.sensor import SensorNoiseConfig
+    from pointact.geometry.table_plane import TablePlaneConfig
 
     base = metaworld_demo()
     noise = dataclasses.replace(SensorNoiseConfig.level(1.0), extrinsic_trans_m=0.01,
                                 extrinsic_rot_rad=math.radians(1.0), extrinsic_mode="gaussian")
-    pc = dataclasses.replace(base.policy.point_cloud, sensor_noise=noise)  # the data side reads the policy's recipe
+    # the data side reads the policy's recipe
+    pc = dataclasses.replace(base.policy.point_cloud, sensor_noise=noise, workspace_min=WORKSPACE_MIN_TABLE_FIT_M,
+                             table_plane=dataclasses.replace(TablePlaneConfig.metaworld(), margin_m=0.015))
     return dataclasses.replace(base, name="metaworld_demo_sensor_noise",
                                policy=dataclasses.replace(base.policy, point_cloud=pc))
 
