@@ -25,8 +25,8 @@ def test_recording_cameras_follow_the_recipe():
     # the rest of the run is the same but for the puck tasks' budget: the cloud's cameras and mask differ
     pc = topview.policy.point_cloud
     assert pc.voxel_size_m == demo.policy.point_cloud.voxel_size_m and pc.max_points == demo.policy.point_cloud.max_points
-    assert (topview.steps, demo.steps) == (3600, 5400) and topview.optim == demo.optim
-    assert demo.data.task_repeat == {"pick-place": 2, "push": 2} and topview.data.task_repeat is None
+    assert (topview.steps, demo.steps) == (3600, 7200) and topview.optim == demo.optim
+    assert demo.data.task_repeat == {"pick-place": 3, "push": 2} and topview.data.task_repeat is None
     assert dataclasses.replace(demo.data, task_repeat=None) == topview.data
     # the keyframe demo keeps the cloud it was measured with
     keyframe = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"), "metaworld_demo_keyframe")

@@ -481,7 +481,7 @@ def metaworld_demo_topview() -> TrainConfig:
 
 @register("metaworld_demo", "Small PointACT + tiny VLM on embedded Meta-World demos; trains on a laptop CPU")
 def metaworld_demo() -> TrainConfig:
-    """The ``pointact demo`` / ``make demo`` training run (~10 minutes on 2 quiet AMD EPYC cores).
+    """The ``pointact demo`` / ``make demo`` training run (~13 minutes on 2 quiet AMD EPYC cores).
 
     :func:`metaworld_demo_topview` with a cloud made for the small objects: it reads ``corner`` and
     ``corner4`` (the VLM view stays ``corner4``) and drops the points of
@@ -492,18 +492,20 @@ def metaworld_demo() -> TrainConfig:
     here ~23 instead of ~11 puck points per frame, none of the frames under 10, in ~135 instead of
     ~245 points, at the same rendering cost (two 128 px cameras) and a cheaper training step.
 
-    The step saved goes to the puck tasks: 5400 steps with pick-place and push oversampled 2x
+    The step saved goes to the puck tasks: 7200 steps with pick-place oversampled 3x and push 2x
     (``data.task_repeat``; a store without them trains on what it holds). Over three training seeds
     on the demo's store and evaluation episodes (docs/results.md): this cloud at 3600 steps gave
-    pick-place 47 %, push 68 %; with the puck budget 73 % and 98 %.
+    pick-place 47 %, push 68 %; at 5400 steps with both 2x 73 % and 98 %; as here 85 % and 93 %
+    (six-task mean 96 %). The failed pick-place episodes grasp the puck off its centre (~2 cm) and
+    drop it on the way to the goal.
     """
     from pointact.geometry.robot_mask import RobotMaskConfig
 
     base = metaworld_demo_topview()
     pc = dataclasses.replace(base.policy.point_cloud, cameras=("corner", "corner4"),
                              robot_mask=RobotMaskConfig.metaworld_arm())
-    data = dataclasses.replace(base.data, task_repeat={"pick-place": 2, "push": 2})
-    return dataclasses.replace(base, name="metaworld_demo", steps=5400, data=data,
+    data = dataclasses.replace(base.data, task_repeat={"pick-place": 3, "push": 2})
+    return dataclasses.replace(base, name="metaworld_demo", steps=7200, data=data,
                                policy=dataclasses.replace(base.policy, point_cloud=pc))
 
 
