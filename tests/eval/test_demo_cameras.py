@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import pytest
+
 
 def test_recording_cameras_follow_the_recipe():
     from pointact.eval.demo import (
@@ -31,3 +33,29 @@ def test_recording_cameras_follow_the_recipe():
     # the keyframe demo keeps the cloud it was measured with
     keyframe = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"), "metaworld_demo_keyframe")
     assert recording_cameras(keyframe) == DEMO_CAMERAS
+
+
+@pytest.mark.sim
+def test_env_settings_are_found_from_another_working_directory(tmp_path, monkeypatch):
+    """A run trained with a relative store root (``outputs/demo/episodes``, as ``make demo`` writes it)
+    evaluated from elsewhere: its cameras come from the store found under the checkpoint's parents,
+    not the default cameras (which the checkpoint does not read)."""
+    import json
+
+    pytest.importorskip("metaworld")
+    from pointact.envs.metaworld import MetaWorldEnvConfig
+    from pointact.envs.metaworld.collect import collect_metaworld
+    from pointact.eval.metaworld import load_env_config
+
+    repo = tmp_path / "clone"
+    collect_metaworld(["reach"], 1, repo / "outputs/demo/episodes", workers=1,
+                      env=MetaWorldEnvConfig(image_size=32, cameras=("corner", "corner4")), progress=False)
+    ckpt = repo / "outputs/demo/train/checkpoints/last"
+    ckpt.mkdir(parents=True)
+    (ckpt / "train_config.json").write_text(json.dumps({"data": {"root": "outputs/demo/episodes"}}))
+    monkeypatch.chdir(tmp_path)  # not the directory training ran from
+    env = load_env_config(ckpt)
+    assert env.cameras == ("corner", "corner4") and env.image_size == 32
+    assert MetaWorldEnvConfig().cameras != env.cameras
+    (ckpt / "train_config.json").write_text(json.dumps({"data": {"root": "gone/episodes"}}))
+    assert load_env_config(ckpt, default=MetaWorldEnvConfig(image_size=48)).image_size == 48

@@ -176,7 +176,9 @@ def load_env_config(checkpoint: str | Path, default: MetaWorldEnvConfig | None =
 
     Looked up in order: ``metaworld_env.json`` in the checkpoint directory or its run directory
     (two levels up), then the collection settings recorded in the training episode store
-    (``train_config.json`` -> ``data.root``).
+    (``train_config.json`` -> ``data.root``; a relative root is tried against the working
+    directory, then against the checkpoint's parent directories: the directory training ran
+    from, when the run is evaluated from elsewhere).
     """
     path = Path(checkpoint)
     for cand in (path / ENV_CONFIG_NAME, path.resolve().parent.parent / ENV_CONFIG_NAME):
@@ -185,13 +187,28 @@ def load_env_config(checkpoint: str | Path, default: MetaWorldEnvConfig | None =
     train_cfg = path / "train_config.json"
     if train_cfg.is_file():
         root = (json.loads(train_cfg.read_text()).get("data") or {}).get("root")
-        if root and Path(root).is_dir():
+        store = _training_store(path, root) if root else None
+        if store is not None:
             from pointact.data.store import EpisodeStore
 
-            env = EpisodeStore(root).summary()["metadata"].get("extra", {}).get("collect", {}).get("env")
+            env = EpisodeStore(store).summary()["metadata"].get("extra", {}).get("collect", {}).get("env")
             if env:
                 return _env_from_dict(env)
+        elif root:
+            logger.warning("%s: its training store %s is not found (from %s or the checkpoint's parent directories); "
+                           "evaluating with %s", path, root, Path.cwd(), "the given env settings" if default else
+                           "the default Meta-World env settings")
     return default or MetaWorldEnvConfig()
+
+
+def _training_store(checkpoint: Path, root: str) -> Path | None:
+    """The store directory ``root`` of a checkpoint's training config: as given, else (relative) under
+    the first parent directory of the checkpoint that holds it; ``None`` if none does."""
+    if Path(root).is_dir():
+        return Path(root)
+    if Path(root).is_absolute():
+        return None
+    return next((d / root for d in checkpoint.resolve().parents if (d / root).is_dir()), None)
 
 
 def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:
