@@ -184,31 +184,20 @@ def load_env_config(checkpoint: str | Path, default: MetaWorldEnvConfig | None =
     for cand in (path / ENV_CONFIG_NAME, path.resolve().parent.parent / ENV_CONFIG_NAME):
         if cand.is_file():
             return _env_from_dict(json.loads(cand.read_text()))
-    train_cfg = path / "train_config.json"
-    if train_cfg.is_file():
-        root = (json.loads(train_cfg.read_text()).get("data") or {}).get("root")
-        store = _training_store(path, root) if root else None
-        if store is not None:
-            from pointact.data.store import EpisodeStore
+    from pointact.train.config import training_store
 
-            env = EpisodeStore(store).summary()["metadata"].get("extra", {}).get("collect", {}).get("env")
-            if env:
-                return _env_from_dict(env)
-        elif root:
-            logger.warning("%s: its training store %s is not found (from %s or the checkpoint's parent directories); "
-                           "evaluating with %s", path, root, Path.cwd(), "the given env settings" if default else
-                           "the default Meta-World env settings")
+    store = training_store(path)
+    if store is not None:
+        from pointact.data.store import EpisodeStore
+
+        env = EpisodeStore(store).summary()["metadata"].get("extra", {}).get("collect", {}).get("env")
+        if env:
+            return _env_from_dict(env)
+    elif (path / "train_config.json").is_file():
+        logger.warning("%s: its training store (data.root of train_config.json) is not found from %s or the "
+                       "checkpoint's parent directories; evaluating with %s", path, Path.cwd(),
+                       "the given env settings" if default else "the default Meta-World env settings")
     return default or MetaWorldEnvConfig()
-
-
-def _training_store(checkpoint: Path, root: str) -> Path | None:
-    """The store directory ``root`` of a checkpoint's training config: as given, else (relative) under
-    the first parent directory of the checkpoint that holds it; ``None`` if none does."""
-    if Path(root).is_dir():
-        return Path(root)
-    if Path(root).is_absolute():
-        return None
-    return next((d / root for d in checkpoint.resolve().parents if (d / root).is_dir()), None)
 
 
 def _env_from_dict(d: dict[str, Any]) -> MetaWorldEnvConfig:

@@ -167,18 +167,14 @@ def check_eval_split(eval_seeds: Iterable[int], train_store: str | Path) -> None
 
 
 def _training_store(checkpoint: str | Path, train_store: str | None) -> Path | None:
-    """``train_store``, else the ``data.root`` of the checkpoint's ``train_config.json`` if it is a store."""
-    import json
+    """``train_store``, else the checkpoint's own training store (:func:`pointact.train.config.training_store`)."""
+    from pointact.train.config import training_store
 
     if train_store is not None:
         if not Path(train_store).is_dir():
             raise ValueError(f"train_store {train_store} is not a directory; pass the training episode store")
         return Path(train_store)
-    cfg_file = Path(checkpoint) / "train_config.json"
-    if not cfg_file.is_file():
-        return None
-    root = (json.loads(cfg_file.read_text()).get("data") or {}).get("root")
-    return Path(root) if root and Path(root).is_dir() else None
+    return training_store(checkpoint)
 
 
 class PlannerKeyframeActor(KeyframeActor):

@@ -276,3 +276,23 @@ def diff_dicts(a: Any, b: Any, prefix: str = "") -> list[str]:
                 lines.extend(diff_dicts(a[key], b[key], name))
         return lines
     return [] if a == b else [f"{prefix or '<root>'}: {a!r} != {b!r}"]
+
+
+def training_store(checkpoint: str | Path) -> Path | None:
+    """The episode store a checkpoint was trained on: ``data.root`` of the ``train_config.json`` in
+    ``checkpoint``, as written, else (a relative root, the run evaluated from another working
+    directory) under the first parent directory of the checkpoint that holds it; ``None`` without a
+    ``train_config.json``, a ``data.root``, or such a directory."""
+    import json
+
+    cfg_file = Path(checkpoint) / "train_config.json"
+    if not cfg_file.is_file():
+        return None
+    root = (json.loads(cfg_file.read_text()).get("data") or {}).get("root")
+    if not root:
+        return None
+    if Path(root).is_dir():
+        return Path(root)
+    if Path(root).is_absolute():
+        return None
+    return next((d / root for d in Path(checkpoint).resolve().parents if (d / root).is_dir()), None)
