@@ -86,8 +86,7 @@ def noisy_frames(frames: list[tuple[dict, dict[str, np.ndarray]]], level: float,
     error of ``pose_cm`` / ``pose_deg`` (std per axis), frame ``i`` drawn with ``default_rng(i)``."""
     from pointact.geometry.sensor import SensorNoiseConfig, apply_sensor_noise
 
-    cfg = dataclasses.replace(SensorNoiseConfig.level(level), extrinsic_trans_m=pose_cm / 100.0,
-                              extrinsic_rot_rad=float(np.deg2rad(pose_deg)), extrinsic_mode="gaussian")
+    cfg = SensorNoiseConfig.level(level, extrinsic_cm=pose_cm, extrinsic_deg=pose_deg, extrinsic_mode="gaussian")
     return [(apply_sensor_noise(obs, cfg, np.random.default_rng(i)), labels) for i, (obs, labels) in enumerate(frames)]
 
 

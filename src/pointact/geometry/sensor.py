@@ -97,13 +97,15 @@ class SensorNoiseConfig(JsonConfig):
             raise ValueError(f"sensor_noise.extrinsic_mode must be 'gaussian' or 'fixed', got {self.extrinsic_mode!r}")
 
     @classmethod
-    def level(cls, level: float, extrinsic_cm: float = 0.0, extrinsic_deg: float = 0.0) -> SensorNoiseConfig:
+    def level(cls, level: float, extrinsic_cm: float = 0.0, extrinsic_deg: float = 0.0,
+              extrinsic_mode: ExtrinsicMode = "fixed") -> SensorNoiseConfig:
         """A named noise level: ``1`` is a typical active-stereo camera (RealSense D4xx class) at
         table-top range, ``0`` is off, ``k`` scales every depth amplitude by ``k``.
 
         Level 1: ``sigma_z = 1 mm + 2 mm/m^2 z^2`` (2.8 mm at 0.95 m), 0.5 px lateral, 50% flying
         edge pixels, 1% dropout, 2 holes of ~3 px per image. ``extrinsic_cm`` / ``extrinsic_deg``
-        add a fixed-magnitude calibration error (random direction).
+        add a fixed-magnitude calibration error (random direction); with ``extrinsic_mode="gaussian"``
+        they are the standard deviations per axis of a new error per draw (a training augmentation).
         """
         if not (np.isfinite(level) and level >= 0):
             raise ValueError(f"sensor-noise level must be a number >= 0, got {level}")
@@ -117,7 +119,7 @@ class SensorNoiseConfig(JsonConfig):
             holes_per_image=2.0 * k,
             extrinsic_trans_m=extrinsic_cm / 100.0,
             extrinsic_rot_rad=float(np.deg2rad(extrinsic_deg)),
-            extrinsic_mode="fixed",
+            extrinsic_mode=extrinsic_mode,
         )
 
     @property

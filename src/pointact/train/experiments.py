@@ -569,15 +569,12 @@ def metaworld_demo_sensor_noise() -> TrainConfig:
     "Robustness"): of 256 sampled points the fixed floor leaves ~189 on the table and ~3 on the puck; the
     plane with a 1.5 cm margin ~90 and ~11 (the lateral depth noise lifts table points up to ~2 cm;
     the 1 cm margin left ~145 and ~9). On clean frames this cloud keeps ~21 of the demo's ~23 puck points."""
-    import math
-
     from pointact.envs.metaworld import WORKSPACE_MIN_TABLE_FIT_M
     from pointact.geometry.sensor import SensorNoiseConfig
     from pointact.geometry.table_plane import TablePlaneConfig
 
     base = metaworld_demo()
-    noise = dataclasses.replace(SensorNoiseConfig.level(1.0), extrinsic_trans_m=0.01,
-                                extrinsic_rot_rad=math.radians(1.0), extrinsic_mode="gaussian")
+    noise = SensorNoiseConfig.level(1.0, extrinsic_cm=1.0, extrinsic_deg=1.0, extrinsic_mode="gaussian")
     # the data side reads the policy's recipe
     pc = dataclasses.replace(base.policy.point_cloud, sensor_noise=noise, workspace_min=WORKSPACE_MIN_TABLE_FIT_M,
                              table_plane=dataclasses.replace(TablePlaneConfig.metaworld(), margin_m=0.015))
