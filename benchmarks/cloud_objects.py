@@ -62,16 +62,17 @@ def demo_cloud_config() -> PointCloudConfig:
 
 def parse_variant(text: str, base: PointCloudConfig) -> tuple[str, PointCloudConfig]:
     """``NAME=field:value;field:value`` (Python literals) -> ``(NAME, base with those fields replaced)``;
-    ``NAME=recipe:EXPERIMENT`` -> that training experiment's cloud."""
+    ``NAME=recipe:EXPERIMENT[;field:value...]`` -> that training experiment's cloud (with those fields replaced)."""
     name, _, spec = text.partition("=")
     if not name or not spec:
         raise SystemExit(f"--variant {text!r}: write NAME=field:value[;field:value], e.g. fps=sampling:'fps'")
-    if spec.startswith("recipe:"):
+    items = spec.split(";")
+    if items[0].startswith("recipe:"):
         from pointact.train.experiments import get_config
 
-        return name, get_config(spec[len("recipe:"):].strip()).policy.point_cloud
+        base = get_config(items.pop(0)[len("recipe:"):].strip()).policy.point_cloud
     changes: dict[str, Any] = {}
-    for item in spec.split(";"):
+    for item in items:
         key, _, value = item.partition(":")
         try:
             changes[key.strip()] = ast.literal_eval(value.strip())
