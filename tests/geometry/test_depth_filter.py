@@ -1,12 +1,14 @@
-"""The depth median filter: a per-pixel reference, noise pulled back onto the surface, depth edges
-kept (no smear), holes neither filled nor grown, and its place in the cloud recipe."""
+"""The depth filters: the median against a per-pixel reference, noise pulled back onto the surface,
+depth edges kept (no smear), holes neither filled nor grown; the speckle filter drops flying pixels
+and keeps a small object's outline; their place in the cloud recipe."""
 
 import json
 
 import numpy as np
 import pytest
 
-from pointact.geometry import PointCloudConfig, make_intrinsics, make_point_cloud, median_filter_depth
+from pointact.geometry import DepthFilterConfig, PointCloudConfig, make_intrinsics, make_point_cloud
+from pointact.geometry.depth_filter import drop_isolated_readings, filter_depth, median_filter_depth
 from pointact.geometry.sensor import SensorNoiseConfig, perturb_depth
 
 
@@ -76,16 +78,21 @@ def test_validation():
         median_filter_depth(np.ones((4, 4)), 1)
     with pytest.raises(ValueError, match=r"\(H, W\)"):
         median_filter_depth(np.ones((4, 4, 1)), 3)
-    with pytest.raises(ValueError, match="depth_median_kernel"):
-        PointCloudConfig(depth_median_kernel=2)
+    with pytest.raises(ValueError, match="median_kernel"):
+        PointCloudConfig(depth_filter={"median_kernel": 2})
+    with pytest.raises(ValueError, match="neighbour_gap_m"):
+        DepthFilterConfig(neighbour_gap_m=0.0)
+    with pytest.raises(ValueError, match="does nothing"):
+        DepthFilterConfig(median_kernel=None)
 
 
 def test_config_round_trip_and_recipe():
     base = PointCloudConfig((-1.0, -1.0, -1.0), (1.0, 1.0, 3.0), voxel_size_m=None, max_points=100_000)
-    assert "depth_median_kernel" not in base.to_dict()  # older checkpoint configs are unchanged
+    assert "depth_filter" not in base.to_dict()  # older checkpoint configs are unchanged
     cfg = PointCloudConfig((-1.0, -1.0, -1.0), (1.0, 1.0, 3.0), voxel_size_m=None, max_points=100_000,
-                           depth_median_kernel=3)
-    assert PointCloudConfig.from_dict(json.loads(cfg.to_json())) == cfg
+                           depth_filter=DepthFilterConfig(neighbour_gap_m=0.02))
+    back = PointCloudConfig.from_dict(json.loads(cfg.to_json()))
+    assert back == cfg and isinstance(back.depth_filter, DepthFilterConfig)
     # a fronto-parallel wall at 1 m with 3 mm noise: the filtered cloud lies closer to the wall,
     # and it has the same pixels (the filter neither adds nor drops a reading)
     rng = np.random.default_rng(3)
@@ -97,3 +104,30 @@ def test_config_round_trip_and_recipe():
     _, filt, src_filt = make_point_cloud(obs, cfg, return_source=True)
     np.testing.assert_array_equal(np.sort(src_raw), np.sort(src_filt))
     assert np.abs(filt[:, 2] - 1.0).mean() < 0.6 * np.abs(raw[:, 2] - 1.0).mean()
+
+
+def test_speckle_filter_drops_flying_pixels_and_keeps_a_small_objects_outline():
+    """A table at 1 m whose far part is background at 3 m, flying pixels between them on the
+    boundary rows, and a 4 x 4 pixel puck 4 cm in front of the table: the 2 cm neighbour-gap filter
+    removes every flying pixel and nothing else, the puck's outline included."""
+    depth = np.full((40, 40), 1.0, np.float32)
+    depth[:10] = 3.0  # background above row 10
+    flying = (np.array([9, 9, 10, 10, 9, 10]), np.array([3, 11, 17, 25, 33, 34]))
+    depth[flying] = [1.4, 2.2, 1.8, 2.7, 1.1, 1.2]  # (9, 33) and (10, 34) are neighbours 10 cm apart
+    puck = (slice(25, 29), slice(18, 22))
+    depth[puck] = 0.96
+    depth[35, 35] = 0.0  # a hole stays a hole
+    depth[30, 5] = 0.9  # single-pixel speckle
+    out = drop_isolated_readings(depth, 0.02)
+    dropped = (out == 0) & (depth != 0)
+    expected = np.zeros_like(dropped)
+    expected[flying] = True
+    expected[30, 5] = True
+    np.testing.assert_array_equal(dropped, expected)
+    assert out[35, 35] == 0
+    both = filter_depth(depth, DepthFilterConfig(neighbour_gap_m=0.02, median_kernel=3))
+    np.testing.assert_array_equal(both == 0, out == 0)  # the median fills nothing the speckle filter dropped
+    inner = np.ones((4, 4), bool)
+    inner[[0, 0, 3, 3], [0, 3, 0, 3]] = False  # a 3 x 3 median rounds a 4 x 4 patch's corners off (5 of 9 are table)
+    np.testing.assert_array_equal(both[puck][inner], depth[puck][inner])
+    np.testing.assert_array_equal(both[puck][~inner], 1.0)

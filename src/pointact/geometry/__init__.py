@@ -30,7 +30,6 @@ from pointact.geometry.camera import (
     look_at,
     make_intrinsics,
     make_transform,
-    median_filter_depth,
     merge_views,
     organized_normals,
     organized_points,
@@ -38,6 +37,7 @@ from pointact.geometry.camera import (
     rgb_to_unit,
     scale_intrinsics,
 )
+from pointact.geometry.depth_filter import DepthFilterConfig, filter_depth
 from pointact.geometry.pointcloud import (
     FEATURE_LAYOUTS,
     PointCloudConfig,
@@ -54,6 +54,7 @@ from pointact.geometry.table_plane import TablePlaneConfig, fit_table_planes, ta
 __all__ = [
     "FEATURE_LAYOUTS",
     "CameraInputError",
+    "DepthFilterConfig",
     "PointCloudConfig",
     "RobotBox",
     "RobotMaskConfig",
@@ -67,6 +68,7 @@ __all__ = [
     "crop_to_box",
     "depth_to_metres",
     "farthest_point_sampling",
+    "filter_depth",
     "fit_table_planes",
     "intrinsics_from_fov",
     "invert_transform",
@@ -74,7 +76,6 @@ __all__ = [
     "make_intrinsics",
     "make_point_cloud",
     "make_transform",
-    "median_filter_depth",
     "merge_views",
     "organized_normals",
     "organized_points",

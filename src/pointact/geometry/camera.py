@@ -35,7 +35,6 @@ __all__ = [
     "look_at",
     "make_intrinsics",
     "make_transform",
-    "median_filter_depth",
     "merge_views",
     "organized_normals",
     "organized_points",
@@ -355,43 +354,6 @@ def backproject_depth(
     if rgb is not None:
         colors = rgb_to_unit(rgb, depth_m.shape)[valid]
     return xyz, colors
-
-
-def median_filter_depth(depth_m: np.ndarray, kernel: int, min_depth_m: float = 0.0,
-                        max_depth_m: float = np.inf) -> np.ndarray:
-    """Median of each valid depth reading's ``kernel x kernel`` neighbourhood, over valid readings only.
-
-    The spatial filter a depth-camera driver runs before a cloud is made: it pulls single readings
-    that jitter along the ray (axial noise, a pixel reading its neighbour's depth at a grazing angle,
-    a flying pixel between an edge's two depths) back onto the surface, and keeps depth edges, which
-    a mean would smear. Invalid readings (non-finite, ``<= max(min_depth_m, 0)`` or ``> max_depth_m``)
-    stay as they are and are left out of every median, so holes are neither filled nor grown.
-
-    Args:
-        depth_m: ``(H, W)`` depth in metres.
-        kernel: odd window side in pixels (3 or 5 for 128-480 px images).
-    Returns:
-        ``(H, W)`` float32; the lower median where a window holds an even number of valid readings.
-    """
-    if int(kernel) != kernel or kernel < 3 or kernel % 2 == 0:
-        raise ValueError(f"the depth median kernel must be an odd number of pixels >= 3, got {kernel}")
-    z = np.asarray(depth_m, dtype=np.float32)
-    if z.ndim != 2:
-        raise CameraInputError(f"depth must be (H, W), got {z.shape}")
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(z) & (z > max(min_depth_m, 0.0)) & (z <= max_depth_m)
-    k, r = int(kernel), int(kernel) // 2
-    h, w = z.shape
-    # invalid readings sort last as +inf, so the j-th smallest of a window is its j-th valid reading
-    padded = np.pad(np.where(valid, z, np.float32(np.inf)), r, constant_values=np.inf)
-    ordered = np.sort(np.lib.stride_tricks.sliding_window_view(padded, (k, k)).reshape(h * w, k * k), axis=-1)
-    valid_padded = np.pad(valid, r)
-    n_valid = np.zeros((h, w), np.intp)
-    for dv in range(k):  # k * k shifted adds of (H, W): cheaper than counting in the sorted windows
-        for du in range(k):
-            n_valid += valid_padded[dv:dv + h, du:du + w]
-    median = ordered[np.arange(h * w), (np.maximum(n_valid, 1).ravel() - 1) // 2].reshape(h, w)
-    return np.where(valid, median, z)
 
 
 def _valid_points(depth_m, K_cam, T_world_cam, min_depth_m, max_depth_m) -> tuple[np.ndarray, np.ndarray]:

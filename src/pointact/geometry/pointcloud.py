@@ -18,12 +18,12 @@ from pointact.config_io import JsonConfig, as_config
 from pointact.geometry.camera import (
     _check_camera,
     _valid_points,
-    median_filter_depth,
     merge_views,
     organized_normals,
     organized_points,
     rgb_to_unit,
 )
+from pointact.geometry.depth_filter import DepthFilterConfig, filter_depth
 from pointact.geometry.robot_mask import RobotMaskConfig, robot_point_mask
 from pointact.geometry.sensor import SensorNoiseConfig
 from pointact.geometry.table_plane import TablePlaneConfig, table_plane_mask
@@ -189,15 +189,13 @@ class PointCloudConfig(JsonConfig):
             after the robot mask and before the crop, so the crop floor can sit below the table
             and still let the fit see it); ``None`` = off (the crop floor alone removes the
             table). See :mod:`pointact.geometry.table_plane`.
-        depth_median_kernel: odd window side (pixels) of a median filter over each depth image's
-            valid readings before back-projection (training and inference alike, after the
-            training's ``sensor_noise``): a driver's spatial filter for a noisy sensor
-            (:func:`pointact.geometry.camera.median_filter_depth`); ``None`` = off.
+        depth_filter: flying-pixel and median filters on each depth image before back-projection
+            (training and inference alike, after the training's ``sensor_noise``), as a depth
+            camera's driver runs them; ``None`` = off. See :mod:`pointact.geometry.depth_filter`.
     """
 
     # absent from the JSON while off, so the configs of older checkpoints are unchanged
-    __config_omit_none__: ClassVar[tuple[str, ...]] = ("sensor_noise", "robot_mask", "table_plane",
-                                                         "depth_median_kernel")
+    __config_omit_none__: ClassVar[tuple[str, ...]] = ("sensor_noise", "robot_mask", "table_plane", "depth_filter")
 
     workspace_min: tuple[float, float, float] | None = None
     workspace_max: tuple[float, float, float] | None = None
@@ -213,12 +211,13 @@ class PointCloudConfig(JsonConfig):
     sensor_noise: SensorNoiseConfig | None = None
     robot_mask: RobotMaskConfig | None = None
     table_plane: TablePlaneConfig | None = None
-    depth_median_kernel: int | None = None
+    depth_filter: DepthFilterConfig | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sensor_noise", as_config(SensorNoiseConfig, self.sensor_noise, "point_cloud.sensor_noise"))
         object.__setattr__(self, "robot_mask", as_config(RobotMaskConfig, self.robot_mask, "point_cloud.robot_mask"))
         object.__setattr__(self, "table_plane", as_config(TablePlaneConfig, self.table_plane, "point_cloud.table_plane"))
+        object.__setattr__(self, "depth_filter", as_config(DepthFilterConfig, self.depth_filter, "point_cloud.depth_filter"))
         if (self.workspace_min is None) != (self.workspace_max is None):
             raise ValueError("set both point_cloud.workspace_min and workspace_max, or neither (no crop)")
         if self.workspace_min is not None:
@@ -250,12 +249,6 @@ class PointCloudConfig(JsonConfig):
             object.__setattr__(self, "cameras", tuple(self.cameras))
             if not self.cameras:
                 raise ValueError("cameras must name at least one camera, or be None for all cameras")
-        if self.depth_median_kernel is not None:
-            k = self.depth_median_kernel
-            if int(k) != k or k < 3 or k % 2 == 0:
-                raise ValueError(f"point_cloud.depth_median_kernel must be an odd number of pixels >= 3 (or None "
-                                 f"for no filter), got {k}")
-            object.__setattr__(self, "depth_median_kernel", int(k))
         if not 0 <= self.min_depth_m < self.max_depth_m:
             raise ValueError(
                 f"need 0 <= min_depth_m < max_depth_m, got {self.min_depth_m} and {self.max_depth_m}"
@@ -305,9 +298,9 @@ def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
                 )
         depth = np.asarray(depths[cam])
         K, T = np.asarray(obs["K_cam"][cam]), np.asarray(obs["T_world_cam"][cam])
-        if cfg.depth_median_kernel is not None:
+        if cfg.depth_filter is not None:
             _check_camera(depth, K, T, f"camera {cam!r}")
-            depth = median_filter_depth(depth, cfg.depth_median_kernel, cfg.min_depth_m, cfg.max_depth_m)
+            depth = filter_depth(depth, cfg.depth_filter, cfg.min_depth_m, cfg.max_depth_m)
         if not (np.isfinite(K).all() and np.isfinite(T).all()):
             raise ValueError(
                 f"camera {cam!r} has non-finite K_cam / T_world_cam (unknown camera parameters, e.g. a dataset "

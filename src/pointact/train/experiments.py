@@ -568,8 +568,12 @@ def metaworld_demo_sensor_noise() -> TrainConfig:
     expert frames (``benchmarks/cloud_objects.py --sensor-noise 1 --pose-error 1,1``, docs/results.md,
     "Robustness"): of 256 sampled points the fixed floor leaves ~189 on the table and ~3 on the puck; the
     plane with a 1.5 cm margin ~90 and ~11 (the lateral depth noise lifts table points up to ~2 cm;
-    the 1 cm margin left ~145 and ~9). On clean frames this cloud keeps ~21 of the demo's ~23 puck points."""
+    the 1 cm margin left ~145 and ~9). Before back-projection each depth image goes through a driver's
+    filters (:class:`pointact.geometry.depth_filter.DepthFilterConfig`): readings 2 cm from every
+    neighbour (flying pixels) are dropped and a 3 x 3 median pulls the rest back onto their surface,
+    leaving ~35 table and ~16 puck points. On clean frames this cloud keeps ~19 of the demo's ~23 puck points."""
     from pointact.envs.metaworld import WORKSPACE_MIN_TABLE_FIT_M
+    from pointact.geometry.depth_filter import DepthFilterConfig
     from pointact.geometry.sensor import SensorNoiseConfig
     from pointact.geometry.table_plane import TablePlaneConfig
 
@@ -577,7 +581,8 @@ def metaworld_demo_sensor_noise() -> TrainConfig:
     noise = SensorNoiseConfig.level(1.0, extrinsic_cm=1.0, extrinsic_deg=1.0, extrinsic_mode="gaussian")
     # the data side reads the policy's recipe
     pc = dataclasses.replace(base.policy.point_cloud, sensor_noise=noise, workspace_min=WORKSPACE_MIN_TABLE_FIT_M,
-                             table_plane=dataclasses.replace(TablePlaneConfig.metaworld(), margin_m=0.015))
+                             table_plane=dataclasses.replace(TablePlaneConfig.metaworld(), margin_m=0.015),
+                             depth_filter=DepthFilterConfig(neighbour_gap_m=0.02, median_kernel=3))
     return dataclasses.replace(base, name="metaworld_demo_sensor_noise",
                                policy=dataclasses.replace(base.policy, point_cloud=pc))
 
