@@ -6,8 +6,9 @@ Measures frames/s of
      VLM image resize) in one process,
   3. the same through a ``DataLoader`` with 2 worker processes (batch 8, ``collate_samples``);
 and, on a Meta-World-sized input (two 128x128 RGB-D views, at most 1024 points), the milliseconds
-per frame of ``make_point_cloud`` with the fixed crop floor and with per-camera table-plane
-removal (``PointCloudConfig.table_plane``; ``--cloud-only`` measures just this).
+per frame of ``make_point_cloud`` with the fixed crop floor, with per-camera table-plane
+removal (``PointCloudConfig.table_plane``), and with the plane plus the depth filters
+(``PointCloudConfig.depth_filter``: speckle filter and 3x3 median); ``--cloud-only`` measures just this.
 The store is a synthetic ray-cast scene (table + box) written to a temporary directory.
 Prints one JSON object (and writes it to ``--out`` if given).
 
@@ -17,6 +18,7 @@ Prints one JSON object (and writes it to ``--out`` if given).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -30,6 +32,7 @@ import torch
 from pointact.data import DataConfig, EpisodeWriter, StoreMetadata, collate_samples, make_dataset
 from pointact.data.transforms import Segment, StateActionLayout
 from pointact.geometry import (
+    DepthFilterConfig,
     PointCloudConfig,
     TablePlaneConfig,
     intrinsics_from_fov,
@@ -85,15 +88,17 @@ def timed(fn, n: int, repeats: int) -> float:
 
 
 def table_plane_timing(frames: int, repeats: int) -> dict:
-    """ms per frame of ``make_point_cloud`` on two 128x128 views, fixed crop floor vs table plane."""
+    """ms per frame of ``make_point_cloud`` on two 128x128 views: fixed crop floor, table plane, plane + depth filter."""
     views = {name: render_view(eye, size=128) for name, eye in (("a", [0.7, -0.5, 0.6]), ("b", [-0.4, -0.6, 0.8]))}
     obs = {"images": {c: v[0] for c, v in views.items()}, "depths": {c: v[1] for c, v in views.items()},
            "K_cam": {c: v[2] for c, v in views.items()}, "T_world_cam": {c: v[3] for c, v in views.items()}}
     fixed = PointCloudConfig((-0.5, -0.5, 0.01), (0.5, 0.5, 0.4), voxel_size_m=0.01, max_points=1024)
     plane = PointCloudConfig((-0.5, -0.5, -0.03), (0.5, 0.5, 0.4), voxel_size_m=0.01, max_points=1024,
                              table_plane=TablePlaneConfig())
-    out = {"view": "2 x 128x128 RGB-D", "table_plane": plane.table_plane.to_dict()}
-    for name, cfg in (("fixed_floor", fixed), ("table_plane", plane)):
+    filtered = dataclasses.replace(plane, depth_filter=DepthFilterConfig(neighbour_gap_m=0.02, median_kernel=3))
+    out = {"view": "2 x 128x128 RGB-D", "table_plane": plane.table_plane.to_dict(),
+           "depth_filter": filtered.depth_filter.to_dict()}
+    for name, cfg in (("fixed_floor", fixed), ("table_plane", plane), ("table_plane_depth_filter", filtered)):
         rng = np.random.default_rng(0)
 
         def cloud(n, cfg=cfg, rng=rng):
@@ -111,7 +116,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default=None)
     ap.add_argument("--cloud-only", action="store_true",
-                    help="only the two-view cloud timings (fixed floor vs table plane), no store or loader")
+                    help="only the two-view cloud timings (fixed floor, table plane, depth filter), no store or loader")
     args = ap.parse_args()
     torch.set_num_threads(1)
     machine = {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),

@@ -29,6 +29,7 @@ def _checkpoint(directory, experiment):
     (["--steps", "0"], "--steps must be >= 1, got 0"),
     (["--source-steps", "-5"], "--source-steps must be >= 1, got -5"),
     (["--budgets", "10,600000"], "--budgets 600000 is too large: training seeds"),
+    (["--seeds", "0"], "--seeds must be >= 1, got 0"),
 ])
 def test_bad_counts_are_refused_before_anything_runs(tmp_path, caplog, flags, message):
     out = tmp_path / "bench"
@@ -59,7 +60,7 @@ def test_the_source_experiments_checkpoint_passes_the_check(tmp_path):
 
     source = _checkpoint(tmp_path / "source", SOURCE_EXPERIMENT)
     args = Namespace(budgets=[25, 10, 25], eval_episodes=20, eval_max_steps=100, steps=None, source_steps=None,
-                     source_episodes=20, workers=2, init_from=str(source), out=str(tmp_path / "bench"))
+                     source_episodes=20, workers=2, init_from=str(source), out=str(tmp_path / "bench"), seeds=None)
     assert check_arguments(args) == [10, 25]
 
 
@@ -74,3 +75,20 @@ def test_an_evaluation_is_reused_only_for_the_weights_it_read(tmp_path):
     later = time.time() + 5
     os.utime(weights, (later, later))  # retrained to the same step count: other weights in the same place
     assert eval_stamp(last, 20, 100) != before
+
+
+def test_training_seeds_get_their_own_runs_and_seed_0_keeps_the_single_seed_run(tmp_path):
+    from pointact.cli.so101_finetune import arm_config, format_table
+
+    source = tmp_path / "source"
+    one = arm_config(tmp_path, "finetuned", 25, source, 3000)
+    zero = arm_config(tmp_path, "finetuned", 25, source, 3000, seed=0)
+    two = arm_config(tmp_path, "finetuned", 25, source, 3000, seed=2)
+    assert zero == one and one.output_dir.endswith("finetuned_25/train")  # the runs of a one-seed bench are reused
+    assert two.output_dir.endswith("finetuned_25_seed2/train") and two.seed == 2 and two.data.seed == 2
+    assert two.data.episodes == one.data.episodes == tuple(range(25)) and two.init_from == str(source)
+    row = {"rate": 0.5, "ci_low": 0.35, "ci_high": 0.65, "successes": 20, "trials": 40, "seed_successes": [12, 8]}
+    rows = {"scratch": {"25": dict(row)}, "finetuned": {"25": {**row, "seed_successes": [20]}}}
+    table = format_table(rows, [25], {"rate": None})
+    assert "| scratch | 50% [35, 65] (20/40); seeds 12 / 8 |" in table
+    assert "| finetuned | 50% [35, 65] (20/40) |" in table

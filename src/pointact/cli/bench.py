@@ -86,8 +86,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reuse a finished `pointact demo --out DIR` run: its episodes, VLM cache, PointACT "
                              "result and evaluation protocol (only the baselines train)")
     parser.add_argument("--seeds", type=int, default=None,
-                        help="seeds: training seeds 0 .. K-1 (default 3); keyframe-oracle: episodes per task, seeds "
-                             "from the evaluation's first (default 10)")
+                        help="seeds: training seeds 0 .. K-1 (default 3); so101-finetune: training seeds 0 .. K-1 per "
+                             "cell (default 1); keyframe-oracle: episodes per task, seeds from the evaluation's first "
+                             "(default 10)")
     parser.add_argument("--experiment", default="metaworld_demo",
                         help="seeds: the training experiment (default metaworld_demo; `pointact train --list`)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

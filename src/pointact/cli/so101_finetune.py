@@ -6,11 +6,13 @@ checkpoint (``--init_from``) against training from scratch, on the SO-101 arm, o
 2. the Meta-World source: ``--init-from CKPT``, or the ``metaworld_demo_xyz_rgb`` run trained here on
    the demo suite (``--source-episodes`` per task, ``--source-steps``);
 3. per budget ``B``: ``so101_pick_place`` on the first ``B`` demonstrations, once from scratch and once
-   ``--init_from`` the source (same data, steps, batch, seed, shared VLM feature cache);
+   ``--init_from`` the source (same data, steps, batch, seed, shared VLM feature cache); with
+   ``--seeds K`` each of them with training seeds 0 .. K-1 (``seed`` and ``data.seed``; the source is one run);
 4. each checkpoint evaluated on the same unseen seeds (``pointact eval --env so101``'s protocol:
    seeds from 1 000 000, ``--eval-episodes``, ``--eval-max-steps``);
-5. a table (success with 95 % Wilson intervals, per budget and arm, the expert's rate), a chart
-   (``so101_finetune.png``) and ``so101_finetune.json`` under ``--out``.
+5. a table (success with 95 % Wilson intervals, per budget and arm, the training seeds' episodes pooled,
+   each seed's count beside it; the expert's rate), a chart (``so101_finetune.png``) and
+   ``so101_finetune.json`` under ``--out``.
 
 Finished stages are reused (same config); ``--force`` redoes them. The full run
 (``--budgets 10,25,50``, the experiments' steps, 20 evaluation episodes) is hours of CPU; ``--steps 4
@@ -82,15 +84,21 @@ def source_checkpoint(args: argparse.Namespace, out: Path, progress: bool) -> Pa
     return stage_train(cfg, args.force, progress)
 
 
-def arm_config(out: Path, arm: str, budget: int, source: Path, steps: int | None) -> Any:
-    """``so101_pick_place`` on the first ``budget`` demonstrations of ``out/episodes``; ``finetuned``
-    starts ``--init_from`` the source checkpoint."""
+def run_name(arm: str, budget: int, seed: int = 0) -> str:
+    """The run directory of one cell and training seed under ``--out`` (seed 0 has no suffix)."""
+    return f"{arm}_{budget}" if seed == 0 else f"{arm}_{budget}_seed{seed}"
+
+
+def arm_config(out: Path, arm: str, budget: int, source: Path, steps: int | None, seed: int = 0) -> Any:
+    """``so101_pick_place`` on the first ``budget`` demonstrations of ``out/episodes``, training seed
+    ``seed`` (``seed`` and ``data.seed``); ``finetuned`` starts ``--init_from`` the source checkpoint."""
     from pointact.train.experiments import get_config
 
     cfg = get_config(SO101_EXPERIMENT, {"data.root": str(out / "episodes"),
-                                        "output_dir": str(out / f"{arm}_{budget}" / "train"),
+                                        "output_dir": str(out / run_name(arm, budget, seed) / "train"),
                                         "vlm_cache_dir": str(out / "vlm_cache")})
-    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, episodes=tuple(range(budget))),
+    cfg = dataclasses.replace(cfg, seed=seed,
+                              data=dataclasses.replace(cfg.data, episodes=tuple(range(budget)), seed=seed),
                               init_from=str(source) if arm == "finetuned" else "")
     return _with_steps(cfg, steps)
 
@@ -143,7 +151,7 @@ def check_arguments(args: argparse.Namespace) -> list[int]:
     budgets = sorted(set(args.budgets))
     if not budgets or budgets[0] < 1:
         raise ValueError(f"--budgets must be positive episode counts, e.g. 10,25,50; got {args.budgets}")
-    counts = {"--eval-episodes": args.eval_episodes, "--eval-max-steps": args.eval_max_steps,
+    counts = {"--eval-episodes": args.eval_episodes, "--eval-max-steps": args.eval_max_steps, "--seeds": args.seeds,
               "--steps": args.steps, "--source-steps": args.source_steps, "--source-episodes": args.source_episodes,
               "--workers": args.workers}
     for flag, value in counts.items():
@@ -164,12 +172,17 @@ def check_arguments(args: argparse.Namespace) -> list[int]:
 
 
 def format_table(rows: dict[str, dict[str, dict[str, Any]]], budgets: list[int], expert: dict[str, Any]) -> str:
-    """Markdown: one row per arm, one column per budget, ``rate [ci_low, ci_high]`` in percent."""
+    """Markdown: one row per arm, one column per budget, ``rate [ci_low, ci_high]`` in percent of the
+    pooled episodes, and each training seed's successes where there are several."""
     head = "| start | " + " | ".join(f"{b} demos" for b in budgets) + " |"
     lines = [head, "|---|" + "---|" * len(budgets)]
     for arm in ARMS:
-        cells = [f"{100 * r['rate']:.0f}% [{100 * r['ci_low']:.0f}, {100 * r['ci_high']:.0f}] ({r['successes']}/{r['trials']})"
-                 for r in (rows[arm][str(b)] for b in budgets)]
+        cells = []
+        for r in (rows[arm][str(b)] for b in budgets):
+            cell = f"{100 * r['rate']:.0f}% [{100 * r['ci_low']:.0f}, {100 * r['ci_high']:.0f}] ({r['successes']}/{r['trials']})"
+            if len(r.get("seed_successes", [])) > 1:
+                cell += "; seeds " + " / ".join(str(k) for k in r["seed_successes"])
+            cells.append(cell)
         lines.append(f"| {arm} | " + " | ".join(cells) + " |")
     if expert.get("rate") is not None:
         lines.append(f"\nscripted expert: {100 * expert['rate']:.1f}% [{100 * expert['ci_low']:.1f}, "
@@ -180,6 +193,7 @@ def format_table(rows: dict[str, dict[str, dict[str, Any]]], budgets: list[int],
 def run_so101_finetune(args: argparse.Namespace) -> int:
     from pointact.eval.demo import stage_train
     from pointact.eval.plots import save_success_chart
+    from pointact.eval.seeds import summarize_seeds
 
     t0 = time.perf_counter()
     try:
@@ -194,24 +208,30 @@ def run_so101_finetune(args: argparse.Namespace) -> int:
     source = source_checkpoint(args, out, progress)
     rows: dict[str, dict[str, dict[str, Any]]] = {arm: {} for arm in ARMS}
     timing: dict[str, float] = {}
+    seeds = list(range(args.seeds or 1))
     for budget in budgets:
         for arm in ARMS:
-            t = time.perf_counter()
-            cfg = arm_config(out, arm, budget, source, args.steps)
-            ckpt = stage_train(cfg, args.force, progress)
-            res = evaluate_arm(ckpt, out / f"{arm}_{budget}", args.eval_episodes, args.eval_max_steps, args.force,
-                               progress)
-            (task,) = res["tasks"].values()
-            rows[arm][str(budget)] = {k: task[k] for k in ("rate", "ci_low", "ci_high", "trials", "successes")}
-            timing[f"{arm}_{budget}"] = time.perf_counter() - t
-            logger.info("%s, %d demonstrations: %d/%d", arm, budget, task["successes"], task["trials"])
+            results = []
+            for seed in seeds:
+                t = time.perf_counter()
+                cfg = arm_config(out, arm, budget, source, args.steps, seed)
+                ckpt = stage_train(cfg, args.force, progress)
+                results.append(evaluate_arm(ckpt, out / run_name(arm, budget, seed), args.eval_episodes,
+                                            args.eval_max_steps, args.force, progress))
+                timing[run_name(arm, budget, seed)] = time.perf_counter() - t
+            (task,) = summarize_seeds(results, seeds)["tasks"].values()
+            per_seed = [int(next(iter(r["tasks"].values()))["successes"]) for r in results]
+            rows[arm][str(budget)] = {**task["pooled"], "seed_successes": per_seed, "seed_mean": task["mean"],
+                                      "seed_sd": task["sd"]}
+            logger.info("%s, %d demonstrations: %d/%d (training seeds: %s)", arm, budget, task["pooled"]["successes"],
+                        task["pooled"]["trials"], per_seed)
     chart = save_success_chart(rows, out / "so101_finetune.png",
                                title="SO-101 pick-place: success vs demonstrations (95% Wilson CI)")
     table = format_table(rows, budgets, expert)
     total = time.perf_counter() - t0
     (out / "so101_finetune.json").write_text(json.dumps(
         {"budgets": budgets, "results": rows, "expert": expert, "source_checkpoint": str(source),
-         "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_max_steps": args.eval_max_steps,
+         "steps": args.steps, "training_seeds": seeds, "eval_episodes": args.eval_episodes, "eval_max_steps": args.eval_max_steps,
          "wall_s": {**timing, "total": total}}, indent=2))
     print(f"{table}\nchart: {chart}   total {total / 60:.1f} min")  # noqa: T201 - CLI output
     return 0
