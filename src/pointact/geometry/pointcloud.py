@@ -298,15 +298,15 @@ def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
                 )
         depth = np.asarray(depths[cam])
         K, T = np.asarray(obs["K_cam"][cam]), np.asarray(obs["T_world_cam"][cam])
-        if cfg.depth_filter is not None:
-            _check_camera(depth, K, T, f"camera {cam!r}")
-            depth = filter_depth(depth, cfg.depth_filter, cfg.min_depth_m, cfg.max_depth_m)
         if not (np.isfinite(K).all() and np.isfinite(T).all()):
             raise ValueError(
                 f"camera {cam!r} has non-finite K_cam / T_world_cam (unknown camera parameters, e.g. a dataset "
                 "imported without intrinsics/extrinsics); provide them, or leave the camera out of "
                 "point_cloud.cameras"
             )
+        if cfg.depth_filter is not None:
+            _check_camera(depth, K, T, f"camera {cam!r}")
+            depth = filter_depth(depth, cfg.depth_filter, cfg.min_depth_m, cfg.max_depth_m)
         if need_normals:
             xyz_hw, valid = organized_points(depth, K, T, cfg.min_depth_m, cfg.max_depth_m, name=f"camera {cam!r}")
             xyz_cam = xyz_hw[valid]
