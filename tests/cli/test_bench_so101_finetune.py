@@ -92,3 +92,18 @@ def test_training_seeds_get_their_own_runs_and_seed_0_keeps_the_single_seed_run(
     table = format_table(rows, [25], {"rate": None})
     assert "| scratch | 50% [35, 65] (20/40); seeds 12 / 8 |" in table
     assert "| finetuned | 50% [35, 65] (20/40) |" in table
+
+
+def test_the_source_is_named_by_its_resolved_checkpoint(tmp_path):
+    """The fine-tuned runs' ``init_from`` is the source path: ``last`` of a reused source run and the
+    ``step_*`` directory a fresh one returns must be the same string, or a second call retrains them."""
+    from argparse import Namespace
+
+    from pointact.cli.so101_finetune import source_checkpoint
+
+    step = tmp_path / "checkpoints" / "step_00003600"
+    step.mkdir(parents=True)
+    (tmp_path / "checkpoints" / "last").symlink_to(step.name)
+    via_last = source_checkpoint(Namespace(init_from=str(tmp_path / "checkpoints" / "last")), tmp_path, False)
+    via_step = source_checkpoint(Namespace(init_from=str(step)), tmp_path, False)
+    assert via_last == via_step == step.resolve()

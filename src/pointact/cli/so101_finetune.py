@@ -70,9 +70,13 @@ def collect_demonstrations(out: Path, episodes: int, workers: int, progress: boo
 
 
 def source_checkpoint(args: argparse.Namespace, out: Path, progress: bool) -> Path:
-    """``--init-from``, or the Meta-World ``metaworld_demo_xyz_rgb`` run trained under ``out/source``."""
+    """``--init-from``, or the Meta-World ``metaworld_demo_xyz_rgb`` run trained under ``out/source``.
+
+    The path is resolved (``checkpoints/last`` -> its ``step_*`` directory): it is the fine-tuned runs'
+    ``init_from``, so a second call, which finds the source trained and gets ``last`` back, must name
+    the same checkpoint for their finished runs to be reused."""
     if args.init_from:
-        return Path(args.init_from)
+        return Path(args.init_from).resolve()
     from pointact.envs.metaworld import DEMO_TASKS
     from pointact.eval.demo import demo_train_config, recording_cameras, stage_collect, stage_train
 
@@ -81,7 +85,7 @@ def source_checkpoint(args: argparse.Namespace, out: Path, progress: bool) -> Pa
     cfg = _with_steps(demo_train_config(src, src / "episodes", experiment=SOURCE_EXPERIMENT), args.source_steps)
     stage_collect(src, list(DEMO_TASKS), args.source_episodes, args.workers, args.force, progress,
                   cameras=recording_cameras(cfg))  # the cameras the source recipe's cloud reads
-    return stage_train(cfg, args.force, progress)
+    return stage_train(cfg, args.force, progress).resolve()
 
 
 def run_name(arm: str, budget: int, seed: int = 0) -> str:
