@@ -41,6 +41,7 @@ __all__ = [
     "project_points",
     "rgb_to_unit",
     "scale_intrinsics",
+    "valid_depth",
 ]
 
 #: Median valid depth above this (metres) means the values are millimetres given as metres.
@@ -273,6 +274,12 @@ def _check_camera(depth_m: np.ndarray, K_cam: np.ndarray, T_world_cam: np.ndarra
     check_depth_units(depth_m, name)
 
 
+def valid_depth(depth_m: np.ndarray, min_depth_m: float = 0.0, max_depth_m: float = np.inf) -> np.ndarray:
+    """``(H, W)`` bool: the readings that make points, finite and ``max(min_depth_m, 0) < depth <= max_depth_m``."""
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(depth_m) & (depth_m > max(min_depth_m, 0.0)) & (depth_m <= max_depth_m)
+
+
 def organized_points(
     depth_m: np.ndarray,
     K_cam: np.ndarray,
@@ -292,7 +299,7 @@ def organized_points(
     T = np.asarray(T_world_cam, dtype=np.float64)
     h, w = depth_m.shape
     z = depth_m.astype(np.float32)
-    valid = np.isfinite(z) & (z > max(min_depth_m, 0.0)) & (z <= max_depth_m)
+    valid = valid_depth(z, min_depth_m, max_depth_m)
     z = np.where(valid, z, np.float32(0.0))
     u = np.arange(w, dtype=np.float32)
     v = np.arange(h, dtype=np.float32)
@@ -361,8 +368,7 @@ def _valid_points(depth_m, K_cam, T_world_cam, min_depth_m, max_depth_m) -> tupl
     K = np.asarray(K_cam, dtype=np.float64)
     T = np.asarray(T_world_cam, dtype=np.float64)
     z_all = depth_m.astype(np.float32, copy=False)
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(z_all) & (z_all > max(min_depth_m, 0.0)) & (z_all <= max_depth_m)
+    valid = valid_depth(z_all, min_depth_m, max_depth_m)
     v, u = np.nonzero(valid)
     z = z_all[v, u]
     y_n = (v.astype(np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1])

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pointact.config_io import JsonConfig
+from pointact.geometry.camera import valid_depth
 
 __all__ = ["DepthFilterConfig", "drop_isolated_readings", "filter_depth", "median_filter_depth"]
 
@@ -49,19 +50,18 @@ class DepthFilterConfig(JsonConfig):
         gap = self.neighbour_gap_m
         if gap is not None and not (np.isfinite(gap) and gap > 0):
             raise ValueError(f"depth_filter.neighbour_gap_m must be > 0 metres (or None), got {gap}")
-        k = self.median_kernel
-        if k is not None:
-            if int(k) != k or k < 3 or k % 2 == 0:
-                raise ValueError(f"depth_filter.median_kernel must be an odd number of pixels >= 3 (or None), got {k}")
-            object.__setattr__(self, "median_kernel", int(k))
+        if self.median_kernel is not None:
+            object.__setattr__(self, "median_kernel",
+                               _check_kernel(self.median_kernel, "depth_filter.median_kernel (or None)"))
         if self.neighbour_gap_m is None and self.median_kernel is None:
             raise ValueError("depth_filter does nothing with neighbour_gap_m and median_kernel both None; "
                              "set point_cloud.depth_filter to None instead")
 
 
-def _valid(z: np.ndarray, min_depth_m: float, max_depth_m: float) -> np.ndarray:
-    with np.errstate(invalid="ignore"):
-        return np.isfinite(z) & (z > max(min_depth_m, 0.0)) & (z <= max_depth_m)
+def _check_kernel(kernel: int, what: str) -> int:
+    if int(kernel) != kernel or kernel < 3 or kernel % 2 == 0:
+        raise ValueError(f"{what} must be an odd number of pixels >= 3, got {kernel}")
+    return int(kernel)
 
 
 def _as_depth(depth_m: np.ndarray) -> np.ndarray:
@@ -77,7 +77,7 @@ def drop_isolated_readings(depth_m: np.ndarray, neighbour_gap_m: float, min_dept
     ``neighbour_gap_m`` of set to 0 (invalid): flying pixels and single-pixel speckle. A reading on
     a surface at least two pixels across keeps a neighbour on it. Returns float32 ``(H, W)``."""
     z = _as_depth(depth_m)
-    valid = _valid(z, min_depth_m, max_depth_m)
+    valid = valid_depth(z, min_depth_m, max_depth_m)
     h, w = z.shape
     padded = np.pad(np.where(valid, z, np.float32(np.inf)), 1, constant_values=np.inf)
     nearest = np.full((h, w), np.inf, np.float32)  # depth gap to the closest valid neighbour
@@ -101,11 +101,10 @@ def median_filter_depth(depth_m: np.ndarray, kernel: int, min_depth_m: float = 0
     Returns:
         ``(H, W)`` float32; the lower median where a window holds an even number of valid readings.
     """
-    if int(kernel) != kernel or kernel < 3 or kernel % 2 == 0:
-        raise ValueError(f"the depth median kernel must be an odd number of pixels >= 3, got {kernel}")
+    k = _check_kernel(kernel, "the depth median kernel")
+    r = k // 2
     z = _as_depth(depth_m)
-    valid = _valid(z, min_depth_m, max_depth_m)
-    k, r = int(kernel), int(kernel) // 2
+    valid = valid_depth(z, min_depth_m, max_depth_m)
     h, w = z.shape
     # invalid readings sort last as +inf, so the j-th smallest of a window is its j-th valid reading
     padded = np.pad(np.where(valid, z, np.float32(np.inf)), r, constant_values=np.inf)

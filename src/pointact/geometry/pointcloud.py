@@ -304,14 +304,14 @@ def _views_from_depths(obs: dict, cfg: PointCloudConfig, need_rgb: bool, need_no
                 "imported without intrinsics/extrinsics); provide them, or leave the camera out of "
                 "point_cloud.cameras"
             )
+        if cfg.depth_filter is not None or not need_normals:  # organized_points checks its own input
+            _check_camera(depth, K, T, f"camera {cam!r}")  # on the raw reading: its units, before any filter
         if cfg.depth_filter is not None:
-            _check_camera(depth, K, T, f"camera {cam!r}")
             depth = filter_depth(depth, cfg.depth_filter, cfg.min_depth_m, cfg.max_depth_m)
         if need_normals:
             xyz_hw, valid = organized_points(depth, K, T, cfg.min_depth_m, cfg.max_depth_m, name=f"camera {cam!r}")
             xyz_cam = xyz_hw[valid]
         else:
-            _check_camera(depth, K, T, f"camera {cam!r}")
             xyz_cam, valid = _valid_points(depth, K, T, cfg.min_depth_m, cfg.max_depth_m)
         rgb = None
         if need_rgb:
