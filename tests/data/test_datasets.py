@@ -472,6 +472,49 @@ def test_settled_gripper_moves_the_change_to_the_slowest_frame():
         keyframes.settled_gripper_open(commanded, opening[:-1], speed, 0.5)
 
 
+def test_a_closing_hand_that_never_pauses_closes_at_the_bottom_of_its_descent():
+    """The hand-insert expert closes while it descends at a near-flat speed and carries the object
+    off: the slowest frame is the command itself, above the object; the grasp is the lowest frame."""
+    from pointact.data import keyframes
+
+    commanded = np.array([1, 1, 0, 0, 0, 0, 0, 0, 0, 0], bool)  # close commanded at frame 2, 5 cm up
+    opening = np.array([9, 9, 9, 8, 7, 6, 5, 4, 3, 3], float)  # the fingers close slowly, settled at 9
+    speed = np.array([5, 5, 4.0, 4.1, 4.2, 4.3, 4.2, 4.1, 4.2, 4.3])  # never under the stop speed (1)
+    height = np.array([9, 8, 7, 6, 5, 4, 3, 3.5, 4, 5], float)  # the descent ends at frame 6
+    slowest = keyframes.settled_gripper_open(commanded, opening, speed, settle_tol=0.5, stop_speed=1.0)
+    assert slowest.tolist() == [True, True] + [False] * 8  # without heights: the command frame
+    grasp = keyframes.settled_gripper_open(commanded, opening, speed, settle_tol=0.5, stop_speed=1.0, height=height)
+    assert grasp.tolist() == [True] * 6 + [False] * 4
+    # the slowest frame near the bottom, not the lowest (the push expert's descent flattens while it
+    # already pushes: its lowest frame is 2 cm along the push)
+    near = keyframes.settled_gripper_open(commanded, opening, speed, settle_tol=0.5, stop_speed=1.0, height=height,
+                                          bottom_tol=1.0)
+    assert near.tolist() == [True] * 7 + [False] * 3
+    # a release keeps the slowest frame (opening in the air is no grasp), and so does a hand that pauses
+    release = keyframes.settled_gripper_open(~commanded, opening[::-1], speed, settle_tol=0.5, stop_speed=1.0,
+                                             height=height)
+    assert release.tolist() == [False, False] + [True] * 8
+    paused = keyframes.settled_gripper_open(commanded, opening, np.r_[speed[:4], 0.5, speed[5:]], settle_tol=0.5,
+                                            stop_speed=1.0, height=height)
+    assert paused.tolist() == [True] * 4 + [False] * 6
+    with pytest.raises(ValueError, match="height must be"):
+        keyframes.settled_gripper_open(commanded, opening, speed, 0.5, height=height[:-1])
+
+
+def test_a_creeping_hand_is_one_stop():
+    from pointact.data import keyframes
+
+    still = np.zeros(40, bool)
+    still[5:26] = True  # a 21-frame creep ...
+    still[30:33] = True  # ... then a real pause after moving again
+    stops = [5, 10, 15, 20, 25, 30]  # the debounced stop detections (every 5 frames while slow)
+    assert keyframes.last_of_slow_runs(stops, still) == [25, 30]
+    assert keyframes.last_of_slow_runs([3, 8, 39], still) == [3, 8, 39]  # frames outside runs stay
+    assert keyframes.last_of_slow_runs([7], still) == [7]
+    with pytest.raises(ValueError, match="ascending"):
+        keyframes.last_of_slow_runs([10, 5], still)
+
+
 @pytest.mark.parametrize(("damage", "message"), [
     (lambda p: p.write_bytes(p.read_bytes()[:100]), r"is not a whole frame cache \((UnpicklingError|EOFError)"),
     (lambda p: p.write_bytes(b"not a pickle at all"), r"is not a whole frame cache \(UnpicklingError"),

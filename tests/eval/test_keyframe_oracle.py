@@ -64,3 +64,22 @@ def test_the_pause_rule_with_the_old_executor_fails_a_sliding_task(tmp_path):
     assert "| window-open | 0/2 | 2/2 (100%) |" in format_oracle_markdown(after, before)
     with pytest.raises(ValueError, match="unknown executor setting"):
         OracleConfig(executor=(("speed", 2),))
+
+
+@pytest.mark.parametrize(("task", "seed", "max_keyframes"), [("hand-insert", 1, 6), ("disassemble", 0, 13)])
+def test_the_rule_keeps_the_grasp_of_a_hand_that_never_pauses_and_one_stop_per_creep(task, seed, max_keyframes):
+    """Two expert episodes the rule used to miss (docs/results.md, "Keyframe oracle"): the hand-insert
+    expert closes while it descends without pausing (the gripper change sat at the command, 5 cm
+    above the object, and the replay closed the fist in the air), and the disassemble expert creeps
+    around the wrench (a stop keyframe every 5 frames: 18 keyframes, the replay ran out of
+    predictions). Both replays now solve the task."""
+    from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
+    from pointact.eval.keyframe_oracle import OracleConfig, oracle_episode
+
+    env = MetaWorldEnv(MetaWorldEnvConfig(task=task, render_depth=False, image_size=16, cameras=("corner4",)))
+    try:
+        rec = oracle_episode(env, EVAL_SEED_BASE + seed, OracleConfig(seeds=1).resolved())
+    finally:
+        env.close()
+    assert rec["expert_success"] and rec["outcome"] == "success", rec["outcome"]
+    assert len(rec["rule_keyframes"]) <= max_keyframes

@@ -37,6 +37,7 @@ __all__ = [
     "discover_keyframes",
     "ignore_initial_rest",
     "keyframe_flags",
+    "last_of_slow_runs",
     "merge_keyframes",
     "motion_onsets",
     "next_keyframe_index",
@@ -163,6 +164,32 @@ def motion_onsets(positions: np.ndarray, fps: float, moving_speed: float, min_re
     return np.flatnonzero(onset.any(axis=1)).tolist()
 
 
+def last_of_slow_runs(frames: list[int] | np.ndarray, still: np.ndarray) -> list[int]:
+    """``frames`` (ascending) with every chain of frames that a run of ``still`` frames joins
+    reduced to its last one.
+
+    :func:`discover_keyframes` detects a stop again every ``debounce + 1`` frames while the speed
+    stays under its threshold: an arm that truly stops gives one, a hand that creeps (a scripted
+    expert's P-control slowing into its waypoint, 1-2 mm per step for 40 frames) gives a keyframe
+    every few millimetres. Kept is the frame where the slow run ends (the hand leaves for its next
+    waypoint); the path bends (:func:`path_bends`) keep the shape of the creep.
+
+    Args:
+        frames: candidate frame indices, ascending.
+        still: (T,) bool, the frames counted as stopped.
+    """
+    kf = np.asarray(frames, np.int64).reshape(-1)
+    still = np.asarray(still, bool).reshape(-1)
+    if len(kf) < 2:
+        return kf.tolist()
+    if kf.min() < 0 or kf.max() >= len(still) or np.any(np.diff(kf) <= 0):
+        raise ValueError(f"frames must be ascending indices into still (T = {len(still)}), got {kf.tolist()}")
+    moving = np.concatenate([[0], np.cumsum(~still)])  # moving[t] = moving frames before t
+    # frames a < b are one chain when a .. b are all still
+    joined = still[kf[:-1]] & (moving[kf[1:] + 1] - moving[kf[:-1]] == 0)
+    return kf[np.append(~joined, True)].tolist()
+
+
 def merge_keyframes(candidates: dict[int, list[int] | np.ndarray], num_frames: int, merge_gap: int) -> list[int]:
     """One keyframe per cluster of candidates at most ``merge_gap`` frames apart.
 
@@ -208,7 +235,8 @@ def ignore_initial_rest(speed: np.ndarray, stop_speed: float) -> np.ndarray:
 
 
 def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed: np.ndarray,
-                         settle_tol: float, min_travel: float = 0.0, stop_speed: float | None = None) -> np.ndarray:
+                         settle_tol: float, min_travel: float = 0.0, stop_speed: float | None = None,
+                         height: np.ndarray | None = None, bottom_tol: float = 0.005) -> np.ndarray:
     """The gripper state ``(T,)`` bool (True = open) at the frame a command takes effect.
 
     Teleoperators and scripted experts command the gripper while the hand still moves and stop it
@@ -229,12 +257,22 @@ def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed:
             and the settling with the hand at or below this speed (where it paused to grasp: an
             expert that closes slowly and goes on moving has its slowest frame later, holding the
             object already), the slowest frame when it never gets that slow.
+        height / bottom_tol: the hand's height (T,) and a tolerance in its unit. A hand that
+            never gets ``stop_speed`` slow between a *closing* command and the settling closes at
+            its slowest frame within ``bottom_tol`` of its lowest in that window: an expert that
+            closes while it descends onto an object and carries it off without pausing grasps
+            where the descent ends, while its slowest frame overall can be the command itself,
+            high above the object (hand-insert: 5 cm).
     """
     commanded_open = np.asarray(commanded_open, bool).reshape(-1)
     opening, speed = np.asarray(opening, np.float64).reshape(-1), np.asarray(speed, np.float64).reshape(-1)
     n = len(commanded_open)
     if opening.shape != (n,) or speed.shape != (n,):
         raise ValueError(f"commanded_open, opening and speed must all be (T,), got {n}, {opening.shape}, {speed.shape}")
+    if height is not None:
+        height = np.asarray(height, np.float64).reshape(-1)
+        if height.shape != (n,):
+            raise ValueError(f"height must be (T,) like commanded_open ({n}), got {height.shape}")
     out = commanded_open.copy()
     changes = np.flatnonzero(commanded_open[1:] != commanded_open[:-1]) + 1
     for i, tc in enumerate(changes):  # a handful per episode
@@ -246,7 +284,14 @@ def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed:
                 break
         window = speed[tc : settle + 1]
         slow = np.flatnonzero(window <= stop_speed) if stop_speed is not None else ()
-        flip = tc + int(slow[0] if len(slow) else np.argmin(window))
+        if len(slow):
+            flip = tc + int(slow[0])
+        else:
+            candidates = np.arange(len(window))
+            if height is not None and not commanded_open[tc]:  # closing: only where the descent ends
+                h = height[tc : settle + 1]
+                candidates = np.flatnonzero(h <= h.min() + bottom_tol)
+            flip = tc + int(candidates[np.argmin(window[candidates])])
         out[tc:flip] = commanded_open[tc - 1]
     return out
 

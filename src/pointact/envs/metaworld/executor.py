@@ -41,7 +41,9 @@ class MetaWorldExecutorConfig(CartesianExecutorConfig):
     face, a window) blocks on the fixture. A keypose within ``contact_tol_m`` that the hand
     stops short of counts as reached in contact after ``contact_stall_steps`` (5) steps: the
     keyposes of a lever's arc or a handle's slot, which the hand meets 1-2 cm off, each waited out
-    the 15-step stall window before.
+    the 15-step stall window before. ``contact_tol_m`` is 5 cm here (3 cm shared): the lever-pull
+    hand, held on the lever's arc, stalls 3-4 cm short of a keypose that the expert's hand passed
+    on the inside of the arc (oracle 7/10 with 3 cm, 9/10 with 5 cm).
     """
 
     gain: float = 25.0
@@ -50,6 +52,7 @@ class MetaWorldExecutorConfig(CartesianExecutorConfig):
     action_scale_m: float = 0.01
     max_target_offset_m: float = 0.06
     contact_stall_steps: int = 5
+    contact_tol_m: float = 0.05
     approach: Literal["unless_holding", "free_space_grasps", "never"] = "free_space_grasps"
     straight_line: bool = True
 

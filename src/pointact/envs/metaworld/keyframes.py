@@ -45,6 +45,7 @@ from pointact.data.keyframes import (
     cartesian_speed,
     discover_keyframes,
     ignore_initial_rest,
+    last_of_slow_runs,
     merge_keyframes,
     motion_onsets,
     path_bends,
@@ -82,7 +83,10 @@ def metaworld_gripper_open(state: np.ndarray, action: np.ndarray, closed_effort:
             closing at effort 0.5 while it descends starts slower than ``settle_tol`` per step).
         stop_speed_mps: the change takes effect at the first frame the hand is this slow after the
             command (the expert's pause at the grasp), else at its slowest frame before the
-            fingers settle (:func:`pointact.data.keyframes.settled_gripper_open`).
+            fingers settle (:func:`pointact.data.keyframes.settled_gripper_open`); a closing
+            hand that never gets this slow closes at its slowest frame within 5 mm of its lowest
+            there (the hand-insert expert closes while it descends and carries the object off
+            without pausing).
         min_command_frames: a commanded state held for fewer frames is ignored (the handle-pull
             experts flick the gripper open for one frame while they pull).
     """
@@ -91,7 +95,7 @@ def metaworld_gripper_open(state: np.ndarray, action: np.ndarray, closed_effort:
         raise ValueError(f"need state (T, 4) and action (T, 4) of one episode, got {state.shape} and {action.shape}")
     commanded = _drop_short_runs(action[:, 3] <= closed_effort, min_command_frames)
     return settled_gripper_open(commanded, state[:, 3], cartesian_speed(state[:, :3], fps), settle_tol, min_travel,
-                                stop_speed_mps)
+                                stop_speed_mps, height=state[:, 2])
 
 
 def _drop_short_runs(flags: np.ndarray, min_frames: int) -> np.ndarray:
@@ -134,6 +138,7 @@ def metaworld_keyframes(state: np.ndarray, action: np.ndarray, objects: np.ndarr
         return discover_keyframes(grip, speed[:, None], stop_atol=stop_speed_mps, debounce=debounce,
                                   merge_gap=merge_gap)
     stops = discover_keyframes(grip, speed[:, None], stop_atol=stop_speed_mps, debounce=debounce)
+    stops = last_of_slow_runs(stops, speed <= stop_speed_mps)  # a creeping hand is one stop, not one per debounce
     changes = np.flatnonzero(grip[1:] != grip[:-1]) + 1
     if not grip[0]:  # closed from the start (a fist that pushes): close it where the hand is, then move
         changes = np.r_[0, changes]
