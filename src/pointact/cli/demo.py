@@ -74,6 +74,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="classification head: episodes per task of the keyframe oracle checked before training")
     parser.add_argument("--skip-oracle-check", action="store_true",
                         help="classification head: train even on tasks whose keyframe oracle fails")
+    parser.add_argument("--keyframe-rule", choices=("sparsest", "motion", "pause"), default="sparsest",
+                        help="classification head: the keyframes it trains on; sparsest (default): per task the pause "
+                             "rule (pauses and gripper changes) where the executor completes its replay on 5 training "
+                             "layouts, else the motion rule (plus path bends and contact onsets)")
     parser.add_argument("--observation-stride", type=int, default=None,
                         help="--env libero: render the recorded cameras at every k-th state and the keyframes only "
                              "(default: the experiment's policy.n_action_steps, 8; 1 = every state)")
@@ -89,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
                          steps=args.steps, workers=args.workers, experiment=args.experiment,
                          overrides=tuple(args.overrides), videos=args.videos, force=args.force,
                          progress=not args.no_progress, oracle_seeds=args.oracle_seeds,
-                         skip_oracle_check=args.skip_oracle_check,
+                         skip_oracle_check=args.skip_oracle_check, keyframe_rule=args.keyframe_rule,
                          observation_stride=args.observation_stride)
         result = run_demo(cfg)
     except ValueError as exc:  # a bad option / --set / experiment: the message says how to fix it

@@ -38,7 +38,7 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -61,6 +61,7 @@ __all__ = [
     "DemoResult",
     "OracleCheckError",
     "check_keyframe_oracle",
+    "choose_keyframe_rules",
     "demo_env_config",
     "demo_train_config",
     "format_demo_report",
@@ -131,6 +132,9 @@ class DemoConfig(JsonConfig):
         oracle_seeds: classification head: episodes per task of the keyframe oracle checked before
             collecting (:func:`check_keyframe_oracle`).
         skip_oracle_check: train even on tasks whose oracle fails.
+        keyframe_rule: classification head on Meta-World: the keyframes stored for training,
+            ``"sparsest"`` (per task the pause rule where the executor completes its replay, else
+            the motion rule: :func:`choose_keyframe_rules`), ``"motion"`` or ``"pause"``.
         observation_stride: LIBERO: render the recorded cameras at every ``k``-th state and the
             keyframes only (:class:`pointact.envs.libero.collect.LiberoCollectConfig`); ``None`` =
             the experiment's ``policy.n_action_steps`` (the policy reads one observation per
@@ -154,6 +158,7 @@ class DemoConfig(JsonConfig):
     progress: bool = True
     oracle_seeds: int = 5
     skip_oracle_check: bool = False
+    keyframe_rule: str = "sparsest"
     observation_stride: int | None = None
 
     def __post_init__(self) -> None:
@@ -163,6 +168,8 @@ class DemoConfig(JsonConfig):
             raise ValueError(f"DemoConfig.head must be one of {sorted(HEADS)}, got {self.head!r}")
         if self.oracle_seeds < 1:
             raise ValueError(f"DemoConfig.oracle_seeds must be >= 1, got {self.oracle_seeds}")
+        if self.keyframe_rule not in ("sparsest", "motion", "pause"):
+            raise ValueError(f"DemoConfig.keyframe_rule must be 'sparsest', 'motion' or 'pause', got {self.keyframe_rule!r}")
         if self.observation_stride is not None and self.observation_stride < 1:
             raise ValueError(f"DemoConfig.observation_stride must be >= 1 (1 = render every state), "
                              f"got {self.observation_stride}")
@@ -270,7 +277,8 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, force: bool,
                   progress: bool, post_success_steps: int = 0, cameras: Sequence[str] | None = None,
-                  env: str = "metaworld", suite: str = "spatial", observation_stride: int = 1) -> dict[str, Any]:
+                  env: str = "metaworld", suite: str = "spatial", observation_stride: int = 1,
+                  keyframe_rules: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Collect unless a complete store with the same request (env, tasks, episode count, cameras) exists.
 
     ``post_success_steps``: expert steps recorded past the first success (the keyframe path).
@@ -279,6 +287,8 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
     (:func:`pointact.envs.libero.collect.collect_libero`); an interrupted collection of the same
     request resumes (the episodes in the store count, their seeds are skipped).
     ``observation_stride``: LIBERO: the collector's (states rendered every ``k`` steps and at the keyframes).
+    ``keyframe_rules``: Meta-World: ``{task: "motion" | "pause"}`` for the stored keyframe flags
+    (:func:`choose_keyframe_rules`; ``None`` = the motion rule).
     """
     from pointact.config_io import to_dict
 
@@ -293,6 +303,8 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
         request["post_success_steps"] = post_success_steps
     if observation_stride > 1:
         request["observation_stride"] = int(observation_stride)
+    if keyframe_rules and any(r != "motion" for r in keyframe_rules.values()):
+        request["keyframe_rules"] = {t: keyframe_rules.get(t, "motion") for t in tasks}
     # JSON-normalised (tuples -> lists) so it compares equal to the marker read back from disk
     want = json.loads(json.dumps(request))
     done = _read_json(marker)
@@ -319,7 +331,8 @@ def stage_collect(out: Path, tasks: list[str], episodes: int, workers: int, forc
         from pointact.envs.metaworld.collect import collect_metaworld
 
         summary = collect_metaworld(tasks, episodes, store, workers=workers, seed=0, env=demo_env_config(cameras),
-                                    progress=progress, post_success_steps=post_success_steps)
+                                    progress=progress, post_success_steps=post_success_steps,
+                                    keyframe_rules=keyframe_rules)
     summary["request"] = want
     marker.write_text(json.dumps(summary, indent=2))
     return summary
@@ -491,6 +504,33 @@ def check_keyframe_oracle(tasks: Sequence[str], seeds: int, workers: int = 1, ou
     return results
 
 
+def choose_keyframe_rules(tasks: Sequence[str], seeds: int, workers: int = 1, out: Path | None = None,
+                          min_rate: float = ORACLE_CHECK_MIN_RATE) -> dict[str, str]:
+    """``{task: "pause" | "motion"}``: the sparsest keyframe rule whose replay the executor completes.
+
+    A learned keyframe policy predicts one pose per keyframe: every keyframe more is one more
+    prediction to get right and one more place to loop back from (the keyframe demo's drawer-open
+    policy made 15.8 predictions per episode for the motion rule's 7 keyframes). The pause rule's
+    keyframes (pauses and gripper changes) are replayed through the executor on ``seeds``
+    training-range layouts per task (seeds 0 .. seeds-1: never an evaluation layout); a task solved
+    on at least ``min_rate`` of them keeps them, the others get the motion rule, which adds the path
+    bends and contact onsets a slide or a press needs. Writes ``keyframe_rules.json`` into ``out``."""
+    from pointact.eval.keyframe_oracle import OracleConfig, run_keyframe_oracle
+
+    pause = OracleConfig(seeds=seeds, first_seed=0, post_success_steps=KEYFRAME_POST_SUCCESS_STEPS, bend_tol_cm=None,
+                         contact_onsets=False)
+    results = run_keyframe_oracle(list(tasks), pause, workers=workers)
+    rules = {t: "pause" if b["trials"] and b["rate"] >= min_rate else "motion" for t, b in results["tasks"].items()}
+    if out is not None:
+        (out / "keyframe_rules.json").write_text(json.dumps(
+            {"rules": rules, "pause_rule_oracle": {t: f"{b['successes']}/{b['trials']}" for t, b in results["tasks"].items()}},
+            indent=2))
+    logger.info("keyframe rule per task (the pause rule where its replay solves >= %.0f%% of %d training layouts): %s",
+                100 * min_rate, seeds, ", ".join(f"{t} {r} ({results['tasks'][t]['successes']}/"
+                                                 f"{results['tasks'][t]['trials']})" for t, r in rules.items()))
+    return rules
+
+
 def _observation_stride(cfg: DemoConfig, train_cfg: TrainConfig) -> int:
     """The LIBERO collection's observation stride: ``cfg``'s, else the policy's ``n_action_steps``."""
     if cfg.env != "libero":
@@ -521,12 +561,21 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         check_keyframe_oracle(tasks, cfg.oracle_seeds, cfg.workers, out)
         timings["oracle_check_s"] = time.perf_counter() - t
 
+    rules = None
+    if keyframe and cfg.env == "metaworld" and cfg.keyframe_rule == "sparsest":
+        t = time.perf_counter()
+        rules = choose_keyframe_rules(tasks, cfg.oracle_seeds, cfg.workers, out)
+        timings["keyframe_rules_s"] = time.perf_counter() - t
+    elif keyframe and cfg.env == "metaworld":
+        rules = dict.fromkeys(tasks, cfg.keyframe_rule)
+
     train_cfg = demo_train_config(out, out / "episodes", cfg.experiment_name, cfg.overrides, cfg.steps)
     t = time.perf_counter()
     collected = stage_collect(out, tasks, cfg.episodes_per_task, cfg.workers, cfg.force, cfg.progress,
                               KEYFRAME_POST_SUCCESS_STEPS if keyframe else 0,
                               None if cfg.env == "libero" else recording_cameras(train_cfg), env=cfg.env,
-                              suite=cfg.suite, observation_stride=_observation_stride(cfg, train_cfg))
+                              suite=cfg.suite, observation_stride=_observation_stride(cfg, train_cfg),
+                              keyframe_rules=rules)
     timings["collect_s"] = time.perf_counter() - t
     logger.info("[1/3] demonstrations: %d episodes, %d steps", collected["episodes"], collected["steps"])
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +33,11 @@ from pointact.envs.metaworld.env import (
     MetaWorldEnvConfig,
     canonical_task_name,
 )
-from pointact.envs.metaworld.keyframes import metaworld_keyframe_poses, metaworld_keyframes
+from pointact.envs.metaworld.keyframes import (
+    KEYFRAME_RULES,
+    metaworld_keyframe_poses,
+    metaworld_rule_keyframes,
+)
 from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, check_collection_counts, first_successes
 
 logger = logging.getLogger(__name__)
@@ -246,7 +250,8 @@ def iter_expert_episodes(cfg: CollectConfig, progress: bool = True,
 
 # --------------------------------------------------------------------------- the store
 def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cfg: MetaWorldEnvConfig,
-                   extra: dict[str, Any] | None = None) -> dict[str, Any]:
+                   extra: dict[str, Any] | None = None,
+                   keyframe_rules: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Append episodes to the episode store at ``out`` (created if missing); returns a summary.
 
     Every episode records its ``task``, ``seed``, ``instruction``, ``success`` and (in ``info``) its
@@ -254,7 +259,13 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
     T_world_cam, state), the expert's ``action`` and the keyframe extras of
     :mod:`pointact.envs.metaworld.keyframes`: ``extra/keyframe`` (bool (1,)) and ``extra/keyframe_pose``
     (float32 (7,) ``[hand xyz, 0, 0, 0, open]``, the classification head's target).
+    ``keyframe_rules``: ``{task: rule}`` (:data:`pointact.envs.metaworld.keyframes.KEYFRAME_RULES`) for
+    the flags; tasks not named get the ``"motion"`` rule. The rule is recorded in ``info``.
     """
+    rules = dict(keyframe_rules or {})
+    unknown = {t: r for t, r in rules.items() if r not in KEYFRAME_RULES}
+    if unknown:
+        raise ValueError(f"unknown keyframe rule(s) {unknown}; choose from {KEYFRAME_RULES}")
     from pointact.data.store import EpisodeWriter, StoreMetadata
 
     size = env_cfg.image_size
@@ -277,12 +288,13 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
     with EpisodeWriter(out, metadata) as writer:
         for ep in episodes:
             frames = [ep.observation(t) for t in range(ep.length)]
-            keyframes = metaworld_keyframes(ep.state, ep.action, ep.objects)
+            rule = rules.get(ep.task, "motion")
+            keyframes = metaworld_rule_keyframes(ep.state, ep.action, ep.objects, rule)
             flags = keyframe_flags(ep.length, keyframes)
             poses = metaworld_keyframe_poses(ep.state, ep.action)
             extras = [{KEYFRAME_FLAG_KEY: flags[t : t + 1], KEYFRAME_POSE_KEY: poses[t]} for t in range(ep.length)]
-            writer.add_episode(frames, ep.action, ep.instruction, success=ep.success, task=ep.task,
-                               seed=ep.seed, extras=extras, info={"env": "metaworld", "keyframes": keyframes})
+            writer.add_episode(frames, ep.action, ep.instruction, success=ep.success, task=ep.task, seed=ep.seed,
+                               extras=extras, info={"env": "metaworld", "keyframes": keyframes, "keyframe_rule": rule})
             per_task[ep.task] = per_task.get(ep.task, 0) + 1
             seeds.setdefault(ep.task, []).append(ep.seed)
             steps += ep.length
@@ -300,8 +312,12 @@ def collect_metaworld(
     env: MetaWorldEnvConfig | None = None,
     progress: bool = True,
     post_success_steps: int = 0,
+    keyframe_rules: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
     """Record ``episodes_per_task`` successful expert episodes of every task into the store ``out``.
+
+    ``keyframe_rules``: ``{task: "motion" | "pause"}``, the rule of the stored keyframe flags
+    (:func:`write_episodes`; default ``"motion"``).
 
     Returns the summary of :func:`write_episodes` plus ``wall_s`` and ``expert_attempts``
     (``{task: {"tried": n, "failed": n}}``: the scripted expert's rollouts, failed ones dropped).
@@ -312,10 +328,11 @@ def collect_metaworld(
     extra = {"source": "metaworld-scripted-experts", "collect": {
         "tasks": list(cfg.tasks), "episodes_per_task": cfg.episodes_per_task, "seed": cfg.seed,
         "post_success_steps": cfg.post_success_steps,
+        "keyframe_rules": {t: (keyframe_rules or {}).get(t, "motion") for t in cfg.tasks},
         "env": {k: v for k, v in to_dict(cfg.env).items() if k != "task"}}}
     attempts: dict[str, dict[str, int]] = {}
     summary = write_episodes(iter_expert_episodes(cfg, progress=progress, attempts=attempts), out, env_cfg=cfg.env,
-                             extra=extra)
+                             extra=extra, keyframe_rules=keyframe_rules)
     summary["wall_s"] = time.perf_counter() - t0
     summary["expert_attempts"] = attempts
     tried, failed = sum(a["tried"] for a in attempts.values()), sum(a["failed"] for a in attempts.values())

@@ -10,7 +10,9 @@
   close, so this frame is the grasp (or release) pose, which a keypoint executor reaches first and
   then actuates the gripper at (the PerAct keyframe semantics);
 - the hand's Cartesian velocity (m/s) for stops, with the initial acceleration from rest (frames
-  before the hand first moves faster than ``stop_speed_mps``) not counted as a stop.
+  before the hand first moves faster than ``stop_speed_mps``) not counted as a stop, and a hand
+  that creeps under that speed (the experts' P-control slowing into a waypoint) counted once, where
+  its slow run ends (:func:`pointact.data.keyframes.last_of_slow_runs`).
 
 Most Meta-World experts never stop mid-motion: they slide a window, turn a dial or push a puck
 along a bent path in one sweep, so pauses and gripper changes alone give 1-2 keyframes, too few
@@ -53,8 +55,8 @@ from pointact.data.keyframes import (
 )
 from pointact.envs.metaworld.env import METAWORLD_FPS
 
-__all__ = ["OBJECT_POSITION_SLICES", "metaworld_gripper_open", "metaworld_keyframe_poses", "metaworld_keyframes",
-           "metaworld_object_positions"]
+__all__ = ["KEYFRAME_RULES", "OBJECT_POSITION_SLICES", "metaworld_gripper_open", "metaworld_keyframe_poses",
+           "metaworld_keyframes", "metaworld_object_positions", "metaworld_rule_keyframes"]
 
 #: Where Meta-World's 39-D observation holds the two object positions (xyz, metres; then a quaternion each).
 OBJECT_POSITION_SLICES = (slice(4, 7), slice(11, 14))
@@ -151,6 +153,23 @@ def metaworld_keyframes(state: np.ndarray, action: np.ndarray, objects: np.ndarr
     if bend_tol_m is not None:
         candidates[0] = path_bends(state[:, :3], bend_tol_m)
     return merge_keyframes(candidates, n, merge_gap)
+
+
+#: The named keyframe rules of a Meta-World store: ``"motion"`` (pauses, gripper changes, contact
+#: onsets and path bends: what a keypoint executor needs to follow a slide, a push or a turn) and
+#: ``"pause"`` (pauses and gripper changes only: the fewest keyframes, enough where the executor's
+#: straight moves between them do the task).
+KEYFRAME_RULES = ("motion", "pause")
+
+
+def metaworld_rule_keyframes(state: np.ndarray, action: np.ndarray, objects: np.ndarray | None,
+                             rule: str = "motion") -> list[int]:
+    """Keyframe indices of one expert episode by the named rule (:data:`KEYFRAME_RULES`)."""
+    if rule == "motion":
+        return metaworld_keyframes(state, action, objects)
+    if rule == "pause":
+        return metaworld_keyframes(state, action, None, bend_tol_m=None)
+    raise ValueError(f"unknown keyframe rule {rule!r}; choose one of {KEYFRAME_RULES}")
 
 
 def metaworld_keyframe_poses(state: np.ndarray, action: np.ndarray, **gripper_kw: Any) -> np.ndarray:
