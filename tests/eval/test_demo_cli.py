@@ -39,6 +39,9 @@ def test_demo_config_head_picks_its_defaults_and_round_trips():
     assert from_dict(DemoConfig, to_dict(keyframe)) == keyframe
     with pytest.raises(ValueError, match="must be one of"):
         DemoConfig(head="keyframe")
+    assert keyframe.keyframe_rule == "sparsest"
+    with pytest.raises(ValueError, match="keyframe_rule must be 'sparsest', 'motion' or 'pause'"):
+        DemoConfig(head="classification", keyframe_rule="bends")
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     args = parser.parse_args([])
