@@ -545,11 +545,11 @@ def metaworld_demo_keyframe() -> TrainConfig:
         layout=StateActionLayout(state=(Segment("position", 0, 3),),
                                  action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler"))),
     )
-    # 2700 steps (~13 CPU minutes): on the demo's store and seeds with the merged keyframes 2700 / 3000 steps gave
-    # 92% / 92% mean (pick-place 85% / 80%), 2500 steps with the old dense head loss 84% (65%); before the merge
-    # 1500 / 3000 steps gave 69% / 85% (pick-place 35% / 65%). Those are single training draws: with fused AdamW and
-    # the warm-cache thread switch, training seeds 0 / 1 / 2 gave 82 / 78 / 74% (pick-place 50 / 50 / 25%), and seed 1
-    # with the old numerics 80% (50%): pick-place spreads by ~30 points between draws
+    # pick-place sampled twice as often (a store without it trains on what it holds). Three training seeds on the
+    # demo's store of the sparsest keyframes (pointact demo --keyframe-rule, docs/results.md): pick-place 63 -> 82 %,
+    # push 85 -> 98 %, drawer-open 90 -> 95 %, button-press-topdown 42 -> 22 % (its motion-rule keyframes loop in
+    # either recipe), mean 70 -> 74 %. 2700 steps: on older code 1500 / 2700 / 3000 steps gave 69 / 92 / 92 % in one draw.
+    data = dataclasses.replace(data, task_repeat={"pick-place": 2})
     return dataclasses.replace(base, name="metaworld_demo_keyframe", policy=policy, data=data, steps=2700,
                                vlm_cache_dir="outputs/demo_keyframe/vlm_cache")
 
