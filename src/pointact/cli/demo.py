@@ -76,8 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="classification head: train even on tasks whose keyframe oracle fails")
     parser.add_argument("--keyframe-rule", choices=("sparsest", "motion", "pause"), default="sparsest",
                         help="classification head: the keyframes it trains on; sparsest (default): per task the pause "
-                             "rule (pauses and gripper changes) where the executor completes its replay on 5 training "
-                             "layouts, else the motion rule (plus path bends and contact onsets)")
+                             "rule (pauses and gripper changes) where the executor completes its replay on --oracle-seeds "
+                             "training layouts, else the motion rule (plus path bends and contact onsets)")
     parser.add_argument("--observation-stride", type=int, default=None,
                         help="--env libero: render the recorded cameras at every k-th state and the keyframes only "
                              "(default: the experiment's policy.n_action_steps, 8; 1 = every state)")
