@@ -26,6 +26,7 @@ from pointact.eval.demo import (
     DEFAULT_EVAL_MAX_STEPS,
     DEMO_ENVS,
     HEADS,
+    KEYFRAME_RULE_CHOICES,
     LIBERO_DEFAULT_EPISODES,
     LIBERO_DEFAULT_EVAL_EPISODES,
     LIBERO_DEMO_SUITES,
@@ -74,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="classification head: episodes per task of the keyframe oracle checked before training")
     parser.add_argument("--skip-oracle-check", action="store_true",
                         help="classification head: train even on tasks whose keyframe oracle fails")
-    parser.add_argument("--keyframe-rule", choices=("sparsest", "motion", "pause"), default="sparsest",
+    parser.add_argument("--keyframe-rule", choices=KEYFRAME_RULE_CHOICES, default="sparsest",
                         help="classification head: the keyframes it trains on; sparsest (default): per task the pause "
                              "rule (pauses and gripper changes) where the executor completes its replay on --oracle-seeds "
                              "training layouts, else the motion rule (plus path bends and contact onsets)")

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any
 from pointact.config_io import JsonConfig
 from pointact.envs.libero.env import LIBERO_PROTOCOL, SUITE_MAX_STEPS, canonical_suite
 from pointact.envs.metaworld import METAWORLD_PROTOCOL
+from pointact.envs.metaworld.keyframes import KEYFRAME_RULES
 
 if TYPE_CHECKING:
     from pointact.train.config import TrainConfig
@@ -56,6 +57,7 @@ __all__ = [
     "DEMO_CAMERAS",
     "DEMO_ENVS",
     "HEADS",
+    "KEYFRAME_RULE_CHOICES",
     "ORACLE_CHECK_MIN_RATE",
     "DemoConfig",
     "DemoResult",
@@ -92,6 +94,8 @@ HEADS = {"regression": ("metaworld_demo", "outputs/demo"),
          "classification": ("metaworld_demo_keyframe", "outputs/demo_keyframe")}
 #: ``DemoConfig.env`` choices.
 DEMO_ENVS = ("metaworld", "libero")
+#: ``DemoConfig.keyframe_rule`` choices: ``"sparsest"`` (:func:`choose_keyframe_rules`) or one named rule for every task.
+KEYFRAME_RULE_CHOICES = ("sparsest", *KEYFRAME_RULES)
 #: The LIBERO demo's defaults: successful expert episodes per task and standard init states evaluated per task
 #: (the budget of the ``libero_<suite>_demo`` experiments; the protocol's own is all 50).
 LIBERO_DEFAULT_EPISODES = 10
@@ -168,8 +172,10 @@ class DemoConfig(JsonConfig):
             raise ValueError(f"DemoConfig.head must be one of {sorted(HEADS)}, got {self.head!r}")
         if self.oracle_seeds < 1:
             raise ValueError(f"DemoConfig.oracle_seeds must be >= 1, got {self.oracle_seeds}")
-        if self.keyframe_rule not in ("sparsest", "motion", "pause"):
-            raise ValueError(f"DemoConfig.keyframe_rule must be 'sparsest', 'motion' or 'pause', got {self.keyframe_rule!r}")
+        if self.keyframe_rule not in KEYFRAME_RULE_CHOICES:
+            *first, last = KEYFRAME_RULE_CHOICES
+            raise ValueError(f"DemoConfig.keyframe_rule must be {', '.join(map(repr, first))} or {last!r}, "
+                             f"got {self.keyframe_rule!r}")
         if self.observation_stride is not None and self.observation_stride < 1:
             raise ValueError(f"DemoConfig.observation_stride must be >= 1 (1 = render every state), "
                              f"got {self.observation_stride}")
@@ -517,8 +523,9 @@ def choose_keyframe_rules(tasks: Sequence[str], seeds: int, workers: int = 1, ou
     bends and contact onsets a slide or a press needs. Writes ``keyframe_rules.json`` into ``out``."""
     from pointact.eval.keyframe_oracle import OracleConfig, run_keyframe_oracle
 
-    pause = OracleConfig(seeds=seeds, first_seed=0, post_success_steps=KEYFRAME_POST_SUCCESS_STEPS, bend_tol_cm=None,
-                         contact_onsets=False)
+    bend_tol_m, onsets = KEYFRAME_RULES["pause"]  # the rule's settings, so the replay is of what is stored
+    pause = OracleConfig(seeds=seeds, first_seed=0, post_success_steps=KEYFRAME_POST_SUCCESS_STEPS,
+                         bend_tol_cm=None if bend_tol_m is None else 100 * bend_tol_m, contact_onsets=onsets)
     results = run_keyframe_oracle(list(tasks), pause, workers=workers)
     rules = {t: "pause" if b["trials"] and b["rate"] >= min_rate else "motion" for t, b in results["tasks"].items()}
     if out is not None:

@@ -265,7 +265,7 @@ def write_episodes(episodes: Iterable[ExpertEpisode], out: str | Path, *, env_cf
     rules = dict(keyframe_rules or {})
     unknown = {t: r for t, r in rules.items() if r not in KEYFRAME_RULES}
     if unknown:
-        raise ValueError(f"unknown keyframe rule(s) {unknown}; choose from {KEYFRAME_RULES}")
+        raise ValueError(f"unknown keyframe rule(s) {unknown}; choose from {tuple(KEYFRAME_RULES)}")
     from pointact.data.store import EpisodeWriter, StoreMetadata
 
     size = env_cfg.image_size

@@ -155,21 +155,21 @@ def metaworld_keyframes(state: np.ndarray, action: np.ndarray, objects: np.ndarr
     return merge_keyframes(candidates, n, merge_gap)
 
 
-#: The named keyframe rules of a Meta-World store: ``"motion"`` (pauses, gripper changes, contact
-#: onsets and path bends: what a keypoint executor needs to follow a slide, a push or a turn) and
+#: The named keyframe rules of a Meta-World store, as :func:`metaworld_keyframes` settings
+#: ``(bend_tol_m, contact onsets)``: ``"motion"`` (pauses, gripper changes, contact onsets and path
+#: bends within 1 cm: what a keypoint executor needs to follow a slide, a push or a turn) and
 #: ``"pause"`` (pauses and gripper changes only: the fewest keyframes, enough where the executor's
-#: straight moves between them do the task).
-KEYFRAME_RULES = ("motion", "pause")
+#: straight moves between them do the task). The keyframe oracle replays a rule with the same settings.
+KEYFRAME_RULES: dict[str, tuple[float | None, bool]] = {"motion": (0.01, True), "pause": (None, False)}
 
 
 def metaworld_rule_keyframes(state: np.ndarray, action: np.ndarray, objects: np.ndarray | None,
                              rule: str = "motion") -> list[int]:
     """Keyframe indices of one expert episode by the named rule (:data:`KEYFRAME_RULES`)."""
-    if rule == "motion":
-        return metaworld_keyframes(state, action, objects)
-    if rule == "pause":
-        return metaworld_keyframes(state, action, None, bend_tol_m=None)
-    raise ValueError(f"unknown keyframe rule {rule!r}; choose one of {KEYFRAME_RULES}")
+    if rule not in KEYFRAME_RULES:
+        raise ValueError(f"unknown keyframe rule {rule!r}; choose one of {tuple(KEYFRAME_RULES)}")
+    bend_tol_m, onsets = KEYFRAME_RULES[rule]
+    return metaworld_keyframes(state, action, objects if onsets else None, bend_tol_m=bend_tol_m)
 
 
 def metaworld_keyframe_poses(state: np.ndarray, action: np.ndarray, **gripper_kw: Any) -> np.ndarray:
