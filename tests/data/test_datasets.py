@@ -494,9 +494,15 @@ def test_a_closing_hand_that_never_pauses_closes_at_the_bottom_of_its_descent():
     release = keyframes.settled_gripper_open(~commanded, opening[::-1], speed, settle_tol=0.5, stop_speed=1.0,
                                              height=height)
     assert release.tolist() == [False, False] + [True] * 8
-    paused = keyframes.settled_gripper_open(commanded, opening, np.r_[speed[:4], 0.5, speed[5:]], settle_tol=0.5,
+    # a pause near the bottom is the grasp (not the slowest frame there) ...
+    paused = keyframes.settled_gripper_open(commanded, opening, np.r_[speed[:6], 0.5, speed[7:]], settle_tol=0.5,
+                                            stop_speed=1.0, height=height, bottom_tol=1.0)
+    assert paused.tolist() == [True] * 6 + [False] * 4
+    # ... a slow frame above it is not: the handle-pull-side hand bounces while the fingers close at
+    # part effort, and the turn of the bounce, 3 cm up, is its first slow frame
+    bounce = keyframes.settled_gripper_open(commanded, opening, np.r_[speed[:4], 0.5, speed[5:]], settle_tol=0.5,
                                             stop_speed=1.0, height=height)
-    assert paused.tolist() == [True] * 4 + [False] * 6
+    assert bounce.tolist() == [True] * 6 + [False] * 4
     with pytest.raises(ValueError, match="height must be"):
         keyframes.settled_gripper_open(commanded, opening, speed, 0.5, height=height[:-1])
 

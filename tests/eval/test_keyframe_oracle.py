@@ -66,13 +66,16 @@ def test_the_pause_rule_with_the_old_executor_fails_a_sliding_task(tmp_path):
         OracleConfig(executor=(("speed", 2),))
 
 
-@pytest.mark.parametrize(("task", "seed", "max_keyframes"), [("hand-insert", 1, 6), ("disassemble", 0, 13)])
+@pytest.mark.parametrize(("task", "seed", "max_keyframes"),
+                         [("hand-insert", 1, 6), ("disassemble", 0, 13), ("handle-pull-side", 4, 14)])
 def test_the_rule_keeps_the_grasp_of_a_hand_that_never_pauses_and_one_stop_per_creep(task, seed, max_keyframes):
-    """Two expert episodes the rule used to miss (docs/results.md, "Keyframe oracle"): the hand-insert
+    """Three expert episodes the rule used to miss (docs/results.md, "Keyframe oracle"): the hand-insert
     expert closes while it descends without pausing (the gripper change sat at the command, 5 cm
-    above the object, and the replay closed the fist in the air), and the disassemble expert creeps
+    above the object, and the replay closed the fist in the air); the disassemble expert creeps
     around the wrench (a stop keyframe every 5 frames: 18 keyframes, the replay ran out of
-    predictions). Both replays now solve the task."""
+    predictions); the handle-pull-side hand bounces while its fingers close at part effort (the
+    change sat at the turn of the bounce, 3 cm above the handle, and the replay pressed the handle
+    down with open fingers). All three replays now solve the task."""
     from pointact.envs.metaworld import MetaWorldEnv, MetaWorldEnvConfig
     from pointact.eval.keyframe_oracle import OracleConfig, oracle_episode
 

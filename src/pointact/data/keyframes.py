@@ -257,12 +257,14 @@ def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed:
             and the settling with the hand at or below this speed (where it paused to grasp: an
             expert that closes slowly and goes on moving has its slowest frame later, holding the
             object already), the slowest frame when it never gets that slow.
-        height / bottom_tol: the hand's height (T,) and a tolerance in its unit. A hand that
-            never gets ``stop_speed`` slow between a *closing* command and the settling closes at
-            its slowest frame within ``bottom_tol`` of its lowest in that window: an expert that
-            closes while it descends onto an object and carries it off without pausing grasps
-            where the descent ends, while its slowest frame overall can be the command itself,
-            high above the object (hand-insert: 5 cm).
+        height / bottom_tol: the hand's height (T,) and a tolerance in its unit. A *closing*
+            command takes effect only at a frame within ``bottom_tol`` of the hand's lowest in the
+            window between the command and the settling (the first of them at or below
+            ``stop_speed``, else the slowest of them): an expert that closes while it descends
+            onto an object and carries it off without pausing grasps where the descent ends,
+            while its slowest frame overall can be the command itself, high above the object
+            (hand-insert: 5 cm); and an expert whose hand bounces while the fingers close slowly
+            grasps at the bottom, not where the bounce turns (handle-pull-side: 3 cm higher).
     """
     commanded_open = np.asarray(commanded_open, bool).reshape(-1)
     opening, speed = np.asarray(opening, np.float64).reshape(-1), np.asarray(speed, np.float64).reshape(-1)
@@ -283,15 +285,13 @@ def settled_gripper_open(commanded_open: np.ndarray, opening: np.ndarray, speed:
                 settle = t
                 break
         window = speed[tc : settle + 1]
-        slow = np.flatnonzero(window <= stop_speed) if stop_speed is not None else ()
-        if len(slow):
-            flip = tc + int(slow[0])
-        else:
-            candidates = np.arange(len(window))
-            if height is not None and not commanded_open[tc]:  # closing: only where the descent ends
-                h = height[tc : settle + 1]
-                candidates = np.flatnonzero(h <= h.min() + bottom_tol)
-            flip = tc + int(candidates[np.argmin(window[candidates])])
+        candidates = np.arange(len(window))
+        if height is not None and not commanded_open[tc]:  # closing: only where the descent ends
+            h = height[tc : settle + 1]
+            candidates = np.flatnonzero(h <= h.min() + bottom_tol)
+        slow = candidates[window[candidates] <= stop_speed] if stop_speed is not None else ()
+        # the first slow frame (a pause to grasp), else the slowest
+        flip = tc + int(slow[0] if len(slow) else candidates[np.argmin(window[candidates])])
         out[tc:flip] = commanded_open[tc - 1]
     return out
 

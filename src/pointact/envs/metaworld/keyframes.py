@@ -85,10 +85,10 @@ def metaworld_gripper_open(state: np.ndarray, action: np.ndarray, closed_effort:
             closing at effort 0.5 while it descends starts slower than ``settle_tol`` per step).
         stop_speed_mps: the change takes effect at the first frame the hand is this slow after the
             command (the expert's pause at the grasp), else at its slowest frame before the
-            fingers settle (:func:`pointact.data.keyframes.settled_gripper_open`); a closing
-            hand that never gets this slow closes at its slowest frame within 5 mm of its lowest
-            there (the hand-insert expert closes while it descends and carries the object off
-            without pausing).
+            fingers settle (:func:`pointact.data.keyframes.settled_gripper_open`); a close takes
+            effect only within 5 mm of the hand's lowest there (the hand-insert expert closes
+            while it descends and carries the object off without pausing; the handle-pull-side
+            hand bounces while its fingers close).
         min_command_frames: a commanded state held for fewer frames is ignored (the handle-pull
             experts flick the gripper open for one frame while they pull).
     """
