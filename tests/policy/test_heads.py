@@ -42,9 +42,10 @@ def test_label_round_trip_exact_to_half_bin(bin_size):
     err = (decoded - target).abs()
     assert err[:2].max() <= bin_size / 2 + 1e-6
     assert err[2, 0].max() <= bin_size / 2 + 1e-6
-    # outside the range: the nearest candidate is the extreme offset of the extreme point
-    assert decoded[2, 1, 0] == pytest.approx(float(coord[offset[1]:, 0].max()) + 49 * bin_size, abs=1e-5)
-    assert decoded[2, 1, 1] == pytest.approx(float(coord[offset[1]:, 1].min()) - 50 * bin_size, abs=1e-5)
+    # outside the range: all mass on the nearest candidate, the extreme offset of the extreme point
+    own = slice(int(offset[1]), None)
+    x_row, y_row = int(coord[own, 0].argmax()) + int(offset[1]), int(coord[own, 1].argmin()) + int(offset[1])
+    assert float(labels[x_row, 1, 0, 99]) == pytest.approx(1.0) and float(labels[y_row, 1, 1, 0]) == pytest.approx(1.0)
 
 
 def test_labels_only_use_own_sample_points():
@@ -167,6 +168,8 @@ def test_anchor_points_are_the_highest_scoring_point_of_each_sample():
     assert anchors.shape == (2, 1, 3)
     torch.testing.assert_close(anchors[0, 0], coord[5])
     torch.testing.assert_close(anchors[1, 0], coord[30 + 4])
-    # the decoded position of sample 0 is that anchor plus the winning bin's offset
-    xyz = head.decode(out, coord, batch)[0, 0, :3]
-    torch.testing.assert_close(xyz, coord[5] + (3 - 5) * 0.01)
+    # the decoded position is that anchor plus its best bin's offset, on every axis: sample 1's x
+    # comes from point 4 too, not from point 9 where x alone scores highest (its best bin is 0)
+    xyz = head.decode(out, coord, batch)[:, 0, :3]
+    torch.testing.assert_close(xyz[0], coord[5] + (3 - 5) * 0.01)
+    torch.testing.assert_close(xyz[1], coord[30 + 4] + torch.tensor([0 - 5, 7 - 5, 7 - 5]) * 0.01)

@@ -8,9 +8,11 @@ concatenated with the chunk-step token ``t_h``, predicts per axis ``a`` logits o
 candidate positions ``p_a + (b - pos_bins/2)·bin_size_m``. Per sample, chunk step and axis one
 softmax runs over all (point, bin) pairs of that sample (a packed segment softmax). The target puts
 mass on every candidate within one bin of the ground truth (triangular weights, nearest candidate
-as fallback when none is that close), so the label's argmax is the nearest candidate: encode →
-decode is exact to ``bin_size_m / 2``. Rotations are Euler 'xyz' angles in ``rot_bins`` bins over
-``[-π, π)`` with wrap-around; the gripper is a BCE logit.
+as fallback when none is that close), so the label's argmax is the nearest candidate. Decoding
+takes one anchor point per sample and step (its best bins score highest summed over the three
+axes) and that point's best bin per axis: encode → decode is exact to ``bin_size_m / 2``.
+Rotations are Euler 'xyz' angles in ``rot_bins`` bins over ``[-π, π)`` with wrap-around; the
+gripper is a BCE logit.
 
 Action layout of the classification head: ``[x, y, z (m, world), rx, ry, rz (rad, Euler 'xyz'),
 gripper_open (0/1)]``, i.e. ``action_dim == 7``.
@@ -254,6 +256,17 @@ def segment_soft_label_kl(
     return segment_reduce(kl_rows, batch, n_segments, "sum")
 
 
+def _anchor_rows(logits: torch.Tensor, batch: torch.Tensor, n_segments: int) -> torch.Tensor:
+    """Per sample and step the row (point) whose best bins score highest summed over the three axes,
+    ``(B, H)`` int64 (the first in packed order on ties); ``logits (N, H, 3, nb)``."""
+    score = logits.float().amax(-1).sum(-1)  # (N, H)
+    seg_best = segment_reduce(score, batch, n_segments, "amax")
+    n = score.shape[0]
+    row_id = torch.arange(n, device=score.device).view(n, 1).expand_as(score)
+    key = torch.where(score == seg_best[batch], row_id, torch.full_like(row_id, n))
+    return segment_reduce(key, batch, n_segments, "amin").clamp_max(n - 1).long()
+
+
 def decode_position_logits(
     logits: torch.Tensor,
     coord: torch.Tensor,
@@ -262,21 +275,18 @@ def decode_position_logits(
     pos_bins: int,
     bin_size_m: float,
 ) -> torch.Tensor:
-    """Per-axis argmax over each sample's (point, bin) pairs -> absolute positions ``(B, H, 3)``.
+    """Absolute positions ``(B, H, 3)``: per sample and step one anchor point (the highest best-bin
+    logits summed over the axes) and, per axis, that point's best bin.
 
-    ``logits (N, H, 3, nb)`` (or labels of that shape); ``coord (N, 3)`` metres.
+    ``logits (N, H, 3, nb)`` (or labels of that shape); ``coord (N, 3)`` metres. One point for all
+    three axes: a per-axis argmax over all (point, bin) pairs can take x from one point and y from
+    another, and on the keyframe demo those mixed targets (a grasp 2-9 cm beside the puck) were
+    most of its failures (docs/results.md, "One anchor for all three axes").
     """
-    cand = _candidate_positions(coord, pos_bins, bin_size_m).unsqueeze(1)  # (N, 1, 3, nb)
-    row_best, row_bin = logits.max(-1)  # (N, H, 3)
-    seg_best = segment_reduce(row_best, batch, n_segments, "amax")
-    is_best = row_best == seg_best[batch]  # (N, H, 3)
-    # First row (in packed order) that attains the segment max: a deterministic tie break.
-    n = logits.shape[0]
-    row_id = torch.arange(n, device=logits.device).view(n, 1, 1).expand_as(is_best)
-    key = torch.where(is_best, row_id, torch.full_like(row_id, n))
-    first = segment_reduce(key, batch, n_segments, "amin").clamp_max(n - 1).long()
-    pos_of_row = cand.expand(n, logits.shape[1], 3, pos_bins).gather(-1, row_bin.unsqueeze(-1)).squeeze(-1)
-    return pos_of_row.gather(0, first)  # (B, H, 3)
+    rows = _anchor_rows(logits, batch, n_segments)  # (B, H)
+    steps = torch.arange(rows.shape[1], device=rows.device).expand_as(rows)
+    best_bin = logits[rows, steps].argmax(-1)  # (B, H, 3)
+    return coord[rows] + (best_bin - pos_bins // 2).to(coord.dtype) * bin_size_m
 
 
 def encode_euler_bins(angle_rad: torch.Tensor, rot_bins: int) -> torch.Tensor:
@@ -360,16 +370,8 @@ class PointClassificationHead(nn.Module):
     ) -> torch.Tensor:
         """The cloud point each prediction is anchored on, ``(B, H, 3)`` metres: per sample and step
         the point whose best bins score highest summed over the three axes (first in packed order
-        on ties). For display and diagnostics; :meth:`decode` picks each axis independently."""
-        pos_logits = outputs[0]
-        n_seg = outputs[1].shape[0]
-        score = pos_logits.float().amax(-1).sum(-1)  # (N, H)
-        seg_best = segment_reduce(score, batch, n_seg, "amax")
-        n = score.shape[0]
-        row_id = torch.arange(n, device=score.device).view(n, 1).expand_as(score)
-        key = torch.where(score == seg_best[batch], row_id, torch.full_like(row_id, n))
-        first = segment_reduce(key, batch, n_seg, "amin").clamp_max(n - 1).long()  # (B, H)
-        return coord[first]
+        on ties), the point :meth:`decode` offsets on every axis."""
+        return coord[_anchor_rows(outputs[0], batch, outputs[1].shape[0])]
 
     def decode(
         self, outputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor], coord: torch.Tensor, batch: torch.Tensor
