@@ -4,7 +4,10 @@
 fcfd180 (before the optimisations); every case is rerun here in float32 and must agree within 1e-5:
 eval predictions, the expert's final action tokens and point features, the training loss,
 per-parameter gradient projections (train mode: order shuffling, gradients through every path)
-and the set of parameters without a gradient.
+and the set of parameters without a gradient. One entry is newer: ``pointact_classification/predict``
+was rewritten at the change of the keypose decode to one anchor point for all three axes (commit
+7ff16d7, a deliberate change of what the head outputs: only its x, y, z moved); that case's tokens,
+point features, loss and gradients are still fcfd180's.
 """
 
 from pathlib import Path
