@@ -546,9 +546,10 @@ def metaworld_demo_keyframe() -> TrainConfig:
                                  action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler"))),
     )
     # pick-place sampled twice as often (a store without it trains on what it holds). Three training seeds on the
-    # demo's store of the sparsest keyframes (pointact demo --keyframe-rule, docs/results.md): pick-place 63 -> 82 %,
-    # push 85 -> 98 %, drawer-open 90 -> 95 %, button-press-topdown 42 -> 22 % (its motion-rule keyframes loop in
-    # either recipe), mean 70 -> 74 %. 2700 steps: on older code 1500 / 2700 / 3000 steps gave 69 / 92 / 92 % in one draw.
+    # demo's store of the sparsest keyframes (docs/results.md, "One anchor for all three axes"): pick-place 90 -> 95 %,
+    # push 92 -> 93 %, drawer-open 95 -> 95 %, button-press-topdown 90 -> 87 %, mean 92 -> 92 %: within the spread
+    # between draws (with the older per-axis decode it lifted pick-place 63 -> 82 %). 2700 steps: on older code
+    # 1500 / 2700 / 3000 steps gave 69 / 92 / 92 % in one draw.
     data = dataclasses.replace(data, task_repeat={"pick-place": 2})
     return dataclasses.replace(base, name="metaworld_demo_keyframe", policy=policy, data=data, steps=2700,
                                vlm_cache_dir="outputs/demo_keyframe/vlm_cache")
