@@ -96,3 +96,60 @@ def test_every_collection_config_refuses_zero_episodes_workers_and_a_factor_belo
     with pytest.raises(ValueError, match=r"^max_attempts_factor must be >= 1, got 0\.5$"):
         make(**good, max_attempts_factor=0.5)
     make(**good, workers=1, max_attempts_factor=1.0)
+
+
+_ORPHAN_SCRIPT = """
+import os, sys, time
+sys.path.insert(0, sys.argv[1])
+from sleepy import SleepyWorker
+from pointact.envs.pool import WorkerPool
+
+import multiprocessing as mp
+
+with WorkerPool(SleepyWorker(), 2) as pool:
+    list(pool.imap([0.0, 0.0]))  # both workers started
+    print(" ".join(str(p.pid) for p in mp.active_children()), flush=True)
+    list(pool.imap([60.0] * 4))  # the parent is killed while the workers sleep in their jobs
+"""
+
+
+def _running(pid: int) -> bool:
+    """``pid`` exists and is not a zombie (an exited orphan that no init process has reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process states from /proc")
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    """A collection killed with SIGKILL (or whose parent dies) leaves no worker processes running
+    its queued jobs."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "sleepy.py").write_text(
+        "import time\n"
+        "class SleepyWorker:\n"
+        "    def setup(self): pass\n"
+        "    def __call__(self, seconds): time.sleep(seconds); return seconds\n"
+        "    def close(self): pass\n")
+    proc = subprocess.Popen([sys.executable, "-c", _ORPHAN_SCRIPT, str(tmp_path)], stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    try:
+        workers = {int(p) for p in proc.stdout.readline().split()}
+        assert len(workers) == 2 and proc.pid not in workers
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.time() + 15
+        alive = set(workers)
+        while alive and time.time() < deadline:
+            alive = {pid for pid in alive if _running(pid)}
+            time.sleep(0.2)
+        assert not alive, f"worker processes {sorted(alive)} outlived their killed parent"
+    finally:
+        proc.kill()

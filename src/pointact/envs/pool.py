@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures import as_completed as futures_as_completed
@@ -42,7 +43,23 @@ class Worker(Protocol):
 _PROCESS_WORKER: list[Worker] = []
 
 
-def _setup_process(worker: Worker) -> None:
+def _exit_with_parent(parent_pid: int, poll_s: float = 2.0) -> None:
+    """End this worker process once ``parent_pid`` is gone (its parent was killed, not shut down:
+    the pool's workers would otherwise go on with their queued jobs, holding cores for nothing)."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _setup_process(worker: Worker, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        _exit_with_parent(parent_pid)
     worker.setup()
     _PROCESS_WORKER[:] = [worker]
 
@@ -70,7 +87,7 @@ class WorkerPool:
             self.worker.setup()
         else:
             self._executor = ProcessPoolExecutor(self.processes, mp_context=mp.get_context("spawn"),
-                                                 initializer=_setup_process, initargs=(self.worker,))
+                                                 initializer=_setup_process, initargs=(self.worker, os.getpid()))
         return self
 
     def __exit__(self, *exc: Any) -> None:
