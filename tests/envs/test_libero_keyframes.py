@@ -173,3 +173,32 @@ def test_classification_checkpoint_gets_keyframe_control_in_the_libero_harness(t
     assert record["keyframes"] >= 1 and len(record["targets"]) == record["keyframes"]
     assert record["steps"] <= 40 and all(len(t) == 4 for t in record["targets"])
     assert all(f["kind"] in ("outside_workspace", "unreachable", "timeout") for f in record["executor_failures"])
+
+
+@pytest.mark.sim
+def test_scripted_rule_finds_keyposes_driven_without_pauses(libero_env):
+    """The scripted experts go from keypose to keypose without stopping: pauses and gripper changes
+    miss the keyposes where only the path turns, the collector's rule (path bends within
+    ``SCRIPTED_BEND_TOL_M``) has a keyframe within 1 cm of every one."""
+    from pointact.envs.libero.keyframes import SCRIPTED_BEND_TOL_M, libero_keyframe_poses, libero_keyframes
+
+    obs, _ = libero_env.reset(seed=1, render=False)
+    ex = libero_env.keypoint_executor()
+    log: list = []
+    targets = _targets(obs["state"])
+    for target in targets:
+        obs = _drive(libero_env, ex, obs, target, log)
+    state = np.stack([s for s, _ in log]).astype(np.float32)
+    action = np.stack([a for _, a in log]).astype(np.float32)
+    poses = libero_keyframe_poses(state, action)
+
+    def farthest_keypose_cm(kf: list[int]) -> float:
+        return max(float(np.linalg.norm(poses[kf, :3] - t.position, axis=1).min()) for t in targets) * 100
+
+    paused = libero_keyframes(state, action)
+    bent = libero_keyframes(state, action, bend_tol_m=SCRIPTED_BEND_TOL_M)
+    assert farthest_keypose_cm(paused) > 2.0  # the first keypose (no pause, no gripper change) is missed
+    assert farthest_keypose_cm(bent) < 1.0, bent
+    assert set(paused) <= set(bent) | {k - d for k in bent for d in (1, 2)}  # the bends add, merged within 2 frames
+    # the grasp's approach from above and the OSC's curved turns add a few, not one per frame
+    assert len(bent) <= 3 * len(targets) < len(state) // 5

@@ -17,6 +17,10 @@ as ``expert_failures``.
 :func:`run_keyframe_oracle` fans the jobs out over :class:`pointact.envs.pool.WorkerPool`;
 ``pointact bench keyframe-oracle`` (:mod:`pointact.cli.bench`) writes its JSON, markdown table and
 chart, and ``pointact demo --head classification`` checks its tasks with it before training.
+
+LIBERO (:func:`libero_oracle_episode`, ``benchmarks/libero_keyframe_oracle.py``): the same replay of
+the scripted pick-and-place expert's keyframes (the collector's rule) from the drawn layout it ran on,
+through the LIBERO OSC executor.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ __all__ = [
     "OracleWorker",
     "episode_outcome",
     "format_oracle_markdown",
+    "libero_oracle_episode",
     "oracle_episode",
     "run_keyframe_oracle",
     "save_oracle_chart",
@@ -148,6 +153,62 @@ def oracle_episode(env: Any, seed: int, cfg: OracleConfig) -> dict[str, Any]:
     (rec,) = rollout([env], [seed], actor, task=env.task, max_steps=cfg.max_steps)
     out = rec.to_dict()
     out.update(expert_success=bool(ep.success), expert_steps=ep.length, rule_keyframes=[int(k) for k in keyframes],
+               outcome=episode_outcome(rec.success, rec.info))
+    return out
+
+
+class _DrawnLayout:
+    """A :class:`pointact.envs.libero.env.LiberoEnv` whose ``reset`` starts from one drawn MuJoCo state
+    (the rollout loop resets by seed, and LIBERO's seeds index the 50 standard init states)."""
+
+    def __init__(self, env: Any, state: np.ndarray):
+        self._env, self._state = env, state
+
+    def reset(self, seed: int | None = None, render: bool = True):
+        return self._env.reset(init_state=self._state, render=render)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+
+def libero_oracle_episode(env: Any, seed: int, bend_tol_m: float | None = None,
+                          post_success_steps: int | None = None) -> dict[str, Any]:
+    """The LIBERO keyframe oracle on ``env`` (a :class:`pointact.envs.libero.env.LiberoEnv`): draw
+    layout ``seed`` (:meth:`~pointact.envs.libero.env.LiberoEnv.reset_sampled`, the collector's draw),
+    run the scripted expert without cameras, then replay the poses of its keyframes from the same
+    drawn state under the suite's step limit, as ``pointact eval --env libero`` runs a
+    classification-head checkpoint (the poses given, not predicted).
+
+    ``bend_tol_m`` / ``post_success_steps``: the keyframe rule's path-bend tolerance and the expert
+    steps recorded past the first success; ``None`` = the collector's
+    (:data:`~pointact.envs.libero.keyframes.SCRIPTED_BEND_TOL_M`,
+    :data:`~pointact.envs.libero.collect.COLLECT_POST_SUCCESS_STEPS`). Returns ``task_id``, ``seed``,
+    ``expert_success`` / ``expert_steps`` and, when the expert succeeded, ``rule_keyframes``,
+    ``success``, ``steps``, ``outcome`` (:data:`OUTCOMES`) and the actor's episode info.
+    """
+    from pointact.envs.libero.collect import COLLECT_POST_SUCCESS_STEPS
+    from pointact.envs.libero.expert import ExpertConfig, pick_place_goals, run_expert
+    from pointact.envs.libero.keyframes import SCRIPTED_BEND_TOL_M, libero_keyframe_poses, libero_keyframes
+    from pointact.eval.keyframe import KeyframeActor, expert_keypose_fn
+    from pointact.eval.libero import LIBERO_MAX_KEYFRAMES
+    from pointact.eval.rollout import rollout
+
+    post = COLLECT_POST_SUCCESS_STEPS if post_success_steps is None else post_success_steps
+    _, info = env.reset_sampled(seed, render=False)
+    expert = run_expert(env, pick_place_goals(env.bddl_path), ExpertConfig(post_success_steps=post))
+    out: dict[str, Any] = {"task_id": env.cfg.task_id, "seed": int(seed), "expert_success": bool(expert.success),
+                           "expert_steps": expert.length}
+    if not expert.success:
+        return out
+    keyframes = libero_keyframes(expert.proprio, expert.actions,
+                                 bend_tol_m=SCRIPTED_BEND_TOL_M if bend_tol_m is None else bend_tol_m or None)
+    poses = libero_keyframe_poses(expert.proprio, expert.actions)
+    actor = KeyframeActor(expert_keypose_fn({0: [poses[k] for k in keyframes]}), max_keyframes=LIBERO_MAX_KEYFRAMES,
+                          needs_images=False)
+    (rec,) = rollout([_DrawnLayout(env, info["sampled_state"])], [seed], actor, task=env.task_name,
+                     max_steps=env.cfg.episode_steps)
+    out.update(rec.to_dict())
+    out.update(task_id=env.cfg.task_id, rule_keyframes=[int(k) for k in keyframes],
                outcome=episode_outcome(rec.success, rec.info))
     return out
 

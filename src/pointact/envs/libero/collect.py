@@ -44,6 +44,9 @@ logger = logging.getLogger(__name__)
 
 #: Suites whose every task the pick-and-place expert is meant for.
 COLLECT_SUITES = ("libero_spatial", "libero_object")
+#: Expert steps recorded past the first successful one (:attr:`ExpertConfig.post_success_steps`): the
+#: lowering ends and the fingers open (10-15 steps) inside the goal, so the last keyframe lies inside it.
+COLLECT_POST_SUCCESS_STEPS = 25
 
 
 @dataclass
@@ -51,9 +54,9 @@ class LiberoEpisode:
     """One expert rollout; ``frames`` (the rendered raw observations) only when it succeeded.
 
     ``observed``: bool (T,) the states rendered (``None``: all of them, no observation stride);
-    ``frames`` is ``None`` at the others. ``keyframes``: the keyframe indices
-    (:func:`pointact.envs.libero.keyframes.libero_keyframes`) the stride rendered, which the writer
-    reuses; ``None`` without a stride (the writer computes them).
+    ``frames`` is ``None`` at the others. ``keyframes``: the keyframe indices (the scripted rule,
+    :func:`pointact.envs.libero.keyframes.libero_keyframes` with ``SCRIPTED_BEND_TOL_M``), which the
+    stride also renders and the writer stores.
     """
 
     suite: str
@@ -99,7 +102,8 @@ class LiberoCollectConfig:
             (1 = every state; the demo uses its policy's ``n_action_steps``). The other frames hold
             placeholders flagged ``extra/observed`` False, which no dataset samples.
         max_attempts_factor: give up on a task after ``factor * episodes_per_task + 5`` seeds.
-        expert: the scripted expert's keypose geometry.
+        expert: the scripted expert's keypose geometry; recorded
+            :data:`COLLECT_POST_SUCCESS_STEPS` past the first success (the release inside the goal).
     """
 
     suite: str = "spatial"
@@ -111,7 +115,7 @@ class LiberoCollectConfig:
     image_size: int = 128
     observation_stride: int = 1
     max_attempts_factor: float = 3.0
-    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(post_success_steps=COLLECT_POST_SUCCESS_STEPS))
 
     def __post_init__(self) -> None:
         self.suite = canonical_suite(self.suite)
@@ -156,12 +160,14 @@ def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None
         return LiberoEpisode(**base, success=False, actions=np.zeros((0, 7), np.float32),
                              proprio=np.zeros((0, 8), np.float32), failure="standard layout")
     rollout = run_expert(env, goals, expert)
-    observed, keyframes = None, None
+    from pointact.envs.libero.keyframes import SCRIPTED_BEND_TOL_M, libero_keyframes
+
+    # the experts' keyposes: their path bends as well as the grasp and the release (SCRIPTED_BEND_TOL_M)
+    keyframes = libero_keyframes(rollout.proprio, rollout.actions, bend_tol_m=SCRIPTED_BEND_TOL_M)
+    observed = None
     if observation_stride > 1:
         from pointact.data.store import observation_steps
-        from pointact.envs.libero.keyframes import libero_keyframes
 
-        keyframes = libero_keyframes(rollout.proprio, rollout.actions) if len(rollout.actions) else []
         observed = observation_steps(len(rollout.actions), observation_stride, keyframes)
     frames: list[dict[str, Any] | None] = []
     if rollout.success and render:

@@ -184,6 +184,13 @@ class ExpertConfig:
         release_height_m: the carried object's bottom is released this far above the target's top.
         retreat_m: after the release the hand rises this far.
         settle_steps: hold steps after the last keypose while the object settles (success is checked).
+        post_success_steps: steps the plan goes on after the first successful one (0: stop there,
+            as the protocol's episodes do). A carried object counts as in the basket while the hand
+            still lowers it, so a recording that stops there ends on the boundary of the goal: the
+            keyframe oracle's replay of it reached the same pose within the executor's 5 mm and
+            missed the goal (docs/results.md, "LIBERO keyframe oracle"). Recorded past it, the last
+            frames release the object inside the goal; the episode counts as a success only if the
+            goal still holds at its end.
         executor: the :class:`LiberoExecutorConfig` that runs the keyposes.
     """
 
@@ -193,6 +200,7 @@ class ExpertConfig:
     release_height_m: float = 0.02
     retreat_m: float = 0.08
     settle_steps: int = 30
+    post_success_steps: int = 0
     executor: LiberoExecutorConfig = field(default_factory=LiberoExecutorConfig)
 
 
@@ -256,8 +264,9 @@ class ExpertRollout:
 def run_expert(env: LiberoEnv, goals: list[PickPlaceGoal], cfg: ExpertConfig | None = None) -> ExpertRollout:
     """Run the pick-and-place ``goals`` from the env's current (reset) state, no rendering.
 
-    Stops at the first successful step, a failed keypose (:class:`ExecutorError`) or the env's
-    step limit; the recorded states let a recorder render the episode afterwards.
+    Stops ``cfg.post_success_steps`` after the first successful step, at a failed keypose
+    (:class:`ExecutorError`) or at the env's step limit; the recorded states let a recorder render
+    the episode afterwards.
     """
     cfg = cfg or ExpertConfig()
     executor = env.keypoint_executor(cfg.executor)
@@ -265,18 +274,23 @@ def run_expert(env: LiberoEnv, goals: list[PickPlaceGoal], cfg: ExpertConfig | N
     obs = env.observe(render=False)
     failure = ""
     done = False
+    steps_after_success: int | None = None  # None until the first successful step
 
     def act(action: np.ndarray) -> bool:
-        nonlocal obs
+        nonlocal obs, steps_after_success
         states.append(env.get_state())
         proprio.append(obs["state"])
         actions.append(np.asarray(action, np.float32))
         obs, _, terminated, truncated, info = env.step(action, render=False)
-        if info["success"]:
+        if steps_after_success is None and info["success"]:
+            steps_after_success = 0
+        elif steps_after_success is not None:
+            steps_after_success += 1
+        if steps_after_success is not None and (steps_after_success >= cfg.post_success_steps or truncated):
             return True
         if truncated:
             raise ExecutorError("timeout", "the episode step limit ran out")
-        return terminated
+        return terminated and steps_after_success is None
 
     try:
         for goal in goals:
@@ -310,7 +324,10 @@ def run_expert(env: LiberoEnv, goals: list[PickPlaceGoal], cfg: ExpertConfig | N
                 break
     except ExecutorError as err:
         failure = f"{err.kind}: {err}"
-    success = done and env.check_success()
+    # a keypose that fails after the first success (the retreat) leaves a success that still holds
+    success = (done or steps_after_success is not None) and env.check_success()
+    if success:
+        failure = ""
     if not actions:
         actions.append(NOOP_ACTION)
         states.append(env.get_state())

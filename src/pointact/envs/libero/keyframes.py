@@ -25,13 +25,21 @@ from pointact.data.keyframes import (
     cartesian_speed,
     discover_keyframes,
     ignore_initial_rest,
+    merge_keyframes,
+    path_bends,
     settled_gripper_open,
 )
 
-__all__ = ["libero_gripper_open", "libero_keyframe_poses", "libero_keyframes"]
+__all__ = ["SCRIPTED_BEND_TOL_M", "libero_gripper_open", "libero_keyframe_poses", "libero_keyframes"]
 
 #: LIBERO's control rate (robosuite OSC at 20 Hz).
 _FPS = 20.0
+#: Path-bend tolerance (metres) of the scripted experts' keyframes (``pointact collect libero``). The
+#: experts move in straight lines between keyposes without stopping (approach above the grasp, grasp,
+#: lift, carry, lower), so their pauses and gripper changes give only the grasp and the last frame, and
+#: a replay of those two goes straight from the grasp to the basket, dragging the object through its
+#: rim (docs/results.md, "LIBERO keyframe oracle"); the bends within 1 cm are the keyposes.
+SCRIPTED_BEND_TOL_M = 0.01
 
 
 def _check(state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,18 +59,29 @@ def libero_gripper_open(state: np.ndarray, action: np.ndarray, settle_tol_m: flo
 
 
 def libero_keyframes(state: np.ndarray, action: np.ndarray, stop_speed_mps: float = 0.01, debounce: int = 10,
-                     fps: float = _FPS, **gripper_kw: Any) -> list[int]:
-    """Keyframe indices of one LIBERO episode (gripper changes, stops, the last frame).
+                     fps: float = _FPS, bend_tol_m: float | None = None, merge_gap: int = 2,
+                     **gripper_kw: Any) -> list[int]:
+    """Keyframe indices of one LIBERO episode (gripper changes, stops, the last frame; path bends
+    with ``bend_tol_m``).
 
     ``stop_speed_mps``: end-effector speed (m/s) at or below which the arm counts as stopped
     (0.01 m/s = 0.5 mm per 20 Hz step; LIBERO's teleoperated demonstrations move at 5-30 mm per step).
     ``debounce``: frames after a stop in which no other stop is detected (10 = 0.5 s: the hand is
     also still while the fingers close or open, which takes LIBERO's gripper 10-15 steps).
+    ``bend_tol_m``: also the frames where the hand's path bends by more than this (metres,
+    :func:`pointact.data.keyframes.path_bends`); ``None`` (the importer's default for teleoperated
+    demonstrations) = pauses and gripper changes only. The scripted experts' collector uses
+    :data:`SCRIPTED_BEND_TOL_M`. ``merge_gap``: with bends, candidates at most this many frames before
+    a gripper change or a stop are dropped (the same pose).
     """
     state, action = _check(state, action)
     speed = ignore_initial_rest(cartesian_speed(state[:, :3], fps), stop_speed_mps)
     grip = libero_gripper_open(state, action, fps=fps, **gripper_kw)
-    return discover_keyframes(grip, speed[:, None], stop_atol=stop_speed_mps, debounce=debounce)
+    stops = discover_keyframes(grip, speed[:, None], stop_atol=stop_speed_mps, debounce=debounce)
+    if bend_tol_m is None:
+        return stops
+    changes = np.flatnonzero(grip[1:] != grip[:-1]) + 1
+    return merge_keyframes({3: changes, 2: stops, 0: path_bends(state[:, :3], bend_tol_m)}, len(state), merge_gap)
 
 
 def libero_keyframe_poses(state: np.ndarray, action: np.ndarray, **gripper_kw: Any) -> np.ndarray:
