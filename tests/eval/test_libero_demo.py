@@ -36,7 +36,10 @@ def test_libero_demo_config_picks_the_suites_defaults_and_refuses_what_it_cannot
     assert from_dict(DemoConfig, to_dict(obj)) == obj
     assert DemoConfig().eval_step_limit == 250 and DemoConfig().episodes_per_task == 25  # Meta-World's, as before
     assert 4 not in LIBERO_DEMO_SPATIAL_TASKS and 9 not in LIBERO_DEMO_SPATIAL_TASKS  # the expert cannot do them
-    for bad, message in [({"suite": "goal"}, "runs the suites"), ({"head": "classification"}, "regression head"),
+    keyframe = DemoConfig(env="libero", suite="object", head="classification")
+    assert (str(keyframe.out_dir), keyframe.experiment_name) == ("outputs/demo_libero_object_keyframe",
+                                                                 "libero_object_demo_keyframe")
+    for bad, message in [({"suite": "goal"}, "runs the suites"),
                          ({"tasks": ("pick-place",)}, "task indices"), ({"eval_episodes": 51}, "50 init states"),
                          ({"episodes": 0}, "must be >= 1")]:
         with pytest.raises(ValueError, match=message):
@@ -48,6 +51,12 @@ def test_libero_demo_config_picks_the_suites_defaults_and_refuses_what_it_cannot
         assert (cfg.policy.chunk_size, cfg.policy.n_action_steps, cfg.policy.state_dim, cfg.policy.action_dim) == (
             16, 8, 8, 7)
         assert cfg.policy.vlm.model_path == "tiny" and cfg.data.root == f"outputs/demo_libero_{suite}/episodes"
+        # the keyframe twin: the same model, cloud and camera with the classification head on next-keyframe poses
+        kf = get_config(f"libero_{suite}_demo_keyframe")
+        assert (kf.policy.head, kf.policy.chunk_size, kf.policy.action_dim, kf.steps) == ("classification", 1, 7,
+                                                                                          cfg.steps)
+        assert kf.policy.point_cloud == cfg.policy.point_cloud and kf.policy.vlm == cfg.policy.vlm
+        assert (kf.data.keyframes_from, kf.data.keyframe_target) == ("keyframe", "extra/keyframe_pose")
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     args = parser.parse_args(["--env", "libero", "--suite", "object", "--tasks", "0,3"])
@@ -108,3 +117,20 @@ def test_libero_demo_end_to_end_at_toy_size_then_a_rerun_reuses_every_stage(tmp_
         assert stage in resumed.stderr, explain(resumed)
     assert EpisodeStore(out / "episodes").num_episodes == 2 and weights.stat().st_mtime_ns == stamp
     assert json.loads((out / "eval/results.json").read_text())["episodes"] == results["episodes"]
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_libero_keyframe_demo_end_to_end_at_toy_size(tmp_path):
+    """``--head classification`` on LIBERO: the collector's keyframes, the classification head, keyframe
+    control through the LIBERO executor, a video with the predicted target drawn."""
+    pytest.importorskip("libero.libero", reason="needs the libero extra: pip install 'pointact[libero]'")
+    out = tmp_path / "demo"
+    proc = run_cli(*TINY_LIBERO_DEMO, "--head", "classification", "--out", out, timeout=1500)
+    assert proc.returncode == 0, explain(proc)
+    results = json.loads((out / "eval/results.json").read_text())
+    assert results["label"] == "pointact-keyframe" and results["suite"] == "libero_object"
+    assert all(e["keyframes"] >= 1 and len(e["targets"]) == e["keyframes"] for e in results["episodes"])
+    assert len(list((out / "eval/videos").glob("*.mp4"))) == 1
+    cfg = json.loads((out / "train/train_config.json").read_text())
+    assert cfg["policy"]["head"] == "classification" and cfg["name"] == "libero_object_demo_keyframe"

@@ -45,10 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--head", choices=HEADS, default="regression",
                         help="regression: action chunks, closed-loop delta control (experiment metaworld_demo); "
                              "classification: the point-anchored keyframe head + a keypoint executor "
-                             "(experiment metaworld_demo_keyframe)")
+                             "(experiment metaworld_demo_keyframe; --env libero: libero_<suite>_demo_keyframe with the "
+                             "LIBERO OSC executor)")
     parser.add_argument("--out", default=None,
                         help="output directory (default outputs/demo, outputs/demo_keyframe with --head classification, "
-                             "outputs/demo_libero_<suite> with --env libero)")
+                             "outputs/demo_libero_<suite>[_keyframe] with --env libero)")
     parser.add_argument("--tasks", type=_csv, default=None, help="comma-separated Meta-World tasks (default: "
                         "pick-place, door-open, drawer-open, push, drawer-close, button-press-topdown; with "
                         "--head classification: pick-place, push, drawer-open, button-press-topdown); --env libero: "

@@ -20,7 +20,10 @@ learns what the rule and the executor cannot do (``skip_oracle_check`` trains an
 same three stages on LIBERO: the scripted pick-and-place experts of :mod:`pointact.envs.libero.collect`
 (worker processes, resumable), the ``libero_<suite>_demo`` experiment, and the standard protocol on
 the first ``eval_episodes`` fixed init states of every task, with the suite's episode limit and wait
-steps (:func:`pointact.eval.libero.run_libero`, resumable too).
+steps (:func:`pointact.eval.libero.run_libero`, resumable too). With ``head="classification"`` it
+trains ``libero_<suite>_demo_keyframe`` on the keyframes the collector records (the experts'
+keyposes) and runs keyframe control through the LIBERO OSC executor; the Meta-World oracle check
+does not apply (the LIBERO oracle: ``benchmarks/libero_keyframe_oracle.py``).
 
 :func:`run_demo` runs the three for a :class:`DemoConfig` and returns a :class:`DemoResult`;
 :func:`format_demo_report` is what ``pointact demo`` prints. Everything goes under
@@ -115,7 +118,7 @@ class DemoConfig(JsonConfig):
             (the point-anchored keyframe head + a keypoint executor); picks the defaults of
             ``out`` / ``experiment`` / ``tasks`` (:data:`HEADS`).
         out: output directory (store, training run, evaluation); ``None`` = the head's
-            (``outputs/demo``, ``outputs/demo_keyframe``).
+            (``outputs/demo``, ``outputs/demo_keyframe``; LIBERO ``outputs/demo_libero_<suite>[_keyframe]``).
         tasks: Meta-World tasks; ``()`` = :data:`pointact.envs.metaworld.DEMO_TASKS`
             (classification: :data:`pointact.train.experiments.KEYFRAME_DEMO_TASKS`). LIBERO: task
             indices of the suite (``("0", "3")``); ``()`` = :data:`pointact.train.experiments.LIBERO_DEMO_TASKS`.
@@ -128,7 +131,7 @@ class DemoConfig(JsonConfig):
         steps: training steps; ``None`` = the experiment's.
         workers: worker processes of the collection and of the evaluation.
         experiment: training experiment name (``pointact train --list``); ``None`` = the head's
-            (``metaworld_demo``, ``metaworld_demo_keyframe``; LIBERO ``libero_<suite>_demo``).
+            (``metaworld_demo``, ``metaworld_demo_keyframe``; LIBERO ``libero_<suite>_demo[_keyframe]``).
         overrides: training config overrides, ``"key=value"`` items.
         videos: rollout GIFs per task.
         force: redo collection, training and evaluation.
@@ -185,9 +188,6 @@ class DemoConfig(JsonConfig):
                 raise ValueError(f"the LIBERO demo runs the suites {list(LIBERO_DEMO_SUITES)} (their scripted "
                                  f"experts), got {self.suite!r}; evaluate other suites with pointact eval --env libero")
             object.__setattr__(self, "suite", short)
-            if self.head != "regression":
-                raise ValueError("the LIBERO demo trains the regression head; --head classification runs on "
-                                 "--env metaworld")
             bad = [t for t in self.tasks if not str(t).isdigit()]
             if bad:
                 raise ValueError(f"LIBERO demo tasks are task indices of the suite such as 0,3; got {bad}")
@@ -204,14 +204,18 @@ class DemoConfig(JsonConfig):
         """``out``, or the head's (LIBERO: ``outputs/demo_libero_<suite>``) default directory."""
         if self.out:
             return Path(self.out)
-        return Path(f"outputs/demo_libero_{self.suite}" if self.env == "libero" else HEADS[self.head][1])
+        if self.env == "libero":
+            return Path(f"outputs/demo_libero_{self.suite}" + ("_keyframe" if self.head == "classification" else ""))
+        return Path(HEADS[self.head][1])
 
     @property
     def experiment_name(self) -> str:
         """``experiment``, or the head's (LIBERO: ``libero_<suite>_demo``) default experiment."""
         if self.experiment:
             return self.experiment
-        return f"libero_{self.suite}_demo" if self.env == "libero" else HEADS[self.head][0]
+        if self.env == "libero":
+            return f"libero_{self.suite}_demo" + ("_keyframe" if self.head == "classification" else "")
+        return HEADS[self.head][0]
 
     @property
     def episodes_per_task(self) -> int:
@@ -563,7 +567,9 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     else:
         tasks = [canonical_task_name(t) for t in (cfg.tasks or (KEYFRAME_DEMO_TASKS if keyframe else DEMO_TASKS))]
     timings: dict[str, float] = {}
-    if keyframe and not cfg.skip_oracle_check:
+    # the keyframe oracle and the keyframe-rule choice replay Meta-World's experts; LIBERO's experts are keyposes
+    # run by the same OSC executor the policy's poses go through (its oracle: docs/results.md, "LIBERO demo")
+    if keyframe and cfg.env == "metaworld" and not cfg.skip_oracle_check:
         t = time.perf_counter()
         check_keyframe_oracle(tasks, cfg.oracle_seeds, cfg.workers, out)
         timings["oracle_check_s"] = time.perf_counter() - t
@@ -579,7 +585,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     train_cfg = demo_train_config(out, out / "episodes", cfg.experiment_name, cfg.overrides, cfg.steps)
     t = time.perf_counter()
     collected = stage_collect(out, tasks, cfg.episodes_per_task, cfg.workers, cfg.force, cfg.progress,
-                              KEYFRAME_POST_SUCCESS_STEPS if keyframe else 0,
+                              KEYFRAME_POST_SUCCESS_STEPS if keyframe and cfg.env == "metaworld" else 0,
                               None if cfg.env == "libero" else recording_cameras(train_cfg), env=cfg.env,
                               suite=cfg.suite, observation_stride=_observation_stride(cfg, train_cfg),
                               keyframe_rules=rules)

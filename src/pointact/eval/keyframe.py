@@ -263,13 +263,13 @@ def _state(observations: Sequence[dict], i: int) -> np.ndarray:
 def draw_keypose(frame: np.ndarray, env: Any, pose: np.ndarray, anchor: np.ndarray | None,
                  cam: str | None = None) -> np.ndarray:
     """``frame (H, W, 3)`` uint8 of ``cam`` with the target position (a ring: green open, red closed)
-    and its anchor point (a blue dot) projected into it."""
+    and its anchor point (a blue dot) projected into it (``env.intrinsics(cam)``, ``env.camera_extrinsics(cam)``)."""
     from pointact.geometry.camera import project_points
 
     cam = cam or env.cfg.cameras[0]
     out = np.array(frame, copy=True)
     pts = [np.asarray(pose[:3], np.float64)] + ([np.asarray(anchor, np.float64)] if anchor is not None else [])
-    uv, z = project_points(np.stack(pts), env._K[cam], env.camera_extrinsics(cam))
+    uv, z = project_points(np.stack(pts), env.intrinsics(cam), env.camera_extrinsics(cam))
     h, w = out.shape[:2]
     yy, xx = np.mgrid[0:h, 0:w]
     colours = [(40, 220, 40) if pose[-1] > 0.5 else (230, 40, 40), (40, 90, 255)]

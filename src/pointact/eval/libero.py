@@ -363,13 +363,20 @@ def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | st
     for r in kept:
         if r.get("video"):
             videos.setdefault(r["task"], []).append(r["video"])
+    # keyframe control (a classification-head checkpoint) leaves its per-episode keyframe info in the records
+    keyframe = bool(kept) and all("keyframes" in r for r in kept)
     results = build_results(
-        kept, label="policy", videos=videos,
+        kept, label="pointact-keyframe" if keyframe else "policy", videos=videos,
         protocol={**cfg.protocol().to_dict(), "num_wait_steps": cfg.num_wait_steps, "smoke": cfg.smoke},
         env={"benchmark": "libero", "suite": cfg.suite, "cameras": list(cfg.cameras), "image_size": cfg.image_size},
         suite=cfg.suite, checkpoint=str(checkpoint) if checkpoint is not None else None,
         mean_wall_s_per_episode=float(np.mean([r["wall_s"] for r in kept])) if kept else 0.0,
         wall_s=time.perf_counter() - t0, **extra)
-    if results["tasks"]:
+    if keyframe:
+        from pointact.eval.keyframe import add_keyframe_stats, format_keyframe_table
+
+        add_keyframe_stats(results)
+        results["table"] = format_keyframe_table(results)
+    elif results["tasks"]:
         results["table"] = format_results_table(results)
     return write_results(results, out, chart=bool(results["tasks"]), chart_title=title)

@@ -738,3 +738,49 @@ def libero_object_demo() -> TrainConfig:
     model, camera and budget on LIBERO-Object, whose 10 tasks the expert all solves (10 episodes
     each, ~115 steps)."""
     return _libero_demo("object")
+
+
+def _libero_demo_keyframe(suite: str) -> TrainConfig:
+    """``pointact demo --env libero --suite {suite} --head classification``; see :func:`libero_object_demo_keyframe`."""
+    from pointact.data.transforms import Segment, StateActionLayout
+    from pointact.policy.pointact.configuration_pointact import ClassificationConfig
+
+    base = _libero_demo(suite)
+    policy = dataclasses.replace(base.policy, head="classification", chunk_size=1, n_action_steps=1, action_dim=7,
+                                 action_norm="identity", classification=ClassificationConfig(hidden=64))
+    data = dataclasses.replace(
+        base.data,
+        root=f"outputs/demo_libero_{suite}_keyframe/episodes",
+        keyframes_from="keyframe",
+        keyframe_target="extra/keyframe_pose",
+        keyframe_samples="all",
+        # the target is an absolute pose [eef xyz, Euler 'xyz', open]: it moves with the scene under the
+        # translation augmentation; the state keeps LIBERO's axis-angle orientation
+        layout=StateActionLayout(
+            state=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="axis_angle")),
+            action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler")),
+        ),
+    )
+    return dataclasses.replace(base, name=f"libero_{suite}_demo_keyframe", policy=policy, data=data)
+
+
+@register("libero_spatial_demo_keyframe",
+          "Keyframe control on scripted LIBERO-Spatial demos: libero_spatial_demo with the point-anchored "
+          "classification head (next keyframe pose, H=1) and the LIBERO OSC keypoint executor")
+def libero_spatial_demo_keyframe() -> TrainConfig:
+    """:func:`libero_object_demo_keyframe` on LIBERO-Spatial."""
+    return _libero_demo_keyframe("spatial")
+
+
+@register("libero_object_demo_keyframe",
+          "Keyframe control on scripted LIBERO-Object demos: libero_object_demo with the point-anchored "
+          "classification head (next keyframe pose, H=1) and the LIBERO OSC keypoint executor")
+def libero_object_demo_keyframe() -> TrainConfig:
+    """``pointact demo --env libero --suite object --head classification``: :func:`libero_object_demo`'s
+    model, cloud, camera, store and budget (2000 steps of batch 16) with the point-anchored classification
+    head of :func:`metaworld_demo_keyframe`, trained on the next keyframe pose (``extra/keyframe_pose``:
+    eef xyz, Euler 'xyz', open; :func:`pointact.envs.libero.keyframes.libero_keyframe_poses`) from every
+    rendered frame. At evaluation ``LiberoEnv.keypoint_executor()`` runs each predicted pose as OSC_POSE
+    deltas (:mod:`pointact.eval.libero`), so the grasp is an absolute position anchored on a cloud point
+    rather than the sum of 8-step delta chunks."""
+    return _libero_demo_keyframe("object")

@@ -354,6 +354,10 @@ class MetaWorldEnv:
         _track(self)
 
     # ------------------------------------------------------------------ camera model
+    def intrinsics(self, cam: str) -> np.ndarray:
+        """``K_cam`` (3, 3) float32 of ``cam`` at ``image_size`` (the ``K_cam`` of its observations)."""
+        return self._K[cam].copy()
+
     def camera_extrinsics(self, cam: str) -> np.ndarray:
         """``T_world_cam`` (4, 4) float32 of the *delivered* image of ``cam`` (OpenCV camera).
 
