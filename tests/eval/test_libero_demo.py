@@ -30,7 +30,7 @@ def test_libero_demo_config_picks_the_suites_defaults_and_refuses_what_it_cannot
 
     spatial = DemoConfig(env="libero")
     assert (str(spatial.out_dir), spatial.experiment_name) == ("outputs/demo_libero_spatial", "libero_spatial_demo")
-    assert (spatial.episodes_per_task, spatial.eval_episodes_per_task, spatial.eval_step_limit) == (10, 10, 220)
+    assert (spatial.episodes_per_task, spatial.eval_episodes_per_task, spatial.eval_step_limit) == (20, 10, 220)
     obj = DemoConfig(env="libero", suite="libero_object", eval_max_steps=30)
     assert (obj.suite, obj.experiment_name, obj.eval_step_limit) == ("object", "libero_object_demo", 30)
     assert from_dict(DemoConfig, to_dict(obj)) == obj

@@ -101,7 +101,7 @@ DEMO_ENVS = ("metaworld", "libero")
 KEYFRAME_RULE_CHOICES = ("sparsest", *KEYFRAME_RULES)
 #: The LIBERO demo's defaults: successful expert episodes per task and standard init states evaluated per task
 #: (the budget of the ``libero_<suite>_demo`` experiments; the protocol's own is all 50).
-LIBERO_DEFAULT_EPISODES = 10
+LIBERO_DEFAULT_EPISODES = 20
 LIBERO_DEFAULT_EVAL_EPISODES = 10
 #: Suites the LIBERO demo runs (those whose every task the scripted pick-and-place expert is meant for).
 LIBERO_DEMO_SUITES = ("spatial", "object")

@@ -706,13 +706,11 @@ def libero_spatial_demo() -> TrainConfig:
     ``libero_spatial_pointact``.
 
     Budget (AMD EPYC, 2 cores; collect + train + evaluate within 60 min per suite): the
-    scripted expert solves 8 of the 10 Spatial tasks (:data:`LIBERO_DEMO_SPATIAL_TASKS`), 10
-    episodes each (~110 steps); 2000 training steps of batch 16; evaluation on the first 10
-    standard init states of every task with the suite's step limit and wait steps. From the
-    measured costs below (about 17 s of CPU per collected episode, 0.5 s per training step on one
-    thread, ~9 s per evaluated episode of the 280-step Object limit): collect ~14 min, train ~15
-    min, evaluate ~9 min on two quiet cores, ~40 min in all (an estimate from the parts; the
-    measured runs are in docs/results.md, "LIBERO demo").
+    scripted expert solves 8 of the 10 Spatial tasks (:data:`LIBERO_DEMO_SPATIAL_TASKS`), 20
+    episodes each (~140 steps with the 25 recorded past the first success; the cameras rendered
+    every 8th step and at the keyframes); 2000 training steps of batch 16; evaluation on the first 10
+    standard init states of every task with the suite's step limit and wait steps. The measured
+    runs and where their time goes are in docs/results.md, "LIBERO demo".
 
     What each choice saves. Rendering is the cost of LIBERO on a CPU (45-65 simulator steps/s
     without cameras, ~12 rendered RGB-D frames/s of one camera, and the image side matters
@@ -735,8 +733,8 @@ def libero_spatial_demo() -> TrainConfig:
           "RGB-D camera), H=16 execute 8; CPU, <= 60 min with collection and evaluation")
 def libero_object_demo() -> TrainConfig:
     """The ``pointact demo --env libero --suite object`` training run: :func:`libero_spatial_demo`'s
-    model, camera and budget on LIBERO-Object, whose 10 tasks the expert all solves (10 episodes
-    each, ~115 steps)."""
+    model, camera and budget on LIBERO-Object, whose 10 tasks the expert all solves (20 episodes
+    each, ~140 steps)."""
     return _libero_demo("object")
 
 
