@@ -14,7 +14,9 @@ every ``n_action_steps`` steps (the server's metadata says how many), up to the 
 
 ``--compare RESULTS_JSON`` checks the served episodes against a ``pointact eval --env libero``
 run of the same checkpoint (its ``results.json``): per init state, the same success and the same
-episode length; the exit code is 1 if any differs.
+episode length; the exit code is 1 if any differs. Start the server with ``--threads 1`` for it:
+the evaluation runs one torch thread per simulator, and GEMMs on another thread count round
+differently in the last bits, which a grasp in contact can turn into another episode.
 """
 
 from __future__ import annotations

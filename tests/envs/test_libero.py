@@ -158,14 +158,25 @@ def test_policy_in_the_loop_resumable_jsonl(tmp_path):
     from pointact.eval import evaluate
     from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy
 
+    import torch
+
     fn, calls = tiny_policy_fn()
+    threads_seen: list[int] = []
+
+    def chunks(observations):
+        threads_seen.append(torch.get_num_threads())
+        return np.stack([fn(o) for o in observations])
+
     out = tmp_path / "eval"
-    actor = ChunkActor(ChunkFunctionPolicy(lambda observations: np.stack([fn(o) for o in observations]), 8), 8)
+    actor = ChunkActor(ChunkFunctionPolicy(chunks, 8), 8)
+    threads_before = torch.get_num_threads()
     protocol = dataclasses.replace(LIBERO_PROTOCOL, episodes_per_task=1, max_steps=16, n_action_steps=8,
                                    videos_per_task=1)
     kwargs = dict(suite="spatial", out_dir=out, progress=False)
     res = evaluate(actor, "libero", [0], protocol, **kwargs)
     assert len(calls) == 2  # 16 steps, a new chunk every 8
+    # in this process on one torch thread, as in a worker process; the caller's count restored
+    assert threads_seen == [1, 1] and torch.get_num_threads() == threads_before
     assert len(res["episodes"]) == 1 and res["protocol"]["n_action_steps"] == 8
     assert res["protocol"]["max_steps"] == 16 and res["env"]["suite"] == "libero_spatial"
     lines = (out / EPISODES_FILE).read_text().splitlines()

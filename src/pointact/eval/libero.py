@@ -344,9 +344,19 @@ def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | st
 
     t0 = time.perf_counter()
     if plan and cfg.workers == 1:
-        actor = policy if checkpoint is None else libero_actor(
-            _load_checked_policy(checkpoint, device, cfg.cameras, cfg.image_size), cfg.replan_steps)
-        run_libero_episodes(actor, cfg, plan, on_result=append, progress=progress)
+        import torch
+
+        # one torch thread, as in every worker process (and `pointact serve --threads 1`): GEMMs on
+        # another thread count round differently in the last bits, which a grasp in contact turns into
+        # another episode, so the records would depend on --workers
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            actor = policy if checkpoint is None else libero_actor(
+                _load_checked_policy(checkpoint, device, cfg.cameras, cfg.image_size), cfg.replan_steps)
+            run_libero_episodes(actor, cfg, plan, on_result=append, progress=progress)
+        finally:
+            torch.set_num_threads(threads)
     elif plan:
         from tqdm import tqdm
 
