@@ -154,11 +154,11 @@ def test_actions_move_the_end_effector(spatial_env):
 @pytest.mark.sim
 @needs_libero
 def test_policy_in_the_loop_resumable_jsonl(tmp_path):
+    import torch
+
     from pointact.envs.libero import LIBERO_PROTOCOL
     from pointact.eval import evaluate
     from pointact.eval.rollout import ChunkActor, ChunkFunctionPolicy
-
-    import torch
 
     fn, calls = tiny_policy_fn()
     threads_seen: list[int] = []
