@@ -180,7 +180,8 @@ def libero_oracle_episode(env: Any, seed: int, bend_tol_m: float | None = None,
     classification-head checkpoint (the poses given, not predicted).
 
     ``bend_tol_m`` / ``post_success_steps``: the keyframe rule's path-bend tolerance and the expert
-    steps recorded past the first success; ``None`` = the collector's
+    steps recorded past the first success (``bend_tol_m=0``: pauses and gripper changes only, the
+    importer's rule); ``None`` = the collector's
     (:data:`~pointact.envs.libero.keyframes.SCRIPTED_BEND_TOL_M`,
     :data:`~pointact.envs.libero.collect.COLLECT_POST_SUCCESS_STEPS`). Returns ``task_id``, ``seed``,
     ``expert_success`` / ``expert_steps`` and, when the expert succeeded, ``rule_keyframes``,

@@ -513,6 +513,26 @@ def metaworld_demo() -> TrainConfig:
 KEYFRAME_DEMO_TASKS: tuple[str, ...] = ("pick-place", "push", "drawer-open", "button-press-topdown")
 
 
+def _keyframe_head(policy):
+    """A demo's small PointACT with the point-anchored classification head instead of its regression head:
+    one keyframe pose ``[xyz, Euler 'xyz', open]`` per observation (H = 1), not normalised."""
+    from pointact.policy.pointact.configuration_pointact import ClassificationConfig
+
+    return dataclasses.replace(policy, head="classification", chunk_size=1, n_action_steps=1, action_dim=7,
+                               action_norm="identity", classification=ClassificationConfig(hidden=64))
+
+
+def _keyframe_data(data, root: str, state: tuple):
+    """A demo's data config for :func:`_keyframe_head`: every rendered frame an observation, its target the
+    next keyframe's pose (``extra/keyframe_pose``); ``state``: the layout's state segments."""
+    from pointact.data.transforms import Segment, StateActionLayout
+
+    # the target is an absolute pose: it moves with the scene under the translation augmentation
+    action = (Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler"))
+    return dataclasses.replace(data, root=root, keyframes_from="keyframe", keyframe_target="extra/keyframe_pose",
+                               keyframe_samples="all", layout=StateActionLayout(state=state, action=action))
+
+
 @register("metaworld_demo_keyframe",
           "Keyframe control on Meta-World: small PointACT with the point-anchored classification head "
           "(next keyframe pose [xyz, euler, open], H=1) on metaworld_demo_topview's clouds; CPU minutes")
@@ -526,25 +546,11 @@ def metaworld_demo_keyframe() -> TrainConfig:
     before the episode's last keyframe. A keypoint executor (:mod:`pointact.envs.executor`) turns the
     poses into Meta-World actions at evaluation (:mod:`pointact.eval.keyframe`).
     """
-    from pointact.data.transforms import Segment, StateActionLayout
+    from pointact.data.transforms import Segment
 
     base = metaworld_demo_topview()
-    policy = dataclasses.replace(
-        base.policy, head="classification", chunk_size=1, n_action_steps=1, action_dim=7, action_norm="identity",
-    )
-    from pointact.policy.pointact.configuration_pointact import ClassificationConfig
-
-    policy = dataclasses.replace(policy, classification=ClassificationConfig(hidden=64))
-    data = dataclasses.replace(
-        base.data,
-        root="outputs/demo_keyframe/episodes",
-        keyframes_from="keyframe",
-        keyframe_target="extra/keyframe_pose",
-        keyframe_samples="all",
-        # the target is an absolute pose: it moves with the scene under the translation augmentation
-        layout=StateActionLayout(state=(Segment("position", 0, 3),),
-                                 action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler"))),
-    )
+    policy = _keyframe_head(base.policy)
+    data = _keyframe_data(base.data, "outputs/demo_keyframe/episodes", state=(Segment("position", 0, 3),))
     # pick-place sampled twice as often (a store without it trains on what it holds). Three training seeds on the
     # demo's store of the sparsest keyframes (docs/results.md, "One anchor for all three axes"): pick-place 90 -> 95 %,
     # push 92 -> 93 %, drawer-open 95 -> 95 %, button-press-topdown 90 -> 87 %, mean 92 -> 92 %: within the spread
@@ -740,26 +746,11 @@ def libero_object_demo() -> TrainConfig:
 
 def _libero_demo_keyframe(suite: str) -> TrainConfig:
     """``pointact demo --env libero --suite {suite} --head classification``; see :func:`libero_object_demo_keyframe`."""
-    from pointact.data.transforms import Segment, StateActionLayout
-    from pointact.policy.pointact.configuration_pointact import ClassificationConfig
-
     base = _libero_demo(suite)
-    policy = dataclasses.replace(base.policy, head="classification", chunk_size=1, n_action_steps=1, action_dim=7,
-                                 action_norm="identity", classification=ClassificationConfig(hidden=64))
-    data = dataclasses.replace(
-        base.data,
-        root=f"outputs/demo_libero_{suite}_keyframe/episodes",
-        keyframes_from="keyframe",
-        keyframe_target="extra/keyframe_pose",
-        keyframe_samples="all",
-        # the target is an absolute pose [eef xyz, Euler 'xyz', open]: it moves with the scene under the
-        # translation augmentation; the state keeps LIBERO's axis-angle orientation
-        layout=StateActionLayout(
-            state=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="axis_angle")),
-            action=(Segment("position", 0, 3), Segment("rotation", 3, 6, rot_format="euler")),
-        ),
-    )
-    return dataclasses.replace(base, name=f"libero_{suite}_demo_keyframe", policy=policy, data=data)
+    # the state keeps LIBERO's layout (eef xyz, axis-angle orientation)
+    data = _keyframe_data(base.data, f"outputs/demo_libero_{suite}_keyframe/episodes", state=_libero_layout().state)
+    return dataclasses.replace(base, name=f"libero_{suite}_demo_keyframe", policy=_keyframe_head(base.policy),
+                               data=data)
 
 
 @register("libero_spatial_demo_keyframe",

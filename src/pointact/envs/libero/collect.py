@@ -38,6 +38,7 @@ from pointact.envs.libero.expert import (
     pick_place_goals,
     run_expert,
 )
+from pointact.envs.libero.keyframes import SCRIPTED_BEND_TOL_M, libero_keyframes
 from pointact.envs.pool import SEED_STRIDE_PER_TASK, WorkerPool, check_collection_counts, first_successes
 
 logger = logging.getLogger(__name__)
@@ -160,8 +161,6 @@ def record_libero_episode(env: LiberoEnv, seed: int, expert: ExpertConfig | None
         return LiberoEpisode(**base, success=False, actions=np.zeros((0, 7), np.float32),
                              proprio=np.zeros((0, 8), np.float32), failure="standard layout")
     rollout = run_expert(env, goals, expert)
-    from pointact.envs.libero.keyframes import SCRIPTED_BEND_TOL_M, libero_keyframes
-
     # the experts' keyposes: their path bends as well as the grasp and the release (SCRIPTED_BEND_TOL_M)
     keyframes = libero_keyframes(rollout.proprio, rollout.actions, bend_tol_m=SCRIPTED_BEND_TOL_M)
     observed = None

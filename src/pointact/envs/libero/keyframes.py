@@ -36,9 +36,9 @@ __all__ = ["SCRIPTED_BEND_TOL_M", "libero_gripper_open", "libero_keyframe_poses"
 _FPS = 20.0
 #: Path-bend tolerance (metres) of the scripted experts' keyframes (``pointact collect libero``). The
 #: experts move in straight lines between keyposes without stopping (approach above the grasp, grasp,
-#: lift, carry, lower), so their pauses and gripper changes give only the grasp and the last frame, and
-#: a replay of those two goes straight from the grasp to the basket, dragging the object through its
-#: rim (docs/results.md, "LIBERO keyframe oracle"); the bends within 1 cm are the keyposes.
+#: lift, carry, lower), so their pauses and gripper changes give little more than the grasp and the last
+#: frame, and a replay of those goes straight from the grasp to the basket and misses the goal
+#: (docs/results.md, "LIBERO keyframe oracle": 0/6); the bends within 1 cm are the keyposes.
 SCRIPTED_BEND_TOL_M = 0.01
 
 
