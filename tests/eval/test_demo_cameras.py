@@ -35,6 +35,25 @@ def test_recording_cameras_follow_the_recipe():
     assert recording_cameras(keyframe) == DEMO_CAMERAS
 
 
+def test_the_demo_caches_the_features_of_a_frozen_vlm_only():
+    """The Meta-World demo's frozen VLM is encoded once per frame into ``<out>/vlm_cache``; the LIBERO
+    demo trains its VLM, so a cache (whose features would go stale) is not set, and the policy would
+    refuse one."""
+    from pointact.eval.demo import demo_train_config
+    from pointact.policy import make_policy
+
+    out = Path("outputs/x")
+    metaworld = demo_train_config(out, out / "episodes")
+    assert metaworld.policy.vlm.freeze and metaworld.vlm_cache_dir == str(out / "vlm_cache")
+    for experiment in ("libero_object_demo", "libero_spatial_demo_keyframe"):
+        libero = demo_train_config(out, out / "episodes", experiment)
+        assert not libero.policy.vlm.freeze and libero.vlm_cache_dir == "" and libero.vlm_cache_path is None
+    policy = make_policy(demo_train_config(out, out / "episodes", "libero_object_demo").policy)
+    assert any(p.requires_grad for p in policy.vlm_backbone.parameters())
+    with pytest.raises(ValueError, match="frozen VLM"):
+        policy.attach_vlm_feature_cache(out / "vlm_cache")
+
+
 @pytest.mark.sim
 def test_env_settings_are_found_from_another_working_directory(tmp_path, monkeypatch):
     """A run trained with a relative store root (``outputs/demo/episodes``, as ``make demo`` writes it)

@@ -357,7 +357,9 @@ def demo_train_config(out: Path, store: Path, experiment: str = "metaworld_demo"
     """
     from pointact.train.experiments import get_config
 
-    changes = {"data.root": str(store), "output_dir": str(out / "train"), "vlm_cache_dir": str(out / "vlm_cache")}
+    changes = {"data.root": str(store), "output_dir": str(out / "train")}
+    if get_config(experiment).vlm_cache_dir:  # an experiment that trains its VLM caches nothing
+        changes["vlm_cache_dir"] = str(out / "vlm_cache")
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"a demo override needs KEY=VALUE (e.g. optim.lr=1e-3), got {item!r}")

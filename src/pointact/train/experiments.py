@@ -676,7 +676,9 @@ def _libero_demo(suite: str) -> TrainConfig:
         action_dim=7,
         cross_attn_points=False,
         feat_norm="mean_std",
-        vlm=VLMConfig(model_path="tiny", image_size=56, dtype="float32"),
+        # trained with the expert: the random-weight tiny VLM's frozen tokens barely tell the instructions
+        # apart, and LIBERO-Object's tasks differ only in the object named (docs/results.md, "LIBERO demo")
+        vlm=VLMConfig(model_path="tiny", image_size=56, dtype="float32", freeze=False),
     )
     name = f"libero_{suite}_demo"
     data = DataConfig(
@@ -692,11 +694,11 @@ def _libero_demo(suite: str) -> TrainConfig:
         data=data,
         optim=OptimConfig(lr=1e-3, weight_decay=1e-4, grad_clip_norm=1.0),
         schedule=ScheduleConfig(warmup_steps=50, decay="cosine", min_lr_ratio=0.05),
-        steps=2000,
+        steps=4000,
         global_batch_size=16,
         num_workers=1,
         mixed_precision="no",
-        vlm_cache_dir="{run_dir}/vlm_cache",
+        vlm_cache_dir="",  # a trained VLM's features change: encoded every step
         log_every=25,
         ckpt_every=250,
         eval_every=0,
@@ -713,8 +715,9 @@ def libero_spatial_demo() -> TrainConfig:
 
     Budget (AMD EPYC, 2 cores; collect + train + evaluate within 60 min per suite): the
     scripted expert solves 8 of the 10 Spatial tasks (:data:`LIBERO_DEMO_SPATIAL_TASKS`), 20
-    episodes each (~140 steps with the 25 recorded past the first success; the cameras rendered
-    every 8th step and at the keyframes); 2000 training steps of batch 16; evaluation on the first 10
+    episodes each (the expert's commands at half gain, ``COLLECT_EXPERT_GAIN``: ~175 steps on
+    Object with the 25 recorded past the first success; the cameras rendered every 8th step and at
+    the keyframes); 4000 training steps of batch 16; evaluation on the first 10
     standard init states of every task with the suite's step limit and wait steps. The measured
     runs and where their time goes are in docs/results.md, "LIBERO demo".
 
@@ -725,8 +728,10 @@ def libero_spatial_demo() -> TrainConfig:
     double the rendering; what it adds in success was not measured). The experts run without cameras and only successful rollouts are
     rendered again; the evaluation renders only at the steps the policy replans (every 8th).
     The model is the Meta-World demo's small PointACT (:func:`metaworld_demo`): the tiny
-    offline Qwen2.5-VL with random weights (no download; its 56 px features are cached per
-    frame), a 3-stage PTv3 over clouds of at most 512 points (1 cm voxels of the per-scene
+    offline Qwen2.5-VL with random weights (no download; 56 px views), trained with the expert
+    here rather than frozen (the paper's VLM is frozen, but a random one gives the instruction
+    nothing to read: frozen, the policy heads between the places of the objects two instructions
+    name; trained, it heads for the named one; so its features are not cached), a 3-stage PTv3 over clouds of at most 512 points (1 cm voxels of the per-scene
     workspace crop, which drops the table and the walls; an Object frame has 1600-2300 such
     voxels, drawn down to 512 at random: fewer points make a step cheaper) with each
     point's offset from the hand, H = 16 executed 8 at a time (the LIBERO protocol's period),
@@ -740,7 +745,7 @@ def libero_spatial_demo() -> TrainConfig:
 def libero_object_demo() -> TrainConfig:
     """The ``pointact demo --env libero --suite object`` training run: :func:`libero_spatial_demo`'s
     model, camera and budget on LIBERO-Object, whose 10 tasks the expert all solves (20 episodes
-    each, ~140 steps)."""
+    each)."""
     return _libero_demo("object")
 
 
@@ -766,7 +771,7 @@ def libero_spatial_demo_keyframe() -> TrainConfig:
           "classification head (next keyframe pose, H=1) and the LIBERO OSC keypoint executor")
 def libero_object_demo_keyframe() -> TrainConfig:
     """``pointact demo --env libero --suite object --head classification``: :func:`libero_object_demo`'s
-    model, cloud, camera, store and budget (2000 steps of batch 16) with the point-anchored classification
+    model, cloud, camera, store and budget (4000 steps of batch 16) with the point-anchored classification
     head of :func:`metaworld_demo_keyframe`, trained on the next keyframe pose (``extra/keyframe_pose``:
     eef xyz, Euler 'xyz', open; :func:`pointact.envs.libero.keyframes.libero_keyframe_poses`) from every
     rendered frame. At evaluation ``LiberoEnv.keypoint_executor()`` runs each predicted pose as OSC_POSE

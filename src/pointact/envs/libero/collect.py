@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from pointact.envs.libero.env import LiberoEnv, LiberoEnvConfig, canonical_suite, list_tasks
+from pointact.envs.libero.executor import LiberoExecutorConfig
 from pointact.envs.libero.expert import (
     MIN_LAYOUT_DISTANCE_M,
     ExpertConfig,
@@ -48,6 +49,10 @@ COLLECT_SUITES = ("libero_spatial", "libero_object")
 #: Expert steps recorded past the first successful one (:attr:`ExpertConfig.post_success_steps`): the
 #: lowering ends and the fingers open (10-15 steps) inside the goal, so the last keyframe lies inside it.
 COLLECT_POST_SUCCESS_STEPS = 25
+#: The collector's executor gain (:attr:`LiberoExecutorConfig.gain`): each step commands half the
+#: remaining error, so the commands stay below the OSC's clip (1 = 5 cm) for the last 10 cm of every
+#: move instead of 5 cm. Slower episodes (~175 steps on Object instead of ~140).
+COLLECT_EXPERT_GAIN = 0.5
 
 
 @dataclass
@@ -116,7 +121,8 @@ class LiberoCollectConfig:
     image_size: int = 128
     observation_stride: int = 1
     max_attempts_factor: float = 3.0
-    expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(post_success_steps=COLLECT_POST_SUCCESS_STEPS))
+    expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(
+        post_success_steps=COLLECT_POST_SUCCESS_STEPS, executor=LiberoExecutorConfig(gain=COLLECT_EXPERT_GAIN)))
 
     def __post_init__(self) -> None:
         self.suite = canonical_suite(self.suite)
