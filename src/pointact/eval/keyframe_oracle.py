@@ -29,7 +29,7 @@ import json
 import logging
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -183,20 +183,23 @@ def libero_oracle_episode(env: Any, seed: int, bend_tol_m: float | None = None,
     steps recorded past the first success (``bend_tol_m=0``: pauses and gripper changes only, the
     importer's rule); ``None`` = the collector's
     (:data:`~pointact.envs.libero.keyframes.SCRIPTED_BEND_TOL_M`,
-    :data:`~pointact.envs.libero.collect.COLLECT_POST_SUCCESS_STEPS`). Returns ``task_id``, ``seed``,
+    :data:`~pointact.envs.libero.collect.COLLECT_POST_SUCCESS_STEPS`). The expert is the collector's
+    (``LiberoCollectConfig().expert``). Returns ``task_id``, ``seed``,
     ``expert_success`` / ``expert_steps`` and, when the expert succeeded, ``rule_keyframes``,
     ``success``, ``steps``, ``outcome`` (:data:`OUTCOMES`) and the actor's episode info.
     """
-    from pointact.envs.libero.collect import COLLECT_POST_SUCCESS_STEPS
-    from pointact.envs.libero.expert import ExpertConfig, pick_place_goals, run_expert
+    from pointact.envs.libero.collect import LiberoCollectConfig
+    from pointact.envs.libero.expert import pick_place_goals, run_expert
     from pointact.envs.libero.keyframes import SCRIPTED_BEND_TOL_M, libero_keyframe_poses, libero_keyframes
     from pointact.eval.keyframe import KeyframeActor, expert_keypose_fn
     from pointact.eval.libero import LIBERO_MAX_KEYFRAMES
     from pointact.eval.rollout import rollout
 
-    post = COLLECT_POST_SUCCESS_STEPS if post_success_steps is None else post_success_steps
+    expert_cfg = LiberoCollectConfig().expert
+    if post_success_steps is not None:
+        expert_cfg = replace(expert_cfg, post_success_steps=post_success_steps)
     _, info = env.reset_sampled(seed, render=False)
-    expert = run_expert(env, pick_place_goals(env.bddl_path), ExpertConfig(post_success_steps=post))
+    expert = run_expert(env, pick_place_goals(env.bddl_path), expert_cfg)
     out: dict[str, Any] = {"task_id": env.cfg.task_id, "seed": int(seed), "expert_success": bool(expert.success),
                            "expert_steps": expert.length}
     if not expert.success:
