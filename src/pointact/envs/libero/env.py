@@ -69,6 +69,11 @@ SUITE_MAX_STEPS: dict[str, int] = {
 }
 #: No-op steps at the start of every episode while the objects settle (not counted in max steps).
 NUM_WAIT_STEPS = 10
+#: Standard deviation (rad) of the Gaussian noise on each arm joint's initial position when a layout
+#: is drawn: robosuite's default initialisation noise, with which LIBERO's standard init states were
+#: drawn (their 7 arm joints spread by 0.018-0.021 rad about the Panda's home pose, the hand by about
+#: 1 cm). LIBERO's ``ControlEnv`` itself starts the arm without noise.
+ROBOT_INIT_NOISE_RAD = 0.02
 #: The standard LIBERO protocol (as the openpi / OpenVLA clients): every task from each of its 50
 #: fixed init states (the init state id is the episode's seed), the suite's step limit
 #: (``max_steps=None``: :data:`SUITE_MAX_STEPS`), one simulator per process, 8 actions executed per chunk.
@@ -183,6 +188,9 @@ class LiberoEnvConfig:
         terminate_on_success: ``terminated`` becomes True at the first successful step.
         hard_reset: rebuild the MuJoCo model at every reset (robosuite's default, ~5 s); the
             init state overwrites the whole simulator state anyway, so the default is False.
+        robot_init_noise_rad: standard deviation of the arm's joint noise in a drawn layout
+            (:meth:`LiberoEnv.reset_sampled`; :data:`ROBOT_INIT_NOISE_RAD`, as the standard init
+            states); 0 starts every drawn layout from the same arm pose.
     """
 
     suite: str = "spatial"
@@ -196,6 +204,7 @@ class LiberoEnvConfig:
     num_wait_steps: int = NUM_WAIT_STEPS
     terminate_on_success: bool = True
     hard_reset: bool = False
+    robot_init_noise_rad: float = ROBOT_INIT_NOISE_RAD
 
     def __post_init__(self) -> None:
         self.suite = canonical_suite(self.suite)
@@ -215,6 +224,8 @@ class LiberoEnvConfig:
             raise ValueError(f"num_wait_steps must be >= 0, got {self.num_wait_steps}")
         if self.with_points and not self.render_depth:
             raise ValueError("with_points=True needs render_depth=True")
+        if not 0.0 <= self.robot_init_noise_rad <= 0.2:
+            raise ValueError(f"robot_init_noise_rad must be in [0, 0.2] rad, got {self.robot_init_noise_rad}")
 
     @property
     def episode_steps(self) -> int:
@@ -396,20 +407,31 @@ class LiberoEnv:
         then run ``num_wait_steps`` no-op steps. Returns ``(obs, info)``; ``info["sampled_state"]``
         is the drawn MuJoCo state before the wait steps.
 
-        LIBERO's samplers draw from numpy's global generator, so it is seeded with ``seed`` here
-        (and left in that stream): the same seed gives the same layout. The draw rebuilds the model
-        (robosuite's hard reset, LIBERO's default, ~2 s): fixtures are placed in the model, and the
-        objects placed on a fixture (a bowl on the cabinet or the stove) read its new pose; sampled
-        on the previous model, they land beside it.
+        The arm starts at its home pose plus Gaussian joint noise of ``cfg.robot_init_noise_rad``,
+        as in the standard init states (a policy trained from one arm pose meets 50 others there).
+        LIBERO's samplers and robosuite's noise draw from numpy's global generator, so it is seeded
+        with ``seed`` here (and left in that stream): the same seed gives the same layout. The draw
+        rebuilds the model (robosuite's hard reset, LIBERO's default, ~2 s): fixtures are placed in
+        the model, and the objects placed on a fixture (a bowl on the cabinet or the stove) read its
+        new pose; sampled on the previous model, they land beside it.
         """
         env = self._env.env
         hard_reset = env.hard_reset
         env.hard_reset, env.deterministic_reset = True, False  # a loaded model XML sets deterministic
+        # the hard reset builds new robots from robot_configs; each draws its noise in robot.reset()
+        noise = [config.get("initialization_noise") for config in env.robot_configs]
+        live_noise = [robot.initialization_noise for robot in env.robots]
+        for config in env.robot_configs:
+            config["initialization_noise"] = {"type": "gaussian", "magnitude": self.cfg.robot_init_noise_rad}
         np.random.seed(int(seed))
         try:
             self._raw_obs = self._env.reset()
         finally:
             env.hard_reset = hard_reset
+            for config, before in zip(env.robot_configs, noise):
+                config["initialization_noise"] = before
+            for robot, before in zip(env.robots, live_noise):  # soft resets stay noise-free
+                robot.initialization_noise = before
         sampled_state = self.get_state()
         for _ in range(self.cfg.num_wait_steps):
             self._env.step(NOOP_ACTION.astype(np.float64))
