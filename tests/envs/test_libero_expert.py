@@ -66,6 +66,37 @@ def test_drawn_layouts_are_reproducible_and_none_of_the_standard_ones() -> None:
         env.close()
 
 
+def test_drawn_layouts_start_the_arm_spread_as_the_standard_init_states() -> None:
+    """The standard init states start the arm at the home pose plus robosuite's default joint noise;
+    the drawn layouts do too (with 0 noise: one arm pose), and a soft reset to a standard state
+    after a draw lands on that state's arm pose."""
+    from pointact.envs.libero.env import ROBOT_INIT_NOISE_RAD, LiberoEnv, LiberoEnvConfig
+
+    env = LiberoEnv(LiberoEnvConfig(suite="object", task_id=0, image_size=32, num_wait_steps=0))
+    try:
+        robosuite_env = env._env.env
+        home = np.asarray(robosuite_env.robots[0].init_qpos)
+        joints = robosuite_env.robots[0]._ref_joint_pos_indexes
+        qpos = slice(1, 1 + robosuite_env.sim.model.nq)  # a flattened state is (time, qpos, qvel, ...)
+        standard = env.init_states[:, qpos][:, joints] - home
+        drawn = np.stack([env.reset_sampled(seed, render=False)[1]["sampled_state"][qpos][joints]
+                          for seed in range(6)]) - home
+        for offsets in (standard, drawn):  # 50 and 6 arm poses, 7 joints each
+            assert 0.6 * ROBOT_INIT_NOISE_RAD < offsets.std() < 1.4 * ROBOT_INIT_NOISE_RAD, offsets.std()
+            assert np.abs(offsets.mean()) < 0.01
+        assert len({tuple(np.round(d, 6)) for d in drawn}) == 6
+        env.reset(seed=3, render=False)
+        np.testing.assert_allclose(robosuite_env.sim.data.qpos[joints], env.init_states[3][qpos][joints])
+        env.cfg.robot_init_noise_rad = 0.0  # read at each draw
+        poses = [env.reset_sampled(seed, render=False)[1]["sampled_state"][qpos][joints] for seed in (0, 1)]
+        np.testing.assert_array_equal(poses[0], poses[1])
+        np.testing.assert_array_equal(poses[0], home)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="robot_init_noise_rad"):
+        LiberoEnvConfig(robot_init_noise_rad=-0.1)
+
+
 @pytest.mark.slow
 def test_collect_one_spatial_episode_from_a_drawn_layout(tmp_path) -> None:
     from pointact.data.store import EpisodeStore
