@@ -153,6 +153,31 @@ def test_actions_move_the_end_effector(spatial_env):
 
 @pytest.mark.sim
 @needs_libero
+def test_an_episode_does_not_depend_on_the_one_before(spatial_env):
+    """The same init state and actions give the same states bit for bit, whatever episode the env ran
+    before (a closed gripper, another init state): evaluation workers and a served client run
+    different episode orders."""
+    env = spatial_env
+    rng = np.random.default_rng(0)
+    actions = np.clip(rng.normal(0.0, 0.5, (2, 24, 7)), -1, 1)
+    actions[..., 6] = np.where(np.arange(24) >= 12, 1.0, -1.0)  # the gripper closes half way
+
+    def episode(init_state_id, acts):
+        env.reset(seed=init_state_id)
+        states = [env.get_state()]
+        for a in acts:
+            env.step(a, render=False)
+            states.append(env.get_state())
+        return np.stack(states)
+
+    first = episode(2, actions[0])
+    episode(5, actions[1])  # ends with the gripper closed
+    again = episode(2, actions[0])
+    np.testing.assert_array_equal(first, again)
+
+
+@pytest.mark.sim
+@needs_libero
 def test_policy_in_the_loop_resumable_jsonl(tmp_path):
     import torch
 

@@ -391,6 +391,7 @@ class LiberoEnv:
             init_state = self.init_states[init_state_id]
         self._env.reset()
         self._raw_obs = self._env.set_init_state(np.asarray(init_state, dtype=np.float64))
+        self._forget_previous_episode()
         for _ in range(self.cfg.num_wait_steps):
             self._env.step(NOOP_ACTION.astype(np.float64))
         if self.cfg.num_wait_steps:
@@ -461,6 +462,27 @@ class LiberoEnv:
         terminated = success and self.cfg.terminate_on_success
         truncated = self._steps >= self.cfg.episode_steps
         return self.observe(render), float(reward), terminated, truncated, {**info, "success": success}
+
+    def _forget_previous_episode(self) -> None:
+        """Clear what robosuite carries from one episode into the next outside the MuJoCo state.
+
+        A soft reset (LIBERO's default) and ``set_init_state`` restore the flattened state but keep
+        the Panda gripper's rate-controlled command (``current_action``: a hand closed at the end of
+        one episode opens over the next one's wait steps, its fingers 1.7 mm off), the OSC's cached
+        pose and goal, the actuator inputs and the solver's warm start. Left there, an episode's
+        outcome depends on the episode run before it in the same env, and evaluation workers, shards
+        and a served client run different orders (docs/results.md, "Served = evaluated"). Cleared,
+        the state after the wait steps is the same bit for bit whatever ran before, and the episode
+        starts as the collector's do (a rebuilt model: a new gripper and controller).
+        """
+        env = self._env.env
+        for robot in env.robots:
+            robot.controller.update(force=True)  # re-read the pose of the state just set
+            robot.controller.reset_goal()
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+        data = env.sim.data
+        data.ctrl[:] = 0.0
+        data.qacc_warmstart[:] = 0.0
 
     def _refresh(self) -> None:
         """Recompute kinematics and robosuite's observables at the current state.
