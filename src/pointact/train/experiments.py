@@ -725,17 +725,19 @@ def libero_spatial_demo() -> TrainConfig:
     without cameras, ~12 rendered RGB-D frames/s of one camera, and the image side matters
     little: 73 ms per frame at 64 px, 86 ms at 128 px), so one camera is rendered, not the
     protocol's two: ``agentview`` gives the VLM view and the whole cloud (a wrist camera would
-    double the rendering; what it adds in success was not measured). The experts run without cameras and only successful rollouts are
-    rendered again; the evaluation renders only at the steps the policy replans (every 8th).
+    double the rendering; what it adds in success was not measured). The experts run without
+    cameras and only successful rollouts are rendered again; the evaluation renders only at the
+    steps the policy replans (every 8th).
     The model is the Meta-World demo's small PointACT (:func:`metaworld_demo`): the tiny
     offline Qwen2.5-VL with random weights (no download; 56 px views), trained with the expert
     here rather than frozen (the paper's VLM is frozen, but a random one gives the instruction
     nothing to read: frozen, the policy heads between the places of the objects two instructions
     name; trained, it heads for the named one; so its features are not cached), a 3-stage PTv3
     over clouds of at most 512 points (1 cm voxels of the per-scene workspace crop, which drops
-    the table and the walls; an Object frame has 1600-2300 such voxels, drawn down to 512 at random: fewer points make a step cheaper) with each
-    point's offset from the hand, H = 16 executed 8 at a time (the LIBERO protocol's period),
-    mean / std-normalised 8-D state and 7-D OSC delta actions.
+    the table and the walls; an Object frame has 1600-2300 such voxels, drawn down to 512 at
+    random: fewer points make a step cheaper) with each point's offset from the hand, H = 16
+    executed 8 at a time (the LIBERO protocol's period), mean / std-normalised 8-D state and 7-D
+    OSC delta actions.
     """
     return _libero_demo("spatial")
 
