@@ -50,3 +50,42 @@ def test_reusing_a_demo_run_reads_its_protocol_and_names_what_is_missing(tmp_pat
     demo = _finished_demo(tmp_path)
     assert (demo["tasks"], demo["eval_episodes"], demo["eval_max_steps"], demo["train_eval_s"]) == (
         ["push", "reach"], 7, 123, 15.0)
+
+
+def test_on_the_libero_recipe_every_method_trains_the_vlm_as_pointact_does():
+    """The LIBERO demo trains its tiny VLM with the expert (a random one gives the instruction nothing to read):
+    every baseline gets that same VLM, trained, and so none reads a feature cache."""
+    from pointact.cli.bench import METHODS, method_config
+    from pointact.eval.demo import demo_train_config
+
+    base = demo_train_config(Path("outputs/x"), Path("outputs/x/episodes"), "libero_spatial_demo")
+    assert base.policy.vlm.freeze is False and not base.vlm_cache_dir
+    for m in METHODS:
+        cfg = method_config(base, m)
+        assert cfg.name == ("libero_spatial_demo" if m == "pointact" else f"libero_spatial_demo_{m}")
+        assert cfg.policy.vlm == base.policy.vlm and not cfg.vlm_cache_dir, m
+        assert (cfg.steps, cfg.global_batch_size, cfg.data, cfg.optim) == (base.steps, base.global_batch_size,
+                                                                          base.data, base.optim), m
+        assert (cfg.policy.state_dim, cfg.policy.action_dim, cfg.policy.n_action_steps) == (8, 7, 8), m
+
+
+def test_a_libero_demo_run_gives_its_suite_and_recipe(tmp_path):
+    import json
+
+    from pointact.cli.bench import _demo_experiment, _finished_demo
+
+    (tmp_path / "collect_summary.json").write_text(json.dumps(
+        {"request": {"benchmark": "libero", "suite": "libero_object", "tasks": ["0", "3"]}}))
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "results.json").write_text(json.dumps(
+        {"tasks": {}, "demo_stamp": {"benchmark": "libero", "episodes": 10, "max_steps": 280}}))
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "train_config.json").write_text(json.dumps({"name": "libero_object_demo"}))
+    demo = _finished_demo(tmp_path)
+    assert (demo["env"], demo["suite"], demo["experiment"], demo["tasks"]) == (
+        "libero", "libero_object", "libero_object_demo", ["0", "3"])
+    assert _demo_experiment(demo, None) == "libero_object_demo"  # the demo's recipe
+    assert _demo_experiment(demo, "libero_object_demo_keyframe") == "libero_object_demo_keyframe"  # as asked
+    assert _demo_experiment(None, None) == "metaworld_demo"
+    with pytest.raises(ValueError, match=r"pointact demo --env libero"):
+        _demo_experiment(None, "libero_object_demo")  # LIBERO's recipe on Meta-World's store: refused

@@ -134,3 +134,49 @@ def test_libero_keyframe_demo_end_to_end_at_toy_size(tmp_path):
     assert len(list((out / "eval/videos").glob("*.mp4"))) == 1
     cfg = json.loads((out / "train/train_config.json").read_text())
     assert cfg["policy"]["head"] == "classification" and cfg["name"] == "libero_object_demo_keyframe"
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_bench_seeds_and_ablation_on_a_libero_demo_run(tmp_path):
+    """``pointact bench seeds --demo DIR`` and ``bench ablation --demo DIR`` on a LIBERO demo run: the demo
+    is seed 0 and the PointACT row, the others train on its store with its recipe and are evaluated on the same
+    standard init states."""
+    pytest.importorskip("libero.libero", reason="needs the libero extra: pip install 'pointact[libero]'")
+    out = tmp_path / "demo"
+    proc = run_cli(*TINY_LIBERO_DEMO, "--out", out, timeout=1500)
+    assert proc.returncode == 0, explain(proc)
+    demo = json.loads((out / "eval/results.json").read_text())
+    sets = [a for i, a in enumerate(TINY_LIBERO_DEMO) if a == "--set" or TINY_LIBERO_DEMO[i - 1] == "--set"]
+
+    seeds = tmp_path / "seeds"
+    proc = run_cli("bench", "seeds", "--demo", out, "--seeds", "2", "--steps", "4", "--workers", "1", "--no-progress",
+                   "--out", seeds, *sets, timeout=900)
+    assert proc.returncode == 0, explain(proc)
+    assert "seed 0: the demo run" in proc.stderr, explain(proc)  # the demo's recipe, not Meta-World's
+    saved = json.loads((seeds / "seed_1/train/train_config.json").read_text())
+    assert (saved["name"], saved["seed"], saved["data"]["seed"], saved["vlm_cache_dir"]) == (
+        "libero_object_demo", 1, 1, "")  # it trains its VLM: no feature cache
+    seed_1 = json.loads((seeds / "seed_1/eval/results.json").read_text())
+    assert [(e["task_id"], e["init_state_id"]) for e in seed_1["episodes"]] == [
+        (e["task_id"], e["init_state_id"]) for e in demo["episodes"]]  # the same standard init states
+    report = json.loads((seeds / "seeds.json").read_text())
+    assert report["experiment"] == "libero_object_demo" and report["summary"]["seeds"] == [0, 1]
+    assert list(report["summary"]["tasks"]) == list(demo["tasks"]) and (seeds / "seeds.png").is_file()
+
+    ablation = tmp_path / "ablation"
+    proc = run_cli("bench", "ablation", "--demo", out, "--methods", "pointact,gr00t,eo1", "--steps", "4", "--workers",
+                   "1", "--no-progress", "--out", ablation, *sets, timeout=900)
+    assert proc.returncode == 0, explain(proc)
+    table = json.loads((ablation / "ablation.json").read_text())
+    assert table["benchmark"] == "LIBERO-Object" and list(table["results"]) == ["pointact", "gr00t", "eo1"]
+    assert table["results"]["pointact"]["mean"]["rate"] == demo["mean_success"]  # the demo's own evaluation
+    for method in ("gr00t", "eo1"):
+        cfg = json.loads((ablation / method / "train/train_config.json").read_text())
+        assert cfg["name"] == f"libero_object_demo_{method}" and cfg["policy"]["policy_type"] == method
+        assert cfg["global_batch_size"] == 4 and cfg["policy"]["vlm"]["freeze"] is False  # the demo's budget
+        res = json.loads((ablation / method / "eval/results.json").read_text())
+        assert res["suite"] == "libero_object" and len(res["episodes"]) == len(demo["episodes"])
+    assert (ablation / "ablation.png").is_file()
+    head = next(line for line in proc.stdout.splitlines() if line.startswith("method"))
+    assert head.split()[:3] == ["method", "00", "mean"], explain(proc)  # LIBERO's columns: the task index

@@ -23,15 +23,19 @@ on every training step and prediction, without the cache.
 ``--demo DIR`` reuses a finished ``pointact demo --out DIR`` run: its demonstrations (tasks and
 episode count), its VLM feature cache, its PointACT checkpoint and evaluation (the ``pointact``
 row), and its evaluation protocol (episodes, step limit) for every other method, so only the
-baselines train.
+baselines train. A LIBERO demo run (``pointact demo --env libero --suite spatial --out DIR``) gives
+the LIBERO rows: every method on its store with its recipe (``libero_<suite>_demo``: the tiny VLM
+trained with the expert, so no row reads a feature cache) and evaluated on the same standard init
+states of its suite.
 
-``bench seeds``: one config (``--experiment``, default ``metaworld_demo``, with ``--set``
+``bench seeds``: one config (``--experiment``, default ``metaworld_demo`` or the ``--demo`` run's, with ``--set``
 overrides) trained with ``--seeds K`` training seeds (``seed`` and ``data.seed`` = 0 .. K-1: the
 initialisation, the sample order and the augmentation draws), each evaluated on the same unseen
 episodes; prints every seed's success per task, the mean ± sd over seeds and the pooled rate with
 its 95% Wilson interval (:mod:`pointact.eval.seeds`), and writes ``seeds.json`` and a chart.
 ``--demo DIR`` trains on that demo run's store with its VLM feature cache and evaluates under its
-protocol; the seed-0 run of the demo's own config is the demo's (reused, not retrained).
+protocol (a LIBERO run: its suite's standard init states); the experiment defaults to the demo's,
+and the seed-0 run of the demo's own config is the demo's (reused, not retrained).
 ``--tasks`` keeps only those tasks' episodes for training and evaluation, ``--steps`` shortens
 every training: both make it a smaller problem than the demo's, to be reported as such.
 """
@@ -89,10 +93,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seeds: training seeds 0 .. K-1 (default 3); so101-finetune: training seeds 0 .. K-1 per "
                              "cell (default 1); keyframe-oracle: episodes per task, seeds from the evaluation's first "
                              "(default 10)")
-    parser.add_argument("--experiment", default="metaworld_demo",
-                        help="seeds: the training experiment (default metaworld_demo; `pointact train --list`)")
+    parser.add_argument("--experiment", default=None,
+                        help="seeds: the training experiment (default: the --demo run's, else metaworld_demo; "
+                             "`pointact train --list`)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="seeds: training config override, repeatable (e.g. --set optim.lr=1e-3)")
+                        help="seeds, ablation: training config override of every run, repeatable (e.g. --set "
+                             "optim.lr=1e-3)")
     parser.add_argument("--budgets", type=budgets, default=[10, 25, 50],
                         help="so101-finetune: demonstration budgets, comma-separated (default 10,25,50)")
     parser.add_argument("--init-from", default=None, metavar="CKPT",
@@ -142,7 +148,7 @@ def method_config(base: Any, method: str) -> Any:
         state_dim=p.state_dim,
         action_dim=p.action_dim,
     )
-    name = f"metaworld_demo_{method}"
+    name = f"{base.name}_{method}"  # metaworld_demo_gr00t, libero_spatial_demo_eo1, ...
     if method in EO1_METHODS:  # the monolithic rows: the same tiny Qwen2.5-VL, its LLM fine-tuned
         policy = EO1Config.tiny(use_points=points, vlm=dataclasses.replace(p.vlm, freeze=False), **shared)
         return dataclasses.replace(base, policy=policy, name=name, vlm_cache_dir="")
@@ -163,14 +169,47 @@ def _finished_demo(path: Path) -> dict[str, Any]:
     if not stamp:
         raise ValueError(f"--demo {path}: eval/results.json was not written by `pointact demo` (no demo_stamp)")
     timings = read("demo_timings.json") if (path / "demo_timings.json").is_file() else {}
+    request = collected["request"]
+    libero = request.get("benchmark") == "libero"
+    saved = path / "train" / "train_config.json"
+    experiment = json.loads(saved.read_text()).get("name") if saved.is_file() else None
     return {
         "dir": path,
-        "tasks": list(collected["request"]["tasks"]),
+        "env": "libero" if libero else "metaworld",
+        "suite": request.get("suite", "") if libero else "",
+        # the recipe the demo trained (None: the run left no config; Meta-World's default applies)
+        "experiment": experiment,
+        "tasks": list(request["tasks"]),
         "results": results,
         "eval_episodes": int(stamp["episodes"]),
         "eval_max_steps": int(stamp["max_steps"]),
         "train_eval_s": float(timings.get("train_s", 0.0)) + float(timings.get("eval_s", 0.0)),
     }
+
+
+def _demo_experiment(demo: dict[str, Any] | None, experiment: str | None) -> str:
+    """``--experiment`` when given, else the ``--demo`` run's registered recipe, else ``metaworld_demo``;
+    a LIBERO recipe needs a LIBERO demo run's store (ValueError saying how to make one)."""
+    from pointact.train.experiments import EXPERIMENTS
+
+    if experiment is None:
+        experiment = demo["experiment"] if demo is not None and demo["experiment"] in EXPERIMENTS else None
+    if experiment is None:
+        experiment = "libero_spatial_demo" if demo is not None and demo["env"] == "libero" else "metaworld_demo"
+    if experiment.startswith("libero_") and (demo is None or demo["env"] != "libero"):
+        raise ValueError(f"the experiment {experiment!r} trains on LIBERO demonstrations: run `pointact demo --env "
+                         "libero --suite spatial|object --out DIR` first and pass --demo DIR")
+    return experiment
+
+
+def _evaluate_run(ckpt: Path, run: Path, tasks: list[str], episodes: int, max_steps: int, demo: dict[str, Any] | None,
+                  workers: int, force: bool, progress: bool) -> dict[str, Any]:
+    """:func:`pointact.eval.demo.stage_eval` under the demo's benchmark (LIBERO: its suite's standard init states)."""
+    from pointact.eval.demo import stage_eval
+
+    env = demo["env"] if demo is not None else "metaworld"
+    suite = demo["suite"] if demo is not None and env == "libero" else "spatial"
+    return stage_eval(ckpt, run, tasks, episodes, 0, force, progress, max_steps, workers=workers, env=env, suite=suite)
 
 
 #: ``--episodes``, ``--eval-episodes``, ``--eval-max-steps`` when not given: the ablation's and the
@@ -194,6 +233,8 @@ def _fill_defaults(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pointact.cli.errors import report_error
+
     _fill_defaults(args)
     if args.benchmark == "so101-finetune":
         from pointact.cli.so101_finetune import run_so101_finetune
@@ -206,20 +247,19 @@ def run(args: argparse.Namespace) -> int:
             args.tasks = list(DEFAULT_TASKS)
         return run_robustness(args)
     if args.benchmark == "seeds":
-        from pointact.cli.errors import report_error
-
         try:
             return _run_seeds(args)
         except ValueError as exc:  # a bad --set / --tasks / experiment: the message says how to fix it
             return report_error("bench seeds", exc, args, code=2, hint=True)
     if args.benchmark == "keyframe-oracle":
-        from pointact.cli.errors import report_error
-
         try:
             return _run_keyframe_oracle(args)
         except ValueError as exc:  # a bad task name / setting: the message says how to fix it
             return report_error("bench", exc, args, code=2)
-    return _run_ablation(args)
+    try:
+        return _run_ablation(args)
+    except ValueError as exc:  # a bad --set / experiment: the message says how to fix it
+        return report_error("bench ablation", exc, args, code=2, hint=True)
 
 
 def _setting(text: str) -> tuple[str, Any]:
@@ -268,7 +308,6 @@ def _run_ablation(args: argparse.Namespace) -> int:
         demo_train_config,
         recording_cameras,
         stage_collect,
-        stage_eval,
         stage_train,
     )
     from pointact.eval.plots import save_success_chart
@@ -278,6 +317,7 @@ def _run_ablation(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
     demo = _finished_demo(Path(args.demo)) if args.demo else None
+    experiment = _demo_experiment(demo, None)
     if demo is not None:
         tasks, episodes_dir, vlm_cache = demo["tasks"], demo["dir"] / "episodes", demo["dir"] / "vlm_cache"
         eval_episodes, eval_max_steps = demo["eval_episodes"], demo["eval_max_steps"]
@@ -296,23 +336,29 @@ def _run_ablation(args: argparse.Namespace) -> int:
         if method == "pointact" and demo is not None:
             res, timing[method] = demo["results"], demo["train_eval_s"]
         else:
-            base = demo_train_config(out / method, episodes_dir, steps=args.steps)
+            base = demo_train_config(out / method, episodes_dir, experiment, args.overrides, args.steps)
             cfg = method_config(base, method)
-            # a frozen VLM's features come from the shared cache; a fine-tuned one (EO1) runs every step
+            # a frozen VLM's features come from the shared cache; a fine-tuned one (EO1, LIBERO's recipe) runs every step
             cfg = dataclasses.replace(cfg, vlm_cache_dir=str(vlm_cache) if cfg.policy.vlm.freeze else None)
             ckpt = stage_train(cfg, args.force, progress)
-            res = stage_eval(ckpt, out / method, tasks, eval_episodes, 0, args.force, progress, eval_max_steps)
+            res = _evaluate_run(ckpt, out / method, tasks, eval_episodes, eval_max_steps, demo, args.workers,
+                                args.force, progress)
             timing[method] = time.perf_counter() - t
         rows[method] = {**res["tasks"], "mean": {"rate": res["mean_success"], "ci_low": res["overall"]["ci_low"],
                                                  "ci_high": res["overall"]["ci_high"],
                                                  "trials": res["overall"]["trials"]}}
-    chart = save_success_chart(rows, out / "ablation.png", title="Meta-World ablation: success (95% Wilson CI)")
-    (out / "ablation.json").write_text(json.dumps({"tasks": tasks, "results": rows, "wall_s": timing}, indent=2))
-    width = max(10, *(len(t) for t in tasks))
-    lines = [f"{'method':<12} " + " ".join(f"{t[:width]:>{width}}" for t in [*tasks, "mean"]) + "   train+eval s"]
+    libero = demo is not None and demo["env"] == "libero"
+    labels = [t for t in next(iter(rows.values())) if t != "mean"] if rows else tasks  # LIBERO: "00 <task name>"
+    benchmark = f"LIBERO-{demo['suite'].removeprefix('libero_').capitalize()}" if libero else "Meta-World"
+    chart = save_success_chart(rows, out / "ablation.png", title=f"{benchmark} ablation: success (95% Wilson CI)")
+    (out / "ablation.json").write_text(json.dumps({"benchmark": benchmark, "experiment": experiment, "tasks": tasks,
+                                                   "results": rows, "wall_s": timing}, indent=2))
+    heads = [t.split(" ", 1)[0] if libero else t for t in labels]  # LIBERO columns: the task index
+    width = max(10, *(len(h) for h in heads))
+    lines = [f"{'method':<12} " + " ".join(f"{h[:width]:>{width}}" for h in [*heads, "mean"]) + "   train+eval s"]
     for method, r in rows.items():
         cells = [f"{100 * r[t]['rate']:.0f}% [{100 * r[t]['ci_low']:.0f},{100 * r[t]['ci_high']:.0f}]"
-                 for t in [*tasks, "mean"]]
+                 for t in [*labels, "mean"]]
         lines.append(f"{method:<12} " + " ".join(f"{c:>{width}}" for c in cells) + f"   {timing[method]:.0f}")
     lines.append(f"chart: {chart}   total {(time.perf_counter() - t0) / 60:.1f} min")
     print("\n".join(lines))  # noqa: T201 - CLI output
@@ -320,9 +366,11 @@ def _run_ablation(args: argparse.Namespace) -> int:
 
 
 def _seed_config(base: Any, seed: int, out: Path, episodes: tuple[int, ...] | None, vlm_cache: Path) -> Any:
-    """``base`` trained with ``seed`` (initialisation, sample order, augmentation) under ``out``."""
+    """``base`` trained with ``seed`` (initialisation, sample order, augmentation) under ``out``; a recipe that
+    caches its frozen VLM's features reads them from ``vlm_cache`` (one that trains its VLM caches nothing)."""
     data = dataclasses.replace(base.data, seed=seed, episodes=episodes if episodes is not None else base.data.episodes)
-    return dataclasses.replace(base, seed=seed, data=data, output_dir=str(out / "train"), vlm_cache_dir=str(vlm_cache))
+    return dataclasses.replace(base, seed=seed, data=data, output_dir=str(out / "train"),
+                               vlm_cache_dir=str(vlm_cache) if base.vlm_cache_dir else base.vlm_cache_dir)
 
 
 def _reusable_demo_run(demo: dict[str, Any], cfg: Any, tasks: list[str], eval_episodes: int,
@@ -367,7 +415,6 @@ def _run_seeds(args: argparse.Namespace) -> int:
         demo_train_config,
         recording_cameras,
         stage_collect,
-        stage_eval,
         stage_train,
     )
     from pointact.eval.plots import save_success_chart
@@ -382,8 +429,15 @@ def _run_seeds(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
     demo = _finished_demo(Path(args.demo)) if args.demo else None
+    args.experiment = _demo_experiment(demo, args.experiment)
     store_tasks = demo["tasks"] if demo is not None else None
-    tasks = [canonical_task_name(t) for t in (args.tasks or store_tasks or DEMO_TASKS)]
+    if demo is not None and demo["env"] == "libero":
+        if args.tasks and [str(t) for t in args.tasks] != store_tasks:
+            raise ValueError(f"--tasks {','.join(args.tasks)}: on a LIBERO demo run every seed trains and is "
+                             f"evaluated on the run's tasks ({','.join(store_tasks)}); leave --tasks out")
+        tasks = list(store_tasks)
+    else:
+        tasks = [canonical_task_name(t) for t in (args.tasks or store_tasks or DEMO_TASKS)]
     base = demo_train_config(out, out / "episodes", args.experiment, args.overrides, args.steps)
     if demo is not None:
         episodes_dir, vlm_cache = demo["dir"] / "episodes", demo["dir"] / "vlm_cache"
@@ -407,15 +461,16 @@ def _run_seeds(args: argparse.Namespace) -> int:
             wall[seed] = demo["train_eval_s"]
         else:
             ckpt = stage_train(cfg, args.force, progress)
-            res = stage_eval(ckpt, run, tasks, eval_episodes, 0, args.force, progress, eval_max_steps,
-                             workers=args.workers)
+            res = _evaluate_run(ckpt, run, tasks, eval_episodes, eval_max_steps, demo, args.workers, args.force,
+                                progress)
             wall[seed] = time.perf_counter() - t
         results.append(res)
     summary = summarize_seeds(results, seeds)
+    labels = list(summary["tasks"])  # the evaluation's task names (LIBERO: "00 <task name>")
     rows: dict[str, dict[str, Any]] = {}
     for seed, res in zip(seeds, results):
-        rows[f"seed {seed}"] = {t: res["tasks"][t] for t in tasks}
-    rows[f"{len(seeds)} seeds pooled"] = {t: summary["tasks"][t]["pooled"] for t in tasks}
+        rows[f"seed {seed}"] = {t: res["tasks"][t] for t in labels}
+    rows[f"{len(seeds)} seeds pooled"] = {t: summary["tasks"][t]["pooled"] for t in labels}
     rows[f"{len(seeds)} seeds pooled"]["mean"] = summary["mean"]["pooled"]
     for seed, res in zip(seeds, results):
         o = res["overall"]
