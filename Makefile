@@ -42,7 +42,7 @@ $(DEMO_STAMP): $(INSTALL_INPUTS) | $(PY)
 install: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -m "not slow and not gpu" -q
+	$(PY) -m pytest -m "not slow and not gpu" -q --durations=15
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m "slow" -q
