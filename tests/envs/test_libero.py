@@ -12,6 +12,7 @@ from pointact.envs.libero import (
     SUITE_MAX_STEPS,
     LiberoEnvConfig,
     canonical_suite,
+    suite_title,
     unflip_robosuite_image,
 )
 from pointact.eval.libero import EPISODES_FILE, LiberoEvalConfig
@@ -31,6 +32,8 @@ needs_libero = pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO not installed:
 def test_suites_and_protocol_constants():
     assert canonical_suite("spatial") == canonical_suite("LIBERO-Spatial") == "libero_spatial"
     assert canonical_suite("10") == "libero_10"
+    assert (suite_title("object"), suite_title("libero_spatial"), suite_title("10")) == (
+        "LIBERO-Object", "LIBERO-Spatial", "LIBERO-10")
     assert SUITE_MAX_STEPS == {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300,
                                "libero_10": 520, "libero_90": 400}
     assert LiberoEnvConfig(suite="goal").episode_steps == 300

@@ -25,7 +25,7 @@ def test_libero_demo_config_picks_the_suites_defaults_and_refuses_what_it_cannot
 
     from pointact.cli.demo import add_arguments
     from pointact.config_io import from_dict, to_dict
-    from pointact.eval.demo import DemoConfig
+    from pointact.eval.demo import DemoConfig, _observation_stride
     from pointact.train.experiments import LIBERO_DEMO_SPATIAL_TASKS, get_config
 
     spatial = DemoConfig(env="libero")
@@ -57,6 +57,12 @@ def test_libero_demo_config_picks_the_suites_defaults_and_refuses_what_it_cannot
                                                                                           cfg.steps)
         assert kf.policy.point_cloud == cfg.policy.point_cloud and kf.policy.vlm == cfg.policy.vlm
         assert (kf.data.keyframes_from, kf.data.keyframe_target) == ("keyframe", "extra/keyframe_pose")
+        # both heads collect one store: the regression recipe's stride, the keyframes rendered at any stride
+        for head, recipe in (("regression", cfg), ("classification", kf)):
+            assert _observation_stride(DemoConfig(env="libero", suite=suite, head=head), recipe) == 8
+        assert _observation_stride(DemoConfig(env="libero", suite=suite, head="classification",
+                                              observation_stride=1), kf) == 1
+    assert _observation_stride(DemoConfig(), get_config("metaworld_demo")) == 1  # Meta-World renders every step
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     args = parser.parse_args(["--env", "libero", "--suite", "object", "--tasks", "0,3"])
@@ -128,6 +134,9 @@ def test_libero_keyframe_demo_end_to_end_at_toy_size(tmp_path):
     out = tmp_path / "demo"
     proc = run_cli(*TINY_LIBERO_DEMO, "--head", "classification", "--out", out, timeout=1500)
     assert proc.returncode == 0, explain(proc)
+    assert "PointACT demo on LIBERO-Object, classification head (1 tasks" in proc.stdout, explain(proc)
+    # the regression demo's stride: one store serves both heads
+    assert json.loads((out / "collect_request.json").read_text())["observation_stride"] == 8
     results = json.loads((out / "eval/results.json").read_text())
     assert results["label"] == "pointact-keyframe" and results["suite"] == "libero_object"
     assert all(e["keyframes"] >= 1 and len(e["targets"]) == e["keyframes"] for e in results["episodes"])

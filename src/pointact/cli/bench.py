@@ -207,9 +207,8 @@ def _evaluate_run(ckpt: Path, run: Path, tasks: list[str], episodes: int, max_st
     """:func:`pointact.eval.demo.stage_eval` under the demo's benchmark (LIBERO: its suite's standard init states)."""
     from pointact.eval.demo import stage_eval
 
-    env = demo["env"] if demo is not None else "metaworld"
-    suite = demo["suite"] if demo is not None and env == "libero" else "spatial"
-    return stage_eval(ckpt, run, tasks, episodes, 0, force, progress, max_steps, workers=workers, env=env, suite=suite)
+    libero = {"env": "libero", "suite": demo["suite"]} if demo is not None and demo["env"] == "libero" else {}
+    return stage_eval(ckpt, run, tasks, episodes, 0, force, progress, max_steps, workers=workers, **libero)
 
 
 #: ``--episodes``, ``--eval-episodes``, ``--eval-max-steps`` when not given: the ablation's and the
@@ -303,6 +302,7 @@ def _run_keyframe_oracle(args: argparse.Namespace) -> int:
 
 
 def _run_ablation(args: argparse.Namespace) -> int:
+    from pointact.envs.libero.env import suite_title
     from pointact.envs.metaworld import canonical_task_name
     from pointact.eval.demo import (
         demo_train_config,
@@ -349,7 +349,7 @@ def _run_ablation(args: argparse.Namespace) -> int:
                                                  "trials": res["overall"]["trials"]}}
     libero = demo is not None and demo["env"] == "libero"
     labels = [t for t in next(iter(rows.values())) if t != "mean"] if rows else tasks  # LIBERO: "00 <task name>"
-    benchmark = f"LIBERO-{demo['suite'].removeprefix('libero_').capitalize()}" if libero else "Meta-World"
+    benchmark = suite_title(demo["suite"]) if libero else "Meta-World"
     chart = save_success_chart(rows, out / "ablation.png", title=f"{benchmark} ablation: success (95% Wilson CI)")
     (out / "ablation.json").write_text(json.dumps({"benchmark": benchmark, "experiment": experiment, "tasks": tasks,
                                                    "results": rows, "wall_s": timing}, indent=2))

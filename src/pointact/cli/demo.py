@@ -82,7 +82,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "training layouts, else the motion rule (plus path bends and contact onsets)")
     parser.add_argument("--observation-stride", type=int, default=None,
                         help="--env libero: render the recorded cameras at every k-th state and the keyframes only "
-                             "(default: the experiment's policy.n_action_steps, 8; 1 = every state)")
+                             "(default: the regression experiment's policy.n_action_steps, 8, for either head: both read one "
+                             "store; 1 = every state)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

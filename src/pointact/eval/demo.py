@@ -47,7 +47,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pointact.config_io import JsonConfig
-from pointact.envs.libero.env import LIBERO_PROTOCOL, SUITE_MAX_STEPS, canonical_suite
+from pointact.envs.libero.env import LIBERO_PROTOCOL, SUITE_MAX_STEPS, canonical_suite, suite_title
 from pointact.envs.metaworld import METAWORLD_PROTOCOL
 from pointact.envs.metaworld.keyframes import KEYFRAME_RULES
 
@@ -545,11 +545,20 @@ def choose_keyframe_rules(tasks: Sequence[str], seeds: int, workers: int = 1, ou
 
 
 def _observation_stride(cfg: DemoConfig, train_cfg: TrainConfig) -> int:
-    """The LIBERO collection's observation stride: ``cfg``'s, else the policy's ``n_action_steps``."""
+    """The LIBERO collection's observation stride: ``cfg``'s, else the policy's ``n_action_steps``.
+
+    The keyframe head (``n_action_steps`` 1) takes the suite's regression recipe's stride instead, so
+    that both heads read one store: its observations are the states at the keyframes, which the
+    collector renders at any stride.
+    """
     if cfg.env != "libero":
         return 1
     if cfg.observation_stride is not None:
         return cfg.observation_stride
+    if cfg.head == "classification":
+        from pointact.train.experiments import get_config
+
+        train_cfg = get_config(f"libero_{cfg.suite}_demo")
     return max(1, int(getattr(train_cfg.policy, "n_action_steps", 1) or 1))
 
 
@@ -623,8 +632,7 @@ def format_demo_report(result: DemoResult, eval_episodes: int) -> str:
     else:  # the regression demo's report as before
         head, table = "", format_results_table(result.results)
     if result.env == "libero":
-        suite = result.suite.removeprefix("libero_").capitalize()
-        title = (f"PointACT demo on LIBERO-{suite} ({len(result.tasks)} tasks, the first {eval_episodes} standard "
+        title = (f"PointACT demo on {suite_title(result.suite)}{head} ({len(result.tasks)} tasks, the first {eval_episodes} standard "
                  f"init states each, {result.results['protocol']['max_steps']}-step limit)")
     else:
         title = f"PointACT demo on Meta-World{head} ({len(result.tasks)} tasks, {eval_episodes} unseen-seed episodes each)"

@@ -23,6 +23,7 @@ from pointact.envs.libero.env import (
     list_tasks,
     load_init_states,
     make_libero_env,
+    suite_title,
     unflip_robosuite_image,
 )
 
@@ -42,6 +43,7 @@ __all__ = [
     "list_tasks",
     "load_init_states",
     "make_libero_env",
+    "suite_title",
     "unflip_robosuite_image",
 ]
 

@@ -119,6 +119,12 @@ def canonical_suite(suite: str) -> str:
     return SUITES[key]
 
 
+def suite_title(suite: str) -> str:
+    """``"object"`` / ``"libero_object"`` -> ``"LIBERO-Object"`` (``"libero_10"`` -> ``"LIBERO-10"``): the
+    suite as tables, charts and reports name it."""
+    return "LIBERO-" + canonical_suite(suite).removeprefix("libero_").capitalize()
+
+
 def unflip_robosuite_image(img: np.ndarray) -> np.ndarray:
     """Robosuite / LIBERO-HDF5 camera image (bottom row first) -> row 0 = top."""
     return np.ascontiguousarray(np.asarray(img)[::-1])
