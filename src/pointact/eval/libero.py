@@ -42,6 +42,7 @@ from pointact.envs.libero.env import (
     LiberoEnv,
     LiberoEnvConfig,
     canonical_suite,
+    suite_title,
 )
 from pointact.eval.results import EpisodeLog, build_results, format_results_table, write_results
 from pointact.eval.rollout import rollout
@@ -328,7 +329,7 @@ def run_libero(policy: str | Path | Any, spec: EnvSpec, tasks: Sequence[int | st
     suite_tasks = list_tasks(cfg.suite)
     full_plan = cfg.episode_plan(len(suite_tasks))
     extra: dict[str, Any] = {}
-    title = f"LIBERO {cfg.suite} success rate (95% Wilson CI)"
+    title = f"{suite_title(cfg.suite)} success rate (95% Wilson CI)"
     if shard is not None:
         extra["shard"] = shard_block(shard, [[(_task_label(t, suite_tasks[t].name), e)] for t, e in full_plan],
                                      checkpoint, chart_title=title)
