@@ -89,3 +89,29 @@ def test_a_libero_demo_run_gives_its_suite_and_recipe(tmp_path):
     assert _demo_experiment(None, None) == "metaworld_demo"
     with pytest.raises(ValueError, match=r"pointact demo --env libero"):
         _demo_experiment(None, "libero_object_demo")  # LIBERO's recipe on Meta-World's store: refused
+
+
+def test_the_pointact_row_reuses_the_demo_run_only_under_the_demos_config(tmp_path):
+    """``bench ablation --demo`` and ``bench seeds --demo`` take the demo's evaluation for a run whose config is
+    the demo's (paths aside); ``--set`` or ``--steps`` make it another run, trained and evaluated anew."""
+    import json
+
+    from pointact.cli.bench import _reusable_demo_run, method_config
+    from pointact.eval.demo import demo_train_config
+
+    demo_dir = tmp_path / "demo"
+    (demo_dir / "train").mkdir(parents=True)
+    trained = demo_train_config(demo_dir, demo_dir / "episodes", "libero_object_demo")
+    (demo_dir / "train" / "train_config.json").write_text(json.dumps(trained.to_dict()))
+    results = {"tasks": {}, "mean_success": 0.5, "demo_stamp": {"tasks": ["0", "1"], "episodes": 10, "max_steps": 280}}
+    demo = {"dir": demo_dir, "results": results}
+
+    def row(overrides=(), steps=None, method="pointact", episodes=10):
+        base = demo_train_config(tmp_path / "ablation" / method, demo_dir / "episodes", "libero_object_demo",
+                                 list(overrides), steps)
+        return _reusable_demo_run(demo, method_config(base, method), ["0", "1"], episodes, 280)
+
+    assert row() is results  # the ablation's PointACT config under its own output directory: the demo's run
+    assert row(["seed=1"]) is None and row(["optim.lr=2e-4"]) is None and row(steps=7) is None
+    assert row(method="gr00t") is None and row(episodes=5) is None  # another policy, another protocol
+    assert _reusable_demo_run(demo, trained, ["0"], 10, 280) is None  # another task list

@@ -87,8 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None, help="training steps per method (default: the demo's)")
     parser.add_argument("--workers", type=int, default=2, help="collection worker processes")
     parser.add_argument("--demo", default=None, metavar="DIR",
-                        help="reuse a finished `pointact demo --out DIR` run: its episodes, VLM cache, PointACT "
-                             "result and evaluation protocol (only the baselines train)")
+                        help="reuse a finished `pointact demo --out DIR` run: its episodes, VLM cache and evaluation "
+                             "protocol, and its PointACT result where --set / --steps leave the demo's config as it "
+                             "was (then only the baselines train)")
     parser.add_argument("--seeds", type=int, default=None,
                         help="seeds: training seeds 0 .. K-1 (default 3); so101-finetune: training seeds 0 .. K-1 per "
                              "cell (default 1); keyframe-oracle: episodes per task, seeds from the evaluation's first "
@@ -321,7 +322,7 @@ def _run_ablation(args: argparse.Namespace) -> int:
     if demo is not None:
         tasks, episodes_dir, vlm_cache = demo["tasks"], demo["dir"] / "episodes", demo["dir"] / "vlm_cache"
         eval_episodes, eval_max_steps = demo["eval_episodes"], demo["eval_max_steps"]
-        logger.info("reusing the demo run %s: %d tasks, PointACT row from its evaluation", demo["dir"], len(tasks))
+        logger.info("reusing the demo run %s: its %d tasks, store and protocol", demo["dir"], len(tasks))
     else:
         tasks = [canonical_task_name(t) for t in (args.tasks or DEFAULT_TASKS)]
         # every method reads the demo recipe's cloud: the store holds its cameras
@@ -333,13 +334,17 @@ def _run_ablation(args: argparse.Namespace) -> int:
     timing: dict[str, float] = {}
     for method in args.methods:
         t = time.perf_counter()
-        if method == "pointact" and demo is not None:
-            res, timing[method] = demo["results"], demo["train_eval_s"]
+        base = demo_train_config(out / method, episodes_dir, experiment, args.overrides, args.steps)
+        cfg = method_config(base, method)
+        # a frozen VLM's features come from the shared cache; a fine-tuned one (EO1, LIBERO's recipe) runs every step
+        cfg = dataclasses.replace(cfg, vlm_cache_dir=str(vlm_cache) if cfg.policy.vlm.freeze else None)
+        # the PointACT row is the demo's own run only where --set / --steps leave its config as it was
+        reused = _reusable_demo_run(demo, cfg, tasks, eval_episodes, eval_max_steps) \
+            if method == "pointact" and demo is not None else None
+        if reused is not None:
+            logger.info("pointact: the demo run %s is this config's run; reusing its evaluation", demo["dir"])
+            res, timing[method] = reused, demo["train_eval_s"]
         else:
-            base = demo_train_config(out / method, episodes_dir, experiment, args.overrides, args.steps)
-            cfg = method_config(base, method)
-            # a frozen VLM's features come from the shared cache; a fine-tuned one (EO1, LIBERO's recipe) runs every step
-            cfg = dataclasses.replace(cfg, vlm_cache_dir=str(vlm_cache) if cfg.policy.vlm.freeze else None)
             ckpt = stage_train(cfg, args.force, progress)
             res = _evaluate_run(ckpt, out / method, tasks, eval_episodes, eval_max_steps, demo, args.workers,
                                 args.force, progress)
