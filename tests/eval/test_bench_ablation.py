@@ -100,11 +100,9 @@ def test_the_pointact_row_reuses_the_demo_run_only_under_the_demos_config(tmp_pa
     from pointact.eval.demo import demo_train_config
 
     demo_dir = tmp_path / "demo"
-    (demo_dir / "train").mkdir(parents=True)
     trained = demo_train_config(demo_dir, demo_dir / "episodes", "libero_object_demo")
-    (demo_dir / "train" / "train_config.json").write_text(json.dumps(trained.to_dict()))
     results = {"tasks": {}, "mean_success": 0.5, "demo_stamp": {"tasks": ["0", "1"], "episodes": 10, "max_steps": 280}}
-    demo = {"dir": demo_dir, "results": results}
+    demo = {"dir": demo_dir, "results": results, "train_config": json.loads(json.dumps(trained.to_dict()))}
 
     def row(overrides=(), steps=None, method="pointact", episodes=10):
         base = demo_train_config(tmp_path / "ablation" / method, demo_dir / "episodes", "libero_object_demo",

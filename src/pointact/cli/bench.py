@@ -173,13 +173,14 @@ def _finished_demo(path: Path) -> dict[str, Any]:
     request = collected["request"]
     libero = request.get("benchmark") == "libero"
     saved = path / "train" / "train_config.json"
-    experiment = json.loads(saved.read_text()).get("name") if saved.is_file() else None
+    trained = json.loads(saved.read_text()) if saved.is_file() else None
     return {
         "dir": path,
         "env": "libero" if libero else "metaworld",
         "suite": request.get("suite", "") if libero else "",
         # the recipe the demo trained (None: the run left no config; Meta-World's default applies)
-        "experiment": experiment,
+        "experiment": trained.get("name") if trained else None,
+        "train_config": trained,  # the demo's saved TrainConfig (None: the run left none)
         "tasks": list(request["tasks"]),
         "results": results,
         "eval_episodes": int(stamp["episodes"]),
@@ -384,12 +385,10 @@ def _reusable_demo_run(demo: dict[str, Any], cfg: Any, tasks: list[str], eval_ep
     for the paths) evaluated on the same tasks and protocol; else None."""
     from pointact.train.config import result_fields
 
-    saved = demo["dir"] / "train" / "train_config.json"
-    stamp = demo["results"].get("demo_stamp") or {}
-    if not saved.is_file() or list(stamp.get("tasks", [])) != tasks:
+    theirs, stamp = demo["train_config"], demo["results"].get("demo_stamp") or {}
+    if theirs is None or list(stamp.get("tasks", [])) != tasks:
         return None
     mine = dataclasses.replace(cfg, output_dir=str(demo["dir"] / "train"))
-    theirs = json.loads(saved.read_text())
     def strip(d: dict[str, Any]) -> dict[str, Any]:  # paths aside: the store is the demo's by construction
         out = {k: v for k, v in result_fields(d).items() if k not in ("output_dir", "vlm_cache_dir")}
         return {**out, "data": {k: v for k, v in (out.get("data") or {}).items() if k != "root"}}
