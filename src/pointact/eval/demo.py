@@ -558,7 +558,7 @@ def _observation_stride(cfg: DemoConfig, train_cfg: TrainConfig) -> int:
     if cfg.head == "classification":
         from pointact.train.experiments import get_config
 
-        train_cfg = get_config(f"libero_{cfg.suite}_demo")
+        train_cfg = get_config(dataclasses.replace(cfg, head="regression", experiment=None).experiment_name)
     return max(1, int(getattr(train_cfg.policy, "n_action_steps", 1) or 1))
 
 
