@@ -6,7 +6,8 @@ corrects a miss, the keyframe head does not. This reads the run's ``train_config
 dataset with augmentation off (every sample exactly what evaluation would build from that frame),
 predicts the next keypose on a random subset of the training frames and compares it with the label:
 
-- position error (metres) overall and per axis; the predicted gripper state against the label's;
+- position error (millimetres) overall, per axis and in x-y; the predicted gripper state against
+  the label's;
 - the grasps: frames whose target closes the gripper while the hand is still open (the frame's own
   ``keyframe_target`` row says open), where the fingers must land beside the object.
 
